@@ -1,0 +1,75 @@
+# Topic names, message types and QoS of the ehs_ros loop, with the reason for each choice.
+# The nodes read this file (ehs_ros/topics.py); change a name here and every node follows.
+# Units are SI throughout.
+qos_profiles:
+  control:
+    # The closed loop. Lockstep needs every sample delivered (a lost command would stall the
+    # plant), so reliable; keep_last with a deep queue so a slow subscriber (the recorder)
+    # never loses a sample during a burst; volatile because a late joiner must not act on
+    # stale measurements or commands.
+    reliability: reliable
+    durability: volatile
+    history: keep_last
+    depth: 1000
+  latched:
+    # Run settings (law, gains, plant file): published once and on change; transient_local
+    # so a recorder or a tool that joins later still receives the current settings.
+    reliability: reliable
+    durability: transient_local
+    history: keep_last
+    depth: 1
+  clock:
+    # /clock in lockstep: every tick is meaningful to a sim-time subscriber.
+    reliability: reliable
+    durability: volatile
+    history: keep_last
+    depth: 100
+topics:
+  joint_state:
+    name: /ehs/plant/joint_state
+    type: sensor_msgs/msg/JointState
+    qos: control
+    doc: >-
+      Piston position y [m] (position[0]), velocity y_dot [m/s] (velocity[0]) and net force on
+      the moving mass m*y_ddot [N] (effort[0]), joint name "cylinder". header.stamp is the
+      sample time; the controller answers each stamp once.
+  chamber_pressure_a:
+    name: /ehs/plant/chamber_pressure_a
+    type: sensor_msgs/msg/FluidPressure
+    qos: control
+    doc: Rodless-chamber pressure P1 [Pa], same stamp as the joint state of its sample.
+  chamber_pressure_b:
+    name: /ehs/plant/chamber_pressure_b
+    type: sensor_msgs/msg/FluidPressure
+    qos: control
+    doc: Rod-chamber pressure P2 [Pa], same stamp as the joint state of its sample.
+  valve_voltage:
+    name: /ehs/controller/valve_voltage
+    type: sensor_msgs/msg/JointState
+    qos: control
+    doc: >-
+      Servo-valve command voltage u [V] in effort[0], joint name "servo_valve". header.stamp
+      is the stamp of the measurement this command answers (no stamped scalar exists in the
+      common interfaces; JointState is what forward command controllers use).
+  diagnostics:
+    name: /ehs/controller/diagnostics
+    type: std_msgs/msg/Float64MultiArray
+    qos: control
+    doc: >-
+      One row per control step; fields in layout.dim[0].label, comma-separated:
+      t_s, e_m, e_dot_m_per_s, e_ddot_m_per_s2, u_V, y_d_m, compute_s, period_s, latency_s.
+  controller_settings:
+    name: /ehs/controller/settings
+    type: std_msgs/msg/String
+    qos: latched
+    doc: JSON of the active law, its gains, period tau_s, derivative source, reference.
+  plant_settings:
+    name: /ehs/plant/settings
+    type: std_msgs/msg/String
+    qos: latched
+    doc: JSON of the plant backend, mode, parameters file and parameters.
+  clock:
+    name: /clock
+    type: rosgraph_msgs/msg/Clock
+    qos: clock
+    doc: Simulated time, published by the plant in lockstep mode only.
