@@ -1,0 +1,58 @@
+"""Finding and reading the project's YAML configuration (``msgs_config/``)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """A configuration value or file is invalid; the message names the key and what is allowed."""
+
+
+def config_dir() -> Path:
+    """The ``msgs_config`` directory: the repository's, else the installed copy in share/."""
+    candidates = [
+        Path(__file__).resolve().parents[1] / "msgs_config",
+        Path(sys.prefix) / "share" / "ehs_ros" / "msgs_config",
+    ]
+    for candidate in candidates:
+        if (candidate / "plant_table1.yaml").is_file():
+            return candidate
+    raise ConfigError(
+        "cannot find msgs_config/: looked in " + ", ".join(str(c) for c in candidates)
+    )
+
+
+def config_path(name: str | Path) -> Path:
+    """Resolve ``name``: an existing path as given, else a file name inside ``config_dir()``."""
+    path = Path(name)
+    if path.is_file():
+        return path
+    inside = config_dir() / path
+    if inside.is_file():
+        return inside
+    raise ConfigError(f"config file {str(name)!r} not found (as a path or in {config_dir()})")
+
+
+def load_yaml(name: str | Path) -> Any:
+    """Load a YAML file given as a path or as a name inside ``msgs_config/``."""
+    path = config_path(name)
+    try:
+        with path.open("r", encoding="utf-8") as stream:
+            return yaml.safe_load(stream)
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+
+
+def load_mapping(name: str | Path) -> dict[str, Any]:
+    """Load a YAML file whose top level must be a mapping."""
+    data = load_yaml(name)
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{name}: top level must be a mapping of keys to values, got {type(data).__name__}")
+    return data

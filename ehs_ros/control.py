@@ -1,0 +1,240 @@
+"""One control step: reference, derivative source, law and output clamp.
+
+:func:`control_step` is the single implementation of what the controller does at a sample;
+the offline simulator's compiled loop and the ROS controller node (through
+:class:`Controller`) both call it, so a lockstep ROS run reproduces the offline one.
+
+Derivative sources for (e_dot, e_ddot), e = y - y_d:
+
+- ``ideal``: the true state, disturbance included (what the paper's simulation feeds the
+  laws): e_ddot = F_net/m - y_d_ddot with the plant's net force on the mass.
+- ``model``: from y_dot, P1, P2 and the nominal model, disturbance unknown:
+  e_ddot = (A1*P1 - A2*P2 - b*y_dot - F_l)/m - y_d_ddot.
+- ``differentiator``: Levant's robust exact differentiator on the sampled e alone.
+
+Sample times are computed from integer nanoseconds (:func:`sample_time`) so that a time
+carried in a ROS header stamp gives the bit-identical float.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Mapping
+
+import numba as nb
+import numpy as np
+
+from .config import ConfigError
+from .differentiator import DEFAULT_LAMBDAS, STATE_SIZE as RED_STATE_SIZE, red_step
+from .laws import MEMORY_SIZE, get_law
+from .model import M_FNET, M_P1, M_P2, M_V, M_Y, P_A1, P_A2, P_B, P_FL, P_M, PlantParameters
+
+SOURCE_IDEAL, SOURCE_MODEL, SOURCE_DIFFERENTIATOR = 0, 1, 2
+DERIVATIVE_SOURCES = {"ideal": SOURCE_IDEAL, "model": SOURCE_MODEL, "differentiator": SOURCE_DIFFERENTIATOR}
+
+# Controller configuration vector.
+C_UMAX, C_TACT, C_SOURCE, C_RED_L, C_LAM0, C_LAM1, C_LAM2 = range(7)
+N_CTRL = 7
+# Reference vector: y_d = A*sin(w*t) + offset.
+R_AMP, R_W, R_OFF = range(3)
+# Diagnostics vector written by control_step.
+D_E, D_EDOT, D_EDDOT, D_YD = range(4)
+N_DIAG = 4
+
+
+def sample_time(k: int, tau_ns: int) -> float:
+    """Time of sample k [s] from the integer period [ns] (same float as the kernels)."""
+    return float(k * tau_ns) * 1e-9
+
+
+def period_ns(tau_s: float) -> int:
+    """The control period in integer nanoseconds; refuses periods that are not whole ns."""
+    if not (isinstance(tau_s, (int, float)) and math.isfinite(tau_s) and tau_s > 0.0):
+        raise ConfigError(f"control period tau={tau_s!r} s: must be a positive finite number")
+    ns = int(round(tau_s * 1e9))
+    if ns < 1 or abs(ns - tau_s * 1e9) > 1e-6 * max(1.0, ns):
+        raise ConfigError(f"control period tau={tau_s!r} s: must be a whole number of nanoseconds (>= 1 ns)")
+    return ns
+
+
+@nb.njit(cache=True)
+def reference(t: float, ref: np.ndarray, out: np.ndarray) -> None:
+    """y_d and its first three derivatives at t: out = [y_d, y_d', y_d'', y_d''']."""
+    a = ref[R_AMP]
+    w = ref[R_W]
+    s = math.sin(w * t)
+    c = math.cos(w * t)
+    out[0] = a * s + ref[R_OFF]
+    out[1] = a * w * c
+    out[2] = -a * w * w * s
+    out[3] = -a * w * w * w * c
+
+
+@nb.njit(cache=True)
+def tracking_errors(t: float, meas: np.ndarray, ref: np.ndarray, plant_p: np.ndarray,
+                    ctrl: np.ndarray, red_state: np.ndarray, tau: float, diag: np.ndarray) -> None:
+    """(e, e_dot, e_ddot, y_d) into diag from the measurement, by the configured source."""
+    a = ref[R_AMP]
+    w = ref[R_W]
+    sin_wt = math.sin(w * t)
+    yd0 = a * sin_wt + ref[R_OFF]
+    e = meas[M_Y] - yd0
+    source = int(ctrl[C_SOURCE])
+    if source == 2:
+        e_dot, e_ddot = red_step(e, tau, ctrl[C_RED_L], ctrl[C_LAM0], ctrl[C_LAM1], ctrl[C_LAM2], red_state)
+    else:
+        e_dot = meas[M_V] - a * w * math.cos(w * t)
+        if source == 0:
+            accel = meas[M_FNET] / plant_p[P_M]
+        else:
+            force = plant_p[P_A1] * meas[M_P1] - plant_p[P_A2] * meas[M_P2]
+            accel = (force - plant_p[P_B] * meas[M_V] - plant_p[P_FL]) / plant_p[P_M]
+        e_ddot = accel + a * w * w * sin_wt
+    diag[D_E] = e
+    diag[D_EDOT] = e_dot
+    diag[D_EDDOT] = e_ddot
+    diag[D_YD] = yd0
+
+
+@nb.njit(cache=True)
+def control_step(law, law_params: np.ndarray, memory: np.ndarray, t: float, meas: np.ndarray,
+                 ref: np.ndarray, plant_p: np.ndarray, ctrl: np.ndarray, red_state: np.ndarray,
+                 tau: float, diag: np.ndarray) -> float:
+    """The valve voltage [V] for the measurement at time t; diagnostics into diag."""
+    tracking_errors(t, meas, ref, plant_p, ctrl, red_state, tau, diag)
+    if t < ctrl[C_TACT]:
+        return 0.0
+    u = law(diag[D_E], diag[D_EDOT], diag[D_EDDOT], law_params, memory, tau)
+    u_max = ctrl[C_UMAX]
+    if not (u == u):          # NaN guard: a law bug must never reach the valve
+        return 0.0
+    return min(max(u, -u_max), u_max)
+
+
+@dataclass(frozen=True)
+class Reference:
+    """y_d(t) = amplitude*sin(frequency*t) + offset [m, rad/s, m]."""
+
+    amplitude_m: float = 0.05
+    frequency_rad_per_s: float = 0.2 * math.pi
+    offset_m: float = 0.0
+
+    def packed(self) -> np.ndarray:
+        for name, value in asdict(self).items():
+            if not math.isfinite(value):
+                raise ConfigError(f"reference {name}={value!r}: must be finite")
+        return np.array([self.amplitude_m, self.frequency_rad_per_s, self.offset_m])
+
+    def evaluate(self, t: np.ndarray | float) -> np.ndarray:
+        """[y_d, y_d', y_d'', y_d'''] at t (vectorized)."""
+        t = np.asarray(t, dtype=float)
+        a, w, o = self.amplitude_m, self.frequency_rad_per_s, self.offset_m
+        return np.stack([a * np.sin(w * t) + o, a * w * np.cos(w * t),
+                         -a * w * w * np.sin(w * t), -a * w ** 3 * np.cos(w * t)])
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """Everything that defines the controller, in SI units."""
+
+    law: str = "optimal_reaching"
+    gains: Mapping[str, float] = field(default_factory=dict)
+    tau_s: float = 1e-3
+    derivative_source: str = "ideal"
+    reference: Reference = field(default_factory=Reference)
+    activation_delay_s: float = 0.0
+    u_max_V: float | None = None            # None: the law's own bound (alpha)
+    differentiator_lipschitz_m_per_s3: float = 330000.0   # >= C + alpha*KM of the paper
+    differentiator_lambdas: tuple[float, float, float] = DEFAULT_LAMBDAS
+
+    def __post_init__(self) -> None:
+        spec = get_law(self.law)
+        object.__setattr__(self, "gains", spec.resolve(self.gains))
+        period_ns(self.tau_s)
+        if self.derivative_source not in DERIVATIVE_SOURCES:
+            raise ConfigError(
+                f"derivative source {self.derivative_source!r} unknown; allowed: {', '.join(DERIVATIVE_SOURCES)}")
+        if not (math.isfinite(self.activation_delay_s) and self.activation_delay_s >= 0.0):
+            raise ConfigError(f"activation_delay_s={self.activation_delay_s!r}: must be >= 0 s")
+        if self.u_max_V is not None and not (math.isfinite(self.u_max_V) and self.u_max_V > 0.0):
+            raise ConfigError(f"u_max_V={self.u_max_V!r}: must be > 0 V (or None for the law's bound)")
+        if not (math.isfinite(self.differentiator_lipschitz_m_per_s3) and self.differentiator_lipschitz_m_per_s3 > 0):
+            raise ConfigError(
+                f"differentiator_lipschitz_m_per_s3={self.differentiator_lipschitz_m_per_s3!r}: must be > 0")
+        self.reference.packed()
+
+    @property
+    def tau_ns(self) -> int:
+        return period_ns(self.tau_s)
+
+    @property
+    def tau_sample_s(self) -> float:
+        """The period as the kernels use it: tau_ns*1e-9 (bit-identical everywhere)."""
+        return self.tau_ns * 1e-9
+
+    def output_limit(self) -> float:
+        bound = get_law(self.law).output_bound(dict(self.gains))
+        return bound if self.u_max_V is None else min(bound, self.u_max_V)
+
+    def packed_law(self) -> np.ndarray:
+        return get_law(self.law).pack(self.gains)
+
+    def packed_ctrl(self) -> np.ndarray:
+        c = np.zeros(N_CTRL)
+        c[C_UMAX] = self.output_limit()
+        c[C_TACT] = self.activation_delay_s
+        c[C_SOURCE] = DERIVATIVE_SOURCES[self.derivative_source]
+        c[C_RED_L] = self.differentiator_lipschitz_m_per_s3
+        c[C_LAM0], c[C_LAM1], c[C_LAM2] = self.differentiator_lambdas
+        return c
+
+    def with_changes(self, **changes: Any) -> "ControllerSettings":
+        values = {f: getattr(self, f) for f in self.__dataclass_fields__}
+        values.update(changes)
+        return ControllerSettings(**values)
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["gains"] = dict(self.gains)
+        d["differentiator_lambdas"] = list(self.differentiator_lambdas)
+        return d
+
+    def to_json(self) -> str:
+        return json.dumps(self.as_dict(), sort_keys=True)
+
+
+class Controller:
+    """Stateful wrapper of :func:`control_step` (what the ROS controller node holds).
+
+    ``switch_law`` changes law and gains between samples; the output stays within the
+    output limit, the law memory restarts, the differentiator keeps its state.
+    """
+
+    def __init__(self, settings: ControllerSettings, plant: PlantParameters):
+        self.plant = plant
+        self._plant_p = plant.packed()
+        self.red_state = np.zeros(RED_STATE_SIZE)
+        self.diag = np.zeros(N_DIAG)
+        self._apply(settings)
+
+    def _apply(self, settings: ControllerSettings) -> None:
+        self.settings = settings
+        self._kernel = get_law(settings.law).kernel
+        self._law_p = settings.packed_law()
+        self._ctrl = settings.packed_ctrl()
+        self._ref = settings.reference.packed()
+        self._tau = settings.tau_sample_s
+        self.memory = np.zeros(MEMORY_SIZE)
+
+    def switch(self, settings: ControllerSettings) -> None:
+        """Adopt new settings (already validated by their constructor)."""
+        if settings.tau_s != self.settings.tau_s or settings.derivative_source != self.settings.derivative_source:
+            self.red_state[:] = 0.0
+        self._apply(settings)
+
+    def step(self, t: float, meas: np.ndarray) -> float:
+        """Valve voltage [V] for measurement ``meas`` ([y, y_dot, P1, P2, F_net]) at time t [s]."""
+        return control_step(self._kernel, self._law_p, self.memory, float(t), meas, self._ref,
+                            self._plant_p, self._ctrl, self.red_state, self._tau, self.diag)

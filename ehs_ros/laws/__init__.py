@@ -1,0 +1,120 @@
+"""Control-law registry.
+
+A law is a numba kernel ``kernel(e, e_dot, e_ddot, params, memory, tau) -> u`` with
+e [m], e_dot [m/s], e_ddot [m/s^2], a packed float64 parameter vector, a float64 ``memory``
+array the law may use for internal state (only the baseline ``pid`` does; the 3-SMC laws are
+pure functions of (e, e_dot, e_ddot) and ignore it), and the control period tau [s].
+It returns the valve voltage u [V], finite for every finite input.
+
+Every module in this package registers its law with :func:`register` on import, so a new
+law is one new file here.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import pkgutil
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+import numpy as np
+
+from ..config import ConfigError
+
+MEMORY_SIZE = 4
+
+
+@dataclass(frozen=True)
+class LawParameter:
+    """One gain of a law: name, default, unit and the allowed range (open/closed bounds)."""
+
+    name: str
+    default: float
+    unit: str
+    doc: str
+    minimum: float = -math.inf
+    minimum_inclusive: bool = True
+
+    def check(self, law: str, value: Any) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"law {law!r}: parameter {self.name}={value!r} must be a number [{self.unit}]")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ConfigError(f"law {law!r}: parameter {self.name}={value!r} must be finite [{self.unit}]")
+        ok = value >= self.minimum if self.minimum_inclusive else value > self.minimum
+        if not ok:
+            op = ">=" if self.minimum_inclusive else ">"
+            raise ConfigError(
+                f"law {law!r}: parameter {self.name}={value!r} not allowed; must be {op} {self.minimum:g} [{self.unit}]")
+        return value
+
+
+@dataclass(frozen=True)
+class LawSpec:
+    """A registered control law."""
+
+    name: str
+    kernel: Any                        # numba dispatcher
+    parameters: tuple[LawParameter, ...]
+    summary: str
+    cross_check: Callable[[dict[str, float]], None] | None = None
+    output_bound: Callable[[dict[str, float]], float] = field(default=lambda g: g["alpha"])
+
+    def defaults(self) -> dict[str, float]:
+        return {p.name: p.default for p in self.parameters}
+
+    def resolve(self, values: Mapping[str, Any] | None = None) -> dict[str, float]:
+        """Defaults overlaid with ``values``, each checked; unknown names are refused."""
+        values = dict(values or {})
+        names = [p.name for p in self.parameters]
+        for key in values:
+            if key not in names:
+                raise ConfigError(f"law {self.name!r}: unknown parameter {key!r}; allowed: {', '.join(names)}")
+        resolved = {p.name: p.check(self.name, values.get(p.name, p.default)) for p in self.parameters}
+        if self.cross_check is not None:
+            self.cross_check(resolved)
+        return resolved
+
+    def pack(self, values: Mapping[str, Any] | None = None) -> np.ndarray:
+        """Checked parameters as the float64 vector the kernel takes (declaration order)."""
+        resolved = self.resolve(values)
+        return np.array([resolved[p.name] for p in self.parameters], dtype=np.float64)
+
+    def evaluate(self, e: float, e_dot: float, e_ddot: float, values: Mapping[str, Any] | None = None,
+                 memory: np.ndarray | None = None, tau: float = 0.0) -> float:
+        """Convenience call of the kernel from Python."""
+        if memory is None:
+            memory = np.zeros(MEMORY_SIZE)
+        return float(self.kernel(float(e), float(e_dot), float(e_ddot), self.pack(values), memory, float(tau)))
+
+
+_REGISTRY: dict[str, LawSpec] = {}
+
+
+def register(spec: LawSpec) -> LawSpec:
+    if spec.name in _REGISTRY:
+        raise ValueError(f"law {spec.name!r} registered twice")
+    _REGISTRY[spec.name] = spec
+    return spec
+
+
+def _load_all() -> None:
+    for info in pkgutil.iter_modules(__path__):
+        if not info.name.startswith("_"):
+            importlib.import_module(f"{__name__}.{info.name}")
+
+
+def law_names() -> list[str]:
+    return sorted(_REGISTRY)
+
+
+def get_law(name: str) -> LawSpec:
+    """The law registered under ``name``; an unknown name is refused with the known names."""
+    try:
+        return _REGISTRY[name]
+    except KeyError:
+        raise ConfigError(f"unknown law {name!r}; known laws: {', '.join(law_names())}") from None
+
+
+_load_all()

@@ -1,0 +1,23 @@
+"""Small numba helpers shared by the laws."""
+
+import math
+
+import numba as nb
+
+
+@nb.njit(cache=True)
+def sgn(x: float) -> float:
+    """Signum with sgn(0) = 0 (seed eq 3)."""
+    if x > 0.0:
+        return 1.0
+    if x < 0.0:
+        return -1.0
+    return 0.0
+
+
+@nb.njit(cache=True)
+def signed_power(x: float, exponent: float) -> float:
+    """|x|^exponent * sgn(x), finite for every finite x."""
+    if x == 0.0:
+        return 0.0
+    return math.copysign(abs(x) ** exponent, x)

@@ -1,0 +1,80 @@
+"""Optimal-reaching third-order sliding-mode controller (Dinuzzo & Ferrara 2009).
+
+Worst-case minimum-time feedback for e_dddot = h + g*u, |h| <= C, Km <= g <= KM, |u| <= alpha:
+Feldbaum's synthesis for the triple integrator with jerk bound alpha_r = alpha*Km - C.
+
+    u1 = sgn(e_ddot),  u2 = sgn(e_dot + e_ddot*|e_ddot|/(2 alpha_r))
+    s  = e + e_ddot^3/(3 alpha_r^2)
+           + u2*[ (u2*e_dot + e_ddot^2/(2 alpha_r))^(3/2)/sqrt(alpha_r) + e_dot*e_ddot/alpha_r ]
+    U = 0 on M0 (origin); -alpha*u1 on M1\\M0; -alpha*u2 on M2\\M1 (s = 0); -alpha*sgn(s) else
+    M1 = { e - e_ddot^3/(6 alpha_r^2) = 0 and e_dot + e_ddot|e_ddot|/(2 alpha_r) = 0 }
+
+Corrections of the seed (laws.md): alpha_r = alpha*Km - C (Lemma 1 prints alpha*KM - C);
+eq (26)'s e_ddot^3*u1/(2 alpha_r) is e_ddot^3/(3 alpha_r^2) and M1's e_ddot^3/(6 alpha_r) is
+e_ddot^3/(6 alpha_r^2); eq (52)'s bracket has e_ddot^2/(2 alpha_r); eq (53) has
+e_ddot|e_ddot| (not e_dot|e_dot|). The radicand is clamped at 0 against round-off.
+"""
+
+import math
+
+import numba as nb
+
+from ..config import ConfigError
+from . import LawParameter, LawSpec, register
+from ._common import sgn
+
+
+@nb.njit(cache=True)
+def optimal_reaching_surface(e, e_dot, e_ddot, alpha_r):
+    """(s, u1, u2, m1_residual_e, m1_residual_edot) of the switching structure."""
+    u1 = sgn(e_ddot)
+    a2 = e_ddot * abs(e_ddot) / (2.0 * alpha_r)
+    u2 = sgn(e_dot + a2)
+    radicand = max(u2 * e_dot + e_ddot * e_ddot / (2.0 * alpha_r), 0.0)
+    cube = e_ddot * e_ddot * e_ddot / (alpha_r * alpha_r)
+    s = (e + cube / 3.0
+         + u2 * (radicand * math.sqrt(radicand / alpha_r) + e_dot * e_ddot / alpha_r))
+    return s, u1, u2, e - cube / 6.0, e_dot + a2
+
+
+@nb.njit(cache=True)
+def optimal_reaching(e, e_dot, e_ddot, params, memory, tau):
+    alpha = params[0]
+    alpha_r = alpha * params[1] - params[3]
+    if e == 0.0 and e_dot == 0.0 and e_ddot == 0.0:
+        return 0.0
+    s, u1, u2, r1, r2 = optimal_reaching_surface(e, e_dot, e_ddot, alpha_r)
+    if r1 == 0.0 and r2 == 0.0:
+        return -alpha * u1
+    if s == 0.0:
+        return -alpha * u2
+    return -alpha * sgn(s)
+
+
+def _check(g: dict[str, float]) -> None:
+    alpha_r = g["alpha"] * g["Km"] - g["C"]
+    if g["KM"] < g["Km"]:
+        raise ConfigError(f"law 'optimal_reaching': KM={g['KM']!r} must be >= Km={g['Km']!r}")
+    if alpha_r <= 0.0:
+        raise ConfigError(
+            f"law 'optimal_reaching': alpha_r = alpha*Km - C = {g['alpha']!r}*{g['Km']!r} - {g['C']!r} "
+            f"= {alpha_r!r} m/s^3 must be > 0 (raise alpha or Km, or lower C)")
+
+
+def alpha_r(gains: dict[str, float]) -> float:
+    """Worst-case jerk authority alpha*Km - C [m/s^3]."""
+    return gains["alpha"] * gains["Km"] - gains["C"]
+
+
+register(LawSpec(
+    name="optimal_reaching",
+    kernel=optimal_reaching,
+    summary="Dinuzzo-Ferrara 2009 optimal-reaching 3-SMC",
+    parameters=(
+        LawParameter("alpha", 100.0, "V", "control magnitude", 0.0, False),
+        LawParameter("Km", 1000.0, "m/(s^3 V)", "lower bound of the input gain g", 0.0, False),
+        LawParameter("KM", 3000.0, "m/(s^3 V)", "upper bound of the input gain g", 0.0, False),
+        LawParameter("C", 30000.0, "m/s^3", "bound of the drift |h|", 0.0, True),
+    ),
+    cross_check=_check,
+))

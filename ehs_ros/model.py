@@ -1,0 +1,356 @@
+"""Asymmetric single-rod cylinder driven by a proportional servo valve (seed paper eqs 1-7).
+
+State ``x = [y, y_dot, P1, P2]`` in SI units: piston position [m], velocity [m/s],
+rodless-chamber pressure [Pa], rod-chamber pressure [Pa]. Input: valve voltage ``u`` [V].
+
+    m*y_ddot = A1*P1 - A2*P2 - b*y_dot - F_l + m*d1(t)                       (eq 1, 6-7)
+    P1_dot = beta_e/(V01 + A1*y) * (Q1 - A1*y_dot - Ct*(P1 - P2)) + d2/(2*A1)  (eq 4)
+    P2_dot = beta_e/(V02 - A2*y) * (-Q2 + A2*y_dot + Ct*(P1 - P2)) - d2/(2*A2)
+    u > 0: Q1 = kt*u*sqrt(Ps - P1), Q2 = kt*u*sqrt(P2 - Pr)                   (eq 2)
+    u < 0: Q1 = kt*u*sqrt(P1 - Pr), Q2 = kt*u*sqrt(Ps - P2)
+
+d1(t) = a1*sin(w1*t) [m/s^2] is the paper's matched disturbance; d2(t) = a2*sin(w2*t)
+[N/s] enters the force rate x3_dot = A1*P1_dot - A2*P2_dot (split between the chambers so
+that it adds exactly d2 to x3_dot). Pressures are clamped to [Pr, Ps] inside the square roots
+(never NaN) and after every integration substep; the piston stops inelastically at the stroke
+ends.
+
+The numerical kernels are numba functions on a packed float64 parameter vector (indices
+``P_*`` below) so that the offline simulator and the ROS plant node run the same code.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any, Mapping
+
+import numba as nb
+import numpy as np
+
+from .config import ConfigError, load_mapping
+
+# Indices into the packed parameter vector.
+P_M, P_B, P_A1, P_A2, P_V01, P_V02, P_BETA, P_CT, P_KT, P_PS, P_PR = range(11)
+P_YMIN, P_YMAX, P_FL, P_D1A, P_D1W, P_D2A, P_D2W = range(11, 18)
+# Derived entries, precomputed once so the hot loop multiplies instead of dividing.
+P_INV_M = 18
+N_PLANT_PARAMS = 19
+
+# Indices into the measurement vector the plant publishes and the controller consumes.
+M_Y, M_V, M_P1, M_P2, M_FNET = range(5)
+N_MEASUREMENTS = 5
+
+
+@dataclass(frozen=True)
+class PlantParameters:
+    """Physical parameters of the cylinder and valve, SI units (defaults: the paper's Table 1)."""
+
+    m_kg: float = 320.0
+    Ps_Pa: float = 14.0e6
+    Pr_Pa: float = 0.0
+    b_Ns_per_m: float = 2000.0
+    A1_m2: float = 0.0314
+    A2_m2: float = 0.016014
+    V01_m3: float = 0.015
+    V02_m3: float = 0.008
+    beta_e_Pa: float = 7.0e8
+    Ct_m3_per_s_Pa: float = 4.0e-13
+    kt_m3_per_s_V_sqrtPa: float = 8.91e-8
+    stroke_min_m: float = -0.25
+    stroke_max_m: float = 0.25
+    load_force_N: float = 0.0
+    d1_amplitude_m_per_s2: float = 31.25
+    d1_frequency_rad_per_s: float = 1.0
+    d2_amplitude_N_per_s: float = 0.0
+    d2_frequency_rad_per_s: float = 0.0
+    y0_m: float = 0.0
+    v0_m_per_s: float = 0.0
+    P1_0_Pa: float | None = None
+    P2_0_Pa: float | None = None
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if value is None and f.name in ("P1_0_Pa", "P2_0_Pa"):
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ConfigError(f"plant parameter {f.name}={value!r}: must be a number")
+            if not math.isfinite(value):
+                raise ConfigError(f"plant parameter {f.name}={value!r}: must be finite")
+            object.__setattr__(self, f.name, float(value))
+        for name in ("m_kg", "A1_m2", "A2_m2", "V01_m3", "V02_m3", "beta_e_Pa", "Ps_Pa",
+                     "kt_m3_per_s_V_sqrtPa"):
+            if getattr(self, name) <= 0.0:
+                raise ConfigError(f"plant parameter {name}={getattr(self, name)!r}: must be > 0")
+        for name in ("b_Ns_per_m", "Ct_m3_per_s_Pa", "Pr_Pa", "d1_frequency_rad_per_s",
+                     "d2_frequency_rad_per_s"):
+            if getattr(self, name) < 0.0:
+                raise ConfigError(f"plant parameter {name}={getattr(self, name)!r}: must be >= 0")
+        if self.Pr_Pa >= self.Ps_Pa:
+            raise ConfigError(
+                f"plant parameter Pr_Pa={self.Pr_Pa!r}: must be below Ps_Pa={self.Ps_Pa!r}")
+        if self.stroke_min_m >= self.stroke_max_m:
+            raise ConfigError(
+                f"plant parameter stroke_min_m={self.stroke_min_m!r}: must be below "
+                f"stroke_max_m={self.stroke_max_m!r}")
+        if self.V02_m3 - self.A2_m2 * self.stroke_max_m <= 0.0:
+            raise ConfigError(
+                f"plant parameter stroke_max_m={self.stroke_max_m!r}: the rod-chamber volume "
+                f"V02 - A2*y must stay > 0, so stroke_max_m must be < V02_m3/A2_m2 = "
+                f"{self.V02_m3 / self.A2_m2:.6g} m")
+        if self.V01_m3 + self.A1_m2 * self.stroke_min_m <= 0.0:
+            raise ConfigError(
+                f"plant parameter stroke_min_m={self.stroke_min_m!r}: the rodless-chamber volume "
+                f"V01 + A1*y must stay > 0, so stroke_min_m must be > -V01_m3/A1_m2 = "
+                f"{-self.V01_m3 / self.A1_m2:.6g} m")
+        if not self.stroke_min_m <= self.y0_m <= self.stroke_max_m:
+            raise ConfigError(
+                f"plant parameter y0_m={self.y0_m!r}: must lie in the stroke "
+                f"[{self.stroke_min_m}, {self.stroke_max_m}] m")
+        for name in ("P1_0_Pa", "P2_0_Pa"):
+            value = getattr(self, name)
+            if value is not None and not self.Pr_Pa <= value <= self.Ps_Pa:
+                raise ConfigError(
+                    f"plant parameter {name}={value!r}: must lie in [Pr_Pa, Ps_Pa] = "
+                    f"[{self.Pr_Pa}, {self.Ps_Pa}] Pa")
+        if (self.P1_0_Pa is None) != (self.P2_0_Pa is None):
+            raise ConfigError("plant parameters P1_0_Pa and P2_0_Pa: give both or neither (null)")
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any], source: str = "plant parameters") -> "PlantParameters":
+        """Build from a mapping; an unknown key is an error that lists the allowed keys."""
+        allowed = [f.name for f in fields(cls)]
+        for key in data:
+            if key not in allowed:
+                raise ConfigError(
+                    f"{source}: unknown key {key!r}; allowed keys: {', '.join(allowed)}")
+        return cls(**dict(data))
+
+    @classmethod
+    def from_yaml(cls, path: str | Path = "plant_table1.yaml") -> "PlantParameters":
+        """Load from a YAML file (a path, or a file name inside msgs_config/)."""
+        return cls.from_mapping(load_mapping(path), source=str(path))
+
+    def replace(self, **changes: Any) -> "PlantParameters":
+        values = asdict(self)
+        values.update(changes)
+        return PlantParameters.from_mapping(values)
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    # ------------------------------------------------------------------ derived values
+    def initial_pressures(self) -> tuple[float, float]:
+        """P1(0), P2(0) [Pa]: as given, else the x3(0) = 0 choice with P1 + P2 = Ps + Pr."""
+        if self.P1_0_Pa is not None and self.P2_0_Pa is not None:
+            return self.P1_0_Pa, self.P2_0_Pa
+        span = self.Ps_Pa - self.Pr_Pa
+        total = self.A1_m2 + self.A2_m2
+        return (self.Pr_Pa + span * self.A2_m2 / total, self.Pr_Pa + span * self.A1_m2 / total)
+
+    def initial_state(self) -> np.ndarray:
+        p1, p2 = self.initial_pressures()
+        return np.array([self.y0_m, self.v0_m_per_s, p1, p2], dtype=np.float64)
+
+    def packed(self) -> np.ndarray:
+        """The float64 parameter vector the numba kernels take (indices ``P_*``)."""
+        v = np.empty(N_PLANT_PARAMS, dtype=np.float64)
+        v[P_M] = self.m_kg
+        v[P_B] = self.b_Ns_per_m
+        v[P_A1] = self.A1_m2
+        v[P_A2] = self.A2_m2
+        v[P_V01] = self.V01_m3
+        v[P_V02] = self.V02_m3
+        v[P_BETA] = self.beta_e_Pa
+        v[P_CT] = self.Ct_m3_per_s_Pa
+        v[P_KT] = self.kt_m3_per_s_V_sqrtPa
+        v[P_PS] = self.Ps_Pa
+        v[P_PR] = self.Pr_Pa
+        v[P_YMIN] = self.stroke_min_m
+        v[P_YMAX] = self.stroke_max_m
+        v[P_FL] = self.load_force_N
+        v[P_D1A] = self.d1_amplitude_m_per_s2
+        v[P_D1W] = self.d1_frequency_rad_per_s
+        v[P_D2A] = self.d2_amplitude_N_per_s
+        v[P_D2W] = self.d2_frequency_rad_per_s
+        v[P_INV_M] = 1.0 / self.m_kg
+        return v
+
+
+# ====================================================================== numba kernels
+@nb.njit(cache=True)
+def disturbance_d1(t: float, p: np.ndarray) -> float:
+    """Matched disturbance in the velocity equation [m/s^2]."""
+    return p[P_D1A] * math.sin(p[P_D1W] * t)
+
+
+@nb.njit(cache=True)
+def valve_flows(u: float, p1: float, p2: float, p: np.ndarray) -> tuple[float, float]:
+    """Branch flows (Q1 into the rodless chamber, Q2 out of the rod chamber) [m^3/s], eq 2."""
+    ps = p[P_PS]
+    pr = p[P_PR]
+    kt_u = p[P_KT] * u
+    if u > 0.0:
+        return kt_u * math.sqrt(max(ps - p1, 0.0)), kt_u * math.sqrt(max(p2 - pr, 0.0))
+    if u < 0.0:
+        return kt_u * math.sqrt(max(p1 - pr, 0.0)), kt_u * math.sqrt(max(ps - p2, 0.0))
+    return 0.0, 0.0
+
+
+@nb.njit(cache=True)
+def hydraulic_force(x: np.ndarray, p: np.ndarray) -> float:
+    """x3 = A1*P1 - A2*P2 [N]."""
+    return p[P_A1] * x[2] - p[P_A2] * x[3]
+
+
+@nb.njit(cache=True)
+def acceleration(t: float, x: np.ndarray, p: np.ndarray) -> float:
+    """True piston acceleration y_ddot [m/s^2], disturbance included."""
+    return (hydraulic_force(x, p) - p[P_B] * x[1] - p[P_FL]) * p[P_INV_M] + disturbance_d1(t, p)
+
+
+@nb.njit(cache=True)
+def _derivative(y: float, v: float, p1: float, p2: float, u: float, p: np.ndarray, d1: float,
+                d2: float) -> tuple[float, float, float, float]:
+    """(y_dot, v_dot, P1_dot, P2_dot) with the disturbances' current values d1 [m/s^2], d2 [N/s]."""
+    p1 = min(max(p1, p[P_PR]), p[P_PS])
+    p2 = min(max(p2, p[P_PR]), p[P_PS])
+    q1, q2 = valve_flows(u, p1, p2, p)
+    leak = p[P_CT] * (p1 - p2)
+    a1 = p[P_A1]
+    a2 = p[P_A2]
+    v_dot = (a1 * p1 - a2 * p2 - p[P_B] * v - p[P_FL]) * p[P_INV_M] + d1
+    p1_dot = p[P_BETA] / (p[P_V01] + a1 * y) * (q1 - a1 * v - leak)
+    p2_dot = p[P_BETA] / (p[P_V02] - a2 * y) * (-q2 + a2 * v + leak)
+    if d2 != 0.0:
+        p1_dot += d2 / (2.0 * a1)
+        p2_dot -= d2 / (2.0 * a2)
+    return v, v_dot, p1_dot, p2_dot
+
+
+@nb.njit(cache=True)
+def disturbance_d2(t: float, p: np.ndarray) -> float:
+    """Disturbance of the force-rate equation [N/s] (0 unless its amplitude is set)."""
+    if p[P_D2A] == 0.0:
+        return 0.0
+    return p[P_D2A] * math.sin(p[P_D2W] * t)
+
+
+@nb.njit(cache=True)
+def plant_derivative(t: float, x: np.ndarray, u: float, p: np.ndarray, dx: np.ndarray) -> None:
+    """Write dx/dt of the state x = [y, y_dot, P1, P2] under valve voltage u into dx."""
+    dx[0], dx[1], dx[2], dx[3] = _derivative(x[0], x[1], x[2], x[3], u, p, disturbance_d1(t, p),
+                                             disturbance_d2(t, p))
+
+
+@nb.njit(cache=True)
+def enforce_limits(x: np.ndarray, p: np.ndarray) -> None:
+    """Clamp pressures to [Pr, Ps] and stop the piston at the stroke ends (inelastic)."""
+    x[2] = min(max(x[2], p[P_PR]), p[P_PS])
+    x[3] = min(max(x[3], p[P_PR]), p[P_PS])
+    if x[0] <= p[P_YMIN]:
+        x[0] = p[P_YMIN]
+        if x[1] < 0.0:
+            x[1] = 0.0
+    elif x[0] >= p[P_YMAX]:
+        x[0] = p[P_YMAX]
+        if x[1] > 0.0:
+            x[1] = 0.0
+
+
+@nb.njit(cache=True)
+def disturbance_d1_cached(t: float, p: np.ndarray, cache: np.ndarray) -> float:
+    """d1(t) memoized on the exact time t (cache = [t, d1(t)]); bit-identical to d1(t)."""
+    if cache[0] != t:
+        cache[0] = t
+        cache[1] = disturbance_d1(t, p)
+    return cache[1]
+
+
+@nb.njit(cache=True)
+def rk4_step(t: float, t_end: float, x: np.ndarray, u: float, p: np.ndarray, cache: np.ndarray) -> None:
+    """One classical Runge-Kutta step from t to t_end [s] on x, in place. The disturbances are
+    evaluated once per distinct stage time (t, midpoint, t_end); d1 at t and t_end goes
+    through ``cache`` so that consecutive steps and the measurement share it."""
+    h = t_end - t
+    th = t + 0.5 * h
+    d1m = disturbance_d1(th, p)
+    d2m = disturbance_d2(th, p)
+    y, v, p1, p2 = x[0], x[1], x[2], x[3]
+    a0, a1, a2, a3 = _derivative(y, v, p1, p2, u, p, disturbance_d1_cached(t, p, cache),
+                                 disturbance_d2(t, p))
+    b0, b1, b2, b3 = _derivative(y + 0.5 * h * a0, v + 0.5 * h * a1, p1 + 0.5 * h * a2, p2 + 0.5 * h * a3,
+                                 u, p, d1m, d2m)
+    c0, c1, c2, c3 = _derivative(y + 0.5 * h * b0, v + 0.5 * h * b1, p1 + 0.5 * h * b2, p2 + 0.5 * h * b3,
+                                 u, p, d1m, d2m)
+    e0, e1, e2, e3 = _derivative(y + h * c0, v + h * c1, p1 + h * c2, p2 + h * c3,
+                                 u, p, disturbance_d1_cached(t_end, p, cache), disturbance_d2(t_end, p))
+    w = h / 6.0
+    x[0] = y + w * (a0 + 2.0 * b0 + 2.0 * c0 + e0)
+    x[1] = v + w * (a1 + 2.0 * b1 + 2.0 * c1 + e1)
+    x[2] = p1 + w * (a2 + 2.0 * b2 + 2.0 * c2 + e2)
+    x[3] = p2 + w * (a3 + 2.0 * b3 + 2.0 * c3 + e3)
+
+
+@nb.njit(cache=True)
+def plant_advance(t0: float, t1: float, x: np.ndarray, u: float, n_substeps: int,
+                  p: np.ndarray, cache: np.ndarray) -> None:
+    """Advance x from t0 to t1 [s] (one control period) with u held (zero-order hold), by
+    n_substeps RK4 steps; the last one ends exactly at t1. Limits enforced after each."""
+    h = (t1 - t0) / n_substeps
+    for j in range(n_substeps):
+        ts = t0 + j * h
+        te = t1 if j == n_substeps - 1 else t0 + (j + 1) * h
+        rk4_step(ts, te, x, u, p, cache)
+        enforce_limits(x, p)
+
+
+@nb.njit(cache=True)
+def plant_measure(t: float, x: np.ndarray, p: np.ndarray, out: np.ndarray, cache: np.ndarray) -> None:
+    """What the plant publishes: [y, y_dot, P1, P2, net force m*y_ddot] (indices ``M_*``)."""
+    out[M_Y] = x[0]
+    out[M_V] = x[1]
+    out[M_P1] = x[2]
+    out[M_P2] = x[3]
+    accel = (hydraulic_force(x, p) - p[P_B] * x[1] - p[P_FL]) * p[P_INV_M] + disturbance_d1_cached(t, p, cache)
+    out[M_FNET] = p[P_M] * accel
+
+
+def new_cache() -> np.ndarray:
+    """Disturbance memo for plant_advance / plant_measure: [time, d1(time)]."""
+    return np.array([np.nan, 0.0])
+
+
+def substeps_for(tau_s: float, max_substep_s: float) -> int:
+    """Number of RK4 substeps per control period so that each is at most max_substep_s."""
+    if tau_s <= 0.0 or not math.isfinite(tau_s):
+        raise ConfigError(f"control period tau={tau_s!r} s: must be a positive finite number")
+    if max_substep_s <= 0.0:
+        raise ConfigError(f"max_substep_s={max_substep_s!r}: must be > 0")
+    return max(1, int(math.ceil(tau_s / max_substep_s - 1e-9)))
+
+
+def chain_coefficients(t: float, x: np.ndarray, u_sign: float, params: PlantParameters) -> tuple[float, float]:
+    """The third derivative of y as h + g*u for the given valve-branch sign (eq 9-11, 45).
+
+    Returns (h_part, g_part) with y_dddot = h_part + g_part*u, computed by finite-difference-free
+    analytic differentiation of the model with d2 = 0 and d1 included. Used to check the
+    paper's bounds (eq 46-47), not by the controllers.
+    """
+    p = params.packed()
+    dx0 = np.zeros(4)
+    dx1 = np.zeros(4)
+    plant_derivative(t, x, 0.0, p, dx0)
+    plant_derivative(t, x, u_sign, p, dx1)
+    a1, a2, m, b = p[P_A1], p[P_A2], p[P_M], p[P_B]
+    accel = dx0[1]
+    w1 = p[P_D1W]
+    d1_dot = p[P_D1A] * w1 * math.cos(w1 * t)
+    x3_dot_0 = a1 * dx0[2] - a2 * dx0[3]
+    x3_dot_1 = a1 * dx1[2] - a2 * dx1[3]
+    h_part = x3_dot_0 / m - b / m * accel + d1_dot
+    g_part = (x3_dot_1 - x3_dot_0) / m / u_sign
+    return h_part, g_part
