@@ -1,0 +1,1 @@
+"""Subcommands of ``ehs-ros`` (one module each; see ehs_ros/cli.py)."""
