@@ -2,11 +2,27 @@
 
 from __future__ import annotations
 
+import re
 import sys
 from pathlib import Path
 from typing import Any
 
 import yaml
+
+
+class _Loader(yaml.SafeLoader):
+    """SafeLoader that also reads ``14.0e6`` and ``1e6`` as floats (YAML 1.2 core schema).
+
+    PyYAML follows YAML 1.1, where an exponent needs a sign (``14.0e+6``) and ``14.0e6`` is
+    the *string* '14.0e6'; the plant tables write exponents the ordinary way.
+    """
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."),
+)
 
 
 class ConfigError(ValueError):
@@ -43,7 +59,7 @@ def load_yaml(name: str | Path) -> Any:
     path = config_path(name)
     try:
         with path.open("r", encoding="utf-8") as stream:
-            return yaml.safe_load(stream)
+            return yaml.load(stream, Loader=_Loader)
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
 
