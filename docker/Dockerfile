@@ -1,0 +1,48 @@
+# ehs_ros on an apt ROS 2 Jazzy (Ubuntu 24.04) image, built with colcon (ament_python).
+# Build from the repository root:  docker build -f docker/Dockerfile -t ehs_ros .
+# Run the main job:                docker run --rm -v "$PWD/out:/ws/out" ehs_ros
+# See docker/README.md.
+FROM ros:jazzy
+
+SHELL ["/bin/bash", "-o", "pipefail", "-c"]
+ENV DEBIAN_FRONTEND=noninteractive \
+    PIP_BREAK_SYSTEM_PACKAGES=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1
+
+# package.xml's exec_depends, from apt (ros-base already has most of the ROS ones).
+RUN apt-get update && apt-get install -y --no-install-recommends \
+        python3-pip \
+        python3-numpy \
+        python3-yaml \
+        python3-matplotlib \
+        python3-tqdm \
+        ros-jazzy-rclpy \
+        ros-jazzy-sensor-msgs \
+        ros-jazzy-std-msgs \
+        ros-jazzy-rosgraph-msgs \
+        ros-jazzy-rmw-fastrtps-cpp \
+        ros-jazzy-ament-index-python \
+        ros-jazzy-launch \
+        ros-jazzy-launch-ros \
+    && rm -rf /var/lib/apt/lists/*
+
+# What Ubuntu does not package. The constraint keeps apt's numpy: pip fails rather than
+# shadow it with a second numpy in /usr/local.
+RUN python3 -c 'import numpy; print("numpy==" + numpy.__version__)' > /tmp/apt-numpy.txt \
+    && pip3 install --constraint /tmp/apt-numpy.txt "numba>=0.60" "mcap>=1.2" \
+    && rm /tmp/apt-numpy.txt
+
+WORKDIR /ws
+COPY . /ws/src/ehs_ros
+# --symlink-install: the package is imported from src/, where ehs_ros/config.py finds
+# msgs_config/ next to it (a plain install would leave only share/ehs_ros/msgs_config).
+RUN source /opt/ros/jazzy/setup.bash \
+    && colcon build --symlink-install --packages-select ehs_ros --event-handlers console_cohesion+ \
+    && test -x install/ehs_ros/lib/ehs_ros/controller \
+    && test -f install/ehs_ros/share/ehs_ros/package.xml
+
+# Nodes talk inside the container unless told otherwise (-e ROS_AUTOMATIC_DISCOVERY_RANGE=SUBNET).
+ENV ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+ENTRYPOINT ["/ws/src/ehs_ros/docker/entrypoint.sh"]
+CMD ["ros2", "run", "ehs_ros", "ehs-ros", "reproduce"]
