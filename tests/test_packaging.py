@@ -1,0 +1,283 @@
+"""Packaging: what `pip install` (regular or -e) puts into the environment's prefix for ROS 2.
+
+The ament index marker, share/ehs_ros/{package.xml,msgs_config,launch} and the
+lib/ehs_ros/{plant,controller,recorder} launchers must be where `ros2 run` and
+ament_index_python look once AMENT_PREFIX_PATH names the environment (sys.prefix), and the
+pip metadata, package.xml and the colcon console scripts must agree. See setup.py.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import time
+import tomllib
+import xml.etree.ElementTree as ET
+import zipfile
+from importlib import metadata
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PREFIX = Path(sys.prefix)
+PACKAGE = "ehs_ros"
+NODES = ("plant", "controller", "recorder")
+REINSTALL = "reinstall with `bash scripts/test` (it reinstalls when packaging inputs change) or `pip install -e .`"
+
+
+@pytest.fixture
+def ament_prefix(monkeypatch) -> Path:
+    monkeypatch.setenv("AMENT_PREFIX_PATH", str(PREFIX))
+    return PREFIX
+
+
+def _pyproject() -> dict:
+    with open(ROOT / "pyproject.toml", "rb") as stream:
+        return tomllib.load(stream)
+
+
+def _setup_module():
+    """setup.py as a module (its setup() call is guarded by __name__ == '__main__')."""
+    spec = importlib.util.spec_from_file_location("ehs_ros_setup_py", ROOT / "setup.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _share() -> Path:
+    from ament_index_python.packages import get_package_share_directory
+
+    return Path(get_package_share_directory(PACKAGE))
+
+
+# -- ament index and share/ ------------------------------------------------------------------
+
+
+def test_package_prefix_resolves_to_environment(ament_prefix):
+    from ament_index_python.packages import get_package_prefix
+
+    marker = ament_prefix / "share/ament_index/resource_index/packages" / PACKAGE
+    assert marker.is_file(), f"no ament index marker {marker}: {REINSTALL}"
+    assert Path(get_package_prefix(PACKAGE)).resolve() == ament_prefix.resolve()
+
+
+def test_share_directory_holds_manifest_config_and_launch(ament_prefix):
+    share = _share()
+    assert share.resolve() == (ament_prefix / "share" / PACKAGE).resolve()
+    manifest = share / "package.xml"
+    assert manifest.is_file()
+    assert ET.parse(manifest).getroot().findtext("name") == PACKAGE
+
+    installed = {p.name for p in (share / "msgs_config").glob("*.yaml")}
+    in_repo = {p.name for p in (ROOT / "msgs_config").glob("*.yaml")}
+    assert "topics.yaml" in installed
+    assert in_repo <= installed, f"msgs_config files not installed: {sorted(in_repo - installed)}; {REINSTALL}"
+
+    launch_file = share / "launch" / "ehs_loop.launch.py"
+    assert launch_file.is_file(), f"{launch_file} missing; {REINSTALL}"
+
+
+def test_node_launchers_are_installed_and_executable(ament_prefix):
+    from ament_index_python.packages import get_package_prefix
+
+    lib = Path(get_package_prefix(PACKAGE)) / "lib" / PACKAGE
+    assert sorted(p.name for p in lib.iterdir()) == sorted(NODES)
+    for node in NODES:
+        launcher = lib / node
+        assert launcher.is_file()
+        # ros2 run lists only files it may execute (os.access X_OK), for anyone who runs it.
+        assert os.access(launcher, os.X_OK), f"{launcher} is not executable"
+        assert launcher.stat().st_mode & 0o111 == 0o111, oct(launcher.stat().st_mode)
+        source = ROOT / "scripts" / "ros2_exec" / node
+        assert launcher.read_bytes() == source.read_bytes(), f"{launcher} is stale; {REINSTALL}"
+
+
+# -- metadata agreement ------------------------------------------------------------------------
+
+
+def test_launchers_match_console_scripts():
+    scripts = _pyproject()["project"]["scripts"]
+    for node in NODES:
+        assert scripts.get(f"ehs-{node}") == f"{PACKAGE}.nodes.{node}:main"
+        text = (ROOT / "scripts" / "ros2_exec" / node).read_text()
+        assert f"-m {PACKAGE}.nodes.{node} " in text
+        assert f'"$prefix/bin/ehs-{node}"' in text
+        assert text.count("ehs_ros.nodes.") == text.count(f"ehs_ros.nodes.{node}")
+    setup_py = _setup_module()
+    assert tuple(setup_py.NODES) == NODES
+    assert setup_py.node_console_scripts() == [f"{n} = {PACKAGE}.nodes.{n}:main" for n in NODES]
+    colcon = setup_py.colcon_console_scripts()
+    for name, target in scripts.items():
+        assert f"{name} = {target}" in colcon
+
+
+def _installed_distribution() -> metadata.Distribution:
+    """ehs_ros as installed in this environment (not a stray ehs_ros.egg-info in the work tree)."""
+    site = [Path(p).resolve() for p in sys.path if p and Path(p).resolve().is_relative_to(PREFIX.resolve())]
+    for dist in metadata.distributions(name=PACKAGE):
+        if Path(dist.locate_file("")).resolve() in site:
+            return dist
+    pytest.fail(f"{PACKAGE} is not installed in {PREFIX}; {REINSTALL}")
+
+
+def test_installed_entry_points_are_exactly_the_pyproject_scripts():
+    dist = _installed_distribution()
+    installed = {ep.name: ep.value for ep in dist.entry_points if ep.group == "console_scripts"}
+    assert installed == _pyproject()["project"]["scripts"]
+    for name in installed:
+        assert (PREFIX / "bin" / name).is_file(), f"{PREFIX / 'bin' / name} missing"
+    # The bare node names belong in lib/ehs_ros only, never in bin/.
+    recorded = {Path(f).name for f in dist.files or [] if Path(f).parent.name == "bin"}
+    assert not recorded & set(NODES)
+
+
+def test_package_xml_matches_pyproject():
+    root = ET.parse(ROOT / "package.xml").getroot()
+    assert root.tag == "package" and root.get("format") == "3"
+    assert root.findtext("name") == PACKAGE
+    assert root.findtext("version") == _pyproject()["project"]["version"]
+    assert root.findtext("export/build_type") == "ament_python"
+    exec_depends = {e.text for e in root.findall("exec_depend")}
+    for dep in ("rclpy", "sensor_msgs", "std_msgs", "rosgraph_msgs", "python3-numpy", "python3-yaml"):
+        assert dep in exec_depends, dep
+
+
+def test_shell_scripts_parse():
+    for launcher in (ROOT / "scripts" / "ros2_exec").iterdir():
+        subprocess.run(["sh", "-n", str(launcher)], check=True)
+    for script in ("scripts/setup", "scripts/test", "scripts/run", ".ci/run", "docker/entrypoint.sh"):
+        script = ROOT / script
+        subprocess.run(["bash", "-n", str(script)], check=True)
+    launch_text = (ROOT / "launch" / "ehs_loop.launch.py").read_text()
+    compile(launch_text, "ehs_loop.launch.py", "exec")  # launch/launch_ros are apt-only: no import
+    assert 'DeclareLaunchArgument(\n                "law"' in launch_text
+    for node in NODES:
+        assert f'node("{node}"' in launch_text
+
+
+# -- the two setup.py modes --------------------------------------------------------------------
+
+
+def test_pip_wheel_keeps_scripts_in_bin_and_data_in_prefix(tmp_path):
+    """A wheel from this tree: ehs-* as entry points (pip writes them to bin/), no scripts
+    redirected by setup.cfg, the launchers executable under .data/data/lib/ehs_ros."""
+    tree = tmp_path / "tree"  # a copy, so the in-tree build leaves no build/ or egg-info here
+    shutil.copytree(
+        ROOT,
+        tree,
+        ignore=shutil.ignore_patterns(".git", ".venv", "build", "dist", "*.egg-info", "__pycache__", "out", "bags", "tests", "bench"),
+    )
+    built = subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"), str(tree)],
+        capture_output=True,
+        text=True,
+    )
+    assert built.returncode == 0, built.stdout[-2000:] + built.stderr[-4000:]
+    (wheel,) = (tmp_path / "dist").glob("*.whl")
+    with zipfile.ZipFile(wheel) as archive:
+        infos = {info.filename: info for info in archive.infolist()}
+        data_dir = next(name.split("/")[0] for name in infos if ".data/" in name)
+        assert not [n for n in infos if n.startswith(f"{data_dir}/scripts/")]
+        entry_points = next(n for n in infos if n.endswith(".dist-info/entry_points.txt"))
+        text = archive.read(entry_points).decode()
+    names = {line.split("=")[0].strip() for line in text.splitlines() if "=" in line}
+    assert names == set(_pyproject()["project"]["scripts"])
+    for node in NODES:
+        info = infos[f"{data_dir}/data/lib/{PACKAGE}/{node}"]
+        assert (info.external_attr >> 16) & 0o111, f"{node} lost its executable bits in the wheel"
+    for path in (
+        f"share/ament_index/resource_index/packages/{PACKAGE}",
+        f"share/{PACKAGE}/package.xml",
+        f"share/{PACKAGE}/msgs_config/topics.yaml",
+        f"share/{PACKAGE}/launch/ehs_loop.launch.py",
+    ):
+        assert f"{data_dir}/data/{path}" in infos, path
+
+
+def test_colcon_mode_setup_data():
+    """What colcon-python-setup-py reads from `setup.py` (a --dry-run to 'config')."""
+    pytest.importorskip("setuptools", reason="colcon's view of setup.py needs setuptools")
+    code = (
+        "import setuptools, json; from distutils.core import run_setup;"
+        "d = run_setup('setup.py', script_args=('--dry-run',), stop_after='config');"
+        "print(json.dumps({'data_files': d.data_files, 'entry_points': d.entry_points,"
+        " 'name': d.get_name(), 'version': d.get_version()}, default=str))"
+    )
+    env = dict(os.environ, EHS_ROS_SETUP_MODE="colcon")
+    out = subprocess.run(
+        [sys.executable, "-c", code], cwd=ROOT, env=env, check=True, capture_output=True, text=True
+    ).stdout
+    import json
+
+    data = json.loads(out.strip().splitlines()[-1])
+    assert data["name"] == PACKAGE and data["version"] == _pyproject()["project"]["version"]
+    destinations = {dest: sources for dest, sources in data["data_files"]}
+    assert destinations["share/ament_index/resource_index/packages"] == [f"resource/{PACKAGE}"]
+    assert destinations[f"share/{PACKAGE}"] == ["package.xml"]
+    assert f"lib/{PACKAGE}" not in destinations  # colcon installs console scripts there instead
+    console = data["entry_points"]["console_scripts"]
+    console = console if isinstance(console, list) else [f"{k} = {v}" for k, v in console.items()]
+    names = {line.split("=")[0].strip() for line in console}
+    assert names == set(_pyproject()["project"]["scripts"]) | set(NODES)
+
+
+# -- the controller starts through its launcher ------------------------------------------------
+
+
+@pytest.mark.ros
+@pytest.mark.timeout(120)
+def test_controller_launcher_runs_and_stops_on_sigint(ament_prefix, tmp_path, monkeypatch):
+    if not (ROOT / PACKAGE / "nodes" / "controller.py").is_file():
+        pytest.skip("ehs_ros/nodes/controller.py does not exist yet (the controller node is written separately)")
+    import rclpy
+
+    domain_id = random.randint(1, 100)
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain_id))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path / "ros_log"))
+    launcher = ament_prefix / "lib" / PACKAGE / "controller"
+    log = tmp_path / "controller.log"
+
+    def _default_sigint():  # a child of a shell that ignores SIGINT would inherit SIG_IGN
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    probe = rclpy.create_node("ehs_packaging_probe", context=context)
+    started = time.monotonic()
+    with open(log, "wb") as output:
+        proc = subprocess.Popen(
+            [str(launcher), "--ros-args", "-p", "law:=optimal_reaching"],
+            stdin=subprocess.DEVNULL,
+            stdout=output,
+            stderr=subprocess.STDOUT,
+            preexec_fn=_default_sigint,
+        )
+    try:
+        joined = False
+        while time.monotonic() - started < 60 and proc.poll() is None:
+            names = {name for name, _ in probe.get_node_names_and_namespaces()}
+            joined = joined or bool(names - {"ehs_packaging_probe"})
+            if joined and time.monotonic() - started >= 2.5:
+                break
+            time.sleep(0.1)
+        assert proc.poll() is None, f"controller exited with {proc.returncode}:\n{log.read_text()[-3000:]}"
+        assert joined, f"controller did not join ROS domain {domain_id} in 60 s:\n{log.read_text()[-3000:]}"
+        proc.send_signal(signal.SIGINT)
+        try:
+            code = proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"controller ignored SIGINT for 20 s:\n{log.read_text()[-3000:]}")
+        assert code == 0, f"controller exited with {code} on SIGINT:\n{log.read_text()[-3000:]}"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        probe.destroy_node()
+        rclpy.shutdown(context=context)
