@@ -247,11 +247,8 @@ def test_controller_launcher_runs_and_stops_on_sigint(ament_prefix, tmp_path, mo
     def _default_sigint():  # a child of a shell that ignores SIGINT would inherit SIG_IGN
         signal.signal(signal.SIGINT, signal.SIG_DFL)
 
-    context = rclpy.Context()
-    rclpy.init(context=context, domain_id=domain_id)
-    probe = rclpy.create_node("ehs_packaging_probe", context=context)
     started = time.monotonic()
-    with open(log, "wb") as output:
+    with open(log, "wb") as output:  # started before rclpy spawns threads here (preexec_fn)
         proc = subprocess.Popen(
             [str(launcher), "--ros-args", "-p", "law:=optimal_reaching"],
             stdin=subprocess.DEVNULL,
@@ -259,6 +256,10 @@ def test_controller_launcher_runs_and_stops_on_sigint(ament_prefix, tmp_path, mo
             stderr=subprocess.STDOUT,
             preexec_fn=_default_sigint,
         )
+    # A probe in the same domain sees the controller join the ROS graph.
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    probe = rclpy.create_node("ehs_packaging_probe", context=context)
     try:
         joined = False
         while time.monotonic() - started < 60 and proc.poll() is None:
