@@ -13,6 +13,7 @@ ENV DEBIAN_FRONTEND=noninteractive \
 # package.xml's exec_depends, from apt (ros-base already has most of the ROS ones).
 RUN apt-get update && apt-get install -y --no-install-recommends \
         python3-pip \
+        python3-colcon-common-extensions \
         python3-numpy \
         python3-yaml \
         python3-matplotlib \
