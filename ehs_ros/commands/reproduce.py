@@ -1,0 +1,121 @@
+"""``ehs-ros reproduce``: the paper's section-4 scenarios, our numbers beside the paper's."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from .. import reproduction as rp
+from ..config import ConfigError
+from ..metrics import DEFAULT_CONVERGENCE_TOLERANCE_M
+from ..model import PlantParameters, substeps_for
+
+NAME = "reproduce"
+HELP = ("Run the paper's scenarios 1/2 for the 3-SMC laws (optionally pid); write a table beside the "
+        "paper's numbers, figures like Figs 4-11 and JSON.")
+
+# A run is worth a progress bar when it takes more than about a second (~1e6 RK4 substeps).
+PROGRESS_MIN_SUBSTEPS = 1_000_000
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="all", help="scenario id from scenarios.yaml: 1, 2 or all (default all)")
+    parser.add_argument("--tau", type=float, default=rp.DEFAULT_TAU_S,
+                        help=f"control period [s] (default {rp.DEFAULT_TAU_S:g}; see docs/results.md)")
+    parser.add_argument("--duration", type=float, default=None,
+                        help="simulated time [s] (default: the scenario's, 20 s)")
+    parser.add_argument("--laws", default=",".join(rp.DEFAULT_LAWS),
+                        help="comma list of laws (default levant,quasi_continuous,optimal_reaching; pid is the "
+                             "conventional baseline)")
+    parser.add_argument("--tolerance", type=float, default=DEFAULT_CONVERGENCE_TOLERANCE_M,
+                        help=f"convergence tolerance on |e| [m] (default {DEFAULT_CONVERGENCE_TOLERANCE_M:g})")
+    parser.add_argument("--out", type=Path, default=Path("out/reproduce"),
+                        help="output directory for table.md and the PNG figures (default out/reproduce)")
+    parser.add_argument("--json", type=Path, default=None, help="JSON results path (default <out>/reproduce.json)")
+    parser.add_argument("--decimate", type=int, default=None,
+                        help="samples per figure point (each point keeps the min and max of its samples); "
+                             f"default: about {rp.DEFAULT_FIGURE_POINTS} points per run. Metrics always use "
+                             "every sample")
+    parser.add_argument("--max-substep", type=float, default=rp.DEFAULT_MAX_SUBSTEP_S,
+                        help=f"largest RK4 substep of the plant [s] (default {rp.DEFAULT_MAX_SUBSTEP_S:g})")
+    parser.add_argument("--plant", default="plant_table1.yaml",
+                        help="plant parameter YAML (path or name in msgs_config/; default plant_table1.yaml)")
+    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def progress_factory(enabled: bool, substeps_per_sample: int):
+    """A tqdm bar for runs longer than about a second (None otherwise)."""
+    def make(total: int, label: str) -> Any:
+        if not enabled or total * substeps_per_sample < PROGRESS_MIN_SUBSTEPS:
+            return None
+        from tqdm import tqdm
+        return tqdm(total=total, desc=label, unit="sample", unit_scale=True, leave=False, disable=None,
+                    file=sys.stderr)
+    return make
+
+
+def machine_description() -> str:
+    return (f"{platform.machine()} {platform.system()} {platform.release()}, {os.cpu_count()} CPUs, "
+            f"Python {platform.python_version()}")
+
+
+def run(args: argparse.Namespace) -> int:
+    scenarios = rp.select_scenarios(args.scenario, rp.load_scenarios())
+    laws = rp.parse_laws(args.laws)
+    tau = rp.check_tau(args.tau)
+    tolerance = rp.check_tolerance(args.tolerance)
+    if args.decimate is not None and args.decimate < 1:
+        raise ConfigError(f"--decimate={args.decimate!r}: must be an integer >= 1 sample per figure point")
+    for scenario in scenarios:
+        scenario.check_duration(scenario.duration_s if args.duration is None else args.duration)
+    plant = PlantParameters.from_yaml(args.plant)
+    gains = rp.load_law_gains(laws)
+    paper = rp.load_paper_results()
+    json_path = args.json or args.out / "reproduce.json"
+    n_sub = substeps_for(tau, args.max_substep)
+    factory = progress_factory(not args.no_progress, n_sub)
+
+    started = time.perf_counter()
+    runs: dict[str, list[rp.LawRun]] = {}
+    figures: list[Path] = []
+    for scenario in scenarios:
+        runs[scenario.id] = []
+        for law in laws:
+            run_ = rp.run_law(scenario, law, tau, duration_s=args.duration, tolerance_m=tolerance,
+                              gains=gains[law], plant=plant, max_substep_s=args.max_substep,
+                              figure_bucket=args.decimate, progress_factory=factory)
+            m = run_.metrics
+            print(f"scenario {scenario.id} {law:<17} {m['n_samples']} samples in {run_.wall_time_s:6.2f} s: "
+                  f"mean|e| = {m['mean_abs_error_m']:.4g} m, t_conv = {rp._fmt(m['convergence_time_s'], '.4g')} s", flush=True)
+            runs[scenario.id].append(run_)
+        if not args.no_figures:
+            from .. import figures as figs          # matplotlib only when drawing
+            figures += figs.scenario_figures(scenario, runs[scenario.id], args.out, paper.get(scenario.id))
+    elapsed = time.perf_counter() - started
+
+    rows = rp.comparison_rows(runs, paper)
+    print()
+    print(rp.text_table(rows))
+    claims = rp.claims_markdown(runs, paper)
+    print(claims)
+    args.out.mkdir(parents=True, exist_ok=True)
+    command = "ehs-ros reproduce " + " ".join(sys.argv[2:]) if sys.argv[1:2] == [NAME] else "ehs-ros reproduce"
+    table_md = (f"# ehs-ros reproduce\n\nCommand: `{command}`  \nMachine: {machine_description()}  \n"
+                f"Total wall time: {elapsed:.1f} s (simulation: "
+                f"{sum(r.wall_time_s for rs in runs.values() for r in rs):.1f} s)\n\n"
+                f"## Ours beside the paper's\n\n{rp.markdown_table(rows)}\n## Headline claims\n\n{claims}")
+    (args.out / "table.md").write_text(table_md, encoding="utf-8")
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    with json_path.open("w", encoding="utf-8") as stream:
+        json.dump(rp.reproduction_json(runs, paper), stream, indent=2, allow_nan=False)
+        stream.write("\n")
+    print(f"wrote {args.out / 'table.md'}, {json_path}" + (f" and {len(figures)} figures in {args.out}" if figures else ""))
+    print(f"total wall time {elapsed:.1f} s")
+    return 0

@@ -1,0 +1,115 @@
+"""``ehs-ros sweep``: steady-state accuracy of each law against the control period tau."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from .. import reproduction as rp
+from ..config import ConfigError
+from ..model import PlantParameters
+from .reproduce import machine_description
+
+NAME = "sweep"
+HELP = ("Accuracy vs control period: steady-state sup|e| and mean|e| per law and tau, fitted log-log slopes, "
+        "and the optimal-reaching law on its nominal triple integrator (theory: slope 3).")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--taus", default=",".join(f"{t:g}" for t in rp.DEFAULT_SWEEP_TAUS_S),
+                        help="comma list of control periods [s] (default 1e-6,2e-6,5e-6,...,1e-3)")
+    parser.add_argument("--scenario", default="1", help="scenario id from scenarios.yaml (default 1)")
+    parser.add_argument("--laws", default=",".join(rp.DEFAULT_LAWS), help="comma list of laws")
+    parser.add_argument("--duration", type=float, default=rp.DEFAULT_SWEEP_DURATION_S,
+                        help=f"simulated time per run [s] (default {rp.DEFAULT_SWEEP_DURATION_S:g})")
+    parser.add_argument("--window-start", type=float, default=rp.DEFAULT_SWEEP_WINDOW_START_S,
+                        help="steady state = t >= this [s] (default "
+                             f"{rp.DEFAULT_SWEEP_WINDOW_START_S:g})")
+    parser.add_argument("--fit-max-error", type=float, default=rp.DEFAULT_FIT_MAX_ERROR_M,
+                        help="fit the slope only on points with sup|e| <= this [m] (default "
+                             f"{rp.DEFAULT_FIT_MAX_ERROR_M:g}; 0 = all points)")
+    parser.add_argument("--max-substep", type=float, default=rp.DEFAULT_MAX_SUBSTEP_S,
+                        help=f"largest RK4 substep of the plant [s] (default {rp.DEFAULT_MAX_SUBSTEP_S:g})")
+    parser.add_argument("--no-chain", action="store_true", help="skip the nominal-chain sweep")
+    parser.add_argument("--out", type=Path, default=Path("out/sweep"), help="output directory (default out/sweep)")
+    parser.add_argument("--json", type=Path, default=None, help="JSON results path (default <out>/sweep.json)")
+    parser.add_argument("--no-figures", action="store_true", help="skip the PNG figure")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario = rp.select_scenarios(args.scenario, rp.load_scenarios())
+    if len(scenario) != 1:
+        raise ConfigError(f"--scenario={args.scenario!r}: the sweep runs one scenario; give its id")
+    scenario = scenario[0]
+    laws = rp.parse_laws(args.laws)
+    taus = rp.parse_taus(args.taus)
+    rp.check_sweep_window(args.duration, args.window_start, scenario.activation_delay_s)
+    if not args.fit_max_error >= 0.0:
+        raise ConfigError(f"--fit-max-error={args.fit_max_error!r} m: must be >= 0 (0 = fit all points)")
+    fit_max = args.fit_max_error or None
+    if taus[-1] > args.duration:
+        raise ConfigError(f"--taus: tau={taus[-1]!r} s exceeds the duration {args.duration!r} s")
+    if args.max_substep <= 0.0:
+        raise ConfigError(f"--max-substep={args.max_substep!r} s: must be > 0")
+    plant = PlantParameters.from_yaml()
+    gains = rp.load_law_gains(laws)
+    paper = rp.load_paper_results().get(scenario.id)
+
+    total = sum(int(round(args.duration / t)) for t in taus) * len(laws)
+    bar = None
+    if not args.no_progress:
+        from tqdm import tqdm
+        bar = tqdm(total=total, desc="sweep", unit="sample", unit_scale=True, leave=False, disable=None,
+                   file=sys.stderr)
+    started = time.perf_counter()
+    sweeps = []
+    try:
+        for law in laws:
+            t0 = time.perf_counter()
+            sweep = rp.sweep_law(scenario, law, taus, duration_s=args.duration, window_start_s=args.window_start,
+                                 gains=gains[law], plant=plant, max_substep_s=args.max_substep,
+                                 fit_max_error_m=fit_max, on_run=bar.update if bar is not None else None)
+            slope = "—" if sweep.fit is None else f"{sweep.fit.slope:.2f}"
+            print(f"{law:<17} {len(taus)} periods in {time.perf_counter() - t0:6.1f} s: slope {slope}", flush=True)
+            sweeps.append(sweep)
+    finally:
+        if bar is not None:
+            bar.close()
+    chain = None
+    if not args.no_chain:
+        chain = rp.sweep_chain(taus, gains=rp.load_law_gains(["optimal_reaching"])["optimal_reaching"])
+        print(f"{'OR nominal chain':<17} slope {'—' if chain.fit is None else f'{chain.fit.slope:.2f}'}")
+    elapsed = time.perf_counter() - started
+
+    table = rp.sweep_markdown(sweeps + ([chain] if chain else []))
+    print()
+    print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    figure = None
+    if not args.no_figures:
+        from .. import figures as figs
+        figure = figs.sweep_figure(sweeps, args.out / "sweep.png", chain=chain,
+                                   paper_mean_m=dict(paper.mean_abs_error_m) if paper else None)
+    command = "ehs-ros sweep " + " ".join(sys.argv[2:]) if sys.argv[1:2] == [NAME] else "ehs-ros sweep"
+    (args.out / "table.md").write_text(
+        f"# ehs-ros sweep\n\nCommand: `{command}`  \nMachine: {machine_description()}  \n"
+        f"Scenario {scenario.id}, {args.duration:g} s per run, steady state t >= {args.window_start:g} s; "
+        f"total wall time {elapsed:.1f} s\n\n{table}", encoding="utf-8")
+    payload = rp.finite_or_none({
+        "scenario": scenario.id, "duration_s": args.duration, "window_start_s": args.window_start,
+        "fit_max_error_m": fit_max, "taus_s": taus, "max_substep_s": args.max_substep,
+        "laws": {s.law: s.as_dict() for s in sweeps},
+        "nominal_chain": None if chain is None else chain.as_dict(),
+        "wall_time_s": elapsed, "machine": machine_description()})
+    json_path = args.json or args.out / "sweep.json"
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    with json_path.open("w", encoding="utf-8") as stream:
+        json.dump(payload, stream, indent=2, allow_nan=False)
+        stream.write("\n")
+    print(f"wrote {args.out / 'table.md'}, {json_path}" + (f", {figure}" if figure else ""))
+    print(f"total wall time {elapsed:.1f} s")
+    return 0

@@ -1,0 +1,239 @@
+"""Figures of the reproduction (like the seed paper's Figs 4-11) and of the sampling sweep.
+
+PNG files through matplotlib's Agg renderer (``matplotlib.figure.Figure``, no pyplot state,
+no display needed). Colours follow the paper: Levant red, quasi-continuous purple,
+optimal reaching blue; the PID baseline grey.
+
+Chattering signals are drawn as min/max envelopes per bucket of samples
+(:class:`~ehs_ros.reproduction.Envelope`), so a band shows the chattering amplitude that a
+plain decimation would alias away; log panels show max |x| per bucket.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+
+from .reproduction import (TRANSIENT_WINDOW_S, Envelope, LawRun, LawSweep, PaperNumbers, Scenario,  # noqa: E402
+                           solver_label)
+
+LAW_STYLE: dict[str, tuple[str, str]] = {
+    "levant": ("tab:red", "Levant 3-SMC"),
+    "quasi_continuous": ("tab:purple", "quasi-continuous 3-SMC"),
+    "optimal_reaching": ("tab:blue", "optimal-reaching 3-SMC"),
+    "pid": ("tab:gray", "PID baseline"),
+}
+DPI = 120
+
+
+def law_style(law: str) -> tuple[str, str]:
+    return LAW_STYLE.get(law, ("tab:green", law))
+
+
+def _band(ax, env: Envelope, name: str, color: str, scale: float = 1.0, t_offset: float = 0.0) -> None:
+    t = env.t - t_offset
+    lo, hi = env.low[name] * scale, env.high[name] * scale
+    ax.fill_between(t, lo, hi, color=color, alpha=0.6, linewidth=0.8, edgecolor=color)
+
+
+def _abs_log(ax, env: Envelope, name: str, color: str) -> None:
+    y = env.abs_max(name)
+    y = np.where(y > 0.0, y, np.nan)
+    ax.semilogy(env.t, y, color=color, linewidth=0.8)
+
+
+def _handles(runs: Sequence[LawRun]) -> list[Line2D]:
+    return [Line2D([], [], color=law_style(r.law)[0], linewidth=2.5, label=law_style(r.law)[1]) for r in runs]
+
+
+def _title(scenario: Scenario, runs: Sequence[LawRun], what: str) -> str:
+    r = scenario.reference
+    offset = f" + {r.offset_m * 1e3:g} mm" if r.offset_m else ""
+    act = f", controller on at {scenario.activation_delay_s:g} s" if scenario.activation_delay_s else ""
+    solver = solver_label(runs[0].settings) if runs else ""
+    tau = runs[0].tau_s if runs else math.nan
+    return (f"Scenario {scenario.id}: {what}\n"
+            f"y_d = {r.amplitude_m * 1e3:g} mm·sin({r.frequency_rad_per_s:.4g} t){offset}{act}; "
+            f"τ = {tau:g} s, {solver}")
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI)
+    return path
+
+
+def output_figure(scenario: Scenario, runs: Sequence[LawRun], path: Path) -> Path:
+    """Fig 4 / 8: output y against the reference, with a zoom on the transient."""
+    fig = Figure(figsize=(12, 5.5), layout="constrained")
+    ax, inset = fig.subplots(1, 2, gridspec_kw={"width_ratios": (2.2, 1.0)})
+    env0 = runs[0].traces.overview
+    ax.plot(env0.t, env0.high["y_d"] * 1e3, "k--", linewidth=1.2, label="reference y_d")
+    for run in runs:
+        _band(ax, run.traces.overview, "y", law_style(run.law)[0], 1e3)
+    ax.set_xlabel("time t [s]")
+    ax.set_ylabel("piston position y [mm]")
+    ax.set_title(_title(scenario, runs, "output y and reference y_d"), fontsize=10)
+    ax.grid(True, alpha=0.3)
+    ax.legend(handles=[Line2D([], [], color="k", linestyle="--", label="reference y_d")] + _handles(runs),
+              loc="best", fontsize=9)
+    tr0 = runs[0].traces.transient
+    inset.plot(tr0.t, tr0.high["y_d"] * 1e3, "k--", linewidth=1.0)
+    for run in runs:
+        _band(inset, run.traces.transient, "y", law_style(run.law)[0], 1e3)
+    inset.set_title(f"zoom: {TRANSIENT_WINDOW_S:g} s after activation", fontsize=9)
+    inset.set_xlabel("time t [s]")
+    inset.set_ylabel("piston position y [mm]")
+    inset.grid(True, alpha=0.3)
+    return _save(fig, path)
+
+
+_SIGNALS = {
+    "e": ("tracking error e = y − y_d", "e [mm]", 1e3, "max |e| per bucket [m]", "e"),
+    "e_dot": ("first derivative ė", "ė [mm/s]", 1e3, "max |ė| per bucket [m/s]", "e_dot"),
+    "e_ddot": ("second derivative ë", "ë [m/s²]", 1.0, "max |ë| per bucket [m/s²]", "e_ddot"),
+}
+
+
+def signal_figure(scenario: Scenario, runs: Sequence[LawRun], name: str, path: Path,
+                  paper: PaperNumbers | None = None) -> Path:
+    """Figs 5-7 / 9-11: e, ė or ë: the transient (linear, min/max band) and the whole run
+    (log of max |x| per bucket). For e, the paper's mean |e| is drawn dotted per law."""
+    what, ylabel, scale, loglabel, key = _SIGNALS[name]
+    fig = Figure(figsize=(10, 7.5), layout="constrained")
+    ax1 = fig.add_subplot(2, 1, 1)
+    ax2 = fig.add_subplot(2, 1, 2)
+    for run in runs:
+        color = law_style(run.law)[0]
+        _band(ax1, run.traces.transient, key, color, scale)
+        _abs_log(ax2, run.traces.overview, key, color)
+    ax1.set_title(_title(scenario, runs, what), fontsize=10)
+    ax1.set_xlabel("time t [s]")
+    ax1.set_ylabel(ylabel)
+    ax1.grid(True, alpha=0.3)
+    ax1.legend(handles=_handles(runs), fontsize=9, loc="best")
+    handles = _handles(runs)
+    if name == "e" and paper is not None:
+        for run in runs:
+            value = paper.mean_abs_error_m.get(run.law)
+            if value:
+                ax2.axhline(value, color=law_style(run.law)[0], linestyle=":", linewidth=1.5)
+        handles.append(Line2D([], [], color="k", linestyle=":", label="paper's mean |e| (same colour)"))
+        for run in runs:
+            value = run.metrics.get("mean_abs_error_m")
+            if value:
+                ax2.axhline(value, color=law_style(run.law)[0], linestyle="--", linewidth=1.0, alpha=0.8)
+        handles.append(Line2D([], [], color="k", linestyle="--", label="our mean |e| (same colour)"))
+    if scenario.activation_delay_s:
+        ax2.axvline(scenario.activation_delay_s, color="k", linewidth=0.6, alpha=0.5)
+    spp = runs[0].traces.overview.samples_per_point
+    ax2.set_title(f"whole run, log scale: max |{'e' if name == 'e' else ('ė' if name == 'e_dot' else 'ë')}| "
+                  f"over buckets of {spp} samples ({spp * runs[0].tau_s:.3g} s)", fontsize=9)
+    ax2.set_xlabel("time t [s]")
+    ax2.set_ylabel(loglabel)
+    ax2.grid(True, which="both", alpha=0.25)
+    ax2.legend(handles=handles, fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3)
+    return _save(fig, path)
+
+
+def chattering_figure(scenario: Scenario, runs: Sequence[LawRun], path: Path) -> Path:
+    """Every sample of u and ë over a short steady-state window, one row per law."""
+    fig = Figure(figsize=(10, 1.9 * len(runs) + 1.2), layout="constrained")
+    axes = fig.subplots(len(runs), 2, squeeze=False, sharex=True)
+    for i, run in enumerate(runs):
+        d = run.traces.detail
+        color, label = law_style(run.law)
+        t0 = d["t"][0] if len(d["t"]) else 0.0
+        tm = (d["t"] - t0) * 1e3
+        axes[i, 0].step(tm, d["u"], where="post", color=color, linewidth=0.8)
+        axes[i, 0].set_ylabel("u [V]")
+        axes[i, 0].ticklabel_format(axis="y", useOffset=False)
+        axes[i, 0].set_title(f"{label}: valve voltage u (held over each τ)", fontsize=9)
+        axes[i, 1].plot(tm, d["e_ddot"], color=color, linewidth=0.8)
+        axes[i, 1].set_ylabel("ë [m/s²]")
+        axes[i, 1].set_title(f"{label}: ë", fontsize=9)
+        for ax in axes[i]:
+            ax.grid(True, alpha=0.3)
+    start = runs[0].traces.detail["t"][0] if len(runs[0].traces.detail["t"]) else 0.0
+    for ax in axes[-1]:
+        ax.set_xlabel(f"time since t = {start:.4g} s [ms]")
+    fig.suptitle(_title(scenario, runs, "chattering in steady state, every sample"), fontsize=10)
+    return _save(fig, path)
+
+
+def scenario_figures(scenario: Scenario, runs: Sequence[LawRun], out_dir: Path,
+                     paper: PaperNumbers | None = None) -> list[Path]:
+    """All figures of one scenario into ``out_dir``; returns their paths."""
+    out_dir = Path(out_dir)
+    prefix = out_dir / f"scenario{scenario.id}"
+    paths = [output_figure(scenario, runs, Path(f"{prefix}_output.png"))]
+    for name in ("e", "e_dot", "e_ddot"):
+        paths.append(signal_figure(scenario, runs, name, Path(f"{prefix}_{name}.png"), paper))
+    paths.append(chattering_figure(scenario, runs, Path(f"{prefix}_chattering.png")))
+    return paths
+
+
+def sweep_figure(sweeps: Sequence[LawSweep], path: Path, chain: LawSweep | None = None,
+                 paper_mean_m: Mapping[str, float] | None = None, a0_over_alpha_r: float = 50.0) -> Path:
+    """Log-log accuracy against the control period: steady-state sup|e| with the fitted
+    lines (slope in the legend) and mean|e|; the OR law on its nominal chain and the
+    a0*tau^3 bound beside them; the paper's mean |e| dotted; 1 kHz marked."""
+    fig = Figure(figsize=(12, 5.5), layout="constrained")
+    ax1 = fig.add_subplot(1, 2, 1)
+    ax2 = fig.add_subplot(1, 2, 2)
+    all_taus = sorted({t for s in sweeps for t in s.taus_s} | (set(chain.taus_s) if chain else set()))
+    for s in sweeps:
+        color, label = law_style(s.law)
+        taus = np.array(s.taus_s)
+        sup = np.array([np.nan if v is None else v for v in s.sup_abs_error_m], dtype=float)
+        mean = np.array([np.nan if v is None else v for v in s.mean_abs_error_m], dtype=float)
+        fit_label = "" if s.fit is None else f": slope {s.fit.slope:.2f}"
+        ax1.loglog(taus, sup, "o", color=color, label=f"{label}{fit_label}")
+        if s.fit is not None:
+            ft = np.array(s.fit.taus_s)
+            ax1.loglog(ft, s.fit.predict(ft), "-", color=color, linewidth=1.2)
+        ax2.loglog(taus, mean, "o-", color=color, label=label, linewidth=1.0)
+    if chain is not None:
+        taus = np.array(chain.taus_s)
+        sup = np.array([np.nan if v is None else v for v in chain.sup_abs_error_m], dtype=float)
+        slope = "" if chain.fit is None else f": slope {chain.fit.slope:.2f}"
+        ax1.loglog(taus, sup, "s", color="tab:cyan", markerfacecolor="none",
+                   label=f"OR on nominal chain e‴ = α_r·U/α{slope}")
+        if chain.fit is not None:
+            ax1.loglog(taus, chain.fit.predict(taus), "--", color="tab:cyan", linewidth=1.0)
+        alpha_r = chain.extra.get("alpha_r_m_per_s3")
+        if alpha_r:
+            tt = np.array([all_taus[0], all_taus[-1]])
+            ax1.loglog(tt, a0_over_alpha_r * alpha_r * tt ** 3, "k:", linewidth=1.0,
+                       label=f"{a0_over_alpha_r:g}·α_r·τ³ (laws.md bound)")
+    if paper_mean_m:
+        for law, value in paper_mean_m.items():
+            if any(s.law == law for s in sweeps):
+                ax2.axhline(value, color=law_style(law)[0], linestyle=":", linewidth=1.5)
+        ax2.plot([], [], "k:", label="paper's mean |e| (same colour; whole 20 s run)")
+    for ax in (ax1, ax2):
+        ax.axvline(1e-3, color="k", linewidth=0.6, alpha=0.5)
+        ax.text(1e-3, 0.02, " 1 kHz", transform=ax.get_xaxis_transform(), fontsize=8, ha="right")
+        ax.set_xlabel("control period τ [s]")
+        ax.grid(True, which="both", alpha=0.25)
+    s0 = sweeps[0] if sweeps else None
+    window = f"t ≥ {s0.extra.get('window_start_s'):g} s of {s0.extra.get('duration_s'):g} s" if s0 else ""
+    fit_note = (f"lines: least squares on points with sup|e| ≤ {s0.extra.get('fit_max_error_m'):g} m"
+                if s0 and s0.extra.get("fit_max_error_m") else "lines: least squares on all points")
+    ax1.set_ylabel("steady-state sup |e| [m]")
+    ax1.set_title(f"sup |e| over {window} (scenario {s0.extra.get('scenario') if s0 else '?'})\n{fit_note}",
+                  fontsize=9)
+    ax2.set_ylabel("steady-state mean |e| [m]")
+    ax2.set_title(f"mean |e| over {window}", fontsize=9)
+    ax1.legend(fontsize=8, loc="upper left")
+    ax2.legend(fontsize=8, loc="upper left")
+    return _save(fig, path)
