@@ -31,10 +31,18 @@ class ConfigError(ValueError):
 
 def config_dir() -> Path:
     """The ``msgs_config`` directory: the repository's, else the installed copy in share/."""
+    here = Path(__file__).resolve()
     candidates = [
-        Path(__file__).resolve().parents[1] / "msgs_config",
-        Path(sys.prefix) / "share" / "ehs_ros" / "msgs_config",
+        here.parents[1] / "msgs_config",                              # source tree / editable
+        Path(sys.prefix) / "share" / "ehs_ros" / "msgs_config",       # pip into a venv
     ]
+    if len(here.parents) > 4:  # colcon: <prefix>/lib/pythonX.Y/site-packages/ehs_ros/config.py
+        candidates.append(here.parents[4] / "share" / "ehs_ros" / "msgs_config")
+    try:  # an ament prefix that knows the package (colcon or AMENT_PREFIX_PATH)
+        from ament_index_python.packages import get_package_share_directory
+        candidates.append(Path(get_package_share_directory("ehs_ros")) / "msgs_config")
+    except Exception:  # noqa: BLE001 - not installed, or no ament index: the others remain
+        pass
     for candidate in candidates:
         if (candidate / "plant_table1.yaml").is_file():
             return candidate
