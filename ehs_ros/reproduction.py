@@ -508,11 +508,22 @@ def comparison_rows(runs: Mapping[str, Sequence[LawRun]],
     return rows
 
 
+def format_tau(tau_s: float) -> str:
+    """A period in the tables' style: 1e-05, 5.3e-06 (no trailing zeros)."""
+    mantissa, exponent = f"{tau_s:.3e}".split("e")
+    return f"{mantissa.rstrip('0').rstrip('.')}e{exponent}"
+
+
 def _row_cells(row: Mapping[str, Any]) -> list[str]:
     cells = []
     for key, _ in TABLE_COLUMNS:
         value = row[key]
-        cells.append(_fmt(value, ".3g" if key not in ("tau_s",) else ".0e") if not isinstance(value, str) else value)
+        if isinstance(value, str):
+            cells.append(value)
+        elif key == "tau_s":
+            cells.append(format_tau(value))
+        else:
+            cells.append(_fmt(value))
     return cells
 
 
@@ -562,7 +573,7 @@ def claims_markdown(runs: Mapping[str, Sequence[LawRun]], paper: Mapping[str, Pa
                          f"{_fmt(r['accuracy_gain_orders_of_magnitude'], '.2f')} | "
                          f"{_fmt(p.get('convergence_speedup'), '.3g')} | {_fmt(r['convergence_speedup'], '.3g')} |")
     lines.append("")
-    lines.append("Accuracy gain = log10(mean\\|e\\| of the law / mean\\|e\\| of OR). Speed-up = (t_conv - t_activation) of "
+    lines.append("Accuracy gain = log10(mean|e| of the law / mean|e| of OR). Speed-up = (t_conv - t_activation) of "
                  "the law / that of OR; none when OR starts converged (scenario 1). The paper states 7 and 8 orders "
                  "and 16.6x and 10.2x.")
     return "\n".join(lines) + "\n"
@@ -707,12 +718,12 @@ def sweep_markdown(sweeps: Sequence[LawSweep]) -> str:
                 cells += [_fmt(s.sup_abs_error_m[i]), _fmt(s.mean_abs_error_m[i])]
             else:
                 cells += ["—", "—"]
-        lines.append(f"| {tau:.0e} | " + " | ".join(cells) + " |")
+        lines.append(f"| {format_tau(tau)} | " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("| law | slope of log sup\\|e\\| vs log τ | fitted on τ [s] | slope on all points |")
     lines.append("|---|---|---|---|")
     for s in sweeps:
-        fit_taus = "—" if s.fit is None else ", ".join(f"{t:.0e}" for t in s.fit.taus_s)
+        fit_taus = "—" if s.fit is None else ", ".join(format_tau(t) for t in s.fit.taus_s)
         lines.append(f"| {s.label} | {_fmt(None if s.fit is None else s.fit.slope, '.2f')} | {fit_taus} | "
                      f"{_fmt(None if s.fit_all is None else s.fit_all.slope, '.2f')} |")
     return "\n".join(lines) + "\n"

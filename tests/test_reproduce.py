@@ -192,3 +192,7 @@ def test_scenario_file_validation(tmp_path):
 def test_finite_or_none_nested():
     assert rp.finite_or_none({"a": [math.inf, 1.0, {"b": math.nan}], "c": np.float64(2.0)}) == \
         {"a": [None, 1.0, {"b": None}], "c": 2.0}
+
+
+def test_tau_is_printed_with_every_row_in_a_readable_form():
+    assert [rp.format_tau(t) for t in (1e-5, 5.3e-6, 1e-3, 2.5e-6)] == ["1e-05", "5.3e-06", "1e-03", "2.5e-06"]

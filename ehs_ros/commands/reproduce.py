@@ -106,7 +106,7 @@ def run(args: argparse.Namespace) -> int:
     claims = rp.claims_markdown(runs, paper)
     print(claims)
     args.out.mkdir(parents=True, exist_ok=True)
-    command = "ehs-ros reproduce " + " ".join(sys.argv[2:]) if sys.argv[1:2] == [NAME] else "ehs-ros reproduce"
+    command = " ".join(["ehs-ros", NAME, *(sys.argv[2:] if sys.argv[1:2] == [NAME] else [])])
     table_md = (f"# ehs-ros reproduce\n\nCommand: `{command}`  \nMachine: {machine_description()}  \n"
                 f"Total wall time: {elapsed:.1f} s (simulation: "
                 f"{sum(r.wall_time_s for rs in runs.values() for r in rs):.1f} s)\n\n"

@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
         from .. import figures as figs
         figure = figs.sweep_figure(sweeps, args.out / "sweep.png", chain=chain,
                                    paper_mean_m=dict(paper.mean_abs_error_m) if paper else None)
-    command = "ehs-ros sweep " + " ".join(sys.argv[2:]) if sys.argv[1:2] == [NAME] else "ehs-ros sweep"
+    command = " ".join(["ehs-ros", NAME, *(sys.argv[2:] if sys.argv[1:2] == [NAME] else [])])
     (args.out / "table.md").write_text(
         f"# ehs-ros sweep\n\nCommand: `{command}`  \nMachine: {machine_description()}  \n"
         f"Scenario {scenario.id}, {args.duration:g} s per run, steady state t >= {args.window_start:g} s; "
