@@ -98,7 +98,11 @@ def tracking_errors(t: float, meas: np.ndarray, ref: np.ndarray, plant_p: np.nda
     diag[D_YD] = yd0
 
 
-@nb.njit(cache=True)
+# Not cache=True: numba keys a Dispatcher-typed argument (``law``) by a per-process UUID, so
+# the on-disk cache never hits, gains one entry per process, and saving its index can fail
+# with "ReferenceError: underlying object has vanished" (numba issues #6264, #9348). The
+# law-free kernels it calls stay cached; this compiles in well under a second per law.
+@nb.njit
 def control_step(law, law_params: np.ndarray, memory: np.ndarray, t: float, meas: np.ndarray,
                  ref: np.ndarray, plant_p: np.ndarray, ctrl: np.ndarray, red_state: np.ndarray,
                  tau: float, diag: np.ndarray) -> float:

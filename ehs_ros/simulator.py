@@ -30,7 +30,8 @@ COLUMNS = ("t", "y", "y_d", "e", "e_dot", "e_ddot", "u", "P1", "P2")
 (K_T, K_Y, K_YD, K_E, K_EDOT, K_EDDOT, K_U, K_P1, K_P2) = range(len(COLUMNS))
 
 
-@nb.njit(cache=True)
+# Not cache=True, as control_step (see there): a Dispatcher argument defeats numba's cache.
+@nb.njit
 def _closed_loop_chunk(law, law_p, memory, ctrl, ref, plant_p, red_state, x,
                        tau_ns, k_start, k_end, n_sub, decimate, out, row):
     """Run samples k_start..k_end-1; record every ``decimate``-th into out from ``row``."""
@@ -151,7 +152,7 @@ def warm_up(law_names: list[str] | None = None) -> None:
 
 
 # ============================================================= uncertain triple integrator
-@nb.njit(cache=True)
+@nb.njit          # not cache=True: takes the law's Dispatcher (see _closed_loop_chunk)
 def _chain_loop(law, law_p, memory, e0, tau, n_steps, h_amp, h_w, g_mid, g_amp, g_w, out):
     e = e0[0]
     ed = e0[1]
