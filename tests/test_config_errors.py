@@ -1,0 +1,161 @@
+"""Bad configuration is refused with a ConfigError that names the bad key or value and what
+is allowed. Plant files are written to tmp_path and loaded through PlantParameters.from_yaml,
+as a user's file would be."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import fields
+
+import pytest
+
+from ehs_ros.config import ConfigError, load_mapping
+from ehs_ros.control import ControllerSettings, Reference, period_ns
+from ehs_ros.laws import get_law
+from ehs_ros.model import PlantParameters, substeps_for
+from ehs_ros.simulator import SimulationSettings
+
+
+@pytest.fixture(scope="module")
+def table1_mapping() -> dict:
+    return load_mapping("plant_table1.yaml")
+
+
+def _load_with(write_yaml, base: dict, **changes):
+    data = dict(base)
+    data.update(changes)
+    return PlantParameters.from_yaml(write_yaml(data, "plant.yaml"))
+
+
+def test_the_shipped_table1_file_loads(table1_mapping, write_yaml):
+    plant = _load_with(write_yaml, table1_mapping)
+    assert plant == PlantParameters.from_yaml("plant_table1.yaml")
+    assert plant.m_kg == 320.0 and plant.A2_m2 == 0.016014
+
+
+@pytest.mark.parametrize("key", ["m_kg", "A1_m2", "A2_m2", "V01_m3", "V02_m3", "beta_e_Pa"])
+@pytest.mark.parametrize("value", [0.0, -1.0])
+def test_non_positive_physical_parameters_are_refused(table1_mapping, write_yaml, key, value):
+    with pytest.raises(ConfigError, match=rf"{key}={value!r}: must be > 0"):
+        _load_with(write_yaml, table1_mapping, **{key: value})
+
+
+def test_stroke_that_empties_the_rod_chamber_is_refused(table1_mapping, write_yaml):
+    """V02 - A2*y must stay > 0 over the stroke: V02/A2 = 0.008/0.016014 = 0.49956 m."""
+    with pytest.raises(ConfigError) as info:
+        _load_with(write_yaml, table1_mapping, stroke_max_m=0.5)
+    message = str(info.value)
+    assert "stroke_max_m=0.5" in message and "V02 - A2*y" in message and "0.49956" in message
+    _load_with(write_yaml, table1_mapping, stroke_max_m=0.4995)       # just inside: accepted
+
+
+def test_stroke_that_empties_the_rodless_chamber_is_refused(table1_mapping, write_yaml):
+    """V01 + A1*y > 0: V01/A1 = 0.015/0.0314 = 0.477707 m."""
+    with pytest.raises(ConfigError, match=r"stroke_min_m=-0.48.*V01 \+ A1\*y.*-0.477707"):
+        _load_with(write_yaml, table1_mapping, stroke_min_m=-0.48)
+
+
+def test_unknown_key_is_named_and_the_allowed_keys_listed(table1_mapping, write_yaml):
+    with pytest.raises(ConfigError) as info:
+        _load_with(write_yaml, table1_mapping, mass_kg=320.0)
+    message = str(info.value)
+    assert "'mass_kg'" in message and "plant.yaml" in message
+    for f in fields(PlantParameters):
+        assert f.name in message
+
+
+@pytest.mark.parametrize("changes, pattern", [
+    ({"m_kg": "heavy"}, r"m_kg='heavy': must be a number"),
+    ({"m_kg": True}, r"m_kg=True: must be a number"),
+    ({"beta_e_Pa": math.inf}, r"beta_e_Pa=inf: must be finite"),
+    ({"Ct_m3_per_s_Pa": -1e-13}, r"Ct_m3_per_s_Pa=-1e-13: must be >= 0"),
+    ({"Pr_Pa": 2.0e7}, r"Pr_Pa=20000000.0: must be below Ps_Pa=14000000.0"),
+    ({"stroke_min_m": 0.3}, r"stroke_min_m=0.3: must be below stroke_max_m=0.25"),
+    ({"y0_m": 0.3}, r"y0_m=0.3: must lie in the stroke"),
+    ({"P1_0_Pa": 2.0e7, "P2_0_Pa": 1.0e6}, r"P1_0_Pa=20000000.0: must lie in \[Pr_Pa, Ps_Pa\]"),
+    ({"P1_0_Pa": 5.0e6}, r"P1_0_Pa and P2_0_Pa: give both or neither"),
+])
+def test_other_bad_plant_values_name_the_key(table1_mapping, write_yaml, changes, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        _load_with(write_yaml, table1_mapping, **changes)
+
+
+def test_malformed_yaml_files_are_config_errors(write_yaml):
+    with pytest.raises(ConfigError, match="top level must be a mapping"):
+        PlantParameters.from_yaml(write_yaml([1, 2, 3], "list.yaml"))
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        PlantParameters.from_yaml(write_yaml("m_kg: [320\n", "broken.yaml"))
+    with pytest.raises(ConfigError, match="not found"):
+        PlantParameters.from_yaml("no_such_plant_file.yaml")
+
+
+def test_an_empty_file_means_all_defaults(write_yaml):
+    assert PlantParameters.from_yaml(write_yaml("", "empty.yaml")) == PlantParameters()
+
+
+# ============================================================================ laws
+def test_unknown_law_lists_the_known_laws():
+    with pytest.raises(ConfigError) as info:
+        get_law("sliding_sevenfold")
+    message = str(info.value)
+    assert "'sliding_sevenfold'" in message
+    for name in ("levant", "quasi_continuous", "optimal_reaching", "pid"):
+        assert name in message
+    with pytest.raises(ConfigError, match="unknown law 'nope'"):
+        ControllerSettings(law="nope")
+
+
+@pytest.mark.parametrize("law", ["levant", "quasi_continuous"])
+@pytest.mark.parametrize("gain", ["beta1", "beta2", "alpha", "jerk_scale"])
+def test_non_positive_smc_gains_are_refused(law, gain):
+    with pytest.raises(ConfigError, match=rf"law '{law}': parameter {gain}=-2.0 not allowed; must be > 0"):
+        get_law(law).resolve({gain: -2.0})
+    with pytest.raises(ConfigError, match=rf"{gain}=0.0 not allowed"):
+        ControllerSettings(law=law, gains={gain: 0.0})
+
+
+def test_alpha_r_not_positive_is_refused_by_name():
+    """alpha = 20, Km = 1000, C = 30000: alpha_r = 20*1000 - 30000 = -10000 m/s^3."""
+    with pytest.raises(ConfigError, match=r"alpha_r = alpha\*Km - C = 20.0\*1000.0 - 30000.0 = -10000.0"):
+        ControllerSettings(law="optimal_reaching", gains={"alpha": 20.0, "Km": 1000.0, "C": 30000.0})
+
+
+def test_other_bad_gains():
+    with pytest.raises(ConfigError, match=r"KM=500.0 must be >= Km=1000.0"):
+        get_law("optimal_reaching").resolve({"KM": 500.0})
+    with pytest.raises(ConfigError, match=r"C=-1.0 not allowed; must be >= 0"):
+        get_law("optimal_reaching").resolve({"C": -1.0})
+    with pytest.raises(ConfigError, match=r"unknown parameter 'beta3'; allowed: alpha, beta1, beta2, jerk_scale"):
+        get_law("levant").resolve({"beta3": 1.0})
+    with pytest.raises(ConfigError, match=r"beta1='3' must be a number"):
+        get_law("levant").resolve({"beta1": "3"})
+    with pytest.raises(ConfigError, match=r"kp=nan must be finite"):
+        get_law("pid").resolve({"kp": math.nan})
+
+
+# ============================================================================ settings
+@pytest.mark.parametrize("kwargs, pattern", [
+    ({"derivative_source": "oracle"}, r"derivative source 'oracle' unknown; allowed: ideal, model, differentiator"),
+    ({"tau_s": 0.0}, r"control period tau=0.0 s: must be a positive finite number"),
+    ({"tau_s": 1.5e-10}, r"tau=1.5e-10 s: must be a whole number of nanoseconds"),
+    ({"activation_delay_s": -0.5}, r"activation_delay_s=-0.5: must be >= 0 s"),
+    ({"u_max_V": 0.0}, r"u_max_V=0.0: must be > 0 V"),
+    ({"differentiator_lipschitz_m_per_s3": -1.0}, r"differentiator_lipschitz_m_per_s3=-1.0: must be > 0"),
+    ({"reference": Reference(amplitude_m=math.nan)}, r"reference amplitude_m=nan: must be finite"),
+])
+def test_bad_controller_settings_are_refused(kwargs, pattern):
+    with pytest.raises(ConfigError, match=pattern):
+        ControllerSettings(**kwargs)
+
+
+def test_bad_simulation_settings_are_refused():
+    ctrl = ControllerSettings(tau_s=1e-4)
+    with pytest.raises(ConfigError, match=r"duration_s=0.0: must be > 0 s"):
+        SimulationSettings(ctrl, duration_s=0.0)
+    with pytest.raises(ConfigError, match=r"decimate=0: must be an integer >= 1"):
+        SimulationSettings(ctrl, decimate=0)
+    with pytest.raises(ConfigError, match=r"max_substep_s=-1e-05: must be > 0"):
+        SimulationSettings(ctrl, max_substep_s=-1e-5)
+    with pytest.raises(ConfigError, match=r"tau=-0.001 s"):
+        substeps_for(-1e-3, 1e-5)
+    assert period_ns(1e-5) == 10000
