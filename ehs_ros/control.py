@@ -59,7 +59,7 @@ def period_ns(tau_s: float) -> int:
     return ns
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def reference(t: float, ref: np.ndarray, out: np.ndarray) -> None:
     """y_d and its first three derivatives at t: out = [y_d, y_d', y_d'', y_d''']."""
     a = ref[R_AMP]
@@ -72,7 +72,7 @@ def reference(t: float, ref: np.ndarray, out: np.ndarray) -> None:
     out[3] = -a * w * w * w * c
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def tracking_errors(t: float, meas: np.ndarray, ref: np.ndarray, plant_p: np.ndarray,
                     ctrl: np.ndarray, red_state: np.ndarray, tau: float, diag: np.ndarray) -> None:
     """(e, e_dot, e_ddot, y_d) into diag from the measurement, by the configured source."""
@@ -102,7 +102,8 @@ def tracking_errors(t: float, meas: np.ndarray, ref: np.ndarray, plant_p: np.nda
 # the on-disk cache never hits, gains one entry per process, and saving its index can fail
 # with "ReferenceError: underlying object has vanished" (numba issues #6264, #9348). The
 # law-free kernels it calls stay cached; this compiles in well under a second per law.
-@nb.njit
+# _nrt=False as for every kernel (see ehs_ros.model): no allocation, no refcount traffic.
+@nb.njit(_nrt=False)
 def control_step(law, law_params: np.ndarray, memory: np.ndarray, t: float, meas: np.ndarray,
                  ref: np.ndarray, plant_p: np.ndarray, ctrl: np.ndarray, red_state: np.ndarray,
                  tau: float, diag: np.ndarray) -> float:

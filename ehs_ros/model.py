@@ -17,6 +17,10 @@ ends.
 
 The numerical kernels are numba functions on a packed float64 parameter vector (indices
 ``P_*`` below) so that the offline simulator and the ROS plant node run the same code.
+They are compiled with ``_nrt=False`` (as are the laws, the differentiator and
+control_step): they allocate nothing, and without numba's runtime the array arguments are
+not reference-counted on every call -- that atomic inc/dec traffic (~40 per control step,
+where a branch kept numba from pruning it) cost 3/4 of the offline loop's time.
 """
 
 from __future__ import annotations
@@ -181,13 +185,13 @@ class PlantParameters:
 
 
 # ====================================================================== numba kernels
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def disturbance_d1(t: float, p: np.ndarray) -> float:
     """Matched disturbance in the velocity equation [m/s^2]."""
     return p[P_D1A] * math.sin(p[P_D1W] * t)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def valve_flows(u: float, p1: float, p2: float, p: np.ndarray) -> tuple[float, float]:
     """Branch flows (Q1 into the rodless chamber, Q2 out of the rod chamber) [m^3/s], eq 2."""
     ps = p[P_PS]
@@ -200,19 +204,19 @@ def valve_flows(u: float, p1: float, p2: float, p: np.ndarray) -> tuple[float, f
     return 0.0, 0.0
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def hydraulic_force(x: np.ndarray, p: np.ndarray) -> float:
     """x3 = A1*P1 - A2*P2 [N]."""
     return p[P_A1] * x[2] - p[P_A2] * x[3]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def acceleration(t: float, x: np.ndarray, p: np.ndarray) -> float:
     """True piston acceleration y_ddot [m/s^2], disturbance included."""
     return (hydraulic_force(x, p) - p[P_B] * x[1] - p[P_FL]) * p[P_INV_M] + disturbance_d1(t, p)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def _derivative(y: float, v: float, p1: float, p2: float, u: float, p: np.ndarray, d1: float,
                 d2: float) -> tuple[float, float, float, float]:
     """(y_dot, v_dot, P1_dot, P2_dot) with the disturbances' current values d1 [m/s^2], d2 [N/s]."""
@@ -231,7 +235,7 @@ def _derivative(y: float, v: float, p1: float, p2: float, u: float, p: np.ndarra
     return v, v_dot, p1_dot, p2_dot
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def disturbance_d2(t: float, p: np.ndarray) -> float:
     """Disturbance of the force-rate equation [N/s] (0 unless its amplitude is set)."""
     if p[P_D2A] == 0.0:
@@ -239,14 +243,14 @@ def disturbance_d2(t: float, p: np.ndarray) -> float:
     return p[P_D2A] * math.sin(p[P_D2W] * t)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def plant_derivative(t: float, x: np.ndarray, u: float, p: np.ndarray, dx: np.ndarray) -> None:
     """Write dx/dt of the state x = [y, y_dot, P1, P2] under valve voltage u into dx."""
     dx[0], dx[1], dx[2], dx[3] = _derivative(x[0], x[1], x[2], x[3], u, p, disturbance_d1(t, p),
                                              disturbance_d2(t, p))
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def enforce_limits(x: np.ndarray, p: np.ndarray) -> None:
     """Clamp pressures to [Pr, Ps] and stop the piston at the stroke ends (inelastic)."""
     x[2] = min(max(x[2], p[P_PR]), p[P_PS])
@@ -261,7 +265,7 @@ def enforce_limits(x: np.ndarray, p: np.ndarray) -> None:
             x[1] = 0.0
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def disturbance_d1_cached(t: float, p: np.ndarray, cache: np.ndarray) -> float:
     """d1(t) memoized on the exact time t (cache = [t, d1(t)]); bit-identical to d1(t)."""
     if cache[0] != t:
@@ -270,7 +274,7 @@ def disturbance_d1_cached(t: float, p: np.ndarray, cache: np.ndarray) -> float:
     return cache[1]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def rk4_step(t: float, t_end: float, x: np.ndarray, u: float, p: np.ndarray, cache: np.ndarray) -> None:
     """One classical Runge-Kutta step from t to t_end [s] on x, in place. The disturbances are
     evaluated once per distinct stage time (t, midpoint, t_end); d1 at t and t_end goes
@@ -295,7 +299,7 @@ def rk4_step(t: float, t_end: float, x: np.ndarray, u: float, p: np.ndarray, cac
     x[3] = p2 + w * (a3 + 2.0 * b3 + 2.0 * c3 + e3)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def plant_advance(t0: float, t1: float, x: np.ndarray, u: float, n_substeps: int,
                   p: np.ndarray, cache: np.ndarray) -> None:
     """Advance x from t0 to t1 [s] (one control period) with u held (zero-order hold), by
@@ -308,7 +312,7 @@ def plant_advance(t0: float, t1: float, x: np.ndarray, u: float, n_substeps: int
         enforce_limits(x, p)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def plant_measure(t: float, x: np.ndarray, p: np.ndarray, out: np.ndarray, cache: np.ndarray) -> None:
     """What the plant publishes: [y, y_dot, P1, P2, net force m*y_ddot] (indices ``M_*``)."""
     out[M_Y] = x[0]

@@ -7,7 +7,8 @@ pure functions of (e, e_dot, e_ddot) and ignore it), and the control period tau 
 It returns the valve voltage u [V], finite for every finite input.
 
 Every module in this package registers its law with :func:`register` on import, so a new
-law is one new file here.
+law is one new file here. Compile a kernel with ``@nb.njit(cache=True, _nrt=False)`` like the
+others (it must not allocate; see ehs_ros.model on why NRT is off in the hot loop).
 """
 
 from __future__ import annotations

@@ -24,7 +24,7 @@ from . import LawParameter, LawSpec, register
 from ._common import sgn
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def optimal_reaching_surface(e, e_dot, e_ddot, alpha_r):
     """(s, u1, u2, m1_residual_e, m1_residual_edot) of the switching structure."""
     u1 = sgn(e_ddot)
@@ -37,7 +37,7 @@ def optimal_reaching_surface(e, e_dot, e_ddot, alpha_r):
     return s, u1, u2, e - cube / 6.0, e_dot + a2
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, _nrt=False)
 def optimal_reaching(e, e_dot, e_ddot, params, memory, tau):
     alpha = params[0]
     alpha_r = alpha * params[1] - params[3]
