@@ -218,7 +218,8 @@ def _persistent_switches(u: np.ndarray, min_samples: int) -> tuple[np.ndarray, i
     """Indices where the sign of u changes for good, and how many short runs (blips) were
     ignored before the second switch. Runs of one sign shorter than ``min_samples`` are not
     switches: on the middle arc the sampled state can sit on M2 to machine precision (when
-    T*/4 is a whole number of samples); then s rounds to +-1e-17 and u blips for one sample."""
+    T*/4 is a whole number of samples); then s rounds to +-1e-17 and u blips for one to a few
+    dozen samples (sampled chattering across M2)."""
     signs = np.sign(u)
     starts = np.flatnonzero(np.r_[True, signs[1:] != signs[:-1]])
     lengths = np.diff(np.r_[starts, len(u)])
@@ -240,6 +241,10 @@ def _switches_and_arrival(d: float, tau: float):
     out = simulate_chain("optimal_reaching", None, (d, 0.0, 0.0), tau, 1.3 * T)
     t, e, ed, edd, u = out.T
     changes, blips = _persistent_switches(u, min_samples=max(2, int(0.01 * T / tau)))
+    # The first arc is exact (constant u, exact ZOH), so the first sign change of u is the
+    # first switch even when the middle arc later chatters across M2 by round-off.
+    first = np.flatnonzero(np.sign(u[1:]) != np.sign(u[:-1]))[0] + 1
+    changes = np.r_[first, changes[1:]]
     peak_a, peak_v = ALPHA_R * T / 4, ALPHA_R * T ** 2 / 16
     inside = (np.abs(e) <= ARRIVAL_BOX * abs(d)) & (np.abs(ed) <= ARRIVAL_BOX * peak_v) & (np.abs(edd) <= ARRIVAL_BOX * peak_a)
     arrival = t[np.flatnonzero(inside)[0]]
@@ -272,9 +277,11 @@ def test_optimal_reaching_reaches_the_origin_in_minimum_time_under_sampling(log_
     T = (32.0 * abs(d) / ALPHA_R) ** (1.0 / 3.0)
     tau = T * 10.0 ** log_ratio
     T, (t1, t2), blips, arrival, peak_a, peak_v = _switches_and_arrival(d, tau)
-    assert T / 4 <= t1 <= T / 4 + tau * (1 + 1e-9)
+    slack = 1e-9 * tau          # round-off of k*tau and of T*: a sample can land on T*/4
+    assert T / 4 - slack <= t1 <= T / 4 + tau + slack
     if blips == 0:
-        assert 3 * T / 4 <= t2 <= 3 * T / 4 + 9 * (t1 - T / 4) + tau * (1 + 1e-6), ((t1 - T / 4) / tau, (t2 - 3 * T / 4) / tau)
+        delay = max(t1 - T / 4, 0.0)
+        assert 3 * T / 4 - slack <= t2 <= 3 * T / 4 + 9 * delay + tau * (1 + 1e-6), ((t1 - T / 4) / tau, (t2 - 3 * T / 4) / tau)
     ideal = T * (1 - ARRIVAL_BOX / 4)
     assert ideal - tau <= arrival <= ideal + 0.25 * T * (tau / T) ** (1.0 / 3.0)
     assert 1 - 4 * tau / T <= peak_a / (ALPHA_R * T / 4) <= 1 + 40 * tau / T
