@@ -1,0 +1,153 @@
+#!/usr/bin/env python3
+"""Real-time loop at 1 kHz across processes: timer jitter, sensor-to-command latency, misses.
+
+Starts the controller and the plant in ``mode: realtime`` on a private ROS domain, runs for
+``--duration`` seconds (default 60), and listens from this process to the controller's
+diagnostics and commands and to the plant's joint states. For each timing variant asked
+for (``thread``: absolute-deadline thread phase-locked to the plant's samples; ``ros_timer``:
+an rclpy timer) and each SCHED_FIFO priority (0 = normal scheduling) it reports
+
+- controller timer jitter: |period_s - tau| over all steps (p50 / p99 / max) [us];
+- sensor-to-command latency: latency_s = command publish time - measurement stamp [us];
+- plant sample jitter: |stamp_k+1 - stamp_k - tau| of the joint states [us];
+- missed samples: plant samples in the run not answered by any command, plant deadlines
+  missed (from its log), controller ticks without a new sample (from its log);
+- compute time of Controller.step [us].
+
+Targets: timer jitter p99 <= 200 us (goal 100), latency p99 <= 1 ms (goal 0.5), no missed
+samples. The machine is a shared 2-core VM: report the load average next to the numbers.
+
+    PYTHONPATH=. .venv/bin/python bench/bench_realtime.py --duration 60 --timing both --priority 0 50
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from ehs_ros.nodes._harness import Listener, NodeProcess, random_domain_id  # noqa: E402
+from ehs_ros.nodes.controller import ALIGN_SAMPLES, DIAGNOSTIC_FIELDS  # noqa: E402
+
+COL = {name: i for i, name in enumerate(DIAGNOSTIC_FIELDS)}
+PLANT_DONE = re.compile(r"done: (\d+) samples in ([0-9.]+) s wall, (\d+) deadlines missed")
+CONTROLLER_STOP = re.compile(r"stopping after (\d+) steps \((\d+) repeated stamps(?:, (\d+) late samples waited for)?"
+                             r", (\d+) ticks without a new sample, (\d+) deadlines missed")
+
+
+def percentiles(x: np.ndarray) -> dict:
+    x = np.asarray(x, dtype=float)
+    x = x[np.isfinite(x)]
+    if x.size == 0:
+        return {"p50": None, "p99": None, "max": None, "n": 0}
+    p50, p99, mx = np.percentile(x, [50, 99, 100])
+    return {"p50": float(p50), "p99": float(p99), "max": float(mx), "n": int(x.size)}
+
+
+def run_once(timing: str, priority: int, duration_s: float, rate_hz: float, executor: str,
+             start_timeout_s: float = 120.0) -> dict:
+    domain = random_domain_id()
+    tau = 1.0 / rate_hz
+    common = {"mode": "realtime", "rate_hz": rate_hz, "timing": timing, "realtime_priority": priority,
+              "executor": executor}
+    load_before = os.getloadavg()[0]
+    with Listener(domain, topics=("joint_state", "valve_voltage", "diagnostics")) as listener:
+        controller = NodeProcess("controller", common, domain).start()
+        plant = None
+        try:
+            if not controller.wait_for_output("realtime controller", start_timeout_s):
+                raise RuntimeError(f"controller did not start:\n{controller.output()}")
+            listener.wait_until(lambda: listener.matched("diagnostics") >= 1, 30.0)
+            time.sleep(0.3)
+            plant = NodeProcess("plant", {**common, "duration_s": duration_s, "exit_when_done": True,
+                                          "wait_for_subscribers": 2}, domain).start()
+            plant.wait(timeout=start_timeout_s + duration_s + 30.0)
+            time.sleep(0.3)
+        finally:
+            if plant is not None:
+                plant.stop()
+            controller.stop()
+        diag = listener.array("diagnostics")
+        joint = listener.array("joint_state")
+        valve = listener.array("valve_voltage")
+    plant_log, controller_log = plant.output(), controller.output()
+    p = PLANT_DONE.search(plant_log)
+    c = CONTROLLER_STOP.search(controller_log)
+    if p is None or c is None or diag.size == 0:
+        raise RuntimeError(f"run failed:\nplant:\n{plant_log}\ncontroller:\n{controller_log}")
+    stamps = joint[:, 0].astype(np.int64)
+    answered = set(valve[:, 0].astype(np.int64))
+    # The run: from the first answered sample to the last plant sample (the first ALIGN_SAMPLES
+    # samples only place the controller's phase in thread timing).
+    first = int(valve[0, 0])
+    window = stamps[stamps >= first]
+    unanswered = int(sum(1 for s in window if s not in answered))
+    result = {
+        "timing": timing, "realtime_priority": priority, "executor": executor, "rate_hz": rate_hz,
+        "duration_s": duration_s, "load_average_1min_before": load_before,
+        "load_average_1min_after": os.getloadavg()[0],
+        "controller_timer_jitter_us": percentiles(np.abs(diag[:, COL["period_s"]] - tau) * 1e6),
+        "latency_us": percentiles(diag[:, COL["latency_s"]] * 1e6),
+        "plant_sample_jitter_us": percentiles(np.abs(np.diff(stamps) * 1e-9 - tau) * 1e6),
+        "compute_us": percentiles(diag[:, COL["compute_s"]] * 1e6),
+        "plant_samples": int(p.group(1)), "plant_deadlines_missed": int(p.group(3)),
+        "controller_steps": int(c.group(1)), "controller_late_samples_waited": int(c.group(3) or 0),
+        "controller_ticks_without_sample": int(c.group(4)), "controller_deadlines_missed": int(c.group(5)),
+        "samples_in_run": int(window.size), "samples_unanswered": unanswered,
+        "alignment_samples": ALIGN_SAMPLES if timing == "thread" else 0,
+        "mean_abs_e_second_half_m": float(np.mean(np.abs(diag[len(diag) // 2:, COL["e_m"]]))),
+    }
+    return result
+
+
+def _fmt(d: dict) -> str:
+    return "p50 {p50:7.1f}  p99 {p99:8.1f}  max {max:9.1f}".format(**d) if d["n"] else "n/a"
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    parser.add_argument("--duration", type=float, default=60.0, help="seconds of real time per run (default 60)")
+    parser.add_argument("--rate", type=float, default=1000.0, help="sample and control rate [Hz] (default 1000)")
+    parser.add_argument("--timing", choices=("thread", "ros_timer", "both"), default="both")
+    parser.add_argument("--priority", type=int, nargs="+", default=[0, 50],
+                        help="SCHED_FIFO priorities to try, 0 = normal scheduling (default: 0 50)")
+    parser.add_argument("--executor", choices=("events", "single_threaded"), default="events")
+    parser.add_argument("--json", type=Path, help="write the results here")
+    args = parser.parse_args(argv)
+    timings = ("thread", "ros_timer") if args.timing == "both" else (args.timing,)
+    print(f"realtime bench: {args.rate:g} Hz, {args.duration:g} s per run, executor {args.executor}, "
+          f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}", flush=True)
+    results = []
+    for priority in args.priority:
+        for timing in timings:
+            r = run_once(timing, priority, args.duration, args.rate, args.executor)
+            results.append(r)
+            print(f"\n== timing {timing}, realtime_priority {priority} (load {r['load_average_1min_before']:.2f}"
+                  f" -> {r['load_average_1min_after']:.2f})")
+            print(f"  controller timer jitter [us]  {_fmt(r['controller_timer_jitter_us'])}")
+            print(f"  sensor-to-command latency [us] {_fmt(r['latency_us'])}")
+            print(f"  plant sample jitter [us]      {_fmt(r['plant_sample_jitter_us'])}")
+            print(f"  Controller.step compute [us]  {_fmt(r['compute_us'])}")
+            print(f"  missed: {r['samples_unanswered']} of {r['samples_in_run']} plant samples unanswered; plant "
+                  f"deadlines missed {r['plant_deadlines_missed']}; controller ticks without a new sample "
+                  f"{r['controller_ticks_without_sample']} (late samples waited for "
+                  f"{r['controller_late_samples_waited']}), controller deadlines missed "
+                  f"{r['controller_deadlines_missed']}", flush=True)
+            time.sleep(1.0)
+    report = {"bench": "realtime", "results": results}
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2))
+    print(json.dumps(report))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,229 @@
+"""Running the nodes as separate processes and listening to them (tests and benchmarks).
+
+- :func:`node_command` builds ``python -m ehs_ros.nodes.<node> --ros-args -p name:=value ...``.
+- :class:`NodeProcess` starts one node with a private ROS domain, and stops it (SIGINT,
+  then SIGKILL after a timeout); its combined output is kept in a temporary file.
+- :class:`Listener` is an rclpy node in the calling process, in its own rclpy context on the
+  same domain, spun by a background thread; it records the loop's topics as they arrive.
+
+Not used by the nodes themselves.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def random_domain_id() -> int:
+    """A ROS domain id in 1..100 (each test/bench run its own)."""
+    return random.SystemRandom().randint(1, 100)
+
+
+def format_parameter(value: Any) -> str:
+    """A value as rcl parses it on the command line (-p name:=value)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)
+    return str(value)
+
+
+def node_command(node: str, parameters: Mapping[str, Any] | None = None,
+                 extra_ros_args: Sequence[str] = ()) -> list[str]:
+    args = [sys.executable, "-m", f"ehs_ros.nodes.{node}", "--ros-args"]
+    for name, value in (parameters or {}).items():
+        args += ["-p", f"{name}:={format_parameter(value)}"]
+    return args + list(extra_ros_args)
+
+
+def node_environment(domain_id: int) -> dict[str, str]:
+    env = dict(os.environ)
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env["PYTHONUNBUFFERED"] = "1"
+    path = env.get("PYTHONPATH", "")
+    if str(ROOT) not in path.split(os.pathsep):
+        env["PYTHONPATH"] = str(ROOT) + (os.pathsep + path if path else "")
+    return env
+
+
+class NodeProcess:
+    """One node in a subprocess: ``with NodeProcess('plant', params, domain) as p: ...``."""
+
+    def __init__(self, node: str, parameters: Mapping[str, Any] | None, domain_id: int,
+                 extra_ros_args: Sequence[str] = ()):
+        self.node = node
+        self.command = node_command(node, parameters, extra_ros_args)
+        self.domain_id = domain_id
+        self._log = tempfile.TemporaryFile(mode="w+b")
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> "NodeProcess":
+        self.process = subprocess.Popen(self.command, env=node_environment(self.domain_id), cwd=str(ROOT),
+                                        stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        return self
+
+    def __enter__(self) -> "NodeProcess":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.process is None else self.process.poll()
+
+    def wait(self, timeout: float) -> int:
+        """Wait for the process to end by itself; TimeoutExpired after ``timeout`` s."""
+        assert self.process is not None
+        return self.process.wait(timeout=timeout)
+
+    def stop(self, timeout: float = 10.0) -> int | None:
+        """SIGINT, then SIGKILL if it has not ended within ``timeout`` s; the exit code."""
+        if self.process is None:
+            return None
+        if self.process.poll() is None:
+            self.process.send_signal(signal.SIGINT)
+            try:
+                self.process.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait(timeout=timeout)
+        return self.process.returncode
+
+    def output(self) -> str:
+        self._log.flush()
+        self._log.seek(0)
+        return self._log.read().decode("utf-8", errors="replace")
+
+    def wait_for_output(self, text: str, timeout: float) -> bool:
+        """True once ``text`` appears in the output, False on timeout or exit."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if text in self.output():
+                return True
+            if self.returncode is not None:
+                return text in self.output()
+            time.sleep(0.05)
+        return False
+
+
+class Listener:
+    """Records joint_state, valve_voltage, diagnostics and the settings topics of one domain.
+
+    ``rows[key]`` holds tuples as they arrive (see the ``_on_*`` methods for their fields);
+    ``settings[key]`` the latest settings JSON string. Use as a context manager.
+    """
+
+    TOPICS = ("joint_state", "valve_voltage", "diagnostics", "controller_settings", "plant_settings")
+
+    def __init__(self, domain_id: int, topics: Sequence[str] = TOPICS, name: str = "ehs_listener"):
+        import rclpy
+        from rclpy.context import Context
+
+        from . import _realtime
+
+        self.domain_id = domain_id
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id,
+                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.rows: dict[str, list[tuple]] = {key: [] for key in topics}
+        self.settings: dict[str, str] = {}
+        self._lock = threading.Lock()
+        self.subscriptions = {key: self._subscribe(key) for key in topics}
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.task import Future
+
+        self._stop = Future()
+        self._executor = SingleThreadedExecutor(context=self.context)
+        self._thread = threading.Thread(target=_realtime.spin, args=(self._executor, self.node, self._stop),
+                                        name="ehs-listener", daemon=True)
+        self._thread.start()
+
+    def _subscribe(self, key: str) -> Any:
+        from .. import topics
+
+        spec = topics.topic(key)
+        cls = topics.message_class(spec.type)
+        callback = getattr(self, f"_on_{key}")
+        return self.node.create_subscription(cls, spec.name, callback, topics.topic_qos(key))
+
+    # ------------------------------------------------------------------ callbacks
+    def _on_joint_state(self, msg: Any) -> None:      # (stamp_ns, y, y_dot, F_net)
+        s = msg.header.stamp
+        self.rows["joint_state"].append((s.sec * 1_000_000_000 + s.nanosec, msg.position[0], msg.velocity[0],
+                                         msg.effort[0]))
+
+    def _on_valve_voltage(self, msg: Any) -> None:    # (stamp_ns, u, receive wall time ns)
+        s = msg.header.stamp
+        self.rows["valve_voltage"].append((s.sec * 1_000_000_000 + s.nanosec, msg.effort[0], time.time_ns()))
+
+    def _on_diagnostics(self, msg: Any) -> None:      # the diagnostics fields
+        self.rows["diagnostics"].append(tuple(msg.data))
+
+    def _on_controller_settings(self, msg: Any) -> None:
+        self.settings["controller_settings"] = msg.data
+        self.rows["controller_settings"].append((msg.data,))
+
+    def _on_plant_settings(self, msg: Any) -> None:
+        self.settings["plant_settings"] = msg.data
+        self.rows["plant_settings"].append((msg.data,))
+
+    # ------------------------------------------------------------------ access
+    def array(self, key: str) -> np.ndarray:
+        rows = list(self.rows[key])
+        return np.array(rows, dtype=float) if rows else np.empty((0, 0))
+
+    def count(self, key: str) -> int:
+        return len(self.rows[key])
+
+    def wait_until(self, predicate: Callable[[], bool], timeout: float, poll: float = 0.02) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate():
+                return True
+            time.sleep(poll)
+        return predicate()
+
+    def matched(self, key: str) -> int:
+        """Publishers matched with our subscription of ``key``."""
+        return self.subscriptions[key].get_publisher_count()
+
+    def call(self, future_factory: Callable[[], Any], timeout: float) -> Any:
+        """Create an rclpy future (e.g. a service call) and wait for its result."""
+        future = future_factory()
+        deadline = time.monotonic() + timeout
+        while not future.done():
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no answer within {timeout} s")
+            time.sleep(0.01)
+        return future.result()
+
+    def close(self) -> None:
+        import rclpy
+
+        if not self._stop.done():
+            self._stop.set_result(None)
+        self._thread.join(timeout=5.0)
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+    def __enter__(self) -> "Listener":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

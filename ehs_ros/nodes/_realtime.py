@@ -1,0 +1,167 @@
+"""Timing and spinning helpers of the plant and controller nodes.
+
+- :class:`PeriodicThread`: calls a function at absolute CLOCK_MONOTONIC deadlines
+  ``first + k*period`` (sleep until shortly before the deadline with 1 ns timer slack, then
+  spin on the clock), skipping and counting deadlines it could not meet. It is the
+  ``timing: thread`` choice of the nodes; ``timing: ros_timer`` uses an rclpy timer instead.
+- :func:`spin`: spins one node until a stop future completes or rclpy shuts down.
+  rclpy's ``EventsExecutor.spin()`` neither dispatches nor returns on SIGINT in this rclpy
+  (7.1.x), so both executor kinds are driven through ``spin_until_future_complete`` with a
+  short timeout, which does both.
+- :func:`init_rclpy`: rclpy without its own signal handlers; SIGINT/SIGTERM complete the
+  node's stop future instead, so the node ends its loop, logs and shuts down in order.
+- :func:`set_realtime_priority`: SCHED_FIFO for every thread of the process (DDS threads
+  included), or nothing when the priority is 0.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import threading
+import time
+from typing import Any, Callable
+
+PR_SET_TIMERSLACK = 29
+DEFAULT_SPIN_NS = 50_000        # busy-wait the last 50 us before a deadline
+SPIN_POLL_S = 0.05
+
+
+def reduce_timer_slack() -> bool:
+    """Set this thread's timer slack to 1 ns (Linux default 50 us); False if unsupported."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def set_realtime_priority(priority: int) -> str:
+    """SCHED_FIFO at ``priority`` (1-99) for all threads of this process; 0: leave as is.
+    Returns a short description of what was done (for the log)."""
+    if priority == 0:
+        return "normal scheduling"
+    if not 1 <= priority <= 99:
+        raise ValueError(f"realtime_priority={priority!r}: allowed 0 (off) or 1..99 (SCHED_FIFO)")
+    tids = [int(t) for t in os.listdir("/proc/self/task")]
+    failed = []
+    for tid in tids:
+        try:
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        except OSError as exc:
+            failed.append(f"{tid}: {exc.strerror}")
+    if failed:
+        return f"SCHED_FIFO {priority} refused for {len(failed)} of {len(tids)} threads ({failed[0]})"
+    return f"SCHED_FIFO {priority} for {len(tids)} threads"
+
+
+class PeriodicThread(threading.Thread):
+    """Call ``tick(deadline_ns)`` at ``first_deadline_ns + k*period_ns`` (CLOCK_MONOTONIC).
+
+    A tick that ends after the next deadline makes the thread skip the deadlines already
+    past (counted in ``overruns``) instead of bunching calls. ``tick`` exceptions stop the
+    thread and are handed to ``on_error``.
+    """
+
+    def __init__(self, period_ns: int, tick: Callable[[int], None], first_deadline_ns: int,
+                 on_error: Callable[[BaseException], None], spin_ns: int = DEFAULT_SPIN_NS,
+                 name: str = "ehs-periodic"):
+        super().__init__(name=name, daemon=True)
+        if period_ns <= 0:
+            raise ValueError(f"period_ns={period_ns!r}: must be > 0")
+        self.period_ns = period_ns
+        self.first_deadline_ns = first_deadline_ns
+        self.spin_ns = max(0, min(spin_ns, period_ns // 2))
+        self.overruns = 0
+        self.ticks = 0
+        self._tick = tick
+        self._on_error = on_error
+        self._stop_event = threading.Event()
+        self._shift_lock = threading.Lock()
+        self._shift_ns = 0
+
+    def stop(self) -> None:
+        self._stop_event.set()
+
+    def shift(self, delta_ns: int) -> None:
+        """Move all later deadlines by delta_ns (taken before the next sleep)."""
+        with self._shift_lock:
+            self._shift_ns += delta_ns
+
+    def run(self) -> None:
+        reduce_timer_slack()
+        monotonic_ns = time.monotonic_ns
+        sleep = time.sleep
+        period = self.period_ns
+        spin = self.spin_ns
+        deadline = self.first_deadline_ns
+        stopped = self._stop_event.is_set
+        try:
+            while not stopped():
+                if self._shift_ns:
+                    with self._shift_lock:
+                        deadline += self._shift_ns
+                        self._shift_ns = 0
+                remaining = deadline - monotonic_ns()
+                if remaining > spin:
+                    sleep((remaining - spin) * 1e-9)
+                while monotonic_ns() < deadline:
+                    pass
+                self._tick(deadline)
+                self.ticks += 1
+                deadline += period
+                now = monotonic_ns()
+                if now >= deadline:
+                    missed = (now - deadline) // period + 1
+                    self.overruns += missed
+                    deadline += missed * period
+        except BaseException as exc:  # noqa: BLE001 - handed to the node, which goes neutral
+            self._on_error(exc)
+
+
+def init_rclpy(argv: Any) -> None:
+    """rclpy.init without rclpy's SIGINT/SIGTERM handlers (see :func:`stop_on_signals`)."""
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+
+
+def stop_on_signals(stop: Any) -> None:
+    """SIGINT and SIGTERM complete the rclpy future ``stop`` (the spin loop then returns)."""
+    def handler(signum: int, frame: Any) -> None:
+        if not stop.done():
+            stop.set_result(signal.Signals(signum).name)
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def make_executor(kind: str) -> Any:
+    """'events' (rclpy.experimental.EventsExecutor) or 'single_threaded'."""
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    if kind == "single_threaded":
+        from rclpy.executors import SingleThreadedExecutor
+        return SingleThreadedExecutor()
+    raise ValueError(f"executor {kind!r} unknown; allowed: events, single_threaded")
+
+
+def spin(executor: Any, node: Any, stop: Any) -> None:
+    """Spin ``node`` until the rclpy future ``stop`` is done, rclpy shuts down or SIGINT."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    executor.add_node(node)
+    try:
+        while rclpy.ok(context=node.context) and not stop.done():
+            executor.spin_until_future_complete(stop, timeout_sec=SPIN_POLL_S)
+    except (ExternalShutdownException, KeyboardInterrupt):
+        pass
+    finally:
+        try:
+            executor.remove_node(node)
+        except Exception:  # noqa: BLE001 - best effort at shutdown
+            pass

@@ -1,0 +1,586 @@
+"""The controller node (``controller``): one control step per plant sample, by the core.
+
+Subscribes to the plant's ``joint_state`` (y, y_dot, F_net) and, while the derivative source
+is ``model``, ``chamber_pressure_a``/``_b`` (P1, P2; a sample is used once all three parts of
+its stamp have arrived). Publishes ``valve_voltage`` (stamp = the stamp of the measurement it
+answers), ``diagnostics`` (one row per step: t_s, e_m, e_dot_m_per_s, e_ddot_m_per_s2, u_V,
+y_d_m, compute_s, period_s, latency_s) and the latched ``controller_settings`` JSON
+(republished on every change). The step itself is :class:`ehs_ros.control.Controller`.
+
+Modes:
+
+- ``lockstep``: a step on each measurement arrival; t = the stamp, tau = the configured
+  period (it must be the plant's). A stamp already answered is answered again with the same
+  command (the plant re-sends a sample whose command was lost); the law is not re-run.
+- ``realtime``: a step every tau on a timer, from the latest complete measurement (a tick
+  without a new measurement is skipped and counted). t = stamp - stamp of the first
+  measurement. With ``timing: thread`` the ticks are phase-locked ``phase_fraction*tau``
+  after the plant's sample instants (both run on CLOCK_MONOTONIC, so the phase holds), and a
+  tick whose sample has not arrived yet waits for it up to ``late_wait_fraction*tau``;
+  ``timing: ros_timer`` uses an rclpy timer at an arbitrary phase.
+
+Diagnostics timing columns: compute_s = wall time of Controller.step; period_s = the timer
+period, wall time between this tick and the previous one (realtime; CLOCK_MONOTONIC) or
+since the previous measurement arrival (lockstep), NaN for the first; latency_s = command
+publish time minus the measurement stamp (system clock, realtime mode; NaN in lockstep,
+where stamps are simulated time).
+
+Parameters (see msgs_config/controller.params.yaml):
+
+- ``law``: levant | optimal_reaching | pid | quasi_continuous (the law registry).
+- Gains, one parameter per gain per law, ``<law>.<gain>``: ``levant.alpha``, ``levant.beta1``,
+  ``levant.beta2``, ``levant.jerk_scale``, the same for ``quasi_continuous``;
+  ``optimal_reaching.alpha``, ``.Km``, ``.KM``, ``.C``; ``pid.alpha``, ``.kp``, ``.ki``, ``.kd``.
+  Defaults: msgs_config/controllers.yaml, else the law's own. Each law keeps its gains, so a
+  law switch uses that law's tuned values.
+- ``reference.amplitude_m``, ``reference.frequency_rad_per_s``, ``reference.offset_m``
+  (y_d = A sin(w t) + offset), ``activation_delay_s``, ``derivative_source`` (ideal | model |
+  differentiator), ``u_max_V`` (not set: the law's bound alpha), ``differentiator_lipschitz_m_per_s3``.
+- Read-only: ``mode``, ``rate_hz`` / ``tau_s`` (default 1 kHz), ``parameters_file`` (the plant
+  file giving the nominal m, A1, A2, b, F_l), ``timing``, ``phase_fraction``,
+  ``late_wait_fraction``, ``executor``,
+  ``realtime_priority``.
+
+Invalid values: at start a one-line error on stderr and exit code 2; at run time the
+parameter service answers successful=False with the ConfigError text and nothing changes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import threading
+import time
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+
+from ..config import ConfigError, load_mapping
+from ..control import DERIVATIVE_SOURCES, Controller, ControllerSettings, Reference
+from ..laws import get_law, law_names
+from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
+from ._params import (EXECUTORS, MODES, NS_PER_S, TIMINGS, as_choice, as_file, as_float, as_int, control_period,
+                      declare, run_node, set_stamp)
+
+NODE_NAME = "controller"
+JOINT_NAME = "servo_valve"
+DIAGNOSTIC_FIELDS = ("t_s", "e_m", "e_dot_m_per_s", "e_ddot_m_per_s2", "u_V", "y_d_m", "compute_s", "period_s",
+                     "latency_s")
+(DG_T, DG_E, DG_EDOT, DG_EDDOT, DG_U, DG_YD, DG_COMPUTE, DG_PERIOD, DG_LATENCY) = range(len(DIAGNOSTIC_FIELDS))
+REFERENCE_PARAMETERS = ("reference.amplitude_m", "reference.frequency_rad_per_s", "reference.offset_m")
+#: Parameters that may change while running; the rest are read-only.
+DYNAMIC_SCALARS = ("law", *REFERENCE_PARAMETERS, "activation_delay_s", "derivative_source", "u_max_V",
+                   "differentiator_lipschitz_m_per_s3")
+MAX_PENDING_SAMPLES = 64
+ALIGN_SAMPLES = 20            # realtime thread: samples that place the plant's sample grid at start
+ALIGN_WINDOW = 500            # then re-checked over windows of this many samples
+ALIGN_TOLERANCE_NS = 20_000   # and the ticks moved if the grid is off by more than this
+PART_JOINT, PART_P1, PART_P2 = 1, 2, 4
+PARTS_ALL = PART_JOINT | PART_P1 | PART_P2
+
+
+# ====================================================================== ROS-free helpers
+def gain_parameter(law: str, gain: str) -> str:
+    """The node parameter holding ``gain`` of ``law``, e.g. ``optimal_reaching.alpha``."""
+    return f"{law}.{gain}"
+
+
+def default_gains(path: str = "controllers.yaml") -> dict[str, dict[str, float]]:
+    """Per-law gains: the law registry's defaults overlaid with the controllers file."""
+    data = load_mapping(path)
+    for law in data:
+        get_law(law)                      # unknown law names in the file are refused
+    gains: dict[str, dict[str, float]] = {}
+    for law in law_names():
+        entry = data.get(law) or {}
+        if not isinstance(entry, Mapping):
+            raise ConfigError(f"{path}: entry {law!r} must map gain names to numbers, got {entry!r}")
+        gains[law] = get_law(law).resolve(entry)
+    return gains
+
+
+def law_gains(values: Mapping[str, Any], law: str) -> dict[str, Any]:
+    """The gains of ``law`` from a flat parameter mapping."""
+    return {p.name: values[gain_parameter(law, p.name)] for p in get_law(law).parameters}
+
+
+def settings_from_parameters(values: Mapping[str, Any], tau_s: float) -> ControllerSettings:
+    """ControllerSettings from the node's flat parameter values (ConfigError if invalid)."""
+    law = values["law"]
+    if not isinstance(law, str):
+        raise ConfigError(f"parameter law={law!r}: must be a law name; known laws: {', '.join(law_names())}")
+    get_law(law)
+    reference = Reference(*(as_float(name, values[name], unit=unit) for name, unit in
+                            zip(REFERENCE_PARAMETERS, ("m", "rad/s", "m"))))
+    source = values["derivative_source"]
+    if not isinstance(source, str) or source not in DERIVATIVE_SOURCES:
+        raise ConfigError(f"parameter derivative_source={source!r} unknown; allowed: {', '.join(DERIVATIVE_SOURCES)}")
+    u_max = values["u_max_V"]
+    return ControllerSettings(
+        law=law, gains=law_gains(values, law), tau_s=tau_s, derivative_source=source, reference=reference,
+        activation_delay_s=as_float("activation_delay_s", values["activation_delay_s"], minimum=0.0, unit="s"),
+        u_max_V=None if u_max is None else as_float("u_max_V", u_max, minimum=0.0, strict=True, unit="V"),
+        differentiator_lipschitz_m_per_s3=as_float("differentiator_lipschitz_m_per_s3",
+                                                   values["differentiator_lipschitz_m_per_s3"],
+                                                   minimum=0.0, strict=True, unit="m/s^3"))
+
+
+def check_parameters(values: Mapping[str, Any], tau_s: float, touched_laws: Sequence[str] = ()) -> ControllerSettings:
+    """Validate the active settings and the gains of every law in ``touched_laws``."""
+    for law in touched_laws:
+        get_law(law).resolve(law_gains(values, law))
+    return settings_from_parameters(values, tau_s)
+
+
+def warm_up(laws: Sequence[str], plant: PlantParameters) -> None:
+    """Compile control_step for these laws (numba compiles one specialization per law)."""
+    meas = np.zeros(N_MEASUREMENTS)
+    for law in laws:
+        Controller(ControllerSettings(law=law), plant).step(0.0, meas)
+
+
+# ====================================================================== node
+class ControllerNode:
+    """Owns the rclpy node, the core Controller and the publishing of one run."""
+
+    def __init__(self) -> None:
+        from rclpy.node import Node
+
+        self.node = Node(NODE_NAME)
+        self.log = self.node.get_logger()
+        self.exit_code = 0
+        self._lock = threading.RLock()
+        self._read_parameters()
+        warm_up([self.settings.law] if self.mode == "lockstep" else law_names(), self.plant)
+        self.controller = Controller(self.settings, self.plant)
+        self._make_ros_entities()
+
+    # ------------------------------------------------------------------ parameters
+    def _read_parameters(self) -> None:
+        n = self.node
+        gains = default_gains()
+        values: dict[str, Any] = {}
+        values["law"] = declare(n, "law", "optimal_reaching", f"control law; allowed: {', '.join(law_names())}")
+        for law in law_names():
+            spec = get_law(law)
+            for p in spec.parameters:
+                name = gain_parameter(law, p.name)
+                values[name] = declare(n, name, gains[law][p.name], f"{law}: {p.doc} [{p.unit}]")
+        defaults = Reference()
+        for name, default, doc in zip(REFERENCE_PARAMETERS,
+                                      (defaults.amplitude_m, defaults.frequency_rad_per_s, defaults.offset_m),
+                                      ("y_d amplitude [m]", "y_d angular frequency [rad/s]", "y_d offset [m]")):
+            values[name] = declare(n, name, default, doc)
+        values["activation_delay_s"] = declare(n, "activation_delay_s", 0.0, "u = 0 before this time [s]")
+        values["derivative_source"] = declare(n, "derivative_source", "ideal",
+                                              f"source of e_dot, e_ddot; allowed: {', '.join(DERIVATIVE_SOURCES)}")
+        values["u_max_V"] = declare(n, "u_max_V", None, "output clamp [V]; not set: the law's bound")
+        values["differentiator_lipschitz_m_per_s3"] = declare(
+            n, "differentiator_lipschitz_m_per_s3", ControllerSettings().differentiator_lipschitz_m_per_s3,
+            "Lipschitz bound L of the robust exact differentiator [m/s^3]")
+        mode = declare(n, "mode", "lockstep", f"allowed: {', '.join(MODES)}", read_only=True)
+        rate_hz = declare(n, "rate_hz", None, "control rate [Hz] (default 1000; or give tau_s)", read_only=True)
+        tau_s = declare(n, "tau_s", None, "control period [s] (alternative to rate_hz)", read_only=True)
+        parameters_file = declare(n, "parameters_file", "plant_table1.yaml",
+                                  "plant file of the nominal parameters (a path or a name in msgs_config/)",
+                                  read_only=True)
+        timing = declare(n, "timing", "thread", f"realtime clock; allowed: {', '.join(TIMINGS)}", read_only=True)
+        phase = declare(n, "phase_fraction", 0.3,
+                        "realtime thread: step this fraction of tau after the plant's sample instant",
+                        read_only=True)
+        late_wait = declare(n, "late_wait_fraction", 0.5,
+                            "realtime thread: wait up to this fraction of tau for a sample that is late",
+                            read_only=True)
+        executor = declare(n, "executor", "events", f"rclpy executor; allowed: {', '.join(EXECUTORS)}",
+                           read_only=True)
+        priority = declare(n, "realtime_priority", 0, "SCHED_FIFO priority 1..99 of the process; 0 = off",
+                           read_only=True)
+
+        self.mode = as_choice("mode", mode, MODES)
+        self.tau_s, self.period_ns = control_period(rate_hz, tau_s)
+        self.parameters_file = as_file("parameters_file", parameters_file)
+        try:
+            self.plant = PlantParameters.from_yaml(self.parameters_file)
+        except ConfigError as exc:
+            raise ConfigError(f"parameter parameters_file={self.parameters_file!r}: {exc}") from None
+        self.timing = as_choice("timing", timing, TIMINGS)
+        self.phase_fraction = as_float("phase_fraction", phase, minimum=0.0)
+        if self.phase_fraction >= 1.0:
+            raise ConfigError(f"parameter phase_fraction={phase!r}: must be in [0, 1)")
+        self.late_wait_fraction = as_float("late_wait_fraction", late_wait, minimum=0.0)
+        if self.phase_fraction + self.late_wait_fraction >= 1.0:
+            raise ConfigError(f"parameters phase_fraction={phase!r} and late_wait_fraction={late_wait!r}: "
+                              "their sum must be < 1 (a step must end before the next sample is due)")
+        self.executor_kind = as_choice("executor", executor, EXECUTORS)
+        self.realtime_priority = as_int("realtime_priority", priority, minimum=0)
+        if self.realtime_priority > 99:
+            raise ConfigError(f"parameter realtime_priority={priority!r}: allowed 0 (off) or 1..99")
+        self.settings = check_parameters(values, self.tau_s, touched_laws=law_names())
+        self._values = values
+        self._pending: tuple[dict[str, Any], ControllerSettings] | None = None
+        n.add_on_set_parameters_callback(self._on_set_parameters)
+        n.add_post_set_parameters_callback(self._post_set_parameters)
+
+    def _on_set_parameters(self, parameters: list[Any]) -> Any:
+        from rcl_interfaces.msg import SetParametersResult
+
+        values = dict(self._values)
+        touched = []
+        for p in parameters:
+            if p.name in values:
+                values[p.name] = p.value
+                head = p.name.split(".", 1)[0]
+                if "." in p.name and head in law_names() and head not in touched:
+                    touched.append(head)
+        try:
+            settings = check_parameters(values, self.tau_s, touched)
+        except ConfigError as exc:
+            return SetParametersResult(successful=False, reason=str(exc))
+        self._pending = (values, settings)
+        return SetParametersResult(successful=True)
+
+    def _post_set_parameters(self, parameters: list[Any]) -> None:
+        pending, self._pending = self._pending, None
+        if pending is None:
+            return
+        values, settings = pending
+        with self._lock:
+            old = self.settings
+            self._values = values
+            if settings != old:
+                self.controller.switch(settings)
+                self.settings = settings
+        if settings != old:
+            if settings.derivative_source == "model":
+                self._ensure_pressure_subscriptions()
+            self._publish_settings()
+            self.log.info(f"settings changed: law {settings.law}, gains {dict(settings.gains)}, "
+                          f"source {settings.derivative_source}, output limit {settings.output_limit():g} V")
+
+    # ------------------------------------------------------------------ ROS entities
+    def _make_ros_entities(self) -> None:
+        from rclpy.task import Future
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+
+        from .. import topics
+
+        n = self.node
+
+        def pub(key: str, cls: type) -> Any:
+            return n.create_publisher(cls, topics.topic(key).name, topics.topic_qos(key))
+
+        self.pub_valve = pub("valve_voltage", JointState)
+        self.pub_diag = pub("diagnostics", Float64MultiArray)
+        self.pub_settings = pub("controller_settings", String)
+        self.msg_valve = JointState(name=[JOINT_NAME], effort=[0.0])
+        self.msg_diag = Float64MultiArray()
+        self.msg_diag.layout.dim = [MultiArrayDimension(label=",".join(DIAGNOSTIC_FIELDS),
+                                                        size=len(DIAGNOSTIC_FIELDS), stride=len(DIAGNOSTIC_FIELDS))]
+        self.msg_diag.data = [0.0] * len(DIAGNOSTIC_FIELDS)
+        self.meas = np.zeros(N_MEASUREMENTS)
+        self.stop = Future()
+        self.steps = 0
+        self.stale_ticks = 0
+        self._stale_pending = 0
+        self.repeated = 0
+        self._last_stamp = -1
+        self._last_tick_mono = 0
+        self._t0_ns = 0 if self.mode == "lockstep" else None
+        self._latest: tuple | None = None
+        self._parts: dict[int, list] = {}
+        self._thread = None
+        self._new_sample = threading.Event()
+        self.late_samples = 0
+        self._late_wait_s = self.late_wait_fraction * self.tau_s if self.timing == "thread" else 0.0
+        self._grid_ns: int | None = None        # a sample instant of the plant on CLOCK_MONOTONIC
+        self._window_min = self.period_ns
+        self._window_count = 0
+        self.realignments = 0
+        self._rt_timer = None
+        self._step_failed = False
+        self._sub_p1 = self._sub_p2 = None
+        self.sub_joint = n.create_subscription(JointState, topics.topic("joint_state").name, self._on_joint_state,
+                                               topics.topic_qos("joint_state"))
+        if self.settings.derivative_source == "model":
+            self._ensure_pressure_subscriptions()
+        self._publish_settings()
+        if self.mode == "realtime":
+            from ._realtime import set_realtime_priority
+
+            if self.realtime_priority:
+                self.log.info(f"realtime priority: {set_realtime_priority(self.realtime_priority)}")
+            if self.timing == "ros_timer":
+                self._rt_timer = n.create_timer(self.tau_s, self._tick_from_timer)
+        self.log.info(f"{self.mode} controller at {1.0 / self.tau_s:g} Hz: law {self.settings.law}, "
+                      f"source {self.settings.derivative_source}, output limit {self.settings.output_limit():g} V")
+
+    def _ensure_pressure_subscriptions(self) -> None:
+        from sensor_msgs.msg import FluidPressure
+
+        from .. import topics
+
+        if self._sub_p1 is not None:
+            return
+        self._sub_p1 = self.node.create_subscription(
+            FluidPressure, topics.topic("chamber_pressure_a").name, self._on_p1, topics.topic_qos("chamber_pressure_a"))
+        self._sub_p2 = self.node.create_subscription(
+            FluidPressure, topics.topic("chamber_pressure_b").name, self._on_p2, topics.topic_qos("chamber_pressure_b"))
+
+    def settings_dict(self) -> dict[str, Any]:
+        s = self.settings
+        d = s.as_dict()
+        d.update(node=NODE_NAME, mode=self.mode, rate_hz=1.0 / self.tau_s, parameters_file=self.parameters_file,
+                 output_limit_V=s.output_limit(), timing=self.timing if self.mode == "realtime" else None,
+                 phase_fraction=self.phase_fraction if self.mode == "realtime" and self.timing == "thread" else None,
+                 late_wait_fraction=self.late_wait_fraction if self.mode == "realtime" and self.timing == "thread"
+                 else None)
+        return d
+
+    def _publish_settings(self) -> None:
+        from std_msgs.msg import String
+
+        self.pub_settings.publish(String(data=json.dumps(self.settings_dict(), sort_keys=True)))
+
+    # ------------------------------------------------------------------ measurements
+    def _on_joint_state(self, msg: Any) -> None:
+        stamp = msg.header.stamp
+        s = stamp.sec * NS_PER_S + stamp.nanosec
+        try:
+            y = msg.position[0]
+            v = msg.velocity[0]
+            f = msg.effort[0]
+        except IndexError:
+            self.log.warning("joint_state without position/velocity/effort: ignored", throttle_duration_sec=1.0)
+            return
+        if self._sub_p1 is not None and self.settings.derivative_source == "model":
+            self._part(s, PART_JOINT, y, v, f)
+            return
+        if self.mode == "lockstep":
+            self._control(s, y, v, math.nan, math.nan, f, self._lockstep_period())
+        else:
+            self._on_realtime_sample((s, y, v, math.nan, math.nan, f))
+
+    def _on_p1(self, msg: Any) -> None:
+        if self.settings.derivative_source == "model":
+            stamp = msg.header.stamp
+            self._part(stamp.sec * NS_PER_S + stamp.nanosec, PART_P1, msg.fluid_pressure)
+
+    def _on_p2(self, msg: Any) -> None:
+        if self.settings.derivative_source == "model":
+            stamp = msg.header.stamp
+            self._part(stamp.sec * NS_PER_S + stamp.nanosec, PART_P2, msg.fluid_pressure)
+
+    def _part(self, s: int, part: int, *values: float) -> None:
+        """Collect the parts of sample s (joint state, P1, P2); act once all are there."""
+        if s <= self._last_stamp and not (self.mode == "lockstep" and s == self._last_stamp):
+            return
+        entry = self._parts.get(s)
+        if entry is None:
+            entry = [0, math.nan, math.nan, math.nan, math.nan, math.nan]   # mask, y, v, P1, P2, F
+            self._parts[s] = entry
+            if len(self._parts) > MAX_PENDING_SAMPLES:
+                del self._parts[min(self._parts)]
+        if part == PART_JOINT:
+            entry[1], entry[2], entry[5] = values
+        elif part == PART_P1:
+            entry[3] = values[0]
+        else:
+            entry[4] = values[0]
+        entry[0] |= part
+        if entry[0] != PARTS_ALL:
+            return
+        del self._parts[s]
+        for old in [k for k in self._parts if k < s]:
+            del self._parts[old]
+        sample = (s, entry[1], entry[2], entry[3], entry[4], entry[5])
+        if self.mode == "lockstep":
+            self._control(*sample, self._lockstep_period())
+        else:
+            self._on_realtime_sample(sample)
+
+    # ------------------------------------------------------------------ the step
+    def _lockstep_period(self) -> int:
+        """Wall time since the previous measurement arrival [ns] (0 for the first)."""
+        now = time.monotonic_ns()
+        period = now - self._last_tick_mono if self._last_tick_mono else 0
+        self._last_tick_mono = now
+        return period
+
+    def _control(self, s: int, y: float, v: float, p1: float, p2: float, f: float, period_ns: int) -> None:
+        """One step for the sample stamped s [ns]; period_ns: the timer period (real time) or
+        the time since the previous arrival (lockstep), 0 if unknown."""
+        with self._lock:
+            if s <= self._last_stamp:
+                if s == self._last_stamp and self.mode == "lockstep":
+                    self.repeated += 1
+                    self.pub_valve.publish(self.msg_valve)      # same stamp, same command
+                return
+            if self._t0_ns is None:
+                self._t0_ns = s
+            meas = self.meas
+            meas[M_Y] = y
+            meas[M_V] = v
+            meas[M_P1] = p1
+            meas[M_P2] = p2
+            meas[M_FNET] = f
+            t = float(s - self._t0_ns) * 1e-9
+            c0 = time.perf_counter_ns()
+            try:
+                u = self.controller.step(t, meas)
+            except Exception as exc:  # noqa: BLE001 - the valve must get a safe command
+                u = 0.0
+                if not self._step_failed:
+                    self._step_failed = True
+                    self.log.error(f"control step failed at t = {t:.6f} s ({type(exc).__name__}: {exc}); "
+                                   "commanding u = 0 V (neutral)")
+            c1 = time.perf_counter_ns()
+            valve = self.msg_valve
+            set_stamp(valve.header.stamp, s)
+            valve.effort[0] = u
+            self.pub_valve.publish(valve)
+            latency = (time.time_ns() - s) * 1e-9 if self.mode == "realtime" else math.nan
+            diag = self.controller.diag
+            data = self.msg_diag.data
+            data[DG_T] = t
+            data[DG_E] = diag[0]
+            data[DG_EDOT] = diag[1]
+            data[DG_EDDOT] = diag[2]
+            data[DG_U] = u
+            data[DG_YD] = diag[3]
+            data[DG_COMPUTE] = (c1 - c0) * 1e-9
+            data[DG_PERIOD] = period_ns * 1e-9 if period_ns else math.nan
+            data[DG_LATENCY] = latency
+            self.pub_diag.publish(self.msg_diag)
+            self._last_stamp = s
+            self.steps += 1
+
+    # ------------------------------------------------------------------ real time
+    def _on_realtime_sample(self, sample: tuple) -> None:
+        self._latest = sample
+        self._new_sample.set()
+        if self.timing == "thread":
+            self._track_phase(sample[0] - (time.time_ns() - time.monotonic_ns()))
+
+    def _track_phase(self, sample_mono_ns: int) -> None:
+        """Phase-lock the ticks to the plant's sample grid.
+
+        Stamps are the plant's actual sample times, late by a varying amount, never early:
+        the earliest offset (modulo tau) over a window of samples is the grid. The first
+        ALIGN_SAMPLES samples place the grid before the ticks start; then every
+        ALIGN_WINDOW samples the ticks are moved if the grid is off by more than
+        ALIGN_TOLERANCE_NS (a bad start-up estimate, or a restarted plant)."""
+        period = self.period_ns
+        if self._grid_ns is None:
+            self._grid_ns = sample_mono_ns
+        offset = ((sample_mono_ns - self._grid_ns + period // 2) % period) - period // 2
+        if offset < self._window_min:
+            self._window_min = offset
+        self._window_count += 1
+        if self._thread is None:
+            if self._window_count >= ALIGN_SAMPLES:
+                self._grid_ns += self._window_min
+                self._window_min, self._window_count = period, 0
+                self._start_thread()
+        elif self._window_count >= ALIGN_WINDOW:
+            if abs(self._window_min) > ALIGN_TOLERANCE_NS:
+                self._grid_ns += self._window_min
+                self._thread.shift(self._window_min)
+                self.realignments += 1
+            self._window_min, self._window_count = period, 0
+
+    def _start_thread(self) -> None:
+        from ._realtime import PeriodicThread
+
+        period = self.period_ns
+        first = self._grid_ns + int(self.phase_fraction * period)
+        now = time.monotonic_ns()
+        if first <= now:
+            first += ((now - first) // period + 1) * period
+        self._thread = PeriodicThread(period, self._tick, first, on_error=self._tick_failed, name="ehs-controller")
+        self._thread.start()
+        self.log.info(f"phase-locked to the plant: ticks {self.phase_fraction:g} tau after its sample instants")
+
+    def _tick(self, deadline_ns: int) -> None:
+        woke = time.monotonic_ns()
+        period = woke - self._last_tick_mono if self._last_tick_mono else 0
+        self._last_tick_mono = woke
+        self._new_sample.clear()
+        sample = self._latest
+        if sample is None:
+            return
+        if sample[0] <= self._last_stamp and self._late_wait_s > 0.0:
+            # The sample of this period is late: wait a bounded time for it.
+            self._new_sample.wait(self._late_wait_s)
+            sample = self._latest
+            self.late_samples += 1
+        if sample[0] <= self._last_stamp:
+            self._stale_pending += 1        # a miss only if the plant is still sampling
+            return
+        if self._stale_pending:
+            self.stale_ticks += self._stale_pending
+            self._stale_pending = 0
+        self._control(*sample, period)
+
+    def _tick_from_timer(self) -> None:
+        try:
+            self._tick(0)
+        except Exception as exc:  # noqa: BLE001
+            self._tick_failed(exc)
+
+    def _tick_failed(self, exc: BaseException) -> None:
+        self.log.error(f"control loop failed ({type(exc).__name__}: {exc}); stopping")
+        self.exit_code = 1
+        if not self.stop.done():
+            self.stop.set_result(None)
+
+    # ------------------------------------------------------------------ run
+    def run(self) -> int:
+        from ._realtime import make_executor, spin
+
+        try:
+            spin(make_executor(self.executor_kind), self.node, self.stop)
+        finally:
+            if self._thread is not None:
+                self._thread.stop()
+                self._thread.join(timeout=1.0)
+            extra = ""
+            if self.mode == "realtime":
+                overruns = self._thread.overruns if self._thread is not None else 0
+                extra = (f", {self.late_samples} late samples waited for, {self.stale_ticks} ticks without a new "
+                         f"sample, {overruns} deadlines missed, {self.realignments} phase corrections")
+            try:
+                self.log.info(f"stopping after {self.steps} steps ({self.repeated} repeated stamps{extra})")
+            except Exception:  # noqa: BLE001 - logging may be gone at shutdown
+                pass
+        return self.exit_code
+
+    def destroy(self) -> None:
+        self.node.destroy_node()
+
+
+def _run(argv: Sequence[str] | None) -> int:
+    import rclpy
+
+    from ._realtime import init_rclpy, stop_on_signals
+
+    init_rclpy(argv)
+    controller = None
+    try:
+        controller = ControllerNode()
+        stop_on_signals(controller.stop)
+        return controller.run()
+    finally:
+        if controller is not None:
+            controller.destroy()
+        rclpy.try_shutdown()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point (``ehs-controller``, ``python -m ehs_ros.nodes.controller --ros-args ...``)."""
+    return run_node(NODE_NAME, _run, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

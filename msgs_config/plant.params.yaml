@@ -1,0 +1,28 @@
+# ROS 2 parameters of the plant node (ehs_ros.nodes.plant), usable as
+#   python -m ehs_ros.nodes.plant --ros-args --params-file msgs_config/plant.params.yaml
+# Every value here is the node's default; all are read-only while the node runs. SI units.
+plant:
+  ros__parameters:
+    backend: sim                        # plant backend (ehs_ros/backends/): sim
+    parameters_file: plant_table1.yaml  # plant parameters: a path, or a file name in msgs_config/
+    mode: lockstep                      # lockstep (deterministic, one step per command) | realtime
+    rate_hz: 1000.0                     # sample rate [Hz]; or tau_s [s] instead (both: must agree)
+    max_substep_s: 1.0e-5               # largest RK4 substep [s]
+    duration_s: 0.0                     # run length [s]; 0 = forever. Lockstep: samples k = 0..round(duration/tau)
+    wait_for_subscribers: 1             # joint_state subscribers to wait for before sample 0 (controller, + recorder)
+    exit_when_done: false               # exit with code 0 once duration_s is reached
+    command_timeout_s: 0.1              # realtime: valve neutral (u = 0) after this long without a command; 0 = off
+    lockstep_resend_s: 0.5              # lockstep: publish the current sample again after this long unanswered
+    timing: thread                      # realtime clock: thread (absolute deadlines, CLOCK_MONOTONIC) | ros_timer
+    executor: events                    # rclpy executor: events (EventsExecutor) | single_threaded
+    realtime_priority: 0                # SCHED_FIFO priority 1..99 of the whole process; 0 = normal scheduling
+    # Optional overrides of the plant file (unset = the file's value), e.g.:
+    # y0_m: 0.0                         # initial position [m]
+    # v0_m_per_s: 0.0                   # initial velocity [m/s]
+    # P1_0_Pa: 4.7e6                    # initial chamber pressures [Pa] (both or neither)
+    # P2_0_Pa: 9.3e6
+    # load_force_N: 0.0                 # external load F_l [N]
+    # d1_amplitude_m_per_s2: 31.25      # matched disturbance d1 = a sin(w t) [m/s^2]
+    # d1_frequency_rad_per_s: 1.0
+    # d2_amplitude_N_per_s: 0.0         # force-rate disturbance [N/s]
+    # d2_frequency_rad_per_s: 0.0
