@@ -2,7 +2,7 @@
 """Lockstep closed loop across processes: steps per wall-clock second.
 
 Starts the controller (lockstep) and the plant (lockstep, duration_s, exit_when_done) as two
-processes on a private ROS domain, for each executor kind asked for, ``--repeats`` times,
+processes on a private ROS domain (one with no other node on it), for each executor kind asked for, ``--repeats`` times,
 and reads the plant's own measurement from its 'done' log line (wall time from publishing
 sample 0 to publishing the last sample, so process start-up and numba loading are
 excluded). Reports the median and range of steps/s. Target >= 2,000, goal 5,000.
@@ -25,18 +25,18 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ehs_ros.nodes._harness import Listener, NodeProcess, random_domain_id  # noqa: E402
+from ehs_ros.nodes._harness import Listener, NodeProcess  # noqa: E402
 
 DONE = re.compile(r"done: t = (\S+) s after (\d+) steps .* in ([0-9.]+) s wall \((\d+) steps/s\)")
 
 
 def run_once(executor: str, law: str, source: str, tau_s: float, duration_s: float, listen: bool,
              timeout_s: float) -> dict:
-    domain = random_domain_id()
     controller_params = {"law": law, "tau_s": tau_s, "derivative_source": source, "executor": executor}
     plant_params = {"tau_s": tau_s, "duration_s": duration_s, "exit_when_done": True, "executor": executor,
                     "wait_for_subscribers": 2 if listen else 1}
-    listener = Listener(domain, topics=("diagnostics",)) if listen else None
+    listener = Listener(topics=("diagnostics",) if listen else ())
+    domain = listener.domain_id
     controller = NodeProcess("controller", controller_params, domain).start()
     plant = None
     try:
@@ -50,7 +50,7 @@ def run_once(executor: str, law: str, source: str, tau_s: float, duration_s: flo
         steps, wall = int(match.group(2)), float(match.group(3))
         result = {"executor": executor, "law": law, "source": source, "tau_s": tau_s, "steps": steps,
                   "wall_s": wall, "steps_per_s": steps / wall}
-        if listener is not None:
+        if listen:
             listener.wait_until(lambda: listener.count("diagnostics") >= steps + 1, 10.0)
             result["diagnostics_received"] = listener.count("diagnostics")
         return result
@@ -58,8 +58,7 @@ def run_once(executor: str, law: str, source: str, tau_s: float, duration_s: flo
         if plant is not None:
             plant.stop()
         controller.stop()
-        if listener is not None:
-            listener.close()
+        listener.close()
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -34,7 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ehs_ros.nodes._harness import Listener, NodeProcess, random_domain_id  # noqa: E402
+from ehs_ros.nodes._harness import Listener, NodeProcess  # noqa: E402
 from ehs_ros.nodes.controller import ALIGN_SAMPLES, DIAGNOSTIC_FIELDS  # noqa: E402
 
 COL = {name: i for i, name in enumerate(DIAGNOSTIC_FIELDS)}
@@ -54,12 +54,12 @@ def percentiles(x: np.ndarray) -> dict:
 
 def run_once(timing: str, priority: int, duration_s: float, rate_hz: float, executor: str,
              start_timeout_s: float = 120.0) -> dict:
-    domain = random_domain_id()
     tau = 1.0 / rate_hz
     common = {"mode": "realtime", "rate_hz": rate_hz, "timing": timing, "realtime_priority": priority,
               "executor": executor}
     load_before = os.getloadavg()[0]
-    with Listener(domain, topics=("joint_state", "valve_voltage", "diagnostics")) as listener:
+    with Listener(topics=("joint_state", "valve_voltage", "diagnostics")) as listener:
+        domain = listener.domain_id
         controller = NodeProcess("controller", common, domain).start()
         plant = None
         try:
@@ -84,6 +84,8 @@ def run_once(timing: str, priority: int, duration_s: float, rate_hz: float, exec
     if p is None or c is None or diag.size == 0:
         raise RuntimeError(f"run failed:\nplant:\n{plant_log}\ncontroller:\n{controller_log}")
     stamps = joint[:, 0].astype(np.int64)
+    # Samples out of order would be another run's plant on our domain: report, do not hide.
+    foreign = int(np.sum(np.diff(stamps) <= 0))
     answered = set(valve[:, 0].astype(np.int64))
     # The run: from the first answered sample to the last plant sample (the first ALIGN_SAMPLES
     # samples only place the controller's phase in thread timing).
@@ -97,6 +99,7 @@ def run_once(timing: str, priority: int, duration_s: float, rate_hz: float, exec
         "controller_timer_jitter_us": percentiles(np.abs(diag[:, COL["period_s"]] - tau) * 1e6),
         "latency_us": percentiles(diag[:, COL["latency_s"]] * 1e6),
         "plant_sample_jitter_us": percentiles(np.abs(np.diff(stamps) * 1e-9 - tau) * 1e6),
+        "out_of_order_samples": foreign,
         "compute_us": percentiles(diag[:, COL["compute_s"]] * 1e6),
         "plant_samples": int(p.group(1)), "plant_deadlines_missed": int(p.group(3)),
         "controller_steps": int(c.group(1)), "controller_late_samples_waited": int(c.group(3) or 0),
@@ -141,6 +144,9 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['controller_ticks_without_sample']} (late samples waited for "
                   f"{r['controller_late_samples_waited']}), controller deadlines missed "
                   f"{r['controller_deadlines_missed']}", flush=True)
+            if r["out_of_order_samples"]:
+                print(f"  WARNING: {r['out_of_order_samples']} joint states out of order: another plant shared "
+                      "the ROS domain; this run's numbers are not valid", flush=True)
             time.sleep(1.0)
     report = {"bench": "realtime", "results": results}
     if args.json:

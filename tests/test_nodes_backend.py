@@ -19,8 +19,7 @@ from ehs_ros.control import Controller, ControllerSettings, Reference, period_ns
 from ehs_ros.laws import get_law, law_names
 from ehs_ros.model import N_MEASUREMENTS, PlantParameters
 from ehs_ros.nodes._params import control_period, set_stamp, stamp_ns
-from ehs_ros.nodes.controller import (DYNAMIC_SCALARS, check_parameters, default_gains, gain_parameter,
-                                      settings_from_parameters)
+from ehs_ros.nodes.controller import check_parameters, default_gains, gain_parameter, settings_from_parameters
 from ehs_ros.simulator import SimulationSettings, simulate
 
 
@@ -216,7 +215,6 @@ def test_settings_from_parameters_builds_the_core_settings():
         derivative_source="ideal", reference=Reference(0.05, 0.2 * math.pi, 0.02), activation_delay_s=0.5,
         u_max_V=60.0)
     assert settings.output_limit() == 60.0
-    assert {"law", "u_max_V", "derivative_source"} <= set(DYNAMIC_SCALARS)
 
 
 @pytest.mark.parametrize("changes,touched,message", [

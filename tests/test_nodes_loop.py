@@ -1,6 +1,7 @@
 """The plant and controller nodes as separate processes, talking over DDS.
 
-Each test runs on its own random ROS domain (1-100) with discovery limited to this machine;
+Each test runs on its own ROS domain (a random one, 1-100, on which the listener sees no other
+node) with discovery limited to this machine;
 the nodes are ``python -m ehs_ros.nodes.<name> --ros-args -p ...`` subprocesses, the test
 process listens through :class:`ehs_ros.nodes._harness.Listener`. Every wait has a timeout
 and every subprocess is stopped (SIGINT, then SIGKILL) in ``finally``.
@@ -52,10 +53,10 @@ def _start_controller(stack: ExitStack, listener: Listener, params: dict) -> Nod
 
 
 def _run_lockstep(scenario, tau_s: float, source: str, duration_s: float):
-    domain = random_domain_id()
     n_samples = int(round(duration_s / tau_s)) + 1
     with ExitStack() as stack:
-        listener = stack.enter_context(Listener(domain))
+        listener = stack.enter_context(Listener())
+        domain = listener.domain_id
         controller = _start_controller(stack, listener, _scenario2_controller(scenario, tau_s, source))
         plant = stack.enter_context(NodeProcess("plant", {
             "tau_s": tau_s, "duration_s": duration_s, "exit_when_done": True, "wait_for_subscribers": 2}, domain))
@@ -181,11 +182,10 @@ def test_run_time_parameters_refuse_bad_values_and_switch_laws_safely():
     the ConfigError text and change nothing; switching law (with u_max_V = 40 V below
     alpha = 100 V) keeps every |u| <= 40 V, republishes the settings and never stalls."""
     from rclpy.parameter_client import AsyncParameterClient
-
-    domain = random_domain_id()
     u_max = 40.0
     with ExitStack() as stack:
-        listener = stack.enter_context(Listener(domain))
+        listener = stack.enter_context(Listener())
+        domain = listener.domain_id
         controller = _start_controller(stack, listener, {"law": "levant", "u_max_V": u_max,
                                                           "reference.offset_m": 0.02})
         plant = stack.enter_context(NodeProcess("plant", {"wait_for_subscribers": 2}, domain))
@@ -235,10 +235,10 @@ def test_real_time_loop_at_1khz_reports_jitter_and_latency_and_goes_neutral_with
     sensor-to-command latency of every step; the loop tracks; when the controller stops,
     the plant's watchdog puts the valve in neutral. Bounds are loose: the machine is shared
     (bench/bench_realtime.py measures the real numbers)."""
-    domain = random_domain_id()
     tau = 1e-3
     with ExitStack() as stack:
-        listener = stack.enter_context(Listener(domain))
+        listener = stack.enter_context(Listener())
+        domain = listener.domain_id
         controller = _start_controller(stack, listener, {"mode": "realtime", "reference.offset_m": 0.0})
         plant = stack.enter_context(NodeProcess("plant", {"mode": "realtime", "wait_for_subscribers": 2,
                                                           "command_timeout_s": 0.05}, domain))

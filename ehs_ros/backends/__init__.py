@@ -75,6 +75,10 @@ class PlantBackend(ABC):
     def neutral(self, t_ns: int | None = None) -> None:
         """Valve to neutral (u = 0 V) from t_ns (None: now). Never raises."""
 
+    def prepare(self) -> None:
+        """One-time slow work before the loop starts (load compiled kernels, open and check
+        the device). Default: nothing."""
+
     def describe(self) -> dict[str, Any]:
         """JSON-ready description for the plant settings topic."""
         return {"backend": self.name}

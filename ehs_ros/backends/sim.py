@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from ..model import new_cache, plant_advance, plant_measure, substeps_for
+from ..model import N_MEASUREMENTS, new_cache, plant_advance, plant_measure, substeps_for
 from . import BackendConfig, PlantBackend
 
 
@@ -58,6 +58,13 @@ class SimBackend(PlantBackend):
         except Exception:  # noqa: BLE001 - neutral must not raise; hold u = 0 from here
             pass
         self._u = 0.0
+
+    def prepare(self) -> None:
+        """Load the numba kernels (from the on-disk cache) on scratch copies of the state."""
+        x = self._x.copy()
+        cache = new_cache()
+        plant_advance(0.0, 1e-6, x, 0.0, 1, self._p, cache)
+        plant_measure(1e-6, x, self._p, np.empty(N_MEASUREMENTS), cache)
 
     def describe(self) -> dict[str, Any]:
         return {"backend": self.name, "integrator": "rk4", "max_substep_s": self._max_substep_s,

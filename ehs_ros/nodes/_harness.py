@@ -24,6 +24,8 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
+from ._cdr import read_joint_state
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -126,33 +128,59 @@ class Listener:
 
     ``rows[key]`` holds tuples as they arrive (see the ``_on_*`` methods for their fields);
     ``settings[key]`` the latest settings JSON string. Use as a context manager.
+
+    Without ``domain_id`` it picks a random domain on which no other node is seen after
+    ``DISCOVERY_WAIT_S`` (other test runs on this machine use random domains too); the nodes
+    under test are then started on ``listener.domain_id``.
     """
 
     TOPICS = ("joint_state", "valve_voltage", "diagnostics", "controller_settings", "plant_settings")
+    DISCOVERY_WAIT_S = 0.7
+    DOMAIN_TRIES = 8
 
-    def __init__(self, domain_id: int, topics: Sequence[str] = TOPICS, name: str = "ehs_listener"):
+    def __init__(self, domain_id: int | None = None, topics: Sequence[str] = TOPICS, name: str = "ehs_listener"):
         import rclpy
-        from rclpy.context import Context
 
         from . import _realtime
 
-        self.domain_id = domain_id
-        self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id,
-                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-        self.node = rclpy.create_node(name, context=self.context)
+        for _ in range(self.DOMAIN_TRIES if domain_id is None else 1):
+            self.domain_id = random_domain_id() if domain_id is None else domain_id
+            self._init_context(name)
+            if domain_id is not None or not self._foreign_nodes():
+                break
+            self.node.destroy_node()
+            rclpy.try_shutdown(context=self.context)
+        else:
+            raise RuntimeError(f"no free ROS domain found in {self.DOMAIN_TRIES} tries")
         self.rows: dict[str, list[tuple]] = {key: [] for key in topics}
         self.settings: dict[str, str] = {}
         self._lock = threading.Lock()
         self.subscriptions = {key: self._subscribe(key) for key in topics}
-        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.experimental import EventsExecutor
         from rclpy.task import Future
 
         self._stop = Future()
-        self._executor = SingleThreadedExecutor(context=self.context)
+        self._executor = EventsExecutor(context=self.context)
         self._thread = threading.Thread(target=_realtime.spin, args=(self._executor, self.node, self._stop),
                                         name="ehs-listener", daemon=True)
         self._thread.start()
+
+    def _init_context(self, name: str) -> None:
+        import rclpy
+        from rclpy.context import Context
+
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=self.domain_id,
+                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(name, context=self.context)
+
+    def _foreign_nodes(self) -> list[str]:
+        """Names of other nodes on this domain, after a discovery wait."""
+        time.sleep(self.DISCOVERY_WAIT_S)
+        own = self.node.get_name()
+        return [n for n, _ in self.node.get_node_names_and_namespaces() if n != own]
+
+    RAW = ("joint_state", "valve_voltage")        # read from the CDR bytes (cheaper at 1 kHz)
 
     def _subscribe(self, key: str) -> Any:
         from .. import topics
@@ -160,17 +188,18 @@ class Listener:
         spec = topics.topic(key)
         cls = topics.message_class(spec.type)
         callback = getattr(self, f"_on_{key}")
-        return self.node.create_subscription(cls, spec.name, callback, topics.topic_qos(key))
+        return self.node.create_subscription(cls, spec.name, callback, topics.topic_qos(key), raw=key in self.RAW)
 
     # ------------------------------------------------------------------ callbacks
-    def _on_joint_state(self, msg: Any) -> None:      # (stamp_ns, y, y_dot, F_net)
-        s = msg.header.stamp
-        self.rows["joint_state"].append((s.sec * 1_000_000_000 + s.nanosec, msg.position[0], msg.velocity[0],
-                                         msg.effort[0]))
+    def _on_joint_state(self, data: bytes) -> None:   # (stamp_ns, y, y_dot, F_net, receive wall time ns)
+        sample = read_joint_state(data)
+        if sample is not None:
+            self.rows["joint_state"].append((*sample, time.time_ns()))
 
-    def _on_valve_voltage(self, msg: Any) -> None:    # (stamp_ns, u, receive wall time ns)
-        s = msg.header.stamp
-        self.rows["valve_voltage"].append((s.sec * 1_000_000_000 + s.nanosec, msg.effort[0], time.time_ns()))
+    def _on_valve_voltage(self, data: bytes) -> None:  # (stamp_ns, u, receive wall time ns)
+        command = read_joint_state(data)
+        if command is not None:
+            self.rows["valve_voltage"].append((command[0], command[3], time.time_ns()))
 
     def _on_diagnostics(self, msg: Any) -> None:      # the diagnostics fields
         self.rows["diagnostics"].append(tuple(msg.data))
@@ -198,6 +227,13 @@ class Listener:
                 return True
             time.sleep(poll)
         return predicate()
+
+    def publisher(self, key: str) -> Any:
+        """A publisher on the topic ``key`` with its contract QoS (to play a node's part)."""
+        from .. import topics
+
+        spec = topics.topic(key)
+        return self.node.create_publisher(topics.message_class(spec.type), spec.name, topics.topic_qos(key))
 
     def matched(self, key: str) -> int:
         """Publishers matched with our subscription of ``key``."""

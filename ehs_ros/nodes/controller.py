@@ -60,7 +60,8 @@ from ..config import ConfigError, load_mapping
 from ..control import DERIVATIVE_SOURCES, Controller, ControllerSettings, Reference
 from ..laws import get_law, law_names
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
-from ._params import (EXECUTORS, MODES, NS_PER_S, TIMINGS, as_choice, as_file, as_float, as_int, control_period,
+from ._cdr import read_fluid_pressure, read_joint_state
+from ._params import (EXECUTORS, MODES, TIMINGS, as_choice, as_file, as_float, as_int, control_period,
                       declare, run_node, set_stamp)
 
 NODE_NAME = "controller"
@@ -69,9 +70,6 @@ DIAGNOSTIC_FIELDS = ("t_s", "e_m", "e_dot_m_per_s", "e_ddot_m_per_s2", "u_V", "y
                      "latency_s")
 (DG_T, DG_E, DG_EDOT, DG_EDDOT, DG_U, DG_YD, DG_COMPUTE, DG_PERIOD, DG_LATENCY) = range(len(DIAGNOSTIC_FIELDS))
 REFERENCE_PARAMETERS = ("reference.amplitude_m", "reference.frequency_rad_per_s", "reference.offset_m")
-#: Parameters that may change while running; the rest are read-only.
-DYNAMIC_SCALARS = ("law", *REFERENCE_PARAMETERS, "activation_delay_s", "derivative_source", "u_max_V",
-                   "differentiator_lipschitz_m_per_s3")
 MAX_PENDING_SAMPLES = 64
 ALIGN_SAMPLES = 20            # realtime thread: samples that place the plant's sample grid at start
 ALIGN_WINDOW = 500            # then re-checked over windows of this many samples
@@ -284,6 +282,7 @@ class ControllerNode:
         self.steps = 0
         self.stale_ticks = 0
         self._stale_pending = 0
+        self.missed_deadlines = 0
         self.repeated = 0
         self._last_stamp = -1
         self._last_tick_mono = 0
@@ -301,8 +300,9 @@ class ControllerNode:
         self._rt_timer = None
         self._step_failed = False
         self._sub_p1 = self._sub_p2 = None
+        # raw=True: stamps and values are read from the CDR bytes (ehs_ros.nodes._cdr).
         self.sub_joint = n.create_subscription(JointState, topics.topic("joint_state").name, self._on_joint_state,
-                                               topics.topic_qos("joint_state"))
+                                               topics.topic_qos("joint_state"), raw=True)
         if self.settings.derivative_source == "model":
             self._ensure_pressure_subscriptions()
         self._publish_settings()
@@ -324,9 +324,11 @@ class ControllerNode:
         if self._sub_p1 is not None:
             return
         self._sub_p1 = self.node.create_subscription(
-            FluidPressure, topics.topic("chamber_pressure_a").name, self._on_p1, topics.topic_qos("chamber_pressure_a"))
+            FluidPressure, topics.topic("chamber_pressure_a").name, self._on_p1, topics.topic_qos("chamber_pressure_a"),
+            raw=True)
         self._sub_p2 = self.node.create_subscription(
-            FluidPressure, topics.topic("chamber_pressure_b").name, self._on_p2, topics.topic_qos("chamber_pressure_b"))
+            FluidPressure, topics.topic("chamber_pressure_b").name, self._on_p2, topics.topic_qos("chamber_pressure_b"),
+            raw=True)
 
     def settings_dict(self) -> dict[str, Any]:
         s = self.settings
@@ -344,16 +346,12 @@ class ControllerNode:
         self.pub_settings.publish(String(data=json.dumps(self.settings_dict(), sort_keys=True)))
 
     # ------------------------------------------------------------------ measurements
-    def _on_joint_state(self, msg: Any) -> None:
-        stamp = msg.header.stamp
-        s = stamp.sec * NS_PER_S + stamp.nanosec
-        try:
-            y = msg.position[0]
-            v = msg.velocity[0]
-            f = msg.effort[0]
-        except IndexError:
-            self.log.warning("joint_state without position/velocity/effort: ignored", throttle_duration_sec=1.0)
+    def _on_joint_state(self, data: bytes) -> None:
+        sample = read_joint_state(data)
+        if sample is None:
+            self.log.warning("joint_state that does not parse: ignored", throttle_duration_sec=1.0)
             return
+        s, y, v, f = sample
         if self._sub_p1 is not None and self.settings.derivative_source == "model":
             self._part(s, PART_JOINT, y, v, f)
             return
@@ -362,15 +360,15 @@ class ControllerNode:
         else:
             self._on_realtime_sample((s, y, v, math.nan, math.nan, f))
 
-    def _on_p1(self, msg: Any) -> None:
-        if self.settings.derivative_source == "model":
-            stamp = msg.header.stamp
-            self._part(stamp.sec * NS_PER_S + stamp.nanosec, PART_P1, msg.fluid_pressure)
+    def _on_p1(self, data: bytes) -> None:
+        sample = read_fluid_pressure(data)
+        if sample is not None and self.settings.derivative_source == "model":
+            self._part(sample[0], PART_P1, sample[1])
 
-    def _on_p2(self, msg: Any) -> None:
-        if self.settings.derivative_source == "model":
-            stamp = msg.header.stamp
-            self._part(stamp.sec * NS_PER_S + stamp.nanosec, PART_P2, msg.fluid_pressure)
+    def _on_p2(self, data: bytes) -> None:
+        sample = read_fluid_pressure(data)
+        if sample is not None and self.settings.derivative_source == "model":
+            self._part(sample[0], PART_P2, sample[1])
 
     def _part(self, s: int, part: int, *values: float) -> None:
         """Collect the parts of sample s (joint state, P1, P2); act once all are there."""
@@ -441,20 +439,24 @@ class ControllerNode:
             valve.effort[0] = u
             self.pub_valve.publish(valve)
             latency = (time.time_ns() - s) * 1e-9 if self.mode == "realtime" else math.nan
-            diag = self.controller.diag
-            data = self.msg_diag.data
-            data[DG_T] = t
-            data[DG_E] = diag[0]
-            data[DG_EDOT] = diag[1]
-            data[DG_EDDOT] = diag[2]
-            data[DG_U] = u
-            data[DG_YD] = diag[3]
-            data[DG_COMPUTE] = (c1 - c0) * 1e-9
-            data[DG_PERIOD] = period_ns * 1e-9 if period_ns else math.nan
-            data[DG_LATENCY] = latency
-            self.pub_diag.publish(self.msg_diag)
+            if self.pub_diag.get_subscription_count():      # nobody listening: skip (volatile topic)
+                self._publish_diagnostics(t, u, c1 - c0, period_ns, latency)
             self._last_stamp = s
             self.steps += 1
+
+    def _publish_diagnostics(self, t: float, u: float, compute_ns: int, period_ns: int, latency: float) -> None:
+        diag = self.controller.diag
+        data = self.msg_diag.data
+        data[DG_T] = t
+        data[DG_E] = diag[0]
+        data[DG_EDOT] = diag[1]
+        data[DG_EDDOT] = diag[2]
+        data[DG_U] = u
+        data[DG_YD] = diag[3]
+        data[DG_COMPUTE] = compute_ns * 1e-9
+        data[DG_PERIOD] = period_ns * 1e-9 if period_ns else math.nan
+        data[DG_LATENCY] = latency
+        self.pub_diag.publish(self.msg_diag)
 
     # ------------------------------------------------------------------ real time
     def _on_realtime_sample(self, sample: tuple) -> None:
@@ -506,6 +508,8 @@ class ControllerNode:
         woke = time.monotonic_ns()
         period = woke - self._last_tick_mono if self._last_tick_mono else 0
         self._last_tick_mono = woke
+        if 2 * period > 3 * self.period_ns:                 # more than 1.5 periods: ticks missed
+            self.missed_deadlines += (period + self.period_ns // 2) // self.period_ns - 1
         self._new_sample.clear()
         sample = self._latest
         if sample is None:
@@ -547,7 +551,7 @@ class ControllerNode:
                 self._thread.join(timeout=1.0)
             extra = ""
             if self.mode == "realtime":
-                overruns = self._thread.overruns if self._thread is not None else 0
+                overruns = self.missed_deadlines
                 extra = (f", {self.late_samples} late samples waited for, {self.stale_ticks} ticks without a new "
                          f"sample, {overruns} deadlines missed, {self.realignments} phase corrections")
             try:

@@ -41,7 +41,8 @@ from typing import Any, Sequence
 from ..backends import BackendConfig, backend_class, backend_names, create_backend, measurement_buffer
 from ..config import ConfigError
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, PlantParameters
-from ._params import (EXECUTORS, MODES, NS_PER_S, TIMINGS, as_bool, as_choice, as_file, as_float, as_int,
+from ._cdr import read_joint_state
+from ._params import (EXECUTORS, MODES, TIMINGS, as_bool, as_choice, as_file, as_float, as_int,
                       control_period, declare, run_node, set_stamp)
 
 NODE_NAME = "plant"
@@ -50,6 +51,7 @@ JOINT_NAME = "cylinder"
 OVERRIDES = ("y0_m", "v0_m_per_s", "P1_0_Pa", "P2_0_Pa", "load_force_N", "d1_amplitude_m_per_s2",
              "d1_frequency_rad_per_s", "d2_amplitude_N_per_s", "d2_frequency_rad_per_s")
 START_POLL_S = 0.01
+START_SETTLE_S = 0.1
 
 
 class PlantNode:
@@ -127,8 +129,8 @@ class PlantNode:
         config = BackendConfig(plant=self.plant, period_s=self.tau_s, period_ns=self.period_ns,
                                max_substep_s=self.max_substep_s)
         try:
-            create_backend(self.backend_name, config).sample(0, measurement_buffer())   # load the kernels
             self.backend = create_backend(self.backend_name, config)
+            self.backend.prepare()
         except ValueError as exc:
             raise ConfigError(f"backend {self.backend_name!r}: {exc}") from None
         self.meas = measurement_buffer()
@@ -154,8 +156,9 @@ class PlantNode:
         self.pub_settings = pub("plant_settings", String)
         self.pub_clock = pub("clock", Clock) if self.mode == "lockstep" else None
         callback = self._on_command_lockstep if self.mode == "lockstep" else self._on_command_realtime
+        # raw=True: the stamp and effort[0] are read from the CDR bytes (ehs_ros.nodes._cdr).
         self.sub_valve = n.create_subscription(JointState, topics.topic("valve_voltage").name, callback,
-                                               topics.topic_qos("valve_voltage"))
+                                               topics.topic_qos("valve_voltage"), raw=True)
         self.msg_joint = JointState(name=[JOINT_NAME], position=[0.0], velocity=[0.0], effort=[0.0])
         self.msg_p1 = FluidPressure()
         self.msg_p2 = FluidPressure()
@@ -169,16 +172,17 @@ class PlantNode:
         self.refused_commands = 0
         self.resends = 0
         self._t_ns = 0
-        self._await_sec = 0
-        self._await_nanosec = 0
         self._progress_k = -1
         self._thread = None
         self._rt_timer = None
         self._t0_mono = 0
         self._last_command_mono: int | None = None
+        self._last_tick_mono = 0
+        self.missed_deadlines = 0
         self._stale = False
         self._wall_start = 0.0
         self.pub_settings.publish(String(data=json.dumps(self.settings(), sort_keys=True)))
+        self._ready_since: float | None = None
         self._start_timer = n.create_timer(START_POLL_S, self._try_start)
         self._resend_timer = None
 
@@ -196,9 +200,16 @@ class PlantNode:
 
     # ================================================================== start
     def _try_start(self) -> None:
-        if self.pub_joint.get_subscription_count() < self.wait_for_subscribers:
+        if (self.pub_joint.get_subscription_count() < self.wait_for_subscribers
+                or (self.mode == "lockstep" and self.sub_valve.get_publisher_count() < 1)):
+            self._ready_since = None
             return
-        if self.mode == "lockstep" and self.sub_valve.get_publisher_count() < 1:
+        # The subscribers' other readers (pressures, clock) are discovered in the same burst
+        # as their joint_state reader; give them START_SETTLE_S to match as well.
+        now = time.monotonic()
+        if self._ready_since is None:
+            self._ready_since = now
+        if self.wait_for_subscribers and now - self._ready_since < START_SETTLE_S:
             return
         self._start_timer.cancel()
         self.node.destroy_timer(self._start_timer)
@@ -233,8 +244,12 @@ class PlantNode:
         p2.header.stamp = stamp
         p2.fluid_pressure = meas[M_P2]
         self.pub_joint.publish(joint)
-        self.pub_p1.publish(p1)
-        self.pub_p2.publish(p2)
+        # A volatile topic with no matched reader drops the sample anyway; asking is cheaper
+        # (0.6 us) than publishing (4 us) in the lockstep hot path.
+        if self.pub_p1.get_subscription_count():
+            self.pub_p1.publish(p1)
+        if self.pub_p2.get_subscription_count():
+            self.pub_p2.publish(p2)
         self.samples += 1
 
     # ================================================================== lockstep
@@ -243,22 +258,20 @@ class PlantNode:
         self.backend.sample(t_ns, self.meas)
         self.k = k
         self._t_ns = t_ns
-        self._await_sec, self._await_nanosec = divmod(t_ns, NS_PER_S)
         self._publish(t_ns)
-        clock = self.msg_clock
-        clock.clock = self.msg_joint.header.stamp
-        self.pub_clock.publish(clock)
+        if self.pub_clock.get_subscription_count():
+            clock = self.msg_clock
+            clock.clock = self.msg_joint.header.stamp
+            self.pub_clock.publish(clock)
         if self.n_steps and k >= self.n_steps:
             self._finish()
 
-    def _on_command_lockstep(self, msg: Any) -> None:
-        stamp = msg.header.stamp
-        if (stamp.nanosec != self._await_nanosec or stamp.sec != self._await_sec or not self.started
-                or self.finished):
+    def _on_command_lockstep(self, data: bytes) -> None:
+        command = read_joint_state(data)
+        if command is None or command[0] != self._t_ns or not self.started or self.finished:
             self.ignored_commands += 1
             return
-        effort = msg.effort
-        u = effort[0] if len(effort) else math.nan
+        u = command[3]
         try:
             try:
                 self.backend.apply(self._t_ns, u)
@@ -313,6 +326,11 @@ class PlantNode:
             now = time.monotonic_ns()
             wall = time.time_ns()
             t_ns = now - self._t0_mono
+            if self._last_tick_mono:
+                gap = now - self._last_tick_mono
+                if 2 * gap > 3 * self.period_ns:          # more than 1.5 periods: samples missed
+                    self.missed_deadlines += (gap + self.period_ns // 2) // self.period_ns - 1
+            self._last_tick_mono = now
             if self.n_steps and t_ns >= self.n_steps * self.period_ns + self.period_ns // 2:
                 self._finish()
                 return
@@ -326,9 +344,12 @@ class PlantNode:
             self.backend.sample(t_ns, self.meas)
         self._publish(wall)
 
-    def _on_command_realtime(self, msg: Any) -> None:
-        effort = msg.effort
-        u = effort[0] if len(effort) else math.nan
+    def _on_command_realtime(self, data: bytes) -> None:
+        command = read_joint_state(data)
+        if command is None:
+            self.ignored_commands += 1
+            return
+        u = command[3]
         try:
             with self._lock:
                 if not self.started or self.finished or self._t0_mono == 0:
@@ -363,9 +384,8 @@ class PlantNode:
                           f"{self.resends} resends, {self.ignored_commands} commands ignored, "
                           f"{self.refused_commands} refused")
         else:
-            overruns = self._thread.overruns if self._thread is not None else 0
-            self.log.info(f"done: {self.samples} samples in {wall:.3f} s wall, {overruns} deadlines missed, "
-                          f"{self.refused_commands} commands refused")
+            self.log.info(f"done: {self.samples} samples in {wall:.3f} s wall, {self.missed_deadlines} deadlines "
+                          f"missed, {self.refused_commands} commands refused")
             if self._thread is not None:
                 self._thread.stop()
             if self._rt_timer is not None:

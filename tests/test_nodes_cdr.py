@@ -1,0 +1,66 @@
+"""The nodes' raw CDR readers agree with rclpy's own serializer for any JointState and
+FluidPressure (names, frame ids and array lengths included), and refuse junk."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+pytest.importorskip("rclpy")
+
+from rclpy.serialization import serialize_message  # noqa: E402
+from sensor_msgs.msg import FluidPressure, JointState  # noqa: E402
+
+from ehs_ros.nodes._cdr import read_fluid_pressure, read_joint_state  # noqa: E402
+
+text = st.text(alphabet=st.characters(min_codepoint=32, max_codepoint=0x24F), max_size=12)
+floats = st.floats(allow_nan=False, width=64)
+arrays = st.lists(floats, max_size=4)
+secs = st.integers(min_value=-2**31, max_value=2**31 - 1)
+nanosecs = st.integers(min_value=0, max_value=999_999_999)
+
+
+def _first(values: list[float]) -> float:
+    return values[0] if values else math.nan
+
+
+def _same(a: float, b: float) -> bool:
+    return (math.isnan(a) and math.isnan(b)) or a == b
+
+
+@given(secs, nanosecs, text, st.lists(text, max_size=3), arrays, arrays, arrays)
+def test_read_joint_state_matches_the_serializer(sec, nanosec, frame_id, names, position, velocity, effort):
+    msg = JointState(name=names, position=position, velocity=velocity, effort=effort)
+    msg.header.stamp.sec = sec
+    msg.header.stamp.nanosec = nanosec
+    msg.header.frame_id = frame_id
+    got = read_joint_state(serialize_message(msg))
+    assert got is not None
+    assert got[0] == sec * 1_000_000_000 + nanosec
+    for value, expected in zip(got[1:], (position, velocity, effort)):
+        assert _same(value, _first(expected))
+
+
+@given(secs, nanosecs, text, floats, floats)
+def test_read_fluid_pressure_matches_the_serializer(sec, nanosec, frame_id, pressure, variance):
+    msg = FluidPressure(fluid_pressure=pressure, variance=variance)
+    msg.header.stamp.sec = sec
+    msg.header.stamp.nanosec = nanosec
+    msg.header.frame_id = frame_id
+    assert read_fluid_pressure(serialize_message(msg)) == (sec * 1_000_000_000 + nanosec, pressure)
+
+
+@pytest.mark.parametrize("data", [b"", b"\x00\x01\x00\x00", b"\x01" * 40, b"\x00\x01\x00\x00" + b"\xff" * 40])
+def test_junk_is_refused(data):
+    assert read_joint_state(data) is None
+    assert read_fluid_pressure(data) is None
+
+
+@given(st.integers(min_value=1, max_value=80))
+def test_truncated_messages_are_refused(cut):
+    msg = JointState(name=["cylinder"], position=[1.0], velocity=[2.0], effort=[3.0])
+    data = serialize_message(msg)
+    assert read_joint_state(data[:max(0, len(data) - cut)]) is None
