@@ -35,7 +35,7 @@ def run_once(executor: str, law: str, source: str, tau_s: float, duration_s: flo
     controller_params = {"law": law, "tau_s": tau_s, "derivative_source": source, "executor": executor}
     plant_params = {"tau_s": tau_s, "duration_s": duration_s, "exit_when_done": True, "executor": executor,
                     "wait_for_subscribers": 2 if listen else 1}
-    listener = Listener(topics=("diagnostics",) if listen else ())
+    listener = Listener(topics=("joint_state", "diagnostics") if listen else ())
     domain = listener.domain_id
     controller = NodeProcess("controller", controller_params, domain).start()
     plant = None
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--law", default="optimal_reaching")
     parser.add_argument("--source", default="ideal", choices=("ideal", "model", "differentiator"))
     parser.add_argument("--listen", action="store_true",
-                        help="also subscribe to the diagnostics in this process (a third participant)")
+                        help="also subscribe to joint_state and diagnostics in this process (like a recorder)")
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args(argv)
     executors = ("events", "single_threaded") if args.executor == "both" else (args.executor,)

@@ -11,7 +11,8 @@ an rclpy timer) and each SCHED_FIFO priority (0 = normal scheduling) it reports
 - sensor-to-command latency: latency_s = command publish time - measurement stamp [us];
 - plant sample jitter: |stamp_k+1 - stamp_k - tau| of the joint states [us];
 - missed samples: plant samples in the run not answered by any command, plant deadlines
-  missed (from its log), controller ticks without a new sample (from its log);
+  missed (from its log), controller ticks without a new sample (from its log), and the host
+  stalls (gaps > 10 ms between plant samples) that account for most of them on a shared VM;
 - compute time of Controller.step [us].
 
 Targets: timer jitter p99 <= 200 us (goal 100), latency p99 <= 1 ms (goal 0.5), no missed
@@ -53,14 +54,15 @@ def percentiles(x: np.ndarray) -> dict:
 
 
 def run_once(timing: str, priority: int, duration_s: float, rate_hz: float, executor: str,
-             start_timeout_s: float = 120.0) -> dict:
+             phase_fraction: float | None = None, start_timeout_s: float = 120.0) -> dict:
     tau = 1.0 / rate_hz
     common = {"mode": "realtime", "rate_hz": rate_hz, "timing": timing, "realtime_priority": priority,
               "executor": executor}
     load_before = os.getloadavg()[0]
     with Listener(topics=("joint_state", "valve_voltage", "diagnostics")) as listener:
         domain = listener.domain_id
-        controller = NodeProcess("controller", common, domain).start()
+        phase = {} if phase_fraction is None else {"phase_fraction": phase_fraction}
+        controller = NodeProcess("controller", {**common, **phase}, domain).start()
         plant = None
         try:
             if not controller.wait_for_output("realtime controller", start_timeout_s):
@@ -86,6 +88,11 @@ def run_once(timing: str, priority: int, duration_s: float, rate_hz: float, exec
     stamps = joint[:, 0].astype(np.int64)
     # Samples out of order would be another run's plant on our domain: report, do not hide.
     foreign = int(np.sum(np.diff(stamps) <= 0))
+    # Host stalls: gaps of more than 10 ms between plant samples (the VM or the machine
+    # stopped us), and the samples they swallowed.
+    gaps = np.diff(stamps) * 1e-9
+    stalls = gaps[gaps > 0.01]
+    stalled_samples = int(np.sum(np.round(stalls / tau) - 1)) if stalls.size else 0
     answered = set(valve[:, 0].astype(np.int64))
     # The run: from the first answered sample to the last plant sample (the first ALIGN_SAMPLES
     # samples only place the controller's phase in thread timing).
@@ -93,13 +100,16 @@ def run_once(timing: str, priority: int, duration_s: float, rate_hz: float, exec
     window = stamps[stamps >= first]
     unanswered = int(sum(1 for s in window if s not in answered))
     result = {
-        "timing": timing, "realtime_priority": priority, "executor": executor, "rate_hz": rate_hz,
+        "timing": timing, "realtime_priority": priority, "phase_fraction": phase_fraction, "executor": executor,
+        "rate_hz": rate_hz,
         "duration_s": duration_s, "load_average_1min_before": load_before,
         "load_average_1min_after": os.getloadavg()[0],
         "controller_timer_jitter_us": percentiles(np.abs(diag[:, COL["period_s"]] - tau) * 1e6),
         "latency_us": percentiles(diag[:, COL["latency_s"]] * 1e6),
         "plant_sample_jitter_us": percentiles(np.abs(np.diff(stamps) * 1e-9 - tau) * 1e6),
         "out_of_order_samples": foreign,
+        "stalls_over_10ms": int(stalls.size), "samples_lost_in_stalls": stalled_samples,
+        "longest_stall_ms": float(stalls.max() * 1e3) if stalls.size else 0.0,
         "compute_us": percentiles(diag[:, COL["compute_s"]] * 1e6),
         "plant_samples": int(p.group(1)), "plant_deadlines_missed": int(p.group(3)),
         "controller_steps": int(c.group(1)), "controller_late_samples_waited": int(c.group(3) or 0),
@@ -123,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--priority", type=int, nargs="+", default=[0, 50],
                         help="SCHED_FIFO priorities to try, 0 = normal scheduling (default: 0 50)")
     parser.add_argument("--executor", choices=("events", "single_threaded"), default="events")
+    parser.add_argument("--phase", type=float, help="controller phase_fraction (default: the node's, 0.3)")
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args(argv)
     timings = ("thread", "ros_timer") if args.timing == "both" else (args.timing,)
@@ -131,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     for priority in args.priority:
         for timing in timings:
-            r = run_once(timing, priority, args.duration, args.rate, args.executor)
+            r = run_once(timing, priority, args.duration, args.rate, args.executor, args.phase)
             results.append(r)
             print(f"\n== timing {timing}, realtime_priority {priority} (load {r['load_average_1min_before']:.2f}"
                   f" -> {r['load_average_1min_after']:.2f})")
@@ -144,6 +155,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['controller_ticks_without_sample']} (late samples waited for "
                   f"{r['controller_late_samples_waited']}), controller deadlines missed "
                   f"{r['controller_deadlines_missed']}", flush=True)
+            print(f"  host stalls > 10 ms between plant samples: {r['stalls_over_10ms']} (longest "
+                  f"{r['longest_stall_ms']:.0f} ms), {r['samples_lost_in_stalls']} samples not taken in them")
             if r["out_of_order_samples"]:
                 print(f"  WARNING: {r['out_of_order_samples']} joint states out of order: another plant shared "
                       "the ROS domain; this run's numbers are not valid", flush=True)

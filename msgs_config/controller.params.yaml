@@ -42,4 +42,4 @@ controller:
     phase_fraction: 0.3                 # realtime thread: step this fraction of tau after each plant sample
     late_wait_fraction: 0.5             # realtime thread: wait up to this fraction of tau for a late sample
     executor: events                    # rclpy executor: events (EventsExecutor) | single_threaded
-    realtime_priority: 0                # SCHED_FIFO priority 1..99 of the whole process; 0 = normal scheduling
+    realtime_priority: 50               # realtime mode: SCHED_FIFO priority 1..99 of the process; 0 = normal

@@ -15,7 +15,7 @@ plant:
     lockstep_resend_s: 0.5              # lockstep: publish the current sample again after this long unanswered
     timing: thread                      # realtime clock: thread (absolute deadlines, CLOCK_MONOTONIC) | ros_timer
     executor: events                    # rclpy executor: events (EventsExecutor) | single_threaded
-    realtime_priority: 0                # SCHED_FIFO priority 1..99 of the whole process; 0 = normal scheduling
+    realtime_priority: 50               # realtime mode: SCHED_FIFO priority 1..99 of the process; 0 = normal
     # Optional overrides of the plant file (unset = the file's value), e.g.:
     # y0_m: 0.0                         # initial position [m]
     # v0_m_per_s: 0.0                   # initial velocity [m/s]

@@ -153,7 +153,8 @@ def test_controller_refuses_invalid_parameters_at_start(params, message):
     ({"mode": "batch"}, "parameter mode='batch' unknown; allowed: lockstep, realtime"),
     ({"rate_hz": -100.0}, "parameter rate_hz=-100.0: must be > 0 [Hz]"),
     ({"rate_hz": 0}, "parameter rate_hz=0.0: must be > 0 [Hz]"),
-    ({"parameters_file": "no_such_plant.yaml"}, "parameter parameters_file: config file 'no_such_plant.yaml' not found"),
+    ({"parameters_file": "no_such_plant.yaml"},
+     "parameter parameters_file: config file 'no_such_plant.yaml' not found"),
     ({"y0_m": 0.3}, "plant parameter y0_m=0.3: must lie in the stroke [-0.25, 0.25] m"),
 ])
 def test_plant_refuses_invalid_parameters_at_start(params, message):

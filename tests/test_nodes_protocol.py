@@ -3,7 +3,7 @@
 The lockstep contract: the plant answers only the command stamped with its current sample,
 re-sends an unanswered sample, and goes neutral on a non-finite command; the controller
 answers every stamp once (a repeated stamp gets the same command again, without a second
-control step). Each test runs on its own ROS domain (a random one with no other node on it).
+control step), ignores older stamps, and starts over when the plant does (stamp 0). Each test runs on its own ROS domain (a random one with no other node on it).
 """
 
 from __future__ import annotations
@@ -74,7 +74,7 @@ def test_lockstep_plant_waits_for_its_stamp_resends_and_goes_neutral_on_nan():
 
 
 @pytest.mark.timeout(200)
-def test_lockstep_controller_answers_each_stamp_once():
+def test_lockstep_controller_answers_each_stamp_once_and_starts_over_at_stamp_0():
     from sensor_msgs.msg import JointState
     measurement = (0.004, -0.01, 5.1e6, 9.2e6, 120.0)          # y, y_dot, P1, P2, F_net
     with ExitStack() as stack:
@@ -99,18 +99,22 @@ def test_lockstep_controller_answers_each_stamp_once():
         assert listener.wait_until(lambda: len(commands) >= 2, 10.0), controller.output()
         publish(1_000_000)
         assert listener.wait_until(lambda: len(commands) >= 3, 10.0), controller.output()
-        assert listener.wait_until(lambda: listener.count("diagnostics") >= 2, 10.0)
+        publish(500_000)                      # older than the last answered stamp: ignored
+        publish(0)                            # stamp 0 again: the plant started a new run
+        assert listener.wait_until(lambda: len(commands) >= 4, 10.0), controller.output()
+        assert listener.wait_until(lambda: listener.count("diagnostics") >= 3, 10.0)
         diag = listener.array("diagnostics")
         assert controller.stop() == 0
-        assert "stopping after 2 steps (1 repeated stamps)" in controller.output()
+        assert "stopping after 3 steps (1 repeated stamps)" in controller.output()
+        assert "the plant started a new run (stamp 0): controller state reset" in controller.output()
     # The offline controller on the same measurements (P1, P2 unused by the ideal source).
     offline = Controller(ControllerSettings(law="optimal_reaching"), PlantParameters.from_yaml("plant_table1.yaml"))
     meas = np.array([measurement[0], measurement[1], math.nan, math.nan, measurement[4]])
     u0 = offline.step(0.0, meas)
     u1 = offline.step(1e-3, meas)
-    assert [(c[0], c[1]) for c in commands] == [(0, u0), (0, u0), (1_000_000, u1)]
-    assert diag.shape[0] == 2 and list(diag[:, COL["t_s"]]) == [0.0, 1e-3]
-    assert list(diag[:, COL["u_V"]]) == [u0, u1]
+    assert [(c[0], c[1]) for c in commands] == [(0, u0), (0, u0), (1_000_000, u1), (0, u0)]
+    assert diag.shape[0] == 3 and list(diag[:, COL["t_s"]]) == [0.0, 1e-3, 0.0]
+    assert list(diag[:, COL["u_V"]]) == [u0, u1, u0]
     assert math.isnan(diag[0, COL["period_s"]]) and diag[1, COL["period_s"]] > 0
 
 

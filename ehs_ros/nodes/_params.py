@@ -20,6 +20,9 @@ DEFAULT_RATE_HZ = 1000.0
 MODES = ("lockstep", "realtime")
 TIMINGS = ("thread", "ros_timer")
 EXECUTORS = ("events", "single_threaded")
+#: SCHED_FIFO priority of a node's threads in realtime mode (as ros2_control's controller
+#: manager uses); 0 turns it off. Lockstep never changes the scheduling.
+DEFAULT_REALTIME_PRIORITY = 50
 
 
 # ------------------------------------------------------------------ declaring

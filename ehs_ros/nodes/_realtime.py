@@ -37,11 +37,12 @@ def reduce_timer_slack() -> bool:
         return False
 
 
-def set_realtime_priority(priority: int) -> str:
+def set_realtime_priority(priority: int) -> tuple[bool, str]:
     """SCHED_FIFO at ``priority`` (1-99) for all threads of this process; 0: leave as is.
-    Returns a short description of what was done (for the log)."""
+    Returns (success, a short description for the log). Threads started later inherit the
+    policy of the thread that starts them."""
     if priority == 0:
-        return "normal scheduling"
+        return True, "normal scheduling"
     if not 1 <= priority <= 99:
         raise ValueError(f"realtime_priority={priority!r}: allowed 0 (off) or 1..99 (SCHED_FIFO)")
     tids = [int(t) for t in os.listdir("/proc/self/task")]
@@ -52,8 +53,9 @@ def set_realtime_priority(priority: int) -> str:
         except OSError as exc:
             failed.append(f"{tid}: {exc.strerror}")
     if failed:
-        return f"SCHED_FIFO {priority} refused for {len(failed)} of {len(tids)} threads ({failed[0]})"
-    return f"SCHED_FIFO {priority} for {len(tids)} threads"
+        return False, (f"SCHED_FIFO {priority} refused for {len(failed)} of {len(tids)} threads ({failed[0]}); "
+                       "running with normal scheduling (grant CAP_SYS_NICE or rtprio, or set realtime_priority:=0)")
+    return True, f"SCHED_FIFO {priority} for {len(tids)} threads"
 
 
 class PeriodicThread(threading.Thread):

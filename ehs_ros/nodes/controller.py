@@ -12,6 +12,7 @@ Modes:
 - ``lockstep``: a step on each measurement arrival; t = the stamp, tau = the configured
   period (it must be the plant's). A stamp already answered is answered again with the same
   command (the plant re-sends a sample whose command was lost); the law is not re-run.
+  Stamp 0 after later stamps is a new run of the plant: the controller starts over.
 - ``realtime``: a step every tau on a timer, from the latest complete measurement (a tick
   without a new measurement is skipped and counted). t = stamp - stamp of the first
   measurement. With ``timing: thread`` the ticks are phase-locked ``phase_fraction*tau``
@@ -61,8 +62,8 @@ from ..control import DERIVATIVE_SOURCES, Controller, ControllerSettings, Refere
 from ..laws import get_law, law_names
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
 from ._cdr import read_fluid_pressure, read_joint_state
-from ._params import (EXECUTORS, MODES, TIMINGS, as_choice, as_file, as_float, as_int, control_period,
-                      declare, run_node, set_stamp)
+from ._params import (DEFAULT_REALTIME_PRIORITY, EXECUTORS, MODES, TIMINGS, as_choice, as_file, as_float, as_int,
+                      control_period, declare, run_node, set_stamp)
 
 NODE_NAME = "controller"
 JOINT_NAME = "servo_valve"
@@ -192,7 +193,8 @@ class ControllerNode:
                             read_only=True)
         executor = declare(n, "executor", "events", f"rclpy executor; allowed: {', '.join(EXECUTORS)}",
                            read_only=True)
-        priority = declare(n, "realtime_priority", 0, "SCHED_FIFO priority 1..99 of the process; 0 = off",
+        priority = declare(n, "realtime_priority", DEFAULT_REALTIME_PRIORITY,
+                           "realtime mode: SCHED_FIFO priority 1..99 of the process; 0 = normal scheduling",
                            read_only=True)
 
         self.mode = as_choice("mode", mode, MODES)
@@ -284,6 +286,7 @@ class ControllerNode:
         self._stale_pending = 0
         self.missed_deadlines = 0
         self.repeated = 0
+        self.restarts = 0
         self._last_stamp = -1
         self._last_tick_mono = 0
         self._t0_ns = 0 if self.mode == "lockstep" else None
@@ -310,7 +313,8 @@ class ControllerNode:
             from ._realtime import set_realtime_priority
 
             if self.realtime_priority:
-                self.log.info(f"realtime priority: {set_realtime_priority(self.realtime_priority)}")
+                ok, what = set_realtime_priority(self.realtime_priority)
+                (self.log.info if ok else self.log.warning)(f"realtime priority: {what}")
             if self.timing == "ros_timer":
                 self._rt_timer = n.create_timer(self.tau_s, self._tick_from_timer)
         self.log.info(f"{self.mode} controller at {1.0 / self.tau_s:g} Hz: law {self.settings.law}, "
@@ -372,7 +376,8 @@ class ControllerNode:
 
     def _part(self, s: int, part: int, *values: float) -> None:
         """Collect the parts of sample s (joint state, P1, P2); act once all are there."""
-        if s <= self._last_stamp and not (self.mode == "lockstep" and s == self._last_stamp):
+        if s <= self._last_stamp and not (self.mode == "lockstep" and s == self._last_stamp) \
+                and not self._is_restart(s):
             return
         entry = self._parts.get(s)
         if entry is None:
@@ -406,6 +411,19 @@ class ControllerNode:
         self._last_tick_mono = now
         return period
 
+    def _is_restart(self, s: int) -> bool:
+        """Lockstep: stamp 0 after later stamps is a plant that started a new run."""
+        return self.mode == "lockstep" and s == 0 and self._last_stamp > 0
+
+    def _restart(self) -> None:
+        """Start over as a fresh process would: new Controller state, no answered stamp."""
+        self.controller = Controller(self.settings, self.plant)
+        self._last_stamp = -1
+        self._last_tick_mono = 0
+        self._parts.clear()
+        self.restarts += 1
+        self.log.info("the plant started a new run (stamp 0): controller state reset")
+
     def _control(self, s: int, y: float, v: float, p1: float, p2: float, f: float, period_ns: int) -> None:
         """One step for the sample stamped s [ns]; period_ns: the timer period (real time) or
         the time since the previous arrival (lockstep), 0 if unknown."""
@@ -414,7 +432,10 @@ class ControllerNode:
                 if s == self._last_stamp and self.mode == "lockstep":
                     self.repeated += 1
                     self.pub_valve.publish(self.msg_valve)      # same stamp, same command
-                return
+                    return
+                if not self._is_restart(s):
+                    return
+                self._restart()
             if self._t0_ns is None:
                 self._t0_ns = s
             meas = self.meas

@@ -42,8 +42,8 @@ from ..backends import BackendConfig, backend_class, backend_names, create_backe
 from ..config import ConfigError
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, PlantParameters
 from ._cdr import read_joint_state
-from ._params import (EXECUTORS, MODES, TIMINGS, as_bool, as_choice, as_file, as_float, as_int,
-                      control_period, declare, run_node, set_stamp)
+from ._params import (DEFAULT_REALTIME_PRIORITY, EXECUTORS, MODES, TIMINGS, as_bool, as_choice, as_file, as_float,
+                      as_int, control_period, declare, run_node, set_stamp)
 
 NODE_NAME = "plant"
 JOINT_NAME = "cylinder"
@@ -94,7 +94,8 @@ class PlantNode:
         timing = declare(n, "timing", "thread", f"realtime clock; allowed: {', '.join(TIMINGS)}", read_only=True)
         executor = declare(n, "executor", "events", f"rclpy executor; allowed: {', '.join(EXECUTORS)}",
                            read_only=True)
-        priority = declare(n, "realtime_priority", 0, "SCHED_FIFO priority 1..99 of the process; 0 = off",
+        priority = declare(n, "realtime_priority", DEFAULT_REALTIME_PRIORITY,
+                           "realtime mode: SCHED_FIFO priority 1..99 of the process; 0 = normal scheduling",
                            read_only=True)
 
         self.backend_name = as_choice("backend", backend, backend_names())
@@ -300,7 +301,8 @@ class PlantNode:
         from ._realtime import PeriodicThread, set_realtime_priority
 
         if self.realtime_priority:
-            self.log.info(f"realtime priority: {set_realtime_priority(self.realtime_priority)}")
+            ok, what = set_realtime_priority(self.realtime_priority)
+            (self.log.info if ok else self.log.warning)(f"realtime priority: {what}")
         self._wall_start = time.perf_counter()
         with self._lock:
             self._t0_mono = time.monotonic_ns()
