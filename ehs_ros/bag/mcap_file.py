@@ -1,0 +1,170 @@
+"""One MCAP storage file of a bag, written with the ``mcap`` library's Writer (profile ros2).
+
+Layout as rosbag2's MCAP storage plugin writes it: header profile ``ros2``; one schema per
+message type (encoding ``ros2msg``, the full concatenated definition); one channel per topic
+(message encoding ``cdr``, metadata ``offered_qos_profiles`` = YAML string of the offered QoS
+list and ``topic_type_hash`` = RIHS01 hash); chunked messages with message indexes; a
+``rosbag2`` metadata record (``serialized_metadata``) at open and at close; summary with
+statistics, chunk and metadata indexes on close.
+
+Crash safety: :meth:`McapFile.flush` closes the open chunk and pushes everything to the OS.
+The file is then readable up to that chunk even if the process dies without closing it;
+:mod:`ehs_ros.bag.repair` makes such a file complete again. Closing the open chunk uses
+``mcap.writer.Writer.flush()`` (public in the installed mcap 1.6); only for an older mcap
+without it, :func:`_close_open_chunk` falls back to the Writer's private chunk finalizer,
+and that is the only place in the project touching mcap internals.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO
+
+from mcap.writer import CompressionType, Writer
+
+from .errors import BagConfigError, BagStateError
+from .msgdef import MessageDefinition
+from .qos import QosProfileRecord, serialize_qos_profiles
+
+PROFILE = "ros2"
+MESSAGE_ENCODING = "cdr"
+METADATA_RECORD_NAME = "rosbag2"
+METADATA_RECORD_KEY = "serialized_metadata"
+CHANNEL_QOS_KEY = "offered_qos_profiles"
+CHANNEL_TYPE_HASH_KEY = "topic_type_hash"
+
+# Bytes a Message record adds to its payload (opcode 1, length 8, channel 2, sequence 4,
+# log_time 8, publish_time 8) plus its 16-byte message-index entry.
+MESSAGE_OVERHEAD_BYTES = 31 + 16
+
+COMPRESSIONS = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4,
+                "zstd": CompressionType.ZSTD}
+
+
+@dataclass(frozen=True, slots=True)
+class ChannelSpec:
+    """What a channel of the file carries: topic, schema and rosbag2 channel metadata."""
+
+    topic: str
+    definition: MessageDefinition
+    offered_qos_profiles: tuple[QosProfileRecord, ...] = ()
+    type_description_hash: str = ""
+
+
+class McapFile:
+    """A single ``.mcap`` being written. Not thread-safe; one writer thread."""
+
+    def __init__(self, path: str | Path, *, library: str, chunk_size: int = 768 * 1024,
+                 compression: str = "none") -> None:
+        if compression not in COMPRESSIONS:
+            raise BagConfigError(
+                f"compression={compression!r} is invalid; allowed: {sorted(COMPRESSIONS)}"
+            )
+        if chunk_size < 1024:
+            raise BagConfigError(f"chunk_size={chunk_size} is invalid; allowed: >= 1024 bytes")
+        self.path = Path(path)
+        # "xb": never overwrite a file of another recording.
+        self._stream: BinaryIO = open(self.path, "xb")  # noqa: SIM115 - closed in close()
+        self._writer = Writer(self._stream, chunk_size=chunk_size,
+                              compression=COMPRESSIONS[compression])
+        self._schemas: dict[str, int] = {}
+        self._closed = False
+        self._flushed_bytes = 0
+        self._pending_bytes = 0
+        self.message_count = 0
+        self.first_log_time_ns: int | None = None
+        self.last_log_time_ns: int | None = None
+        self._writer.start(profile=PROFILE, library=library)
+
+    # -- content -------------------------------------------------------------------------------
+
+    def add_channel(self, spec: ChannelSpec) -> int:
+        """Register the schema (once per type) and a channel for the topic; returns its id."""
+        self._check_open()
+        definition = spec.definition
+        schema_id = self._schemas.get(definition.type_name)
+        if schema_id is None:
+            schema_id = self._writer.register_schema(
+                name=definition.type_name, encoding=definition.encoding,
+                data=definition.text.encode("utf-8"),
+            )
+            self._schemas[definition.type_name] = schema_id
+        return self._writer.register_channel(
+            topic=spec.topic,
+            message_encoding=MESSAGE_ENCODING,
+            schema_id=schema_id,
+            metadata={
+                CHANNEL_QOS_KEY: serialize_qos_profiles(spec.offered_qos_profiles),
+                CHANNEL_TYPE_HASH_KEY: spec.type_description_hash,
+            },
+        )
+
+    def add_message(self, channel_id: int, data: bytes, log_time_ns: int,
+                    publish_time_ns: int) -> None:
+        """Append one serialized message (goes into the open chunk)."""
+        self._writer.add_message(channel_id, log_time_ns, data, publish_time_ns)
+        self._pending_bytes += len(data) + MESSAGE_OVERHEAD_BYTES
+        self.message_count += 1
+        if self.first_log_time_ns is None or log_time_ns < self.first_log_time_ns:
+            self.first_log_time_ns = log_time_ns
+        if self.last_log_time_ns is None or log_time_ns > self.last_log_time_ns:
+            self.last_log_time_ns = log_time_ns
+
+    def add_metadata(self, serialized_metadata: str) -> None:
+        """A ``rosbag2`` metadata record, as rosbag2's ``update_metadata`` writes it."""
+        self._check_open()
+        self._writer.add_metadata(METADATA_RECORD_NAME, {METADATA_RECORD_KEY: serialized_metadata})
+
+    # -- durability ----------------------------------------------------------------------------
+
+    @property
+    def size_bytes(self) -> int:
+        """Bytes written so far plus an estimate of the open chunk (for splitting by size)."""
+        return self._flushed_bytes + self._pending_bytes
+
+    def flush(self) -> None:
+        """Close the open chunk (if it holds messages) and hand all bytes to the OS."""
+        self._check_open()
+        _close_open_chunk(self._writer, self._stream)
+        self._flushed_bytes = self._stream.tell()
+        self._pending_bytes = 0
+
+    def close(self, *, fsync: bool = True) -> None:
+        """Write the summary, footer and closing magic; the file is then complete."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self._writer.finish()
+            self._stream.flush()
+            if fsync:
+                os.fsync(self._stream.fileno())
+        finally:
+            self._stream.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BagStateError(f"{self.path} is closed; no more records can be written to it")
+
+
+def _close_open_chunk(writer: Writer, stream: BinaryIO) -> None:
+    """Write the Writer's open chunk (if it has messages) and flush the stream to the OS.
+
+    ``Writer.flush()`` does exactly this in mcap >= 1.6. Older releases only finalize a chunk
+    once it is full, so the fallback calls the private finalizer (name-mangled
+    ``_Writer__finalize_chunk``) and then the private record flush, which is what their
+    ``finish()`` does before writing the summary.
+    """
+    public_flush = getattr(writer, "flush", None)
+    if callable(public_flush):
+        public_flush()
+        return
+    writer._Writer__finalize_chunk()  # type: ignore[attr-defined]  # mcap < 1.6 only
+    writer._Writer__flush()  # type: ignore[attr-defined]
+    stream.flush()
