@@ -1,0 +1,340 @@
+"""The recorder node over real DDS: a recorder process, a publisher in this test process.
+
+Each test runs in a ROS domain of its own (distinct random ids, localhost discovery), starts
+``python -m ehs_ros.nodes.recorder`` with ``--ros-args -p ...``, waits for it to match the
+publisher (subscription count, bounded), publishes JointState messages whose position[0] is a
+sequence number plus the two latched settings strings, and reads the bag back with rosbags
+and the mcap reader. Counts are exact.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Callable, Iterator
+
+import pytest
+from mcap.reader import make_reader
+from mcap.records import Channel, Message
+from mcap.stream_reader import StreamReader
+from rosbags.rosbag2 import Reader
+from rosbags.typesys import Stores, get_typestore
+
+from ehs_ros import topics
+from ehs_ros.bag import BagFormatError, header_stamp_ns, read_metadata, repair_bag
+
+pytestmark = [pytest.mark.ros, pytest.mark.slow]
+
+ROOT = Path(__file__).resolve().parents[1]
+TS = get_typestore(Stores.ROS2_JAZZY)
+JS_TOPIC = topics.topic_name("joint_state")
+CONTROLLER_SETTINGS = topics.topic_name("controller_settings")
+PLANT_SETTINGS = topics.topic_name("plant_settings")
+JS_TYPE = topics.topic_type("joint_state")
+CONTROLLER_JSON = {"law": "optimal_reaching", "gains": {"k1": 1.5, "k2": 40.0}, "tau_s": 0.001,
+                   "derivative": "levant"}
+PLANT_JSON = {"backend": "numba", "mode": "lockstep", "parameters_file": "plant_table1.yaml"}
+_DOMAINS = random.sample(range(1, 101), 100)  # distinct per test of this module
+DISCOVERY_TIMEOUT_S = 30.0
+DRAIN_TIMEOUT_S = 30.0
+EXIT_TIMEOUT_S = 30.0
+
+
+def wait_until(condition: Callable[[], bool], timeout_s: float, what: str,
+               alive: subprocess.Popen | None = None) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if alive is not None and alive.poll() is not None:
+            raise AssertionError(f"recorder exited with {alive.returncode} while waiting: {what}")
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        time.sleep(0.02)
+
+
+@pytest.fixture
+def domain_id(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> int:
+    domain = _DOMAINS.pop()
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("ROS_LOG_DIR", str(tmp_path / "ros_log"))
+    return domain
+
+
+class Publisher:
+    """rclpy publishers in this process, on the contract's topics and QoS."""
+
+    def __init__(self, domain: int) -> None:
+        import rclpy
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import String
+
+        self._rclpy = rclpy
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context, domain_id=domain)
+        self.node = rclpy.create_node("test_publisher", context=self.context)
+        self.joint_state = self.node.create_publisher(
+            JointState, JS_TOPIC, topics.topic_qos("joint_state"))
+        self.settings = {
+            name: self.node.create_publisher(String, name, topics.topic_qos(key))
+            for name, key in ((CONTROLLER_SETTINGS, "controller_settings"),
+                              (PLANT_SETTINGS, "plant_settings"))
+        }
+        self._msg = JointState(name=["cylinder"], position=[0.0], velocity=[0.0], effort=[0.0])
+        self._string = String
+
+    def publish_settings(self) -> None:
+        self.settings[CONTROLLER_SETTINGS].publish(self._string(data=json.dumps(CONTROLLER_JSON)))
+        self.settings[PLANT_SETTINGS].publish(self._string(data=json.dumps(PLANT_JSON)))
+
+    def wait_for_recorder(self, recorder: subprocess.Popen, bag_dir: Path,
+                          names: tuple[str, ...] = (JS_TOPIC, CONTROLLER_SETTINGS,
+                                                    PLANT_SETTINGS)) -> None:
+        """Both ends matched: our publishers see the recorder's subscriptions, and the recorder
+        has registered the topics (it does so once its subscription matched a publisher), so
+        no early sample falls into the window where only one side knows the other."""
+        publishers = [self.joint_state if n == JS_TOPIC else self.settings[n] for n in names]
+        wait_until(lambda: all(p.get_subscription_count() >= 1 for p in publishers),
+                   DISCOVERY_TIMEOUT_S, "the recorder's subscriptions", recorder)
+        wait_until(lambda: set(names) <= registered_topics(bag_dir), DISCOVERY_TIMEOUT_S,
+                   f"metadata.yaml to list {names}", recorder)
+
+    def publish_joint_state(self, seq: int) -> int:
+        """Publish sample ``seq`` stamped with the wall clock; returns the stamp (ns)."""
+        stamp = time.time_ns()
+        msg = self._msg
+        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+        msg.position[0] = float(seq)
+        msg.velocity[0] = 0.5 * seq
+        msg.effort[0] = -1.0
+        self.joint_state.publish(msg)
+        return stamp
+
+    def publish_burst(self, count: int, per_ms: int = 20) -> None:
+        """``count`` samples at about ``per_ms`` per millisecond (well below the queue depth)."""
+        for seq in range(count):
+            self.publish_joint_state(seq)
+            if seq % per_ms == per_ms - 1:
+                time.sleep(0.001)
+
+    def close(self) -> None:
+        self.node.destroy_node()
+        self._rclpy.try_shutdown(context=self.context)
+
+
+@pytest.fixture
+def publisher(domain_id: int) -> Iterator[Publisher]:
+    pub = Publisher(domain_id)
+    try:
+        yield pub
+    finally:
+        pub.close()
+
+
+@contextmanager
+def recorder_process(tmp_path: Path, *params: str) -> Iterator[subprocess.Popen]:
+    """The recorder in its own process; killed at the end if a test left it running."""
+    args = [sys.executable, "-m", "ehs_ros.nodes.recorder", "--ros-args"]
+    for param in params:
+        args += ["-p", param]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
+        filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])), PYTHONUNBUFFERED="1")
+    log = (tmp_path / "recorder.log").open("wb")
+    proc = subprocess.Popen(args, cwd=tmp_path, env=env, stdin=subprocess.DEVNULL,
+                            stdout=log, stderr=subprocess.STDOUT)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=EXIT_TIMEOUT_S)
+        log.close()
+
+
+def log_of(tmp_path: Path) -> str:
+    return (tmp_path / "recorder.log").read_text(errors="replace")
+
+
+def registered_topics(bag_dir: Path) -> set[str]:
+    try:
+        return {t.topic_metadata.name for t in read_metadata(bag_dir).topics_with_message_count}
+    except BagFormatError:
+        return set()
+
+
+def metadata_count(bag_dir: Path) -> int:
+    try:
+        return read_metadata(bag_dir).message_count
+    except BagFormatError:
+        return -1  # not written yet
+
+
+def stop(proc: subprocess.Popen, sig: int, tmp_path: Path) -> None:
+    proc.send_signal(sig)
+    try:
+        code = proc.wait(timeout=EXIT_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        raise AssertionError(f"recorder ignored {sig!r}:\n{log_of(tmp_path)}") from None
+    assert code == 0, f"exit code {code} after {sig!r}:\n{log_of(tmp_path)}"
+
+
+def read_bag(bag_dir: Path) -> tuple[dict[str, list], dict[str, int], int]:
+    """Deserialized messages by topic, rosbags' per-topic counts and total."""
+    by_topic: dict[str, list] = {}
+    with Reader(bag_dir) as reader:
+        counts = {c.topic: c.msgcount for c in reader.connections}
+        total = reader.message_count
+        for connection, _t, raw in reader.messages():
+            by_topic.setdefault(connection.topic, []).append(
+                TS.deserialize_cdr(raw, connection.msgtype))
+    return by_topic, counts, total
+
+
+def check_complete_bag(bag_dir: Path, samples: int) -> dict[str, list]:
+    """Every sample once, in order; metadata.yaml counts equal what rosbags reads."""
+    by_topic, counts, total = read_bag(bag_dir)
+    assert [m.position[0] for m in by_topic[JS_TOPIC]] == [float(s) for s in range(samples)]
+    assert counts[JS_TOPIC] == samples
+    metadata = read_metadata(bag_dir)
+    assert {t.topic_metadata.name: t.message_count
+            for t in metadata.topics_with_message_count} == counts
+    assert metadata.message_count == total == sum(len(v) for v in by_topic.values())
+    assert sum(f.message_count for f in metadata.files) == total
+    assert [f.path for f in metadata.files] == sorted(
+        (p.name for p in bag_dir.glob("*.mcap")), key=lambda n: int(n.rsplit("_", 1)[1][:-5]))
+    for info in metadata.files:  # closed properly: summary and statistics present
+        with (bag_dir / info.path).open("rb") as stream:
+            assert make_reader(stream).get_summary().statistics.message_count == \
+                info.message_count
+    return by_topic
+
+
+def test_records_every_message_and_the_settings_then_stops_on_sigint(
+        tmp_path: Path, publisher: Publisher) -> None:
+    bag_dir = tmp_path / "bag"
+    publisher.publish_settings()  # latched before the recorder exists: transient_local
+    with recorder_process(tmp_path, f"output_dir:={bag_dir}") as proc:
+        publisher.wait_for_recorder(proc, bag_dir)
+        publisher.publish_burst(2000)
+        wait_until(lambda: metadata_count(bag_dir) == 2002, DRAIN_TIMEOUT_S,
+                   "metadata.yaml to count 2000 samples + 2 settings", proc)
+        stop(proc, signal.SIGINT, tmp_path)
+    by_topic = check_complete_bag(bag_dir, 2000)
+    assert [json.loads(m.data) for m in by_topic[CONTROLLER_SETTINGS]] == [CONTROLLER_JSON]
+    assert [json.loads(m.data) for m in by_topic[PLANT_SETTINGS]] == [PLANT_JSON]
+    custom = read_metadata(bag_dir).custom_data
+    assert custom["controller.law"] == "optimal_reaching"
+    assert json.loads(custom["controller.gains"]) == {"k1": 1.5, "k2": 40.0}
+    assert custom["controller.tau_s"] == "0.001"
+    assert custom["controller.derivative"] == "levant"
+    assert custom["plant.parameters_file"] == "plant_table1.yaml"
+    assert custom["plant.mode"] == "lockstep"
+    import ehs_ros
+    assert custom["ehs_ros.version"] == ehs_ros.__version__
+    # offered QoS as the publishers offered it; publish_time is the header stamp
+    topic = next(t.topic_metadata for t in read_metadata(bag_dir).topics_with_message_count
+                 if t.topic_metadata.name == CONTROLLER_SETTINGS)
+    assert [q.durability for q in topic.offered_qos_profiles] == ["transient_local"]
+    assert topic.type_description_hash.startswith("RIHS01_")
+    with (bag_dir / "bag_0.mcap").open("rb") as stream:
+        samples = [m for _s, c, m in make_reader(stream).iter_messages() if c.topic == JS_TOPIC]
+    assert all(m.publish_time == header_stamp_ns(m.data) for m in samples)
+    assert all(0 <= m.log_time - m.publish_time < 10_000_000_000 for m in samples)
+    assert "wrote 2002 messages" in log_of(tmp_path)
+
+
+def test_sigterm_finalizes_the_bag(tmp_path: Path, publisher: Publisher) -> None:
+    bag_dir = tmp_path / "term"
+    with recorder_process(tmp_path, f"output_dir:={bag_dir}", "executor:=single_threaded") as proc:
+        publisher.publish_settings()
+        publisher.wait_for_recorder(proc, bag_dir)
+        publisher.publish_burst(500)
+        wait_until(lambda: metadata_count(bag_dir) == 502, DRAIN_TIMEOUT_S,
+                   "metadata.yaml to count 502 messages", proc)
+        stop(proc, signal.SIGTERM, tmp_path)
+    check_complete_bag(bag_dir, 500)
+    assert read_metadata(bag_dir).custom_data["controller.law"] == "optimal_reaching"
+
+
+def test_split_by_size_produces_several_files_holding_every_message(
+        tmp_path: Path, publisher: Publisher) -> None:
+    bag_dir = tmp_path / "split"
+    with recorder_process(tmp_path, f"output_dir:={bag_dir}", "max_bag_size_bytes:=20000",
+                          f"topics:=['{JS_TOPIC}']") as proc:
+        publisher.wait_for_recorder(proc, bag_dir, (JS_TOPIC,))
+        publisher.publish_burst(2000)
+        wait_until(lambda: metadata_count(bag_dir) == 2000, DRAIN_TIMEOUT_S,
+                   "metadata.yaml to count 2000 samples", proc)
+        stop(proc, signal.SIGINT, tmp_path)
+    check_complete_bag(bag_dir, 2000)
+    metadata = read_metadata(bag_dir)
+    assert len(metadata.files) >= 5
+    assert all(f.message_count > 0 for f in metadata.files)
+    assert [t.topic_metadata.name for t in metadata.topics_with_message_count] == [JS_TOPIC]
+
+
+def test_sigkill_keeps_all_but_the_last_second_and_repair_makes_it_readable(
+        tmp_path: Path, publisher: Publisher) -> None:
+    bag_dir = tmp_path / "killed"
+    stamps: list[int] = []
+    with recorder_process(tmp_path, f"output_dir:={bag_dir}") as proc:
+        publisher.publish_settings()
+        publisher.wait_for_recorder(proc, bag_dir)
+        start = time.monotonic()
+        seq = 0
+        killed_at = 0
+        while time.monotonic() - start < 4.0:  # ~1 kHz; SIGKILL at 3 s while still publishing
+            stamps.append(publisher.publish_joint_state(seq))
+            seq += 1
+            if not killed_at and time.monotonic() - start >= 3.0:
+                killed_at = time.time_ns()
+                proc.send_signal(signal.SIGKILL)
+            time.sleep(0.001)
+        assert proc.wait(timeout=EXIT_TIMEOUT_S) == -signal.SIGKILL
+    stale = read_metadata(bag_dir)  # a killed recording still has metadata.yaml
+    files = [bag_dir / f.path for f in stale.files]
+    # the mcap reader reads each file up to its last complete chunk
+    recovered = []
+    for path in files:
+        channels: dict[int, str] = {}
+        with path.open("rb") as stream:
+            try:
+                for record in StreamReader(stream, validate_crcs=True).records:
+                    if isinstance(record, Channel):
+                        channels[record.id] = record.topic
+                    elif isinstance(record, Message) and channels[record.channel_id] == JS_TOPIC:
+                        recovered.append(TS.deserialize_cdr(record.data, JS_TYPE))
+            except Exception:  # noqa: BLE001 - the cut end of the killed file
+                pass
+    seqs = [m.position[0] for m in recovered]
+    assert seqs == [float(s) for s in range(len(seqs))], "not a gap-free prefix"
+    published_before_kill = sum(1 for s in stamps if s <= killed_at)
+    older_than_1s = sum(1 for s in stamps if s <= killed_at - 1_000_000_000)
+    assert older_than_1s <= len(seqs) <= published_before_kill + 50  # lost <= the last ~1 s
+    assert stale.message_count <= len(seqs) + 2  # + the two settings strings
+    assert stale.message_count >= sum(1 for s in stamps if s <= killed_at - 2_000_000_000)
+
+    report = repair_bag(bag_dir)
+    assert not report.files[-1].intact
+    by_topic, counts, total = read_bag(bag_dir)
+    assert [m.position[0] for m in by_topic[JS_TOPIC]] == seqs
+    repaired = read_metadata(bag_dir)
+    assert {t.topic_metadata.name: t.message_count
+            for t in repaired.topics_with_message_count if t.message_count} == counts
+    assert repaired.message_count == total == len(seqs) + 2
+    assert repaired.custom_data["plant.parameters_file"] == "plant_table1.yaml"
+
+
+def test_invalid_parameter_exits_with_an_error_naming_it(tmp_path: Path, domain_id: int) -> None:
+    with recorder_process(tmp_path, f"output_dir:={tmp_path / 'x'}",
+                          "max_bag_size_bytes:=100") as proc:
+        code = proc.wait(timeout=EXIT_TIMEOUT_S)
+    assert code == 2
+    assert "max_bytes=100" in log_of(tmp_path) and ">= 1024" in log_of(tmp_path)
+    assert not (tmp_path / "x").exists()
