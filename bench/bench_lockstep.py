@@ -2,8 +2,8 @@
 """Lockstep closed loop across processes: steps per wall-clock second.
 
 Starts the controller (lockstep) and the plant (lockstep, duration_s, exit_when_done) as two
-processes on a private ROS domain (one with no other node on it), for each executor kind asked for, ``--repeats`` times,
-and reads the plant's own measurement from its 'done' log line (wall time from publishing
+processes on a private ROS domain and topic prefix, for each executor kind asked for,
+``--repeats`` times, and reads the plant's own measurement from its 'done' log line (wall time from publishing
 sample 0 to publishing the last sample, so process start-up and numba loading are
 excluded). Reports the median and range of steps/s. Target >= 2,000, goal 5,000.
 
@@ -25,7 +25,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ehs_ros.nodes._harness import Listener, NodeProcess  # noqa: E402
+from ehs_ros.nodes._harness import Listener  # noqa: E402
 
 DONE = re.compile(r"done: t = (\S+) s after (\d+) steps .* in ([0-9.]+) s wall \((\d+) steps/s\)")
 
@@ -36,13 +36,12 @@ def run_once(executor: str, law: str, source: str, tau_s: float, duration_s: flo
     plant_params = {"tau_s": tau_s, "duration_s": duration_s, "exit_when_done": True, "executor": executor,
                     "wait_for_subscribers": 2 if listen else 1}
     listener = Listener(topics=("joint_state", "diagnostics") if listen else ())
-    domain = listener.domain_id
-    controller = NodeProcess("controller", controller_params, domain).start()
+    controller = listener.node_process("controller", controller_params).start()
     plant = None
     try:
         if not controller.wait_for_output("lockstep controller", timeout_s):
             raise RuntimeError(f"controller did not start:\n{controller.output()}")
-        plant = NodeProcess("plant", plant_params, domain).start()
+        plant = listener.node_process("plant", plant_params).start()
         plant.wait(timeout=timeout_s)
         match = DONE.search(plant.output())
         if plant.returncode != 0 or match is None:

@@ -1,9 +1,9 @@
 #!/usr/bin/env python3
 """Real-time loop at 1 kHz across processes: timer jitter, sensor-to-command latency, misses.
 
-Starts the controller and the plant in ``mode: realtime`` on a private ROS domain, runs for
-``--duration`` seconds (default 60), and listens from this process to the controller's
-diagnostics and commands and to the plant's joint states. For each timing variant asked
+Starts the controller and the plant in ``mode: realtime`` on a private ROS domain and topic
+prefix, runs for ``--duration`` seconds (default 60), and listens from this process to the
+controller's diagnostics and commands and to the plant's joint states. For each timing variant asked
 for (``thread``: absolute-deadline thread phase-locked to the plant's samples; ``ros_timer``:
 an rclpy timer) and each SCHED_FIFO priority (0 = normal scheduling) it reports
 
@@ -35,7 +35,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from ehs_ros.nodes._harness import Listener, NodeProcess  # noqa: E402
+from ehs_ros.nodes._harness import Listener  # noqa: E402
 from ehs_ros.nodes.controller import ALIGN_SAMPLES, DIAGNOSTIC_FIELDS  # noqa: E402
 
 COL = {name: i for i, name in enumerate(DIAGNOSTIC_FIELDS)}
@@ -60,17 +60,16 @@ def run_once(timing: str, priority: int, duration_s: float, rate_hz: float, exec
               "executor": executor}
     load_before = os.getloadavg()[0]
     with Listener(topics=("joint_state", "valve_voltage", "diagnostics")) as listener:
-        domain = listener.domain_id
         phase = {} if phase_fraction is None else {"phase_fraction": phase_fraction}
-        controller = NodeProcess("controller", {**common, **phase}, domain).start()
+        controller = listener.node_process("controller", {**common, **phase}).start()
         plant = None
         try:
             if not controller.wait_for_output("realtime controller", start_timeout_s):
                 raise RuntimeError(f"controller did not start:\n{controller.output()}")
             listener.wait_until(lambda: listener.matched("diagnostics") >= 1, 30.0)
             time.sleep(0.3)
-            plant = NodeProcess("plant", {**common, "duration_s": duration_s, "exit_when_done": True,
-                                          "wait_for_subscribers": 2}, domain).start()
+            plant = listener.node_process("plant", {**common, "duration_s": duration_s, "exit_when_done": True,
+                                                    "wait_for_subscribers": 2}).start()
             plant.wait(timeout=start_timeout_s + duration_s + 30.0)
             time.sleep(0.3)
         finally:

@@ -1,7 +1,8 @@
 """The plant and controller nodes as separate processes, talking over DDS.
 
 Each test runs on its own ROS domain (a random one, 1-100, on which the listener sees no other
-node) with discovery limited to this machine;
+node) with discovery limited to this machine, and inside a private namespace and topic prefix
+(``Listener.node_process``), so a concurrent run on the same domain cannot interfere;
 the nodes are ``python -m ehs_ros.nodes.<name> --ros-args -p ...`` subprocesses, the test
 process listens through :class:`ehs_ros.nodes._harness.Listener`. Every wait has a timeout
 and every subprocess is stopped (SIGINT, then SIGKILL) in ``finally``.
@@ -45,7 +46,7 @@ def _offline(scenario, tau_s: float, source: str, duration_s: float, law: str = 
 
 
 def _start_controller(stack: ExitStack, listener: Listener, params: dict) -> NodeProcess:
-    controller = stack.enter_context(NodeProcess("controller", params, listener.domain_id))
+    controller = stack.enter_context(listener.node_process("controller", params))
     assert controller.wait_for_output("controller at", START_TIMEOUT_S), controller.output()
     assert listener.wait_until(lambda: listener.matched("diagnostics") >= 1, 30.0), "diagnostics not discovered"
     time.sleep(0.3)             # let the controller's writers match the listener's readers too
@@ -56,10 +57,9 @@ def _run_lockstep(scenario, tau_s: float, source: str, duration_s: float):
     n_samples = int(round(duration_s / tau_s)) + 1
     with ExitStack() as stack:
         listener = stack.enter_context(Listener())
-        domain = listener.domain_id
         controller = _start_controller(stack, listener, _scenario2_controller(scenario, tau_s, source))
-        plant = stack.enter_context(NodeProcess("plant", {
-            "tau_s": tau_s, "duration_s": duration_s, "exit_when_done": True, "wait_for_subscribers": 2}, domain))
+        plant = stack.enter_context(listener.node_process("plant", {
+            "tau_s": tau_s, "duration_s": duration_s, "exit_when_done": True, "wait_for_subscribers": 2}))
         assert plant.wait(timeout=START_TIMEOUT_S + n_samples / 200.0) == 0, plant.output()
         assert "done: t = " in plant.output()
         assert listener.wait_until(lambda: listener.count("diagnostics") >= n_samples, 30.0), (
@@ -186,10 +186,9 @@ def test_run_time_parameters_refuse_bad_values_and_switch_laws_safely():
     u_max = 40.0
     with ExitStack() as stack:
         listener = stack.enter_context(Listener())
-        domain = listener.domain_id
         controller = _start_controller(stack, listener, {"law": "levant", "u_max_V": u_max,
                                                           "reference.offset_m": 0.02})
-        plant = stack.enter_context(NodeProcess("plant", {"wait_for_subscribers": 2}, domain))
+        plant = stack.enter_context(listener.node_process("plant", {"wait_for_subscribers": 2}))
         assert listener.wait_until(lambda: listener.count("diagnostics") > 200, START_TIMEOUT_S), plant.output()
         client = AsyncParameterClient(listener.node, "controller")
         assert client.wait_for_services(timeout_sec=20.0)
@@ -239,10 +238,9 @@ def test_real_time_loop_at_1khz_reports_jitter_and_latency_and_goes_neutral_with
     tau = 1e-3
     with ExitStack() as stack:
         listener = stack.enter_context(Listener())
-        domain = listener.domain_id
         controller = _start_controller(stack, listener, {"mode": "realtime", "reference.offset_m": 0.0})
-        plant = stack.enter_context(NodeProcess("plant", {"mode": "realtime", "wait_for_subscribers": 2,
-                                                          "command_timeout_s": 0.05}, domain))
+        plant = stack.enter_context(listener.node_process("plant", {"mode": "realtime", "wait_for_subscribers": 2,
+                                                                    "command_timeout_s": 0.05}))
         assert listener.wait_until(lambda: listener.count("diagnostics") > 3000, START_TIMEOUT_S + 20), (
             plant.output(), controller.output())
         assert controller.stop() == 0

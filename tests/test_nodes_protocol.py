@@ -3,7 +3,8 @@
 The lockstep contract: the plant answers only the command stamped with its current sample,
 re-sends an unanswered sample, and goes neutral on a non-finite command; the controller
 answers every stamp once (a repeated stamp gets the same command again, without a second
-control step), ignores older stamps, and starts over when the plant does (stamp 0). Each test runs on its own ROS domain (a random one with no other node on it).
+control step), ignores older stamps, and starts over when the plant does (stamp 0). Each test
+runs on its own ROS domain and topic prefix (see tests/test_nodes_loop.py).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from ehs_ros.backends import BackendConfig
 from ehs_ros.backends.sim import SimBackend
 from ehs_ros.control import Controller, ControllerSettings
 from ehs_ros.model import N_MEASUREMENTS, PlantParameters
-from ehs_ros.nodes._harness import Listener, NodeProcess
+from ehs_ros.nodes._harness import Listener
 from ehs_ros.nodes._params import set_stamp
 from ehs_ros.nodes.controller import DIAGNOSTIC_FIELDS
 
@@ -40,9 +41,8 @@ def _command(stamp_ns: int, u: float):
 def test_lockstep_plant_waits_for_its_stamp_resends_and_goes_neutral_on_nan():
     with ExitStack() as stack:
         listener = stack.enter_context(Listener(topics=("joint_state", "plant_settings")))
-        domain = listener.domain_id
         valve = listener.publisher("valve_voltage")
-        plant = stack.enter_context(NodeProcess("plant", {"lockstep_resend_s": 0.3}, domain))
+        plant = stack.enter_context(listener.node_process("plant", {"lockstep_resend_s": 0.3}))
         joints = listener.rows["joint_state"]
         assert listener.wait_until(lambda: len(joints) >= 1, START_TIMEOUT_S), plant.output()
         assert joints[0][0] == 0
@@ -79,9 +79,8 @@ def test_lockstep_controller_answers_each_stamp_once_and_starts_over_at_stamp_0(
     measurement = (0.004, -0.01, 5.1e6, 9.2e6, 120.0)          # y, y_dot, P1, P2, F_net
     with ExitStack() as stack:
         listener = stack.enter_context(Listener(topics=("valve_voltage", "diagnostics")))
-        domain = listener.domain_id
         joint_pub = listener.publisher("joint_state")
-        controller = stack.enter_context(NodeProcess("controller", {"law": "optimal_reaching"}, domain))
+        controller = stack.enter_context(listener.node_process("controller", {"law": "optimal_reaching"}))
         assert controller.wait_for_output("controller at", START_TIMEOUT_S), controller.output()
         assert listener.wait_until(lambda: joint_pub.get_subscription_count() >= 1
                                    and listener.matched("valve_voltage") >= 1, 30.0)
@@ -125,11 +124,10 @@ def test_the_default_loop_tracks_with_only_the_law_given():
     ``-p law:=optimal_reaching``: scenario 1's reference is tracked from the start."""
     with ExitStack() as stack:
         listener = stack.enter_context(Listener(topics=("diagnostics", "controller_settings")))
-        domain = listener.domain_id
-        controller = stack.enter_context(NodeProcess("controller", {"law": "optimal_reaching"}, domain))
+        controller = stack.enter_context(listener.node_process("controller", {"law": "optimal_reaching"}))
         assert controller.wait_for_output("controller at", START_TIMEOUT_S), controller.output()
         assert listener.wait_until(lambda: listener.matched("diagnostics") >= 1, 30.0)
-        plant = stack.enter_context(NodeProcess("plant", {}, domain))
+        plant = stack.enter_context(listener.node_process("plant", {}))
         assert listener.wait_until(lambda: listener.count("diagnostics") >= 3000, START_TIMEOUT_S), plant.output()
         diag = listener.array("diagnostics")[:3000]
         settings = json.loads(listener.settings["controller_settings"])

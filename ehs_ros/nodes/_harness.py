@@ -5,6 +5,9 @@
   then SIGKILL after a timeout); its combined output is kept in a temporary file.
 - :class:`Listener` is an rclpy node in the calling process, in its own rclpy context on the
   same domain, spun by a background thread; it records the loop's topics as they arrive.
+  ``listener.node_process(node, parameters)`` starts a node on the listener's domain and
+  inside its private prefix (:func:`isolation_args`), so that another run that happens to
+  pick the same domain neither sees nor disturbs this one.
 
 Not used by the nodes themselves.
 """
@@ -49,6 +52,17 @@ def node_command(node: str, parameters: Mapping[str, Any] | None = None,
     for name, value in (parameters or {}).items():
         args += ["-p", f"{name}:={format_parameter(value)}"]
     return args + list(extra_ros_args)
+
+
+def isolation_args(prefix: str) -> list[str]:
+    """ROS arguments that put a node in namespace /prefix and every topic of topics.yaml
+    under /prefix (the contract's absolute names, remapped)."""
+    from .. import topics
+
+    args = ["-r", f"__ns:=/{prefix}"]
+    for spec in topics.load_config().topics.values():
+        args += ["-r", f"{spec.name}:=/{prefix}{spec.name}"]
+    return args
 
 
 def node_environment(domain_id: int) -> dict[str, str]:
@@ -143,6 +157,8 @@ class Listener:
 
         from . import _realtime
 
+        self.prefix = f"ehs_{os.getpid()}_{random.SystemRandom().randrange(16 ** 6):06x}"
+
         for _ in range(self.DOMAIN_TRIES if domain_id is None else 1):
             self.domain_id = random_domain_id() if domain_id is None else domain_id
             self._init_context(name)
@@ -172,13 +188,23 @@ class Listener:
         self.context = Context()
         rclpy.init(context=self.context, domain_id=self.domain_id,
                    signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
-        self.node = rclpy.create_node(name, context=self.context)
+        self.node = rclpy.create_node(name, namespace=f"/{self.prefix}", context=self.context)
 
     def _foreign_nodes(self) -> list[str]:
         """Names of other nodes on this domain, after a discovery wait."""
         time.sleep(self.DISCOVERY_WAIT_S)
-        own = self.node.get_name()
-        return [n for n, _ in self.node.get_node_names_and_namespaces() if n != own]
+        own = (self.node.get_name(), self.node.get_namespace())
+        return [f"{ns}/{n}" for n, ns in self.node.get_node_names_and_namespaces() if (n, ns) != own]
+
+    def topic_name(self, key: str) -> str:
+        """The name of topic ``key`` inside this listener's prefix."""
+        from .. import topics
+
+        return f"/{self.prefix}{topics.topic(key).name}"
+
+    def node_process(self, node: str, parameters: Mapping[str, Any] | None = None) -> NodeProcess:
+        """A (not yet started) node process on this domain, inside this listener's prefix."""
+        return NodeProcess(node, parameters, self.domain_id, extra_ros_args=isolation_args(self.prefix))
 
     RAW = ("joint_state", "valve_voltage")        # read from the CDR bytes (cheaper at 1 kHz)
 
@@ -188,7 +214,8 @@ class Listener:
         spec = topics.topic(key)
         cls = topics.message_class(spec.type)
         callback = getattr(self, f"_on_{key}")
-        return self.node.create_subscription(cls, spec.name, callback, topics.topic_qos(key), raw=key in self.RAW)
+        return self.node.create_subscription(cls, self.topic_name(key), callback, topics.topic_qos(key),
+                                             raw=key in self.RAW)
 
     # ------------------------------------------------------------------ callbacks
     def _on_joint_state(self, data: bytes) -> None:   # (stamp_ns, y, y_dot, F_net, receive wall time ns)
@@ -233,7 +260,8 @@ class Listener:
         from .. import topics
 
         spec = topics.topic(key)
-        return self.node.create_publisher(topics.message_class(spec.type), spec.name, topics.topic_qos(key))
+        return self.node.create_publisher(topics.message_class(spec.type), self.topic_name(key),
+                                          topics.topic_qos(key))
 
     def matched(self, key: str) -> int:
         """Publishers matched with our subscription of ``key``."""
