@@ -25,7 +25,8 @@ def convergence_time(t: np.ndarray, e: np.ndarray, tolerance: float = DEFAULT_CO
                      t_from: float = 0.0) -> float:
     """Earliest sample time >= t_from after which |e| stays below ``tolerance`` to the end.
 
-    Returns t_from if |e| < tolerance throughout, ``math.inf`` if the last sample is not below.
+    Returns t_from if |e| < tolerance throughout, ``math.inf`` if the last sample is not below
+    or only the last sample is (a dip at the end of the record is not convergence).
     """
     if tolerance <= 0.0:
         raise ValueError(f"convergence tolerance={tolerance!r} m: must be > 0")
@@ -39,6 +40,8 @@ def convergence_time(t: np.ndarray, e: np.ndarray, tolerance: float = DEFAULT_CO
     idx = np.flatnonzero(outside)
     if idx.size == 0:
         return float(tw[0])
+    if idx[-1] + 1 == tw.size - 1:
+        return math.inf
     return float(tw[idx[-1] + 1])
 
 

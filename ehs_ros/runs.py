@@ -32,7 +32,7 @@ class RecordedRun:
 
     bag_dir: Path
     diagnostics: dict[str, np.ndarray]          # field name -> column (controller diagnostics)
-    joint_state: dict[str, np.ndarray]          # stamp_s, y_m, y_dot_m_per_s, net_force_N
+    joint_state: dict[str, np.ndarray]          # stamp_s, y_m, y_dot_m_per_s, net_force_N, received_s
     valve_voltage: dict[str, np.ndarray]        # stamp_s, u_V
     controller_settings: dict[str, Any] = field(default_factory=dict)
     plant_settings: dict[str, Any] = field(default_factory=dict)
@@ -55,6 +55,11 @@ class RecordedRun:
         out = summarize(d["t_s"], d["e_m"], d["u_V"], d["e_ddot_m_per_s2"], window_start_s=window_start_s,
                         tolerance_m=tolerance_m, tau_s=self.tau_s, activation_s=self.activation_delay_s)
         out["samples"] = int(d["t_s"].size)
+        received = self.joint_state["received_s"]
+        if received.size > 1:
+            # Wall time the loop took, from the recorder's receive times of the first and last sample.
+            out["loop_wall_time_s"] = float(received.max() - received.min())
+            out["samples_per_s_wall"] = (received.size - 1) / out["loop_wall_time_s"]
         for name in ("period_s", "latency_s", "compute_s"):
             column = d.get(name)
             if column is not None and column.size:
@@ -76,14 +81,14 @@ def _storage_files(bag_dir: Path) -> list[Path]:
     return files
 
 
-def _messages(files: list[Path], wanted: set[str]) -> Iterator[tuple[str, bytes]]:
+def _messages(files: list[Path], wanted: set[str]) -> Iterator[tuple[str, bytes, int]]:
     from mcap.reader import make_reader
 
     for path in files:
         with path.open("rb") as stream:
             reader = make_reader(stream)
             for _schema, channel, message in reader.iter_messages(topics=sorted(wanted), log_time_order=False):
-                yield channel.topic, message.data
+                yield channel.topic, message.data, message.log_time
 
 
 def read_run(bag_dir: str | Path) -> RecordedRun:
@@ -99,7 +104,7 @@ def read_run(bag_dir: str | Path) -> RecordedRun:
     rows: dict[str, list] = {k: [] for k in keys}
     labels: list[str] | None = None
     settings: dict[str, dict[str, Any]] = {}
-    for topic_name, data in _messages(_storage_files(bag_dir), set(by_name)):
+    for topic_name, data, log_time_ns in _messages(_storage_files(bag_dir), set(by_name)):
         key = by_name[topic_name]
         msg = deserialize_message(data, classes[key])
         if key == "diagnostics":
@@ -108,7 +113,8 @@ def read_run(bag_dir: str | Path) -> RecordedRun:
             rows[key].append(tuple(msg.data))
         elif key == "joint_state":
             s = msg.header.stamp
-            rows[key].append((s.sec + s.nanosec * 1e-9, msg.position[0], msg.velocity[0], msg.effort[0]))
+            rows[key].append((s.sec + s.nanosec * 1e-9, msg.position[0], msg.velocity[0], msg.effort[0],
+                              log_time_ns * 1e-9))
         elif key == "valve_voltage":
             s = msg.header.stamp
             rows[key].append((s.sec + s.nanosec * 1e-9, msg.effort[0]))
@@ -129,7 +135,7 @@ def read_run(bag_dir: str | Path) -> RecordedRun:
     return RecordedRun(
         bag_dir=bag_dir,
         diagnostics=columns("diagnostics", labels or ["t_s"]),
-        joint_state=columns("joint_state", ["stamp_s", "y_m", "y_dot_m_per_s", "net_force_N"]),
+        joint_state=columns("joint_state", ["stamp_s", "y_m", "y_dot_m_per_s", "net_force_N", "received_s"]),
         valve_voltage=columns("valve_voltage", ["stamp_s", "u_V"]),
         controller_settings=settings.get("controller_settings", {}),
         plant_settings=settings.get("plant_settings", {}),

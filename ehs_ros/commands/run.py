@@ -29,6 +29,7 @@ HELP = ("closed loop over ROS 2: plant (sim), controller and recorder processes 
 MODES = ("lockstep", "realtime")
 SOURCES = ("ideal", "model", "differentiator")
 STOP_TIMEOUT_S = 15.0
+STARTUP_TIMEOUT_S = 60.0
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -70,6 +71,21 @@ class _Node:
 
     def running(self) -> bool:
         return self.process.poll() is None
+
+    def wait_for_log(self, text: str, timeout: float, cancelled: Any = lambda: False) -> bool:
+        """True once ``text`` is in the node's log; False if it exits, ``cancelled()`` or
+        ``timeout`` s pass."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not cancelled():
+            try:
+                if text in self.log_path.read_text(errors="replace"):
+                    return True
+            except OSError:
+                pass
+            if not self.running():
+                return False
+            time.sleep(0.05)
+        return False
 
     def stop(self, timeout: float = STOP_TIMEOUT_S) -> int:
         """SIGINT, then SIGTERM, then SIGKILL; the exit code."""
@@ -135,13 +151,21 @@ def run(args: argparse.Namespace) -> int:
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     start = time.monotonic()
     try:
-        nodes.append(_Node("recorder", {"output_dir": str(bag_dir)}, domain, log_dir))
-        nodes.append(_Node("controller", controller_params, domain, log_dir))
-        nodes.append(_Node("plant", plant_params, domain, log_dir))
-        recorder, controller, plant = nodes
+        # Start in order, each once it is up, so that by the time the plant (which waits for
+        # the controller's and the recorder's subscriptions) publishes sample 0 the recorder
+        # has long discovered the controller's publishers too: the bag gets every sample.
         failed = None
-        while plant.running() and not interrupted:
-            for node in (recorder, controller):
+        for name, params, ready in (("recorder", {"output_dir": str(bag_dir)}, "recording"),
+                                    ("controller", controller_params, "controller at"),
+                                    ("plant", plant_params, None)):
+            node = _Node(name, params, domain, log_dir)
+            nodes.append(node)
+            if ready is not None and not node.wait_for_log(ready, STARTUP_TIMEOUT_S, lambda: interrupted):
+                if interrupted:
+                    break
+                raise ConfigError(f"{name} did not start within {STARTUP_TIMEOUT_S:g} s:\n{node.tail()}")
+        while not interrupted and nodes[-1].running():
+            for node in nodes[:-1]:
                 if not node.running():
                     failed = node
             if failed is not None or time.monotonic() - start > timeout:
@@ -171,7 +195,6 @@ def run(args: argparse.Namespace) -> int:
     recorded = read_run(bag_dir)
     metrics = recorded.metrics(window_start_s=scenario.metrics_window_start_s, tolerance_m=args.tolerance)
     metrics.update({"law": args.law, "scenario": scenario.id, "mode": args.mode, "wall_time_s": wall,
-                    "steps_per_s_wall": metrics["samples"] / wall if wall > 0 else None,
                     "bag": str(bag_dir), "message_counts": recorded.message_counts})
     _print_metrics(metrics)
     if not args.no_figure:
@@ -191,8 +214,9 @@ def _print_metrics(m: dict[str, Any]) -> None:
 
     rows = [
         ("samples recorded", m["samples"]),
-        ("wall time [s]", m["wall_time_s"]),
-        ("control steps per second (wall)", m["steps_per_s_wall"]),
+        ("wall time, start-up included [s]", m["wall_time_s"]),
+        ("loop wall time, first to last sample [s]", m.get("loop_wall_time_s")),
+        ("samples per second (wall)", m.get("samples_per_s_wall")),
         (f"mean |e| for t >= {m['window_start_s']:g} s [m]", m["mean_abs_error_m"]),
         ("RMS e [m]", m["rms_error_m"]),
         (f"convergence time (|e| < {m['convergence_tolerance_m']:g} m) [s]", m["convergence_time_s"]),
