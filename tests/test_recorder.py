@@ -30,7 +30,7 @@ from rosbags.typesys import Stores, get_typestore
 from ehs_ros import topics
 from ehs_ros.bag import BagFormatError, header_stamp_ns, read_metadata, repair_bag
 
-pytestmark = [pytest.mark.ros, pytest.mark.slow]
+pytestmark = [pytest.mark.ros, pytest.mark.slow, pytest.mark.timeout(180)]
 
 ROOT = Path(__file__).resolve().parents[1]
 TS = get_typestore(Stores.ROS2_JAZZY)
@@ -45,16 +45,23 @@ _DOMAINS = random.sample(range(1, 101), 100)  # distinct per test of this module
 DISCOVERY_TIMEOUT_S = 30.0
 DRAIN_TIMEOUT_S = 30.0
 EXIT_TIMEOUT_S = 30.0
+RUN_ID = f"{os.getpid()}_{random.randrange(100_000)}"  # other runs of these tests may share a domain
+PUBLISHER_NODE = f"test_publisher_{RUN_ID}"
+RECORDER_NODE = f"recorder_{RUN_ID}"
+PRIVACY_PROBE_S = 0.7  # long enough for localhost participant discovery to show a stranger
 
 
 def wait_until(condition: Callable[[], bool], timeout_s: float, what: str,
-               alive: subprocess.Popen | None = None) -> None:
+               alive: subprocess.Popen | None = None,
+               state: Callable[[], object] | None = None) -> None:
     deadline = time.monotonic() + timeout_s
     while not condition():
+        seen = f" (last seen: {state()!r})" if state is not None else ""
         if alive is not None and alive.poll() is not None:
-            raise AssertionError(f"recorder exited with {alive.returncode} while waiting: {what}")
+            raise AssertionError(
+                f"recorder exited with {alive.returncode} while waiting for {what}{seen}")
         if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}{seen}")
         time.sleep(0.02)
 
 
@@ -78,7 +85,7 @@ class Publisher:
         self._rclpy = rclpy
         self.context = rclpy.Context()
         rclpy.init(context=self.context, domain_id=domain)
-        self.node = rclpy.create_node("test_publisher", context=self.context)
+        self.node = rclpy.create_node(PUBLISHER_NODE, context=self.context)
         self.joint_state = self.node.create_publisher(
             JointState, JS_TOPIC, topics.topic_qos("joint_state"))
         self.settings = {
@@ -103,7 +110,9 @@ class Publisher:
         wait_until(lambda: all(p.get_subscription_count() >= 1 for p in publishers),
                    DISCOVERY_TIMEOUT_S, "the recorder's subscriptions", recorder)
         wait_until(lambda: set(names) <= registered_topics(bag_dir), DISCOVERY_TIMEOUT_S,
-                   f"metadata.yaml to list {names}", recorder)
+                   f"metadata.yaml to list {names}", recorder,
+                   lambda: sorted(registered_topics(bag_dir)))
+        self.assert_private_domain()
 
     def publish_joint_state(self, seq: int) -> int:
         """Publish sample ``seq`` stamped with the wall clock; returns the stamp (ns)."""
@@ -123,14 +132,33 @@ class Publisher:
             if seq % per_ms == per_ms - 1:
                 time.sleep(0.001)
 
+    def assert_private_domain(self) -> None:
+        """Exact counts need a domain of our own: fail clearly if another process shares it."""
+        names = set(self.node.get_node_names())
+        assert names <= {PUBLISHER_NODE, RECORDER_NODE}, (
+            f"ROS domain {os.environ.get('ROS_DOMAIN_ID')} is shared with other nodes: "
+            f"{sorted(names)}; rerun (each test picks a random domain)")
+
     def close(self) -> None:
         self.node.destroy_node()
         self._rclpy.try_shutdown(context=self.context)
 
 
 @pytest.fixture
-def publisher(domain_id: int) -> Iterator[Publisher]:
-    pub = Publisher(domain_id)
+def publisher(domain_id: int, monkeypatch: pytest.MonkeyPatch) -> Iterator[Publisher]:
+    """Publishers in a domain nobody else uses: other test runs on this machine pick random
+    domains too, so a domain where a foreign node shows up within a moment is skipped."""
+    domain = domain_id
+    for _attempt in range(5):
+        pub = Publisher(domain)
+        deadline = time.monotonic() + PRIVACY_PROBE_S
+        while time.monotonic() < deadline and set(pub.node.get_node_names()) <= {PUBLISHER_NODE}:
+            time.sleep(0.05)
+        if set(pub.node.get_node_names()) <= {PUBLISHER_NODE}:
+            break
+        pub.close()
+        domain = _DOMAINS.pop()
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))  # the recorder process joins this one
     try:
         yield pub
     finally:
@@ -140,7 +168,8 @@ def publisher(domain_id: int) -> Iterator[Publisher]:
 @contextmanager
 def recorder_process(tmp_path: Path, *params: str) -> Iterator[subprocess.Popen]:
     """The recorder in its own process; killed at the end if a test left it running."""
-    args = [sys.executable, "-m", "ehs_ros.nodes.recorder", "--ros-args"]
+    args = [sys.executable, "-m", "ehs_ros.nodes.recorder", "--ros-args",
+            "-r", f"__node:={RECORDER_NODE}"]
     for param in params:
         args += ["-p", param]
     env = dict(os.environ, PYTHONPATH=os.pathsep.join(
@@ -166,6 +195,16 @@ def registered_topics(bag_dir: Path) -> set[str]:
         return {t.topic_metadata.name for t in read_metadata(bag_dir).topics_with_message_count}
     except BagFormatError:
         return set()
+
+
+def drained(bag_dir: Path, expected: int, proc: subprocess.Popen, publisher: Publisher) -> None:
+    """Wait until metadata.yaml counts ``expected`` messages (it is rewritten every second)."""
+    try:
+        wait_until(lambda: metadata_count(bag_dir) >= expected, DRAIN_TIMEOUT_S,
+                   f"metadata.yaml to count {expected} messages", proc,
+                   lambda: metadata_count(bag_dir))
+    finally:
+        publisher.assert_private_domain()
 
 
 def metadata_count(bag_dir: Path) -> int:
@@ -222,8 +261,7 @@ def test_records_every_message_and_the_settings_then_stops_on_sigint(
     with recorder_process(tmp_path, f"output_dir:={bag_dir}") as proc:
         publisher.wait_for_recorder(proc, bag_dir)
         publisher.publish_burst(2000)
-        wait_until(lambda: metadata_count(bag_dir) == 2002, DRAIN_TIMEOUT_S,
-                   "metadata.yaml to count 2000 samples + 2 settings", proc)
+        drained(bag_dir, 2002, proc, publisher)
         stop(proc, signal.SIGINT, tmp_path)
     by_topic = check_complete_bag(bag_dir, 2000)
     assert [json.loads(m.data) for m in by_topic[CONTROLLER_SETTINGS]] == [CONTROLLER_JSON]
@@ -255,8 +293,7 @@ def test_sigterm_finalizes_the_bag(tmp_path: Path, publisher: Publisher) -> None
         publisher.publish_settings()
         publisher.wait_for_recorder(proc, bag_dir)
         publisher.publish_burst(500)
-        wait_until(lambda: metadata_count(bag_dir) == 502, DRAIN_TIMEOUT_S,
-                   "metadata.yaml to count 502 messages", proc)
+        drained(bag_dir, 502, proc, publisher)
         stop(proc, signal.SIGTERM, tmp_path)
     check_complete_bag(bag_dir, 500)
     assert read_metadata(bag_dir).custom_data["controller.law"] == "optimal_reaching"
@@ -269,8 +306,7 @@ def test_split_by_size_produces_several_files_holding_every_message(
                           f"topics:=['{JS_TOPIC}']") as proc:
         publisher.wait_for_recorder(proc, bag_dir, (JS_TOPIC,))
         publisher.publish_burst(2000)
-        wait_until(lambda: metadata_count(bag_dir) == 2000, DRAIN_TIMEOUT_S,
-                   "metadata.yaml to count 2000 samples", proc)
+        drained(bag_dir, 2000, proc, publisher)
         stop(proc, signal.SIGINT, tmp_path)
     check_complete_bag(bag_dir, 2000)
     metadata = read_metadata(bag_dir)
@@ -338,3 +374,27 @@ def test_invalid_parameter_exits_with_an_error_naming_it(tmp_path: Path, domain_
     assert code == 2
     assert "max_bytes=100" in log_of(tmp_path) and ">= 1024" in log_of(tmp_path)
     assert not (tmp_path / "x").exists()
+
+
+def test_context_shutdown_closes_the_bag_like_rclpy_default_sigint(
+        tmp_path: Path, domain_id: int) -> None:
+    """Embedded in another program with rclpy's own signal handling, a SIGINT shuts the context
+    down; the recorder closes its bag from the context's on_shutdown callback."""
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from ehs_ros.nodes.recorder import Recorder
+
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=domain_id)
+    node = Recorder(context=context, parameter_overrides=[
+        Parameter("output_dir", value=str(tmp_path / "embedded"))])
+    try:
+        rclpy.shutdown(context=context)  # what rclpy's default SIGINT handler does
+        bag_file = tmp_path / "embedded" / "embedded_0.mcap"
+        with bag_file.open("rb") as stream:
+            assert make_reader(stream).get_summary() is not None  # closed: summary written
+        assert node.close().message_count == 0  # idempotent
+        assert read_metadata(tmp_path / "embedded").custom_data["ehs_ros.version"]
+    finally:
+        node.destroy_node()

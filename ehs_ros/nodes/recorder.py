@@ -437,10 +437,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     ``argv`` is the full argument vector like ``sys.argv`` (ROS arguments after --ros-args).
     """
     stop = _StopRequest()
-    previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    previous = {}
+    if threading.current_thread() is threading.main_thread():  # signals need the main thread
+        previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
     context = rclpy.Context()
-    rclpy.init(args=list(sys.argv if argv is None else argv), context=context,
-               signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        rclpy.init(args=list(sys.argv if argv is None else argv), context=context,
+                   signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # noqa: BLE001 - e.g. malformed --ros-args
+        print(f"[recorder] error: cannot initialize ROS: {exc}", file=sys.stderr, flush=True)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        return 2
     node: Recorder | None = None
     executor: Any = None
     status = 0
