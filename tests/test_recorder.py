@@ -398,3 +398,29 @@ def test_context_shutdown_closes_the_bag_like_rclpy_default_sigint(
         assert read_metadata(tmp_path / "embedded").custom_data["ehs_ros.version"]
     finally:
         node.destroy_node()
+
+
+def test_a_topic_outside_topics_yaml_is_recorded_once_its_publisher_appears(
+        tmp_path: Path, publisher: Publisher) -> None:
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+
+    bag_dir = tmp_path / "other"
+    chatter = publisher.node.create_publisher(String, "/other/chatter", QoSProfile(
+        depth=50, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE))
+    with recorder_process(tmp_path, f"output_dir:={bag_dir}", "topics:=['/other/chatter']",
+                          "discovery_period_s:=0.2") as proc:
+        wait_until(lambda: chatter.get_subscription_count() >= 1, DISCOVERY_TIMEOUT_S,
+                   "the recorder to subscribe to /other/chatter", proc)
+        wait_until(lambda: "/other/chatter" in registered_topics(bag_dir), DISCOVERY_TIMEOUT_S,
+                   "metadata.yaml to list /other/chatter", proc)
+        for i in range(30):
+            chatter.publish(String(data=f"hello {i}"))
+        drained(bag_dir, 30, proc, publisher)
+        stop(proc, signal.SIGINT, tmp_path)
+    by_topic, counts, total = read_bag(bag_dir)
+    assert [m.data for m in by_topic["/other/chatter"]] == [f"hello {i}" for i in range(30)]
+    assert counts == {"/other/chatter": 30} and total == 30
+    (topic,) = [t.topic_metadata for t in read_metadata(bag_dir).topics_with_message_count]
+    assert topic.type == "std_msgs/msg/String"
+    assert [q.reliability for q in topic.offered_qos_profiles] == ["reliable"]

@@ -371,9 +371,13 @@ class Recorder(Node):
                 continue
             self._pending.remove(name)
             type_ = offers[0].topic_type
+            try:
+                self._subscribe(_RecordedTopic(name, type_, adapted_qos(
+                    [info.qos_profile for info in offers if info.topic_type == type_]), None))
+            except contract.TopicsConfigError as exc:  # type not installed here
+                self.get_logger().error(f"cannot record {name}: {exc}")
+                continue
             self.get_logger().info(f"discovered {name} ({type_}); recording it")
-            self._subscribe(_RecordedTopic(name, type_, adapted_qos(
-                [info.qos_profile for info in offers if info.topic_type == type_]), None))
 
     # -- shutdown ------------------------------------------------------------------------------
 
