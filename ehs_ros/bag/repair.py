@@ -130,9 +130,11 @@ def _storage_files(bag_dir: Path, old: BagMetadata | None) -> list[Path]:
 
 
 def _is_complete(path: Path) -> bool:
+    """Footer, summary and statistics present (a file without statistics is rewritten)."""
     try:
         with path.open("rb") as stream:
-            return make_reader(stream).get_summary() is not None
+            summary = make_reader(stream).get_summary()
+            return summary is not None and summary.statistics is not None
     except _READ_ERRORS:
         return False
 

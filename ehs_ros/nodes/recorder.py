@@ -21,6 +21,9 @@ Parameters (all read once at start):
 ``executor`` (``events`` (default) or ``single_threaded``)
     rclpy.experimental.EventsExecutor is about 5x faster at taking messages than the default
     executor; ``single_threaded`` is the fallback.
+``queue_depth`` (int, default 0 = the depth of topics.yaml)
+    Deepens the keep_last subscription queues (depth is not part of QoS matching), for runs
+    whose publishers burst faster than the recorder takes messages.
 
 Messages are taken raw (``raw=True``), never deserialized: log_time is the receive time
 (``time.time_ns()``, or the node clock with ``use_sim_time``), publish_time is the header
