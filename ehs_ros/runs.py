@@ -156,7 +156,9 @@ def run_figure(run: RecordedRun, path: Path, title: str = "") -> Path:
     ax_y, ax_e, ax_u = fig.subplots(3, 1, sharex=True)
     js = run.joint_state
     ax_y.plot(t, d["y_d_m"] * 1e3, color="k", linewidth=1.0, label="reference y_d")
-    ax_y.plot(js["stamp_s"], js["y_m"] * 1e3, color="tab:blue", linewidth=0.8, label="piston y")
+    # Diagnostics time counts from the first sample; stamps are sim time (lockstep) or wall time.
+    t_js = js["stamp_s"] - (js["stamp_s"][0] if js["stamp_s"].size else 0.0)
+    ax_y.plot(t_js, js["y_m"] * 1e3, color="tab:blue", linewidth=0.8, label="piston y")
     ax_y.set_ylabel("position [mm]")
     ax_y.legend(loc="upper right")
     abs_e = np.abs(d["e_m"])

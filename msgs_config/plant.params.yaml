@@ -11,7 +11,7 @@ plant:
     duration_s: 0.0                     # run length [s]; 0 = forever. Lockstep: samples k = 0..round(duration/tau)
     wait_for_subscribers: 1             # joint_state subscribers to wait for before sample 0 (controller, + recorder)
     exit_when_done: false               # exit with code 0 once duration_s is reached
-    command_timeout_s: 0.1              # realtime: valve neutral (u = 0) after this long without a command; 0 = off
+    command_timeout_s: 0.02             # realtime: valve neutral (u = 0) from this long after the last command (a valve watchdog); 0 = off
     lockstep_resend_s: 0.5              # lockstep: publish the current sample again after this long unanswered
     timing: thread                      # realtime clock: thread (absolute deadlines, CLOCK_MONOTONIC) | ros_timer
     executor: events                    # rclpy executor: events (EventsExecutor) | single_threaded

@@ -43,7 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=None, help="bag directory (default bags/run-<law>-<time>)")
     p.add_argument("--json", type=Path, default=None, help="also write the metrics as JSON here")
     p.add_argument("--tolerance", type=float, default=1e-4, help="convergence tolerance on |e| [m]")
-    p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: random in 1..100)")
+    p.add_argument("--domain-id", type=int, default=None,
+                   help="ROS_DOMAIN_ID (default: a random one in 1..100 on which no other node is seen)")
     p.add_argument("--no-figure", action="store_true", help="skip the PNG")
     p.add_argument("--timeout", type=float, default=None,
                    help="give up after this many seconds of wall time (default: 10x the duration + 60 s)")
@@ -108,6 +109,30 @@ class _Node:
             return ""
 
 
+_PROBE = """
+import sys, time, rclpy
+from rclpy.context import Context
+ctx = Context()
+rclpy.init(context=ctx, domain_id=int(sys.argv[1]))
+node = rclpy.create_node("ehs_run_domain_probe", context=ctx)
+time.sleep(float(sys.argv[2]))
+print(len([n for n in node.get_node_names() if n != "ehs_run_domain_probe"]))
+"""
+
+
+def _free_domain(tries: int = 5, listen_s: float = 1.0) -> int:
+    """A random ROS domain on which no other node is seen (a separate process probes it, so
+    this process starts its nodes without DDS threads of its own)."""
+    domain = random_domain_id()
+    for _ in range(tries):
+        probe = subprocess.run([sys.executable, "-c", _PROBE, str(domain), str(listen_s)],
+                               env=node_environment(domain), capture_output=True, text=True, timeout=60)
+        if probe.returncode == 0 and probe.stdout.strip() == "0":
+            return domain
+        domain = random_domain_id()
+    return domain
+
+
 def _check(args: argparse.Namespace) -> None:
     get_law(args.law)
     if not (math.isfinite(args.rate) and args.rate > 0):
@@ -128,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--out {bag_dir}: already exists; give a new directory")
     log_dir = bag_dir.parent / f"{bag_dir.name}.logs"
     log_dir.mkdir(parents=True, exist_ok=True)
-    domain = args.domain_id if args.domain_id is not None else random_domain_id()
+    domain = args.domain_id if args.domain_id is not None else _free_domain()
     timeout = args.timeout if args.timeout is not None else 10.0 * duration + 60.0
     ref = scenario.reference
     common = {"mode": args.mode, "rate_hz": float(args.rate)}

@@ -85,7 +85,7 @@ class PlantNode:
                             "joint_state subscribers to wait for before the first sample", read_only=True)
         exit_when_done = declare(n, "exit_when_done", False, "exit (code 0) once duration_s is reached",
                                  read_only=True)
-        command_timeout = declare(n, "command_timeout_s", 0.1,
+        command_timeout = declare(n, "command_timeout_s", 0.02,
                                   "realtime: valve neutral after this long without a command [s]; 0 = off",
                                   read_only=True)
         resend = declare(n, "lockstep_resend_s", 0.5,
@@ -339,7 +339,9 @@ class PlantNode:
             last = self._last_command_mono
             timeout_ns = int(self.command_timeout_s * 1e9)
             if timeout_ns and last is not None and not self._stale and now - last > timeout_ns:
-                self.backend.neutral(t_ns)
+                # Like a valve-side watchdog: the held command acts until command_timeout_s
+                # after the last command, neutral from then on (also across a host stall).
+                self.backend.neutral(max(last + timeout_ns - self._t0_mono, 0))
                 self._stale = True
                 self.log.warning(f"no valve command for {(now - last) * 1e-9:.3f} s (> command_timeout_s = "
                                  f"{self.command_timeout_s:g} s): valve neutral (u = 0 V)")
