@@ -51,6 +51,7 @@ from typing import Any, Callable, Sequence
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import ParameterUninitializedException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -203,6 +204,14 @@ class Recorder(Node):
                 split=split, custom_data={"ehs_ros.version": ehs_ros_version()}))
         except BagConfigError as exc:
             raise RecorderConfigError(str(exc)) from None
+        try:
+            self._start()
+        except BaseException:
+            self._writer.close()  # leave a complete (empty) bag, not a half-written file
+            raise
+
+    def _start(self) -> None:
+        split = self.settings.split
         self._now_ns = self._receive_clock()
         self._topics: dict[str, _RecordedTopic] = {}
         self._pending: list[str] = []
@@ -235,7 +244,12 @@ class Recorder(Node):
         self.declare_parameter("discovery_period_s", 0.5, dynamic)
         self.declare_parameter("executor", EXECUTORS[0])
         self.declare_parameter("queue_depth", 0)
-        get = lambda name: self.get_parameter(name).value  # noqa: E731
+        def get(name: str) -> Any:
+            try:
+                return self.get_parameter(name).value
+            except ParameterUninitializedException:  # e.g. topics:=[] (an untyped empty list)
+                return None
+
         output_dir = get("output_dir") or default_dir
         names = tuple(get("topics") or ())
         if not names:
