@@ -3,9 +3,10 @@
     ros2 launch ehs_ros ehs_loop.launch.py law:=optimal_reaching
     ros2 launch ehs_ros ehs_loop.launch.py params_file:=/path/to/params.yaml
 
-``law`` is passed to the controller as its ``law`` parameter. ``params_file`` is a ROS 2
-parameters file (``<node>: {ros__parameters: {...}}``) given to all three nodes; by default
-share/ehs_ros/msgs_config/ros_params.yaml, used only if the package installs one.
+``law`` is passed to the controller as its ``law`` parameter. Each node first gets its own
+share/ehs_ros/msgs_config/<node>.params.yaml (plant, controller) if installed; ``params_file``
+is an extra ROS 2 parameters file (``<node>: {ros__parameters: {...}}``) given to all three
+nodes after those. The plant waits for the controller and the recorder before sample 0.
 The pip/venv path has no ``ros2 launch``: there run the nodes as ``lib/ehs_ros/<node>``.
 """
 
@@ -20,26 +21,27 @@ from launch_ros.actions import Node
 PACKAGE = "ehs_ros"
 
 
-def _default_params_file() -> str:
-    return os.path.join(get_package_share_directory(PACKAGE), "msgs_config", "ros_params.yaml")
+def _node_params_file(node: str) -> str:
+    return os.path.join(get_package_share_directory(PACKAGE), "msgs_config", f"{node}.params.yaml")
 
 
 def _nodes(context):
     law = LaunchConfiguration("law").perform(context)
     params_file = LaunchConfiguration("params_file").perform(context)
-    files = [params_file] if params_file and os.path.isfile(params_file) else []
-    if params_file and not files and params_file != _default_params_file():
+    if params_file and not os.path.isfile(params_file):
         raise FileNotFoundError(f"params_file {params_file!r} does not exist")
+    extra_files = [params_file] if params_file else []
 
     def node(executable, extra=None):
+        own = _node_params_file(executable)
         return Node(
             package=PACKAGE,
             executable=executable,
             output="screen",
-            parameters=files + ([extra] if extra else []),
+            parameters=([own] if os.path.isfile(own) else []) + extra_files + ([extra] if extra else []),
         )
 
-    return [node("plant"), node("controller", {"law": law}), node("recorder")]
+    return [node("recorder"), node("controller", {"law": law}), node("plant", {"wait_for_subscribers": 2})]
 
 
 def generate_launch_description():
@@ -52,8 +54,8 @@ def generate_launch_description():
             ),
             DeclareLaunchArgument(
                 "params_file",
-                default_value=_default_params_file(),
-                description="ROS 2 parameters YAML for all three nodes (skipped if absent)",
+                default_value="",
+                description="extra ROS 2 parameters YAML for all three nodes (after their own files)",
             ),
             OpaqueFunction(function=_nodes),
         ]
