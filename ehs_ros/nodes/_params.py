@@ -113,11 +113,25 @@ def set_stamp(stamp: Any, t_ns: int) -> None:
 
 
 # ------------------------------------------------------------------ process
-def run_node(node_name: str, build: Callable[[Sequence[str] | None], int], argv: Sequence[str] | None) -> int:
-    """Call ``build(argv)`` (which inits rclpy, runs the node and returns an exit code);
-    a ConfigError becomes a one-line message on stderr and exit code 2."""
+def run_node(node_name: str, factory: Callable[[], Any], argv: Sequence[str] | None) -> int:
+    """Init rclpy with ``argv``, build the node object with ``factory()`` (it has ``run() ->
+    exit code``, ``stop()`` and ``destroy()``), stop it on SIGINT/SIGTERM, run it, tear down.
+    A ConfigError becomes a one-line message on stderr and exit code 2."""
+    import rclpy
+
+    from ._realtime import init_rclpy, stop_on_signals
+
     try:
-        return build(argv)
+        init_rclpy(argv)
+        node = None
+        try:
+            node = factory()
+            stop_on_signals(node.stop)
+            return node.run()
+        finally:
+            if node is not None:
+                node.destroy()
+            rclpy.try_shutdown()
     except ConfigError as exc:
         print(f"{node_name}: error: {exc}", file=sys.stderr, flush=True)
         return 2

@@ -585,26 +585,9 @@ class ControllerNode:
         self.node.destroy_node()
 
 
-def _run(argv: Sequence[str] | None) -> int:
-    import rclpy
-
-    from ._realtime import init_rclpy, stop_on_signals
-
-    init_rclpy(argv)
-    controller = None
-    try:
-        controller = ControllerNode()
-        stop_on_signals(controller.stop)
-        return controller.run()
-    finally:
-        if controller is not None:
-            controller.destroy()
-        rclpy.try_shutdown()
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point (``ehs-controller``, ``python -m ehs_ros.nodes.controller --ros-args ...``)."""
-    return run_node(NODE_NAME, _run, argv)
+    return run_node(NODE_NAME, ControllerNode, argv)
 
 
 if __name__ == "__main__":

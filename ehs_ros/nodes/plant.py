@@ -428,26 +428,9 @@ class PlantNode:
         self.node.destroy_node()
 
 
-def _run(argv: Sequence[str] | None) -> int:
-    import rclpy
-
-    from ._realtime import init_rclpy, stop_on_signals
-
-    init_rclpy(argv)
-    plant = None
-    try:
-        plant = PlantNode()
-        stop_on_signals(plant.stop)
-        return plant.run()
-    finally:
-        if plant is not None:
-            plant.destroy()
-        rclpy.try_shutdown()
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point (``ehs-plant``, ``python -m ehs_ros.nodes.plant --ros-args ...``)."""
-    return run_node(NODE_NAME, _run, argv)
+    return run_node(NODE_NAME, PlantNode, argv)
 
 
 if __name__ == "__main__":
