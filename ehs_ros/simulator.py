@@ -20,7 +20,7 @@ import numba as nb
 import numpy as np
 
 from .config import ConfigError
-from .control import (C_TACT, D_E, D_EDDOT, D_EDOT, D_YD, N_DIAG, ControllerSettings, control_step)
+from .control import D_E, D_EDDOT, D_EDOT, D_YD, N_DIAG, ControllerSettings, control_step
 from .differentiator import STATE_SIZE as RED_STATE_SIZE
 from .laws import MEMORY_SIZE, get_law
 from .model import N_MEASUREMENTS, PlantParameters, plant_advance, plant_measure, substeps_for
@@ -35,8 +35,8 @@ COLUMNS = ("t", "y", "y_d", "e", "e_dot", "e_ddot", "u", "P1", "P2")
 def _closed_loop_chunk(law, law_p, memory, ctrl, ref, plant_p, red_state, x,
                        tau_ns, k_start, k_end, n_sub, decimate, out, row):
     """Run samples k_start..k_end-1; record every ``decimate``-th into out from ``row``."""
-    meas = np.empty(5)
-    diag = np.empty(4)
+    meas = np.empty(N_MEASUREMENTS)
+    diag = np.empty(N_DIAG)
     cache = np.empty(2)
     cache[0] = np.nan
     tau = tau_ns * 1e-9
@@ -45,15 +45,15 @@ def _closed_loop_chunk(law, law_p, memory, ctrl, ref, plant_p, red_state, x,
         plant_measure(t, x, plant_p, meas, cache)
         u = control_step(law, law_p, memory, t, meas, ref, plant_p, ctrl, red_state, tau, diag)
         if k % decimate == 0:
-            out[row, 0] = t
-            out[row, 1] = x[0]
-            out[row, 2] = diag[3]
-            out[row, 3] = diag[0]
-            out[row, 4] = diag[1]
-            out[row, 5] = diag[2]
-            out[row, 6] = u
-            out[row, 7] = x[2]
-            out[row, 8] = x[3]
+            out[row, K_T] = t
+            out[row, K_Y] = x[0]
+            out[row, K_YD] = diag[D_YD]
+            out[row, K_E] = diag[D_E]
+            out[row, K_EDOT] = diag[D_EDOT]
+            out[row, K_EDDOT] = diag[D_EDDOT]
+            out[row, K_U] = u
+            out[row, K_P1] = x[2]
+            out[row, K_P2] = x[3]
             row += 1
         plant_advance(t, float((k + 1) * tau_ns) * 1e-9, x, u, n_sub, plant_p, cache)
     return row

@@ -8,7 +8,6 @@ import argparse
 import ctypes
 import json
 import math
-import os
 import signal
 import subprocess
 import sys
