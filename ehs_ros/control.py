@@ -60,19 +60,6 @@ def period_ns(tau_s: float) -> int:
 
 
 @nb.njit(cache=True, _nrt=False)
-def reference(t: float, ref: np.ndarray, out: np.ndarray) -> None:
-    """y_d and its first three derivatives at t: out = [y_d, y_d', y_d'', y_d''']."""
-    a = ref[R_AMP]
-    w = ref[R_W]
-    s = math.sin(w * t)
-    c = math.cos(w * t)
-    out[0] = a * s + ref[R_OFF]
-    out[1] = a * w * c
-    out[2] = -a * w * w * s
-    out[3] = -a * w * w * w * c
-
-
-@nb.njit(cache=True, _nrt=False)
 def tracking_errors(t: float, meas: np.ndarray, ref: np.ndarray, plant_p: np.ndarray,
                     ctrl: np.ndarray, red_state: np.ndarray, tau: float, diag: np.ndarray) -> None:
     """(e, e_dot, e_ddot, y_d) into diag from the measurement, by the configured source."""
@@ -131,13 +118,6 @@ class Reference:
             if not math.isfinite(value):
                 raise ConfigError(f"reference {name}={value!r}: must be finite")
         return np.array([self.amplitude_m, self.frequency_rad_per_s, self.offset_m])
-
-    def evaluate(self, t: np.ndarray | float) -> np.ndarray:
-        """[y_d, y_d', y_d'', y_d'''] at t (vectorized)."""
-        t = np.asarray(t, dtype=float)
-        a, w, o = self.amplitude_m, self.frequency_rad_per_s, self.offset_m
-        return np.stack([a * np.sin(w * t) + o, a * w * np.cos(w * t),
-                         -a * w * w * np.sin(w * t), -a * w ** 3 * np.cos(w * t)])
 
 
 @dataclass(frozen=True)

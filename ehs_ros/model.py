@@ -211,12 +211,6 @@ def hydraulic_force(x: np.ndarray, p: np.ndarray) -> float:
 
 
 @nb.njit(cache=True, _nrt=False)
-def acceleration(t: float, x: np.ndarray, p: np.ndarray) -> float:
-    """True piston acceleration y_ddot [m/s^2], disturbance included."""
-    return (hydraulic_force(x, p) - p[P_B] * x[1] - p[P_FL]) * p[P_INV_M] + disturbance_d1(t, p)
-
-
-@nb.njit(cache=True, _nrt=False)
 def _derivative(y: float, v: float, p1: float, p2: float, u: float, p: np.ndarray, d1: float,
                 d2: float) -> tuple[float, float, float, float]:
     """(y_dot, v_dot, P1_dot, P2_dot) with the disturbances' current values d1 [m/s^2], d2 [N/s]."""
