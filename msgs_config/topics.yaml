@@ -18,6 +18,12 @@ qos_profiles:
     durability: transient_local
     history: keep_last
     depth: 1
+  events:
+    # Safety events: each one matters and must reach the bag; reliable and deep, volatile.
+    reliability: reliable
+    durability: volatile
+    history: keep_last
+    depth: 1000
   clock:
     # /clock in lockstep: every tick is meaningful to a sim-time subscriber.
     reliability: reliable
@@ -73,3 +79,25 @@ topics:
     type: rosgraph_msgs/msg/Clock
     qos: clock
     doc: Simulated time, published by the plant in lockstep mode only.
+  recorder_progress:
+    name: /ehs/recorder/progress
+    type: std_msgs/msg/String
+    qos: latched
+    doc: >-
+      JSON of the recorder's readiness and watermark (ready, missing, through_ns, written);
+      the lockstep plant paces on it (docs/loop_protocol.md).
+  plant_status:
+    name: /ehs/plant/status
+    type: std_msgs/msg/String
+    qos: latched
+    doc: JSON counters of the plant (published per topic, refused commands, supervisor state), ~1 Hz and at stop.
+  controller_status:
+    name: /ehs/controller/status
+    type: std_msgs/msg/String
+    qos: latched
+    doc: JSON counters of the controller (published per topic, steps, repeated stamps), ~1 Hz and at stop.
+  safety_events:
+    name: /ehs/plant/safety_events
+    type: std_msgs/msg/String
+    qos: events
+    doc: One JSON object per safety event of the plant's supervisor (what, when, the value, the action taken).
