@@ -1,4 +1,4 @@
-"""Control laws: hand-computed oracles from /work/shared/reference/laws.md, the optimal-reaching
+"""Control laws: hand-computed oracles from docs/laws.md, the optimal-reaching
 law's minimum-time facts on the nominal triple integrator, sampled accuracy, finite-time
 convergence on the uncertain chain, and robustness of every kernel to any finite input.
 """
