@@ -1,3 +1,4 @@
+# syntax=docker/dockerfile:1
 # ehs_ros on an apt ROS 2 Jazzy (Ubuntu 24.04) image, built with colcon (ament_python).
 # Build from the repository root:  docker build -f docker/Dockerfile -t ehs_ros .
 # Run the main job:                docker run --rm -v "$PWD/out:/ws/out" ehs_ros
@@ -28,11 +29,23 @@ RUN apt-get update && apt-get install -y --no-install-recommends \
         ros-jazzy-launch-ros \
     && rm -rf /var/lib/apt/lists/*
 
-# What Ubuntu does not package. The constraint keeps apt's numpy: pip fails rather than
-# shadow it with a second numpy in /usr/local.
+# What Ubuntu does not package, with the version bounds of pyproject.toml (the one place they
+# are written): every [project] dependency that is neither a ros-jazzy-* wheel (apt provides
+# ROS) nor one of the apt Python packages above. The constraint keeps apt's numpy: pip fails
+# rather than shadow it with a second numpy in /usr/local.
+COPY pyproject.toml /tmp/ehs_pyproject.toml
+RUN python3 - <<'PY' > /tmp/pip-deps.txt
+import re, tomllib
+apt = {"numpy", "pyyaml", "matplotlib", "tqdm"}
+for dep in tomllib.load(open("/tmp/ehs_pyproject.toml", "rb"))["project"]["dependencies"]:
+    name = re.split(r"[<>=!~;\[ ]", dep, maxsplit=1)[0].lower()
+    if not name.startswith("ros-") and name not in apt:
+        print(dep)
+PY
 RUN python3 -c 'import numpy; print("numpy==" + numpy.__version__)' > /tmp/apt-numpy.txt \
-    && pip3 install --constraint /tmp/apt-numpy.txt "numba>=0.60" "mcap>=1.2" \
-    && rm /tmp/apt-numpy.txt
+    && cat /tmp/pip-deps.txt \
+    && pip3 install --constraint /tmp/apt-numpy.txt --requirement /tmp/pip-deps.txt \
+    && rm /tmp/apt-numpy.txt /tmp/pip-deps.txt /tmp/ehs_pyproject.toml
 
 WORKDIR /ws
 COPY . /ws/src/ehs_ros

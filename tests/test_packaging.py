@@ -282,3 +282,23 @@ def test_controller_launcher_runs_and_stops_on_sigint(ament_prefix, tmp_path, mo
             proc.wait()
         probe.destroy_node()
         rclpy.shutdown(context=context)
+
+
+def test_dockerfile_takes_its_pip_bounds_from_pyproject(tmp_path):
+    """docker/Dockerfile pip-installs what apt lacks with pyproject.toml's version bounds: run
+    its selection script on the real pyproject.toml; nothing is versioned by hand there."""
+    import re
+    import subprocess
+    import sys
+    import tomllib
+
+    dockerfile = (ROOT / "docker" / "Dockerfile").read_text()
+    script = re.search(r"<<'PY' > /tmp/pip-deps.txt\n(.*?)\nPY\n", dockerfile, re.S).group(1)
+    script = script.replace("/tmp/ehs_pyproject.toml", str(ROOT / "pyproject.toml"))
+    chosen = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True, text=True).stdout.split("\n")
+    deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    assert [d for d in chosen if d] == [d for d in deps if not d.startswith("ros-")
+                                        and not re.match(r"(numpy|pyyaml|matplotlib|tqdm)\b", d)]
+    assert any(d.startswith("numba") for d in chosen) and any(d.startswith("mcap") for d in chosen)
+    assert not re.search(r'"(numba|mcap)[<>=]', dockerfile), "version bounds belong in pyproject.toml"
+    assert (ROOT / ".dockerignore").is_file()
