@@ -1,0 +1,480 @@
+"""The plant's safety supervisor: what may reach the valve, and when it must go neutral.
+
+One :class:`Supervisor` object sits between the command topic and the backend of the plant
+node, in every mode and with every backend (the sim too, so its rules are exercised by every
+test). It is plain Python: times are integer nanoseconds given by the caller (lockstep: the
+sample time; realtime: the system clock, the time base of the stamps), and it never touches
+the valve itself: it answers what the node must apply.
+
+Rules (issue 6 item 4, issue 8 item 5; docs/loop_protocol.md "One controller per plant"):
+
+- **Armed or not.** The plant starts disarmed: the valve stays neutral (0 V) and commands are
+  not applied (counted) until :meth:`Supervisor.arm` succeeds. The plant node's ``auto_arm``
+  parameter asks for it once at start (sim backend and ``ehs-ros run``).
+- **One controller.** Every command carries an identity, ``header.frame_id`` =
+  ``"<fully qualified node name>#<session id>"``. The supervisor pairs with the first
+  identity it hears while armed, or only with the node named by ``controller`` (a fully
+  qualified name, or a bare node name matching any namespace). Commands of any other
+  identity, or without one, are refused, counted and reported. The same node with a new
+  session (a restarted controller) is re-paired only once the paired session has been
+  silent for ``repair_silence_ns``. Arming is refused while a node other than the (paired
+  or configured) controller publishes on the command topic, or, with neither known, while
+  more than one node does.
+- **Valve limits.** A command outside [-valve_limit_V, +valve_limit_V] is saturated
+  (counted); with ``slew_rate_V_per_s`` > 0 the change per command is limited to
+  rate * (time since the previous applied command) (counted).
+- **Stale commands (realtime).** A command older than ``stale_timeout_ns`` (its stamp's sample
+  time against now) is dropped, never applied; a command not newer than the last applied one
+  is dropped (keep-last-1: a backlog is never applied one after another). When the applied
+  command gets older than the stale timeout without a fresh one, :meth:`watchdog` says go
+  neutral (once, until a fresh command comes).
+- **Non-finite values.** NaN/Inf in a command: neutral for that command, reported. NaN/Inf
+  in a sensor value, or a state outside the physical bounds (stroke, [Pr, Ps]): a plant
+  state fault, the run must stop (:meth:`check_measurement` returns the message).
+- **Soft limits.** Position outside the soft stroke limits, or a pressure outside the
+  pressure limits: valve neutral and disarmed (re-arming needs the values back in range).
+- **E-stop.** :meth:`estop` latches neutral; :meth:`arm` is refused until :meth:`reset`.
+
+Every event is a structured record (:class:`SafetyEvent`: what, time, value, action, detail)
+kept in :attr:`Supervisor.events` for the node to publish (``safety_events``) and counted in
+:attr:`Supervisor.counters` (``plant_status``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from typing import Any, Iterable, Sequence
+
+from ..config import ConfigError
+
+#: Refusals of one identity are reported as an event at most this often (all are counted).
+REFUSAL_REPORT_INTERVAL_NS = 1_000_000_000
+
+STATE_DISARMED = "disarmed"
+STATE_ARMED = "armed"
+STATE_ESTOP = "estop"
+
+
+@dataclass(frozen=True)
+class SupervisorConfig:
+    """The supervisor's limits. SI units; ``None`` where a default follows from the plant.
+
+    valve_limit_V: saturation bound of the valve command [V] (> 0).
+    slew_rate_V_per_s: largest rate of change of the applied command [V/s]; 0 = no limit.
+    stale_timeout_ns: realtime: commands older than this are dropped, and the valve goes
+        neutral when the applied one gets older [ns]; 0 = no age check (lockstep).
+    stroke_min_m / stroke_max_m: physical end stops (a state beyond them is a fault) [m].
+    soft_stroke_min_m / soft_stroke_max_m: soft limits, inside the stroke (neutral, disarm) [m].
+    pressure_min_Pa / pressure_max_Pa: pressure limits (neutral, disarm) [Pa].
+    physical_pressure_min_Pa / physical_pressure_max_Pa: a pressure beyond is a fault [Pa].
+    controller: the only controller node accepted ('' = the first identity heard when armed).
+    repair_silence_ns: a new session of the paired node is accepted after this silence [ns].
+    net_force_optional: True if the backend has no F_net (NaN allowed in that sensor).
+    """
+
+    valve_limit_V: float = 100.0
+    slew_rate_V_per_s: float = 0.0
+    stale_timeout_ns: int = 0
+    stroke_min_m: float = -math.inf
+    stroke_max_m: float = math.inf
+    soft_stroke_min_m: float = -math.inf
+    soft_stroke_max_m: float = math.inf
+    pressure_min_Pa: float = -math.inf
+    pressure_max_Pa: float = math.inf
+    physical_pressure_min_Pa: float = -math.inf
+    physical_pressure_max_Pa: float = math.inf
+    controller: str = ""
+    repair_silence_ns: int = 0
+    net_force_optional: bool = False
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.valve_limit_V) and self.valve_limit_V > 0):
+            raise ConfigError(f"valve_limit_V={self.valve_limit_V!r}: must be a finite number > 0 [V]")
+        if not (math.isfinite(self.slew_rate_V_per_s) and self.slew_rate_V_per_s >= 0):
+            raise ConfigError(f"slew_rate_V_per_s={self.slew_rate_V_per_s!r}: must be >= 0 [V/s] (0 = no limit)")
+        if self.stale_timeout_ns < 0:
+            raise ConfigError(f"stale_timeout_s={self.stale_timeout_ns * 1e-9!r}: must be >= 0 [s]")
+        if not self.soft_stroke_min_m < self.soft_stroke_max_m:
+            raise ConfigError(f"soft stroke limits [{self.soft_stroke_min_m!r}, {self.soft_stroke_max_m!r}] m: "
+                              "the minimum must be below the maximum")
+        if self.soft_stroke_min_m < self.stroke_min_m or self.soft_stroke_max_m > self.stroke_max_m:
+            raise ConfigError(f"soft stroke limits [{self.soft_stroke_min_m!r}, {self.soft_stroke_max_m!r}] m: "
+                              f"must lie inside the stroke [{self.stroke_min_m!r}, {self.stroke_max_m!r}] m")
+        if not self.pressure_min_Pa < self.pressure_max_Pa:
+            raise ConfigError(f"pressure limits [{self.pressure_min_Pa!r}, {self.pressure_max_Pa!r}] Pa: "
+                              "the minimum must be below the maximum")
+
+
+@dataclass(frozen=True)
+class SafetyEvent:
+    """One safety event: ``event`` (what), ``t_ns`` (when, the caller's time base), ``value``
+    (the offending value, JSON-ready), ``action`` (what the supervisor did), ``detail``."""
+
+    event: str
+    t_ns: int
+    value: Any
+    action: str
+    detail: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        v = d["value"]
+        if isinstance(v, float) and not math.isfinite(v):
+            d["value"] = repr(v)                # JSON has no NaN/Inf
+        return d
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The answer to a request (arm, disarm, e-stop, reset): ``ok`` and the reason."""
+
+    ok: bool
+    reason: str
+
+
+def parse_identity(frame_id: str) -> tuple[str, str] | None:
+    """(node, session) of a command's ``frame_id`` = ``"<node>#<session>"``, or None."""
+    node, sep, session = frame_id.rpartition("#")
+    if not sep or not node.startswith("/") or not session:
+        return None
+    return node, session
+
+
+def node_matches(node: str, wanted: str) -> bool:
+    """``node`` (fully qualified) is the node ``wanted`` (fully qualified, or a bare name
+    matching in any namespace)."""
+    if wanted.startswith("/"):
+        return node == wanted
+    return node.rsplit("/", 1)[-1] == wanted
+
+
+@dataclass
+class _Refused:
+    count: int = 0
+    last_report_ns: int | None = None
+
+
+class Supervisor:
+    """The rules above; see the module docstring. Not thread-safe (the node serializes)."""
+
+    def __init__(self, config: SupervisorConfig):
+        self.config = config
+        self.state = STATE_DISARMED
+        self.paired: str | None = None          # the paired identity ("node#session")
+        self.counters: Counter[str] = Counter()
+        self.events: list[SafetyEvent] = []     # not yet published; the node drains them
+        self.event_count = 0
+        self.last_event: SafetyEvent | None = None
+        self.applied_age_max_ns: int | None = None
+        self._refused: dict[str, _Refused] = {}
+        self._last_heard_ns: int | None = None   # the paired identity's last command
+        self._last_u: float = 0.0                # last applied command (0 = neutral)
+        self._last_applied_ns: int | None = None
+        self._last_stamp_ns: int | None = None   # stamp of the last applied command (keep-last-1)
+        self._expires_ns: int | None = None      # the applied command's age limit (realtime)
+        self._neutral_by_watchdog = False
+        self._limits_ok = True                   # the last measurement was inside the soft limits
+        self._limit_reason = ""
+
+    # ------------------------------------------------------------------ state
+    @property
+    def armed(self) -> bool:
+        return self.state == STATE_ARMED
+
+    def _event(self, event: str, t_ns: int, value: Any, action: str, detail: str = "") -> SafetyEvent:
+        record = SafetyEvent(event, int(t_ns), value, action, detail)
+        self.events.append(record)
+        self.event_count += 1
+        self.counters[f"event.{event}"] += 1
+        self.last_event = record
+        return record
+
+    def drain_events(self) -> list[SafetyEvent]:
+        events, self.events = self.events, []
+        return events
+
+    def status(self) -> dict[str, Any]:
+        """JSON-ready summary for ``plant_status``."""
+        return {
+            "state": self.state, "paired_controller": self.paired,
+            "counters": dict(sorted(self.counters.items())), "events": self.event_count,
+            "last_event": None if self.last_event is None else self.last_event.as_dict(),
+            "applied_command_age_max_s": None if self.applied_age_max_ns is None else self.applied_age_max_ns * 1e-9,
+            "refused_identities": {k: v.count for k, v in sorted(self._refused.items())},
+            "valve_limit_V": self.config.valve_limit_V,
+            "stale_timeout_s": self.config.stale_timeout_ns * 1e-9 if self.config.stale_timeout_ns else None,
+        }
+
+    # ------------------------------------------------------------------ requests
+    def arm(self, now_ns: int, command_publishers: Iterable[str] = ()) -> Verdict:
+        """Arm (the valve may move). ``command_publishers``: fully qualified names of the nodes
+        that publish on the command topic now (from the ROS graph)."""
+        if self.state == STATE_ESTOP:
+            return self._refuse_request(now_ns, "arm", "e-stop latched; reset first")
+        if not self._limits_ok:
+            return self._refuse_request(now_ns, "arm", f"{self._limit_reason}; bring it back in range first")
+        publishers = sorted(set(command_publishers))
+        wanted = self.config.controller
+        if wanted:
+            others = [p for p in publishers if not node_matches(p, wanted)]
+            if others:
+                return self._refuse_request(now_ns, "arm", f"node(s) other than the controller {wanted!r} publish "
+                                            f"on the command topic: {', '.join(others)}")
+        elif self.paired is not None:
+            node = self.paired.rpartition("#")[0]
+            others = [p for p in publishers if p != node]
+            if others:
+                return self._refuse_request(now_ns, "arm", f"node(s) other than the paired controller {node} "
+                                            f"publish on the command topic: {', '.join(others)}")
+        elif len(publishers) > 1:
+            return self._refuse_request(now_ns, "arm", f"{len(publishers)} nodes publish on the command topic "
+                                        f"({', '.join(publishers)}); stop the others or set the plant's "
+                                        "'controller' parameter")
+        if self.state == STATE_ARMED:
+            return Verdict(True, "already armed")
+        self.state = STATE_ARMED
+        self._neutral_by_watchdog = False
+        self._event("armed", now_ns, None, "valve follows the paired controller",
+                    f"paired with {self.paired}" if self.paired else "pairs with the first controller heard")
+        return Verdict(True, "armed")
+
+    def disarm(self, now_ns: int, reason: str = "disarm requested") -> Verdict:
+        """Valve neutral, commands no longer applied (until armed again)."""
+        if self.state == STATE_ESTOP:
+            return Verdict(True, "e-stop latched (valve neutral)")
+        was = self.state
+        self.state = STATE_DISARMED
+        self._neutral()
+        if was == STATE_ARMED:
+            self._event("disarmed", now_ns, None, "valve neutral", reason)
+        return Verdict(True, "disarmed")
+
+    def estop(self, now_ns: int, reason: str = "e-stop requested") -> Verdict:
+        """Latch neutral until :meth:`reset`."""
+        if self.state != STATE_ESTOP:
+            self.state = STATE_ESTOP
+            self._neutral()
+            self._event("estop", now_ns, None, "valve neutral, latched until reset", reason)
+        return Verdict(True, "e-stop latched: valve neutral until reset")
+
+    def reset(self, now_ns: int) -> Verdict:
+        """Release a latched e-stop; the plant stays disarmed until armed again."""
+        if self.state != STATE_ESTOP:
+            return self._refuse_request(now_ns, "reset", f"nothing to reset (state {self.state})")
+        self.state = STATE_DISARMED
+        self._event("reset", now_ns, None, "e-stop released; disarmed until armed")
+        return Verdict(True, "e-stop released; disarmed (arm to move the valve)")
+
+    def _refuse_request(self, now_ns: int, what: str, reason: str) -> Verdict:
+        self.counters[f"refused_{what}"] += 1
+        self._event(f"{what}_refused", now_ns, None, "request refused", reason)
+        return Verdict(False, reason)
+
+    def _neutral(self) -> None:
+        self._last_u = 0.0
+        self._expires_ns = None
+
+    # ------------------------------------------------------------------ commands
+    def identity_accepted(self, now_ns: int, frame_id: str) -> bool:
+        """Pairing: True if commands of ``frame_id`` may drive the valve (pairs on the first
+        one heard while armed; re-pairs a restarted controller). Refusals are counted."""
+        if self.paired is not None and frame_id == self.paired:
+            self._last_heard_ns = now_ns
+            return True
+        ident = parse_identity(frame_id)
+        wanted = self.config.controller
+        if ident is None:
+            return self._refuse_identity(now_ns, frame_id, "no controller identity in header.frame_id")
+        node = ident[0]
+        if wanted and not node_matches(node, wanted):
+            return self._refuse_identity(now_ns, frame_id, f"not the configured controller {wanted!r}")
+        if self.paired is None:
+            if self.state != STATE_ARMED:
+                return False                    # pairs once armed (counted by the caller as disarmed)
+            self.paired = frame_id
+            self._last_heard_ns = now_ns
+            self._event("paired", now_ns, frame_id, "commands of this controller drive the valve")
+            return True
+        paired_node = self.paired.rpartition("#")[0]
+        silent = None if self._last_heard_ns is None else now_ns - self._last_heard_ns
+        if node == paired_node and (silent is None or silent >= self.config.repair_silence_ns):
+            old = self.paired
+            self.paired = frame_id
+            self._last_heard_ns = now_ns
+            self._last_stamp_ns = None          # a new session numbers its answers anew
+            self.counters["repaired"] += 1
+            self._event("repaired", now_ns, frame_id, "the restarted controller drives the valve",
+                        f"replaces {old} (silent for {(silent or 0) * 1e-9:.3f} s)")
+            return True
+        reason = (f"a second session of the paired node {paired_node} while {self.paired} is alive"
+                  if node == paired_node else f"not the paired controller {self.paired}")
+        return self._refuse_identity(now_ns, frame_id, reason)
+
+    def _refuse_identity(self, now_ns: int, frame_id: str, reason: str) -> bool:
+        self.counters["refused_identity"] += 1
+        entry = self._refused.setdefault(frame_id, _Refused())
+        entry.count += 1
+        if entry.last_report_ns is None or now_ns - entry.last_report_ns >= REFUSAL_REPORT_INTERVAL_NS:
+            entry.last_report_ns = now_ns
+            self._event("command_refused", now_ns, frame_id, "command ignored",
+                        f"{reason}; {entry.count} refused from it so far")
+        return False
+
+    def command(self, now_ns: int, frame_id: str, u_V: float, stamp_ns: int | None = None) -> float | None:
+        """The voltage to apply for this command, or None to leave the valve as it is.
+
+        ``stamp_ns``: realtime: the stamp of the sample the command answers (same time base
+        as ``now_ns``), checked against the stale timeout and keep-last-1; lockstep: None
+        (the protocol matches the stamp). A non-finite u gives 0.0 (neutral)."""
+        if not self.identity_accepted(now_ns, frame_id):
+            if self.paired is None and self.state != STATE_ARMED:
+                self.counters["commands_while_disarmed"] += 1
+            return None
+        if self.state != STATE_ARMED:
+            self.counters["commands_while_disarmed"] += 1
+            return None
+        timeout = self.config.stale_timeout_ns
+        if stamp_ns is not None:
+            if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:
+                self.counters["dropped_not_newer"] += 1
+                return None
+            age = now_ns - stamp_ns
+            if timeout and age > timeout:
+                self.counters["dropped_stale"] += 1
+                if self.counters["dropped_stale"] == 1 or self.counters["dropped_stale"] % 100 == 0:
+                    self._event("stale_command", now_ns, age * 1e-9, "dropped (never applied)",
+                                f"command for stamp {stamp_ns} is {age * 1e-9:.6f} s old > stale timeout "
+                                f"{timeout * 1e-9:g} s; {self.counters['dropped_stale']} dropped so far")
+                return None
+        u = float(u_V)
+        if not math.isfinite(u):
+            self.counters["not_finite_command"] += 1
+            self._event("command_not_finite", now_ns, u, "valve neutral for this command",
+                        f"from {frame_id}")
+            self._last_u = 0.0
+            self._last_applied_ns = now_ns
+            self._note_applied(now_ns, stamp_ns)
+            return 0.0
+        limit = self.config.valve_limit_V
+        if u > limit or u < -limit:
+            self.counters["saturated"] += 1
+            if self.counters["saturated"] == 1 or self.counters["saturated"] % 1000 == 0:
+                self._event("command_saturated", now_ns, u, f"saturated to {math.copysign(limit, u):g} V",
+                            f"{self.counters['saturated']} saturated so far")
+            u = math.copysign(limit, u)
+        rate = self.config.slew_rate_V_per_s
+        if rate and self._last_applied_ns is not None:
+            step = rate * max(now_ns - self._last_applied_ns, 0) * 1e-9
+            if abs(u - self._last_u) > step:
+                self.counters["slew_limited"] += 1
+                u = self._last_u + math.copysign(step, u - self._last_u)
+        self._last_u = u
+        self._last_applied_ns = now_ns
+        self._note_applied(now_ns, stamp_ns)
+        return u
+
+    def _note_applied(self, now_ns: int, stamp_ns: int | None) -> None:
+        self.counters["applied"] += 1
+        if stamp_ns is None:
+            return
+        age = now_ns - stamp_ns
+        if self.applied_age_max_ns is None or age > self.applied_age_max_ns:
+            self.applied_age_max_ns = age
+        self._last_stamp_ns = stamp_ns
+        timeout = self.config.stale_timeout_ns
+        self._expires_ns = stamp_ns + timeout if timeout else None
+        if self._neutral_by_watchdog:
+            self._neutral_by_watchdog = False
+            self._event("commands_back", now_ns, age * 1e-9, "valve follows the controller again")
+
+    def watchdog(self, now_ns: int) -> int | None:
+        """Realtime: if the applied command has outlived the stale timeout with no fresh one,
+        the time [ns] from which the valve must be neutral (once per lapse); else None."""
+        expires = self._expires_ns
+        if expires is None or now_ns <= expires or self._neutral_by_watchdog:
+            return None
+        self._neutral_by_watchdog = True
+        self._last_u = 0.0
+        self._expires_ns = None
+        self.counters["watchdog_neutral"] += 1
+        self._event("no_fresh_command", now_ns, (now_ns - expires) * 1e-9 + self.config.stale_timeout_ns * 1e-9,
+                    "valve neutral until a fresh command",
+                    f"no command within the stale timeout {self.config.stale_timeout_ns * 1e-9:g} s")
+        return expires
+
+    # ------------------------------------------------------------------ measurements
+    def check_measurement(self, now_ns: int, y_m: float, v_m_per_s: float, p1_Pa: float, p2_Pa: float,
+                          f_net_N: float) -> str | None:
+        """Check one sample. Returns a fault message (a non-finite or physically impossible
+        state: the run must stop, valve neutral) or None. A soft-limit violation while armed
+        disarms (valve neutral) and is reported; it is not a fault."""
+        c = self.config
+        values = (("y_m", y_m), ("y_dot_m_per_s", v_m_per_s), ("P1_Pa", p1_Pa), ("P2_Pa", p2_Pa))
+        for name, value in values + ((("F_net_N", f_net_N),) if not c.net_force_optional or not math.isnan(f_net_N)
+                                     else ()):
+            if not math.isfinite(value):
+                return self._fault(now_ns, name, value, "not finite")
+        if not c.stroke_min_m <= y_m <= c.stroke_max_m:
+            return self._fault(now_ns, "y_m", y_m, f"outside the stroke [{c.stroke_min_m:g}, {c.stroke_max_m:g}] m")
+        for name, value in (("P1_Pa", p1_Pa), ("P2_Pa", p2_Pa)):
+            if not c.physical_pressure_min_Pa <= value <= c.physical_pressure_max_Pa:
+                return self._fault(now_ns, name, value, f"outside [{c.physical_pressure_min_Pa:g}, "
+                                                        f"{c.physical_pressure_max_Pa:g}] Pa")
+        reason = ""
+        if not c.soft_stroke_min_m <= y_m <= c.soft_stroke_max_m:
+            reason, event, value = (f"position y = {y_m:.6g} m outside the soft stroke limits "
+                                    f"[{c.soft_stroke_min_m:g}, {c.soft_stroke_max_m:g}] m"), "stroke_limit", y_m
+        else:
+            for name, p in (("P1", p1_Pa), ("P2", p2_Pa)):
+                if not c.pressure_min_Pa <= p <= c.pressure_max_Pa:
+                    reason, event, value = (f"pressure {name} = {p:.6g} Pa outside the limits "
+                                            f"[{c.pressure_min_Pa:g}, {c.pressure_max_Pa:g}] Pa"), "pressure_limit", p
+                    break
+        self._limits_ok = not reason
+        self._limit_reason = reason
+        if reason and self.state == STATE_ARMED:
+            self.state = STATE_DISARMED
+            self._neutral()
+            self.counters["limit_trips"] += 1
+            self._event(event, now_ns, value, "valve neutral, disarmed", reason)
+        return None
+
+    def _fault(self, now_ns: int, name: str, value: float, what: str) -> str:
+        message = f"plant state {name} = {value!r} {what}"
+        self.counters["state_faults"] += 1
+        self.state = STATE_DISARMED if self.state != STATE_ESTOP else self.state
+        self._neutral()
+        self._event("state_fault", now_ns, value, "valve neutral, run stopped", message)
+        return message
+
+
+def config_for_plant(plant: Any, *, valve_limit_V: float = 100.0, slew_rate_V_per_s: float = 0.0,
+                     stale_timeout_ns: int = 0, soft_stroke_margin_m: float | None = None,
+                     soft_stroke_limits_m: Sequence[float | None] = (None, None),
+                     pressure_limits_Pa: Sequence[float | None] = (None, None),
+                     controller: str = "", repair_silence_ns: int = 0,
+                     net_force_optional: bool = False) -> SupervisorConfig:
+    """A :class:`SupervisorConfig` whose physical bounds come from ``plant``
+    (:class:`ehs_ros.model.PlantParameters`): the stroke [stroke_min_m, stroke_max_m] and the
+    pressures [Pr_Pa, Ps_Pa]. Soft stroke limits default to the stroke shrunk by
+    ``soft_stroke_margin_m`` (default 5 % of the stroke length) at each end; pressure limits
+    default to [Pr_Pa, Ps_Pa] (a reading beyond supply or below return pressure)."""
+    length = plant.stroke_max_m - plant.stroke_min_m
+    margin = 0.05 * length if soft_stroke_margin_m is None else soft_stroke_margin_m
+    low, high = soft_stroke_limits_m
+    p_low, p_high = pressure_limits_Pa
+    # A sensor reading may exceed the ideal bounds a little on a bench; the model clamps to
+    # them exactly. Beyond these slack bounds a state is physically impossible.
+    p_slack = 0.05 * (plant.Ps_Pa - plant.Pr_Pa)
+    y_slack = 0.01 * length
+    return SupervisorConfig(
+        valve_limit_V=valve_limit_V, slew_rate_V_per_s=slew_rate_V_per_s, stale_timeout_ns=stale_timeout_ns,
+        stroke_min_m=plant.stroke_min_m - y_slack, stroke_max_m=plant.stroke_max_m + y_slack,
+        soft_stroke_min_m=plant.stroke_min_m + margin if low is None else low,
+        soft_stroke_max_m=plant.stroke_max_m - margin if high is None else high,
+        pressure_min_Pa=plant.Pr_Pa if p_low is None else p_low,
+        pressure_max_Pa=plant.Ps_Pa if p_high is None else p_high,
+        physical_pressure_min_Pa=plant.Pr_Pa - p_slack, physical_pressure_max_Pa=plant.Ps_Pa + p_slack,
+        controller=controller, repair_silence_ns=repair_silence_ns, net_force_optional=net_force_optional)

@@ -1,0 +1,232 @@
+"""The safety supervisor's rules, without ROS (ehs_ros/loop/supervisor.py)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from ehs_ros.config import ConfigError
+from ehs_ros.loop.supervisor import (STATE_ARMED, STATE_DISARMED, STATE_ESTOP, Supervisor, SupervisorConfig,
+                                     config_for_plant, node_matches, parse_identity)
+from ehs_ros.model import PlantParameters
+
+MS = 1_000_000
+CTRL = "/controller#a1b2"
+ROGUE = "/rogue#ffff"
+PLANT = PlantParameters()
+NOMINAL = (0.0, 0.0, 5e6, 9e6, 0.0)          # y, y_dot, P1, P2, F_net
+
+
+def armed(**kwargs) -> Supervisor:
+    sup = Supervisor(config_for_plant(PLANT, **kwargs))
+    assert sup.arm(0).ok
+    return sup
+
+
+def test_identity_parsing():
+    assert parse_identity("/ns/controller#1f2e") == ("/ns/controller", "1f2e")
+    for bad in ("", "controller#1", "/controller", "/controller#", "#abc"):
+        assert parse_identity(bad) is None, bad
+    assert node_matches("/ns/controller", "controller") and node_matches("/controller", "/controller")
+    assert not node_matches("/ns/controller", "/controller") and not node_matches("/ns/ctrl", "controller")
+
+
+def test_starts_disarmed_and_applies_nothing_until_armed():
+    sup = Supervisor(config_for_plant(PLANT))
+    assert sup.state == STATE_DISARMED
+    assert sup.command(0, CTRL, 5.0) is None
+    assert sup.counters["commands_while_disarmed"] == 1 and sup.paired is None
+    assert sup.arm(MS).ok and sup.state == STATE_ARMED
+    assert sup.command(2 * MS, CTRL, 5.0) == 5.0
+    assert sup.paired == CTRL
+
+
+def test_pairs_with_the_first_identity_and_refuses_and_counts_the_others():
+    sup = armed()
+    assert sup.command(0, CTRL, 1.0) == 1.0
+    for k in range(5):
+        assert sup.command(k * MS, ROGUE, 50.0) is None
+    assert sup.command(5 * MS, "", 50.0) is None                  # no identity at all
+    assert sup.command(6 * MS, CTRL, 2.0) == 2.0
+    assert sup.counters["refused_identity"] == 6
+    status = sup.status()
+    assert status["refused_identities"] == {ROGUE: 5, "": 1} and status["paired_controller"] == CTRL
+    refusals = [e for e in sup.events if e.event == "command_refused"]
+    assert [e.value for e in refusals] == [ROGUE, ""]              # one event per identity (rate-limited)
+    assert "not the paired controller /controller#a1b2" in refusals[0].detail
+    json.dumps([e.as_dict() for e in sup.drain_events()])          # every event is JSON-ready
+    assert sup.events == []
+
+
+def test_a_configured_controller_name_is_the_only_one_accepted():
+    sup = armed(controller="controller")
+    assert sup.command(0, ROGUE, 1.0) is None
+    assert sup.command(0, "/ns/controller#77", 1.0) == 1.0
+    assert sup.paired == "/ns/controller#77"
+
+
+def test_a_restarted_controller_is_repaired_only_after_the_old_session_went_silent():
+    sup = armed(repair_silence_ns=500 * MS)
+    assert sup.command(0, CTRL, 1.0) == 1.0
+    # A second live session of the same node name: refused.
+    assert sup.command(100 * MS, "/controller#beef", 9.0) is None
+    assert sup.command(200 * MS, CTRL, 1.0) == 1.0
+    # The old one silent for >= 0.5 s: the new session is paired.
+    assert sup.command(800 * MS, "/controller#beef", 3.0) == 3.0
+    assert sup.paired == "/controller#beef" and sup.counters["repaired"] == 1
+    assert sup.command(801 * MS, CTRL, 1.0) is None                # the old session is now the foreigner
+    assert any(e.event == "repaired" for e in sup.events)
+
+
+def test_arming_is_refused_while_another_node_publishes_on_the_command_topic():
+    sup = Supervisor(config_for_plant(PLANT))
+    verdict = sup.arm(0, ["/controller", "/rogue"])
+    assert not verdict.ok and "2 nodes publish on the command topic (/controller, /rogue)" in verdict.reason
+    assert sup.state == STATE_DISARMED and sup.counters["refused_arm"] == 1
+    assert sup.arm(0, ["/controller"]).ok
+    # Configured name: any other publisher refuses arming.
+    sup = Supervisor(config_for_plant(PLANT, controller="/controller"))
+    verdict = sup.arm(0, ["/controller", "/ns/controller"])
+    assert not verdict.ok and "/ns/controller" in verdict.reason
+    # Paired, disarmed, re-armed: only the paired node may publish.
+    sup = armed()
+    sup.command(0, CTRL, 1.0)
+    sup.disarm(MS)
+    verdict = sup.arm(2 * MS, ["/controller", "/other"])
+    assert not verdict.ok and "other than the paired controller /controller" in verdict.reason
+    assert sup.arm(3 * MS, ["/controller"]).ok
+
+
+def test_commands_saturate_at_the_valve_limit_and_are_counted():
+    sup = armed(valve_limit_V=10.0)
+    assert sup.command(0, CTRL, 1e6) == 10.0
+    assert sup.command(MS, CTRL, -1e6) == -10.0
+    assert sup.command(2 * MS, CTRL, 10.0) == 10.0
+    assert sup.counters["saturated"] == 2
+    saturations = [e for e in sup.events if e.event == "command_saturated"]
+    assert [e.value for e in saturations] == [1e6]                 # reported once, all counted
+
+
+def test_slew_rate_limits_the_change_per_command():
+    sup = armed(slew_rate_V_per_s=1000.0)          # 1 V per ms
+    assert sup.command(0, CTRL, 0.0) == 0.0
+    assert sup.command(MS, CTRL, 100.0) == pytest.approx(1.0)
+    assert sup.command(3 * MS, CTRL, -100.0) == pytest.approx(-1.0)
+    assert sup.counters["slew_limited"] == 2
+
+
+def test_non_finite_command_is_neutral_for_that_command_and_reported():
+    sup = armed()
+    assert sup.command(0, CTRL, 5.0) == 5.0
+    for bad in (math.nan, math.inf, -math.inf):
+        assert sup.command(MS, CTRL, bad) == 0.0
+    assert sup.counters["not_finite_command"] == 3
+    assert sup.command(2 * MS, CTRL, 7.0) == 7.0                    # not latched
+    record = [e for e in sup.events if e.event == "command_not_finite"][0].as_dict()
+    assert record["value"] == "nan" and record["action"] == "valve neutral for this command"
+    json.dumps(record)
+
+
+def test_realtime_stale_commands_are_dropped_and_a_backlog_is_never_applied_in_turn():
+    sup = armed(stale_timeout_ns=3 * MS)
+    assert sup.command(10 * MS, CTRL, 1.0, stamp_ns=9 * MS) == 1.0      # 1 ms old
+    # A stall: the backlog arrives 2 s late, oldest first: every one is too old.
+    for k in range(10):
+        assert sup.command(2000 * MS, CTRL, 100.0, stamp_ns=(10 + k) * MS) is None
+    assert sup.counters["dropped_stale"] == 10
+    # A fresh one, then an older one still within the timeout: the older is not applied.
+    assert sup.command(2001 * MS, CTRL, 2.0, stamp_ns=2000 * MS) == 2.0
+    assert sup.command(2001 * MS + 1, CTRL, 3.0, stamp_ns=1999 * MS) is None
+    assert sup.command(2001 * MS + 2, CTRL, 3.0, stamp_ns=2000 * MS) is None   # same stamp again
+    assert sup.counters["dropped_not_newer"] == 2
+    assert sup.applied_age_max_ns == MS
+    assert sup.status()["applied_command_age_max_s"] == pytest.approx(1e-3)
+
+
+def test_watchdog_goes_neutral_once_when_no_fresh_command_comes_within_the_stale_timeout():
+    sup = armed(stale_timeout_ns=3 * MS)
+    assert sup.watchdog(100 * MS) is None                          # nothing applied yet: already neutral
+    sup.command(10 * MS, CTRL, 50.0, stamp_ns=10 * MS)
+    assert sup.watchdog(12 * MS) is None
+    assert sup.watchdog(13 * MS) is None                           # exactly the timeout: still valid
+    assert sup.watchdog(14 * MS) == 13 * MS                        # neutral from the expiry
+    assert sup.watchdog(20 * MS) is None                           # once per lapse
+    assert sup.counters["watchdog_neutral"] == 1
+    sup.command(21 * MS, CTRL, 5.0, stamp_ns=21 * MS)
+    assert any(e.event == "commands_back" for e in sup.events)
+    assert sup.watchdog(30 * MS) == 24 * MS
+
+
+def test_estop_latches_neutral_until_an_explicit_reset():
+    sup = armed()
+    sup.command(0, CTRL, 5.0)
+    assert sup.estop(MS).ok and sup.state == STATE_ESTOP
+    assert sup.command(2 * MS, CTRL, 5.0) is None
+    verdict = sup.arm(3 * MS)
+    assert not verdict.ok and "e-stop latched; reset first" in verdict.reason
+    assert sup.disarm(3 * MS).ok and sup.state == STATE_ESTOP     # disarm does not release it
+    assert sup.reset(4 * MS).ok and sup.state == STATE_DISARMED
+    assert sup.command(5 * MS, CTRL, 5.0) is None                  # still disarmed after the reset
+    assert sup.arm(6 * MS).ok and sup.command(7 * MS, CTRL, 5.0) == 5.0
+    assert not sup.reset(8 * MS).ok                                # nothing to reset
+
+
+@pytest.mark.parametrize("y,p1,event", [(0.23, 5e6, "stroke_limit"), (-0.249, 5e6, "stroke_limit")])
+def test_soft_stroke_limit_disarms_and_refuses_arming_until_back_in_range(y, p1, event):
+    sup = armed()
+    sup.command(0, CTRL, 5.0)
+    assert sup.check_measurement(MS, y, 0.0, p1, 9e6, 0.0) is None       # not a fault
+    assert sup.state == STATE_DISARMED and sup.events[-1].event == event
+    assert sup.command(2 * MS, CTRL, 5.0) is None
+    verdict = sup.arm(3 * MS)
+    assert not verdict.ok and "outside the soft stroke limits" in verdict.reason
+    sup.check_measurement(4 * MS, *NOMINAL)
+    assert sup.arm(5 * MS).ok
+
+
+def test_pressure_limits_disarm():
+    sup = armed(pressure_limits_Pa=(None, 12e6))
+    assert sup.check_measurement(0, 0.0, 0.0, 12.5e6, 1e6, 0.0) is None
+    assert sup.state == STATE_DISARMED and sup.events[-1].event == "pressure_limit"
+    assert "pressure P1 = 1.25e+07 Pa outside the limits" in sup.events[-1].detail
+
+
+@pytest.mark.parametrize("index,value,name", [(0, math.nan, "y_m"), (1, math.inf, "y_dot_m_per_s"),
+                                              (2, math.nan, "P1_Pa"), (4, -math.inf, "F_net_N"),
+                                              (0, 0.4, "y_m"), (3, 20e6, "P2_Pa")])
+def test_a_non_finite_or_impossible_state_is_a_fault_naming_the_state(index, value, name):
+    sup = armed()
+    values = list(NOMINAL)
+    values[index] = value
+    message = sup.check_measurement(0, *values)
+    assert message is not None and message.startswith(f"plant state {name} = {value!r}")
+    assert sup.state == STATE_DISARMED and sup.events[-1].event == "state_fault"
+
+
+def test_net_force_may_be_absent_on_a_backend_without_it():
+    sup = armed(net_force_optional=True)
+    assert sup.check_measurement(0, 0.0, 0.0, 5e6, 9e6, math.nan) is None
+    assert sup.check_measurement(0, 0.0, 0.0, 5e6, 9e6, math.inf) is not None
+
+
+def test_nominal_states_pass_and_defaults_follow_the_plant():
+    sup = armed()
+    c = sup.config
+    assert (c.soft_stroke_min_m, c.soft_stroke_max_m) == pytest.approx((-0.225, 0.225))   # 5 % of the stroke
+    assert (c.pressure_min_Pa, c.pressure_max_Pa) == (PLANT.Pr_Pa, PLANT.Ps_Pa)
+    for y in (c.soft_stroke_min_m, 0.0, c.soft_stroke_max_m):
+        assert sup.check_measurement(0, y, 0.3, PLANT.Ps_Pa, PLANT.Pr_Pa, 1e4) is None
+    assert sup.state == STATE_ARMED and sup.event_count == 1          # only "armed"
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    ({"valve_limit_V": 0.0}, "valve_limit_V=0.0: must be a finite number > 0 [V]"),
+    ({"slew_rate_V_per_s": -1.0}, "slew_rate_V_per_s=-1.0: must be >= 0"),
+    ({"soft_stroke_min_m": 0.1, "soft_stroke_max_m": 0.0}, "the minimum must be below the maximum"),
+    ({"stroke_min_m": -0.1, "soft_stroke_min_m": -0.2, "soft_stroke_max_m": 0.0}, "must lie inside the stroke"),
+])
+def test_bad_limits_are_refused_by_name(kwargs, message):
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        SupervisorConfig(**kwargs)
