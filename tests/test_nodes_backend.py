@@ -113,9 +113,9 @@ def test_realtime_spans_use_substeps_of_at_most_max_substep():
 
 
 def test_unknown_backend_is_refused_with_the_allowed_names():
-    with pytest.raises(ConfigError, match=r"unknown plant backend 'fieldbus'; allowed: sim"):
+    with pytest.raises(ConfigError, match=r"unknown plant backend 'fieldbus'; allowed: modbus, sim"):
         create_backend("fieldbus", _config(PlantParameters(), 1e-3))
-    assert backend_names() == ["sim"]
+    assert backend_names() == ["modbus", "sim"]
 
 
 class _BenchBackend(PlantBackend):

@@ -6,6 +6,9 @@ Between two calls the state is integrated with :func:`~ehs_ros.model.plant_advan
 simulator's loop does. A lockstep sequence ``sample(t_k)``, ``apply(t_k, u_k)``,
 ``sample(t_k+1)``, ... therefore makes the same kernel calls, with the same arguments and in
 the same order, as :func:`ehs_ros.simulator.simulate`, and gives bit-identical states.
+
+It measures everything, F_net included (``provides_net_force``), takes no options, and its
+life cycle only loads the kernels (configure); see :mod:`ehs_ros.backends`.
 """
 
 from __future__ import annotations
@@ -24,10 +27,10 @@ class SimBackend(PlantBackend):
 
     name = "sim"
     steppable = True
+    provides_net_force = True
 
     def __init__(self, config: BackendConfig):
-        if config.options:
-            raise ValueError(f"sim backend takes no options; got {dict(config.options)!r}")
+        self.validate_options(config.options)       # none: an option given is refused by name
         self.config = config
         self._p = config.plant.packed()
         self._x = config.plant.initial_state()
@@ -59,8 +62,11 @@ class SimBackend(PlantBackend):
             pass
         self._u = 0.0
 
-    def prepare(self) -> None:
-        """Load the numba kernels (from the on-disk cache) on scratch copies of the state."""
+    def on_configure(self) -> None:
+        """Load the numba kernels (from the on-disk cache) on scratch copies of the state.
+
+        The simulation needs no other life-cycle step: ``sample``/``apply``/``neutral`` also
+        work unconfigured, exactly as before the life cycle existed (lockstep bit identity)."""
         x = self._x.copy()
         cache = new_cache()
         plant_advance(0.0, 1e-6, x, 0.0, 1, self._p, cache)
