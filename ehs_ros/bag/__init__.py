@@ -10,6 +10,11 @@ Public API (see README.md beside this file)::
     from ehs_ros.bag import repair_bag
     repair_bag("bags/killed_run")   # complete the .mcap files, rebuild metadata.yaml
 
+    from ehs_ros.bag import open_bag          # any rosbag2 bag (rosbags): mcap/sqlite3, v4-v9
+    with open_bag("bags/run1") as bag:        # BagReadError names the file and what is wrong
+        for msg in bag.messages(topics=[...], start_ns=..., end_ns=...):
+            msg.topic, msg.data, msg.log_time_ns, msg.publish_time_ns
+
 Nothing here imports rclpy.
 """
 
@@ -33,12 +38,14 @@ from .metadata import (
     write_metadata,
 )
 from .msgdef import MessageDefinition, load_message_definition, starts_with_header, type_description_hash
+from .reader import BagReadError, BagReader, RawMessage, TopicInfo, open_bag
 from .qos import INFINITE, UNSPECIFIED, QosDuration, QosProfileRecord, parse_qos_profiles, serialize_qos_profiles
 from .repair import FileReport, RepairReport, reindex_bag, repair_bag
 from .writer import BagWriter, BagWriterOptions, FlushPolicy, SplitPolicy, TopicHandle
 
 __all__ = [
-    "BagConfigError", "BagError", "BagFormatError", "BagMetadata", "BagStateError", "BagWriter",
+    "BagConfigError", "BagError", "BagFormatError", "BagMetadata", "BagReadError", "BagReader",
+    "BagStateError", "BagWriter", "RawMessage", "TopicInfo", "open_bag",
     "BagWriterOptions", "FileInformation", "FileReport", "FlushPolicy", "INFINITE",
     "MessageDefinition", "MessageDefinitionNotFoundError", "QosDuration", "QosProfileRecord",
     "RepairReport", "SplitPolicy", "TopicHandle", "TopicInformation", "TopicMetadata",
