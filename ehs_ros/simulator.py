@@ -144,6 +144,32 @@ def simulate(settings: SimulationSettings, progress: Any = None, chunks: int = 1
     return SimulationResult(settings=settings, data=out[:row], wall_time_s=wall)
 
 
+def simulate_in_pieces(settings: SimulationSettings, piece_samples: int = 32768):
+    """Run the closed loop of :func:`simulate` (the same compiled kernel, the same samples bit
+    for bit) and yield its record ``piece_samples`` rows at a time, as arrays of shape
+    (n, len(COLUMNS)) that are VIEWS of one reused buffer: consume each before asking for the
+    next. Memory stays flat however long the run (for metrics computed in pieces, e.g.
+    :class:`ehs_ros.metrics.RunningSummary`)."""
+    if not (isinstance(piece_samples, int) and piece_samples >= 1):
+        raise ConfigError(f"piece_samples={piece_samples!r}: must be an integer >= 1")
+    ctrl_settings = settings.controller
+    law = get_law(ctrl_settings.law)
+    n_steps = settings.n_steps
+    decimate = settings.decimate
+    out = np.empty((piece_samples, len(COLUMNS)))
+    x = settings.plant.initial_state()
+    memory = np.zeros(MEMORY_SIZE)
+    red_state = np.zeros(RED_STATE_SIZE)
+    args = (law.kernel, ctrl_settings.packed_law(), memory, ctrl_settings.packed_ctrl(),
+            ctrl_settings.reference.packed(), settings.plant.packed(), red_state, x,
+            ctrl_settings.tau_ns)
+    step = piece_samples * decimate
+    for k0 in range(0, n_steps, step):
+        k1 = min(n_steps, k0 + step)
+        rows = _closed_loop_chunk(*args, k0, k1, settings.n_substeps, decimate, out, 0)
+        yield out[:rows]
+
+
 def warm_up(law_names: list[str] | None = None) -> None:
     """Compile (or load from the on-disk cache) the loop for the given laws."""
     from .laws import law_names as all_laws

@@ -1,0 +1,223 @@
+"""The campaign's HTML report: one self-contained file, figures embedded as PNG data URIs.
+
+Sections: the campaign (spec, runs, criteria, git revision); the success rate per law (and
+per criterion); the distributions of the metrics per law (empirical CDFs; a run that never
+converged sits at the right edge, so its curve stays below 1); the sensitivity of each metric
+to each uncertain plant parameter (Spearman rank correlation per law, undefined values ranked
+worst); the worst cases by the report metric, each with the one command that re-runs it
+alone and records it.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from ..figures import law_style  # noqa: E402
+from .single import run_command  # noqa: E402
+from .spec import CampaignSpec  # noqa: E402
+from .study import success_rates  # noqa: E402
+
+DISTRIBUTION_METRICS = (
+    ("mean_abs_error_m", "mean |e| over the window [m]", True),
+    ("max_abs_error_steady_m", "sup |e| after the convergence deadline [m]", True),
+    ("convergence_after_activation_s", "convergence after activation [s]", False),
+    ("u_total_variation_per_s", "total variation of u [V/s]", True),
+    ("rms_e_ddot_after_convergence_m_per_s2", "RMS ë after convergence [m/s²]", True),
+    ("max_abs_u_V", "max |u| [V]", False),
+)
+SENSITIVITY_METRICS = ("mean_abs_error_m", "max_abs_error_steady_m", "convergence_after_activation_s",
+                       "u_total_variation_per_s", "end_stop_samples")
+
+
+def _png(fig: Figure) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=100)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
+def _values(rows: Sequence[dict[str, Any]], key: str) -> np.ndarray:
+    """Column as floats; None (undefined: never converged, failed) -> +inf (the worst)."""
+    out = []
+    for r in rows:
+        v = r.get(key)
+        out.append(math.inf if v is None or isinstance(v, bool) else float(v))
+    return np.array(out, dtype=float)
+
+
+def success_figure(spec: CampaignSpec, rows: Sequence[dict[str, Any]]) -> str:
+    laws = list(dict.fromkeys(r["law"] for r in rows))
+    rates = success_rates(rows)
+    criteria = [f"pass_{c}" for c in spec.criteria.checked()]
+    fig = Figure(figsize=(9, 1.2 + 0.6 * len(laws) * (1 + len(criteria) / 3)), layout="constrained")
+    ax = fig.subplots()
+    labels = ["passed (all)"] + [c[len("pass_"):] for c in criteria]
+    keys = ["passed"] + criteria
+    height = 0.8 / len(keys)
+    for j, key in enumerate(keys):
+        vals = [100.0 * sum(bool(r.get(key)) for r in rows if r["law"] == law) / max(1, rates[law][1])
+                for law in laws]
+        pos = np.arange(len(laws)) + j * height
+        bars = ax.barh(pos, vals, height=height * 0.9, label=labels[j],
+                       color=None if j else [law_style(law)[0] for law in laws], alpha=1.0 if j == 0 else 0.55)
+        for b, v in zip(bars, vals):
+            ax.text(min(v + 1, 92), b.get_y() + b.get_height() / 2, f"{v:.0f} %", va="center", fontsize=8)
+    ax.set_yticks(np.arange(len(laws)) + 0.4 - height / 2, [f"{law} ({rates[law][1]} runs)" for law in laws])
+    ax.invert_yaxis()
+    ax.set_xlim(0, 100)
+    ax.set_xlabel("runs passing [%]")
+    ax.set_title("Success rate per law — " + spec.criteria.describe(), fontsize=9)
+    if criteria:
+        ax.legend(loc="lower right", fontsize=8)
+    return _png(fig)
+
+
+def distribution_figure(rows: Sequence[dict[str, Any]]) -> str:
+    laws = list(dict.fromkeys(r["law"] for r in rows))
+    fig = Figure(figsize=(12, 7.5), layout="constrained")
+    axes = fig.subplots(2, 3).ravel()
+    for ax, (key, label, log) in zip(axes, DISTRIBUTION_METRICS):
+        for law in laws:
+            v = _values([r for r in rows if r["law"] == law], key)
+            n = v.size
+            fin = np.sort(v[np.isfinite(v)])
+            if log:
+                fin = fin[fin > 0]
+            if fin.size:
+                y = np.arange(1, fin.size + 1) / n
+                ax.step(np.concatenate([fin, fin[-1:]]), np.concatenate([y, y[-1:]]), where="post",
+                        color=law_style(law)[0], label=f"{law} ({n - fin.size} undefined)" if fin.size < n else law)
+        if log:
+            ax.set_xscale("log")
+        ax.set_ylim(0, 1.02)
+        ax.set_xlabel(label)
+        ax.set_ylabel("fraction of runs ≤ x")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="lower right")
+    fig.suptitle("Metric distributions per law (empirical CDF; undefined = never converged or failed: "
+                 "the curve stays below 1)", fontsize=10)
+    return _png(fig)
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    from scipy.stats import rankdata
+    return rankdata(x)
+
+
+def sensitivity(rows: Sequence[dict[str, Any]], params: Sequence[str]) -> dict[str, np.ndarray]:
+    """law -> Spearman rho matrix (len(SENSITIVITY_METRICS) x len(params)); NaN when undefined."""
+    out = {}
+    for law in dict.fromkeys(r["law"] for r in rows):
+        sub = [r for r in rows if r["law"] == law and not r.get("error")]
+        mat = np.full((len(SENSITIVITY_METRICS), len(params)), np.nan)
+        if len(sub) >= 3:
+            for j, p in enumerate(params):
+                x = _values(sub, f"plant.{p}")
+                if np.ptp(x[np.isfinite(x)]) == 0 if np.isfinite(x).any() else True:
+                    continue
+                rx = _ranks(x)
+                for i, m in enumerate(SENSITIVITY_METRICS):
+                    y = _values(sub, m)
+                    if np.all(y == y[0]):
+                        continue
+                    ry = _ranks(y)
+                    mat[i, j] = float(np.corrcoef(rx, ry)[0, 1])
+        out[law] = mat
+    return out
+
+
+def sensitivity_figure(rows: Sequence[dict[str, Any]], params: Sequence[str]) -> str:
+    sens = sensitivity(rows, params)
+    laws = list(sens)
+    fig = Figure(figsize=(2.2 + 1.0 * len(params), 1.0 + 2.3 * len(laws)), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(len(laws), 1))
+    for ax, law in zip(axes, laws):
+        mat = sens[law]
+        im = ax.imshow(mat, vmin=-1, vmax=1, cmap="RdBu_r", aspect="auto")
+        ax.set_xticks(range(len(params)), params, rotation=30, ha="right", fontsize=8)
+        ax.set_yticks(range(len(SENSITIVITY_METRICS)), SENSITIVITY_METRICS, fontsize=8)
+        for i in range(mat.shape[0]):
+            for j in range(mat.shape[1]):
+                ax.text(j, i, "—" if math.isnan(mat[i, j]) else f"{mat[i, j]:+.2f}", ha="center", va="center",
+                        fontsize=8)
+        ax.set_title(law, fontsize=9)
+        fig.colorbar(im, ax=ax, shrink=0.8, label="Spearman ρ")
+    fig.suptitle("Sensitivity: rank correlation of each metric with each uncertain parameter "
+                 "(— = constant or too few runs)", fontsize=9)
+    return _png(fig)
+
+
+def worst_cases(spec: CampaignSpec, rows: Sequence[dict[str, Any]], n: int, metric: str) -> list[dict[str, Any]]:
+    """The n runs worst by ``metric`` (failed / undefined first), failing runs before passing ones."""
+    def key(r: dict[str, Any]) -> tuple:
+        v = r.get(metric)
+        return (bool(r.get("passed")), 0 if r.get("error") else 1, -(math.inf if v is None else float(v)))
+    return sorted(rows, key=key)[:n]
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.3g}"
+    return html.escape(str(v))
+
+
+def write_report(spec: CampaignSpec, rows: Sequence[dict[str, Any]], path: Path, *, spec_path: str | Path,
+                 out_dir: Path | None = None) -> Path:
+    by_hash = {r.hash: r for r in spec.runs}
+    rates = success_rates(rows)
+    revisions = sorted({str(r.get("git_revision")) for r in rows if r.get("git_revision")})
+    parts = [f"<h1>Campaign {html.escape(spec.name)}</h1>",
+             f"<p>Spec <code>{html.escape(str(spec_path))}</code>: {len(rows)} runs, "
+             f"{len({r['grid_point'] for r in rows})} grid points"
+             + (f" × {1 + max(r['mc_sample'] for r in rows if r['mc_sample'] is not None)} Monte Carlo samples"
+                if any(r["mc_sample"] is not None for r in rows) else "")
+             + f". Pass criteria: {html.escape(spec.criteria.describe())}. Computed by git revision(s) "
+             f"{html.escape(', '.join(revisions) or 'unknown')}.</p>",
+             "<h2>Success rate per law</h2><table><tr><th>law</th><th>passed</th><th>runs</th><th>rate</th></tr>"]
+    for law, (p, n) in rates.items():
+        parts.append(f"<tr><td>{law}</td><td>{p}</td><td>{n}</td><td>{100.0 * p / n:.1f} %</td></tr>")
+    parts.append("</table>")
+    parts.append(f'<img alt="success rate per law" src="{success_figure(spec, rows)}">')
+    parts.append("<h2>Metric distributions</h2>")
+    parts.append(f'<img alt="metric distributions" src="{distribution_figure(rows)}">')
+    parts.append("<h2>Sensitivity to the uncertain parameters</h2>")
+    if spec.uncertain:
+        parts.append(f'<img alt="sensitivity" src="{sensitivity_figure(rows, spec.uncertain)}">')
+    else:
+        parts.append("<p>No plant parameter varies in this campaign: no sensitivity to show.</p>")
+    worst = worst_cases(spec, rows, spec.report_worst, spec.report_metric)
+    parts.append(f"<h2>Worst cases by {html.escape(spec.report_metric)}</h2>")
+    parts.append("<table><tr><th>hash</th><th>law</th><th>scenario</th><th>τ [s]</th><th>source</th>"
+                 f"<th>{html.escape(spec.report_metric)}</th><th>passed</th><th>uncertain parameters</th>"
+                 "<th>re-run alone (records it)</th></tr>")
+    for r in worst:
+        params = ", ".join(f"{p}={_fmt(r.get('plant.' + p))}" for p in spec.uncertain) or "nominal"
+        cmd = run_command(spec_path, by_hash[r["hash"]])
+        parts.append(f"<tr><td><code>{r['hash']}</code></td><td>{r['law']}</td><td>{r['scenario']}</td>"
+                     f"<td>{_fmt(r['tau_s'])}</td><td>{r['derivative_source']}</td>"
+                     f"<td>{_fmt(r.get(spec.report_metric))}</td><td>{_fmt(r.get('passed'))}"
+                     f"{' (' + html.escape(str(r['error'])) + ')' if r.get('error') else ''}</td>"
+                     f"<td>{params}</td><td><code>{html.escape(cmd)}</code></td></tr>")
+    parts.append("</table>")
+    style = ("body{font-family:sans-serif;max-width:1300px;margin:1em auto;padding:0 1em}"
+             "table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #bbb;padding:2px 6px;"
+             "font-size:13px}img{max-width:100%;display:block;margin:0.5em 0}code{font-size:12px}")
+    text = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>Campaign {html.escape(spec.name)}</title>"
+            f"<style>{style}</style></head><body>{''.join(parts)}</body></html>\n")
+    path.write_text(text, encoding="utf-8")
+    return path
