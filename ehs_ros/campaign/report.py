@@ -77,9 +77,10 @@ def success_figure(spec: CampaignSpec, rows: Sequence[dict[str, Any]]) -> str:
     ax.invert_yaxis()
     ax.set_xlim(0, 100)
     ax.set_xlabel("runs passing [%]")
-    ax.set_title("Success rate per law — " + spec.criteria.describe(), fontsize=9)
+    import textwrap
+    ax.set_title("\n".join(textwrap.wrap("Success rate per law — " + spec.criteria.describe(), 110)), fontsize=9)
     if criteria:
-        ax.legend(loc="lower right", fontsize=8)
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3, fontsize=8)
     return _png(fig)
 
 
@@ -105,7 +106,7 @@ def distribution_figure(rows: Sequence[dict[str, Any]]) -> str:
         ax.set_ylabel("fraction of runs ≤ x")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
-    fig.suptitle("Metric distributions per law (empirical CDF; undefined = never converged or failed: "
+    fig.suptitle("Metric distributions per law, all its grid points pooled (empirical CDF; undefined = never converged or failed: "
                  "the curve stays below 1)", fontsize=10)
     return _png(fig)
 
