@@ -1,0 +1,324 @@
+"""The recorder's completeness accounting (ehs_ros.loop.completeness) without DDS.
+
+Synthetic stamp streams on the lockstep grid and in realtime: holes, duplicates from
+resends, a restarted controller, a lost tail, statuses arriving before or after the data,
+settings arriving after the first samples. Each case is checked against the missing ranges
+it must produce, computed by hand here.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+from rosbags.typesys import Stores, get_typestore
+
+from ehs_ros import topics
+from ehs_ros.loop.completeness import CompletenessTracker, diagnostics_stamp_ns
+
+TAU = 1_000_000  # 1 ms
+KEYS = ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage", "diagnostics",
+        "clock", "controller_settings", "plant_settings")
+NAMES = {topics.topic_name(k): k for k in KEYS}
+N = {k: topics.topic_name(k) for k in KEYS}
+PLANT = ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "clock")
+CONTROLLER = ("valve_voltage", "diagnostics")
+TS = get_typestore(Stores.ROS2_JAZZY)
+
+
+def lockstep_tracker(samples: int | None = None) -> CompletenessTracker:
+    tracker = CompletenessTracker(NAMES)
+    tracker.set_plant_settings({"mode": "lockstep", "tau_s": TAU * 1e-9, "samples": samples})
+    return tracker
+
+
+def feed(tracker: CompletenessTracker, ks, keys=PLANT + CONTROLLER) -> None:
+    for k in ks:
+        for key in keys:
+            tracker.add(N[key], k * TAU)
+
+
+def status(tracker: CompletenessTracker, node: str, counts: dict[str, int], final=True, **extra) -> None:
+    tracker.add_status({"node": node, "published": {N[k]: c for k, c in counts.items()}, "final": final,
+                        **extra})
+
+
+def statuses(tracker: CompletenessTracker, samples: int, plant_extra: int = 0, controller_extra: int = 0) -> None:
+    status(tracker, "/plant", {k: samples + plant_extra for k in PLANT})
+    status(tracker, "/controller", {k: samples + controller_extra for k in CONTROLLER})
+
+
+def test_a_complete_lockstep_run_is_complete_and_the_watermark_follows_the_slowest_topic() -> None:
+    t = lockstep_tracker()
+    assert t.through_ns is None
+    for key in PLANT:
+        t.add(N[key], 0)
+    assert t.through_ns is None                        # no controller topic has sample 0 yet
+    assert t.add(N["valve_voltage"], 0) is False
+    assert t.add(N["diagnostics"], 0) is True
+    assert t.through_ns == 0
+    feed(t, range(1, 100))
+    assert t.through_ns == 99 * TAU
+    statuses(t, 100)
+    r = t.report()
+    assert r["complete"] is True, r["problems"]
+    assert r["problems"] == []
+    for key in PLANT + CONTROLLER:
+        entry = r["topics"][N[key]]
+        assert entry["published"] == entry["written"] == 100
+        assert entry["missing_ranges"] == [] and entry["missing"] == 0 and entry["exact"] is True
+    json.dumps(r)  # JSON-ready
+
+
+def test_a_hole_on_every_topic_is_reported_as_one_exact_range_and_holds_the_watermark() -> None:
+    t = lockstep_tracker()
+    feed(t, range(0, 300))
+    feed(t, range(704, 1000))                          # 404 consecutive samples lost
+    assert t.through_ns == 299 * TAU
+    statuses(t, 1000)
+    r = t.report()
+    assert r["complete"] is False
+    for key in PLANT + CONTROLLER:
+        entry = r["topics"][N[key]]
+        assert entry["missing_ranges"] == [[300 * TAU, 703 * TAU]]
+        assert entry["missing"] == 404 == entry["published"] - entry["written"]
+    assert any("404 samples missing" in p and "0.300000 s" in p for p in r["problems"])
+
+
+def test_holes_on_one_topic_only_and_a_late_sample_filling_a_hole() -> None:
+    t = lockstep_tracker()
+    feed(t, range(10), keys=PLANT + ("valve_voltage",))
+    feed(t, [0, 1, 2, 5, 7, 8, 9], keys=("diagnostics",))
+    assert t.through_ns == 2 * TAU
+    t.add(N["diagnostics"], 3 * TAU)                   # out of order: fills part of the hole
+    assert t.through_ns == 3 * TAU
+    statuses(t, 10)
+    r = t.report()
+    assert r["topics"][N["diagnostics"]]["missing_ranges"] == [[4 * TAU, 4 * TAU], [6 * TAU, 6 * TAU]]
+    assert r["topics"][N["valve_voltage"]]["missing_ranges"] == []
+    assert not r["complete"]
+
+
+def test_a_tail_lost_on_every_topic_is_caught_by_the_published_counts() -> None:
+    t = lockstep_tracker()
+    feed(t, range(900))
+    statuses(t, 1000)                                  # the last 100 never reached the bag
+    r = t.report()
+    assert not r["complete"]
+    for key in PLANT + CONTROLLER:
+        entry = r["topics"][N[key]]
+        assert entry["missing"] == 100
+        assert entry["missing_ranges"] == [[900 * TAU, 999 * TAU]]
+        assert entry["exact"] is False                 # placed after the last sample, not seen
+
+
+def test_resends_are_duplicates_counted_on_both_sides() -> None:
+    t = lockstep_tracker()
+    feed(t, range(50))
+    for _ in range(3):                                 # the plant resends sample 50, the controller answers again
+        feed(t, [50], keys=("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage"))
+    feed(t, [50], keys=("clock", "diagnostics"))
+    feed(t, range(51, 60))
+    # sample 50 three times (once + two resends) on the resent topics
+    status(t, "/plant", {"joint_state": 62, "chamber_pressure_a": 62, "chamber_pressure_b": 62, "clock": 60})
+    status(t, "/controller", {"valve_voltage": 62, "diagnostics": 60})
+    r = t.report()
+    assert r["complete"] is True, r["problems"]
+    assert r["topics"][N["joint_state"]]["duplicates"] == 2
+    assert r["topics"][N["clock"]]["duplicates"] == 0
+    assert t.through_ns == 59 * TAU
+    # one resend lost: the count says so even though every sample is there
+    t.add_status({"node": "/controller", "published": {N["valve_voltage"]: 63, N["diagnostics"]: 60},
+                  "final": True})
+    r = t.report()
+    assert not r["complete"]
+    assert r["topics"][N["valve_voltage"]]["missing"] == 1
+
+
+def test_a_restarted_controller_without_identity_adds_its_counts() -> None:
+    t = lockstep_tracker()
+    feed(t, range(100))
+    status(t, "/controller", {k: 40 for k in CONTROLLER}, final=False)
+    status(t, "/controller", {k: 60 for k in CONTROLLER}, final=False)  # first instance, later
+    status(t, "/controller", {k: 5 for k in CONTROLLER}, final=False)   # counts went down: new instance
+    status(t, "/controller", {k: 40 for k in CONTROLLER})               # its final one
+    status(t, "/plant", {k: 100 for k in PLANT})
+    r = t.report()
+    assert r["complete"] is True, r["problems"]
+    assert r["topics"][N["valve_voltage"]]["published"] == 100
+    assert t.all_final
+
+
+def test_identities_are_summed_and_not_final_until_every_one_has_stopped() -> None:
+    t = lockstep_tracker()
+    feed(t, range(10))
+    status(t, "/plant", {k: 10 for k in PLANT})
+    status(t, "/controller", {k: 4 for k in CONTROLLER}, identity="/controller#a")
+    status(t, "/controller", {k: 6 for k in CONTROLLER}, final=False, identity="/controller#b")
+    assert not t.all_final
+    assert t.report()["topics"][N["diagnostics"]]["published"] == 10
+    status(t, "/controller", {k: 6 for k in CONTROLLER}, identity="/controller#b")
+    assert t.all_final
+
+
+def test_without_status_a_run_that_reached_its_planned_end_is_complete_and_one_that_did_not_is_unverified() -> None:
+    t = lockstep_tracker(samples=100)
+    feed(t, range(100))
+    assert t.report()["complete"] is True
+    t = lockstep_tracker(samples=100)
+    feed(t, range(60))
+    r = t.report()
+    assert not r["complete"]
+    assert any("unverified" in p for p in r["problems"])
+
+
+def test_stamps_before_the_plant_settings_are_replayed_on_the_grid() -> None:
+    t = CompletenessTracker(NAMES)
+    feed(t, range(5))
+    assert t.through_ns is None
+    t.set_plant_settings({"mode": "lockstep", "tau_s": 1e-3})
+    assert t.through_ns == 4 * TAU
+    assert t.written[N["joint_state"]] == 5
+    feed(t, range(5, 8))
+    statuses(t, 8)
+    assert t.report()["complete"] is True
+
+
+def test_no_plant_settings_means_the_grid_is_unknown_and_the_bag_unverified() -> None:
+    t = CompletenessTracker(NAMES)
+    feed(t, range(5))
+    statuses(t, 5)
+    r = t.report()
+    assert not r["complete"]
+    assert any("plant settings" in p for p in r["problems"])
+
+
+def test_off_grid_and_unreadable_stamps_are_problems() -> None:
+    t = lockstep_tracker()
+    feed(t, range(10))
+    t.add(N["joint_state"], 5 * TAU + 3)
+    t.add(N["diagnostics"], None)
+    statuses(t, 10)
+    r = t.report()
+    assert not r["complete"]
+    assert sum("without a sample stamp" in p for p in r["problems"]) == 2
+
+
+def test_a_plant_restart_is_counted() -> None:
+    t = lockstep_tracker()
+    feed(t, range(10))
+    feed(t, [0])                                       # resend of 0 at start would not count; this is after 9
+    assert t.plant_restarts == 1
+
+
+def test_status_names_may_be_keys_or_remapped_names_and_unknown_topics_are_ignored() -> None:
+    t = lockstep_tracker()
+    feed(t, range(3))
+    assert t.add_status({"node": "/plant", "final": True, "published": {
+        "joint_state": 3, "/ehs_123/ehs/plant/chamber_pressure_a": 3, N["chamber_pressure_b"]: 3,
+        "clock": 3, "/somewhere/else": 7, N["valve_voltage"]: "x"}})
+    assert t.published() == {N["joint_state"]: 3, N["chamber_pressure_a"]: 3, N["chamber_pressure_b"]: 3,
+                             N["clock"]: 3}
+    assert not t.add_status_text("not json")
+    assert not t.add_status({"node": "/x"})
+
+
+def test_more_written_than_published_is_a_warning_not_a_hole() -> None:
+    t = lockstep_tracker()
+    feed(t, range(10))
+    feed(t, range(10), keys=("valve_voltage",))        # a second controller on the topic
+    statuses(t, 10)
+    r = t.report()
+    assert r["complete"] is True
+    assert any("more messages written" in w for w in r["warnings"])
+
+
+# ------------------------------------------------------------------ realtime
+
+def realtime_tracker() -> CompletenessTracker:
+    t = CompletenessTracker(NAMES)
+    t.set_plant_settings({"mode": "realtime", "tau_s": 1e-3})
+    return t
+
+
+def test_realtime_counts_are_exact_and_the_gaps_locate_the_loss() -> None:
+    t = realtime_tracker()
+    t0 = 1_700_000_000 * 10**9
+    jitter = [0, 37_000, -12_000, 150_000]
+    stamps = [t0 + k * TAU + jitter[k % 4] for k in range(1000)]
+    kept = stamps[:400] + stamps[450:]                 # 50 lost
+    for s in kept:
+        t.add(N["joint_state"], s)
+    for s in stamps:
+        t.add(N["valve_voltage"], s)
+    t.add_status({"node": "/plant", "published": {N["joint_state"]: 1000}, "final": True})
+    t.add_status({"node": "/controller", "published": {N["valve_voltage"]: 1000}, "final": True})
+    assert t.through_ns is None                        # no grid in realtime
+    r = t.report()
+    js = r["topics"][N["joint_state"]]
+    assert js["missing"] == 50 and js["exact"] is False
+    (lo, hi), = js["missing_ranges"]
+    assert lo <= stamps[400] and hi >= stamps[449]
+    assert lo > stamps[399] and hi < stamps[450]
+    assert r["topics"][N["valve_voltage"]]["missing"] == 0
+    assert not r["complete"]
+    assert any("approximate" in p for p in r["problems"])
+
+
+def test_realtime_plant_deadline_misses_are_not_losses() -> None:
+    t = realtime_tracker()
+    stamps = [k * TAU for k in range(100) if k not in (30, 31, 32)]
+    for s in stamps:
+        t.add(N["joint_state"], s)
+    t.add_status({"node": "/plant", "published": {N["joint_state"]: len(stamps)}, "final": True})
+    r = t.report()
+    entry = r["topics"][N["joint_state"]]
+    assert entry["missing"] == 0 and entry["missing_ranges"] == [] and entry["gaps"] == 1
+    # other per-step topics were recorded but never published nor counted: unverified
+    assert not r["complete"]
+
+
+def test_realtime_without_status_is_unverified() -> None:
+    t = realtime_tracker()
+    for k in range(10):
+        t.add(N["joint_state"], k * TAU)
+    r = t.report()
+    assert not r["complete"]
+    assert any(N["joint_state"] in p and "unverified" in p for p in r["problems"])
+
+
+# ------------------------------------------------------------------ diagnostics stamp
+
+def _diagnostics_cdr(t_s: float, labels: str = "t_s,e_m,u_V", little: bool = True) -> bytes:
+    import numpy as np
+
+    Msg = TS.types["std_msgs/msg/Float64MultiArray"]
+    Dim = TS.types["std_msgs/msg/MultiArrayDimension"]
+    Layout = TS.types["std_msgs/msg/MultiArrayLayout"]
+    names = labels.split(",")
+    values = np.arange(len(names), dtype=float) + 100.0
+    if "t_s" in names:
+        values[names.index("t_s")] = t_s
+    msg = Msg(layout=Layout(dim=[Dim(label=labels, size=len(names), stride=len(names))], data_offset=0),
+              data=values)
+    return bytes(TS.serialize_cdr(msg, "std_msgs/msg/Float64MultiArray", little_endian=little))
+
+
+@pytest.mark.parametrize("labels", ["t_s,e_m,u_V", "e_m,t_s", "abc,e_m,u_V,y,t_s",
+                                    "t_s,e_m,e_dot_m_per_s,e_ddot_m_per_s2,u_V,y_d_m,compute_s,period_s,latency_s"])
+def test_diagnostics_stamp_is_read_from_the_labelled_field(labels: str) -> None:
+    assert diagnostics_stamp_ns(_diagnostics_cdr(12.345, labels)) == 12_345_000_000
+    assert diagnostics_stamp_ns(_diagnostics_cdr(0.0, labels)) == 0
+    k = 987_654
+    assert diagnostics_stamp_ns(_diagnostics_cdr(float(k * TAU) * 1e-9, labels)) == k * TAU
+
+
+def test_diagnostics_without_t_s_or_truncated_gives_none() -> None:
+    assert diagnostics_stamp_ns(_diagnostics_cdr(1.0, "a,t_x")) is None
+    assert diagnostics_stamp_ns(_diagnostics_cdr(2.5, little=False)) == 2_500_000_000
+    data = _diagnostics_cdr(1.0)
+    assert diagnostics_stamp_ns(data[:20]) is None
+    assert diagnostics_stamp_ns(b"") is None
+    assert diagnostics_stamp_ns(b"\x01\x02" + data[2:]) is None
+    assert diagnostics_stamp_ns(_diagnostics_cdr(math.nan)) is None
