@@ -36,6 +36,21 @@ class RecordedRun:
     controller_settings: dict[str, Any] = field(default_factory=dict)
     plant_settings: dict[str, Any] = field(default_factory=dict)
     message_counts: dict[str, int] = field(default_factory=dict)
+    #: The recorder's ``ehs_ros.completeness`` record (docs/loop_protocol.md); None: the bag
+    #: has none (recorded before issue 6, or the recorder was killed), completeness unknown.
+    completeness: dict[str, Any] | None = None
+    #: Every controller settings revision, in the order recorded (custom_data
+    #: ``controller.settings_history``, else the bag's controller settings messages).
+    settings_history: list[Any] = field(default_factory=list)
+
+    @property
+    def complete(self) -> bool | None:
+        """True/False as the recorder checked the bag at close; None when unknown."""
+        return None if self.completeness is None else bool(self.completeness.get("complete"))
+
+    def completeness_summary(self) -> str:
+        """One line: complete, incomplete (with the first problems) or unknown."""
+        return completeness_summary(self.completeness)
 
     @property
     def activation_delay_s(self) -> float:
@@ -67,6 +82,32 @@ class RecordedRun:
                     out[f"{name[:-2]}_p50_s"] = float(np.percentile(finite, 50))
                     out[f"{name[:-2]}_p99_s"] = float(np.percentile(finite, 99))
         return out
+
+
+def completeness_summary(record: dict[str, Any] | None) -> str:
+    if record is None:
+        return "unknown (the bag has no completeness record: recorded by an older recorder, or killed)"
+    if record.get("complete"):
+        return "complete (every published sample is in the bag)"
+    problems = list(record.get("problems") or [])
+    more = f"; and {len(problems) - 3} more" if len(problems) > 3 else ""
+    return "INCOMPLETE: " + "; ".join(problems[:3]) + more
+
+
+def _custom_data(bag_dir: Path) -> dict[str, str]:
+    try:
+        return dict(read_metadata(bag_dir).custom_data)
+    except Exception:  # noqa: BLE001 - no or damaged metadata: nothing to read from it
+        return {}
+
+
+def _json_or_none(text: str | None) -> Any:
+    if text is None:
+        return None
+    try:
+        return json.loads(text)
+    except ValueError:
+        return None
 
 
 def _storage_files(bag_dir: Path) -> list[Path]:
@@ -131,6 +172,11 @@ def read_run(bag_dir: str | Path) -> RecordedRun:
 
     if rows["diagnostics"] and labels is None:
         raise RunReadError(f"{bag_dir}: diagnostics carry no field labels in layout.dim[0].label")
+    custom = _custom_data(bag_dir)
+    completeness = _json_or_none(custom.get("ehs_ros.completeness"))
+    history = _json_or_none(custom.get("controller.settings_history"))
+    if not isinstance(history, list):
+        history = [_json_or_none(text) or {"settings": text} for (text,) in rows["controller_settings"]]
     return RecordedRun(
         bag_dir=bag_dir,
         diagnostics=columns("diagnostics", labels or ["t_s"]),
@@ -139,6 +185,8 @@ def read_run(bag_dir: str | Path) -> RecordedRun:
         controller_settings=settings.get("controller_settings", {}),
         plant_settings=settings.get("plant_settings", {}),
         message_counts={k: len(v) for k, v in rows.items()},
+        completeness=completeness if isinstance(completeness, dict) else None,
+        settings_history=history,
     )
 
 

@@ -24,6 +24,19 @@ Parameters (all read once at start):
 ``queue_depth`` (int, default 0 = the depth of topics.yaml)
     Deepens the keep_last subscription queues (depth is not part of QoS matching), for runs
     whose publishers burst faster than the recorder takes messages.
+``drain_timeout_s`` (number, default 5.0)
+    On SIGINT/SIGTERM, the longest the recorder keeps taking messages before it closes the
+    bag (it stops earlier once every status publisher sent its final status or left, and
+    nothing arrived for ``DRAIN_QUIET_S``).
+
+The loop protocol (docs/loop_protocol.md): the recorder publishes ``recorder_progress``
+(latched JSON ``node, ready, missing, through_ns, written``) when ``ready``/``missing``
+change and, rate-limited, when the watermark ``through_ns`` advances; it never records that
+topic itself. It reads the plant's settings (grid ``tau_s``, mode) and the plant's and the
+controller's ``*_status`` counts (subscribed even when not recorded), and at close writes
+``ehs_ros.completeness`` (JSON, :mod:`ehs_ros.loop.completeness`) and
+``controller.settings_history`` (JSON list of every controller settings message, in order)
+into custom_data; an incomplete bag is logged loudly on stderr.
 
 Messages are taken raw (``raw=True``), never deserialized: log_time is the receive time
 (``time.time_ns()``, or the node clock with ``use_sim_time``), publish_time is the header
@@ -32,8 +45,9 @@ receive time. The latched ``/ehs/controller/settings`` and ``/ehs/plant/settings
 strings are also decoded and flattened into the bag's custom_data (``controller.law``,
 ``controller.gains``, ``plant.parameters_file``, ...), next to ``ehs_ros.version``.
 
-SIGINT and SIGTERM both end the recording cleanly: the writer is closed, the final
-metadata.yaml written, and the process exits 0. After SIGKILL, run
+SIGINT and SIGTERM both end the recording cleanly: the recorder drains (above), the writer
+is closed, the final metadata.yaml written, and the process exits 0 (a second signal skips
+the drain). After SIGKILL, run
 ``python -m ehs_ros.bag.repair <output_dir>``.
 """
 
@@ -77,6 +91,13 @@ from ehs_ros.bag import (
 )
 from ehs_ros.bag.errors import MessageDefinitionNotFoundError
 from ehs_ros.bag.msgdef import MessageDefinition
+from ehs_ros.loop.completeness import (
+    CUSTOM_DATA_KEY,
+    DIAGNOSTICS_KEY,
+    PER_STEP_KEYS,
+    CompletenessTracker,
+    diagnostics_stamp_ns,
+)
 
 NODE_NAME = "recorder"
 SETTINGS_KEY_SUFFIX = "_settings"  # topics.yaml keys whose JSON goes into custom_data
@@ -84,6 +105,14 @@ SETTINGS_TYPE = "std_msgs/msg/String"
 TICK_PERIOD_S = 0.25  # drives the writer's 0.5 s chunk flush when no message arrives
 EXECUTORS = ("events", "single_threaded")
 ADAPTED_DEPTH = 1000  # queue depth for topics outside topics.yaml
+PROGRESS_KEY = "recorder_progress"  # the recorder's own topic: published, never recorded
+STATUS_KEYS = ("plant_status", "controller_status")
+SETTINGS_KEYS = ("controller_settings", "plant_settings")
+SETTINGS_HISTORY_KEY = "controller.settings_history"
+READY_PERIOD_S = 0.05      # how often matching (ready/missing) is checked
+PROGRESS_MIN_PERIOD_NS = 2_000_000   # at most one progress message per 2 ms ...
+PROGRESS_FLUSH_PERIOD_S = 0.005      # ... and a pending advance is published within ~5-10 ms
+DRAIN_QUIET_S = 0.3        # draining ends once nothing arrived for this long
 
 
 class RecorderConfigError(ValueError):
@@ -163,6 +192,7 @@ class RecorderSettings:
     discovery_period_s: float
     executor: str
     queue_depth: int = 0
+    drain_timeout_s: float = 5.0
 
 
 def _number(name: str, value: Any, *, minimum: float, inclusive: bool) -> float:
@@ -177,15 +207,17 @@ def _number(name: str, value: Any, *, minimum: float, inclusive: bool) -> float:
 class _RecordedTopic:
     """One recorded topic: its subscription and, once registered in the bag, its handle."""
 
-    __slots__ = ("name", "type", "qos", "handle", "settings_prefix", "subscription")
+    __slots__ = ("name", "type", "qos", "handle", "settings_prefix", "subscription", "key")
 
-    def __init__(self, name: str, type_: str, qos: QoSProfile, settings_prefix: str | None):
+    def __init__(self, name: str, type_: str, qos: QoSProfile, settings_prefix: str | None,
+                 key: str | None = None):
         self.name = name
         self.type = type_
         self.qos = qos
         self.handle: TopicHandle | None = None
         self.settings_prefix = settings_prefix
         self.subscription: Any = None
+        self.key = key  # topics.yaml key, None outside topics.yaml
 
 
 class Recorder(Node):
@@ -215,6 +247,13 @@ class Recorder(Node):
         self._now_ns = self._receive_clock()
         self._topics: dict[str, _RecordedTopic] = {}
         self._pending: list[str] = []
+        self._settings_history: list[Any] = []
+        self._last_message_mono = time.monotonic()
+        keys: dict[str, str | None] = {}
+        for name in self.settings.topics:
+            spec = self._config.by_name(name)
+            keys[name] = None if spec is None else spec.key
+        self.tracker = CompletenessTracker(keys)
         for name in self.settings.topics:
             spec = self._config.by_name(name)
             if spec is None:
@@ -223,10 +262,16 @@ class Recorder(Node):
             prefix = None
             if spec.key.endswith(SETTINGS_KEY_SUFFIX) and spec.type == SETTINGS_TYPE:
                 prefix = spec.key[: -len(SETTINGS_KEY_SUFFIX)]
-            self._subscribe(_RecordedTopic(name, spec.type, self._subscription_qos(spec), prefix))
+            self._subscribe(_RecordedTopic(name, spec.type, self._subscription_qos(spec), prefix,
+                                           spec.key))
+        self._status_subscriptions = [self._subscribe_status(key) for key in STATUS_KEYS
+                                      if self._config.topic(key).name not in self._topics]
+        self._make_progress()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(TICK_PERIOD_S, self._tick, clock=steady)
         self.create_timer(self.settings.discovery_period_s, self._discover, clock=steady)
+        self.create_timer(READY_PERIOD_S, self._check_ready, clock=steady)
+        self.create_timer(PROGRESS_FLUSH_PERIOD_S, self._flush_progress, clock=steady)
         self.context.on_shutdown(self.close)
         self.get_logger().info(
             f"recording {len(self.settings.topics)} topics to {self.settings.output_dir} "
@@ -244,6 +289,7 @@ class Recorder(Node):
         self.declare_parameter("discovery_period_s", 0.5, dynamic)
         self.declare_parameter("executor", EXECUTORS[0])
         self.declare_parameter("queue_depth", 0)
+        self.declare_parameter("drain_timeout_s", 5.0, dynamic)
         def get(name: str) -> Any:
             try:
                 return self.get_parameter(name).value
@@ -254,6 +300,15 @@ class Recorder(Node):
         names = tuple(get("topics") or ())
         if not names:
             raise RecorderConfigError("parameter topics=[] is invalid; allowed: >= 1 topic name")
+        own = self._config.topic(PROGRESS_KEY).name
+        if own in names:
+            names = tuple(n for n in names if n != own)
+            if get("topics") != self._config.names():
+                self.get_logger().warning(f"not recording {own}: the recorder's own progress topic")
+            if not names:
+                raise RecorderConfigError(
+                    f"parameter topics=[{own!r}] is invalid; the recorder never records its own "
+                    "progress topic")
         for name in names:
             if not isinstance(name, str) or not name.startswith("/"):
                 raise RecorderConfigError(
@@ -279,6 +334,8 @@ class Recorder(Node):
         return RecorderSettings(
             output_dir=Path(output_dir),
             queue_depth=depth,
+            drain_timeout_s=_number("drain_timeout_s", get("drain_timeout_s"), minimum=0,
+                                    inclusive=True),
             topics=names,
             split=split,
             discovery_period_s=_number("discovery_period_s", get("discovery_period_s"),
@@ -312,8 +369,16 @@ class Recorder(Node):
         write = self._writer.write
         now_ns = self._now_ns
         lock = self._lock
-        stamp_of = header_stamp_ns if starts_with_header(topic.type) else None
+        header = starts_with_header(topic.type)
+        stamp_of = header_stamp_ns if header else None
         settings_prefix = topic.settings_prefix
+        per_step = topic.key in PER_STEP_KEYS
+        # /clock (rosgraph_msgs/Clock) starts with its builtin_interfaces/Time like a header
+        sample_stamp = diagnostics_stamp_ns if topic.key == DIAGNOSTICS_KEY else header_stamp_ns
+        account = self.tracker.add
+        name = topic.name
+        is_status = topic.key in STATUS_KEYS
+        mono = time.monotonic
 
         def on_message(data: bytes) -> None:
             log_time = now_ns()
@@ -326,8 +391,16 @@ class Recorder(Node):
                 else:
                     stamp = stamp_of(data)
                     write(handle, data, log_time, log_time if stamp is None else stamp)
+                self._last_message_mono = mono()
+                if per_step:
+                    if account(name, sample_stamp(data)):
+                        self._progress_due()
+                    return
+                account(name)
                 if settings_prefix is not None:
                     self._store_settings(settings_prefix, data)
+                elif is_status:
+                    self._store_status(data)
 
         return on_message
 
@@ -360,6 +433,131 @@ class Recorder(Node):
             self.get_logger().warning(f"cannot decode {prefix} settings: {exc}")
             return
         self._writer.set_custom_data(flatten_settings(prefix, text), clear_prefix=f"{prefix}.")
+        try:
+            parsed: Any = json.loads(text)
+        except ValueError:
+            parsed = {"settings": text}
+        if prefix == "plant" and isinstance(parsed, dict):
+            had_grid = self.tracker.tau_ns is not None
+            self.tracker.set_plant_settings(parsed)
+            if not had_grid and self.tracker.tau_ns is not None:
+                self._ready_state = None  # the mode decides whether /clock is needed
+                self._progress_due()
+        elif prefix == "controller":
+            if not self._settings_history or self._settings_history[-1] != parsed:
+                self._settings_history.append(parsed)
+                self._writer.set_custom_data({SETTINGS_HISTORY_KEY: json.dumps(
+                    self._settings_history, sort_keys=True, separators=(",", ":"))})
+
+    def _store_status(self, data: bytes) -> None:
+        from std_msgs.msg import String
+
+        try:
+            text = deserialize_message(data, String).data
+        except Exception:  # noqa: BLE001
+            return
+        if not self.tracker.add_status_text(text):
+            self.get_logger().warning(f"a status without published counts: {text[:200]!r}",
+                                      throttle_duration_sec=5.0)
+
+    def _subscribe_status(self, key: str) -> Any:
+        """A status topic the recorder does not record: read for the counts only."""
+        from std_msgs.msg import String
+
+        spec = self._config.topic(key)
+
+        def on_status(msg: Any) -> None:
+            with self._lock:
+                if not self._closed:
+                    self._last_message_mono = time.monotonic()
+                    if not self.tracker.add_status_text(msg.data):
+                        self.get_logger().warning(
+                            f"a status without published counts on {spec.name}",
+                            throttle_duration_sec=5.0)
+
+        return self.create_subscription(String, spec.name, on_status,
+                                        contract.qos_profile(spec.qos, self._config))
+
+    # -- progress (docs/loop_protocol.md) -------------------------------------------------------
+
+    def _make_progress(self) -> None:
+        from std_msgs.msg import String
+
+        spec = self._config.topic(PROGRESS_KEY)
+        self._progress_pub = self.create_publisher(
+            String, spec.name, contract.qos_profile(spec.qos, self._config))
+        self._progress_msg = String()
+        self._progress_pending = True
+        self._progress_last_ns = 0
+        self._ready_state: tuple[bool, tuple[str, ...]] | None = None
+        self._ready = False
+        self._missing: tuple[str, ...] = tuple(self._required_topics())
+
+    def _required_topics(self) -> list[str]:
+        """The topics the loop needs recorded: per-step and settings topics, minus /clock in
+        realtime (the realtime plant does not publish it)."""
+        realtime = self.tracker.mode == "realtime"
+        return [t.name for t in self._topics.values()
+                if t.key in SETTINGS_KEYS or (t.key in PER_STEP_KEYS
+                                              and not (realtime and t.key == "clock"))]
+
+    def _progress_due(self) -> None:
+        """Called under the lock: publish now unless one went out < 2 ms ago (then the
+        flush timer sends it)."""
+        self._progress_pending = True
+        if time.monotonic_ns() - self._progress_last_ns >= PROGRESS_MIN_PERIOD_NS:
+            self._publish_progress()
+
+    def _publish_progress(self) -> None:
+        self._progress_pending = False
+        self._progress_last_ns = time.monotonic_ns()
+        self._progress_msg.data = json.dumps({
+            "node": self.get_fully_qualified_name(), "ready": self._ready,
+            "missing": list(self._missing), "through_ns": self.tracker.through_ns,
+            "written": self.tracker.written}, separators=(",", ":"))
+        self._progress_pub.publish(self._progress_msg)
+
+    def _flush_progress(self) -> None:
+        with self._lock:
+            if self._progress_pending and not self._closed:
+                self._publish_progress()
+
+    def _check_ready(self) -> None:
+        """ready = every required topic has a matched publisher and is registered in the bag."""
+        with self._lock:
+            if self._closed:
+                return
+            missing = []
+            for name in self._required_topics():
+                topic = self._topics[name]
+                if not topic.subscription.get_publisher_count():
+                    missing.append(name)
+                elif topic.handle is None:
+                    if self.count_publishers(name):
+                        self._register(topic)
+                    else:
+                        missing.append(name)
+            state = (not missing, tuple(missing))
+            if state != self._ready_state:
+                if self._ready_state is not None and self._ready and missing:
+                    self.get_logger().warning(f"not ready: no publisher on {', '.join(missing)}")
+                self._ready_state = state
+                self._ready, self._missing = state
+                self._publish_progress()
+
+    # -- draining ------------------------------------------------------------------------------
+
+    def drained(self) -> bool:
+        """True once the status publishers have all sent their final status (or none is left
+        on the graph) and nothing arrived for DRAIN_QUIET_S."""
+        with self._lock:
+            quiet = time.monotonic() - self._last_message_mono >= DRAIN_QUIET_S
+            if not quiet:
+                return False
+            if self.tracker.all_final:
+                return True
+        names = [self._config.topic(k).name for k in STATUS_KEYS]
+        return all(self.count_publishers(n) == 0 for n in names)
 
     # -- timers --------------------------------------------------------------------------------
 
@@ -407,13 +605,36 @@ class Recorder(Node):
         with self._lock:
             if self._final is None:
                 self._closed = True
+                report = None
+                try:
+                    report = self.tracker.report()
+                    self._writer.set_custom_data({CUSTOM_DATA_KEY: json.dumps(
+                        report, sort_keys=True, separators=(",", ":"))})
+                except Exception as exc:  # noqa: BLE001 - the bag must still be closed
+                    print(f"[recorder] error: completeness record not written: {exc!r}",
+                          file=sys.stderr, flush=True)
                 self._final = self._writer.close()
                 counts = ", ".join(f"{info.topic_metadata.name}: {info.message_count}"
                                    for info in self._final.topics_with_message_count)
                 print(f"[recorder] wrote {self._final.message_count} messages to "
                       f"{self._writer.bag_dir} ({counts or 'no topics'})", file=sys.stderr,
                       flush=True)
+                if report is not None:
+                    _log_completeness(report)
             return self._final
+
+
+def _log_completeness(report: dict[str, Any]) -> None:
+    """One line when complete; loud and line by line when not."""
+    if report.get("complete"):
+        print("[recorder] bag complete: every published sample is in the bag", file=sys.stderr,
+              flush=True)
+    else:
+        print("[recorder] WARNING: BAG INCOMPLETE:", file=sys.stderr, flush=True)
+        for problem in report.get("problems", []):
+            print(f"[recorder] WARNING:   {problem}", file=sys.stderr, flush=True)
+    for warning in report.get("warnings", []):
+        print(f"[recorder] warning: {warning}", file=sys.stderr, flush=True)
 
 
 class _StopRequest:
@@ -421,8 +642,10 @@ class _StopRequest:
 
     def __init__(self) -> None:
         self.signum: int | None = None
+        self.count = 0
 
     def __call__(self, signum: int, _frame: object) -> None:
+        self.count += 1
         if self.signum is None:
             self.signum = signum
 
@@ -450,6 +673,21 @@ def _spin(executor: Any, kind: str, stop: _StopRequest, context: Any) -> None:
             executor.spin_until_future_complete(Future(), timeout_sec=TICK_PERIOD_S)
         else:
             executor.spin_once(timeout_sec=TICK_PERIOD_S)
+
+
+def _drain(executor: Any, node: Recorder, stop: _StopRequest, context: Any) -> None:
+    """Keep taking messages after the stop request until drained (see Recorder.drained),
+    drain_timeout_s passes or a second signal arrives."""
+    deadline = time.monotonic() + node.settings.drain_timeout_s
+    kind = node.settings.executor
+    while stop.count < 2 and context.ok() and time.monotonic() < deadline and not node.drained():
+        if kind == "events":
+            executor.spin_until_future_complete(Future(), timeout_sec=0.05)
+        else:
+            executor.spin_once(timeout_sec=0.05)
+    if not node.drained():
+        print(f"[recorder] stopped before draining (statuses from {node.tracker.status_sources}; "
+              f"final from all: {node.tracker.all_final})", file=sys.stderr, flush=True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -482,6 +720,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         executor = _make_executor(node.settings.executor, context)
         executor.add_node(node)
         _spin(executor, node.settings.executor, stop, context)
+        if stop.signum is not None and context.ok():
+            _drain(executor, node, stop, context)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception as exc:  # noqa: BLE001 - report, but still finalize the bag below
