@@ -424,3 +424,159 @@ def test_a_topic_outside_topics_yaml_is_recorded_once_its_publisher_appears(
     (topic,) = [t.topic_metadata for t in read_metadata(bag_dir).topics_with_message_count]
     assert topic.type == "std_msgs/msg/String"
     assert [q.reliability for q in topic.offered_qos_profiles] == ["reliable"]
+
+
+# ------------------------------------------------------------------ the loop protocol
+
+class LoopPublishers:
+    """Plays plant and controller: every per-step topic, both settings, both statuses."""
+
+    PER_STEP = ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage",
+                "diagnostics", "clock")
+
+    def __init__(self, publisher: Publisher) -> None:
+        from rosgraph_msgs.msg import Clock
+        from sensor_msgs.msg import FluidPressure, JointState
+        from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+
+        node = publisher.node
+        self.node = node
+        self.pubs = {key: node.create_publisher(topics.message_class(topics.topic_type(key)),
+                                                topics.topic_name(key), topics.topic_qos(key))
+                     for key in self.PER_STEP + ("plant_status", "controller_status")}
+        self.pubs["joint_state"] = publisher.joint_state
+        self.settings = publisher.settings
+        self.js = JointState(name=["cylinder"], position=[0.0], velocity=[0.0], effort=[0.0])
+        self.valve = JointState(name=["servo_valve"], position=[], velocity=[], effort=[0.0])
+        self.pressure = FluidPressure()
+        self.clock = Clock()
+        labels = "t_s,e_m,u_V"
+        self.diag = Float64MultiArray(data=[0.0, 0.0, 0.0])
+        self.diag.layout.dim = [MultiArrayDimension(label=labels, size=3, stride=3)]
+        self.string = String
+        self.progress: list[dict] = []
+        spec = topics.topic("recorder_progress")
+        self.progress_sub = node.create_subscription(
+            String, spec.name, lambda m: self.progress.append(json.loads(m.data)),
+            topics.topic_qos("recorder_progress"))
+        self.counts = {key: 0 for key in self.PER_STEP}
+
+    def spin_for(self, seconds: float) -> None:
+        import rclpy
+
+        deadline = time.monotonic() + seconds
+        executor = rclpy.executors.SingleThreadedExecutor(context=self.node.context)
+        executor.add_node(self.node)
+        try:
+            while time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.01)
+        finally:
+            executor.remove_node(self.node)
+
+    def wait_progress(self, condition: Callable[[dict], bool], what: str, proc: subprocess.Popen) -> dict:
+        deadline = time.monotonic() + DISCOVERY_TIMEOUT_S
+        while time.monotonic() < deadline:
+            self.spin_for(0.05)
+            if self.progress and condition(self.progress[-1]):
+                return self.progress[-1]
+            if proc.poll() is not None:
+                break
+        raise AssertionError(f"no progress with {what}; last: {self.progress[-1:]!r}")
+
+    def publish_sample(self, k: int, tau_ns: int, keys=PER_STEP) -> None:
+        sec, nanosec = divmod(k * tau_ns, 1_000_000_000)
+        for key in keys:
+            if key == "diagnostics":
+                self.diag.data[0] = k * tau_ns * 1e-9
+                msg = self.diag
+            elif key == "clock":
+                self.clock.clock.sec, self.clock.clock.nanosec = sec, nanosec
+                msg = self.clock
+            else:
+                msg = {"joint_state": self.js, "valve_voltage": self.valve}.get(key, self.pressure)
+                msg.header.stamp.sec, msg.header.stamp.nanosec = sec, nanosec
+            self.pubs[key].publish(msg)
+            self.counts[key] += 1
+
+    def publish_settings(self, controller: dict, plant: dict) -> None:
+        self.settings[CONTROLLER_SETTINGS].publish(self.string(data=json.dumps(controller)))
+        self.settings[PLANT_SETTINGS].publish(self.string(data=json.dumps(plant)))
+
+    def publish_statuses(self) -> None:
+        plant = {topics.topic_name(k): self.counts[k] for k in
+                 ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "clock")}
+        controller = {topics.topic_name(k): self.counts[k] for k in ("valve_voltage", "diagnostics")}
+        self.pubs["plant_status"].publish(self.string(data=json.dumps(
+            {"node": "/plant", "published": plant, "final": True})))
+        self.pubs["controller_status"].publish(self.string(data=json.dumps(
+            {"node": "/controller", "identity": "/controller#abc", "published": controller,
+             "final": True})))
+
+
+def test_progress_watermark_completeness_and_settings_history(tmp_path: Path, publisher: Publisher) -> None:
+    tau = 1_000_000
+    loop = LoopPublishers(publisher)
+    bag_dir = tmp_path / "loop"
+    with recorder_process(tmp_path, f"output_dir:={bag_dir}") as proc:
+        first = loop.wait_progress(lambda p: True, "any progress", proc)
+        assert first["node"] == f"/{RECORDER_NODE}"
+        plant_json = {"mode": "lockstep", "tau_s": 1e-3, "samples": 300}
+        revision0 = {**CONTROLLER_JSON, "revision": 0, "effective_after_stamp_ns": None}
+        loop.publish_settings(revision0, plant_json)
+        ready = loop.wait_progress(lambda p: p["ready"], "ready", proc)
+        assert ready["missing"] == [] and ready["through_ns"] is None
+        loop.spin_for(0.3)   # the recorder's own subscriptions matched ours too (both ends)
+        for k in range(200):
+            loop.publish_sample(k, tau)
+            if k % 20 == 19:
+                time.sleep(0.002)
+        at = loop.wait_progress(lambda p: p["through_ns"] == 199 * tau, "through_ns = 199 ms", proc)
+        assert at["written"][JS_TOPIC] == 200
+        revision1 = {**CONTROLLER_JSON, "law": "levant", "revision": 1, "effective_after_stamp_ns": 199 * tau}
+        loop.settings[CONTROLLER_SETTINGS].publish(loop.string(data=json.dumps(revision1)))
+        # diagnostics lose samples 200..209: the watermark stops at 199 ms, the rest goes on
+        for k in range(200, 300):
+            keys = LoopPublishers.PER_STEP if not 200 <= k <= 209 else tuple(
+                x for x in LoopPublishers.PER_STEP if x != "diagnostics")
+            loop.publish_sample(k, tau, keys)
+        loop.counts["diagnostics"] += 10     # "published" by the controller, lost on the way
+        loop.wait_progress(lambda p: p["written"][JS_TOPIC] == 300, "300 joint states written", proc)
+        assert loop.progress[-1]["through_ns"] == 199 * tau
+        loop.publish_statuses()
+        loop.spin_for(0.5)
+        publisher.assert_private_domain()
+        stop(proc, signal.SIGINT, tmp_path)
+    metadata = read_metadata(bag_dir)
+    names = {t.topic_metadata.name for t in metadata.topics_with_message_count}
+    assert topics.topic_name("recorder_progress") not in names        # its own topic: never recorded
+    assert topics.topic_name("plant_status") in names
+    record = json.loads(metadata.custom_data["ehs_ros.completeness"])
+    assert record["complete"] is False
+    diag = record["topics"][topics.topic_name("diagnostics")]
+    assert diag["missing_ranges"] == [[200 * tau, 209 * tau]]
+    assert diag["published"] == 300 and diag["written"] == 290
+    for key in ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage", "clock"):
+        entry = record["topics"][topics.topic_name(key)]
+        assert entry["published"] == entry["written"] == 300 and entry["missing_ranges"] == [], key
+    history = json.loads(metadata.custom_data["controller.settings_history"])
+    assert history == [revision0, revision1]
+    assert "BAG INCOMPLETE" in log_of(tmp_path)
+
+    from ehs_ros.runs import read_run
+
+    run = read_run(bag_dir)
+    assert run.complete is False
+    assert run.completeness["topics"][topics.topic_name("diagnostics")]["missing_ranges"] == [[200 * tau, 209 * tau]]
+    assert run.settings_history == [revision0, revision1]
+    assert run.completeness_summary().startswith("INCOMPLETE")
+
+
+def test_a_bag_without_a_completeness_record_reads_as_unknown(tmp_path: Path) -> None:
+    from ehs_ros.bag import BagWriter
+    from ehs_ros.runs import read_run
+
+    with BagWriter(tmp_path / "old"):
+        pass
+    run = read_run(tmp_path / "old")
+    assert run.complete is None and run.completeness is None
+    assert run.completeness_summary().startswith("unknown")

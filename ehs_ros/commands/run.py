@@ -1,16 +1,29 @@
 """ehs-ros run: the closed loop over ROS 2 — plant (sim), controller and recorder as separate
 processes on a private ROS domain — for one of the paper's scenarios; then the recorded run's
-metrics, the bag and a figure."""
+metrics, the bag's completeness, the bag and a figure.
+
+Before anything starts: every option and every output path (bag directory, JSON, figure,
+logs) is checked, and the ROS domain is taken: an exclusive lock file per domain id (two
+``ehs-ros run`` racing for a domain: one is refused) and a probe of the graph (a loop
+started otherwise). The nodes run in their own process group (a terminal's Ctrl-C reaches
+this process only) and are stopped in the order that loses nothing: the plant, then the
+controller, then the recorder, which drains (it has the final status of both) before it
+closes the bag. The exit code is non-zero when a lockstep bag is incomplete; a realtime one
+gets a loud warning.
+"""
 
 from __future__ import annotations
 
 import argparse
 import ctypes
+import fcntl
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from datetime import datetime
 from pathlib import Path
@@ -29,6 +42,11 @@ MODES = ("lockstep", "realtime")
 SOURCES = ("ideal", "model", "differentiator")
 STOP_TIMEOUT_S = 15.0
 STARTUP_TIMEOUT_S = 60.0
+RECORDER_DRAIN_S = 10.0      # the recorder's drain_timeout_s (it stops earlier once drained)
+#: Lockstep samples the plant may publish beyond the recorder's watermark (plant parameter
+#: ``recorder_window``): below every per-step queue depth of topics.yaml (clock: 100).
+RECORDER_WINDOW = 50
+LOCK_DIR_NAME = "ehs_ros-domain-locks"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -50,7 +68,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _die_with_parent() -> None:
-    """In the child, before exec: receive SIGTERM if ehs-ros run dies (no orphan nodes)."""
+    """In the child, before exec: its own process group (a terminal's Ctrl-C reaches ehs-ros
+    run only, which stops the nodes in order), and SIGTERM if ehs-ros run dies (no orphan
+    nodes)."""
+    os.setpgid(0, 0)
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
@@ -88,7 +109,7 @@ class _Node:
         return False
 
     def stop(self, timeout: float = STOP_TIMEOUT_S) -> int:
-        """SIGINT, then SIGTERM, then SIGKILL; the exit code."""
+        """SIGINT, then SIGTERM, then SIGKILL; waits for the exit; the exit code."""
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
             if self.process.poll() is not None:
                 break
@@ -96,6 +117,8 @@ class _Node:
             try:
                 self.process.wait(timeout=timeout)
             except subprocess.TimeoutExpired:
+                print(f"ehs-ros run: {self.name} did not stop within {timeout:g} s after "
+                      f"{signal.Signals(sig).name}", file=sys.stderr, flush=True)
                 continue
         code = self.process.wait()
         self._log.close()
@@ -109,27 +132,107 @@ class _Node:
 
 
 _PROBE = """
-import sys, time, rclpy
+import json, sys, time, rclpy
 from rclpy.context import Context
 ctx = Context()
 rclpy.init(context=ctx, domain_id=int(sys.argv[1]))
 node = rclpy.create_node("ehs_run_domain_probe", context=ctx)
 time.sleep(float(sys.argv[2]))
-print(len([n for n in node.get_node_names() if n != "ehs_run_domain_probe"]))
+print(json.dumps(sorted(ns.rstrip("/") + "/" + n for n, ns in node.get_node_names_and_namespaces()
+                        if n != "ehs_run_domain_probe")))
 """
 
 
-def _free_domain(tries: int = 5, listen_s: float = 1.0) -> int:
-    """A random ROS domain on which no other node is seen (a separate process probes it, so
-    this process starts its nodes without DDS threads of its own)."""
-    domain = random_domain_id()
-    for _ in range(tries):
+class DomainLock:
+    """An exclusive lock on one ROS domain id among the ``ehs-ros run`` of this machine
+    (flock on ``<tmp>/ehs_ros-domain-locks/domain-<id>.lock``; the kernel releases it when
+    the process ends, even on SIGKILL)."""
+
+    def __init__(self, domain: int, fd: int, path: Path) -> None:
+        self.domain = domain
+        self._fd = fd
+        self.path = path
+
+    @staticmethod
+    def directory() -> Path:
+        return Path(tempfile.gettempdir()) / LOCK_DIR_NAME
+
+    @classmethod
+    def acquire(cls, domain: int) -> "DomainLock | None":
+        """The lock, or None if another process holds it."""
+        directory = cls.directory()
+        try:
+            directory.mkdir(mode=0o1777, exist_ok=True)
+            if directory.stat().st_uid == os.getuid():
+                directory.chmod(0o1777)   # every user's runs share the domains
+        except OSError as exc:
+            raise ConfigError(f"cannot create the domain lock directory {directory}: {exc.strerror}") from None
+        path = directory / f"domain-{domain}.lock"
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except OSError as exc:
+            raise ConfigError(f"cannot open the domain lock {path}: {exc.strerror}") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            return None
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        return cls(domain, fd, path)
+
+    @classmethod
+    def holder(cls, domain: int) -> str:
+        try:
+            return (cls.directory() / f"domain-{domain}.lock").read_text().strip() or "?"
+        except OSError:
+            return "?"
+
+    def release(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)   # closing drops the flock
+            self._fd = -1
+
+
+def _nodes_on(domain: int, listen_s: float = 1.0) -> list[str] | None:
+    """The nodes seen on ``domain`` (a separate process probes it, so this process starts
+    its nodes without DDS threads of its own); None if the probe failed."""
+    try:
         probe = subprocess.run([sys.executable, "-c", _PROBE, str(domain), str(listen_s)],
                                env=node_environment(domain), capture_output=True, text=True, timeout=60)
-        if probe.returncode == 0 and probe.stdout.strip() == "0":
-            return domain
+        return json.loads(probe.stdout) if probe.returncode == 0 else None
+    except (subprocess.TimeoutExpired, ValueError):
+        return None
+
+
+def _take_domain(requested: int | None, tries: int = 8) -> DomainLock:
+    """Lock a domain on which no other node is seen: ``requested``, or a random free one.
+    The lock is taken before the probe, so two runs never both pass it."""
+    if requested is not None:
+        lock = DomainLock.acquire(requested)
+        if lock is None:
+            raise ConfigError(f"--domain-id {requested}: another ehs-ros run (pid {DomainLock.holder(requested)}) "
+                              "is using this domain; one loop per domain")
+        nodes = _nodes_on(requested)
+        if nodes:
+            lock.release()
+            shown = ", ".join(nodes[:5]) + (", ..." if len(nodes) > 5 else "")
+            raise ConfigError(f"--domain-id {requested}: {len(nodes)} node(s) already running on this domain "
+                              f"({shown}); one loop per domain")
+        if nodes is None:
+            lock.release()
+            raise ConfigError(f"--domain-id {requested}: cannot probe the domain for other nodes")
+        return lock
+    for _ in range(tries):
         domain = random_domain_id()
-    return domain
+        lock = DomainLock.acquire(domain)
+        if lock is None:
+            continue
+        if _nodes_on(domain) == []:
+            return lock
+        lock.release()
+    raise ConfigError(f"no free ROS domain found in {tries} tries (each taken by another run or showing nodes); "
+                      "give one with --domain-id")
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -140,6 +243,52 @@ def _check(args: argparse.Namespace) -> None:
         raise ConfigError(f"--tolerance={args.tolerance!r} m: must be > 0")
     if args.domain_id is not None and not 0 <= args.domain_id <= 101:
         raise ConfigError(f"--domain-id={args.domain_id!r}: must be in 0..101")
+    if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
+        raise ConfigError(f"--timeout={args.timeout!r} s: must be a finite number of seconds > 0")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise ConfigError(f"--duration={args.duration!r} s: must be a finite number of seconds > 0")
+
+
+def _writable_parent(path: Path, option: str) -> None:
+    """The nearest existing ancestor of ``path`` is a directory this process can write into."""
+    ancestor = path.parent
+    while not ancestor.exists():
+        if ancestor.is_symlink():   # a dangling link
+            raise ConfigError(f"{option} {path}: {ancestor} is a broken symbolic link")
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise ConfigError(f"{option} {path}: {ancestor} is a file, not a directory")
+    if not os.access(ancestor, os.W_OK | os.X_OK):
+        raise ConfigError(f"{option} {path}: {ancestor} is not writable")
+
+
+def _check_new_dir(path: Path, option: str) -> None:
+    if path.exists() or path.is_symlink():
+        raise ConfigError(f"{option} {path}: already exists; give a new directory")
+    _writable_parent(path, option)
+
+
+def _check_output_file(path: Path, option: str) -> None:
+    """A file to (over)write: not a directory, its directory creatable and writable."""
+    if path.is_dir():
+        raise ConfigError(f"{option} {path}: is a directory; give a file path")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ConfigError(f"{option} {path}: exists and is not writable")
+    _writable_parent(path, option)
+
+
+def _check_outputs(bag_dir: Path, json_path: Path | None, figure: Path | None, log_dir: Path) -> None:
+    """Every path the run will write, before anything starts (one line per problem)."""
+    _check_new_dir(bag_dir, "--out")
+    if log_dir.exists() and not log_dir.is_dir():
+        raise ConfigError(f"--out {bag_dir}: the log directory {log_dir} is a file")
+    _writable_parent(log_dir / "x", "--out (logs)")
+    if json_path is not None:
+        if json_path.resolve() in (bag_dir, log_dir) or bag_dir in json_path.resolve().parents:
+            raise ConfigError(f"--json {json_path}: inside the bag directory {bag_dir}; give a path outside it")
+        _check_output_file(json_path, "--json")
+    if figure is not None:
+        _check_output_file(figure, "--out (figure)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -148,12 +297,20 @@ def run(args: argparse.Namespace) -> int:
     duration = scenario.check_duration(args.duration if args.duration is not None else scenario.duration_s)
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     bag_dir = (args.out or Path("bags") / f"run-{args.law}-s{scenario.id}-{stamp}").resolve()
-    if bag_dir.exists():
-        raise ConfigError(f"--out {bag_dir}: already exists; give a new directory")
     log_dir = bag_dir.parent / f"{bag_dir.name}.logs"
-    log_dir.mkdir(parents=True, exist_ok=True)
-    domain = args.domain_id if args.domain_id is not None else _free_domain()
+    figure = None if args.no_figure else bag_dir.parent / f"{bag_dir.name}.png"
+    _check_outputs(bag_dir, args.json, figure, log_dir)
     timeout = args.timeout if args.timeout is not None else 10.0 * duration + 60.0
+    lock = _take_domain(args.domain_id)
+    try:
+        return _run_on(lock.domain, args, scenario, duration, bag_dir, log_dir, figure, timeout)
+    finally:
+        lock.release()
+
+
+def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: float, bag_dir: Path,
+            log_dir: Path, figure: Path | None, timeout: float) -> int:
+    log_dir.mkdir(parents=True, exist_ok=True)
     ref = scenario.reference
     common = {"mode": args.mode, "rate_hz": float(args.rate)}
     controller_params = {
@@ -161,12 +318,18 @@ def run(args: argparse.Namespace) -> int:
         "reference.amplitude_m": ref.amplitude_m, "reference.frequency_rad_per_s": ref.frequency_rad_per_s,
         "reference.offset_m": ref.offset_m, "activation_delay_s": scenario.activation_delay_s,
     }
-    plant_params = {**common, "duration_s": float(duration), "wait_for_subscribers": 2, "exit_when_done": True}
+    # recorder_window: the lockstep plant paces on the recorder's watermark
+    # (docs/loop_protocol.md); a plant without the parameter ignores it.
+    plant_params = {**common, "duration_s": float(duration), "wait_for_subscribers": 2, "exit_when_done": True,
+                    "recorder_window": RECORDER_WINDOW}
+    recorder_params = {"output_dir": str(bag_dir), "drain_timeout_s": RECORDER_DRAIN_S}
     print(f"ehs-ros run: law {args.law}, scenario {scenario.id}, {duration:g} s, {args.mode} at {args.rate:g} Hz, "
           f"ROS_DOMAIN_ID={domain}, bag {bag_dir}", flush=True)
 
-    nodes: list[_Node] = []
+    nodes: dict[str, _Node] = {}
     interrupted = False
+    timed_out = False
+    failed = None
 
     def on_signal(signum: int, _frame: Any) -> None:
         nonlocal interrupted
@@ -174,62 +337,124 @@ def run(args: argparse.Namespace) -> int:
 
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     start = time.monotonic()
+    wall = 0.0
     try:
-        # Start in order, each once it is up, so that by the time the plant (which waits for
-        # the controller's and the recorder's subscriptions) publishes sample 0 the recorder
-        # has long discovered the controller's publishers too: the bag gets every sample.
-        failed = None
-        for name, params, ready in (("recorder", {"output_dir": str(bag_dir)}, "recording"),
+        # Start in order, each once it is up: the recorder first, so that it matches every
+        # publisher as it appears; the plant waits for the recorder's `ready` before sample 0.
+        for name, params, ready in (("recorder", recorder_params, "recording"),
                                     ("controller", controller_params, "controller at"),
                                     ("plant", plant_params, None)):
             node = _Node(name, params, domain, log_dir)
-            nodes.append(node)
+            nodes[name] = node
             if ready is not None and not node.wait_for_log(ready, STARTUP_TIMEOUT_S, lambda: interrupted):
                 if interrupted:
                     break
                 raise ConfigError(f"{name} did not start within {STARTUP_TIMEOUT_S:g} s:\n{node.tail()}")
-        while not interrupted and nodes[-1].running():
-            for node in nodes[:-1]:
-                if not node.running():
+        plant = nodes.get("plant")
+        while not interrupted and plant is not None and plant.running():
+            for node in nodes.values():
+                if node is not plant and not node.running():
                     failed = node
-            if failed is not None or time.monotonic() - start > timeout:
+            if failed is not None:
+                break
+            if time.monotonic() - start > timeout:
+                timed_out = True
                 break
             time.sleep(0.05)
         wall = time.monotonic() - start
     finally:
-        # Stop in the order that keeps the bag complete: plant and controller first, recorder last.
-        codes = {node.name: node.stop() for node in nodes}
+        codes = _stop_in_order(nodes)
         for s, handler in previous.items():
             signal.signal(s, handler)
     if interrupted:
-        print(f"ehs-ros run: interrupted after {wall:.1f} s; nodes stopped, bag finalized in {bag_dir}",
-              file=sys.stderr)
+        print(f"ehs-ros run: interrupted after {wall:.1f} s; nodes stopped (plant, controller, then the recorder "
+              f"after draining), bag finalized in {bag_dir}", file=sys.stderr)
     problems = [f"{name} exited with {code}" for name, code in codes.items() if code not in (0, -2, 130)]
     if failed is not None:
         problems.insert(0, f"{failed.name} stopped during the run")
-    if not interrupted and not problems and wall > timeout:
-        problems.append(f"no end after {timeout:g} s (--timeout)")
     if problems:
-        for node in nodes:
+        for node in nodes.values():
             print(f"--- {node.name} log ({node.log_path}):\n{node.tail()}", file=sys.stderr)
         raise ConfigError("; ".join(problems))
 
-    from ..runs import read_run, run_figure
+    from ..runs import RunReadError, read_run, run_figure
 
     recorded = read_run(bag_dir)
-    metrics = recorded.metrics(window_start_s=scenario.metrics_window_start_s, tolerance_m=args.tolerance)
+    complete = recorded.complete
+    summary = recorded.completeness_summary()
+    try:
+        metrics = recorded.metrics(window_start_s=scenario.metrics_window_start_s, tolerance_m=args.tolerance)
+    except RunReadError as exc:
+        metrics = {"error": str(exc)}
     metrics.update({"law": args.law, "scenario": scenario.id, "mode": args.mode, "wall_time_s": wall,
-                    "bag": str(bag_dir), "message_counts": recorded.message_counts})
-    _print_metrics(metrics)
-    if not args.no_figure:
-        png = run_figure(recorded, bag_dir.parent / f"{bag_dir.name}.png",
+                    "bag": str(bag_dir), "message_counts": recorded.message_counts,
+                    "complete": complete, "completeness": recorded.completeness,
+                    "interrupted": interrupted, "timed_out": timed_out})
+    if "error" not in metrics:
+        _print_metrics(metrics)
+    else:
+        print(f"ehs-ros run: no metrics: {metrics['error']}", file=sys.stderr)
+    _print_completeness(recorded.completeness, summary, args.mode)
+    if figure is not None and "error" not in metrics:
+        png = run_figure(recorded, figure,
                          f"{args.law}, scenario {scenario.id}, {args.mode} at {args.rate:g} Hz (recorded over ROS 2)")
         print(f"figure: {png}")
+    status = 0
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(metrics, indent=2, sort_keys=True))
-        print(f"json: {args.json}")
-    return 130 if interrupted else 0
+        status = _write_json(args.json, metrics)
+    if timed_out:
+        print(f"ehs-ros run: error: no end after {timeout:g} s (--timeout); nodes stopped in order, bag kept",
+              file=sys.stderr)
+        return 1
+    if args.mode == "lockstep" and complete is not True:
+        print("ehs-ros run: error: the lockstep bag is not complete (see above)", file=sys.stderr)
+        return 1
+    if interrupted:
+        return 130
+    return status
+
+
+def _stop_in_order(nodes: dict[str, _Node]) -> dict[str, int]:
+    """Plant first (no new sample), then the controller (it has answered what it got and
+    sends its final status), then the recorder, which drains before it closes the bag."""
+    codes = {}
+    for name in ("plant", "controller"):
+        if name in nodes:
+            codes[name] = nodes[name].stop()
+    if "recorder" in nodes:
+        codes["recorder"] = nodes["recorder"].stop(timeout=RECORDER_DRAIN_S + STOP_TIMEOUT_S)
+    return codes
+
+
+def _write_json(path: Path, metrics: dict[str, Any]) -> int:
+    """Write the run's JSON; if that fails, print it (a completed run's numbers are never lost)."""
+    text = json.dumps(metrics, indent=2, sort_keys=True)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        tmp.write_text(text)
+        tmp.replace(path)
+    except OSError as exc:
+        print(f"ehs-ros run: error: cannot write --json {path}: {exc.strerror or exc}; the JSON follows on stdout",
+              file=sys.stderr)
+        print(text)
+        return 1
+    print(f"json: {path}")
+    return 0
+
+
+def _print_completeness(record: dict[str, Any] | None, summary: str, mode: str) -> None:
+    print(f"bag completeness: {summary}")
+    if record is None or record.get("complete"):
+        return
+    loud = "ERROR" if mode == "lockstep" else "WARNING"
+    for name, entry in sorted((record.get("topics") or {}).items()):
+        if entry.get("missing") or (entry.get("published") is not None and entry.get("written", 0) < entry["published"]):
+            ranges = entry.get("missing_ranges") or []
+            shown = ", ".join(f"[{a * 1e-9:.6f}, {b * 1e-9:.6f}] s" for a, b in ranges[:5])
+            print(f"  {loud}: {name}: published {entry.get('published')}, written {entry.get('written')}, "
+                  f"{entry.get('missing', 0)} missing{': ' + shown if shown else ''}"
+                  f"{' (approximate)' if not entry.get('exact', True) else ''}", file=sys.stderr)
 
 
 def _print_metrics(m: dict[str, Any]) -> None:

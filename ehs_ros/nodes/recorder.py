@@ -31,7 +31,8 @@ Parameters (all read once at start):
 
 The loop protocol (docs/loop_protocol.md): the recorder publishes ``recorder_progress``
 (latched JSON ``node, ready, missing, through_ns, written``) when ``ready``/``missing``
-change and, rate-limited, when the watermark ``through_ns`` advances; it never records that
+change, rate-limited when the watermark ``through_ns`` advances, and every TICK_PERIOD_S
+while ``written`` changes; it never records that
 topic itself. It reads the plant's settings (grid ``tau_s``, mode) and the plant's and the
 controller's ``*_status`` counts (subscribed even when not recorded), and at close writes
 ``ehs_ros.completeness`` (JSON, :mod:`ehs_ros.loop.completeness`) and
@@ -489,6 +490,7 @@ class Recorder(Node):
         self._progress_msg = String()
         self._progress_pending = True
         self._progress_last_ns = 0
+        self._progress_written = -1
         self._ready_state: tuple[bool, tuple[str, ...]] | None = None
         self._ready = False
         self._missing: tuple[str, ...] = tuple(self._required_topics())
@@ -511,6 +513,7 @@ class Recorder(Node):
     def _publish_progress(self) -> None:
         self._progress_pending = False
         self._progress_last_ns = time.monotonic_ns()
+        self._progress_written = self._writer.message_count
         self._progress_msg.data = json.dumps({
             "node": self.get_fully_qualified_name(), "ready": self._ready,
             "missing": list(self._missing), "through_ns": self.tracker.through_ns,
@@ -565,6 +568,8 @@ class Recorder(Node):
         with self._lock:
             if not self._closed:
                 self._writer.tick()
+                if self._writer.message_count != self._progress_written:
+                    self._publish_progress()  # `written` stays fresh even without an advance
 
     def _discover(self) -> None:
         """Register topics whose publishers matched; subscribe to names outside topics.yaml.
