@@ -35,9 +35,9 @@ def _env() -> dict[str, str]:
     return env
 
 
-def _run_command(tmp_path: Path, *args: str) -> list[str]:
-    return [sys.executable, "-m", "ehs_ros.cli", "run", "--domain-id", str(random_domain_id()),
-            "--out", str(tmp_path / "bag"), *args]
+def _run_command(tmp_path: Path, *args: str, out: str = "bag") -> list[str]:
+    """ehs-ros run on a free domain it picks itself (lock + probe), unless args give one."""
+    return [sys.executable, "-m", "ehs_ros.cli", "run", "--out", str(tmp_path / out), *args]
 
 
 def _children_of(pid: int) -> list[int]:
@@ -59,6 +59,9 @@ def test_run_records_the_offline_loop(tmp_path: Path) -> None:
     assert run.message_counts["valve_voltage"] == samples
     assert run.message_counts["diagnostics"] == samples
     assert run.controller_settings["law"] == "optimal_reaching"
+    assert run.complete is True, run.completeness
+    assert "bag completeness: complete" in done.stdout
+    assert [h["law"] for h in run.settings_history] == ["optimal_reaching"]
 
     # The recorded loop is the offline simulator's, sample for sample.
     scenario = load_scenarios()["2"]
@@ -125,3 +128,155 @@ def test_ctrl_c_leaves_no_orphan_and_a_valid_bag(tmp_path: Path) -> None:
             counted[connection.topic] = counted.get(connection.topic, 0) + 1
     assert counted == declared
     assert counted.get("/ehs/plant/joint_state", 0) > 500           # a few seconds at 1 kHz
+
+
+# ------------------------------------------------------------------ nothing lost, nothing silent (issue 6)
+
+def _bag_count(bag_dir: Path, topic: str) -> int:
+    from ehs_ros.bag import BagFormatError, read_metadata
+
+    try:
+        return next((t.message_count for t in read_metadata(bag_dir).topics_with_message_count
+                     if t.topic_metadata.name == topic), 0)
+    except BagFormatError:
+        return 0
+
+
+def _controller_published(bag_dir: Path, log: Path) -> int:
+    """valve_voltage messages the controller published: from its final status in the bag, or
+    (a controller without status) from its last log line, steps + repeated stamps."""
+    import re
+
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS2_JAZZY)
+    final = None
+    with Reader(bag_dir) as reader:
+        connections = [c for c in reader.connections if c.topic == "/ehs/controller/status"]
+        for connection, _t, raw in reader.messages(connections=connections) if connections else ():
+            status = json.loads(ts.deserialize_cdr(raw, connection.msgtype).data)
+            if status.get("final"):
+                final = status
+    if final is not None:
+        published = final["published"]
+        return int(published.get("/ehs/controller/valve_voltage", published.get("valve_voltage")))
+    m = re.findall(r"stopping after (\d+) steps \((\d+) repeated stamps", log.read_text())
+    assert m, log.read_text()
+    return int(m[-1][0]) + int(m[-1][1])
+
+
+def _valve_messages(bag_dir: Path) -> int:
+    from rosbags.rosbag2 import Reader
+
+    with Reader(bag_dir) as reader:
+        connections = [c for c in reader.connections if c.topic == "/ehs/controller/valve_voltage"]
+        return sum(1 for _ in reader.messages(connections=connections))
+
+
+def test_ctrl_c_mid_lockstep_run_loses_nothing_the_controller_computed(tmp_path: Path) -> None:
+    """A terminal's Ctrl-C reaches the whole foreground process group: played here by
+    killpg on ehs-ros run's own group (the nodes run in groups of their own)."""
+    proc = subprocess.Popen(_run_command(tmp_path, "--duration", "60", "--no-figure"), env=_env(),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                            start_new_session=True)
+    try:
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline and _bag_count(tmp_path / "bag", "/ehs/plant/joint_state") < 1500:
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)
+        os.killpg(proc.pid, signal.SIGINT)
+        out, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode in (130, 1), out + err
+    bag = tmp_path / "bag"
+    published = _controller_published(bag, tmp_path / "bag.logs" / "controller.log")
+    assert published > 1000
+    assert _valve_messages(bag) == published, out + err
+    run = read_run(bag)
+    assert run.message_counts["valve_voltage"] == published
+    assert run.message_counts["diagnostics"] == run.message_counts["joint_state"] or \
+        run.message_counts["diagnostics"] == run.message_counts["joint_state"] - 1
+    assert "bag completeness:" in out
+    if run.complete:   # with the loop's status counts; without them an interrupted run is unverified
+        assert proc.returncode == 130
+
+
+def test_timeout_stops_in_order_keeps_the_json_and_loses_nothing(tmp_path: Path) -> None:
+    done = subprocess.run(_run_command(tmp_path, "--duration", "60", "--timeout", "12", "--no-figure",
+                                       "--json", str(tmp_path / "m.json")),
+                          env=_env(), capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert done.returncode == 1, done.stdout + done.stderr
+    assert "--timeout" in done.stderr and "Traceback" not in done.stderr
+    metrics = json.loads((tmp_path / "m.json").read_text())
+    assert metrics["timed_out"] is True
+    bag = tmp_path / "bag"
+    published = _controller_published(bag, tmp_path / "bag.logs" / "controller.log")
+    assert _valve_messages(bag) == published
+    assert metrics["message_counts"]["valve_voltage"] == published
+
+
+@pytest.mark.parametrize("value", ["-1", "nan", "0", "inf"])
+def test_bad_timeout_is_refused_before_anything_starts(tmp_path: Path, value: str) -> None:
+    done = subprocess.run(_run_command(tmp_path, f"--timeout={value}"), env=_env(), capture_output=True,
+                          text=True, timeout=60, cwd=tmp_path)
+    assert done.returncode == 2
+    (line,) = done.stderr.strip().splitlines()
+    assert "--timeout" in line and value in line.lower()
+    assert not (tmp_path / "bag").exists() and not (tmp_path / "bag.logs").exists()
+
+
+def _bad_outputs(tmp_path: Path) -> list[tuple[list[str], str]]:
+    (tmp_path / "exists").mkdir()
+    (tmp_path / "a_file").write_text("x")
+    (tmp_path / "json_dir").mkdir()
+    return [
+        (["--out", str(tmp_path / "exists")], "already exists"),
+        (["--out", str(tmp_path / "a_file" / "bag")], "is a file"),
+        (["--json", str(tmp_path / "json_dir")], "is a directory"),
+        (["--json", str(tmp_path / "a_file" / "m.json")], "is a file"),
+        (["--json", str(tmp_path / "bag" / "m.json")], "inside the bag directory"),
+    ]
+
+
+def test_bad_out_and_json_are_refused_before_anything_starts(tmp_path: Path) -> None:
+    for args, reason in _bad_outputs(tmp_path):
+        cmd = _run_command(tmp_path, "--duration", "1.0") + args   # a later --out wins
+        done = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        assert done.returncode == 2, (args, done.stdout, done.stderr)
+        (line,) = done.stderr.strip().splitlines()
+        assert reason in line and "Traceback" not in done.stderr, (args, line)
+        assert not (tmp_path / "bag").exists() and not (tmp_path / "bag.logs").exists(), args
+        assert "ROS_DOMAIN_ID" not in done.stdout       # nothing started
+
+
+def test_two_runs_racing_for_one_domain_one_is_refused(tmp_path: Path) -> None:
+    domain = str(random_domain_id())
+    procs = [subprocess.Popen(_run_command(tmp_path, "--duration", "1.0", "--no-figure", "--domain-id", domain,
+                                           out=f"bag{i}"),
+                              env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+             for i in range(2)]
+    results = [p.communicate(timeout=240) for p in procs]
+    codes = sorted(p.returncode for p in procs)
+    refused = [r for p, r in zip(procs, results) if p.returncode == 2]
+    assert codes == [0, 2], [(p.returncode, r) for p, r in zip(procs, results)]
+    assert "one loop per domain" in refused[0][1]
+    assert sum((tmp_path / f"bag{i}").exists() for i in range(2)) == 1
+
+
+def test_the_domain_lock_is_exclusive_and_released() -> None:
+    from ehs_ros.commands.run import DomainLock
+
+    domain = 100 + random_domain_id() * 1000      # an id no run uses: only the lock file matters
+    first = DomainLock.acquire(domain)
+    assert first is not None
+    try:
+        assert DomainLock.acquire(domain) is None
+        assert DomainLock.holder(domain) == str(os.getpid())
+    finally:
+        first.release()
+    again = DomainLock.acquire(domain)
+    assert again is not None
+    again.release()

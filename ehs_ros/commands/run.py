@@ -47,6 +47,10 @@ RECORDER_DRAIN_S = 10.0      # the recorder's drain_timeout_s (it stops earlier 
 #: ``recorder_window``): below every per-step queue depth of topics.yaml (clock: 100).
 RECORDER_WINDOW = 50
 LOCK_DIR_NAME = "ehs_ros-domain-locks"
+CONTROLLER_TOPICS = ("valve_voltage", "diagnostics", "controller_settings")
+#: The recorder's subscription queues (depth takes no part in QoS matching): deeper than the
+#: contract's (/clock: 100) so a busy moment of the recorder never overwrites a sample.
+RECORDER_QUEUE_DEPTH = 2000
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -322,7 +326,8 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
     # (docs/loop_protocol.md); a plant without the parameter ignores it.
     plant_params = {**common, "duration_s": float(duration), "wait_for_subscribers": 2, "exit_when_done": True,
                     "recorder_window": RECORDER_WINDOW}
-    recorder_params = {"output_dir": str(bag_dir), "drain_timeout_s": RECORDER_DRAIN_S}
+    recorder_params = {"output_dir": str(bag_dir), "drain_timeout_s": RECORDER_DRAIN_S,
+                       "queue_depth": RECORDER_QUEUE_DEPTH}
     print(f"ehs-ros run: law {args.law}, scenario {scenario.id}, {duration:g} s, {args.mode} at {args.rate:g} Hz, "
           f"ROS_DOMAIN_ID={domain}, bag {bag_dir}", flush=True)
 
@@ -350,6 +355,12 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
                 if interrupted:
                     break
                 raise ConfigError(f"{name} did not start within {STARTUP_TIMEOUT_S:g} s:\n{node.tail()}")
+            if name == "controller" and not _recorder_matched(nodes["recorder"], CONTROLLER_TOPICS,
+                                                              lambda: interrupted):
+                if interrupted:
+                    break
+                raise ConfigError(f"the recorder did not match the controller's topics within "
+                                  f"{STARTUP_TIMEOUT_S:g} s:\n{nodes['recorder'].tail()}")
         plant = nodes.get("plant")
         while not interrupted and plant is not None and plant.running():
             for node in nodes.values():
@@ -412,6 +423,19 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
     if interrupted:
         return 130
     return status
+
+
+def _recorder_matched(recorder: _Node, keys: tuple[str, ...], cancelled: Any) -> bool:
+    """Wait until the recorder has registered these topics (matched their publishers): a
+    plant started before would run with a bag missing the controller's first samples."""
+    from .. import topics
+
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    for key in keys:
+        if not recorder.wait_for_log(f"registered {topics.topic_name(key)} ", deadline - time.monotonic(),
+                                     cancelled):
+            return False
+    return True
 
 
 def _stop_in_order(nodes: dict[str, _Node]) -> dict[str, int]:

@@ -265,6 +265,11 @@ class Recorder(Node):
                 prefix = spec.key[: -len(SETTINGS_KEY_SUFFIX)]
             self._subscribe(_RecordedTopic(name, spec.type, self._subscription_qos(spec), prefix,
                                            spec.key))
+            try:  # cached: registering the topic at its first message costs no file reading
+                load_message_definition(spec.type)
+                type_description_hash(spec.type)
+            except Exception:  # noqa: BLE001 - reported when the topic is registered
+                pass
         self._status_subscriptions = [self._subscribe_status(key) for key in STATUS_KEYS
                                       if self._config.topic(key).name not in self._topics]
         self._make_progress()
@@ -423,6 +428,7 @@ class Recorder(Node):
             TopicMetadata(topic.name, topic.type, offered_qos_profiles=profiles,
                           type_description_hash=type_hash),
             definition)
+        self.get_logger().info(f"registered {topic.name} ({len(offers)} publisher(s))")
         return topic.handle
 
     def _store_settings(self, prefix: str, data: bytes) -> None:
