@@ -1,0 +1,307 @@
+"""The bench's Modbus register map and the codec between SI values and 16-bit registers.
+
+ROS-free and I/O-free: what the Modbus backend (:mod:`ehs_ros.backends.modbus`) and the
+virtual bench (:mod:`ehs_ros.virtual_bench`) share, so both sides of the wire use one
+implementation. The map is a YAML file (default ``msgs_config/bench_modbus.yaml``, which
+documents every key).
+
+A *field* is one value in one or two consecutive registers of a table (``holding`` or
+``input``), of type int16, uint16, int32, uint32 or float32, with
+
+    SI = raw * scale + offset            (reading)
+    raw = round((SI - offset) / scale)   (writing; clamped to [raw_min, raw_max])
+
+``byte_order`` is the order of the two bytes inside each register (Modbus itself is ``big``:
+high byte first); ``word_order`` the order of the two registers of a 32-bit value (``big``:
+high word first). The four combinations are the usual ABCD (big/big), CDAB (big bytes,
+little words), BADC (little bytes, big words) and DCBA (little/little). A raw reading outside
+[raw_min, raw_max] is invalid (e.g. a 4-20 mA loop below 3.8 mA: wire break, NAMUR NE 43).
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from dataclasses import dataclass, field, replace
+from typing import Any, Iterable, Mapping
+
+from ..config import ConfigError, config_path, load_mapping
+
+DEFAULT_MAP = "bench_modbus.yaml"
+TABLES = ("holding", "input")
+ORDERS = ("big", "little")
+#: type -> (struct code, registers, lowest raw, highest raw)
+TYPES: dict[str, tuple[str, int, float, float]] = {
+    "int16": ("h", 1, -(2 ** 15), 2 ** 15 - 1),
+    "uint16": ("H", 1, 0, 2 ** 16 - 1),
+    "int32": ("i", 2, -(2 ** 31), 2 ** 31 - 1),
+    "uint32": ("I", 2, 0, 2 ** 32 - 1),
+    "float32": ("f", 2, -3.4028234663852886e38, 3.4028234663852886e38),
+}
+#: The measured signals the backend reads (velocity and status are optional).
+SIGNALS = ("position", "velocity", "pressure_a", "pressure_b", "status")
+REQUIRED_SIGNALS = ("position", "pressure_a", "pressure_b")
+#: What the backend writes (enable is optional).
+COMMANDS = ("valve", "enable")
+REQUIRED_COMMANDS = ("valve",)
+#: Status word bits the backend understands (bit numbers in the map).
+STATUS_BITS = ("ready", "fault", "watchdog")
+#: Modbus allows at most 125 registers in one read request.
+MAX_READ = 125
+
+
+@dataclass(frozen=True)
+class Field:
+    """One value on the bus; see the module docstring for the conversion."""
+
+    name: str
+    table: str
+    address: int
+    type: str = "int16"
+    scale: float = 1.0
+    offset: float = 0.0
+    byte_order: str = "big"
+    word_order: str = "big"
+    raw_min: float | None = None
+    raw_max: float | None = None
+    unit: str = ""
+
+    @property
+    def count(self) -> int:
+        """Registers the field occupies."""
+        return TYPES[self.type][1]
+
+    @property
+    def raw_limits(self) -> tuple[float, float]:
+        """[lowest, highest] raw value: the map's raw_min/raw_max within the type's range."""
+        _, _, lo, hi = TYPES[self.type]
+        return (lo if self.raw_min is None else max(lo, self.raw_min),
+                hi if self.raw_max is None else min(hi, self.raw_max))
+
+    # ------------------------------------------------------------------ raw <-> registers
+    def raw_to_registers(self, raw: float) -> list[int]:
+        code = TYPES[self.type][0]
+        data = struct.pack(">" + code, raw if code == "f" else int(raw))
+        words = [data[i:i + 2] for i in range(0, len(data), 2)]
+        if self.word_order == "little":
+            words.reverse()
+        if self.byte_order == "little":
+            words = [w[::-1] for w in words]
+        return [int.from_bytes(w, "big") for w in words]
+
+    def registers_to_raw(self, registers: Iterable[int]) -> float:
+        regs = list(registers)
+        if len(regs) != self.count:
+            raise ValueError(f"field {self.name}: needs {self.count} register(s), got {len(regs)}")
+        words = [int(r).to_bytes(2, "big") for r in regs]
+        if self.byte_order == "little":
+            words = [w[::-1] for w in words]
+        if self.word_order == "little":
+            words.reverse()
+        return struct.unpack(">" + TYPES[self.type][0], b"".join(words))[0]
+
+    # ------------------------------------------------------------------ SI <-> registers
+    def decode(self, registers: Iterable[int]) -> tuple[float, bool]:
+        """(SI value, valid): invalid (NaN) when the raw value is outside [raw_min, raw_max]
+        or not finite (float32)."""
+        raw = self.registers_to_raw(registers)
+        lo, hi = self.raw_limits
+        if not (math.isfinite(raw) and lo <= raw <= hi):
+            return math.nan, False
+        return raw * self.scale + self.offset, True
+
+    def encode(self, value: float) -> tuple[list[int], bool]:
+        """(registers, clamped): the SI value as raw (rounded for integer types), clamped to
+        the raw limits. A non-finite value is refused (ValueError)."""
+        if not math.isfinite(value):
+            raise ValueError(f"field {self.name}: value {value!r} must be finite")
+        raw = (value - self.offset) / self.scale
+        lo, hi = self.raw_limits
+        if self.type != "float32":
+            raw = float(round(raw))
+        clamped = not lo <= raw <= hi
+        raw = min(max(raw, lo), hi)
+        return self.raw_to_registers(raw), clamped
+
+    def si_limits(self) -> tuple[float, float]:
+        """The SI values of the raw limits, ordered."""
+        lo, hi = self.raw_limits
+        a, b = lo * self.scale + self.offset, hi * self.scale + self.offset
+        return (min(a, b), max(a, b))
+
+
+@dataclass(frozen=True)
+class Block:
+    """One read request: ``count`` registers of ``table`` from ``start``."""
+
+    table: str
+    start: int
+    count: int
+
+
+@dataclass(frozen=True)
+class RegisterMap:
+    """The map file, checked: connection settings, signals read, commands written."""
+
+    source: str
+    connection: Mapping[str, Any]
+    signals: Mapping[str, Field]
+    commands: Mapping[str, Field]
+    enable_on: int = 1
+    enable_off: int = 0
+    status_bits: Mapping[str, int] = field(default_factory=dict)
+    virtual_bench: Mapping[str, Any] = field(default_factory=dict)
+
+    def read_blocks(self) -> list[Block]:
+        """The signals grouped into as few read requests as possible (per table, contiguous
+        runs, gaps of up to 8 unused registers bridged, at most MAX_READ registers each)."""
+        blocks: list[Block] = []
+        for table in TABLES:
+            spans = sorted((f.address, f.address + f.count) for f in self.signals.values() if f.table == table)
+            start = end = None
+            for a, b in spans:
+                if start is not None and a - end <= 8 and b - start <= MAX_READ:
+                    end = max(end, b)
+                    continue
+                if start is not None:
+                    blocks.append(Block(table, start, end - start))
+                start, end = a, b
+            if start is not None:
+                blocks.append(Block(table, start, end - start))
+        return blocks
+
+    @staticmethod
+    def slice(field_: Field, block: Block, registers: list[int]) -> list[int]:
+        i = field_.address - block.start
+        return registers[i:i + field_.count]
+
+    def status_mask(self, bit: str) -> int:
+        return 1 << self.status_bits[bit] if bit in self.status_bits else 0
+
+    def with_connection(self, **changes: Any) -> "RegisterMap":
+        return replace(self, connection={**self.connection, **changes})
+
+
+# ====================================================================== loading
+def _number(where: str, value: Any, *, integer: bool = False, positive: bool = False,
+            nonzero: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ConfigError(f"{where}={value!r}: must be a finite number")
+    if integer and not float(value).is_integer():
+        raise ConfigError(f"{where}={value!r}: must be a whole number")
+    if positive and value < 0:
+        raise ConfigError(f"{where}={value!r}: must be >= 0")
+    if nonzero and value == 0:
+        raise ConfigError(f"{where}={value!r}: must not be 0")
+    return int(value) if integer else float(value)
+
+
+def _choice(where: str, value: Any, allowed: Iterable[str]) -> str:
+    allowed = tuple(allowed)
+    if value not in allowed:
+        raise ConfigError(f"{where}={value!r}: allowed: {', '.join(allowed)}")
+    return value
+
+
+FIELD_KEYS = ("table", "address", "type", "scale", "offset", "byte_order", "word_order", "raw_min", "raw_max",
+              "unit")
+
+
+def parse_field(where: str, name: str, data: Any, defaults: Mapping[str, Any], tables: Iterable[str]) -> Field:
+    """A Field from its map entry; errors name ``where`` (e.g. 'bench_modbus.yaml: signals.position')."""
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}: must be a mapping with keys {', '.join(FIELD_KEYS)}")
+    for key in data:
+        if key not in FIELD_KEYS:
+            raise ConfigError(f"{where}: unknown key {key!r}; allowed: {', '.join(FIELD_KEYS)}")
+    for key in ("table", "address"):
+        if key not in data:
+            raise ConfigError(f"{where}: missing key {key!r}")
+    merged = {**{k: v for k, v in defaults.items() if k in ("byte_order", "word_order")}, **data}
+    f = Field(
+        name=name,
+        table=_choice(f"{where}.table", merged["table"], tables),
+        address=_number(f"{where}.address", merged["address"], integer=True, positive=True),
+        type=_choice(f"{where}.type", merged.get("type", "int16"), TYPES),
+        scale=_number(f"{where}.scale", merged.get("scale", 1.0), nonzero=True),
+        offset=_number(f"{where}.offset", merged.get("offset", 0.0)),
+        byte_order=_choice(f"{where}.byte_order", merged.get("byte_order", "big"), ORDERS),
+        word_order=_choice(f"{where}.word_order", merged.get("word_order", "big"), ORDERS),
+        raw_min=None if merged.get("raw_min") is None else _number(f"{where}.raw_min", merged["raw_min"]),
+        raw_max=None if merged.get("raw_max") is None else _number(f"{where}.raw_max", merged["raw_max"]),
+        unit=str(merged.get("unit", "")),
+    )
+    if f.address + f.count > 65536:
+        raise ConfigError(f"{where}.address={f.address}: a {f.type} needs {f.count} registers below 65536")
+    lo, hi = f.raw_limits
+    if lo > hi:
+        raise ConfigError(f"{where}: raw_min={f.raw_min!r} must not exceed raw_max={f.raw_max!r} "
+                          f"(and both within the {f.type} range)")
+    return f
+
+
+TOP_KEYS = ("connection", "defaults", "signals", "commands", "enable_values", "status_bits", "virtual_bench")
+
+
+def load_register_map(name: str = DEFAULT_MAP) -> RegisterMap:
+    """Load and check a register map (a path, or a file name in msgs_config/)."""
+    where = str(name)
+    data = load_mapping(config_path(name))
+    for key in data:
+        if key not in TOP_KEYS:
+            raise ConfigError(f"{where}: unknown key {key!r}; allowed: {', '.join(TOP_KEYS)}")
+
+    def section(key: str, required: bool = False) -> Mapping[str, Any]:
+        value = data.get(key)
+        if value is None:
+            if required:
+                raise ConfigError(f"{where}: missing section {key!r}")
+            return {}
+        if not isinstance(value, Mapping):
+            raise ConfigError(f"{where}: {key} must be a mapping")
+        return value
+
+    defaults = section("defaults")
+    for key in defaults:
+        if key not in ("byte_order", "word_order"):
+            raise ConfigError(f"{where}: defaults: unknown key {key!r}; allowed: byte_order, word_order")
+    signals, commands = section("signals", True), section("commands", True)
+    parsed: dict[str, dict[str, Field]] = {}
+    for kind, entries, allowed, required, tables in (
+            ("signals", signals, SIGNALS, REQUIRED_SIGNALS, TABLES),
+            ("commands", commands, COMMANDS, REQUIRED_COMMANDS, ("holding",))):
+        out: dict[str, Field] = {}
+        for key, entry in entries.items():
+            _choice(f"{where}: {kind} entry", key, allowed)
+            if entry is None:                     # an optional signal switched off
+                continue
+            out[key] = parse_field(f"{where}: {kind}.{key}", key, entry, defaults, tables)
+        for key in required:
+            if key not in out:
+                raise ConfigError(f"{where}: {kind}.{key} is required")
+        parsed[kind] = out
+    # No two fields of one table may share a register.
+    used: dict[tuple[str, int], str] = {}
+    for kind in ("signals", "commands"):
+        for f in parsed[kind].values():
+            for a in range(f.address, f.address + f.count):
+                other = used.get((f.table, a))
+                if other is not None:
+                    raise ConfigError(f"{where}: {kind}.{f.name} overlaps {other} at {f.table} register {a}")
+                used[(f.table, a)] = f"{kind}.{f.name}"
+    if "status" in parsed["signals"] and parsed["signals"]["status"].type not in ("uint16", "int16"):
+        raise ConfigError(f"{where}: signals.status.type must be uint16 or int16 (a bit word)")
+    enable = section("enable_values")
+    for key in enable:
+        _choice(f"{where}: enable_values entry", key, ("enabled", "disabled"))
+    enable_on = _number(f"{where}: enable_values.enabled", enable.get("enabled", 1), integer=True, positive=True)
+    enable_off = _number(f"{where}: enable_values.disabled", enable.get("disabled", 0), integer=True, positive=True)
+    bits = {}
+    for key, bit in section("status_bits").items():
+        _choice(f"{where}: status_bits entry", key, STATUS_BITS)
+        bits[key] = _number(f"{where}: status_bits.{key}", bit, integer=True, positive=True)
+        if bits[key] > 15:
+            raise ConfigError(f"{where}: status_bits.{key}={bit!r}: must be a bit number 0..15")
+    return RegisterMap(source=str(config_path(name)), connection=dict(section("connection")),
+                       signals=parsed["signals"], commands=parsed["commands"], enable_on=enable_on,
+                       enable_off=enable_off, status_bits=bits, virtual_bench=dict(section("virtual_bench")))

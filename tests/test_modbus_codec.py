@@ -1,0 +1,179 @@
+"""The register-map codec (ehs_ros.backends.register_map): SI <-> registers both ways, for every
+data type and every byte and word order, and the checks of the map file. No I/O."""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from ehs_ros.backends.register_map import (TYPES, Block, Field, load_register_map)
+from ehs_ros.config import ConfigError
+
+ORDERS = [("big", "big"), ("big", "little"), ("little", "big"), ("little", "little")]   # (byte, word)
+
+
+def _f(type_, byte="big", word="big", **kw) -> Field:
+    return Field(name="x", table="input", address=0, type=type_, byte_order=byte, word_order=word, **kw)
+
+
+# Known wire patterns: 0x12345678 as int32 / 1.0 as float32 (0x3F800000) / 0x1234 as uint16.
+@pytest.mark.parametrize("byte,word,int32,float32,u16", [
+    ("big", "big", [0x1234, 0x5678], [0x3F80, 0x0000], [0x1234]),           # ABCD
+    ("big", "little", [0x5678, 0x1234], [0x0000, 0x3F80], [0x1234]),        # CDAB
+    ("little", "big", [0x3412, 0x7856], [0x803F, 0x0000], [0x3412]),        # BADC
+    ("little", "little", [0x7856, 0x3412], [0x0000, 0x803F], [0x3412]),     # DCBA
+])
+def test_wire_patterns_of_each_order(byte, word, int32, float32, u16):
+    assert _f("int32", byte, word).raw_to_registers(0x12345678) == int32
+    assert _f("uint32", byte, word).raw_to_registers(0x12345678) == int32
+    assert _f("float32", byte, word).raw_to_registers(1.0) == float32
+    assert _f("uint16", byte, word).raw_to_registers(0x1234) == u16
+    assert _f("int16", byte, word).raw_to_registers(0x1234) == u16
+    assert _f("int32", byte, word).registers_to_raw(int32) == 0x12345678
+    assert _f("float32", byte, word).registers_to_raw(float32) == 1.0
+    assert _f("uint16", byte, word).registers_to_raw(u16) == 0x1234
+
+
+def test_signed_types_on_the_wire():
+    assert _f("int16").raw_to_registers(-1) == [0xFFFF]
+    assert _f("int16").registers_to_raw([0x8000]) == -32768
+    assert _f("uint16").registers_to_raw([0x8000]) == 32768
+    assert _f("int32").raw_to_registers(-2) == [0xFFFF, 0xFFFE]
+    assert _f("int32", word="little").registers_to_raw([0xFFFE, 0xFFFF]) == -2
+    assert _f("uint32").registers_to_raw([0xFFFF, 0xFFFE]) == 0xFFFFFFFE
+
+
+_RAW = {
+    "int16": st.integers(-(2 ** 15), 2 ** 15 - 1),
+    "uint16": st.integers(0, 2 ** 16 - 1),
+    "int32": st.integers(-(2 ** 31), 2 ** 31 - 1),
+    "uint32": st.integers(0, 2 ** 32 - 1),
+    "float32": st.floats(width=32, allow_nan=False, allow_infinity=False),
+}
+
+
+@pytest.mark.parametrize("type_", sorted(TYPES))
+@pytest.mark.parametrize("byte,word", ORDERS)
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_raw_round_trip_every_type_and_order(type_, byte, word, data):
+    f = _f(type_, byte, word)
+    raw = data.draw(_RAW[type_])
+    regs = f.raw_to_registers(raw)
+    assert len(regs) == f.count == TYPES[type_][1]
+    assert all(0 <= r <= 0xFFFF for r in regs)
+    assert f.registers_to_raw(regs) == raw
+
+
+@pytest.mark.parametrize("type_", sorted(TYPES))
+@pytest.mark.parametrize("byte,word", ORDERS)
+def test_si_round_trip_with_scale_and_offset(type_, byte, word):
+    f = _f(type_, byte, word, scale=0.5, offset=-3.0)       # SI = raw/2 - 3
+    for si in (-3.0, 0.0, 7.5, 100.0):
+        if type_.startswith("u") and si < -3.0:
+            continue
+        regs, clamped = f.encode(si)
+        assert not clamped
+        value, valid = f.decode(regs)
+        assert valid and value == si
+    # Integer types round to the nearest count; float32 keeps the fraction (to float32).
+    regs, _ = f.encode(0.3)                                 # raw 6.6
+    expected = 0.5 * 7 - 3.0 if type_ != "float32" else struct.unpack("f", struct.pack("f", 6.6))[0] * 0.5 - 3.0
+    assert f.decode(regs)[0] == pytest.approx(expected, rel=0, abs=1e-12)
+
+
+def test_encode_clamps_to_raw_limits_and_type_range_and_refuses_nan():
+    valve = _f("int16", scale=100 / 27648, raw_min=-27648, raw_max=27648)
+    assert valve.encode(100.0) == ([27648], False)
+    assert valve.encode(250.0) == ([27648], True)
+    regs, clamped = valve.encode(-1e9)
+    assert clamped and valve.registers_to_raw(regs) == -27648
+    assert valve.si_limits() == pytest.approx((-100.0, 100.0))
+    assert _f("uint16").encode(-5.0) == ([0], True)
+    assert _f("int16").encode(1e6) == ([0x7FFF], True)
+    for bad in (math.nan, math.inf):
+        with pytest.raises(ValueError, match="must be finite"):
+            valve.encode(bad)
+
+
+def test_decode_outside_the_valid_range_is_invalid():
+    p = _f("int16", scale=25e6 / 27648, raw_min=-346, raw_max=28512)
+    assert p.decode([15483]) == pytest.approx((15483 * 25e6 / 27648, True))
+    for wire in ([(-347) & 0xFFFF], [28513], [0x8000]):      # wire break, over range, -32768
+        value, valid = p.decode(wire)
+        assert not valid and math.isnan(value)
+    nan = _f("float32").raw_to_registers(math.nan)
+    assert _f("float32").decode(nan)[1] is False
+
+
+# ---------------------------------------------------------------------- the map file
+def test_the_default_map_is_a_4_20_mA_and_10_V_bench():
+    m = load_register_map()
+    p1 = m.signals["pressure_a"]
+    assert p1.encode(14e6)[0] == [15483]                    # 14 MPa of a 0..25 MPa transducer
+    lo, hi = p1.si_limits()
+    assert lo == pytest.approx(-346 * 25e6 / 27648) and hi == pytest.approx(25.78125e6)
+    y = m.signals["position"]
+    assert y.encode(0.0)[0] == [0x0003, 0xD090]             # 250000 um = mid-stroke
+    assert y.decode([0, 0]) == (-0.25, True)
+    assert m.commands["valve"].si_limits() == pytest.approx((-100.0, 100.0))
+    assert m.read_blocks() == [Block("input", 0, 7)]        # one request per poll
+    assert m.status_mask("ready") == 1 and m.status_mask("watchdog") == 4
+    assert m.connection["port"] == 5020
+
+
+def _write(tmp_path, text: str) -> str:
+    path = tmp_path / "map.yaml"
+    path.write_text(text)
+    return str(path)
+
+
+BASE = """
+signals:
+  position: {table: input, address: 0, type: int32}
+  pressure_a: {table: input, address: 2}
+  pressure_b: {table: input, address: 3}
+commands:
+  valve: {table: holding, address: 0}
+"""
+
+
+def test_a_minimal_map_and_block_planning(tmp_path):
+    m = load_register_map(_write(tmp_path, BASE + "  enable: {table: holding, address: 40}\n"))
+    assert "velocity" not in m.signals and m.enable_on == 1
+    assert m.read_blocks() == [Block("input", 0, 4)]
+    far = BASE.replace("address: 3}", "address: 300}")
+    assert load_register_map(_write(tmp_path, far)).read_blocks() == [Block("input", 0, 3), Block("input", 300, 1)]
+    mixed = BASE.replace("pressure_b: {table: input", "pressure_b: {table: holding")
+    assert load_register_map(_write(tmp_path, mixed)).read_blocks() == [Block("holding", 3, 1), Block("input", 0, 3)]
+
+
+@pytest.mark.parametrize("change,message", [
+    (("type: int32}", "type: int8}"), r"signals.position.type='int8': allowed: int16, uint16, int32, uint32, float32"),
+    (("address: 2}", "address: 1}"), r"signals.pressure_a overlaps signals.position at input register 1"),
+    (("table: input, address: 0,", "table: coil, address: 0,"), r"signals.position.table='coil': allowed: holding, input"),
+    (("valve: {table: holding", "valve: {table: input"), r"commands.valve.table='input': allowed: holding"),
+    (("  pressure_b: {table: input, address: 3}\n", ""), r"signals.pressure_b is required"),
+    (("address: 3}", "address: 3, scale: 0}"), r"signals.pressure_b.scale=0: must not be 0"),
+    (("address: 3}", "address: 3, gain: 2}"), r"signals.pressure_b: unknown key 'gain'; allowed: table, address"),
+    (("address: 3}", "address: -3}"), r"signals.pressure_b.address=-3: must be >= 0"),
+    (("address: 3}", "address: 3, raw_min: 10, raw_max: 5}"), r"raw_min=10.0 must not exceed raw_max=5.0"),
+    (("address: 3}", "address: 3, byte_order: middle}"), r"byte_order='middle': allowed: big, little"),
+    (("pressure_b:", "pressure_c:"), r"signals entry='pressure_c': allowed: position, velocity"),
+    (("commands:", "comands:"), r"unknown key 'comands'"),
+])
+def test_bad_maps_are_refused_naming_the_key(tmp_path, change, message):
+    with pytest.raises(ConfigError, match=message):
+        load_register_map(_write(tmp_path, BASE.replace(*change)))
+
+
+def test_map_file_errors(tmp_path):
+    with pytest.raises(ConfigError, match="not found"):
+        load_register_map("no_such_map.yaml")
+    with pytest.raises(ConfigError, match="missing section 'commands'"):
+        load_register_map(_write(tmp_path, "signals: {}\n"))
+    with pytest.raises(ConfigError, match=r"status_bits.fault=16: must be a bit number"):
+        load_register_map(_write(tmp_path, BASE + "status_bits: {fault: 16}\n"))
