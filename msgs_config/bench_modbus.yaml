@@ -95,9 +95,15 @@ enable_values:              # what the enable word holds
   enabled: 1
   disabled: 0
 
+plausibility:               # sensor checks (ehs_ros/backends/plausibility.py); 0 = off
+  position: {frozen_after_s: 0.0, spike_threshold: 0.005, max_rate: 5.0}     # m; m/s
+  pressure_a: {frozen_after_s: 0.25, spike_threshold: 2.0e6}                 # s; Pa
+  pressure_b: {frozen_after_s: 0.25, spike_threshold: 2.0e6}
+
 virtual_bench:              # the simulated bench (ehs-ros virtual-bench) only
   plant_file: plant_table1.yaml   # the cylinder behind the registers (ehs_ros/model.py)
   max_substep_s: 1.0e-5     # RK4 substep of the wall-clock integration
   tick_hz: 1000             # integration ticks when no request comes
   watchdog_s: 0.1           # valve neutral (status bit watchdog) when no valve write for this long
   control_port: 0           # JSON-lines fault-injection port (0: port + 1)
+  sensor_noise_counts: 1.0  # ADC noise of the integer signals, standard deviation [counts]

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any, Iterable, Mapping
 
 from ..config import ConfigError, config_path, load_mapping
+from .plausibility import parse_limits
 
 DEFAULT_MAP = "bench_modbus.yaml"
 TABLES = ("holding", "input")
@@ -151,6 +152,7 @@ class RegisterMap:
     enable_off: int = 0
     status_bits: Mapping[str, int] = field(default_factory=dict)
     virtual_bench: Mapping[str, Any] = field(default_factory=dict)
+    plausibility: Mapping[str, Any] = field(default_factory=dict)
 
     def read_blocks(self) -> list[Block]:
         """The signals grouped into as few read requests as possible (per table, contiguous
@@ -240,7 +242,8 @@ def parse_field(where: str, name: str, data: Any, defaults: Mapping[str, Any], t
     return f
 
 
-TOP_KEYS = ("connection", "defaults", "signals", "commands", "enable_values", "status_bits", "virtual_bench")
+TOP_KEYS = ("connection", "defaults", "signals", "commands", "enable_values", "status_bits", "plausibility",
+            "virtual_bench")
 
 
 def load_register_map(name: str = DEFAULT_MAP) -> RegisterMap:
@@ -304,4 +307,5 @@ def load_register_map(name: str = DEFAULT_MAP) -> RegisterMap:
             raise ConfigError(f"{where}: status_bits.{key}={bit!r}: must be a bit number 0..15")
     return RegisterMap(source=str(config_path(name)), connection=dict(section("connection")),
                        signals=parsed["signals"], commands=parsed["commands"], enable_on=enable_on,
-                       enable_off=enable_off, status_bits=bits, virtual_bench=dict(section("virtual_bench")))
+                       enable_off=enable_off, status_bits=bits, virtual_bench=dict(section("virtual_bench")),
+                       plausibility=parse_limits(where, section("plausibility")))

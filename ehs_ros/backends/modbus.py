@@ -1,0 +1,411 @@
+"""Modbus TCP bench backend (pymodbus client): a real test bench, or ``ehs-ros virtual-bench``.
+
+The register map (``map_file``, default ``msgs_config/bench_modbus.yaml``) says where position,
+P1, P2, the optional velocity and the status word are read, and where the valve command and
+the amplifier enable word are written; :mod:`ehs_ros.backends.register_map` converts.
+
+One polling thread owns the connection. Every ``1/poll_rate_hz`` it reads the signals (as few
+requests as the map allows), decodes and checks them (:mod:`~ehs_ros.backends.plausibility`),
+stores the reading with its CLOCK_MONOTONIC time (:meth:`ModbusBackend.latest`), then writes
+the valve command (every cycle: the bench's command watchdog sees a live master). ``apply`` and
+``neutral`` only store the command and wake the thread, ``sample`` only copies the latest
+reading: the node's periodic thread never waits on the bus.
+
+Faults. A request without a reply within ``timeout_s``, a device exception or a dropped
+connection is a connection loss: the command is set to neutral (0 V), the socket is closed
+(no late reply can be taken for a new one), and the thread reconnects with back-off
+(``reconnect_min_s`` doubling to ``reconnect_max_s``); the first write after a reconnect is
+neutral. ``sample`` serves NaN while there is no reading younger than ``stale_after_s``.
+``status()`` reports the state and counters (connected, connection_losses, last_error, ...);
+the supervisor keeps the plant disarmed until re-armed. ``configure`` fails with BackendError
+if no reading arrives within ``connect_timeout_s``; ``activate`` writes the enable word and
+fails if that write is not confirmed in the same time.
+
+F_net is not measured (NaN, ``provides_net_force = False``): derivative source ``model`` or
+``differentiator``. Without a velocity signal in the map, y_dot is estimated from position
+differences (first-order filter, ``velocity_filter_s``).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import Any, Mapping
+
+import numpy as np
+
+from ..config import ConfigError
+from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS
+from . import ACTIVE, BackendConfig, BackendError, Option, PlantBackend, Sample, check_options
+from .plausibility import PlausibilityChecker
+from .register_map import DEFAULT_MAP, RegisterMap, load_register_map
+
+SIGNAL_INDEX = {"position": M_Y, "velocity": M_V, "pressure_a": M_P1, "pressure_b": M_P2}
+
+#: Options that may also be given in the map's ``connection`` section (node parameters win).
+CONNECTION_OPTIONS: dict[str, Option] = {
+    "host": Option(str, help="bench address"),
+    "port": Option(int, minimum=1, maximum=65535, help="Modbus TCP port"),
+    "device_id": Option(int, minimum=0, maximum=255, help="Modbus unit id"),
+    "timeout_s": Option(float, minimum=0.0, strict=True, maximum=10.0, unit="s", help="reply time-out"),
+    "poll_rate_hz": Option(float, minimum=0.0, strict=True, maximum=10000.0, unit="Hz", help="readings per second"),
+    "stale_after_s": Option(float, minimum=0.0, strict=True, unit="s", help="older readings are NaN"),
+    "reconnect_min_s": Option(float, minimum=0.0, strict=True, unit="s", help="first reconnect wait"),
+    "reconnect_max_s": Option(float, minimum=0.0, strict=True, unit="s", help="longest reconnect wait"),
+    "connect_timeout_s": Option(float, minimum=0.0, strict=True, unit="s", help="configure/activate wait"),
+    "velocity_filter_s": Option(float, minimum=0.0, unit="s", help="y_dot estimate filter (no velocity signal)"),
+}
+#: Used when neither the options nor the map give a value.
+CONNECTION_DEFAULTS = {"host": "127.0.0.1", "port": 502, "device_id": 1, "timeout_s": 0.05, "poll_rate_hz": 500.0,
+                       "stale_after_s": 0.02, "reconnect_min_s": 0.05, "reconnect_max_s": 2.0,
+                       "connect_timeout_s": 1.0, "velocity_filter_s": 0.005}
+
+DISCONNECTED, CONNECTING, CONNECTED = "disconnected", "connecting", "connected"
+
+
+def resolve_settings(options: Mapping[str, Any]) -> tuple[RegisterMap, dict[str, Any]]:
+    """(register map, connection settings): options over the map's connection section over
+    CONNECTION_DEFAULTS, all checked."""
+    reg_map = load_register_map(options.get("map_file") or DEFAULT_MAP)
+    try:
+        from_map = check_options("modbus", CONNECTION_OPTIONS, reg_map.connection)
+    except ConfigError as exc:
+        raise ConfigError(f"{reg_map.source}: connection: {exc}") from None
+    settings = dict(CONNECTION_DEFAULTS)
+    settings.update({k: v for k, v in from_map.items() if v is not None})
+    settings.update({k: v for k, v in options.items() if k in CONNECTION_OPTIONS and v is not None})
+    if settings["reconnect_max_s"] < settings["reconnect_min_s"]:
+        raise ConfigError(f"backend 'modbus' option reconnect_max_s={settings['reconnect_max_s']!r}: must be >= "
+                          f"reconnect_min_s={settings['reconnect_min_s']!r}")
+    return reg_map.with_connection(**settings), settings
+
+
+class ModbusBackend(PlantBackend):
+    """A bench on Modbus TCP; see the module docstring."""
+
+    name = "modbus"
+    steppable = False
+    provides_net_force = False
+    polls_in_thread = True
+    OPTIONS = {"map_file": Option(str, DEFAULT_MAP, help="register map YAML (path or name in msgs_config/)"),
+               **CONNECTION_OPTIONS}
+
+    def __init__(self, config: BackendConfig):
+        self.config = config
+        self.options = self.validate_options(config.options)
+        self.map, self.settings = resolve_settings(self.options)
+        s = self.settings
+        self.where = f"modbus {s['host']}:{s['port']}"
+        self._valve = self.map.commands["valve"]
+        self._u_min, self._u_max = self._valve.si_limits()
+        self._blocks = self.map.read_blocks()
+        self._checker = PlausibilityChecker(self.map.plausibility)
+        self._lock = threading.Lock()
+        self._wake = threading.Event()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._client = None
+        # Shared with the polling thread (under _lock):
+        self._latest: Sample | None = None
+        self._u = 0.0                      # command to write [V]
+        self._want_enabled = False
+        self._enabled_written: bool | None = None
+        self._connection = DISCONNECTED
+        self._fresh_connection = False
+        self.connection_losses = 0
+        self.connects = 0
+        self.readings = 0
+        self.writes = 0
+        self.clamped_commands = 0
+        self.invalid_readings = 0
+        self.last_error: str | None = None
+        self.last_status_word: int | None = None
+        self._v_est = 0.0
+        self._last_write_ns = 0
+        self._prev_y: tuple[int, float] | None = None
+
+    # ================================================================== interface
+    def sample(self, t_ns: int, out: np.ndarray) -> None:
+        latest = self._latest                      # one reference read: atomic
+        stale_ns = self.settings["stale_after_s"] * 1e9
+        if latest is None or time.monotonic_ns() - latest.t_mono_ns > stale_ns or self._connection != CONNECTED:
+            out[:] = math.nan
+            return
+        out[:] = latest.values
+
+    def latest(self) -> Sample | None:
+        return self._latest
+
+    def apply(self, t_ns: int, u_V: float) -> None:
+        u = float(u_V)
+        if not math.isfinite(u):
+            raise ValueError(f"valve command u={u_V!r} V at t={t_ns} ns: must be finite")
+        if self._lifecycle != ACTIVE:
+            raise BackendError(f"{self.where}: valve command refused: backend is {self._lifecycle}, not active")
+        if not self._u_min <= u <= self._u_max:
+            self.clamped_commands += 1
+            u = min(max(u, self._u_min), self._u_max)
+        with self._lock:
+            self._u = u
+        self._wake.set()
+
+    def neutral(self, t_ns: int | None = None) -> None:
+        try:
+            with self._lock:
+                self._u = 0.0
+            self._wake.set()
+        except Exception:  # noqa: BLE001 - never raises
+            pass
+
+    # ================================================================== life cycle
+    def on_configure(self) -> None:
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._poll_loop, name="ehs-modbus-poll", daemon=True)
+        self._thread.start()
+        deadline = time.monotonic() + self.settings["connect_timeout_s"]
+        while self._connection != CONNECTED:
+            if time.monotonic() > deadline or not self._thread.is_alive():
+                why = self.last_error or "no reply"
+                self._stop_thread()
+                raise BackendError(f"{self.where}: no reading within connect_timeout_s = "
+                                   f"{self.settings['connect_timeout_s']:g} s ({why})")
+            time.sleep(0.002)
+
+    def on_activate(self) -> None:
+        self._set_enable(True)
+
+    def on_deactivate(self) -> None:
+        self._set_enable(False)
+
+    def on_cleanup(self) -> None:
+        self._stop_thread()
+
+    def on_error(self, exc: BaseException) -> None:
+        self._stop_thread()
+
+    def _set_enable(self, enabled: bool) -> None:
+        if "enable" not in self.map.commands:
+            return
+        with self._lock:
+            self._want_enabled = enabled
+            self._enabled_written = None
+        self._wake.set()
+        deadline = time.monotonic() + self.settings["connect_timeout_s"]
+        while self._enabled_written is not enabled:
+            if time.monotonic() > deadline:
+                raise BackendError(f"{self.where}: enable word {'on' if enabled else 'off'} not confirmed within "
+                                   f"{self.settings['connect_timeout_s']:g} s ({self.last_error or 'no reply'})")
+            time.sleep(0.002)
+
+    def _stop_thread(self) -> None:
+        self._stop.set()
+        self._wake.set()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(timeout=5.0)
+        self._thread = None
+
+    # ================================================================== reporting
+    def describe(self) -> dict[str, Any]:
+        return {"backend": self.name, "map_file": self.map.source, "provides_net_force": False,
+                "velocity": "measured" if "velocity" in self.map.signals else "estimated",
+                "valve_limits_V": [self._u_min, self._u_max],
+                **{k: self.settings[k] for k in ("host", "port", "device_id", "timeout_s", "poll_rate_hz",
+                                                 "stale_after_s", "reconnect_min_s", "reconnect_max_s")}}
+
+    def status(self) -> dict[str, Any]:
+        latest = self._latest
+        age = None if latest is None else (time.monotonic_ns() - latest.t_mono_ns) * 1e-9
+        return {"backend": self.name, "state": self._lifecycle, "connection": self._connection,
+                "connected": self._connection == CONNECTED, "connection_losses": self.connection_losses,
+                "connects": self.connects, "readings": self.readings, "writes": self.writes,
+                "reading_age_s": age, "last_error": self.last_error, "status_word": self.last_status_word,
+                "bench_ready": self._bit("ready"), "bench_fault": self._bit("fault"),
+                "bench_watchdog": self._bit("watchdog"), "clamped_commands": self.clamped_commands,
+                "invalid_readings": self.invalid_readings, "sensor_faults": dict(self._checker.counts),
+                "last_faults": list(latest.faults) if latest is not None else []}
+
+    def _bit(self, name: str) -> bool | None:
+        mask = self.map.status_mask(name)
+        if not mask or self.last_status_word is None:
+            return None
+        return bool(self.last_status_word & mask)
+
+    # ================================================================== polling thread
+    def _connect(self) -> None:
+        from pymodbus.client import ModbusTcpClient
+
+        s = self.settings
+        client = ModbusTcpClient(s["host"], port=s["port"], timeout=s["timeout_s"], retries=0,
+                                 reconnect_delay=0.0, reconnect_delay_max=0.0)
+        if not client.connect():
+            client.close()
+            raise ConnectionError("connection refused or no answer")
+        self._client = client
+
+    def _drop(self, exc: BaseException) -> None:
+        with self._lock:
+            self._u = 0.0                               # neutral requested
+            was = self._connection
+            self._connection = DISCONNECTED
+            self._enabled_written = None
+        if was == CONNECTED:
+            self.connection_losses += 1
+        self.last_error = f"{type(exc).__name__}: {exc}"
+        if self._client is not None:
+            try:
+                self._client.close()
+            except Exception:  # noqa: BLE001
+                pass
+        self._client = None
+
+    def _poll_loop(self) -> None:
+        s = self.settings
+        period_ns = int(1e9 / s["poll_rate_hz"])
+        backoff = s["reconnect_min_s"]
+        next_ns = time.monotonic_ns()
+        while not self._stop.is_set():
+            if self._client is None:
+                try:
+                    self._connect()
+                except Exception as exc:  # noqa: BLE001
+                    self.last_error = f"{type(exc).__name__}: {exc}"
+                    self._stop.wait(backoff)
+                    backoff = min(2 * backoff, s["reconnect_max_s"])
+                    continue
+                self._checker.reset()
+                self._prev_y = None
+                with self._lock:
+                    self._u = 0.0                       # the first write after a (re)connect is neutral
+                    self._connection = CONNECTING
+                next_ns = time.monotonic_ns()
+            try:
+                self._read_once()
+                if (self._connection != CONNECTED
+                        or time.monotonic_ns() - self._last_write_ns > period_ns // 2):   # watchdog keep-alive
+                    self._write_once()
+            except Exception as exc:  # noqa: BLE001 - any bus failure is a connection loss
+                failed_to_connect = self._connection != CONNECTED
+                self._drop(exc)
+                if failed_to_connect:                   # accepted, then nothing: back off as for a refusal
+                    self._stop.wait(backoff)
+                    backoff = min(2 * backoff, s["reconnect_max_s"])
+                continue
+            if self._connection != CONNECTED:
+                with self._lock:
+                    self._connection = CONNECTED
+                self.connects += 1
+                backoff = s["reconnect_min_s"]
+            next_ns += period_ns
+            now = time.monotonic_ns()
+            if next_ns < now - period_ns:               # fell behind (host stall): restart the grid
+                next_ns = now
+            # Wait for the next poll; a new command wakes the thread to write it at once.
+            while not self._stop.is_set():
+                remaining = (next_ns - time.monotonic_ns()) * 1e-9
+                if remaining <= 0:
+                    break
+                if self._wake.wait(remaining):
+                    self._wake.clear()
+                    try:
+                        self._write_once()
+                    except Exception as exc:  # noqa: BLE001
+                        self._drop(exc)
+                        break
+        self._close_client()
+
+    def _close_client(self) -> None:
+        client = self._client
+        if client is not None:
+            try:                                        # leave the valve neutral and disabled
+                regs, _ = self._valve.encode(0.0)
+                client.write_registers(self._valve.address, regs, device_id=self.settings["device_id"])
+                if "enable" in self.map.commands:
+                    f = self.map.commands["enable"]
+                    client.write_registers(f.address, f.raw_to_registers(self.map.enable_off),
+                                           device_id=self.settings["device_id"])
+            except Exception:  # noqa: BLE001
+                pass
+            client.close()
+        self._client = None
+        with self._lock:
+            self._connection = DISCONNECTED
+
+    def _request(self, fn, *args, **kwargs):
+        response = fn(*args, device_id=self.settings["device_id"], **kwargs)
+        if response.isError():
+            raise BackendError(f"{self.where}: device answered {response}")
+        return response
+
+    def _read_once(self) -> None:
+        client = self._client
+        regs: dict[str, list[int]] = {}
+        t0 = time.monotonic_ns()
+        for block in self._blocks:
+            fn = client.read_input_registers if block.table == "input" else client.read_holding_registers
+            data = self._request(fn, block.start, count=block.count).registers
+            if len(data) != block.count:
+                raise BackendError(f"{self.where}: asked {block.count} registers at {block.table} {block.start}, "
+                                   f"got {len(data)}")
+            for name, f in self.map.signals.items():
+                if f.table == block.table and block.start <= f.address < block.start + block.count:
+                    regs[name] = self.map.slice(f, block, data)
+        t1 = time.monotonic_ns()
+        t_ns = (t0 + t1) // 2
+        values = np.full(N_MEASUREMENTS, math.nan)
+        si: dict[str, float] = {}
+        faults: list[str] = []
+        for name, f in self.map.signals.items():
+            if name == "status":
+                self.last_status_word = int(f.registers_to_raw(regs[name]))
+                continue
+            value, valid = f.decode(regs[name])
+            if not valid:
+                faults.append(f"{name} out of range")
+                self.invalid_readings += 1
+            si[name] = value
+            values[SIGNAL_INDEX[name]] = value
+        if "velocity" not in self.map.signals:
+            values[M_V] = self._estimate_velocity(t_ns, values[M_Y])
+        faults.extend(self._checker.check(t_ns, si, regs))
+        values[M_FNET] = math.nan
+        self.readings += 1
+        self._latest = Sample(t_mono_ns=t_ns, values=values, seq=self.readings, faults=tuple(faults))
+
+    def _estimate_velocity(self, t_ns: int, y: float) -> float:
+        if not math.isfinite(y):
+            self._prev_y = None
+            return math.nan
+        prev, self._prev_y = self._prev_y, (t_ns, y)
+        if prev is None:
+            return self._v_est if math.isfinite(self._v_est) else 0.0
+        dt = (t_ns - prev[0]) * 1e-9
+        if dt <= 0:
+            return self._v_est
+        tf = self.settings["velocity_filter_s"]
+        self._v_est += dt / (tf + dt) * ((y - prev[1]) / dt - self._v_est)
+        return self._v_est
+
+    def _write_once(self) -> None:
+        client = self._client
+        if client is None:
+            return
+        with self._lock:
+            u = self._u
+            want = self._want_enabled
+            enabled_written = self._enabled_written
+        dev = self.settings["device_id"]
+        if "enable" in self.map.commands and enabled_written is not want:
+            f = self.map.commands["enable"]
+            if not want:                                # valve neutral before the amplifier goes off
+                u = 0.0
+            raw = self.map.enable_on if want else self.map.enable_off
+            if want:
+                self._request(client.write_registers, self._valve.address, self._valve.encode(0.0)[0])
+            self._request(client.write_registers, f.address, f.raw_to_registers(raw))
+            with self._lock:
+                self._enabled_written = want
+        regs, _ = self._valve.encode(u)
+        self._request(client.write_registers, self._valve.address, regs)
+        self._last_write_ns = time.monotonic_ns()
+        self.writes += 1

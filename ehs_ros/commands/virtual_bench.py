@@ -1,0 +1,82 @@
+"""``ehs-ros virtual-bench``: a simulated hydraulic bench behind a Modbus TCP server."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import signal
+
+from ..backends.register_map import DEFAULT_MAP, load_register_map
+from ..config import ConfigError
+from ..model import PlantParameters
+
+NAME = "virtual-bench"
+HELP = ("Serve the simulated cylinder (wall-clock time) on Modbus TCP with the bench register map, for the "
+        "modbus backend without hardware; faults on request (--fault, and a JSON-lines control port).")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--host", default="127.0.0.1",
+                        help="address to listen on (default 127.0.0.1; loopback only unless you mean it)")
+    parser.add_argument("--port", type=int, default=None,
+                        help="Modbus TCP port (default: the map's connection.port; 0 = any free port)")
+    parser.add_argument("--control-port", type=int, default=None,
+                        help="JSON-lines fault-injection port (default: the map's virtual_bench.control_port; "
+                             "0 there = Modbus port + 1)")
+    parser.add_argument("--map", default=DEFAULT_MAP, help=f"register map YAML (default {DEFAULT_MAP})")
+    parser.add_argument("--plant", default=None,
+                        help="plant parameter YAML (default: the map's virtual_bench.plant_file)")
+    parser.add_argument("--watchdog", type=float, default=None,
+                        help="valve neutral after this long without a valve write [s] (default: the map's; 0 = off)")
+    parser.add_argument("--noise", type=float, default=None,
+                        help="sensor noise of the integer signals, std dev [counts] (default: the map's)")
+    parser.add_argument("--seed", type=int, default=None, help="noise seed")
+    parser.add_argument("--fault", action="append", default=[], metavar="SPEC",
+                        help="scheduled fault KIND[:SIGNAL][=VALUE][@START_S][+DURATION_S]; KIND: drop, silence, "
+                             "delay (VALUE s), freeze (SIGNAL), spike (SIGNAL, VALUE SI), fault; e.g. "
+                             "freeze:pressure_a@3+1, spike:position=0.01@4, delay=0.03@2+1, drop@5+2 (repeatable)")
+    parser.add_argument("--duration", type=float, default=0.0, help="stop after this long [s] (default 0 = never)")
+
+
+def _check_port(name: str, value: int | None) -> None:
+    if value is not None and not 0 <= value <= 65535:
+        raise ConfigError(f"{name}={value}: must be 0..65535 (0 = any free port)")
+
+
+def run(args: argparse.Namespace) -> int:
+    from ..virtual_bench import VirtualBench, parse_fault_spec
+
+    _check_port("--port", args.port)
+    _check_port("--control-port", args.control_port)
+    for name in ("watchdog", "noise", "duration"):
+        value = getattr(args, name)
+        if value is not None and not (value == value and 0 <= value < float("inf")):
+            raise ConfigError(f"--{name}={value}: must be a finite number >= 0")
+    reg_map = load_register_map(args.map)
+    schedule = [parse_fault_spec(spec, reg_map) for spec in args.fault]
+    plant = PlantParameters.from_yaml(args.plant) if args.plant else None
+    bench = VirtualBench(reg_map, host=args.host, port=args.port, control_port=args.control_port, plant=plant,
+                         watchdog_s=args.watchdog, noise_counts=args.noise, seed=args.seed)
+
+    def ready(b: VirtualBench) -> None:
+        print(json.dumps({"virtual_bench": "listening", "host": b.host, "port": b.port,
+                          "control_port": b.control_port, "map": reg_map.source,
+                          "device_id": b.device_id, "faults_scheduled": [r for _, r in schedule]}), flush=True)
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, b._stopped.set)
+        if args.duration:
+            loop.call_later(args.duration, b._stopped.set)
+
+    try:
+        asyncio.run(bench.serve(on_ready=ready, schedule=schedule))
+    except OSError as exc:
+        raise ConfigError(f"virtual bench on {args.host}:{bench.port}: {exc.strerror or exc}") from None
+    except RuntimeError as exc:         # pymodbus: "Could not start listen, please check address."
+        raise ConfigError(f"virtual bench on {args.host}:{bench.port}: {exc}") from None
+    status = bench.model.status()
+    print(json.dumps({"virtual_bench": "stopped", "requests": status["requests"], "writes": status["writes"],
+                      "connections_dropped": bench.connections_dropped}), flush=True)
+    return 0
+

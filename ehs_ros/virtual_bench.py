@@ -1,0 +1,524 @@
+"""The virtual bench: a Modbus TCP server (pymodbus) with the simulated cylinder behind it.
+
+``ehs-ros virtual-bench`` serves the register map (``msgs_config/bench_modbus.yaml``) on
+loopback, so that the whole hardware-in-the-loop path, fieldbus included, runs without
+hardware. The cylinder is the core model (:func:`ehs_ros.model.plant_advance` /
+:func:`~ehs_ros.model.plant_measure`) integrated in wall-clock time (CLOCK_MONOTONIC): at
+every request and at ``tick_hz`` in between, the state is advanced from the last time to now
+with the valve command held, RK4 substeps of at most ``max_substep_s``. The valve acts only
+while the enable word holds ``enabled``; the bench's own watchdog puts it neutral when no
+valve write came for ``watchdog_s`` (status bit ``watchdog``) until the next write.
+
+Faults, injected on request (:meth:`VirtualBench.inject`, the JSON-lines control port, or
+``--fault`` on the command line; each for ``duration_s``, or until cleared when omitted):
+
+- ``drop``: close every client connection (TCP reset); for the duration new ones are reset too;
+- ``silence``: stop answering (requests are read, no reply is sent until the fault ends);
+- ``delay`` (value = seconds): every reply waits that long;
+- ``freeze`` (signal): the signal's registers stop updating (a stuck sensor);
+- ``spike`` (signal, value = SI offset): the value is added to the signal's reading, for
+  ``reads`` readings (default 1) or for the duration;
+- ``fault``: the bench's fault bit (e-stop pressed): valve neutral while it lasts.
+
+Control port: one JSON object per line, one JSON reply per line, e.g.
+``{"inject": "freeze", "signal": "pressure_a", "duration_s": 2}``, ``{"clear": "freeze"}``,
+``{"clear": "all"}``, ``{"status": true}``.
+
+ROS-free. :class:`BenchModel` is the I/O-free core (model, registers, faults), unit-testable
+without sockets; :class:`VirtualBench` puts it behind the server in an asyncio loop (its own
+thread with :meth:`VirtualBench.start`, or the caller's with :meth:`VirtualBench.serve`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import math
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+import numpy as np
+
+from .backends.register_map import Field, RegisterMap, load_register_map
+from .config import ConfigError
+from .model import M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters, new_cache, plant_advance, plant_measure
+
+FAULTS = ("drop", "silence", "delay", "freeze", "spike", "fault")
+SIGNAL_INDEX = {"position": M_Y, "velocity": M_V, "pressure_a": M_P1, "pressure_b": M_P2}
+#: Longest span integrated in one go [s]: after a host stall, the model catches up at most this
+#: much (the rest of the stall is skipped, as a real bench would not have stalled).
+MAX_CATCH_UP_S = 0.5
+
+
+@dataclass
+class Fault:
+    kind: str
+    until_ns: int | None            # None: until cleared
+    signal: str | None = None
+    value: float | None = None
+    reads: int | None = None        # spike: readings left
+
+    def active(self, now_ns: int) -> bool:
+        return (self.until_ns is None or now_ns < self.until_ns) and (self.reads is None or self.reads > 0)
+
+    def describe(self, now_ns: int) -> dict[str, Any]:
+        left = None if self.until_ns is None else max(0.0, (self.until_ns - now_ns) * 1e-9)
+        return {"kind": self.kind, "signal": self.signal, "value": self.value, "remaining_s": left,
+                "reads": self.reads}
+
+
+def check_fault(reg_map: RegisterMap, kind: str, signal: str | None = None, value: float | None = None,
+                duration_s: float | None = None, reads: int | None = None) -> None:
+    """Refuse an ill-formed fault request with the reason (ConfigError)."""
+    if kind not in FAULTS:
+        raise ConfigError(f"fault {kind!r} unknown; allowed: {', '.join(FAULTS)}")
+    if duration_s is not None and not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s)
+                                       and duration_s >= 0):
+        raise ConfigError(f"fault {kind}: duration_s={duration_s!r} must be a number >= 0")
+    if kind in ("freeze", "spike"):
+        if signal not in reg_map.signals or signal == "status":
+            allowed = ", ".join(s for s in reg_map.signals if s != "status")
+            raise ConfigError(f"fault {kind}: signal={signal!r} unknown; allowed: {allowed}")
+    elif signal is not None:
+        raise ConfigError(f"fault {kind}: takes no signal (got {signal!r})")
+    if kind in ("spike", "delay"):
+        if not (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)):
+            raise ConfigError(f"fault {kind}: value={value!r} must be a finite number"
+                              + (" [s]" if kind == "delay" else " (SI offset added to the reading)"))
+        if kind == "delay" and value < 0:
+            raise ConfigError(f"fault delay: value={value!r} must be >= 0 [s]")
+    elif value is not None:
+        raise ConfigError(f"fault {kind}: takes no value (got {value!r})")
+    if reads is not None and (kind != "spike" or isinstance(reads, bool) or not isinstance(reads, int) or reads < 1):
+        raise ConfigError(f"fault {kind}: reads={reads!r}: only a spike takes reads, a whole number >= 1")
+
+
+class BenchModel:
+    """The simulated bench behind the registers: plant state in wall-clock time, the register
+    images, the enable word, the watchdog and the faults. Not thread-safe (one asyncio loop)."""
+
+    def __init__(self, reg_map: RegisterMap, plant: PlantParameters, *, max_substep_s: float = 1e-5,
+                 watchdog_s: float = 0.1, noise_counts: float = 0.0, seed: int | None = None,
+                 clock: Callable[[], int] = time.monotonic_ns):
+        self.map = reg_map
+        self.plant = plant
+        self._p = plant.packed()
+        self.x = plant.initial_state()
+        self._cache = new_cache()
+        self.meas = np.zeros(N_MEASUREMENTS)
+        self.max_substep_s = float(max_substep_s)
+        self.watchdog_ns = int(watchdog_s * 1e9)
+        self.clock = clock
+        self.noise_counts = float(noise_counts)
+        self._rng = np.random.default_rng(seed)
+        self.t0_ns = clock()
+        self._t_ns = self.t0_ns
+        self.command_V = 0.0                 # decoded valve register
+        self.enabled = "enable" not in reg_map.commands   # no enable word: always enabled
+        self.last_write_ns: int | None = None
+        self.faults: list[Fault] = []
+        self.requests = 0
+        self.writes = 0
+        self.size = {t: 1 + max([f.address + f.count - 1 for f in (*reg_map.signals.values(),
+                                                                    *reg_map.commands.values())
+                                 if f.table == t] or [0]) for t in ("holding", "input")}
+        self.images = {t: [0] * n for t, n in self.size.items()}
+        for f in reg_map.commands.values():
+            value = reg_map.enable_off if f.name == "enable" else 0.0
+            regs, _ = f.encode(value)
+            self._put(f, regs)
+        self._frozen: dict[str, list[int]] = {}
+        self.refresh()
+
+    # ------------------------------------------------------------------ model
+    @property
+    def valve_V(self) -> float:
+        """The voltage acting on the valve: the command while enabled, not tripped, no fault."""
+        return self.command_V if self.valve_live() else 0.0
+
+    def valve_live(self, now_ns: int | None = None) -> bool:
+        now = self.clock() if now_ns is None else now_ns
+        return self.enabled and not self.watchdog_tripped(now) and not self.fault_active("fault", now)
+
+    def watchdog_tripped(self, now_ns: int) -> bool:
+        if not self.watchdog_ns:
+            return False
+        since = self.last_write_ns if self.last_write_ns is not None else self.t0_ns
+        return self.enabled and now_ns - since > self.watchdog_ns
+
+    def advance(self, now_ns: int | None = None) -> None:
+        """Integrate from the last time to now with the valve voltage then acting."""
+        now = self.clock() if now_ns is None else now_ns
+        span = now - self._t_ns
+        if span <= 0:
+            return
+        u = self.command_V if self.valve_live(self._t_ns) else 0.0
+        span_s = min(span * 1e-9, MAX_CATCH_UP_S)
+        t0 = (self._t_ns - self.t0_ns) * 1e-9
+        n = max(1, int(math.ceil(span_s / self.max_substep_s - 1e-9)))
+        plant_advance(t0, t0 + span_s, self.x, u, n, self._p, self._cache)
+        self._t_ns = now
+
+    def refresh(self, now_ns: int | None = None) -> None:
+        """Advance to now and write the signals (with their faults) into the register images."""
+        now = self.clock() if now_ns is None else now_ns
+        self.advance(now)
+        plant_measure((self._t_ns - self.t0_ns) * 1e-9, self.x, self._p, self.meas, self._cache)
+        for name, f in self.map.signals.items():
+            if name == "status":
+                regs = f.raw_to_registers(self.status_word(now))
+            else:
+                value = float(self.meas[SIGNAL_INDEX[name]])
+                if self.noise_counts and f.type != "float32":
+                    value += self.noise_counts * f.scale * float(self._rng.standard_normal())
+                for spike in self._active("spike", now):
+                    if spike.signal == name:
+                        value += spike.value
+                if self.fault_active("freeze", now, name):
+                    regs = self._frozen.setdefault(name, self._get(f))
+                    self._put(f, regs)
+                    continue
+                self._frozen.pop(name, None)
+                regs, _ = f.encode(value)
+            self._put(f, regs)
+
+    def status_word(self, now_ns: int) -> int:
+        m = self.map
+        word = 0
+        if self.valve_live(now_ns):
+            word |= m.status_mask("ready")
+        if self.fault_active("fault", now_ns):
+            word |= m.status_mask("fault")
+        if self.watchdog_tripped(now_ns):
+            word |= m.status_mask("watchdog")
+        return word
+
+    # ------------------------------------------------------------------ registers
+    def _put(self, f: Field, regs: list[int]) -> None:
+        self.images[f.table][f.address:f.address + f.count] = regs
+
+    def _get(self, f: Field) -> list[int]:
+        return list(self.images[f.table][f.address:f.address + f.count])
+
+    def read(self, table: str, address: int, count: int) -> list[int]:
+        """A client read: fresh values (spikes counted down)."""
+        now = self.clock()
+        self.requests += 1
+        self.refresh(now)
+        for spike in self._active("spike", now):
+            if spike.reads is not None:
+                field_ = self.map.signals[spike.signal]
+                if field_.table == table and address < field_.address + field_.count and field_.address < address + count:
+                    spike.reads -= 1
+        return self.images[table][address:address + count]
+
+    def write(self, address: int, values: list[int]) -> None:
+        """A client write to the holding table: the valve and enable words take effect now."""
+        now = self.clock()
+        self.requests += 1
+        self.advance(now)                                  # the old command acts up to now
+        image = self.images["holding"]
+        image[address:address + len(values)] = [int(v) & 0xFFFF for v in values]
+        for f in self.map.commands.values():
+            if address < f.address + f.count and f.address < address + len(values):
+                raw = f.registers_to_raw(self._get(f))
+                if f.name == "enable":
+                    self.enabled = int(raw) == self.map.enable_on
+                else:
+                    value, valid = f.decode(self._get(f))
+                    self.command_V = value if valid else 0.0
+                    self.last_write_ns = now
+                    self.writes += 1
+
+    # ------------------------------------------------------------------ faults
+    def inject(self, kind: str, signal: str | None = None, value: float | None = None,
+               duration_s: float | None = None, reads: int | None = None) -> Fault:
+        check_fault(self.map, kind, signal, value, duration_s, reads)
+        now = self.clock()
+        if kind == "spike" and duration_s is None and reads is None:
+            reads = 1
+        fault = Fault(kind, None if duration_s is None else now + int(duration_s * 1e9), signal,
+                      None if value is None else float(value), reads)
+        self.faults = [f for f in self.faults if not (f.kind == kind and f.signal == signal)] + [fault]
+        return fault
+
+    def clear(self, kind: str = "all") -> int:
+        if kind != "all" and kind not in FAULTS:
+            raise ConfigError(f"clear {kind!r}: allowed: all, {', '.join(FAULTS)}")
+        before = len(self.faults)
+        self.faults = [f for f in self.faults if kind != "all" and f.kind != kind]
+        return before - len(self.faults)
+
+    def _active(self, kind: str, now_ns: int) -> list[Fault]:
+        self.faults = [f for f in self.faults if f.active(now_ns)]
+        return [f for f in self.faults if f.kind == kind]
+
+    def fault_active(self, kind: str, now_ns: int | None = None, signal: str | None = None) -> bool:
+        now = self.clock() if now_ns is None else now_ns
+        return any(signal is None or f.signal == signal for f in self._active(kind, now))
+
+    def delay_s(self, now_ns: int | None = None) -> float:
+        now = self.clock() if now_ns is None else now_ns
+        return sum(f.value for f in self._active("delay", now))
+
+    def status(self) -> dict[str, Any]:
+        now = self.clock()
+        self.refresh(now)
+        return {"t_s": (now - self.t0_ns) * 1e-9, "y_m": float(self.x[0]), "v_m_per_s": float(self.x[1]),
+                "P1_Pa": float(self.x[2]), "P2_Pa": float(self.x[3]), "command_V": self.command_V,
+                "valve_V": self.valve_V, "enabled": self.enabled, "status_word": self.status_word(now),
+                "requests": self.requests, "writes": self.writes,
+                "faults": [f.describe(now) for f in self.faults if f.active(now)]}
+
+
+# ====================================================================== the server
+class VirtualBench:
+    """The BenchModel behind a pymodbus Modbus TCP server and a JSON-lines control port."""
+
+    def __init__(self, reg_map: RegisterMap | str = "bench_modbus.yaml", *, host: str = "127.0.0.1",
+                 port: int | None = None, control_port: int | None = None, plant: PlantParameters | None = None,
+                 watchdog_s: float | None = None, tick_hz: float | None = None,
+                 noise_counts: float | None = None, seed: int | None = None):
+        self.map = load_register_map(reg_map) if isinstance(reg_map, str) else reg_map
+        vb = self.map.virtual_bench
+        self.host = host
+        self.port = int(self.map.connection.get("port", 5020) if port is None else port)
+        self._ephemeral = self.port == 0
+        self.control_port = int(control_port if control_port is not None else vb.get("control_port", 0))
+        plant = plant or PlantParameters.from_yaml(vb.get("plant_file", "plant_table1.yaml"))
+        self.model = BenchModel(self.map, plant, max_substep_s=float(vb.get("max_substep_s", 1e-5)),
+                                watchdog_s=float(vb.get("watchdog_s", 0.1) if watchdog_s is None else watchdog_s),
+                                noise_counts=float(vb.get("sensor_noise_counts", 0.0) if noise_counts is None
+                                                   else noise_counts), seed=seed)
+        self.tick_s = 1.0 / float(vb.get("tick_hz", 1000) if tick_hz is None else tick_hz)
+        self.device_id = int(self.map.connection.get("device_id", 1))
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self._server = None
+        self._control = None
+        self._tasks: list[asyncio.Task] = []
+        self._stopped: asyncio.Event | None = None
+        self._thread: threading.Thread | None = None
+        self._ready = threading.Event()
+        self._error: BaseException | None = None
+        self.connections_dropped = 0
+
+    # ------------------------------------------------------------------ asyncio side
+    async def _action(self, function_code: int, start_address: int, address: int, count: int,
+                      registers: list[int], set_values: list[int] | list[bool] | None):
+        model = self.model
+        table = "input" if function_code == 4 else "holding"
+        while model.fault_active("silence"):
+            await asyncio.sleep(0.005)
+        delay = model.delay_s()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        if set_values is not None and function_code in (6, 16):
+            model.write(address, [int(v) for v in set_values])
+            return None
+        if set_values is None and function_code in (3, 4):
+            fresh = model.read(table, address, count)
+            registers[address - start_address:address - start_address + count] = fresh
+        return None
+
+    async def start_async(self) -> None:
+        from pymodbus.server import ModbusTcpServer
+        from pymodbus.simulator import DataType, SimData, SimDevice
+
+        logging.getLogger("pymodbus").setLevel(logging.CRITICAL)   # our faults are its "errors"
+        bench = self
+        sizes = self.model.size
+        simdata = ([SimData(0, count=16, values=False, datatype=DataType.BITS)],
+                   [SimData(0, count=16, values=False, datatype=DataType.BITS)],
+                   [SimData(0, count=sizes["holding"], values=0, datatype=DataType.REGISTERS)],
+                   [SimData(0, count=sizes["input"], values=0, datatype=DataType.REGISTERS)])
+        device = SimDevice(self.device_id, simdata=simdata, action=self._action)
+
+        class Server(ModbusTcpServer):
+            def callback_new_connection(self):
+                handler = super().callback_new_connection()
+                connected = handler.callback_connected
+
+                def on_connected() -> None:
+                    connected()
+                    if bench.model.fault_active("drop"):
+                        bench.connections_dropped += 1
+                        handler.transport.abort()
+
+                handler.callback_connected = on_connected
+                return handler
+
+        self.loop = asyncio.get_running_loop()
+        self._stopped = asyncio.Event()
+        self._server = Server(device, address=(self.host, self.port))
+        await self._server.serve_forever(background=True)
+        sock = self._server.transport.sockets[0] if hasattr(self._server.transport, "sockets") else None
+        if sock is not None:
+            self.port = sock.getsockname()[1]
+        # control port 0: the Modbus port + 1, or any free port if the Modbus port was.
+        cport = self.control_port or (0 if self._ephemeral else self.port + 1)
+        self._control = await asyncio.start_server(self._serve_control, self.host, cport)
+        self.control_port = self._control.sockets[0].getsockname()[1]
+        self._tasks.append(asyncio.create_task(self._tick()))
+
+    async def _tick(self) -> None:
+        while True:
+            self.model.refresh()
+            await asyncio.sleep(self.tick_s)
+
+    async def _serve_control(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            while line := await reader.readline():
+                try:
+                    reply = self.control(json.loads(line))
+                except (ConfigError, ValueError, TypeError) as exc:
+                    reply = {"ok": False, "error": str(exc)}
+                writer.write((json.dumps(reply) + "\n").encode())
+                await writer.drain()
+        except (ConnectionError, asyncio.IncompleteReadError):
+            pass
+        finally:
+            writer.close()
+
+    def control(self, request: Any) -> dict[str, Any]:
+        """One control request (the JSON-lines port's handler; also callable in the loop)."""
+        if not isinstance(request, dict):
+            raise ConfigError(f"control request {request!r}: must be a JSON object")
+        if "inject" in request:
+            allowed = {"inject", "signal", "value", "duration_s", "reads"}
+            extra = set(request) - allowed
+            if extra:
+                raise ConfigError(f"inject: unknown key(s) {', '.join(sorted(extra))}; allowed: "
+                                  f"{', '.join(sorted(allowed))}")
+            self._inject_now(request["inject"], request.get("signal"), request.get("value"),
+                             request.get("duration_s"), request.get("reads"))
+            return {"ok": True}
+        if "clear" in request:
+            return {"ok": True, "cleared": self.model.clear(request["clear"])}
+        if "status" in request:
+            return {"ok": True, "status": self.model.status()}
+        raise ConfigError(f"control request {request!r}: expected a key inject, clear or status")
+
+    def _inject_now(self, kind, signal=None, value=None, duration_s=None, reads=None) -> None:
+        self.model.inject(kind, signal, value, duration_s, reads)
+        if kind == "drop" and self._server is not None:
+            for conn in list(self._server.active_connections.values()):
+                if conn.transport is not None:
+                    self.connections_dropped += 1
+                    conn.transport.abort()
+
+    async def stop_async(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        if self._control is not None:
+            self._control.close()
+        if self._server is not None:
+            await self._server.shutdown()
+        if self._stopped is not None:
+            self._stopped.set()
+
+    async def serve(self, on_ready: Callable[["VirtualBench"], None] | None = None,
+                    schedule: list[tuple[float, dict[str, Any]]] = ()) -> None:
+        """Run until :meth:`stop` (or cancelled) in the running loop; ``schedule`` = [(t_s,
+        inject request)] relative to the start."""
+        await self.start_async()
+        for at_s, request in schedule:
+            self.loop.call_later(at_s, self._scheduled, request)
+        if on_ready is not None:
+            on_ready(self)
+        try:
+            await self._stopped.wait()
+        finally:
+            await self.stop_async()
+
+    def _scheduled(self, request: dict[str, Any]) -> None:
+        try:
+            self.control(request)
+        except ConfigError:
+            pass                       # checked when the schedule was parsed
+
+    # ------------------------------------------------------------------ thread side
+    def start(self, timeout_s: float = 30.0) -> "VirtualBench":
+        """Serve in a daemon thread of this process; returns once listening."""
+        def run() -> None:
+            try:
+                asyncio.run(self.serve(on_ready=lambda _: self._ready.set()))
+            except BaseException as exc:  # noqa: BLE001 - handed to start()'s caller
+                self._error = exc
+                self._ready.set()
+
+        self._thread = threading.Thread(target=run, name="virtual-bench", daemon=True)
+        self._thread.start()
+        if not self._ready.wait(timeout_s):
+            raise RuntimeError(f"virtual bench did not start within {timeout_s} s")
+        if self._error is not None:
+            raise ConfigError(f"virtual bench on {self.host}:{self.port}: {self._error}")
+        return self
+
+    def call(self, fn: Callable[[], Any], timeout_s: float = 10.0) -> Any:
+        """Run ``fn`` in the bench's loop (thread-safe) and return its result."""
+        async def wrapper():
+            return fn()
+        return asyncio.run_coroutine_threadsafe(wrapper(), self.loop).result(timeout_s)
+
+    def inject(self, kind: str, signal: str | None = None, value: float | None = None,
+               duration_s: float | None = None, reads: int | None = None) -> None:
+        """Inject a fault (thread-safe)."""
+        self.call(lambda: self._inject_now(kind, signal, value, duration_s, reads))
+
+    def clear(self, kind: str = "all") -> int:
+        return self.call(lambda: self.model.clear(kind))
+
+    def status(self) -> dict[str, Any]:
+        return self.call(self.model.status)
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        if self.loop is not None and self._stopped is not None and self.loop.is_running():
+            self.loop.call_soon_threadsafe(self._stopped.set)
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    def __enter__(self) -> "VirtualBench":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+# ====================================================================== --fault specs
+_SPEC = re.compile(r"^(?P<kind>[a-z]+)(?::(?P<signal>[a-z_]+))?(?:=(?P<value>[^@]+))?"
+                   r"(?:@(?P<at>[^+]+))?(?:\+(?P<duration>.+))?$")
+
+
+def parse_fault_spec(spec: str, reg_map: RegisterMap) -> tuple[float, dict[str, Any]]:
+    """``KIND[:SIGNAL][=VALUE][@START_S][+DURATION_S]`` -> (start [s], inject request).
+
+    Examples: ``drop@5+2`` (drop at 5 s, refuse connections for 2 s), ``freeze:pressure_a@3+1``,
+    ``spike:position=0.01@4``, ``delay=0.03@2+1``, ``silence@6+0.5``, ``fault@8+1``.
+    """
+    m = _SPEC.match(spec.strip())
+    bad = f"--fault {spec!r}: expected KIND[:SIGNAL][=VALUE][@START_S][+DURATION_S], e.g. freeze:pressure_a@3+1"
+    if not m:
+        raise ConfigError(bad)
+
+    def number(text: str | None, what: str) -> float | None:
+        if text is None:
+            return None
+        try:
+            value = float(text)
+        except ValueError:
+            raise ConfigError(f"--fault {spec!r}: {what} {text!r} is not a number") from None
+        if not math.isfinite(value):
+            raise ConfigError(f"--fault {spec!r}: {what} {text!r} must be finite")
+        return value
+
+    at = number(m["at"], "start") or 0.0
+    if at < 0:
+        raise ConfigError(f"--fault {spec!r}: start {at:g} s must be >= 0")
+    request = {"inject": m["kind"], "signal": m["signal"], "value": number(m["value"], "value"),
+               "duration_s": number(m["duration"], "duration")}
+    check_fault(reg_map, request["inject"], request["signal"], request["value"], request["duration_s"])
+    return at, {k: v for k, v in request.items() if v is not None}
