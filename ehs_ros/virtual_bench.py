@@ -183,7 +183,7 @@ class BenchModel:
                     self._put(f, regs)
                     continue
                 self._frozen.pop(name, None)
-                regs, _ = f.encode(value)
+                regs, _ = f.encode(value, within_limits=False)   # a failed sensor reads out of range
             self._put(f, regs)
 
     def status_word(self, now_ns: int) -> int:

@@ -93,6 +93,8 @@ def test_encode_clamps_to_raw_limits_and_type_range_and_refuses_nan():
     assert clamped and valve.registers_to_raw(regs) == -27648
     assert valve.si_limits() == pytest.approx((-100.0, 100.0))
     assert _f("uint16").encode(-5.0) == ([0], True)
+    assert valve.encode(110.0, within_limits=False) == ([30413], False)     # over the limits, within int16
+    assert valve.encode(1e9, within_limits=False) == ([0x7FFF], True)
     assert _f("int16").encode(1e6) == ([0x7FFF], True)
     for bad in (math.nan, math.inf):
         with pytest.raises(ValueError, match="must be finite"):

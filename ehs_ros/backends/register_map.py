@@ -111,13 +111,14 @@ class Field:
             return math.nan, False
         return raw * self.scale + self.offset, True
 
-    def encode(self, value: float) -> tuple[list[int], bool]:
+    def encode(self, value: float, within_limits: bool = True) -> tuple[list[int], bool]:
         """(registers, clamped): the SI value as raw (rounded for integer types), clamped to
-        the raw limits. A non-finite value is refused (ValueError)."""
+        the raw limits (within_limits=False: only to the type's range, as a sensor that has
+        failed can read). A non-finite value is refused (ValueError)."""
         if not math.isfinite(value):
             raise ValueError(f"field {self.name}: value {value!r} must be finite")
         raw = (value - self.offset) / self.scale
-        lo, hi = self.raw_limits
+        lo, hi = self.raw_limits if within_limits else TYPES[self.type][2:]
         if self.type != "float32":
             raw = float(round(raw))
         clamped = not lo <= raw <= hi

@@ -1,0 +1,249 @@
+"""The Modbus TCP backend against the virtual bench, over real TCP on loopback (no ROS).
+
+Waits are generous and conditional (``_until``); nothing asserts a duration.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+
+import numpy as np
+import pytest
+
+from ehs_ros.backends import ACTIVE, INACTIVE, BackendConfig, BackendError, create_backend
+from ehs_ros.backends.modbus import ModbusBackend
+from ehs_ros.config import ConfigError
+from ehs_ros.control import Controller, ControllerSettings, Reference
+from ehs_ros.model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
+from ehs_ros.virtual_bench import VirtualBench
+
+PLANT = PlantParameters()
+WAIT_S = 20.0
+
+
+def _until(predicate, timeout_s: float = WAIT_S, what: str = "condition"):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if isinstance(value, np.ndarray) or value:
+            return value
+        time.sleep(0.005)
+    raise AssertionError(f"{what} not reached within {timeout_s} s")
+
+
+def _backend(port: int, tau_s: float = 2e-3, **options) -> ModbusBackend:
+    options.setdefault("connect_timeout_s", 10.0)
+    return create_backend("modbus", BackendConfig(PLANT, tau_s, int(round(tau_s * 1e9)),
+                                                  options={"port": port, **options}))
+
+
+@pytest.fixture
+def bench():
+    with VirtualBench(port=0) as vb:
+        yield vb
+
+
+@pytest.fixture
+def backend(bench):
+    b = _backend(bench.port)
+    b.configure()
+    yield b
+    b.close()
+
+
+def _sample(b) -> np.ndarray:
+    out = np.empty(N_MEASUREMENTS)
+    b.sample(0, out)
+    return out
+
+
+def test_reads_a_plausible_table1_state(backend):
+    out = _until(lambda: (lambda o: o if np.isfinite(o[:4]).all() else None)(_sample(backend)), what="a reading")
+    p1, p2 = PLANT.initial_pressures()                     # 4.7 / 9.3 MPa: x3 = 0, P1 + P2 = Ps
+    assert abs(out[M_Y]) < 0.01
+    assert out[M_P1] == pytest.approx(p1, abs=0.5e6) and out[M_P2] == pytest.approx(p2, abs=0.5e6)
+    assert math.isnan(out[M_FNET])                         # a bench has no force sensor
+    assert not backend.provides_net_force and backend.polls_in_thread and not backend.steppable
+    latest = backend.latest()
+    assert latest.seq >= 1 and 0 < time.monotonic_ns() - latest.t_mono_ns
+    status = backend.status()
+    assert status["connected"] and status["state"] == INACTIVE and status["bench_ready"] is False
+    assert backend.describe()["velocity"] == "measured"
+
+
+def test_commands_need_activation_and_move_the_piston(backend, bench):
+    with pytest.raises(BackendError, match=r"valve command refused: backend is inactive, not active"):
+        backend.apply(0, 20.0)
+    backend.activate()
+    assert backend.lifecycle_state == ACTIVE and _until(lambda: backend.status()["bench_ready"])
+    y0 = _sample(backend)[M_Y]
+    backend.apply(0, 30.0)                                 # extend
+    _until(lambda: _sample(backend)[M_Y] > y0 + 0.02, what="the piston extending 2 cm")
+    assert _sample(backend)[M_V] > 0
+    backend.apply(0, 1e6)                                  # beyond the +-100 V of the map: clamped
+    assert backend.clamped_commands == 1
+    _until(lambda: bench.status()["command_V"] == pytest.approx(100.0, abs=0.01), what="clamped command")
+    with pytest.raises(ValueError, match="must be finite"):
+        backend.apply(0, math.nan)
+    backend.deactivate()                                   # neutral and amplifier off
+    status = bench.status()
+    assert status["command_V"] == 0.0 and status["enabled"] is False
+
+
+def test_closed_loop_over_modbus_tracks_the_reference(bench):
+    """The core Controller (derivative source model, no F_net) at 250 Hz from a plain loop."""
+    tau = 4e-3
+    b = _backend(bench.port, tau, poll_rate_hz=1.0 / tau)
+    b.configure()
+    b.activate()
+    ref = Reference(0.05, 0.2 * math.pi, 0.0)
+    controller = Controller(ControllerSettings(law="pid", tau_s=tau, derivative_source="model", reference=ref), PLANT)
+    out = np.empty(N_MEASUREMENTS)
+    errors, invalid = [], 0
+    t0 = time.monotonic_ns()
+    k = 0
+    try:
+        while k * tau < 4.0:
+            target = t0 + int(k * tau * 1e9)
+            while time.monotonic_ns() < target:
+                time.sleep(0.0002)
+            t = (time.monotonic_ns() - t0) * 1e-9
+            b.sample(0, out)
+            k += 1
+            if not np.isfinite(out[:4]).all():
+                invalid += 1
+                b.neutral()
+                continue
+            b.apply(0, controller.step(t, out))
+            errors.append((t, controller.diag[0]))
+    finally:
+        b.close()
+    e = np.array(errors)
+    late = np.abs(e[e[:, 0] > 2.0, 1])
+    assert len(late) > 50
+    # The reference swings +-50 mm; an open loop would be ~32 mm off on average.
+    assert late.mean() < 0.005, f"mean |e| = {late.mean():.4f} m ({invalid} invalid samples)"
+    assert invalid < k // 2
+
+
+def test_no_bench_is_a_backend_error_naming_the_address():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]                          # nobody listens there
+    b = _backend(port, connect_timeout_s=0.3)
+    with pytest.raises(BackendError, match=rf"modbus 127.0.0.1:{port}: no reading within connect_timeout_s = 0.3 s"):
+        b.configure()
+    assert b.lifecycle_state == "unconfigured"
+
+
+def test_options_are_checked_by_name(tmp_path):
+    with pytest.raises(ConfigError, match=r"backend 'modbus' option port=0: must be >= 1"):
+        _backend(0)
+    with pytest.raises(ConfigError, match=r"backend 'modbus': unknown option 'hots'"):
+        _backend(5020, hots="x")
+    with pytest.raises(ConfigError, match=r"reconnect_max_s=0.01: must be >= reconnect_min_s=0.05"):
+        _backend(5020, reconnect_max_s=0.01)
+    bad = tmp_path / "map.yaml"
+    bad.write_text(open(_map_path()).read().replace("timeout_s: 0.05", "timeout_s: -1"))
+    with pytest.raises(ConfigError, match=r"connection: backend 'modbus' option timeout_s=-1"):
+        _backend(5020, map_file=str(bad))
+
+
+def _map_path() -> str:
+    from ehs_ros.config import config_path
+    return str(config_path("bench_modbus.yaml"))
+
+
+def test_dropped_connection_goes_neutral_and_reconnects(backend, bench):
+    backend.activate()
+    backend.apply(0, 20.0)
+    _until(lambda: bench.status()["command_V"] > 19.0, what="the command on the bench")
+    bench.inject("drop", duration_s=0.5)
+    _until(lambda: backend.status()["connection_losses"] >= 1, what="the loss being seen")
+    _until(lambda: backend.status()["connected"], what="the reconnect")
+    # Neutral was requested on the loss and written first after the reconnect.
+    _until(lambda: bench.status()["command_V"] == 0.0, what="neutral after the reconnect")
+    status = backend.status()
+    assert status["connection_losses"] == 1 and status["connects"] == 2
+    assert "reset" in status["last_error"].lower() or "closed" in status["last_error"].lower()
+    assert bench.status()["enabled"]                       # still active: re-enabled, valve neutral
+    _until(lambda: np.isfinite(_sample(backend)[:4]).all(), what="fresh readings")
+
+
+def test_samples_are_nan_while_the_connection_is_down(backend, bench):
+    bench.inject("drop", duration_s=2.0)
+    _until(lambda: math.isnan(_sample(backend)[M_P1]), what="NaN while down")
+    assert not backend.status()["connected"]
+    _until(lambda: backend.status()["connected"], what="the reconnect after 2 s")
+
+
+@pytest.mark.parametrize("fault,value", [("delay", 0.2), ("silence", None)])
+def test_late_or_missing_replies_are_timeouts_never_a_hang(backend, bench, fault, value):
+    backend.activate()
+    bench.inject(fault, value=value, duration_s=1.0)
+    _until(lambda: backend.status()["connection_losses"] >= 1, what="a timeout")
+    assert "No response" in backend.status()["last_error"] or "Timeout" in backend.status()["last_error"]
+    started = time.monotonic()
+    out = _sample(backend)                                 # never blocks on the bus
+    backend.apply(0, 5.0)
+    assert time.monotonic() - started < WAIT_S
+    assert math.isnan(out[M_P1]) or backend.status()["connected"]
+    bench.clear()
+    _until(lambda: backend.status()["connected"], what="the reconnect")
+
+
+def test_a_frozen_sensor_is_detected(backend, bench):
+    backend.activate()
+    backend.apply(0, 10.0)                                 # moving: the pressures change
+    bench.inject("freeze", signal="pressure_a", duration_s=3.0)
+    _until(lambda: "pressure_a frozen" in backend.latest().faults, what="the frozen sensor detected")
+    assert backend.status()["sensor_faults"]["pressure_a frozen"] >= 1
+    assert "pressure_b frozen" not in backend.status()["sensor_faults"]
+
+
+def test_a_spiked_reading_is_detected(backend, bench):
+    _until(lambda: backend.status()["readings"] > 5)
+    bench.inject("spike", signal="pressure_b", value=5e6)  # one reading 5 MPa high
+    _until(lambda: backend.status()["sensor_faults"].get("pressure_b spike", 0) >= 1, what="the spike detected")
+    bench.inject("spike", signal="position", value=0.05)   # 5 cm in one reading: also too fast
+    _until(lambda: backend.status()["sensor_faults"].get("position jump", 0) >= 1, what="the jump detected")
+
+
+def test_an_out_of_range_transducer_is_nan(backend, bench):
+    bench.inject("spike", signal="pressure_a", value=-20e6, duration_s=5.0)   # below 3.8 mA: wire break
+    _until(lambda: "pressure_a out of range" in backend.latest().faults, what="wire break detected")
+    assert math.isnan(backend.latest().values[M_P1]) and math.isnan(_sample(backend)[M_P1])
+    assert np.isfinite(_sample(backend)[M_P2])
+
+
+def test_without_a_velocity_signal_y_dot_is_estimated(tmp_path):
+    text = open(_map_path()).read()
+    start = text.index("  velocity:")
+    end = text.index("  pressure_a:")
+    path = tmp_path / "novel.yaml"
+    path.write_text(text[:start] + "  velocity: null\n" + text[end:])
+    with VirtualBench(str(path), port=0) as vb:
+        b = _backend(vb.port, map_file=str(path))
+        b.configure()
+        try:
+            assert b.describe()["velocity"] == "estimated"
+            b.activate()
+            b.apply(0, 10.0)                               # about 0.1 m/s: 2.5 s to the end stop
+            _until(lambda: _sample(b)[M_V] > 0.05, what="an estimated velocity")
+            true_v = vb.status()["v_m_per_s"]
+            assert 0.02 < true_v < 0.3 and 0.3 * true_v < _sample(b)[M_V] < 3 * true_v
+        finally:
+            b.close()
+
+
+def test_close_leaves_the_valve_neutral_and_disabled(bench):
+    b = _backend(bench.port)
+    b.configure()
+    b.activate()
+    b.apply(0, 25.0)
+    _until(lambda: bench.status()["command_V"] > 24)
+    b.close()
+    status = bench.status()
+    assert status["command_V"] == 0.0 and status["enabled"] is False and b.lifecycle_state == "finalized"

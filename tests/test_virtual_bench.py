@@ -1,0 +1,195 @@
+"""The virtual bench: the I/O-free BenchModel (fake clock), fault specs, the JSON control port
+and the ``ehs-ros virtual-bench`` command (real TCP on loopback, no ROS)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from ehs_ros.backends.register_map import load_register_map
+from ehs_ros.config import ConfigError
+from ehs_ros.model import PlantParameters, new_cache, plant_advance
+from ehs_ros.virtual_bench import BenchModel, VirtualBench, parse_fault_spec
+
+MAP = load_register_map()
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.t = 1_000_000_000
+
+    def __call__(self) -> int:
+        return self.t
+
+
+def _model(**kw) -> tuple[BenchModel, Clock]:
+    clock = Clock()
+    return BenchModel(MAP, PlantParameters(), clock=clock, **kw), clock
+
+
+def _write_valve(model: BenchModel, u: float) -> None:
+    regs, _ = MAP.commands["valve"].encode(u)
+    model.write(MAP.commands["valve"].address, regs)
+
+
+def _enable(model: BenchModel, on: bool = True) -> None:
+    f = MAP.commands["enable"]
+    model.write(f.address, f.raw_to_registers(MAP.enable_on if on else MAP.enable_off))
+
+
+def _signal(model: BenchModel, name: str) -> float:
+    f = MAP.signals[name]
+    regs = model.read(f.table, f.address, f.count)
+    return f.decode(regs)[0]
+
+
+def test_the_model_integrates_in_clock_time_with_the_command_held():
+    model, clock = _model(watchdog_s=0.0)
+    _enable(model)
+    _write_valve(model, 20.0)
+    u = model.command_V                       # 20 V as the int16 register holds it
+    assert u == pytest.approx(20.0, abs=0.002)
+    clock.t += 3_000_000                      # 3 ms later
+    model.refresh()
+    plant = PlantParameters()
+    x = plant.initial_state()
+    plant_advance(0.0, 3e-3, x, u, 300, plant.packed(), new_cache())
+    assert np.array_equal(model.x, x)
+    y = _signal(model, "position")
+    assert abs(y - x[0]) <= 1e-6              # 1 um resolution
+
+
+def test_the_valve_acts_only_while_enabled_and_the_watchdog_is_fed():
+    model, clock = _model(watchdog_s=0.1)
+    _write_valve(model, 50.0)                 # not enabled: no flow
+    clock.t += 50_000_000
+    assert model.valve_V == 0.0 and model.status_word(clock.t) & MAP.status_mask("ready") == 0
+    _enable(model)
+    _write_valve(model, 50.0)
+    assert model.valve_V == pytest.approx(50.0, abs=0.002)
+    assert model.status_word(clock.t) == MAP.status_mask("ready")
+    clock.t += 150_000_000                    # no write for 0.15 s > 0.1 s
+    assert model.valve_V == 0.0
+    assert model.status_word(clock.t) == MAP.status_mask("watchdog")
+    _write_valve(model, 50.0)                 # a write re-feeds it
+    assert model.valve_V > 0
+    model.inject("fault", duration_s=0.01)    # e-stop pressed
+    assert model.valve_V == 0.0 and model.status_word(clock.t) & MAP.status_mask("fault")
+    clock.t += 20_000_000
+    assert model.valve_V > 0
+
+
+def test_freeze_holds_the_registers_and_spike_offsets_one_reading():
+    model, clock = _model(watchdog_s=0.0)
+    _enable(model)
+    _write_valve(model, 30.0)
+    f = MAP.signals["pressure_a"]
+    model.inject("freeze", signal="pressure_a", duration_s=0.05)
+    frozen = model.read(f.table, f.address, 1)
+    clock.t += 20_000_000
+    assert model.read(f.table, f.address, 1) == frozen
+    clock.t += 40_000_000                     # the freeze is over
+    assert model.read(f.table, f.address, 1) != frozen
+    y0 = _signal(model, "position")
+    model.inject("spike", signal="position", value=0.02)
+    assert _signal(model, "position") == pytest.approx(y0 + 0.02, abs=2e-6)
+    assert _signal(model, "position") == pytest.approx(y0, abs=2e-6)
+    assert model.status()["faults"] == []
+
+
+def test_noise_flickers_the_integer_signals():
+    model, clock = _model(noise_counts=1.0, seed=1)
+    f = MAP.signals["pressure_a"]
+    seen = {tuple(model.read(f.table, f.address, 1)) for _ in range(50)}
+    assert len(seen) > 1
+
+
+@pytest.mark.parametrize("spec,at,request_", [
+    ("drop@5+2", 5.0, {"inject": "drop", "duration_s": 2.0}),
+    ("freeze:pressure_a@3+1", 3.0, {"inject": "freeze", "signal": "pressure_a", "duration_s": 1.0}),
+    ("spike:position=0.01@4", 4.0, {"inject": "spike", "signal": "position", "value": 0.01}),
+    ("delay=0.03@2+1", 2.0, {"inject": "delay", "value": 0.03, "duration_s": 1.0}),
+    ("silence", 0.0, {"inject": "silence"}),
+])
+def test_fault_specs(spec, at, request_):
+    assert parse_fault_spec(spec, MAP) == (at, request_)
+
+
+@pytest.mark.parametrize("spec,message", [
+    ("explode@1", r"fault 'explode' unknown; allowed: drop, silence, delay, freeze, spike, fault"),
+    ("freeze:force@1", r"fault freeze: signal='force' unknown; allowed: position, velocity, pressure_a"),
+    ("freeze@1", r"fault freeze: signal=None unknown"),
+    ("spike:position@1", r"fault spike: value=None must be a finite number"),
+    ("delay=-1@1", r"fault delay: value=-1.0 must be >= 0"),
+    ("drop=3@1", r"fault drop: takes no value"),
+    ("drop@x", r"start 'x' is not a number"),
+    ("drop@1+nan", r"duration 'nan' must be finite"),
+    ("@@", r"expected KIND\[:SIGNAL\]"),
+])
+def test_bad_fault_specs_are_refused_with_the_reason(spec, message):
+    with pytest.raises(ConfigError, match=message):
+        parse_fault_spec(spec, MAP)
+
+
+def test_the_control_port_speaks_json_lines():
+    with VirtualBench(port=0, noise_counts=0.0) as bench:
+        with socket.create_connection(("127.0.0.1", bench.control_port), timeout=10) as s:
+            stream = s.makefile("rw")
+
+            def ask(obj) -> dict:
+                stream.write((obj if isinstance(obj, str) else json.dumps(obj)) + "\n")
+                stream.flush()
+                return json.loads(stream.readline())
+
+            assert ask({"inject": "freeze", "signal": "pressure_b", "duration_s": 5}) == {"ok": True}
+            faults = ask({"status": True})["status"]["faults"]
+            assert [f["kind"] for f in faults] == ["freeze"] and faults[0]["signal"] == "pressure_b"
+            assert ask({"clear": "all"}) == {"ok": True, "cleared": 1}
+            bad = ask({"inject": "freeze", "signal": "nope"})
+            assert bad["ok"] is False and "signal='nope' unknown" in bad["error"]
+            assert ask("not json")["ok"] is False
+            assert "expected a key inject" in ask({"hello": 1})["error"]
+
+
+def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ehs_ros.cli", "virtual-bench", *args], capture_output=True,
+                          text=True, timeout=timeout, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+def test_the_command_serves_and_stops_after_its_duration():
+    proc = _cli("--port", "0", "--duration", "1.0", "--fault", "freeze:pressure_a@0.2+0.3")
+    assert proc.returncode == 0, proc.stderr
+    lines = [json.loads(line) for line in proc.stdout.splitlines()]
+    assert lines[0]["virtual_bench"] == "listening" and lines[0]["port"] > 0
+    assert lines[0]["faults_scheduled"] == [{"inject": "freeze", "signal": "pressure_a", "duration_s": 0.3}]
+    assert lines[-1]["virtual_bench"] == "stopped"
+
+
+@pytest.mark.parametrize("args,message", [
+    (("--fault", "boom"), "fault 'boom' unknown"),
+    (("--port", "70000"), "--port=70000: must be 0..65535"),
+    (("--map", "nope.yaml"), "config file 'nope.yaml' not found"),
+    (("--watchdog", "nan"), "--watchdog=nan: must be a finite number >= 0"),
+])
+def test_the_command_refuses_bad_input_in_one_line(args, message):
+    proc = _cli(*args)
+    assert proc.returncode == 2
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_a_busy_port_is_one_line():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        proc = _cli("--port", str(port), "--duration", "1")
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert f"127.0.0.1:{port}" in proc.stderr and "Traceback" not in proc.stderr
