@@ -2,6 +2,10 @@
 
 Each subcommand is a module in :mod:`ehs_ros.commands` that defines ``NAME``, ``HELP``,
 ``add_arguments(parser)`` and ``run(args) -> int``; this file only discovers and dispatches.
+
+Errors: every :class:`ehs_ros.errors.EhsError` becomes one line on stderr and its class's exit
+code (2 for usage and configuration errors, 1 for run-time failures); any other exception is a
+bug or an unforeseen failure: one line, exit 1, and ``EHS_DEBUG=1`` shows the traceback.
 """
 
 from __future__ import annotations
@@ -9,10 +13,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import pkgutil
+import os
 import sys
+import traceback
 
 from . import __version__, commands
-from .config import ConfigError
+from .errors import EXIT_RUN_ERROR, EhsError
+
+DEBUG_ENV = "EHS_DEBUG"
 
 
 def _command_modules():
@@ -32,16 +40,30 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(exc: BaseException) -> str:
+    """The message (a command may append a node's log tail below it on purpose)."""
+    return str(exc) or type(exc).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    debug = os.environ.get(DEBUG_ENV, "") not in ("", "0")
     try:
         return int(args._run(args) or 0)
-    except ConfigError as exc:
-        print(f"ehs-ros {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+    except EhsError as exc:
+        if debug:
+            traceback.print_exc()
+        print(f"ehs-ros {args.command}: error: {_one_line(exc)}", file=sys.stderr)
+        return exc.exit_code
     except KeyboardInterrupt:
         print(f"ehs-ros {args.command}: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # noqa: BLE001 - the last line of defence: no traceback for users
+        if debug:
+            traceback.print_exc()
+        print(f"ehs-ros {args.command}: unexpected error: {type(exc).__name__}: {_one_line(exc)} "
+              f"(a bug? rerun with {DEBUG_ENV}=1 for the traceback)", file=sys.stderr)
+        return EXIT_RUN_ERROR
 
 
 if __name__ == "__main__":

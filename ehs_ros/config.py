@@ -9,13 +9,43 @@ from typing import Any
 
 import yaml
 
+from .errors import ConfigError
+
+__all__ = ["ConfigError", "config_dir", "config_path", "load_mapping", "load_yaml"]
+
 
 class _Loader(yaml.SafeLoader):
-    """SafeLoader that also reads ``14.0e6`` and ``1e6`` as floats (YAML 1.2 core schema).
+    """SafeLoader that also reads ``14.0e6`` and ``1e6`` as floats (YAML 1.2 core schema), and
+    refuses a key given twice in one mapping (PyYAML silently keeps the last value).
 
     PyYAML follows YAML 1.1, where an exponent needs a sign (``14.0e+6``) and ``14.0e6`` is
     the *string* '14.0e6'; the plant tables write exponents the ordinary way.
     """
+
+
+class _DuplicateKey(yaml.constructor.ConstructorError):
+    """A mapping names a key twice (turned into a one-line ConfigError by load_yaml)."""
+
+
+def _construct_unique_mapping(loader: _Loader, node: yaml.MappingNode, deep: bool = False) -> Any:
+    first_line: dict[Any, int] = {}
+    for key_node, _value_node in node.value:
+        if key_node.tag == "tag:yaml.org,2002:merge":
+            continue  # '<<: *anchor' merges are overridden on purpose
+        key = loader.construct_object(key_node, deep=True)
+        try:
+            if key in first_line:
+                raise _DuplicateKey(
+                    None, None, f"duplicate key {key!r} at line {key_node.start_mark.line + 1} "
+                    f"(first at line {first_line[key]}): each key may appear once",
+                    key_node.start_mark)
+            first_line[key] = key_node.start_mark.line + 1
+        except TypeError:  # an unhashable (complex) key: the constructor reports it
+            pass
+    return loader.construct_mapping(node, deep=deep)
+
+
+_Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_unique_mapping)
 
 
 _Loader.add_implicit_resolver(
@@ -23,10 +53,6 @@ _Loader.add_implicit_resolver(
     re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
     list("-+0123456789."),
 )
-
-
-class ConfigError(ValueError):
-    """A configuration value or file is invalid; the message names the key and what is allowed."""
 
 
 def config_dir() -> Path:
@@ -63,13 +89,29 @@ def config_path(name: str | Path) -> Path:
 
 
 def load_yaml(name: str | Path) -> Any:
-    """Load a YAML file given as a path or as a name inside ``msgs_config/``."""
+    """Load a YAML file given as a path or as a name inside ``msgs_config/``.
+
+    Every failure is a one-line ConfigError: unreadable, not UTF-8 text (a binary file),
+    not valid YAML (with line and column), or a key given twice in one mapping.
+    """
     path = config_path(name)
     try:
         with path.open("r", encoding="utf-8") as stream:
             return yaml.load(stream, Loader=_Loader)
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a UTF-8 text file (byte {exc.object[exc.start]:#04x} at "
+                          f"offset {exc.start}); a YAML file is expected") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except _DuplicateKey as exc:
+        raise ConfigError(f"{path}: {exc.problem}") from None
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        what = " ".join(str(exc.problem or exc.context or "syntax error").split())
+        raise ConfigError(f"{path}: not valid YAML{where}: {what}") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+        raise ConfigError(f"{path}: not valid YAML: {' '.join(str(exc).split())}") from None
 
 
 def load_mapping(name: str | Path) -> dict[str, Any]:

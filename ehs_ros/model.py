@@ -47,6 +47,11 @@ M_Y, M_V, M_P1, M_P2, M_FNET = range(5)
 N_MEASUREMENTS = 5
 
 
+# A plant file that names only some parameters says so with this key (see from_plant_file).
+INHERIT_KEY = "inherit"
+INHERIT_TABLE1 = "table1"
+
+
 @dataclass(frozen=True)
 class PlantParameters:
     """Physical parameters of the cylinder and valve, SI units (defaults: the paper's Table 1)."""
@@ -135,8 +140,40 @@ class PlantParameters:
 
     @classmethod
     def from_yaml(cls, path: str | Path = "plant_table1.yaml") -> "PlantParameters":
-        """Load from a YAML file (a path, or a file name inside msgs_config/)."""
-        return cls.from_mapping(load_mapping(path), source=str(path))
+        """Load a plant file (a path, or a file name inside msgs_config/); see :meth:`from_plant_file`."""
+        return cls.from_plant_file(load_mapping(path), source=str(path))
+
+    @classmethod
+    def from_plant_file(cls, data: Mapping[str, Any], source: str = "plant file") -> "PlantParameters":
+        """The rules of a plant file: it names every parameter, or says ``inherit: table1``.
+
+        With ``inherit: table1`` the parameters it does not name take the paper's Table 1
+        values (this class's defaults, as in msgs_config/plant_table1.yaml). Without it, a
+        missing key is an error naming every missing key, so a typo or a truncated file never
+        runs silently on Table 1's values; an empty file is refused the same way.
+        """
+        allowed = [f.name for f in fields(cls)]
+        if not data:
+            raise ConfigError(
+                f"{source}: empty plant file; name every parameter ({', '.join(allowed)}) or "
+                f"write '{INHERIT_KEY}: {INHERIT_TABLE1}' to take the paper's Table 1 values")
+        values = dict(data)
+        inherit = values.pop(INHERIT_KEY, None)
+        if inherit is not None and inherit != INHERIT_TABLE1:
+            raise ConfigError(
+                f"{source}: {INHERIT_KEY}={inherit!r} unknown; allowed: {INHERIT_KEY}: "
+                f"{INHERIT_TABLE1} (the parameters not named take the paper's Table 1 values)")
+        for key in values:
+            if key not in allowed:
+                raise ConfigError(f"{source}: unknown key {key!r}; allowed keys: "
+                                  f"{', '.join(allowed)}, {INHERIT_KEY}")
+        missing = [name for name in allowed if name not in values]
+        if inherit is None and missing:
+            raise ConfigError(
+                f"{source}: missing key{'s' if len(missing) > 1 else ''} {', '.join(missing)}; "
+                f"a plant file names every parameter, or says '{INHERIT_KEY}: {INHERIT_TABLE1}' "
+                "to take the others from the paper's Table 1")
+        return cls.from_mapping(values, source=source)
 
     def replace(self, **changes: Any) -> "PlantParameters":
         values = asdict(self)

@@ -16,12 +16,14 @@ import numpy as np
 
 from . import topics
 from .bag.metadata import read_metadata
+from .bag.verify import verify_bag
+from .errors import RunError
 from .metrics import DEFAULT_CONVERGENCE_TOLERANCE_M, summarize
 
 NS_PER_S = 1_000_000_000
 
 
-class RunReadError(ValueError):
+class RunReadError(RunError, ValueError):
     """The bag does not hold what a recorded ehs_ros run needs; the message says what is missing."""
 
 
@@ -138,6 +140,10 @@ def read_run(bag_dir: str | Path) -> RecordedRun:
     bag_dir = Path(bag_dir)
     if not bag_dir.is_dir():
         raise RunReadError(f"bag directory {str(bag_dir)!r} does not exist")
+    health = verify_bag(bag_dir)  # every chunk CRC-checked: never read a damaged bag as if whole
+    if not health.intact:
+        raise RunReadError(f"{health.summary()}; see `ehs-ros repair --check {bag_dir}`, repair "
+                           f"it with `ehs-ros repair {bag_dir}`")
     keys = ("diagnostics", "joint_state", "valve_voltage", "controller_settings", "plant_settings")
     by_name = {topics.topic_name(k): k for k in keys}
     classes = {k: topics.message_class(topics.topic_type(k)) for k in keys}

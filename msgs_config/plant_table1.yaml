@@ -2,6 +2,10 @@
 # Table 1 of the seed paper (m .. kt) plus what the paper leaves unstated (stroke, initial
 # pressures, disturbance shape), each with the reason for the value chosen.
 # Unknown keys are refused; see ehs_ros/model.py (PlantParameters) for every key and its unit.
+# A plant file names EVERY key below (a missing key, an empty file or a key given twice is
+# refused with one line naming it), or it starts with
+#     inherit: table1
+# and then names only what differs: every key it leaves out takes the value of this table.
 m_kg: 320.0                      # moving mass
 Ps_Pa: 14.0e6                    # supply pressure
 Pr_Pa: 0.0                       # return (tank) pressure

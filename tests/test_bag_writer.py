@@ -457,7 +457,7 @@ def test_repair_cli_reports_and_exits_zero(tmp_path: Path) -> None:
     assert "c_0.mcap: 1 messages, intact" in proc.stdout
     missing = subprocess.run([sys.executable, "-m", "ehs_ros.bag.repair", str(tmp_path / "no")],
                              capture_output=True, text=True, timeout=60, cwd=ROOT)
-    assert missing.returncode == 1 and "does not exist" in missing.stderr
+    assert missing.returncode == 2 and "does not exist" in missing.stderr  # usage error
 
 
 # -- errors name the bad value and what is allowed ---------------------------------------------

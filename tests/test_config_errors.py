@@ -89,8 +89,65 @@ def test_malformed_yaml_files_are_config_errors(write_yaml):
         PlantParameters.from_yaml("no_such_plant_file.yaml")
 
 
-def test_an_empty_file_means_all_defaults(write_yaml):
-    assert PlantParameters.from_yaml(write_yaml("", "empty.yaml")) == PlantParameters()
+def test_the_shipped_table1_file_equals_the_defaults_and_names_every_key(table1_mapping):
+    assert set(table1_mapping) == {f.name for f in fields(PlantParameters)}
+    assert PlantParameters.from_yaml("plant_table1.yaml") == PlantParameters()
+
+
+@pytest.mark.parametrize("text", ["", "# only a comment\n", "---\n"])
+def test_an_empty_plant_file_is_refused(write_yaml, text):
+    with pytest.raises(ConfigError) as info:
+        PlantParameters.from_yaml(write_yaml(text, "empty.yaml"))
+    message = str(info.value)
+    assert "empty.yaml: empty plant file" in message and "inherit: table1" in message
+    assert "\n" not in message
+
+
+def test_a_missing_key_is_refused_naming_every_missing_key(table1_mapping, write_yaml):
+    data = {k: v for k, v in table1_mapping.items() if k not in ("m_kg", "P2_0_Pa")}
+    with pytest.raises(ConfigError, match=r"plant.yaml: missing keys m_kg, P2_0_Pa; .*inherit: table1"):
+        PlantParameters.from_yaml(write_yaml(data, "plant.yaml"))
+
+
+def test_inherit_table1_takes_the_keys_not_named(write_yaml):
+    plant = PlantParameters.from_yaml(write_yaml("inherit: table1\nm_kg: 400.0\n", "heavy.yaml"))
+    assert plant == PlantParameters().replace(m_kg=400.0)
+    assert PlantParameters.from_yaml(write_yaml("inherit: table1\n", "same.yaml")) == PlantParameters()
+    with pytest.raises(ConfigError, match=r"inherit='table2' unknown; allowed: inherit: table1"):
+        PlantParameters.from_yaml(write_yaml("inherit: table2\nm_kg: 400.0\n", "bad.yaml"))
+    with pytest.raises(ConfigError, match=r"unknown key 'mass_kg'"):  # a typo is still refused
+        PlantParameters.from_yaml(write_yaml("inherit: table1\nmass_kg: 400.0\n", "typo.yaml"))
+
+
+def test_a_duplicate_key_is_refused_with_both_lines(write_yaml):
+    with pytest.raises(ConfigError, match=r"dup.yaml: duplicate key 'm_kg' at line 3 \(first at line 2\)"):
+        PlantParameters.from_yaml(write_yaml("inherit: table1\nm_kg: 300.0\nm_kg: 400.0\n", "dup.yaml"))
+    with pytest.raises(ConfigError, match=r"duplicate key 'a' at line 3"):  # nested mappings too
+        load_mapping(write_yaml("outer:\n  a: 1\n  a: 2\n", "nested.yaml"))
+    merged = load_mapping(write_yaml("base: &b {a: 1}\nover:\n  <<: *b\n  a: 2\n", "merge.yaml"))
+    assert merged["over"] == {"a": 2}  # a merge key overridden on purpose is no duplicate
+
+
+@pytest.mark.parametrize("content, pattern", [
+    (b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR", r"not a UTF-8 text file \(byte 0x89 at offset 0\)"),
+    (b"m_kg: 320\n\xff\xfe", r"not a UTF-8 text file \(byte 0xff at offset 10\)"),
+    (b"\x00\x01\x02\x03", r"not valid YAML"),
+    (b"just some text", r"top level must be a mapping"),
+    (b"m_kg: 1\n  - x: [\n", r"not valid YAML \(line 2, column"),
+], ids=["png", "latin1_tail", "control_chars", "plain_text", "broken_yaml"])
+def test_non_yaml_files_are_refused_with_one_line(tmp_path, content, pattern):
+    path = tmp_path / "plant.bin"
+    path.write_bytes(content)
+    with pytest.raises(ConfigError, match=pattern) as info:
+        PlantParameters.from_yaml(path)
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize("name", ["plant_table1.yaml", "scenarios.yaml", "controllers.yaml",
+                                  "paper_results.yaml", "topics.yaml", "plant.params.yaml",
+                                  "controller.params.yaml"])
+def test_every_shipped_config_file_loads_without_duplicate_keys(name):
+    assert load_mapping(name)
 
 
 # ============================================================================ laws

@@ -7,8 +7,9 @@ Public API (see README.md beside this file)::
         handle = bag.add_topic(TopicMetadata("/ehs/plant/joint_state", "sensor_msgs/msg/JointState"))
         bag.write(handle, cdr_bytes, log_time_ns=time.time_ns())
 
-    from ehs_ros.bag import repair_bag
-    repair_bag("bags/killed_run")   # complete the .mcap files, rebuild metadata.yaml
+    from ehs_ros.bag import repair_bag, verify_bag
+    verify_bag("bags/run1").intact  # every chunk CRC-checked; .describe() says what is damaged
+    repair_bag("bags/killed_run")   # salvage every readable chunk, report the loss, rebuild metadata.yaml
 
     from ehs_ros.bag import open_bag          # any rosbag2 bag (rosbags): mcap/sqlite3, v4-v9
     with open_bag("bags/run1") as bag:        # BagReadError names the file and what is wrong
@@ -25,6 +26,7 @@ from .errors import (
     BagFormatError,
     BagStateError,
     MessageDefinitionNotFoundError,
+    RepairError,
     UnknownTopicError,
 )
 from .metadata import (
@@ -41,11 +43,13 @@ from .msgdef import MessageDefinition, load_message_definition, starts_with_head
 from .reader import BagReadError, BagReader, RawMessage, TopicInfo, open_bag
 from .qos import INFINITE, UNSPECIFIED, QosDuration, QosProfileRecord, parse_qos_profiles, serialize_qos_profiles
 from .repair import FileReport, RepairReport, reindex_bag, repair_bag
+from .verify import BagHealth, Damage, FileHealth, verify_bag
 from .writer import BagWriter, BagWriterOptions, FlushPolicy, SplitPolicy, TopicHandle
 
 __all__ = [
-    "BagConfigError", "BagError", "BagFormatError", "BagMetadata", "BagReadError", "BagReader",
-    "BagStateError", "BagWriter", "RawMessage", "TopicInfo", "open_bag",
+    "BagConfigError", "BagError", "BagFormatError", "BagHealth", "BagMetadata", "BagReadError",
+    "BagReader", "BagStateError", "BagWriter", "Damage", "FileHealth", "RawMessage", "RepairError",
+    "TopicInfo", "open_bag", "verify_bag",
     "BagWriterOptions", "FileInformation", "FileReport", "FlushPolicy", "INFINITE",
     "MessageDefinition", "MessageDefinitionNotFoundError", "QosDuration", "QosProfileRecord",
     "RepairReport", "SplitPolicy", "TopicHandle", "TopicInformation", "TopicMetadata",

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from ..errors import ConfigError, EhsError, RunError
 
-class BagError(Exception):
+
+class BagError(EhsError):
     """Base class of every error raised by :mod:`ehs_ros.bag`."""
 
 
-class BagConfigError(BagError, ValueError):
+class BagConfigError(BagError, ConfigError):
     """An option or argument is out of range (the message says which values are allowed)."""
 
 
@@ -27,4 +29,10 @@ class MessageDefinitionNotFoundError(BagError, LookupError):
 
 
 class BagFormatError(BagError, ValueError):
-    """metadata.yaml or an .mcap file does not have the rosbag2 layout expected."""
+    """metadata.yaml or an .mcap file does not have the rosbag2 layout expected (bad input: exit 2)."""
+
+    exit_code = ConfigError.exit_code
+
+
+class RepairError(BagError, RunError):
+    """A repair could not be carried out (no space, I/O error); nothing of the original was changed."""

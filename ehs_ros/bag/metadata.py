@@ -213,7 +213,7 @@ def parse_metadata(text: str, source: str = METADATA_FILE_NAME) -> BagMetadata:
             compression_mode=str(raw.get("compression_mode") or ""),
             ros_distro=str(raw.get("ros_distro") or ROS_DISTRO),
         )
-    except (KeyError, TypeError, ValueError) as exc:
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
         raise BagFormatError(f"{source}: missing or invalid field: {exc!r}") from None
 
 
@@ -224,4 +224,6 @@ def read_metadata(bag_dir: str | Path) -> BagMetadata:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
         raise BagFormatError(f"cannot read {path}: {exc.strerror}") from None
+    except UnicodeDecodeError as exc:
+        raise BagFormatError(f"{path}: not UTF-8 text (byte {exc.start}): not a metadata.yaml") from None
     return parse_metadata(text, str(path))
