@@ -28,9 +28,11 @@ differences (first-order filter, ``velocity_filter_s``).
 
 from __future__ import annotations
 
+import logging
 import math
 import threading
 import time
+from collections import deque
 from typing import Any, Mapping
 
 import numpy as np
@@ -60,6 +62,8 @@ CONNECTION_OPTIONS: dict[str, Option] = {
 CONNECTION_DEFAULTS = {"host": "127.0.0.1", "port": 502, "device_id": 1, "timeout_s": 0.05, "poll_rate_hz": 500.0,
                        "stale_after_s": 0.02, "reconnect_min_s": 0.05, "reconnect_max_s": 2.0,
                        "connect_timeout_s": 1.0, "velocity_filter_s": 0.005}
+
+READING_LOG = 120_000                  # 4 min at 500 Hz
 
 DISCONNECTED, CONNECTING, CONNECTED = "disconnected", "connecting", "connected"
 
@@ -123,6 +127,8 @@ class ModbusBackend(PlantBackend):
         self.last_status_word: int | None = None
         self._v_est = 0.0
         self._last_write_ns = 0
+        #: (reading time, read round trip) [ns] of the latest readings, for diagnostics and bench/.
+        self.reading_log: deque[tuple[int, int]] = deque(maxlen=READING_LOG)
         self._prev_y: tuple[int, float] | None = None
 
     # ================================================================== interface
@@ -235,6 +241,11 @@ class ModbusBackend(PlantBackend):
     def _connect(self) -> None:
         from pymodbus.client import ModbusTcpClient
 
+        # pymodbus logs each time-out and reconnect itself; here they are counted and reported in
+        # status() (last_error), so keep its logger quiet unless the application configured it.
+        logger = logging.getLogger("pymodbus")
+        if logger.level == logging.NOTSET:
+            logger.setLevel(logging.CRITICAL)
         s = self.settings
         client = ModbusTcpClient(s["host"], port=s["port"], timeout=s["timeout_s"], retries=0,
                                  reconnect_delay=0.0, reconnect_delay_max=0.0)
@@ -370,6 +381,7 @@ class ModbusBackend(PlantBackend):
         faults.extend(self._checker.check(t_ns, si, regs))
         values[M_FNET] = math.nan
         self.readings += 1
+        self.reading_log.append((t_ns, t1 - t0))
         self._latest = Sample(t_mono_ns=t_ns, values=values, seq=self.readings, faults=tuple(faults))
 
     def _estimate_velocity(self, t_ns: int, y: float) -> float:
