@@ -27,7 +27,6 @@ import argparse
 import json
 import math
 import os
-import subprocess
 import sys
 import threading
 import time
@@ -41,15 +40,7 @@ from ehs_ros.backends import BackendConfig, create_backend  # noqa: E402
 from ehs_ros.control import Controller, ControllerSettings, Reference, period_ns  # noqa: E402
 from ehs_ros.model import N_MEASUREMENTS, PlantParameters  # noqa: E402
 from ehs_ros.nodes._realtime import PeriodicThread, set_realtime_priority  # noqa: E402
-
-
-def _start_bench() -> tuple[subprocess.Popen, int]:
-    proc = subprocess.Popen([sys.executable, "-m", "ehs_ros.cli", "virtual-bench", "--port", "0"],
-                            stdout=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    line = proc.stdout.readline()
-    if not line:
-        raise SystemExit(f"virtual bench did not start (exit {proc.wait()})")
-    return proc, int(json.loads(line)["port"])
+from ehs_ros.virtual_bench import spawn  # noqa: E402
 
 
 def _jitter_us(times_ns: np.ndarray, tau_ns: int) -> dict[str, float]:
@@ -61,7 +52,8 @@ def run(rate_hz: float, duration_s: float, law: str) -> dict:
     tau = 1.0 / rate_hz
     tau_ns = period_ns(tau)
     plant = PlantParameters()
-    proc, port = _start_bench()
+    proc, ready = spawn()
+    port = ready["port"]
     backend = create_backend("modbus", BackendConfig(plant, tau, tau_ns, options={
         "port": port, "poll_rate_hz": rate_hz, "connect_timeout_s": 10.0}))
     controller = Controller(ControllerSettings(law=law, tau_s=tau, derivative_source="model",

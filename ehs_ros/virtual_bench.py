@@ -35,10 +35,13 @@ import asyncio
 import json
 import logging
 import math
+import os
 import re
+import subprocess
+import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Callable
 
 import numpy as np
@@ -522,3 +525,31 @@ def parse_fault_spec(spec: str, reg_map: RegisterMap) -> tuple[float, dict[str, 
                "duration_s": number(m["duration"], "duration")}
     check_fault(reg_map, request["inject"], request["signal"], request["value"], request["duration_s"])
     return at, {k: v for k, v in request.items() if v is not None}
+
+
+# ====================================================================== as a process
+def spawn(args: list[str] = (), *, stderr: Any = None, timeout_s: float = 60.0) -> tuple[subprocess.Popen, dict]:
+    """Start ``ehs-ros virtual-bench --port 0 ARGS`` in its own process; returns (process, the
+    'listening' line as a dict: host, port, control_port, ...) once it serves. Stop it with
+    ``process.terminate()`` (it exits 0 on SIGTERM). ConfigError if it does not come up."""
+    command = [sys.executable, "-m", "ehs_ros.cli", "virtual-bench", "--port", "0", *args]
+    proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=stderr, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    ready: dict[str, Any] = {}
+
+    def read() -> None:
+        line = proc.stdout.readline()
+        if line:
+            try:
+                ready.update(json.loads(line))
+            except ValueError:
+                pass
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    reader.join(timeout_s)
+    if ready.get("virtual_bench") != "listening":
+        proc.kill()
+        proc.wait()
+        raise ConfigError(f"virtual bench did not start within {timeout_s:g} s (exit code {proc.returncode})")
+    return proc, ready

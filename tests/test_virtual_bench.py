@@ -4,7 +4,6 @@ and the ``ehs-ros virtual-bench`` command (real TCP on loopback, no ROS)."""
 from __future__ import annotations
 
 import json
-import math
 import os
 import socket
 import subprocess
@@ -193,3 +192,22 @@ def test_a_busy_port_is_one_line():
         proc = _cli("--port", str(port), "--duration", "1")
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert f"127.0.0.1:{port}" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_spawn_serves_the_map_in_its_own_process_and_stops_on_sigterm():
+    from ehs_ros.backends import BackendConfig, create_backend
+    from ehs_ros.virtual_bench import spawn
+
+    proc, ready = spawn()
+    try:
+        assert ready["port"] > 0 and ready["control_port"] > 0
+        b = create_backend("modbus", BackendConfig(PlantParameters(), 2e-3, 2_000_000,
+                                                   options={"port": ready["port"], "connect_timeout_s": 20.0}))
+        b.configure()
+        assert b.status()["connected"]
+        b.close()
+    finally:
+        proc.terminate()
+        out, _ = proc.communicate(timeout=60)
+    assert proc.returncode == 0
+    assert json.loads(out.splitlines()[-1])["virtual_bench"] == "stopped"

@@ -406,7 +406,6 @@ class ModbusBackend(PlantBackend):
             u = self._u
             want = self._want_enabled
             enabled_written = self._enabled_written
-        dev = self.settings["device_id"]
         if "enable" in self.map.commands and enabled_written is not want:
             f = self.map.commands["enable"]
             if not want:                                # valve neutral before the amplifier goes off
