@@ -316,3 +316,10 @@ def test_the_installed_metadata_declares_the_built_in_entry_points():
     eps = {ep.name: ep.value for ep in metadata.entry_points(group=backends.ENTRY_POINT_GROUP)}
     for name, target in backends.BACKENDS.items():
         assert eps.get(name) == target, f"reinstall (bash scripts/test): entry point {name} missing or stale"
+
+
+def test_backend_error_is_a_run_error_reported_in_one_line_with_exit_1():
+    from ehs_ros.errors import EhsError, RunError, exit_code_of
+    err = BackendError("modbus 10.0.0.5:502: connection refused")
+    assert isinstance(err, RunError) and isinstance(err, EhsError) and isinstance(err, ValueError)
+    assert exit_code_of(err) == 1

@@ -66,6 +66,7 @@ from typing import Any, Callable, ClassVar, Mapping
 import numpy as np
 
 from ..config import ConfigError, load_mapping
+from ..errors import RunError
 from ..model import N_MEASUREMENTS, PlantParameters
 
 #: Entry-point group where separately installed packages register their backends.
@@ -86,12 +87,13 @@ UNCONFIGURED, INACTIVE, ACTIVE, FINALIZED = "unconfigured", "inactive", "active"
 SOURCES_WITHOUT_NET_FORCE = ("model", "differentiator")
 
 
-class BackendError(ConfigError):
+class BackendError(RunError, ValueError):
     """A backend's connection or I/O failed (cannot connect, timeout, device exception), or a
     life-cycle transition was asked in the wrong state. The message names the device and what
-    happened, in one line. A subclass of the project's ConfigError so that every path that
-    reports ConfigError as one clean line (the CLI: exit 2; the nodes: a logged fault) reports
-    it the same way, never as a traceback."""
+    happened, in one line. A run-time failure of the project (:class:`ehs_ros.errors.RunError`:
+    the CLI reports it as one line, exit 1); also a ValueError, as the plant node treats the
+    failures of a backend call it wraps (a refused command: valve neutral; a failed configure:
+    one line, exit 2), never a traceback."""
 
 
 @dataclass(frozen=True)
