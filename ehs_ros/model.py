@@ -361,10 +361,10 @@ def new_cache() -> np.ndarray:
 
 def substeps_for(tau_s: float, max_substep_s: float) -> int:
     """Number of RK4 substeps per control period so that each is at most max_substep_s."""
-    if tau_s <= 0.0 or not math.isfinite(tau_s):
+    if not (math.isfinite(tau_s) and tau_s > 0.0):
         raise ConfigError(f"control period tau={tau_s!r} s: must be a positive finite number")
-    if max_substep_s <= 0.0:
-        raise ConfigError(f"max_substep_s={max_substep_s!r}: must be > 0")
+    if not (math.isfinite(max_substep_s) and max_substep_s > 0.0):
+        raise ConfigError(f"max_substep_s={max_substep_s!r}: must be a positive finite number of seconds")
     return max(1, int(math.ceil(tau_s / max_substep_s - 1e-9)))
 
 

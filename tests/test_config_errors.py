@@ -211,7 +211,7 @@ def test_bad_simulation_settings_are_refused():
         SimulationSettings(ctrl, duration_s=0.0)
     with pytest.raises(ConfigError, match=r"decimate=0: must be an integer >= 1"):
         SimulationSettings(ctrl, decimate=0)
-    with pytest.raises(ConfigError, match=r"max_substep_s=-1e-05: must be > 0"):
+    with pytest.raises(ConfigError, match=r"max_substep_s=-1e-05: must be a positive finite number"):
         SimulationSettings(ctrl, max_substep_s=-1e-5)
     with pytest.raises(ConfigError, match=r"tau=-0.001 s"):
         substeps_for(-1e-3, 1e-5)

@@ -14,7 +14,8 @@ from typing import Any
 from .. import reproduction as rp
 from ..config import ConfigError
 from ..metrics import DEFAULT_CONVERGENCE_TOLERANCE_M
-from ..model import PlantParameters, substeps_for
+from .. import preflight
+from ..model import PlantParameters
 
 NAME = "reproduce"
 HELP = ("Run the paper's scenarios 1/2 for the 3-SMC laws (optionally pid); write a table beside the "
@@ -67,19 +68,32 @@ def machine_description() -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    # Every input is checked here, before the first simulation (ConfigError: one line, exit 2).
     scenarios = rp.select_scenarios(args.scenario, rp.load_scenarios())
     laws = rp.parse_laws(args.laws)
     tau = rp.check_tau(args.tau)
     tolerance = rp.check_tolerance(args.tolerance)
     if args.decimate is not None and args.decimate < 1:
         raise ConfigError(f"--decimate={args.decimate!r}: must be an integer >= 1 sample per figure point")
+    n_sub = preflight.check_substeps_per_period(tau, args.max_substep)
+    steps = []
     for scenario in scenarios:
-        scenario.check_duration(scenario.duration_s if args.duration is None else args.duration)
+        duration = scenario.check_duration(scenario.duration_s if args.duration is None else args.duration)
+        if tau > duration:
+            raise ConfigError(f"--tau={tau!r} s: must not exceed the duration {duration!r} s")
+        preflight.check_window_has_samples(
+            max(scenario.metrics_window_start_s, scenario.activation_delay_s), duration, tau,
+            f"scenario {scenario.id}, duration {duration:g} s")
+        steps.append(int(round(duration / tau)))
+    preflight.check_work(sum(steps) * len(laws) * n_sub,
+                         f"{len(scenarios)} scenario(s) x {len(laws)} law(s) at tau={tau:g} s with "
+                         f"{n_sub} RK4 substep(s) per period", largest_run_samples=max(steps))
     plant = PlantParameters.from_yaml(args.plant)
     gains = rp.load_law_gains(laws)
     paper = rp.load_paper_results()
-    json_path = args.json or args.out / "reproduce.json"
-    n_sub = substeps_for(tau, args.max_substep)
+    preflight.output_dir(args.out, "--out")
+    preflight.output_file(args.out / "table.md", "--out")
+    json_path = preflight.output_file(args.json or args.out / "reproduce.json", "--json")
     factory = progress_factory(not args.no_progress, n_sub)
 
     started = time.perf_counter()

@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from .. import reproduction as rp
+from .. import preflight
 from ..config import ConfigError
 from ..model import PlantParameters
 from .reproduce import machine_description
@@ -51,13 +52,22 @@ def run(args: argparse.Namespace) -> int:
     if not args.fit_max_error >= 0.0:
         raise ConfigError(f"--fit-max-error={args.fit_max_error!r} m: must be >= 0 (0 = fit all points)")
     fit_max = args.fit_max_error or None
-    if taus[-1] > args.duration:
-        raise ConfigError(f"--taus: tau={taus[-1]!r} s exceeds the duration {args.duration!r} s")
-    if args.max_substep <= 0.0:
-        raise ConfigError(f"--max-substep={args.max_substep!r} s: must be > 0")
+    if max(taus) > args.duration:
+        raise ConfigError(f"--taus: tau={max(taus)!r} s exceeds the duration {args.duration!r} s")
+    substeps = [preflight.check_substeps_per_period(t, args.max_substep) for t in taus]
+    preflight.check_window_has_samples(args.window_start, args.duration, max(taus),
+                                       f"--window-start={args.window_start:g} s")
+    steps = [int(round(args.duration / t)) for t in taus]
+    preflight.check_work(sum(n * k for n, k in zip(steps, substeps)) * len(laws),
+                         f"{len(taus)} periods x {len(laws)} law(s), {args.duration:g} s each "
+                         f"(smallest tau {min(taus):g} s)", largest_run_samples=max(steps))
     plant = PlantParameters.from_yaml()
     gains = rp.load_law_gains(laws)
     paper = rp.load_paper_results().get(scenario.id)
+    preflight.output_dir(args.out, "--out")
+    for name in ("table.md", "sweep.png"):
+        preflight.output_file(args.out / name, "--out")
+    json_path = preflight.output_file(args.json or args.out / "sweep.json", "--json")
 
     total = sum(int(round(args.duration / t)) for t in taus) * len(laws)
     bar = None
@@ -105,7 +115,6 @@ def run(args: argparse.Namespace) -> int:
         "laws": {s.law: s.as_dict() for s in sweeps},
         "nominal_chain": None if chain is None else chain.as_dict(),
         "wall_time_s": elapsed, "machine": machine_description()})
-    json_path = args.json or args.out / "sweep.json"
     json_path.parent.mkdir(parents=True, exist_ok=True)
     with json_path.open("w", encoding="utf-8") as stream:
         json.dump(payload, stream, indent=2, allow_nan=False)

@@ -1,0 +1,139 @@
+"""Checks made before the work starts: output paths that can be written, work that can finish.
+
+A command calls these right after parsing its options, so a bad ``--out`` or ``--json``, an
+empty metrics window or a run that would never finish is refused in one line (ConfigError,
+exit 2) before minutes of simulation, not after them. Each message names the option, the bad
+value and what is allowed.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from pathlib import Path
+
+from .errors import ConfigError
+from .model import substeps_for
+
+# A command refuses more RK4 substeps than this in total: at the ~2-4 million substeps per
+# second the offline simulator reaches on one core, 1e10 is already one to two hours.
+MAX_TOTAL_SUBSTEPS = 10_000_000_000
+MAX_SUBSTEPS_PER_PERIOD = 1_000_000   # more per control period is a typo, not a plan
+SUBSTEPS_PER_S_ESTIMATE = 3.0e6       # for the message only: how long the refused work would take
+BYTES_PER_SAMPLE = 9 * 8              # one recorded row of the simulator (9 float64 columns)
+MEMORY_FRACTION = 0.5                 # of the machine's RAM that one run's samples may take
+
+
+def _describe(error: OSError) -> str:
+    return error.strerror or str(error)
+
+
+def _creatable_dir(path: Path, option: str, shown: Path | None = None) -> None:
+    """Make ``path`` (and its parents) a directory, or say why it cannot be one."""
+    shown = shown or path
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"{option} {shown}: " + ("exists and is not a directory" if shown == path
+                          else f"cannot be created, {path} is not a directory"))
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ConfigError(f"{option} {shown}: cannot be created, {parent} is not a directory")
+            break
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{option} {shown}: cannot create the directory {path}: "
+                          f"{_describe(exc)}") from None
+
+
+def _probe(directory: Path, option: str, shown: Path) -> None:
+    """Create and remove a file in ``directory`` (what os.access cannot tell for root or NFS)."""
+    try:
+        fd, name = tempfile.mkstemp(prefix=".ehs-write-check-", dir=directory)
+        os.close(fd)
+        os.unlink(name)
+    except OSError as exc:
+        raise ConfigError(f"{option} {shown}: cannot write in {directory}: {_describe(exc)}") from None
+
+
+def output_dir(path: str | Path, option: str) -> Path:
+    """``path`` as a directory the command can write into (created now if missing)."""
+    path = Path(path)
+    _creatable_dir(path, option)
+    _probe(path, option, path)
+    return path
+
+
+def output_file(path: str | Path, option: str) -> Path:
+    """``path`` as a file the command can create or replace (its directory is created now)."""
+    path = Path(path)
+    if path.is_dir():
+        raise ConfigError(f"{option} {path}: is a directory; give a file path, e.g. "
+                          f"{path / 'results.json'}")
+    if str(path).endswith(os.sep):
+        raise ConfigError(f"{option} {path}: ends with '{os.sep}'; give a file path")
+    _creatable_dir(path.parent, option, path)
+    if path.exists() and not os.access(path, os.W_OK):
+        raise ConfigError(f"{option} {path}: exists and is not writable")
+    _probe(path.parent, option, path)
+    return path
+
+
+def check_substeps_per_period(tau_s: float, max_substep_s: float, option: str = "--max-substep") -> int:
+    """RK4 substeps per control period (model.substeps_for), refused above MAX_SUBSTEPS_PER_PERIOD."""
+    if not (isinstance(max_substep_s, (int, float)) and math.isfinite(max_substep_s)
+            and max_substep_s > 0.0):
+        raise ConfigError(f"{option}={max_substep_s!r} s: must be a positive finite number of seconds")
+    n = substeps_for(tau_s, max_substep_s)
+    if n > MAX_SUBSTEPS_PER_PERIOD:
+        raise ConfigError(
+            f"{option}={max_substep_s!r} s with tau={tau_s!r} s: {n} RK4 substeps per control "
+            f"period; at most {MAX_SUBSTEPS_PER_PERIOD} are allowed (each period would cost "
+            f"{_duration_text(n / SUBSTEPS_PER_S_ESTIMATE)}, the run would not finish); give at least "
+            f"tau/{MAX_SUBSTEPS_PER_PERIOD} = {tau_s / MAX_SUBSTEPS_PER_PERIOD:.3g} s")
+    return n
+
+
+def _duration_text(seconds: float) -> str:
+    for unit, size in (("days", 86400.0), ("hours", 3600.0), ("minutes", 60.0)):
+        if seconds >= size:
+            return f"about {seconds / size:.3g} {unit}"
+    return f"about {seconds:.3g} s"
+
+
+def check_work(total_substeps: float, what: str, *, largest_run_samples: float = 0.0) -> None:
+    """Refuse work that would never finish (more than MAX_TOTAL_SUBSTEPS RK4 substeps) or whose
+    largest run would not fit in memory (its samples over MEMORY_FRACTION of the RAM).
+
+    ``what`` describes the work in the options' words, e.g. "--duration=1e9 s at tau=1e-5 s".
+    """
+    if not math.isfinite(total_substeps) or total_substeps > MAX_TOTAL_SUBSTEPS:
+        raise ConfigError(
+            f"{what}: {total_substeps:.3g} RK4 substeps in all; at most {MAX_TOTAL_SUBSTEPS:.0e} "
+            f"are allowed (at ~{SUBSTEPS_PER_S_ESTIMATE:.0e} substeps/s it would take "
+            f"{_duration_text(total_substeps / SUBSTEPS_PER_S_ESTIMATE)}); shorten the duration "
+            "or use a larger tau or --max-substep")
+    try:
+        ram = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return
+    needed = largest_run_samples * BYTES_PER_SAMPLE
+    if needed > MEMORY_FRACTION * ram:
+        raise ConfigError(
+            f"{what}: one run records {largest_run_samples:.3g} samples ({needed / 1e9:.3g} GB); "
+            f"at most {MEMORY_FRACTION * ram / 1e9:.3g} GB (half this machine's RAM) are allowed; "
+            "shorten the duration or use a larger tau")
+
+
+def check_window_has_samples(window_start_s: float, duration_s: float, tau_s: float,
+                             what: str) -> None:
+    """Refuse a metrics window t >= window_start_s that holds no sample (samples at k*tau,
+    k = 0 .. round(duration/tau) - 1)."""
+    n_steps = int(round(duration_s / tau_s))
+    last = (n_steps - 1) * tau_s
+    if n_steps < 1 or last < window_start_s:
+        raise ConfigError(
+            f"{what}: the metrics window t >= {window_start_s:g} s holds no sample (with "
+            f"tau={tau_s:g} s and duration {duration_s:g} s the last sample is at {last:g} s); "
+            "give a longer duration or a smaller tau")
