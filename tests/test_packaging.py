@@ -186,8 +186,11 @@ def test_pip_wheel_keeps_scripts_in_bin_and_data_in_prefix(tmp_path):
         assert not [n for n in infos if n.startswith(f"{data_dir}/scripts/")]
         entry_points = next(n for n in infos if n.endswith(".dist-info/entry_points.txt"))
         text = archive.read(entry_points).decode()
-    names = {line.split("=")[0].strip() for line in text.splitlines() if "=" in line}
-    assert names == set(_pyproject()["project"]["scripts"])
+    import configparser
+
+    groups = configparser.ConfigParser()
+    groups.read_string(text)
+    assert set(groups["console_scripts"]) == set(_pyproject()["project"]["scripts"])
     for node in NODES:
         info = infos[f"{data_dir}/data/lib/{PACKAGE}/{node}"]
         assert (info.external_attr >> 16) & 0o111, f"{node} lost its executable bits in the wheel"
