@@ -3,7 +3,7 @@
 pip (PEP 517: ``pip install .`` / ``pip install -e .``, the dev and CI path)
     All metadata, dependencies and the ``ehs-*`` console scripts come from pyproject.toml.
     This file only adds the data files: the ament index marker, package.xml, msgs_config/,
-    the launch file, and the ``lib/ehs_ros/{plant,controller,recorder}`` launchers (small sh
+    the launch file, and the ``lib/ehs_ros/{plant,controller,recorder,replay}`` launchers (small sh
     files from scripts/ros2_exec/ that run the environment's own interpreter), so that
     ``ros2 run ehs_ros <node>`` finds them once AMENT_PREFIX_PATH names the environment.
 
@@ -11,7 +11,7 @@ colcon (build type ament_python on an apt ROS 2 install, see package.xml)
     colcon runs ``python3 setup.py ...`` itself, for --symlink-install from its build
     directory where pyproject.toml is absent, so here this file also gives name, version,
     packages and console scripts (read from pyproject.toml beside the real setup.py). The
-    node scripts ``plant``, ``controller`` and ``recorder`` are added as console scripts in
+    node scripts ``plant``, ``controller``, ``recorder`` and ``replay`` are added as console scripts in
     this mode only, and setup.cfg ([develop] script_dir, [install] install_scripts) sends
     every console script to lib/ehs_ros, where ``ros2 run`` looks. pip ignores those two
     setup.cfg options (a wheel sets its own script directory), so they cannot redirect
@@ -29,7 +29,7 @@ import sys
 from glob import glob
 
 PACKAGE = "ehs_ros"
-NODES = ("plant", "controller", "recorder")
+NODES = ("plant", "controller", "recorder", "replay")
 HERE = os.path.dirname(os.path.realpath(__file__))
 
 

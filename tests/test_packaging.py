@@ -1,7 +1,7 @@
 """Packaging: what `pip install` (regular or -e) puts into the environment's prefix for ROS 2.
 
 The ament index marker, share/ehs_ros/{package.xml,msgs_config,launch} and the
-lib/ehs_ros/{plant,controller,recorder} launchers must be where `ros2 run` and
+lib/ehs_ros/{plant,controller,recorder,replay} launchers must be where `ros2 run` and
 ament_index_python look once AMENT_PREFIX_PATH names the environment (sys.prefix), and the
 pip metadata, package.xml and the colcon console scripts must agree. See setup.py.
 """
@@ -27,7 +27,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 PREFIX = Path(sys.prefix)
 PACKAGE = "ehs_ros"
-NODES = ("plant", "controller", "recorder")
+NODES = ("plant", "controller", "recorder", "replay")
+LOOP_NODES = ("plant", "controller", "recorder")
 REINSTALL = "reinstall with `bash scripts/test` (it reinstalls when packaging inputs change) or `pip install -e .`"
 
 
@@ -157,7 +158,7 @@ def test_shell_scripts_parse():
     launch_text = (ROOT / "launch" / "ehs_loop.launch.py").read_text()
     compile(launch_text, "ehs_loop.launch.py", "exec")  # launch/launch_ros are apt-only: no import
     assert 'DeclareLaunchArgument(\n                "law"' in launch_text
-    for node in NODES:
+    for node in LOOP_NODES:  # the loop's launch file; replay is started on its own
         assert f'node("{node}"' in launch_text
 
 

@@ -1,0 +1,331 @@
+"""The ``replay`` node: plays a rosbag2 bag into ROS 2 like ``ros2 bag play``.
+
+Run::
+
+    ros2 run ehs_ros replay --ros-args -p bag:=bags/run1 -p rate:=2.0 -p clock:=100.0
+    ehs-replay --ros-args -p bag:=bags/run1 -p "topics:=['/ehs/plant/joint_state']" -r /ehs/plant/joint_state:=/js
+    ehs-ros replay bags/run1 --rate 2 --clock 100         # the same from the CLI
+
+Any rosbag2 bag (:mod:`ehs_ros.bag.reader`: versions 4-9, mcap or sqlite3, split, zstd).
+Messages are published raw (the recorded CDR bytes, never deserialized) at their recorded
+log times, scaled by ``rate``; each topic with the QoS adapted from the bag's offered QoS
+(:mod:`ehs_ros.replay.qos`), or from ``qos_profile_overrides_path``. ``--ros-args -r
+old:=new`` remaps topics as for any node. A topic whose type is not installed here is
+skipped (one warning naming it), so is everything on a ``/clock`` topic when ``clock`` > 0.
+
+Parameters (``ros2 bag play`` option in brackets; read once at start unless noted):
+
+``bag`` (string, required)            bag directory or .mcap/.db3 file
+``rate`` (1.0) [--rate]                factor; 0 = as fast as possible. Settable at run time
+                                       (``ros2 param set /replay rate 2.0``: set_rate)
+``loop`` (false) [--loop]
+``start_offset_s`` (0) [--start-offset]  bag seconds skipped from the first message
+``duration_s`` (0 = all) [--playback-duration]
+``delay_s`` (0) [--delay]              wall seconds to wait before playing (subscribers match)
+``topics`` ([] = all) [--topics], ``topics_regex`` [--regex], ``exclude_topics``
+    [--exclude-topics], ``exclude_regex`` [--exclude-regex]
+``qos_profile_overrides_path`` [--qos-profile-overrides-path]  rosbag2's YAML format
+``clock`` (0 = off) [--clock]          publish /clock at this rate [Hz] with the bag time
+``start_paused`` (false) [--start-paused]
+``best_effort`` (false)                play the readable part of a damaged bag
+``quiet`` (false)                      no progress lines
+``seek_s`` (settable at run time)      ``ros2 param set /replay seek_s 3.5`` jumps to 3.5 s
+                                       after the bag's first message (seek)
+
+Services (``std_srvs/srv/Trigger``; rosbag2_interfaces is not available here): ``~/pause``,
+``~/resume``, ``~/toggle_paused`` (message: the new state), ``~/is_paused`` (success = paused),
+``~/play_next`` (while paused; success = a message was published), ``~/seek`` (to the
+current ``seek_s``), ``~/stop``. Run with ``-r __node:=rosbag2_player`` to get rosbag2's
+service names.
+
+Exit codes: 0 when the bag was played (or stopped), 2 for a bad parameter or a bag that
+cannot be read (one line naming the file and what is wrong), 1 for a read error in the
+middle of playback (the messages before it were played).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+import time
+from typing import Any, Sequence
+
+from .. import topics as contract
+from ..bag.reader import BagReadError, open_bag
+from ..config import ConfigError
+from ..replay.player import NS_PER_S, Player, PlayOptions, PlayStatus, select_topics
+from ..replay.qos import apply_override, load_qos_overrides, replay_qos
+from ._params import as_bool, as_float, declare, run_node
+
+NODE_NAME = "replay"
+CLOCK_TOPIC = "/clock"
+
+
+def _names(name: str, value: Any) -> tuple[str, ...]:
+    if value is None or value == "":
+        return ()
+    if isinstance(value, str):
+        value = [value]
+    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+        raise ConfigError(f"parameter {name}={value!r}: must be a list of topic names, e.g. \"['/a', '/b']\"")
+    return tuple(value)
+
+
+def _rclpy_qos(profile: Any) -> Any:
+    from rclpy.duration import Duration
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, LivelinessPolicy, QoSProfile, ReliabilityPolicy
+
+    def policy(enum: Any, name: str) -> Any:
+        return enum[name.upper()] if name.upper() in enum.__members__ else enum.SYSTEM_DEFAULT
+
+    qos = QoSProfile(history=policy(HistoryPolicy, profile.history) if profile.history != "unknown"
+                     else HistoryPolicy.KEEP_LAST,
+                     depth=max(1, profile.depth),
+                     reliability=policy(ReliabilityPolicy, profile.reliability),
+                     durability=policy(DurabilityPolicy, profile.durability),
+                     liveliness=policy(LivelinessPolicy, profile.liveliness))
+    infinite = 2**63 - 1
+    for field in ("deadline", "lifespan", "liveliness_lease_duration"):
+        ns = getattr(profile, field).nanoseconds
+        if 0 < ns < infinite:
+            setattr(qos, field, Duration(nanoseconds=ns))
+    qos.avoid_ros_namespace_conventions = profile.avoid_ros_namespace_conventions
+    return qos
+
+
+def _describe_qos(profile: Any) -> str:
+    return f"{profile.reliability}/{profile.durability}/depth {profile.depth}"
+
+
+class ReplayNode:
+    """Owns the rclpy node, the bag, the publishers and the player thread."""
+
+    def __init__(self) -> None:
+        import rclpy
+        from rcl_interfaces.msg import SetParametersResult
+        from rclpy.task import Future
+        from std_srvs.srv import Trigger
+
+        self.node = n = rclpy.create_node(NODE_NAME)
+        self.log = n.get_logger()
+        self.stop = Future()
+        self.exit_code = 0
+        self._bag = None
+        bag_path = declare(n, "bag", "", "bag directory or .mcap/.db3 file (required)", read_only=True)
+        rate = declare(n, "rate", 1.0, "playback rate factor; 0 = as fast as possible (settable)")
+        options = dict(
+            rate=as_float("rate", rate, minimum=0.0),
+            loop=as_bool("loop", declare(n, "loop", False, "play again at the end", read_only=True)),
+            start_offset_s=as_float("start_offset_s", declare(
+                n, "start_offset_s", 0.0, "bag seconds skipped from the first message [s]", read_only=True),
+                minimum=0.0, unit="s"),
+            duration_s=as_float("duration_s", declare(
+                n, "duration_s", 0.0, "bag seconds played; 0 = to the end [s]", read_only=True),
+                minimum=0.0, unit="s"),
+            delay_s=as_float("delay_s", declare(
+                n, "delay_s", 0.0, "wall seconds to wait before playing [s]", read_only=True),
+                minimum=0.0, unit="s"),
+            topics=_names("topics", declare(n, "topics", None, "topics to play (default all)", read_only=True)),
+            topics_regex=declare(n, "topics_regex", "", "also play topics matching this regex", read_only=True) or "",
+            exclude_topics=_names("exclude_topics", declare(
+                n, "exclude_topics", None, "topics not to play", read_only=True)),
+            exclude_regex=declare(n, "exclude_regex", "", "do not play topics matching this regex",
+                                  read_only=True) or "",
+            clock_hz=as_float("clock", declare(n, "clock", 0.0, "publish /clock at this rate [Hz]; 0 = off",
+                                               read_only=True), minimum=0.0, unit="Hz"),
+            start_paused=as_bool("start_paused", declare(n, "start_paused", False, "start paused",
+                                                         read_only=True)),
+        )
+        for key in ("topics_regex", "exclude_regex"):
+            if not isinstance(options[key], str):
+                raise ConfigError(f"parameter {key}={options[key]!r}: must be a string (a regex)")
+        overrides_path = declare(n, "qos_profile_overrides_path", "", "rosbag2 QoS overrides YAML",
+                                 read_only=True)
+        best_effort = as_bool("best_effort", declare(n, "best_effort", False,
+                                                     "play the readable part of a damaged bag", read_only=True))
+        self.quiet = as_bool("quiet", declare(n, "quiet", False, "no progress lines", read_only=True))
+        declare(n, "seek_s", 0.0, "set to seek: seconds after the bag's first message (settable)")
+        if not isinstance(bag_path, str) or not bag_path:
+            raise ConfigError("parameter bag is required: a bag directory or a .mcap/.db3 file "
+                              "(--ros-args -p bag:=bags/<run>)")
+        self.options = PlayOptions(**options)
+        overrides = load_qos_overrides(overrides_path) if overrides_path else {}
+
+        try:
+            self._bag = bag = open_bag(bag_path, best_effort=best_effort)
+            bag_topics = bag.topics
+        except BagReadError as exc:
+            raise ConfigError(f"cannot read bag: {exc}") from None
+        for problem in bag.problems:
+            self.log.warning(f"best effort: {problem}")
+        chosen, missing = select_topics(bag_topics, self.options)
+        for name in missing:
+            self.log.warning(f"topic {name} is not in the bag; nothing to play for it")
+        for name in sorted(set(overrides) - set(bag_topics)):
+            self.log.warning(f"QoS override for {name}: the bag has no such topic")
+
+        self._publish_raw: dict[str, Any] = {}
+        self.publishers: dict[str, Any] = {}
+        playable = []
+        for name in chosen:
+            info = bag_topics[name]
+            if self.options.clock_hz > 0 and name == CLOCK_TOPIC:
+                self.log.warning(f"skipping the bag's {CLOCK_TOPIC}: clock:={self.options.clock_hz:g} "
+                                 "publishes it from the bag time")
+                continue
+            if info.serialization_format not in ("cdr", ""):
+                self.log.warning(f"skipping {name}: serialization {info.serialization_format!r}; allowed: cdr")
+                continue
+            try:
+                cls = contract.message_class(info.type)
+            except contract.TopicsConfigError:
+                self.log.warning(f"skipping {name}: message type {info.type} is not installed here "
+                                 f"({info.message_count} messages not played)")
+                continue
+            profile = replay_qos(info.offered_qos_profiles)
+            if name in overrides:
+                profile = apply_override(profile, overrides[name])
+            publisher = n.create_publisher(cls, name, _rclpy_qos(profile))
+            self.publishers[name] = publisher
+            self._publish_raw[name] = publisher.publish   # publish(bytes): raw CDR (publish_raw)
+            playable.append(name)
+            self.log.info(f"{publisher.topic_name}: {info.type}, {info.message_count} messages, "
+                          f"QoS {_describe_qos(profile)}")
+        if not playable:
+            self.log.warning("no topic to play")
+        self.clock_publisher = None
+        if self.options.clock_hz > 0:
+            from rosgraph_msgs.msg import Clock
+
+            self.clock_publisher = n.create_publisher(Clock, CLOCK_TOPIC, contract.topic_qos("clock"))
+            self._clock_msg = Clock()
+        try:
+            self.player = Player(bag, self._publish, self.options, topics=playable,
+                                 publish_clock=self._publish_clock if self.clock_publisher else None,
+                                 on_status=None if self.quiet else self._progress)
+        except ConfigError:
+            raise
+        self._bag_start = bag.start_time_ns if bag.message_count else 0
+        self._tty = sys.stderr.isatty()
+        self._wall_start = 0.0
+
+        def trigger(name: str, handler: Any) -> None:
+            def callback(request: Any, response: Any) -> Any:
+                response.success, response.message = handler()
+                return response
+            n.create_service(Trigger, f"~/{name}", callback)
+
+        trigger("pause", lambda: (True, self._state("paused" if self.player.pause() else "already paused")))
+        trigger("resume", lambda: (True, self._state("playing" if self.player.resume() else "already playing")))
+        trigger("toggle_paused", lambda: (True, self._state("paused" if self.player.toggle_paused() else "playing")))
+        trigger("is_paused", lambda: (self.player.paused, self._state("paused" if self.player.paused else "playing")))
+        trigger("play_next", self._play_next)
+        trigger("seek", lambda: self._seek(n.get_parameter("seek_s").value))
+        trigger("stop", self._stop_service)
+
+        def on_set(parameters: Sequence[Any]) -> Any:
+            for p in parameters:
+                try:
+                    if p.name == "rate":
+                        self.player.set_rate(as_float("rate", p.value, minimum=0.0))
+                    elif p.name == "seek_s":
+                        ok, message = self._seek(p.value)
+                        if not ok:
+                            return SetParametersResult(successful=False, reason=message)
+                except ConfigError as exc:
+                    return SetParametersResult(successful=False, reason=str(exc))
+            return SetParametersResult(successful=True)
+
+        n.add_on_set_parameters_callback(on_set)
+        self._thread = threading.Thread(target=self._play, name="ehs-replay", daemon=True)
+        self._thread.start()
+
+    # -- publishing ----------------------------------------------------------------------------
+
+    def _publish(self, message: Any) -> None:
+        self._publish_raw[message.topic](message.data)
+
+    def _publish_clock(self, bag_time_ns: int) -> None:
+        msg = self._clock_msg
+        msg.clock.sec, msg.clock.nanosec = divmod(bag_time_ns, NS_PER_S)
+        self.clock_publisher.publish(msg)
+
+    # -- services ------------------------------------------------------------------------------
+
+    def _state(self, text: str) -> str:
+        return f"{text} at bag time {(self.player.bag_time_ns - self._bag_start) / NS_PER_S:.6f} s"
+
+    def _play_next(self) -> tuple[bool, str]:
+        if not self.player.paused:
+            return False, "not paused: play_next only steps a paused playback (call ~/pause first)"
+        ok = self.player.play_next()
+        return ok, self._state("published one message" if ok else "no message left in the range")
+
+    def _seek(self, seconds: Any) -> tuple[bool, str]:
+        if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not math.isfinite(seconds):
+            return False, f"seek_s={seconds!r}: must be a number of seconds after the bag's first message"
+        target = self.player.seek(self._bag_start + round(seconds * NS_PER_S))
+        return True, f"seeking to bag time {(target - self._bag_start) / NS_PER_S:.6f} s"
+
+    def _stop_service(self) -> tuple[bool, str]:
+        self.player.stop()
+        return True, "stopping"
+
+    # -- the player thread ---------------------------------------------------------------------
+
+    def _progress(self, status: PlayStatus) -> None:
+        state = "PAUSED " if status.paused else ("DONE   " if status.finished else "RUNNING")
+        elapsed = max(time.monotonic() - self._wall_start, 1e-9)
+        line = (f"[{state}] bag time {status.bag_time_ns / NS_PER_S:.3f}  "
+                f"{status.elapsed_s:8.3f}/{status.length_s:.3f} s  {status.published} msgs  "
+                f"{status.published / elapsed:,.0f} msg/s  rate {status.rate:g}"
+                + (f"  loop {status.loops}" if status.loops else ""))
+        if self._tty:
+            print(f"\r{line}\033[K", end="" if not status.finished else "\n", file=sys.stderr, flush=True)
+        else:
+            print(line, file=sys.stderr, flush=True)
+
+    def _play(self) -> None:
+        self._wall_start = time.monotonic()
+        try:
+            status = self.player.run()
+            if self._tty and not self.quiet:
+                print(file=sys.stderr)
+            self.log.info(f"played {status.published} messages of {len(self.player.topics)} topics "
+                          f"in {time.monotonic() - self._wall_start:.3f} s"
+                          + (" (stopped)" if self.player.stopped else ""))
+        except BagReadError as exc:
+            self.log.error(f"cannot read bag: {exc}; played {self.player.published} messages before it "
+                           "(best_effort:=true plays the readable part)")
+            self.exit_code = 1
+        except Exception as exc:  # noqa: BLE001 - one line, not a traceback
+            self.log.error(f"replay failed: {type(exc).__name__}: {exc}")
+            self.exit_code = 1
+        finally:
+            if not self.stop.done():
+                self.stop.set_result(None)
+
+    def run(self) -> int:
+        from ._realtime import make_executor, spin
+
+        try:
+            spin(make_executor("events"), self.node, self.stop)
+        finally:
+            self.player.stop()
+            self._thread.join(timeout=5.0)
+        return self.exit_code
+
+    def destroy(self) -> None:
+        if self._bag is not None:
+            self._bag.close()
+        self.node.destroy_node()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point (``ehs-replay``, ``python -m ehs_ros.nodes.replay --ros-args ...``)."""
+    return run_node(NODE_NAME, ReplayNode, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
