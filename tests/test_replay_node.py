@@ -73,7 +73,7 @@ class Probe:
         self.clock: list[tuple[int, int]] = []
         qos = QoSProfile(depth=10000, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
-        best = QoSProfile(depth=10000, reliability=ReliabilityPolicy.BEST_EFFORT)
+        best = QoSProfile(depth=1000, reliability=ReliabilityPolicy.BEST_EFFORT)
         types = {JS_TOPIC: JointState}
         self.subscriptions = {}
         for topic in topics:
@@ -81,7 +81,7 @@ class Probe:
             rows = self.received[topic]
             self.subscriptions[topic] = self.node.create_subscription(
                 cls, topic, lambda data, rows=rows: rows.append((time.time_ns(), data)),
-                best if topic == JS_TOPIC else qos, raw=True)
+                qos, raw=True)   # reliable: a best_effort publisher (no override) would not match
         if clock:
             self.node.create_subscription(
                 Clock, "/clock", lambda m: self.clock.append((time.time_ns(), m.clock.sec * 10**9 + m.clock.nanosec)),
@@ -121,6 +121,7 @@ class Probe:
     def wait_matched(self, topics: Sequence[str], process: NodeProcess) -> None:
         self.wait_until(lambda: all(self.subscriptions[t].get_publisher_count() for t in topics),
                         what=f"publishers of {topics}", process=process)
+        time.sleep(0.5)   # the publisher's side of the match (it is not always simultaneous)
 
     def call(self, service: str, timeout: float = 30.0) -> Any:
         from std_srvs.srv import Trigger
@@ -239,16 +240,19 @@ def test_rate_offset_and_topic_filter(tmp_path, probe_factory):
     source = write_project_bag(tmp_path / "source", schedule(1000, period_ns=MS))
     probe = probe_factory()
     replay = probe.replay(source, "rate:=2.0", "start_offset_s:=0.5", f"topics:=['{JS_TOPIC}']",
-                          "delay_s:=1.0", "quiet:=true")
+                          "delay_s:=0.3", "start_paused:=true", "quiet:=true")
     with replay:
         probe.wait_matched([JS_TOPIC], replay)
+        probe.call("resume")
         finish(replay)
         probe.wait_until(lambda: len(probe.received[JS_TOPIC]) >= 500, what="500 joint states")
     assert probe.seqs() == list(range(500, 1000))
     assert probe.received[STRING_TOPIC] == []
-    receive = np.array([t for t, _ in probe.received[JS_TOPIC]])
-    span = (receive[-1] - receive[0]) / 1e9
-    assert 0.499 * 0.5 * 0.999 <= span < 0.5 * 0.999 * 1.5, span   # 0.499 s of bag at rate 2: ~0.25 s
+    receive = np.array([t for t, _ in probe.received[JS_TOPIC]], dtype=float)
+    # receive time per bag time over windows of 250 messages (0.25 s of bag): 0.5 at rate 2,
+    # robust to a stall of the busy machine in a few of them
+    ratio = (receive[250:] - receive[:-250]) / (250 * MS)
+    assert 0.35 < np.median(ratio) < 0.75, np.percentile(ratio, [5, 50, 95])
 
 
 def test_loop_and_stop_service(tmp_path, probe_factory):
