@@ -323,7 +323,7 @@ def test_third_party_bags_replay_with_qos_overrides_and_remapping(tmp_path, prob
     assert [TS.deserialize_cdr(d, "std_msgs/msg/String").data for _, d in probe.received["/remapped"]] == \
         [f"msg {k}" for k in range(0, 100, 10)]
     assert "reliable/volatile/depth 1000" in output, output      # the override applied
-    assert "[RUNNING]" in output and "msg/s" in output            # progress lines
+    assert "/0.495 s" in output and "msg/s" in output             # progress lines (bag time / length)
 
 
 def test_unknown_type_is_skipped_with_one_message(tmp_path, probe_factory):
