@@ -428,3 +428,21 @@ def test_read_run_refuses_a_damaged_bag_and_names_the_repair_command(tmp_path: P
     flip(bag / "run_0.mcap", offset + 9 + length // 2)
     with pytest.raises(RunReadError, match=rf"DAMAGED.*ehs-ros repair {bag}"):
         read_run(bag)
+
+
+def test_a_chunk_cut_short_counts_none_of_its_messages(tmp_path: Path) -> None:
+    """The inside of a truncated chunk is not taken message by message: no CRC vouches for it."""
+    source = write_bag(tmp_path / "src") / "src_0.mcap"
+    data = source.read_bytes()
+    (off2, len2), (off3, len3) = chunk_offsets(source)[1:3]
+    bag = tmp_path / "cut"
+    bag.mkdir()
+    (bag / "cut_0.mcap").write_bytes(data[:off3])            # up to the end of chunk 2's indexes
+    whole_chunks = verify_bag(bag).files[0]
+    assert whole_chunks.status == "incomplete" and whole_chunks.chunks == 2
+    (bag / "cut_0.mcap").write_bytes(data[:off3 + 9 + len3 // 2])  # half of chunk 3
+    cut = verify_bag(bag).files[0]
+    assert cut.status == "damaged" and cut.messages == whole_chunks.messages
+    (damage,) = cut.damage
+    assert damage.what.startswith("truncated chunk") and damage.start == off3
+    assert damage.messages_lost is None and damage.log_time_span_ns is not None

@@ -46,7 +46,7 @@ from mcap.records import (
     Schema,
     Statistics,
 )
-from mcap.stream_reader import CRCValidationError, breakup_chunk
+from mcap.stream_reader import get_chunk_data_stream
 
 from .errors import BagFormatError
 from .metadata import METADATA_FILE_NAME, BagMetadata, read_metadata
@@ -189,8 +189,13 @@ class _BadRecord(Exception):
     """A record that cannot be read; the message says why."""
 
 
-def _parse_chunk(content: bytes | memoryview) -> tuple[Chunk, list]:
-    """A chunk record's content → (Chunk, its records); _BadRecord if anything is off."""
+def _parse_chunk(content: bytes | memoryview, *, full: bool = False) -> tuple[Chunk, list]:
+    """A chunk record's content → (Chunk, its records); _BadRecord if anything is off.
+
+    The uncompressed data is CRC-checked (when the writer stored a CRC) and its record framing
+    walked. Schemas and channels are parsed; messages only with ``full`` (repair needs them,
+    verification only counts them: ``(channel_id, None)`` pairs are returned instead).
+    """
     if len(content) < _CHUNK_FIXED.size:
         raise _BadRecord(f"chunk header needs {_CHUNK_FIXED.size} bytes, record has {len(content)}")
     start, end, uncompressed_size, crc, compression_length = _CHUNK_FIXED.unpack_from(content, 0)
@@ -212,28 +217,43 @@ def _parse_chunk(content: bytes | memoryview) -> tuple[Chunk, list]:
     chunk = Chunk(compression=compression, data=bytes(content[offset:]), message_start_time=start,
                   message_end_time=end, uncompressed_crc=crc, uncompressed_size=uncompressed_size)
     try:
-        records = breakup_chunk(chunk, validate_crc=True)
-    except CRCValidationError as exc:
-        raise _BadRecord(f"CRC mismatch (stored {exc.expected:#010x}, computed "
-                         f"{exc.actual:#010x})") from None
+        stream, size = get_chunk_data_stream(chunk)
+        data = stream.read(size) if size else b""
     except Exception as exc:  # noqa: BLE001 - decoding untrusted bytes: any failure = bad chunk
         raise _BadRecord(f"undecodable {compression or 'uncompressed'} data: "
                          f"{str(exc) or type(exc).__name__}") from None
-    if crc == 0:  # no CRC stored: at least the size must agree
-        try:
-            from mcap.stream_reader import get_chunk_data_stream
-            _stream, size = get_chunk_data_stream(chunk)
-        except Exception as exc:  # noqa: BLE001 - as above
-            raise _BadRecord(f"undecodable: {exc}") from None
-        if size != uncompressed_size:
-            raise _BadRecord(f"uncompressed size {size} != {uncompressed_size} in its header")
+    if crc and zlib.crc32(data) != crc:
+        raise _BadRecord(f"CRC mismatch (stored {crc:#010x}, computed {zlib.crc32(data):#010x})")
+    if len(data) != uncompressed_size:
+        raise _BadRecord(f"uncompressed size {len(data)} != {uncompressed_size} in its header")
+    records: list = []
+    pos, n = 0, len(data)
+    view = memoryview(data)
+    while pos < n:
+        if pos + RECORD_HEADER_BYTES > n:
+            raise _BadRecord(f"a record inside the chunk is cut at byte {pos} of {n}")
+        opcode = data[pos]
+        (length,) = struct.unpack_from("<Q", data, pos + 1)
+        body = pos + RECORD_HEADER_BYTES
+        if body + length > n:
+            raise _BadRecord(f"a record inside the chunk overruns it (byte {pos} of {n})")
+        if opcode == Opcode.MESSAGE:
+            if length < 22:
+                raise _BadRecord(f"a message record of {length} bytes inside the chunk")
+            if full:
+                records.append(_parse(opcode, view[body:body + length]))
+            else:
+                records.append((struct.unpack_from("<H", data, body)[0], None))
+        elif opcode in (Opcode.SCHEMA, Opcode.CHANNEL):
+            records.append(_parse(opcode, view[body:body + length]))
+        pos = body + length
     return chunk, records
 
 
-def _parse(opcode: int, content: bytes | memoryview) -> object:
+def _parse(opcode: int, content: bytes | memoryview, *, full: bool = False) -> object:
     """The record of ``opcode`` from its content bytes; _BadRecord if it does not parse."""
     if opcode == Opcode.CHUNK:
-        return _parse_chunk(content)
+        return _parse_chunk(content, full=full)
     stream = ReadDataStream(BytesIO(bytes(content)))
     readers = {
         Opcode.HEADER: Header.read, Opcode.FOOTER: Footer.read, Opcode.SCHEMA: Schema.read,
@@ -270,17 +290,19 @@ def _header_at(data, pos: int) -> tuple[int, int] | None:
     return opcode, length
 
 
-def _resync(data, start: int) -> int:
+def _resync(data, start: int, messages: bool = False) -> int:
     """The first offset >= ``start`` where a valid record starts (``len(data)`` if none).
 
     A chunk whose CRC matches counts at once. Any other record (or a chunk without a CRC) only
     if it parses and is followed by two more plausible record headers, or by the closing magic
-    or the end of the file: random bytes almost never pass that.
+    or the end of the file: random bytes almost never pass that. Message records count only
+    with ``messages`` (a file without chunks): in a chunked file they are the inside of a lost
+    chunk, whose bytes no CRC vouches for.
     """
     n = len(data)
     view = memoryview(data)
     for pos in range(start, n - RECORD_HEADER_BYTES + 1):
-        if data[pos] not in _OPCODES:
+        if data[pos] not in _OPCODES or (data[pos] == Opcode.MESSAGE and not messages):
             continue
         found = _header_at(data, pos)
         if found is None:
@@ -384,7 +406,7 @@ def _scan(path: Path, data: bytes) -> FileScan:  # noqa: C901 - one pass over th
     while pos < n and footer_at is None:
         found = _header_at(data, pos)
         if found is None:
-            nxt = _resync(data, pos + 1)
+            nxt = _resync(data, pos + 1, messages=chunks == 0 and data[pos] != Opcode.CHUNK)
             is_chunk = data[pos] == Opcode.CHUNK
             if nxt == n and data[pos] in _OPCODES:
                 what = f"truncated {_OPCODE_NAMES[data[pos]]} record (the file ends inside it)"
@@ -404,7 +426,8 @@ def _scan(path: Path, data: bytes) -> FileScan:  # noqa: C901 - one pass over th
         except _BadRecord as exc:
             is_chunk = opcode == Opcode.CHUNK
             # A chunk whose length leads to another record lost only its own bytes.
-            nxt = end if is_chunk and _chain_follows(data, end, 1) else _resync(data, pos + 1)
+            nxt = end if is_chunk and _chain_follows(data, end, 1) else _resync(
+                data, pos + 1, messages=chunks == 0 and not is_chunk)
             damages.add(pos, nxt, f"{'chunk' if is_chunk else _OPCODE_NAMES[opcode] + ' record'}: "
                         f"{exc}", chunk=is_chunk, span=_time_span(content) if is_chunk else None)
             pos = nxt
@@ -419,8 +442,8 @@ def _scan(path: Path, data: bytes) -> FileScan:  # noqa: C901 - one pass over th
             scan.compression = chunk.compression
             scan.message_records.append(pos)
             for item in inner:
-                if isinstance(item, Message):
-                    counts[item.channel_id] = counts.get(item.channel_id, 0) + 1
+                if isinstance(item, tuple):  # (channel id, None): a message, counted
+                    counts[item[0]] = counts.get(item[0], 0) + 1
                 elif isinstance(item, Channel):
                     scan.channels.setdefault(item.id, item)
                 elif isinstance(item, Schema):
@@ -513,7 +536,8 @@ def _records_at(path: Path, offsets: list[int]) -> Iterator[object]:
     view = memoryview(data)
     for pos in offsets:
         opcode, length = _header_at(data, pos)  # type: ignore[misc] - scanned before
-        yield opcode, _parse(opcode, view[pos + RECORD_HEADER_BYTES:pos + RECORD_HEADER_BYTES + length])
+        yield opcode, _parse(opcode, view[pos + RECORD_HEADER_BYTES:pos + RECORD_HEADER_BYTES + length],
+                             full=True)
 
 
 def iter_messages(path: Path, scan: FileScan) -> Iterator[Message]:
