@@ -6,12 +6,17 @@
 Each run starts ``python -m ehs_ros.nodes.recorder`` in its own process (own ROS domain,
 localhost discovery, recording /ehs/plant/joint_state only), waits until both ends are matched
 (our publisher sees the subscription and the recorder lists the topic in metadata.yaml),
-publishes N samples back to back (position[0] = sequence number, frame_id = a per-run marker),
-waits until the recorder has drained, stops it with SIGINT and reads the bag back. Reported:
+publishes N samples back to back (position[0] = sequence number, frame_id = a per-run marker,
+stamp = sequence number x 1 ms, with a latched lockstep plant settings message so the
+recorder's completeness accounting and watermark run as in a lockstep loop), waits until the
+recorder has drained, stops it with SIGINT and reads the bag back. Reported:
 
 * written msg/s: our messages in the bag / span of their receive times (log_time);
 * lost: N minus the distinct sequence numbers in the bag;
-* published msg/s, for reference (the recorder cannot write faster than this).
+* published msg/s, for reference (the recorder cannot write faster than this);
+* the watermark of the recorder's last recorder_progress message (through_ns, which must be
+  the last sample's stamp when nothing was lost) and the load average of the machine
+  (os.getloadavg) at the end of each configuration.
 
 Two configurations (``--config contract|deep|both``):
 
@@ -46,6 +51,9 @@ from ehs_ros import topics  # noqa: E402
 from ehs_ros.bag import BagFormatError, read_metadata  # noqa: E402
 
 JS_TOPIC = topics.topic_name("joint_state")
+PLANT_SETTINGS = topics.topic_name("plant_settings")
+PROGRESS = topics.topic_name("recorder_progress")
+TAU_NS = 1_000_000
 CONFIGS = ("contract", "deep")
 
 
@@ -57,6 +65,7 @@ class RunResult:
     foreign: int
     publish_rate: float
     write_rate: float
+    through_ns: int | None = None
 
 
 def _metadata_topics_and_count(bag_dir: Path) -> tuple[set[str], int]:
@@ -77,8 +86,11 @@ def _wait(condition: Callable[[], bool], timeout_s: float, what: str) -> None:
 
 
 def run_once(messages: int, config: str, executor: str, rate: float, workdir: Path) -> RunResult:
+    import json
+
     import rclpy
     from sensor_msgs.msg import JointState
+    from std_msgs.msg import String
 
     domain = random.randint(1, 100)
     marker = f"bench-{os.getpid()}-{time.monotonic_ns()}"  # our samples, not a stranger's
@@ -87,7 +99,7 @@ def run_once(messages: int, config: str, executor: str, rate: float, workdir: Pa
                PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
     bag_dir = workdir / f"bench_{config}_{time.monotonic_ns()}"
     args = [sys.executable, "-m", "ehs_ros.nodes.recorder", "--ros-args",
-            "-p", f"output_dir:={bag_dir}", "-p", f"topics:=['{JS_TOPIC}']",
+            "-p", f"output_dir:={bag_dir}", "-p", f"topics:=['{JS_TOPIC}', '{PLANT_SETTINGS}']",
             "-p", f"executor:={executor}"]
     if deep:
         args += ["-p", f"queue_depth:={messages}"]
@@ -102,14 +114,23 @@ def run_once(messages: int, config: str, executor: str, rate: float, workdir: Pa
         if deep:
             qos.depth = messages
         pub = node.create_publisher(JointState, JS_TOPIC, qos)
+        settings = node.create_publisher(String, PLANT_SETTINGS, topics.topic_qos("plant_settings"))
+        settings.publish(String(data=json.dumps({"mode": "lockstep", "tau_s": TAU_NS * 1e-9})))
+        progress = []
+        node.create_subscription(String, PROGRESS, lambda m: progress.append(m.data),
+                                 topics.topic_qos("recorder_progress"))
+        executor = rclpy.executors.SingleThreadedExecutor(context=context)
+        executor.add_node(node)
         _wait(lambda: pub.get_subscription_count() >= 1, 60, "the recorder to subscribe")
         _wait(lambda: JS_TOPIC in _metadata_topics_and_count(bag_dir)[0], 60,
               "the recorder to match this publisher")
         msg = JointState(name=["cylinder"], position=[0.0], velocity=[0.0], effort=[0.0])
         msg.header.frame_id = marker
         start = time.perf_counter()
+        stamp = msg.header.stamp
         for seq in range(messages):
             msg.position[0] = float(seq)
+            stamp.sec, stamp.nanosec = divmod(seq * TAU_NS, 1_000_000_000)
             pub.publish(msg)
             if rate and seq % 50 == 49:
                 ahead = (seq + 1) / rate - (time.perf_counter() - start)
@@ -123,9 +144,13 @@ def run_once(messages: int, config: str, executor: str, rate: float, workdir: Pa
             count = _metadata_topics_and_count(bag_dir)[1]
             if count != last:
                 last, last_change = count, time.monotonic()
-            return count >= messages or time.monotonic() - last_change > 2.0
+            executor.spin_once(timeout_sec=0.0)
+            return count >= messages + 1 or time.monotonic() - last_change > 2.0
 
         _wait(drained, 300, "the recorder to drain")
+        spun = time.monotonic() + 0.5
+        while time.monotonic() < spun:
+            executor.spin_once(timeout_sec=0.05)
         recorder.send_signal(signal.SIGINT)
         if recorder.wait(timeout=60) != 0:
             raise RuntimeError(f"recorder exited with {recorder.returncode}")
@@ -135,7 +160,9 @@ def run_once(messages: int, config: str, executor: str, rate: float, workdir: Pa
             recorder.wait()
         node.destroy_node()
         rclpy.try_shutdown(context=context)
-    return _read_back(bag_dir, marker, messages, messages / publish_s)
+    result = _read_back(bag_dir, marker, messages, messages / publish_s)
+    last = json.loads(progress[-1]) if progress else {}
+    return RunResult(**{**result.__dict__, "through_ns": last.get("through_ns")})
 
 
 def _read_back(bag_dir: Path, marker: str, messages: int, publish_rate: float) -> RunResult:
@@ -148,7 +175,7 @@ def _read_back(bag_dir: Path, marker: str, messages: int, publish_rate: float) -
     foreign = 0
     for info in read_metadata(bag_dir).files:
         with (bag_dir / info.path).open("rb") as stream:
-            for _schema, _channel, message in make_reader(stream).iter_messages():
+            for _schema, _channel, message in make_reader(stream).iter_messages(topics=[JS_TOPIC]):
                 sample = deserialize_message(message.data, JointState)
                 if sample.header.frame_id != marker:  # another process shares the domain
                     foreign += 1
@@ -180,13 +207,15 @@ def main(argv: list[str] | None = None) -> int:
                 extra = f" (ignored {result.foreign} of another process)" if result.foreign else ""
                 print(f"{config} run {run + 1}: published {result.published} at "
                       f"{result.publish_rate:,.0f} msg/s; written {result.written} at "
-                      f"{result.write_rate:,.0f} msg/s; lost {result.lost}{extra}", flush=True)
+                      f"{result.write_rate:,.0f} msg/s; lost {result.lost}; watermark "
+                      f"{'ok' if result.through_ns == (args.messages - 1) * TAU_NS else result.through_ns}{extra}", flush=True)
             summary.append(
                 f"{config}: median over {len(results)} runs ({args.executor} executor, "
                 f"{args.messages} messages): written "
                 f"{statistics.median(r.write_rate for r in results):,.0f} msg/s, lost "
                 f"{statistics.median(r.lost for r in results):g}, published "
-                f"{statistics.median(r.publish_rate for r in results):,.0f} msg/s")
+                f"{statistics.median(r.publish_rate for r in results):,.0f} msg/s; load average "
+                f"{' '.join(f'{x:.2f}' for x in os.getloadavg())} (1/5/15 min)")
     print("\n".join(summary))
     return 0
 
