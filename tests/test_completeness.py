@@ -322,3 +322,16 @@ def test_diagnostics_without_t_s_or_truncated_gives_none() -> None:
     assert diagnostics_stamp_ns(b"") is None
     assert diagnostics_stamp_ns(b"\x01\x02" + data[2:]) is None
     assert diagnostics_stamp_ns(_diagnostics_cdr(math.nan)) is None
+
+
+def test_a_deficit_on_a_status_topic_is_a_warning_only() -> None:
+    t = lockstep_tracker()
+    feed(t, range(5))
+    for _ in range(2):
+        t.add(N["plant_settings"])
+    status(t, "/plant", {**{k: 5 for k in PLANT}, "plant_settings": 3})
+    status(t, "/controller", {k: 5 for k in CONTROLLER})
+    r = t.report()
+    assert r["complete"] is True
+    assert r["topics"][N["plant_settings"]] == {"published": 3, "written": 2}
+    assert any(N["plant_settings"] in w for w in r["warnings"])

@@ -580,3 +580,46 @@ def test_a_bag_without_a_completeness_record_reads_as_unknown(tmp_path: Path) ->
     run = read_run(tmp_path / "old")
     assert run.complete is None and run.completeness is None
     assert run.completeness_summary().startswith("unknown")
+
+
+def test_the_recorder_drains_after_sigint_until_the_final_statuses(tmp_path: Path,
+                                                                   publisher: Publisher) -> None:
+    """Messages published after the recorder's SIGINT, before the final statuses, are kept:
+    it closes the bag only once both statuses are final (and nothing arrives for a moment)."""
+    tau = 1_000_000
+    loop = LoopPublishers(publisher)
+    bag_dir = tmp_path / "drain"
+    with recorder_process(tmp_path, f"output_dir:={bag_dir}", "drain_timeout_s:=60") as proc:
+        loop.publish_settings(CONTROLLER_JSON, {"mode": "lockstep", "tau_s": 1e-3})
+        loop.wait_progress(lambda p: p["ready"], "ready", proc)
+        loop.spin_for(0.3)
+        for k in range(100):
+            loop.publish_sample(k, tau)
+        loop.wait_progress(lambda p: p["through_ns"] == 99 * tau, "through_ns = 99 ms", proc)
+        proc.send_signal(signal.SIGINT)
+        for k in range(100, 400):          # the tail, after the stop request
+            loop.publish_sample(k, tau)
+            if k % 50 == 0:
+                time.sleep(0.2)
+        assert proc.poll() is None, "the recorder closed before the final statuses"
+        loop.publish_statuses()
+        code = proc.wait(timeout=EXIT_TIMEOUT_S)
+    assert code == 0, log_of(tmp_path)
+    record = json.loads(read_metadata(bag_dir).custom_data["ehs_ros.completeness"])
+    assert record["complete"] is True, record["problems"]
+    assert record["topics"][JS_TOPIC]["written"] == 400
+    assert record["through_ns"] == 399 * tau
+
+
+def test_without_final_statuses_the_drain_is_bounded(tmp_path: Path, publisher: Publisher) -> None:
+    loop = LoopPublishers(publisher)
+    bag_dir = tmp_path / "bounded"
+    with recorder_process(tmp_path, f"output_dir:={bag_dir}", "drain_timeout_s:=1.0") as proc:
+        loop.publish_settings(CONTROLLER_JSON, {"mode": "lockstep", "tau_s": 1e-3})
+        loop.wait_progress(lambda p: p["ready"], "ready", proc)
+        loop.pubs["plant_status"].publish(loop.string(data=json.dumps(
+            {"node": "/plant", "published": {JS_TOPIC: 0}, "final": False})))
+        loop.spin_for(0.5)
+        stop(proc, signal.SIGINT, tmp_path)      # ends within EXIT_TIMEOUT_S despite no final status
+    assert "stopped before draining" in log_of(tmp_path)
+    assert json.loads(read_metadata(bag_dir).custom_data["ehs_ros.completeness"])["complete"] is False

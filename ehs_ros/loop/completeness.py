@@ -30,7 +30,9 @@ What is exact and what is approximate:
 - A status without ``identity`` is told apart from a restarted instance of the same node by
   its counts: a count that goes down starts a new instance (the old counts are kept).
 
-The bag is ``complete`` when ``problems`` is empty.
+The bag is ``complete`` when ``problems`` is empty. Only the per-step topics decide it; a
+count deficit on another topic (a status or settings message published before the recorder
+joined: latched topics keep the last one only) is a warning.
 """
 
 from __future__ import annotations
@@ -368,7 +370,8 @@ class CompletenessTracker:
                     series, published.get(name), problems, warnings, end_k,
                     planned is not None and end_k == planned - 1, first_valve))
             elif name in published and written < published[name]:
-                problems.append(f"{name}: {published[name] - written} of {published[name]} "
+                # latched or event topics (status, settings): a late joiner gets the last one only
+                warnings.append(f"{name}: {published[name] - written} of {published[name]} "
                                 "published messages not in the bag")
             topics[name] = entry
         return {
