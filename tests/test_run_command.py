@@ -280,3 +280,33 @@ def test_the_domain_lock_is_exclusive_and_released() -> None:
     again = DomainLock.acquire(domain)
     assert again is not None
     again.release()
+
+
+def _plant_paces_on_the_recorder() -> bool:
+    return "recorder_window" in (ROOT / "ehs_ros" / "nodes" / "plant.py").read_text()
+
+
+@pytest.mark.skipif(not _plant_paces_on_the_recorder(),
+                    reason="the plant has no recorder_window parameter (recorder pacing) yet")
+def test_a_lockstep_run_under_cpu_load_records_every_sample(tmp_path: Path) -> None:
+    """A busy process on every core for the whole run: the bag still holds every sample of
+    every per-step topic (the plant paces on the recorder's watermark)."""
+    duration = 5.0
+    samples = int(round(duration / 1e-3)) + 1
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 2)]
+    try:
+        done = subprocess.run(_run_command(tmp_path, "--duration", str(duration), "--no-figure"), env=_env(),
+                              capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    finally:
+        for hog in hogs:
+            hog.kill()
+            hog.wait()
+    assert done.returncode == 0, done.stdout + done.stderr
+    run = read_run(tmp_path / "bag")
+    assert run.complete is True, run.completeness
+    for name, entry in run.completeness["topics"].items():
+        if "missing" in entry:                                   # the per-step topics
+            assert entry["missing"] == 0 and entry["written"] == entry["published"] >= samples, (name, entry)
+    assert np.unique(run.joint_state["stamp_s"]).size == samples
+    assert np.unique(run.valve_voltage["stamp_s"]).size == samples
+    assert np.unique(run.diagnostics["t_s"]).size == samples
