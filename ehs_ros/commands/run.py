@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import ConfigError
+from ..errors import RunError
 from ..laws import get_law, law_names
 from ..nodes._harness import node_command, node_environment, random_domain_id
 from ..reproduction import load_scenarios, select_scenarios
@@ -354,12 +355,12 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
             if ready is not None and not node.wait_for_log(ready, STARTUP_TIMEOUT_S, lambda: interrupted):
                 if interrupted:
                     break
-                raise ConfigError(f"{name} did not start within {STARTUP_TIMEOUT_S:g} s:\n{node.tail()}")
+                raise RunError(f"{name} did not start within {STARTUP_TIMEOUT_S:g} s:\n{node.tail()}")
             if name == "controller" and not _recorder_matched(nodes["recorder"], CONTROLLER_TOPICS,
                                                               lambda: interrupted):
                 if interrupted:
                     break
-                raise ConfigError(f"the recorder did not match the controller's topics within "
+                raise RunError(f"the recorder did not match the controller's topics within "
                                   f"{STARTUP_TIMEOUT_S:g} s:\n{nodes['recorder'].tail()}")
         plant = nodes.get("plant")
         while not interrupted and plant is not None and plant.running():
@@ -386,7 +387,7 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
     if problems:
         for node in nodes.values():
             print(f"--- {node.name} log ({node.log_path}):\n{node.tail()}", file=sys.stderr)
-        raise ConfigError("; ".join(problems))
+        raise RunError("; ".join(problems))
 
     from ..runs import RunReadError, read_run, run_figure
 
