@@ -13,6 +13,7 @@ from typing import Any
 
 from .. import reproduction as rp
 from ..config import ConfigError
+from ..laws import get_law
 from ..metrics import DEFAULT_CONVERGENCE_TOLERANCE_M
 from .. import preflight
 from ..model import PlantParameters
@@ -45,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "every sample")
     parser.add_argument("--max-substep", type=float, default=rp.DEFAULT_MAX_SUBSTEP_S,
                         help=f"largest RK4 substep of the plant [s] (default {rp.DEFAULT_MAX_SUBSTEP_S:g})")
+    parser.add_argument("--params-file", type=Path, default=None,
+                        help="gains from a controller params YAML (e.g. the output of ehs-ros tune) over "
+                             "msgs_config/controllers.yaml")
     parser.add_argument("--plant", default="plant_table1.yaml",
                         help="plant parameter YAML (path or name in msgs_config/; default plant_table1.yaml)")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -90,6 +94,11 @@ def run(args: argparse.Namespace) -> int:
                          f"{n_sub} RK4 substep(s) per period", largest_run_samples=max(steps))
     plant = PlantParameters.from_yaml(args.plant)
     gains = rp.load_law_gains(laws)
+    if args.params_file is not None:
+        from ..laws import gains_from_params_file
+        for law, values in gains_from_params_file(args.params_file)[1].items():
+            if law in gains:
+                gains[law] = get_law(law).resolve({**gains[law], **values})
     paper = rp.load_paper_results()
     preflight.output_dir(args.out, "--out")
     preflight.output_file(args.out / "table.md", "--out")

@@ -62,6 +62,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="lockstep: deterministic, the plant waits for each command; realtime: wall clock")
     p.add_argument("--rate", type=float, default=1000.0, help="control rate [Hz] (tau = 1/rate)")
     p.add_argument("--derivative-source", default="ideal", choices=SOURCES, help="where e_dot, e_ddot come from")
+    p.add_argument("--params-file", type=Path, default=None,
+                   help="the law's gains from a controller params YAML (e.g. the output of ehs-ros tune)")
     p.add_argument("--out", type=Path, default=None, help="bag directory (default bags/run-<law>-<time>)")
     p.add_argument("--json", type=Path, default=None, help="also write the metrics as JSON here")
     p.add_argument("--tolerance", type=float, default=1e-4, help="convergence tolerance on |e| [m]")
@@ -323,6 +325,12 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
         "reference.amplitude_m": ref.amplitude_m, "reference.frequency_rad_per_s": ref.frequency_rad_per_s,
         "reference.offset_m": ref.offset_m, "activation_delay_s": scenario.activation_delay_s,
     }
+    if args.params_file is not None:
+        from ..laws import gains_from_params_file
+        file_gains = gains_from_params_file(args.params_file)[1]
+        if args.law not in file_gains:
+            raise ConfigError(f"--params-file {args.params_file}: holds no gains of {args.law}")
+        controller_params.update({f"{args.law}.{k}": float(v) for k, v in file_gains[args.law].items()})
     # recorder_window: the lockstep plant paces on the recorder's watermark
     # (docs/loop_protocol.md); a plant without the parameter ignores it.
     plant_params = {**common, "duration_s": float(duration), "wait_for_subscribers": 2, "exit_when_done": True,

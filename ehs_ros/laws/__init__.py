@@ -118,4 +118,39 @@ def get_law(name: str) -> LawSpec:
         raise ConfigError(f"unknown law {name!r}; known laws: {', '.join(law_names())}") from None
 
 
+def gains_from_params_file(path: str | Any, node: str = "controller") -> tuple[str | None, dict[str, dict[str, float]]]:
+    """(law, {law: gains}) from a ROS 2 parameters file of the controller node
+    (``controller: ros__parameters: {law: ..., <law>: {<gain>: value}}``, nested or dotted
+    ``<law>.<gain>`` keys), the format of msgs_config/controller.params.yaml and of
+    ``ehs-ros tune``'s output. Only the gains given are returned (each checked by its law)."""
+    from ..config import load_mapping
+
+    data = load_mapping(path)
+    try:
+        params = data[node]["ros__parameters"]
+    except (KeyError, TypeError):
+        raise ConfigError(f"{path}: not a ROS 2 parameters file of the {node} node "
+                          f"(expected {node}: ros__parameters: ...)") from None
+    if not isinstance(params, dict):
+        raise ConfigError(f"{path}: {node}.ros__parameters must be a mapping")
+    flat: dict[str, Any] = {}
+    for key, value in params.items():
+        if isinstance(value, dict):
+            for sub, v in value.items():
+                flat[f"{key}.{sub}"] = v
+        else:
+            flat[str(key)] = value
+    gains: dict[str, dict[str, float]] = {}
+    for key, value in flat.items():
+        prefix, _, gain = key.partition(".")
+        if prefix in _REGISTRY and gain:
+            gains.setdefault(prefix, {})[gain] = value
+    for law, values in gains.items():
+        gains[law] = {k: v for k, v in _REGISTRY[law].resolve(values).items() if k in values}
+    law = flat.get("law")
+    if law is not None:
+        get_law(str(law))
+    return (None if law is None else str(law)), gains
+
+
 _load_all()

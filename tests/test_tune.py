@@ -1,0 +1,93 @@
+"""``ehs-ros tune``: the criterion improves over the starting gains, the valve limit holds, and
+the gains file works for reproduce and for the controller node's parameters.
+
+Short problem: scenario 1, 0.3 s at tau = 1e-4 s (3,000 steps a run), 3 generations.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import yaml
+
+from ehs_ros import cli
+from ehs_ros.campaign.engine import Engine, ResultCache
+from ehs_ros.campaign.tune import TuneProblem, gains_of, params_yaml, tune, variables, vector_of
+from ehs_ros.config import ConfigError
+from ehs_ros.laws import gains_from_params_file, get_law
+
+
+@pytest.fixture(scope="module")
+def engine():
+    with Engine(workers=2, batch=1) as e:
+        yield e
+
+
+@pytest.mark.parametrize("law", ["levant", "optimal_reaching"])
+def test_tune_improves_the_criterion_and_respects_the_valve_limit(law, engine, tmp_path):
+    problem = TuneProblem(law=law, scenario_id="1", duration_s=0.3, tau_s=1e-4, valve_limit_V=80.0,
+                          start_gains={"alpha": 80.0})
+    result = tune(problem, engine, ResultCache(tmp_path / "cache"), maxiter=3, popsize=3, seed=1)
+    assert result.best.criterion_m < result.start.criterion_m
+    assert result.best.criterion_m == pytest.approx(
+        result.best.outcome["mean_abs_error_m"] + problem.weight * result.best.outcome["u_total_variation_per_s"],
+        rel=1e-12)
+    assert result.best.gains["alpha"] <= 80.0
+    assert result.best.outcome["max_abs_u_V"] <= 80.0
+    assert result.evaluations > 10
+    # the same tuning again is served from the cache and gives the same gains
+    again = tune(problem, engine, ResultCache(tmp_path / "cache"), maxiter=3, popsize=3, seed=1)
+    assert again.best.gains == result.best.gains
+
+    text = params_yaml(result, "ehs-ros tune test")
+    path = tmp_path / "gains.yaml"
+    path.write_text(text)
+    assert yaml.safe_load(text)["controller"]["ros__parameters"]["law"] == law
+    file_law, gains = gains_from_params_file(path)
+    assert file_law == law and gains[law] == result.best.gains
+
+    # the controller node's parameters: its defaults overlaid with the file give the tuned settings
+    from ehs_ros.nodes.controller import default_gains, gain_parameter, settings_from_parameters
+    values = {gain_parameter(lw, k): v for lw, g in default_gains().items() for k, v in g.items()}
+    values.update({"law": "optimal_reaching", "reference.amplitude_m": 0.05,
+                   "reference.frequency_rad_per_s": 0.6283185307179586, "reference.offset_m": 0.0,
+                   "activation_delay_s": 0.0, "derivative_source": "ideal", "u_max_V": None,
+                   "differentiator_lipschitz_m_per_s3": 330000.0})
+    params = yaml.safe_load(text)["controller"]["ros__parameters"]
+    for key, value in params.items():
+        if isinstance(value, dict):
+            values.update({f"{key}.{k}": v for k, v in value.items()})
+        else:
+            assert key in values, key
+            values[key] = value
+    settings = settings_from_parameters(values, 1e-4)
+    assert settings.law == law and dict(settings.gains) == result.best.gains
+    assert settings.output_limit() <= 80.0
+
+    # reproduce with the file reproduces the tuned run's mean |e| bit for bit
+    out = tmp_path / "rp"
+    assert cli.main(["reproduce", "--scenario", "1", "--laws", law, "--duration", "0.3", "--tau", "1e-4",
+                     "--params-file", str(path), "--no-figures", "--no-progress", "--out", str(out)]) == 0
+    data = json.loads((out / "reproduce.json").read_text())
+    assert data["scenario"]["1"][law]["mean_abs_error_m"] == result.best.outcome["mean_abs_error_m"]
+
+
+@pytest.mark.parametrize("law", ["levant", "quasi_continuous", "optimal_reaching"])
+def test_search_vector_round_trips_the_gains_and_stays_valid(law):
+    bounds = variables(law, 100.0)
+    start = get_law(law).resolve({})
+    x = vector_of(law, start, bounds)
+    assert gains_of(law, x, start) == pytest.approx(start, rel=1e-12)
+    for corner in ([v.low for v in bounds], [v.high for v in bounds]):
+        g = gains_of(law, corner, start)          # resolve() would raise on an invalid gain set
+        assert g["alpha"] <= 100.0 + 1e-9
+
+
+def test_bad_tune_arguments_are_refused(capsys):
+    assert cli.main(["tune", "pid", "--scenario", "1"]) == 2
+    assert "pid" in capsys.readouterr().err
+    assert cli.main(["tune", "levant", "--scenario", "7"]) == 2
+    assert "scenario" in capsys.readouterr().err
+    with pytest.raises(ConfigError, match="valve limit"):
+        TuneProblem(law="levant", scenario_id="1", duration_s=0.3, tau_s=1e-4, valve_limit_V=50.0)
