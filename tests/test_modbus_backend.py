@@ -247,3 +247,57 @@ def test_close_leaves_the_valve_neutral_and_disabled(bench):
     b.close()
     status = bench.status()
     assert status["command_V"] == 0.0 and status["enabled"] is False and b.lifecycle_state == "finalized"
+
+
+def test_a_killed_bench_is_reconnected_with_back_off_once_it_is_back():
+    """SIGKILL of the bench process: neutral requested, reconnect attempts back off up to
+    reconnect_max_s, and a new bench on the same port is picked up with the valve neutral."""
+    import signal as _signal
+
+    from ehs_ros.virtual_bench import spawn
+
+    proc, ready = spawn()
+    port = ready["port"]
+    b = _backend(port, reconnect_min_s=0.01, reconnect_max_s=0.08)
+    try:
+        b.configure()
+        b.activate()
+        b.apply(0, 15.0)
+        proc.send_signal(_signal.SIGKILL)
+        proc.wait(30)
+        _until(lambda: b.status()["connection_losses"] == 1, what="the loss")
+        _until(lambda: b.status()["reconnect_wait_s"] == 0.08, what="the back-off at its maximum")
+        assert math.isnan(_sample(b)[M_P1])
+        assert b.lifecycle_state == ACTIVE and not b.status()["connected"]
+        assert "refused" in b.status()["last_error"] or "reset" in b.status()["last_error"].lower()
+        proc, ready = spawn(["--port", str(port)])
+        _until(lambda: b.status()["connected"], what="the reconnect to the new bench")
+        assert b.status()["connects"] == 2 and b.status()["reconnect_wait_s"] == 0.0
+        with VirtualBenchClient(ready["control_port"]) as control:
+            _until(lambda: control.status()["enabled"] and control.status()["writes"] > 0, what="writes")
+            assert control.status()["command_V"] == 0.0    # neutral after the reconnect
+    finally:
+        b.close()
+        proc.kill()
+        proc.wait(30)
+
+
+class VirtualBenchClient:
+    """The JSON-lines control port of a bench in another process."""
+
+    def __init__(self, port: int) -> None:
+        self.sock = socket.create_connection(("127.0.0.1", port), timeout=30)
+        self.stream = self.sock.makefile("rw")
+
+    def status(self) -> dict:
+        import json
+        self.stream.write('{"status": true}\n')
+        self.stream.flush()
+        return json.loads(self.stream.readline())["status"]
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.stream.close()
+        self.sock.close()

@@ -124,6 +124,7 @@ class ModbusBackend(PlantBackend):
         self.clamped_commands = 0
         self.invalid_readings = 0
         self.last_error: str | None = None
+        self.reconnect_wait_s = 0.0        # the current reconnect back-off (0 while connected)
         self.last_status_word: int | None = None
         self._v_est = 0.0
         self._last_write_ns = 0
@@ -224,7 +225,8 @@ class ModbusBackend(PlantBackend):
         age = None if latest is None else (time.monotonic_ns() - latest.t_mono_ns) * 1e-9
         return {"backend": self.name, "state": self._lifecycle, "connection": self._connection,
                 "connected": self._connection == CONNECTED, "connection_losses": self.connection_losses,
-                "connects": self.connects, "readings": self.readings, "writes": self.writes,
+                "connects": self.connects, "reconnect_wait_s": self.reconnect_wait_s, "readings": self.readings,
+                "writes": self.writes,
                 "reading_age_s": age, "last_error": self.last_error, "status_word": self.last_status_word,
                 "bench_ready": self._bit("ready"), "bench_fault": self._bit("fault"),
                 "bench_watchdog": self._bit("watchdog"), "clamped_commands": self.clamped_commands,
@@ -281,6 +283,7 @@ class ModbusBackend(PlantBackend):
                     self._connect()
                 except Exception as exc:  # noqa: BLE001
                     self.last_error = f"{type(exc).__name__}: {exc}"
+                    self.reconnect_wait_s = backoff
                     self._stop.wait(backoff)
                     backoff = min(2 * backoff, s["reconnect_max_s"])
                     continue
@@ -299,6 +302,7 @@ class ModbusBackend(PlantBackend):
                 failed_to_connect = self._connection != CONNECTED
                 self._drop(exc)
                 if failed_to_connect:                   # accepted, then nothing: back off as for a refusal
+                    self.reconnect_wait_s = backoff
                     self._stop.wait(backoff)
                     backoff = min(2 * backoff, s["reconnect_max_s"])
                 continue
@@ -307,6 +311,7 @@ class ModbusBackend(PlantBackend):
                     self._connection = CONNECTED
                 self.connects += 1
                 backoff = s["reconnect_min_s"]
+                self.reconnect_wait_s = 0.0
             next_ns += period_ns
             now = time.monotonic_ns()
             if next_ns < now - period_ns:               # fell behind (host stall): restart the grid
