@@ -143,11 +143,12 @@ def test_non_yaml_files_are_refused_with_one_line(tmp_path, content, pattern):
     assert "\n" not in str(info.value)
 
 
-@pytest.mark.parametrize("name", ["plant_table1.yaml", "scenarios.yaml", "controllers.yaml",
-                                  "paper_results.yaml", "topics.yaml", "plant.params.yaml",
-                                  "controller.params.yaml"])
-def test_every_shipped_config_file_loads_without_duplicate_keys(name):
-    assert load_mapping(name)
+def test_every_shipped_config_file_loads_without_duplicate_keys():
+    from ehs_ros.config import config_dir
+    names = sorted(p.name for p in config_dir().glob("*.yaml"))
+    assert "plant_table1.yaml" in names and "scenarios.yaml" in names
+    for name in names:
+        assert load_mapping(name), name
 
 
 # ============================================================================ laws

@@ -446,3 +446,31 @@ def test_a_chunk_cut_short_counts_none_of_its_messages(tmp_path: Path) -> None:
     (damage,) = cut.damage
     assert damage.what.startswith("truncated chunk") and damage.start == off3
     assert damage.messages_lost is None and damage.log_time_span_ns is not None
+
+
+def test_an_interrupted_repair_changes_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Ctrl-C while the second file is rewritten: the first one's new copy is removed too."""
+    bag = tmp_path / "two"
+    write_bag(tmp_path / "a", n=100)
+    write_bag(tmp_path / "b", n=100)
+    bag.mkdir()
+    for index, src in enumerate(("a", "b")):
+        data = (tmp_path / src / f"{src}_0.mcap").read_bytes()
+        (bag / f"two_{index}.mcap").write_bytes(data[:-50])
+    before = digest(bag)
+    real_rewrite = repair_module._rewrite
+    calls = []
+
+    def interrupted(source, scan, target):
+        calls.append(source.name)
+        if len(calls) == 2:
+            target.write_bytes(b"partial")
+            raise KeyboardInterrupt
+        return real_rewrite(source, scan, target)
+
+    monkeypatch.setattr(repair_module, "_rewrite", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        repair_bag(bag)
+    assert calls == ["two_0.mcap", "two_1.mcap"]
+    assert digest(bag) == before
+    _no_leftovers(bag)

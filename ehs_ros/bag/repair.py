@@ -387,11 +387,10 @@ def repair_bag(bag_dir: str | Path, *, output_dir: str | Path | None = None,
     for scan, tmp, final in plan:
         h = scan.health
         damaged_copy = None
-        if in_place and not h.intact:
-            if keep_damaged:
-                damaged_copy = _free_name(final.with_name(final.name + DAMAGED_SUFFIX))
-                os.replace(final, damaged_copy)
-        os.replace(tmp, final)
+        if in_place and not h.intact and keep_damaged:
+            damaged_copy = _free_name(final.with_name(final.name + DAMAGED_SUFFIX))
+            _keep_original(final, damaged_copy)
+        os.replace(tmp, final)  # atomic: the bag never lacks the file
         if h.intact:
             continue
         lost_by_topic: dict[str, int] = {}
@@ -412,6 +411,15 @@ def repair_bag(bag_dir: str | Path, *, output_dir: str | Path | None = None,
     ordered = tuple(by_name.get(s.health.path.name) or FileReport(
         target / s.health.path.name, True, s.health.messages) for s in scans)
     return RepairReport(bag_dir, ordered, metadata, out_dir, tuple(meta_problems), changed=True)
+
+
+def _keep_original(path: Path, backup: Path) -> None:
+    """Make ``backup`` name the original ``path`` without a moment where ``path`` is missing:
+    a hard link (no space needed), else (a file system without links) a rename."""
+    try:
+        os.link(path, backup)
+    except OSError:
+        os.replace(path, backup)
 
 
 def _count_of(infos: list[FileInformation], name: str) -> int:
