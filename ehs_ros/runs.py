@@ -141,7 +141,7 @@ def read_run(bag_dir: str | Path) -> RecordedRun:
     if not bag_dir.is_dir():
         raise RunReadError(f"bag directory {str(bag_dir)!r} does not exist")
     health = verify_bag(bag_dir)  # every chunk CRC-checked: never read a damaged bag as if whole
-    if not health.intact:
+    if health.files and not health.intact:  # (a bag without .mcap files: other storage, below)
         raise RunReadError(f"{health.summary()}; see `ehs-ros repair --check {bag_dir}`, repair "
                            f"it with `ehs-ros repair {bag_dir}`")
     keys = ("diagnostics", "joint_state", "valve_voltage", "controller_settings", "plant_settings")

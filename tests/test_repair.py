@@ -474,3 +474,27 @@ def test_an_interrupted_repair_changes_nothing(tmp_path: Path, monkeypatch: pyte
     assert calls == ["two_0.mcap", "two_1.mcap"]
     assert digest(bag) == before
     _no_leftovers(bag)
+
+
+def test_a_bag_of_another_writer_verifies_intact_and_its_damage_is_found(tmp_path: Path) -> None:
+    """rosbags' own rosbag2 writer (other file names, no metadata records, its own chunking)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    bag = tmp_path / "third_party"
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connection = writer.add_connection(JS_TOPIC, JOINT_STATE, typestore=TS)
+        for seq in range(300):
+            writer.write(connection, T0 + seq, joint_state_cdr(seq))
+    health = verify_bag(bag)
+    assert health.intact and health.messages == 300, health.describe()
+    # rosbags stores no chunk CRC: the description says the content could not be checked.
+    assert health.files[0].chunks_without_crc == health.files[0].chunks >= 1
+    assert "without CRC" in health.describe()
+    (path,) = bag.glob("*.mcap")
+    offset, length = chunk_offsets(path)[0]
+    data = path.read_bytes()
+    compression_length = struct.unpack_from("<I", data, offset + 9 + 28)[0]
+    first_inner_record = offset + 9 + 32 + compression_length + 8
+    flip(path, first_inner_record + 1, 8)  # the length of the chunk's first record
+    damaged = verify_bag(bag)
+    assert not damaged.intact and damaged.files[0].bad_chunks == 1, damaged.describe()

@@ -12,7 +12,9 @@ the messages lost (from the message-index records that follow a chunk, or from t
 statistics) and their log-time span (from the chunk header) where the file still says so.
 
 A file is **intact** only if it has the MCAP magic at both ends, a footer, a summary with
-statistics that agree with what was read, and no unreadable byte. A bag is intact only if
+statistics that agree with what was read, and no unreadable byte. A chunk stored without a CRC
+(``uncompressed_crc`` 0, as some writers do) can only be checked for its structure; such
+chunks are counted in ``FileHealth.chunks_without_crc`` and named in the description. A bag is intact only if
 every file is and metadata.yaml lists exactly these files with their message counts.
 
 :func:`scan_file` returns what :mod:`ehs_ros.bag.repair` needs to rewrite a damaged file: the
@@ -109,6 +111,7 @@ class FileHealth:
     problems: tuple[str, ...] = ()              # every reason the file is not intact
     messages_lost: int | None = 0               # None: some loss the file cannot count
     messages_by_topic: tuple[tuple[str, int], ...] = ()
+    chunks_without_crc: int = 0                 # good chunks whose content no CRC vouches for
 
     @property
     def intact(self) -> bool:
@@ -119,8 +122,11 @@ class FileHealth:
         return sum(1 for d in self.damage if d.what.startswith("chunk"))
 
     def describe(self) -> str:
+        unchecked = (f" ({self.chunks_without_crc} of them without CRC: the writer stored none, "
+                     "only their structure was checked)") if self.chunks_without_crc else ""
         if self.intact:
-            return f"{self.path.name}: intact, {self.messages} messages in {self.chunks} chunks"
+            return (f"{self.path.name}: intact, {self.messages} messages in {self.chunks} "
+                    f"chunks{unchecked}")
         lost = "unknown" if self.messages_lost is None else str(self.messages_lost)
         lines = [f"{self.path.name}: {self.status.upper()} ({self.size_bytes} bytes): "
                  f"{self.messages} messages readable in {self.chunks} good chunks, "
@@ -390,7 +396,7 @@ def _scan(path: Path, data: bytes) -> FileScan:  # noqa: C901 - one pass over th
     problems: list[str] = []
     damages = _Damages()
     counts: dict[int, int] = {}
-    chunks = 0
+    chunks = without_crc = 0
     statistics: Statistics | None = None
     footer_at: int | None = None
     data_end_at: int | None = None
@@ -439,6 +445,7 @@ def _scan(path: Path, data: bytes) -> FileScan:  # noqa: C901 - one pass over th
         if opcode == Opcode.CHUNK:
             chunk, inner = record
             chunks += 1
+            without_crc += chunk.uncompressed_crc == 0
             scan.compression = chunk.compression
             scan.message_records.append(pos)
             for item in inner:
@@ -526,7 +533,7 @@ def _scan(path: Path, data: bytes) -> FileScan:  # noqa: C901 - one pass over th
     scan.health = FileHealth(
         path=path, size_bytes=n, status=status, messages=readable, chunks=chunks, damage=damage,
         problems=tuple(problems), messages_lost=0 if status == "intact" else lost,
-        messages_by_topic=tuple(sorted(by_topic.items())),
+        messages_by_topic=tuple(sorted(by_topic.items())), chunks_without_crc=without_crc,
     )
     return scan
 
@@ -570,7 +577,7 @@ def metadata_problems(bag_dir: Path, files: list[FileHealth]) -> tuple[BagMetada
     listed = {Path(f.path).name: f for f in metadata.files}
     present = {f.path.name: f for f in files}
     for name in listed:
-        if name not in present:
+        if name not in present and name.endswith(".mcap"):  # (other storage is not checked here)
             problems.append(f"lists {name}, which is not in the directory")
     for name, health in present.items():
         if name not in listed:
