@@ -11,8 +11,26 @@ plant:
     duration_s: 0.0                     # run length [s]; 0 = forever. Lockstep: samples k = 0..round(duration/tau)
     wait_for_subscribers: 1             # joint_state subscribers to wait for before sample 0 (controller, + recorder)
     exit_when_done: false               # exit with code 0 once duration_s is reached
-    command_timeout_s: 0.02             # realtime: valve neutral (u = 0) from this long after the last command (a valve watchdog); 0 = off
     lockstep_resend_s: 0.5              # lockstep: publish the current sample again after this long unanswered
+    controller_timeout_s: 10.0          # lockstep: no answer of the paired controller this long: valve neutral, exit 1
+    recorder_window: 0                  # lockstep: samples the plant may run ahead of the recorder's watermark
+                                        #   (recorder_progress); 0 = no recorder pacing (ehs-ros run sets it)
+    recorder_timeout_s: 30.0            # lockstep, recorder_window > 0: the recorder held the loop this long without
+                                        #   progress: valve neutral, exit 1
+    # Safety supervisor (ehs_ros/loop/supervisor.py), active in both modes with every backend:
+    # auto_arm: true                    # arm once at start; not set: true for the sim backend, false otherwise
+    #                                   #   (then call the ~/arm service: ros2 service call /plant/arm std_srvs/srv/Trigger)
+    controller: ""                      # the only controller node accepted ("/ns/name" or a bare name); "" = the
+                                        #   first one heard once armed
+    valve_limit_V: 100.0                # commands saturate to +-valve_limit_V [V] (counted)
+    slew_rate_V_per_s: 0.0              # largest rate of change of the applied command [V/s]; 0 = no limit
+    # stale_timeout_s: 0.003            # realtime: commands older than this are dropped, and no fresh command
+    #                                   #   within it drives the valve neutral [s]; not set: 3 periods
+    # soft_stroke_min_m: -0.225         # soft stroke limits [m] -> neutral and disarmed; not set: 5 % of the
+    # soft_stroke_max_m: 0.225          #   stroke inside the plant file's stroke_min_m / stroke_max_m
+    # pressure_min_Pa: 0.0              # chamber pressure limits [Pa] -> neutral and disarmed; not set: the
+    # pressure_max_Pa: 14.0e6           #   plant file's Pr_Pa / Ps_Pa
+    status_period_s: 1.0                # plant_status (JSON counters) period [s]; also published once at stop
     timing: thread                      # realtime clock: thread (absolute deadlines, CLOCK_MONOTONIC) | ros_timer
     executor: events                    # rclpy executor: events (EventsExecutor) | single_threaded
     realtime_priority: 50               # realtime mode: SCHED_FIFO priority 1..99 of the process; 0 = normal

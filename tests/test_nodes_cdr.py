@@ -14,7 +14,7 @@ pytest.importorskip("rclpy")
 from rclpy.serialization import serialize_message  # noqa: E402
 from sensor_msgs.msg import FluidPressure, JointState  # noqa: E402
 
-from ehs_ros.nodes._cdr import read_fluid_pressure, read_joint_state  # noqa: E402
+from ehs_ros.nodes._cdr import read_fluid_pressure, read_frame_id, read_joint_state  # noqa: E402
 
 text = st.text(alphabet=st.characters(min_codepoint=32, max_codepoint=0x24F), max_size=12)
 floats = st.floats(allow_nan=False, width=64)
@@ -37,7 +37,9 @@ def test_read_joint_state_matches_the_serializer(sec, nanosec, frame_id, names, 
     msg.header.stamp.sec = sec
     msg.header.stamp.nanosec = nanosec
     msg.header.frame_id = frame_id
-    got = read_joint_state(serialize_message(msg))
+    data = serialize_message(msg)
+    assert read_frame_id(data) == frame_id
+    got = read_joint_state(data)
     assert got is not None
     assert got[0] == sec * 1_000_000_000 + nanosec
     for value, expected in zip(got[1:], (position, velocity, effort)):

@@ -240,8 +240,8 @@ def test_real_time_loop_at_1khz_reports_jitter_and_latency_and_goes_neutral_with
     with ExitStack() as stack:
         listener = stack.enter_context(Listener())
         controller = _start_controller(stack, listener, {"mode": "realtime", "reference.offset_m": 0.0})
-        plant = stack.enter_context(listener.node_process("plant", {"mode": "realtime", "wait_for_subscribers": 2,
-                                                                    "command_timeout_s": 0.05}))
+        # The stale timeout is the default, 3 periods (3 ms).
+        plant = stack.enter_context(listener.node_process("plant", {"mode": "realtime", "wait_for_subscribers": 2}))
         assert listener.wait_until(lambda: listener.count("diagnostics") > 3000, START_TIMEOUT_S + 20), (
             plant.output(), controller.output())
         assert controller.stop() == 0

@@ -30,10 +30,12 @@ START_TIMEOUT_S = 90.0
 COL = {name: i for i, name in enumerate(DIAGNOSTIC_FIELDS)}
 
 
-def _command(stamp_ns: int, u: float):
+def _command(stamp_ns: int, u: float, identity: str = "/test/controller#0001"):
+    """A valve command as the controller sends it (its identity in header.frame_id)."""
     from sensor_msgs.msg import JointState
     msg = JointState(name=["servo_valve"], effort=[u])
     set_stamp(msg.header.stamp, stamp_ns)
+    msg.header.frame_id = identity
     return msg
 
 
@@ -54,7 +56,7 @@ def test_lockstep_plant_waits_for_its_stamp_resends_and_goes_neutral_on_nan():
         # NaN answering sample 0: refused, the valve neutral for [0, tau], sample 1 follows.
         valve.publish(_command(0, math.nan))
         assert listener.wait_until(lambda: any(r[0] == 1_000_000 for r in joints), 5.0), plant.output()
-        assert plant.wait_for_output("refused command", 5.0)
+        assert plant.wait_for_output("safety: command_not_finite: valve neutral for this command", 5.0)
         valve.publish(_command(1_000_000, 50.0))
         assert listener.wait_until(lambda: any(r[0] == 2_000_000 for r in joints), 5.0), plant.output()
         settings = json.loads(listener.settings["plant_settings"])
@@ -101,8 +103,9 @@ def test_lockstep_controller_answers_each_stamp_once_and_starts_over_at_stamp_0(
         publish(500_000)                      # older than the last answered stamp: ignored
         publish(0)                            # stamp 0 again: the plant started a new run
         assert listener.wait_until(lambda: len(commands) >= 4, 10.0), controller.output()
-        assert listener.wait_until(lambda: listener.count("diagnostics") >= 3, 10.0)
+        assert listener.wait_until(lambda: listener.count("diagnostics") >= 4, 10.0)
         diag = listener.array("diagnostics")
+        identities, prefix = dict(listener.valve_identities), listener.prefix
         assert controller.stop() == 0
         assert "stopping after 3 steps (1 repeated stamps)" in controller.output()
         assert "the plant started a new run (stamp 0): controller state reset" in controller.output()
@@ -112,9 +115,14 @@ def test_lockstep_controller_answers_each_stamp_once_and_starts_over_at_stamp_0(
     u0 = offline.step(0.0, meas)
     u1 = offline.step(1e-3, meas)
     assert [(c[0], c[1]) for c in commands] == [(0, u0), (0, u0), (1_000_000, u1), (0, u0)]
-    assert diag.shape[0] == 3 and list(diag[:, COL["t_s"]]) == [0.0, 1e-3, 0.0]
-    assert list(diag[:, COL["u_V"]]) == [u0, u1, u0]
-    assert math.isnan(diag[0, COL["period_s"]]) and diag[1, COL["period_s"]] > 0
+    # A repeated stamp republishes the same diagnostics row too (a reader may have missed it).
+    assert diag.shape[0] == 4 and list(diag[:, COL["t_s"]]) == [0.0, 0.0, 1e-3, 0.0]
+    assert list(diag[:, COL["u_V"]]) == [u0, u0, u1, u0]
+    assert np.array_equal(diag[0], diag[1], equal_nan=True)
+    assert math.isnan(diag[0, COL["period_s"]]) and diag[2, COL["period_s"]] > 0
+    # Every command names one controller session: "<fully qualified node name>#<session id>".
+    (identity,) = identities
+    assert identity.startswith(f"/{prefix}/controller#") and len(identity.rsplit("#", 1)[1]) == 8
 
 
 @pytest.mark.slow

@@ -163,12 +163,12 @@ def test_estop_latches_neutral_until_an_explicit_reset():
     sup = armed()
     sup.command(0, CTRL, 5.0)
     assert sup.estop(MS).ok and sup.state == STATE_ESTOP
-    assert sup.command(2 * MS, CTRL, 5.0) is None
+    assert sup.command(2 * MS, CTRL, 5.0) == 0.0                   # neutral, whatever it asks
     verdict = sup.arm(3 * MS)
     assert not verdict.ok and "e-stop latched; reset first" in verdict.reason
     assert sup.disarm(3 * MS).ok and sup.state == STATE_ESTOP     # disarm does not release it
     assert sup.reset(4 * MS).ok and sup.state == STATE_DISARMED
-    assert sup.command(5 * MS, CTRL, 5.0) is None                  # still disarmed after the reset
+    assert sup.command(5 * MS, CTRL, 5.0) == 0.0                   # still disarmed after the reset
     assert sup.arm(6 * MS).ok and sup.command(7 * MS, CTRL, 5.0) == 5.0
     assert not sup.reset(8 * MS).ok                                # nothing to reset
 
@@ -179,7 +179,7 @@ def test_soft_stroke_limit_disarms_and_refuses_arming_until_back_in_range(y, p1,
     sup.command(0, CTRL, 5.0)
     assert sup.check_measurement(MS, y, 0.0, p1, 9e6, 0.0) is None       # not a fault
     assert sup.state == STATE_DISARMED and sup.events[-1].event == event
-    assert sup.command(2 * MS, CTRL, 5.0) is None
+    assert sup.command(2 * MS, CTRL, 5.0) == 0.0
     verdict = sup.arm(3 * MS)
     assert not verdict.ok and "outside the soft stroke limits" in verdict.reason
     sup.check_measurement(4 * MS, *NOMINAL)

@@ -323,7 +323,9 @@ class Supervisor:
         return False
 
     def command(self, now_ns: int, frame_id: str, u_V: float, stamp_ns: int | None = None) -> float | None:
-        """The voltage to apply for this command, or None to leave the valve as it is.
+        """The voltage to apply for this command, or None to leave the valve as it is
+        (a refused identity, a stale or superseded command). The paired controller's command
+        while disarmed or e-stopped gives 0.0 (neutral; a lockstep step still advances).
 
         ``stamp_ns``: realtime: the stamp of the sample the command answers (same time base
         as ``now_ns``), checked against the stale timeout and keep-last-1; lockstep: None
@@ -334,7 +336,7 @@ class Supervisor:
             return None
         if self.state != STATE_ARMED:
             self.counters["commands_while_disarmed"] += 1
-            return None
+            return 0.0                           # the paired controller, disarmed: neutral
         timeout = self.config.stale_timeout_ns
         if stamp_ns is not None:
             if self._last_stamp_ns is not None and stamp_ns <= self._last_stamp_ns:

@@ -53,6 +53,25 @@ def _header(data: bytes, fmt) -> tuple[int, int] | None:
     return sec * _NS_PER_S + nanosec, end
 
 
+def read_frame_id(data: bytes) -> str | None:
+    """header.frame_id of a serialized message with a std_msgs/Header first (e.g. the
+    controller identity of a valve command), or None if the buffer does not parse."""
+    fmt = _formats(data)
+    if fmt is None:
+        return None
+    head = _header(data, fmt)
+    if head is None:
+        return None
+    length = head[1] - (_BASE + 12)
+    if length == 0:
+        return ""
+    raw = data[_BASE + 12:head[1] - 1]          # without the terminating NUL
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        return None
+
+
 def read_joint_state(data: bytes) -> tuple[int, float, float, float] | None:
     """(stamp_ns, position[0], velocity[0], effort[0]) of a serialized sensor_msgs/JointState;
     NaN for an empty array; None if the buffer is not a valid JointState."""

@@ -27,7 +27,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 
-from ._cdr import read_joint_state
+from ._cdr import read_frame_id, read_joint_state
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -141,7 +141,11 @@ class Listener:
     """Records joint_state, valve_voltage, diagnostics and the settings topics of one domain.
 
     ``rows[key]`` holds tuples as they arrive (see the ``_on_*`` methods for their fields);
-    ``settings[key]`` the latest settings JSON string. Use as a context manager.
+    ``settings[key]`` the latest settings JSON string. Any other String topic of topics.yaml
+    (``plant_status``, ``controller_status``, ``safety_events``, ``recorder_progress``) may be
+    listed in ``topics`` too: its rows are ``(json_text,)``, ``settings[key]`` the latest one.
+    ``publisher(key)`` plays a node's part (e.g. a rogue controller, or a fake recorder
+    publishing ``recorder_progress``). Use as a context manager.
 
     Without ``domain_id`` it picks a random domain on which no other node is seen after
     ``DISCOVERY_WAIT_S`` (other test runs on this machine use random domains too); the nodes
@@ -169,6 +173,7 @@ class Listener:
         else:
             raise RuntimeError(f"no free ROS domain found in {self.DOMAIN_TRIES} tries")
         self.rows: dict[str, list[tuple]] = {key: [] for key in topics}
+        self.valve_identities: dict[str, int] = {}      # header.frame_id of valve commands -> count
         self.settings: dict[str, str] = {}
         self._lock = threading.Lock()
         self.subscriptions = {key: self._subscribe(key) for key in topics}
@@ -213,7 +218,11 @@ class Listener:
 
         spec = topics.topic(key)
         cls = topics.message_class(spec.type)
-        callback = getattr(self, f"_on_{key}")
+        callback = getattr(self, f"_on_{key}", None)
+        if callback is None and spec.type == "std_msgs/msg/String":
+            def callback(msg: Any, key: str = key) -> None:     # JSON topics: status, events, progress
+                self.settings[key] = msg.data
+                self.rows[key].append((msg.data,))
         return self.node.create_subscription(cls, self.topic_name(key), callback, topics.topic_qos(key),
                                              raw=key in self.RAW)
 
@@ -227,6 +236,8 @@ class Listener:
         command = read_joint_state(data)
         if command is not None:
             self.rows["valve_voltage"].append((command[0], command[3], time.time_ns()))
+            identity = read_frame_id(data)
+            self.valve_identities[identity] = self.valve_identities.get(identity, 0) + 1
 
     def _on_diagnostics(self, msg: Any) -> None:      # the diagnostics fields
         self.rows["diagnostics"].append(tuple(msg.data))
@@ -240,6 +251,19 @@ class Listener:
         self.rows["plant_settings"].append((msg.data,))
 
     # ------------------------------------------------------------------ access
+    def json_rows(self, key: str) -> list[Any]:
+        """The JSON messages received on a String topic ``key``, decoded, in order."""
+        import json
+
+        return [json.loads(row[0]) for row in list(self.rows[key])]
+
+    def latest_json(self, key: str) -> Any:
+        """The last JSON message of a String topic ``key`` (None before the first)."""
+        import json
+
+        text = self.settings.get(key)
+        return None if text is None else json.loads(text)
+
     def array(self, key: str) -> np.ndarray:
         rows = list(self.rows[key])
         return np.array(rows, dtype=float) if rows else np.empty((0, 0))

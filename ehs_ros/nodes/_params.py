@@ -49,6 +49,12 @@ def as_float(name: str, value: Any, *, minimum: float | None = None, strict: boo
     return value
 
 
+def optional_float(name: str, value: Any, *, minimum: float | None = None, strict: bool = False,
+                   unit: str = "") -> float | None:
+    """None (parameter not set) or :func:`as_float`."""
+    return None if value is None else as_float(name, value, minimum=minimum, strict=strict, unit=unit)
+
+
 def as_int(name: str, value: Any, *, minimum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise ConfigError(f"parameter {name}={value!r}: must be an integer")
@@ -97,6 +103,11 @@ def control_period(rate_hz: Any, tau_s: Any) -> tuple[float, int]:
         source = "tau_s" if tau_s is not None else "rate_hz"
         raise ConfigError(f"parameter {source}: {exc} (1/rate_hz must be a whole number of ns)") from None
     return tau, ns
+
+
+def fully_qualified_name(node: Any) -> str:
+    """``/namespace/name`` of an rclpy node."""
+    return f"{node.get_namespace().rstrip('/')}/{node.get_name()}"
 
 
 # ------------------------------------------------------------------ stamps

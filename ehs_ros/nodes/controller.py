@@ -50,9 +50,11 @@ from __future__ import annotations
 
 import json
 import math
+import secrets
 import sys
 import threading
 import time
+from collections import Counter
 from typing import Any, Mapping, Sequence
 
 import numpy as np
@@ -63,7 +65,7 @@ from ..laws import get_law, law_names
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
 from ._cdr import read_fluid_pressure, read_joint_state
 from ._params import (DEFAULT_REALTIME_PRIORITY, EXECUTORS, MODES, TIMINGS, as_choice, as_file, as_float, as_int,
-                      control_period, declare, run_node, set_stamp)
+                      control_period, declare, fully_qualified_name, run_node, set_stamp)
 
 NODE_NAME = "controller"
 JOINT_NAME = "servo_valve"
@@ -77,6 +79,8 @@ ALIGN_WINDOW = 500            # then re-checked over windows of this many sample
 ALIGN_TOLERANCE_NS = 20_000   # and the ticks moved if the grid is off by more than this
 PART_JOINT, PART_P1, PART_P2 = 1, 2, 4
 PARTS_ALL = PART_JOINT | PART_P1 | PART_P2
+STATUS_PERIOD_S = 1.0         # controller_status about once a second (and once more at stop)
+FINAL_ACK_TIMEOUT_S = 2.0
 
 
 # ====================================================================== ROS-free helpers
@@ -251,6 +255,8 @@ class ControllerNode:
             if settings != old:
                 self.controller.switch(settings)
                 self.settings = settings
+                self.revision += 1
+                self.effective_after_stamp_ns = self._last_stamp if self._last_stamp >= 0 else None
         if settings != old:
             if settings.derivative_source == "model":
                 self._ensure_pressure_subscriptions()
@@ -274,7 +280,15 @@ class ControllerNode:
         self.pub_valve = pub("valve_voltage", JointState)
         self.pub_diag = pub("diagnostics", Float64MultiArray)
         self.pub_settings = pub("controller_settings", String)
+        self.pub_status = pub("controller_status", String)
+        self.published: Counter[str] = Counter()
+        # Every command names its sender: the plant pairs with one controller identity.
+        self.identity = f"{fully_qualified_name(n)}#{secrets.token_hex(4)}"
         self.msg_valve = JointState(name=[JOINT_NAME], effort=[0.0])
+        self.msg_valve.header.frame_id = self.identity
+        self.revision = 0
+        self.effective_after_stamp_ns: int | None = None
+        self._final_status_sent = False
         self.msg_diag = Float64MultiArray()
         self.msg_diag.layout.dim = [MultiArrayDimension(label=",".join(DIAGNOSTIC_FIELDS),
                                                         size=len(DIAGNOSTIC_FIELDS), stride=len(DIAGNOSTIC_FIELDS))]
@@ -309,6 +323,7 @@ class ControllerNode:
         if self.settings.derivative_source == "model":
             self._ensure_pressure_subscriptions()
         self._publish_settings()
+        self._status_timer = n.create_timer(STATUS_PERIOD_S, self._publish_status)
         if self.mode == "realtime":
             from ._realtime import set_realtime_priority
 
@@ -341,13 +356,40 @@ class ControllerNode:
                  output_limit_V=s.output_limit(), timing=self.timing if self.mode == "realtime" else None,
                  phase_fraction=self.phase_fraction if self.mode == "realtime" and self.timing == "thread" else None,
                  late_wait_fraction=self.late_wait_fraction if self.mode == "realtime" and self.timing == "thread"
-                 else None)
+                 else None, identity=self.identity, revision=self.revision,
+                 effective_after_stamp_ns=self.effective_after_stamp_ns)
         return d
 
     def _publish_settings(self) -> None:
+        self._publish_string(self.pub_settings, json.dumps(self.settings_dict(), sort_keys=True))
+
+    def _publish_string(self, publisher: Any, text: str) -> None:
         from std_msgs.msg import String
 
-        self.pub_settings.publish(String(data=json.dumps(self.settings_dict(), sort_keys=True)))
+        publisher.publish(String(data=text))
+        self.published[publisher.topic_name] += 1
+
+    def status(self) -> dict[str, Any]:
+        d = {"node": fully_qualified_name(self.node), "identity": self.identity, "mode": self.mode,
+             "published": dict(sorted(self.published.items())), "steps": self.steps, "repeated": self.repeated,
+             "restarts": self.restarts, "last_stamp_ns": self._last_stamp if self._last_stamp >= 0 else None,
+             "settings_revision": self.revision}
+        if self.mode == "realtime":
+            d.update(late_samples=self.late_samples, stale_ticks=self.stale_ticks,
+                     missed_deadlines=self.missed_deadlines, realignments=self.realignments)
+        return d
+
+    def _publish_status(self, final: bool = False) -> None:
+        with self._lock:
+            if self._final_status_sent:
+                return
+            status = self.status()
+            status["final"] = final
+            name = self.pub_status.topic_name
+            status["published"][name] = self.published[name] + 1       # this message included
+            self._publish_string(self.pub_status, json.dumps(status, sort_keys=True))
+            if final:
+                self._final_status_sent = True
 
     # ------------------------------------------------------------------ measurements
     def _on_joint_state(self, data: bytes) -> None:
@@ -430,8 +472,14 @@ class ControllerNode:
         with self._lock:
             if s <= self._last_stamp:
                 if s == self._last_stamp and self.mode == "lockstep":
+                    # Same stamp, same command and the same diagnostics row (the plant re-sent
+                    # the sample: a reader, e.g. the recorder, may have missed either).
                     self.repeated += 1
-                    self.pub_valve.publish(self.msg_valve)      # same stamp, same command
+                    self.pub_valve.publish(self.msg_valve)
+                    self.published[self.pub_valve.topic_name] += 1
+                    if self.pub_diag.get_subscription_count():
+                        self.pub_diag.publish(self.msg_diag)
+                        self.published[self.pub_diag.topic_name] += 1
                     return
                 if not self._is_restart(s):
                     return
@@ -459,13 +507,16 @@ class ControllerNode:
             set_stamp(valve.header.stamp, s)
             valve.effort[0] = u
             self.pub_valve.publish(valve)
+            self.published[self.pub_valve.topic_name] += 1
             latency = (time.time_ns() - s) * 1e-9 if self.mode == "realtime" else math.nan
+            self._fill_diagnostics(t, u, c1 - c0, period_ns, latency)
             if self.pub_diag.get_subscription_count():      # nobody listening: skip (volatile topic)
-                self._publish_diagnostics(t, u, c1 - c0, period_ns, latency)
+                self.pub_diag.publish(self.msg_diag)
+                self.published[self.pub_diag.topic_name] += 1
             self._last_stamp = s
             self.steps += 1
 
-    def _publish_diagnostics(self, t: float, u: float, compute_ns: int, period_ns: int, latency: float) -> None:
+    def _fill_diagnostics(self, t: float, u: float, compute_ns: int, period_ns: int, latency: float) -> None:
         diag = self.controller.diag
         data = self.msg_diag.data
         data[DG_T] = t
@@ -477,7 +528,6 @@ class ControllerNode:
         data[DG_COMPUTE] = compute_ns * 1e-9
         data[DG_PERIOD] = period_ns * 1e-9 if period_ns else math.nan
         data[DG_LATENCY] = latency
-        self.pub_diag.publish(self.msg_diag)
 
     # ------------------------------------------------------------------ real time
     def _on_realtime_sample(self, sample: tuple) -> None:
@@ -579,7 +629,19 @@ class ControllerNode:
                 self.log.info(f"stopping after {self.steps} steps ({self.repeated} repeated stamps{extra})")
             except Exception:  # noqa: BLE001 - logging may be gone at shutdown
                 pass
+            self._final_publications()
         return self.exit_code
+
+    def _final_publications(self) -> None:
+        """The last status before exiting, acknowledged by its readers."""
+        from rclpy.duration import Duration
+
+        try:
+            self._publish_status(final=True)
+            for publisher in (self.pub_valve, self.pub_diag, self.pub_status):
+                publisher.wait_for_all_acked(Duration(seconds=FINAL_ACK_TIMEOUT_S))
+        except Exception:  # noqa: BLE001 - best effort at shutdown
+            pass
 
     def destroy(self) -> None:
         self.node.destroy_node()

@@ -2,48 +2,63 @@
 
 Topics (msgs_config/topics.yaml): publishes ``joint_state`` (y, y_dot, F_net), ``chamber_pressure_a``
 (P1) and ``chamber_pressure_b`` (P2), all three with the same stamp per sample, the latched
-``plant_settings`` JSON and, in lockstep, ``clock``; subscribes to ``valve_voltage``.
+``plant_settings`` JSON, ``plant_status`` (JSON counters, about once a second and once more at
+stop), ``safety_events`` (one JSON object per supervisor event) and, in lockstep, ``clock``;
+subscribes to ``valve_voltage`` and, with ``recorder_window`` > 0, ``recorder_progress``.
+Services (std_srvs/srv/Trigger, private to the node): ``~/arm``, ``~/disarm``, ``~/estop``,
+``~/reset``; a refused request answers success=False with the reason.
+
+The node is an adapter: the loop logic is ROS-free in :mod:`ehs_ros.loop` —
+:class:`~ehs_ros.loop.supervisor.Supervisor` (every command and every sample pass through it,
+in both modes and with every backend), :class:`~ehs_ros.loop.plant_lockstep.LockstepProtocol`
+and :class:`~ehs_ros.loop.plant_realtime.RealtimeCommands`. docs/loop_protocol.md is the contract.
 
 Modes:
 
 - ``lockstep``: deterministic. The plant publishes sample k (stamp t_k = k*tau), waits for
-  the command whose header.stamp equals t_k, holds it over [t_k, t_k+1] (the core's
-  plant_advance, called exactly as the offline simulator does) and publishes sample k+1.
-  With ``duration_s`` > 0 it publishes samples k = 0 .. N (N = round(duration_s/tau)), logs
-  ``done`` and stops stepping. If no answer comes for ``lockstep_resend_s`` the current sample
-  is published again (a command lost to DDS discovery at start-up would otherwise stall).
-- ``realtime``: the backend is integrated in CLOCK_MONOTONIC time (actual elapsed time, the
-  latest command held, substeps <= max_substep_s) and sampled every tau; stamps are the
-  system (wall) time of each sample. A command is applied from the moment it arrives.
-  Without a command for ``command_timeout_s`` the valve goes neutral until commands return.
+  the command of its paired controller whose header.stamp equals t_k, holds it over
+  [t_k, t_k+1] (the core's plant_advance, called exactly as the offline simulator does) and
+  publishes sample k+1. With ``duration_s`` > 0 it publishes samples k = 0 .. N
+  (N = round(duration_s/tau)), logs ``done`` and stops stepping. Unanswered for
+  ``lockstep_resend_s`` the current sample is published again; unanswered for
+  ``controller_timeout_s`` the plant gives up (valve neutral, exit 1). With
+  ``recorder_window`` W > 0 it paces on the recorder's watermark (at most W samples ahead of
+  what the recorder holds; sample 0 only once the recorder is ready).
+- ``realtime``: the backend is integrated in CLOCK_MONOTONIC time and sampled every tau; stamps
+  are the system (wall) time of each sample. A command is applied when it arrives if it is
+  newer than the last applied one and not older than ``stale_timeout_s``; without a fresh
+  command within the stale timeout the valve goes neutral. The command subscription keeps
+  only the latest command (keep-last-1).
 
 Faults: an invalid parameter is reported at start (message naming the value and what is
-allowed, exit code 2). A non-finite command is refused and the valve held neutral instead.
-Any error in the loop sets the valve to neutral (u = 0 V), is logged, and ends the node with
-exit code 1.
+allowed, exit code 2). A plant state that is not finite or outside the physical bounds stops
+the run with a message naming the state. Any fault sets the valve to neutral (u = 0 V), is
+logged, and ends the node with exit code 1.
 
-Parameters (all read-only; see msgs_config/plant.params.yaml): backend, parameters_file, mode,
-rate_hz / tau_s, max_substep_s, duration_s, the optional plant overrides (initial state
-y0_m, v0_m_per_s, P1_0_Pa, P2_0_Pa; disturbances d1_*, d2_*, load_force_N),
-wait_for_subscribers, exit_when_done, command_timeout_s, lockstep_resend_s, timing
-(thread|ros_timer), executor (events|single_threaded), realtime_priority.
+Parameters: see msgs_config/plant.params.yaml (all read-only).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import secrets
 import sys
 import threading
 import time
+from collections import Counter
 from typing import Any, Sequence
 
 from ..backends import BackendConfig, backend_class, backend_names, create_backend, measurement_buffer
 from ..config import ConfigError
+from ..loop.plant_lockstep import (ACCEPT, ADVANCE, DONE, GIVE_UP, HOLD, PUBLISH, RESEND, LockstepProtocol,
+                                   parse_progress, window_note)
+from ..loop.plant_realtime import RealtimeCommands
+from ..loop.supervisor import Supervisor, config_for_plant
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, PlantParameters
-from ._cdr import read_joint_state
+from ._cdr import read_frame_id, read_joint_state
 from ._params import (DEFAULT_REALTIME_PRIORITY, EXECUTORS, MODES, TIMINGS, as_bool, as_choice, as_file, as_float,
-                      as_int, control_period, declare, run_node, set_stamp)
+                      as_int, control_period, declare, fully_qualified_name, optional_float, run_node, set_stamp)
 
 NODE_NAME = "plant"
 JOINT_NAME = "cylinder"
@@ -52,10 +67,12 @@ OVERRIDES = ("y0_m", "v0_m_per_s", "P1_0_Pa", "P2_0_Pa", "load_force_N", "d1_amp
              "d1_frequency_rad_per_s", "d2_amplitude_N_per_s", "d2_frequency_rad_per_s")
 START_POLL_S = 0.01
 START_SETTLE_S = 0.1
+DEFAULT_STALE_PERIODS = 3
+FINAL_ACK_TIMEOUT_S = 2.0
 
 
 class PlantNode:
-    """Owns the rclpy node, the backend and the loop of one run."""
+    """Owns the rclpy node, the backend, the supervisor and the protocol of one run."""
 
     def __init__(self) -> None:
         from rclpy.node import Node
@@ -63,7 +80,7 @@ class PlantNode:
         self.node = Node(NODE_NAME)
         self.log = self.node.get_logger()
         self.exit_code = 0
-        self._lock = threading.Lock()
+        self._lock = threading.RLock()
         self._read_parameters()
         self._build_backend()
         self._make_ros_entities()
@@ -85,12 +102,36 @@ class PlantNode:
                             "joint_state subscribers to wait for before the first sample", read_only=True)
         exit_when_done = declare(n, "exit_when_done", False, "exit (code 0) once duration_s is reached",
                                  read_only=True)
-        command_timeout = declare(n, "command_timeout_s", 0.02,
-                                  "realtime: valve neutral after this long without a command [s]; 0 = off",
-                                  read_only=True)
         resend = declare(n, "lockstep_resend_s", 0.5,
                          "lockstep: publish the current sample again after this long without its command [s]",
                          read_only=True)
+        controller_timeout = declare(n, "controller_timeout_s", 10.0,
+                                     "lockstep: give up (valve neutral, exit 1) after this long without an answer "
+                                     "of the paired controller [s]", read_only=True)
+        window = declare(n, "recorder_window", 0,
+                         "lockstep: samples the plant may run ahead of the recorder's watermark; 0 = no pacing",
+                         read_only=True)
+        recorder_timeout = declare(n, "recorder_timeout_s", 30.0,
+                                   "lockstep with recorder_window > 0: give up after the recorder held the loop "
+                                   "this long without progress [s]", read_only=True)
+        auto_arm = declare(n, "auto_arm", None, "arm once at start (not set: true for the sim backend only)",
+                           read_only=True)
+        controller = declare(n, "controller", "",
+                             "the only controller node accepted (fully qualified, or a bare name); '' = the first "
+                             "heard when armed", read_only=True)
+        valve_limit = declare(n, "valve_limit_V", 100.0, "valve command saturation |u| <= this [V]", read_only=True)
+        slew = declare(n, "slew_rate_V_per_s", 0.0, "largest rate of change of the valve command [V/s]; 0 = off",
+                       read_only=True)
+        stale = declare(n, "stale_timeout_s", None,
+                        "realtime: drop commands older than this, neutral without a fresh one [s] (not set: "
+                        f"{DEFAULT_STALE_PERIODS} periods)", read_only=True)
+        soft_min = declare(n, "soft_stroke_min_m", None, "soft stroke limit [m] (not set: 5 % of the stroke inside "
+                           "stroke_min_m)", read_only=True)
+        soft_max = declare(n, "soft_stroke_max_m", None, "soft stroke limit [m] (not set: 5 % of the stroke inside "
+                           "stroke_max_m)", read_only=True)
+        p_min = declare(n, "pressure_min_Pa", None, "chamber pressure limit [Pa] (not set: Pr_Pa)", read_only=True)
+        p_max = declare(n, "pressure_max_Pa", None, "chamber pressure limit [Pa] (not set: Ps_Pa)", read_only=True)
+        status_period = declare(n, "status_period_s", 1.0, "plant_status publication period [s]", read_only=True)
         timing = declare(n, "timing", "thread", f"realtime clock; allowed: {', '.join(TIMINGS)}", read_only=True)
         executor = declare(n, "executor", "events", f"rclpy executor; allowed: {', '.join(EXECUTORS)}",
                            read_only=True)
@@ -106,8 +147,16 @@ class PlantNode:
         self.duration_s = as_float("duration_s", duration, minimum=0.0, unit="s")
         self.wait_for_subscribers = as_int("wait_for_subscribers", wait_subs, minimum=0)
         self.exit_when_done = as_bool("exit_when_done", exit_when_done)
-        self.command_timeout_s = as_float("command_timeout_s", command_timeout, minimum=0.0, unit="s")
         self.lockstep_resend_s = as_float("lockstep_resend_s", resend, minimum=0.0, strict=True, unit="s")
+        self.controller_timeout_s = as_float("controller_timeout_s", controller_timeout, minimum=0.0, strict=True,
+                                             unit="s")
+        self.recorder_window = as_int("recorder_window", window, minimum=0)
+        self.recorder_timeout_s = as_float("recorder_timeout_s", recorder_timeout, minimum=0.0, strict=True, unit="s")
+        self.auto_arm = (self.backend_name == "sim") if auto_arm is None else as_bool("auto_arm", auto_arm)
+        if not isinstance(controller, str):
+            raise ConfigError(f"parameter controller={controller!r}: must be a node name (or '' for the first heard)")
+        self.controller_name = controller
+        self.status_period_s = as_float("status_period_s", status_period, minimum=0.0, strict=True, unit="s")
         self.timing = as_choice("timing", timing, TIMINGS)
         self.executor_kind = as_choice("executor", executor, EXECUTORS)
         self.realtime_priority = as_int("realtime_priority", priority, minimum=0)
@@ -116,6 +165,11 @@ class PlantNode:
         if self.mode == "lockstep" and not backend_class(self.backend_name).steppable:
             raise ConfigError(f"parameter mode='lockstep' needs a steppable backend; backend "
                               f"{self.backend_name!r} runs in real time only (use mode:=realtime)")
+        from .. import topics
+        depth = topics.topic_qos("joint_state").depth
+        note = window_note(self.recorder_window, depth)
+        if note:
+            raise ConfigError(f"parameter {note}")
         try:
             plant = PlantParameters.from_yaml(self.parameters_file)
         except ConfigError as exc:
@@ -125,6 +179,20 @@ class PlantNode:
         self.plant = plant.replace(**given) if given else plant     # ConfigError names the override
         # Same horizon as the offline simulator's SimulationSettings.n_steps.
         self.n_steps = int(round(self.duration_s / self.tau_s)) if self.duration_s > 0 else 0
+        stale_s = optional_float("stale_timeout_s", stale, minimum=0.0, strict=True, unit="s")
+        self.stale_timeout_s = DEFAULT_STALE_PERIODS * self.tau_s if stale_s is None else stale_s
+        realtime = self.mode == "realtime"
+        self.supervisor_config = config_for_plant(
+            self.plant,
+            valve_limit_V=as_float("valve_limit_V", valve_limit, minimum=0.0, strict=True, unit="V"),
+            slew_rate_V_per_s=as_float("slew_rate_V_per_s", slew, minimum=0.0, unit="V/s"),
+            stale_timeout_ns=int(round(self.stale_timeout_s * 1e9)) if realtime else 0,
+            soft_stroke_limits_m=(optional_float("soft_stroke_min_m", soft_min, unit="m"),
+                                  optional_float("soft_stroke_max_m", soft_max, unit="m")),
+            pressure_limits_Pa=(optional_float("pressure_min_Pa", p_min, unit="Pa"),
+                                optional_float("pressure_max_Pa", p_max, unit="Pa")),
+            controller=controller,
+            repair_silence_ns=int(round((self.stale_timeout_s if realtime else self.lockstep_resend_s) * 1e9)))
 
     def _build_backend(self) -> None:
         config = BackendConfig(plant=self.plant, period_s=self.tau_s, period_ns=self.period_ns,
@@ -138,14 +206,17 @@ class PlantNode:
 
     # ================================================================== ROS entities
     def _make_ros_entities(self) -> None:
+        from rclpy.qos import QoSProfile
         from rclpy.task import Future
         from rosgraph_msgs.msg import Clock
         from sensor_msgs.msg import FluidPressure, JointState
         from std_msgs.msg import String
+        from std_srvs.srv import Trigger
 
         from .. import topics
 
         n = self.node
+        self.identity = f"{fully_qualified_name(n)}#{secrets.token_hex(4)}"
 
         def pub(key: str, cls: type) -> Any:
             spec = topics.topic(key)
@@ -155,11 +226,36 @@ class PlantNode:
         self.pub_p1 = pub("chamber_pressure_a", FluidPressure)
         self.pub_p2 = pub("chamber_pressure_b", FluidPressure)
         self.pub_settings = pub("plant_settings", String)
+        self.pub_status = pub("plant_status", String)
+        self.pub_events = pub("safety_events", String)
         self.pub_clock = pub("clock", Clock) if self.mode == "lockstep" else None
-        callback = self._on_command_lockstep if self.mode == "lockstep" else self._on_command_realtime
-        # raw=True: the stamp and effort[0] are read from the CDR bytes (ehs_ros.nodes._cdr).
-        self.sub_valve = n.create_subscription(JointState, topics.topic("valve_voltage").name, callback,
-                                               topics.topic_qos("valve_voltage"), raw=True)
+        self.published: Counter[str] = Counter()
+        self.supervisor = Supervisor(self.supervisor_config)
+        self.protocol: LockstepProtocol | None = None
+        self.commands: RealtimeCommands | None = None
+        if self.mode == "lockstep":
+            self.protocol = LockstepProtocol(
+                self.period_ns, self.n_steps, recorder_window=self.recorder_window,
+                resend_ns=int(round(self.lockstep_resend_s * 1e9)),
+                controller_timeout_ns=int(round(self.controller_timeout_s * 1e9)),
+                recorder_timeout_ns=int(round(self.recorder_timeout_s * 1e9)))
+            callback, qos = self._on_command_lockstep, topics.topic_qos("valve_voltage")
+        else:
+            self.commands = RealtimeCommands(self.supervisor)
+            # Keep-last-1: a backlog of commands after a stall is overwritten in the reader,
+            # never applied one after another (the supervisor also drops stale ones).
+            base = topics.topic_qos("valve_voltage")
+            qos = QoSProfile(history=base.history, depth=1, reliability=base.reliability, durability=base.durability)
+            callback = self._on_command_realtime
+        # raw=True: the stamp, frame_id and effort[0] are read from the CDR bytes (ehs_ros.nodes._cdr).
+        self.sub_valve = n.create_subscription(JointState, topics.topic("valve_voltage").name, callback, qos, raw=True)
+        self.sub_progress = None
+        if self.mode == "lockstep" and self.recorder_window:
+            self.sub_progress = n.create_subscription(String, topics.topic("recorder_progress").name,
+                                                      self._on_progress, topics.topic_qos("recorder_progress"))
+        for name, handler in (("arm", self._srv_arm), ("disarm", self._srv_disarm), ("estop", self._srv_estop),
+                              ("reset", self._srv_reset)):
+            n.create_service(Trigger, f"~/{name}", handler)
         self.msg_joint = JointState(name=[JOINT_NAME], position=[0.0], velocity=[0.0], effort=[0.0])
         self.msg_p1 = FluidPressure()
         self.msg_p2 = FluidPressure()
@@ -167,27 +263,28 @@ class PlantNode:
         self.stop = Future()
         self.started = False
         self.finished = False
-        self.k = 0                       # lockstep: sample awaiting its command
+        self.state = "starting"
         self.samples = 0
         self.ignored_commands = 0
-        self.refused_commands = 0
-        self.resends = 0
+        self._held_u: float | None = None
         self._t_ns = 0
-        self._progress_k = -1
         self._thread = None
         self._rt_timer = None
         self._t0_mono = 0
-        self._last_command_mono: int | None = None
+        self._wall_offset_ns = 0
         self._last_tick_mono = 0
         self.missed_deadlines = 0
-        self._stale = False
         self._wall_start = 0.0
-        self.pub_settings.publish(String(data=json.dumps(self.settings(), sort_keys=True)))
+        self._final_status_sent = False
+        self._arm_refusal = ""
+        self._publish_string(self.pub_settings, json.dumps(self.settings(), sort_keys=True))
         self._ready_since: float | None = None
         self._start_timer = n.create_timer(START_POLL_S, self._try_start)
-        self._resend_timer = None
+        self._poll_timer = None
+        self._status_timer = n.create_timer(self.status_period_s, self._publish_status)
 
     def settings(self) -> dict[str, Any]:
+        c = self.supervisor_config
         return {
             "node": NODE_NAME, "backend": self.backend_name, "mode": self.mode,
             "parameters_file": self.parameters_file, "parameters": self.plant.as_dict(),
@@ -195,12 +292,114 @@ class PlantNode:
             "tau_s": self.tau_s, "rate_hz": 1.0 / self.tau_s, "max_substep_s": self.max_substep_s,
             "duration_s": self.duration_s, "samples": (self.n_steps + 1) if self.n_steps else None,
             "timing": self.timing if self.mode == "realtime" else None,
-            "command_timeout_s": self.command_timeout_s if self.mode == "realtime" else None,
+            "stale_timeout_s": self.stale_timeout_s if self.mode == "realtime" else None,
+            "recorder_window": self.recorder_window if self.mode == "lockstep" else None,
+            "controller_timeout_s": self.controller_timeout_s if self.mode == "lockstep" else None,
+            "supervisor": {"auto_arm": self.auto_arm, "controller": c.controller or None,
+                           "valve_limit_V": c.valve_limit_V, "slew_rate_V_per_s": c.slew_rate_V_per_s or None,
+                           "soft_stroke_limits_m": [c.soft_stroke_min_m, c.soft_stroke_max_m],
+                           "pressure_limits_Pa": [c.pressure_min_Pa, c.pressure_max_Pa]},
             "backend_details": self.backend.describe(),
         }
 
+    # ================================================================== helpers
+    def _publish_string(self, publisher: Any, text: str) -> None:
+        from std_msgs.msg import String
+
+        publisher.publish(String(data=text))
+        self.published[publisher.topic_name] += 1
+
+    def _command_publishers(self) -> list[str]:
+        """Fully qualified names of the nodes publishing on the command topic (the graph)."""
+        infos = self.node.get_publishers_info_by_topic(self.sub_valve.topic_name)
+        return sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos})
+
+    def _flush_events(self) -> None:
+        """Publish and log the supervisor's new events."""
+        for event in self.supervisor.drain_events():
+            record = event.as_dict()
+            record["node"] = NODE_NAME
+            record["stamp_ns"] = self._t_ns
+            self._publish_string(self.pub_events, json.dumps(record, sort_keys=True))
+            text = f"safety: {event.event}: {event.action}" + (f" ({event.detail})" if event.detail else "")
+            if event.event in ("armed", "paired", "reset", "commands_back"):
+                self.log.info(text)
+            else:
+                self.log.warning(text)
+
+    def status(self) -> dict[str, Any]:
+        d = {"node": fully_qualified_name(self.node), "identity": self.identity, "mode": self.mode,
+             "state": self.state, "published": dict(sorted(self.published.items())), "samples": self.samples,
+             "t_ns": self._t_ns, "ignored_commands": self.ignored_commands, "supervisor": self.supervisor.status()}
+        if self.protocol is not None:
+            d["lockstep"] = self.protocol.describe()
+        if self.commands is not None:
+            d["realtime"] = {**self.commands.describe(), "missed_deadlines": self.missed_deadlines}
+        return d
+
+    def _publish_status(self, final: bool = False) -> None:
+        with self._lock:
+            if self._final_status_sent:
+                return
+            status = self.status()
+            status["final"] = final
+            # Count this status message itself, so the final one is complete.
+            status["published"][self.pub_status.topic_name] = self.published[self.pub_status.topic_name] + 1
+            self._publish_string(self.pub_status, json.dumps(status, sort_keys=True))
+            if final:
+                self._final_status_sent = True
+
+    # ================================================================== services
+    def _answer(self, response: Any, verdict: Any) -> Any:
+        response.success = verdict.ok
+        response.message = verdict.reason
+        return response
+
+    def _srv_arm(self, request: Any, response: Any) -> Any:
+        with self._lock:
+            verdict = self.supervisor.arm(self._now(), self._command_publishers())
+            self._flush_events()
+        return self._answer(response, verdict)
+
+    def _srv_disarm(self, request: Any, response: Any) -> Any:
+        with self._lock:
+            verdict = self.supervisor.disarm(self._now(), "disarm service")
+            self._neutral_now()
+            self._flush_events()
+        return self._answer(response, verdict)
+
+    def _srv_estop(self, request: Any, response: Any) -> Any:
+        with self._lock:
+            verdict = self.supervisor.estop(self._now(), "estop service")
+            self._neutral_now()
+            self._flush_events()
+        return self._answer(response, verdict)
+
+    def _srv_reset(self, request: Any, response: Any) -> Any:
+        with self._lock:
+            verdict = self.supervisor.reset(self._now())
+            self._flush_events()
+        return self._answer(response, verdict)
+
+    def _now(self) -> int:
+        """The supervisor's clock: the system clock in realtime (the stamps' time base),
+        CLOCK_MONOTONIC in lockstep."""
+        return time.time_ns() if self.mode == "realtime" else time.monotonic_ns()
+
+    def _neutral_now(self) -> None:
+        if self.mode == "realtime" and self._t0_mono:
+            self.backend.neutral(max(time.monotonic_ns() - self._t0_mono, self._t_backend_ns()))
+        else:
+            self.backend.neutral()
+            self._held_u = None if self._held_u is None else 0.0
+
+    def _t_backend_ns(self) -> int:
+        return getattr(self.backend, "time_ns", 0)
+
     # ================================================================== start
     def _try_start(self) -> None:
+        if self.finished:
+            return
         if (self.pub_joint.get_subscription_count() < self.wait_for_subscribers
                 or (self.mode == "lockstep" and self.sub_valve.get_publisher_count() < 1)):
             self._ready_since = None
@@ -212,24 +411,57 @@ class PlantNode:
             self._ready_since = now
         if self.wait_for_subscribers and now - self._ready_since < START_SETTLE_S:
             return
-        self._start_timer.cancel()
-        self.node.destroy_timer(self._start_timer)
-        self.started = True
+        with self._lock:
+            if not self.supervisor.armed:
+                if not self.auto_arm:
+                    if self._arm_refusal != "manual":
+                        self._arm_refusal = "manual"
+                        self.log.info("disarmed: waiting for an arm request (service ~/arm)")
+                    return
+                verdict = self.supervisor.arm(self._now(), self._command_publishers())
+                self._flush_events()
+                if not verdict.ok:
+                    if self._arm_refusal != verdict.reason:
+                        self._arm_refusal = verdict.reason
+                        self.log.warning(f"not starting: arming refused ({verdict.reason})")
+                    return
+            self._start_timer.cancel()
+            self.node.destroy_timer(self._start_timer)
+            self.started = True
+            self.state = "running"
         self.log.info(
             f"starting {self.mode} at {1.0 / self.tau_s:g} Hz (tau = {self.tau_s:g} s), backend "
             f"{self.backend_name}, {self.pub_joint.get_subscription_count()} joint_state subscriber(s), "
-            + (f"{self.n_steps} steps" if self.n_steps else "no end"))
+            + (f"{self.n_steps} steps" if self.n_steps else "no end")
+            + (f", recorder window {self.recorder_window}" if self.mode == "lockstep" and self.recorder_window else ""))
         try:
             if self.mode == "lockstep":
                 self._wall_start = time.perf_counter()
-                self._publish_lockstep_sample(0)
-                self._resend_timer = self.node.create_timer(self.lockstep_resend_s, self._check_progress)
+                with self._lock:
+                    self.protocol.start(time.monotonic_ns())
+                    self._pump()
+                self._poll_timer = self.node.create_timer(self.protocol.poll_interval_s(), self._poll)
             else:
                 self._start_realtime()
         except Exception as exc:  # noqa: BLE001
             self._fault(f"{type(exc).__name__}: {exc}")
 
     # ================================================================== publishing
+    def _sample(self, t_ns: int, stamp_ns: int) -> bool:
+        """Sample the backend at t_ns and check the state; False after a state fault."""
+        self.backend.sample(t_ns, self.meas)
+        m = self.meas
+        fault = self.supervisor.check_measurement(self._now(), m[M_Y], m[M_V], m[M_P1], m[M_P2], m[M_FNET])
+        if not self.supervisor.armed:
+            self.backend.neutral(t_ns)
+        self._t_ns = stamp_ns
+        if self.supervisor.events:
+            self._flush_events()
+        if fault is not None:
+            self._fault(f"{fault} at t = {t_ns * 1e-9:.9f} s")
+            return False
+        return True
+
     def _publish(self, stamp_ns: int) -> None:
         meas = self.meas
         joint = self.msg_joint
@@ -244,57 +476,122 @@ class PlantNode:
         p2 = self.msg_p2
         p2.header.stamp = stamp
         p2.fluid_pressure = meas[M_P2]
+        published = self.published
         self.pub_joint.publish(joint)
+        published[self.pub_joint.topic_name] += 1
         # A volatile topic with no matched reader drops the sample anyway; asking is cheaper
         # (0.6 us) than publishing (4 us) in the lockstep hot path.
         if self.pub_p1.get_subscription_count():
             self.pub_p1.publish(p1)
+            published[self.pub_p1.topic_name] += 1
         if self.pub_p2.get_subscription_count():
             self.pub_p2.publish(p2)
-        self.samples += 1
+            published[self.pub_p2.topic_name] += 1
 
     # ================================================================== lockstep
-    def _publish_lockstep_sample(self, k: int) -> None:
+    def _publish_lockstep_sample(self, k: int, resend: bool) -> bool:
         t_ns = k * self.period_ns
-        self.backend.sample(t_ns, self.meas)
-        self.k = k
-        self._t_ns = t_ns
+        if not resend:
+            if not self._sample(t_ns, t_ns):
+                return False
+            self.samples += 1
         self._publish(t_ns)
         if self.pub_clock.get_subscription_count():
             clock = self.msg_clock
             clock.clock = self.msg_joint.header.stamp
             self.pub_clock.publish(clock)
-        if self.n_steps and k >= self.n_steps:
-            self._finish()
+            self.published[self.pub_clock.topic_name] += 1
+        return True
 
-    def _on_command_lockstep(self, data: bytes) -> None:
-        command = read_joint_state(data)
-        if command is None or command[0] != self._t_ns or not self.started or self.finished:
-            self.ignored_commands += 1
-            return
-        u = command[3]
+    def _pump(self) -> None:
+        """Do what the protocol asks until it waits (called with the lock held)."""
+        protocol = self.protocol
+        while not self.finished:
+            action = protocol.next_action(time.monotonic_ns())
+            if action is None:
+                return
+            if action == PUBLISH:
+                if not self._publish_lockstep_sample(protocol.k, resend=False):
+                    return
+                if protocol.k == 0 and self.recorder_window:
+                    self.log.info("recorder ready: publishing sample 0")
+            elif action == RESEND:
+                if protocol.resends == 1 or protocol.resends % 20 == 0:
+                    self.log.warning(f"no command for t = {protocol.stamp_ns * 1e-9:.9f} s after "
+                                     f"{self.lockstep_resend_s:g} s; publishing the sample again "
+                                     f"(resend {protocol.resends})")
+                self._publish_lockstep_sample(protocol.k, resend=True)
+            elif action == ADVANCE:
+                u = 0.0 if self._held_u is None else self._held_u
+                self._held_u = None
+                self.backend.apply((protocol.k - 1) * self.period_ns, u)
+                self.log.info(f"the recorder holds t = {(protocol.k - 1) * self.period_ns * 1e-9:.9f} s: going on")
+            elif action == DONE:
+                if self._publish_lockstep_sample(protocol.k, resend=False):
+                    self._finish()
+                return
+            elif action == GIVE_UP:
+                self._fault(protocol.failure)
+                return
+
+    def _poll(self) -> None:
         try:
-            try:
-                self.backend.apply(self._t_ns, u)
-            except ValueError as exc:
-                self.backend.neutral(self._t_ns)
-                self.refused_commands += 1
-                self.log.warning(f"refused command for t = {self._t_ns * 1e-9:.9f} s ({exc}); valve neutral "
-                                 "(u = 0 V) for this step", throttle_duration_sec=1.0)
-            self._publish_lockstep_sample(self.k + 1)
+            with self._lock:
+                if self.started and not self.finished:
+                    self._pump()
         except Exception as exc:  # noqa: BLE001
             self._fault(f"{type(exc).__name__}: {exc}")
 
-    def _check_progress(self) -> None:
-        if self.finished or not self.started:
+    def _on_progress(self, msg: Any) -> None:
+        progress = parse_progress(msg.data)
+        if progress is None:
+            self.log.warning(f"recorder_progress that does not parse: {msg.data[:200]!r}", throttle_duration_sec=5.0)
             return
-        if self.k == self._progress_k:
-            self.resends += 1
-            if self.resends == 1 or self.resends % 20 == 0:
-                self.log.warning(f"no command for t = {self._t_ns * 1e-9:.9f} s after {self.lockstep_resend_s:g} s; "
-                                 f"publishing the sample again (resend {self.resends})")
-            self._publish(self._t_ns)
-        self._progress_k = self.k
+        try:
+            with self._lock:
+                self.protocol.on_progress(time.monotonic_ns(), progress)
+                if self.started and not self.finished:
+                    self._pump()
+        except Exception as exc:  # noqa: BLE001
+            self._fault(f"{type(exc).__name__}: {exc}")
+
+    def _on_command_lockstep(self, data: bytes) -> None:
+        command = read_joint_state(data)
+        frame_id = read_frame_id(data)
+        try:
+            with self._lock:
+                protocol = self.protocol
+                if command is None or frame_id is None or not self.started or self.finished:
+                    self.ignored_commands += 1
+                    return
+                now = time.monotonic_ns()
+                supervisor = self.supervisor
+                repaired = supervisor.counters["repaired"]
+                if not supervisor.identity_accepted(now, frame_id):
+                    self._flush_events()
+                    return
+                if supervisor.counters["repaired"] != repaired:
+                    protocol.hold_for_recorder()
+                stamp = command[0]
+                if stamp != protocol.stamp_ns or not (protocol.awaiting_answer or self._held_u is not None):
+                    protocol.ignored += 1
+                    self._flush_events()
+                    return
+                u = supervisor.command(now, frame_id, command[3])
+                if u is None:                        # cannot happen for an accepted identity; be safe
+                    u = 0.0
+                verdict = protocol.on_answer(now, stamp)
+                if verdict == ACCEPT:
+                    self.backend.apply(stamp, u)
+                    self._pump()
+                elif verdict == HOLD:
+                    if self._held_u is None:
+                        self.log.info(f"new controller answered t = {stamp * 1e-9:.9f} s; holding until the "
+                                      "recorder has this sample")
+                    self._held_u = u
+                self._flush_events()
+        except Exception as exc:  # noqa: BLE001
+            self._fault(f"{type(exc).__name__}: {exc}")
 
     # ================================================================== real time
     def _start_realtime(self) -> None:
@@ -321,6 +618,10 @@ class PlantNode:
         except Exception as exc:  # noqa: BLE001
             self._fault(f"{type(exc).__name__}: {exc}")
 
+    def _backend_time(self, wall_ns: int, now_mono: int, now_wall: int) -> int:
+        """Backend time [ns since start] of the system-clock instant wall_ns."""
+        return max(now_mono - self._t0_mono - (now_wall - wall_ns), 0)
+
     def _tick_realtime(self, deadline_ns: int) -> None:
         if self.finished:
             return
@@ -336,64 +637,65 @@ class PlantNode:
             if self.n_steps and t_ns >= self.n_steps * self.period_ns + self.period_ns // 2:
                 self._finish()
                 return
-            last = self._last_command_mono
-            timeout_ns = int(self.command_timeout_s * 1e9)
-            if timeout_ns and last is not None and not self._stale and now - last > timeout_ns:
-                # Like a valve-side watchdog: the held command acts until command_timeout_s
-                # after the last command, neutral from then on (also across a host stall).
-                self.backend.neutral(max(last + timeout_ns - self._t0_mono, 0))
-                self._stale = True
-                self.log.warning(f"no valve command for {(now - last) * 1e-9:.3f} s (> command_timeout_s = "
-                                 f"{self.command_timeout_s:g} s): valve neutral (u = 0 V)")
-            self.backend.sample(t_ns, self.meas)
-        self._publish(wall)
+            expired = self.supervisor.watchdog(wall)
+            if expired is not None:
+                # Like a valve-side watchdog: the held command acts until the stale timeout
+                # after its sample, neutral from then on (also across a host stall).
+                self.backend.neutral(min(self._backend_time(expired, now, wall), t_ns))
+                self.log.warning(f"no fresh valve command within stale_timeout_s = {self.stale_timeout_s:g} s: "
+                                 "valve neutral (u = 0 V)")
+            if not self._sample(t_ns, wall):
+                return
+            self.samples += 1
+            self.commands.published(wall)
+            self._publish(wall)
 
     def _on_command_realtime(self, data: bytes) -> None:
         command = read_joint_state(data)
-        if command is None:
-            self.ignored_commands += 1
-            return
-        u = command[3]
+        frame_id = read_frame_id(data)
         try:
             with self._lock:
-                if not self.started or self.finished or self._t0_mono == 0:
+                if command is None or frame_id is None or not self.started or self.finished or self._t0_mono == 0:
                     self.ignored_commands += 1
                     return
-                now = time.monotonic_ns()
-                t_ns = now - self._t0_mono
-                try:
-                    self.backend.apply(t_ns, u)
-                except ValueError as exc:
-                    self.backend.neutral(t_ns)
-                    self.refused_commands += 1
-                    self.log.warning(f"refused command ({exc}); valve neutral (u = 0 V)", throttle_duration_sec=1.0)
-                    return
-                self._last_command_mono = now
-                if self._stale:
-                    self._stale = False
-                    self.log.info("valve commands are back; leaving neutral")
+                wall = time.time_ns()
+                u = self.commands.on_command(wall, frame_id, command[0], command[3])
+                if u is not None:
+                    now = time.monotonic_ns()
+                    self.backend.apply(max(now - self._t0_mono, self._t_backend_ns()), u)
+                if self.supervisor.events:
+                    self._flush_events()
         except Exception as exc:  # noqa: BLE001
             self._fault(f"{type(exc).__name__}: {exc}")
 
     # ================================================================== end
+    def _counts_text(self) -> str:
+        c = self.supervisor.counters
+        return (f"{c['refused_identity']} refused (foreign controller), {c['saturated']} saturated, "
+                f"{c['not_finite_command']} not finite")
+
     def _finish(self) -> None:
         if self.finished:
             return
         self.finished = True
+        self.state = "done"
         wall = time.perf_counter() - self._wall_start
         if self.mode == "lockstep":
-            steps = self.k
+            steps = self.protocol.k
+            p = self.protocol
             self.log.info(f"done: t = {self._t_ns * 1e-9:.9g} s after {steps} steps ({self.samples} samples "
                           f"published) in {wall:.3f} s wall ({steps / wall if wall > 0 else math.inf:.0f} steps/s); "
-                          f"{self.resends} resends, {self.ignored_commands} commands ignored, "
-                          f"{self.refused_commands} refused")
+                          f"{p.resends} resends, {p.ignored + self.ignored_commands} commands ignored, "
+                          f"{self._counts_text()}")
         else:
+            c = self.supervisor.counters
             self.log.info(f"done: {self.samples} samples in {wall:.3f} s wall, {self.missed_deadlines} deadlines "
-                          f"missed, {self.refused_commands} commands refused")
+                          f"missed, {c['dropped_stale']} stale commands dropped, {self._counts_text()}")
             if self._thread is not None:
                 self._thread.stop()
             if self._rt_timer is not None:
                 self._rt_timer.cancel()
+        self.backend.neutral()
         if self.exit_when_done:
             self._set_stop()
 
@@ -401,7 +703,9 @@ class PlantNode:
         try:
             self.backend.neutral()
         finally:
-            self.finished = True
+            with self._lock:
+                self.finished = True
+                self.state = "fault"
             self.exit_code = 1
             self.log.error(f"fault: {reason}; valve neutral (u = 0 V), stopping")
             if self._thread is not None:
@@ -412,6 +716,24 @@ class PlantNode:
         if not self.stop.done():
             self.stop.set_result(None)
 
+    def _final_publications(self) -> None:
+        """The last status (and events) before exiting, acknowledged by the readers."""
+        from rclpy.duration import Duration
+
+        try:
+            with self._lock:
+                if self.state == "running" or self.state == "starting":
+                    self.state = "stopped"
+                self._flush_events()
+            self._publish_status(final=True)
+            for publisher in (self.pub_joint, self.pub_events, self.pub_status):
+                publisher.wait_for_all_acked(Duration(seconds=FINAL_ACK_TIMEOUT_S))
+        except Exception as exc:  # noqa: BLE001 - best effort at shutdown
+            try:
+                self.log.warning(f"final status not published ({type(exc).__name__}: {exc})")
+            except Exception:  # noqa: BLE001
+                pass
+
     def run(self) -> int:
         from ._realtime import make_executor, spin
 
@@ -421,6 +743,8 @@ class PlantNode:
             if self._thread is not None:
                 self._thread.stop()
                 self._thread.join(timeout=1.0)
+            self.backend.neutral()
+            self._final_publications()
             self.backend.close()
         return self.exit_code
 
