@@ -413,6 +413,8 @@ class Supervisor:
         state: the run must stop, valve neutral) or None. A soft-limit violation while armed
         disarms (valve neutral) and is reported; it is not a fault."""
         c = self.config
+        y_m, v_m_per_s, p1_Pa, p2_Pa, f_net_N = (float(y_m), float(v_m_per_s), float(p1_Pa), float(p2_Pa),
+                                                 float(f_net_N))
         values = (("y_m", y_m), ("y_dot_m_per_s", v_m_per_s), ("P1_Pa", p1_Pa), ("P2_Pa", p2_Pa))
         for name, value in values + ((("F_net_N", f_net_N),) if not c.net_force_optional or not math.isnan(f_net_N)
                                      else ()):

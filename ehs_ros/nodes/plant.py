@@ -192,6 +192,7 @@ class PlantNode:
             pressure_limits_Pa=(optional_float("pressure_min_Pa", p_min, unit="Pa"),
                                 optional_float("pressure_max_Pa", p_max, unit="Pa")),
             controller=controller,
+            net_force_optional=not backend_class(self.backend_name).provides_net_force,
             repair_silence_ns=int(round((self.stale_timeout_s if realtime else self.lockstep_resend_s) * 1e9)))
 
     def _build_backend(self) -> None:
@@ -330,7 +331,8 @@ class PlantNode:
     def status(self) -> dict[str, Any]:
         d = {"node": fully_qualified_name(self.node), "identity": self.identity, "mode": self.mode,
              "state": self.state, "published": dict(sorted(self.published.items())), "samples": self.samples,
-             "t_ns": self._t_ns, "ignored_commands": self.ignored_commands, "supervisor": self.supervisor.status()}
+             "t_ns": self._t_ns, "ignored_commands": self.ignored_commands, "supervisor": self.supervisor.status(),
+             "backend": self.backend.status() if hasattr(self.backend, "status") else {"backend": self.backend_name}}
         if self.protocol is not None:
             d["lockstep"] = self.protocol.describe()
         if self.commands is not None:
@@ -355,11 +357,29 @@ class PlantNode:
         response.message = verdict.reason
         return response
 
+    def _arm(self) -> Any:
+        """Ask the supervisor to arm; activate the backend (enable the valve) if it is not yet."""
+        from ..loop.supervisor import Verdict
+
+        verdict = self.supervisor.arm(self._now(), self._command_publishers())
+        if verdict.ok and getattr(self.backend, "lifecycle_state", "active") == "inactive":
+            try:
+                self.backend.activate()
+            except Exception as exc:  # noqa: BLE001 - BackendError: one line, stay disarmed
+                self.supervisor.disarm(self._now(), f"backend activation failed: {exc}")
+                verdict = Verdict(False, f"backend activation failed: {exc}")
+        self._flush_events()
+        return verdict
+
     def _srv_arm(self, request: Any, response: Any) -> Any:
         with self._lock:
-            verdict = self.supervisor.arm(self._now(), self._command_publishers())
-            self._flush_events()
+            verdict = self._arm() if not self.finished else self._refused_after_end()
         return self._answer(response, verdict)
+
+    def _refused_after_end(self) -> Any:
+        from ..loop.supervisor import Verdict
+
+        return Verdict(False, f"the run has ended ({self.state})")
 
     def _srv_disarm(self, request: Any, response: Any) -> Any:
         with self._lock:
@@ -418,8 +438,7 @@ class PlantNode:
                         self._arm_refusal = "manual"
                         self.log.info("disarmed: waiting for an arm request (service ~/arm)")
                     return
-                verdict = self.supervisor.arm(self._now(), self._command_publishers())
-                self._flush_events()
+                verdict = self._arm()
                 if not verdict.ok:
                     if self._arm_refusal != verdict.reason:
                         self._arm_refusal = verdict.reason

@@ -1,0 +1,308 @@
+"""The plant's safety supervisor and the loop protocol over DDS, against hostile conditions:
+a rogue second controller, a stalled (SIGSTOP) realtime controller, a 1e6 V command, a
+controller killed with SIGKILL, a plant state that blows up, a recorder that is not ready or
+falls behind (the test process plays the fake recorder), and the arm/disarm/e-stop/reset
+services. Each test runs on its own ROS domain and topic prefix (tests/test_nodes_loop.py).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import threading
+import time
+from contextlib import ExitStack
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ehs_ros.backends import BackendConfig
+from ehs_ros.backends.sim import SimBackend
+from ehs_ros.model import N_MEASUREMENTS, PlantParameters
+from ehs_ros.nodes._harness import Listener
+from ehs_ros.nodes.controller import DIAGNOSTIC_FIELDS
+
+from test_nodes_loop import START_TIMEOUT_S, _offline, _scenario2_controller, _start_controller
+from test_nodes_protocol import _command
+
+pytestmark = [pytest.mark.ros]
+
+COL = {name: i for i, name in enumerate(DIAGNOSTIC_FIELDS)}
+STATUS_TOPICS = ("joint_state", "valve_voltage", "diagnostics", "plant_status", "safety_events", "plant_settings")
+
+
+def _final_status(listener: Listener, key: str = "plant_status", timeout: float = 20.0) -> dict:
+    assert listener.wait_until(lambda: (listener.latest_json(key) or {}).get("final") is True, timeout), (
+        listener.latest_json(key))
+    return listener.latest_json(key)
+
+
+def _events(listener: Listener, name: str) -> list[dict]:
+    return [e for e in listener.json_rows("safety_events") if e["event"] == name]
+
+
+class _Rogue(threading.Thread):
+    """A second controller: answers the latest sample the listener saw with +100 V."""
+
+    def __init__(self, listener: Listener, identity: str = "/rogue/controller#dead"):
+        super().__init__(daemon=True)
+        self.listener = listener
+        self.publisher = listener.publisher("valve_voltage")
+        self.identity = identity
+        self.sent = 0
+        self.halt = threading.Event()
+
+    def run(self) -> None:
+        joints = self.listener.rows["joint_state"]
+        last = None
+        while not self.halt.is_set():
+            if joints and joints[-1][0] != last:
+                last = joints[-1][0]
+                self.publisher.publish(_command(last, 100.0, self.identity))
+                self.sent += 1
+            time.sleep(0.0002)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_second_controller_is_refused_and_counted_and_the_trajectory_stays_the_offline_one(scenario):
+    tau, duration = 1e-3, 6.0
+    n_samples = int(round(duration / tau)) + 1
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=STATUS_TOPICS))
+        _start_controller(stack, listener, _scenario2_controller(scenario, tau, "ideal"))
+        plant = stack.enter_context(listener.node_process("plant", {
+            "tau_s": tau, "duration_s": duration, "exit_when_done": True, "wait_for_subscribers": 2}))
+        assert listener.wait_until(lambda: listener.count("joint_state") > 20, START_TIMEOUT_S), plant.output()
+        rogue = _Rogue(listener)
+        stack.callback(rogue.halt.set)
+        assert listener.wait_until(lambda: rogue.publisher.get_subscription_count() >= 1, 20.0)
+        rogue.start()
+        assert plant.wait(timeout=START_TIMEOUT_S + n_samples / 100.0) == 0, plant.output()
+        rogue.halt.set()
+        status = _final_status(listener)
+        assert listener.wait_until(lambda: listener.count("diagnostics") >= n_samples, 30.0)
+        time.sleep(0.2)
+        diag = listener.array("diagnostics")
+        joint = listener.array("joint_state")
+        refusals = _events(listener, "command_refused")
+    assert rogue.sent > 0
+    counters = status["supervisor"]["counters"]
+    assert counters["refused_identity"] > 0
+    assert status["supervisor"]["refused_identities"]["/rogue/controller#dead"] == counters["refused_identity"]
+    assert status["supervisor"]["paired_controller"].split("#")[0].endswith("/controller")
+    assert refusals and refusals[0]["value"] == "/rogue/controller#dead" and refusals[0]["action"] == "command ignored"
+    assert f"{counters['refused_identity']} refused (foreign controller)" in plant.output()
+    offline = _offline(scenario, tau, "ideal", duration)
+    n = len(offline.t)
+    assert np.array_equal(diag[:n, COL["e_m"]], offline.e)
+    assert np.array_equal(diag[:n, COL["u_V"]], offline.u)
+    assert np.array_equal(joint[:n, 1], offline.y)
+
+
+@pytest.mark.timeout(200)
+def test_arming_is_refused_while_another_node_publishes_on_the_command_topic():
+    from std_srvs.srv import Trigger
+
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=("joint_state", "plant_status", "safety_events")))
+        # Two nodes publish commands: the listener and a second node in the same context.
+        import rclpy
+        other = rclpy.create_node("other_controller", namespace=f"/{listener.prefix}", context=listener.context)
+        stack.callback(other.destroy_node)
+        from sensor_msgs.msg import JointState
+
+        from ehs_ros import topics
+        other_pub = other.create_publisher(JointState, listener.topic_name("valve_voltage"),
+                                           topics.topic_qos("valve_voltage"))
+        valve = listener.publisher("valve_voltage")
+        plant = stack.enter_context(listener.node_process("plant", {}))
+        assert plant.wait_for_output("not starting: arming refused", START_TIMEOUT_S), plant.output()
+        assert "2 nodes publish on the command topic" in plant.output()
+        assert listener.count("joint_state") == 0
+        client = listener.node.create_client(Trigger, f"/{listener.prefix}/plant/arm")
+        assert client.wait_for_service(timeout_sec=20.0)
+        answer = listener.call(lambda: client.call_async(Trigger.Request()), timeout=10.0)
+        assert not answer.success and "2 nodes publish on the command topic" in answer.message
+        assert f"/{listener.prefix}/other_controller" in answer.message
+        # The second publisher leaves: the plant arms (auto_arm) and starts.
+        other.destroy_publisher(other_pub)
+        assert listener.wait_until(lambda: listener.count("joint_state") >= 1, 30.0), plant.output()
+        assert valve.get_subscription_count() >= 1
+
+
+@pytest.mark.timeout(200)
+def test_a_1e6_volt_command_is_saturated_and_a_rogue_identity_does_not_advance_the_plant():
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=("joint_state", "plant_status", "safety_events")))
+        valve = listener.publisher("valve_voltage")
+        plant = stack.enter_context(listener.node_process("plant", {"lockstep_resend_s": 0.3}))
+        joints = listener.rows["joint_state"]
+        assert listener.wait_until(lambda: len(joints) >= 1, START_TIMEOUT_S), plant.output()
+        assert listener.wait_until(lambda: valve.get_subscription_count() >= 1, 20.0)
+        valve.publish(_command(0, 1e6))                               # pairs, saturated to 100 V
+        assert listener.wait_until(lambda: any(r[0] == 1_000_000 for r in joints), 10.0), plant.output()
+        valve.publish(_command(1_000_000, 5.0, "/rogue#0bad"))        # right stamp, wrong identity
+        assert plant.wait_for_output("publishing the sample again", 10.0), plant.output()
+        assert not any(r[0] == 2_000_000 for r in joints)
+        valve.publish(_command(1_000_000, -1e6))
+        assert listener.wait_until(lambda: any(r[0] == 2_000_000 for r in joints), 10.0), plant.output()
+        assert plant.stop() == 0
+        status = _final_status(listener)
+        saturated = _events(listener, "command_saturated")
+    counters = status["supervisor"]["counters"]
+    assert counters["saturated"] == 2 and counters["refused_identity"] == 1
+    assert saturated[0]["value"] == 1e6 and saturated[0]["action"] == "saturated to 100 V"
+    assert status["state"] == "stopped" and status["published"]
+    # Offline: the plant held +100 V over [0, tau] and -100 V over [tau, 2 tau].
+    backend = SimBackend(BackendConfig(PlantParameters.from_yaml("plant_table1.yaml"), 1e-3, 1_000_000))
+    meas = np.empty(N_MEASUREMENTS)
+    expected = {}
+    for t_ns, u in ((0, 100.0), (1_000_000, -100.0), (2_000_000, None)):
+        backend.sample(t_ns, meas)
+        expected[t_ns] = (t_ns, meas[0], meas[1], meas[4])
+        if u is not None:
+            backend.apply(t_ns, u)
+    got = {r[0]: r[:4] for r in joints}
+    assert [got[t] for t in expected] == list(expected.values())
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_lockstep_plant_whose_controller_is_killed_gives_up_with_the_valve_neutral():
+    timeout_s = 3.0
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=STATUS_TOPICS))
+        controller = _start_controller(stack, listener, {"law": "optimal_reaching"})
+        plant = stack.enter_context(listener.node_process("plant", {"wait_for_subscribers": 2,
+                                                                    "controller_timeout_s": timeout_s}))
+        assert listener.wait_until(lambda: listener.count("diagnostics") > 200, START_TIMEOUT_S), plant.output()
+        controller.process.kill()                                    # SIGKILL: no goodbye
+        controller.process.wait(timeout=10)
+        killed = time.monotonic()
+        assert plant.wait(timeout=timeout_s + 60.0) == 1, plant.output()
+        waited = time.monotonic() - killed
+        status = _final_status(listener)
+    output = plant.output()
+    assert "fault: no command for t = " in output
+    assert f"from the paired controller within controller_timeout_s = {timeout_s:g} s; valve neutral (u = 0 V)" in output
+    assert waited >= timeout_s - 0.5                                  # it did wait for the controller
+    assert status["state"] == "fault" and status["final"] is True
+
+
+@pytest.mark.timeout(200)
+def test_a_plant_state_that_blows_up_stops_the_run_naming_the_state(tmp_path: Path):
+    plant_file = tmp_path / "tiny_mass.yaml"
+    text = Path("msgs_config/plant_table1.yaml").read_text().replace("m_kg: 320.0", "m_kg: 1.0e-300")
+    assert "1.0e-300" in text
+    plant_file.write_text(text)
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=("joint_state", "plant_status", "safety_events")))
+        valve = listener.publisher("valve_voltage")
+        plant = stack.enter_context(listener.node_process("plant", {"parameters_file": str(plant_file)}))
+        joints = listener.rows["joint_state"]
+        assert listener.wait_until(lambda: len(joints) >= 1, START_TIMEOUT_S), plant.output()
+        valve.publish(_command(0, 0.0))
+        assert plant.wait(timeout=30.0) == 1, plant.output()
+        status = _final_status(listener)
+        faults = _events(listener, "state_fault")
+    assert "fault: plant state y_m = nan not finite at t = 0.001000000 s; valve neutral (u = 0 V)" in plant.output()
+    assert all(math.isfinite(v) for r in joints for v in r[1:4])       # no NaN was ever published
+    assert [r[0] for r in joints] == [0]
+    assert faults and faults[0]["action"] == "valve neutral, run stopped" and status["state"] == "fault"
+
+
+@pytest.mark.timeout(200)
+def test_the_plant_waits_for_the_recorder_and_stays_within_its_window():
+    """The test process is the recorder (publishes recorder_progress) and the controller."""
+    window, tau_ns = 5, 1_000_000
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=("joint_state", "plant_status")))
+        valve = listener.publisher("valve_voltage")
+        progress = listener.publisher("recorder_progress")
+        joints = listener.rows["joint_state"]
+        answered: set[int] = set()
+        halt = threading.Event()
+        stack.callback(halt.set)
+
+        def controller() -> None:                                      # answer every new stamp with 0 V
+            while not halt.is_set():
+                for row in list(joints):
+                    if row[0] not in answered:
+                        answered.add(row[0])
+                        valve.publish(_command(row[0], 0.0))
+                time.sleep(0.001)
+
+        def say(ready: bool, through_k: int | None) -> None:
+            from std_msgs.msg import String
+            import json
+            progress.publish(String(data=json.dumps({
+                "node": "/fake_recorder", "ready": ready, "missing": [] if ready else ["/ehs/controller/valve_voltage"],
+                "through_ns": None if through_k is None else through_k * tau_ns, "written": {}})))
+
+        threading.Thread(target=controller, daemon=True).start()
+        say(False, None)
+        plant = stack.enter_context(listener.node_process("plant", {"recorder_window": window,
+                                                                    "lockstep_resend_s": 5.0}))
+        assert listener.wait_until(lambda: listener.latest_json("plant_status") is not None, START_TIMEOUT_S), (
+            plant.output())
+        assert plant.wait_for_output("starting lockstep", 30.0), plant.output()
+        time.sleep(2.0)
+        assert len(joints) == 0, "sample 0 went out before the recorder was ready"
+        say(True, None)
+        assert listener.wait_until(lambda: len(joints) >= window, 20.0), plant.output()
+        time.sleep(1.5)
+        assert sorted({r[0] for r in joints}) == [k * tau_ns for k in range(window)]   # 0..W-1, then it waits
+        say(True, 10)
+        assert listener.wait_until(lambda: max(r[0] for r in joints) == (10 + window) * tau_ns, 20.0)
+        time.sleep(1.5)
+        assert max(r[0] for r in joints) == (10 + window) * tau_ns        # k*tau - through <= W*tau
+        say(False, 10)                                                     # a publisher left: no new sample
+        time.sleep(0.3)
+        say(False, 100)
+        time.sleep(1.5)
+        assert max(r[0] for r in joints) == (10 + window) * tau_ns
+        say(True, 100)
+        assert listener.wait_until(lambda: max(r[0] for r in joints) == (100 + window) * tau_ns, 20.0)
+        assert plant.returncode is None
+        stamps = [r[0] for r in joints]
+    assert stamps == sorted(set(stamps)), "a sample was published twice or out of order"
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_realtime_commands_older_than_the_stale_timeout_are_never_applied_after_a_controller_stall():
+    """SIGSTOP the realtime controller for 1.5 s, then SIGCONT: the valve went neutral within
+    the stale timeout (3 periods), no applied command was older than it, and the loop resumed."""
+    tau = 1e-3
+    stale = 3 * tau
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=STATUS_TOPICS))
+        controller = _start_controller(stack, listener, {"mode": "realtime", "reference.offset_m": 0.0})
+        plant = stack.enter_context(listener.node_process("plant", {"mode": "realtime", "wait_for_subscribers": 2}))
+        assert listener.wait_until(lambda: listener.count("diagnostics") > 1000, START_TIMEOUT_S + 20), (
+            plant.output(), controller.output())
+        os.kill(controller.process.pid, signal.SIGSTOP)
+        try:
+            time.sleep(1.5)
+        finally:
+            os.kill(controller.process.pid, signal.SIGCONT)
+        resumed = listener.count("valve_voltage")
+        assert listener.wait_until(lambda: listener.count("valve_voltage") > resumed + 500, 30.0), controller.output()
+        before = listener.latest_json("plant_status")
+        assert plant.stop() == 0
+        status = _final_status(listener)
+        valve = listener.array("valve_voltage")
+    supervisor = status["supervisor"]
+    counters = supervisor["counters"]
+    assert supervisor["stale_timeout_s"] == pytest.approx(stale)
+    assert 0 < supervisor["applied_command_age_max_s"] <= stale
+    assert counters["watchdog_neutral"] >= 1 and counters["applied"] > 1000
+    assert "no fresh valve command within stale_timeout_s = 0.003 s: valve neutral (u = 0 V)" in plant.output()
+    assert before is not None and status["realtime"]["commands_received"] >= before["realtime"]["commands_received"]
+    # The controller did send commands during its catch-up that were older than the timeout
+    # when the listener got them, or it did not: either way none was applied (age max above).
+    late = (valve[:, 2] - valve[:, 0]) * 1e-9
+    assert np.all(np.isfinite(late))
