@@ -18,6 +18,7 @@ from contextlib import ExitStack
 import numpy as np
 import pytest
 
+from ehs_ros.backends import backend_names
 from ehs_ros.control import ControllerSettings
 from ehs_ros.model import PlantParameters
 from ehs_ros.nodes._harness import Listener, NodeProcess, random_domain_id
@@ -150,7 +151,7 @@ def test_controller_refuses_invalid_parameters_at_start(params, message):
 
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("params,message", [
-    ({"backend": "fieldbus"}, "parameter backend='fieldbus' unknown; allowed: sim"),
+    ({"backend": "fieldbus"}, f"parameter backend='fieldbus' unknown; allowed: {', '.join(backend_names())}"),
     ({"mode": "batch"}, "parameter mode='batch' unknown; allowed: lockstep, realtime"),
     ({"rate_hz": -100.0}, "parameter rate_hz=-100.0: must be > 0 [Hz]"),
     ({"rate_hz": 0}, "parameter rate_hz=0.0: must be > 0 [Hz]"),

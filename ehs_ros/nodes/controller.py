@@ -62,6 +62,8 @@ import numpy as np
 from ..config import ConfigError, load_mapping
 from ..control import DERIVATIVE_SOURCES, Controller, ControllerSettings, Reference
 from ..laws import get_law, law_names
+from ..loop.controller_protocol import (IGNORE, PART_JOINT, PART_P1, PART_P2, REPEAT, RESTART, PhaseTracker,
+                                        SampleAssembler, StampTracker)
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
 from ._cdr import read_fluid_pressure, read_joint_state
 from ._params import (DEFAULT_REALTIME_PRIORITY, EXECUTORS, MODES, TIMINGS, as_choice, as_file, as_float, as_int,
@@ -77,8 +79,6 @@ MAX_PENDING_SAMPLES = 64
 ALIGN_SAMPLES = 20            # realtime thread: samples that place the plant's sample grid at start
 ALIGN_WINDOW = 500            # then re-checked over windows of this many samples
 ALIGN_TOLERANCE_NS = 20_000   # and the ticks moved if the grid is off by more than this
-PART_JOINT, PART_P1, PART_P2 = 1, 2, 4
-PARTS_ALL = PART_JOINT | PART_P1 | PART_P2
 STATUS_PERIOD_S = 1.0         # controller_status about once a second (and once more at stop)
 FINAL_ACK_TIMEOUT_S = 2.0
 
@@ -256,7 +256,8 @@ class ControllerNode:
                 self.controller.switch(settings)
                 self.settings = settings
                 self.revision += 1
-                self.effective_after_stamp_ns = self._last_stamp if self._last_stamp >= 0 else None
+                last = self.stamps.last
+                self.effective_after_stamp_ns = last if last >= 0 else None
         if settings != old:
             if settings.derivative_source == "model":
                 self._ensure_pressure_subscriptions()
@@ -299,21 +300,16 @@ class ControllerNode:
         self.stale_ticks = 0
         self._stale_pending = 0
         self.missed_deadlines = 0
-        self.repeated = 0
-        self.restarts = 0
-        self._last_stamp = -1
+        self.stamps = StampTracker(lockstep=self.mode == "lockstep")
+        self.assembler = SampleAssembler(MAX_PENDING_SAMPLES)
+        self.phase = PhaseTracker(self.period_ns, ALIGN_SAMPLES, ALIGN_WINDOW, ALIGN_TOLERANCE_NS)
         self._last_tick_mono = 0
         self._t0_ns = 0 if self.mode == "lockstep" else None
         self._latest: tuple | None = None
-        self._parts: dict[int, list] = {}
         self._thread = None
         self._new_sample = threading.Event()
         self.late_samples = 0
         self._late_wait_s = self.late_wait_fraction * self.tau_s if self.timing == "thread" else 0.0
-        self._grid_ns: int | None = None        # a sample instant of the plant on CLOCK_MONOTONIC
-        self._window_min = self.period_ns
-        self._window_count = 0
-        self.realignments = 0
         self._rt_timer = None
         self._step_failed = False
         self._sub_p1 = self._sub_p2 = None
@@ -371,12 +367,13 @@ class ControllerNode:
 
     def status(self) -> dict[str, Any]:
         d = {"node": fully_qualified_name(self.node), "identity": self.identity, "mode": self.mode,
-             "published": dict(sorted(self.published.items())), "steps": self.steps, "repeated": self.repeated,
-             "restarts": self.restarts, "last_stamp_ns": self._last_stamp if self._last_stamp >= 0 else None,
+             "published": dict(sorted(self.published.items())), "steps": self.steps,
+             "repeated": self.stamps.repeated, "restarts": self.stamps.restarts,
+             "last_stamp_ns": self.stamps.last if self.stamps.last >= 0 else None,
              "settings_revision": self.revision}
         if self.mode == "realtime":
             d.update(late_samples=self.late_samples, stale_ticks=self.stale_ticks,
-                     missed_deadlines=self.missed_deadlines, realignments=self.realignments)
+                     missed_deadlines=self.missed_deadlines, realignments=self.phase.realignments)
         return d
 
     def _publish_status(self, final: bool = False) -> None:
@@ -418,28 +415,11 @@ class ControllerNode:
 
     def _part(self, s: int, part: int, *values: float) -> None:
         """Collect the parts of sample s (joint state, P1, P2); act once all are there."""
-        if s <= self._last_stamp and not (self.mode == "lockstep" and s == self._last_stamp) \
-                and not self._is_restart(s):
+        if not self.stamps.wanted(s):
             return
-        entry = self._parts.get(s)
-        if entry is None:
-            entry = [0, math.nan, math.nan, math.nan, math.nan, math.nan]   # mask, y, v, P1, P2, F
-            self._parts[s] = entry
-            if len(self._parts) > MAX_PENDING_SAMPLES:
-                del self._parts[min(self._parts)]
-        if part == PART_JOINT:
-            entry[1], entry[2], entry[5] = values
-        elif part == PART_P1:
-            entry[3] = values[0]
-        else:
-            entry[4] = values[0]
-        entry[0] |= part
-        if entry[0] != PARTS_ALL:
+        sample = self.assembler.add(s, part, *values)
+        if sample is None:
             return
-        del self._parts[s]
-        for old in [k for k in self._parts if k < s]:
-            del self._parts[old]
-        sample = (s, entry[1], entry[2], entry[3], entry[4], entry[5])
         if self.mode == "lockstep":
             self._control(*sample, self._lockstep_period())
         else:
@@ -453,36 +433,31 @@ class ControllerNode:
         self._last_tick_mono = now
         return period
 
-    def _is_restart(self, s: int) -> bool:
-        """Lockstep: stamp 0 after later stamps is a plant that started a new run."""
-        return self.mode == "lockstep" and s == 0 and self._last_stamp > 0
-
     def _restart(self) -> None:
         """Start over as a fresh process would: new Controller state, no answered stamp."""
         self.controller = Controller(self.settings, self.plant)
-        self._last_stamp = -1
+        self.stamps.reset()
         self._last_tick_mono = 0
-        self._parts.clear()
-        self.restarts += 1
+        self.assembler.clear()
         self.log.info("the plant started a new run (stamp 0): controller state reset")
 
     def _control(self, s: int, y: float, v: float, p1: float, p2: float, f: float, period_ns: int) -> None:
         """One step for the sample stamped s [ns]; period_ns: the timer period (real time) or
         the time since the previous arrival (lockstep), 0 if unknown."""
         with self._lock:
-            if s <= self._last_stamp:
-                if s == self._last_stamp and self.mode == "lockstep":
-                    # Same stamp, same command and the same diagnostics row (the plant re-sent
-                    # the sample: a reader, e.g. the recorder, may have missed either).
-                    self.repeated += 1
-                    self.pub_valve.publish(self.msg_valve)
-                    self.published[self.pub_valve.topic_name] += 1
-                    if self.pub_diag.get_subscription_count():
-                        self.pub_diag.publish(self.msg_diag)
-                        self.published[self.pub_diag.topic_name] += 1
-                    return
-                if not self._is_restart(s):
-                    return
+            decision = self.stamps.decide(s)
+            if decision == IGNORE:
+                return
+            if decision == REPEAT:
+                # Same stamp, same command and the same diagnostics row (the plant re-sent
+                # the sample: a reader, e.g. the recorder, may have missed either).
+                self.pub_valve.publish(self.msg_valve)
+                self.published[self.pub_valve.topic_name] += 1
+                if self.pub_diag.get_subscription_count():
+                    self.pub_diag.publish(self.msg_diag)
+                    self.published[self.pub_diag.topic_name] += 1
+                return
+            if decision == RESTART:
                 self._restart()
             if self._t0_ns is None:
                 self._t0_ns = s
@@ -513,7 +488,7 @@ class ControllerNode:
             if self.pub_diag.get_subscription_count():      # nobody listening: skip (volatile topic)
                 self.pub_diag.publish(self.msg_diag)
                 self.published[self.pub_diag.topic_name] += 1
-            self._last_stamp = s
+            self.stamps.answered(s)
             self.steps += 1
 
     def _fill_diagnostics(self, t: float, u: float, compute_ns: int, period_ns: int, latency: float) -> None:
@@ -537,37 +512,22 @@ class ControllerNode:
             self._track_phase(sample[0] - (time.time_ns() - time.monotonic_ns()))
 
     def _track_phase(self, sample_mono_ns: int) -> None:
-        """Phase-lock the ticks to the plant's sample grid.
-
-        Stamps are the plant's actual sample times, late by a varying amount, never early:
-        the earliest offset (modulo tau) over a window of samples is the grid. The first
-        ALIGN_SAMPLES samples place the grid before the ticks start; then every
-        ALIGN_WINDOW samples the ticks are moved if the grid is off by more than
-        ALIGN_TOLERANCE_NS (a bad start-up estimate, or a restarted plant)."""
-        period = self.period_ns
-        if self._grid_ns is None:
-            self._grid_ns = sample_mono_ns
-        offset = ((sample_mono_ns - self._grid_ns + period // 2) % period) - period // 2
-        if offset < self._window_min:
-            self._window_min = offset
-        self._window_count += 1
-        if self._thread is None:
-            if self._window_count >= ALIGN_SAMPLES:
-                self._grid_ns += self._window_min
-                self._window_min, self._window_count = period, 0
-                self._start_thread()
-        elif self._window_count >= ALIGN_WINDOW:
-            if abs(self._window_min) > ALIGN_TOLERANCE_NS:
-                self._grid_ns += self._window_min
-                self._thread.shift(self._window_min)
-                self.realignments += 1
-            self._window_min, self._window_count = period, 0
+        """Phase-lock the ticks to the plant's sample grid (ehs_ros.loop.controller_protocol.
+        PhaseTracker): start the ticks once the grid is placed, move them when it drifts."""
+        action = self.phase.on_sample(sample_mono_ns)
+        if action is None:
+            return
+        what, value = action
+        if what == "start" and self._thread is None:
+            self._start_thread()
+        elif what == "shift" and self._thread is not None:
+            self._thread.shift(value)
 
     def _start_thread(self) -> None:
         from ._realtime import PeriodicThread
 
         period = self.period_ns
-        first = self._grid_ns + int(self.phase_fraction * period)
+        first = self.phase.grid_ns + int(self.phase_fraction * period)
         now = time.monotonic_ns()
         if first <= now:
             first += ((now - first) // period + 1) * period
@@ -585,12 +545,12 @@ class ControllerNode:
         sample = self._latest
         if sample is None:
             return
-        if sample[0] <= self._last_stamp and self._late_wait_s > 0.0:
+        if sample[0] <= self.stamps.last and self._late_wait_s > 0.0:
             # The sample of this period is late: wait a bounded time for it.
             self._new_sample.wait(self._late_wait_s)
             sample = self._latest
             self.late_samples += 1
-        if sample[0] <= self._last_stamp:
+        if sample[0] <= self.stamps.last:
             self._stale_pending += 1        # a miss only if the plant is still sampling
             return
         if self._stale_pending:
@@ -624,9 +584,9 @@ class ControllerNode:
             if self.mode == "realtime":
                 overruns = self.missed_deadlines
                 extra = (f", {self.late_samples} late samples waited for, {self.stale_ticks} ticks without a new "
-                         f"sample, {overruns} deadlines missed, {self.realignments} phase corrections")
+                         f"sample, {overruns} deadlines missed, {self.phase.realignments} phase corrections")
             try:
-                self.log.info(f"stopping after {self.steps} steps ({self.repeated} repeated stamps{extra})")
+                self.log.info(f"stopping after {self.steps} steps ({self.stamps.repeated} repeated stamps{extra})")
             except Exception:  # noqa: BLE001 - logging may be gone at shutdown
                 pass
             self._final_publications()
