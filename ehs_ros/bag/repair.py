@@ -405,7 +405,7 @@ def repair_bag(bag_dir: str | Path, *, output_dir: str | Path | None = None,
             lost_by_topic=tuple(sorted(lost_by_topic.items()))))
     meta_final = target / METADATA_FILE_NAME
     if in_place and keep_damaged and meta_final.exists() and old_metadata is None:
-        os.replace(meta_final, _free_name(meta_final.with_name(METADATA_FILE_NAME + DAMAGED_SUFFIX)))
+        _keep_original(meta_final, _free_name(meta_final.with_name(METADATA_FILE_NAME + DAMAGED_SUFFIX)))
     os.replace(meta_tmp, meta_final)
     by_name = {r.path.name: r for r in reports}
     ordered = tuple(by_name.get(s.health.path.name) or FileReport(

@@ -599,3 +599,6 @@ def verify_bag(bag_dir: str | Path) -> BagHealth:
     files = [scan_file(p).health for p in storage_files(bag_dir)]
     _metadata, problems = metadata_problems(bag_dir, files)
     return BagHealth(bag_dir, tuple(files), tuple(problems))
+
+
+verify = verify_bag  # the short name: ``from ehs_ros.bag.verify import verify``
