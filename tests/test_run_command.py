@@ -234,9 +234,9 @@ def _bad_outputs(tmp_path: Path) -> list[tuple[list[str], str]]:
     (tmp_path / "json_dir").mkdir()
     return [
         (["--out", str(tmp_path / "exists")], "already exists"),
-        (["--out", str(tmp_path / "a_file" / "bag")], "is a file"),
+        (["--out", str(tmp_path / "a_file" / "bag")], "is not a directory"),
         (["--json", str(tmp_path / "json_dir")], "is a directory"),
-        (["--json", str(tmp_path / "a_file" / "m.json")], "is a file"),
+        (["--json", str(tmp_path / "a_file" / "m.json")], "is not a directory"),
         (["--json", str(tmp_path / "bag" / "m.json")], "inside the bag directory"),
     ]
 
@@ -310,3 +310,20 @@ def test_a_lockstep_run_under_cpu_load_records_every_sample(tmp_path: Path) -> N
     assert np.unique(run.joint_state["stamp_s"]).size == samples
     assert np.unique(run.valve_voltage["stamp_s"]).size == samples
     assert np.unique(run.diagnostics["t_s"]).size == samples
+
+
+def test_a_json_that_cannot_be_written_at_the_end_is_printed_instead(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                     capsys: pytest.CaptureFixture) -> None:
+    import errno
+
+    from ehs_ros.commands.run import _write_json
+
+    def full(self: Path, *_a: object, **_k: object) -> None:
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Path, "write_text", full)
+    assert _write_json(tmp_path / "m.json", {"mean_abs_error_m": 1.5e-10, "samples": 3}) == 1
+    out, err = capsys.readouterr()
+    assert json.loads(out) == {"mean_abs_error_m": 1.5e-10, "samples": 3}
+    assert "No space left on device" in err and "--json" in err
+    assert not (tmp_path / "m.json").exists()

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import ConfigError
+from .. import preflight
 from ..errors import RunError
 from ..laws import get_law, law_names
 from ..nodes._harness import node_command, node_environment, random_domain_id
@@ -256,46 +257,22 @@ def _check(args: argparse.Namespace) -> None:
         raise ConfigError(f"--duration={args.duration!r} s: must be a finite number of seconds > 0")
 
 
-def _writable_parent(path: Path, option: str) -> None:
-    """The nearest existing ancestor of ``path`` is a directory this process can write into."""
-    ancestor = path.parent
-    while not ancestor.exists():
-        if ancestor.is_symlink():   # a dangling link
-            raise ConfigError(f"{option} {path}: {ancestor} is a broken symbolic link")
-        ancestor = ancestor.parent
-    if not ancestor.is_dir():
-        raise ConfigError(f"{option} {path}: {ancestor} is a file, not a directory")
-    if not os.access(ancestor, os.W_OK | os.X_OK):
-        raise ConfigError(f"{option} {path}: {ancestor} is not writable")
-
-
-def _check_new_dir(path: Path, option: str) -> None:
-    if path.exists() or path.is_symlink():
-        raise ConfigError(f"{option} {path}: already exists; give a new directory")
-    _writable_parent(path, option)
-
-
-def _check_output_file(path: Path, option: str) -> None:
-    """A file to (over)write: not a directory, its directory creatable and writable."""
-    if path.is_dir():
-        raise ConfigError(f"{option} {path}: is a directory; give a file path")
-    if path.exists() and not os.access(path, os.W_OK):
-        raise ConfigError(f"{option} {path}: exists and is not writable")
-    _writable_parent(path, option)
-
-
 def _check_outputs(bag_dir: Path, json_path: Path | None, figure: Path | None, log_dir: Path) -> None:
-    """Every path the run will write, before anything starts (one line per problem)."""
-    _check_new_dir(bag_dir, "--out")
-    if log_dir.exists() and not log_dir.is_dir():
-        raise ConfigError(f"--out {bag_dir}: the log directory {log_dir} is a file")
-    _writable_parent(log_dir / "x", "--out (logs)")
+    """Every path the run will write, before anything starts (one line per problem; the bag's
+    parent directory and the JSON's are created and write-probed by ehs_ros.preflight)."""
+    if bag_dir.exists() or bag_dir.is_symlink():
+        raise ConfigError(f"--out {bag_dir}: already exists; give a new directory")
     if json_path is not None:
-        if json_path.resolve() in (bag_dir, log_dir) or bag_dir in json_path.resolve().parents:
+        resolved = json_path.resolve()
+        if resolved in (bag_dir, log_dir) or bag_dir in resolved.parents or log_dir in resolved.parents:
             raise ConfigError(f"--json {json_path}: inside the bag directory {bag_dir}; give a path outside it")
-        _check_output_file(json_path, "--json")
+    preflight.output_dir(bag_dir.parent, "--out")
+    if log_dir.exists() and not log_dir.is_dir():
+        raise ConfigError(f"--out {bag_dir}: the log directory {log_dir} exists and is not a directory")
+    if json_path is not None:
+        preflight.output_file(json_path, "--json")
     if figure is not None:
-        _check_output_file(figure, "--out (figure)")
+        preflight.output_file(figure, "--out (figure)")
 
 
 def run(args: argparse.Namespace) -> int:
