@@ -335,3 +335,15 @@ def test_a_deficit_on_a_status_topic_is_a_warning_only() -> None:
     assert r["complete"] is True
     assert r["topics"][N["plant_settings"]] == {"published": 3, "written": 2}
     assert any(N["plant_settings"] in w for w in r["warnings"])
+
+
+def test_realtime_without_clock_does_not_need_one() -> None:
+    t = realtime_tracker()
+    for k in range(10):
+        for key in ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage", "diagnostics"):
+            t.add(N[key], k * TAU)
+    status(t, "/plant", {k: 10 for k in ("joint_state", "chamber_pressure_a", "chamber_pressure_b")})
+    status(t, "/controller", {k: 10 for k in CONTROLLER})
+    r = t.report()
+    assert r["complete"] is True, r["problems"]
+    assert r["topics"][N["clock"]] == {"published": None, "written": 0}

@@ -122,12 +122,13 @@ def test_ctrl_c_leaves_no_orphan_and_a_valid_bag(tmp_path: Path) -> None:
     from rosbags.rosbag2 import Reader
 
     with Reader(tmp_path / "bag") as reader:
-        declared = {c.topic: c.msgcount for c in reader.connections}
+        declared = {c.topic: c.msgcount for c in reader.connections if c.msgcount}
         counted: dict[str, int] = {}
         for connection, _t, _raw in reader.messages():
             counted[connection.topic] = counted.get(connection.topic, 0) + 1
     assert counted == declared
     assert counted.get("/ehs/plant/joint_state", 0) > 500           # a few seconds at 1 kHz
+    assert "bag completeness:" in out
 
 
 # ------------------------------------------------------------------ nothing lost, nothing silent (issue 6)
@@ -197,11 +198,12 @@ def test_ctrl_c_mid_lockstep_run_loses_nothing_the_controller_computed(tmp_path:
     assert _valve_messages(bag) == published, out + err
     run = read_run(bag)
     assert run.message_counts["valve_voltage"] == published
-    assert run.message_counts["diagnostics"] == run.message_counts["joint_state"] or \
-        run.message_counts["diagnostics"] == run.message_counts["joint_state"] - 1
     assert "bag completeness:" in out
-    if run.complete:   # with the loop's status counts; without them an interrupted run is unverified
+    if run.completeness["status_sources"]:   # plant and controller report their counts:
+        assert run.complete is True, run.completeness["problems"]   # every sample, every topic
         assert proc.returncode == 130
+    else:                                    # without them an interrupted run's tail is unverified
+        assert proc.returncode == 1
 
 
 def test_timeout_stops_in_order_keeps_the_json_and_loses_nothing(tmp_path: Path) -> None:

@@ -459,12 +459,15 @@ def _print_completeness(record: dict[str, Any] | None, summary: str, mode: str) 
         return
     loud = "ERROR" if mode == "lockstep" else "WARNING"
     for name, entry in sorted((record.get("topics") or {}).items()):
-        if entry.get("missing") or (entry.get("published") is not None and entry.get("written", 0) < entry["published"]):
+        if entry.get("missing"):             # per-step topics; other deficits are warnings
             ranges = entry.get("missing_ranges") or []
             shown = ", ".join(f"[{a * 1e-9:.6f}, {b * 1e-9:.6f}] s" for a, b in ranges[:5])
             print(f"  {loud}: {name}: published {entry.get('published')}, written {entry.get('written')}, "
                   f"{entry.get('missing', 0)} missing{': ' + shown if shown else ''}"
                   f"{' (approximate)' if not entry.get('exact', True) else ''}", file=sys.stderr)
+    for problem in record.get("problems") or []:
+        if "missing" not in problem:         # the ones not shown per topic above
+            print(f"  {loud}: {problem}", file=sys.stderr)
 
 
 def _print_metrics(m: dict[str, Any]) -> None:

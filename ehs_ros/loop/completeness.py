@@ -363,6 +363,9 @@ class CompletenessTracker:
         for name, written in self._written.items():
             entry: dict[str, Any] = {"published": published.get(name), "written": written}
             series = self._series.get(name)
+            if series is not None and mode == "realtime" and series.key == "clock" and not written \
+                    and not published.get(name):
+                series = None   # the realtime plant publishes no /clock: nothing to account
             if series is not None:
                 end_k = plant_end if series.key in PLANT_KEYS else controller_end
                 planned = self._planned_samples
