@@ -135,4 +135,4 @@ def test_a_stuck_recorder_is_given_up_after_the_recorder_timeout():
 
 def test_window_must_be_below_the_queue_depth():
     assert window_note(100, 1000) is None
-    assert "must be below the control topics' queue depth 1000" in window_note(1000, 1000)
+    assert "must be below the per-step topics' queue depth 100" in window_note(100, 100)

@@ -306,3 +306,92 @@ def test_realtime_commands_older_than_the_stale_timeout_are_never_applied_after_
     # when the listener got them, or it did not: either way none was applied (age max above).
     late = (valve[:, 2] - valve[:, 0]) * 1e-9
     assert np.all(np.isfinite(late))
+
+
+class _FakeRecorder(threading.Thread):
+    """Plays the recorder's progress: ready while the controller's topics are matched,
+    through_ns = the last stamp k*tau such that every stamp <= it was received on joint_state,
+    valve_voltage and diagnostics. Records, for each first joint_state of a stamp, the
+    watermark it had published then."""
+
+    def __init__(self, listener: Listener, tau_ns: int):
+        super().__init__(daemon=True)
+        self.listener = listener
+        self.tau_ns = tau_ns
+        self.publisher = listener.publisher("recorder_progress")
+        self.halt = threading.Event()
+        self.published_through: int | None = None
+        self.ahead: list[tuple[int, int | None]] = []     # (sample stamp, watermark when it came)
+
+    def through(self) -> int | None:
+        rows = self.listener.rows
+        joint = {r[0] for r in list(rows["joint_state"])}
+        valve = {r[0] for r in list(rows["valve_voltage"])}
+        diag = {int(round(r[COL["t_s"]] * 1e9)) for r in list(rows["diagnostics"])}
+        k = -1
+        while (k + 1) * self.tau_ns in joint and (k + 1) * self.tau_ns in valve and (k + 1) * self.tau_ns in diag:
+            k += 1
+        return None if k < 0 else k * self.tau_ns
+
+    def run(self) -> None:
+        import json
+
+        from std_msgs.msg import String
+        seen = 0
+        while not self.halt.is_set():
+            joints = self.listener.rows["joint_state"]
+            for row in list(joints[seen:]):
+                self.ahead.append((row[0], self.published_through))
+            seen = len(joints)
+            ready = self.listener.matched("valve_voltage") >= 1 and self.listener.matched("diagnostics") >= 1
+            through = self.through()
+            self.publisher.publish(String(data=json.dumps({"node": "/fake_recorder", "ready": ready, "missing": [],
+                                                           "through_ns": through, "written": {}})))
+            self.published_through = through
+            time.sleep(0.005)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+def test_a_restarted_lockstep_controller_is_repaired_and_no_sample_goes_unrecorded():
+    """kill -9 the controller mid-run, start a new one within controller_timeout_s: the plant
+    re-pairs with the new session, holds the current sample until the (fake) recorder has it,
+    and every sample it published has its command and diagnostics (nothing lost across the
+    restart); the plant never ran more than recorder_window samples ahead of the watermark."""
+    window, tau_ns = 5, 1_000_000
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=STATUS_TOPICS))
+        recorder = _FakeRecorder(listener, tau_ns)
+        stack.callback(recorder.halt.set)
+        recorder.start()
+        first = _start_controller(stack, listener, {"law": "optimal_reaching"})
+        plant = stack.enter_context(listener.node_process("plant", {
+            "wait_for_subscribers": 2, "recorder_window": window, "controller_timeout_s": 120.0,
+            "lockstep_resend_s": 0.3}))
+        assert listener.wait_until(lambda: listener.count("diagnostics") > 300, START_TIMEOUT_S), plant.output()
+        first.process.kill()
+        first.process.wait(timeout=10)
+        before = listener.count("diagnostics")
+        second = _start_controller(stack, listener, {"law": "optimal_reaching"})
+        assert listener.wait_until(lambda: listener.count("diagnostics") > before + 300, 60.0), (
+            plant.output(), second.output())
+        assert plant.stop() == 0
+        status = _final_status(listener)
+        recorder.halt.set()
+        time.sleep(0.3)
+        through = recorder.through()
+        joint = {r[0] for r in listener.rows["joint_state"]}
+        identities = dict(listener.valve_identities)
+        repaired = _events(listener, "repaired")
+    assert len(identities) == 2                                   # two controller sessions answered
+    assert repaired and repaired[0]["value"] in identities
+    assert status["supervisor"]["counters"]["repaired"] == 1
+    assert "safety: repaired: the restarted controller drives the valve" in plant.output()
+    # Every published sample up to the last window is complete: stamp, command, diagnostics.
+    last = max(joint)
+    assert through is not None and through >= last - window * tau_ns
+    assert joint == set(range(0, last + 1, tau_ns))
+    # The window held, across the restart too.
+    assert all(through_then is None and stamp < window * tau_ns
+               or through_then is not None and stamp - through_then <= (window + 1) * tau_ns
+               for stamp, through_then in recorder.ahead)

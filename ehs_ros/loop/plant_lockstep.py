@@ -248,8 +248,8 @@ class LockstepProtocol:
 
 
 def window_note(window: int, depth: int) -> str | None:
-    """Why ``recorder_window`` is unsafe with the control topics' queue ``depth``, or None."""
+    """Why ``recorder_window`` is unsafe with the per-step topics' smallest queue ``depth``, or None."""
     if window >= depth:
-        return (f"recorder_window={window} must be below the control topics' queue depth {depth} "
+        return (f"recorder_window={window} must be below the per-step topics' queue depth {depth} "
                 "(msgs_config/topics.yaml; a reliable keep_last queue could otherwise drop an unread sample)")
     return None

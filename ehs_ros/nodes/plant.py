@@ -68,6 +68,8 @@ OVERRIDES = ("y0_m", "v0_m_per_s", "P1_0_Pa", "P2_0_Pa", "load_force_N", "d1_amp
 START_POLL_S = 0.01
 START_SETTLE_S = 0.1
 DEFAULT_STALE_PERIODS = 3
+#: The per-step topics of the recorder's watermark (docs/loop_protocol.md).
+PER_STEP_TOPICS = ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage", "diagnostics", "clock")
 FINAL_ACK_TIMEOUT_S = 2.0
 
 
@@ -166,7 +168,8 @@ class PlantNode:
             raise ConfigError(f"parameter mode='lockstep' needs a steppable backend; backend "
                               f"{self.backend_name!r} runs in real time only (use mode:=realtime)")
         from .. import topics
-        depth = topics.topic_qos("joint_state").depth
+        # Every per-step topic the recorder waits for (clock has the shallowest queue).
+        depth = min(topics.topic_qos(key).depth for key in PER_STEP_TOPICS)
         note = window_note(self.recorder_window, depth)
         if note:
             raise ConfigError(f"parameter {note}")
