@@ -192,7 +192,7 @@ def test_run_time_parameters_refuse_bad_values_and_switch_laws_safely():
     from rclpy.parameter_client import AsyncParameterClient
     u_max = 40.0
     with ExitStack() as stack:
-        listener = stack.enter_context(Listener())
+        listener = stack.enter_context(Listener(topics=Listener.TOPICS + ("controller_status",)))
         controller = _start_controller(stack, listener, {"law": "levant", "u_max_V": u_max,
                                                           "reference.offset_m": 0.02})
         plant = stack.enter_context(listener.node_process("plant", {"wait_for_subscribers": 2}))
@@ -229,9 +229,24 @@ def test_run_time_parameters_refuse_bad_values_and_switch_laws_safely():
         assert np.max(np.abs(u)) == u_max          # the clamp was reached: the bound is what held u
         t = diag[:, COL["t_s"]]
         assert np.array_equal(np.diff(t) > 0, np.ones(len(t) - 1, bool)), "a sample was answered twice or lost"
-        published = [json.loads(row[0])["law"] for row in listener.rows["controller_settings"]]
+        history = [json.loads(row[0]) for row in listener.rows["controller_settings"]]
+        published = [h["law"] for h in history]
         assert published[-len(laws):] == laws
+        # Settings history: revision 0 is the initial one; each change names the stamp of the
+        # last sample answered with the previous settings.
+        assert [h["revision"] for h in history] == list(range(len(history)))
+        assert history[0]["effective_after_stamp_ns"] is None
+        after = [h["effective_after_stamp_ns"] for h in history[1:]]
+        assert all(isinstance(a, int) and a > 0 for a in after) and after == sorted(after)
+        assert len({h["identity"] for h in history}) == 1
         assert plant.returncode is None and controller.returncode is None
+        assert listener.wait_until(lambda: listener.latest_json("controller_status") is not None, 10.0)
+        assert controller.stop() == 0
+        assert listener.wait_until(lambda: listener.latest_json("controller_status")["final"] is True, 20.0)
+        status = listener.latest_json("controller_status")
+    valve_topic = f"/{listener.prefix}/ehs/controller/valve_voltage"
+    assert status["identity"] == history[0]["identity"] and status["settings_revision"] == len(history) - 1
+    assert status["published"][valve_topic] == status["steps"] + status["repeated"] >= len(diag)
 
 
 # ---------------------------------------------------------------------- real time

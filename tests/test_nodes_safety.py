@@ -395,3 +395,66 @@ def test_a_restarted_lockstep_controller_is_repaired_and_no_sample_goes_unrecord
     assert all(through_then is None and stamp < window * tau_ns
                or through_then is not None and stamp - through_then <= (window + 1) * tau_ns
                for stamp, through_then in recorder.ahead)
+
+
+@pytest.mark.timeout(300)
+def test_arm_estop_reset_and_disarm_services():
+    """auto_arm false: nothing moves until ~/arm; ~/estop latches (arming refused with the
+    reason) until ~/reset; a refused request answers success=False with the reason."""
+    from std_srvs.srv import Trigger
+
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=("joint_state", "plant_status", "safety_events")))
+        valve = listener.publisher("valve_voltage")
+        joints = listener.rows["joint_state"]
+        answered: set[int] = set()
+        halt = threading.Event()
+        stack.callback(halt.set)
+
+        # The identity names the node that really publishes (re-arming checks the graph).
+        identity = f"/{listener.prefix}/ehs_listener#0001"
+
+        def controller() -> None:                                      # answer every new stamp with 50 V
+            while not halt.is_set():
+                for row in list(joints):
+                    if row[0] not in answered:
+                        answered.add(row[0])
+                        valve.publish(_command(row[0], 50.0, identity))
+                time.sleep(0.002)
+
+        threading.Thread(target=controller, daemon=True).start()
+        plant = stack.enter_context(listener.node_process("plant", {"auto_arm": False, "status_period_s": 0.2}))
+        assert plant.wait_for_output("disarmed: waiting for an arm request", START_TIMEOUT_S), plant.output()
+
+        def call(name: str):
+            client = listener.node.create_client(Trigger, f"/{listener.prefix}/plant/{name}")
+            assert client.wait_for_service(timeout_sec=20.0), name
+            return listener.call(lambda: client.call_async(Trigger.Request()), timeout=10.0)
+
+        def state() -> str:
+            return (listener.latest_json("plant_status") or {}).get("supervisor", {}).get("state")
+
+        time.sleep(1.0)
+        assert len(joints) == 0                                       # not armed: not started
+        answer = call("reset")
+        assert not answer.success and answer.message == "nothing to reset (state disarmed)"
+        assert call("arm").success
+        assert listener.wait_until(lambda: len(joints) > 100, 30.0), plant.output()
+        assert listener.wait_until(lambda: state() == "armed", 10.0)
+        assert call("estop").success
+        assert listener.wait_until(lambda: state() == "estop", 10.0)
+        answer = call("arm")
+        assert not answer.success and answer.message == "e-stop latched; reset first"
+        n = len(joints)
+        assert listener.wait_until(lambda: len(joints) > n + 100, 30.0)    # lockstep goes on, valve neutral
+        assert call("reset").success
+        assert listener.wait_until(lambda: state() == "disarmed", 10.0)
+        assert call("arm").success and call("disarm").success
+        assert listener.wait_until(lambda: state() == "disarmed", 10.0)
+        assert plant.stop() == 0
+        status = _final_status(listener)
+        events = [e["event"] for e in listener.json_rows("safety_events")]
+    counters = status["supervisor"]["counters"]
+    assert counters["commands_while_disarmed"] > 100 and counters["refused_arm"] == 1
+    assert counters["refused_reset"] == 1
+    assert events == ["reset_refused", "armed", "paired", "estop", "arm_refused", "reset", "armed", "disarmed"]
