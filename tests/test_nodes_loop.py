@@ -67,8 +67,25 @@ def _run_lockstep(scenario, tau_s: float, source: str, duration_s: float):
         assert listener.wait_until(lambda: listener.count("diagnostics") >= n_samples, 30.0), (
             listener.count("diagnostics"), controller.output())
         time.sleep(0.2)
-        return (listener.array("diagnostics"), listener.array("joint_state"), dict(listener.settings),
+        return (_first_per_stamp(listener.array("diagnostics"), COL["t_s"]),
+                _first_per_stamp(listener.array("joint_state"), 0), dict(listener.settings),
                 plant.output(), controller.output())
+
+
+def _first_per_stamp(rows: np.ndarray, column: int) -> np.ndarray:
+    """The rows without repeats of a stamp (a re-sent sample repeats its joint state, and the
+    controller its command and diagnostics row), first copy kept, in arrival order. Checks
+    that every copy is identical."""
+    if rows.size == 0:
+        return rows
+    _, first = np.unique(rows[:, column], return_index=True)
+    kept = rows[np.sort(first)]
+    by_stamp = {row[column]: row for row in kept}
+    volatile = [COL["compute_s"], COL["period_s"]] if rows.shape[1] == len(DIAGNOSTIC_FIELDS) else [-1]
+    for row in rows:                           # copies agree (except wall-clock fields)
+        a, b = np.delete(row, volatile), np.delete(by_stamp[row[column]], volatile)
+        assert np.array_equal(a, b, equal_nan=True), (row, by_stamp[row[column]])
+    return kept
 
 
 @pytest.mark.slow

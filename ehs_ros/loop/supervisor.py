@@ -177,6 +177,11 @@ class Supervisor:
         self._neutral_by_watchdog = False
         self._limits_ok = True                   # the last measurement was inside the soft limits
         self._limit_reason = ""
+        c = config
+        # Inside all of these a sample passes every check (the per-sample fast path).
+        self._fast = (max(c.soft_stroke_min_m, c.stroke_min_m), min(c.soft_stroke_max_m, c.stroke_max_m),
+                      max(c.pressure_min_Pa, c.physical_pressure_min_Pa),
+                      min(c.pressure_max_Pa, c.physical_pressure_max_Pa))
 
     # ------------------------------------------------------------------ state
     @property
@@ -412,6 +417,13 @@ class Supervisor:
         """Check one sample. Returns a fault message (a non-finite or physically impossible
         state: the run must stop, valve neutral) or None. A soft-limit violation while armed
         disarms (valve neutral) and is reported; it is not a fault."""
+        y_lo, y_hi, p_lo, p_hi = self._fast
+        isfinite = math.isfinite
+        # NaN fails every comparison, so a NaN y, P1 or P2 takes the full path below.
+        if (y_lo <= y_m <= y_hi and p_lo <= p1_Pa <= p_hi and p_lo <= p2_Pa <= p_hi and isfinite(v_m_per_s)
+                and (isfinite(f_net_N) or (self.config.net_force_optional and f_net_N != f_net_N))):
+            self._limits_ok = True
+            return None
         c = self.config
         y_m, v_m_per_s, p1_Pa, p2_Pa, f_net_N = (float(y_m), float(v_m_per_s), float(p1_Pa), float(p2_Pa),
                                                  float(f_net_N))

@@ -283,6 +283,9 @@ class ControllerNode:
         self.pub_settings = pub("controller_settings", String)
         self.pub_status = pub("controller_status", String)
         self.published: Counter[str] = Counter()
+        for publisher in (self.pub_valve, self.pub_diag, self.pub_settings, self.pub_status):
+            self.published[publisher.topic_name] = 0          # in the counts from the start
+        self._name_valve, self._name_diag = self.pub_valve.topic_name, self.pub_diag.topic_name
         # Every command names its sender: the plant pairs with one controller identity.
         self.identity = f"{fully_qualified_name(n)}#{secrets.token_hex(4)}"
         self.msg_valve = JointState(name=[JOINT_NAME], effort=[0.0])
@@ -452,10 +455,10 @@ class ControllerNode:
                 # Same stamp, same command and the same diagnostics row (the plant re-sent
                 # the sample: a reader, e.g. the recorder, may have missed either).
                 self.pub_valve.publish(self.msg_valve)
-                self.published[self.pub_valve.topic_name] += 1
+                self.published[self._name_valve] += 1
                 if self.pub_diag.get_subscription_count():
                     self.pub_diag.publish(self.msg_diag)
-                    self.published[self.pub_diag.topic_name] += 1
+                    self.published[self._name_diag] += 1
                 return
             if decision == RESTART:
                 self._restart()
@@ -482,12 +485,12 @@ class ControllerNode:
             set_stamp(valve.header.stamp, s)
             valve.effort[0] = u
             self.pub_valve.publish(valve)
-            self.published[self.pub_valve.topic_name] += 1
+            self.published[self._name_valve] += 1
             latency = (time.time_ns() - s) * 1e-9 if self.mode == "realtime" else math.nan
             self._fill_diagnostics(t, u, c1 - c0, period_ns, latency)
             if self.pub_diag.get_subscription_count():      # nobody listening: skip (volatile topic)
                 self.pub_diag.publish(self.msg_diag)
-                self.published[self.pub_diag.topic_name] += 1
+                self.published[self._name_diag] += 1
             self.stamps.answered(s)
             self.steps += 1
 

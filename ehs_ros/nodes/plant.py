@@ -234,6 +234,13 @@ class PlantNode:
         self.pub_events = pub("safety_events", String)
         self.pub_clock = pub("clock", Clock) if self.mode == "lockstep" else None
         self.published: Counter[str] = Counter()
+        # Every topic this node publishes is in the counts from the start (0 = none yet).
+        for publisher in (self.pub_joint, self.pub_p1, self.pub_p2, self.pub_settings, self.pub_status,
+                          self.pub_events) + ((self.pub_clock,) if self.pub_clock is not None else ()):
+            self.published[publisher.topic_name] = 0
+        self._name_joint, self._name_p1, self._name_p2 = (self.pub_joint.topic_name, self.pub_p1.topic_name,
+                                                          self.pub_p2.topic_name)
+        self._name_clock = self.pub_clock.topic_name if self.pub_clock is not None else ""
         self.supervisor = Supervisor(self.supervisor_config)
         self.protocol: LockstepProtocol | None = None
         self.commands: RealtimeCommands | None = None
@@ -500,15 +507,15 @@ class PlantNode:
         p2.fluid_pressure = meas[M_P2]
         published = self.published
         self.pub_joint.publish(joint)
-        published[self.pub_joint.topic_name] += 1
+        published[self._name_joint] += 1
         # A volatile topic with no matched reader drops the sample anyway; asking is cheaper
         # (0.6 us) than publishing (4 us) in the lockstep hot path.
         if self.pub_p1.get_subscription_count():
             self.pub_p1.publish(p1)
-            published[self.pub_p1.topic_name] += 1
+            published[self._name_p1] += 1
         if self.pub_p2.get_subscription_count():
             self.pub_p2.publish(p2)
-            published[self.pub_p2.topic_name] += 1
+            published[self._name_p2] += 1
 
     # ================================================================== lockstep
     def _publish_lockstep_sample(self, k: int, resend: bool) -> bool:
@@ -522,7 +529,7 @@ class PlantNode:
             clock = self.msg_clock
             clock.clock = self.msg_joint.header.stamp
             self.pub_clock.publish(clock)
-            self.published[self.pub_clock.topic_name] += 1
+            self.published[self._name_clock] += 1
         return True
 
     def _pump(self) -> None:
