@@ -329,3 +329,15 @@ def test_a_json_that_cannot_be_written_at_the_end_is_printed_instead(tmp_path: P
     assert json.loads(out) == {"mean_abs_error_m": 1.5e-10, "samples": 3}
     assert "No space left on device" in err and "--json" in err
     assert not (tmp_path / "m.json").exists()
+
+
+def test_a_domain_with_nodes_of_a_loop_started_otherwise_is_refused(tmp_path: Path) -> None:
+    from ehs_ros.nodes._harness import Listener
+
+    with Listener(name="foreign_loop_node") as listener:     # a node of a loop not started by ehs-ros run
+        done = subprocess.run(_run_command(tmp_path, "--duration", "1.0", "--domain-id", str(listener.domain_id)),
+                              env=_env(), capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert done.returncode == 2, done.stdout + done.stderr
+    (line,) = done.stderr.strip().splitlines()
+    assert "already running" in line and "foreign_loop_node" in line and "one loop per domain" in line
+    assert not (tmp_path / "bag").exists()
