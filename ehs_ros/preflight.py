@@ -13,7 +13,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from .errors import ConfigError
+from .errors import ConfigError, RunError
 from .model import substeps_for
 
 # A command refuses more RK4 substeps than this in total: at the ~2-4 million substeps per
@@ -137,3 +137,31 @@ def check_window_has_samples(window_start_s: float, duration_s: float, tau_s: fl
             f"{what}: the metrics window t >= {window_start_s:g} s holds no sample (with "
             f"tau={tau_s:g} s and duration {duration_s:g} s the last sample is at {last:g} s); "
             "give a longer duration or a smaller tau")
+
+
+def write_results(path: Path, text: str, what: str) -> Path:
+    """Write the results of finished work to ``path`` atomically (temporary file + rename).
+
+    If that fails after all (a disk filled during the run), the results are not lost: they
+    go to a file in the system's temporary directory, and RunError (exit 1) says where.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tmp.open("w", encoding="utf-8") as stream:
+            stream.write(text)
+            stream.flush()
+            os.fsync(stream.fileno())
+        os.replace(tmp, path)
+        return path
+    except OSError as exc:
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+        fd, rescue = tempfile.mkstemp(prefix=f"ehs-ros-{path.stem}-", suffix=path.suffix)
+        with os.fdopen(fd, "w", encoding="utf-8") as stream:
+            stream.write(text)
+        raise RunError(f"cannot write the {what} to {path}: {_describe(exc)}; they were saved to "
+                       f"{rescue} instead") from None

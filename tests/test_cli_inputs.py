@@ -176,3 +176,35 @@ def test_a_real_process_prints_no_traceback() -> None:
     assert proc.returncode == 2
     assert proc.stderr.strip() == ("ehs-ros reproduce: error: --max-substep=nan s: must be a "
                                    "positive finite number of seconds")
+
+
+def test_results_are_not_lost_when_the_disk_fills_during_the_run(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    """The output checks pass, then writing the JSON fails (ENOSPC): the results are saved in
+    the temporary directory and the one-line error (exit 1) says where; no figure is drawn
+    before the results are safe."""
+    import errno
+    import json
+    import tempfile
+
+    from ehs_ros import preflight
+    real_open = Path.open
+
+    def full_open(self, mode="r", *args, **kwargs):
+        if "w" in mode and self.name.startswith(".reproduce.json"):
+            raise OSError(errno.ENOSPC, "No space left on device", str(self))
+        return real_open(self, mode, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "open", full_open)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "rescue"))
+    (tmp_path / "rescue").mkdir()
+    code = cli.main([*FAST_REPRODUCE[:-2], "--no-progress", "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip()
+    assert code == 1 and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert "cannot write the JSON results to" in err and "No space left on device" in err
+    assert "they were saved to" in err
+    monkeypatch.undo()
+    (rescued,) = (tmp_path / "rescue").glob("ehs-ros-reproduce-*.json")
+    assert json.loads(rescued.read_text())["scenario"]["1"]["pid"]["mean_abs_error_m"] > 0
+    assert not list((tmp_path / "out").glob("*.png"))  # figures come after the results
+    assert preflight.write_results(tmp_path / "ok.json", "{}", "x").read_text() == "{}"

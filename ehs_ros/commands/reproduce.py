@@ -118,9 +118,6 @@ def run(args: argparse.Namespace) -> int:
             print(f"scenario {scenario.id} {law:<17} {m['n_samples']} samples in {run_.wall_time_s:6.2f} s: "
                   f"mean|e| = {m['mean_abs_error_m']:.4g} m, t_conv = {rp._fmt(m['convergence_time_s'], '.4g')} s", flush=True)
             runs[scenario.id].append(run_)
-        if not args.no_figures:
-            from .. import figures as figs          # matplotlib only when drawing
-            figures += figs.scenario_figures(scenario, runs[scenario.id], args.out, paper.get(scenario.id))
     elapsed = time.perf_counter() - started
 
     rows = rp.comparison_rows(runs, paper)
@@ -134,11 +131,14 @@ def run(args: argparse.Namespace) -> int:
                 f"Total wall time: {elapsed:.1f} s (simulation: "
                 f"{sum(r.wall_time_s for rs in runs.values() for r in rs):.1f} s)\n\n"
                 f"## Ours beside the paper's\n\n{rp.markdown_table(rows)}\n## Headline claims\n\n{claims}")
-    (args.out / "table.md").write_text(table_md, encoding="utf-8")
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    with json_path.open("w", encoding="utf-8") as stream:
-        json.dump(rp.reproduction_json(runs, paper), stream, indent=2, allow_nan=False)
-        stream.write("\n")
+    # The results first (nothing computed is lost if a figure fails), then the figures.
+    preflight.write_results(json_path, json.dumps(rp.reproduction_json(runs, paper), indent=2,
+                                                  allow_nan=False) + "\n", "JSON results")
+    preflight.write_results(args.out / "table.md", table_md, "table")
+    if not args.no_figures:
+        from .. import figures as figs          # matplotlib only when drawing
+        for scenario in scenarios:
+            figures += figs.scenario_figures(scenario, runs[scenario.id], args.out, paper.get(scenario.id))
     print(f"wrote {args.out / 'table.md'}, {json_path}" + (f" and {len(figures)} figures in {args.out}" if figures else ""))
     print(f"total wall time {elapsed:.1f} s")
     return 0

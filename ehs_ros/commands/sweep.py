@@ -98,27 +98,26 @@ def run(args: argparse.Namespace) -> int:
     table = rp.sweep_markdown(sweeps + ([chain] if chain else []))
     print()
     print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    figure = None
-    if not args.no_figures:
-        from .. import figures as figs
-        figure = figs.sweep_figure(sweeps, args.out / "sweep.png", chain=chain,
-                                   paper_mean_m=dict(paper.mean_abs_error_m) if paper else None)
     command = " ".join(["ehs-ros", NAME, *(sys.argv[2:] if sys.argv[1:2] == [NAME] else [])])
-    (args.out / "table.md").write_text(
-        f"# ehs-ros sweep\n\nCommand: `{command}`  \nMachine: {machine_description()}  \n"
-        f"Scenario {scenario.id}, {args.duration:g} s per run, steady state t >= {args.window_start:g} s; "
-        f"total wall time {elapsed:.1f} s\n\n{table}", encoding="utf-8")
     payload = rp.finite_or_none({
         "scenario": scenario.id, "duration_s": args.duration, "window_start_s": args.window_start,
         "fit_max_error_m": fit_max, "taus_s": taus, "max_substep_s": args.max_substep,
         "laws": {s.law: s.as_dict() for s in sweeps},
         "nominal_chain": None if chain is None else chain.as_dict(),
         "wall_time_s": elapsed, "machine": machine_description()})
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    with json_path.open("w", encoding="utf-8") as stream:
-        json.dump(payload, stream, indent=2, allow_nan=False)
-        stream.write("\n")
+    # The results first (nothing computed is lost if the figure fails), then the figure.
+    preflight.write_results(json_path, json.dumps(payload, indent=2, allow_nan=False) + "\n",
+                            "JSON results")
+    preflight.write_results(
+        args.out / "table.md",
+        f"# ehs-ros sweep\n\nCommand: `{command}`  \nMachine: {machine_description()}  \n"
+        f"Scenario {scenario.id}, {args.duration:g} s per run, steady state t >= {args.window_start:g} s; "
+        f"total wall time {elapsed:.1f} s\n\n{table}", "table")
+    figure = None
+    if not args.no_figures:
+        from .. import figures as figs
+        figure = figs.sweep_figure(sweeps, args.out / "sweep.png", chain=chain,
+                                   paper_mean_m=dict(paper.mean_abs_error_m) if paper else None)
     print(f"wrote {args.out / 'table.md'}, {json_path}" + (f", {figure}" if figure else ""))
     print(f"total wall time {elapsed:.1f} s")
     return 0
