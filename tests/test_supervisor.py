@@ -230,3 +230,24 @@ def test_nominal_states_pass_and_defaults_follow_the_plant():
 def test_bad_limits_are_refused_by_name(kwargs, message):
     with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
         SupervisorConfig(**kwargs)
+
+
+def test_on_a_bench_a_bad_sensor_value_disarms_and_withholds_the_sample_instead_of_stopping():
+    sup = armed(state_faults_stop_run=False, net_force_optional=True)
+    sup.command(0, CTRL, 5.0)
+    # A lost connection: the backend serves NaN.
+    assert sup.check_measurement(MS, math.nan, math.nan, math.nan, math.nan, math.nan) is None
+    assert not sup.sample_ok and sup.state == STATE_DISARMED
+    assert sup.command(2 * MS, CTRL, 5.0) == 0.0
+    assert sup.check_measurement(3 * MS, math.nan, math.nan, math.nan, math.nan, math.nan) is None
+    verdict = sup.arm(4 * MS)
+    assert not verdict.ok and verdict.reason == "sensor fault: sensor y_m = nan not finite"
+    # Back: published again, but disarmed until armed.
+    assert sup.check_measurement(5 * MS, *NOMINAL) is None and sup.sample_ok
+    assert sup.state == STATE_DISARMED and sup.arm(6 * MS).ok
+    # A sensor fault the backend names (a frozen transducer).
+    assert sup.check_measurement(7 * MS, *NOMINAL, sensor_faults=("pressure_a frozen",)) is None
+    assert not sup.sample_ok and sup.state == STATE_DISARMED
+    events = [e.event for e in sup.events]
+    assert events == ["armed", "paired", "sensor_fault", "arm_refused", "sensors_valid", "armed", "sensor_fault"]
+    assert sup.counters["sensor_faults"] == 2 and sup.counters["sensor_fault_samples"] == 3

@@ -72,6 +72,10 @@ class SupervisorConfig:
     controller: the only controller node accepted ('' = the first identity heard when armed).
     repair_silence_ns: a new session of the paired node is accepted after this silence [ns].
     net_force_optional: True if the backend has no F_net (NaN allowed in that sensor).
+    state_faults_stop_run: True for a simulated plant (a non-finite or impossible state is a
+        fault of the model: stop the run); False for a real bench, where it is a sensor fault
+        (a lost connection, a broken transducer): valve neutral, disarmed, the sample withheld,
+        re-arming refused until the sensors are valid again.
     """
 
     valve_limit_V: float = 100.0
@@ -88,6 +92,7 @@ class SupervisorConfig:
     controller: str = ""
     repair_silence_ns: int = 0
     net_force_optional: bool = False
+    state_faults_stop_run: bool = True
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.valve_limit_V) and self.valve_limit_V > 0):
@@ -177,6 +182,8 @@ class Supervisor:
         self._neutral_by_watchdog = False
         self._limits_ok = True                   # the last measurement was inside the soft limits
         self._limit_reason = ""
+        self.sample_ok = True                    # the last sample may be published (bench: sensors valid)
+        self._sensor_reason = ""
         c = config
         # Inside all of these a sample passes every check (the per-sample fast path).
         self._fast = (max(c.soft_stroke_min_m, c.stroke_min_m), min(c.soft_stroke_max_m, c.stroke_max_m),
@@ -220,6 +227,8 @@ class Supervisor:
             return self._refuse_request(now_ns, "arm", "e-stop latched; reset first")
         if not self._limits_ok:
             return self._refuse_request(now_ns, "arm", f"{self._limit_reason}; bring it back in range first")
+        if not self.sample_ok:
+            return self._refuse_request(now_ns, "arm", f"sensor fault: {self._sensor_reason}")
         publishers = sorted(set(command_publishers))
         wanted = self.config.controller
         if wanted:
@@ -413,16 +422,23 @@ class Supervisor:
 
     # ------------------------------------------------------------------ measurements
     def check_measurement(self, now_ns: int, y_m: float, v_m_per_s: float, p1_Pa: float, p2_Pa: float,
-                          f_net_N: float) -> str | None:
+                          f_net_N: float, sensor_faults: Sequence[str] = ()) -> str | None:
         """Check one sample. Returns a fault message (a non-finite or physically impossible
-        state: the run must stop, valve neutral) or None. A soft-limit violation while armed
-        disarms (valve neutral) and is reported; it is not a fault."""
+        state of a simulated plant: the run must stop, valve neutral) or None. On a bench
+        (``state_faults_stop_run`` False) the same, or ``sensor_faults`` named by the backend
+        (frozen, spiked, out of range), is a sensor fault: valve neutral, disarmed, and
+        :attr:`sample_ok` False (the node withholds the sample). A soft-limit violation while
+        armed disarms (valve neutral) and is reported; it is not a fault."""
+        if sensor_faults:
+            return self._sensor_fault(now_ns, ", ".join(sensor_faults), None)
         y_lo, y_hi, p_lo, p_hi = self._fast
         isfinite = math.isfinite
         # NaN fails every comparison, so a NaN y, P1 or P2 takes the full path below.
         if (y_lo <= y_m <= y_hi and p_lo <= p1_Pa <= p_hi and p_lo <= p2_Pa <= p_hi and isfinite(v_m_per_s)
                 and (isfinite(f_net_N) or (self.config.net_force_optional and f_net_N != f_net_N))):
             self._limits_ok = True
+            if not self.sample_ok:
+                self._sensors_back(now_ns)
             return None
         c = self.config
         y_m, v_m_per_s, p1_Pa, p2_Pa, f_net_N = (float(y_m), float(v_m_per_s), float(p1_Pa), float(p2_Pa),
@@ -448,6 +464,8 @@ class Supervisor:
                     reason, event, value = (f"pressure {name} = {p:.6g} Pa outside the limits "
                                             f"[{c.pressure_min_Pa:g}, {c.pressure_max_Pa:g}] Pa"), "pressure_limit", p
                     break
+        if not self.sample_ok:
+            self._sensors_back(now_ns)
         self._limits_ok = not reason
         self._limit_reason = reason
         if reason and self.state == STATE_ARMED:
@@ -457,7 +475,29 @@ class Supervisor:
             self._event(event, now_ns, value, "valve neutral, disarmed", reason)
         return None
 
-    def _fault(self, now_ns: int, name: str, value: float, what: str) -> str:
+    def _sensor_fault(self, now_ns: int, reason: str, value: float | None) -> None:
+        self.counters["sensor_fault_samples"] += 1
+        self._sensor_reason = reason
+        if self.sample_ok:
+            self.sample_ok = False
+            self.counters["sensor_faults"] += 1
+            was_armed = self.state == STATE_ARMED
+            if was_armed:
+                self.state = STATE_DISARMED
+            self._neutral()
+            self._event("sensor_fault", now_ns, value, "valve neutral, disarmed, samples withheld" if was_armed
+                        else "samples withheld", reason)
+        return None
+
+    def _sensors_back(self, now_ns: int) -> None:
+        self.sample_ok = True
+        self._event("sensors_valid", now_ns, None, "samples published again; disarmed until armed",
+                    f"after {self.counters['sensor_fault_samples']} faulty samples in all")
+        self._sensor_reason = ""
+
+    def _fault(self, now_ns: int, name: str, value: float, what: str) -> str | None:
+        if not self.config.state_faults_stop_run:
+            return self._sensor_fault(now_ns, f"sensor {name} = {value!r} {what}", value)
         message = f"plant state {name} = {value!r} {what}"
         self.counters["state_faults"] += 1
         self.state = STATE_DISARMED if self.state != STATE_ESTOP else self.state
@@ -471,7 +511,7 @@ def config_for_plant(plant: Any, *, valve_limit_V: float = 100.0, slew_rate_V_pe
                      soft_stroke_limits_m: Sequence[float | None] = (None, None),
                      pressure_limits_Pa: Sequence[float | None] = (None, None),
                      controller: str = "", repair_silence_ns: int = 0,
-                     net_force_optional: bool = False) -> SupervisorConfig:
+                     net_force_optional: bool = False, state_faults_stop_run: bool = True) -> SupervisorConfig:
     """A :class:`SupervisorConfig` whose physical bounds come from ``plant``
     (:class:`ehs_ros.model.PlantParameters`): the stroke [stroke_min_m, stroke_max_m] and the
     pressures [Pr_Pa, Ps_Pa]. Soft stroke limits default to the stroke shrunk by
@@ -493,4 +533,5 @@ def config_for_plant(plant: Any, *, valve_limit_V: float = 100.0, slew_rate_V_pe
         pressure_min_Pa=plant.Pr_Pa if p_low is None else p_low,
         pressure_max_Pa=plant.Ps_Pa if p_high is None else p_high,
         physical_pressure_min_Pa=plant.Pr_Pa - p_slack, physical_pressure_max_Pa=plant.Ps_Pa + p_slack,
-        controller=controller, repair_silence_ns=repair_silence_ns, net_force_optional=net_force_optional)
+        controller=controller, repair_silence_ns=repair_silence_ns, net_force_optional=net_force_optional,
+        state_faults_stop_run=state_faults_stop_run)

@@ -196,6 +196,9 @@ class PlantNode:
                                 optional_float("pressure_max_Pa", p_max, unit="Pa")),
             controller=controller,
             net_force_optional=not backend_class(self.backend_name).provides_net_force,
+            # A simulated state that breaks is a fault of the run; a bench's bad reading is a
+            # sensor fault (neutral, disarmed, sample withheld) while the backend reconnects.
+            state_faults_stop_run=backend_class(self.backend_name).steppable,
             repair_silence_ns=int(round((self.stale_timeout_s if realtime else self.lockstep_resend_s) * 1e9)))
 
     def _build_backend(self) -> None:
@@ -277,6 +280,8 @@ class PlantNode:
         self.state = "starting"
         self.samples = 0
         self.ignored_commands = 0
+        self.withheld_samples = 0
+        self._polls = bool(getattr(self.backend, "polls_in_thread", False))
         self._held_u: float | None = None
         self._t_ns = 0
         self._thread = None
@@ -341,7 +346,8 @@ class PlantNode:
     def status(self) -> dict[str, Any]:
         d = {"node": fully_qualified_name(self.node), "identity": self.identity, "mode": self.mode,
              "state": self.state, "published": dict(sorted(self.published.items())), "samples": self.samples,
-             "t_ns": self._t_ns, "ignored_commands": self.ignored_commands, "supervisor": self.supervisor.status(),
+             "t_ns": self._t_ns, "ignored_commands": self.ignored_commands, "withheld_samples": self.withheld_samples,
+             "supervisor": self.supervisor.status(),
              "backend": self.backend.status() if hasattr(self.backend, "status") else {"backend": self.backend_name}}
         if self.protocol is not None:
             d["lockstep"] = self.protocol.describe()
@@ -477,10 +483,15 @@ class PlantNode:
 
     # ================================================================== publishing
     def _sample(self, t_ns: int, stamp_ns: int) -> bool:
-        """Sample the backend at t_ns and check the state; False after a state fault."""
+        """Sample the backend at t_ns and check the state; False if the sample must not be
+        published (after a state fault, which stops the run, or a bench's sensor fault)."""
         self.backend.sample(t_ns, self.meas)
         m = self.meas
-        fault = self.supervisor.check_measurement(self._now(), m[M_Y], m[M_V], m[M_P1], m[M_P2], m[M_FNET])
+        faults: tuple[str, ...] = ()
+        if self._polls:
+            latest = self.backend.latest()
+            faults = latest.faults if latest is not None else ()
+        fault = self.supervisor.check_measurement(self._now(), m[M_Y], m[M_V], m[M_P1], m[M_P2], m[M_FNET], faults)
         if not self.supervisor.armed:
             self.backend.neutral(t_ns)
         self._t_ns = stamp_ns
@@ -488,6 +499,9 @@ class PlantNode:
             self._flush_events()
         if fault is not None:
             self._fault(f"{fault} at t = {t_ns * 1e-9:.9f} s")
+            return False
+        if not self.supervisor.sample_ok:
+            self.withheld_samples += 1
             return False
         return True
 
