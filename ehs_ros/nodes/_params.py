@@ -105,6 +105,27 @@ def control_period(rate_hz: Any, tau_s: Any) -> tuple[float, int]:
     return tau, ns
 
 
+#: Parameters rclpy itself declares or reads (never reported as unknown).
+RCLPY_PARAMETERS = ("use_sim_time", "start_type_description_service")
+
+
+def unknown_parameters(node: Any) -> list[str]:
+    """Names given to the node (command line, params file) that it never declared, e.g. a
+    misspelt or retired parameter, which rclpy would otherwise ignore without a word."""
+    overrides = getattr(node, "_parameter_overrides", None) or {}
+    return sorted(name for name in overrides
+                  if not node.has_parameter(name) and name not in RCLPY_PARAMETERS
+                  and not name.startswith("qos_overrides."))
+
+
+def warn_unknown_parameters(node: Any) -> None:
+    """Log one warning naming the parameters the node does not know (not an error: a params
+    file shared by several nodes may carry another node's parameters)."""
+    unknown = unknown_parameters(node)
+    if unknown:
+        node.get_logger().warning(f"ignoring parameter(s) this node does not have: {', '.join(unknown)}")
+
+
 def fully_qualified_name(node: Any) -> str:
     """``/namespace/name`` of an rclpy node."""
     return f"{node.get_namespace().rstrip('/')}/{node.get_name()}"

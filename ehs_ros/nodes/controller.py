@@ -67,7 +67,8 @@ from ..loop.controller_protocol import (IGNORE, PART_JOINT, PART_P1, PART_P2, RE
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
 from ._cdr import read_fluid_pressure, read_joint_state
 from ._params import (DEFAULT_REALTIME_PRIORITY, EXECUTORS, MODES, TIMINGS, as_choice, as_file, as_float, as_int,
-                      control_period, declare, fully_qualified_name, run_node, set_stamp)
+                      control_period, declare, fully_qualified_name, run_node, set_stamp,
+                      warn_unknown_parameters)
 
 NODE_NAME = "controller"
 JOINT_NAME = "servo_valve"
@@ -155,6 +156,7 @@ class ControllerNode:
         self.exit_code = 0
         self._lock = threading.RLock()
         self._read_parameters()
+        warn_unknown_parameters(self.node)
         warm_up([self.settings.law] if self.mode == "lockstep" else law_names(), self.plant)
         self.controller = Controller(self.settings, self.plant)
         self._make_ros_entities()

@@ -58,7 +58,8 @@ from ..loop.supervisor import Supervisor, config_for_plant
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, PlantParameters
 from ._cdr import read_frame_id, read_joint_state
 from ._params import (DEFAULT_REALTIME_PRIORITY, EXECUTORS, MODES, TIMINGS, as_bool, as_choice, as_file, as_float,
-                      as_int, control_period, declare, fully_qualified_name, optional_float, run_node, set_stamp)
+                      as_int, control_period, declare, fully_qualified_name, optional_float, run_node, set_stamp,
+                      warn_unknown_parameters)
 
 NODE_NAME = "plant"
 JOINT_NAME = "cylinder"
@@ -84,6 +85,7 @@ class PlantNode:
         self.exit_code = 0
         self._lock = threading.RLock()
         self._read_parameters()
+        warn_unknown_parameters(self.node)
         self._build_backend()
         self._make_ros_entities()
 
