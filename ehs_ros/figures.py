@@ -5,7 +5,7 @@ no display needed). Colours follow the paper: Levant red, quasi-continuous purpl
 optimal reaching blue; the PID baseline grey.
 
 Chattering signals are drawn as min/max envelopes per bucket of samples
-(:class:`~ehs_ros.reproduction.Envelope`), so a band shows the chattering amplitude that a
+(:class:`~ehs_ros.study.traces.Envelope`), so a band shows the chattering amplitude that a
 plain decimation would alias away; log panels show max |x| per bucket.
 """
 
@@ -23,8 +23,10 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
-from .reproduction import (TRANSIENT_WINDOW_S, Envelope, LawRun, LawSweep, PaperNumbers, Scenario,  # noqa: E402
-                           solver_label)
+from .study.running import LawRun, solver_label  # noqa: E402
+from .study.scenarios import PaperNumbers, Scenario  # noqa: E402
+from .study.sweep import LawSweep  # noqa: E402
+from .study.traces import TRANSIENT_WINDOW_S, Envelope  # noqa: E402
 
 LAW_STYLE: dict[str, tuple[str, str]] = {
     "levant": ("tab:red", "Levant 3-SMC"),
