@@ -239,3 +239,123 @@ def sweep_figure(sweeps: Sequence[LawSweep], path: Path, chain: LawSweep | None 
     ax1.legend(fontsize=8, loc="upper left")
     ax2.legend(fontsize=8, loc="upper left")
     return _save(fig, path)
+
+
+# ============================================================================ compare: runs overlaid
+COMPARE_POINTS = 2000
+_CYCLE = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:olive",
+          "tab:cyan", "tab:gray")
+
+
+def run_colors(runs: Sequence) -> list[str]:
+    """The paper's law colours when each run has its own law, else a colour cycle."""
+    laws = [r.law for r in runs]
+    if len(set(laws)) == len(laws) and all(law in LAW_STYLE for law in laws):
+        return [LAW_STYLE[law][0] for law in laws]
+    return [_CYCLE[i % len(_CYCLE)] for i in range(len(runs))]
+
+
+def _run_label(run) -> str:
+    return f"{run.label} ({run.law})" if run.law and run.law not in run.label else run.label
+
+
+def compare_figures(runs: Sequence, diffs: Sequence, out_dir: Path) -> list[tuple[Path, str]]:
+    """The runs of a comparison overlaid on their time axes (seconds from the first sample):
+    y with y_d, e (linear and log |e|), ė and ë, u, P1 and P2, and each run minus the first on
+    the common grid. Min/max bands per bucket of samples (chattering stays visible)."""
+    out_dir = Path(out_dir)
+    colors = run_colors(runs)
+    envs = [Envelope.of(r.t, r.signals, n_points=COMPARE_POINTS) for r in runs]
+    handles = [Line2D([], [], color=c, linewidth=2.5, label=_run_label(r)) for r, c in zip(runs, colors)]
+    made: list[tuple[Path, str]] = []
+
+    def finish(fig: Figure, axes, name: str, caption: str, legend_extra: Sequence[Line2D] = ()) -> None:
+        for ax in np.ravel(axes):
+            ax.grid(True, which="both", alpha=0.25)
+        np.ravel(axes)[-1].set_xlabel("time since the first sample t [s]")
+        np.ravel(axes)[0].legend(handles=[*handles, *legend_extra], fontsize=8, loc="best")
+        made.append((_save(fig, out_dir / name), caption))
+
+    # y with y_d
+    fig = Figure(figsize=(11, 4.6), layout="constrained")
+    ax = fig.subplots()
+    drawn_refs: list[np.ndarray] = []
+    for env, c, r in zip(envs, colors, runs):
+        if "y" in env.low:
+            _band(ax, env, "y", c, 1e3)
+        if "y_d" in env.high:
+            ref = env.high["y_d"]
+            if not any(d.shape == ref.shape and np.allclose(d, ref, rtol=0, atol=1e-9) for d in drawn_refs):
+                ax.plot(env.t, ref * 1e3, "--", color="k" if not drawn_refs else c, linewidth=1.0)
+                drawn_refs.append(ref)
+    ax.set_ylabel("piston position y [mm]")
+    ax.set_title("output y (bands: min/max per bucket) and reference y_d (dashed)", fontsize=10)
+    finish(fig, ax, "compare_output.png", "Output y and reference y_d",
+           [Line2D([], [], color="k", linestyle="--", label="reference y_d")])
+
+    # e: linear and log
+    fig = Figure(figsize=(11, 7), layout="constrained")
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    for env, c in zip(envs, colors):
+        _band(ax1, env, "e", c, 1e3)
+        _abs_log(ax2, env, "e", c)
+    ax1.set_ylabel("tracking error e [mm]")
+    ax1.set_title("tracking error e = y − y_d", fontsize=10)
+    ax2.set_ylabel("max |e| per bucket [m]")
+    ax2.set_title("|e| on a log scale", fontsize=10)
+    finish(fig, (ax1, ax2), "compare_e.png", "Tracking error e (linear) and |e| (log scale)")
+
+    # derivatives
+    fig = Figure(figsize=(11, 7), layout="constrained")
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    for env, c in zip(envs, colors):
+        if "e_dot" in env.low:
+            _band(ax1, env, "e_dot", c, 1e3)
+        if "e_ddot" in env.low:
+            _band(ax2, env, "e_ddot", c)
+    ax1.set_ylabel("ė [mm/s]")
+    ax1.set_title("first derivative ė", fontsize=10)
+    ax2.set_ylabel("ë [m/s²]")
+    ax2.set_title("second derivative ë", fontsize=10)
+    finish(fig, (ax1, ax2), "compare_derivatives.png", "Derivatives of the error: ė and ë")
+
+    # u
+    fig = Figure(figsize=(11, 4.6), layout="constrained")
+    ax = fig.subplots()
+    for env, c in zip(envs, colors):
+        _band(ax, env, "u", c)
+    ax.set_ylabel("valve voltage u [V]")
+    ax.set_title("control u (min/max band per bucket)", fontsize=10)
+    finish(fig, ax, "compare_u.png", "Valve voltage u")
+
+    # pressures
+    fig = Figure(figsize=(11, 7), layout="constrained")
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    any_p = False
+    for env, c in zip(envs, colors):
+        if "P1" in env.low and "P2" in env.low:
+            any_p = True
+            _band(ax1, env, "P1", c, 1e-6)
+            _band(ax2, env, "P2", c, 1e-6)
+    ax1.set_ylabel("P1 [MPa]")
+    ax1.set_title("chamber pressure P1 (cap side)" + ("" if any_p else ": not recorded"), fontsize=10)
+    ax2.set_ylabel("P2 [MPa]")
+    ax2.set_title("chamber pressure P2 (rod side)", fontsize=10)
+    finish(fig, (ax1, ax2), "compare_pressures.png", "Chamber pressures P1 and P2")
+
+    # run-to-run difference
+    if diffs:
+        fig = Figure(figsize=(11, 7), layout="constrained")
+        ax1, ax2 = fig.subplots(2, 1, sharex=True)
+        for d in diffs:
+            c = colors[[r.label for r in runs].index(d.run)]
+            env = Envelope.of(d.t, {"de": d.e_diff, "du": d.u_diff}, n_points=COMPARE_POINTS)
+            _band(ax1, env, "de", c)
+            _band(ax2, env, "du", c)
+        ref = diffs[0].reference
+        ax1.set_ylabel("Δe [m]")
+        ax1.set_title(f"run − {ref}: tracking error, on the common time axis", fontsize=10)
+        ax2.set_ylabel("Δu [V]")
+        ax2.set_title(f"run − {ref}: valve voltage", fontsize=10)
+        finish(fig, (ax1, ax2), "compare_difference.png", f"Run-to-run difference (each run minus {ref})")
+    return made

@@ -1,30 +1,43 @@
 """A recorded run read back from its bag: time series, settings and metrics.
 
-Reads the bag directory the recorder writes (``metadata.yaml`` + ``.mcap`` files) with the
-``mcap`` reader and rclpy's CDR deserializer, so it sees exactly what was on the wire. The
-metrics are :func:`ehs_ros.metrics.summarize`, the same as for offline runs.
+Reads any rosbag2 bag through ``rosbags``' AnyReader: bag directories (``metadata.yaml``
+versions 4-9, several split files, compressed files) in MCAP or sqlite3, a single ``.mcap`` /
+``.db3`` file, or a directory of storage files without ``metadata.yaml``. The loop's topics
+(msgs_config/topics.yaml) may sit under a namespace (``read_run(bag, namespace="/rig1")``;
+found by itself when the bag holds one such prefix). The fixed-layout CDR messages of the loop
+are decoded column-wise with numpy (one pass per topic, ~100x faster than a per-message
+deserializer); any message whose layout differs falls back to rosbags' deserializer.
+
+The metrics are :func:`ehs_ros.study.scoring.series_metrics` (on top of
+:func:`ehs_ros.metrics.summarize`), the same as for simulated runs.
 """
 
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Iterable, Sequence
 
 import numpy as np
 
 from . import topics
-from .bag.metadata import read_metadata
-from .bag.verify import verify_bag
-from .errors import RunError
-from .metrics import DEFAULT_CONVERGENCE_TOLERANCE_M, summarize
+from .config import ConfigError
+from .metrics import DEFAULT_CONVERGENCE_TOLERANCE_M
 
 NS_PER_S = 1_000_000_000
+# The loop's topics a run is read from (keys of topics.yaml).
+RUN_TOPIC_KEYS = ("diagnostics", "joint_state", "valve_voltage", "chamber_pressure_a", "chamber_pressure_b",
+                  "controller_settings", "plant_settings")
+_STORAGE_SUFFIXES = (".mcap", ".db3")
+# A read is worth a progress bar from this many messages on.
+PROGRESS_MIN_MESSAGES = 200_000
 
 
-class RunReadError(RunError, ValueError):
-    """The bag does not hold what a recorded ehs_ros run needs; the message says what is missing."""
+class RunReadError(ConfigError):
+    """The bag cannot be read, or does not hold what a recorded ehs_ros run needs; the message
+    names the bag and says what is wrong."""
 
 
 @dataclass
@@ -33,26 +46,14 @@ class RecordedRun:
 
     bag_dir: Path
     diagnostics: dict[str, np.ndarray]          # field name -> column (controller diagnostics)
-    joint_state: dict[str, np.ndarray]          # stamp_s, y_m, y_dot_m_per_s, net_force_N, received_s
-    valve_voltage: dict[str, np.ndarray]        # stamp_s, u_V
+    joint_state: dict[str, np.ndarray]          # stamp_ns, stamp_s, y_m, y_dot_m_per_s, net_force_N, received_s
+    valve_voltage: dict[str, np.ndarray]        # stamp_ns, stamp_s, u_V
     controller_settings: dict[str, Any] = field(default_factory=dict)
     plant_settings: dict[str, Any] = field(default_factory=dict)
     message_counts: dict[str, int] = field(default_factory=dict)
-    #: The recorder's ``ehs_ros.completeness`` record (docs/loop_protocol.md); None: the bag
-    #: has none (recorded before issue 6, or the recorder was killed), completeness unknown.
-    completeness: dict[str, Any] | None = None
-    #: Every controller settings revision, in the order recorded (custom_data
-    #: ``controller.settings_history``, else the bag's controller settings messages).
-    settings_history: list[Any] = field(default_factory=list)
-
-    @property
-    def complete(self) -> bool | None:
-        """True/False as the recorder checked the bag at close; None when unknown."""
-        return None if self.completeness is None else bool(self.completeness.get("complete"))
-
-    def completeness_summary(self) -> str:
-        """One line: complete, incomplete (with the first problems) or unknown."""
-        return completeness_summary(self.completeness)
+    chamber_pressure: dict[str, np.ndarray] = field(default_factory=dict)   # stamp_ns, stamp_s, P1_Pa, P2_Pa
+    custom_data: dict[str, str] = field(default_factory=dict)               # metadata.yaml custom_data
+    namespace: str = ""                                                      # topic prefix read
 
     @property
     def activation_delay_s(self) -> float:
@@ -65,19 +66,30 @@ class RecordedRun:
 
     def metrics(self, window_start_s: float = 0.0,
                 tolerance_m: float = DEFAULT_CONVERGENCE_TOLERANCE_M) -> dict[str, Any]:
+        from .study.scoring import series_metrics
+
         d = self.diagnostics
         if d["t_s"].size == 0:
             raise RunReadError(f"{self.bag_dir}: no controller diagnostics recorded")
-        out = summarize(d["t_s"], d["e_m"], d["u_V"], d["e_ddot_m_per_s2"], window_start_s=window_start_s,
-                        tolerance_m=tolerance_m, tau_s=self.tau_s, activation_s=self.activation_delay_s)
+        out = series_metrics(d["t_s"], d["e_m"], d["u_V"], d.get("e_ddot_m_per_s2"),
+                             window_start_s=window_start_s, activation_s=self.activation_delay_s,
+                             tolerance_m=tolerance_m, tau_s=self.tau_s)
         out["samples"] = int(d["t_s"].size)
-        received = self.joint_state["received_s"]
+        out.update(self.loop_statistics())
+        return out
+
+    def loop_statistics(self) -> dict[str, float]:
+        """Wall time of the loop (recorder receive times) and p50/p99 of the controller's
+        period, latency and compute time [s], where recorded."""
+        out: dict[str, float] = {}
+        received = self.joint_state.get("received_s", np.empty(0))
         if received.size > 1:
             # Wall time the loop took, from the recorder's receive times of the first and last sample.
             out["loop_wall_time_s"] = float(received.max() - received.min())
-            out["samples_per_s_wall"] = (received.size - 1) / out["loop_wall_time_s"]
+            if out["loop_wall_time_s"] > 0:
+                out["samples_per_s_wall"] = (received.size - 1) / out["loop_wall_time_s"]
         for name in ("period_s", "latency_s", "compute_s"):
-            column = d.get(name)
+            column = self.diagnostics.get(name)
             if column is not None and column.size:
                 finite = column[np.isfinite(column)]
                 if finite.size:
@@ -86,116 +98,369 @@ class RecordedRun:
         return out
 
 
-def completeness_summary(record: dict[str, Any] | None) -> str:
-    if record is None:
-        return "unknown (the bag has no completeness record: recorded by an older recorder, or killed)"
-    if record.get("complete"):
-        return "complete (every published sample is in the bag)"
-    problems = list(record.get("problems") or [])
-    more = f"; and {len(problems) - 3} more" if len(problems) > 3 else ""
-    return "INCOMPLETE: " + "; ".join(problems[:3]) + more
-
-
-def _custom_data(bag_dir: Path) -> dict[str, str]:
-    try:
-        return dict(read_metadata(bag_dir).custom_data)
-    except Exception:  # noqa: BLE001 - no or damaged metadata: nothing to read from it
-        return {}
-
-
-def _json_or_none(text: str | None) -> Any:
-    if text is None:
-        return None
-    try:
-        return json.loads(text)
-    except ValueError:
-        return None
-
-
-def _storage_files(bag_dir: Path) -> list[Path]:
-    try:
-        metadata = read_metadata(bag_dir)
-        files = [bag_dir / p for p in metadata.relative_file_paths]
-    except Exception:  # noqa: BLE001 - no or damaged metadata: fall back to the files present
-        files = sorted(bag_dir.glob("*.mcap"))
+# ============================================================================ opening a bag
+def _reader_paths(bag: Path) -> list[Path]:
+    """What AnyReader opens: the bag directory (with metadata.yaml), a storage file, or each
+    storage file of a directory without metadata.yaml."""
+    if not bag.exists():
+        raise RunReadError(f"bag {str(bag)!r} does not exist")
+    if bag.is_file():
+        if bag.suffix not in _STORAGE_SUFFIXES:
+            raise RunReadError(f"{bag}: not a bag (a rosbag2 directory, or a {'/'.join(_STORAGE_SUFFIXES)} file)")
+        return [bag]
+    if (bag / "metadata.yaml").is_file():
+        return [bag]
+    files = sorted(p for p in bag.iterdir() if p.suffix in _STORAGE_SUFFIXES)
     if not files:
-        raise RunReadError(f"{bag_dir}: no .mcap files (is it a bag directory written by the recorder?)")
+        raise RunReadError(f"{bag}: no metadata.yaml and no {'/'.join(_STORAGE_SUFFIXES)} files "
+                           "(is it a rosbag2 bag?)")
     return files
 
 
-def _messages(files: list[Path], wanted: set[str]) -> Iterator[tuple[str, bytes, int]]:
-    from mcap.reader import make_reader
+def _custom_data(reader: Any) -> dict[str, str]:
+    out: dict[str, str] = {}
+    for sub in getattr(reader, "readers", []):
+        metadata = getattr(getattr(sub, "storage", None), "metadata", None)
+        custom = getattr(metadata, "custom", None)
+        if isinstance(custom, dict):
+            out.update({str(k): v if isinstance(v, str) else json.dumps(v) for k, v in custom.items()})
+    return out
 
-    for path in files:
-        with path.open("rb") as stream:
-            reader = make_reader(stream)
-            for _schema, channel, message in reader.iter_messages(topics=sorted(wanted), log_time_order=False):
-                yield channel.topic, message.data, message.log_time
+
+def _resolve_namespace(bag: Path, present: Iterable[str], namespace: str | None) -> str:
+    """The prefix under which the loop's topics are in the bag ('' for none)."""
+    present = set(present)
+    anchor = topics.topic_name("diagnostics")
+    if namespace is not None:
+        ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
+        if ns + anchor not in present:
+            raise RunReadError(f"{bag}: no topic {ns + anchor!r} (namespace {namespace!r}); the bag's topics: "
+                               f"{', '.join(sorted(present)) or 'none'}")
+        return ns
+    if anchor in present:
+        return ""
+    prefixes = sorted(t[: -len(anchor)] for t in present if t.endswith(anchor))
+    if len(prefixes) == 1:
+        return prefixes[0]
+    if prefixes:
+        raise RunReadError(f"{bag}: holds the loop's topics under several namespaces ({', '.join(prefixes)}); "
+                           "give one (namespace=... / --namespace)")
+    raise RunReadError(f"{bag}: not an ehs_ros run: no controller diagnostics topic {anchor!r} "
+                       f"(the bag's topics: {', '.join(sorted(present)) or 'none'})")
 
 
-def read_run(bag_dir: str | Path) -> RecordedRun:
-    """Read the run recorded in ``bag_dir``."""
-    from rclpy.serialization import deserialize_message
+def read_run(bag_dir: str | Path, namespace: str | None = None, progress: bool | None = False) -> RecordedRun:
+    """Read the run recorded in ``bag_dir`` (a bag directory or storage file).
+
+    ``namespace``: prefix of the loop's topic names (e.g. "/rig1"); None finds it.
+    ``progress``: a tqdm bar on stderr for long reads (None: only on a terminal).
+    Raises :class:`RunReadError` naming the bag for a missing, corrupt or foreign bag."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
 
     bag_dir = Path(bag_dir)
-    if not bag_dir.is_dir():
-        raise RunReadError(f"bag directory {str(bag_dir)!r} does not exist")
-    health = verify_bag(bag_dir)  # every chunk CRC-checked: never read a damaged bag as if whole
-    if health.files and not health.intact:  # (a bag without .mcap files: other storage, below)
-        raise RunReadError(f"{health.summary()}; see `ehs-ros repair --check {bag_dir}`, repair "
-                           f"it with `ehs-ros repair {bag_dir}`")
-    keys = ("diagnostics", "joint_state", "valve_voltage", "controller_settings", "plant_settings")
-    by_name = {topics.topic_name(k): k for k in keys}
-    classes = {k: topics.message_class(topics.topic_type(k)) for k in keys}
-    rows: dict[str, list] = {k: [] for k in keys}
-    labels: list[str] | None = None
+    paths = _reader_paths(bag_dir)
+    try:
+        reader = AnyReader(paths, default_typestore=get_typestore(Stores.ROS2_JAZZY))
+        reader.open()
+    except Exception as exc:  # noqa: BLE001 - rosbags raises many kinds; one clear line naming the bag
+        raise RunReadError(f"{bag_dir}: cannot open the bag: {_describe(exc)}") from exc
+    try:
+        return _read(reader, bag_dir, namespace, progress)
+    finally:
+        try:
+            reader.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+def _describe(exc: BaseException) -> str:
+    text = str(exc).strip() or type(exc).__name__
+    return f"{type(exc).__name__}: {text}" if type(exc).__name__ not in text else text
+
+
+def _read(reader: Any, bag_dir: Path, namespace: str | None, progress: bool | None) -> RecordedRun:
+    ns = _resolve_namespace(bag_dir, (c.topic for c in reader.connections), namespace)
+    by_topic = {ns + topics.topic_name(k): k for k in RUN_TOPIC_KEYS}
+    expected = {k: topics.topic_type(k) for k in RUN_TOPIC_KEYS}
+    wanted = []
+    for c in reader.connections:
+        key = by_topic.get(c.topic)
+        if key is None:
+            continue
+        if _ros2_type(c.msgtype) != _ros2_type(expected[key]):
+            raise RunReadError(f"{bag_dir}: topic {c.topic} has type {c.msgtype}, the loop's is {expected[key]}")
+        wanted.append(c)
+    raws: dict[str, list[bytes]] = {k: [] for k in RUN_TOPIC_KEYS}
+    log_ns: dict[str, list[int]] = {k: [] for k in RUN_TOPIC_KEYS}
+    total = sum(getattr(c, "msgcount", 0) or 0 for c in wanted)
+    bar = None
+    if progress is not False and total >= PROGRESS_MIN_MESSAGES:
+        from tqdm import tqdm
+        bar = tqdm(total=total, desc=f"reading {bag_dir.name}", unit="msg", unit_scale=True, leave=False,
+                   disable=None if progress is None else False, file=sys.stderr)
+    try:
+        for i, (connection, timestamp, raw) in enumerate(reader.messages(connections=wanted)):
+            key = by_topic[connection.topic]
+            raws[key].append(raw)
+            log_ns[key].append(timestamp)
+            if bar is not None and i % 10000 == 9999:
+                bar.update(10000)
+    except Exception as exc:  # noqa: BLE001 - a truncated/corrupt file: name it and say what broke
+        raise RunReadError(f"{bag_dir}: the bag is damaged or truncated ({_describe(exc)}); "
+                           "`python -m ehs_ros.bag.repair` may recover a killed recording") from exc
+    finally:
+        if bar is not None:
+            bar.close()
+
+    def fallback(key: str) -> Any:
+        msgtype = next(c.msgtype for c in wanted if by_topic[c.topic] == key)
+        return lambda raw: reader.deserialize(raw, msgtype)
+
     settings: dict[str, dict[str, Any]] = {}
-    for topic_name, data, log_time_ns in _messages(_storage_files(bag_dir), set(by_name)):
-        key = by_name[topic_name]
-        msg = deserialize_message(data, classes[key])
-        if key == "diagnostics":
-            if labels is None and msg.layout.dim:
-                labels = msg.layout.dim[0].label.split(",")
-            rows[key].append(tuple(msg.data))
-        elif key == "joint_state":
-            s = msg.header.stamp
-            rows[key].append((s.sec + s.nanosec * 1e-9, msg.position[0], msg.velocity[0], msg.effort[0],
-                              log_time_ns * 1e-9))
-        elif key == "valve_voltage":
-            s = msg.header.stamp
-            rows[key].append((s.sec + s.nanosec * 1e-9, msg.effort[0]))
-        else:
-            rows[key].append((msg.data,))
+    for key in ("controller_settings", "plant_settings"):
+        for raw in raws[key]:
+            text = fallback(key)(raw).data
             try:
-                settings[key] = json.loads(msg.data)
+                value = json.loads(text)
             except json.JSONDecodeError as exc:
-                raise RunReadError(f"{bag_dir}: {topic_name} is not JSON: {exc}") from exc
+                raise RunReadError(f"{bag_dir}: {ns}{topics.topic_name(key)} is not JSON: {exc}") from exc
+            settings[key] = value if isinstance(value, dict) else {"settings": value}
+    custom = _custom_data(reader)
+    for key, prefix in (("controller_settings", "controller."), ("plant_settings", "plant.")):
+        if key not in settings:          # settings topics not recorded: metadata custom_data holds them
+            settings[key] = _unflatten(custom, prefix)
 
-    def columns(key: str, names: list[str]) -> dict[str, np.ndarray]:
-        data = np.array(rows[key], dtype=float).reshape(-1, len(names)) if rows[key] else np.empty((0, len(names)))
-        order = np.argsort(data[:, 0], kind="stable")
-        return {name: data[order, i] for i, name in enumerate(names)}
-
-    if rows["diagnostics"] and labels is None:
+    diag, labels = _decode_diagnostics(raws["diagnostics"], fallback("diagnostics") if raws["diagnostics"] else None)
+    if raws["diagnostics"] and labels is None:
         raise RunReadError(f"{bag_dir}: diagnostics carry no field labels in layout.dim[0].label")
-    custom = _custom_data(bag_dir)
-    completeness = _json_or_none(custom.get("ehs_ros.completeness"))
-    history = _json_or_none(custom.get("controller.settings_history"))
-    if not isinstance(history, list):
-        history = [_json_or_none(text) or {"settings": text} for (text,) in rows["controller_settings"]]
+    js = _decode_joint_state(raws["joint_state"], fallback("joint_state") if raws["joint_state"] else None)
+    vv = _decode_joint_state(raws["valve_voltage"], fallback("valve_voltage") if raws["valve_voltage"] else None)
+    pa = _decode_pressure(raws["chamber_pressure_a"],
+                          fallback("chamber_pressure_a") if raws["chamber_pressure_a"] else None)
+    pb = _decode_pressure(raws["chamber_pressure_b"],
+                          fallback("chamber_pressure_b") if raws["chamber_pressure_b"] else None)
+
+    def ordered(columns: dict[str, np.ndarray], first: str) -> dict[str, np.ndarray]:
+        order = np.argsort(columns[first], kind="stable")
+        return {k: v[order] for k, v in columns.items()}
+
+    names = labels or ["t_s"]
+    diagnostics = ordered({n: (diag[:, i] if diag.shape[1] > i else np.empty(0)) for i, n in enumerate(names)}, "t_s")
+    joint_state = ordered({"stamp_ns": js[0], "stamp_s": _seconds(js[0]), "y_m": js[1][:, 0], "y_dot_m_per_s": js[2][:, 0],
+                           "net_force_N": js[3][:, 0],
+                           "received_s": np.asarray(log_ns["joint_state"], dtype=np.int64) * 1e-9}, "stamp_ns")
+    valve_voltage = ordered({"stamp_ns": vv[0], "stamp_s": _seconds(vv[0]), "u_V": vv[3][:, 0]}, "stamp_ns")
+    chamber = {}
+    if pa[0].size and pb[0].size:
+        # P1 and P2 of the same sample share its stamp; a sample with only one of them is left out.
+        stamps, ia, ib = np.intersect1d(pa[0], pb[0], assume_unique=False, return_indices=True)
+        chamber = {"stamp_ns": stamps, "stamp_s": _seconds(stamps), "P1_Pa": pa[1][ia], "P2_Pa": pb[1][ib]}
     return RecordedRun(
-        bag_dir=bag_dir,
-        diagnostics=columns("diagnostics", labels or ["t_s"]),
-        joint_state=columns("joint_state", ["stamp_s", "y_m", "y_dot_m_per_s", "net_force_N", "received_s"]),
-        valve_voltage=columns("valve_voltage", ["stamp_s", "u_V"]),
+        bag_dir=bag_dir, diagnostics=diagnostics, joint_state=joint_state, valve_voltage=valve_voltage,
         controller_settings=settings.get("controller_settings", {}),
         plant_settings=settings.get("plant_settings", {}),
-        message_counts={k: len(v) for k, v in rows.items()},
-        completeness=completeness if isinstance(completeness, dict) else None,
-        settings_history=history,
-    )
+        message_counts={k: len(raws[k]) for k in ("diagnostics", "joint_state", "valve_voltage",
+                                                  "controller_settings", "plant_settings")},
+        chamber_pressure=chamber, custom_data=custom, namespace=ns)
 
 
+def _seconds(stamp_ns: np.ndarray) -> np.ndarray:
+    """Integer-ns stamps as seconds (sec + nanosec*1e-9, as the stamps read)."""
+    return (stamp_ns // NS_PER_S).astype(np.float64) + (stamp_ns % NS_PER_S).astype(np.float64) * 1e-9
+
+
+def _ros2_type(name: str) -> str:
+    """'sensor_msgs/JointState' and 'sensor_msgs/msg/JointState' are the same type."""
+    parts = name.split("/")
+    return "/".join([parts[0], "msg", parts[-1]]) if len(parts) == 2 else name
+
+
+def _unflatten(custom: dict[str, str], prefix: str) -> dict[str, Any]:
+    """custom_data ``<prefix>key: value`` (values JSON where they parse) -> {key: value}."""
+    out: dict[str, Any] = {}
+    for k, v in custom.items():
+        if k.startswith(prefix):
+            try:
+                out[k[len(prefix):]] = json.loads(v)
+            except (TypeError, ValueError):
+                out[k[len(prefix):]] = v
+    return out
+
+
+# ============================================================================ column-wise CDR decoding
+class _Walk:
+    """Offsets of one little-endian CDR message's fields (for the loop's fixed-layout types).
+    ``lengths``: offsets of every length prefix, which must be equal in all messages for them
+    to share the layout."""
+
+    def __init__(self, buf: bytes):
+        if len(buf) < 4 or buf[:2] != b"\x00\x01":           # CDR_LE encapsulation
+            raise ValueError("not little-endian CDR")
+        self.buf = buf
+        self.pos = 4
+        self.lengths: list[int] = []
+
+    def align(self, n: int) -> None:
+        self.pos = 4 + ((self.pos - 4 + n - 1) // n) * n
+
+    def u32(self, length: bool = True) -> int:
+        self.align(4)
+        if self.pos + 4 > len(self.buf):
+            raise ValueError("truncated")
+        if length:
+            self.lengths.append(self.pos)
+        value = int.from_bytes(self.buf[self.pos:self.pos + 4], "little")
+        self.pos += 4
+        return value
+
+    def string(self) -> None:
+        n = self.u32()               # (not `self.pos += self.u32()`: that adds to the old pos)
+        self.pos += n
+
+    def header(self) -> int:
+        self.align(4)
+        stamp = self.pos
+        self.pos += 8
+        self.string()
+        return stamp
+
+    def f64(self) -> int:
+        self.align(8)
+        off = self.pos
+        self.pos += 8
+        return off
+
+    def f64_seq(self) -> tuple[int, int]:
+        n = self.u32()
+        if n:
+            self.align(8)
+        off = self.pos
+        self.pos += 8 * n
+        return off, n
+
+    def check_end(self) -> None:
+        if self.pos > len(self.buf):
+            raise ValueError("truncated")
+
+
+def _table(raws: Sequence[bytes], walk: _Walk) -> np.ndarray | None:
+    """The messages as a (n, size) byte array if all share the first one's layout, else None."""
+    size = len(raws[0])
+    if any(len(r) != size for r in raws):
+        return None
+    table = np.frombuffer(b"".join(raws), dtype=np.uint8).reshape(len(raws), size)
+    check = [0, 1] + [p + i for p in walk.lengths for i in range(4)]
+    if not np.all(table[:, check] == table[0, check]):
+        return None
+    return table
+
+
+def _f64(table: np.ndarray, off: int, n: int = 1) -> np.ndarray:
+    return np.ascontiguousarray(table[:, off:off + 8 * n]).view("<f8").reshape(len(table), n)
+
+
+def _stamps(table: np.ndarray, off: int) -> np.ndarray:
+    """header.stamp as integer nanoseconds."""
+    sec = np.ascontiguousarray(table[:, off:off + 4]).view("<i4").ravel().astype(np.int64)
+    nsec = np.ascontiguousarray(table[:, off + 4:off + 8]).view("<u4").ravel().astype(np.int64)
+    return sec * NS_PER_S + nsec
+
+
+def _decode_joint_state(raws: list[bytes], fallback: Any) -> tuple[np.ndarray, ...]:
+    """(stamp [ns], position, velocity, effort) of JointState messages (first joint of each)."""
+    if not raws:
+        empty = np.empty((0, 1))
+        return np.empty(0, dtype=np.int64), empty, empty, empty
+    try:
+        w = _Walk(raws[0])
+        stamp = w.header()
+        for _ in range(w.u32()):
+            w.string()
+        fields = [w.f64_seq() for _ in range(3)]
+        w.check_end()
+        table = _table(raws, w)
+    except ValueError:
+        table = None
+    if table is not None:
+        return (_stamps(table, stamp), *(_f64(table, off, 1) if n else np.full((len(raws), 1), np.nan)
+                                         for off, n in fields))
+    rows, stamps = [], []
+    for raw in raws:
+        m = fallback(raw)
+        s = m.header.stamp
+        rows.append((_first(m.position), _first(m.velocity), _first(m.effort)))
+        stamps.append(s.sec * NS_PER_S + s.nanosec)
+    a = np.array(rows, dtype=float).reshape(-1, 3)
+    return np.array(stamps, dtype=np.int64), a[:, 0:1], a[:, 1:2], a[:, 2:3]
+
+
+def _first(values: Any) -> float:
+    return float(values[0]) if len(values) else float("nan")
+
+
+def _decode_pressure(raws: list[bytes], fallback: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(stamp [ns], fluid_pressure [Pa]) of FluidPressure messages."""
+    if not raws:
+        return np.empty(0, dtype=np.int64), np.empty(0)
+    try:
+        w = _Walk(raws[0])
+        stamp = w.header()
+        off = w.f64()
+        w.f64()
+        w.check_end()
+        table = _table(raws, w)
+    except ValueError:
+        table = None
+    if table is not None:
+        return _stamps(table, stamp), _f64(table, off)[:, 0]
+    stamps = [fallback(raw) for raw in raws]
+    return (np.array([m.header.stamp.sec * NS_PER_S + m.header.stamp.nanosec for m in stamps], dtype=np.int64),
+            np.array([m.fluid_pressure for m in stamps], dtype=float))
+
+
+def _decode_diagnostics(raws: list[bytes], fallback: Any) -> tuple[np.ndarray, list[str] | None]:
+    """(rows of data, labels of layout.dim[0]) of Float64MultiArray diagnostics."""
+    if not raws:
+        return np.empty((0, 0)), None
+    try:
+        w = _Walk(raws[0])
+        n_dim = w.u32()
+        label_at = None
+        for i in range(n_dim):
+            n = w.u32()
+            if i == 0:
+                label_at = (w.pos, n)
+            w.pos += n
+            w.u32(length=False)
+            w.u32(length=False)
+        w.u32(length=False)                  # data_offset
+        off, n = w.f64_seq()
+        w.check_end()
+        table = _table(raws, w)
+    except ValueError:
+        table = None
+    if table is not None:
+        labels = None
+        if label_at is not None and label_at[1] > 1:
+            labels = raws[0][label_at[0]:label_at[0] + label_at[1] - 1].decode("utf-8", "replace").split(",")
+            # Every message must carry the same labels for one decode to serve them all.
+            if not np.all(table[:, label_at[0]:label_at[0] + label_at[1]] == table[0, label_at[0]:label_at[0] + label_at[1]]):
+                table = None
+        if table is not None:
+            return _f64(table, off, n), labels
+    rows, labels = [], None
+    for raw in raws:
+        m = fallback(raw)
+        if labels is None and len(m.layout.dim):
+            labels = m.layout.dim[0].label.split(",")
+        rows.append(np.asarray(m.data, dtype=float))
+    width = len(labels) if labels else (len(rows[0]) if rows else 0)
+    return np.array([r[:width] if r.size >= width else np.pad(r, (0, width - r.size), constant_values=np.nan)
+                     for r in rows], dtype=float).reshape(-1, width), labels
+
+
+# ============================================================================ figure of one run
 def run_figure(run: RecordedRun, path: Path, title: str = "") -> Path:
     """y and y_d, log |e| and u of a recorded run, one PNG."""
     import matplotlib
