@@ -359,3 +359,24 @@ def compare_figures(runs: Sequence, diffs: Sequence, out_dir: Path) -> list[tupl
         ax2.set_title(f"run − {ref}: valve voltage", fontsize=10)
         finish(fig, (ax1, ax2), "compare_difference.png", f"Run-to-run difference (each run minus {ref})")
     return made
+
+
+def open_loop_figure(t: np.ndarray, u_recorded: np.ndarray, u_new: np.ndarray, path: Path,
+                     recorded_label: str, new_label: str) -> Path:
+    """A law run on recorded measurements: its command beside the recorded one, and the difference."""
+    fig = Figure(figsize=(11, 7), layout="constrained")
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    env = Envelope.of(t, {"rec": u_recorded, "new": u_new, "diff": u_new - u_recorded}, n_points=COMPARE_POINTS)
+    _band(ax1, env, "rec", "tab:gray")
+    _band(ax1, env, "new", "tab:blue")
+    ax1.legend(handles=[Line2D([], [], color="tab:gray", linewidth=2.5, label=f"recorded: {recorded_label}"),
+                        Line2D([], [], color="tab:blue", linewidth=2.5, label=f"open loop: {new_label}")],
+               fontsize=8, loc="best")
+    ax1.set_ylabel("valve voltage u [V]")
+    ax1.set_title("open loop: the law on the recorded measurements, sample by sample", fontsize=10)
+    _band(ax2, env, "diff", "tab:red")
+    ax2.set_ylabel("u_new − u_recorded [V]")
+    ax2.set_xlabel("time since the first sample t [s]")
+    for ax in (ax1, ax2):
+        ax.grid(True, alpha=0.25)
+    return _save(fig, path)
