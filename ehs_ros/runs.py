@@ -1,8 +1,9 @@
 """A recorded run read back from its bag: time series, settings and metrics.
 
-Reads any rosbag2 bag through ``rosbags``' AnyReader: bag directories (``metadata.yaml``
-versions 4-9, several split files, compressed files) in MCAP or sqlite3, a single ``.mcap`` /
-``.db3`` file, or a directory of storage files without ``metadata.yaml``. The loop's topics
+Reads any rosbag2 bag through the project's one bag reader, :mod:`ehs_ros.bag.reader` (over
+``rosbags``): bag directories (``metadata.yaml`` versions 4-9, split into several files,
+zstd-compressed) in MCAP or sqlite3, a single ``.mcap`` / ``.db3`` file, or a directory of
+storage files without ``metadata.yaml``. The loop's topics
 (msgs_config/topics.yaml) may sit under a namespace (``read_run(bag, namespace="/rig1")``;
 found by itself when the bag holds one such prefix). The fixed-layout CDR messages of the loop
 are decoded column-wise with numpy (one pass per topic, ~100x faster than a per-message
@@ -30,7 +31,6 @@ NS_PER_S = 1_000_000_000
 # The loop's topics a run is read from (keys of topics.yaml).
 RUN_TOPIC_KEYS = ("diagnostics", "joint_state", "valve_voltage", "chamber_pressure_a", "chamber_pressure_b",
                   "controller_settings", "plant_settings")
-_STORAGE_SUFFIXES = (".mcap", ".db3")
 # A read is worth a progress bar from this many messages on.
 PROGRESS_MIN_MESSAGES = 200_000
 
@@ -98,35 +98,7 @@ class RecordedRun:
         return out
 
 
-# ============================================================================ opening a bag
-def _reader_paths(bag: Path) -> list[Path]:
-    """What AnyReader opens: the bag directory (with metadata.yaml), a storage file, or each
-    storage file of a directory without metadata.yaml."""
-    if not bag.exists():
-        raise RunReadError(f"bag {str(bag)!r} does not exist")
-    if bag.is_file():
-        if bag.suffix not in _STORAGE_SUFFIXES:
-            raise RunReadError(f"{bag}: not a bag (a rosbag2 directory, or a {'/'.join(_STORAGE_SUFFIXES)} file)")
-        return [bag]
-    if (bag / "metadata.yaml").is_file():
-        return [bag]
-    files = sorted(p for p in bag.iterdir() if p.suffix in _STORAGE_SUFFIXES)
-    if not files:
-        raise RunReadError(f"{bag}: no metadata.yaml and no {'/'.join(_STORAGE_SUFFIXES)} files "
-                           "(is it a rosbag2 bag?)")
-    return files
-
-
-def _custom_data(reader: Any) -> dict[str, str]:
-    out: dict[str, str] = {}
-    for sub in getattr(reader, "readers", []):
-        metadata = getattr(getattr(sub, "storage", None), "metadata", None)
-        custom = getattr(metadata, "custom", None)
-        if isinstance(custom, dict):
-            out.update({str(k): v if isinstance(v, str) else json.dumps(v) for k, v in custom.items()})
-    return out
-
-
+# ============================================================================ reading a bag
 def _resolve_namespace(bag: Path, present: Iterable[str], namespace: str | None) -> str:
     """The prefix under which the loop's topics are in the bag ('' for none)."""
     present = set(present)
@@ -149,73 +121,61 @@ def _resolve_namespace(bag: Path, present: Iterable[str], namespace: str | None)
                        f"(the bag's topics: {', '.join(sorted(present)) or 'none'})")
 
 
-def read_run(bag_dir: str | Path, namespace: str | None = None, progress: bool | None = False) -> RecordedRun:
+def read_run(bag_dir: str | Path, namespace: str | None = None, progress: bool | None = False,
+             best_effort: bool = False) -> RecordedRun:
     """Read the run recorded in ``bag_dir`` (a bag directory or storage file).
 
     ``namespace``: prefix of the loop's topic names (e.g. "/rig1"); None finds it.
     ``progress``: a tqdm bar on stderr for long reads (None: only on a terminal).
-    Raises :class:`RunReadError` naming the bag for a missing, corrupt or foreign bag."""
-    from rosbags.highlevel import AnyReader
-    from rosbags.typesys import Stores, get_typestore
+    ``best_effort``: read the readable part of a damaged bag (see :mod:`ehs_ros.bag.reader`).
+    Raises :class:`RunReadError` naming the bag (or its bad file) for a missing, corrupt,
+    truncated or foreign bag."""
+    from .bag.reader import BagReadError, open_bag
 
     bag_dir = Path(bag_dir)
-    paths = _reader_paths(bag_dir)
     try:
-        reader = AnyReader(paths, default_typestore=get_typestore(Stores.ROS2_JAZZY))
-        reader.open()
-    except Exception as exc:  # noqa: BLE001 - rosbags raises many kinds; one clear line naming the bag
-        raise RunReadError(f"{bag_dir}: cannot open the bag: {_describe(exc)}") from exc
-    try:
-        return _read(reader, bag_dir, namespace, progress)
-    finally:
-        try:
-            reader.close()
-        except Exception:  # noqa: BLE001
-            pass
+        with open_bag(bag_dir, best_effort=best_effort) as bag:
+            return _read(bag, bag_dir, namespace, progress)
+    except BagReadError as exc:
+        raise RunReadError(str(exc)) from exc
 
 
-def _describe(exc: BaseException) -> str:
-    text = str(exc).strip() or type(exc).__name__
-    return f"{type(exc).__name__}: {text}" if type(exc).__name__ not in text else text
-
-
-def _read(reader: Any, bag_dir: Path, namespace: str | None, progress: bool | None) -> RecordedRun:
-    ns = _resolve_namespace(bag_dir, (c.topic for c in reader.connections), namespace)
+def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None) -> RecordedRun:
+    present = bag.topics
+    ns = _resolve_namespace(bag_dir, present, namespace)
     by_topic = {ns + topics.topic_name(k): k for k in RUN_TOPIC_KEYS}
-    expected = {k: topics.topic_type(k) for k in RUN_TOPIC_KEYS}
-    wanted = []
-    for c in reader.connections:
-        key = by_topic.get(c.topic)
-        if key is None:
+    types: dict[str, str] = {}
+    for name, key in by_topic.items():
+        info = present.get(name)
+        if info is None:
             continue
-        if _ros2_type(c.msgtype) != _ros2_type(expected[key]):
-            raise RunReadError(f"{bag_dir}: topic {c.topic} has type {c.msgtype}, the loop's is {expected[key]}")
-        wanted.append(c)
+        expected = topics.topic_type(key)
+        if _ros2_type(info.type) != _ros2_type(expected):
+            raise RunReadError(f"{bag_dir}: topic {name} has type {info.type}, the loop's is {expected}")
+        types[key] = info.type
+    wanted = [name for name, key in by_topic.items() if key in types]
     raws: dict[str, list[bytes]] = {k: [] for k in RUN_TOPIC_KEYS}
     log_ns: dict[str, list[int]] = {k: [] for k in RUN_TOPIC_KEYS}
-    total = sum(getattr(c, "msgcount", 0) or 0 for c in wanted)
+    total = sum(present[name].message_count for name in wanted)
     bar = None
     if progress is not False and total >= PROGRESS_MIN_MESSAGES:
         from tqdm import tqdm
         bar = tqdm(total=total, desc=f"reading {bag_dir.name}", unit="msg", unit_scale=True, leave=False,
                    disable=None if progress is None else False, file=sys.stderr)
     try:
-        for i, (connection, timestamp, raw) in enumerate(reader.messages(connections=wanted)):
-            key = by_topic[connection.topic]
-            raws[key].append(raw)
-            log_ns[key].append(timestamp)
+        for i, message in enumerate(bag.messages(topics=wanted)):
+            key = by_topic[message.topic]
+            raws[key].append(message.data)
+            log_ns[key].append(message.log_time_ns)
             if bar is not None and i % 10000 == 9999:
                 bar.update(10000)
-    except Exception as exc:  # noqa: BLE001 - a truncated/corrupt file: name it and say what broke
-        raise RunReadError(f"{bag_dir}: the bag is damaged or truncated ({_describe(exc)}); "
-                           "`python -m ehs_ros.bag.repair` may recover a killed recording") from exc
     finally:
         if bar is not None:
             bar.close()
 
     def fallback(key: str) -> Any:
-        msgtype = next(c.msgtype for c in wanted if by_topic[c.topic] == key)
-        return lambda raw: reader.deserialize(raw, msgtype)
+        msgtype = types[key]
+        return lambda raw: bag.typestore.deserialize_cdr(raw, msgtype)
 
     settings: dict[str, dict[str, Any]] = {}
     for key in ("controller_settings", "plant_settings"):
@@ -226,7 +186,7 @@ def _read(reader: Any, bag_dir: Path, namespace: str | None, progress: bool | No
             except json.JSONDecodeError as exc:
                 raise RunReadError(f"{bag_dir}: {ns}{topics.topic_name(key)} is not JSON: {exc}") from exc
             settings[key] = value if isinstance(value, dict) else {"settings": value}
-    custom = _custom_data(reader)
+    custom = {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in bag.custom_data.items()}
     for key, prefix in (("controller_settings", "controller."), ("plant_settings", "plant.")):
         if key not in settings:          # settings topics not recorded: metadata custom_data holds them
             settings[key] = _unflatten(custom, prefix)
