@@ -266,3 +266,20 @@ def test_bad_options(tmp_path, capsys):
     assert cli.main(["compare", str(bag), "--tolerance", "0", "--out", str(tmp_path / "o")]) == 2
     assert "tolerance" in capsys.readouterr().err
     shutil.rmtree(tmp_path / "o", ignore_errors=True)
+
+
+def test_reproduce_and_sweep_write_the_shared_html_report(tmp_path):
+    """One report layer: reproduce and sweep write report.html (table, embedded figures) and
+    CSV/JSON through ehs_ros.study.report, like compare."""
+    out = tmp_path / "rep"
+    assert cli.main(["reproduce", "--scenario", "2", "--duration", "0.6", "--tau", "1e-4", "--laws",
+                     "optimal_reaching", "--out", str(out), "--no-progress"]) == 0
+    html = (out / "report.html").read_text()
+    assert '<table class="metrics">' in html and "8.07e-11" in html
+    assert html.count("data:image/png;base64,") == len(list(out.glob("*.png"))) == 5
+    assert (out / "table.csv").read_text().startswith("scenario,law,tau_s,solver,mean_abs_error_m,")
+    out = tmp_path / "sw"
+    assert cli.main(["sweep", "--taus", "5e-5,1e-4", "--duration", "0.6", "--window-start", "0.3", "--laws",
+                     "optimal_reaching", "--no-chain", "--out", str(out), "--no-progress"]) == 0
+    html = (out / "report.html").read_text()
+    assert "<td>1e-04</td>" in html and html.count("data:image/png;base64,") == 1

@@ -135,10 +135,16 @@ def run(args: argparse.Namespace) -> int:
     preflight.write_results(json_path, json.dumps(rp.reproduction_json(runs, paper), indent=2,
                                                   allow_nan=False) + "\n", "JSON results")
     preflight.write_results(args.out / "table.md", table_md, "table")
+    preflight.write_results(args.out / "table.csv", rp.csv_table(rows), "CSV table")
     if not args.no_figures:
         from .. import figures as figs          # matplotlib only when drawing
         for scenario in scenarios:
             figures += figs.scenario_figures(scenario, runs[scenario.id], args.out, paper.get(scenario.id))
-    print(f"wrote {args.out / 'table.md'}, {json_path}" + (f" and {len(figures)} figures in {args.out}" if figures else ""))
+    html = args.out / "report.html"
+    preflight.write_results(html, rp.html_report("ehs-ros reproduce", [
+        rp.Section("Ours beside the paper's", rp.html_table(rows, rp.REPRODUCE_COLUMNS)),
+        rp.Section("Figures", "".join(rp.html_figure(f) for f in figures))], subtitle=command), "HTML report")
+    print(f"wrote {args.out / 'table.md'}, {json_path}, {html}"
+          + (f" and {len(figures)} figures in {args.out}" if figures else ""))
     print(f"total wall time {elapsed:.1f} s")
     return 0

@@ -118,6 +118,10 @@ def run(args: argparse.Namespace) -> int:
         from .. import figures as figs
         figure = figs.sweep_figure(sweeps, args.out / "sweep.png", chain=chain,
                                    paper_mean_m=dict(paper.mean_abs_error_m) if paper else None)
-    print(f"wrote {args.out / 'table.md'}, {json_path}" + (f", {figure}" if figure else ""))
+    html = args.out / "report.html"
+    preflight.write_results(html, rp.html_report("ehs-ros sweep", [
+        rp.Section("Accuracy against the control period", rp.markdown_block(table)),
+        *([rp.Section("Figure", rp.html_figure(figure))] if figure else [])], subtitle=command), "HTML report")
+    print(f"wrote {args.out / 'table.md'}, {json_path}, {html}" + (f", {figure}" if figure else ""))
     print(f"total wall time {elapsed:.1f} s")
     return 0

@@ -15,6 +15,7 @@ import html
 import io
 import json
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
@@ -347,6 +348,34 @@ def write_html(path: Path, title: str, sections: Sequence[Section], subtitle: st
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(html_report(title, sections, subtitle), encoding="utf-8")
     return path
+
+
+def markdown_block(text: str) -> str:
+    """Markdown tables (and plain paragraphs) of the text outputs as HTML, for the reports that
+    build their tables as Markdown (the sweep)."""
+    out: list[str] = []
+    rows: list[list[str]] = []
+
+    def flush() -> None:
+        if rows:
+            head, body = rows[0], [r for r in rows[1:] if not all(set(c) <= set("-: ") for c in r)]
+            out.append('<table class="metrics"><thead><tr>' + "".join(f"<th>{html.escape(c)}</th>" for c in head)
+                       + "</tr></thead><tbody>" + "".join(
+                           "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in body)
+                       + "</tbody></table>")
+            rows.clear()
+
+    for line in text.splitlines():
+        if line.startswith("|"):
+            inner = line.strip()[1:-1] if line.strip().endswith("|") else line.strip()[1:]
+            cells = [c.strip().replace("\\|", "|") for c in re.split(r"(?<!\\)\|", inner)]
+            rows.append(cells)
+            continue
+        flush()
+        if line.strip():
+            out.append(paragraph(line.strip()))
+    flush()
+    return "\n".join(out)
 
 
 def paragraph(text: str, cls: str = "note") -> str:
