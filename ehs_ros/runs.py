@@ -24,7 +24,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from . import topics
-from .config import ConfigError
+from .errors import RunError
 from .metrics import DEFAULT_CONVERGENCE_TOLERANCE_M
 
 NS_PER_S = 1_000_000_000
@@ -35,9 +35,9 @@ RUN_TOPIC_KEYS = ("diagnostics", "joint_state", "valve_voltage", "chamber_pressu
 PROGRESS_MIN_MESSAGES = 200_000
 
 
-class RunReadError(ConfigError):
+class RunReadError(RunError, ValueError):
     """The bag cannot be read, or does not hold what a recorded ehs_ros run needs; the message
-    names the bag and says what is wrong."""
+    names the bag (or its bad file) and says what is wrong."""
 
 
 @dataclass
@@ -133,6 +133,16 @@ def read_run(bag_dir: str | Path, namespace: str | None = None, progress: bool |
     from .bag.reader import BagReadError, open_bag
 
     bag_dir = Path(bag_dir)
+    if not best_effort and bag_dir.is_dir() and any(bag_dir.glob("*.mcap")):
+        from .bag.verify import verify_bag
+
+        health = verify_bag(bag_dir)  # every chunk CRC-checked: never read a damaged bag as if whole
+        # A bag without metadata.yaml is allowed (the storage files say what they hold); damaged
+        # storage files, or a metadata.yaml that disagrees with them, are not.
+        metadata_absent = not (bag_dir / "metadata.yaml").exists()
+        if not all(f.intact for f in health.files) or (health.metadata_problems and not metadata_absent):
+            raise RunReadError(f"{health.summary()}; see `ehs-ros repair --check {bag_dir}`, repair "
+                               f"it with `ehs-ros repair {bag_dir}`")
     try:
         with open_bag(bag_dir, best_effort=best_effort) as bag:
             return _read(bag, bag_dir, namespace, progress)

@@ -144,7 +144,7 @@ def test_unusable_runs_are_named_with_the_reason_and_the_rest_compared(tmp_path,
     good = _bag(tmp_path / "good")
     other = _bag(tmp_path / "other", law="optimal_reaching")
     turtle = _foreign_bag(tmp_path / "turtle")
-    truncated = _bag(tmp_path / "truncated")
+    truncated = _bag(tmp_path / "halved")
     (mcap,) = truncated.glob("*.mcap")
     mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
     missing = tmp_path / "nowhere"
@@ -152,9 +152,9 @@ def test_unusable_runs_are_named_with_the_reason_and_the_rest_compared(tmp_path,
     assert code == 0
     assert [r["run"] for r in data["runs"]] == ["good", "other"]
     reasons = {Path(s["source"]).name: s["reason"] for s in data["skipped"]}
-    assert set(reasons) == {"turtle", "truncated", "nowhere"}
+    assert set(reasons) == {"turtle", "halved", "nowhere"}
     assert "not an ehs_ros run" in reasons["turtle"] and "/turtle1/cmd_vel" in reasons["turtle"]
-    assert mcap.name in reasons["truncated"] and "truncated" in reasons["truncated"]
+    assert mcap.name in reasons["halved"] and re.search("damaged|truncated", reasons["halved"], re.IGNORECASE)
     assert "does not exist" in reasons["nowhere"]
     err = capsys.readouterr().err
     assert "left out" in err and "turtle" in err
@@ -166,14 +166,17 @@ def test_unusable_runs_are_named_with_the_reason_and_the_rest_compared(tmp_path,
     assert "no comparable run" in capsys.readouterr().err
 
 
-def test_truncated_bag_error_names_the_file(tmp_path):
-    bag = _bag(tmp_path / "cut")
-    (mcap,) = bag.glob("*.mcap")
-    mcap.write_bytes(mcap.read_bytes()[:5000])
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_truncated_bag_error_names_the_file(tmp_path, storage):
+    bag = _bag(tmp_path / "cut", storage=storage)
+    (file,) = [p for p in bag.iterdir() if p.suffix in (".mcap", ".db3")]
+    file.write_bytes(file.read_bytes()[:5000])
     with pytest.raises(RunReadError) as info:
         read_run(bag)
-    assert str(mcap) in str(info.value)
-    assert "\n" not in str(info.value)
+    message = str(info.value)
+    assert str(bag) in message and file.name in message
+    assert re.search("damaged|truncated|corrupt", message, re.IGNORECASE)
+    assert "\n" not in message
 
 
 def test_runs_of_different_rates_and_lengths_share_a_time_axis(tmp_path):
