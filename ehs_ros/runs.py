@@ -54,6 +54,22 @@ class RecordedRun:
     chamber_pressure: dict[str, np.ndarray] = field(default_factory=dict)   # stamp_ns, stamp_s, P1_Pa, P2_Pa
     custom_data: dict[str, str] = field(default_factory=dict)               # metadata.yaml custom_data
     namespace: str = ""                                                      # topic prefix read
+    topics: dict[str, str] = field(default_factory=dict)                    # every topic of the bag -> type
+    #: The recorder's ``ehs_ros.completeness`` record (docs/loop_protocol.md); None: the bag
+    #: has none (recorded before issue 6, or the recorder was killed), completeness unknown.
+    completeness: dict[str, Any] | None = None
+    #: Every controller settings revision, in the order recorded (custom_data
+    #: ``controller.settings_history``, else the bag's controller settings messages).
+    settings_history: list[Any] = field(default_factory=list)
+
+    @property
+    def complete(self) -> bool | None:
+        """True/False as the recorder checked the bag at close; None when unknown."""
+        return None if self.completeness is None else bool(self.completeness.get("complete"))
+
+    def completeness_summary(self) -> str:
+        """One line: complete, incomplete (with the first problems) or unknown."""
+        return completeness_summary(self.completeness)
 
     @property
     def activation_delay_s(self) -> float:
@@ -98,6 +114,25 @@ class RecordedRun:
         return out
 
 
+def completeness_summary(record: dict[str, Any] | None) -> str:
+    if record is None:
+        return "unknown (the bag has no completeness record: recorded by an older recorder, or killed)"
+    if record.get("complete"):
+        return "complete (every published sample is in the bag)"
+    problems = list(record.get("problems") or [])
+    more = f"; and {len(problems) - 3} more" if len(problems) > 3 else ""
+    return "INCOMPLETE: " + "; ".join(problems[:3]) + more
+
+
+def _json_or_none(text: str | None) -> Any:
+    if text is None:
+        return None
+    try:
+        return json.loads(text)
+    except ValueError:
+        return None
+
+
 # ============================================================================ reading a bag
 def _resolve_namespace(bag: Path, present: Iterable[str], namespace: str | None) -> str:
     """The prefix under which the loop's topics are in the bag ('' for none)."""
@@ -117,8 +152,7 @@ def _resolve_namespace(bag: Path, present: Iterable[str], namespace: str | None)
     if prefixes:
         raise RunReadError(f"{bag}: holds the loop's topics under several namespaces ({', '.join(prefixes)}); "
                            "give one (namespace=... / --namespace)")
-    raise RunReadError(f"{bag}: not an ehs_ros run: no controller diagnostics topic {anchor!r} "
-                       f"(the bag's topics: {', '.join(sorted(present)) or 'none'})")
+    return ""          # no diagnostics anywhere: an empty run (RecordedRun.topics says what the bag holds)
 
 
 def read_run(bag_dir: str | Path, namespace: str | None = None, progress: bool | None = False,
@@ -140,7 +174,8 @@ def read_run(bag_dir: str | Path, namespace: str | None = None, progress: bool |
         # A bag without metadata.yaml is allowed (the storage files say what they hold); damaged
         # storage files, or a metadata.yaml that disagrees with them, are not.
         metadata_absent = not (bag_dir / "metadata.yaml").exists()
-        if not all(f.intact for f in health.files) or (health.metadata_problems and not metadata_absent):
+        if health.files and (not all(f.intact for f in health.files)
+                             or (health.metadata_problems and not metadata_absent)):
             raise RunReadError(f"{health.summary()}; see `ehs-ros repair --check {bag_dir}`, repair "
                                f"it with `ehs-ros repair {bag_dir}`")
     try:
@@ -188,15 +223,21 @@ def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None)
         return lambda raw: bag.typestore.deserialize_cdr(raw, msgtype)
 
     settings: dict[str, dict[str, Any]] = {}
+    texts: dict[str, list[str]] = {"controller_settings": [], "plant_settings": []}
     for key in ("controller_settings", "plant_settings"):
         for raw in raws[key]:
             text = fallback(key)(raw).data
+            texts[key].append(text)
             try:
                 value = json.loads(text)
             except json.JSONDecodeError as exc:
                 raise RunReadError(f"{bag_dir}: {ns}{topics.topic_name(key)} is not JSON: {exc}") from exc
             settings[key] = value if isinstance(value, dict) else {"settings": value}
     custom = {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in bag.custom_data.items()}
+    completeness = _json_or_none(custom.get("ehs_ros.completeness"))
+    history = _json_or_none(custom.get("controller.settings_history"))
+    if not isinstance(history, list):
+        history = [_json_or_none(text) or {"settings": text} for text in texts["controller_settings"]]
     for key, prefix in (("controller_settings", "controller."), ("plant_settings", "plant.")):
         if key not in settings:          # settings topics not recorded: metadata custom_data holds them
             settings[key] = _unflatten(custom, prefix)
@@ -232,7 +273,9 @@ def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None)
         plant_settings=settings.get("plant_settings", {}),
         message_counts={k: len(raws[k]) for k in ("diagnostics", "joint_state", "valve_voltage",
                                                   "controller_settings", "plant_settings")},
-        chamber_pressure=chamber, custom_data=custom, namespace=ns)
+        chamber_pressure=chamber, custom_data=custom, namespace=ns,
+        topics={name: info.type for name, info in present.items()},
+        completeness=completeness if isinstance(completeness, dict) else None, settings_history=history)
 
 
 def _seconds(stamp_ns: np.ndarray) -> np.ndarray:

@@ -125,6 +125,12 @@ def from_recorded(run: Any, scenarios: Mapping[str, Scenario], label: str | None
     d = run.diagnostics
     needed = ("t_s", "e_m", "u_V")
     if d.get("t_s") is None or d["t_s"].size == 0:
+        from .. import topics
+        anchor = topics.topic_name("diagnostics")
+        present = getattr(run, "topics", {}) or {}
+        if not any(name.endswith(anchor) for name in present):
+            raise NotComparable(f"not an ehs_ros run: no controller diagnostics topic {anchor!r} "
+                                f"(the bag's topics: {', '.join(sorted(present)) or 'none'})")
         raise NotComparable("no controller diagnostics recorded")
     missing = [k for k in needed if k not in d]
     if missing:
@@ -152,6 +158,11 @@ def from_recorded(run: Any, scenarios: Mapping[str, Scenario], label: str | None
     if run.namespace:
         summary["namespace"] = run.namespace
     summary["message_counts"] = dict(run.message_counts)
+    if hasattr(run, "completeness_summary"):
+        summary["completeness"] = run.completeness_summary()
+    history = getattr(run, "settings_history", None) or []
+    if len(history) > 1:
+        summary["settings_revisions"] = len(history)     # the law or gains changed during the run
     tau = summary.get("tau_s")
     series = RunSeries(label=label or Path(run.bag_dir).name, source=str(run.bag_dir), t=t, signals=signals,
                        settings=summary, law=summary.get("law"), tau_s=None if tau is None else float(tau),
