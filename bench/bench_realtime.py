@@ -54,13 +54,15 @@ def percentiles(x: np.ndarray) -> dict:
 
 
 def run_once(timing: str, priority: int, duration_s: float, rate_hz: float, executor: str,
-             phase_fraction: float | None = None, start_timeout_s: float = 120.0) -> dict:
+             phase_fraction: float | None = None, start_timeout_s: float = 120.0,
+             compute_on_arrival: bool = True) -> dict:
     tau = 1.0 / rate_hz
     common = {"mode": "realtime", "rate_hz": rate_hz, "timing": timing, "realtime_priority": priority,
               "executor": executor}
     load_before = os.getloadavg()[0]
     with Listener(topics=("joint_state", "valve_voltage", "diagnostics")) as listener:
         phase = {} if phase_fraction is None else {"phase_fraction": phase_fraction}
+        phase["compute_on_arrival"] = compute_on_arrival
         controller = listener.node_process("controller", {**common, **phase}).start()
         plant = None
         try:
@@ -100,6 +102,7 @@ def run_once(timing: str, priority: int, duration_s: float, rate_hz: float, exec
     unanswered = int(sum(1 for s in window if s not in answered))
     result = {
         "timing": timing, "realtime_priority": priority, "phase_fraction": phase_fraction, "executor": executor,
+        "compute_on_arrival": compute_on_arrival,
         "rate_hz": rate_hz,
         "duration_s": duration_s, "load_average_1min_before": load_before,
         "load_average_1min_after": os.getloadavg()[0],
@@ -133,6 +136,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="SCHED_FIFO priorities to try, 0 = normal scheduling (default: 0 50)")
     parser.add_argument("--executor", choices=("events", "single_threaded"), default="events")
     parser.add_argument("--phase", type=float, help="controller phase_fraction (default: the node's, 0.3)")
+    parser.add_argument("--no-compute-on-arrival", action="store_true",
+                        help="controller steps on its tick only (compute_on_arrival:=false)")
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args(argv)
     timings = ("thread", "ros_timer") if args.timing == "both" else (args.timing,)
@@ -141,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     results = []
     for priority in args.priority:
         for timing in timings:
-            r = run_once(timing, priority, args.duration, args.rate, args.executor, args.phase)
+            r = run_once(timing, priority, args.duration, args.rate, args.executor, args.phase,
+                         compute_on_arrival=not args.no_compute_on_arrival)
             results.append(r)
             print(f"\n== timing {timing}, realtime_priority {priority} (load {r['load_average_1min_before']:.2f}"
                   f" -> {r['load_average_1min_after']:.2f})")

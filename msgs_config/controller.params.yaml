@@ -41,5 +41,7 @@ controller:
     timing: thread                      # realtime clock: thread (phase-locked to the plant's samples) | ros_timer
     phase_fraction: 0.3                 # realtime thread: step this fraction of tau after each plant sample
     late_wait_fraction: 0.5             # realtime thread: wait up to this fraction of tau for a late sample
+    compute_on_arrival: true            # realtime thread: step as soon as a fresh sample arrives; the tick guards
+                                        #   the deadline (false: step on the tick only)
     executor: events                    # rclpy executor: events (EventsExecutor) | single_threaded
     realtime_priority: 50               # realtime mode: SCHED_FIFO priority 1..99 of the process; 0 = normal

@@ -276,7 +276,7 @@ def test_real_time_loop_at_1khz_reports_jitter_and_latency_and_goes_neutral_with
     (bench/bench_realtime.py measures the real numbers)."""
     tau = 1e-3
     with ExitStack() as stack:
-        listener = stack.enter_context(Listener())
+        listener = stack.enter_context(Listener(topics=Listener.TOPICS + ("controller_status",)))
         controller = _start_controller(stack, listener, {"mode": "realtime", "reference.offset_m": 0.0})
         # The stale timeout is the default, 3 periods (3 ms).
         plant = stack.enter_context(listener.node_process("plant", {"mode": "realtime", "wait_for_subscribers": 2}))
@@ -284,15 +284,19 @@ def test_real_time_loop_at_1khz_reports_jitter_and_latency_and_goes_neutral_with
             plant.output(), controller.output())
         assert controller.stop() == 0
         assert plant.wait_for_output("valve neutral (u = 0 V)", 10.0), plant.output()
+        assert listener.wait_until(lambda: (listener.latest_json("controller_status") or {}).get("final"), 20.0)
+        status = listener.latest_json("controller_status")
         diag = listener.array("diagnostics")
         joint = listener.array("joint_state")
         valve = listener.array("valve_voltage")
+    # compute_on_arrival (default): most steps are taken when the sample arrives, not on the tick.
+    assert status["arrival_steps"] > status["steps"] / 2, status
     period = diag[1:, COL["period_s"]]
     latency = diag[:, COL["latency_s"]]
     assert np.all(np.isfinite(period)) and np.all(np.isfinite(latency))
     assert abs(np.median(period) - tau) < 0.05 * tau
     assert np.all(latency > 0)
-    assert np.median(latency) < 2 * tau          # phase-locked at 0.3 tau after the plant's samples
+    assert np.median(latency) < 2 * tau          # stepped on arrival, the tick 0.3 tau after the samples
     assert np.all(diag[:, COL["compute_s"]] > 0)
     # Real-time t runs from the first measurement; steps are about tau apart in t as well.
     assert abs(np.median(np.diff(diag[:, COL["t_s"]])) - tau) < 0.05 * tau

@@ -17,11 +17,24 @@ Modes:
   without a new measurement is skipped and counted). t = stamp - stamp of the first
   measurement. With ``timing: thread`` the ticks are phase-locked ``phase_fraction*tau``
   after the plant's sample instants (both run on CLOCK_MONOTONIC, so the phase holds), and a
-  tick whose sample has not arrived yet waits for it up to ``late_wait_fraction*tau``;
+  tick whose sample has not arrived yet waits for it up to ``late_wait_fraction*tau``. With
+  ``compute_on_arrival`` (default) a fresh sample is stepped and answered as soon as it
+  arrives, and the tick only guards the deadline (a sample that has not come by its tick, or
+  arrived later than (phase_fraction + late_wait_fraction)*tau after it was taken, is handled
+  by the tick as above);
   ``timing: ros_timer`` uses an rclpy timer at an arbitrary phase.
 
+Identity and status: every ``valve_voltage`` carries ``header.frame_id`` =
+``<fully qualified node name>#<random session id>`` (the plant pairs with one controller);
+``controller_status`` (JSON counters, ``published`` per topic) goes out about once a second
+and once more at stop; the settings JSON carries ``identity``, ``revision`` and
+``effective_after_stamp_ns`` (docs/loop_protocol.md). A repeated lockstep stamp republishes
+the same command and the same diagnostics row. The protocol logic (stamps, sample assembly,
+phase) is :mod:`ehs_ros.loop.controller_protocol`.
+
 Diagnostics timing columns: compute_s = wall time of Controller.step; period_s = the timer
-period, wall time between this tick and the previous one (realtime; CLOCK_MONOTONIC) or
+period, wall time between this tick and the previous one (realtime; CLOCK_MONOTONIC; with
+compute_on_arrival the time between this arrival-driven step and the previous one) or
 since the previous measurement arrival (lockstep), NaN for the first; latency_s = command
 publish time minus the measurement stamp (system clock, realtime mode; NaN in lockstep,
 where stamps are simulated time).
@@ -66,8 +79,8 @@ from ..loop.controller_protocol import (IGNORE, PART_JOINT, PART_P1, PART_P2, RE
                                         SampleAssembler, StampTracker)
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
 from ._cdr import read_fluid_pressure, read_joint_state
-from ._params import (DEFAULT_REALTIME_PRIORITY, EXECUTORS, MODES, TIMINGS, as_choice, as_file, as_float, as_int,
-                      control_period, declare, fully_qualified_name, run_node, set_stamp,
+from ._params import (DEFAULT_REALTIME_PRIORITY, EXECUTORS, MODES, TIMINGS, as_bool, as_choice, as_file, as_float,
+                      as_int, control_period, declare, fully_qualified_name, run_node, set_stamp,
                       warn_unknown_parameters)
 
 NODE_NAME = "controller"
@@ -202,8 +215,12 @@ class ControllerNode:
         priority = declare(n, "realtime_priority", DEFAULT_REALTIME_PRIORITY,
                            "realtime mode: SCHED_FIFO priority 1..99 of the process; 0 = normal scheduling",
                            read_only=True)
+        on_arrival = declare(n, "compute_on_arrival", True,
+                             "realtime thread: step as soon as a fresh sample arrives (the tick guards the "
+                             "deadline); false: step on the tick only", read_only=True)
 
         self.mode = as_choice("mode", mode, MODES)
+        self.compute_on_arrival = as_bool("compute_on_arrival", on_arrival)
         self.tau_s, self.period_ns = control_period(rate_hz, tau_s)
         self.parameters_file = as_file("parameters_file", parameters_file)
         try:
@@ -315,6 +332,10 @@ class ControllerNode:
         self._new_sample = threading.Event()
         self.late_samples = 0
         self._late_wait_s = self.late_wait_fraction * self.tau_s if self.timing == "thread" else 0.0
+        # compute_on_arrival: a sample older than this when it arrives is left to the tick.
+        self._arrival_limit_ns = int((self.phase_fraction + self.late_wait_fraction) * self.period_ns)
+        self._last_arrival_mono = 0
+        self.arrival_steps = 0
         self._rt_timer = None
         self._step_failed = False
         self._sub_p1 = self._sub_p2 = None
@@ -357,7 +378,8 @@ class ControllerNode:
                  output_limit_V=s.output_limit(), timing=self.timing if self.mode == "realtime" else None,
                  phase_fraction=self.phase_fraction if self.mode == "realtime" and self.timing == "thread" else None,
                  late_wait_fraction=self.late_wait_fraction if self.mode == "realtime" and self.timing == "thread"
-                 else None, identity=self.identity, revision=self.revision,
+                 else None, compute_on_arrival=self.compute_on_arrival if self.mode == "realtime" and
+                 self.timing == "thread" else None, identity=self.identity, revision=self.revision,
                  effective_after_stamp_ns=self.effective_after_stamp_ns)
         return d
 
@@ -377,7 +399,7 @@ class ControllerNode:
              "last_stamp_ns": self.stamps.last if self.stamps.last >= 0 else None,
              "settings_revision": self.revision}
         if self.mode == "realtime":
-            d.update(late_samples=self.late_samples, stale_ticks=self.stale_ticks,
+            d.update(late_samples=self.late_samples, stale_ticks=self.stale_ticks, arrival_steps=self.arrival_steps,
                      missed_deadlines=self.missed_deadlines, realignments=self.phase.realignments)
         return d
 
@@ -513,8 +535,18 @@ class ControllerNode:
     def _on_realtime_sample(self, sample: tuple) -> None:
         self._latest = sample
         self._new_sample.set()
-        if self.timing == "thread":
-            self._track_phase(sample[0] - (time.time_ns() - time.monotonic_ns()))
+        if self.timing != "thread":
+            return
+        wall = time.time_ns()
+        mono = time.monotonic_ns()
+        self._track_phase(sample[0] - (wall - mono))
+        if self.compute_on_arrival and self._thread is not None and wall - sample[0] <= self._arrival_limit_ns:
+            # Compute and publish now; the tick only guards the deadline (a sample that has
+            # not come, or came too late for this path, is handled by the tick as before).
+            period = mono - self._last_arrival_mono if self._last_arrival_mono else 0
+            self._last_arrival_mono = mono
+            self._control(*sample, period)
+            self.arrival_steps += 1
 
     def _track_phase(self, sample_mono_ns: int) -> None:
         """Phase-lock the ticks to the plant's sample grid (ehs_ros.loop.controller_protocol.
@@ -550,6 +582,9 @@ class ControllerNode:
         sample = self._latest
         if sample is None:
             return
+        if self.compute_on_arrival and deadline_ns:
+            self._guard_tick(deadline_ns, sample, period)
+            return
         if sample[0] <= self.stamps.last and self._late_wait_s > 0.0:
             # The sample of this period is late: wait a bounded time for it.
             self._new_sample.wait(self._late_wait_s)
@@ -562,6 +597,31 @@ class ControllerNode:
             self.stale_ticks += self._stale_pending
             self._stale_pending = 0
         self._control(*sample, period)
+
+    def _guard_tick(self, deadline_ns: int, sample: tuple, period: int) -> None:
+        """compute_on_arrival: the tick only guards the deadline. This period's sample (taken
+        after the middle of the previous period, CLOCK_MONOTONIC from its stamp) answered on
+        arrival: nothing to do. Not yet there: wait for it up to late_wait_fraction*tau (it
+        is then answered on arrival, or here if it came too late for that path)."""
+        due = deadline_ns - int(self.phase_fraction * self.period_ns)
+        half = self.period_ns // 2
+
+        def current(s: tuple) -> bool:
+            return s[0] - (time.time_ns() - time.monotonic_ns()) >= due - half
+
+        if sample[0] <= self.stamps.last and not current(sample) and self._late_wait_s > 0.0:
+            self._new_sample.wait(self._late_wait_s)
+            sample = self._latest
+            self.late_samples += 1
+        if sample[0] <= self.stamps.last:
+            if not current(sample):
+                self._stale_pending += 1        # a miss only if the plant is still sampling
+                return
+        else:
+            self._control(*sample, period)
+        if self._stale_pending:
+            self.stale_ticks += self._stale_pending
+            self._stale_pending = 0
 
     def _tick_from_timer(self) -> None:
         try:
