@@ -462,7 +462,11 @@ class VirtualBench:
         return self
 
     def call(self, fn: Callable[[], Any], timeout_s: float = 10.0) -> Any:
-        """Run ``fn`` in the bench's loop (thread-safe) and return its result."""
+        """Run ``fn`` in the bench's loop (thread-safe) and return its result; directly once
+        the loop has stopped (the model stays readable)."""
+        if self.loop is None or not self.loop.is_running():
+            return fn()
+
         async def wrapper():
             return fn()
         return asyncio.run_coroutine_threadsafe(wrapper(), self.loop).result(timeout_s)

@@ -3,7 +3,15 @@
 # Every value here is the node's default; all are read-only while the node runs. SI units.
 plant:
   ros__parameters:
-    backend: sim                        # plant backend (ehs_ros/backends/): sim
+    backend: sim                        # plant backend (ehs_ros/backends/): sim | modbus (realtime only, no F_net:
+                                        #   controller derivative_source model or differentiator) | a plugin
+                                        #   installed under the entry-point group ehs_ros.backends
+    backend_options_file: ""            # YAML of backend options (path or name in msgs_config/); "" = none
+    # backend.<key>: one parameter per option of the chosen backend, over the file; modbus:
+    # backend.map_file (bench_modbus.yaml), backend.host, backend.port, backend.device_id,
+    # backend.timeout_s, backend.poll_rate_hz, backend.stale_after_s, backend.reconnect_min_s,
+    # backend.reconnect_max_s, backend.connect_timeout_s, backend.velocity_filter_s (defaults: the
+    # map's connection section)
     parameters_file: plant_table1.yaml  # plant parameters: a path, or a file name in msgs_config/
     mode: lockstep                      # lockstep (deterministic, one step per command) | realtime
     rate_hz: 1000.0                     # sample rate [Hz]; or tau_s [s] instead (both: must agree)

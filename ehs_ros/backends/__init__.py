@@ -271,6 +271,12 @@ class PlantBackend(ABC):
     def neutral(self, t_ns: int | None = None) -> None:
         """Valve to neutral (u = 0 V) from t_ns (None: now). Never raises."""
 
+    @property
+    def connected(self) -> bool:
+        """False while the device is unreachable (the backend reconnects by itself; sample()
+        serves NaN meanwhile). A simulation is always connected."""
+        return True
+
     def latest(self) -> Sample | None:
         """The latest device reading with its timestamp (polling backends); None if there is
         none yet or the backend does not poll (then use ``sample``)."""

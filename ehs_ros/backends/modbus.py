@@ -144,6 +144,10 @@ class ModbusBackend(PlantBackend):
     def latest(self) -> Sample | None:
         return self._latest
 
+    @property
+    def connected(self) -> bool:
+        return self._connection == CONNECTED
+
     def apply(self, t_ns: int, u_V: float) -> None:
         u = float(u_V)
         if not math.isfinite(u):

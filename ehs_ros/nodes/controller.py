@@ -72,6 +72,7 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ..backends import check_derivative_source
 from ..config import ConfigError, load_mapping
 from ..control import DERIVATIVE_SOURCES, Controller, ControllerSettings, Reference
 from ..laws import get_law, law_names
@@ -258,6 +259,8 @@ class ControllerNode:
                     touched.append(head)
         try:
             settings = check_parameters(values, self.tau_s, touched)
+            if getattr(self, "plant_backend", None) is not None:
+                check_derivative_source(settings.derivative_source, self.plant_backend[1], self.plant_backend[0])
         except ConfigError as exc:
             return SetParametersResult(successful=False, reason=str(exc))
         self._pending = (values, settings)
@@ -344,6 +347,10 @@ class ControllerNode:
                                                topics.topic_qos("joint_state"), raw=True)
         if self.settings.derivative_source == "model":
             self._ensure_pressure_subscriptions()
+        # The plant says whether it measures F_net (a bench does not): 'ideal' is refused then.
+        self.plant_backend: tuple[str, bool] | None = None
+        self.sub_plant_settings = n.create_subscription(String, topics.topic("plant_settings").name,
+                                                        self._on_plant_settings, topics.topic_qos("plant_settings"))
         self._publish_settings()
         self._status_timer = n.create_timer(STATUS_PERIOD_S, self._publish_status)
         if self.mode == "realtime":
@@ -356,6 +363,21 @@ class ControllerNode:
                 self._rt_timer = n.create_timer(self.tau_s, self._tick_from_timer)
         self.log.info(f"{self.mode} controller at {1.0 / self.tau_s:g} Hz: law {self.settings.law}, "
                       f"source {self.settings.derivative_source}, output limit {self.settings.output_limit():g} V")
+
+    def _on_plant_settings(self, msg: Any) -> None:
+        try:
+            data = json.loads(msg.data)
+            backend = (str(data.get("backend")), bool(data.get("provides_net_force", True)))
+        except (ValueError, AttributeError):
+            return
+        self.plant_backend = backend
+        try:
+            check_derivative_source(self.settings.derivative_source, backend[1], backend[0])
+        except ConfigError as exc:
+            self.log.error(f"refusing to control this plant: {exc}")
+            self.exit_code = 2
+            if not self.stop.done():
+                self.stop.set_result(None)
 
     def _ensure_pressure_subscriptions(self) -> None:
         from sensor_msgs.msg import FluidPressure

@@ -49,7 +49,8 @@ import time
 from collections import Counter
 from typing import Any, Sequence
 
-from ..backends import BackendConfig, backend_class, backend_names, create_backend, measurement_buffer
+from ..backends import (BackendConfig, backend_class, backend_names, create_backend, load_backend_options,
+                        measurement_buffer)
 from ..config import ConfigError
 from ..loop.plant_lockstep import (ACCEPT, ADVANCE, DONE, GIVE_UP, HOLD, PUBLISH, RESEND, LockstepProtocol,
                                    parse_progress, window_note)
@@ -72,6 +73,26 @@ DEFAULT_STALE_PERIODS = 3
 #: The per-step topics of the recorder's watermark (docs/loop_protocol.md).
 PER_STEP_TOPICS = ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage", "diagnostics", "clock")
 FINAL_ACK_TIMEOUT_S = 2.0
+
+
+def read_backend_options(node: Any, backend_name: str) -> dict[str, Any]:
+    """The backend's options from the parameters ``backend_options_file`` (YAML, a path or a
+    name in msgs_config/) and ``backend.<key>`` (one per option the backend declares; they win
+    over the file), checked by the backend (ehs_ros.backends.load_backend_options). A
+    ``backend.<key>`` the backend does not know is refused, naming the allowed keys."""
+    options = backend_class(backend_name).OPTIONS
+    options_file = declare(node, "backend_options_file", "",
+                           "YAML of backend options (a path or a name in msgs_config/); '' = none", read_only=True)
+    values = {key: declare(node, f"backend.{key}", None, f"backend option {key}: {opt.help}".rstrip(": "),
+                           read_only=True) for key, opt in options.items()}
+    for name in getattr(node, "_parameter_overrides", {}):
+        if name.startswith("backend.") and name[len("backend."):] not in options:
+            allowed = ", ".join(f"backend.{k}" for k in options) or "none"
+            raise ConfigError(f"parameter {name}: backend {backend_name!r} has no option "
+                              f"{name[len('backend.'):]!r}; allowed: {allowed}")
+    if not isinstance(options_file, str):
+        raise ConfigError(f"parameter backend_options_file={options_file!r}: must be a file path or ''")
+    return load_backend_options(backend_name, values, options_file or None)
 
 
 class PlantNode:
@@ -144,6 +165,7 @@ class PlantNode:
                            read_only=True)
 
         self.backend_name = as_choice("backend", backend, backend_names())
+        self.backend_options = read_backend_options(n, self.backend_name)
         self.parameters_file = as_file("parameters_file", parameters_file)
         self.mode = as_choice("mode", mode, MODES)
         self.tau_s, self.period_ns = control_period(rate_hz, tau_s)
@@ -205,13 +227,14 @@ class PlantNode:
 
     def _build_backend(self) -> None:
         config = BackendConfig(plant=self.plant, period_s=self.tau_s, period_ns=self.period_ns,
-                               max_substep_s=self.max_substep_s)
+                               max_substep_s=self.max_substep_s, options=self.backend_options)
         try:
             self.backend = create_backend(self.backend_name, config)
             self.backend.prepare()
         except ValueError as exc:
             raise ConfigError(f"backend {self.backend_name!r}: {exc}") from None
         self.meas = measurement_buffer()
+        self._device_was_connected = True
 
     # ================================================================== ROS entities
     def _make_ros_entities(self) -> None:
@@ -305,6 +328,7 @@ class PlantNode:
         c = self.supervisor_config
         return {
             "node": NODE_NAME, "backend": self.backend_name, "mode": self.mode,
+            "provides_net_force": self.backend.provides_net_force,
             "parameters_file": self.parameters_file, "parameters": self.plant.as_dict(),
             "initial_state": [float(v) for v in self.plant.initial_state()],
             "tau_s": self.tau_s, "rate_hz": 1.0 / self.tau_s, "max_substep_s": self.max_substep_s,
@@ -486,8 +510,11 @@ class PlantNode:
     # ================================================================== publishing
     def _sample(self, t_ns: int, stamp_ns: int) -> bool:
         """Sample the backend at t_ns and check the state; False if the sample must not be
-        published (after a state fault, which stops the run, or a bench's sensor fault)."""
+        published (after a state fault, which stops the run, a bench's sensor fault, or while
+        the backend's device is unreachable)."""
         self.backend.sample(t_ns, self.meas)
+        if not self._device_reachable():
+            return False
         m = self.meas
         faults: tuple[str, ...] = ()
         if self._polls:
@@ -506,6 +533,25 @@ class PlantNode:
             self.withheld_samples += 1
             return False
         return True
+
+    def _device_reachable(self) -> bool:
+        """A bench whose connection is down (the backend reconnects by itself): valve neutral,
+        disarmed (reported once), no sample published; once it is back the plant stays disarmed
+        until re-armed (~/arm)."""
+        connected = self.backend.connected
+        if connected != self._device_was_connected:
+            self._device_was_connected = connected
+            status = self.backend.status()
+            if not connected:
+                self.backend.neutral()
+                self.supervisor.disarm(self._now(), f"backend {self.backend_name} connection lost "
+                                                    f"({status.get('last_error')}); re-arm once it is back")
+                self.log.error(f"backend {self.backend_name}: connection lost ({status.get('last_error')}); "
+                               "valve neutral, disarmed; reconnecting")
+                self._flush_events()
+            else:
+                self.log.warning(f"backend {self.backend_name}: connection back; disarmed until re-armed (~/arm)")
+        return connected
 
     def _publish(self, stamp_ns: int) -> None:
         meas = self.meas
