@@ -532,13 +532,15 @@ def parse_fault_spec(spec: str, reg_map: RegisterMap) -> tuple[float, dict[str, 
 
 
 # ====================================================================== as a process
-def spawn(args: list[str] = (), *, stderr: Any = None, timeout_s: float = 60.0) -> tuple[subprocess.Popen, dict]:
+def spawn(args: list[str] = (), *, stderr: Any = None, timeout_s: float = 60.0,
+          **popen: Any) -> tuple[subprocess.Popen, dict]:
     """Start ``ehs-ros virtual-bench --port 0 ARGS`` in its own process; returns (process, the
     'listening' line as a dict: host, port, control_port, ...) once it serves. Stop it with
-    ``process.terminate()`` (it exits 0 on SIGTERM). ConfigError if it does not come up."""
+    ``process.terminate()`` (it exits 0 on SIGTERM). ConfigError if it does not come up.
+    ``popen``: more subprocess.Popen arguments (e.g. preexec_fn)."""
     command = [sys.executable, "-m", "ehs_ros.cli", "virtual-bench", "--port", "0", *args]
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=stderr, text=True,
-                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"}, **popen)
     ready: dict[str, Any] = {}
 
     def read() -> None:

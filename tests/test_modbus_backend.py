@@ -23,14 +23,14 @@ PLANT = PlantParameters()
 WAIT_S = 20.0
 
 
-def _until(predicate, timeout_s: float = WAIT_S, what: str = "condition"):
+def _until(predicate, timeout_s: float = WAIT_S, what: str = "condition", info=None):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         value = predicate()
         if isinstance(value, np.ndarray) or value:
             return value
         time.sleep(0.005)
-    raise AssertionError(f"{what} not reached within {timeout_s} s")
+    raise AssertionError(f"{what} not reached within {timeout_s} s" + (f": {info()}" if info else ""))
 
 
 def _backend(port: int, tau_s: float = 2e-3, **options) -> ModbusBackend:
@@ -207,8 +207,10 @@ def test_a_spiked_reading_is_detected(backend, bench):
     _until(lambda: backend.status()["readings"] > 5)
     bench.inject("spike", signal="pressure_b", value=5e6)  # one reading 5 MPa high
     _until(lambda: backend.status()["sensor_faults"].get("pressure_b spike", 0) >= 1, what="the spike detected")
-    bench.inject("spike", signal="position", value=0.05)   # 5 cm in one reading: also too fast
-    _until(lambda: backend.status()["sensor_faults"].get("position jump", 0) >= 1, what="the jump detected")
+    bench.inject("spike", signal="position", value=0.05)   # 5 cm in one reading: too fast, and isolated
+    faults = lambda: backend.status()["sensor_faults"]    # noqa: E731
+    _until(lambda: faults().get("position jump", 0) + faults().get("position spike", 0) >= 1,
+           what="the position spike detected", info=faults)
 
 
 def test_an_out_of_range_transducer_is_nan(backend, bench):
@@ -265,13 +267,13 @@ def test_a_killed_bench_is_reconnected_with_back_off_once_it_is_back():
         b.apply(0, 15.0)
         proc.send_signal(_signal.SIGKILL)
         proc.wait(30)
-        _until(lambda: b.status()["connection_losses"] == 1, what="the loss")
-        _until(lambda: b.status()["reconnect_wait_s"] == 0.08, what="the back-off at its maximum")
+        _until(lambda: b.status()["connection_losses"] == 1, what="the loss", info=b.status)
+        _until(lambda: b.status()["reconnect_wait_s"] == 0.08, what="the back-off at its maximum", info=b.status)
         assert math.isnan(_sample(b)[M_P1])
         assert b.lifecycle_state == ACTIVE and not b.status()["connected"]
         assert "refused" in b.status()["last_error"] or "reset" in b.status()["last_error"].lower()
         proc, ready = spawn(["--port", str(port)])
-        _until(lambda: b.status()["connected"], what="the reconnect to the new bench")
+        _until(lambda: b.status()["connected"], what="the reconnect to the new bench", info=b.status)
         assert b.status()["connects"] == 2 and b.status()["reconnect_wait_s"] == 0.0
         with VirtualBenchClient(ready["control_port"]) as control:
             _until(lambda: control.status()["enabled"] and control.status()["writes"] > 0, what="writes")
@@ -301,3 +303,13 @@ class VirtualBenchClient:
     def __exit__(self, *exc):
         self.stream.close()
         self.sock.close()
+
+
+def test_fresh_tells_whether_the_last_sample_was_current(backend, bench):
+    _until(lambda: np.isfinite(_sample(backend)[M_P1]))
+    assert backend.fresh
+    bench.inject("silence", duration_s=1.0)
+    _until(lambda: math.isnan(_sample(backend)[M_P1]), what="a stale sample")
+    assert not backend.fresh
+    _until(lambda: np.isfinite(_sample(backend)[M_P1]), what="current samples again")
+    assert backend.fresh

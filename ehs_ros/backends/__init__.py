@@ -277,6 +277,13 @@ class PlantBackend(ABC):
         serves NaN meanwhile). A simulation is always connected."""
         return True
 
+    @property
+    def fresh(self) -> bool:
+        """Whether the last ``sample`` served a current reading (False: the device was
+        unreachable or its latest reading older than the backend's staleness limit, and the
+        sample is NaN). A simulation is always fresh."""
+        return True
+
     def latest(self) -> Sample | None:
         """The latest device reading with its timestamp (polling backends); None if there is
         none yet or the backend does not poll (then use ``sample``)."""

@@ -112,6 +112,7 @@ class ModbusBackend(PlantBackend):
         self._client = None
         # Shared with the polling thread (under _lock):
         self._latest: Sample | None = None
+        self._served_fresh = False
         self._u = 0.0                      # command to write [V]
         self._want_enabled = False
         self._enabled_written: bool | None = None
@@ -135,11 +136,13 @@ class ModbusBackend(PlantBackend):
     # ================================================================== interface
     def sample(self, t_ns: int, out: np.ndarray) -> None:
         latest = self._latest                      # one reference read: atomic
-        stale_ns = self.settings["stale_after_s"] * 1e9
-        if latest is None or time.monotonic_ns() - latest.t_mono_ns > stale_ns or self._connection != CONNECTED:
+        if (latest is None or self._connection != CONNECTED
+                or time.monotonic_ns() - latest.t_mono_ns > self.settings["stale_after_s"] * 1e9):
             out[:] = math.nan
+            self._served_fresh = False
             return
         out[:] = latest.values
+        self._served_fresh = True
 
     def latest(self) -> Sample | None:
         return self._latest
@@ -147,6 +150,10 @@ class ModbusBackend(PlantBackend):
     @property
     def connected(self) -> bool:
         return self._connection == CONNECTED
+
+    @property
+    def fresh(self) -> bool:
+        return self._served_fresh
 
     def apply(self, t_ns: int, u_V: float) -> None:
         u = float(u_V)
@@ -261,6 +268,8 @@ class ModbusBackend(PlantBackend):
         self._client = client
 
     def _drop(self, exc: BaseException) -> None:
+        # Order for status() readers: the error, then the state, then the counter.
+        self.last_error = f"{type(exc).__name__}: {exc}"
         with self._lock:
             self._u = 0.0                               # neutral requested
             was = self._connection
@@ -268,7 +277,6 @@ class ModbusBackend(PlantBackend):
             self._enabled_written = None
         if was == CONNECTED:
             self.connection_losses += 1
-        self.last_error = f"{type(exc).__name__}: {exc}"
         if self._client is not None:
             try:
                 self._client.close()
@@ -311,11 +319,11 @@ class ModbusBackend(PlantBackend):
                     backoff = min(2 * backoff, s["reconnect_max_s"])
                 continue
             if self._connection != CONNECTED:
-                with self._lock:
-                    self._connection = CONNECTED
-                self.connects += 1
+                self.connects += 1                      # counters first: status() readers see them
                 backoff = s["reconnect_min_s"]
                 self.reconnect_wait_s = 0.0
+                with self._lock:
+                    self._connection = CONNECTED
             next_ns += period_ns
             now = time.monotonic_ns()
             if next_ns < now - period_ns:               # fell behind (host stall): restart the grid
@@ -417,12 +425,12 @@ class ModbusBackend(PlantBackend):
             enabled_written = self._enabled_written
         if "enable" in self.map.commands and enabled_written is not want:
             f = self.map.commands["enable"]
-            if not want:                                # valve neutral before the amplifier goes off
-                u = 0.0
+            # Valve neutral before the amplifier goes on or off; confirmed only after both.
+            self._request(client.write_registers, self._valve.address, self._valve.encode(0.0)[0])
             raw = self.map.enable_on if want else self.map.enable_off
-            if want:
-                self._request(client.write_registers, self._valve.address, self._valve.encode(0.0)[0])
             self._request(client.write_registers, f.address, f.raw_to_registers(raw))
+            if not want:
+                u = 0.0
             with self._lock:
                 self._enabled_written = want
         regs, _ = self._valve.encode(u)

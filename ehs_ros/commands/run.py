@@ -1,4 +1,5 @@
-"""ehs-ros run: the closed loop over ROS 2 — plant (sim), controller and recorder as separate
+"""ehs-ros run: the closed loop over ROS 2 — plant (sim, or modbus: a bench, by default the virtual
+bench started here), controller and recorder as separate
 processes on a private ROS domain — for one of the paper's scenarios; then the recorded run's
 metrics, the bag's completeness, the bag and a figure.
 
@@ -41,6 +42,7 @@ HELP = ("closed loop over ROS 2: plant (sim), controller and recorder processes 
         "prints the recorded run's metrics, writes the bag and a figure")
 
 MODES = ("lockstep", "realtime")
+BACKENDS = ("sim", "modbus")
 SOURCES = ("ideal", "model", "differentiator")
 STOP_TIMEOUT_S = 15.0
 STARTUP_TIMEOUT_S = 60.0
@@ -62,7 +64,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mode", default="lockstep", choices=MODES,
                    help="lockstep: deterministic, the plant waits for each command; realtime: wall clock")
     p.add_argument("--rate", type=float, default=1000.0, help="control rate [Hz] (tau = 1/rate)")
-    p.add_argument("--derivative-source", default="ideal", choices=SOURCES, help="where e_dot, e_ddot come from")
+    p.add_argument("--derivative-source", default=None, choices=SOURCES,
+                   help="where e_dot, e_ddot come from (default: ideal; model with --backend modbus)")
+    p.add_argument("--backend", default="sim", choices=BACKENDS,
+                   help="plant backend: sim, or modbus (a Modbus TCP bench, --mode realtime only; without --bench "
+                        "the virtual bench is started on a free loopback port)")
+    p.add_argument("--bench", default=None, metavar="HOST:PORT",
+                   help="--backend modbus: the bench's address instead of the virtual bench")
+    p.add_argument("--arm", action="store_true",
+                   help="--bench: arm the plant at start (the virtual bench is always armed at start)")
     p.add_argument("--params-file", type=Path, default=None,
                    help="the law's gains from a controller params YAML (e.g. the output of ehs-ros tune)")
     p.add_argument("--out", type=Path, default=None, help="bag directory (default bags/run-<law>-<time>)")
@@ -255,6 +265,52 @@ def _check(args: argparse.Namespace) -> None:
         raise ConfigError(f"--timeout={args.timeout!r} s: must be a finite number of seconds > 0")
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise ConfigError(f"--duration={args.duration!r} s: must be a finite number of seconds > 0")
+    _check_backend(args)
+
+
+def _check_backend(args: argparse.Namespace) -> None:
+    """--backend, --bench, --arm and the derivative source they allow (sets its default)."""
+    from ..backends import backend_class, check_derivative_source
+
+    modbus = args.backend == "modbus"
+    if args.derivative_source is None:
+        args.derivative_source = "model" if modbus else "ideal"
+    if not modbus:
+        if args.bench is not None or args.arm:
+            raise ConfigError(f"--{'bench' if args.bench is not None else 'arm'} is for --backend modbus")
+        return
+    if args.mode != "realtime":
+        raise ConfigError("--backend modbus runs in real time only: add --mode realtime")
+    check_derivative_source(args.derivative_source, backend_class("modbus").provides_net_force, "modbus")
+    if args.bench is not None:
+        host, _, port = args.bench.rpartition(":")
+        if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            raise ConfigError(f"--bench={args.bench!r}: expected HOST:PORT with a port 1..65535")
+    elif args.arm:
+        raise ConfigError("--arm is for --bench (the virtual bench is armed at start anyway)")
+
+
+def _modbus_plant(args: argparse.Namespace, log_dir: Path) -> tuple[dict[str, Any], Any]:
+    """The plant parameters for --backend modbus, and the virtual bench process (or None)."""
+    from ..model import PlantParameters
+
+    plant = PlantParameters.from_yaml("plant_table1.yaml")
+    span = plant.Ps_Pa - plant.Pr_Pa
+    # Transducers read a little beyond [Pr, Ps] (noise at the rails): alarm limits 2 % outside.
+    params: dict[str, Any] = {"backend": "modbus", "pressure_min_Pa": plant.Pr_Pa - 0.02 * span,
+                              "pressure_max_Pa": plant.Ps_Pa + 0.02 * span}
+    if args.bench is not None:
+        host, _, port = args.bench.rpartition(":")
+        params.update({"backend.host": host, "backend.port": int(port), "auto_arm": bool(args.arm)})
+        return params, None
+    from ..virtual_bench import spawn
+
+    with open(log_dir / "virtual_bench.log", "w") as log:
+        process, ready = spawn(stderr=log, preexec_fn=_die_with_parent)
+    params.update({"backend.host": ready["host"], "backend.port": int(ready["port"]), "auto_arm": True})
+    print(f"ehs-ros run: virtual bench on {ready['host']}:{ready['port']} (faults: JSON lines to port "
+          f"{ready['control_port']})", flush=True)
+    return params, process
 
 
 def _check_outputs(bag_dir: Path, json_path: Path | None, figure: Path | None, log_dir: Path) -> None:
@@ -314,8 +370,12 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
                     "recorder_window": RECORDER_WINDOW}
     recorder_params = {"output_dir": str(bag_dir), "drain_timeout_s": RECORDER_DRAIN_S,
                        "queue_depth": RECORDER_QUEUE_DEPTH}
+    bench = None
+    if args.backend == "modbus":
+        modbus_params, bench = _modbus_plant(args, log_dir)
+        plant_params.update(modbus_params)
     print(f"ehs-ros run: law {args.law}, scenario {scenario.id}, {duration:g} s, {args.mode} at {args.rate:g} Hz, "
-          f"ROS_DOMAIN_ID={domain}, bag {bag_dir}", flush=True)
+          f"backend {args.backend}, ROS_DOMAIN_ID={domain}, bag {bag_dir}", flush=True)
 
     nodes: dict[str, _Node] = {}
     interrupted = False
@@ -361,6 +421,13 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
         wall = time.monotonic() - start
     finally:
         codes = _stop_in_order(nodes)
+        if bench is not None:             # after the plant: it left the valve neutral and disabled
+            bench.terminate()
+            try:
+                bench.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                bench.kill()
+                bench.wait()
         for s, handler in previous.items():
             signal.signal(s, handler)
     if interrupted:

@@ -235,6 +235,7 @@ class PlantNode:
             raise ConfigError(f"backend {self.backend_name!r}: {exc}") from None
         self.meas = measurement_buffer()
         self._device_was_connected = True
+        self.stale_device_samples = 0
 
     # ================================================================== ROS entities
     def _make_ros_entities(self) -> None:
@@ -537,8 +538,17 @@ class PlantNode:
     def _device_reachable(self) -> bool:
         """A bench whose connection is down (the backend reconnects by itself): valve neutral,
         disarmed (reported once), no sample published; once it is back the plant stays disarmed
-        until re-armed (~/arm)."""
-        connected = self.backend.connected
+        until re-armed (~/arm). A reading that is only late (connected, older than the backend's
+        staleness limit) is not published either (counted); without samples the controller sends
+        nothing, and the stale-command watchdog puts the valve neutral."""
+        if self.backend.fresh:
+            connected = True
+        else:
+            connected = self.backend.connected
+            if connected:
+                self.stale_device_samples += 1
+                self.log.warning(f"backend {self.backend_name}: no current reading ({self.stale_device_samples} "
+                                 "samples skipped so far)", throttle_duration_sec=1.0)
         if connected != self._device_was_connected:
             self._device_was_connected = connected
             status = self.backend.status()
@@ -551,7 +561,7 @@ class PlantNode:
                 self._flush_events()
             else:
                 self.log.warning(f"backend {self.backend_name}: connection back; disarmed until re-armed (~/arm)")
-        return connected
+        return connected and self.backend.fresh     # fresh: of the sample just taken
 
     def _publish(self, stamp_ns: int) -> None:
         meas = self.meas
