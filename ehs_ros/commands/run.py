@@ -307,7 +307,10 @@ def _modbus_plant(args: argparse.Namespace, log_dir: Path) -> tuple[dict[str, An
 
     with open(log_dir / "virtual_bench.log", "w") as log:
         process, ready = spawn(stderr=log, preexec_fn=_die_with_parent)
-    params.update({"backend.host": ready["host"], "backend.port": int(ready["port"]), "auto_arm": True})
+    # The virtual bench shares this host: a host stall (tens of ms on a busy machine) is not a
+    # bench failure, so the reply time-out and staleness limit are wider than a bench's.
+    params.update({"backend.host": ready["host"], "backend.port": int(ready["port"]), "auto_arm": True,
+                   "backend.timeout_s": 0.5, "backend.stale_after_s": 0.1})
     print(f"ehs-ros run: virtual bench on {ready['host']}:{ready['port']} (faults: JSON lines to port "
           f"{ready['control_port']})", flush=True)
     return params, process
