@@ -286,6 +286,9 @@ def test_pause_resume_play_next_seek_and_clock(tmp_path, probe_factory):
         time.sleep(0.2)
         paused_clock = {c for _, c in probe.clock[-3:]}
         assert paused_clock == {T0 + 500 * MS}, paused_clock     # frozen at the step
+        assert probe.set_parameter("rate", 4.0).successful                     # set_rate
+        refused = probe.set_parameter("rate", -1.0)
+        assert not refused.successful and "rate" in refused.reason, refused
         assert not probe.call("resume").message.startswith("already")
         assert not probe.call("is_paused").success
         assert not probe.call("play_next").success               # not paused

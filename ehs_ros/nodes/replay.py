@@ -28,7 +28,13 @@ Parameters (``ros2 bag play`` option in brackets; read once at start unless note
 ``clock`` (0 = off) [--clock]          publish /clock at this rate [Hz] with the bag time
 ``start_paused`` (false) [--start-paused]
 ``best_effort`` (false)                play the readable part of a damaged bag
+``wait_for_all_acked_ms`` (-1 = off) [--wait-for-all-acked]  after each message of a reliable
+                                       topic wait until every subscriber acknowledged it (at most
+                                       this long; 0 = no limit): nothing lost at rate 0 to a slow
+                                       subscriber, at its speed
 ``quiet`` (false)                      no progress lines
+``realtime_priority`` (50)             SCHED_FIFO priority of the player thread; 0 = normal
+                                       scheduling (refused without CAP_SYS_NICE: a warning)
 ``seek_s`` (settable at run time)      ``ros2 param set /replay seek_s 3.5`` jumps to 3.5 s
                                        after the bag's first message (seek)
 
@@ -46,6 +52,7 @@ middle of playback (the messages before it were played).
 from __future__ import annotations
 
 import math
+import os
 import sys
 import threading
 import time
@@ -56,10 +63,11 @@ from ..bag.reader import BagReadError, open_bag
 from ..config import ConfigError
 from ..replay.player import NS_PER_S, Player, PlayOptions, PlayStatus, select_topics
 from ..replay.qos import apply_override, load_qos_overrides, replay_qos
-from ._params import as_bool, as_float, declare, run_node
+from ._params import DEFAULT_REALTIME_PRIORITY, as_bool, as_float, as_int, declare, run_node
 
 NODE_NAME = "replay"
 CLOCK_TOPIC = "/clock"
+SWITCH_INTERVAL_S = 0.0005
 
 
 def _names(name: str, value: Any) -> tuple[str, ...]:
@@ -145,6 +153,18 @@ class ReplayNode:
         best_effort = as_bool("best_effort", declare(n, "best_effort", False,
                                                      "play the readable part of a damaged bag", read_only=True))
         self.quiet = as_bool("quiet", declare(n, "quiet", False, "no progress lines", read_only=True))
+        self.realtime_priority = as_int("realtime_priority", declare(
+            n, "realtime_priority", DEFAULT_REALTIME_PRIORITY,
+            "SCHED_FIFO priority of the player thread (1-99); 0 = normal scheduling", read_only=True), minimum=0)
+        acked_ms = declare(n, "wait_for_all_acked_ms", -1,
+                           "after each message wait until reliable subscribers acknowledged it, at most "
+                           "this long [ms]; 0 = no limit; -1 = off", read_only=True)
+        if isinstance(acked_ms, bool) or not isinstance(acked_ms, (int, float)) or acked_ms < -1 \
+                or not math.isfinite(acked_ms):
+            raise ConfigError(f"parameter wait_for_all_acked_ms={acked_ms!r}: allowed -1 (off), 0 (no limit) "
+                              "or a timeout > 0 [ms]")
+        if self.realtime_priority > 99:
+            raise ConfigError(f"parameter realtime_priority={self.realtime_priority}: allowed 0 (off) or 1..99")
         declare(n, "seek_s", 0.0, "set to seek: seconds after the bag's first message (settable)")
         if not isinstance(bag_path, str) or not bag_path:
             raise ConfigError("parameter bag is required: a bag directory or a .mcap/.db3 file "
@@ -189,6 +209,16 @@ class ReplayNode:
             publisher = n.create_publisher(cls, name, _rclpy_qos(profile))
             self.publishers[name] = publisher
             self._publish_raw[name] = publisher.publish   # publish(bytes): raw CDR (publish_raw)
+            if acked_ms >= 0 and profile.reliability == "reliable":
+                from rclpy.duration import Duration
+
+                wait = Duration(nanoseconds=-1 if acked_ms == 0 else int(acked_ms * 1e6))
+
+                def publish_acked(data: bytes, publish: Any = publisher.publish,
+                                  acked: Any = publisher.wait_for_all_acked, wait: Any = wait) -> None:
+                    publish(data)
+                    acked(wait)
+                self._publish_raw[name] = publish_acked
             playable.append(name)
             self.log.info(f"{publisher.topic_name}: {info.type}, {info.message_count} messages, "
                           f"QoS {_describe_qos(profile)}")
@@ -238,6 +268,8 @@ class ReplayNode:
             return SetParametersResult(successful=True)
 
         n.add_on_set_parameters_callback(on_set)
+        # The player thread waits for the GIL at most this long after its sleep (default 5 ms)
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._thread = threading.Thread(target=self._play, name="ehs-replay", daemon=True)
         self._thread.start()
 
@@ -287,6 +319,13 @@ class ReplayNode:
             print(line, file=sys.stderr, flush=True)
 
     def _play(self) -> None:
+        if self.realtime_priority:
+            try:   # this thread only (pid 0): the schedule's accuracy on a busy machine
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
+            except (OSError, AttributeError) as exc:
+                self.log.warning(f"SCHED_FIFO {self.realtime_priority} refused for the player thread "
+                                 f"({getattr(exc, 'strerror', exc)}); timing may suffer on a busy machine "
+                                 "(realtime_priority:=0 silences this)")
         self._wall_start = time.monotonic()
         try:
             status = self.player.run()

@@ -403,6 +403,7 @@ class Player:
                 wake.clear()
         try:
             self._restart_reader(self.range_start_ns)
+            self._peek()   # the first batch is in before the schedule starts (no late start)
             with self._lock:
                 self._wall_anchor = clock.now_ns()
                 self._bag_anchor = self.range_start_ns
@@ -457,8 +458,9 @@ class Player:
             if message is None:
                 if self.options.loop and not self._stopped:
                     self.loops += 1
+                    self._restart_reader(self.range_start_ns)
+                    self._peek()
                     with self._lock:
-                        self._restart_reader(self.range_start_ns)
                         self._bag_anchor = self.range_start_ns
                         self._last_bag_ns = self.range_start_ns
                         self._wall_anchor = clock.now_ns()
@@ -483,8 +485,9 @@ class Player:
             steps, self._steps = self._steps, []
         changed = False
         if target is not None:
+            self._restart_reader(target)
+            self._peek()
             with self._lock:
-                self._restart_reader(target)
                 self._bag_anchor = target
                 self._wall_anchor = self._clock.now_ns()
                 self._last_bag_ns = target
