@@ -17,8 +17,6 @@ As fast as possible (rate 0):
   5. node→recorder  the node into the project's recorder process (queue_depth big enough):
                 messages in the re-recorded bag / span of their receive times, and how many
                 arrived (the publishers' keep_last history drops what the subscriber did not take)
-  6. the same with ``wait_for_all_acked_ms:=1000`` (each message waits for the recorder's ack),
-     on a 0.4 s bag (2,000 messages): it is slow
 
 Real time (rate 1): the Player with the node's publishers (rclpy, raw CDR) in this process,
 ``--realtime-seconds`` of the bag; error = monotonic time just before each publish minus its
@@ -176,7 +174,7 @@ def bench_node(bag_dir: Path, domain: int):
     return int(match.group(1)), float(match.group(2))
 
 
-def bench_node_to_recorder(bag_dir: Path, expected: int, rate: float, acked_ms: int = -1):
+def bench_node_to_recorder(bag_dir: Path, expected: int, rate: float):
     """The replay node into the recorder: (received, span of receive times [s], timing errors [ns]
     of the re-recorded log times against the source's, after removing their median)."""
     import rclpy
@@ -191,8 +189,7 @@ def bench_node_to_recorder(bag_dir: Path, expected: int, rate: float, acked_ms: 
     recorder = NodeProcess("recorder", {"output_dir": str(out), "queue_depth": expected,
                                         "topics": "[" + ", ".join(f"'{n}'" for n in names) + "]"}, domain)
     node_name = f"replay_bench_{os.getpid()}"
-    replay = NodeProcess("replay", {"bag": str(bag_dir), "rate": rate, "quiet": True, "start_paused": True,
-                                    "wait_for_all_acked_ms": acked_ms},
+    replay = NodeProcess("replay", {"bag": str(bag_dir), "rate": rate, "quiet": True, "start_paused": True},
                          domain, extra_ros_args=["-r", f"__node:={node_name}"])
     context = Context()
     rclpy.init(context=context, domain_id=domain)
@@ -324,11 +321,6 @@ def main() -> int:
             received, span, _ = bench_node_to_recorder(bag_dir, n, 0.0)
             print(f"5. node -> recorder, rate 0    {received / span:12,.0f} msg/s   "
                   f"({received}/{n} recorded; {load()})")
-            small = work / "small"
-            m = make_bag(small, 0.4)
-            received, span, _ = bench_node_to_recorder(small, m, 0.0, acked_ms=1000)
-            print(f"6. same, wait_for_all_acked   {received / span:12,.0f} msg/s   "
-                  f"({received}/{m} recorded; {load()})")
         errors, note = bench_realtime(bag_dir, ros, args.realtime_seconds, args.realtime_priority)
         us = np.abs(errors) / 1e3
         print(f"real time, publish side ({note}, {len(errors)} msgs): error p50 {np.percentile(us, 50):.1f} us, "

@@ -317,7 +317,7 @@ def test_cli_options_map_to_the_node_parameters(tmp_path, capsys) -> None:
     params = dict(ros[i + 1].split(":=", 1) for i in range(len(ros)) if ros[i] == "-p")
     assert params == {"bag": "'bags/x'", "rate": "2.0", "loop": "true", "start_offset_s": "1.5",
                       "duration_s": "3.0", "delay_s": "0.5", "clock": "40.0", "start_paused": "true",
-                      "best_effort": "true", "quiet": "false", "wait_for_all_acked_ms": "-1", "topics": "['/a', '/b']",
+                      "best_effort": "true", "quiet": "false", "topics": "['/a', '/b']",
                       "topics_regex": "'[a-z]+'", "exclude_regex": "'/c.*'"}
     remaps = [ros[i + 1] for i in range(len(ros)) if ros[i] == "-r"]
     assert remaps == ["/a:=/z", "__node:=rosbag2_player"]

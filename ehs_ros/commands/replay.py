@@ -34,9 +34,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-p", "--start-paused", action="store_true", help="start paused (services ~/resume, ~/play_next)")
     p.add_argument("-m", "--remap", nargs="+", default=[], metavar="OLD:=NEW", help="remap topics")
     p.add_argument("--best-effort", action="store_true", help="play the readable part of a damaged bag")
-    p.add_argument("--wait-for-all-acked", type=int, default=-1, metavar="MS",
-                   help="after each message of a reliable topic wait for every subscriber's acknowledgement "
-                        "(at most MS ms; 0 = no limit)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--node-name", default="", help="node name (default replay; rosbag2_player gives rosbag2's services)")
     p.add_argument("--info", action="store_true", help="print the bag's topics, counts and QoS, and exit")
@@ -60,8 +57,7 @@ def ros_arguments(args: Any) -> list[str]:
            "-p", f"clock:={float(args.clock)!r}",
            "-p", f"start_paused:={'true' if args.start_paused else 'false'}",
            "-p", f"best_effort:={'true' if args.best_effort else 'false'}",
-           "-p", f"quiet:={'true' if args.quiet else 'false'}",
-           "-p", f"wait_for_all_acked_ms:={int(args.wait_for_all_acked)}"]
+           "-p", f"quiet:={'true' if args.quiet else 'false'}"]
     if args.topics:
         out += ["-p", f"topics:={_list(args.topics)}"]
     if args.exclude_topics:

@@ -28,10 +28,6 @@ Parameters (``ros2 bag play`` option in brackets; read once at start unless note
 ``clock`` (0 = off) [--clock]          publish /clock at this rate [Hz] with the bag time
 ``start_paused`` (false) [--start-paused]
 ``best_effort`` (false)                play the readable part of a damaged bag
-``wait_for_all_acked_ms`` (-1 = off) [--wait-for-all-acked]  after each message of a reliable
-                                       topic wait until every subscriber acknowledged it (at most
-                                       this long; 0 = no limit): nothing lost at rate 0 to a slow
-                                       subscriber, at its speed
 ``quiet`` (false)                      no progress lines
 ``realtime_priority`` (50)             SCHED_FIFO priority of the player thread; 0 = normal
                                        scheduling (refused without CAP_SYS_NICE: a warning)
@@ -156,13 +152,6 @@ class ReplayNode:
         self.realtime_priority = as_int("realtime_priority", declare(
             n, "realtime_priority", DEFAULT_REALTIME_PRIORITY,
             "SCHED_FIFO priority of the player thread (1-99); 0 = normal scheduling", read_only=True), minimum=0)
-        acked_ms = declare(n, "wait_for_all_acked_ms", -1,
-                           "after each message wait until reliable subscribers acknowledged it, at most "
-                           "this long [ms]; 0 = no limit; -1 = off", read_only=True)
-        if isinstance(acked_ms, bool) or not isinstance(acked_ms, (int, float)) or acked_ms < -1 \
-                or not math.isfinite(acked_ms):
-            raise ConfigError(f"parameter wait_for_all_acked_ms={acked_ms!r}: allowed -1 (off), 0 (no limit) "
-                              "or a timeout > 0 [ms]")
         if self.realtime_priority > 99:
             raise ConfigError(f"parameter realtime_priority={self.realtime_priority}: allowed 0 (off) or 1..99")
         declare(n, "seek_s", 0.0, "set to seek: seconds after the bag's first message (settable)")
@@ -209,16 +198,6 @@ class ReplayNode:
             publisher = n.create_publisher(cls, name, _rclpy_qos(profile))
             self.publishers[name] = publisher
             self._publish_raw[name] = publisher.publish   # publish(bytes): raw CDR (publish_raw)
-            if acked_ms >= 0 and profile.reliability == "reliable":
-                from rclpy.duration import Duration
-
-                wait = Duration(nanoseconds=-1 if acked_ms == 0 else int(acked_ms * 1e6))
-
-                def publish_acked(data: bytes, publish: Any = publisher.publish,
-                                  acked: Any = publisher.wait_for_all_acked, wait: Any = wait) -> None:
-                    publish(data)
-                    acked(wait)
-                self._publish_raw[name] = publish_acked
             playable.append(name)
             self.log.info(f"{publisher.topic_name}: {info.type}, {info.message_count} messages, "
                           f"QoS {_describe_qos(profile)}")
