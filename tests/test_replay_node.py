@@ -69,7 +69,7 @@ class Probe:
             rclpy.try_shutdown(context=self.context)
         else:
             raise RuntimeError("no free ROS domain")
-        self.received: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}
+        self.received: dict[str, list[tuple[int, bytes]]] = {t: [] for t in topics}  # (publish ns, CDR)
         self.clock: list[tuple[int, int]] = []
         qos = QoSProfile(depth=10000, reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
@@ -79,9 +79,11 @@ class Probe:
         for topic in topics:
             cls = types.get(topic, String)
             rows = self.received[topic]
+            def on_message(data, info, rows=rows):
+                # the DDS source timestamp: when the replay published it (robust to a slow probe)
+                rows.append((info["source_timestamp"], data))
             self.subscriptions[topic] = self.node.create_subscription(
-                cls, topic, lambda data, rows=rows: rows.append((time.time_ns(), data)),
-                qos, raw=True)   # reliable: a best_effort publisher (no override) would not match
+                cls, topic, on_message, qos, raw=True)   # reliable: a best_effort publisher would not match
         if clock:
             self.node.create_subscription(
                 Clock, "/clock", lambda m: self.clock.append((time.time_ns(), m.clock.sec * 10**9 + m.clock.nanosec)),
@@ -131,12 +133,18 @@ class Probe:
         if client is None:
             client = self._clients[name] = self.node.create_client(Trigger, name)
         assert client.wait_for_service(timeout_sec=timeout), f"no service {name}"
-        future = client.call_async(Trigger.Request())
-        deadline = time.monotonic() + timeout
-        while not future.done():
-            assert time.monotonic() < deadline, f"{name}: no answer"
-            time.sleep(0.01)
-        return future.result()
+        # A request sent before the server has matched our response reader can lose its answer
+        # (a known rmw race): an idempotent request is sent again; play_next never is.
+        attempts = 1 if service == "play_next" else 3
+        for attempt in range(attempts):
+            future = client.call_async(Trigger.Request())
+            deadline = time.monotonic() + (timeout if attempt == attempts - 1 else 10.0)
+            while not future.done() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            if future.done():
+                return future.result()
+            client.remove_pending_request(future)
+        raise AssertionError(f"{name}: no answer")
 
     def set_parameter(self, name: str, value: float, timeout: float = 30.0) -> Any:
         from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
@@ -149,12 +157,15 @@ class Probe:
         assert client.wait_for_service(timeout_sec=timeout)
         request = SetParameters.Request(parameters=[Parameter(name=name, value=ParameterValue(
             type=ParameterType.PARAMETER_DOUBLE, double_value=float(value)))])
-        future = client.call_async(request)
-        deadline = time.monotonic() + timeout
-        while not future.done():
-            assert time.monotonic() < deadline
-            time.sleep(0.01)
-        return future.result().results[0]
+        for attempt in range(3):   # idempotent: sent again if the answer was lost (see call)
+            future = client.call_async(request)
+            deadline = time.monotonic() + (timeout if attempt == 2 else 10.0)
+            while not future.done() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            if future.done():
+                return future.result().results[0]
+            client.remove_pending_request(future)
+        raise AssertionError(f"{service}: no answer")
 
     def close(self) -> None:
         import rclpy
@@ -248,10 +259,10 @@ def test_rate_offset_and_topic_filter(tmp_path, probe_factory):
         probe.wait_until(lambda: len(probe.received[JS_TOPIC]) >= 500, what="500 joint states")
     assert probe.seqs() == list(range(500, 1000))
     assert probe.received[STRING_TOPIC] == []
-    receive = np.array([t for t, _ in probe.received[JS_TOPIC]], dtype=float)
-    # receive time per bag time over windows of 250 messages (0.25 s of bag): 0.5 at rate 2,
+    published = np.array([t for t, _ in probe.received[JS_TOPIC]], dtype=float)
+    # publish time per bag time over windows of 250 messages (0.25 s of bag): 0.5 at rate 2,
     # robust to a stall of the busy machine in a few of them
-    ratio = (receive[250:] - receive[:-250]) / (250 * MS)
+    ratio = (published[250:] - published[:-250]) / (250 * MS)
     assert 0.35 < np.median(ratio) < 0.75, np.percentile(ratio, [5, 50, 95])
 
 
@@ -415,5 +426,5 @@ def test_cli_front_end_plays_as_fast_as_possible(tmp_path, probe_factory):
         probe.wait_until(lambda: len(probe.received[JS_TOPIC]) >= 300, what="300 joint states")
     assert probe.seqs() == list(range(300))
     assert probe.received[STRING_TOPIC] == []
-    receive = [t for t, _ in probe.received[JS_TOPIC]]
-    assert (receive[-1] - receive[0]) < 0.5 * 2.99e9      # far faster than the 3 s recorded
+    published = [t for t, _ in probe.received[JS_TOPIC]]
+    assert (published[-1] - published[0]) < 0.5 * 2.99e9      # far faster than the 3 s recorded
