@@ -498,3 +498,18 @@ def test_a_bag_of_another_writer_verifies_intact_and_its_damage_is_found(tmp_pat
     flip(path, first_inner_record + 1, 8)  # the length of the chunk's first record
     damaged = verify_bag(bag)
     assert not damaged.intact and damaged.files[0].bad_chunks == 1, damaged.describe()
+
+
+def test_the_leftover_of_a_killed_repair_is_ignored_by_verify_and_replaced(tmp_path: Path) -> None:
+    """kill -9 during a repair can leave a partial <file>.repairing; it is not part of the bag
+    and the next repair replaces it."""
+    bag = write_bag(tmp_path / "left", n=100)
+    path = bag / "left_0.mcap"
+    path.write_bytes(path.read_bytes()[:-40])
+    (bag / "left_0.mcap.repairing").write_bytes(MAGIC + b"\x01partial")
+    health = verify_bag(bag)
+    assert [f.path.name for f in health.files] == ["left_0.mcap"]
+    report = repair_bag(bag)
+    assert report.message_count == 101
+    _no_leftovers(bag)
+    assert seqs_read_by_rosbags(bag) == (list(range(100)), 101)
