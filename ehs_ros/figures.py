@@ -68,9 +68,10 @@ def _title(scenario: Scenario, runs: Sequence[LawRun], what: str) -> str:
             f"τ = {tau:g} s, {solver}")
 
 
-def _save(fig: Figure, path: Path) -> Path:
+def _save(fig: Figure, path: Path, dpi: int = DPI, fast: bool = False) -> Path:
+    """PNG; ``fast``: light zlib compression (the PNG encoder is a third of a figure's time)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=DPI)
+    fig.savefig(path, dpi=dpi, **({"pil_kwargs": {"compress_level": 1}} if fast else {}))
     return path
 
 
@@ -243,6 +244,7 @@ def sweep_figure(sweeps: Sequence[LawSweep], path: Path, chain: LawSweep | None 
 
 # ============================================================================ compare: runs overlaid
 COMPARE_POINTS = 2000
+COMPARE_DPI = 100
 _CYCLE = ("tab:blue", "tab:red", "tab:green", "tab:purple", "tab:orange", "tab:brown", "tab:pink", "tab:olive",
           "tab:cyan", "tab:gray")
 
@@ -274,7 +276,7 @@ def compare_figures(runs: Sequence, diffs: Sequence, out_dir: Path) -> list[tupl
             ax.grid(True, which="both", alpha=0.25)
         np.ravel(axes)[-1].set_xlabel("time since the first sample t [s]")
         np.ravel(axes)[0].legend(handles=[*handles, *legend_extra], fontsize=8, loc="best")
-        made.append((_save(fig, out_dir / name), caption))
+        made.append((_save(fig, out_dir / name, COMPARE_DPI, fast=True), caption))
 
     # y with y_d
     fig = Figure(figsize=(11, 4.6), layout="constrained")
@@ -379,4 +381,4 @@ def open_loop_figure(t: np.ndarray, u_recorded: np.ndarray, u_new: np.ndarray, p
     ax2.set_xlabel("time since the first sample t [s]")
     for ax in (ax1, ax2):
         ax.grid(True, alpha=0.25)
-    return _save(fig, path)
+    return _save(fig, path, COMPARE_DPI, fast=True)

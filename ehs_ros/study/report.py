@@ -283,7 +283,7 @@ body { font-family: system-ui, sans-serif; margin: 1.5em auto; max-width: 1300px
 h1 { font-size: 1.5em; } h2 { font-size: 1.2em; margin-top: 1.6em; border-bottom: 1px solid #ccc; }
 table { border-collapse: collapse; font-size: 0.85em; margin: 0.5em 0; }
 th, td { border: 1px solid #bbb; padding: 3px 7px; text-align: left; vertical-align: top; }
-th { background: #eef; } td.num { text-align: right; font-variant-numeric: tabular-nums; }
+th { background: #eef; } td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
 figure { margin: 1em 0; } figure img { max-width: 100%; border: 1px solid #ddd; }
 figcaption { font-size: 0.85em; color: #555; } .note { font-size: 0.85em; color: #444; }
 .skipped { color: #a00; } pre { background: #f6f6f6; padding: 0.5em; overflow-x: auto; font-size: 0.8em; }
