@@ -255,7 +255,11 @@ def test_bad_out_and_json_are_refused_before_anything_starts(tmp_path: Path) -> 
 
 
 def test_two_runs_racing_for_one_domain_one_is_refused(tmp_path: Path) -> None:
-    domain = str(random_domain_id())
+    from ehs_ros.commands.run import _take_domain
+
+    lock = _take_domain(None)            # a domain no other node uses right now
+    domain = str(lock.domain)
+    lock.release()
     procs = [subprocess.Popen(_run_command(tmp_path, "--duration", "1.0", "--no-figure", "--domain-id", domain,
                                            out=f"bag{i}"),
                               env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
