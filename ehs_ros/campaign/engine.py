@@ -115,7 +115,7 @@ class Engine:
                 raise ConfigError(f"--scheduler={self.scheduler!r}: cannot connect ({exc})") from None
         else:
             self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                        dashboard_address=None, silence_logs=logging.ERROR)
+                                        dashboard_address=":0", silence_logs=logging.ERROR)
             self.client = Client(self.cluster)
         return self
 

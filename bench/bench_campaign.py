@@ -1,0 +1,118 @@
+#!/usr/bin/env python3
+"""Campaign throughput: N runs of D s at tau on a Dask LocalCluster of 1 and of 2 workers.
+
+    .venv/bin/python bench/bench_campaign.py [--runs 1000] [--duration 2] [--tau 1e-5]
+                                             [--workers 1,2] [--repeats 1] [--json out.json]
+
+The campaign is a seeded Monte Carlo over the plant (Be, m, kt, Ps, d1 amplitude, y0) with the
+optimal-reaching law on scenario 1, every run computed (a fresh cache each time). Reported per
+worker count: the wall time of the whole campaign (cluster start, one compile per worker,
+the runs, the results) and of the runs alone (first task submitted to last result), control
+steps per second, the workers' peak RSS (memory stays flat: metrics in pieces, no full-rate
+series), the speed-up of 2 workers over 1, and the load average before and after. The
+machine is shared: read medians and ratios together with the load.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from ehs_ros.campaign.engine import Engine, ResultCache  # noqa: E402
+from ehs_ros.campaign.runner import core_fingerprint  # noqa: E402
+from ehs_ros.campaign.spec import parse_spec  # noqa: E402
+from ehs_ros.campaign.study import run_campaign  # noqa: E402
+
+
+def spec_for(runs: int, duration: float, tau: float):
+    return parse_spec({
+        "name": "bench", "seed": 1, "laws": ["optimal_reaching"], "scenario": 1, "tau_s": tau,
+        "duration_s": duration,
+        "monte_carlo": {"samples": runs, "parameters": {
+            "Be": {"distribution": "uniform", "relative": 0.3}, "m": {"distribution": "uniform", "relative": 0.2},
+            "kt": {"distribution": "uniform", "relative": 0.2}, "Ps": {"distribution": "uniform", "relative": 0.1},
+            "d1_amplitude": {"distribution": "uniform", "low": 0.0, "high": 60.0},
+            "y0": {"distribution": "uniform", "low": -0.001, "high": 0.001}}},
+        "criteria": {"converged_within_s": 0.1, "no_end_stop": True}}, "bench", core_fingerprint())
+
+
+def _peak_rss_mb() -> float:
+    import resource
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def one(spec, workers: int, batch: int) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = ResultCache(tmp)
+        t0 = time.perf_counter()
+        engine = Engine(workers=workers, batch=batch)
+        rss: dict = {}
+        done = [0]
+
+        def on_result(key: str) -> None:       # after the last run, the workers' peak RSS
+            done[0] += 1
+            if done[0] == len(spec.runs):
+                rss.update(engine.client.run(_peak_rss_mb))
+
+        outcome = run_campaign(spec, cache, lambda: engine, progress=False, on_result=on_result)
+        wall = time.perf_counter() - t0
+    steps = sum(round(r.config["duration_s"] / r.config["tau_s"]) for r in spec.runs)
+    return {"workers": workers, "wall_s": wall, "runs_s": outcome.compute_s, "steps": steps,
+            "steps_per_s_runs": steps / outcome.compute_s, "ns_per_step_per_worker": outcome.compute_s * workers / steps * 1e9,
+            "worker_peak_rss_mb": sorted(rss.values()), "passed": sum(bool(r["passed"]) for r in outcome.rows),
+            "load_after": os.getloadavg()}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=1000)
+    ap.add_argument("--duration", type=float, default=2.0)
+    ap.add_argument("--tau", type=float, default=1e-5)
+    ap.add_argument("--workers", default="1,2")
+    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--repeats", type=int, default=1)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    spec = spec_for(args.runs, args.duration, args.tau)
+    report = {"runs": args.runs, "duration_s": args.duration, "tau_s": args.tau, "nproc": os.cpu_count(),
+              "load_before": os.getloadavg(), "results": []}
+    print(f"{args.runs} runs x {args.duration:g} s at tau {args.tau:g} s "
+          f"({spec.runs and round(args.duration / args.tau):,} steps each); load before {report['load_before']}")
+    for _ in range(args.repeats):
+        for w in (int(x) for x in args.workers.split(",")):
+            r = one(spec, w, args.batch)
+            report["results"].append(r)
+            print(f"  {w} worker(s): campaign {r['wall_s']:.1f} s wall (runs alone {r['runs_s']:.1f} s, "
+                  f"{r['steps_per_s_runs'] / 1e6:.1f} M steps/s, {r['ns_per_step_per_worker']:.0f} ns/step/worker), "
+                  f"worker peak RSS {', '.join(f'{m:.0f}' for m in r['worker_peak_rss_mb'])} MB, "
+                  f"{r['passed']} passed; load {tuple(round(v, 1) for v in r['load_after'])}", flush=True)
+    by_w: dict[int, list[dict]] = {}
+    for r in report["results"]:
+        by_w.setdefault(r["workers"], []).append(r)
+    med = {w: {"wall_s": statistics.median(x["wall_s"] for x in rs), "runs_s": statistics.median(x["runs_s"] for x in rs)}
+           for w, rs in by_w.items()}
+    report["median"] = med
+    if 1 in med and 2 in med:
+        report["speedup_2_over_1"] = {"wall": med[1]["wall_s"] / med[2]["wall_s"],
+                                      "runs": med[1]["runs_s"] / med[2]["runs_s"]}
+        print(f"  speed-up 2 workers over 1: {report['speedup_2_over_1']['runs']:.2f}x (runs), "
+              f"{report['speedup_2_over_1']['wall']:.2f}x (whole campaign)")
+    report["load_after"] = os.getloadavg()
+    print(f"load after {report['load_after']}")
+    if args.json:
+        args.json.write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
