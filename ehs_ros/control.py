@@ -59,7 +59,7 @@ def period_ns(tau_s: float) -> int:
     return ns
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def tracking_errors(t: float, meas: np.ndarray, ref: np.ndarray, plant_p: np.ndarray,
                     ctrl: np.ndarray, red_state: np.ndarray, tau: float, diag: np.ndarray) -> None:
     """(e, e_dot, e_ddot, y_d) into diag from the measurement, by the configured source."""

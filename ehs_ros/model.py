@@ -21,6 +21,10 @@ They are compiled with ``_nrt=False`` (as are the laws, the differentiator and
 control_step): they allocate nothing, and without numba's runtime the array arguments are
 not reference-counted on every call -- that atomic inc/dec traffic (~40 per control step,
 where a branch kept numba from pruning it) cost 3/4 of the offline loop's time.
+The small kernels that rk4_step, plant_measure and control_step call are ``inline="always"``
+(numba-IR inlining: the same operations in the same order, so bit-identical; measured
+10-20 % off the offline loop). plant_advance and plant_measure themselves are not: inlined
+into the closed loop they made it ~2x slower (register pressure in one huge loop body).
 """
 
 from __future__ import annotations
@@ -222,13 +226,13 @@ class PlantParameters:
 
 
 # ====================================================================== numba kernels
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def disturbance_d1(t: float, p: np.ndarray) -> float:
     """Matched disturbance in the velocity equation [m/s^2]."""
     return p[P_D1A] * math.sin(p[P_D1W] * t)
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def valve_flows(u: float, p1: float, p2: float, p: np.ndarray) -> tuple[float, float]:
     """Branch flows (Q1 into the rodless chamber, Q2 out of the rod chamber) [m^3/s], eq 2."""
     ps = p[P_PS]
@@ -241,13 +245,13 @@ def valve_flows(u: float, p1: float, p2: float, p: np.ndarray) -> tuple[float, f
     return 0.0, 0.0
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def hydraulic_force(x: np.ndarray, p: np.ndarray) -> float:
     """x3 = A1*P1 - A2*P2 [N]."""
     return p[P_A1] * x[2] - p[P_A2] * x[3]
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def _derivative(y: float, v: float, p1: float, p2: float, u: float, p: np.ndarray, d1: float,
                 d2: float) -> tuple[float, float, float, float]:
     """(y_dot, v_dot, P1_dot, P2_dot) with the disturbances' current values d1 [m/s^2], d2 [N/s]."""
@@ -266,7 +270,7 @@ def _derivative(y: float, v: float, p1: float, p2: float, u: float, p: np.ndarra
     return v, v_dot, p1_dot, p2_dot
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def disturbance_d2(t: float, p: np.ndarray) -> float:
     """Disturbance of the force-rate equation [N/s] (0 unless its amplitude is set)."""
     if p[P_D2A] == 0.0:
@@ -281,7 +285,7 @@ def plant_derivative(t: float, x: np.ndarray, u: float, p: np.ndarray, dx: np.nd
                                              disturbance_d2(t, p))
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def enforce_limits(x: np.ndarray, p: np.ndarray) -> None:
     """Clamp pressures to [Pr, Ps] and stop the piston at the stroke ends (inelastic)."""
     x[2] = min(max(x[2], p[P_PR]), p[P_PS])
@@ -296,7 +300,7 @@ def enforce_limits(x: np.ndarray, p: np.ndarray) -> None:
             x[1] = 0.0
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def disturbance_d1_cached(t: float, p: np.ndarray, cache: np.ndarray) -> float:
     """d1(t) memoized on the exact time t (cache = [t, d1(t)]); bit-identical to d1(t)."""
     if cache[0] != t:
@@ -305,7 +309,7 @@ def disturbance_d1_cached(t: float, p: np.ndarray, cache: np.ndarray) -> float:
     return cache[1]
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def rk4_step(t: float, t_end: float, x: np.ndarray, u: float, p: np.ndarray, cache: np.ndarray) -> None:
     """One classical Runge-Kutta step from t to t_end [s] on x, in place. The disturbances are
     evaluated once per distinct stage time (t, midpoint, t_end); d1 at t and t_end goes

@@ -5,7 +5,7 @@ import math
 import numba as nb
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def sgn(x: float) -> float:
     """Signum with sgn(0) = 0 (seed eq 3)."""
     if x > 0.0:
@@ -15,7 +15,7 @@ def sgn(x: float) -> float:
     return 0.0
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def signed_power(x: float, exponent: float) -> float:
     """|x|^exponent * sgn(x), finite for every finite x."""
     if x == 0.0:

@@ -24,7 +24,7 @@ from . import LawParameter, LawSpec, register
 from ._common import sgn
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False, inline="always")
 def optimal_reaching_surface(e, e_dot, e_ddot, alpha_r):
     """(s, u1, u2, m1_residual_e, m1_residual_edot) of the switching structure."""
     u1 = sgn(e_ddot)
