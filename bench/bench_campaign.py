@@ -68,6 +68,7 @@ def one(spec, workers: int, batch: int) -> dict:
         wall = time.perf_counter() - t0
     steps = sum(round(r.config["duration_s"] / r.config["tau_s"]) for r in spec.runs)
     return {"workers": workers, "wall_s": wall, "runs_s": outcome.compute_s, "steps": steps,
+            "run_cpu_s": outcome.run_cpu_s, "cpu_ns_per_step": outcome.run_cpu_s / steps * 1e9,
             "steps_per_s_runs": steps / outcome.compute_s, "ns_per_step_per_worker": outcome.compute_s * workers / steps * 1e9,
             "worker_peak_rss_mb": sorted(rss.values()), "passed": sum(bool(r["passed"]) for r in outcome.rows),
             "load_after": os.getloadavg()}
@@ -93,7 +94,8 @@ def main() -> int:
             r = one(spec, w, args.batch)
             report["results"].append(r)
             print(f"  {w} worker(s): campaign {r['wall_s']:.1f} s wall (runs alone {r['runs_s']:.1f} s, "
-                  f"{r['steps_per_s_runs'] / 1e6:.1f} M steps/s, {r['ns_per_step_per_worker']:.0f} ns/step/worker), "
+                  f"{r['steps_per_s_runs'] / 1e6:.1f} M steps/s, {r['ns_per_step_per_worker']:.0f} ns/step/worker; "
+                  f"workers' CPU {r['run_cpu_s']:.1f} s = {r['cpu_ns_per_step']:.0f} ns/step), "
                   f"worker peak RSS {', '.join(f'{m:.0f}' for m in r['worker_peak_rss_mb'])} MB, "
                   f"{r['passed']} passed; load {tuple(round(v, 1) for v in r['load_after'])}", flush=True)
     by_w: dict[int, list[dict]] = {}

@@ -140,8 +140,8 @@ class Engine:
             self._warm.update(laws)
 
     def map(self, items: Sequence[tuple[str, Mapping[str, Any]]],
-            on_result: Callable[[str, dict[str, Any], float], None]) -> None:
-        """Run every (hash, config) of ``items``; ``on_result(hash, outcome, wall_s)`` is called
+            on_result: Callable[[str, dict[str, Any], dict[str, float]], None]) -> None:
+        """Run every (hash, config) of ``items``; ``on_result(hash, outcome, timing)`` is called
         in the client as each finishes (in completion order)."""
         from dask.distributed import as_completed
         batches = [list(items[i:i + self.batch]) for i in range(0, len(items), self.batch)]
@@ -156,8 +156,8 @@ class Engine:
         for future in queue:
             results = future.result()
             future.release()
-            for key, outcome, wall in results:
-                on_result(key, outcome, wall)
+            for key, outcome, timing in results:
+                on_result(key, outcome, timing)
             nxt = next(pending, None)
             if nxt is not None:
                 queue.add(self.client.submit(run_batch, nxt, pure=False))

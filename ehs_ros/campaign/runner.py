@@ -85,13 +85,15 @@ def run_config(config: Mapping[str, Any], piece_samples: int = PIECE_SAMPLES) ->
     return {k: row.get(k) for k in (*METRIC_NAMES, "error")}
 
 
-def run_batch(items: Sequence[tuple[str, Mapping[str, Any]]]) -> list[tuple[str, dict[str, Any], float]]:
-    """The task a worker runs: [(hash, config)] -> [(hash, outcome, wall time [s])]."""
+def run_batch(items: Sequence[tuple[str, Mapping[str, Any]]]) -> list[tuple[str, dict[str, Any], dict[str, float]]]:
+    """The task a worker runs: [(hash, config)] -> [(hash, outcome, {wall_s, cpu_s})]; the
+    timings are the worker's (wall and process CPU time of the run), kept out of the outcome."""
     results = []
     for key, config in items:
         start = time.perf_counter()
+        cpu = time.process_time()
         outcome = run_config(config)
-        results.append((key, outcome, time.perf_counter() - start))
+        results.append((key, outcome, {"wall_s": time.perf_counter() - start, "cpu_s": time.process_time() - cpu}))
     return results
 
 

@@ -36,6 +36,7 @@ class CampaignOutcome:
     missing: int
     wall_s: float
     compute_s: float
+    run_cpu_s: float = 0.0           # the workers' process CPU time in the runs computed
 
 
 def gain_columns(spec: CampaignSpec) -> list[str]:
@@ -83,6 +84,7 @@ def run_campaign(spec: CampaignSpec, cache: ResultCache, engine_factory: Callabl
     cached = len(unique) - len(todo)
     revision = git_revision()
     compute_s = 0.0
+    run_cpu = [0.0]
     if todo:
         engine = (engine_factory or Engine)()
         bar = None
@@ -95,9 +97,10 @@ def run_campaign(spec: CampaignSpec, cache: ResultCache, engine_factory: Callabl
                 engine.warm_up({c["law"] for _, c in todo})
                 t0 = time.perf_counter()
 
-                def store(key: str, outcome: dict[str, Any], wall: float) -> None:
+                def store(key: str, outcome: dict[str, Any], timing: dict[str, float]) -> None:
                     cache.put(key, {"config": unique[key].config, "outcome": outcome, "git_revision": revision,
-                                    "wall_s": wall})
+                                    **timing})
+                    run_cpu[0] += timing["cpu_s"]
                     if bar is not None:
                         bar.update(1)
                     if on_result is not None:
@@ -111,7 +114,7 @@ def run_campaign(spec: CampaignSpec, cache: ResultCache, engine_factory: Callabl
     rows = [make_row(spec, r, cache.get(r.hash)) for r in runs]
     missing = sum(1 for r in rows if r["error"] == "not run")
     return CampaignOutcome(rows=rows, computed=len(todo), cached=cached, missing=missing,
-                           wall_s=time.perf_counter() - started, compute_s=compute_s)
+                           wall_s=time.perf_counter() - started, compute_s=compute_s, run_cpu_s=run_cpu[0])
 
 
 def columns_of(rows: Sequence[dict[str, Any]]) -> list[str]:

@@ -161,8 +161,8 @@ class _EngineMap:
             if k not in todo and k not in self.cache:
                 todo[k] = c
         if todo:
-            self.engine.map(list(todo.items()), lambda key, outcome, wall: self.cache.put(
-                key, {"config": todo[key], "outcome": outcome, "git_revision": self.revision, "wall_s": wall}))
+            self.engine.map(list(todo.items()), lambda key, outcome, timing: self.cache.put(
+                key, {"config": todo[key], "outcome": outcome, "git_revision": self.revision, **timing}))
         self.evaluations += len(configs)
         out = []
         for g, k in zip(gain_sets, keys):
