@@ -308,7 +308,8 @@ def test_real_time_loop_at_1khz_reports_jitter_and_latency_and_goes_neutral_with
     # Commands answer measurements: their stamps are plant stamps (all but the few joint
     # states this busy test process may have dropped from its own queue).
     commanded = valve[:, 0].astype(np.int64)
-    assert np.mean(np.isin(commanded, stamps)) > 0.99
+    known = np.isin(commanded, stamps)
+    assert np.mean(known) > 0.99, (np.mean(known), commanded[~known][:20], len(stamps), len(commanded))
     # Tracking (scenario 1 reference from rest on it): median |e| in the second half well
     # below the 50 mm amplitude with real-time sampling and delays. The median, because a
     # stall of this shared VM (tens of ms, both processes frozen, the plant then integrating

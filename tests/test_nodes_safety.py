@@ -460,3 +460,52 @@ def test_arm_estop_reset_and_disarm_services():
     assert counters["commands_while_disarmed"] > 100 and counters["refused_arm"] == 1
     assert counters["refused_reset"] == 1
     assert events == ["reset_refused", "armed", "paired", "estop", "arm_refused", "reset", "armed", "disarmed"]
+
+
+@pytest.mark.timeout(300)
+def test_a_disarmed_realtime_plant_publishes_its_sensors_and_applies_nothing_until_armed():
+    from std_srvs.srv import Trigger
+
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=("joint_state", "plant_status", "safety_events")))
+        valve = listener.publisher("valve_voltage")
+        joints = listener.rows["joint_state"]
+        identity = f"/{listener.prefix}/ehs_listener#0002"
+        halt = threading.Event()
+        stack.callback(halt.set)
+
+        def controller() -> None:                                      # answer the latest sample, 20 V
+            last = None
+            while not halt.is_set():
+                if joints and joints[-1][0] != last:
+                    last = joints[-1][0]
+                    valve.publish(_command(last, 20.0, identity))
+                time.sleep(0.0002)
+
+        threading.Thread(target=controller, daemon=True).start()
+        plant = stack.enter_context(listener.node_process("plant", {
+            "mode": "realtime", "auto_arm": False, "status_period_s": 0.2, "stale_timeout_s": 0.05,
+            "realtime_priority": 0}))
+        assert listener.wait_until(lambda: len(joints) > 300, START_TIMEOUT_S), plant.output()
+
+        def status() -> dict:
+            return listener.latest_json("plant_status") or {}
+
+        assert listener.wait_until(lambda: status().get("supervisor", {}).get("counters", {}).get(
+            "commands_while_disarmed", 0) > 100, 20.0), status()
+        disarmed = status()["supervisor"]
+        assert disarmed["state"] == "disarmed" and disarmed["counters"].get("applied", 0) == 0
+        y_disarmed = [r[1] for r in list(joints)]
+        client = listener.node.create_client(Trigger, f"/{listener.prefix}/plant/arm")
+        assert client.wait_for_service(timeout_sec=20.0)
+        assert listener.call(lambda: client.call_async(Trigger.Request()), timeout=10.0).success
+        assert listener.wait_until(lambda: status().get("supervisor", {}).get("counters", {}).get(
+            "applied", 0) > 100, 20.0), status()
+        assert plant.stop() == 0
+        final = _final_status(listener)
+        y_all = [r[1] for r in list(joints)]
+    # Disarmed, the piston did not move under the 20 V commands (only the d1 disturbance acts,
+    # a few micrometres); armed, +20 V drove it away.
+    assert max(abs(y) for y in y_disarmed) < 1e-3
+    assert max(abs(y) for y in y_all) > 2e-3
+    assert final["supervisor"]["paired_controller"] == identity

@@ -337,7 +337,7 @@ class ControllerNode:
         self._late_wait_s = self.late_wait_fraction * self.tau_s if self.timing == "thread" else 0.0
         # compute_on_arrival: a sample older than this when it arrives is left to the tick.
         self._arrival_limit_ns = int((self.phase_fraction + self.late_wait_fraction) * self.period_ns)
-        self._last_arrival_mono = 0
+        self._last_step_mono = 0
         self.arrival_steps = 0
         self._rt_timer = None
         self._step_failed = False
@@ -565,8 +565,9 @@ class ControllerNode:
         if self.compute_on_arrival and self._thread is not None and wall - sample[0] <= self._arrival_limit_ns:
             # Compute and publish now; the tick only guards the deadline (a sample that has
             # not come, or came too late for this path, is handled by the tick as before).
-            period = mono - self._last_arrival_mono if self._last_arrival_mono else 0
-            self._last_arrival_mono = mono
+            # Time since the previous step, by either path (0 for the first: NaN in diagnostics).
+            period = mono - self._last_step_mono if self._last_step_mono else 0
+            self._last_step_mono = mono
             self._control(*sample, period)
             self.arrival_steps += 1
 
@@ -640,7 +641,10 @@ class ControllerNode:
                 self._stale_pending += 1        # a miss only if the plant is still sampling
                 return
         else:
-            self._control(*sample, period)
+            now = time.monotonic_ns()
+            since = now - self._last_step_mono if self._last_step_mono else period
+            self._last_step_mono = now
+            self._control(*sample, since)
         if self._stale_pending:
             self.stale_ticks += self._stale_pending
             self._stale_pending = 0

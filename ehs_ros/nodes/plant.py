@@ -24,7 +24,9 @@ Modes:
   ``controller_timeout_s`` the plant gives up (valve neutral, exit 1). With
   ``recorder_window`` W > 0 it paces on the recorder's watermark (at most W samples ahead of
   what the recorder holds; sample 0 only once the recorder is ready).
-- ``realtime``: the backend is integrated in CLOCK_MONOTONIC time and sampled every tau; stamps
+- ``realtime``: sampling starts once the subscribers are there, armed or not (disarmed, the
+  valve stays neutral and commands are not applied, but the sensors are published and
+  recorded). The backend is integrated in CLOCK_MONOTONIC time and sampled every tau; stamps
   are the system (wall) time of each sample. A command is applied when it arrives if it is
   newer than the last applied one and not older than ``stale_timeout_s``; without a fresh
   command within the stale timeout the valve goes neutral. The command subscription keeps
@@ -73,6 +75,7 @@ DEFAULT_STALE_PERIODS = 3
 #: The per-step topics of the recorder's watermark (docs/loop_protocol.md).
 PER_STEP_TOPICS = ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage", "diagnostics", "clock")
 FINAL_ACK_TIMEOUT_S = 2.0
+ARM_RETRY_S = 0.2              # realtime auto_arm: retry a refused arming this often
 
 
 def read_backend_options(node: Any, backend_name: str) -> dict[str, Any]:
@@ -319,6 +322,8 @@ class PlantNode:
         self._wall_start = 0.0
         self._final_status_sent = False
         self._arm_refusal = ""
+        self._auto_armed = False
+        self._arm_timer = None
         self._publish_string(self.pub_settings, json.dumps(self.settings(), sort_keys=True))
         self._ready_since: float | None = None
         self._start_timer = n.create_timer(START_POLL_S, self._try_start)
@@ -417,6 +422,8 @@ class PlantNode:
     def _srv_arm(self, request: Any, response: Any) -> Any:
         with self._lock:
             verdict = self._arm() if not self.finished else self._refused_after_end()
+            if verdict.ok:
+                self._auto_armed = True            # armed once: auto_arm has nothing left to do
         return self._answer(response, verdict)
 
     def _refused_after_end(self) -> Any:
@@ -475,18 +482,11 @@ class PlantNode:
         if self.wait_for_subscribers and now - self._ready_since < START_SETTLE_S:
             return
         with self._lock:
-            if not self.supervisor.armed:
-                if not self.auto_arm:
-                    if self._arm_refusal != "manual":
-                        self._arm_refusal = "manual"
-                        self.log.info("disarmed: waiting for an arm request (service ~/arm)")
-                    return
-                verdict = self._arm()
-                if not verdict.ok:
-                    if self._arm_refusal != verdict.reason:
-                        self._arm_refusal = verdict.reason
-                        self.log.warning(f"not starting: arming refused ({verdict.reason})")
-                    return
+            # Lockstep starts armed (nothing happens before sample 0 anyway); realtime starts
+            # sampling at once, the valve neutral until armed (a bench shows its sensors, and
+            # the recorder records, before the valve may move).
+            if not self._try_auto_arm() and self.mode == "lockstep":
+                return
             self._start_timer.cancel()
             self.node.destroy_timer(self._start_timer)
             self.started = True
@@ -505,8 +505,36 @@ class PlantNode:
                 self._poll_timer = self.node.create_timer(self.protocol.poll_interval_s(), self._poll)
             else:
                 self._start_realtime()
+                if self.auto_arm and not self._auto_armed:
+                    self._arm_timer = self.node.create_timer(ARM_RETRY_S, self._retry_auto_arm)
         except Exception as exc:  # noqa: BLE001
             self._fault(f"{type(exc).__name__}: {exc}")
+
+    def _try_auto_arm(self) -> bool:
+        """Armed already, or armed now by ``auto_arm`` (once per run); logs why not."""
+        if self.supervisor.armed:
+            return True
+        if not self.auto_arm or self._auto_armed:
+            if self._arm_refusal != "manual":
+                self._arm_refusal = "manual"
+                self.log.info("disarmed: waiting for an arm request (service ~/arm)")
+            return False
+        verdict = self._arm()
+        if verdict.ok:
+            self._auto_armed = True
+            return True
+        if self._arm_refusal != verdict.reason:
+            self._arm_refusal = verdict.reason
+            what = "not starting" if self.mode == "lockstep" else "valve neutral"
+            self.log.warning(f"{what}: arming refused ({verdict.reason})")
+        return False
+
+    def _retry_auto_arm(self) -> None:
+        """Realtime: auto_arm until it succeeds once (e.g. after a second publisher left)."""
+        with self._lock:
+            done = self.finished or self._auto_armed or not self.auto_arm or self._try_auto_arm()
+        if done and self._arm_timer is not None:
+            self._arm_timer.cancel()
 
     # ================================================================== publishing
     def _sample(self, t_ns: int, stamp_ns: int) -> bool:
