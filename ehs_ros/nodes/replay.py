@@ -29,8 +29,8 @@ Parameters (``ros2 bag play`` option in brackets; read once at start unless note
 ``start_paused`` (false) [--start-paused]
 ``best_effort`` (false)                play the readable part of a damaged bag
 ``quiet`` (false)                      no progress lines
-``realtime_priority`` (50)             SCHED_FIFO priority of the player thread; 0 = normal
-                                       scheduling (refused without CAP_SYS_NICE: a warning)
+``realtime_priority`` (50)             SCHED_FIFO priority of the player thread when rate > 0;
+                                       0 = normal scheduling (refused without CAP_SYS_NICE: a warning)
 ``seek_s`` (settable at run time)      ``ros2 param set /replay seek_s 3.5`` jumps to 3.5 s
                                        after the bag's first message (seek)
 
@@ -298,7 +298,7 @@ class ReplayNode:
             print(line, file=sys.stderr, flush=True)
 
     def _play(self) -> None:
-        if self.realtime_priority:
+        if self.realtime_priority and self.options.rate > 0:   # at rate 0 it would only hog a core
             try:   # this thread only (pid 0): the schedule's accuracy on a busy machine
                 os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
             except (OSError, AttributeError) as exc:
