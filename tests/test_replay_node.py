@@ -242,9 +242,15 @@ def test_record_replay_rerecord_gives_the_same_messages_in_order_on_schedule(tmp
         # the same bytes; DDS pads a payload to a multiple of 4 with zeros
         assert got[:len(sent)] == sent and got[len(sent):] == bytes(len(got) - len(sent)) and \
             len(got) - len(sent) < 4, (sent, got)
+    # never early: the replay's publish times (DDS source timestamps seen by the probe)
+    sent = np.array([t for topic, t, _ in original if topic == JS_TOPIC], dtype=np.int64)
+    published = np.array([t for t, _ in probe.received[JS_TOPIC]], dtype=np.int64)
+    assert probe.seqs() == list(range(1000))
+    early = (published - published[0]) - (sent - sent[0])
+    assert early.min() > -1 * MS, f"a message went out {-early.min()} ns before its recorded time"
+    # close in time at the recorder (its receive times, offset removed)
     lag = np.array([(b - again[0][1]) - (a - original[0][1]) for (_, a, _), (_, b, _) in zip(original, again)])
-    assert lag.min() > -2 * MS, "a message came before its recorded time"
-    assert np.median(np.abs(lag)) < 50 * MS, np.percentile(lag, [50, 90, 99])
+    assert np.median(np.abs(lag - np.median(lag))) < 20 * MS, np.percentile(lag, [1, 50, 99])
 
 
 def test_rate_offset_and_topic_filter(tmp_path, probe_factory):

@@ -101,7 +101,7 @@ def _classify(message: str) -> str:
     if "end magic" in low or "truncated" in low or "footer" in low or "unexpected end" in low \
             or "seems to be empty" in low or "summary offset" in low:
         return (f"truncated: {message.rstrip('.')} (the file ends early, e.g. a recorder that "
-                "was killed; `python -m ehs_ros.bag.repair BAG_DIR` completes it, "
+                "was killed; `ehs-ros repair BAG` completes it, "
                 "best_effort reads its readable part)")
     if "checksum" in low or "crc" in low or "size mismatch" in low:
         return f"corrupt: {message.rstrip('.')} (damaged data; best_effort skips it)"
