@@ -23,7 +23,8 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
-  <!-- numba and mcap have no apt packages on Ubuntu 24.04: docker/Dockerfile pip-installs them. -->
+  <!-- numba and mcap have no apt packages on Ubuntu 24.04, and its python3-pymodbus is too old:
+       docker/Dockerfile pip-installs them. -->
 
   <test_depend>python3-pytest</test_depend>
 
