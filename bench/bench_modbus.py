@@ -56,8 +56,10 @@ def run(rate_hz: float, duration_s: float, law: str) -> dict:
     port = ready["port"]
     backend = create_backend("modbus", BackendConfig(plant, tau, tau_ns, options={
         "port": port, "poll_rate_hz": rate_hz, "connect_timeout_s": 10.0}))
-    controller = Controller(ControllerSettings(law=law, tau_s=tau, derivative_source="model",
-                                               reference=Reference(0.05, 0.2 * math.pi, 0.0)), plant)
+    settings = ControllerSettings(law=law, tau_s=tau, derivative_source="model",
+                                  reference=Reference(0.05, 0.2 * math.pi, 0.0))
+    Controller(settings, plant).step(0.0, np.zeros(N_MEASUREMENTS))    # compile the law before the clock runs
+    controller = Controller(settings, plant)
     n_ticks = int(duration_s * rate_hz)
     ticks = np.zeros(n_ticks, dtype=np.int64)
     seqs = np.zeros(n_ticks, dtype=np.int64)
