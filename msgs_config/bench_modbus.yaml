@@ -95,10 +95,12 @@ enable_values:              # what the enable word holds
   enabled: 1
   disabled: 0
 
-plausibility:               # sensor checks (ehs_ros/backends/plausibility.py); 0 = off
-  position: {frozen_after_s: 0.0, spike_threshold: 0.005, max_rate: 5.0}     # m; m/s
-  pressure_a: {frozen_after_s: 0.25, spike_threshold: 2.0e6}                 # s; Pa
-  pressure_b: {frozen_after_s: 0.25, spike_threshold: 2.0e6}
+plausibility:               # sensor checks (ehs_ros/backends/plausibility.py); 0 = off. A spike or jump
+                            # must exceed spike_threshold + max_rate*period: max_rate is the physical bound
+  position: {frozen_after_s: 0.0, spike_threshold: 0.002, max_rate: 3.0}     # s; m; m/s
+  velocity: {frozen_after_s: 0.0, spike_threshold: 0.0, max_rate: 0.0}       # off
+  pressure_a: {frozen_after_s: 0.25, spike_threshold: 1.0e6, max_rate: 6.0e9}  # s; Pa; Pa/s
+  pressure_b: {frozen_after_s: 0.25, spike_threshold: 1.0e6, max_rate: 6.0e9}
 
 virtual_bench:              # the simulated bench (ehs-ros virtual-bench) only
   plant_file: plant_table1.yaml   # the cylinder behind the registers (ehs_ros/model.py)

@@ -104,7 +104,7 @@ class ModbusBackend(PlantBackend):
         self._valve = self.map.commands["valve"]
         self._u_min, self._u_max = self._valve.si_limits()
         self._blocks = self.map.read_blocks()
-        self._checker = PlausibilityChecker(self.map.plausibility)
+        self._checker = PlausibilityChecker(self.map.plausibility, period_s=1.0 / s["poll_rate_hz"])
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -395,7 +395,7 @@ class ModbusBackend(PlantBackend):
             values[SIGNAL_INDEX[name]] = value
         if "velocity" not in self.map.signals:
             values[M_V] = self._estimate_velocity(t_ns, values[M_Y])
-        faults.extend(self._checker.check(t_ns, si, regs))
+        faults.extend(self._checker.check(t_ns, si, regs, (t0, t1)))
         values[M_FNET] = math.nan
         self.readings += 1
         self.reading_log.append((t_ns, t1 - t0))

@@ -9,10 +9,19 @@ them in ``status()`` (the safety supervisor decides what to do about them).
   a bit-identical value for that long means a stuck sensor, a frozen PLC copy or a broken
   input card. (A piston resting on an end stop has a constant position: give position a
   longer time or 0 = off.)
-- spike: reading k departs from both neighbours k-1 and k+1 by more than
-  ``spike_threshold`` (SI), in the same direction, while the neighbours agree with each other
-  within it: an isolated outlier, named one reading late (at k+1). Also a jump faster than
-  ``max_rate`` (SI/s) between consecutive readings is named at once.
+- spike: reading k departs from both neighbours k-1 and k+1, in the same direction, by more
+  than ``spike_threshold + max_rate * period`` (SI; the most the signal can physically change
+  in one poll period, plus a margin), while the neighbours agree within it: an isolated
+  outlier, named one reading late (at k+1). Checked only on three readings at the nominal
+  spacing (gaps <= 1.5 periods): across a gap nobody knows what happened.
+- jump: consecutive readings differ by more than ``spike_threshold + max_rate * dt``, dt the
+  longest they can be apart (the previous request to this reply): faster than the signal
+  can change, named at once.
+
+The defaults are physical bounds of the Table-1 cylinder: |y_dot| <= ~2 m/s (full valve flow
+into the rod chamber), |dP/dt| <= beta_e/V_min * Q_max ~ 6e9 Pa/s. A valve chattering at
++-100 V moves the pressures by several MPa per 2 ms poll, so a pressure glitch smaller than
+~13 MPa at 500 Hz cannot be told from the hydraulics; velocity is not checked by default.
 """
 
 from __future__ import annotations
@@ -35,10 +44,10 @@ class Limits:
 
 #: Defaults for the Table-1 bench (overridable in the map's ``plausibility`` section).
 DEFAULT_LIMITS = {
-    "position": Limits(frozen_after_s=0.0, spike_threshold=0.005, max_rate=5.0),         # m, m/s
-    "velocity": Limits(frozen_after_s=0.0, spike_threshold=0.5, max_rate=0.0),           # m/s
-    "pressure_a": Limits(frozen_after_s=0.25, spike_threshold=2.0e6, max_rate=0.0),      # Pa
-    "pressure_b": Limits(frozen_after_s=0.25, spike_threshold=2.0e6, max_rate=0.0),
+    "position": Limits(frozen_after_s=0.0, spike_threshold=0.002, max_rate=3.0),         # m, m/s
+    "velocity": Limits(frozen_after_s=0.0, spike_threshold=0.0, max_rate=0.0),           # off
+    "pressure_a": Limits(frozen_after_s=0.25, spike_threshold=1.0e6, max_rate=6.0e9),    # Pa, Pa/s
+    "pressure_b": Limits(frozen_after_s=0.25, spike_threshold=1.0e6, max_rate=6.0e9),
 }
 
 
@@ -67,22 +76,31 @@ def parse_limits(where: str, data: Mapping) -> dict[str, Limits]:
 class PlausibilityChecker:
     """Feed it every reading (:meth:`check`); it returns the faults seen in that reading."""
 
-    def __init__(self, limits: Mapping[str, Limits] | None = None):
+    def __init__(self, limits: Mapping[str, Limits] | None = None, period_s: float = 2e-3):
         self.limits = dict(DEFAULT_LIMITS if limits is None else limits)
+        self.period_ns = int(period_s * 1e9)
         self._raw: dict[str, tuple] = {}
         self._since: dict[str, int] = {}
         self._hist: dict[str, list[tuple[int, float]]] = {}
+        self._prev_start_ns: int | None = None
         self.counts: dict[str, int] = {}
 
     def reset(self) -> None:
         """Forget the history (after a reconnect the readings restart)."""
+        self._prev_start_ns = None
         self._raw.clear()
         self._since.clear()
         self._hist.clear()
 
-    def check(self, t_ns: int, values: Mapping[str, float], raw: Mapping[str, Sequence[int]]) -> tuple[str, ...]:
-        """t_ns: reading time; values: SI per signal (NaN = invalid); raw: the registers."""
+    def check(self, t_ns: int, values: Mapping[str, float], raw: Mapping[str, Sequence[int]],
+              span_ns: tuple[int, int] | None = None) -> tuple[str, ...]:
+        """t_ns: reading time; values: SI per signal (NaN = invalid); raw: the registers;
+        span_ns: (request sent, reply received) around the reading, if known: the jump test then
+        allows for the longest time the two readings can be apart (previous request to this
+        reply), so a slow reply does not make a real motion look too fast."""
         faults: list[str] = []
+        start_ns, end_ns = span_ns if span_ns is not None else (t_ns, t_ns)
+        prev_start_ns, self._prev_start_ns = self._prev_start_ns, start_ns
         for name, value in values.items():
             lim = self.limits.get(name)
             if lim is None:
@@ -97,18 +115,22 @@ class PlausibilityChecker:
             if not math.isfinite(value):
                 self._hist.pop(name, None)
                 continue
+            if lim.spike_threshold <= 0 and lim.max_rate <= 0:
+                continue
             hist = self._hist.setdefault(name, [])
-            if hist and lim.max_rate > 0:
+            if hist:
                 t_prev, v_prev = hist[-1]
-                dt = (t_ns - t_prev) * 1e-9
-                if dt > 0 and abs(value - v_prev) > lim.max_rate * dt + lim.spike_threshold:
+                dt = (end_ns - min(t_prev, prev_start_ns if prev_start_ns is not None else t_prev)) * 1e-9
+                if lim.max_rate > 0 and dt > 0 and abs(value - v_prev) > lim.max_rate * dt + lim.spike_threshold:
                     faults.append(f"{name} jump")
+                if 2 * (t_ns - t_prev) > 3 * self.period_ns:      # a gap: no outlier test across it
+                    hist.clear()
             hist.append((t_ns, value))
             if len(hist) > 3:
                 del hist[0]
-            if lim.spike_threshold > 0 and len(hist) == 3:
+            if len(hist) == 3:
                 a, b, c = (v for _, v in hist)
-                th = lim.spike_threshold
+                th = lim.spike_threshold + lim.max_rate * self.period_ns * 1e-9
                 if abs(c - a) <= th and ((b - a > th and b - c > th) or (a - b > th and c - b > th)):
                     faults.append(f"{name} spike")
         for fault in faults:
