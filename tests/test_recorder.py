@@ -498,6 +498,20 @@ class LoopPublishers:
             self.pubs[key].publish(msg)
             self.counts[key] += 1
 
+    def publish_paced(self, ks, tau_ns: int, proc: subprocess.Popen, window: int = 50, keys=PER_STEP) -> None:
+        """Publish samples like the lockstep plant: k only while k*tau - through_ns <= window*tau
+        (docs/loop_protocol.md), so no queue (/clock: depth 100) can overflow whatever the load."""
+        for k in ks:
+            deadline = time.monotonic() + DISCOVERY_TIMEOUT_S
+            while True:
+                through = self.progress[-1]["through_ns"] if self.progress else None
+                if (k - window) * tau_ns <= (-tau_ns if through is None else through):
+                    break
+                assert time.monotonic() < deadline and proc.poll() is None, (
+                    f"the recorder's watermark stays at {through} (sample {k})")
+                self.spin_for(0.002)
+            self.publish_sample(k, tau_ns, keys)
+
     def publish_settings(self, controller: dict, plant: dict) -> None:
         self.settings[CONTROLLER_SETTINGS].publish(self.string(data=json.dumps(controller)))
         self.settings[PLANT_SETTINGS].publish(self.string(data=json.dumps(plant)))
@@ -520,27 +534,27 @@ def test_progress_watermark_completeness_and_settings_history(tmp_path: Path, pu
     with recorder_process(tmp_path, f"output_dir:={bag_dir}") as proc:
         first = loop.wait_progress(lambda p: True, "any progress", proc)
         assert first["node"] == f"/{RECORDER_NODE}"
-        plant_json = {"mode": "lockstep", "tau_s": 1e-3, "samples": 300}
+        plant_json = {"mode": "lockstep", "tau_s": 1e-3, "samples": 260}
         revision0 = {**CONTROLLER_JSON, "revision": 0, "effective_after_stamp_ns": None}
         loop.publish_settings(revision0, plant_json)
         ready = loop.wait_progress(lambda p: p["ready"], "ready", proc)
         assert ready["missing"] == [] and ready["through_ns"] is None
         loop.spin_for(0.3)   # the recorder's own subscriptions matched ours too (both ends)
-        for k in range(200):
-            loop.publish_sample(k, tau)
-            if k % 20 == 19:
-                time.sleep(0.002)
+        loop.publish_paced(range(200), tau, proc)
         at = loop.wait_progress(lambda p: p["through_ns"] == 199 * tau, "through_ns = 199 ms", proc)
         assert at["written"][JS_TOPIC] == 200
         revision1 = {**CONTROLLER_JSON, "law": "levant", "revision": 1, "effective_after_stamp_ns": 199 * tau}
         loop.settings[CONTROLLER_SETTINGS].publish(loop.string(data=json.dumps(revision1)))
         # diagnostics lose samples 200..209: the watermark stops at 199 ms, the rest goes on
-        for k in range(200, 300):
+        # (not paced: the watermark stays at 199 ms; 60 samples fit every queue)
+        for k in range(200, 260):
             keys = LoopPublishers.PER_STEP if not 200 <= k <= 209 else tuple(
                 x for x in LoopPublishers.PER_STEP if x != "diagnostics")
             loop.publish_sample(k, tau, keys)
+            if k % 10 == 9:
+                time.sleep(0.005)
         loop.counts["diagnostics"] += 10     # "published" by the controller, lost on the way
-        loop.wait_progress(lambda p: p["written"][JS_TOPIC] == 300, "300 joint states written", proc)
+        loop.wait_progress(lambda p: p["written"][JS_TOPIC] == 260, "260 joint states written", proc)
         assert loop.progress[-1]["through_ns"] == 199 * tau
         loop.publish_statuses()
         loop.spin_for(0.5)
@@ -554,10 +568,10 @@ def test_progress_watermark_completeness_and_settings_history(tmp_path: Path, pu
     assert record["complete"] is False
     diag = record["topics"][topics.topic_name("diagnostics")]
     assert diag["missing_ranges"] == [[200 * tau, 209 * tau]]
-    assert diag["published"] == 300 and diag["written"] == 290
+    assert diag["published"] == 260 and diag["written"] == 250
     for key in ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage", "clock"):
         entry = record["topics"][topics.topic_name(key)]
-        assert entry["published"] == entry["written"] == 300 and entry["missing_ranges"] == [], key
+        assert entry["published"] == entry["written"] == 260 and entry["missing_ranges"] == [], key
     history = json.loads(metadata.custom_data["controller.settings_history"])
     assert history == [revision0, revision1]
     assert "BAG INCOMPLETE" in log_of(tmp_path)
@@ -593,14 +607,10 @@ def test_the_recorder_drains_after_sigint_until_the_final_statuses(tmp_path: Pat
         loop.publish_settings(CONTROLLER_JSON, {"mode": "lockstep", "tau_s": 1e-3})
         loop.wait_progress(lambda p: p["ready"], "ready", proc)
         loop.spin_for(0.3)
-        for k in range(100):
-            loop.publish_sample(k, tau)
+        loop.publish_paced(range(100), tau, proc)
         loop.wait_progress(lambda p: p["through_ns"] == 99 * tau, "through_ns = 99 ms", proc)
         proc.send_signal(signal.SIGINT)
-        for k in range(100, 400):          # the tail, after the stop request
-            loop.publish_sample(k, tau)
-            if k % 50 == 0:
-                time.sleep(0.2)
+        loop.publish_paced(range(100, 400), tau, proc)   # the tail, after the stop request
         assert proc.poll() is None, "the recorder closed before the final statuses"
         loop.publish_statuses()
         code = proc.wait(timeout=EXIT_TIMEOUT_S)

@@ -55,6 +55,9 @@ CONTROLLER_TOPICS = ("valve_voltage", "diagnostics", "controller_settings")
 #: The recorder's subscription queues (depth takes no part in QoS matching): deeper than the
 #: contract's (/clock: 100) so a busy moment of the recorder never overwrites a sample.
 RECORDER_QUEUE_DEPTH = 2000
+#: Realtime mode: the recorder's SCHED_FIFO priority, below the plant's and the controller's
+#: (50): it must keep up with a realtime loop on a loaded machine, never preempt the loop.
+RECORDER_REALTIME_PRIORITY = 40
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -372,7 +375,8 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
     plant_params = {**common, "duration_s": float(duration), "wait_for_subscribers": 2, "exit_when_done": True,
                     "recorder_window": RECORDER_WINDOW}
     recorder_params = {"output_dir": str(bag_dir), "drain_timeout_s": RECORDER_DRAIN_S,
-                       "queue_depth": RECORDER_QUEUE_DEPTH}
+                       "queue_depth": RECORDER_QUEUE_DEPTH,
+                       "realtime_priority": RECORDER_REALTIME_PRIORITY if args.mode == "realtime" else 0}
     bench = None
     if args.backend == "modbus":
         modbus_params, bench = _modbus_plant(args, log_dir)

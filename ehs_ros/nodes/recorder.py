@@ -24,6 +24,10 @@ Parameters (all read once at start):
 ``queue_depth`` (int, default 0 = the depth of topics.yaml)
     Deepens the keep_last subscription queues (depth is not part of QoS matching), for runs
     whose publishers burst faster than the recorder takes messages.
+``realtime_priority`` (int, default 0 = normal scheduling)
+    SCHED_FIFO priority 1..99 for the recorder's threads (``ehs-ros run`` uses 40 in realtime
+    mode, below the plant's and controller's 50): on a loaded machine a recorder at normal
+    priority falls behind a realtime loop and its queues overflow.
 ``drain_timeout_s`` (number, default 5.0)
     On SIGINT/SIGTERM, the longest the recorder keeps taking messages before it closes the
     bag (it stops earlier once every status publisher sent its final status or left, and
@@ -194,6 +198,7 @@ class RecorderSettings:
     executor: str
     queue_depth: int = 0
     drain_timeout_s: float = 5.0
+    realtime_priority: int = 0
 
 
 def _number(name: str, value: Any, *, minimum: float, inclusive: bool) -> float:
@@ -296,6 +301,7 @@ class Recorder(Node):
         self.declare_parameter("executor", EXECUTORS[0])
         self.declare_parameter("queue_depth", 0)
         self.declare_parameter("drain_timeout_s", 5.0, dynamic)
+        self.declare_parameter("realtime_priority", 0)
         def get(name: str) -> Any:
             try:
                 return self.get_parameter(name).value
@@ -337,8 +343,14 @@ class Recorder(Node):
             raise RecorderConfigError(
                 f"parameter queue_depth={depth!r} is invalid; allowed: 0 (the depth of "
                 "topics.yaml) or an integer > 0")
+        priority = get("realtime_priority")
+        if isinstance(priority, bool) or not isinstance(priority, int) or not 0 <= priority <= 99:
+            raise RecorderConfigError(
+                f"parameter realtime_priority={priority!r} is invalid; allowed: 0 (normal "
+                "scheduling) or 1..99 (SCHED_FIFO)")
         return RecorderSettings(
             output_dir=Path(output_dir),
+            realtime_priority=priority,
             queue_depth=depth,
             drain_timeout_s=_number("drain_timeout_s", get("drain_timeout_s"), minimum=0,
                                     inclusive=True),
@@ -412,7 +424,7 @@ class Recorder(Node):
 
     def _register(self, topic: _RecordedTopic) -> TopicHandle:
         """Add the topic to the bag with the QoS its publishers offer (as rosbag2 records it)."""
-        offers = [info for info in self.get_publishers_info_by_topic(topic.name)
+        offers = [info for info in self.get_publishers_info_by_topic(_graph_name(topic))
                   if info.topic_type == topic.type]
         profiles = tuple(qos_record(info.qos_profile) for info in offers) or (
             qos_record(topic.qos),)
@@ -542,7 +554,7 @@ class Recorder(Node):
                 if not topic.subscription.get_publisher_count():
                     missing.append(name)
                 elif topic.handle is None:
-                    if self.count_publishers(name):
+                    if self.count_publishers(_graph_name(topic)):
                         self._register(topic)
                     else:
                         missing.append(name)
@@ -565,8 +577,9 @@ class Recorder(Node):
                 return False
             if self.tracker.all_final:
                 return True
-        names = [self._config.topic(k).name for k in STATUS_KEYS]
-        return all(self.count_publishers(n) == 0 for n in names)
+        subscriptions = [t.subscription for t in self._topics.values() if t.key in STATUS_KEYS]
+        subscriptions += self._status_subscriptions
+        return all(sub.get_publisher_count() == 0 for sub in subscriptions)
 
     # -- timers --------------------------------------------------------------------------------
 
@@ -589,7 +602,7 @@ class Recorder(Node):
             for topic in self._topics.values():
                 # matched at the DDS level (not only seen in the graph) and the offer is known
                 if topic.handle is None and topic.subscription.get_publisher_count() and \
-                        self.count_publishers(topic.name):
+                        self.count_publishers(_graph_name(topic)):
                     self._register(topic)
         for name in list(self._pending):
             offers = self.get_publishers_info_by_topic(name)
@@ -633,6 +646,14 @@ class Recorder(Node):
                 if report is not None:
                     _log_completeness(report)
             return self._final
+
+
+def _graph_name(topic: _RecordedTopic) -> str:
+    """The name the subscription resolved to (after remapping); the bag keeps topic.name."""
+    try:
+        return topic.subscription.topic_name
+    except Exception:  # noqa: BLE001
+        return topic.name
 
 
 def _log_completeness(report: dict[str, Any]) -> None:
@@ -730,6 +751,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         executor = _make_executor(node.settings.executor, context)
         executor.add_node(node)
+        if node.settings.realtime_priority:
+            from ._realtime import set_realtime_priority
+
+            ok, what = set_realtime_priority(node.settings.realtime_priority)
+            (node.get_logger().info if ok else node.get_logger().warning)(f"realtime priority: {what}")
         _spin(executor, node.settings.executor, stop, context)
         if stop.signum is not None and context.ok():
             _drain(executor, node, stop, context)
