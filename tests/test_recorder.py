@@ -148,8 +148,15 @@ class Publisher:
 def publisher(domain_id: int, monkeypatch: pytest.MonkeyPatch) -> Iterator[Publisher]:
     """Publishers in a domain nobody else uses: other test runs on this machine pick random
     domains too, so a domain where a foreign node shows up within a moment is skipped."""
+    from ehs_ros.domain_lock import DomainLock
+
     domain = domain_id
-    for _attempt in range(5):
+    lock = None
+    for _attempt in range(8):
+        lock = DomainLock.acquire(domain)   # no ehs-ros run or harness Listener picks it meanwhile
+        if lock is None:
+            domain = _DOMAINS.pop()
+            continue
         pub = Publisher(domain)
         deadline = time.monotonic() + PRIVACY_PROBE_S
         while time.monotonic() < deadline and set(pub.node.get_node_names()) <= {PUBLISHER_NODE}:
@@ -157,12 +164,15 @@ def publisher(domain_id: int, monkeypatch: pytest.MonkeyPatch) -> Iterator[Publi
         if set(pub.node.get_node_names()) <= {PUBLISHER_NODE}:
             break
         pub.close()
+        lock.release()
         domain = _DOMAINS.pop()
     monkeypatch.setenv("ROS_DOMAIN_ID", str(domain))  # the recorder process joins this one
     try:
         yield pub
     finally:
         pub.close()
+        if lock is not None:
+            lock.release()
 
 
 @contextmanager

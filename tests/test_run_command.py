@@ -273,7 +273,7 @@ def test_two_runs_racing_for_one_domain_one_is_refused(tmp_path: Path) -> None:
 
 
 def test_the_domain_lock_is_exclusive_and_released() -> None:
-    from ehs_ros.commands.run import DomainLock
+    from ehs_ros.domain_lock import DomainLock
 
     domain = 100 + random_domain_id() * 1000      # an id no run uses: only the lock file matters
     first = DomainLock.acquire(domain)
@@ -336,12 +336,27 @@ def test_a_json_that_cannot_be_written_at_the_end_is_printed_instead(tmp_path: P
 
 
 def test_a_domain_with_nodes_of_a_loop_started_otherwise_is_refused(tmp_path: Path) -> None:
+    from ehs_ros.commands.run import _take_domain
     from ehs_ros.nodes._harness import Listener
 
-    with Listener(name="foreign_loop_node") as listener:     # a node of a loop not started by ehs-ros run
+    lock = _take_domain(None)               # a free domain; released: the node below takes no lock
+    lock.release()
+    with Listener(domain_id=lock.domain, name="foreign_loop_node") as listener:  # a loop not started by ehs-ros run
+        time.sleep(1.0)                     # up and announced, as a running loop would be
         done = subprocess.run(_run_command(tmp_path, "--duration", "1.0", "--domain-id", str(listener.domain_id)),
                               env=_env(), capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode == 2, done.stdout + done.stderr
     (line,) = done.stderr.strip().splitlines()
     assert "already running" in line and "foreign_loop_node" in line and "one loop per domain" in line
     assert not (tmp_path / "bag").exists()
+
+
+def test_a_harness_listener_holds_its_domain_lock() -> None:
+    from ehs_ros.domain_lock import DomainLock
+    from ehs_ros.nodes._harness import Listener
+
+    with Listener() as listener:
+        assert DomainLock.acquire(listener.domain_id) is None     # no ehs-ros run can take it
+    lock = DomainLock.acquire(listener.domain_id)
+    assert lock is not None                                       # released at close
+    lock.release()

@@ -17,20 +17,19 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import fcntl
 import json
 import math
 import os
 import signal
 import subprocess
 import sys
-import tempfile
 import time
 from datetime import datetime
 from pathlib import Path
 from typing import Any
 
 from ..config import ConfigError
+from ..domain_lock import DomainLock
 from .. import preflight
 from ..errors import RunError
 from ..laws import get_law, law_names
@@ -50,7 +49,7 @@ RECORDER_DRAIN_S = 10.0      # the recorder's drain_timeout_s (it stops earlier 
 #: Lockstep samples the plant may publish beyond the recorder's watermark (plant parameter
 #: ``recorder_window``): below every per-step queue depth of topics.yaml (clock: 100).
 RECORDER_WINDOW = 50
-LOCK_DIR_NAME = "ehs_ros-domain-locks"
+PROBE_LISTEN_S = 2.0   # how long the probe listens for other nodes (it stops at the first one)
 CONTROLLER_TOPICS = ("valve_voltage", "diagnostics", "controller_settings")
 #: The recorder's subscription queues (depth takes no part in QoS matching): deeper than the
 #: contract's (/clock: 100) so a busy moment of the recorder never overwrites a sample.
@@ -158,64 +157,17 @@ from rclpy.context import Context
 ctx = Context()
 rclpy.init(context=ctx, domain_id=int(sys.argv[1]))
 node = rclpy.create_node("ehs_run_domain_probe", context=ctx)
-time.sleep(float(sys.argv[2]))
-print(json.dumps(sorted(ns.rstrip("/") + "/" + n for n, ns in node.get_node_names_and_namespaces()
-                        if n != "ehs_run_domain_probe")))
+def others():
+    return sorted(ns.rstrip("/") + "/" + n for n, ns in node.get_node_names_and_namespaces()
+                  if n != "ehs_run_domain_probe")
+deadline = time.monotonic() + float(sys.argv[2])
+while time.monotonic() < deadline and not others():
+    time.sleep(0.05)
+print(json.dumps(others()))
 """
 
 
-class DomainLock:
-    """An exclusive lock on one ROS domain id among the ``ehs-ros run`` of this machine
-    (flock on ``<tmp>/ehs_ros-domain-locks/domain-<id>.lock``; the kernel releases it when
-    the process ends, even on SIGKILL)."""
-
-    def __init__(self, domain: int, fd: int, path: Path) -> None:
-        self.domain = domain
-        self._fd = fd
-        self.path = path
-
-    @staticmethod
-    def directory() -> Path:
-        return Path(tempfile.gettempdir()) / LOCK_DIR_NAME
-
-    @classmethod
-    def acquire(cls, domain: int) -> "DomainLock | None":
-        """The lock, or None if another process holds it."""
-        directory = cls.directory()
-        try:
-            directory.mkdir(mode=0o1777, exist_ok=True)
-            if directory.stat().st_uid == os.getuid():
-                directory.chmod(0o1777)   # every user's runs share the domains
-        except OSError as exc:
-            raise ConfigError(f"cannot create the domain lock directory {directory}: {exc.strerror}") from None
-        path = directory / f"domain-{domain}.lock"
-        try:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
-        except OSError as exc:
-            raise ConfigError(f"cannot open the domain lock {path}: {exc.strerror}") from None
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            os.close(fd)
-            return None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
-        return cls(domain, fd, path)
-
-    @classmethod
-    def holder(cls, domain: int) -> str:
-        try:
-            return (cls.directory() / f"domain-{domain}.lock").read_text().strip() or "?"
-        except OSError:
-            return "?"
-
-    def release(self) -> None:
-        if self._fd >= 0:
-            os.close(self._fd)   # closing drops the flock
-            self._fd = -1
-
-
-def _nodes_on(domain: int, listen_s: float = 1.0) -> list[str] | None:
+def _nodes_on(domain: int, listen_s: float = PROBE_LISTEN_S) -> list[str] | None:
     """The nodes seen on ``domain`` (a separate process probes it, so this process starts
     its nodes without DDS threads of its own); None if the probe failed."""
     try:
@@ -232,8 +184,8 @@ def _take_domain(requested: int | None, tries: int = 8) -> DomainLock:
     if requested is not None:
         lock = DomainLock.acquire(requested)
         if lock is None:
-            raise ConfigError(f"--domain-id {requested}: another ehs-ros run (pid {DomainLock.holder(requested)}) "
-                              "is using this domain; one loop per domain")
+            raise ConfigError(f"--domain-id {requested}: taken by process {DomainLock.holder(requested)} (another "
+                              "ehs-ros run, or a test); one loop per domain")
         nodes = _nodes_on(requested)
         if nodes:
             lock.release()

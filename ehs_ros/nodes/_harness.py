@@ -163,13 +163,23 @@ class Listener:
 
         self.prefix = f"ehs_{os.getpid()}_{random.SystemRandom().randrange(16 ** 6):06x}"
 
+        from ..domain_lock import DomainLock
+
+        self._domain_lock = None
         for _ in range(self.DOMAIN_TRIES if domain_id is None else 1):
             self.domain_id = random_domain_id() if domain_id is None else domain_id
+            if domain_id is None:
+                # the lock ehs-ros run takes too: no other run or Listener of this machine
+                # picks this domain while we hold it (nodes of other tools still show below)
+                self._domain_lock = DomainLock.acquire(self.domain_id)
+                if self._domain_lock is None:
+                    continue
             self._init_context(name)
             if domain_id is not None or not self._foreign_nodes():
                 break
             self.node.destroy_node()
             rclpy.try_shutdown(context=self.context)
+            self._domain_lock.release()
         else:
             raise RuntimeError(f"no free ROS domain found in {self.DOMAIN_TRIES} tries")
         self.rows: dict[str, list[tuple]] = {key: [] for key in topics}
@@ -309,6 +319,8 @@ class Listener:
         self._thread.join(timeout=5.0)
         self.node.destroy_node()
         rclpy.try_shutdown(context=self.context)
+        if self._domain_lock is not None:
+            self._domain_lock.release()
 
     def __enter__(self) -> "Listener":
         return self
