@@ -32,7 +32,7 @@ NS_PER_S = 1_000_000_000
 RUN_TOPIC_KEYS = ("diagnostics", "joint_state", "valve_voltage", "chamber_pressure_a", "chamber_pressure_b",
                   "controller_settings", "plant_settings")
 # A read is worth a progress bar from this many messages on.
-PROGRESS_MIN_MESSAGES = 200_000
+PROGRESS_MIN_MESSAGES = 50_000
 
 
 class RunReadError(RunError, ValueError):

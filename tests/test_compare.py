@@ -88,16 +88,18 @@ def test_known_error_gives_the_known_metrics(tmp_path):
     assert float(values["paper_mean_abs_error_m"]) == 6.3077e-4
 
 
-@pytest.mark.parametrize("version, storage, parts, namespace", [
-    (9, "mcap", 1, ""), (8, "mcap", 1, ""), (9, "sqlite3", 1, ""), (8, "sqlite3", 1, ""),
-    (9, "mcap", 3, ""), (8, "sqlite3", 2, "/rig1"), (9, "mcap", 2, "/rig1"),
+@pytest.mark.parametrize("version, storage, parts, namespace, compression", [
+    (9, "mcap", 1, "", None), (8, "mcap", 1, "", None), (9, "sqlite3", 1, "", None), (8, "sqlite3", 1, "", None),
+    (9, "mcap", 3, "", None), (8, "sqlite3", 2, "/rig1", None), (9, "mcap", 2, "/rig1", None),
+    (9, "mcap", 2, "", "file"), (8, "sqlite3", 1, "", "file"), (9, "mcap", 1, "", "message"),
 ])
-def test_third_party_bags_read_and_compare(tmp_path, version, storage, parts, namespace):
+def test_third_party_bags_read_and_compare(tmp_path, version, storage, parts, namespace, compression):
     series = _series()
     bag = _bag(tmp_path / f"v{version}_{storage}_{parts}", series=series, version=version, storage=storage,
-               split_parts=parts, namespace=namespace)
-    files = sorted(p.name for p in bag.iterdir() if p.suffix in (".mcap", ".db3"))
+               split_parts=parts, namespace=namespace, compression=compression)
+    files = sorted(p.name for p in bag.iterdir() if p.suffix in (".mcap", ".db3", ".zstd"))
     assert len(files) == parts
+    assert all(f.endswith(".zstd") for f in files) == (compression == "file")
     run = read_run(bag)                                   # namespace found by itself
     assert run.namespace == namespace
     np.testing.assert_array_equal(run.diagnostics["e_m"], series["e"])
@@ -286,3 +288,15 @@ def test_reproduce_and_sweep_write_the_shared_html_report(tmp_path):
                      "optimal_reaching", "--no-chain", "--out", str(out), "--no-progress"]) == 0
     html = (out / "report.html").read_text()
     assert "<td>1e-04</td>" in html and html.count("data:image/png;base64,") == 1
+
+
+def test_long_reads_show_a_progress_bar(tmp_path, monkeypatch, capsys):
+    from ehs_ros import runs
+
+    bag = _bag(tmp_path / "long")
+    monkeypatch.setattr(runs, "PROGRESS_MIN_MESSAGES", 1000)       # 2001 samples = ~10k messages
+    read_run(bag, progress=True)
+    err = capsys.readouterr().err
+    assert "reading long" in err and "msg" in err
+    read_run(bag, progress=False)
+    assert capsys.readouterr().err == ""

@@ -42,16 +42,17 @@ def series_from_simulation(result: Any) -> dict[str, np.ndarray]:
 def write_series_bag(path: str | Path, series: Mapping[str, np.ndarray], controller_settings: Mapping[str, Any],
                      plant_settings: Mapping[str, Any] | None = None, *, version: int = 9, storage: str = "mcap",
                      namespace: str = "", split_parts: int = 1, start_ns: int = 1_700_000_000_000_000_000,
-                     custom_data: Mapping[str, str] | None = None) -> Path:
+                     custom_data: Mapping[str, str] | None = None, compression: str | None = None) -> Path:
     """Write ``series`` (arrays over the samples: t [s], y, y_dot, f_net, P1, P2, e, e_dot,
     e_ddot, u, y_d; missing ones are zeros) as a rosbag2 bag at ``path`` with rosbags' Writer.
-    Header stamps are t in integer ns (sim time); log times start at ``start_ns``."""
+    Header stamps are t in integer ns (sim time); log times start at ``start_ns``.
+    ``compression``: None, "file" or "message" (rosbag2 zstd compression)."""
     path = Path(path)
     n = len(series["t"])
     data = {k: np.asarray(series.get(k, np.zeros(n)), dtype=float) for k in _SERIES}
     if split_parts <= 1:
         _write(path, data, 0, n, controller_settings, plant_settings, version, storage, namespace, start_ns,
-               custom_data)
+               custom_data, compression)
         return path
     bounds = np.linspace(0, n, split_parts + 1).round().astype(int)
     with tempfile.TemporaryDirectory(prefix="ehs_split_") as tmp:
@@ -59,7 +60,8 @@ def write_series_bag(path: str | Path, series: Mapping[str, np.ndarray], control
         for i, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
             part = Path(tmp) / f"part{i}"
             _write(part, data, int(a), int(b), controller_settings if i == 0 else None,
-                   plant_settings if i == 0 else None, version, storage, namespace, start_ns, custom_data)
+                   plant_settings if i == 0 else None, version, storage, namespace, start_ns, custom_data,
+                   compression)
             parts.append(part)
         _merge(parts, path)
     return path
@@ -67,8 +69,8 @@ def write_series_bag(path: str | Path, series: Mapping[str, np.ndarray], control
 
 def _write(path: Path, d: Mapping[str, np.ndarray], a: int, b: int, controller_settings: Mapping[str, Any] | None,
            plant_settings: Mapping[str, Any] | None, version: int, storage: str, namespace: str, start_ns: int,
-           custom_data: Mapping[str, str] | None) -> None:
-    from rosbags.rosbag2 import StoragePlugin, Writer
+           custom_data: Mapping[str, str] | None, compression: str | None = None) -> None:
+    from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS2_JAZZY)
@@ -80,7 +82,10 @@ def _write(path: Path, d: Mapping[str, np.ndarray], a: int, b: int, controller_s
     String = T["std_msgs/msg/String"]
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
-    with Writer(path, version=version, storage_plugin=plugin) as writer:
+    writer = Writer(path, version=version, storage_plugin=plugin)
+    if compression:
+        writer.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
+    with writer:
         conns = {key: writer.add_connection(ns + topics.topic_name(key), _ros2(topics.topic_type(key)), typestore=ts)
                  for key in ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage",
                              "diagnostics", "controller_settings", "plant_settings")}
@@ -126,7 +131,7 @@ def _merge(parts: list[Path], target: Path) -> None:
     for i, part in enumerate(parts):
         meta = yaml.safe_load((part / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
         (src,) = meta["relative_file_paths"]
-        name = f"{target.name}_{i}{Path(src).suffix}"
+        name = f"{target.name}_{i}{''.join(Path(src).suffixes)}"
         shutil.move(str(part / src), target / name)
         infos.append((name, meta))
     first = infos[0][1]
