@@ -239,7 +239,9 @@ def test_run_time_parameters_refuse_bad_values_and_switch_laws_safely():
                 lambda: json.loads(listener.settings["controller_settings"])["law"] == law, 10.0)
             assert listener.wait_until(lambda: listener.count("diagnostics") > before + 300, 60.0), controller.output()
         assert _get(listener, client, "law") == "optimal_reaching"
-        diag = listener.array("diagnostics")
+        # A law switch in lockstep may load that law's kernel long enough for the plant to
+        # re-send a sample: the controller then repeats its row; keep the first of each stamp.
+        diag = _first_per_stamp(listener.array("diagnostics"), COL["t_s"])
         u = diag[:, COL["u_V"]]
         assert np.all(np.isfinite(u))
         assert np.max(np.abs(u)) <= u_max
