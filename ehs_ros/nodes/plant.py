@@ -76,6 +76,12 @@ DEFAULT_STALE_PERIODS = 3
 PER_STEP_TOPICS = ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage", "diagnostics", "clock")
 FINAL_ACK_TIMEOUT_S = 2.0
 ARM_RETRY_S = 0.2              # realtime auto_arm: retry a refused arming this often
+#: Events that can come every period under a stall or a rogue: logged at most once per
+#: LOG_THROTTLE_S each (every one is still published on safety_events and counted).
+THROTTLED_EVENTS = frozenset({"no_fresh_command", "commands_back", "command_refused", "stale_command",
+                              "command_saturated", "command_not_finite", "sensor_fault", "sensors_valid",
+                              "watchdog"})
+LOG_THROTTLE_S = 1.0
 
 
 def read_backend_options(node: Any, backend_name: str) -> dict[str, Any]:
@@ -324,6 +330,8 @@ class PlantNode:
         self._arm_refusal = ""
         self._auto_armed = False
         self._arm_timer = None
+        self._log_last: dict[str, float] = {}
+        self._log_skipped: dict[str, int] = {}
         self._publish_string(self.pub_settings, json.dumps(self.settings(), sort_keys=True))
         self._ready_since: float | None = None
         self._start_timer = n.create_timer(START_POLL_S, self._try_start)
@@ -369,11 +377,29 @@ class PlantNode:
             record["node"] = NODE_NAME
             record["stamp_ns"] = self._t_ns
             self._publish_string(self.pub_events, json.dumps(record, sort_keys=True))
+            if not self._log_allowed(event.event):
+                continue
             text = f"safety: {event.event}: {event.action}" + (f" ({event.detail})" if event.detail else "")
-            if event.event in ("armed", "paired", "reset", "commands_back"):
+            skipped = self._log_skipped.pop(event.event, 0)
+            if skipped:
+                text += f" [{skipped} more {event.event} event(s) in the last {LOG_THROTTLE_S:g} s not logged]"
+            if event.event in ("armed", "paired", "reset", "commands_back", "sensors_valid"):
                 self.log.info(text)
             else:
                 self.log.warning(text)
+
+    def _log_allowed(self, what: str) -> bool:
+        """Repetitive events (THROTTLED_EVENTS) are logged at most once per LOG_THROTTLE_S
+        each (all are published and counted); the others always."""
+        if what not in THROTTLED_EVENTS:
+            return True
+        now = time.monotonic()
+        last = self._log_last.get(what)
+        if last is not None and now - last < LOG_THROTTLE_S:
+            self._log_skipped[what] = self._log_skipped.get(what, 0) + 1
+            return False
+        self._log_last[what] = now
+        return True
 
     def status(self) -> dict[str, Any]:
         d = {"node": fully_qualified_name(self.node), "identity": self.identity, "mode": self.mode,
@@ -771,8 +797,9 @@ class PlantNode:
                 # Like a valve-side watchdog: the held command acts until the stale timeout
                 # after its sample, neutral from then on (also across a host stall).
                 self.backend.neutral(min(self._backend_time(expired, now, wall), t_ns))
-                self.log.warning(f"no fresh valve command within stale_timeout_s = {self.stale_timeout_s:g} s: "
-                                 "valve neutral (u = 0 V)")
+                if self._log_allowed("watchdog"):
+                    self.log.warning(f"no fresh valve command within stale_timeout_s = {self.stale_timeout_s:g} s: "
+                                     "valve neutral (u = 0 V)")
             if not self._sample(t_ns, wall):
                 return
             self.samples += 1
