@@ -122,13 +122,14 @@ class RunningSummary:
             self.with_e_ddot = False
         else:
             e_ddot = np.asarray(e_ddot, dtype=float)
-        # ---- window statistics
-        mask = t >= self.window_start_s
-        ew = e[mask]
+        # ---- window statistics (no masked copies when the whole piece is inside)
+        if t.size and t[0] >= self.window_start_s:
+            tw, ew, uw = t, e, u
+        else:
+            mask = t >= self.window_start_s
+            tw, ew, uw = t[mask], e[mask], u[mask]
         n = int(ew.size)
         if n:
-            tw = t[mask]
-            uw = u[mask]
             aw = np.abs(ew)
             self._sum_abs_e += float(np.sum(aw))
             self._sum_e2 += float(np.sum(ew * ew))
@@ -150,11 +151,14 @@ class RunningSummary:
             self._u_last_w = float(uw[-1])
             self._n_w += n
         # ---- convergence and what follows it
-        mask = t >= self.activation_s
-        ta = t[mask]
-        if ta.size:
+        if t.size and t[0] >= self.activation_s:
+            ta, ea, edd = t, np.abs(e), e_ddot if self.with_e_ddot else None
+        else:
+            mask = t >= self.activation_s
+            ta = t[mask]
             ea = np.abs(e[mask])
             edd = e_ddot[mask] if self.with_e_ddot else None
+        if ta.size:
             if self._n_act == 0:
                 self._t_first_act = float(ta[0])
             self._n_act += int(ta.size)

@@ -67,11 +67,14 @@ def run_config(config: Mapping[str, Any], piece_samples: int = PIECE_SAMPLES) ->
         u = piece[:, K_U]
         y = piece[:, K_Y]
         max_u = max(max_u, float(np.max(np.abs(u))))
-        steady = piece[:, K_T] >= steady_from
-        if steady.any():
-            max_steady = max(max_steady, float(np.max(np.abs(piece[steady, K_E]))))
+        if piece[0, K_T] >= steady_from:
+            max_steady = max(max_steady, float(np.max(np.abs(piece[:, K_E]))))
+        else:
+            steady = piece[:, K_T] >= steady_from
+            if steady.any():
+                max_steady = max(max_steady, float(np.max(np.abs(piece[steady, K_E]))))
         end_stop += int(np.count_nonzero((y <= plant.stroke_min_m) | (y >= plant.stroke_max_m)))
-        if not np.all(np.isfinite(piece)):
+        if not (np.isfinite(u).all() and np.isfinite(y).all() and np.isfinite(piece[:, K_E]).all()):
             finite = False
             break
     out = summary.result()
