@@ -257,19 +257,24 @@ def test_bad_out_and_json_are_refused_before_anything_starts(tmp_path: Path) -> 
 def test_two_runs_racing_for_one_domain_one_is_refused(tmp_path: Path) -> None:
     from ehs_ros.commands.run import _take_domain
 
-    lock = _take_domain(None)            # a domain no other node uses right now
-    domain = str(lock.domain)
-    lock.release()
-    procs = [subprocess.Popen(_run_command(tmp_path, "--duration", "1.0", "--no-figure", "--domain-id", domain,
-                                           out=f"bag{i}"),
-                              env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
-             for i in range(2)]
-    results = [p.communicate(timeout=240) for p in procs]
+    for attempt in range(3):
+        lock = _take_domain(None)            # a domain no other node uses right now
+        domain = str(lock.domain)
+        lock.release()
+        outs = [f"bag{attempt}_{i}" for i in range(2)]
+        procs = [subprocess.Popen(_run_command(tmp_path, "--duration", "1.0", "--no-figure", "--domain-id", domain,
+                                               out=out),
+                                  env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+                 for out in outs]
+        results = [p.communicate(timeout=240) for p in procs]
+        if any("already running" in err for _out, err in results):
+            continue      # a node of another test run on this machine joined the domain: pick another
+        break
     codes = sorted(p.returncode for p in procs)
     refused = [r for p, r in zip(procs, results) if p.returncode == 2]
     assert codes == [0, 2], [(p.returncode, r) for p, r in zip(procs, results)]
-    assert "one loop per domain" in refused[0][1]
-    assert sum((tmp_path / f"bag{i}").exists() for i in range(2)) == 1
+    assert "one loop per domain" in refused[0][1] and "taken by process" in refused[0][1]
+    assert sum((tmp_path / out).exists() for out in outs) == 1
 
 
 def test_the_domain_lock_is_exclusive_and_released() -> None:
@@ -342,7 +347,7 @@ def test_a_domain_with_nodes_of_a_loop_started_otherwise_is_refused(tmp_path: Pa
     lock = _take_domain(None)               # a free domain; released: the node below takes no lock
     lock.release()
     with Listener(domain_id=lock.domain, name="foreign_loop_node") as listener:  # a loop not started by ehs-ros run
-        time.sleep(1.0)                     # up and announced, as a running loop would be
+        time.sleep(2.0)                     # up and announced, as a running loop would be
         done = subprocess.run(_run_command(tmp_path, "--duration", "1.0", "--domain-id", str(listener.domain_id)),
                               env=_env(), capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode == 2, done.stdout + done.stderr

@@ -49,7 +49,7 @@ RECORDER_DRAIN_S = 10.0      # the recorder's drain_timeout_s (it stops earlier 
 #: Lockstep samples the plant may publish beyond the recorder's watermark (plant parameter
 #: ``recorder_window``): below every per-step queue depth of topics.yaml (clock: 100).
 RECORDER_WINDOW = 50
-PROBE_LISTEN_S = 2.0   # how long the probe listens for other nodes (it stops at the first one)
+PROBE_LISTEN_S = 3.0   # how long the probe listens for other nodes (it stops at the first one)
 CONTROLLER_TOPICS = ("valve_voltage", "diagnostics", "controller_settings")
 #: The recorder's subscription queues (depth takes no part in QoS matching): deeper than the
 #: contract's (/clock: 100) so a busy moment of the recorder never overwrites a sample.
