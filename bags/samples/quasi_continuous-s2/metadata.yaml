@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 6470528952
+    nanoseconds: 7550026046
   starting_time:
-    nanoseconds_since_epoch: 1797272410260327504
-  message_count: 18022
+    nanoseconds_since_epoch: 1797274842856506570
+  message_count: 18026
   topics_with_message_count:
     - topic_metadata:
         name: /ehs/controller/valve_voltage
@@ -94,7 +94,7 @@ rosbag2_bagfile_information:
               nsec: 854775807
             avoid_ros_namespace_conventions: false
         type_description_hash: RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
-      message_count: 9
+      message_count: 10
     - topic_metadata:
         name: /ehs/plant/joint_state
         type: sensor_msgs/msg/JointState
@@ -226,7 +226,7 @@ rosbag2_bagfile_information:
               nsec: 854775807
             avoid_ros_namespace_conventions: false
         type_description_hash: RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18
-      message_count: 3
+      message_count: 6
     - topic_metadata:
         name: /ehs/plant/safety_events
         type: std_msgs/msg/String
@@ -256,10 +256,10 @@ rosbag2_bagfile_information:
   files:
     - path: quasi_continuous-s2_0.mcap
       starting_time:
-        nanoseconds_since_epoch: 1797272410260327504
+        nanoseconds_since_epoch: 1797274842856506570
       duration:
-        nanoseconds: 6470528952
-      message_count: 18022
+        nanoseconds: 7550026046
+      message_count: 18026
   custom_data:
     controller.activation_delay_s: "0.5"
     controller.compute_on_arrival: "null"
@@ -268,7 +268,7 @@ rosbag2_bagfile_information:
     controller.differentiator_lipschitz_m_per_s3: "330000.0"
     controller.effective_after_stamp_ns: "null"
     controller.gains: "{\"alpha\":100.0,\"beta1\":3.0,\"beta2\":20.0,\"jerk_scale\":1.0}"
-    controller.identity: /controller#9472fac7
+    controller.identity: /controller#03fdaa5a
     controller.late_wait_fraction: "null"
     controller.law: quasi_continuous
     controller.mode: lockstep
@@ -279,11 +279,11 @@ rosbag2_bagfile_information:
     controller.rate_hz: "1000.0"
     controller.reference: "{\"amplitude_m\":0.05,\"frequency_rad_per_s\":0.6283185307179586,\"offset_m\":0.02}"
     controller.revision: "0"
-    controller.settings_history: "[{\"activation_delay_s\":0.5,\"compute_on_arrival\":null,\"derivative_source\":\"ideal\",\"differentiator_lambdas\":[1.1,1.5,2.0],\"differentiator_lipschitz_m_per_s3\":330000.0,\"effective_after_stamp_ns\":null,\"gains\":{\"alpha\":100.0,\"beta1\":3.0,\"beta2\":20.0,\"jerk_scale\":1.0},\"identity\":\"/controller#9472fac7\",\"late_wait_fraction\":null,\"law\":\"quasi_continuous\",\"mode\":\"lockstep\",\"node\":\"controller\",\"output_limit_V\":100.0,\"parameters_file\":\"plant_table1.yaml\",\"phase_fraction\":null,\"rate_hz\":1000.0,\"reference\":{\"amplitude_m\":0.05,\"frequency_rad_per_s\":0.6283185307179586,\"offset_m\":0.02},\"revision\":0,\"tau_s\":0.001,\"timing\":null,\"u_max_V\":null}]"
+    controller.settings_history: "[{\"activation_delay_s\":0.5,\"compute_on_arrival\":null,\"derivative_source\":\"ideal\",\"differentiator_lambdas\":[1.1,1.5,2.0],\"differentiator_lipschitz_m_per_s3\":330000.0,\"effective_after_stamp_ns\":null,\"gains\":{\"alpha\":100.0,\"beta1\":3.0,\"beta2\":20.0,\"jerk_scale\":1.0},\"identity\":\"/controller#03fdaa5a\",\"late_wait_fraction\":null,\"law\":\"quasi_continuous\",\"mode\":\"lockstep\",\"node\":\"controller\",\"output_limit_V\":100.0,\"parameters_file\":\"plant_table1.yaml\",\"phase_fraction\":null,\"rate_hz\":1000.0,\"reference\":{\"amplitude_m\":0.05,\"frequency_rad_per_s\":0.6283185307179586,\"offset_m\":0.02},\"revision\":0,\"tau_s\":0.001,\"timing\":null,\"u_max_V\":null}]"
     controller.tau_s: "0.001"
     controller.timing: "null"
     controller.u_max_V: "null"
-    ehs_ros.completeness: "{\"complete\":true,\"mode\":\"lockstep\",\"planned_samples\":3001,\"plant_restarts\":0,\"problems\":[],\"status_sources\":[\"/controller#9472fac7\",\"/plant#1f1beb9d\"],\"tau_ns\":1000000,\"through_ns\":3000000000,\"topics\":{\"/clock\":{\"duplicates\":0,\"exact\":true,\"missing\":0,\"missing_ranges\":[],\"published\":3001,\"written\":3001},\"/ehs/controller/diagnostics\":{\"duplicates\":0,\"exact\":true,\"missing\":0,\"missing_ranges\":[],\"published\":3001,\"written\":3001},\"/ehs/controller/settings\":{\"published\":1,\"written\":1},\"/ehs/controller/status\":{\"published\":9,\"written\":9},\"/ehs/controller/valve_voltage\":{\"duplicates\":0,\"exact\":true,\"missing\":0,\"missing_ranges\":[],\"published\":3001,\"written\":3001},\"/ehs/plant/chamber_pressure_a\":{\"duplicates\":0,\"exact\":true,\"missing\":0,\"missing_ranges\":[],\"published\":3001,\"written\":3001},\"/ehs/plant/chamber_pressure_b\":{\"duplicates\":0,\"exact\":true,\"missing\":0,\"missing_ranges\":[],\"published\":3001,\"written\":3001},\"/ehs/plant/joint_state\":{\"duplicates\":0,\"exact\":true,\"missing\":0,\"missing_ranges\":[],\"published\":3001,\"written\":3001},\"/ehs/plant/safety_events\":{\"published\":2,\"written\":2},\"/ehs/plant/settings\":{\"published\":1,\"written\":1},\"/ehs/plant/status\":{\"published\":3,\"written\":3}},\"warnings\":[]}"
+    ehs_ros.completeness: "{\"complete\":true,\"mode\":\"lockstep\",\"planned_samples\":3001,\"plant_restarts\":0,\"problems\":[],\"status_sources\":[\"/controller#03fdaa5a\",\"/plant#aea9bf1a\"],\"tau_ns\":1000000,\"through_ns\":3000000000,\"topics\":{\"/clock\":{\"duplicates\":0,\"exact\":true,\"missing\":0,\"missing_ranges\":[],\"published\":3001,\"written\":3001},\"/ehs/controller/diagnostics\":{\"duplicates\":0,\"exact\":true,\"missing\":0,\"missing_ranges\":[],\"published\":3001,\"written\":3001},\"/ehs/controller/settings\":{\"published\":1,\"written\":1},\"/ehs/controller/status\":{\"published\":10,\"written\":10},\"/ehs/controller/valve_voltage\":{\"duplicates\":0,\"exact\":true,\"missing\":0,\"missing_ranges\":[],\"published\":3001,\"written\":3001},\"/ehs/plant/chamber_pressure_a\":{\"duplicates\":0,\"exact\":true,\"missing\":0,\"missing_ranges\":[],\"published\":3001,\"written\":3001},\"/ehs/plant/chamber_pressure_b\":{\"duplicates\":0,\"exact\":true,\"missing\":0,\"missing_ranges\":[],\"published\":3001,\"written\":3001},\"/ehs/plant/joint_state\":{\"duplicates\":0,\"exact\":true,\"missing\":0,\"missing_ranges\":[],\"published\":3001,\"written\":3001},\"/ehs/plant/safety_events\":{\"published\":2,\"written\":2},\"/ehs/plant/settings\":{\"published\":1,\"written\":1},\"/ehs/plant/status\":{\"published\":6,\"written\":6}},\"warnings\":[]}"
     ehs_ros.version: 0.1.0
     plant.backend: sim
     plant.backend_details: "{\"backend\":\"sim\",\"integrator\":\"rk4\",\"max_substep_s\":1e-05,\"substeps_per_period\":100}"
