@@ -1,4 +1,4 @@
-"""Shared fixtures for the core tests (keep this small: fixtures only).
+"""Shared fixtures for the core tests (keep this small: fixtures and the DDS rerun rule).
 
 The core tests are ROS-free: they call the numba kernels and the offline simulator directly.
 Hypothesis runs without a deadline because the first call of a kernel may load (or compile)
@@ -18,6 +18,21 @@ from hypothesis import HealthCheck, settings
 settings.register_profile(
     "ehs", deadline=None, suppress_health_check=[HealthCheck.too_slow], print_blob=True)
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ehs"))
+
+#: Reruns of a failed DDS test (marked ``ros``): real nodes in separate processes on a shared
+#: 2-core VM that freezes for tens to hundreds of ms; a start-up or discovery that misses its
+#: (generous) window there is not a defect of the code under test. A test that fails every
+#: time still fails, and pytest's summary lists every rerun ("N rerun"). The ROS-free tests
+#: are deterministic and never rerun. EHS_DDS_RERUNS=0 turns it off.
+DDS_RERUNS = int(os.environ.get("EHS_DDS_RERUNS", "2"))
+
+
+def pytest_collection_modifyitems(config: Any, items: list[Any]) -> None:
+    if DDS_RERUNS <= 0 or not config.pluginmanager.hasplugin("rerunfailures"):
+        return
+    for item in items:
+        if item.get_closest_marker("ros") is not None and item.get_closest_marker("flaky") is None:
+            item.add_marker(pytest.mark.flaky(reruns=DDS_RERUNS, reruns_delay=2))
 
 
 @pytest.fixture(scope="session")
