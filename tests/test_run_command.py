@@ -109,7 +109,9 @@ def test_ctrl_c_leaves_no_orphan_and_a_valid_bag(tmp_path: Path) -> None:
             children = _children_of(proc.pid)
             time.sleep(0.1)
         assert len(children) == 3, "plant, controller and recorder should be running"
-        time.sleep(4.0)                                            # let the loop run
+        while time.monotonic() < deadline + 120 and _bag_count(tmp_path / "bag", "/ehs/plant/joint_state") < 1000:
+            assert proc.poll() is None, proc.communicate()
+            time.sleep(0.1)                                        # let the loop run (it starts late under load)
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=60)
     finally:
