@@ -14,7 +14,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 # Outside-the-repository references: the sibling shared/ folder and this machine's absolute
 # work, home and root directories.
-FORBIDDEN = re.compile(r"\.\./shared/|(?<![\w.])/work/(?:main|shared|wt)\b|/root/")
+# Assembled from pieces so that this file does not itself carry the paths it looks for.
+_SIBLING = r"\.\./" + "shared/"
+_MACHINE = r"(?<![\w.])/" + "work/(?:main|shared|wt)\\b|/" + "root/"
+FORBIDDEN = re.compile(_SIBLING + "|" + _MACHINE)
 TEXT_SUFFIXES = {".py", ".md", ".yaml", ".yml", ".toml", ".cfg", ".txt", ".xml", ".sh", ""}
 
 
