@@ -25,7 +25,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import numpy as np  # noqa: E402
+
 from ehs_ros.nodes._harness import Listener  # noqa: E402
+from ehs_ros.nodes.controller import DIAGNOSTIC_FIELDS  # noqa: E402
 
 DONE = re.compile(r"done: t = (\S+) s after (\d+) steps .* in ([0-9.]+) s wall \((\d+) steps/s\)")
 
@@ -52,6 +55,11 @@ def run_once(executor: str, law: str, source: str, tau_s: float, duration_s: flo
         if listen:
             listener.wait_until(lambda: listener.count("diagnostics") >= steps + 1, 10.0)
             result["diagnostics_received"] = listener.count("diagnostics")
+            diag = listener.array("diagnostics")
+            if diag.size:           # the controller's own step time, measured in the node
+                compute = diag[:, DIAGNOSTIC_FIELDS.index("compute_s")] * 1e6
+                result["compute_us"] = {"p50": float(np.percentile(compute, 50)),
+                                        "p99": float(np.percentile(compute, 99)), "n": int(compute.size)}
         return result
     finally:
         if plant is not None:
@@ -84,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
             r = run_once(executor, args.law, args.source, args.tau, args.duration, args.listen, timeout)
             rates.append(r["steps_per_s"])
             extra = f", diagnostics received {r['diagnostics_received']}" if "diagnostics_received" in r else ""
+            if "compute_us" in r:
+                extra += (f", controller step in the node p50 {r['compute_us']['p50']:.2f} us, "
+                          f"p99 {r['compute_us']['p99']:.2f} us")
             print(f"  {executor:16s} run {i + 1}: {r['steps']} steps in {r['wall_s']:.3f} s = "
                   f"{r['steps_per_s']:.0f} steps/s{extra}", flush=True)
             time.sleep(0.5)

@@ -223,3 +223,11 @@ class Controller:
         """Valve voltage [V] for measurement ``meas`` ([y, y_dot, P1, P2, F_net]) at time t [s]."""
         return control_step(self._kernel, self._law_p, self.memory, float(t), meas, self._ref,
                             self._plant_p, self._ctrl, self.red_state, self._tau, self.diag)
+
+    def step_arguments(self) -> tuple[Any, ...]:
+        """The arguments :meth:`step` passes to :func:`control_step`, without ``t`` and ``meas``:
+        ``(law kernel, law_params, memory, ref, plant_p, ctrl, red_state, tau, diag)``, valid
+        until the next :meth:`switch` (which replaces ``memory``). For a caller that binds the
+        step once (ehs_ros.loop.controller_step)."""
+        return (self._kernel, self._law_p, self.memory, self._ref, self._plant_p, self._ctrl, self.red_state,
+                self._tau, self.diag)

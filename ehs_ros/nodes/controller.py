@@ -78,6 +78,7 @@ from ..control import DERIVATIVE_SOURCES, Controller, ControllerSettings, Refere
 from ..laws import get_law, law_names
 from ..loop.controller_protocol import (IGNORE, PART_JOINT, PART_P1, PART_P2, REPEAT, RESTART, PhaseTracker,
                                         SampleAssembler, StampTracker)
+from ..loop.controller_step import bound_step
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
 from ._cdr import read_fluid_pressure, read_joint_state
 from ._params import (DEFAULT_REALTIME_PRIORITY, EXECUTORS, MODES, TIMINGS, as_bool, as_choice, as_file, as_float,
@@ -173,6 +174,7 @@ class ControllerNode:
         warn_unknown_parameters(self.node)
         warm_up([self.settings.law] if self.mode == "lockstep" else law_names(), self.plant)
         self.controller = Controller(self.settings, self.plant)
+        self._step = bound_step(self.controller)        # the law resolved once (ehs_ros.loop.controller_step)
         self._make_ros_entities()
 
     # ------------------------------------------------------------------ parameters
@@ -485,6 +487,7 @@ class ControllerNode:
     def _restart(self) -> None:
         """Start over as a fresh process would: new Controller state, no answered stamp."""
         self.controller = Controller(self.settings, self.plant)
+        self._step = bound_step(self.controller)
         self.stamps.reset()
         self._last_tick_mono = 0
         self.assembler.clear()
@@ -519,7 +522,7 @@ class ControllerNode:
             t = float(s - self._t0_ns) * 1e-9
             c0 = time.perf_counter_ns()
             try:
-                u = self.controller.step(t, meas)
+                u = self._step(t, meas)
             except Exception as exc:  # noqa: BLE001 - the valve must get a safe command
                 u = 0.0
                 if not self._step_failed:

@@ -1,0 +1,79 @@
+"""The controller's step bound once: the law resolved into its compiled code, not at every call.
+
+:meth:`ehs_ros.control.Controller.step` calls the numba dispatcher of
+:func:`ehs_ros.control.control_step` with the law's kernel as a first-class argument. The
+dispatcher types all eleven arguments and looks the compiled version up again at every call:
+4-7 us of the step on this machine, against ~0.2 us for the compiled code itself.
+:func:`bound_step` does that once: it resolves (compiling if needed) the machine code of
+``control_step`` for the controller's argument types and returns ``step(t, meas) -> u``, a
+closure calling that code with the controller's arrays bound. It is the same
+``control_step`` (the offline simulator's), with the same arguments, so the result and the
+controller's state (law memory, differentiator, diagnostics) are bit-identical to
+``Controller.step``.
+
+The binding follows the controller: after :meth:`~ehs_ros.control.Controller.switch` (new
+settings, a new law memory) the next call binds again. ``meas`` must be a C-contiguous float64
+vector (the nodes' measurement buffer, checked once per buffer); anything else falls back to
+``Controller.step``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+
+from ..control import Controller, control_step
+
+Step = Callable[[float, np.ndarray], float]
+
+
+def compiled_entry(dispatcher: Any, args: tuple[Any, ...]) -> Callable[..., Any] | None:
+    """The compiled entry point of numba ``dispatcher`` for the types of ``args`` (compiled now
+    if it is not yet), or None if numba does not give one (the caller keeps the dispatcher)."""
+    try:
+        from numba import typeof
+
+        signature = tuple(typeof(a) for a in args)
+        overload = dispatcher.overloads.get(signature)
+        if overload is not None:
+            return overload.entry_point
+        return dispatcher.compile(signature)
+    except Exception:  # noqa: BLE001 - an internal of numba changed: the dispatcher still works
+        return None
+
+
+def bound_step(controller: Controller) -> Step:
+    """``step(t, meas) -> u`` equal to ``controller.step`` (see the module docstring)."""
+    fallback = controller.step
+    bound: list[Any] = [None, None]            # [memory the binding was made for, the bound step]
+
+    def bind() -> Step:
+        kernel, law_p, memory, ref, plant_p, ctrl, red_state, tau, diag = controller.step_arguments()
+        entry = compiled_entry(control_step, (kernel, law_p, memory, 0.0, np.zeros(5), ref, plant_p, ctrl,
+                                              red_state, tau, diag))
+        if entry is None:
+            fn: Step = controller.step
+        else:
+            def fn(t: float, meas: np.ndarray) -> float:
+                return entry(kernel, law_p, memory, t, meas, ref, plant_p, ctrl, red_state, tau, diag)
+        bound[0], bound[1] = memory, fn
+        return fn
+
+    bind()
+
+    checked: list[Any] = [None]                 # the last measurement buffer found usable
+
+    def step(t: float, meas: np.ndarray) -> float:
+        if controller.memory is not bound[0]:            # switched: new settings, new law memory
+            bind()
+        if meas is not checked[0]:
+            # The compiled code would reinterpret an int or strided array's memory: check the
+            # buffer once (the nodes pass the same one at every step).
+            if type(meas) is not np.ndarray or meas.dtype != np.float64 or meas.ndim != 1 \
+                    or not meas.flags.c_contiguous:
+                return fallback(t, meas)
+            checked[0] = meas
+        return bound[1](float(t), meas)
+
+    return step
