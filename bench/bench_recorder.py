@@ -4,7 +4,7 @@
                                    [--executor events] [--rate 0]
 
 Each run starts ``python -m ehs_ros.nodes.recorder`` in its own process (own ROS domain,
-localhost discovery, recording /ehs/plant/joint_state only), waits until both ends are matched
+localhost discovery, recording /plant/joint_state only), waits until both ends are matched
 (our publisher sees the subscription and the recorder lists the topic in metadata.yaml),
 publishes N samples back to back (position[0] = sequence number, frame_id = a per-run marker,
 stamp = sequence number x 1 ms, with a latched lockstep plant settings message so the

@@ -4,8 +4,10 @@ Reads any rosbag2 bag through the project's one bag reader, :mod:`ehs_ros.bag.re
 ``rosbags``): bag directories (``metadata.yaml`` versions 4-9, split into several files,
 zstd-compressed) in MCAP or sqlite3, a single ``.mcap`` / ``.db3`` file, or a directory of
 storage files without ``metadata.yaml``. The loop's topics
-(msgs_config/topics.yaml) may sit under a namespace (``read_run(bag, namespace="/rig1")``;
-found by itself when the bag holds one such prefix). The fixed-layout CDR messages of the loop
+(msgs_config/topics.yaml, relative names) sit under the namespace of the loop's nodes
+(``read_run(bag, namespace="/rig1")``; found by itself when the bag holds one loop; an error
+naming the namespaces found when it holds several). Bags of the former absolute names
+(``/ehs/plant/joint_state``) hold their loop in namespace ``/ehs``. The fixed-layout CDR messages of the loop
 are decoded column-wise with numpy (one pass per topic, ~100x faster than a per-message
 deserializer); any message whose layout differs falls back to rosbags' deserializer.
 
@@ -53,7 +55,7 @@ class RecordedRun:
     message_counts: dict[str, int] = field(default_factory=dict)
     chamber_pressure: dict[str, np.ndarray] = field(default_factory=dict)   # stamp_ns, stamp_s, P1_Pa, P2_Pa
     custom_data: dict[str, str] = field(default_factory=dict)               # metadata.yaml custom_data
-    namespace: str = ""                                                      # topic prefix read
+    namespace: str = "/"                                                     # the loop's namespace read
     topics: dict[str, str] = field(default_factory=dict)                    # every topic of the bag -> type
     #: The recorder's ``ehs_ros.completeness`` record (docs/loop_protocol.md); None: the bag
     #: has none (recorded before issue 6, or the recorder was killed), completeness unknown.
@@ -135,31 +137,20 @@ def _json_or_none(text: str | None) -> Any:
 
 # ============================================================================ reading a bag
 def _resolve_namespace(bag: Path, present: Iterable[str], namespace: str | None) -> str:
-    """The prefix under which the loop's topics are in the bag ('' for none)."""
-    present = set(present)
-    anchor = topics.topic_name("diagnostics")
-    if namespace is not None:
-        ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
-        if ns + anchor not in present:
-            raise RunReadError(f"{bag}: no topic {ns + anchor!r} (namespace {namespace!r}); the bag's topics: "
-                               f"{', '.join(sorted(present)) or 'none'}")
-        return ns
-    if anchor in present:
-        return ""
-    prefixes = sorted(t[: -len(anchor)] for t in present if t.endswith(anchor))
-    if len(prefixes) == 1:
-        return prefixes[0]
-    if prefixes:
-        raise RunReadError(f"{bag}: holds the loop's topics under several namespaces ({', '.join(prefixes)}); "
-                           "give one (namespace=... / --namespace)")
-    return ""          # no diagnostics anywhere: an empty run (RecordedRun.topics says what the bag holds)
+    """The namespace of the loop to read ('/' for the root; a bag of the former ``/ehs/...``
+    names holds its loop in '/ehs'): ``namespace``, or the only loop the bag holds."""
+    try:
+        return topics.select_namespace(present, namespace, str(bag))
+    except topics.NamespaceError as exc:
+        raise RunReadError(str(exc)) from None
 
 
 def read_run(bag_dir: str | Path, namespace: str | None = None, progress: bool | None = False,
              best_effort: bool = False) -> RecordedRun:
     """Read the run recorded in ``bag_dir`` (a bag directory or storage file).
 
-    ``namespace``: prefix of the loop's topic names (e.g. "/rig1"); None finds it.
+    ``namespace``: the namespace of the loop's nodes (e.g. "/rig1", "/" for the root); None:
+    the only loop of the bag (RunReadError naming the namespaces found if there are several).
     ``progress``: a tqdm bar on stderr for long reads (None: only on a terminal).
     ``best_effort``: read the readable part of a damaged bag (see :mod:`ehs_ros.bag.reader`).
     Raises :class:`RunReadError` naming the bag (or its bad file) for a missing, corrupt,
@@ -188,7 +179,7 @@ def read_run(bag_dir: str | Path, namespace: str | None = None, progress: bool |
 def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None) -> RecordedRun:
     present = bag.topics
     ns = _resolve_namespace(bag_dir, present, namespace)
-    by_topic = {ns + topics.topic_name(k): k for k in RUN_TOPIC_KEYS}
+    by_topic = {topics.topic_name(k, ns): k for k in RUN_TOPIC_KEYS}
     types: dict[str, str] = {}
     for name, key in by_topic.items():
         info = present.get(name)
@@ -231,7 +222,7 @@ def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None)
             try:
                 value = json.loads(text)
             except json.JSONDecodeError as exc:
-                raise RunReadError(f"{bag_dir}: {ns}{topics.topic_name(key)} is not JSON: {exc}") from exc
+                raise RunReadError(f"{bag_dir}: {topics.topic_name(key, ns)} is not JSON: {exc}") from exc
             settings[key] = value if isinstance(value, dict) else {"settings": value}
     custom = {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in bag.custom_data.items()}
     completeness = _json_or_none(custom.get("ehs_ros.completeness"))

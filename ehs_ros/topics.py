@@ -10,8 +10,17 @@ Typical use::
     from ehs_ros import topics
 
     spec = topics.topic("joint_state")          # TopicSpec(key, name, type, qos, doc)
+    spec.name                                   # "plant/joint_state" (relative, as in the yaml)
+    topics.topic_name("joint_state", "/rig1")   # "/rig1/plant/joint_state" (resolved)
     qos = topics.qos_profile(spec.qos)          # rclpy.qos.QoSProfile
     msg_cls = topics.message_class(spec.type)   # sensor_msgs.msg.JointState
+
+Names: the loop's topics are relative (``plant/joint_state``), so a node resolves them under
+its namespace and ``-r __ns:=/rig1`` on every node of a loop gives a complete, separate loop;
+only ``/clock`` (and ``/diagnostics``) are absolute. :func:`resolve_name` does what rcl does
+for these names, :func:`check_namespace` validates a namespace the way rcl does, and
+:func:`loop_namespaces` / :func:`select_namespace` find the loops a bag holds (a bag of the
+former absolute ``/ehs/...`` names is a loop in namespace ``/ehs``).
 
 rclpy is imported only by the functions that return rclpy objects, so tools that only need
 names and types (e.g. the bag writer) can use this module without ROS.
@@ -21,9 +30,10 @@ from __future__ import annotations
 
 import functools
 import importlib
+import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Mapping
+from typing import TYPE_CHECKING, Any, Iterable, Mapping
 
 import yaml
 
@@ -38,10 +48,66 @@ TOPICS_FILE_NAME = "topics.yaml"
 RELIABILITY_VALUES = ("reliable", "best_effort", "system_default")
 DURABILITY_VALUES = ("volatile", "transient_local", "system_default")
 HISTORY_VALUES = ("keep_last", "keep_all", "system_default")
+ROOT_NAMESPACE = "/"
+#: One token of a ROS name: letters, digits, underscores, not starting with a digit
+#: (rcl/rmw validation, without substitutions such as {node}).
+_TOKEN = r"[A-Za-z_][A-Za-z0-9_]*"
+_RELATIVE_NAME = re.compile(rf"{_TOKEN}(?:/{_TOKEN})*")
+NAMESPACE_MAX_LENGTH = 254   # rmw: RMW_NAMESPACE_MAX_LENGTH (255) without the terminator
+#: The topics whose presence marks a loop in a bag (keys of topics.yaml).
+LOOP_ANCHOR_KEYS = ("diagnostics", "joint_state", "valve_voltage")
 
 
 class TopicsConfigError(ConfigError):
     """topics.yaml is missing, malformed, or asked for something it does not define."""
+
+
+class NamespaceError(ConfigError):
+    """A namespace is not a legal ROS namespace, or names no loop of a bag."""
+
+
+def check_namespace(namespace: str, what: str = "namespace") -> str:
+    """``namespace`` as an absolute ROS namespace (``rig1`` and ``/rig1`` give ``/rig1``;
+    ``""`` and ``/`` the root ``/``). NamespaceError (one line naming the value and the rule)
+    for anything rcl would refuse: empty tokens (``//``, a trailing ``/``), a token starting
+    with a digit, characters other than letters, digits, ``_`` and ``/``, more than 254
+    characters."""
+    if not isinstance(namespace, str):
+        raise NamespaceError(f"{what}={namespace!r} is invalid; allowed: a ROS namespace such as /rig1")
+    if namespace in ("", ROOT_NAMESPACE):
+        return ROOT_NAMESPACE
+    body = namespace[1:] if namespace.startswith("/") else namespace
+    if not _RELATIVE_NAME.fullmatch(body) or len(body) + 1 > NAMESPACE_MAX_LENGTH:
+        raise NamespaceError(
+            f"{what}={namespace!r} is invalid; allowed: a ROS namespace such as /rig1 (tokens of "
+            "letters, digits and _ separated by single '/', no token starting with a digit, no "
+            f"trailing '/', at most {NAMESPACE_MAX_LENGTH} characters)")
+    return "/" + body
+
+
+def resolve_name(name: str, namespace: str = ROOT_NAMESPACE) -> str:
+    """The fully qualified name of topic ``name`` for a node in ``namespace`` (rcl's
+    expansion for plain names): absolute names stay, relative ones go under the namespace."""
+    if name.startswith("/"):
+        return name
+    ns = check_namespace(namespace)
+    return f"{ns.rstrip('/')}/{name}"
+
+
+def namespace_of(resolved: str, name: str) -> str | None:
+    """The namespace under which relative ``name`` resolved to ``resolved`` (None if it
+    did not): ``namespace_of("/rig1/plant/joint_state", "plant/joint_state") == "/rig1"``."""
+    if name.startswith("/"):
+        return ROOT_NAMESPACE if resolved == name else None
+    if resolved == "/" + name:
+        return ROOT_NAMESPACE
+    if resolved.endswith("/" + name) and resolved.startswith("/"):
+        ns = resolved[: -len(name) - 1]
+        try:
+            return check_namespace(ns)
+        except NamespaceError:
+            return None
+    return None
 
 
 @dataclass(frozen=True, slots=True)
@@ -105,9 +171,17 @@ class TopicsConfig:
             ) from None
 
     def by_name(self, name: str) -> TopicSpec | None:
-        """The topic with this ROS name (e.g. ``/ehs/plant/joint_state``), or None."""
+        """The topic with this name as topics.yaml writes it (e.g. ``plant/joint_state``), or None."""
         for spec in self.topics.values():
             if spec.name == name:
+                return spec
+        return None
+
+    def by_resolved_name(self, resolved: str, namespace: str = ROOT_NAMESPACE) -> TopicSpec | None:
+        """The topic that resolves to ``resolved`` in ``namespace`` (e.g.
+        ``/rig1/plant/joint_state`` in ``/rig1``), or None."""
+        for spec in self.topics.values():
+            if resolve_name(spec.name, namespace) == resolved:
                 return spec
         return None
 
@@ -120,8 +194,12 @@ class TopicsConfig:
             ) from None
 
     def names(self) -> list[str]:
-        """All topic names, in file order."""
+        """All topic names as topics.yaml writes them (relative, and /clock), in file order."""
         return [spec.name for spec in self.topics.values()]
+
+    def resolved_names(self, namespace: str = ROOT_NAMESPACE) -> list[str]:
+        """All topic names resolved in ``namespace``, in file order."""
+        return [resolve_name(spec.name, namespace) for spec in self.topics.values()]
 
 
 def _choice(raw: Mapping[str, Any], field: str, allowed: tuple[str, ...], where: str) -> str:
@@ -161,10 +239,11 @@ def parse_config(text: str, path: Path) -> TopicsConfig:
         if not isinstance(value, Mapping):
             raise TopicsConfigError(f"{path}: topic {key!r} must be a mapping; got {value!r}")
         name, type_, qos = value.get("name"), value.get("type"), value.get("qos")
-        if not isinstance(name, str) or not name.startswith("/"):
+        if not isinstance(name, str) or not _RELATIVE_NAME.fullmatch(name.removeprefix("/")):
             raise TopicsConfigError(
-                f"{path}: topic {key!r}: name={name!r} is invalid; allowed: an absolute name "
-                "starting with '/'"
+                f"{path}: topic {key!r}: name={name!r} is invalid; allowed: a ROS topic name, "
+                "relative (resolved under the node's namespace, e.g. 'plant/joint_state') or "
+                "absolute ('/clock')"
             )
         if not isinstance(type_, str) or type_.count("/") != 2:
             raise TopicsConfigError(
@@ -198,8 +277,53 @@ def topic(key: str, config: TopicsConfig | None = None) -> TopicSpec:
     return (config or load_config()).topic(key)
 
 
-def topic_name(key: str, config: TopicsConfig | None = None) -> str:
-    return topic(key, config).name
+def topic_name(key: str, namespace: str = ROOT_NAMESPACE, config: TopicsConfig | None = None) -> str:
+    """The fully qualified name of topic ``key`` for nodes in ``namespace`` (default the root
+    namespace: ``/plant/joint_state``; ``/clock`` in any namespace)."""
+    return resolve_name(topic(key, config).name, namespace)
+
+
+def loop_ros_arguments(namespace: str) -> list[str]:
+    """The ROS arguments that put a node into the loop of ``namespace``: ``__ns`` and the
+    loop's own ``clock`` (``/clock`` remapped into the namespace), so that two lockstep loops on
+    one domain do not share one simulated time. NamespaceError for an illegal namespace."""
+    ns = check_namespace(namespace)
+    return ["-r", f"__ns:={ns}", "-r", f"{topic('clock').name}:=clock"]
+
+
+def loop_namespaces(names: Iterable[str], config: TopicsConfig | None = None) -> list[str]:
+    """The namespaces under which ``names`` (e.g. a bag's topics) hold a loop: those where a
+    topic of LOOP_ANCHOR_KEYS appears, sorted. A bag of the former absolute names
+    (``/ehs/plant/joint_state``) holds a loop in ``/ehs``."""
+    config = config or load_config()
+    anchors = [config.topic(key).name for key in LOOP_ANCHOR_KEYS]
+    found = set()
+    for resolved in names:
+        for anchor in anchors:
+            ns = namespace_of(resolved, anchor)
+            if ns is not None:
+                found.add(ns)
+    return sorted(found)
+
+
+def select_namespace(names: Iterable[str], namespace: str | None, where: str,
+                     config: TopicsConfig | None = None) -> str:
+    """The namespace of the loop to read among ``names``: ``namespace`` (checked: the names
+    must hold a loop there), or with None the only loop they hold. NamespaceError naming
+    ``where`` and the namespaces found otherwise; with no loop at all, the root namespace."""
+    names = list(names)
+    found = loop_namespaces(names, config)
+    if namespace is not None:
+        ns = check_namespace(namespace)
+        if ns not in found:
+            raise NamespaceError(
+                f"{where}: no loop in namespace {ns!r}; loops found in: "
+                f"{', '.join(found) or 'none'} (topics: {', '.join(sorted(names)) or 'none'})")
+        return ns
+    if len(found) > 1:
+        raise NamespaceError(f"{where}: holds loops in several namespaces ({', '.join(found)}); "
+                             "give one (namespace=... / --namespace)")
+    return found[0] if found else ROOT_NAMESPACE
 
 
 def topic_type(key: str, config: TopicsConfig | None = None) -> str:

@@ -1,47 +1,101 @@
 """The ehs_ros loop on an apt/colcon ROS 2 install: plant, controller and recorder.
 
     ros2 launch ehs_ros ehs_loop.launch.py law:=optimal_reaching
+    ros2 launch ehs_ros ehs_loop.launch.py namespace:=/rig1 mode:=realtime duration_s:=20
     ros2 launch ehs_ros ehs_loop.launch.py params_file:=/path/to/params.yaml
 
-``law`` is passed to the controller as its ``law`` parameter. Each node first gets its own
-share/ehs_ros/msgs_config/<node>.params.yaml (plant, controller) if installed; ``params_file``
-is an extra ROS 2 parameters file (``<node>: {ros__parameters: {...}}``) given to all three
-nodes after those. The plant waits for the controller and the recorder before sample 0.
-The pip/venv path has no ``ros2 launch``: there run the nodes as ``lib/ehs_ros/<node>``.
+Arguments:
+
+- ``law``: the controller's ``law`` parameter.
+- ``namespace`` (default ``/``): the namespace of all three nodes, so of the whole loop (its
+  topics are relative); ``/clock`` is remapped into it (``clock``), so two lockstep loops on one
+  domain keep their own simulated time. Launch one loop per namespace to run rigs side by side.
+- ``mode`` (``lockstep`` or ``realtime``): the plant's and the controller's ``mode``.
+- ``use_sim_time`` (default false): the ``use_sim_time`` parameter of all three nodes.
+- ``duration_s`` (default 0 = forever): the plant's run length; a finite run ends the launch
+  when the plant exits (the remaining nodes get SIGINT: the recorder drains, then closes the
+  bag). The launch also ends whenever the plant exits (e.g. a fault).
+- ``params_file``: an extra ROS 2 parameters file given to all three nodes after their own.
+  Its node keys must match the nodes' fully qualified names: in a namespace, write
+  ``/**/controller:`` (or ``/rig1/controller:``) rather than ``controller:``.
+
+Each node first gets the values of its own share/ehs_ros/msgs_config/<node>.params.yaml (plant,
+controller) if installed, read here and passed by value so that they apply in any namespace.
+The plant waits for the controller and the recorder before sample 0.
+The pip/venv path has no ``ros2 launch``: there run the nodes as ``lib/ehs_ros/<node>``, or
+``ehs-ros run --namespace /rig1``.
 """
 
 import os
 
+import yaml
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, OpaqueFunction
+from launch.actions import DeclareLaunchArgument, OpaqueFunction, RegisterEventHandler, Shutdown
+from launch.event_handlers import OnProcessExit
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
 PACKAGE = "ehs_ros"
+MODES = ("lockstep", "realtime")
 
 
-def _node_params_file(node: str) -> str:
-    return os.path.join(get_package_share_directory(PACKAGE), "msgs_config", f"{node}.params.yaml")
+def _node_params(node: str) -> list:
+    """The node's own params file's values (a dict), or nothing if it is not installed."""
+    path = os.path.join(get_package_share_directory(PACKAGE), "msgs_config", f"{node}.params.yaml")
+    if not os.path.isfile(path):
+        return []
+    with open(path, encoding="utf-8") as stream:
+        data = yaml.safe_load(stream) or {}
+    values = (data.get(node) or {}).get("ros__parameters") or {}
+    return [values] if values else []
+
+
+def _flag(name: str, value: str) -> bool:
+    if value.lower() in ("true", "1", "yes"):
+        return True
+    if value.lower() in ("false", "0", "no"):
+        return False
+    raise ValueError(f"launch argument {name}={value!r} is invalid; allowed: true or false")
 
 
 def _nodes(context):
-    law = LaunchConfiguration("law").perform(context)
-    params_file = LaunchConfiguration("params_file").perform(context)
-    if params_file and not os.path.isfile(params_file):
-        raise FileNotFoundError(f"params_file {params_file!r} does not exist")
-    extra_files = [params_file] if params_file else []
+    arg = {name: LaunchConfiguration(name).perform(context)
+           for name in ("law", "params_file", "namespace", "mode", "use_sim_time", "duration_s")}
+    if arg["params_file"] and not os.path.isfile(arg["params_file"]):
+        raise FileNotFoundError(f"params_file {arg['params_file']!r} does not exist")
+    if arg["mode"] not in MODES:
+        raise ValueError(f"launch argument mode={arg['mode']!r} is invalid; allowed: {', '.join(MODES)}")
+    try:
+        duration = float(arg["duration_s"])
+    except ValueError:
+        duration = -1.0
+    if not duration >= 0:
+        raise ValueError(f"launch argument duration_s={arg['duration_s']!r} is invalid; allowed: seconds >= 0")
+    namespace = arg["namespace"].strip() or "/"
+    extra_files = [arg["params_file"]] if arg["params_file"] else []
+    common = {"use_sim_time": _flag("use_sim_time", arg["use_sim_time"])}
 
     def node(executable, extra=None):
-        own = _node_params_file(executable)
         return Node(
             package=PACKAGE,
             executable=executable,
+            namespace=namespace,
+            remappings=[("/clock", "clock")],   # the loop's own sim time (ehs_ros.topics.loop_ros_arguments)
             output="screen",
-            parameters=([own] if os.path.isfile(own) else []) + extra_files + ([extra] if extra else []),
+            parameters=_node_params(executable) + extra_files + [{**common, **(extra or {})}],
         )
 
-    return [node("recorder"), node("controller", {"law": law}), node("plant", {"wait_for_subscribers": 2})]
+    plant = node("plant", {"wait_for_subscribers": 2, "mode": arg["mode"], "duration_s": duration,
+                           "exit_when_done": duration > 0})
+    return [
+        node("recorder"),
+        node("controller", {"law": arg["law"], "mode": arg["mode"]}),
+        plant,
+        # a finite run (or a plant fault) ends the launch: the others get SIGINT, the recorder drains
+        RegisterEventHandler(OnProcessExit(target_action=plant,
+                                           on_exit=[Shutdown(reason="the plant exited")])),
+    ]
 
 
 def generate_launch_description():
@@ -56,6 +110,23 @@ def generate_launch_description():
                 "params_file",
                 default_value="",
                 description="extra ROS 2 parameters YAML for all three nodes (after their own files)",
+            ),
+            DeclareLaunchArgument(
+                "namespace",
+                default_value="/",
+                description="namespace of the loop's nodes and topics (e.g. /rig1); one loop per namespace",
+            ),
+            DeclareLaunchArgument(
+                "mode", default_value="lockstep", choices=list(MODES),
+                description="lockstep (deterministic, the plant waits for each command) or realtime",
+            ),
+            DeclareLaunchArgument(
+                "use_sim_time", default_value="false", choices=["true", "false"],
+                description="use_sim_time of all three nodes",
+            ),
+            DeclareLaunchArgument(
+                "duration_s", default_value="0.0",
+                description="run length [s]; 0 = forever; a finite run ends the launch when the plant exits",
             ),
             OpaqueFunction(function=_nodes),
         ]

@@ -1,5 +1,8 @@
 # Topic names, message types and QoS of the ehs_ros loop, with the reason for each choice.
 # The nodes read this file (ehs_ros/topics.py); change a name here and every node follows.
+# Names are relative (resolved under the node's namespace: with `-r __ns:=/rig1`,
+# `plant/joint_state` is /rig1/plant/joint_state), so each namespace holds one complete loop;
+# only /clock is absolute (the ROS sim-time convention; see README "Namespaces").
 # Units are SI throughout.
 qos_profiles:
   control:
@@ -32,7 +35,7 @@ qos_profiles:
     depth: 100
 topics:
   joint_state:
-    name: /ehs/plant/joint_state
+    name: plant/joint_state
     type: sensor_msgs/msg/JointState
     qos: control
     doc: >-
@@ -40,17 +43,17 @@ topics:
       the moving mass m*y_ddot [N] (effort[0]), joint name "cylinder". header.stamp is the
       sample time; the controller answers each stamp once.
   chamber_pressure_a:
-    name: /ehs/plant/chamber_pressure_a
+    name: plant/chamber_pressure_a
     type: sensor_msgs/msg/FluidPressure
     qos: control
     doc: Rodless-chamber pressure P1 [Pa], same stamp as the joint state of its sample.
   chamber_pressure_b:
-    name: /ehs/plant/chamber_pressure_b
+    name: plant/chamber_pressure_b
     type: sensor_msgs/msg/FluidPressure
     qos: control
     doc: Rod-chamber pressure P2 [Pa], same stamp as the joint state of its sample.
   valve_voltage:
-    name: /ehs/controller/valve_voltage
+    name: controller/valve_voltage
     type: sensor_msgs/msg/JointState
     qos: control
     doc: >-
@@ -58,19 +61,19 @@ topics:
       is the stamp of the measurement this command answers (no stamped scalar exists in the
       common interfaces; JointState is what forward command controllers use).
   diagnostics:
-    name: /ehs/controller/diagnostics
+    name: controller/diagnostics
     type: std_msgs/msg/Float64MultiArray
     qos: control
     doc: >-
       One row per control step; fields in layout.dim[0].label, comma-separated:
       t_s, e_m, e_dot_m_per_s, e_ddot_m_per_s2, u_V, y_d_m, compute_s, period_s, latency_s.
   controller_settings:
-    name: /ehs/controller/settings
+    name: controller/settings
     type: std_msgs/msg/String
     qos: latched
     doc: JSON of the active law, its gains, period tau_s, derivative source, reference.
   plant_settings:
-    name: /ehs/plant/settings
+    name: plant/settings
     type: std_msgs/msg/String
     qos: latched
     doc: JSON of the plant backend, mode, parameters file and parameters.
@@ -80,24 +83,24 @@ topics:
     qos: clock
     doc: Simulated time, published by the plant in lockstep mode only.
   recorder_progress:
-    name: /ehs/recorder/progress
+    name: recorder/progress
     type: std_msgs/msg/String
     qos: latched
     doc: >-
       JSON of the recorder's readiness and watermark (ready, missing, through_ns, written);
       the lockstep plant paces on it (docs/loop_protocol.md).
   plant_status:
-    name: /ehs/plant/status
+    name: plant/status
     type: std_msgs/msg/String
     qos: latched
     doc: JSON counters of the plant (published per topic, refused commands, supervisor state), ~1 Hz and at stop.
   controller_status:
-    name: /ehs/controller/status
+    name: controller/status
     type: std_msgs/msg/String
     qos: latched
     doc: JSON counters of the controller (published per topic, steps, repeated stamps), ~1 Hz and at stop.
   safety_events:
-    name: /ehs/plant/safety_events
+    name: plant/safety_events
     type: std_msgs/msg/String
     qos: events
     doc: One JSON object per safety event of the plant's supervisor (what, when, the value, the action taken).

@@ -101,7 +101,7 @@ def test_third_party_bags_read_and_compare(tmp_path, version, storage, parts, na
     assert len(files) == parts
     assert all(f.endswith(".zstd") for f in files) == (compression == "file")
     run = read_run(bag)                                   # namespace found by itself
-    assert run.namespace == namespace
+    assert run.namespace == (namespace or "/")
     np.testing.assert_array_equal(run.diagnostics["e_m"], series["e"])
     np.testing.assert_array_equal(run.diagnostics["u_V"], series["u"])
     np.testing.assert_array_equal(run.joint_state["y_m"], series["y"])
@@ -111,7 +111,7 @@ def test_third_party_bags_read_and_compare(tmp_path, version, storage, parts, na
     assert run.controller_settings["law"] == "levant"
     if namespace:
         assert read_run(bag, namespace=namespace).namespace == namespace
-        with pytest.raises(RunReadError, match="no topic '/rig2/ehs/controller/diagnostics'"):
+        with pytest.raises(RunReadError, match="no loop in namespace '/rig2'; loops found in: /rig1"):
             read_run(bag, namespace="/rig2")
     code, data, _ = _compare(tmp_path, bag)
     assert code == 0 and data["runs"][0]["metrics"]["samples"] == N

@@ -61,7 +61,7 @@ def test_sample_0_waits_until_the_recorder_is_ready():
     proto = LockstepProtocol(TAU, recorder_window=4)
     proto.start(0)
     assert proto.next_action(0) is None
-    proto.on_progress(1, RecorderProgress(False, None, "/recorder", ("/ehs/controller/valve_voltage",)))
+    proto.on_progress(1, RecorderProgress(False, None, "/recorder", ("/controller/valve_voltage",)))
     assert proto.next_action(2) is None
     proto.on_progress(3, ready(None))
     assert proto.next_action(4) == PUBLISH

@@ -263,7 +263,7 @@ def test_run_time_parameters_refuse_bad_values_and_switch_laws_safely():
         assert controller.stop() == 0
         assert listener.wait_until(lambda: listener.latest_json("controller_status")["final"] is True, 20.0)
         status = listener.latest_json("controller_status")
-    valve_topic = f"/{listener.prefix}/ehs/controller/valve_voltage"
+    valve_topic = listener.topic_name("valve_voltage")
     assert status["identity"] == history[0]["identity"] and status["settings_revision"] == len(history) - 1
     assert status["published"][valve_topic] == status["steps"] + status["repeated"] >= len(diag)
 

@@ -239,7 +239,7 @@ def test_the_plant_waits_for_the_recorder_and_stays_within_its_window():
             from std_msgs.msg import String
             import json
             progress.publish(String(data=json.dumps({
-                "node": "/fake_recorder", "ready": ready, "missing": [] if ready else ["/ehs/controller/valve_voltage"],
+                "node": "/fake_recorder", "ready": ready, "missing": [] if ready else ["/controller/valve_voltage"],
                 "through_ns": None if through_k is None else through_k * tau_ns, "written": {}})))
 
         threading.Thread(target=controller, daemon=True).start()

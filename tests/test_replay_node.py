@@ -434,3 +434,22 @@ def test_cli_front_end_plays_as_fast_as_possible(tmp_path, probe_factory):
     assert probe.received[STRING_TOPIC] == []
     published = [t for t, _ in probe.received[JS_TOPIC]]
     assert (published[-1] - published[0]) < 0.5 * 2.99e9      # far faster than the 3 s recorded
+
+
+def test_namespace_plays_one_loop_only_and_a_wrong_one_is_refused(tmp_path, probe_factory):
+    # JS_TOPIC (/ehs/plant/joint_state) is the loop of namespace /ehs; /chatter belongs to none
+    source = write_project_bag(tmp_path / "source", schedule(200, period_ns=MS))
+    probe = probe_factory()
+    with probe.replay(source, "namespace:=/rig9") as replay:
+        code = replay.wait(TIMEOUT_S)
+        output = replay.output()
+    assert code == 2 and "no loop in namespace '/rig9'; loops found in: /ehs" in output, output
+    assert "Traceback" not in output
+    replay = probe.replay(source, "namespace:=/ehs", "rate:=0.0", "start_paused:=true", "quiet:=true")
+    with replay:
+        probe.wait_matched([JS_TOPIC], replay)
+        probe.call("resume")
+        finish(replay)
+        probe.wait_until(lambda: len(probe.received[JS_TOPIC]) >= 200, what="200 joint states")
+    assert probe.seqs() == list(range(200))
+    assert probe.received[STRING_TOPIC] == []           # not a topic of the loop

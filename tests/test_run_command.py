@@ -87,8 +87,8 @@ def test_run_records_the_offline_loop(tmp_path: Path) -> None:
             counted[connection.topic] = counted.get(connection.topic, 0) + 1
         declared = {c.topic: c.msgcount for c in reader.connections}
     assert counted == declared
-    assert counted["/ehs/plant/joint_state"] == samples
-    assert counted["/ehs/controller/valve_voltage"] == samples
+    assert counted["/plant/joint_state"] == samples
+    assert counted["/controller/valve_voltage"] == samples
 
 
 def test_run_refuses_an_unknown_law(tmp_path: Path) -> None:
@@ -109,7 +109,7 @@ def test_ctrl_c_leaves_no_orphan_and_a_valid_bag(tmp_path: Path) -> None:
             children = _children_of(proc.pid)
             time.sleep(0.1)
         assert len(children) == 3, "plant, controller and recorder should be running"
-        while time.monotonic() < deadline + 120 and _bag_count(tmp_path / "bag", "/ehs/plant/joint_state") < 1000:
+        while time.monotonic() < deadline + 120 and _bag_count(tmp_path / "bag", "/plant/joint_state") < 1000:
             assert proc.poll() is None, proc.communicate()
             time.sleep(0.1)                                        # let the loop run (it starts late under load)
         proc.send_signal(signal.SIGINT)
@@ -129,7 +129,7 @@ def test_ctrl_c_leaves_no_orphan_and_a_valid_bag(tmp_path: Path) -> None:
         for connection, _t, _raw in reader.messages():
             counted[connection.topic] = counted.get(connection.topic, 0) + 1
     assert counted == declared
-    assert counted.get("/ehs/plant/joint_state", 0) > 500           # a few seconds at 1 kHz
+    assert counted.get("/plant/joint_state", 0) > 500           # a few seconds at 1 kHz
     assert "bag completeness:" in out
 
 
@@ -156,14 +156,14 @@ def _controller_published(bag_dir: Path, log: Path) -> int:
     ts = get_typestore(Stores.ROS2_JAZZY)
     final = None
     with Reader(bag_dir) as reader:
-        connections = [c for c in reader.connections if c.topic == "/ehs/controller/status"]
+        connections = [c for c in reader.connections if c.topic == "/controller/status"]
         for connection, _t, raw in reader.messages(connections=connections) if connections else ():
             status = json.loads(ts.deserialize_cdr(raw, connection.msgtype).data)
             if status.get("final"):
                 final = status
     if final is not None:
         published = final["published"]
-        return int(published.get("/ehs/controller/valve_voltage", published.get("valve_voltage")))
+        return int(published.get("/controller/valve_voltage", published.get("valve_voltage")))
     m = re.findall(r"stopping after (\d+) steps \((\d+) repeated stamps", log.read_text())
     assert m, log.read_text()
     return int(m[-1][0]) + int(m[-1][1])
@@ -173,7 +173,7 @@ def _valve_messages(bag_dir: Path) -> int:
     from rosbags.rosbag2 import Reader
 
     with Reader(bag_dir) as reader:
-        connections = [c for c in reader.connections if c.topic == "/ehs/controller/valve_voltage"]
+        connections = [c for c in reader.connections if c.topic == "/controller/valve_voltage"]
         return sum(1 for _ in reader.messages(connections=connections))
 
 
@@ -185,7 +185,7 @@ def test_ctrl_c_mid_lockstep_run_loses_nothing_the_controller_computed(tmp_path:
                             start_new_session=True)
     try:
         deadline = time.monotonic() + 180
-        while time.monotonic() < deadline and _bag_count(tmp_path / "bag", "/ehs/plant/joint_state") < 1500:
+        while time.monotonic() < deadline and _bag_count(tmp_path / "bag", "/plant/joint_state") < 1500:
             assert proc.poll() is None, proc.communicate()
             time.sleep(0.1)
         os.killpg(proc.pid, signal.SIGINT)
@@ -275,7 +275,7 @@ def test_two_runs_racing_for_one_domain_one_is_refused(tmp_path: Path) -> None:
     codes = sorted(p.returncode for p in procs)
     refused = [r for p, r in zip(procs, results) if p.returncode == 2]
     assert codes == [0, 2], [(p.returncode, r) for p, r in zip(procs, results)]
-    assert "one loop per domain" in refused[0][1] and "taken by process" in refused[0][1]
+    assert "one loop per namespace per domain" in refused[0][1] and "taken by process" in refused[0][1]
     assert sum((tmp_path / out).exists() for out in outs) == 1
 
 
@@ -350,11 +350,13 @@ def test_a_domain_with_nodes_of_a_loop_started_otherwise_is_refused(tmp_path: Pa
     lock.release()
     with Listener(domain_id=lock.domain, name="foreign_loop_node") as listener:  # a loop not started by ehs-ros run
         time.sleep(2.0)                     # up and announced, as a running loop would be
-        done = subprocess.run(_run_command(tmp_path, "--duration", "1.0", "--domain-id", str(listener.domain_id)),
+        # in the listener's namespace: refused (a loop in another namespace may share the domain)
+        done = subprocess.run(_run_command(tmp_path, "--duration", "1.0", "--domain-id", str(listener.domain_id),
+                                           "--namespace", f"/{listener.prefix}"),
                               env=_env(), capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert done.returncode == 2, done.stdout + done.stderr
     (line,) = done.stderr.strip().splitlines()
-    assert "already running" in line and "foreign_loop_node" in line and "one loop per domain" in line
+    assert "already running" in line and "foreign_loop_node" in line and "one loop per namespace per domain" in line
     assert not (tmp_path / "bag").exists()
 
 

@@ -4,7 +4,7 @@ Public API (see README.md beside this file)::
 
     from ehs_ros.bag import BagWriter, BagWriterOptions, SplitPolicy, TopicMetadata
     with BagWriter("bags/run1", BagWriterOptions(split=SplitPolicy(max_bytes=64 << 20))) as bag:
-        handle = bag.add_topic(TopicMetadata("/ehs/plant/joint_state", "sensor_msgs/msg/JointState"))
+        handle = bag.add_topic(TopicMetadata("/plant/joint_state", "sensor_msgs/msg/JointState"))
         bag.write(handle, cdr_bytes, log_time_ns=time.time_ns())
 
     from ehs_ros.bag import repair_bag, verify_bag

@@ -23,9 +23,17 @@ from ehs_ros.bag.reader import open_bag
 with open_bag("bags/run1") as bag:                  # BagReadError if it cannot be read
     for name, topic in bag.topics.items():          # TopicInfo: type, count, QoS, definition
         print(name, topic.type, topic.message_count)
-    for msg in bag.messages(topics=["/ehs/plant/joint_state"], start_ns=bag.start_time_ns):
+    for msg in bag.messages(topics=["/rig1/plant/joint_state"], start_ns=bag.start_time_ns):
         msg.topic, msg.data, msg.log_time_ns, msg.publish_time_ns   # RawMessage
+    bag.loop_namespaces()                            # ["/rig1", "/rig2"]: the loops it holds
+    bag.messages(topics=["plant/joint_state"], namespace="/rig1")  # relative: in that loop
 ```
+
+Namespaces: the ehs_ros loop's topics are relative names (msgs_config/topics.yaml), so a bag
+may hold the loops of several namespaces. Relative names given to :meth:`BagReader.messages`
+resolve under ``namespace``, or under the bag's only loop when none is given (a
+:class:`ehs_ros.topics.NamespaceError` naming the namespaces found when there are several).
+Bags of the former absolute ``/ehs/...`` names hold a loop in ``/ehs``.
 """
 
 from __future__ import annotations
@@ -462,14 +470,36 @@ class BagReader:
     def files(self) -> list[Path]:
         return [s.path for s in self._storages]
 
+    def loop_namespaces(self) -> list[str]:
+        """The namespaces of the ehs_ros loops this bag holds (sorted; see the module doc)."""
+        from .. import topics as contract
+
+        return contract.loop_namespaces(self.topics)
+
+    def loop_namespace(self, namespace: str | None = None) -> str:
+        """``namespace`` checked against the bag's loops, or the only loop's namespace
+        (NamespaceError naming the namespaces found otherwise)."""
+        from .. import topics as contract
+
+        return contract.select_namespace(self.topics, namespace, str(self.path))
+
     # -- messages ------------------------------------------------------------------------------
 
     def messages(self, topics: Iterable[str] | None = None, start_ns: int | None = None,
-                 end_ns: int | None = None, *, publish_time: bool = False) -> Iterator[RawMessage]:
+                 end_ns: int | None = None, *, publish_time: bool = False,
+                 namespace: str | None = None) -> Iterator[RawMessage]:
         """Raw messages in log-time order, ``start_ns <= log_time < end_ns`` (ns since the
         epoch; None: no bound), of ``topics`` (names; None: all; names not in the bag match
-        nothing). ``publish_time=True`` also reads MCAP publish times (with the ``mcap``
+        nothing; relative names resolve under ``namespace``, by default the bag's only loop's).
+        ``publish_time=True`` also reads MCAP publish times (with the ``mcap``
         library: ~5x slower than the default path, which leaves them None)."""
+        if topics is not None:
+            topics = list(topics)
+            if any(not name.startswith("/") for name in topics):
+                from .. import topics as contract
+
+                ns = self.loop_namespace(namespace)
+                topics = [contract.resolve_name(name, ns) for name in topics]
         wanted = None if topics is None else set(topics)
         start = 0 if start_ns is None else max(0, int(start_ns))
         stop = 2**63 - 1 if end_ns is None else int(end_ns)

@@ -4,9 +4,12 @@ processes on a private ROS domain — for one of the paper's scenarios; then the
 metrics, the bag's completeness, the bag and a figure.
 
 Before anything starts: every option and every output path (bag directory, JSON, figure,
-logs) is checked, and the ROS domain is taken: an exclusive lock file per domain id (two
-``ehs-ros run`` racing for a domain: one is refused) and a probe of the graph (a loop
-started otherwise). The nodes run in their own process group (a terminal's Ctrl-C reaches
+logs) is checked, and the loop's place is taken: one loop per namespace per domain
+(``--namespace``, default the root ``/``). A lock file per domain and namespace (two
+``ehs-ros run`` racing for one: one is refused) and a probe of the graph (a node already in
+that namespace: refused; with a random domain, any node) guard it. The nodes run in that
+namespace (``-r __ns:=<ns>``, and ``/clock`` remapped into it: each loop its own sim time), so
+loops in different namespaces share a domain without cross-talk. The nodes run in their own process group (a terminal's Ctrl-C reaches
 this process only) and are stopped in the order that loses nothing: the plant, then the
 controller, then the recorder, which drains (it has the final status of both) before it
 closes the bag. The exit code is non-zero when a lockstep bag is incomplete; a realtime one
@@ -30,7 +33,7 @@ from typing import Any
 
 from ..config import ConfigError
 from ..domain_lock import DomainLock
-from .. import preflight
+from .. import preflight, topics
 from ..errors import RunError
 from ..laws import get_law, law_names
 from ..nodes._harness import node_command, node_environment, random_domain_id
@@ -82,6 +85,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tolerance", type=float, default=1e-4, help="convergence tolerance on |e| [m]")
     p.add_argument("--domain-id", type=int, default=None,
                    help="ROS_DOMAIN_ID (default: a random one in 1..100 on which no other node is seen)")
+    p.add_argument("--namespace", default="/",
+                   help="ROS namespace of the loop's nodes and topics (e.g. /rig1; default /): loops in "
+                        "different namespaces can share a --domain-id")
     p.add_argument("--no-figure", action="store_true", help="skip the PNG")
     p.add_argument("--timeout", type=float, default=None,
                    help="give up after this many seconds of wall time (default: 10x the duration + 60 s)")
@@ -102,11 +108,13 @@ def _die_with_parent() -> None:
 class _Node:
     """One node process; its output goes to <bag parent>/<name>.log."""
 
-    def __init__(self, name: str, parameters: dict[str, Any], domain_id: int, log_dir: Path):
+    def __init__(self, name: str, parameters: dict[str, Any], domain_id: int, log_dir: Path,
+                 ros_args: list[str] | None = None):
         self.name = name
         self.log_path = log_dir / f"{name}.log"
         self._log = self.log_path.open("wb")
-        self.process = subprocess.Popen(node_command(name, parameters), env=node_environment(domain_id),
+        self.process = subprocess.Popen(node_command(name, parameters, ros_args or ()),
+                                        env=node_environment(domain_id),
                                         stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
                                         preexec_fn=_die_with_parent)
 
@@ -157,9 +165,10 @@ from rclpy.context import Context
 ctx = Context()
 rclpy.init(context=ctx, domain_id=int(sys.argv[1]))
 node = rclpy.create_node("ehs_run_domain_probe", context=ctx)
+wanted = sys.argv[3] or None
 def others():
     return sorted(ns.rstrip("/") + "/" + n for n, ns in node.get_node_names_and_namespaces()
-                  if n != "ehs_run_domain_probe")
+                  if n != "ehs_run_domain_probe" and (wanted is None or ns == wanted))
 deadline = time.monotonic() + float(sys.argv[2])
 while time.monotonic() < deadline and not others():
     time.sleep(0.05)
@@ -167,38 +176,45 @@ print(json.dumps(others()))
 """
 
 
-def _nodes_on(domain: int, listen_s: float = PROBE_LISTEN_S) -> list[str] | None:
-    """The nodes seen on ``domain`` (a separate process probes it, so this process starts
-    its nodes without DDS threads of its own); None if the probe failed."""
+def _nodes_on(domain: int, listen_s: float = PROBE_LISTEN_S, namespace: str | None = None) -> list[str] | None:
+    """The nodes seen on ``domain`` (only those in ``namespace`` if given; a separate process
+    probes it, so this process starts its nodes without DDS threads of its own); None if the
+    probe failed."""
     try:
-        probe = subprocess.run([sys.executable, "-c", _PROBE, str(domain), str(listen_s)],
+        probe = subprocess.run([sys.executable, "-c", _PROBE, str(domain), str(listen_s), namespace or ""],
                                env=node_environment(domain), capture_output=True, text=True, timeout=60)
         return json.loads(probe.stdout) if probe.returncode == 0 else None
     except (subprocess.TimeoutExpired, ValueError):
         return None
 
 
-def _take_domain(requested: int | None, tries: int = 8) -> DomainLock:
-    """Lock a domain on which no other node is seen: ``requested``, or a random free one.
-    The lock is taken before the probe, so two runs never both pass it."""
+def _take_domain(requested: int | None, namespace: str = "/", tries: int = 8) -> DomainLock:
+    """Lock ``namespace`` of a domain: of ``requested`` if no node runs in that namespace
+    there, else of a random domain on which no node is seen at all. The lock is taken before
+    the probe, so two runs never both pass it."""
     if requested is not None:
-        lock = DomainLock.acquire(requested)
+        lock = DomainLock.acquire(requested, namespace)
         if lock is None:
-            raise ConfigError(f"--domain-id {requested}: taken by process {DomainLock.holder(requested)} (another "
-                              "ehs-ros run, or a test); one loop per domain")
-        nodes = _nodes_on(requested)
+            holder = DomainLock.holder(requested, namespace)
+            if holder == "?":
+                holder = DomainLock.holder(requested)
+            raise ConfigError(f"--domain-id {requested} --namespace {namespace}: taken by process {holder} "
+                              "(another ehs-ros run in this namespace, or a test holding the whole domain); "
+                              "one loop per namespace per domain")
+        nodes = _nodes_on(requested, namespace=namespace)
         if nodes:
             lock.release()
             shown = ", ".join(nodes[:5]) + (", ..." if len(nodes) > 5 else "")
-            raise ConfigError(f"--domain-id {requested}: {len(nodes)} node(s) already running on this domain "
-                              f"({shown}); one loop per domain")
+            raise ConfigError(f"--domain-id {requested}: {len(nodes)} node(s) already running in namespace "
+                              f"{namespace} ({shown}); one loop per namespace per domain (another --namespace "
+                              "shares the domain)")
         if nodes is None:
             lock.release()
             raise ConfigError(f"--domain-id {requested}: cannot probe the domain for other nodes")
         return lock
     for _ in range(tries):
         domain = random_domain_id()
-        lock = DomainLock.acquire(domain)
+        lock = DomainLock.acquire(domain, namespace)
         if lock is None:
             continue
         if _nodes_on(domain) == []:
@@ -210,6 +226,7 @@ def _take_domain(requested: int | None, tries: int = 8) -> DomainLock:
 
 def _check(args: argparse.Namespace) -> None:
     get_law(args.law)
+    args.namespace = topics.check_namespace(args.namespace, "--namespace")
     if not (math.isfinite(args.rate) and args.rate > 0):
         raise ConfigError(f"--rate={args.rate!r} Hz: must be > 0")
     if args.tolerance <= 0 or not math.isfinite(args.tolerance):
@@ -299,7 +316,7 @@ def run(args: argparse.Namespace) -> int:
     figure = None if args.no_figure else bag_dir.parent / f"{bag_dir.name}.png"
     _check_outputs(bag_dir, args.json, figure, log_dir)
     timeout = args.timeout if args.timeout is not None else 10.0 * duration + 60.0
-    lock = _take_domain(args.domain_id)
+    lock = _take_domain(args.domain_id, args.namespace)
     try:
         return _run_on(lock.domain, args, scenario, duration, bag_dir, log_dir, figure, timeout)
     finally:
@@ -334,7 +351,8 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
         modbus_params, bench = _modbus_plant(args, log_dir)
         plant_params.update(modbus_params)
     print(f"ehs-ros run: law {args.law}, scenario {scenario.id}, {duration:g} s, {args.mode} at {args.rate:g} Hz, "
-          f"backend {args.backend}, ROS_DOMAIN_ID={domain}, bag {bag_dir}", flush=True)
+          f"backend {args.backend}, ROS_DOMAIN_ID={domain}, namespace {args.namespace}, bag {bag_dir}", flush=True)
+    ros_args = topics.loop_ros_arguments(args.namespace)
 
     nodes: dict[str, _Node] = {}
     interrupted = False
@@ -354,14 +372,14 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
         for name, params, ready in (("recorder", recorder_params, "recording"),
                                     ("controller", controller_params, "controller at"),
                                     ("plant", plant_params, None)):
-            node = _Node(name, params, domain, log_dir)
+            node = _Node(name, params, domain, log_dir, ros_args)
             nodes[name] = node
             if ready is not None and not node.wait_for_log(ready, STARTUP_TIMEOUT_S, lambda: interrupted):
                 if interrupted:
                     break
                 raise RunError(f"{name} did not start within {STARTUP_TIMEOUT_S:g} s:\n{node.tail()}")
             if name == "controller" and not _recorder_matched(nodes["recorder"], CONTROLLER_TOPICS,
-                                                              lambda: interrupted):
+                                                              args.namespace, lambda: interrupted):
                 if interrupted:
                     break
                 raise RunError(f"the recorder did not match the controller's topics within "
@@ -402,7 +420,7 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
 
     from ..runs import RunReadError, read_run, run_figure
 
-    recorded = read_run(bag_dir)
+    recorded = read_run(bag_dir, namespace=args.namespace)
     complete = recorded.complete
     summary = recorded.completeness_summary()
     try:
@@ -437,14 +455,12 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
     return status
 
 
-def _recorder_matched(recorder: _Node, keys: tuple[str, ...], cancelled: Any) -> bool:
+def _recorder_matched(recorder: _Node, keys: tuple[str, ...], namespace: str, cancelled: Any) -> bool:
     """Wait until the recorder has registered these topics (matched their publishers): a
     plant started before would run with a bag missing the controller's first samples."""
-    from .. import topics
-
     deadline = time.monotonic() + STARTUP_TIMEOUT_S
     for key in keys:
-        if not recorder.wait_for_log(f"registered {topics.topic_name(key)} ", deadline - time.monotonic(),
+        if not recorder.wait_for_log(f"registered {topics.topic_name(key, namespace)} ", deadline - time.monotonic(),
                                      cancelled):
             return False
     return True

@@ -55,14 +55,11 @@ def node_command(node: str, parameters: Mapping[str, Any] | None = None,
 
 
 def isolation_args(prefix: str) -> list[str]:
-    """ROS arguments that put a node in namespace /prefix and every topic of topics.yaml
-    under /prefix (the contract's absolute names, remapped)."""
+    """ROS arguments that put a node in namespace /prefix: the loop's topics are relative, so
+    that is the whole loop (and its clock, :func:`ehs_ros.topics.loop_ros_arguments`)."""
     from .. import topics
 
-    args = ["-r", f"__ns:=/{prefix}"]
-    for spec in topics.load_config().topics.values():
-        args += ["-r", f"{spec.name}:=/{prefix}{spec.name}"]
-    return args
+    return topics.loop_ros_arguments(f"/{prefix}")
 
 
 def node_environment(domain_id: int) -> dict[str, str]:
@@ -212,10 +209,12 @@ class Listener:
         return [f"{ns}/{n}" for n, ns in self.node.get_node_names_and_namespaces() if (n, ns) != own]
 
     def topic_name(self, key: str) -> str:
-        """The name of topic ``key`` inside this listener's prefix."""
+        """The name of topic ``key`` inside this listener's prefix (its namespace)."""
         from .. import topics
 
-        return f"/{self.prefix}{topics.topic(key).name}"
+        if key == "clock":                  # remapped into the namespace (isolation_args)
+            return f"/{self.prefix}/clock"
+        return topics.topic_name(key, f"/{self.prefix}")
 
     def node_process(self, node: str, parameters: Mapping[str, Any] | None = None) -> NodeProcess:
         """A (not yet started) node process on this domain, inside this listener's prefix."""

@@ -3,16 +3,20 @@
 Run::
 
     ehs-recorder --ros-args -p output_dir:=bags/run1 -p max_bag_size_bytes:=104857600
-    python -m ehs_ros.nodes.recorder --ros-args -p "topics:=['/ehs/plant/joint_state']"
+    python -m ehs_ros.nodes.recorder --ros-args -p "topics:=['plant/joint_state']"
+    ehs-recorder --ros-args -r __ns:=/rig1      # records the loop of namespace /rig1
 
 Parameters (all read once at start):
 
 ``output_dir`` (string, default ``bags/<YYYY_MM_DD-HH_MM_SS>``)
     Bag directory to create; it must not exist yet.
 ``topics`` (string array, default every topic of msgs_config/topics.yaml)
-    Topic names to record. Topics of topics.yaml are subscribed at once with their contract
-    QoS; any other name is subscribed when a publisher appears (type from the graph, QoS
-    adapted to the publishers like rosbag2 does).
+    Topic names to record, relative ones resolved under the recorder's namespace (as
+    ``ros2 bag record`` does): by default the loop of the recorder's namespace (and
+    ``/clock``). The bag holds each topic under its resolved and remapped name, the name the
+    graph shows (as rosbag2 records it). Topics of topics.yaml are subscribed at once with
+    their contract QoS; any other name is subscribed when a publisher appears (type from the
+    graph, QoS adapted to the publishers like rosbag2 does).
 ``max_bag_size_bytes`` (int, default 0 = no split), ``max_bag_duration_s`` (number, default
     0 = no split)
     Start ``<name>_<N+1>.mcap`` when the current file reaches this size / span of receive time.
@@ -46,7 +50,7 @@ into custom_data; an incomplete bag is logged loudly on stderr.
 Messages are taken raw (``raw=True``), never deserialized: log_time is the receive time
 (``time.time_ns()``, or the node clock with ``use_sim_time``), publish_time is the header
 stamp for types that start with ``std_msgs/Header`` (read from the CDR bytes), else the
-receive time. The latched ``/ehs/controller/settings`` and ``/ehs/plant/settings`` JSON
+receive time. The latched ``controller/settings`` and ``plant/settings`` JSON
 strings are also decoded and flattened into the bag's custom_data (``controller.law``,
 ``controller.gains``, ``plant.parameters_file``, ...), next to ``ehs_ros.version``.
 
@@ -213,11 +217,13 @@ def _number(name: str, value: Any, *, minimum: float, inclusive: bool) -> float:
 class _RecordedTopic:
     """One recorded topic: its subscription and, once registered in the bag, its handle."""
 
-    __slots__ = ("name", "type", "qos", "handle", "settings_prefix", "subscription", "key")
+    __slots__ = ("name", "type", "qos", "handle", "settings_prefix", "subscription", "key",
+                 "requested")
 
     def __init__(self, name: str, type_: str, qos: QoSProfile, settings_prefix: str | None,
-                 key: str | None = None):
-        self.name = name
+                 key: str | None = None, requested: str | None = None):
+        self.name = name          # resolved and remapped: the graph's name, the bag's name
+        self.requested = requested or name   # as the topics parameter gives it
         self.type = type_
         self.qos = qos
         self.handle: TopicHandle | None = None
@@ -252,31 +258,38 @@ class Recorder(Node):
         split = self.settings.split
         self._now_ns = self._receive_clock()
         self._topics: dict[str, _RecordedTopic] = {}
-        self._pending: list[str] = []
+        self._pending: list[tuple[str, str]] = []   # (resolved, requested) names
         self._settings_history: list[Any] = []
         self._last_message_mono = time.monotonic()
         keys: dict[str, str | None] = {}
+        specs: dict[str, tuple[str, contract.TopicSpec | None]] = {}
         for name in self.settings.topics:
-            spec = self._config.by_name(name)
-            keys[name] = None if spec is None else spec.key
+            resolved = self.resolve_topic_name(name)   # expanded and remapped, as the graph shows it
+            spec = self._spec_of(name)
+            specs[resolved] = (name, spec)
+            keys[resolved] = None if spec is None else spec.key
+        if len(keys) != len(self.settings.topics):
+            raise RecorderConfigError(
+                f"parameter topics={list(self.settings.topics)} names one topic twice (after "
+                "resolving and remapping)")
         self.tracker = CompletenessTracker(keys)
-        for name in self.settings.topics:
-            spec = self._config.by_name(name)
+        for resolved, (requested, spec) in specs.items():
             if spec is None:
-                self._pending.append(name)
+                self._pending.append((resolved, requested))
                 continue
             prefix = None
             if spec.key.endswith(SETTINGS_KEY_SUFFIX) and spec.type == SETTINGS_TYPE:
                 prefix = spec.key[: -len(SETTINGS_KEY_SUFFIX)]
-            self._subscribe(_RecordedTopic(name, spec.type, self._subscription_qos(spec), prefix,
-                                           spec.key))
+            self._subscribe(_RecordedTopic(resolved, spec.type, self._subscription_qos(spec), prefix,
+                                           spec.key, requested))
             try:  # cached: registering the topic at its first message costs no file reading
                 load_message_definition(spec.type)
                 type_description_hash(spec.type)
             except Exception:  # noqa: BLE001 - reported when the topic is registered
                 pass
         self._status_subscriptions = [self._subscribe_status(key) for key in STATUS_KEYS
-                                      if self._config.topic(key).name not in self._topics]
+                                      if self._resolved(key) not in self._topics]
+        self._clock_warned = False
         self._make_progress()
         steady = Clock(clock_type=ClockType.STEADY_TIME)
         self.create_timer(TICK_PERIOD_S, self._tick, clock=steady)
@@ -287,6 +300,18 @@ class Recorder(Node):
         self.get_logger().info(
             f"recording {len(self.settings.topics)} topics to {self.settings.output_dir} "
             f"(split: {split.max_bytes or 'off'} bytes, {split.max_duration_s or 'off'} s)")
+
+    def _resolved(self, key: str) -> str:
+        """The resolved (and remapped) name of topics.yaml's ``key`` for this node."""
+        return self.resolve_topic_name(self._config.topic(key).name)
+
+    def _spec_of(self, name: str) -> contract.TopicSpec | None:
+        """The topics.yaml topic a ``topics`` entry names: as topics.yaml writes it, or its
+        name resolved in the recorder's namespace; None for any other topic."""
+        spec = self._config.by_name(name)
+        if spec is None and name.startswith("/"):
+            spec = self._config.by_resolved_name(name, self.get_namespace())
+        return spec
 
     # -- parameters ----------------------------------------------------------------------------
 
@@ -312,9 +337,15 @@ class Recorder(Node):
         names = tuple(get("topics") or ())
         if not names:
             raise RecorderConfigError("parameter topics=[] is invalid; allowed: >= 1 topic name")
-        own = self._config.topic(PROGRESS_KEY).name
-        if own in names:
-            names = tuple(n for n in names if n != own)
+        own_name = self._config.topic(PROGRESS_KEY).name
+        own = self.resolve_topic_name(own_name)
+        def is_own(name: Any) -> bool:
+            try:
+                return isinstance(name, str) and self.resolve_topic_name(name) == own
+            except Exception:  # noqa: BLE001 - an invalid name is reported below
+                return False
+        if any(is_own(n) for n in names):
+            names = tuple(n for n in names if not is_own(n))
             if get("topics") != self._config.names():
                 self.get_logger().warning(f"not recording {own}: the recorder's own progress topic")
             if not names:
@@ -322,9 +353,15 @@ class Recorder(Node):
                     f"parameter topics=[{own!r}] is invalid; the recorder never records its own "
                     "progress topic")
         for name in names:
-            if not isinstance(name, str) or not name.startswith("/"):
+            try:
+                if not isinstance(name, str):
+                    raise TypeError(name)
+                self.resolve_topic_name(name)
+            except Exception:  # noqa: BLE001 - rclpy raises its own name validation errors
                 raise RecorderConfigError(
-                    f"parameter topics: {name!r} is invalid; allowed: absolute names ('/...')")
+                    f"parameter topics: {name!r} is invalid; allowed: ROS topic names, absolute "
+                    "('/rig1/plant/joint_state') or relative to the recorder's namespace "
+                    "('plant/joint_state')") from None
         if len(set(names)) != len(names):
             raise RecorderConfigError(f"parameter topics={list(names)} lists a topic twice")
         size = get("max_bag_size_bytes")
@@ -380,7 +417,7 @@ class Recorder(Node):
     def _subscribe(self, topic: _RecordedTopic) -> None:
         msg_class = contract.message_class(topic.type)
         topic.subscription = self.create_subscription(
-            msg_class, topic.name, self._make_callback(topic), topic.qos, raw=True)
+            msg_class, topic.requested, self._make_callback(topic), topic.qos, raw=True)
         self._topics[topic.name] = topic
 
     def _make_callback(self, topic: _RecordedTopic) -> Callable[[bytes], None]:
@@ -424,7 +461,7 @@ class Recorder(Node):
 
     def _register(self, topic: _RecordedTopic) -> TopicHandle:
         """Add the topic to the bag with the QoS its publishers offer (as rosbag2 records it)."""
-        offers = [info for info in self.get_publishers_info_by_topic(_graph_name(topic))
+        offers = [info for info in self.get_publishers_info_by_topic(topic.name)
                   if info.topic_type == topic.type]
         profiles = tuple(qos_record(info.qos_profile) for info in offers) or (
             qos_record(topic.qos),)
@@ -484,6 +521,7 @@ class Recorder(Node):
         from std_msgs.msg import String
 
         spec = self._config.topic(key)
+        name = self.resolve_topic_name(spec.name)
 
         def on_status(msg: Any) -> None:
             with self._lock:
@@ -491,7 +529,7 @@ class Recorder(Node):
                     self._last_message_mono = time.monotonic()
                     if not self.tracker.add_status_text(msg.data):
                         self.get_logger().warning(
-                            f"a status without published counts on {spec.name}",
+                            f"a status without published counts on {name}",
                             throttle_duration_sec=5.0)
 
         return self.create_subscription(String, spec.name, on_status,
@@ -554,7 +592,7 @@ class Recorder(Node):
                 if not topic.subscription.get_publisher_count():
                     missing.append(name)
                 elif topic.handle is None:
-                    if self.count_publishers(_graph_name(topic)):
+                    if self.count_publishers(topic.name):
                         self._register(topic)
                     else:
                         missing.append(name)
@@ -602,21 +640,37 @@ class Recorder(Node):
             for topic in self._topics.values():
                 # matched at the DDS level (not only seen in the graph) and the offer is known
                 if topic.handle is None and topic.subscription.get_publisher_count() and \
-                        self.count_publishers(_graph_name(topic)):
+                        self.count_publishers(topic.name):
                     self._register(topic)
-        for name in list(self._pending):
+            clock = self._topics.get(self._resolved("clock"))
+            if clock is not None and not self._clock_warned:
+                self._warn_shared_clock(clock)
+        for name, requested in list(self._pending):
             offers = self.get_publishers_info_by_topic(name)
             if not offers:
                 continue
-            self._pending.remove(name)
+            self._pending.remove((name, requested))
             type_ = offers[0].topic_type
             try:
                 self._subscribe(_RecordedTopic(name, type_, adapted_qos(
-                    [info.qos_profile for info in offers if info.topic_type == type_]), None))
+                    [info.qos_profile for info in offers if info.topic_type == type_]), None,
+                    requested=requested))
             except contract.TopicsConfigError as exc:  # type not installed here
                 self.get_logger().error(f"cannot record {name}: {exc}")
                 continue
             self.get_logger().info(f"discovered {name} ({type_}); recording it")
+
+    def _warn_shared_clock(self, clock: _RecordedTopic) -> None:
+        """Two plants publishing one /clock (two lockstep loops on a domain, each in its own
+        namespace, without ``-r /clock:=clock``): both clocks would end up in this bag."""
+        nodes = sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}"
+                        for i in self.get_publishers_info_by_topic(clock.name)})
+        if len(nodes) > 1:
+            self._clock_warned = True
+            self.get_logger().warning(
+                f"{clock.name} has {len(nodes)} publishers ({', '.join(nodes)}): this bag records "
+                "every one of them; give each loop its own clock with `-r /clock:=clock` on its "
+                "nodes (ehs-ros run --namespace and the launch file's namespace do)")
 
     # -- shutdown ------------------------------------------------------------------------------
 
@@ -646,14 +700,6 @@ class Recorder(Node):
                 if report is not None:
                     _log_completeness(report)
             return self._final
-
-
-def _graph_name(topic: _RecordedTopic) -> str:
-    """The name the subscription resolved to (after remapping); the bag keeps topic.name."""
-    try:
-        return topic.subscription.topic_name
-    except Exception:  # noqa: BLE001
-        return topic.name
 
 
 def _log_completeness(report: dict[str, Any]) -> None:

@@ -3,7 +3,8 @@
 Run::
 
     ros2 run ehs_ros replay --ros-args -p bag:=bags/run1 -p rate:=2.0 -p clock:=100.0
-    ehs-replay --ros-args -p bag:=bags/run1 -p "topics:=['/ehs/plant/joint_state']" -r /ehs/plant/joint_state:=/js
+    ehs-replay --ros-args -p bag:=bags/run1 -p "topics:=['/plant/joint_state']" -r /plant/joint_state:=/js
+    ehs-replay --ros-args -p bag:=bags/two_rigs -p namespace:=/rig1     # only rig 1's loop
     ehs-ros replay bags/run1 --rate 2 --clock 100         # the same from the CLI
 
 Any rosbag2 bag (:mod:`ehs_ros.bag.reader`: versions 4-9, mcap or sqlite3, split, zstd).
@@ -24,6 +25,11 @@ Parameters (``ros2 bag play`` option in brackets; read once at start unless note
 ``delay_s`` (0) [--delay]              wall seconds to wait before playing (subscribers match)
 ``topics`` ([] = all) [--topics], ``topics_regex`` [--regex], ``exclude_topics``
     [--exclude-topics], ``exclude_regex`` [--exclude-regex]
+``namespace`` ("" = every topic)        only the ehs_ros loop of this namespace: the topics of
+                                       msgs_config/topics.yaml resolved there (its ``clock``
+                                       remapped into it included), under their recorded
+                                       names; a namespace the bag holds no loop in is refused,
+                                       naming the ones it holds
 ``qos_profile_overrides_path`` [--qos-profile-overrides-path]  rosbag2's YAML format
 ``clock`` (0 = off) [--clock]          publish /clock at this rate [Hz] with the bag time
 ``start_paused`` (false) [--start-paused]
@@ -146,6 +152,10 @@ class ReplayNode:
                 raise ConfigError(f"parameter {key}={options[key]!r}: must be a string (a regex)")
         overrides_path = declare(n, "qos_profile_overrides_path", "", "rosbag2 QoS overrides YAML",
                                  read_only=True)
+        namespace = declare(n, "namespace", "", "play only the ehs_ros loop of this namespace "
+                            "(e.g. /rig1); empty: every topic", read_only=True)
+        if not isinstance(namespace, str):
+            raise ConfigError(f"parameter namespace={namespace!r}: must be a ROS namespace such as /rig1, or empty")
         best_effort = as_bool("best_effort", declare(n, "best_effort", False,
                                                      "play the readable part of a damaged bag", read_only=True))
         self.quiet = as_bool("quiet", declare(n, "quiet", False, "no progress lines", read_only=True))
@@ -169,6 +179,13 @@ class ReplayNode:
         for problem in bag.problems:
             self.log.warning(f"best effort: {problem}")
         chosen, missing = select_topics(bag_topics, self.options)
+        if namespace:
+            try:
+                ns = bag.loop_namespace(namespace)
+            except contract.NamespaceError as exc:
+                raise ConfigError(f"parameter namespace: {exc}") from None
+            loop = set(contract.load_config().resolved_names(ns)) | {contract.resolve_name("clock", ns)}
+            chosen = [name for name in chosen if name in loop]
         for name in missing:
             self.log.warning(f"topic {name} is not in the bag; nothing to play for it")
         for name in sorted(set(overrides) - set(bag_topics)):

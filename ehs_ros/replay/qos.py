@@ -6,10 +6,10 @@
   deepest recorded depth (10 when the bag has no offers).
 * :func:`load_qos_overrides` reads ``--qos-profile-overrides-path`` files in rosbag2's format::
 
-      /ehs/plant/joint_state:
+      /plant/joint_state:
         reliability: best_effort
         depth: 100
-      /ehs/controller/settings:
+      /controller/settings:
         durability: transient_local
         deadline: {sec: 0, nsec: 0}
 

@@ -126,9 +126,9 @@ def from_recorded(run: Any, scenarios: Mapping[str, Scenario], label: str | None
     needed = ("t_s", "e_m", "u_V")
     if d.get("t_s") is None or d["t_s"].size == 0:
         from .. import topics
-        anchor = topics.topic_name("diagnostics")
+        anchor = topics.topic("diagnostics").name
         present = getattr(run, "topics", {}) or {}
-        if not any(name.endswith(anchor) for name in present):
+        if not any(topics.namespace_of(name, anchor) is not None for name in present):
             raise NotComparable(f"not an ehs_ros run: no controller diagnostics topic {anchor!r} "
                                 f"(the bag's topics: {', '.join(sorted(present)) or 'none'})")
         raise NotComparable("no controller diagnostics recorded")
@@ -155,7 +155,7 @@ def from_recorded(run: Any, scenarios: Mapping[str, Scenario], label: str | None
     act = float(summary.get("activation_delay_s") or 0.0)
     scenario = match_scenario(summary.get("reference"), summary.get("activation_delay_s"), scenarios)
     summary["scenario"] = scenario.id if scenario else None
-    if run.namespace:
+    if run.namespace not in ("", "/"):
         summary["namespace"] = run.namespace
     summary["message_counts"] = dict(run.message_counts)
     if hasattr(run, "completeness_summary"):

@@ -31,7 +31,7 @@ def recorded_controller_settings(run: Any) -> ControllerSettings:
     missing = [k for k in ("law", "tau_s", "reference") if k not in c]
     if missing:
         raise ConfigError(f"{run.bag_dir}: the recorded controller settings lack {', '.join(missing)} "
-                          "(no /ehs/controller/settings message and no controller.* custom_data)")
+                          "(no controller/settings message and no controller.* custom_data)")
     ref = c["reference"]
     kwargs: dict[str, Any] = dict(
         law=c["law"], gains=dict(c.get("gains") or {}), tau_s=float(c["tau_s"]),

@@ -81,12 +81,12 @@ def _write(path: Path, d: Mapping[str, np.ndarray], a: int, b: int, controller_s
                              T["std_msgs/msg/MultiArrayDimension"])
     String = T["std_msgs/msg/String"]
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-    ns = "/" + namespace.strip("/") if namespace.strip("/") else ""
+    ns = topics.check_namespace(namespace)
     writer = Writer(path, version=version, storage_plugin=plugin)
     if compression:
         writer.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
     with writer:
-        conns = {key: writer.add_connection(ns + topics.topic_name(key), _ros2(topics.topic_type(key)), typestore=ts)
+        conns = {key: writer.add_connection(topics.topic_name(key, ns), _ros2(topics.topic_type(key)), typestore=ts)
                  for key in ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage",
                              "diagnostics", "controller_settings", "plant_settings")}
         if custom_data and hasattr(writer, "set_custom_data"):
