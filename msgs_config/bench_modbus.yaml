@@ -14,6 +14,8 @@
 #
 # Each field: SI = raw*scale + offset (reading); raw = round((SI - offset)/scale), clamped to
 # [raw_min, raw_max] (writing). A reading outside [raw_min, raw_max] is invalid (NaN, reported).
+# accuracy (optional, SI): the sensor's total error band +- (data sheet); the supervisor's
+# pressure limits allow a reading this much (plus one count) beyond them before they count it.
 # table: holding | input; type: int16 | uint16 | int32 | uint32 | float32;
 # byte_order (bytes in a register) and word_order (registers of a 32-bit value): big | little.
 
@@ -57,6 +59,7 @@ signals:
     raw_min: -346           # 3.8 mA: below is a broken wire (NAMUR NE 43)
     raw_max: 28512          # 20.5 mA: above is a failed transducer
     unit: Pa
+    accuracy: 1.25e5        # +-0.5 % of the 25 MPa span (a usual industrial transducer)
   pressure_b:               # rod chamber P2 [Pa], same transducer type
     table: input
     address: 5
@@ -66,6 +69,7 @@ signals:
     raw_min: -346
     raw_max: 28512
     unit: Pa
+    accuracy: 1.25e5
   status:                   # bench status word (bits below)
     table: input
     address: 6

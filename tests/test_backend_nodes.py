@@ -25,11 +25,10 @@ RATE_HZ = 250.0
 
 
 def _plant_params(port: int, **extra) -> dict:
-    # The bench's transducers read a little beyond [Pr, Ps] (noise at the rails): limits with margin.
+    # The pressure limits are the defaults [Pr, Ps] with the map's transducer tolerance.
     return {"backend": "modbus", "mode": "realtime", "rate_hz": RATE_HZ, "wait_for_subscribers": 2,
             "auto_arm": True, "backend.port": port, "backend.poll_rate_hz": RATE_HZ,
             "backend.stale_after_s": 0.2, "backend.connect_timeout_s": 20.0, "backend.timeout_s": 0.5,
-            "pressure_min_Pa": -1.0e6, "pressure_max_Pa": 15.0e6,
             # This shared VM delays DDS messages by tens of ms at times: a stale timeout of 3
             # periods (12 ms) would drop many commands; the bench's own watchdog is 0.1 s.
             "stale_timeout_s": 0.1, **extra}

@@ -5,11 +5,15 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
+from ehs_ros.backends.modbus import ModbusBackend
+from ehs_ros.backends.register_map import load_register_map
+from ehs_ros.backends.sim import SimBackend
 from ehs_ros.config import ConfigError
-from ehs_ros.loop.supervisor import (STATE_ARMED, STATE_DISARMED, STATE_ESTOP, Supervisor, SupervisorConfig,
-                                     config_for_plant, node_matches, parse_identity)
+from ehs_ros.loop.supervisor import (PRESSURE_DEBOUNCE_SAMPLES, STATE_ARMED, STATE_DISARMED, STATE_ESTOP, Supervisor,
+                                     SupervisorConfig, config_for_plant, node_matches, parse_identity)
 from ehs_ros.model import PlantParameters
 
 MS = 1_000_000
@@ -186,11 +190,91 @@ def test_soft_stroke_limit_disarms_and_refuses_arming_until_back_in_range(y, p1,
     assert sup.arm(5 * MS).ok
 
 
-def test_pressure_limits_disarm():
+def test_pressure_limits_disarm_after_the_debounce_samples():
     sup = armed(pressure_limits_Pa=(None, 12e6))
-    assert sup.check_measurement(0, 0.0, 0.0, 12.5e6, 1e6, 0.0) is None
+    assert sup.config.pressure_debounce_samples == PRESSURE_DEBOUNCE_SAMPLES == 3
+    for k in range(2):
+        assert sup.check_measurement(k * MS, 0.0, 0.0, 12.5e6, 1e6, 0.0) is None
+        assert sup.state == STATE_ARMED
+        assert not sup.arm(k * MS).ok                                 # beyond now: arming refused
+    assert sup.check_measurement(2 * MS, 0.0, 0.0, 12.5e6, 1e6, 0.0) is None
     assert sup.state == STATE_DISARMED and sup.events[-1].event == "pressure_limit"
-    assert "pressure P1 = 1.25e+07 Pa outside the limits" in sup.events[-1].detail
+    assert sup.events[-1].value == 12.5e6 and sup.events[-1].action == "valve neutral, disarmed"
+    assert "pressure P1 = 1.25e+07 Pa outside the limits [0, 1.2e+07] Pa" in sup.events[-1].detail
+    assert "for 3 consecutive sample(s)" in sup.events[-1].detail
+    assert sup.counters["limit_trips"] == 1
+    assert not sup.arm(3 * MS).ok
+    sup.check_measurement(4 * MS, *NOMINAL)
+    assert sup.arm(5 * MS).ok
+
+
+def _bench(**kwargs) -> Supervisor:
+    """Armed, on a bench: the Modbus map's transducer tolerance, no F_net, sensor faults."""
+    tolerance = ModbusBackend.pressure_tolerance_Pa({})
+    return armed(state_faults_stop_run=False, net_force_optional=True, pressure_tolerance_Pa=tolerance, **kwargs)
+
+
+def test_the_bench_tolerance_is_the_maps_transducer_accuracy_plus_one_count():
+    field = load_register_map().signals["pressure_a"]
+    assert field.accuracy == 1.25e5
+    assert ModbusBackend.pressure_tolerance_Pa({}) == pytest.approx(1.25e5 + 25e6 / 27648)
+    assert _bench().config.pressure_tolerance_Pa == pytest.approx(1.25e5 + 25e6 / 27648)
+    assert SimBackend.pressure_tolerance_Pa({}) == 0.0
+
+
+def test_transducer_noise_at_the_rails_never_trips():
+    """A piston resting against the supply and tank rails for 10 s at 500 Hz: readings around
+    Ps and Pr within the transducer's accuracy (Gaussian, sigma = accuracy/3, clipped), plus an
+    isolated glitch beyond it now and then (one or two samples): no trip, no event."""
+    sup = _bench()
+    tol = sup.config.pressure_tolerance_Pa
+    acc = load_register_map().signals["pressure_a"].accuracy
+    rng = np.random.default_rng(8)
+    n = 5000
+    p1 = PLANT.Ps_Pa + np.clip(rng.normal(0.0, acc / 3, n), -acc, acc)
+    p2 = PLANT.Pr_Pa + np.clip(rng.normal(0.0, acc / 3, n), -acc, acc)
+    for k in range(100, n, 450):                                       # glitches of 1 or 2 samples
+        p1[k:k + 1 + (k // 450) % 2] = PLANT.Ps_Pa + 3 * tol
+    assert np.max(p1) > PLANT.Ps_Pa + 0.9 * acc and np.min(p2) < PLANT.Pr_Pa - 0.9 * acc   # at the rails
+    for k in range(n):
+        assert sup.check_measurement(k * 2 * MS, 0.0, 0.0, p1[k], p2[k], math.nan) is None
+    assert sup.state == STATE_ARMED and sup.counters["limit_trips"] == 0
+    assert [e.event for e in sup.events] == ["armed"]
+
+
+@pytest.mark.parametrize("p1,p2", [(14.5e6, 5e6), (16e6, 5e6), (5e6, 30e6), (5e6, -0.6e6)])
+def test_a_real_overpressure_trips_within_the_debounce_samples(p1, p2):
+    """Beyond the limit by more than the tolerance: the third sample trips, whatever the size
+    (on a bench a load can drive a chamber above supply: a limit, not an impossible state)."""
+    sup = _bench()
+    sup.command(0, CTRL, 5.0)
+    for k in range(1, 10):
+        sup.check_measurement(k * MS, 0.0, 0.0, p1, p2, math.nan)
+        if sup.state != STATE_ARMED:
+            break
+    assert k == PRESSURE_DEBOUNCE_SAMPLES
+    assert sup.events[-1].event == "pressure_limit" and sup.sample_ok          # a limit, not a sensor fault
+    assert sup.command((k + 1) * MS, CTRL, 5.0) == 0.0
+
+
+def test_a_reading_back_inside_restarts_the_debounce_count():
+    sup = _bench()
+    high = PLANT.Ps_Pa + 2 * sup.config.pressure_tolerance_Pa
+    for k, p in enumerate([high, high, PLANT.Ps_Pa, high, high, PLANT.Ps_Pa] * 20):
+        sup.check_measurement(k * MS, 0.0, 0.0, p, 5e6, math.nan)
+    assert sup.state == STATE_ARMED
+    for k in range(3):
+        sup.check_measurement((200 + k) * MS, 0.0, 0.0, high, 5e6, math.nan)
+    assert sup.state == STATE_DISARMED and sup.events[-1].event == "pressure_limit"
+
+
+@pytest.mark.parametrize("kwargs,message", [
+    ({"pressure_tolerance_Pa": -1.0}, "pressure_tolerance_Pa=-1.0: must be a finite number >= 0"),
+    ({"pressure_debounce_samples": 0}, "pressure_debounce_samples=0: must be a whole number >= 1"),
+])
+def test_bad_pressure_rule_settings_are_refused_by_name(kwargs, message):
+    with pytest.raises(ConfigError, match=message):
+        SupervisorConfig(**kwargs)
 
 
 @pytest.mark.parametrize("index,value,name", [(0, math.nan, "y_m"), (1, math.inf, "y_dot_m_per_s"),

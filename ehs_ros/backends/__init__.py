@@ -373,6 +373,13 @@ class PlantBackend(ABC):
 
     # ------------------------------------------------------------------ reporting
     @classmethod
+    def pressure_tolerance_Pa(cls, options: Mapping[str, Any]) -> float:
+        """How far a chamber pressure reading of this backend (with these options) may lie
+        from the true pressure [Pa]: the sensors' declared accuracy and resolution. The safety
+        supervisor's pressure limits allow for it. 0 for a simulation (exact values)."""
+        return 0.0
+
+    @classmethod
     def validate_options(cls, options: Mapping[str, Any]) -> dict[str, Any]:
         """The checked options (defaults filled in); ConfigError naming the key otherwise."""
         return check_options(cls.name, cls.OPTIONS, options)

@@ -224,6 +224,13 @@ class ModbusBackend(PlantBackend):
         self._thread = None
 
     # ================================================================== reporting
+    @classmethod
+    def pressure_tolerance_Pa(cls, options: Mapping[str, Any]) -> float:
+        """The larger of the two pressure transducers' tolerance in the register map (the
+        map's ``accuracy`` plus one count)."""
+        reg_map, _ = resolve_settings(cls.validate_options(options))
+        return max(reg_map.signals[name].tolerance() for name in ("pressure_a", "pressure_b"))
+
     def describe(self) -> dict[str, Any]:
         return {"backend": self.name, "map_file": self.map.source, "provides_net_force": False,
                 "velocity": "measured" if "velocity" in self.map.signals else "estimated",

@@ -66,6 +66,9 @@ class Field:
     raw_min: float | None = None
     raw_max: float | None = None
     unit: str = ""
+    #: The sensor's total error band, +- SI (linearity, hysteresis, noise, temperature drift),
+    #: as its data sheet gives it; 0 = not declared.
+    accuracy: float = 0.0
 
     @property
     def count(self) -> int:
@@ -124,6 +127,11 @@ class Field:
         clamped = not lo <= raw <= hi
         raw = min(max(raw, lo), hi)
         return self.raw_to_registers(raw), clamped
+
+    def tolerance(self) -> float:
+        """How far a reading may lie from the true value [SI]: the declared accuracy plus one
+        count (the quantization of the integer types; none for float32)."""
+        return self.accuracy + (0.0 if self.type == "float32" else abs(self.scale))
 
     def si_limits(self) -> tuple[float, float]:
         """The SI values of the raw limits, ordered."""
@@ -207,7 +215,7 @@ def _choice(where: str, value: Any, allowed: Iterable[str]) -> str:
 
 
 FIELD_KEYS = ("table", "address", "type", "scale", "offset", "byte_order", "word_order", "raw_min", "raw_max",
-              "unit")
+              "unit", "accuracy")
 
 
 def parse_field(where: str, name: str, data: Any, defaults: Mapping[str, Any], tables: Iterable[str]) -> Field:
@@ -233,6 +241,7 @@ def parse_field(where: str, name: str, data: Any, defaults: Mapping[str, Any], t
         raw_min=None if merged.get("raw_min") is None else _number(f"{where}.raw_min", merged["raw_min"]),
         raw_max=None if merged.get("raw_max") is None else _number(f"{where}.raw_max", merged["raw_max"]),
         unit=str(merged.get("unit", "")),
+        accuracy=_number(f"{where}.accuracy", merged.get("accuracy", 0.0), positive=True),
     )
     if f.address + f.count > 65536:
         raise ConfigError(f"{where}.address={f.address}: a {f.type} needs {f.count} registers below 65536")

@@ -264,13 +264,8 @@ def _check_backend(args: argparse.Namespace) -> None:
 
 def _modbus_plant(args: argparse.Namespace, log_dir: Path) -> tuple[dict[str, Any], Any]:
     """The plant parameters for --backend modbus, and the virtual bench process (or None)."""
-    from ..model import PlantParameters
-
-    plant = PlantParameters.from_yaml("plant_table1.yaml")
-    span = plant.Ps_Pa - plant.Pr_Pa
-    # Transducers read a little beyond [Pr, Ps] (noise at the rails): alarm limits 2 % outside.
-    params: dict[str, Any] = {"backend": "modbus", "pressure_min_Pa": plant.Pr_Pa - 0.02 * span,
-                              "pressure_max_Pa": plant.Ps_Pa + 0.02 * span}
+    # The pressure limits [Pr, Ps] allow for the transducers' accuracy (the register map's).
+    params: dict[str, Any] = {"backend": "modbus"}
     if args.bench is not None:
         host, _, port = args.bench.rpartition(":")
         params.update({"backend.host": host, "backend.port": int(port), "auto_arm": bool(args.arm)})

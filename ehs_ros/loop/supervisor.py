@@ -31,8 +31,17 @@ Rules (issue 6 item 4, issue 8 item 5; docs/loop_protocol.md "One controller per
 - **Non-finite values.** NaN/Inf in a command: neutral for that command, reported. NaN/Inf
   in a sensor value, or a state outside the physical bounds (stroke, [Pr, Ps]): a plant
   state fault, the run must stop (:meth:`check_measurement` returns the message).
-- **Soft limits.** Position outside the soft stroke limits, or a pressure outside the
-  pressure limits: valve neutral and disarmed (re-arming needs the values back in range).
+- **Soft limits.** Position outside the soft stroke limits: valve neutral and disarmed at
+  once (re-arming needs the value back in range).
+- **Pressure limits** (default [Pr, Ps]: no chamber pressure can lie outside return and supply
+  pressure in steady operation). A transducer at a rail reads around it by its accuracy, so a
+  reading counts as beyond a limit only outside [min - tolerance, max + tolerance], the
+  tolerance being the backend's declared sensor accuracy (``PlantBackend.pressure_tolerance_Pa``:
+  0 for the simulation; for a Modbus bench the map's transducer ``accuracy`` plus one count).
+  A trip needs ``pressure_debounce_samples`` consecutive readings beyond (default
+  :data:`PRESSURE_DEBOUNCE_SAMPLES` = 3: an isolated glitch or two does not trip, a real
+  overpressure trips within 3 samples): then valve neutral and disarmed; arming is refused
+  while the latest reading is beyond.
 - **E-stop.** :meth:`estop` latches neutral; :meth:`arm` is refused until :meth:`reset`.
 
 Every event is a structured record (:class:`SafetyEvent`: what, time, value, action, detail)
@@ -52,6 +61,11 @@ from ..config import ConfigError
 #: Refusals of one identity are reported as an event at most this often (all are counted).
 REFUSAL_REPORT_INTERVAL_NS = 1_000_000_000
 
+#: Consecutive pressure readings beyond a limit (and its tolerance) that trip it: at 500 Hz
+#: 6 ms, less than a relief valve takes to open; one or two glitches (EMI, a bad ADC
+#: conversion) do not trip.
+PRESSURE_DEBOUNCE_SAMPLES = 3
+
 STATE_DISARMED = "disarmed"
 STATE_ARMED = "armed"
 STATE_ESTOP = "estop"
@@ -68,6 +82,9 @@ class SupervisorConfig:
     stroke_min_m / stroke_max_m: physical end stops (a state beyond them is a fault) [m].
     soft_stroke_min_m / soft_stroke_max_m: soft limits, inside the stroke (neutral, disarm) [m].
     pressure_min_Pa / pressure_max_Pa: pressure limits (neutral, disarm) [Pa].
+    pressure_tolerance_Pa: the pressure sensors' accuracy: a reading trips a limit only
+        beyond it by more than this [Pa] (>= 0).
+    pressure_debounce_samples: consecutive readings beyond a pressure limit that trip it (>= 1).
     physical_pressure_min_Pa / physical_pressure_max_Pa: a pressure beyond is a fault [Pa].
     controller: the only controller node accepted ('' = the first identity heard when armed).
     repair_silence_ns: a new session of the paired node is accepted after this silence [ns].
@@ -87,6 +104,8 @@ class SupervisorConfig:
     soft_stroke_max_m: float = math.inf
     pressure_min_Pa: float = -math.inf
     pressure_max_Pa: float = math.inf
+    pressure_tolerance_Pa: float = 0.0
+    pressure_debounce_samples: int = PRESSURE_DEBOUNCE_SAMPLES
     physical_pressure_min_Pa: float = -math.inf
     physical_pressure_max_Pa: float = math.inf
     controller: str = ""
@@ -107,6 +126,13 @@ class SupervisorConfig:
         if self.soft_stroke_min_m < self.stroke_min_m or self.soft_stroke_max_m > self.stroke_max_m:
             raise ConfigError(f"soft stroke limits [{self.soft_stroke_min_m!r}, {self.soft_stroke_max_m!r}] m: "
                               f"must lie inside the stroke [{self.stroke_min_m!r}, {self.stroke_max_m!r}] m")
+        if not (math.isfinite(self.pressure_tolerance_Pa) and self.pressure_tolerance_Pa >= 0):
+            raise ConfigError(f"pressure_tolerance_Pa={self.pressure_tolerance_Pa!r}: must be a finite number "
+                              ">= 0 [Pa]")
+        if isinstance(self.pressure_debounce_samples, bool) or not isinstance(self.pressure_debounce_samples, int) \
+                or self.pressure_debounce_samples < 1:
+            raise ConfigError(f"pressure_debounce_samples={self.pressure_debounce_samples!r}: must be a whole "
+                              "number >= 1")
         if not self.pressure_min_Pa < self.pressure_max_Pa:
             raise ConfigError(f"pressure limits [{self.pressure_min_Pa!r}, {self.pressure_max_Pa!r}] Pa: "
                               "the minimum must be below the maximum")
@@ -184,11 +210,14 @@ class Supervisor:
         self._limit_reason = ""
         self.sample_ok = True                    # the last sample may be published (bench: sensors valid)
         self._sensor_reason = ""
+        self._pressure_beyond = 0                # consecutive readings beyond a pressure limit
         c = config
+        tol = c.pressure_tolerance_Pa
+        self._pressure_band = (c.pressure_min_Pa - tol, c.pressure_max_Pa + tol)
         # Inside all of these a sample passes every check (the per-sample fast path).
         self._fast = (max(c.soft_stroke_min_m, c.stroke_min_m), min(c.soft_stroke_max_m, c.stroke_max_m),
-                      max(c.pressure_min_Pa, c.physical_pressure_min_Pa),
-                      min(c.pressure_max_Pa, c.physical_pressure_max_Pa))
+                      max(self._pressure_band[0], c.physical_pressure_min_Pa),
+                      min(self._pressure_band[1], c.physical_pressure_max_Pa))
 
     # ------------------------------------------------------------------ state
     @property
@@ -437,6 +466,7 @@ class Supervisor:
         if (y_lo <= y_m <= y_hi and p_lo <= p1_Pa <= p_hi and p_lo <= p2_Pa <= p_hi and isfinite(v_m_per_s)
                 and (isfinite(f_net_N) or (self.config.net_force_optional and f_net_N != f_net_N))):
             self._limits_ok = True
+            self._pressure_beyond = 0
             if not self.sample_ok:
                 self._sensors_back(now_ns)
             return None
@@ -458,17 +488,25 @@ class Supervisor:
         if not c.soft_stroke_min_m <= y_m <= c.soft_stroke_max_m:
             reason, event, value = (f"position y = {y_m:.6g} m outside the soft stroke limits "
                                     f"[{c.soft_stroke_min_m:g}, {c.soft_stroke_max_m:g}] m"), "stroke_limit", y_m
+        trip = bool(reason)
+        low, high = self._pressure_band
+        beyond = [(name, p) for name, p in (("P1", p1_Pa), ("P2", p2_Pa)) if not low <= p <= high]
+        if beyond:
+            self._pressure_beyond += 1
+            if not reason:
+                name, p = beyond[0]
+                reason, event, value = (f"pressure {name} = {p:.6g} Pa outside the limits [{c.pressure_min_Pa:g}, "
+                                        f"{c.pressure_max_Pa:g}] Pa by more than the sensor tolerance "
+                                        f"{c.pressure_tolerance_Pa:g} Pa for {self._pressure_beyond} "
+                                        "consecutive sample(s)"), "pressure_limit", p
+                trip = self._pressure_beyond >= c.pressure_debounce_samples
         else:
-            for name, p in (("P1", p1_Pa), ("P2", p2_Pa)):
-                if not c.pressure_min_Pa <= p <= c.pressure_max_Pa:
-                    reason, event, value = (f"pressure {name} = {p:.6g} Pa outside the limits "
-                                            f"[{c.pressure_min_Pa:g}, {c.pressure_max_Pa:g}] Pa"), "pressure_limit", p
-                    break
+            self._pressure_beyond = 0
         if not self.sample_ok:
             self._sensors_back(now_ns)
         self._limits_ok = not reason
         self._limit_reason = reason
-        if reason and self.state == STATE_ARMED:
+        if trip and self.state == STATE_ARMED:
             self.state = STATE_DISARMED
             self._neutral()
             self.counters["limit_trips"] += 1
@@ -510,13 +548,23 @@ def config_for_plant(plant: Any, *, valve_limit_V: float = 100.0, slew_rate_V_pe
                      stale_timeout_ns: int = 0, soft_stroke_margin_m: float | None = None,
                      soft_stroke_limits_m: Sequence[float | None] = (None, None),
                      pressure_limits_Pa: Sequence[float | None] = (None, None),
+                     pressure_tolerance_Pa: float = 0.0,
+                     pressure_debounce_samples: int = PRESSURE_DEBOUNCE_SAMPLES,
                      controller: str = "", repair_silence_ns: int = 0,
                      net_force_optional: bool = False, state_faults_stop_run: bool = True) -> SupervisorConfig:
     """A :class:`SupervisorConfig` whose physical bounds come from ``plant``
     (:class:`ehs_ros.model.PlantParameters`): the stroke [stroke_min_m, stroke_max_m] and the
     pressures [Pr_Pa, Ps_Pa]. Soft stroke limits default to the stroke shrunk by
     ``soft_stroke_margin_m`` (default 5 % of the stroke length) at each end; pressure limits
-    default to [Pr_Pa, Ps_Pa] (a reading beyond supply or below return pressure)."""
+    default to [Pr_Pa, Ps_Pa] (a reading beyond supply or below return pressure), tripped
+    beyond ``pressure_tolerance_Pa`` (the backend's sensor accuracy) for
+    ``pressure_debounce_samples`` consecutive samples.
+
+    Physical bounds: the stroke widened by 1 % of its length; for a simulated plant
+    (``state_faults_stop_run``) the pressures [Pr, Ps] widened by 5 % of the span. On a bench
+    no reading inside the transducer's range is impossible (a load can drive a chamber above
+    supply; the backend reports a reading outside the transducer's range as invalid, NaN), so
+    there the pressure limits alone act (neutral, disarm), without physical pressure bounds."""
     length = plant.stroke_max_m - plant.stroke_min_m
     margin = 0.05 * length if soft_stroke_margin_m is None else soft_stroke_margin_m
     low, high = soft_stroke_limits_m
@@ -532,6 +580,8 @@ def config_for_plant(plant: Any, *, valve_limit_V: float = 100.0, slew_rate_V_pe
         soft_stroke_max_m=plant.stroke_max_m - margin if high is None else high,
         pressure_min_Pa=plant.Pr_Pa if p_low is None else p_low,
         pressure_max_Pa=plant.Ps_Pa if p_high is None else p_high,
-        physical_pressure_min_Pa=plant.Pr_Pa - p_slack, physical_pressure_max_Pa=plant.Ps_Pa + p_slack,
+        pressure_tolerance_Pa=pressure_tolerance_Pa, pressure_debounce_samples=pressure_debounce_samples,
+        physical_pressure_min_Pa=plant.Pr_Pa - p_slack if state_faults_stop_run else -math.inf,
+        physical_pressure_max_Pa=plant.Ps_Pa + p_slack if state_faults_stop_run else math.inf,
         controller=controller, repair_silence_ns=repair_silence_ns, net_force_optional=net_force_optional,
         state_faults_stop_run=state_faults_stop_run)

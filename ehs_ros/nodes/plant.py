@@ -227,6 +227,7 @@ class PlantNode:
                                   optional_float("soft_stroke_max_m", soft_max, unit="m")),
             pressure_limits_Pa=(optional_float("pressure_min_Pa", p_min, unit="Pa"),
                                 optional_float("pressure_max_Pa", p_max, unit="Pa")),
+            pressure_tolerance_Pa=backend_class(self.backend_name).pressure_tolerance_Pa(self.backend_options),
             controller=controller,
             net_force_optional=not backend_class(self.backend_name).provides_net_force,
             # A simulated state that breaks is a fault of the run; a bench's bad reading is a
@@ -354,7 +355,9 @@ class PlantNode:
             "supervisor": {"auto_arm": self.auto_arm, "controller": c.controller or None,
                            "valve_limit_V": c.valve_limit_V, "slew_rate_V_per_s": c.slew_rate_V_per_s or None,
                            "soft_stroke_limits_m": [c.soft_stroke_min_m, c.soft_stroke_max_m],
-                           "pressure_limits_Pa": [c.pressure_min_Pa, c.pressure_max_Pa]},
+                           "pressure_limits_Pa": [c.pressure_min_Pa, c.pressure_max_Pa],
+                           "pressure_tolerance_Pa": c.pressure_tolerance_Pa,
+                           "pressure_debounce_samples": c.pressure_debounce_samples},
             "backend_details": self.backend.describe(),
         }
 
