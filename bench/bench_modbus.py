@@ -11,8 +11,14 @@ absolute-deadline thread (ehs_ros.nodes._realtime.PeriodicThread) at the same ra
 - reading period jitter: the same for the polling thread's device readings [us];
 - read round trip: one Modbus read request and its reply (p50 / p99 / max) [us];
 - missed samples: readings missing from the poll grid (a gap of n periods = n - 1 missed),
-  control ticks that found no reading newer than the last one, and stale (NaN) samples,
-  each also as a fraction of the expected count; connection losses;
+  control ticks that found no reading newer than the last one (the backend's own count of
+  these is its ``late_samples``), and stale (NaN) samples, each also as a fraction of the
+  expected count; connection losses;
+- the reading's age at the tick (tick time minus the reading's time) [us].
+
+By default the backend is phase-locked to the loop (``backend.sync``: each read starts
+``poll_lead_s`` before a tick, half a period by default); ``--free`` lets the polling thread run
+on its own grid as before, for comparison.
 - the tracking error after the first 2 s, as a sanity check that the loop was closed.
 
 Target (issue 8): p99 period jitter <= 1 ms and <= 0.1 % missed samples on a quiet machine.
@@ -48,7 +54,7 @@ def _jitter_us(times_ns: np.ndarray, tau_ns: int) -> dict[str, float]:
     return {"p50": float(np.percentile(d, 50)), "p99": float(np.percentile(d, 99)), "max": float(d.max())}
 
 
-def run(rate_hz: float, duration_s: float, law: str) -> dict:
+def run(rate_hz: float, duration_s: float, law: str, free: bool = False) -> dict:
     tau = 1.0 / rate_hz
     tau_ns = period_ns(tau)
     plant = PlantParameters()
@@ -63,6 +69,7 @@ def run(rate_hz: float, duration_s: float, law: str) -> dict:
     n_ticks = int(duration_s * rate_hz)
     ticks = np.zeros(n_ticks, dtype=np.int64)
     seqs = np.zeros(n_ticks, dtype=np.int64)
+    ages = np.zeros(n_ticks, dtype=np.int64)
     errors = np.full(n_ticks, np.nan)
     out = np.empty(N_MEASUREMENTS)
     state = {"k": 0, "stale": 0}
@@ -72,6 +79,8 @@ def run(rate_hz: float, duration_s: float, law: str) -> dict:
         backend.configure()
         backend.activate()
         t0 = time.monotonic_ns() + tau_ns
+        if not free:
+            backend.sync(t0, tau_ns)
 
         def tick(deadline_ns: int) -> None:
             k = state["k"]
@@ -81,8 +90,9 @@ def run(rate_hz: float, duration_s: float, law: str) -> dict:
             now = time.monotonic_ns()
             ticks[k] = now
             backend.sample(0, out)
-            latest = backend.latest()
+            latest = backend.served                        # the reading this sample() served
             seqs[k] = latest.seq if latest is not None else 0
+            ages[k] = now - latest.t_mono_ns if latest is not None else 0
             if np.isfinite(out[:4]).all():
                 backend.apply(0, controller.step((now - t0) * 1e-9, out))
                 errors[k] = controller.diag[0]
@@ -104,7 +114,7 @@ def run(rate_hz: float, duration_s: float, law: str) -> dict:
         proc.wait(10)
     load_after = os.getloadavg()
     k = state["k"]
-    ticks, seqs = ticks[:k], seqs[:k]
+    ticks, seqs, ages = ticks[:k], seqs[:k], ages[:k]
     reads = log[(log[:, 0] >= ticks[0]) & (log[:, 0] <= ticks[-1])]
     gaps = np.diff(reads[:, 0])
     missed_readings = int(np.sum(np.maximum(np.rint(gaps / tau_ns) - 1, 0)))
@@ -112,7 +122,10 @@ def run(rate_hz: float, duration_s: float, law: str) -> dict:
     no_new = int(np.sum(np.diff(seqs) == 0))
     late = np.abs(errors[int(2.0 * rate_hz):k])
     return {
-        "rate_hz": rate_hz, "duration_s": duration_s, "law": law, "ticks": k, "overruns": thread.overruns,
+        "rate_hz": rate_hz, "duration_s": duration_s, "law": law, "phase_locked": not free, "ticks": k,
+        "overruns": thread.overruns, "late_samples": status["late_samples"],
+        "late_samples_pct": 100.0 * status["late_samples"] / max(k, 1),
+        "reading_age_us": {"p50": float(np.percentile(ages, 50) * 1e-3), "p99": float(np.percentile(ages, 99) * 1e-3)},
         "loop_jitter_us": _jitter_us(ticks, tau_ns),
         "reading_jitter_us": _jitter_us(reads[:, 0], tau_ns),
         "read_rtt_us": {"p50": float(np.percentile(reads[:, 1], 50) * 1e-3),
@@ -135,25 +148,29 @@ def main(argv: list[str] | None = None) -> int:
                         help="SCHED_FIFO priorities to try (0 = normal scheduling; default 0)")
     parser.add_argument("--repeat", type=int, default=1, help="runs per priority; the median is reported")
     parser.add_argument("--json", type=Path, default=None, help="write all results here")
+    parser.add_argument("--free", action="store_true", help="do not phase-lock the polling thread to the loop")
     args = parser.parse_args(argv)
     results = []
     for priority in args.priority:
         if priority:
             ok, what = set_realtime_priority(priority)
             print(f"priority {priority}: {what}", file=sys.stderr)
-        runs = [run(args.rate, args.duration, args.law) for _ in range(args.repeat)]
+        runs = [run(args.rate, args.duration, args.law, args.free) for _ in range(args.repeat)]
         runs.sort(key=lambda r: r["loop_jitter_us"]["p99"])
         median = runs[len(runs) // 2]
         median["priority"] = priority
         results.append(median)
         lj, rj, rtt = median["loop_jitter_us"], median["reading_jitter_us"], median["read_rtt_us"]
-        print(f"{args.rate:g} Hz, {args.duration:g} s, priority {priority} (median of {len(runs)}): "
+        print(f"{args.rate:g} Hz, {args.duration:g} s, priority {priority}, "
+              f"{'phase-locked' if median['phase_locked'] else 'free-running poll'} (median of {len(runs)}): "
               f"loop jitter p50/p99/max {lj['p50']:.0f}/{lj['p99']:.0f}/{lj['max']:.0f} us; "
               f"reading jitter p50/p99/max {rj['p50']:.0f}/{rj['p99']:.0f}/{rj['max']:.0f} us; "
               f"read rtt p50/p99 {rtt['p50']:.0f}/{rtt['p99']:.0f} us; "
               f"missed readings {median['missed_readings']} ({median['missed_readings_pct']:.3f} %), "
               f"ticks without a new reading {median['ticks_without_new_reading']} "
-              f"({median['ticks_without_new_reading_pct']:.2f} %), stale {median['stale_samples']}, "
+              f"({median['ticks_without_new_reading_pct']:.2f} %), late samples {median['late_samples']} "
+              f"({median['late_samples_pct']:.2f} %), reading age p50/p99 {median['reading_age_us']['p50']:.0f}/"
+              f"{median['reading_age_us']['p99']:.0f} us, stale {median['stale_samples']}, "
               f"connection losses {median['connection_losses']}; mean|e| after 2 s "
               f"{median['mean_abs_error_after_2s_m'] * 1e3:.2f} mm; "
               f"load {median['loadavg_before'][0]:.2f} -> {median['loadavg_after'][0]:.2f}")

@@ -333,3 +333,58 @@ def test_fresh_tells_whether_the_last_sample_was_current(backend, bench):
     assert not backend.fresh
     _until(lambda: np.isfinite(_sample(backend)[M_P1]), what="current samples again")
     assert backend.fresh
+
+
+def test_phase_locked_reads_land_before_their_tick_and_late_ones_are_counted():
+    """sync() to a 250 Hz grid (the bench in its own process, as on a real bench): the polling
+    thread reads once per tick, just before it. Whatever the machine does, every tick was
+    served a reading taken after the previous tick (its own), or is counted in late_samples;
+    a tick served the reading its predecessor had (reused) is always counted."""
+    from ehs_ros.nodes._realtime import PeriodicThread
+    from ehs_ros.virtual_bench import spawn
+
+    tau_ns = 4_000_000
+    process, ready = spawn()
+    try:
+        b = _backend(ready["port"], tau_ns * 1e-9, poll_rate_hz=250.0, timeout_s=0.5, stale_after_s=0.2)
+        b.configure()
+        n = 500
+        ticks, seqs, times = (np.zeros(n, dtype=np.int64) for _ in range(3))
+        out = np.empty(N_MEASUREMENTS)
+        state = {"k": 0}
+
+        def tick(deadline_ns: int) -> None:
+            k = state["k"]
+            if k >= n:
+                return
+            ticks[k] = deadline_ns
+            b.sample(0, out)
+            served = b.served
+            seqs[k], times[k] = (served.seq, served.t_mono_ns) if served is not None else (-k, 0)
+            state["k"] = k + 1
+
+        first = time.monotonic_ns() + 10 * tau_ns
+        try:
+            b.sync(first, tau_ns)
+            thread = PeriodicThread(tau_ns, tick, first, on_error=lambda exc: None, name="test-sync")
+            thread.start()
+            _until(lambda: state["k"] >= n, 60.0, "500 ticks")
+            thread.stop()
+            thread.join(5)
+            status = b.status()
+        finally:
+            b.close()
+    finally:
+        process.terminate()
+        process.wait(10)
+    assert status["phase_locked"] and status["synced_ticks"] >= n
+    assert b.describe()["poll_lead_s"] == pytest.approx(2e-3)            # half the period by default
+    reused = np.diff(seqs) == 0                                            # the predecessor's reading
+    not_own = times[1:] <= ticks[:-1]                                      # taken before the previous tick
+    assert int(np.sum(reused | not_own)) <= status["late_samples"], (reused.sum(), not_own.sum(), status)
+    assert np.sum(~not_own) > 0
+
+
+def test_a_poll_lead_not_below_the_period_is_refused_by_name(bench):
+    with pytest.raises(ConfigError, match=r"option poll_lead_s=0\.004: must be below the control period 0\.004 s"):
+        _backend(bench.port, 4e-3, poll_lead_s=0.004)

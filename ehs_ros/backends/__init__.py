@@ -43,6 +43,10 @@ Threads: ``sample`` must never block the node's periodic thread on a fieldbus re
 backend with ``polls_in_thread = True`` reads its device in its own thread; ``sample`` then
 copies the latest reading (NaN where the reading is missing, stale or out of range), and
 ``latest()`` hands over that reading with its CLOCK_MONOTONIC timestamp and sequence number.
+A loop on a fixed tick grid calls ``sync(first_tick_ns, period_ns)`` before its first tick;
+the backend then reads its device at a fixed phase before each tick (``sample`` waits at most
+a short, bounded time for the reading of its tick and counts a tick served an older reading
+as a late sample).
 
 Options: a backend declares its options (:attr:`PlantBackend.OPTIONS`, :class:`Option`); the
 node reads them from the parameters ``backend.<key>`` and/or a ``backend_options_file`` YAML
@@ -288,6 +292,11 @@ class PlantBackend(ABC):
         """The latest device reading with its timestamp (polling backends); None if there is
         none yet or the backend does not poll (then use ``sample``)."""
         return None
+
+    def sync(self, first_tick_ns: int, period_ns: int) -> None:
+        """The loop will call ``sample`` at the CLOCK_MONOTONIC ticks ``first_tick_ns +
+        k*period_ns``: a polling backend phase-locks its device reads to them (one reading
+        completed just before each tick). Nothing for a backend that does not poll."""
 
     # ------------------------------------------------------------------ life cycle hooks
     # Override these; the public transitions below check the state and handle errors.

@@ -11,6 +11,15 @@ the valve command (every cycle: the bench's command watchdog sees a live master)
 ``neutral`` only store the command and wake the thread, ``sample`` only copies the latest
 reading: the node's periodic thread never waits on the bus.
 
+Phase lock. A loop on a tick grid calls ``sync(first_tick_ns, period_ns)`` (the plant node
+does, in real time with ``timing: thread``): the thread then reads once per tick, starting
+``poll_lead_s`` (default half a period) before it, so each tick finds a reading of its own
+period, taken a fixed time before it. ``sample`` serves the reading of its tick; if that is
+not in yet, it waits for it at most ``late_wait_s`` (default a quarter period) after the tick,
+then serves the latest reading anyway and counts a *late sample* (``status()['late_samples']``:
+every tick served a reading that is not its own, a reused one included). Without ``sync`` the
+thread polls on its own grid at ``poll_rate_hz``.
+
 Faults. A request without a reply within ``timeout_s``, a device exception or a dropped
 connection is a connection loss: the command is set to neutral (0 V), the socket is closed
 (no late reply can be taken for a new one), and the thread reconnects with back-off
@@ -57,11 +66,18 @@ CONNECTION_OPTIONS: dict[str, Option] = {
     "reconnect_max_s": Option(float, minimum=0.0, strict=True, unit="s", help="longest reconnect wait"),
     "connect_timeout_s": Option(float, minimum=0.0, strict=True, unit="s", help="configure/activate wait"),
     "velocity_filter_s": Option(float, minimum=0.0, unit="s", help="y_dot estimate filter (no velocity signal)"),
+    "poll_lead_s": Option(float, minimum=0.0, unit="s",
+                          help="phase-locked: a read starts this long before each control tick (default: half "
+                               "the control period)"),
+    "late_wait_s": Option(float, minimum=0.0, unit="s",
+                          help="phase-locked: the longest sample() waits after its tick for that tick's reading "
+                               "(default: a quarter of the control period)"),
 }
 #: Used when neither the options nor the map give a value.
 CONNECTION_DEFAULTS = {"host": "127.0.0.1", "port": 502, "device_id": 1, "timeout_s": 0.05, "poll_rate_hz": 500.0,
                        "stale_after_s": 0.02, "reconnect_min_s": 0.05, "reconnect_max_s": 2.0,
-                       "connect_timeout_s": 1.0, "velocity_filter_s": 0.005}
+                       "connect_timeout_s": 1.0, "velocity_filter_s": 0.005, "poll_lead_s": None,
+                       "late_wait_s": None}
 
 READING_LOG = 120_000                  # 4 min at 500 Hz
 
@@ -105,6 +121,24 @@ class ModbusBackend(PlantBackend):
         self._u_min, self._u_max = self._valve.si_limits()
         self._blocks = self.map.read_blocks()
         self._checker = PlausibilityChecker(self.map.plausibility, period_s=1.0 / s["poll_rate_hz"])
+        # Phase lock (sync): reads at tick - lead; sample() waits up to late_wait after its tick.
+        period = config.period_s
+        lead = 0.5 * period if s["poll_lead_s"] is None else s["poll_lead_s"]
+        if not lead < period:
+            raise ConfigError(f"backend 'modbus' option poll_lead_s={lead!r}: must be below the control period "
+                              f"{period:g} s")
+        wait = 0.25 * period if s["late_wait_s"] is None else s["late_wait_s"]
+        self._lead_ns, self._late_wait_ns = int(round(lead * 1e9)), int(round(wait * 1e9))
+        self._sync: tuple[int, int] | None = None
+        self._resync = False
+        self._cycle = -1                   # the tick the latest reading was taken for (-1: none, free running)
+        self._served_cycle = -1            # the tick of the reading sample() served last
+        self._reading = threading.Condition(threading.Lock())   # notified at every new reading
+        self.synced_ticks = 0              # sample() calls on the tick grid
+        self.late_samples = 0              # ... served an older reading than their tick's (reused)
+        self.waited_samples = 0            # ... that waited (at most late_wait) for their tick's reading
+        #: The reading the last sample() served (None: it served NaN).
+        self.served: Sample | None = None
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -135,17 +169,63 @@ class ModbusBackend(PlantBackend):
 
     # ================================================================== interface
     def sample(self, t_ns: int, out: np.ndarray) -> None:
-        latest = self._latest                      # one reference read: atomic
+        sync = self._sync
+        if sync is not None and self._connection == CONNECTED:
+            latest = self._reading_for_tick(*sync)
+        else:
+            latest = self._latest                  # one reference read: atomic
         if (latest is None or self._connection != CONNECTED
                 or time.monotonic_ns() - latest.t_mono_ns > self.settings["stale_after_s"] * 1e9):
             out[:] = math.nan
             self._served_fresh = False
+            self.served = None
             return
         out[:] = latest.values
         self._served_fresh = True
+        self.served = latest
 
     def latest(self) -> Sample | None:
         return self._latest
+
+    def sync(self, first_tick_ns: int, period_ns: int) -> None:
+        """Phase-lock the reads to the loop's ticks ``first_tick_ns + k*period_ns``: one read
+        per tick, started ``poll_lead_s`` before it; the polling thread reschedules at once."""
+        if period_ns <= self._lead_ns:
+            raise ConfigError(f"backend 'modbus' option poll_lead_s={self._lead_ns * 1e-9!r}: must be below the "
+                              f"control period {period_ns * 1e-9:g} s")
+        self._checker.period_ns = int(period_ns)
+        with self._reading:
+            self._sync = (int(first_tick_ns), int(period_ns))
+            self._resync = True
+            self._cycle = self._served_cycle = -1
+        self._wake.set()
+
+    def _reading_for_tick(self, first_ns: int, period_ns: int) -> Sample | None:
+        """The reading taken for the tick being served, waiting for it until late_wait after
+        the tick (at most late_wait from now); else the latest one (a late sample, counted).
+        The tick served is the grid tick nearest to now, and at least the one after the tick of
+        the reading served last (so a reading is never served twice without being counted)."""
+        now = time.monotonic_ns()
+        k = max((now - first_ns + period_ns // 2) // period_ns, self._served_cycle + 1)
+        self.synced_ticks += 1
+        cycle = self._cycle
+        if cycle >= k:
+            self._served_cycle = cycle
+            return self._latest
+        deadline = min(first_ns + k * period_ns, now) + self._late_wait_ns
+        with self._reading:
+            while self._cycle < k and self._connection == CONNECTED:
+                remaining = deadline - time.monotonic_ns()
+                if remaining <= 0:
+                    break
+                self._reading.wait(remaining * 1e-9)
+            latest, cycle = self._latest, self._cycle
+        if cycle >= k:
+            self.waited_samples += 1
+        else:
+            self.late_samples += 1
+        self._served_cycle = max(self._served_cycle, cycle)
+        return latest
 
     @property
     def connected(self) -> bool:
@@ -235,6 +315,7 @@ class ModbusBackend(PlantBackend):
         return {"backend": self.name, "map_file": self.map.source, "provides_net_force": False,
                 "velocity": "measured" if "velocity" in self.map.signals else "estimated",
                 "valve_limits_V": [self._u_min, self._u_max],
+                "poll_lead_s": self._lead_ns * 1e-9, "late_wait_s": self._late_wait_ns * 1e-9,
                 **{k: self.settings[k] for k in ("host", "port", "device_id", "timeout_s", "poll_rate_hz",
                                                  "stale_after_s", "reconnect_min_s", "reconnect_max_s")}}
 
@@ -244,7 +325,8 @@ class ModbusBackend(PlantBackend):
         return {"backend": self.name, "state": self._lifecycle, "connection": self._connection,
                 "connected": self._connection == CONNECTED, "connection_losses": self.connection_losses,
                 "connects": self.connects, "reconnect_wait_s": self.reconnect_wait_s, "readings": self.readings,
-                "writes": self.writes,
+                "writes": self.writes, "phase_locked": self._sync is not None, "synced_ticks": self.synced_ticks,
+                "late_samples": self.late_samples, "waited_samples": self.waited_samples,
                 "reading_age_s": age, "last_error": self.last_error, "status_word": self.last_status_word,
                 "bench_ready": self._bit("ready"), "bench_fault": self._bit("fault"),
                 "bench_watchdog": self._bit("watchdog"), "clamped_commands": self.clamped_commands,
@@ -293,9 +375,11 @@ class ModbusBackend(PlantBackend):
 
     def _poll_loop(self) -> None:
         s = self.settings
-        period_ns = int(1e9 / s["poll_rate_hz"])
+        free_period_ns = int(1e9 / s["poll_rate_hz"])
+        period_ns = free_period_ns
         backoff = s["reconnect_min_s"]
         next_ns = time.monotonic_ns()
+        cycle = -1                                      # the tick the next read is for (phase-locked)
         while not self._stop.is_set():
             if self._client is None:
                 try:
@@ -312,10 +396,11 @@ class ModbusBackend(PlantBackend):
                     self._u = 0.0                       # the first write after a (re)connect is neutral
                     self._connection = CONNECTING
                 next_ns = time.monotonic_ns()
+                cycle = self._tick_ahead(next_ns)
             try:
-                self._read_once()
+                self._read_once(cycle)
                 if (self._connection != CONNECTED
-                        or time.monotonic_ns() - self._last_write_ns > period_ns // 2):   # watchdog keep-alive
+                        or time.monotonic_ns() - self._last_write_ns > period_ns):   # the bench watchdog's keep-alive
                     self._write_once()
             except Exception as exc:  # noqa: BLE001 - any bus failure is a connection loss
                 failed_to_connect = self._connection != CONNECTED
@@ -331,12 +416,25 @@ class ModbusBackend(PlantBackend):
                 self.reconnect_wait_s = 0.0
                 with self._lock:
                     self._connection = CONNECTED
-            next_ns += period_ns
             now = time.monotonic_ns()
-            if next_ns < now - period_ns:               # fell behind (host stall): restart the grid
-                next_ns = now
+            sync = self._sync
+            if sync is not None:                        # the next tick not yet passed, after this one
+                period_ns = sync[1]
+                cycle = max(cycle + 1, self._tick_ahead(now))
+                next_ns = sync[0] + cycle * period_ns - self._lead_ns
+            else:
+                period_ns = free_period_ns
+                next_ns += period_ns
+                if next_ns < now - period_ns:           # fell behind (host stall): restart the grid
+                    next_ns = now
             # Wait for the next poll; a new command wakes the thread to write it at once.
             while not self._stop.is_set():
+                if self._resync:                        # sync() was called: read for the next tick
+                    with self._reading:
+                        self._resync = False
+                        first, period_ns = self._sync
+                    cycle = self._tick_ahead(time.monotonic_ns())
+                    next_ns = first + cycle * period_ns - self._lead_ns
                 remaining = (next_ns - time.monotonic_ns()) * 1e-9
                 if remaining <= 0:
                     break
@@ -348,6 +446,14 @@ class ModbusBackend(PlantBackend):
                         self._drop(exc)
                         break
         self._close_client()
+
+    def _tick_ahead(self, now_ns: int) -> int:
+        """Phase-locked: the index of the first tick at or after now_ns; -1 when free running."""
+        sync = self._sync
+        if sync is None:
+            return -1
+        first, period = sync
+        return max(0, -(-(now_ns - first) // period))
 
     def _close_client(self) -> None:
         client = self._client
@@ -372,7 +478,7 @@ class ModbusBackend(PlantBackend):
             raise BackendError(f"{self.where}: device answered {response}")
         return response
 
-    def _read_once(self) -> None:
+    def _read_once(self, cycle: int = -1) -> None:
         client = self._client
         regs: dict[str, list[int]] = {}
         t0 = time.monotonic_ns()
@@ -406,7 +512,10 @@ class ModbusBackend(PlantBackend):
         values[M_FNET] = math.nan
         self.readings += 1
         self.reading_log.append((t_ns, t1 - t0))
-        self._latest = Sample(t_mono_ns=t_ns, values=values, seq=self.readings, faults=tuple(faults))
+        with self._reading:
+            self._latest = Sample(t_mono_ns=t_ns, values=values, seq=self.readings, faults=tuple(faults))
+            self._cycle = cycle
+            self._reading.notify_all()
 
     def _estimate_velocity(self, t_ns: int, y: float) -> float:
         if not math.isfinite(y):

@@ -762,6 +762,7 @@ class PlantNode:
         with self._lock:
             self._t0_mono = time.monotonic_ns()
         if self.timing == "thread":
+            self.backend.sync(self._t0_mono, self.period_ns)     # a polling backend reads just before each tick
             self._thread = PeriodicThread(self.period_ns, self._tick_realtime, self._t0_mono,
                                           on_error=lambda exc: self._fault(f"{type(exc).__name__}: {exc}"),
                                           name="ehs-plant")
