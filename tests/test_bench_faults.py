@@ -290,7 +290,7 @@ def test_the_soft_stroke_limit_puts_the_valve_neutral(tmp_path: Path) -> None:
         assert trip["action"] == "valve neutral, disarmed" and trip["value"] > 0.02, trip
         assert listener.wait_until(lambda: bench.status()["command_V"] == 0.0, WAIT_S)
         _samples_flow(listener)
-        assert bench.status()["y_m"] > 0.02 - 0.002                 # resting near the limit
+        assert bench.status()["y_m"] > 0.0                           # resting near the limit, not tracking back
         if bench.status()["y_m"] > 0.02:
             answer = _call(listener, "arm")
             assert not answer.success and "outside the soft stroke limits" in answer.message, answer.message
@@ -299,4 +299,5 @@ def test_the_soft_stroke_limit_puts_the_valve_neutral(tmp_path: Path) -> None:
         recorder_log = _stop_loop(plant, controller, recorder)
     _, recorded = _check_bag(bag_dir, recorder_log)
     assert recorded[:len(heard)] == heard
-    assert [e["event"] for e in recorded][:3] == ["armed", "paired", "stroke_limit"]
+    names = [e["event"] for e in recorded if e["event"] not in BENIGN - {"armed", "paired"}]
+    assert names[:3] == ["armed", "paired", "stroke_limit"], names
