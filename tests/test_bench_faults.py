@@ -34,7 +34,7 @@ from ehs_ros.bag.reader import open_bag
 from ehs_ros.nodes._harness import Listener, NodeProcess
 from ehs_ros.nodes.controller import DIAGNOSTIC_FIELDS
 from ehs_ros.runs import read_run
-from ehs_ros.virtual_bench import VirtualBench
+from ehs_ros.virtual_bench import spawn
 
 from test_backend_nodes import RATE_HZ, _controller_params, _plant_params, arm_client, trigger_request
 from test_nodes_protocol import _command
@@ -49,8 +49,47 @@ COL = {name: i for i, name in enumerate(DIAGNOSTIC_FIELDS)}
 BENIGN = {"armed", "paired", "stale_command", "no_fresh_command", "commands_back"}
 
 
+# ---------------------------------------------------------------------- the bench
+class Bench:
+    """``ehs-ros virtual-bench`` in its own process (as a real bench is: a stall of this test
+    process is not a stall of the bench), driven through its JSON-lines control port."""
+
+    def __init__(self) -> None:
+        import socket
+
+        self.process, ready = spawn()
+        self.port = int(ready["port"])
+        self._socket = socket.create_connection((ready["host"], int(ready["control_port"])), timeout=30.0)
+        self._file = self._socket.makefile("rw")
+
+    def request(self, **request: Any) -> dict:
+        self._file.write(json.dumps(request) + "\n")
+        self._file.flush()
+        reply = json.loads(self._file.readline())
+        assert reply["ok"], reply
+        return reply
+
+    def inject(self, kind: str, signal: str | None = None, value: float | None = None,
+               duration_s: float | None = None) -> None:
+        given = {"signal": signal, "value": value, "duration_s": duration_s}
+        self.request(inject=kind, **{k: v for k, v in given.items() if v is not None})
+
+    def status(self) -> dict:
+        return self.request(status=True)["status"]
+
+    def __enter__(self) -> "Bench":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        try:
+            self._socket.close()
+        finally:
+            self.process.terminate()
+            self.process.wait(30)
+
+
 # ---------------------------------------------------------------------- the loop
-def _start_loop(stack: ExitStack, bench: VirtualBench, bag_dir: Path, **plant_extra: Any
+def _start_loop(stack: ExitStack, bench: Bench, bag_dir: Path, **plant_extra: Any
                 ) -> tuple[Listener, NodeProcess, NodeProcess, NodeProcess]:
     """Recorder first (it must hear sample 0), then the controller, then the plant, which waits
     for its three joint_state readers (recorder, controller, this listener)."""
@@ -60,7 +99,9 @@ def _start_loop(stack: ExitStack, bench: VirtualBench, bag_dir: Path, **plant_ex
     controller = stack.enter_context(listener.node_process("controller", _controller_params()))
     assert controller.wait_for_output("controller at", START_TIMEOUT_S), controller.output()
     plant = stack.enter_context(listener.node_process("plant", _plant_params(
-        bench.port, wait_for_subscribers=3, status_period_s=0.2, **plant_extra)))
+        bench.port, wait_for_subscribers=3, status_period_s=0.2,
+        # A stall of this busy machine is not a bench failure here (the drop is a TCP reset).
+        **{"backend.timeout_s": 2.0, **plant_extra})))
     return listener, recorder, controller, plant
 
 
@@ -105,7 +146,7 @@ def _call(listener: Listener, service: str):
     return listener.call(lambda: client.call_async(trigger_request()), 30.0)
 
 
-def _rearm(listener: Listener, events: Events, plant: NodeProcess, bench: VirtualBench) -> None:
+def _rearm(listener: Listener, events: Events, plant: NodeProcess, bench: Bench) -> None:
     """~/arm until it succeeds (the sensors may need a moment to be valid again), then wait for
     the valve to move again."""
     answers = []
@@ -127,7 +168,7 @@ def _samples_flow(listener: Listener, n: int = 50) -> None:
 # ---------------------------------------------------------------------- the bag
 def _bag_events(bag_dir: Path) -> list[dict]:
     with open_bag(bag_dir) as bag:
-        names = [t for t in bag.topics if t.endswith("/ehs/plant/safety_events")]
+        names = [t for t in bag.topics if t.endswith("/plant/safety_events")]
         assert len(names) == 1, list(bag.topics)
         return [json.loads(bag.deserialize(m).data) for m in bag.messages(names)]
 
@@ -153,7 +194,7 @@ def test_one_loop_through_the_fault_list(tmp_path: Path) -> None:
     bag_dir = tmp_path / "faults"
     heard: list[dict] = []
     with ExitStack() as stack:
-        bench = stack.enter_context(VirtualBench(port=0))
+        bench = stack.enter_context(Bench())
         listener, recorder, controller, plant = _start_loop(stack, bench, bag_dir)
         events = Events(listener)
         # -- 0: the closed loop over Modbus tracks the reference (checked on the bag below).
@@ -161,7 +202,7 @@ def test_one_loop_through_the_fault_list(tmp_path: Path) -> None:
             plant.output()[-3000:], controller.output()[-3000:])
         tracked_until = listener.array("diagnostics")[-1, COL["t_s"]]
         start = [e["event"] for e in events.all()]
-        assert start[:2] == ["armed", "paired"] and set(start) <= BENIGN, start
+        assert start[:2] == ["armed", "paired"] and set(start) <= BENIGN, (events.all(), plant.output()[-3000:])
 
         # -- 1: a frozen sensor is detected: neutral, disarmed, samples withheld; back, re-armed.
         mark = len(events.all())
@@ -254,7 +295,7 @@ def test_one_loop_through_the_fault_list(tmp_path: Path) -> None:
         time.sleep(0.5)
         heard = events.all()
         recorder_log = _stop_loop(plant, None, recorder)
-    assert bench.status()["command_V"] == 0.0 and bench.status()["enabled"] is False   # left neutral, disabled
+        assert bench.status()["command_V"] == 0.0 and bench.status()["enabled"] is False   # left neutral, disabled
 
     run, recorded = _check_bag(bag_dir, recorder_log)
     # Every event the plant published is in the bag, in order (the final ones after the listener
@@ -283,7 +324,7 @@ def test_the_soft_stroke_limit_puts_the_valve_neutral(tmp_path: Path) -> None:
     outside; the bag holds the event and is complete."""
     bag_dir = tmp_path / "stroke"
     with ExitStack() as stack:
-        bench = stack.enter_context(VirtualBench(port=0))
+        bench = stack.enter_context(Bench())
         listener, recorder, controller, plant = _start_loop(stack, bench, bag_dir, soft_stroke_max_m=0.02)
         events = Events(listener)
         trip = events.wait("stroke_limit", 0, START_TIMEOUT_S, where=plant.output()[-3000:])
