@@ -300,3 +300,38 @@ def test_long_reads_show_a_progress_bar(tmp_path, monkeypatch, capsys):
     assert "reading long" in err and "msg" in err
     read_run(bag, progress=False)
     assert capsys.readouterr().err == ""
+
+
+def test_readers_order_by_the_header_stamp_not_by_log_time(tmp_path):
+    """rosbag2's log_time is the receive time: messages of a busy loop may be received (and
+    stored) out of stamp order. The series come out in stamp order all the same."""
+    import random
+
+    from ehs_ros.bag import BagWriter, TopicMetadata
+    from ehs_ros.bag.reader import open_bag
+
+    source = _bag(tmp_path / "source")
+    with open_bag(source) as bag:
+        messages = list(bag.messages())
+        types = {name: info.type for name, info in bag.topics.items()}
+        custom = dict(bag.custom_data)
+    rng = random.Random(7)
+    shuffled = messages[:]
+    rng.shuffle(shuffled)
+    start = messages[0].log_time_ns
+    with BagWriter(tmp_path / "shuffled") as writer:
+        writer.set_custom_data(custom)
+        handles = {name: writer.add_topic(TopicMetadata(name, type_)) for name, type_ in types.items()}
+        for i, m in enumerate(shuffled):        # log times in the shuffled order
+            writer.write(handles[m.topic], m.data, start + i * 1000, start + i * 1000)
+    a, b = read_run(source), read_run(tmp_path / "shuffled")
+    from ehs_ros.bag.cdr import header_stamp_ns
+
+    with open_bag(tmp_path / "shuffled") as bag:     # stored in log-time order: not stamp order
+        stamps = [header_stamp_ns(m.data) for m in bag.messages(topics=["plant/joint_state"])]
+    assert stamps != sorted(stamps)
+    for series in ("diagnostics", "joint_state", "valve_voltage"):
+        for column, values in getattr(a, series).items():
+            if column != "received_s":
+                np.testing.assert_array_equal(getattr(b, series)[column], values, err_msg=f"{series}.{column}")
+    assert b.metrics(window_start_s=0.0)["mean_abs_error_m"] == a.metrics(window_start_s=0.0)["mean_abs_error_m"]

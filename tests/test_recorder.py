@@ -285,16 +285,28 @@ def test_records_every_message_and_the_settings_then_stops_on_sigint(
     assert custom["plant.mode"] == "lockstep"
     import ehs_ros
     assert custom["ehs_ros.version"] == ehs_ros.__version__
-    # offered QoS as the publishers offered it; publish_time is the header stamp
+    # offered QoS as the publishers offered it; rosbag2's times: publish_time the DDS source
+    # timestamp (taken when the publisher wrote the message, after its header stamp was set),
+    # log_time the DDS reception timestamp; the header stamp stays in the message
     topic = next(t.topic_metadata for t in read_metadata(bag_dir).topics_with_message_count
                  if t.topic_metadata.name == CONTROLLER_SETTINGS)
     assert [q.durability for q in topic.offered_qos_profiles] == ["transient_local"]
     assert topic.type_description_hash.startswith("RIHS01_")
-    with (bag_dir / "bag_0.mcap").open("rb") as stream:
-        samples = [m for _s, c, m in make_reader(stream).iter_messages() if c.topic == JS_TOPIC]
-    assert all(m.publish_time == header_stamp_ns(m.data) for m in samples)
-    assert all(0 <= m.log_time - m.publish_time < 10_000_000_000 for m in samples)
+    check_rosbag2_times(bag_dir / "bag_0.mcap", by_topic)
     assert "wrote 2002 messages" in log_of(tmp_path)
+
+
+def check_rosbag2_times(mcap_path: Path, by_topic: dict[str, list]) -> None:
+    """publish_time = the DDS source timestamp: taken when the publisher wrote the message,
+    after it set the header stamp (both from this machine's clock); log_time = the DDS
+    reception timestamp, after it; the header stamp stays in the message."""
+    with mcap_path.open("rb") as stream:
+        samples = [m for _s, c, m in make_reader(stream).iter_messages() if c.topic == JS_TOPIC]
+    assert samples
+    assert all(header_stamp_ns(m.data) < m.publish_time <= m.log_time for m in samples)
+    assert all(m.log_time - header_stamp_ns(m.data) < 10_000_000_000 for m in samples)
+    assert [header_stamp_ns(m.data) for m in samples] == [
+        m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for m in by_topic[JS_TOPIC]]
 
 
 def test_sigterm_finalizes_the_bag(tmp_path: Path, publisher: Publisher) -> None:
@@ -305,7 +317,8 @@ def test_sigterm_finalizes_the_bag(tmp_path: Path, publisher: Publisher) -> None
         publisher.publish_burst(500)
         drained(bag_dir, 502, proc, publisher)
         stop(proc, signal.SIGTERM, tmp_path)
-    check_complete_bag(bag_dir, 500)
+    by_topic = check_complete_bag(bag_dir, 500)
+    check_rosbag2_times(bag_dir / "term_0.mcap", by_topic)     # the same with this executor
     assert read_metadata(bag_dir).custom_data["controller.law"] == "optimal_reaching"
 
 

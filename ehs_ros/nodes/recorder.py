@@ -47,10 +47,12 @@ controller's ``*_status`` counts (subscribed even when not recorded), and at clo
 ``controller.settings_history`` (JSON list of every controller settings message, in order)
 into custom_data; an incomplete bag is logged loudly on stderr.
 
-Messages are taken raw (``raw=True``), never deserialized: log_time is the receive time
-(``time.time_ns()``, or the node clock with ``use_sim_time``), publish_time is the header
-stamp for types that start with ``std_msgs/Header`` (read from the CDR bytes), else the
-receive time. The latched ``controller/settings`` and ``plant/settings`` JSON
+Messages are taken raw (``raw=True``), never deserialized, with their DDS message info, and
+stamped as rosbag2 (jazzy) records them: log_time is the DDS reception timestamp (the node
+clock with ``use_sim_time``), publish_time the DDS source timestamp (when the publisher wrote
+it); the header stamp (the sample time) stays in the message, where the readers take it. A
+timestamp the rmw does not provide (0) is replaced by the receive time. Log-time order is
+receive order, not sample order: readers order by the header stamp. The latched ``controller/settings`` and ``plant/settings`` JSON
 strings are also decoded and flattened into the bag's custom_data (``controller.law``,
 ``controller.gains``, ``plant.parameters_file``, ...), next to ``ehs_ros.version``.
 
@@ -69,7 +71,7 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
@@ -95,7 +97,6 @@ from ehs_ros.bag import (
     TopicMetadata,
     header_stamp_ns,
     load_message_definition,
-    starts_with_header,
     type_description_hash,
 )
 from ehs_ros.bag.errors import MessageDefinitionNotFoundError
@@ -407,7 +408,8 @@ class Recorder(Node):
         return qos
 
     def _receive_clock(self) -> Callable[[], int]:
-        if self.get_parameter("use_sim_time").value:
+        self._sim_time = bool(self.get_parameter("use_sim_time").value)
+        if self._sim_time:
             clock = self.get_clock()
             return lambda: clock.now().nanoseconds
         return time.time_ns
@@ -416,16 +418,15 @@ class Recorder(Node):
 
     def _subscribe(self, topic: _RecordedTopic) -> None:
         msg_class = contract.message_class(topic.type)
-        topic.subscription = self.create_subscription(
-            msg_class, topic.requested, self._make_callback(topic), topic.qos, raw=True)
+        topic.subscription = _with_message_info(self.create_subscription(
+            msg_class, topic.requested, self._make_callback(topic), topic.qos, raw=True))
         self._topics[topic.name] = topic
 
-    def _make_callback(self, topic: _RecordedTopic) -> Callable[[bytes], None]:
+    def _make_callback(self, topic: _RecordedTopic) -> Callable[[bytes, Mapping[str, int]], None]:
         write = self._writer.write
         now_ns = self._now_ns
+        sim_time = self._sim_time
         lock = self._lock
-        header = starts_with_header(topic.type)
-        stamp_of = header_stamp_ns if header else None
         settings_prefix = topic.settings_prefix
         per_step = topic.key in PER_STEP_KEYS
         # /clock (rosgraph_msgs/Clock) starts with its builtin_interfaces/Time like a header
@@ -435,17 +436,19 @@ class Recorder(Node):
         is_status = topic.key in STATUS_KEYS
         mono = time.monotonic
 
-        def on_message(data: bytes) -> None:
-            log_time = now_ns()
+        def on_message(data: Any, info: Mapping[str, int] | None = None) -> None:
+            if info is None:   # see _with_message_info: (data, info) as one argument, or no info
+                data, info = data if type(data) is tuple else (data, _NO_INFO)
+            # rosbag2 (jazzy): log_time = the DDS reception timestamp (the node clock with
+            # use_sim_time), publish_time = the DDS source timestamp; the header stamp stays
+            # in the message. 0 means the rmw did not provide it: the receive time instead.
+            log_time = (now_ns() if sim_time else info.get("received_timestamp")) or now_ns()
+            publish_time = info.get("source_timestamp") or log_time
             with lock:
                 if self._closed:
                     return
                 handle = topic.handle or self._register(topic)
-                if stamp_of is None:
-                    write(handle, data, log_time)
-                else:
-                    stamp = stamp_of(data)
-                    write(handle, data, log_time, log_time if stamp is None else stamp)
+                write(handle, data, log_time, publish_time)
                 self._last_message_mono = mono()
                 if per_step:
                     if account(name, sample_stamp(data)):
@@ -700,6 +703,26 @@ class Recorder(Node):
                 if report is not None:
                     _log_completeness(report)
             return self._final
+
+
+_NO_INFO: Mapping[str, int] = {}
+
+
+def _with_message_info(subscription: Any) -> Any:
+    """Make the executor hand the callback the DDS message info (source and received
+    timestamps) as well. The callback takes ``(data, info=None)`` and accepts both calling
+    conventions: rclpy's Python executors call ``callback(data, info)``, while the
+    EventsExecutor of rclpy 7.1 calls ``callback((data, info))`` with the tuple as one argument
+    (so a plain two-argument callback fails there with a SystemError). rclpy picks the
+    convention from the callback's signature into ``_callback_type``; a callback with a
+    default for ``info`` reads as message-only, hence it is set here. An rclpy without that
+    attribute calls ``callback(data)``: the receive time then stands in for both timestamps."""
+    from rclpy.subscription import Subscription
+
+    kinds = getattr(Subscription, "CallbackType", None)
+    if kinds is not None and hasattr(subscription, "_callback_type"):
+        subscription._callback_type = kinds.WithMessageInfo
+    return subscription
 
 
 def _log_completeness(report: dict[str, Any]) -> None:
