@@ -494,3 +494,30 @@ def test_errors_name_the_value_and_what_is_allowed(tmp_path: Path) -> None:
         parse_metadata("a: 1")
     with pytest.raises(BagFormatError, match=r"no storage file"):
         repair_bag(tmp_path / "exists")
+
+
+def test_the_fast_message_appender_writes_the_library_s_bytes(tmp_path: Path) -> None:
+    """McapFile appends messages without mcap's record objects (_MessageAppender); the file
+    must be byte for byte the one the library's Writer.add_message writes (chunks split,
+    statistics, message indexes, summary), messages out of time order included."""
+    import random
+
+    from ehs_ros.bag.mcap_file import ChannelSpec, McapFile, _MessageAppender
+
+    def write(path: Path, fast: bool) -> bytes:
+        file = McapFile(path, library="test", chunk_size=4096)
+        if fast:
+            assert isinstance(getattr(file._add, "__self__", None), _MessageAppender)
+        else:
+            file._add = file._writer.add_message
+        definition = load_message_definition("sensor_msgs/msg/JointState")
+        channels = [file.add_channel(ChannelSpec(f"/t{i}", definition)) for i in range(3)]
+        rng = random.Random(7)
+        for _ in range(2000):
+            file.add_message(rng.choice(channels), bytes(rng.randrange(300)), 10**9 + rng.randrange(10**6),
+                             rng.randrange(10**9))
+        file.close(fsync=False)
+        return path.read_bytes()
+
+    fast, library = write(tmp_path / "fast.mcap", True), write(tmp_path / "library.mcap", False)
+    assert len(fast) > 100_000 and fast == library

@@ -11,17 +11,26 @@ Crash safety: :meth:`McapFile.flush` closes the open chunk and pushes everything
 The file is then readable up to that chunk even if the process dies without closing it;
 :mod:`ehs_ros.bag.repair` makes such a file complete again. Closing the open chunk uses
 ``mcap.writer.Writer.flush()`` (public in the installed mcap 1.6); only for an older mcap
-without it, :func:`_close_open_chunk` falls back to the Writer's private chunk finalizer,
-and that is the only place in the project touching mcap internals.
+without it, :func:`_close_open_chunk` falls back to the Writer's private chunk finalizer.
+
+Speed: the library's ``Writer.add_message`` builds a ``Message`` record object and writes it
+field by field (~3.7 us a message). :class:`_MessageAppender` appends the same bytes to the open
+chunk with one ``struct.pack`` and keeps the same statistics and message index (~1 us), using
+the Writer's private chunk builder, statistics and chunk finalizer; it is used only when those
+are there with the expected shape (checked at open, else the library's method is used), and a
+test holds its files byte-identical to the library's. These two are the only places in the
+project touching mcap internals.
 """
 
 from __future__ import annotations
 
 import os
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
+from mcap.records import MessageIndex
 from mcap.writer import CompressionType, Writer
 
 from .errors import BagConfigError, BagStateError
@@ -77,6 +86,8 @@ class McapFile:
         self.first_log_time_ns: int | None = None
         self.last_log_time_ns: int | None = None
         self._writer.start(profile=PROFILE, library=library)
+        appender = _MessageAppender.for_writer(self._writer)
+        self._add = appender.add if appender is not None else self._writer.add_message
 
     # -- content -------------------------------------------------------------------------------
 
@@ -104,7 +115,7 @@ class McapFile:
     def add_message(self, channel_id: int, data: bytes, log_time_ns: int,
                     publish_time_ns: int) -> None:
         """Append one serialized message (goes into the open chunk)."""
-        self._writer.add_message(channel_id, log_time_ns, data, publish_time_ns)
+        self._add(channel_id, log_time_ns, data, publish_time_ns)
         self._pending_bytes += len(data) + MESSAGE_OVERHEAD_BYTES
         self.message_count += 1
         if self.first_log_time_ns is None or log_time_ns < self.first_log_time_ns:
@@ -168,3 +179,68 @@ def _close_open_chunk(writer: Writer, stream: BinaryIO) -> None:
     writer._Writer__finalize_chunk()  # type: ignore[attr-defined]  # mcap < 1.6 only
     writer._Writer__flush()  # type: ignore[attr-defined]
     stream.flush()
+
+
+_MESSAGE_RECORD = struct.Struct("<BQHIQQ")   # opcode, record length, channel, sequence, log, publish time
+_OPCODE_MESSAGE = 0x05
+
+
+class _MessageAppender:
+    """``Writer.add_message`` (sequence 0) without building a record object: the same bytes in
+    the open chunk, the same statistics and message index (see the module docstring)."""
+
+    __slots__ = ("_builder", "_statistics", "_finalize", "_chunk_size")
+
+    def __init__(self, builder: object, statistics: object, finalize: object, chunk_size: int) -> None:
+        self._builder = builder
+        self._statistics = statistics
+        self._finalize = finalize
+        self._chunk_size = chunk_size
+
+    @classmethod
+    def for_writer(cls, writer: Writer) -> "_MessageAppender | None":
+        """The appender of a started chunked ``writer``, or None (use ``writer.add_message``)."""
+        try:
+            builder = writer._Writer__chunk_builder            # type: ignore[attr-defined]
+            statistics = writer._Writer__statistics            # type: ignore[attr-defined]
+            finalize = writer._Writer__finalize_chunk          # type: ignore[attr-defined]
+            chunk_size = writer._Writer__chunk_size            # type: ignore[attr-defined]
+            if builder is None or not isinstance(chunk_size, int):
+                return None
+            for name in ("message_indices", "num_messages", "message_start_time", "message_end_time"):
+                getattr(builder, name)
+            builder.record_writer._buffer.tell()
+            for name in ("message_count", "message_start_time", "message_end_time", "channel_message_counts"):
+                getattr(statistics, name)
+        except AttributeError:
+            return None
+        return cls(builder, statistics, finalize, chunk_size)
+
+    def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int) -> None:
+        statistics = self._statistics
+        if statistics.message_count == 0:                              # type: ignore[attr-defined]
+            statistics.message_start_time = log_time                   # type: ignore[attr-defined]
+        elif log_time < statistics.message_start_time:                 # type: ignore[attr-defined]
+            statistics.message_start_time = log_time                   # type: ignore[attr-defined]
+        if log_time > statistics.message_end_time:                     # type: ignore[attr-defined]
+            statistics.message_end_time = log_time                     # type: ignore[attr-defined]
+        statistics.channel_message_counts[channel_id] += 1             # type: ignore[attr-defined]
+        statistics.message_count += 1                                  # type: ignore[attr-defined]
+        builder = self._builder
+        if builder.num_messages == 0:                                  # type: ignore[attr-defined]
+            builder.message_start_time = log_time                      # type: ignore[attr-defined]
+        elif log_time < builder.message_start_time:                    # type: ignore[attr-defined]
+            builder.message_start_time = log_time                      # type: ignore[attr-defined]
+        if log_time > builder.message_end_time:                        # type: ignore[attr-defined]
+            builder.message_end_time = log_time                        # type: ignore[attr-defined]
+        buffer = builder.record_writer._buffer                         # type: ignore[attr-defined]
+        indices = builder.message_indices                              # type: ignore[attr-defined]
+        index = indices.get(channel_id)
+        if not index:
+            index = indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        index.records.append((log_time, buffer.tell()))
+        builder.num_messages += 1                                      # type: ignore[attr-defined]
+        buffer.write(_MESSAGE_RECORD.pack(_OPCODE_MESSAGE, 22 + len(data), channel_id, 0, log_time, publish_time))
+        buffer.write(data)
+        if buffer.tell() > self._chunk_size:
+            self._finalize()                                           # type: ignore[operator]

@@ -123,3 +123,147 @@ def read_fluid_pressure(data: bytes) -> tuple[int, float] | None:
     if offset + 16 > len(data):
         return None
     return stamp_ns, fmt[2].unpack_from(data, offset)[0]
+
+
+# ====================================================================== writing
+# The per-step messages the composed loop hands to its in-process readers (ehs_ros.nodes.composed)
+# are serialized here, byte for byte as rmw_fastrtps does (XCDR1 little-endian; tested against
+# rclpy.serialization.serialize_message): one struct.pack per message, with a layout cached per
+# message shape (frame_id, names and array lengths), 1-2 us against ~8 us for rclpy.
+
+_ENCAPSULATION = b"\x00\x01\x00\x00"
+
+
+class _Layout:
+    """Builds a little-endian struct format with the CDR alignment of each field (counted from
+    the end of the encapsulation header) as explicit padding."""
+
+    def __init__(self) -> None:
+        self.fmt = ["<4s"]
+        self.offset = 0                       # from the end of the encapsulation header
+
+    def _align(self, size: int) -> None:
+        pad = -self.offset % size
+        if pad:
+            self.fmt.append(f"{pad}x")
+            self.offset += pad
+
+    def u32(self, count: int = 1) -> None:    # also int32: the same size and alignment
+        self._align(4)
+        self.fmt.append("I" * count)
+        self.offset += 4 * count
+
+    def i32_u32(self) -> None:                 # builtin_interfaces/Time
+        self._align(4)
+        self.fmt.append("iI")
+        self.offset += 8
+
+    def string(self, encoded: bytes) -> None:  # uint32 length (NUL included), bytes, NUL
+        self.u32()
+        self.fmt.append(f"{len(encoded) + 1}s")
+        self.offset += len(encoded) + 1
+
+    def f64(self, count: int) -> None:
+        if count:
+            self._align(8)
+            self.fmt.append(f"{count}d")
+            self.offset += 8 * count
+
+    def f64_sequence(self, count: int) -> None:
+        self.u32()
+        self.f64(count)
+
+    def struct(self) -> struct.Struct:
+        return struct.Struct("".join(self.fmt))
+
+
+_joint_layouts: dict[tuple, tuple[struct.Struct, tuple]] = {}
+_pressure_struct: dict[bytes, struct.Struct] = {}
+_array_layouts: dict[tuple, tuple[struct.Struct, tuple]] = {}
+_CLOCK = struct.Struct("<4siI")
+_MAX_CACHED = 256
+
+
+def _time(stamp) -> tuple[int, int]:
+    return stamp.sec, stamp.nanosec
+
+
+def serialize_joint_state(msg) -> bytes:
+    """CDR bytes of a sensor_msgs/JointState message object."""
+    header = msg.header
+    frame = header.frame_id
+    names = msg.name
+    position, velocity, effort = msg.position, msg.velocity, msg.effort
+    key = (frame, tuple(names), len(position), len(velocity), len(effort))
+    entry = _joint_layouts.get(key)
+    if entry is None:
+        layout = _Layout()
+        layout.i32_u32()
+        frame_bytes = frame.encode("utf-8")
+        layout.string(frame_bytes)
+        layout.u32()
+        constants: list = [len(frame_bytes) + 1, frame_bytes, len(names)]
+        for name in names:
+            encoded = name.encode("utf-8")
+            layout.string(encoded)
+            constants += [len(encoded) + 1, encoded]
+        for count in key[2:]:
+            layout.f64_sequence(count)
+        entry = (layout.struct(), tuple(constants))
+        if len(_joint_layouts) < _MAX_CACHED:
+            _joint_layouts[key] = entry
+    packer, constants = entry
+    stamp = header.stamp
+    return packer.pack(_ENCAPSULATION, stamp.sec, stamp.nanosec, *constants,
+                       len(position), *position, len(velocity), *velocity, len(effort), *effort)
+
+
+def serialize_fluid_pressure(msg) -> bytes:
+    """CDR bytes of a sensor_msgs/FluidPressure message object."""
+    header = msg.header
+    frame = header.frame_id
+    packer = _pressure_struct.get(frame)
+    frame_bytes = frame.encode("utf-8")
+    if packer is None:
+        layout = _Layout()
+        layout.i32_u32()
+        layout.string(frame_bytes)
+        layout.f64(2)
+        packer = layout.struct()
+        if len(_pressure_struct) < _MAX_CACHED:
+            _pressure_struct[frame] = packer
+    stamp = header.stamp
+    return packer.pack(_ENCAPSULATION, stamp.sec, stamp.nanosec, len(frame_bytes) + 1, frame_bytes,
+                       msg.fluid_pressure, msg.variance)
+
+
+def serialize_clock(msg) -> bytes:
+    """CDR bytes of a rosgraph_msgs/Clock message object."""
+    clock = msg.clock
+    return _CLOCK.pack(_ENCAPSULATION, clock.sec, clock.nanosec)
+
+
+def serialize_float64_multi_array(msg) -> bytes:
+    """CDR bytes of a std_msgs/Float64MultiArray message object."""
+    layout_msg = msg.layout
+    dims = layout_msg.dim
+    data = msg.data
+    key = (tuple((d.label, d.size, d.stride) for d in dims), layout_msg.data_offset, len(data))
+    entry = _array_layouts.get(key)
+    if entry is None:
+        layout = _Layout()
+        layout.u32()
+        constants: list = [len(dims)]
+        for label, size, stride in key[0]:
+            encoded = label.encode("utf-8")
+            layout.string(encoded)
+            layout.u32(2)
+            constants += [len(encoded) + 1, encoded, size, stride]
+        layout.u32()
+        constants.append(key[1])
+        layout.f64_sequence(len(data))
+        entry = (layout.struct(), tuple(constants))
+        if len(_array_layouts) < _MAX_CACHED:
+            _array_layouts[key] = entry
+    packer, constants = entry
+    return packer.pack(_ENCAPSULATION, *constants, len(data), *data)

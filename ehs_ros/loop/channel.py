@@ -1,0 +1,133 @@
+"""The in-process channel of the composed loop: nodes in one process hand messages to each other.
+
+Plain Python, no ROS; the idea of rclcpp's intra-process communication. Topics are keyed by
+name (the resolved ROS name). A publication is handed, as the same object (here the message's
+serialized CDR bytes), to every reader of its topic:
+
+- *sinks* (``subscribe(..., sink=True)``, the recorder) are called at once, inside
+  :meth:`Channel.publish`, in the order of publication: what they are handed is written before
+  the publisher goes on;
+- *readers* (the plant's command input, the controller's measurement inputs) are queued and
+  called by :meth:`Channel.dispatch`, first in first out. A reader that publishes (the
+  controller answering a sample, the plant publishing the next one) only queues, so the loop
+  runs iteratively, never by recursion, and the caller of ``dispatch`` (one callback of the
+  process's executor) bounds how long it runs before the executor serves anything else
+  (timers, services, parameters).
+
+Nothing is dropped: the queue is unbounded (in lockstep it holds a handful of messages: each
+step waits for its answer). The channel counts what it delivered per topic.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from typing import Any, Callable
+
+Reader = Callable[[Any], None]
+
+
+class _Topic:
+    __slots__ = ("name", "sinks", "readers", "publishers", "published")
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.sinks: list[Reader] = []
+        self.readers: list[Reader] = []
+        self.publishers = 0
+        self.published = 0
+
+
+class Channel:
+    """See the module docstring. ``wake`` is called when a message is queued while the queue
+    is empty and no :meth:`dispatch` runs (e.g. to trigger the executor's guard condition that
+    calls ``dispatch``); a ``dispatch`` that returns True must be called again."""
+
+    def __init__(self, wake: Callable[[], None] | None = None) -> None:
+        self._topics: dict[str, _Topic] = {}
+        self._queue: deque[tuple[list[Reader], Any]] = deque()
+        self._wake = wake
+        self._dispatching = False
+        self.delivered = 0
+
+    def set_wake(self, wake: Callable[[], None] | None) -> None:
+        self._wake = wake
+
+    def _topic(self, name: str) -> _Topic:
+        topic = self._topics.get(name)
+        if topic is None:
+            topic = self._topics[name] = _Topic(name)
+        return topic
+
+    # ------------------------------------------------------------------ graph
+    def add_publisher(self, name: str) -> Callable[[Any], None]:
+        """Declare a publisher on ``name``; returns its publish function."""
+        topic = self._topic(name)
+        topic.publishers += 1
+        return lambda message: self._publish(topic, message)
+
+    def subscribe(self, name: str, reader: Reader, *, sink: bool = False) -> None:
+        topic = self._topic(name)
+        (topic.sinks if sink else topic.readers).append(reader)
+
+    def unsubscribe(self, name: str, reader: Reader) -> None:
+        topic = self._topics.get(name)
+        if topic is not None:
+            for group in (topic.sinks, topic.readers):
+                if reader in group:
+                    group.remove(reader)
+
+    def publisher_count(self, name: str) -> int:
+        topic = self._topics.get(name)
+        return 0 if topic is None else topic.publishers
+
+    def subscription_count(self, name: str) -> int:
+        topic = self._topics.get(name)
+        return 0 if topic is None else len(topic.sinks) + len(topic.readers)
+
+    def published(self, name: str) -> int:
+        topic = self._topics.get(name)
+        return 0 if topic is None else topic.published
+
+    def topics(self) -> list[str]:
+        return sorted(self._topics)
+
+    # ------------------------------------------------------------------ messages
+    def publish(self, name: str, message: Any) -> None:
+        self._publish(self._topic(name), message)
+
+    def _publish(self, topic: _Topic, message: Any) -> None:
+        topic.published += 1
+        for sink in topic.sinks:
+            sink(message)
+        if topic.readers:
+            queue = self._queue
+            queue.append((topic.readers, message))
+            if len(queue) == 1 and not self._dispatching and self._wake is not None:
+                self._wake()
+
+    @property
+    def pending(self) -> int:
+        """Queued deliveries (messages waiting for their readers)."""
+        return len(self._queue)
+
+    def dispatch(self, budget_s: float = 0.005) -> bool:
+        """Deliver queued messages, first in first out, for about ``budget_s`` of wall time
+        (at least one). True if messages are still queued (call again)."""
+        queue = self._queue
+        popleft = queue.popleft
+        deadline = time.monotonic() + budget_s
+        count = 0
+        self._dispatching = True
+        try:
+            while queue:
+                readers, message = popleft()
+                for reader in readers:
+                    reader(message)
+                count += 1
+                if not count & 63 and time.monotonic() >= deadline:
+                    break
+        finally:
+            self._dispatching = False
+            self.delivered += count
+        return bool(queue)

@@ -1,0 +1,314 @@
+"""The composed loop: plant, controller and recorder as three nodes in one process, on one executor.
+
+Run::
+
+    python -m ehs_ros.nodes.composed --ros-args --params-file loop.params.yaml
+    ehs-ros run --composed ...          # writes that file (sections /**/plant, /**/controller,
+                                        # /**/recorder) and runs this process
+
+The nodes are the ordinary ones (:class:`~ehs_ros.nodes.plant.PlantNode`,
+:class:`~ehs_ros.nodes.controller.ControllerNode`, :class:`~ehs_ros.nodes.recorder.Recorder`),
+with their parameters, services, settings, status and safety topics on ROS as in separate
+processes. What changes is the transport of the **per-step topics** (``joint_state``,
+``chamber_pressure_a``/``_b``, ``clock``, ``valve_voltage``, ``diagnostics``), the idea of
+rclcpp's intra-process communication:
+
+- each per-step publisher of the plant and the controller is replaced by a
+  :class:`ChannelPublisher`: a message is serialized once (``ehs_ros.nodes._cdr``'s writers)
+  and handed, as those bytes, to the in-process :class:`~ehs_ros.loop.channel.Channel`. The
+  recorder is a sink of the channel (it writes each message when it is published, through the
+  same callback that writes a DDS message in a separate recorder: bag, completeness
+  accounting, watermark); the controller's measurement inputs and the plant's command input
+  are readers of the channel (their ordinary raw-CDR callbacks), called by the channel's
+  dispatch, which runs as a task of the executor in slices of ``DISPATCH_BUDGET_S``;
+- the per-step DDS subscriptions inside the process are removed, so the plant takes commands
+  only from its in-process controller (a controller elsewhere on the domain cannot drive it);
+- a per-step message is **also published on DDS when a subscriber outside the process is
+  matched** (``ros2 topic echo``, rqt, Foxglove, a second recorder), the matched count being
+  refreshed every ``DDS_REFRESH_S``; with nobody outside, nothing per-step goes to DDS. The
+  loop then runs at the rate of that DDS publication (outside observers slow it down, as a
+  separate recorder would), and an observer that joins mid-run gets the messages from when
+  it was seen. Counts in ``*_status.published`` are the in-process publications (what the
+  recorder was handed: the completeness accounting compares the bag with them); the DDS
+  copies are counted in ``dds_published`` of the final log line.
+
+Lockstep only: the loop is deterministic and runs as fast as it can; realtime stays with
+separate processes (``ehs-ros run --mode realtime``), where each node has its own scheduling.
+
+Stop: when the plant has published its last sample (``exit_when_done``) or on SIGINT/SIGTERM,
+the plant finishes (final status, valve neutral), then the controller, then the recorder
+drains the status topics and closes the bag; the exit code is the plant's or the
+controller's (1 on a fault), 2 for a configuration error.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import Counter
+from typing import Any, Callable, Sequence
+
+from ..config import ConfigError
+from ..loop.channel import Channel
+from ..loop.completeness import PER_STEP_KEYS
+from . import _cdr
+
+NODE_NAME = "composed"
+DISPATCH_BUDGET_S = 0.005     # the channel runs this long per executor task, then yields
+DDS_REFRESH_S = 0.1           # how often outside DDS subscribers of the per-step topics are counted
+SPIN_POLL_S = 0.05
+DRAIN_TIMEOUT_S = 10.0
+SERIALIZERS: dict[str, Callable[[Any], bytes]] = {
+    "joint_state": _cdr.serialize_joint_state,
+    "chamber_pressure_a": _cdr.serialize_fluid_pressure,
+    "chamber_pressure_b": _cdr.serialize_fluid_pressure,
+    "clock": _cdr.serialize_clock,
+    "valve_voltage": _cdr.serialize_joint_state,
+    "diagnostics": _cdr.serialize_float64_multi_array,
+}
+
+
+class ChannelPublisher:
+    """Stands in for an rclpy publisher of a per-step topic (see the module docstring):
+    ``publish`` hands the serialized message to the channel and, while a subscriber outside
+    the process is matched, publishes it on DDS too."""
+
+    def __init__(self, channel: Channel, dds_publisher: Any, serialize: Callable[[Any], bytes]) -> None:
+        self._dds = dds_publisher
+        self.topic_name = dds_publisher.topic_name
+        self._channel = channel
+        self._publish = channel.add_publisher(self.topic_name)
+        self._serialize = serialize
+        self.outside = 0
+        self.dds_published = 0
+
+    def publish(self, msg: Any) -> None:
+        self._publish(self._serialize(msg))
+        if self.outside:
+            self._dds.publish(msg)
+            self.dds_published += 1
+
+    def refresh(self) -> None:
+        """Count the DDS subscribers (all outside the process: the ones inside were removed)."""
+        self.outside = self._dds.get_subscription_count()
+
+    def get_subscription_count(self) -> int:
+        return self._channel.subscription_count(self.topic_name) + self.outside
+
+    def wait_for_all_acked(self, timeout: Any = None) -> bool:
+        return self._dds.wait_for_all_acked(timeout) if timeout is not None else self._dds.wait_for_all_acked()
+
+    @property
+    def handle(self) -> Any:
+        return self._dds.handle
+
+
+class ChannelSubscription:
+    """Stands in for an rclpy subscription of a per-step topic that reads from the channel."""
+
+    def __init__(self, channel: Channel, topic_name: str) -> None:
+        self._channel = channel
+        self.topic_name = topic_name
+
+    def get_publisher_count(self) -> int:
+        return self._channel.publisher_count(self.topic_name)
+
+
+def _per_step_key(topic_name: str) -> str | None:
+    """The topics.yaml key of a (resolved, possibly remapped or namespaced) per-step topic name."""
+    from .. import topics
+
+    for key in PER_STEP_KEYS:
+        name = topics.topic_name(key)
+        if topic_name == name or topic_name.endswith(name if name.startswith("/") else "/" + name):
+            return key
+    return None
+
+
+class ComposedLoop:
+    """The three nodes of one run in this process, wired through one :class:`Channel`."""
+
+    def __init__(self) -> None:
+        from rclpy.task import Future
+
+        from .controller import ControllerNode
+        from .plant import PlantNode
+        from .recorder import Recorder, RecorderConfigError
+
+        self.stop = Future()
+        self.channel = Channel()
+        self.recorder: Any = None
+        self.controller: Any = None
+        self.plant: Any = None
+        self.executor: Any = None
+        self.publishers: list[ChannelPublisher] = []
+        try:
+            self.recorder = Recorder()
+        except RecorderConfigError as exc:
+            raise ConfigError(f"recorder: {exc}") from None
+        self.controller = ControllerNode()
+        self.plant = PlantNode()
+        if self.plant.mode != "lockstep" or self.controller.mode != "lockstep":
+            raise ConfigError("composed mode runs lockstep only (parameter mode:=lockstep of the plant and the "
+                              "controller); realtime runs as separate processes")
+        self.log = self.plant.log
+        self._wire()
+        for node in (self.plant, self.controller):
+            node.stop.add_done_callback(lambda _f: self._set_stop())
+
+    # ------------------------------------------------------------------ wiring
+    def _channel_publisher(self, node: Any, publisher: Any) -> ChannelPublisher:
+        key = _per_step_key(publisher.topic_name)
+        if key is None:
+            raise ConfigError(f"composed: {publisher.topic_name} is not a per-step topic of topics.yaml")
+        replacement = ChannelPublisher(self.channel, publisher, SERIALIZERS[key])
+        replacement.refresh()
+        self.publishers.append(replacement)
+        return replacement
+
+    def _wire(self) -> None:
+        channel = self.channel
+        plant, controller, recorder = self.plant, self.controller, self.recorder
+        # The recorder: a sink of every per-step topic it records (written as published).
+        for topic in list(recorder._topics.values()):
+            if topic.key not in PER_STEP_KEYS:
+                continue
+            name = topic.subscription.topic_name            # resolved (remapped, namespaced)
+            recorder.destroy_subscription(topic.subscription)
+            topic.subscription = ChannelSubscription(channel, name)
+            channel.subscribe(name, recorder._make_callback(topic), sink=True)
+        # The plant: its per-step publishers, and its command input from the channel.
+        plant.pub_joint = self._channel_publisher(plant, plant.pub_joint)
+        plant.pub_p1 = self._channel_publisher(plant, plant.pub_p1)
+        plant.pub_p2 = self._channel_publisher(plant, plant.pub_p2)
+        plant.pub_clock = self._channel_publisher(plant, plant.pub_clock)
+        valve = plant.sub_valve.topic_name
+        plant.node.destroy_subscription(plant.sub_valve)
+        plant.sub_valve = ChannelSubscription(channel, valve)
+        channel.subscribe(valve, plant._on_command_lockstep)
+        # The controller: its per-step publishers, and its measurement inputs from the channel
+        # (the pressures always: its callbacks use them only while the source is 'model').
+        controller.pub_valve = self._channel_publisher(controller, controller.pub_valve)
+        controller.pub_diag = self._channel_publisher(controller, controller.pub_diag)
+        joint = controller.sub_joint.topic_name
+        controller.node.destroy_subscription(controller.sub_joint)
+        controller.sub_joint = ChannelSubscription(channel, joint)
+        channel.subscribe(joint, controller._on_joint_state)
+        for attribute, callback, publisher in (("_sub_p1", controller._on_p1, plant.pub_p1),
+                                               ("_sub_p2", controller._on_p2, plant.pub_p2)):
+            existing = getattr(controller, attribute)
+            if existing is not None:
+                controller.node.destroy_subscription(existing)
+            setattr(controller, attribute, ChannelSubscription(channel, publisher.topic_name))
+            channel.subscribe(publisher.topic_name, callback)
+        plant.node.create_timer(DDS_REFRESH_S, self._refresh_outside)
+
+    def _refresh_outside(self) -> None:
+        for publisher in self.publishers:
+            publisher.refresh()
+
+    # ------------------------------------------------------------------ running
+    def _set_stop(self) -> None:
+        if not self.stop.done():
+            self.stop.set_result(None)
+
+    def _dispatch(self) -> None:
+        try:
+            more = self.channel.dispatch(DISPATCH_BUDGET_S)
+        except Exception as exc:  # noqa: BLE001 - the nodes' callbacks catch their own faults
+            self.log.error(f"composed loop: in-process delivery failed ({type(exc).__name__}: {exc}); stopping")
+            self.plant.exit_code = self.plant.exit_code or 1
+            self._set_stop()
+            return
+        if more:
+            self.executor.create_task(self._dispatch)
+
+    def _wake(self) -> None:
+        if self.executor is not None:
+            self.executor.create_task(self._dispatch)
+
+    def run(self) -> int:
+        import rclpy
+        from rclpy.executors import ExternalShutdownException
+
+        from ._realtime import make_executor
+
+        self.executor = make_executor(self.plant.executor_kind)
+        self.channel.set_wake(self._wake)
+        for node in (self.recorder, self.controller.node, self.plant.node):
+            self.executor.add_node(node)
+        self.log.info("composed: plant, controller and recorder in one process, per-step topics in-process")
+        start = time.monotonic()
+        try:
+            while rclpy.ok() and not self.stop.done():
+                self.executor.spin_until_future_complete(self.stop, timeout_sec=SPIN_POLL_S)
+        except (ExternalShutdownException, KeyboardInterrupt):
+            pass
+        finally:
+            code = self._shutdown(time.monotonic() - start)
+        return code
+
+    def _shutdown(self, wall_s: float) -> int:
+        """Plant, then controller (each through its own run(): final status, valve neutral),
+        then the recorder once it has drained."""
+        while self.channel.pending:                       # the last answers still queued
+            try:
+                self.channel.dispatch(DISPATCH_BUDGET_S)
+            except Exception:  # noqa: BLE001
+                break
+        self.channel.set_wake(None)
+        for node in (self.plant, self.controller):
+            if not node.stop.done():
+                node.stop.set_result(None)
+            try:
+                self.executor.remove_node(node.node)
+            except Exception:  # noqa: BLE001
+                pass
+            node.run()                                    # stop is done: only its shutdown path
+        deadline = time.monotonic() + DRAIN_TIMEOUT_S
+        from rclpy.task import Future
+
+        while time.monotonic() < deadline and not self.recorder.drained():
+            self.executor.spin_until_future_complete(Future(), timeout_sec=0.05)
+        dds = Counter({p.topic_name: p.dds_published for p in self.publishers if p.dds_published})
+        print(f"[composed] {self.channel.delivered} in-process deliveries, per-step messages also on DDS for "
+              f"outside subscribers: {dict(dds) or 'none'}", file=sys.stderr, flush=True)
+        self.recorder.close()
+        return self.plant.exit_code or self.controller.exit_code
+
+    def destroy(self) -> None:
+        if self.executor is not None:
+            self.executor.shutdown()
+        for node in (self.plant, self.controller):
+            if node is not None:
+                node.destroy()
+        if self.recorder is not None:
+            self.recorder.destroy_node()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point (``python -m ehs_ros.nodes.composed --ros-args ...``)."""
+    import rclpy
+
+    from ._realtime import init_rclpy, stop_on_signals
+
+    loop: ComposedLoop | None = None
+    try:
+        init_rclpy(list(sys.argv if argv is None else argv))
+        try:
+            loop = ComposedLoop()
+            stop_on_signals(loop.stop)
+            return loop.run()
+        finally:
+            if loop is not None:
+                loop.destroy()
+            rclpy.try_shutdown()
+    except ConfigError as exc:
+        print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
+        return 2
+    except KeyboardInterrupt:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
