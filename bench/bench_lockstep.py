@@ -1,13 +1,22 @@
 #!/usr/bin/env python3
-"""Lockstep closed loop across processes: steps per wall-clock second.
+"""Lockstep closed loop: steps per wall-clock second, across processes and composed.
 
-Starts the controller (lockstep) and the plant (lockstep, duration_s, exit_when_done) as two
-processes on a private ROS domain and topic prefix, for each executor kind asked for,
-``--repeats`` times, and reads the plant's own measurement from its 'done' log line (wall time from publishing
-sample 0 to publishing the last sample, so process start-up and numba loading are
-excluded). Reports the median and range of steps/s. Target >= 2,000, goal 5,000.
+Layouts (``--layout``, several allowed):
 
-    PYTHONPATH=. .venv/bin/python bench/bench_lockstep.py --duration 10 --repeats 3
+- ``processes``: the controller and the plant (lockstep, duration_s, exit_when_done) as two
+  processes on a private ROS domain and topic prefix, no recorder (``--listen`` adds a
+  subscriber in this process, like a recorder);
+- ``recorded``: the same with the recorder as a third process, the plant paced on it
+  (recorder_window 50, as ``ehs-ros run --no-composed``): every sample in the bag;
+- ``composed``: the three nodes in one process (ehs_ros.nodes.composed, as ``ehs-ros run``
+  in lockstep), the per-step topics in-process: every sample in the bag.
+
+For each layout and executor kind, ``--repeats`` runs; the plant's own measurement from its
+'done' log line (wall time from publishing sample 0 to publishing the last sample, so process
+start-up and numba loading are excluded). Reports the median and range of steps/s with the
+load average. Targets: >= 5,000 across processes, >= 20,000 composed with every sample recorded.
+
+    PYTHONPATH=. .venv/bin/python bench/bench_lockstep.py --layout composed recorded --duration 10 --repeats 3
 
 The machine is shared: run it a few times and look at the medians, not single runs.
 """
@@ -20,6 +29,7 @@ import os
 import re
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -33,12 +43,48 @@ from ehs_ros.nodes.controller import DIAGNOSTIC_FIELDS  # noqa: E402
 DONE = re.compile(r"done: t = (\S+) s after (\d+) steps .* in ([0-9.]+) s wall \((\d+) steps/s\)")
 
 
+def _done(plant, executor: str, law: str, source: str, tau_s: float) -> dict:
+    match = DONE.search(plant.output())
+    if plant.returncode != 0 or match is None:
+        raise RuntimeError(f"plant failed (exit {plant.returncode}):\n{plant.output()}")
+    steps, wall = int(match.group(2)), float(match.group(3))
+    return {"executor": executor, "law": law, "source": source, "tau_s": tau_s, "steps": steps,
+            "wall_s": wall, "steps_per_s": steps / wall}
+
+
+def run_composed(executor: str, law: str, source: str, tau_s: float, duration_s: float, timeout_s: float) -> dict:
+    """One composed run (plant, controller, recorder in one process); the bag is checked complete."""
+    from ehs_ros.runs import read_run
+
+    with tempfile.TemporaryDirectory() as tmp, Listener(topics=()) as listener:
+        params = {"law": law, "tau_s": tau_s, "derivative_source": source, "executor": executor,
+                  "duration_s": duration_s, "exit_when_done": True, "wait_for_subscribers": 2,
+                  "output_dir": f"{tmp}/bag"}
+        node = listener.node_process("composed", params).start()
+        try:
+            node.wait(timeout=timeout_s)
+        finally:
+            node.stop()
+        result = _done(node, executor, law, source, tau_s)
+        run = read_run(f"{tmp}/bag")
+        result["complete"] = run.complete
+        result["recorded_samples"] = run.message_counts.get("joint_state")
+        return result
+
+
 def run_once(executor: str, law: str, source: str, tau_s: float, duration_s: float, listen: bool,
-             timeout_s: float) -> dict:
+             timeout_s: float, record: bool = False) -> dict:
     controller_params = {"law": law, "tau_s": tau_s, "derivative_source": source, "executor": executor}
     plant_params = {"tau_s": tau_s, "duration_s": duration_s, "exit_when_done": True, "executor": executor,
-                    "wait_for_subscribers": 2 if listen else 1}
+                    "wait_for_subscribers": 1 + int(listen) + int(record)}
     listener = Listener(topics=("joint_state", "diagnostics") if listen else ())
+    tmp = tempfile.TemporaryDirectory() if record else None
+    recorder = None
+    if record:
+        plant_params["recorder_window"] = 50
+        recorder = listener.node_process("recorder", {"output_dir": f"{tmp.name}/bag", "queue_depth": 2000}).start()
+        if not recorder.wait_for_output("recording", timeout_s):
+            raise RuntimeError(f"recorder did not start:\n{recorder.output()}")
     controller = listener.node_process("controller", controller_params).start()
     plant = None
     try:
@@ -46,12 +92,8 @@ def run_once(executor: str, law: str, source: str, tau_s: float, duration_s: flo
             raise RuntimeError(f"controller did not start:\n{controller.output()}")
         plant = listener.node_process("plant", plant_params).start()
         plant.wait(timeout=timeout_s)
-        match = DONE.search(plant.output())
-        if plant.returncode != 0 or match is None:
-            raise RuntimeError(f"plant failed (exit {plant.returncode}):\n{plant.output()}")
-        steps, wall = int(match.group(2)), float(match.group(3))
-        result = {"executor": executor, "law": law, "source": source, "tau_s": tau_s, "steps": steps,
-                  "wall_s": wall, "steps_per_s": steps / wall}
+        result = _done(plant, executor, law, source, tau_s)
+        steps = result["steps"]
         if listen:
             listener.wait_until(lambda: listener.count("diagnostics") >= steps + 1, 10.0)
             result["diagnostics_received"] = listener.count("diagnostics")
@@ -60,12 +102,24 @@ def run_once(executor: str, law: str, source: str, tau_s: float, duration_s: flo
                 compute = diag[:, DIAGNOSTIC_FIELDS.index("compute_s")] * 1e6
                 result["compute_us"] = {"p50": float(np.percentile(compute, 50)),
                                         "p99": float(np.percentile(compute, 99)), "n": int(compute.size)}
+        if recorder is not None:
+            from ehs_ros.runs import read_run
+
+            controller.stop()
+            recorder.stop(timeout=30.0)
+            run = read_run(f"{tmp.name}/bag")
+            result["complete"] = run.complete
+            result["recorded_samples"] = run.message_counts.get("joint_state")
         return result
     finally:
         if plant is not None:
             plant.stop()
         controller.stop()
+        if recorder is not None:
+            recorder.stop(timeout=30.0)
         listener.close()
+        if tmp is not None:
+            tmp.cleanup()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -73,7 +127,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=10.0, help="simulated seconds per run (default 10)")
     parser.add_argument("--tau", type=float, default=1e-3, help="control period [s] (default 1e-3)")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--executor", choices=("events", "single_threaded", "both"), default="both")
+    parser.add_argument("--executor", choices=("events", "single_threaded", "both"), default="events")
+    parser.add_argument("--layout", nargs="+", choices=("processes", "recorded", "composed"), default=["processes"],
+                        help="processes (no recorder), recorded (+ recorder process), composed (one process, "
+                             "recorder in)")
     parser.add_argument("--law", default="optimal_reaching")
     parser.add_argument("--source", default="ideal", choices=("ideal", "model", "differentiator"))
     parser.add_argument("--listen", action="store_true",
@@ -86,23 +143,31 @@ def main(argv: list[str] | None = None) -> int:
           f"simulated per run, {args.repeats} repeats; load average {os.getloadavg()[0]:.2f} on "
           f"{os.cpu_count()} cores", flush=True)
     summary = []
-    for executor in executors:
+    for layout, executor in [(layout, executor) for layout in args.layout for executor in executors]:
         rates = []
+        loads = []
         for i in range(args.repeats):
-            r = run_once(executor, args.law, args.source, args.tau, args.duration, args.listen, timeout)
+            if layout == "composed":
+                r = run_composed(executor, args.law, args.source, args.tau, args.duration, timeout)
+            else:
+                r = run_once(executor, args.law, args.source, args.tau, args.duration, args.listen, timeout,
+                             record=layout == "recorded")
             rates.append(r["steps_per_s"])
+            loads.append(os.getloadavg()[0])
             extra = f", diagnostics received {r['diagnostics_received']}" if "diagnostics_received" in r else ""
+            if "complete" in r:
+                extra += f", bag complete: {r['complete']} ({r['recorded_samples']} samples)"
             if "compute_us" in r:
                 extra += (f", controller step in the node p50 {r['compute_us']['p50']:.2f} us, "
                           f"p99 {r['compute_us']['p99']:.2f} us")
-            print(f"  {executor:16s} run {i + 1}: {r['steps']} steps in {r['wall_s']:.3f} s = "
-                  f"{r['steps_per_s']:.0f} steps/s{extra}", flush=True)
+            print(f"  {layout:9s} {executor:16s} run {i + 1}: {r['steps']} steps in {r['wall_s']:.3f} s = "
+                  f"{r['steps_per_s']:.0f} steps/s{extra} (load {loads[-1]:.2f})", flush=True)
             time.sleep(0.5)
-        entry = {"executor": executor, "median_steps_per_s": statistics.median(rates), "min": min(rates),
-                 "max": max(rates), "runs": rates}
+        entry = {"layout": layout, "executor": executor, "median_steps_per_s": statistics.median(rates),
+                 "min": min(rates), "max": max(rates), "runs": rates, "load_average_1min": loads}
         summary.append(entry)
-        print(f"{executor:16s} median {entry['median_steps_per_s']:.0f} steps/s (min {entry['min']:.0f}, "
-              f"max {entry['max']:.0f})", flush=True)
+        print(f"{layout:9s} {executor:16s} median {entry['median_steps_per_s']:.0f} steps/s (min {entry['min']:.0f}, "
+              f"max {entry['max']:.0f}; load {min(loads):.2f}-{max(loads):.2f})", flush=True)
     report = {"bench": "lockstep", "law": args.law, "source": args.source, "tau_s": args.tau,
               "duration_s": args.duration, "repeats": args.repeats, "listen": args.listen,
               "load_average_1min": os.getloadavg()[0], "results": summary}

@@ -66,3 +66,65 @@ def test_truncated_messages_are_refused(cut):
     msg = JointState(name=["cylinder"], position=[1.0], velocity=[2.0], effort=[3.0])
     data = serialize_message(msg)
     assert read_joint_state(data[:max(0, len(data) - cut)]) is None
+
+
+# ---------------------------------------------------------------- the writers (composed loop)
+from rclpy.serialization import deserialize_message  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension  # noqa: E402
+
+from ehs_ros.nodes._cdr import (serialize_clock, serialize_float64_multi_array,  # noqa: E402
+                                serialize_fluid_pressure, serialize_joint_state)
+
+
+def _same_bytes_but_padding(ours: bytes, theirs: bytes) -> None:
+    """rmw leaves CDR padding bytes uninitialized and may add trailing bytes: the encoded
+    fields must be where rclpy puts them, the padding is ours to zero."""
+    assert ours[:4] == theirs[:4] and len(ours) <= len(theirs)
+
+
+@given(secs, nanosecs, text, st.lists(text, max_size=3), arrays, arrays, arrays)
+def test_the_joint_state_writer_gives_what_rclpy_reads_back(sec, nanosec, frame_id, names, position, velocity,
+                                                            effort):
+    msg = JointState(name=names, position=position, velocity=velocity, effort=effort)
+    msg.header.stamp.sec = sec
+    msg.header.stamp.nanosec = nanosec
+    msg.header.frame_id = frame_id
+    data = serialize_joint_state(msg)
+    assert deserialize_message(data, JointState) == msg
+    _same_bytes_but_padding(data, serialize_message(msg))
+    assert read_joint_state(data) == read_joint_state(serialize_message(msg)) or \
+        all(_same(a, b) for a, b in zip(read_joint_state(data), read_joint_state(serialize_message(msg))))
+    assert read_frame_id(data) == frame_id
+
+
+@given(secs, nanosecs, text, floats, floats)
+def test_the_fluid_pressure_writer_gives_what_rclpy_reads_back(sec, nanosec, frame_id, pressure, variance):
+    msg = FluidPressure(fluid_pressure=pressure, variance=variance)
+    msg.header.stamp.sec = sec
+    msg.header.stamp.nanosec = nanosec
+    msg.header.frame_id = frame_id
+    data = serialize_fluid_pressure(msg)
+    assert deserialize_message(data, FluidPressure) == msg
+    _same_bytes_but_padding(data, serialize_message(msg))
+
+
+@given(secs, nanosecs)
+def test_the_clock_writer_gives_what_rclpy_reads_back(sec, nanosec):
+    msg = Clock()
+    msg.clock.sec = sec
+    msg.clock.nanosec = nanosec
+    data = serialize_clock(msg)
+    assert deserialize_message(data, Clock) == msg
+    assert data == serialize_message(msg)[:len(data)]
+
+
+@given(st.lists(st.tuples(text, st.integers(0, 2**32 - 1), st.integers(0, 2**32 - 1)), max_size=3),
+       st.integers(0, 2**32 - 1), st.lists(floats, max_size=12))
+def test_the_float64_multi_array_writer_gives_what_rclpy_reads_back(dims, data_offset, values):
+    msg = Float64MultiArray(data=values)
+    msg.layout.dim = [MultiArrayDimension(label=label, size=size, stride=stride) for label, size, stride in dims]
+    msg.layout.data_offset = data_offset
+    data = serialize_float64_multi_array(msg)
+    assert deserialize_message(data, Float64MultiArray) == msg
+    _same_bytes_but_padding(data, serialize_message(msg))

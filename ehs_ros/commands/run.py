@@ -1,6 +1,8 @@
 """ehs-ros run: the closed loop over ROS 2 — plant (sim, or modbus: a bench, by default the virtual
 bench started here), controller and recorder as separate
-processes on a private ROS domain — for one of the paper's scenarios; then the recorded run's
+processes on a private ROS domain, or (``--composed``, the default in lockstep) as three nodes
+in one process whose per-step topics go through an in-process channel
+(ehs_ros.nodes.composed) — for one of the paper's scenarios; then the recorded run's
 metrics, the bag's completeness, the bag and a figure.
 
 Before anything starts: every option and every output path (bag directory, JSON, figure,
@@ -91,6 +93,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-figure", action="store_true", help="skip the PNG")
     p.add_argument("--timeout", type=float, default=None,
                    help="give up after this many seconds of wall time (default: 10x the duration + 60 s)")
+    p.add_argument("--composed", action=argparse.BooleanOptionalAction, default=None,
+                   help="plant, controller and recorder as three nodes in one process, the per-step topics "
+                        "in-process (lockstep only; the default in lockstep); --no-composed: separate processes "
+                        "(the default in realtime)")
 
 
 def _die_with_parent() -> None:
@@ -106,14 +112,15 @@ def _die_with_parent() -> None:
 
 
 class _Node:
-    """One node process; its output goes to <bag parent>/<name>.log."""
+    """One node process; its output goes to <bag parent>/<name>.log. ``command``: the whole
+    command line instead of ``node_command(name, parameters)``."""
 
     def __init__(self, name: str, parameters: dict[str, Any], domain_id: int, log_dir: Path,
-                 ros_args: list[str] | None = None):
+                 ros_args: list[str] | None = None, command: list[str] | None = None):
         self.name = name
         self.log_path = log_dir / f"{name}.log"
         self._log = self.log_path.open("wb")
-        self.process = subprocess.Popen(node_command(name, parameters, ros_args or ()),
+        self.process = subprocess.Popen(command or node_command(name, parameters, ros_args or ()),
                                         env=node_environment(domain_id),
                                         stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
                                         preexec_fn=_die_with_parent)
@@ -238,6 +245,11 @@ def _check(args: argparse.Namespace) -> None:
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise ConfigError(f"--duration={args.duration!r} s: must be a finite number of seconds > 0")
     _check_backend(args)
+    if args.composed is None:
+        args.composed = args.mode == "lockstep"
+    if args.composed and args.mode != "lockstep":
+        raise ConfigError("--composed runs lockstep only; realtime runs the nodes as separate processes "
+                          "(drop --composed)")
 
 
 def _check_backend(args: argparse.Namespace) -> None:
@@ -346,7 +358,8 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
         modbus_params, bench = _modbus_plant(args, log_dir)
         plant_params.update(modbus_params)
     print(f"ehs-ros run: law {args.law}, scenario {scenario.id}, {duration:g} s, {args.mode} at {args.rate:g} Hz, "
-          f"backend {args.backend}, ROS_DOMAIN_ID={domain}, namespace {args.namespace}, bag {bag_dir}", flush=True)
+          f"backend {args.backend}, {'composed (one process)' if args.composed else 'separate processes'}, "
+          f"ROS_DOMAIN_ID={domain}, namespace {args.namespace}, bag {bag_dir}", flush=True)
     ros_args = topics.loop_ros_arguments(args.namespace)
 
     nodes: dict[str, _Node] = {}
@@ -362,9 +375,12 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
     start = time.monotonic()
     wall = 0.0
     try:
+        if args.composed:
+            nodes["composed"] = _composed_process(plant_params, controller_params, recorder_params, domain, log_dir,
+                                                  ros_args)
         # Start in order, each once it is up: the recorder first, so that it matches every
         # publisher as it appears; the plant waits for the recorder's `ready` before sample 0.
-        for name, params, ready in (("recorder", recorder_params, "recording"),
+        for name, params, ready in () if args.composed else (("recorder", recorder_params, "recording"),
                                     ("controller", controller_params, "controller at"),
                                     ("plant", plant_params, None)):
             node = _Node(name, params, domain, log_dir, ros_args)
@@ -379,7 +395,7 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
                     break
                 raise RunError(f"the recorder did not match the controller's topics within "
                                   f"{STARTUP_TIMEOUT_S:g} s:\n{nodes['recorder'].tail()}")
-        plant = nodes.get("plant")
+        plant = nodes.get("plant") or nodes.get("composed")
         while not interrupted and plant is not None and plant.running():
             for node in nodes.values():
                 if node is not plant and not node.running():
@@ -461,10 +477,30 @@ def _recorder_matched(recorder: _Node, keys: tuple[str, ...], namespace: str, ca
     return True
 
 
+def _composed_process(plant: dict[str, Any], controller: dict[str, Any], recorder: dict[str, Any], domain: int,
+                      log_dir: Path, ros_args: list[str]) -> _Node:
+    """The composed loop (ehs_ros.nodes.composed): one process, each node's parameters in its
+    section of a params file. The recorder is in-process and writes each sample as it is
+    published: no recorder pacing (recorder_window 0)."""
+    import yaml
+
+    sections = {"/**/plant": {**plant, "recorder_window": 0},
+                "/**/controller": controller,
+                "/**/recorder": {k: v for k, v in recorder.items() if k in ("output_dir", "drain_timeout_s")}}
+    path = log_dir / "composed.params.yaml"
+    path.write_text(yaml.safe_dump({name: {"ros__parameters": values} for name, values in sections.items()},
+                                   sort_keys=False))
+    command = [sys.executable, "-m", "ehs_ros.nodes.composed", "--ros-args", "--params-file", str(path), *ros_args]
+    return _Node("composed", {}, domain, log_dir, command=command)
+
+
 def _stop_in_order(nodes: dict[str, _Node]) -> dict[str, int]:
     """Plant first (no new sample), then the controller (it has answered what it got and
-    sends its final status), then the recorder, which drains before it closes the bag."""
+    sends its final status), then the recorder, which drains before it closes the bag. The
+    composed process does the same inside on SIGINT."""
     codes = {}
+    if "composed" in nodes:
+        codes["composed"] = nodes["composed"].stop(timeout=RECORDER_DRAIN_S + STOP_TIMEOUT_S)
     for name in ("plant", "controller"):
         if name in nodes:
             codes[name] = nodes[name].stop()

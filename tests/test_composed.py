@@ -1,0 +1,178 @@
+"""The composed loop (ehs_ros/nodes/composed.py) and its in-process channel (ehs_ros/loop/channel.py).
+
+- The channel without ROS: sinks get a message when it is published, readers in FIFO order
+  from dispatch, a reader that publishes queues (no recursion), dispatch yields on its budget.
+- A composed lockstep bag equals a multi-process lockstep bag (same samples, commands and
+  diagnostics), both equal the offline simulator bit for bit, and both are complete.
+- An observer outside the process gets the per-step topics on DDS.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ehs_ros.loop.channel import Channel
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# ---------------------------------------------------------------- the channel, no ROS
+def test_sinks_get_each_message_at_once_readers_in_order_from_dispatch():
+    wakes = []
+    channel = Channel(wake=lambda: wakes.append(1))
+    seen: list[tuple[str, int]] = []
+    channel.subscribe("/a", lambda m: seen.append(("sink", m)), sink=True)
+    channel.subscribe("/a", lambda m: seen.append(("reader", m)))
+    publish = channel.add_publisher("/a")
+    publish(1)
+    publish(2)
+    assert seen == [("sink", 1), ("sink", 2)]
+    assert wakes == [1]                        # woken once: the queue went from empty to not empty
+    assert channel.pending == 2
+    assert channel.dispatch() is False
+    assert seen[2:] == [("reader", 1), ("reader", 2)]
+    assert (channel.publisher_count("/a"), channel.subscription_count("/a"), channel.published("/a")) == (1, 2, 2)
+    assert channel.publisher_count("/none") == 0 and channel.subscription_count("/none") == 0
+
+
+def test_a_ping_pong_of_readers_runs_iteratively_and_yields_on_its_budget():
+    """Two readers answering each other for 100,000 rounds (far beyond the recursion limit):
+    the loop is iterative; with a zero budget dispatch returns after a slice, True (more)."""
+    channel = Channel()
+    ping, pong = channel.add_publisher("/ping"), channel.add_publisher("/pong")
+    rounds = []
+
+    def on_ping(k: int) -> None:
+        rounds.append(k)
+        if k < 100_000:
+            pong(k + 1)
+
+    channel.subscribe("/ping", on_ping)
+    channel.subscribe("/pong", ping)
+    ping(0)
+    assert channel.dispatch(budget_s=0.0) is True          # yielded after one slice
+    assert 0 < len(rounds) < 100_000
+    while channel.dispatch(budget_s=1.0):
+        pass
+    assert rounds == list(range(100_001)) and channel.pending == 0
+
+
+def test_a_reader_that_fails_leaves_the_rest_queued():
+    channel = Channel()
+    got = []
+
+    def bad(m: int) -> None:
+        if m == 2:
+            raise RuntimeError("boom")
+        got.append(m)
+
+    channel.subscribe("/a", bad)
+    for m in (1, 2, 3):
+        channel.publish("/a", m)
+    with pytest.raises(RuntimeError):
+        channel.dispatch()
+    assert got == [1] and channel.pending == 1
+    channel.dispatch()
+    assert got == [1, 3]
+
+
+# ---------------------------------------------------------------- the composed loop over ROS
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    return env
+
+
+def _run(tmp_path: Path, out: str, *args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ehs_ros.cli", "run", "--out", str(tmp_path / out), "--no-figure",
+                           "--duration", "1.0", *args], env=_env(), capture_output=True, text=True, timeout=300,
+                          cwd=tmp_path)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_composed_lockstep_bag_equals_a_multi_process_bag_and_the_offline_simulator(tmp_path: Path) -> None:
+    from ehs_ros.control import ControllerSettings
+    from ehs_ros.reproduction import load_scenarios
+    from ehs_ros.runs import read_run
+    from ehs_ros.simulator import SimulationSettings, simulate
+
+    composed = _run(tmp_path, "composed", "--composed")
+    assert composed.returncode == 0, composed.stdout + composed.stderr
+    assert "composed (one process)" in composed.stdout
+    processes = _run(tmp_path, "processes", "--no-composed")
+    assert processes.returncode == 0, processes.stdout + processes.stderr
+    assert "separate processes" in processes.stdout
+    a, b = read_run(tmp_path / "composed"), read_run(tmp_path / "processes")
+    samples = 1001
+    for run in (a, b):
+        assert run.complete is True, run.completeness
+        for key in ("joint_state", "valve_voltage", "diagnostics"):
+            assert run.message_counts[key] == samples, (key, run.message_counts)
+        assert len(run.chamber_pressure["stamp_ns"]) == samples
+    # Same samples, same commands, same diagnostics (but the timing columns), bit for bit.
+    for field in ("stamp_ns", "y_m", "y_dot_m_per_s", "net_force_N"):
+        np.testing.assert_array_equal(a.joint_state[field], b.joint_state[field], err_msg=field)
+    for field in ("stamp_ns", "P1_Pa", "P2_Pa"):
+        np.testing.assert_array_equal(a.chamber_pressure[field], b.chamber_pressure[field], err_msg=field)
+    for field in ("stamp_ns", "u_V"):
+        np.testing.assert_array_equal(a.valve_voltage[field], b.valve_voltage[field], err_msg=field)
+    for field in ("t_s", "e_m", "e_dot_m_per_s", "e_ddot_m_per_s2", "u_V", "y_d_m"):
+        np.testing.assert_array_equal(a.diagnostics[field], b.diagnostics[field], err_msg=field)
+    assert a.controller_settings["law"] == b.controller_settings["law"] == "optimal_reaching"
+    # ... and the offline simulator's.
+    scenario = load_scenarios()["2"]
+    offline = simulate(SimulationSettings(
+        ControllerSettings(law="optimal_reaching", tau_s=1e-3, reference=scenario.reference,
+                           activation_delay_s=scenario.activation_delay_s), duration_s=1.0 + 1e-3))
+    np.testing.assert_array_equal(a.diagnostics["e_m"], offline.e[:samples])
+    np.testing.assert_array_equal(a.diagnostics["u_V"], offline.u[:samples])
+    np.testing.assert_array_equal(a.joint_state["y_m"], offline.y[:samples])
+    np.testing.assert_array_equal(a.chamber_pressure["P1_Pa"], offline.P1[:samples])
+    # The completeness record counts what the in-process channel delivered.
+    record = a.completeness
+    assert record["complete"] is True
+    assert record["topics"]["/ehs/plant/joint_state"]["published"] == samples
+
+
+@pytest.mark.ros
+def test_composed_refuses_realtime_with_one_line(tmp_path: Path) -> None:
+    done = subprocess.run([sys.executable, "-m", "ehs_ros.cli", "run", "--composed", "--mode", "realtime",
+                           "--out", str(tmp_path / "bag")], env=_env(), capture_output=True, text=True, timeout=60,
+                          cwd=tmp_path)
+    assert done.returncode == 2
+    assert "--composed runs lockstep only" in done.stderr and "Traceback" not in done.stderr
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_an_observer_outside_the_process_gets_the_per_step_topics_on_dds(tmp_path: Path) -> None:
+    """A listener on the domain (like ros2 topic echo) receives joint_state, valve_voltage and
+    diagnostics from a composed run; the bag is complete and in-process delivery is unchanged.
+    501 samples: below the topics' reliable queue depth (1000), so a slow listener loses none."""
+    from ehs_ros.nodes._harness import Listener
+    from ehs_ros.runs import read_run
+
+    with Listener(topics=("joint_state", "valve_voltage", "diagnostics")) as listener:
+        params = {"duration_s": 0.5, "exit_when_done": True, "wait_for_subscribers": 3,
+                  "output_dir": str(tmp_path / "bag")}
+        node = listener.node_process("composed", params).start()
+        try:
+            assert node.wait(timeout=240) == 0, node.output()
+        finally:
+            node.stop()
+        listener.wait_until(lambda: listener.count("diagnostics") >= 501, 10.0)
+        assert listener.count("joint_state") == 501, node.output()
+        assert listener.count("valve_voltage") == 501
+        assert listener.count("diagnostics") == 501
+        assert "per-step messages also on DDS" in node.output()
+    run = read_run(tmp_path / "bag", namespace=None)
+    assert run.complete is True, run.completeness
+    assert run.message_counts["joint_state"] == 501
