@@ -347,3 +347,37 @@ def test_realtime_without_clock_does_not_need_one() -> None:
     r = t.report()
     assert r["complete"] is True, r["problems"]
     assert r["topics"][N["clock"]] == {"published": None, "written": 0}
+
+
+def test_the_watermark_is_the_minimum_over_topics_whatever_the_order():
+    """add() keeps the watermark incrementally (it recomputes only when the last topic at the
+    floor moves): against the plain definition, for stamps in a random order with holes,
+    duplicates and off-grid stamps, and a 'True' exactly when the watermark advanced."""
+    import random
+
+    rng = random.Random(3)
+    per_step = PLANT + CONTROLLER
+    for trial in range(30):
+        tracker = lockstep_tracker()
+        written: dict[str, set[int]] = {key: set() for key in per_step}
+        events = [(key, k) for key in per_step for k in range(40) if rng.random() > 0.05]
+        events += [(rng.choice(per_step), rng.randrange(40)) for _ in range(10)]     # duplicates
+        rng.shuffle(events)
+        before = tracker.through_ns
+        for key, k in events:
+            stamp = k * TAU + (1 if rng.random() < 0.02 else 0)                        # a few off-grid
+            advanced = tracker.add(N[key], stamp)
+            if stamp % TAU == 0:
+                written[key].add(k)
+
+            def contiguous(ks: set[int]) -> int:
+                n = 0
+                while n in ks:
+                    n += 1
+                return n
+
+            floor = min(contiguous(ks) for ks in written.values())
+            expected = None if floor == 0 else (floor - 1) * TAU
+            assert tracker.through_ns == expected, (trial, key, k)
+            assert advanced == (expected != before), (trial, key, k)
+            before = expected

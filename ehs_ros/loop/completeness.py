@@ -168,6 +168,7 @@ class CompletenessTracker:
         self._tau_ns: int | None = None
         self._planned_samples: int | None = None
         self._through_k = -1
+        self._at_floor = len(self._series)  # series whose next_k is through_k + 1 (the minimum)
         self._instances: dict[str, _Instance] = {}
         self._retired: list[_Instance] = []
         self.plant_restarts = 0
@@ -219,7 +220,10 @@ class CompletenessTracker:
         before = series.next_k
         self._account(series, stamp_ns)
         if series.next_k != before and before == self._through_k + 1:
-            return self._update_through()
+            # It left the floor; the watermark moves once the last series at the floor has.
+            self._at_floor -= 1
+            if self._at_floor <= 0:
+                return self._update_through()
         return False
 
     def _account(self, s: _Series, stamp: int | None) -> None:
@@ -271,7 +275,9 @@ class CompletenessTracker:
     def _update_through(self) -> bool:
         if self._mode != "lockstep" or not self._series:
             return False
-        through = min(s.next_k for s in self._series.values()) - 1
+        floor = min(s.next_k for s in self._series.values())
+        self._at_floor = sum(1 for s in self._series.values() if s.next_k == floor)
+        through = floor - 1
         if through != self._through_k:
             self._through_k = through
             return True
