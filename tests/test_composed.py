@@ -139,7 +139,8 @@ def test_a_composed_lockstep_bag_equals_a_multi_process_bag_and_the_offline_simu
     # The completeness record counts what the in-process channel delivered.
     record = a.completeness
     assert record["complete"] is True
-    assert record["topics"]["/ehs/plant/joint_state"]["published"] == samples
+    (joint,) = [name for name in record["topics"] if name.endswith("plant/joint_state")]
+    assert record["topics"][joint]["published"] == record["topics"][joint]["written"] == samples
 
 
 @pytest.mark.ros

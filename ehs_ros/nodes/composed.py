@@ -155,6 +155,10 @@ class ComposedLoop:
         self._wire()
         for node in (self.plant, self.controller):
             node.stop.add_done_callback(lambda _f: self._set_stop())
+        # A plant that has stopped takes no more commands, as a plant process that exited:
+        # the answer to its last sample is in the bag, not counted as an ignored command.
+        self.plant.stop.add_done_callback(lambda _f: self.channel.unsubscribe(
+            self._command_topic, self.plant._on_command_lockstep))
 
     # ------------------------------------------------------------------ wiring
     def _channel_publisher(self, node: Any, publisher: Any) -> ChannelPublisher:
@@ -182,7 +186,7 @@ class ComposedLoop:
         plant.pub_p1 = self._channel_publisher(plant, plant.pub_p1)
         plant.pub_p2 = self._channel_publisher(plant, plant.pub_p2)
         plant.pub_clock = self._channel_publisher(plant, plant.pub_clock)
-        valve = plant.sub_valve.topic_name
+        valve = self._command_topic = plant.sub_valve.topic_name
         plant.node.destroy_subscription(plant.sub_valve)
         plant.sub_valve = ChannelSubscription(channel, valve)
         channel.subscribe(valve, plant._on_command_lockstep)
