@@ -54,14 +54,15 @@ def _jitter_us(times_ns: np.ndarray, tau_ns: int) -> dict[str, float]:
     return {"p50": float(np.percentile(d, 50)), "p99": float(np.percentile(d, 99)), "max": float(d.max())}
 
 
-def run(rate_hz: float, duration_s: float, law: str, free: bool = False) -> dict:
+def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_file: str | None = None) -> dict:
     tau = 1.0 / rate_hz
     tau_ns = period_ns(tau)
     plant = PlantParameters()
-    proc, ready = spawn()
+    proc, ready = spawn(["--map", map_file] if map_file else [])
     port = ready["port"]
     backend = create_backend("modbus", BackendConfig(plant, tau, tau_ns, options={
-        "port": port, "poll_rate_hz": rate_hz, "connect_timeout_s": 10.0}))
+        "port": port, "poll_rate_hz": rate_hz, "connect_timeout_s": 10.0,
+        **({"map_file": map_file} if map_file else {})}))
     settings = ControllerSettings(law=law, tau_s=tau, derivative_source="model",
                                   reference=Reference(0.05, 0.2 * math.pi, 0.0))
     Controller(settings, plant).step(0.0, np.zeros(N_MEASUREMENTS))    # compile the law before the clock runs
@@ -123,7 +124,8 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False) -> dict
     late = np.abs(errors[int(2.0 * rate_hz):k])
     return {
         "rate_hz": rate_hz, "duration_s": duration_s, "law": law, "phase_locked": not free, "ticks": k,
-        "overruns": thread.overruns, "late_samples": status["late_samples"],
+        "overruns": thread.overruns, "late_samples": status["late_samples"], "fc23": bool(map_file),
+        "transactions_per_tick": status["transactions"] / max(k, 1),
         "late_samples_pct": 100.0 * status["late_samples"] / max(k, 1),
         "reading_age_us": {"p50": float(np.percentile(ages, 50) * 1e-3), "p99": float(np.percentile(ages, 99) * 1e-3)},
         "loop_jitter_us": _jitter_us(ticks, tau_ns),
@@ -149,20 +151,34 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeat", type=int, default=1, help="runs per priority; the median is reported")
     parser.add_argument("--json", type=Path, default=None, help="write all results here")
     parser.add_argument("--free", action="store_true", help="do not phase-lock the polling thread to the loop")
+    parser.add_argument("--fc23", action="store_true",
+                        help="function 23: the map's signals mirrored into holding registers, one read/write "
+                             "transaction per tick (ehs_ros.backends.register_map.fc23_variant)")
     args = parser.parse_args(argv)
     results = []
     for priority in args.priority:
         if priority:
             ok, what = set_realtime_priority(priority)
             print(f"priority {priority}: {what}", file=sys.stderr)
-        runs = [run(args.rate, args.duration, args.law, args.free) for _ in range(args.repeat)]
+        map_file = None
+        if args.fc23:
+            import tempfile
+
+            import yaml
+
+            from ehs_ros.backends.register_map import fc23_variant
+            map_file = str(Path(tempfile.mkdtemp(prefix="bench_modbus_")) / "bench_fc23.yaml")
+            Path(map_file).write_text(yaml.safe_dump(fc23_variant()))
+        runs = [run(args.rate, args.duration, args.law, args.free, map_file) for _ in range(args.repeat)]
         runs.sort(key=lambda r: r["loop_jitter_us"]["p99"])
         median = runs[len(runs) // 2]
         median["priority"] = priority
         results.append(median)
         lj, rj, rtt = median["loop_jitter_us"], median["reading_jitter_us"], median["read_rtt_us"]
         print(f"{args.rate:g} Hz, {args.duration:g} s, priority {priority}, "
-              f"{'phase-locked' if median['phase_locked'] else 'free-running poll'} (median of {len(runs)}): "
+              f"{'phase-locked' if median['phase_locked'] else 'free-running poll'}"
+              f"{', function 23' if median['fc23'] else ''} (median of {len(runs)}): "
+              f"{median['transactions_per_tick']:.2f} transactions per tick; "
               f"loop jitter p50/p99/max {lj['p50']:.0f}/{lj['p99']:.0f}/{lj['max']:.0f} us; "
               f"reading jitter p50/p99/max {rj['p50']:.0f}/{rj['p99']:.0f}/{rj['max']:.0f} us; "
               f"read rtt p50/p99 {rtt['p50']:.0f}/{rtt['p99']:.0f} us; "

@@ -317,12 +317,13 @@ class VirtualBench:
         while model.fault_active("silence"):
             await asyncio.sleep(0.005)
         delay = model.delay_s()
-        if delay > 0:
+        if delay > 0 and not (function_code == 23 and set_values is not None):   # once per function 23
             await asyncio.sleep(delay)
-        if set_values is not None and function_code in (6, 16):
+        # Function 23 (read/write multiple registers) comes as its write, then its read.
+        if set_values is not None and function_code in (6, 16, 23):
             model.write(address, [int(v) for v in set_values])
             return None
-        if set_values is None and function_code in (3, 4):
+        if set_values is None and function_code in (3, 4, 23):
             fresh = model.read(table, address, count)
             registers[address - start_address:address - start_address + count] = fresh
         return None

@@ -35,6 +35,9 @@ def _until(predicate, timeout_s: float = WAIT_S, what: str = "condition", info=N
 
 def _backend(port: int, tau_s: float = 2e-3, **options) -> ModbusBackend:
     options.setdefault("connect_timeout_s", 10.0)
+    # A host stall of this shared machine (the bench runs in this process) is not a bench
+    # failure: a reply time-out of 0.5 s unless a test sets its own.
+    options.setdefault("timeout_s", 0.5)
     return create_backend("modbus", BackendConfig(PLANT, tau_s, int(round(tau_s * 1e9)),
                                                   options={"port": port, **options}))
 
@@ -183,10 +186,10 @@ def test_samples_are_nan_while_the_connection_is_down(backend, bench):
     _until(lambda: backend.status()["connected"], what="the reconnect after 2 s")
 
 
-@pytest.mark.parametrize("fault,value", [("delay", 0.2), ("silence", None)])
+@pytest.mark.parametrize("fault,value", [("delay", 1.5), ("silence", None)])
 def test_late_or_missing_replies_are_timeouts_never_a_hang(backend, bench, fault, value):
     backend.activate()
-    bench.inject(fault, value=value, duration_s=1.0)
+    bench.inject(fault, value=value, duration_s=3.0)
     _until(lambda: backend.status()["connection_losses"] >= 1, what="a timeout")
     assert "No response" in backend.status()["last_error"] or "Timeout" in backend.status()["last_error"]
     started = time.monotonic()
@@ -388,3 +391,46 @@ def test_phase_locked_reads_land_before_their_tick_and_late_ones_are_counted():
 def test_a_poll_lead_not_below_the_period_is_refused_by_name(bench):
     with pytest.raises(ConfigError, match=r"option poll_lead_s=0\.004: must be below the control period 0\.004 s"):
         _backend(bench.port, 4e-3, poll_lead_s=0.004)
+
+
+def _fc23_map(tmp_path) -> str:
+    import yaml
+
+    from ehs_ros.backends.register_map import fc23_variant
+
+    path = tmp_path / "bench_fc23.yaml"
+    path.write_text(yaml.safe_dump(fc23_variant()))
+    return str(path)
+
+
+def test_function_23_writes_the_command_and_reads_the_signals_in_one_transaction(tmp_path):
+    path = _fc23_map(tmp_path)
+    with VirtualBench(path, port=0) as vb:
+        b = _backend(vb.port, map_file=path, timeout_s=0.5, stale_after_s=0.2)
+        b.configure()
+        try:
+            assert b.describe()["use_fc23"] is True
+            out = _until(lambda: (lambda o: o if np.isfinite(o[:4]).all() else None)(_sample(b)), what="a reading")
+            assert abs(out[M_Y]) < 0.01 and 0 < out[M_P1] < PLANT.Ps_Pa
+            b.activate()
+            before = b.status()
+            for _ in range(200):                           # a command every 5 ms, as a loop would
+                b.apply(0, 10.0)
+                time.sleep(0.005)
+            _until(lambda: vb.status()["command_V"] > 9.0, what="the command on the bench")
+            _until(lambda: _sample(b)[M_Y] > out[M_Y] + 1e-3, what="the piston moving")
+            after = b.status()
+        finally:
+            b.close()
+    readings = after["readings"] - before["readings"]
+    transactions = after["transactions"] - before["transactions"]
+    assert readings > 50
+    # One transaction per reading carries the command too (keep-alive and enable writes aside:
+    # without function 23 it would be a read and a write per command, ~2x).
+    assert transactions <= readings + 5, (transactions, readings)
+    assert after["writes"] - before["writes"] >= readings
+
+
+def test_function_23_needs_the_signals_in_the_holding_table(bench):
+    with pytest.raises(ConfigError, match=r"use_fc23=true: function 23 reads holding registers, so every signal"):
+        _backend(bench.port, use_fc23=True)

@@ -69,6 +69,9 @@ CONNECTION_OPTIONS: dict[str, Option] = {
     "poll_lead_s": Option(float, minimum=0.0, unit="s",
                           help="phase-locked: a read starts this long before each control tick (default: half "
                                "the control period)"),
+    "use_fc23": Option(bool, help="one Modbus function 23 (read/write multiple registers) per poll: writes the "
+                                  "valve command and reads the signals, which must then all lie in one block of "
+                                  "holding registers (a PLC that mirrors its inputs there)"),
     "late_wait_s": Option(float, minimum=0.0, unit="s",
                           help="phase-locked: the longest sample() waits after its tick for that tick's reading "
                                "(default: a quarter of the control period)"),
@@ -77,7 +80,7 @@ CONNECTION_OPTIONS: dict[str, Option] = {
 CONNECTION_DEFAULTS = {"host": "127.0.0.1", "port": 502, "device_id": 1, "timeout_s": 0.05, "poll_rate_hz": 500.0,
                        "stale_after_s": 0.02, "reconnect_min_s": 0.05, "reconnect_max_s": 2.0,
                        "connect_timeout_s": 1.0, "velocity_filter_s": 0.005, "poll_lead_s": None,
-                       "late_wait_s": None}
+                       "late_wait_s": None, "use_fc23": False}
 
 READING_LOG = 120_000                  # 4 min at 500 Hz
 
@@ -120,6 +123,13 @@ class ModbusBackend(PlantBackend):
         self._valve = self.map.commands["valve"]
         self._u_min, self._u_max = self._valve.si_limits()
         self._blocks = self.map.read_blocks()
+        self._fc23 = bool(s["use_fc23"])
+        if self._fc23 and [b.table for b in self._blocks] != ["holding"]:
+            where = ", ".join(f"{b.table} {b.start}..{b.start + b.count - 1}" for b in self._blocks)
+            raise ConfigError(f"backend 'modbus' option use_fc23=true: function 23 reads holding registers, so every "
+                              f"signal of {self.map.source} must lie in one block of the holding table (found: "
+                              f"{where})")
+        self.transactions = 0              # Modbus requests sent (a function 23 counts once)
         self._checker = PlausibilityChecker(self.map.plausibility, period_s=1.0 / s["poll_rate_hz"])
         # Phase lock (sync): reads at tick - lead; sample() waits up to late_wait after its tick.
         period = config.period_s
@@ -316,6 +326,7 @@ class ModbusBackend(PlantBackend):
                 "velocity": "measured" if "velocity" in self.map.signals else "estimated",
                 "valve_limits_V": [self._u_min, self._u_max],
                 "poll_lead_s": self._lead_ns * 1e-9, "late_wait_s": self._late_wait_ns * 1e-9,
+                "use_fc23": self._fc23,
                 **{k: self.settings[k] for k in ("host", "port", "device_id", "timeout_s", "poll_rate_hz",
                                                  "stale_after_s", "reconnect_min_s", "reconnect_max_s")}}
 
@@ -325,7 +336,7 @@ class ModbusBackend(PlantBackend):
         return {"backend": self.name, "state": self._lifecycle, "connection": self._connection,
                 "connected": self._connection == CONNECTED, "connection_losses": self.connection_losses,
                 "connects": self.connects, "reconnect_wait_s": self.reconnect_wait_s, "readings": self.readings,
-                "writes": self.writes, "phase_locked": self._sync is not None, "synced_ticks": self.synced_ticks,
+                "writes": self.writes, "transactions": self.transactions, "phase_locked": self._sync is not None, "synced_ticks": self.synced_ticks,
                 "late_samples": self.late_samples, "waited_samples": self.waited_samples,
                 "reading_age_s": age, "last_error": self.last_error, "status_word": self.last_status_word,
                 "bench_ready": self._bit("ready"), "bench_fault": self._bit("fault"),
@@ -440,6 +451,8 @@ class ModbusBackend(PlantBackend):
                     break
                 if self._wake.wait(remaining):
                     self._wake.clear()
+                    if self._fc23 and self._enabled_written is self._want_enabled:
+                        continue                        # the command goes with the next read (function 23)
                     try:
                         self._write_once()
                     except Exception as exc:  # noqa: BLE001
@@ -473,6 +486,7 @@ class ModbusBackend(PlantBackend):
             self._connection = DISCONNECTED
 
     def _request(self, fn, *args, **kwargs):
+        self.transactions += 1
         response = fn(*args, device_id=self.settings["device_id"], **kwargs)
         if response.isError():
             raise BackendError(f"{self.where}: device answered {response}")
@@ -481,10 +495,19 @@ class ModbusBackend(PlantBackend):
     def _read_once(self, cycle: int = -1) -> None:
         client = self._client
         regs: dict[str, list[int]] = {}
+        fc23 = self._fc23 and self._enabled_written is self._want_enabled    # an enable change: written apart
+        if fc23:
+            with self._lock:
+                u = self._u
+            written, _ = self._valve.encode(u)
         t0 = time.monotonic_ns()
         for block in self._blocks:
-            fn = client.read_input_registers if block.table == "input" else client.read_holding_registers
-            data = self._request(fn, block.start, count=block.count).registers
+            if fc23:                                    # write the command, then read, in one transaction
+                data = self._request(client.readwrite_registers, read_address=block.start, read_count=block.count,
+                                     write_address=self._valve.address, values=written).registers
+            else:
+                fn = client.read_input_registers if block.table == "input" else client.read_holding_registers
+                data = self._request(fn, block.start, count=block.count).registers
             if len(data) != block.count:
                 raise BackendError(f"{self.where}: asked {block.count} registers at {block.table} {block.start}, "
                                    f"got {len(data)}")
@@ -492,6 +515,9 @@ class ModbusBackend(PlantBackend):
                 if f.table == block.table and block.start <= f.address < block.start + block.count:
                     regs[name] = self.map.slice(f, block, data)
         t1 = time.monotonic_ns()
+        if fc23:
+            self._last_write_ns = t1
+            self.writes += 1
         t_ns = (t0 + t1) // 2
         values = np.full(N_MEASUREMENTS, math.nan)
         si: dict[str, float] = {}

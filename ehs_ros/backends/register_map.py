@@ -319,3 +319,18 @@ def load_register_map(name: str = DEFAULT_MAP) -> RegisterMap:
                        signals=parsed["signals"], commands=parsed["commands"], enable_on=enable_on,
                        enable_off=enable_off, status_bits=bits, virtual_bench=dict(section("virtual_bench")),
                        plausibility=parse_limits(where, section("plausibility")))
+
+
+def fc23_variant(name: str = DEFAULT_MAP, offset: int = 16) -> dict[str, Any]:
+    """The map file ``name`` as data, with its signals mirrored into holding registers from
+    ``offset`` on and ``connection.use_fc23: true``: the layout of a PLC that copies its inputs
+    into holding registers, so one function 23 writes the valve and reads the signals (the
+    virtual bench serves it too; ``bench/bench_modbus.py --fc23`` and the tests use it). Write it
+    out as YAML to use it as a map file."""
+    data = dict(load_mapping(config_path(name)))
+    signals = {}
+    for key, entry in (data.get("signals") or {}).items():
+        signals[key] = None if entry is None else {**entry, "table": "holding", "address": offset + entry["address"]}
+    data["signals"] = signals
+    data["connection"] = {**(data.get("connection") or {}), "use_fc23": True}
+    return data
