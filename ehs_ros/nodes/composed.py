@@ -125,8 +125,22 @@ def _per_step_key(topic_name: str) -> str | None:
     return None
 
 
+def _while_model_source(controller: Any, callback: Callable[[bytes], None]) -> Callable[[bytes], None]:
+    """The controller's pressure callback, skipped (not even parsed) while its derivative
+    source is not ``model`` (the callback ignores them then; the source can change at run time)."""
+    def reader(data: bytes) -> None:
+        if controller.settings.derivative_source == "model":
+            callback(data)
+
+    return reader
+
+
 class ComposedLoop:
-    """The three nodes of one run in this process, wired through one :class:`Channel`."""
+    """The three nodes of one run in this process, wired through one :class:`Channel`.
+
+    The plant's and the controller's per-step publishers and inputs are wired once they
+    exist: at construction, or, for a managed node, after each ``configure`` (its topics are
+    made there; a second configure wires the new ones and drops the old links)."""
 
     def __init__(self) -> None:
         from rclpy.task import Future
@@ -142,70 +156,122 @@ class ComposedLoop:
         self.plant: Any = None
         self.executor: Any = None
         self.publishers: list[ChannelPublisher] = []
+        self._links: dict[str, list[tuple[str, Callable[[Any], None]]]] = {"plant": [], "controller": []}
+        self._command_topic = ""
         try:
             self.recorder = Recorder()
         except RecorderConfigError as exc:
             raise ConfigError(f"recorder: {exc}") from None
+        self._wire_recorder()
         self.controller = ControllerNode()
+        self._when_configured(self.controller, self._wire_controller)
         self.plant = PlantNode()
-        if self.plant.mode != "lockstep" or self.controller.mode != "lockstep":
-            raise ConfigError("composed mode runs lockstep only (parameter mode:=lockstep of the plant and the "
-                              "controller); realtime runs as separate processes")
+        self._when_configured(self.plant, self._wire_plant)
         self.log = self.plant.log
-        self._wire()
         for node in (self.plant, self.controller):
             node.stop.add_done_callback(lambda _f: self._set_stop())
         # A plant that has stopped takes no more commands, as a plant process that exited:
         # the answer to its last sample is in the bag, not counted as an ignored command.
-        self.plant.stop.add_done_callback(lambda _f: self.channel.unsubscribe(
-            self._command_topic, self.plant._on_command_lockstep))
+        self.plant.stop.add_done_callback(lambda _f: self._unlink("plant"))
+
+    def start(self) -> None:
+        """Managed nodes: configure and activate (autostart), controller first (the plant
+        starts once its readers are there). ConfigError with the reason if refused."""
+        for node in (self.controller, self.plant):
+            start = getattr(node, "start", None)
+            if start is not None:
+                start()
 
     # ------------------------------------------------------------------ wiring
-    def _channel_publisher(self, node: Any, publisher: Any) -> ChannelPublisher:
+    @staticmethod
+    def _when_configured(node: Any, wire: Callable[[], None]) -> None:
+        configure = getattr(node, "_configure", None)
+        if configure is None or getattr(node, "pub_joint", None) is not None \
+                or getattr(node, "pub_valve", None) is not None:
+            wire()                                          # a plain node: its topics exist
+            return
+
+        def configure_and_wire() -> None:
+            configure()
+            wire()
+
+        node._configure = configure_and_wire
+
+    @staticmethod
+    def _check_lockstep(node: Any) -> None:
+        if node.mode != "lockstep":
+            raise ConfigError("composed mode runs lockstep only (parameter mode:=lockstep of the plant and the "
+                              "controller); realtime runs as separate processes")
+
+    def _channel_publisher(self, publisher: Any) -> ChannelPublisher:
         key = _per_step_key(publisher.topic_name)
         if key is None:
             raise ConfigError(f"composed: {publisher.topic_name} is not a per-step topic of topics.yaml")
         replacement = ChannelPublisher(self.channel, publisher, SERIALIZERS[key])
         replacement.refresh()
+        self.publishers = [p for p in self.publishers if p.topic_name != replacement.topic_name]
         self.publishers.append(replacement)
         return replacement
 
-    def _wire(self) -> None:
-        channel = self.channel
-        plant, controller, recorder = self.plant, self.controller, self.recorder
-        # The recorder: a sink of every per-step topic it records (written as published).
+    def _link(self, owner: str, topic: str, reader: Callable[[Any], None]) -> None:
+        self.channel.subscribe(topic, reader)
+        self._links[owner].append((topic, reader))
+
+    def _unlink(self, owner: str) -> None:
+        for topic, reader in self._links[owner]:
+            self.channel.unsubscribe(topic, reader)
+        self._links[owner] = []
+
+    def _wire_recorder(self) -> None:
+        """The recorder: a sink of every per-step topic it records (written as published)."""
+        recorder = self.recorder
         for topic in list(recorder._topics.values()):
             if topic.key not in PER_STEP_KEYS:
                 continue
             name = topic.subscription.topic_name            # resolved (remapped, namespaced)
             recorder.destroy_subscription(topic.subscription)
-            topic.subscription = ChannelSubscription(channel, name)
-            channel.subscribe(name, recorder._make_callback(topic), sink=True)
-        # The plant: its per-step publishers, and its command input from the channel.
-        plant.pub_joint = self._channel_publisher(plant, plant.pub_joint)
-        plant.pub_p1 = self._channel_publisher(plant, plant.pub_p1)
-        plant.pub_p2 = self._channel_publisher(plant, plant.pub_p2)
-        plant.pub_clock = self._channel_publisher(plant, plant.pub_clock)
+            topic.subscription = ChannelSubscription(self.channel, name)
+            self.channel.subscribe(name, recorder._make_callback(topic), sink=True)
+
+    def _wire_plant(self) -> None:
+        """The plant's per-step publishers, and its command input from the channel."""
+        plant = self.plant
+        self._check_lockstep(plant)
+        self._unlink("plant")
+        plant.pub_joint = self._channel_publisher(plant.pub_joint)
+        plant.pub_p1 = self._channel_publisher(plant.pub_p1)
+        plant.pub_p2 = self._channel_publisher(plant.pub_p2)
+        plant.pub_clock = self._channel_publisher(plant.pub_clock)
         valve = self._command_topic = plant.sub_valve.topic_name
         plant.node.destroy_subscription(plant.sub_valve)
-        plant.sub_valve = ChannelSubscription(channel, valve)
-        channel.subscribe(valve, plant._on_command_lockstep)
-        # The controller: its per-step publishers, and its measurement inputs from the channel
-        # (the pressures always: its callbacks use them only while the source is 'model').
-        controller.pub_valve = self._channel_publisher(controller, controller.pub_valve)
-        controller.pub_diag = self._channel_publisher(controller, controller.pub_diag)
+        plant.sub_valve = ChannelSubscription(self.channel, valve)
+        self._link("plant", valve, plant._on_command_lockstep)
+        plant.node.create_timer(DDS_REFRESH_S, self._refresh_outside)
+
+    def _wire_controller(self) -> None:
+        """The controller's per-step publishers, and its measurement inputs from the channel
+        (the pressures always: they reach it while its source is 'model')."""
+        from .. import topics
+
+        controller = self.controller
+        self._check_lockstep(controller)
+        self._unlink("controller")
+        controller.pub_valve = self._channel_publisher(controller.pub_valve)
+        controller.pub_diag = self._channel_publisher(controller.pub_diag)
         joint = controller.sub_joint.topic_name
         controller.node.destroy_subscription(controller.sub_joint)
-        controller.sub_joint = ChannelSubscription(channel, joint)
-        channel.subscribe(joint, controller._on_joint_state)
-        for attribute, callback, publisher in (("_sub_p1", controller._on_p1, plant.pub_p1),
-                                               ("_sub_p2", controller._on_p2, plant.pub_p2)):
+        controller.sub_joint = ChannelSubscription(self.channel, joint)
+        self._link("controller", joint, controller._on_joint_state)
+        for attribute, callback, key in (("_sub_p1", controller._on_p1, "chamber_pressure_a"),
+                                         ("_sub_p2", controller._on_p2, "chamber_pressure_b")):
             existing = getattr(controller, attribute)
             if existing is not None:
+                name = existing.topic_name
                 controller.node.destroy_subscription(existing)
-            setattr(controller, attribute, ChannelSubscription(channel, publisher.topic_name))
-            channel.subscribe(publisher.topic_name, callback)
-        plant.node.create_timer(DDS_REFRESH_S, self._refresh_outside)
+            else:
+                name = controller.node.resolve_topic_name(topics.topic(key).name)
+            setattr(controller, attribute, ChannelSubscription(self.channel, name))
+            self._link("controller", name, _while_model_source(controller, callback))
 
     def _refresh_outside(self) -> None:
         for publisher in self.publishers:
@@ -264,11 +330,15 @@ class ComposedLoop:
         for node in (self.plant, self.controller):
             if not node.stop.done():
                 node.stop.set_result(None)
-            try:
-                self.executor.remove_node(node.node)
-            except Exception:  # noqa: BLE001
-                pass
-            node.run()                                    # stop is done: only its shutdown path
+            finish = getattr(node, "finish", None)
+            if finish is not None:
+                finish()                                  # final status acknowledged, valve neutral
+            else:
+                try:
+                    self.executor.remove_node(node.node)
+                except Exception:  # noqa: BLE001
+                    pass
+                node.run()                                # stop is done: only its shutdown path
         deadline = time.monotonic() + DRAIN_TIMEOUT_S
         from rclpy.task import Future
 
@@ -302,6 +372,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             loop = ComposedLoop()
             stop_on_signals(loop.stop)
+            loop.start()
             return loop.run()
         finally:
             if loop is not None:
