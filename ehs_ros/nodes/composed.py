@@ -142,7 +142,7 @@ class ComposedLoop:
     exist: at construction, or, for a managed node, after each ``configure`` (its topics are
     made there; a second configure wires the new ones and drops the old links)."""
 
-    def __init__(self) -> None:
+    def __init__(self, context: Any = None) -> None:
         from rclpy.task import Future
 
         from .controller import ControllerNode
@@ -158,14 +158,16 @@ class ComposedLoop:
         self.publishers: list[ChannelPublisher] = []
         self._links: dict[str, list[tuple[str, Callable[[Any], None]]]] = {"plant": [], "controller": []}
         self._command_topic = ""
+        self.context = context
+        kwargs = {} if context is None else {"context": context}
         try:
-            self.recorder = Recorder()
+            self.recorder = Recorder(**kwargs)
         except RecorderConfigError as exc:
             raise ConfigError(f"recorder: {exc}") from None
         self._wire_recorder()
-        self.controller = ControllerNode()
+        self.controller = ControllerNode(**kwargs)
         self._when_configured(self.controller, self._wire_controller)
-        self.plant = PlantNode()
+        self.plant = PlantNode(**kwargs)
         self._when_configured(self.plant, self._wire_plant)
         self.log = self.plant.log
         for node in (self.plant, self.controller):
@@ -298,19 +300,20 @@ class ComposedLoop:
             self.executor.create_task(self._dispatch)
 
     def run(self) -> int:
-        import rclpy
         from rclpy.executors import ExternalShutdownException
 
-        from ._realtime import make_executor
-
-        self.executor = make_executor(self.plant.executor_kind)
+        helpers = _process_helpers()
+        if self.context is not None:
+            self.executor = helpers.make_executor(self.plant.executor_kind, self.context)
+        else:
+            self.executor = helpers.make_executor(self.plant.executor_kind)
         self.channel.set_wake(self._wake)
         for node in (self.recorder, self.controller.node, self.plant.node):
             self.executor.add_node(node)
         self.log.info("composed: plant, controller and recorder in one process, per-step topics in-process")
         start = time.monotonic()
         try:
-            while rclpy.ok() and not self.stop.done():
+            while self.recorder.context.ok() and not self.stop.done():
                 self.executor.spin_until_future_complete(self.stop, timeout_sec=SPIN_POLL_S)
         except (ExternalShutdownException, KeyboardInterrupt):
             pass
@@ -360,29 +363,53 @@ class ComposedLoop:
             self.recorder.destroy_node()
 
 
+def _process_helpers() -> Any:
+    """The process helpers of the nodes: ``ehs_ros.nodes._spin`` (managed nodes, a context
+    per process) where it exists, else ``ehs_ros.nodes._realtime``."""
+    try:
+        from . import _spin
+        return _spin
+    except ImportError:
+        from . import _realtime
+        return _realtime
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point (``python -m ehs_ros.nodes.composed --ros-args ...``)."""
     import rclpy
 
-    from ._realtime import init_rclpy, stop_on_signals
-
+    helpers = _process_helpers()
+    args = list(sys.argv if argv is None else argv)
     loop: ComposedLoop | None = None
+    context = None
+    signals = None
     try:
-        init_rclpy(list(sys.argv if argv is None else argv))
+        if hasattr(helpers, "init_context"):
+            signals = helpers.StopSignals()
+            signals.install()
+            context = helpers.init_context(args)
+        else:
+            helpers.init_rclpy(args)
         try:
-            loop = ComposedLoop()
-            stop_on_signals(loop.stop)
+            loop = ComposedLoop(context)
+            if signals is not None:
+                signals.attach(loop.stop)
+            else:
+                helpers.stop_on_signals(loop.stop)
             loop.start()
             return loop.run()
         finally:
             if loop is not None:
                 loop.destroy()
-            rclpy.try_shutdown()
+            rclpy.try_shutdown(context=context)
     except ConfigError as exc:
         print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
         return 2
     except KeyboardInterrupt:
         return 0
+    finally:
+        if signals is not None:
+            getattr(signals, "ignore_from_now", signals.restore)()
 
 
 if __name__ == "__main__":
