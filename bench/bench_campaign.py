@@ -69,7 +69,8 @@ def one(spec, workers: int, batch: int) -> dict:
     steps = sum(round(r.config["duration_s"] / r.config["tau_s"]) for r in spec.runs)
     return {"workers": workers, "wall_s": wall, "runs_s": outcome.compute_s, "steps": steps,
             "run_cpu_s": outcome.run_cpu_s, "cpu_ns_per_step": outcome.run_cpu_s / steps * 1e9,
-            "steps_per_s_runs": steps / outcome.compute_s, "ns_per_step_per_worker": outcome.compute_s * workers / steps * 1e9,
+            "steps_per_s_runs": steps / outcome.compute_s,
+            "ns_per_step_per_worker": outcome.compute_s * workers / steps * 1e9,
             "worker_peak_rss_mb": sorted(rss.values()), "passed": sum(bool(r["passed"]) for r in outcome.rows),
             "load_after": os.getloadavg()}
 
@@ -101,7 +102,8 @@ def main() -> int:
     by_w: dict[int, list[dict]] = {}
     for r in report["results"]:
         by_w.setdefault(r["workers"], []).append(r)
-    med = {w: {"wall_s": statistics.median(x["wall_s"] for x in rs), "runs_s": statistics.median(x["runs_s"] for x in rs)}
+    med = {w: {"wall_s": statistics.median(x["wall_s"] for x in rs),
+               "runs_s": statistics.median(x["runs_s"] for x in rs)}
            for w, rs in by_w.items()}
     report["median"] = med
     if 1 in med and 2 in med:

@@ -71,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
         r = run_once("events", "optimal_reaching", "ideal", 1e-3, args.duration, True, 120.0)
         report["in_node_compute_us"] = r.get("compute_us")
         c = r.get("compute_us") or {}
-        print(f"  in the node (lockstep, {r['steps']} steps, diagnostics compute_s): p50 {c.get('p50', float('nan')):.2f} us, "
+        print(f"  in the node (lockstep, {r['steps']} steps, diagnostics compute_s): "
+              f"p50 {c.get('p50', float('nan')):.2f} us, "
               f"p99 {c.get('p99', float('nan')):.2f} us", flush=True)
     report["load_average_1min"] = os.getloadavg()[0]
     print(f"load average {report['load_average_1min']:.2f}")

@@ -66,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
         for law in laws:
             cells = []
             for source in DERIVATIVE_SOURCES:
-                (row,) = [r for r in rows if r["law"] == law and r["rate_hz"] == rate and r["derivative_source"] == source]
+                (row,) = [r for r in rows
+                          if r["law"] == law and r["rate_hz"] == rate and r["derivative_source"] == source]
                 cells.append(f"{row['mean_abs_error_m']:.3g}")
             print(f"| {rate:g} | {law} | " + " | ".join(cells) + " |")
     if args.json:

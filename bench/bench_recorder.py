@@ -42,7 +42,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from collections.abc import Callable
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -208,7 +208,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{config} run {run + 1}: published {result.published} at "
                       f"{result.publish_rate:,.0f} msg/s; written {result.written} at "
                       f"{result.write_rate:,.0f} msg/s; lost {result.lost}; watermark "
-                      f"{'ok' if result.through_ns == (args.messages - 1) * TAU_NS else result.through_ns}{extra}", flush=True)
+                      f"{'ok' if result.through_ns == (args.messages - 1) * TAU_NS else result.through_ns}{extra}",
+                      flush=True)
             summary.append(
                 f"{config}: median over {len(results)} runs ({args.executor} executor, "
                 f"{args.messages} messages): written "

@@ -21,7 +21,8 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 import numba as nb
 import numpy as np
@@ -100,7 +101,7 @@ def control_step(law, law_params: np.ndarray, memory: np.ndarray, t: float, meas
         return 0.0
     u = law(diag[D_E], diag[D_EDOT], diag[D_EDDOT], law_params, memory, tau)
     u_max = ctrl[C_UMAX]
-    if not (u == u):          # NaN guard: a law bug must never reach the valve
+    if u != u:                # NaN guard: a law bug must never reach the valve
         return 0.0
     return min(max(u, -u_max), u_max)
 
@@ -175,7 +176,7 @@ class ControllerSettings:
         c[C_LAM0], c[C_LAM1], c[C_LAM2] = self.differentiator_lambdas
         return c
 
-    def with_changes(self, **changes: Any) -> "ControllerSettings":
+    def with_changes(self, **changes: Any) -> ControllerSettings:
         values = {f: getattr(self, f) for f in self.__dataclass_fields__}
         values.update(changes)
         return ControllerSettings(**values)

@@ -49,7 +49,7 @@ class DomainLock:
         return f"domain-{domain}@{namespace.replace('/', '.')}.lock"
 
     @classmethod
-    def acquire(cls, domain: int, namespace: str | None = None) -> "DomainLock | None":
+    def acquire(cls, domain: int, namespace: str | None = None) -> DomainLock | None:
         """The lock, or None if another process holds it: ``namespace`` None takes the whole
         domain (refused while any loop holds a namespace of it); a namespace (absolute, e.g.
         ``/rig1`` or ``/``) takes that namespace only (refused while the whole domain or that
@@ -66,7 +66,7 @@ class DomainLock:
         return lock
 
     @classmethod
-    def _open(cls, domain: int, file_name: str, mode: int) -> "DomainLock | None":
+    def _open(cls, domain: int, file_name: str, mode: int) -> DomainLock | None:
         directory = cls.directory()
         try:
             directory.mkdir(mode=0o1777, exist_ok=True)

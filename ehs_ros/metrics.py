@@ -114,7 +114,7 @@ class RunningSummary:
         self._max_after = -math.inf
         self._sum_edd2_after = 0.0
 
-    def add(self, t: np.ndarray, e: np.ndarray, u: np.ndarray, e_ddot: np.ndarray | None = None) -> "RunningSummary":
+    def add(self, t: np.ndarray, e: np.ndarray, u: np.ndarray, e_ddot: np.ndarray | None = None) -> RunningSummary:
         t = np.asarray(t, dtype=float)
         e = np.asarray(e, dtype=float)
         u = np.asarray(u, dtype=float)
@@ -157,7 +157,7 @@ class RunningSummary:
             mask = t >= self.activation_s
             ta = t[mask]
             ea = np.abs(e[mask])
-            edd = e_ddot[mask] if self.with_e_ddot else None
+            edd = e_ddot[mask] if self.with_e_ddot and e_ddot is not None else None
         if ta.size:
             if self._n_act == 0:
                 self._t_first_act = float(ta[0])

@@ -32,7 +32,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 import numba as nb
 import numpy as np
@@ -133,7 +134,7 @@ class PlantParameters:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_mapping(cls, data: Mapping[str, Any], source: str = "plant parameters") -> "PlantParameters":
+    def from_mapping(cls, data: Mapping[str, Any], source: str = "plant parameters") -> PlantParameters:
         """Build from a mapping; an unknown key is an error that lists the allowed keys."""
         allowed = [f.name for f in fields(cls)]
         for key in data:
@@ -143,12 +144,12 @@ class PlantParameters:
         return cls(**dict(data))
 
     @classmethod
-    def from_yaml(cls, path: str | Path = "plant_table1.yaml") -> "PlantParameters":
+    def from_yaml(cls, path: str | Path = "plant_table1.yaml") -> PlantParameters:
         """Load a plant file (a path, or a file name inside msgs_config/); see :meth:`from_plant_file`."""
         return cls.from_plant_file(load_mapping(path), source=str(path))
 
     @classmethod
-    def from_plant_file(cls, data: Mapping[str, Any], source: str = "plant file") -> "PlantParameters":
+    def from_plant_file(cls, data: Mapping[str, Any], source: str = "plant file") -> PlantParameters:
         """The rules of a plant file: it names every parameter, or says ``inherit: table1``.
 
         With ``inherit: table1`` the parameters it does not name take the paper's Table 1
@@ -179,7 +180,7 @@ class PlantParameters:
                 "to take the others from the paper's Table 1")
         return cls.from_mapping(values, source=source)
 
-    def replace(self, **changes: Any) -> "PlantParameters":
+    def replace(self, **changes: Any) -> PlantParameters:
         values = asdict(self)
         values.update(changes)
         return PlantParameters.from_mapping(values)

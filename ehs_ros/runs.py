@@ -21,7 +21,8 @@ import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
+from collections.abc import Iterable, Sequence
 
 import numpy as np
 
@@ -249,7 +250,8 @@ def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None)
 
     names = labels or ["t_s"]
     diagnostics = ordered({n: (diag[:, i] if diag.shape[1] > i else np.empty(0)) for i, n in enumerate(names)}, "t_s")
-    joint_state = ordered({"stamp_ns": js[0], "stamp_s": _seconds(js[0]), "y_m": js[1][:, 0], "y_dot_m_per_s": js[2][:, 0],
+    joint_state = ordered({"stamp_ns": js[0], "stamp_s": _seconds(js[0]), "y_m": js[1][:, 0],
+                           "y_dot_m_per_s": js[2][:, 0],
                            "net_force_N": js[3][:, 0],
                            "received_s": np.asarray(log_ns["joint_state"], dtype=np.int64) * 1e-9}, "stamp_ns")
     valve_voltage = ordered({"stamp_ns": vv[0], "stamp_s": _seconds(vv[0]), "u_V": vv[3][:, 0]}, "stamp_ns")
@@ -449,7 +451,8 @@ def _decode_diagnostics(raws: list[bytes], fallback: Any) -> tuple[np.ndarray, l
         if label_at is not None and label_at[1] > 1:
             labels = raws[0][label_at[0]:label_at[0] + label_at[1] - 1].decode("utf-8", "replace").split(",")
             # Every message must carry the same labels for one decode to serve them all.
-            if not np.all(table[:, label_at[0]:label_at[0] + label_at[1]] == table[0, label_at[0]:label_at[0] + label_at[1]]):
+            label_bytes = slice(label_at[0], label_at[0] + label_at[1])
+            if not np.all(table[:, label_bytes] == table[0, label_bytes]):
                 table = None
         if table is not None:
             return _f64(table, off, n), labels

@@ -210,7 +210,8 @@ def simulate_chain(law: str, gains: dict | None, e0: tuple[float, float, float],
     spec = get_law(law)
     resolved = spec.resolve(gains)
     if g_mid is None:
-        g_mid = (resolved["alpha"] * resolved["Km"] - resolved["C"]) / resolved["alpha"] if law == "optimal_reaching" else 1.0
+        g_mid = ((resolved["alpha"] * resolved["Km"] - resolved["C"]) / resolved["alpha"]
+                 if law == "optimal_reaching" else 1.0)
     n = int(round(duration_s / tau_s))
     out = np.empty((n, len(CHAIN_COLUMNS)))
     _chain_loop(spec.kernel, spec.pack(resolved), np.zeros(MEMORY_SIZE), np.asarray(e0, dtype=float),

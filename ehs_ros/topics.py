@@ -33,7 +33,8 @@ import importlib
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterable, Mapping
+from typing import TYPE_CHECKING, Any
+from collections.abc import Iterable, Mapping
 
 import yaml
 
@@ -121,7 +122,7 @@ class QosSpec:
     depth: int
 
     @classmethod
-    def from_mapping(cls, name: str, raw: Any) -> "QosSpec":
+    def from_mapping(cls, name: str, raw: Any) -> QosSpec:
         if not isinstance(raw, Mapping):
             raise TopicsConfigError(
                 f"qos profile {name!r} must be a mapping with reliability, durability, history, "
@@ -253,11 +254,11 @@ def parse_config(text: str, path: Path) -> TopicsConfig:
             raise TopicsConfigError(
                 f"{path}: topic {key!r}: qos={qos!r} is not a profile; allowed: {sorted(profiles)}"
             )
-        topics[str(key)] = TopicSpec(str(key), name, type_, qos, str(value.get("doc") or ""))
+        topics[str(key)] = TopicSpec(str(key), name, type_, str(qos), str(value.get("doc") or ""))
     return TopicsConfig(path, profiles, topics)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _load_cached(path: Path) -> TopicsConfig:
     try:
         text = path.read_text(encoding="utf-8")
@@ -330,7 +331,7 @@ def topic_type(key: str, config: TopicsConfig | None = None) -> str:
     return topic(key, config).type
 
 
-def qos_profile(profile_name: str, config: TopicsConfig | None = None) -> "QoSProfile":
+def qos_profile(profile_name: str, config: TopicsConfig | None = None) -> QoSProfile:
     """An ``rclpy.qos.QoSProfile`` for the named profile of topics.yaml (e.g. ``"control"``)."""
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
@@ -343,7 +344,7 @@ def qos_profile(profile_name: str, config: TopicsConfig | None = None) -> "QoSPr
     )
 
 
-def topic_qos(key: str, config: TopicsConfig | None = None) -> "QoSProfile":
+def topic_qos(key: str, config: TopicsConfig | None = None) -> QoSProfile:
     """The QoSProfile of the topic with this key."""
     config = config or load_config()
     return qos_profile(config.topic(key).qos, config)

@@ -42,13 +42,17 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Callable
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, cast
 
 import numpy as np
 
 from .backends.register_map import Field, RegisterMap, load_register_map
 from .config import ConfigError
 from .model import M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters, new_cache, plant_advance, plant_measure
+
+if TYPE_CHECKING:
+    from pymodbus.server import ModbusTcpServer
 
 FAULTS = ("drop", "silence", "delay", "freeze", "spike", "fault")
 SIGNAL_INDEX = {"position": M_Y, "velocity": M_V, "pressure_a": M_P1, "pressure_b": M_P2}
@@ -180,7 +184,7 @@ class BenchModel:
                     value += self.noise_counts * f.scale * float(self._rng.standard_normal())
                 for spike in self._active("spike", now):
                     if spike.signal == name:
-                        value += spike.value
+                        value += spike.value or 0.0
                 if self.fault_active("freeze", now, name):
                     regs = self._frozen.setdefault(name, self._get(f))
                     self._put(f, regs)
@@ -213,9 +217,10 @@ class BenchModel:
         self.requests += 1
         self.refresh(now)
         for spike in self._active("spike", now):
-            if spike.reads is not None:
+            if spike.reads is not None and spike.signal is not None:
                 field_ = self.map.signals[spike.signal]
-                if field_.table == table and address < field_.address + field_.count and field_.address < address + count:
+                if (field_.table == table and address < field_.address + field_.count
+                        and field_.address < address + count):
                     spike.reads -= 1
         return self.images[table][address:address + count]
 
@@ -266,7 +271,7 @@ class BenchModel:
 
     def delay_s(self, now_ns: int | None = None) -> float:
         now = self.clock() if now_ns is None else now_ns
-        return sum(f.value for f in self._active("delay", now))
+        return sum(f.value or 0.0 for f in self._active("delay", now))
 
     def status(self) -> dict[str, Any]:
         now = self.clock()
@@ -300,8 +305,8 @@ class VirtualBench:
         self.tick_s = 1.0 / float(vb.get("tick_hz", 1000) if tick_hz is None else tick_hz)
         self.device_id = int(self.map.connection.get("device_id", 1))
         self.loop: asyncio.AbstractEventLoop | None = None
-        self._server = None
-        self._control = None
+        self._server: ModbusTcpServer | None = None
+        self._control: asyncio.Server | None = None
         self._tasks: list[asyncio.Task] = []
         self._stopped: asyncio.Event | None = None
         self._thread: threading.Thread | None = None
@@ -412,7 +417,7 @@ class VirtualBench:
             for conn in list(self._server.active_connections.values()):
                 if conn.transport is not None:
                     self.connections_dropped += 1
-                    conn.transport.abort()
+                    cast(asyncio.Transport, conn.transport).abort()   # a TCP connection's transport
 
     async def stop_async(self) -> None:
         for task in self._tasks:
@@ -424,17 +429,19 @@ class VirtualBench:
         if self._stopped is not None:
             self._stopped.set()
 
-    async def serve(self, on_ready: Callable[["VirtualBench"], None] | None = None,
-                    schedule: list[tuple[float, dict[str, Any]]] = ()) -> None:
+    async def serve(self, on_ready: Callable[[VirtualBench], None] | None = None,
+                    schedule: Sequence[tuple[float, dict[str, Any]]] = ()) -> None:
         """Run until :meth:`stop` (or cancelled) in the running loop; ``schedule`` = [(t_s,
         inject request)] relative to the start."""
         await self.start_async()
+        loop, stopped = self.loop, self._stopped
+        assert loop is not None and stopped is not None  # set by start_async
         for at_s, request in schedule:
-            self.loop.call_later(at_s, self._scheduled, request)
+            loop.call_later(at_s, self._scheduled, request)
         if on_ready is not None:
             on_ready(self)
         try:
-            await self._stopped.wait()
+            await stopped.wait()
         finally:
             await self.stop_async()
 
@@ -445,7 +452,7 @@ class VirtualBench:
             pass                       # checked when the schedule was parsed
 
     # ------------------------------------------------------------------ thread side
-    def start(self, timeout_s: float = 30.0) -> "VirtualBench":
+    def start(self, timeout_s: float = 30.0) -> VirtualBench:
         """Serve in a daemon thread of this process; returns once listening."""
         def run() -> None:
             try:
@@ -489,7 +496,7 @@ class VirtualBench:
         if self._thread is not None:
             self._thread.join(timeout_s)
 
-    def __enter__(self) -> "VirtualBench":
+    def __enter__(self) -> VirtualBench:
         return self.start()
 
     def __exit__(self, *exc) -> None:
@@ -526,14 +533,14 @@ def parse_fault_spec(spec: str, reg_map: RegisterMap) -> tuple[float, dict[str, 
     at = number(m["at"], "start") or 0.0
     if at < 0:
         raise ConfigError(f"--fault {spec!r}: start {at:g} s must be >= 0")
-    request = {"inject": m["kind"], "signal": m["signal"], "value": number(m["value"], "value"),
+    request: dict[str, Any] = {"inject": m["kind"], "signal": m["signal"], "value": number(m["value"], "value"),
                "duration_s": number(m["duration"], "duration")}
     check_fault(reg_map, request["inject"], request["signal"], request["value"], request["duration_s"])
     return at, {k: v for k, v in request.items() if v is not None}
 
 
 # ====================================================================== as a process
-def spawn(args: list[str] = (), *, stderr: Any = None, timeout_s: float = 60.0,
+def spawn(args: Sequence[str] = (), *, stderr: Any = None, timeout_s: float = 60.0,
           **popen: Any) -> tuple[subprocess.Popen, dict]:
     """Start ``ehs-ros virtual-bench --port 0 ARGS`` in its own process; returns (process, the
     'listening' line as a dict: host, port, control_port, ...) once it serves. Stop it with
@@ -543,9 +550,11 @@ def spawn(args: list[str] = (), *, stderr: Any = None, timeout_s: float = 60.0,
     proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=stderr, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"}, **popen)
     ready: dict[str, Any] = {}
+    stdout = proc.stdout
+    assert stdout is not None  # stdout=PIPE
 
     def read() -> None:
-        line = proc.stdout.readline()
+        line = stdout.readline()
         if line:
             try:
                 ready.update(json.loads(line))

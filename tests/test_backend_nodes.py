@@ -6,7 +6,6 @@ and the start-up errors. Each test on its own ROS domain, generous timeouts, no 
 
 from __future__ import annotations
 
-import math
 import time
 from contextlib import ExitStack
 

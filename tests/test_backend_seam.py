@@ -304,7 +304,8 @@ def test_a_plugin_backend_is_found_through_its_entry_point(plugin):
 
 def test_broken_plugins_are_one_line_errors(plugin):
     with pytest.raises(ConfigError, match=r"plant backend 'broken' \(entry point ehs_ros.backends:broken = "
-                                          r"lab_broken_driver:Driver\) cannot be loaded: ImportError: needs the vendor"):
+                                          r"lab_broken_driver:Driver\) cannot be loaded: "
+                                          r"ImportError: needs the vendor"):
         backend_class("broken")
     with pytest.raises(ConfigError, match=r"plant backend 'notabackend' .* is not a PlantBackend subclass"):
         backend_class("notabackend")

@@ -19,7 +19,6 @@ from _bags import (
     STRING,
     STRING_TOPIC,
     T0,
-    TS,
     schedule,
     seq_of,
     write_project_bag,
@@ -195,9 +194,8 @@ def test_corrupted_chunk_is_a_clear_error_and_best_effort_stops_there(tmp_path: 
     middle = len(data) // 2
     data[middle:middle + 64] = bytes(64)   # zero a stretch inside a chunk: CRC mismatch
     mcap.write_bytes(bytes(data))
-    with pytest.raises(BagReadError) as info:
-        with open_bag(bag_dir) as bag:
-            read_all(bag)
+    with pytest.raises(BagReadError) as info, open_bag(bag_dir) as bag:
+        read_all(bag)
     assert info.value.path == mcap and "corrupt" in info.value.problem, info.value
     with open_bag(bag_dir, best_effort=True) as bag:
         got = read_all(bag)
@@ -214,9 +212,8 @@ def test_damaged_sqlite3_is_a_clear_error(tmp_path: Path, damage: str) -> None:
     data = db.read_bytes()
     db.write_bytes({"empty": b"", "garbage": b"not sqlite at all" * 100,
                     "truncated": data[: len(data) // 3]}[damage])
-    with pytest.raises(BagReadError) as info:
-        with open_bag(bag_dir) as bag:
-            read_all(bag)
+    with pytest.raises(BagReadError) as info, open_bag(bag_dir) as bag:
+        read_all(bag)
     assert info.value.path == db, info.value
 
 

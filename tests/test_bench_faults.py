@@ -36,7 +36,7 @@ from ehs_ros.nodes.controller import DIAGNOSTIC_FIELDS
 from ehs_ros.runs import read_run
 from ehs_ros.virtual_bench import spawn
 
-from test_backend_nodes import RATE_HZ, _controller_params, _plant_params, arm_client, trigger_request
+from test_backend_nodes import RATE_HZ, _controller_params, _plant_params, trigger_request
 from test_nodes_protocol import _command
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
@@ -77,7 +77,7 @@ class Bench:
     def status(self) -> dict:
         return self.request(status=True)["status"]
 
-    def __enter__(self) -> "Bench":
+    def __enter__(self) -> Bench:
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -12,7 +12,6 @@ import json
 import os
 import re
 import signal
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -201,9 +200,7 @@ def test_results_table_parquet_and_csv_round_trip(two_worker_run, tmp_path):
         assert len(back) == len(outcome.rows)
         for a, b in zip(back, outcome.rows):
             for k, v in b.items():
-                if isinstance(v, float):
-                    assert a[k] == v, (fmt, k)
-                elif v is not None and k not in ("scenario",):
+                if isinstance(v, float) or v is not None and k not in ("scenario",):
                     assert a[k] == v, (fmt, k)
 
 

@@ -246,7 +246,8 @@ def _switches_and_arrival(d: float, tau: float):
     first = np.flatnonzero(np.sign(u[1:]) != np.sign(u[:-1]))[0] + 1
     changes = np.r_[first, changes[1:]]
     peak_a, peak_v = ALPHA_R * T / 4, ALPHA_R * T ** 2 / 16
-    inside = (np.abs(e) <= ARRIVAL_BOX * abs(d)) & (np.abs(ed) <= ARRIVAL_BOX * peak_v) & (np.abs(edd) <= ARRIVAL_BOX * peak_a)
+    inside = ((np.abs(e) <= ARRIVAL_BOX * abs(d)) & (np.abs(ed) <= ARRIVAL_BOX * peak_v)
+              & (np.abs(edd) <= ARRIVAL_BOX * peak_a))
     arrival = t[np.flatnonzero(inside)[0]]
     return T, t[changes[:2]], blips, arrival, np.abs(edd).max(), np.abs(ed).max()
 
@@ -281,7 +282,8 @@ def test_optimal_reaching_reaches_the_origin_in_minimum_time_under_sampling(log_
     assert T / 4 - slack <= t1 <= T / 4 + tau + slack
     if blips == 0:
         delay = max(t1 - T / 4, 0.0)
-        assert 3 * T / 4 - slack <= t2 <= 3 * T / 4 + 9 * delay + tau * (1 + 1e-6), ((t1 - T / 4) / tau, (t2 - 3 * T / 4) / tau)
+        assert 3 * T / 4 - slack <= t2 <= 3 * T / 4 + 9 * delay + tau * (1 + 1e-6), (
+            (t1 - T / 4) / tau, (t2 - 3 * T / 4) / tau)
     ideal = T * (1 - ARRIVAL_BOX / 4)
     assert ideal - tau <= arrival <= ideal + 0.25 * T * (tau / T) ** (1.0 / 3.0)
     assert 1 - 4 * tau / T <= peak_a / (ALPHA_R * T / 4) <= 1 + 40 * tau / T
@@ -320,7 +322,9 @@ def test_optimal_reaching_sampled_accuracy_scales_with_tau_cubed():
             out = simulate_chain("optimal_reaching", None, (d, 0.0, 0.0), tau, 0.4)
             steady = out[out[:, 0] >= 0.2]
             worst = np.maximum(worst, np.abs(steady[:, 1:4]).max(axis=0))
-        sup_e.append(worst[0]); sup_v.append(worst[1]); sup_a.append(worst[2])
+        sup_e.append(worst[0])
+        sup_v.append(worst[1])
+        sup_a.append(worst[2])
     slope = np.polyfit(np.log(taus), np.log(sup_e), 1)[0]
     assert 2.5 <= slope <= 3.5, slope
     assert np.all(np.array(sup_e) <= 500 * ALPHA_R * taus ** 3)

@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 import socket
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -70,7 +71,7 @@ def test_reads_a_plausible_table1_state(backend):
     assert math.isnan(out[M_FNET])                         # a bench has no force sensor
     assert not backend.provides_net_force and backend.polls_in_thread and not backend.steppable
     latest = backend.latest()
-    assert latest.seq >= 1 and 0 < time.monotonic_ns() - latest.t_mono_ns
+    assert latest.seq >= 1 and time.monotonic_ns() - latest.t_mono_ns > 0
     status = backend.status()
     assert status["connected"] and status["state"] == INACTIVE and status["bench_ready"] is False
     assert backend.describe()["velocity"] == "measured"
@@ -153,7 +154,7 @@ def test_options_are_checked_by_name(tmp_path):
     with pytest.raises(ConfigError, match=r"reconnect_max_s=0.01: must be >= reconnect_min_s=0.05"):
         _backend(5020, reconnect_max_s=0.01)
     bad = tmp_path / "map.yaml"
-    bad.write_text(open(_map_path()).read().replace("timeout_s: 0.05", "timeout_s: -1"))
+    bad.write_text(Path(_map_path()).read_text().replace("timeout_s: 0.05", "timeout_s: -1"))
     with pytest.raises(ConfigError, match=r"connection: backend 'modbus' option timeout_s=-1"):
         _backend(5020, map_file=str(bad))
 
@@ -244,7 +245,7 @@ def test_an_out_of_range_transducer_is_nan(backend, bench):
 
 
 def test_without_a_velocity_signal_y_dot_is_estimated(tmp_path):
-    text = open(_map_path()).read()
+    text = Path(_map_path()).read_text()
     start = text.index("  velocity:")
     end = text.index("  pressure_a:")
     path = tmp_path / "novel.yaml"

@@ -156,7 +156,8 @@ def test_a_minimal_map_and_block_planning(tmp_path):
 @pytest.mark.parametrize("change,message", [
     (("type: int32}", "type: int8}"), r"signals.position.type='int8': allowed: int16, uint16, int32, uint32, float32"),
     (("address: 2}", "address: 1}"), r"signals.pressure_a overlaps signals.position at input register 1"),
-    (("table: input, address: 0,", "table: coil, address: 0,"), r"signals.position.table='coil': allowed: holding, input"),
+    (("table: input, address: 0,", "table: coil, address: 0,"),
+     r"signals.position.table='coil': allowed: holding, input"),
     (("valve: {table: holding", "valve: {table: input"), r"commands.valve.table='input': allowed: holding"),
     (("  pressure_b: {table: input, address: 3}\n", ""), r"signals.pressure_b is required"),
     (("address: 3}", "address: 3, scale: 0}"), r"signals.pressure_b.scale=0: must not be 0"),

@@ -188,7 +188,8 @@ def test_d2_adds_exactly_to_the_force_rate():
     t = 0.4
     plant_derivative(t, x, 12.0, plain.packed(), dx0)
     plant_derivative(t, x, 12.0, with_d2.packed(), dx1)
-    x3_rate = lambda dx: plain.A1_m2 * dx[2] - plain.A2_m2 * dx[3]
+    def x3_rate(dx):
+        return plain.A1_m2 * dx[2] - plain.A2_m2 * dx[3]
     assert x3_rate(dx1) - x3_rate(dx0) == pytest.approx(5.0e5 * math.sin(3.0 * t), rel=1e-9)
 
 

@@ -236,8 +236,9 @@ def test_run_time_parameters_refuse_bad_values_and_switch_laws_safely():
             result = _set(listener, client, law=law)
             assert result.successful, result.reason
             assert listener.wait_until(
-                lambda: json.loads(listener.settings["controller_settings"])["law"] == law, 10.0)
-            assert listener.wait_until(lambda: listener.count("diagnostics") > before + 300, 60.0), controller.output()
+                lambda law=law: json.loads(listener.settings["controller_settings"])["law"] == law, 10.0)
+            assert listener.wait_until(lambda before=before: listener.count("diagnostics") > before + 300, 60.0), \
+                controller.output()
         assert _get(listener, client, "law") == "optimal_reaching"
         # A law switch in lockstep may load that law's kernel long enough for the plant to
         # re-send a sample: the controller then repeats its row; keep the first of each stamp.

@@ -187,7 +187,8 @@ def test_a_lockstep_plant_whose_controller_is_killed_gives_up_with_the_valve_neu
         status = _final_status(listener)
     output = plant.output()
     assert "fault: no command for t = " in output
-    assert f"from the paired controller within controller_timeout_s = {timeout_s:g} s; valve neutral (u = 0 V)" in output
+    assert (f"from the paired controller within controller_timeout_s = {timeout_s:g} s; "
+            "valve neutral (u = 0 V)") in output
     assert waited >= timeout_s - 0.5                                  # it did wait for the controller
     assert status["state"] == "fault" and status["final"] is True
 

@@ -152,7 +152,7 @@ def test_package_xml_matches_pyproject():
 def test_shell_scripts_parse():
     for launcher in (ROOT / "scripts" / "ros2_exec").iterdir():
         subprocess.run(["sh", "-n", str(launcher)], check=True)
-    for script in ("scripts/setup", "scripts/test", "scripts/run", ".ci/run", "docker/entrypoint.sh"):
+    for script in ("scripts/setup", "scripts/test", "scripts/lint", "scripts/run", ".ci/run", "docker/entrypoint.sh"):
         script = ROOT / script
         subprocess.run(["bash", "-n", str(script)], check=True)
     launch_text = (ROOT / "launch" / "ehs_loop.launch.py").read_text()
@@ -172,7 +172,8 @@ def test_pip_wheel_keeps_scripts_in_bin_and_data_in_prefix(tmp_path):
     shutil.copytree(
         ROOT,
         tree,
-        ignore=shutil.ignore_patterns(".git", ".venv", "build", "dist", "*.egg-info", "__pycache__", "out", "bags", "tests", "bench"),
+        ignore=shutil.ignore_patterns(".git", ".venv", "build", "dist", "*.egg-info", "__pycache__", "out", "bags",
+                                      "tests", "bench"),
     )
     built = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path / "dist"), str(tree)],
@@ -299,10 +300,12 @@ def test_dockerfile_takes_its_pip_bounds_from_pyproject(tmp_path):
     dockerfile = (ROOT / "docker" / "Dockerfile").read_text()
     script = re.search(r"<<'PY' > /tmp/pip-deps.txt\n(.*?)\nPY\n", dockerfile, re.S).group(1)
     script = script.replace("/tmp/ehs_pyproject.toml", str(ROOT / "pyproject.toml"))
-    chosen = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True, text=True).stdout.split("\n")
+    chosen = subprocess.run([sys.executable, "-c", script], check=True, capture_output=True,
+                            text=True).stdout.split("\n")
     deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
     assert [d for d in chosen if d] == [d for d in deps if not d.startswith("ros-")
                                         and not re.match(r"(numpy|pyyaml|matplotlib|tqdm)\b", d)]
     assert any(d.startswith("numba") for d in chosen) and any(d.startswith("mcap") for d in chosen)
     assert not re.search(r'"(numba|mcap)[<>=]', dockerfile), "version bounds belong in pyproject.toml"
     assert (ROOT / ".dockerignore").is_file()
+

@@ -25,7 +25,7 @@ from ehs_ros.bag import BagWriter, BagWriterOptions, RepairError, TopicMetadata,
 from ehs_ros.bag import repair as repair_module
 from ehs_ros.bag.errors import BagFormatError
 from ehs_ros.bag.repair import repair_bag
-from ehs_ros.bag.verify import MAGIC, scan_file, verify_bag
+from ehs_ros.bag.verify import MAGIC, verify_bag
 
 TS = get_typestore(Stores.ROS2_JAZZY)
 JOINT_STATE = "sensor_msgs/msg/JointState"

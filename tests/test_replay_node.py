@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import os
 import random
-import signal
 import threading
 import time
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 import numpy as np
 import pytest
@@ -26,7 +26,6 @@ from _bags import (
     joint_state_cdr,
     schedule,
     seq_of,
-    string_cdr,
     write_project_bag,
     write_rosbags,
     write_rosbags_split,
@@ -384,7 +383,7 @@ def test_truncated_bag_is_a_clear_error_and_best_effort_plays_the_readable_part(
         output = replay.output()
     assert code == 2, output
     assert "Traceback" not in output
-    (line,) = [l for l in output.splitlines() if "error" in l]
+    (line,) = [text for text in output.splitlines() if "error" in text]
     assert str(mcap) in line and "truncated" in line, output
 
     replay = probe.replay(source, "best_effort:=true", "start_paused:=true", "quiet:=true")

@@ -87,8 +87,8 @@ def test_scenario1_differentiator_source_tracks_within_its_estimation_error(scen
 def test_scenario1_states_stay_physical(scenario1_runs):
     for result in scenario1_runs.values():
         plant = result.settings.plant
-        assert np.all((result.P1 >= plant.Pr_Pa) & (result.P1 <= plant.Ps_Pa))
-        assert np.all((result.P2 >= plant.Pr_Pa) & (result.P2 <= plant.Ps_Pa))
+        assert np.all((plant.Pr_Pa <= result.P1) & (plant.Ps_Pa >= result.P1))
+        assert np.all((plant.Pr_Pa <= result.P2) & (plant.Ps_Pa >= result.P2))
         assert np.all(np.abs(result.u) <= 100.0)
         assert np.abs(result.y - result.y_d).max() == pytest.approx(np.abs(result.e).max(), rel=1e-12)
 

@@ -138,7 +138,7 @@ def test_bad_fault_specs_are_refused_with_the_reason(spec, message):
 
 
 def test_the_control_port_speaks_json_lines():
-    with VirtualBench(port=0, noise_counts=0.0) as bench:
+    with VirtualBench(port=0, noise_counts=0.0) as bench:  # noqa: SIM117 - one with would re-indent the whole test
         with socket.create_connection(("127.0.0.1", bench.control_port), timeout=10) as s:
             stream = s.makefile("rw")
 

@@ -65,7 +65,8 @@ import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from importlib import metadata
-from typing import Any, Callable, ClassVar, Mapping
+from typing import Any, ClassVar
+from collections.abc import Callable, Mapping
 
 import numpy as np
 
@@ -259,6 +260,9 @@ class PlantBackend(ABC):
     OPTIONS: ClassVar[Mapping[str, Option]] = {}
 
     _lifecycle: str = UNCONFIGURED
+
+    def __init__(self, config: BackendConfig) -> None:
+        """A backend is made unconfigured from its :class:`BackendConfig` (:func:`create_backend`)."""
 
     # ------------------------------------------------------------------ per sample
     @abstractmethod

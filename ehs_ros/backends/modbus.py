@@ -42,7 +42,8 @@ import math
 import threading
 import time
 from collections import deque
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -51,6 +52,9 @@ from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS
 from . import ACTIVE, BackendConfig, BackendError, Option, PlantBackend, Sample, check_options
 from .plausibility import PlausibilityChecker
 from .register_map import DEFAULT_MAP, RegisterMap, load_register_map
+
+if TYPE_CHECKING:
+    from pymodbus.client import ModbusTcpClient
 
 SIGNAL_INDEX = {"position": M_Y, "velocity": M_V, "pressure_a": M_P1, "pressure_b": M_P2}
 
@@ -95,7 +99,7 @@ def resolve_settings(options: Mapping[str, Any]) -> tuple[RegisterMap, dict[str,
         from_map = check_options("modbus", CONNECTION_OPTIONS, reg_map.connection)
     except ConfigError as exc:
         raise ConfigError(f"{reg_map.source}: connection: {exc}") from None
-    settings = dict(CONNECTION_DEFAULTS)
+    settings: dict[str, Any] = dict(CONNECTION_DEFAULTS)
     settings.update({k: v for k, v in from_map.items() if v is not None})
     settings.update({k: v for k, v in options.items() if k in CONNECTION_OPTIONS and v is not None})
     if settings["reconnect_max_s"] < settings["reconnect_min_s"]:
@@ -153,7 +157,7 @@ class ModbusBackend(PlantBackend):
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._client = None
+        self._client: ModbusTcpClient | None = None
         # Shared with the polling thread (under _lock):
         self._latest: Sample | None = None
         self._served_fresh = False
@@ -336,7 +340,8 @@ class ModbusBackend(PlantBackend):
         return {"backend": self.name, "state": self._lifecycle, "connection": self._connection,
                 "connected": self._connection == CONNECTED, "connection_losses": self.connection_losses,
                 "connects": self.connects, "reconnect_wait_s": self.reconnect_wait_s, "readings": self.readings,
-                "writes": self.writes, "transactions": self.transactions, "phase_locked": self._sync is not None, "synced_ticks": self.synced_ticks,
+                "writes": self.writes, "transactions": self.transactions, "phase_locked": self._sync is not None,
+                "synced_ticks": self.synced_ticks,
                 "late_samples": self.late_samples, "waited_samples": self.waited_samples,
                 "reading_age_s": age, "last_error": self.last_error, "status_word": self.last_status_word,
                 "bench_ready": self._bit("ready"), "bench_fault": self._bit("fault"),
@@ -443,6 +448,7 @@ class ModbusBackend(PlantBackend):
                 if self._resync:                        # sync() was called: read for the next tick
                     with self._reading:
                         self._resync = False
+                        assert self._sync is not None           # sync() sets it with _resync
                         first, period_ns = self._sync
                     cycle = self._tick_ahead(time.monotonic_ns())
                     next_ns = first + cycle * period_ns - self._lead_ns
@@ -494,6 +500,8 @@ class ModbusBackend(PlantBackend):
 
     def _read_once(self, cycle: int = -1) -> None:
         client = self._client
+        if client is None:
+            raise BackendError(f"{self.where}: not connected")
         regs: dict[str, list[int]] = {}
         fc23 = self._fc23 and self._enabled_written is self._want_enabled    # an enable change: written apart
         if fc23:

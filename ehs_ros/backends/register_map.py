@@ -23,7 +23,8 @@ from __future__ import annotations
 import math
 import struct
 from dataclasses import dataclass, field, replace
-from typing import Any, Iterable, Mapping
+from typing import Any
+from collections.abc import Iterable, Mapping
 
 from ..config import ConfigError, config_path, load_mapping
 from .plausibility import parse_limits
@@ -169,7 +170,8 @@ class RegisterMap:
         blocks: list[Block] = []
         for table in TABLES:
             spans = sorted((f.address, f.address + f.count) for f in self.signals.values() if f.table == table)
-            start = end = None
+            start: int | None = None
+            end = 0
             for a, b in spans:
                 if start is not None and a - end <= 8 and b - start <= MAX_READ:
                     end = max(end, b)
@@ -189,7 +191,7 @@ class RegisterMap:
     def status_mask(self, bit: str) -> int:
         return 1 << self.status_bits[bit] if bit in self.status_bits else 0
 
-    def with_connection(self, **changes: Any) -> "RegisterMap":
+    def with_connection(self, **changes: Any) -> RegisterMap:
         return replace(self, connection={**self.connection, **changes})
 
 
@@ -205,6 +207,11 @@ def _number(where: str, value: Any, *, integer: bool = False, positive: bool = F
     if nonzero and value == 0:
         raise ConfigError(f"{where}={value!r}: must not be 0")
     return int(value) if integer else float(value)
+
+
+def _whole(where: str, value: Any) -> int:
+    """A whole number >= 0 (a register address, a bit number, a register value)."""
+    return int(_number(where, value, integer=True, positive=True))
 
 
 def _choice(where: str, value: Any, allowed: Iterable[str]) -> str:
@@ -232,7 +239,7 @@ def parse_field(where: str, name: str, data: Any, defaults: Mapping[str, Any], t
     f = Field(
         name=name,
         table=_choice(f"{where}.table", merged["table"], tables),
-        address=_number(f"{where}.address", merged["address"], integer=True, positive=True),
+        address=_whole(f"{where}.address", merged["address"]),
         type=_choice(f"{where}.type", merged.get("type", "int16"), TYPES),
         scale=_number(f"{where}.scale", merged.get("scale", 1.0), nonzero=True),
         offset=_number(f"{where}.offset", merged.get("offset", 0.0)),
@@ -307,12 +314,12 @@ def load_register_map(name: str = DEFAULT_MAP) -> RegisterMap:
     enable = section("enable_values")
     for key in enable:
         _choice(f"{where}: enable_values entry", key, ("enabled", "disabled"))
-    enable_on = _number(f"{where}: enable_values.enabled", enable.get("enabled", 1), integer=True, positive=True)
-    enable_off = _number(f"{where}: enable_values.disabled", enable.get("disabled", 0), integer=True, positive=True)
+    enable_on = _whole(f"{where}: enable_values.enabled", enable.get("enabled", 1))
+    enable_off = _whole(f"{where}: enable_values.disabled", enable.get("disabled", 0))
     bits = {}
     for key, bit in section("status_bits").items():
         _choice(f"{where}: status_bits entry", key, STATUS_BITS)
-        bits[key] = _number(f"{where}: status_bits.{key}", bit, integer=True, positive=True)
+        bits[key] = _whole(f"{where}: status_bits.{key}", bit)
         if bits[key] > 15:
             raise ConfigError(f"{where}: status_bits.{key}={bit!r}: must be a bit number 0..15")
     return RegisterMap(source=str(config_path(name)), connection=dict(section("connection")),

@@ -198,7 +198,7 @@ class _MessageAppender:
         self._chunk_size = chunk_size
 
     @classmethod
-    def for_writer(cls, writer: Writer) -> "_MessageAppender | None":
+    def for_writer(cls, writer: Writer) -> _MessageAppender | None:
         """The appender of a started chunked ``writer``, or None (use ``writer.add_message``)."""
         try:
             builder = writer._Writer__chunk_builder            # type: ignore[attr-defined]
@@ -218,18 +218,14 @@ class _MessageAppender:
 
     def add(self, channel_id: int, log_time: int, data: bytes, publish_time: int) -> None:
         statistics = self._statistics
-        if statistics.message_count == 0:                              # type: ignore[attr-defined]
-            statistics.message_start_time = log_time                   # type: ignore[attr-defined]
-        elif log_time < statistics.message_start_time:                 # type: ignore[attr-defined]
+        if statistics.message_count == 0 or log_time < statistics.message_start_time:                              # type: ignore[attr-defined]
             statistics.message_start_time = log_time                   # type: ignore[attr-defined]
         if log_time > statistics.message_end_time:                     # type: ignore[attr-defined]
             statistics.message_end_time = log_time                     # type: ignore[attr-defined]
         statistics.channel_message_counts[channel_id] += 1             # type: ignore[attr-defined]
         statistics.message_count += 1                                  # type: ignore[attr-defined]
         builder = self._builder
-        if builder.num_messages == 0:                                  # type: ignore[attr-defined]
-            builder.message_start_time = log_time                      # type: ignore[attr-defined]
-        elif log_time < builder.message_start_time:                    # type: ignore[attr-defined]
+        if builder.num_messages == 0 or log_time < builder.message_start_time:                                  # type: ignore[attr-defined]
             builder.message_start_time = log_time                      # type: ignore[attr-defined]
         if log_time > builder.message_end_time:                        # type: ignore[attr-defined]
             builder.message_end_time = log_time                        # type: ignore[attr-defined]

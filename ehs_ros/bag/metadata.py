@@ -15,7 +15,8 @@ import os
 import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
+from collections.abc import Mapping
 
 import yaml
 
@@ -101,7 +102,7 @@ class BagMetadata:
     def relative_file_paths(self) -> tuple[str, ...]:
         return tuple(info.path for info in self.files)
 
-    def with_custom_data(self, custom_data: Mapping[str, str]) -> "BagMetadata":
+    def with_custom_data(self, custom_data: Mapping[str, str]) -> BagMetadata:
         return replace(self, custom_data=dict(custom_data))
 
     def to_mapping(self) -> dict[str, Any]:

@@ -47,7 +47,7 @@ class MessageDefinition:
     type_description_hash: str = ""
 
     @classmethod
-    def unavailable(cls, type_name: str) -> "MessageDefinition":
+    def unavailable(cls, type_name: str) -> MessageDefinition:
         return cls(type_name, ENCODING_NONE, "", "")
 
 
@@ -77,7 +77,7 @@ def _msg_file(type_name: str, suffix: str) -> Path:
     return share_directory(package) / "msg" / f"{name}{suffix}"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _read_msg(type_name: str) -> str:
     path = _msg_file(type_name, ".msg")
     try:
@@ -117,7 +117,7 @@ def _full_text(type_name: str) -> str:
     return append(type_name, MAX_RECURSION_DEPTH)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def type_description_hash(type_name: str) -> str:
     """The RIHS01 hash of ``pkg/msg/Name`` from its installed ``.json``, or "" if unknown."""
     try:
@@ -132,7 +132,7 @@ def type_description_hash(type_name: str) -> str:
     return ""
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load_message_definition(type_name: str) -> MessageDefinition:
     """The rosbag2-style ``ros2msg`` schema of ``type_name`` (e.g. ``sensor_msgs/msg/JointState``).
 

@@ -14,7 +14,8 @@ reads both.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
+from collections.abc import Iterable, Mapping, Sequence
 
 import yaml
 
@@ -48,7 +49,7 @@ class QosDuration:
                 raise BagConfigError(f"QosDuration.{field}={value!r} is invalid; allowed: int >= 0")
 
     @classmethod
-    def from_nanoseconds(cls, ns: int) -> "QosDuration":
+    def from_nanoseconds(cls, ns: int) -> QosDuration:
         """Split nanoseconds like rmw does; 2**63-1 (infinite) becomes {9223372036, 854775807}."""
         if ns < 0:
             raise BagConfigError(f"duration {ns} ns is invalid; allowed: >= 0")
@@ -112,7 +113,7 @@ class QosProfileRecord:
         }
 
     @classmethod
-    def from_mapping(cls, raw: Any) -> "QosProfileRecord":
+    def from_mapping(cls, raw: Any) -> QosProfileRecord:
         if not isinstance(raw, Mapping):
             raise BagFormatError(f"QoS profile must be a mapping; got {raw!r}")
         try:

@@ -42,9 +42,10 @@ import heapq
 import re
 import shutil
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Mapping, NamedTuple, Sequence
+from typing import Any, NamedTuple
+from collections.abc import Callable, Iterable, Iterator, Sequence
 
 from .errors import BagFormatError
 from .metadata import METADATA_FILE_NAME, NO_START_TIME_NS, BagMetadata, parse_metadata
@@ -184,10 +185,10 @@ class _SalvagedMcap:
     def __init__(self, path: Path, errors: tuple[type[BaseException], ...]) -> None:
         self.path = path
         self._errors = errors
-        self.channels: dict[int, tuple[str, str, str, str, bytes]] = {}  # id -> topic, type, enc, def, qos
+        self.channels: dict[int, tuple[str, str, str, str, str]] = {}  # id -> topic, type, enc, def, qos
         self.counts: dict[int, int] = {}
         self.error = ""
-        for record in self._records():
+        for _record in self._records():
             pass  # one pass for channels and counts (messages are read again on demand)
 
     def _records(self, want: Callable[[Any], bool] | None = None) -> Iterator[Any]:
@@ -236,6 +237,8 @@ class BagReader:
     ``storage_identifier`` ("mcap" or "sqlite3"), ``files`` (storage files in order),
     ``custom_data``, ``problems`` (best effort: what could not be read).
     """
+
+    _topics: dict[str, TopicInfo]   # set by the first use of :attr:`topics`
 
     def __init__(self, path: str | Path, *, best_effort: bool = False) -> None:
         self.path = Path(path)
@@ -359,7 +362,7 @@ class BagReader:
 
     def _decompress(self, file: Path) -> Path:
         try:
-            from compression import zstd  # type: ignore[import-not-found]  # Python >= 3.14
+            from compression import zstd  # type: ignore[import-not-found, unused-ignore]  # Python >= 3.14
         except ImportError:
             from backports import zstd  # rosbags depends on it
         if self._tmpdir is None:
@@ -390,8 +393,8 @@ class BagReader:
                     entry["encoding"], entry["text"] = encoding, text
                 if not entry["qos"] and qos:
                     entry["qos"] = qos
-        for name, meta in meta_topics.items():  # topics listed without messages (or files lost)
-            found.setdefault(name, {"type": meta.type, "count": 0, "encoding": ENCODING_NONE,
+        for name, listed in meta_topics.items():  # topics listed without messages (or files lost)
+            found.setdefault(name, {"type": listed.type, "count": 0, "encoding": ENCODING_NONE,
                                     "text": "", "qos": ()})
         topics = {}
         for name in sorted(found):
@@ -589,7 +592,7 @@ class BagReader:
             self._tmpdir.cleanup()
             self._tmpdir = None
 
-    def __enter__(self) -> "BagReader":
+    def __enter__(self) -> BagReader:
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -604,7 +607,7 @@ def _normal_type(type_name: str) -> str:
 
 def _zstd_decompress() -> Callable[[bytes], bytes]:
     try:
-        from compression import zstd  # type: ignore[import-not-found]
+        from compression import zstd  # type: ignore[import-not-found, unused-ignore]  # Python >= 3.14
     except ImportError:
         from backports import zstd
     return zstd.decompress

@@ -30,7 +30,8 @@ import zlib
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
-from typing import Iterator
+from collections.abc import Callable, Iterator
+from typing import Any
 
 from mcap.data_stream import ReadDataStream
 from mcap.opcode import Opcode
@@ -256,12 +257,13 @@ def _parse_chunk(content: bytes | memoryview, *, full: bool = False) -> tuple[Ch
     return chunk, records
 
 
-def _parse(opcode: int, content: bytes | memoryview, *, full: bool = False) -> object:
-    """The record of ``opcode`` from its content bytes; _BadRecord if it does not parse."""
+def _parse(opcode: int, content: bytes | memoryview, *, full: bool = False) -> Any:
+    """The record of ``opcode`` from its content bytes (a record of mcap.records, or for a
+    chunk (Chunk, its records)); _BadRecord if it does not parse."""
     if opcode == Opcode.CHUNK:
         return _parse_chunk(content, full=full)
     stream = ReadDataStream(BytesIO(bytes(content)))
-    readers = {
+    readers: dict[int, Callable[[Any], Any]] = {
         Opcode.HEADER: Header.read, Opcode.FOOTER: Footer.read, Opcode.SCHEMA: Schema.read,
         Opcode.CHANNEL: Channel.read, Opcode.MESSAGE_INDEX: MessageIndex.read,
         Opcode.CHUNK_INDEX: ChunkIndex.read, Opcode.ATTACHMENT: Attachment.read,
@@ -538,11 +540,11 @@ def _scan(path: Path, data: bytes) -> FileScan:  # noqa: C901 - one pass over th
     return scan
 
 
-def _records_at(path: Path, offsets: list[int]) -> Iterator[object]:
+def _records_at(path: Path, offsets: list[int]) -> Iterator[tuple[int, Any]]:
     data = path.read_bytes()
     view = memoryview(data)
     for pos in offsets:
-        opcode, length = _header_at(data, pos)  # type: ignore[misc] - scanned before
+        opcode, length = _header_at(data, pos)  # type: ignore[misc]  # scanned before: a header
         yield opcode, _parse(opcode, view[pos + RECORD_HEADER_BYTES:pos + RECORD_HEADER_BYTES + length],
                              full=True)
 

@@ -22,7 +22,8 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, ClassVar, Mapping
+from typing import ClassVar
+from collections.abc import Callable, Mapping
 
 from mcap.writer import LIBRARY_IDENTIFIER
 
@@ -238,7 +239,7 @@ class BagWriter:
         if type(topic) is not TopicHandle:
             topic = self.topic_handle(topic)  # type: ignore[arg-type]
         try:
-            state = self._topics[topic.index]  # type: ignore[union-attr]
+            state = self._topics[topic.index]
         except IndexError:
             raise UnknownTopicError(f"{topic!r} does not belong to this bag") from None
         file = self._file
@@ -311,7 +312,7 @@ class BagWriter:
             write_metadata(self._dir, final)
         return final
 
-    def __enter__(self) -> "BagWriter":
+    def __enter__(self) -> BagWriter:
         return self
 
     def __exit__(self, *exc_info: object) -> None:

@@ -15,7 +15,8 @@ value such as ``"1.0"``, ``"yes"`` or ``"null"`` stays a string for every reader
 from __future__ import annotations
 
 import functools
-from typing import Any, Mapping, Sequence
+from typing import Any
+from collections.abc import Mapping, Sequence
 
 import yaml
 

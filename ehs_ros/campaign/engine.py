@@ -20,12 +20,15 @@ import logging
 import os
 import subprocess
 import tempfile
-import time
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Iterable, Mapping, Sequence
 
 from ..config import ConfigError
 from .runner import run_batch, warm_up
+
+if TYPE_CHECKING:
+    from dask.distributed import Client, LocalCluster
 
 DEFAULT_BATCH = 4
 
@@ -102,11 +105,11 @@ class Engine:
         self.workers = workers if workers is not None else (len(os.sched_getaffinity(0)) or 1)
         self.batch = batch
         self.in_flight_per_worker = in_flight_per_worker
-        self.client = None
-        self.cluster = None
+        self.client: Client | None = None
+        self.cluster: LocalCluster | None = None
         self._warm: set[str] = set()
 
-    def __enter__(self) -> "Engine":
+    def __enter__(self) -> Engine:
         from dask.distributed import Client, LocalCluster
         if self.scheduler is not None:
             try:
@@ -129,14 +132,19 @@ class Engine:
     def n_workers(self) -> int:
         return max(1, len(self.client.scheduler_info(n_workers=-1)["workers"])) if self.client else self.workers
 
+    def _connected(self) -> Client:
+        if self.client is None:
+            raise RuntimeError("Engine: not connected; use it as a context manager (with Engine(...) as engine)")
+        return self.client
+
     def worker_pids(self) -> dict[str, int]:
-        return self.client.run(os.getpid)
+        return self._connected().run(os.getpid)
 
     def warm_up(self, laws: Iterable[str]) -> None:
         """Compile the loop for ``laws`` once in every worker process now connected."""
         laws = sorted(set(laws) - self._warm)
         if laws:
-            self.client.run(warm_up, laws)
+            self._connected().run(warm_up, laws)
             self._warm.update(laws)
 
     def map(self, items: Sequence[tuple[str, Mapping[str, Any]]],
@@ -149,9 +157,10 @@ class Engine:
             return
         limit = max(2, self.in_flight_per_worker * self.n_workers())
         pending = iter(batches)
+        client = self._connected()
         submitted = []
         for _ in range(min(limit, len(batches))):
-            submitted.append(self.client.submit(run_batch, next(pending), pure=False))
+            submitted.append(client.submit(run_batch, next(pending), pure=False))
         queue = as_completed(submitted)
         for future in queue:
             results = future.result()
@@ -160,4 +169,4 @@ class Engine:
                 on_result(key, outcome, timing)
             nxt = next(pending, None)
             if nxt is not None:
-                queue.add(self.client.submit(run_batch, nxt, pure=False))
+                queue.add(client.submit(run_batch, nxt, pure=False))

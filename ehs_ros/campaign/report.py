@@ -16,7 +16,8 @@ import html
 import io
 import math
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 import matplotlib
 
@@ -107,8 +108,8 @@ def distribution_figure(rows: Sequence[dict[str, Any]]) -> str:
         ax.set_ylabel("fraction of runs ≤ x")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7, loc="lower right")
-    fig.suptitle("Metric distributions per law, all its grid points pooled (empirical CDF; undefined = never converged or failed: "
-                 "the curve stays below 1)", fontsize=10)
+    fig.suptitle("Metric distributions per law, all its grid points pooled (empirical CDF; "
+                 "undefined = never converged or failed: the curve stays below 1)", fontsize=10)
     return _png(fig)
 
 
@@ -206,7 +207,8 @@ def write_report(spec: CampaignSpec, rows: Sequence[dict[str, Any]], path: Path,
     parts.append(f"<h2>Worst cases by {html.escape(spec.report_metric)}</h2>")
     parts.append("<table><tr><th>hash</th><th>law</th><th>scenario</th><th>τ [s]</th><th>source</th>"
                  f"<th>{html.escape(spec.report_metric)}</th><th>passed</th><th>uncertain parameters</th>"
-                 "<th>re-run alone (<code>ehs-ros run</code> records a bag; <code>--only</code> keeps every sample)</th></tr>")
+                 "<th>re-run alone (<code>ehs-ros run</code> records a bag; "
+                 "<code>--only</code> keeps every sample)</th></tr>")
     for r in worst:
         params = ", ".join(f"{p}={_fmt(r.get('plant.' + p))}" for p in spec.uncertain) or "nominal"
         cmd = run_command(spec_path, by_hash[r["hash"]])

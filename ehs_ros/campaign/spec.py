@@ -54,7 +54,8 @@ import json
 import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -132,6 +133,7 @@ class Distribution:
                 lo, hi = nominal * (1.0 - self.relative), nominal * (1.0 + self.relative)
                 lo, hi = min(lo, hi), max(lo, hi)
             else:
+                assert self.low is not None and self.high is not None  # _distribution checked: low and high
                 lo, hi = self.low, self.high
             value = float(rng.uniform(lo, hi))
         else:
@@ -139,6 +141,7 @@ class Distribution:
                 value = nominal * (1.0 + self.relative_std * float(rng.standard_normal()))
             else:
                 mean = nominal if self.mean is None else self.mean
+                assert self.std is not None  # _distribution checked: std or relative_std
                 value = mean + self.std * float(rng.standard_normal())
         if self.minimum is not None:
             value = max(value, self.minimum)
@@ -167,7 +170,7 @@ def _distribution(source: str, key: str, parameter: str, entry: Any) -> Distribu
         if "relative" in values:
             if "low" in values or "high" in values:
                 raise ConfigError(f"{_where(source, key)}: give either relative or low/high, not both")
-            if not 0.0 <= values["relative"]:
+            if not values["relative"] >= 0.0:
                 raise ConfigError(f"{_where(source, key + '.relative')}={values['relative']!r}: must be >= 0")
             return Distribution(parameter, kind, relative=values["relative"], minimum=lo, maximum=hi)
         if "low" not in values or "high" not in values:
@@ -199,11 +202,11 @@ class Criteria:
 
     def evaluate(self, row: Mapping[str, Any]) -> dict[str, bool]:
         """``pass_<criterion>`` flags and ``passed`` (all of them) for a result row."""
+        flags: dict[str, bool] = {}
         if row.get("error"):
             flags = {f"pass_{k}": False for k in self.checked()}
             flags["passed"] = False
             return flags
-        flags: dict[str, bool] = {}
         if self.converged_within_s is not None:
             t = row.get("convergence_after_activation_s")
             flags["pass_converged_within_s"] = t is not None and t <= self.converged_within_s
@@ -396,7 +399,8 @@ def parse_spec(data: Mapping[str, Any], source: str = "spec", fingerprint: str =
                                   f"({', '.join(laws)})")
             allowed = [p.name for p in get_law(law).parameters]
             if gain not in allowed:
-                raise ConfigError(f"{source}: grid.{key}: unknown gain {gain!r} of {law}; allowed: {', '.join(allowed)}")
+                raise ConfigError(
+                    f"{source}: grid.{key}: unknown gain {gain!r} of {law}; allowed: {', '.join(allowed)}")
             gain_axes[law].append((gain, nums))
         else:
             plant_axes.append((plant_field(source, f"grid.{key}", str(key)), nums))
@@ -412,9 +416,10 @@ def parse_spec(data: Mapping[str, Any], source: str = "spec", fingerprint: str =
         for k in mc:
             if k not in ("samples", "parameters"):
                 raise ConfigError(f"{source}: monte_carlo: unknown key {k!r}; allowed: samples, parameters")
-        samples = mc.get("samples")
-        if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
-            raise ConfigError(f"{source}: monte_carlo.samples={samples!r}: must be an integer >= 1")
+        n_samples = mc.get("samples")
+        if isinstance(n_samples, bool) or not isinstance(n_samples, int) or n_samples < 1:
+            raise ConfigError(f"{source}: monte_carlo.samples={n_samples!r}: must be an integer >= 1")
+        samples = n_samples
         params = mc.get("parameters")
         if not isinstance(params, dict) or not params:
             raise ConfigError(f"{source}: monte_carlo.parameters: give at least one uncertain plant parameter")
@@ -465,8 +470,8 @@ def parse_spec(data: Mapping[str, Any], source: str = "spec", fingerprint: str =
 
     # Monte Carlo draws (client side, by sample index)
     draws: list[dict[str, float]] = []
-    for i in range(samples):
-        rng = np.random.default_rng([seed, i])
+    for sample in range(samples):    # samples > 0: seed is an integer (checked above)
+        rng = np.random.default_rng([int(seed or 0), sample])
         draws.append({d.parameter: d.draw(rng, nominal_values_filled[d.parameter]) for d in distributions})
 
     runs: list[Run] = []

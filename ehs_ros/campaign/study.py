@@ -16,7 +16,8 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
+from collections.abc import Callable, Sequence
 
 from ..config import ConfigError
 from ..laws import get_law
@@ -162,7 +163,7 @@ def read_results(path: str | Path) -> list[dict[str, Any]]:
         rows = list(csv.DictReader(stream))
     out = []
     for r in rows:
-        conv = {}
+        conv: dict[str, Any] = {}
         for k, v in r.items():
             if v == "":
                 conv[k] = None

@@ -21,11 +21,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping, Sequence
+from typing import Any
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
 from ..config import ConfigError
+from ..errors import RunError
 from ..laws import get_law
 from ..model import PlantParameters
 from .engine import Engine, ResultCache, git_revision
@@ -55,7 +57,7 @@ def variables(law: str, valve_limit_V: float) -> list[Variable]:
     raise ConfigError(f"tune: law {law!r} not tunable here; allowed: {', '.join(TUNABLE_LAWS)}")
 
 
-def gains_of(law: str, x: Sequence[float], base: Mapping[str, float]) -> dict[str, float]:
+def gains_of(law: str, x: Sequence[float] | np.ndarray, base: Mapping[str, float]) -> dict[str, float]:
     """Gains from the search vector x (see :func:`variables`)."""
     g = dict(base)
     g["alpha"] = float(10.0 ** x[0])
@@ -166,7 +168,10 @@ class _EngineMap:
         self.evaluations += len(configs)
         out = []
         for g, k in zip(gain_sets, keys):
-            outcome = self.cache.get(k)["outcome"]
+            entry = self.cache.get(k)
+            if entry is None:   # put() failed (a full disk) or the file was removed meanwhile
+                raise RunError(f"tune: the result of run {k} is not in the cache {self.cache.path(k)}")
+            outcome = entry["outcome"]
             out.append(Evaluation(dict(g), self.problem.criterion(outcome), outcome, k))
         return out
 

@@ -52,7 +52,12 @@ def expand(paths: list[Path]) -> list[Path]:
         else:
             out.append(p)
     seen: set[Path] = set()
-    return [p for p in out if not (p.resolve() in seen or seen.add(p.resolve()))]
+    unique = []
+    for p in out:
+        if p.resolve() not in seen:
+            seen.add(p.resolve())
+            unique.append(p)
+    return unique
 
 
 def load_runs(bags: list[Path], namespace: str | None, progress: bool):

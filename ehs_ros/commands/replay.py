@@ -35,7 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-m", "--remap", nargs="+", default=[], metavar="OLD:=NEW", help="remap topics")
     p.add_argument("--best-effort", action="store_true", help="play the readable part of a damaged bag")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
-    p.add_argument("--node-name", default="", help="node name (default replay; rosbag2_player gives rosbag2's services)")
+    p.add_argument("--node-name", default="",
+                   help="node name (default replay; rosbag2_player gives rosbag2's services)")
     p.add_argument("--info", action="store_true", help="print the bag's topics, counts and QoS, and exit")
 
 

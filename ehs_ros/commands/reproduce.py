@@ -116,7 +116,8 @@ def run(args: argparse.Namespace) -> int:
                               figure_bucket=args.decimate, progress_factory=factory)
             m = run_.metrics
             print(f"scenario {scenario.id} {law:<17} {m['n_samples']} samples in {run_.wall_time_s:6.2f} s: "
-                  f"mean|e| = {m['mean_abs_error_m']:.4g} m, t_conv = {rp._fmt(m['convergence_time_s'], '.4g')} s", flush=True)
+                  f"mean|e| = {m['mean_abs_error_m']:.4g} m, t_conv = {rp._fmt(m['convergence_time_s'], '.4g')} s",
+                  flush=True)
             runs[scenario.id].append(run_)
     elapsed = time.perf_counter() - started
 

@@ -11,11 +11,11 @@ logs) is checked, and the loop's place is taken: one loop per namespace per doma
 ``ehs-ros run`` racing for one: one is refused) and a probe of the graph (a node already in
 that namespace: refused; with a random domain, any node) guard it. The nodes run in that
 namespace (``-r __ns:=<ns>``, and ``/clock`` remapped into it: each loop its own sim time), so
-loops in different namespaces share a domain without cross-talk. The nodes run in their own process group (a terminal's Ctrl-C reaches
-this process only) and are stopped in the order that loses nothing: the plant, then the
-controller, then the recorder, which drains (it has the final status of both) before it
-closes the bag. The exit code is non-zero when a lockstep bag is incomplete; a realtime one
-gets a loud warning.
+loops in different namespaces share a domain without cross-talk. The nodes run in their own
+process group (a terminal's Ctrl-C reaches this process only) and are stopped in the order
+that loses nothing: the plant, then the controller, then the recorder, which drains (it has
+the final status of both) before it closes the bag. The exit code is non-zero when a lockstep
+bag is incomplete; a realtime one gets a loud warning.
 """
 
 from __future__ import annotations

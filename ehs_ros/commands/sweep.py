@@ -42,10 +42,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    scenario = rp.select_scenarios(args.scenario, rp.load_scenarios())
-    if len(scenario) != 1:
+    selected = rp.select_scenarios(args.scenario, rp.load_scenarios())
+    if len(selected) != 1:
         raise ConfigError(f"--scenario={args.scenario!r}: the sweep runs one scenario; give its id")
-    scenario = scenario[0]
+    scenario = selected[0]
     laws = rp.parse_laws(args.laws)
     taus = rp.parse_taus(args.taus)
     rp.check_sweep_window(args.duration, args.window_start, scenario.activation_delay_s)

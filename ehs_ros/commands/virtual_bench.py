@@ -63,11 +63,12 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"virtual_bench": "listening", "host": b.host, "port": b.port,
                           "control_port": b.control_port, "map": reg_map.source,
                           "device_id": b.device_id, "faults_scheduled": [r for _, r in schedule]}), flush=True)
-        loop = asyncio.get_running_loop()
+        loop, stopped = asyncio.get_running_loop(), b._stopped
+        assert stopped is not None  # ready() is called once the bench serves
         for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, b._stopped.set)
+            loop.add_signal_handler(sig, stopped.set)
         if args.duration:
-            loop.call_later(args.duration, b._stopped.set)
+            loop.call_later(args.duration, stopped.set)
 
     try:
         asyncio.run(bench.serve(on_ready=ready, schedule=schedule))

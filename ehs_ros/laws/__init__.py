@@ -17,7 +17,8 @@ import importlib
 import math
 import pkgutil
 from dataclasses import dataclass, field
-from typing import Any, Callable, Mapping
+from typing import Any
+from collections.abc import Callable, Mapping
 
 import numpy as np
 
@@ -47,7 +48,8 @@ class LawParameter:
         if not ok:
             op = ">=" if self.minimum_inclusive else ">"
             raise ConfigError(
-                f"law {law!r}: parameter {self.name}={value!r} not allowed; must be {op} {self.minimum:g} [{self.unit}]")
+                f"law {law!r}: parameter {self.name}={value!r} not allowed; "
+                f"must be {op} {self.minimum:g} [{self.unit}]")
         return value
 
 
@@ -145,8 +147,8 @@ def gains_from_params_file(path: str | Any, node: str = "controller") -> tuple[s
         prefix, _, gain = key.partition(".")
         if prefix in _REGISTRY and gain:
             gains.setdefault(prefix, {})[gain] = value
-    for law, values in gains.items():
-        gains[law] = {k: v for k, v in _REGISTRY[law].resolve(values).items() if k in values}
+    for name, values in gains.items():
+        gains[name] = {k: v for k, v in _REGISTRY[name].resolve(values).items() if k in values}
     law = flat.get("law")
     if law is not None:
         get_law(str(law))

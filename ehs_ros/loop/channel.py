@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 Reader = Callable[[Any], None]
 

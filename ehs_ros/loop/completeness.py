@@ -41,7 +41,8 @@ import json
 import math
 import struct
 from dataclasses import dataclass, field
-from typing import Any, Iterable, Mapping
+from typing import Any
+from collections.abc import Iterable, Mapping
 
 PLANT_KEYS = ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "clock")
 CONTROLLER_KEYS = ("valve_voltage", "diagnostics")

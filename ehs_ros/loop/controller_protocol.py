@@ -16,6 +16,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 STEP = "step"
 REPEAT = "repeat"
@@ -71,10 +72,10 @@ class SampleAssembler:
 
     def __init__(self, max_pending: int = 64):
         self.max_pending = max_pending
-        self._parts: dict[int, list] = {}
+        self._parts: dict[int, list[Any]] = {}   # stamp -> [part mask, y, v, P1, P2, F]
         self.dropped = 0
 
-    def add(self, stamp_ns: int, part: int, *values: float) -> tuple | None:
+    def add(self, stamp_ns: int, part: int, *values: float) -> tuple[int, float, float, float, float, float] | None:
         parts = self._parts
         entry = parts.get(stamp_ns)
         if entry is None:

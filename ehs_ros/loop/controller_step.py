@@ -19,7 +19,8 @@ vector (the nodes' measurement buffer, checked once per buffer); anything else f
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 import numpy as np
 
@@ -36,9 +37,8 @@ def compiled_entry(dispatcher: Any, args: tuple[Any, ...]) -> Callable[..., Any]
 
         signature = tuple(typeof(a) for a in args)
         overload = dispatcher.overloads.get(signature)
-        if overload is not None:
-            return overload.entry_point
-        return dispatcher.compile(signature)
+        entry: Callable[..., Any] = overload.entry_point if overload is not None else dispatcher.compile(signature)
+        return entry
     except Exception:  # noqa: BLE001 - an internal of numba changed: the dispatcher still works
         return None
 
@@ -56,7 +56,8 @@ def bound_step(controller: Controller) -> Step:
             fn: Step = controller.step
         else:
             def fn(t: float, meas: np.ndarray) -> float:
-                return entry(kernel, law_p, memory, t, meas, ref, plant_p, ctrl, red_state, tau, diag)
+                u: float = entry(kernel, law_p, memory, t, meas, ref, plant_p, ctrl, red_state, tau, diag)
+                return u
         bound[0], bound[1] = memory, fn
         return fn
 
@@ -74,6 +75,7 @@ def bound_step(controller: Controller) -> Step:
                     or not meas.flags.c_contiguous:
                 return fallback(t, meas)
             checked[0] = meas
-        return bound[1](float(t), meas)
+        u: float = bound[1](float(t), meas)
+        return u
 
     return step

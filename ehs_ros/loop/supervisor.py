@@ -53,8 +53,9 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import asdict, dataclass, field
-from typing import Any, Iterable, Sequence
+from dataclasses import asdict, dataclass
+from typing import Any
+from collections.abc import Iterable, Sequence
 
 from ..config import ConfigError
 
@@ -459,7 +460,8 @@ class Supervisor:
         :attr:`sample_ok` False (the node withholds the sample). A soft-limit violation while
         armed disarms (valve neutral) and is reported; it is not a fault."""
         if sensor_faults:
-            return self._sensor_fault(now_ns, ", ".join(sensor_faults), None)
+            self._sensor_fault(now_ns, ", ".join(sensor_faults), None)
+            return None
         y_lo, y_hi, p_lo, p_hi = self._fast
         isfinite = math.isfinite
         # NaN fails every comparison, so a NaN y, P1 or P2 takes the full path below.
@@ -535,7 +537,8 @@ class Supervisor:
 
     def _fault(self, now_ns: int, name: str, value: float, what: str) -> str | None:
         if not self.config.state_faults_stop_run:
-            return self._sensor_fault(now_ns, f"sensor {name} = {value!r} {what}", value)
+            self._sensor_fault(now_ns, f"sensor {name} = {value!r} {what}", value)
+            return None
         message = f"plant state {name} = {value!r} {what}"
         self.counters["state_faults"] += 1
         self.state = STATE_DISARMED if self.state != STATE_ESTOP else self.state

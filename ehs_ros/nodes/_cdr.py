@@ -212,9 +212,9 @@ def serialize_joint_state(msg) -> bytes:
         entry = (layout.struct(), tuple(constants))
         if len(_joint_layouts) < _MAX_CACHED:
             _joint_layouts[key] = entry
-    packer, constants = entry
+    packer, fixed = entry
     stamp = header.stamp
-    return packer.pack(_ENCAPSULATION, stamp.sec, stamp.nanosec, *constants,
+    return packer.pack(_ENCAPSULATION, stamp.sec, stamp.nanosec, *fixed,
                        len(position), *position, len(velocity), *velocity, len(effort), *effort)
 
 
@@ -265,5 +265,5 @@ def serialize_float64_multi_array(msg) -> bytes:
         entry = (layout.struct(), tuple(constants))
         if len(_array_layouts) < _MAX_CACHED:
             _array_layouts[key] = entry
-    packer, constants = entry
-    return packer.pack(_ENCAPSULATION, *constants, len(data), *data)
+    packer, fixed = entry
+    return packer.pack(_ENCAPSULATION, *fixed, len(data), *data)

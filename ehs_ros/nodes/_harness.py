@@ -23,7 +23,8 @@ import tempfile
 import threading
 import time
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -81,15 +82,15 @@ class NodeProcess:
         self.node = node
         self.command = node_command(node, parameters, extra_ros_args)
         self.domain_id = domain_id
-        self._log = tempfile.TemporaryFile(mode="w+b")
+        self._log = tempfile.TemporaryFile(mode="w+b")  # noqa: SIM115 - open as long as the node
         self.process: subprocess.Popen | None = None
 
-    def start(self) -> "NodeProcess":
+    def start(self) -> NodeProcess:
         self.process = subprocess.Popen(self.command, env=node_environment(self.domain_id), cwd=str(ROOT),
                                         stdout=self._log, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
         return self
 
-    def __enter__(self) -> "NodeProcess":
+    def __enter__(self) -> NodeProcess:
         return self.start()
 
     def __exit__(self, *exc: Any) -> None:
@@ -162,9 +163,9 @@ class Listener:
 
         from ..domain_lock import DomainLock
 
-        self._domain_lock = None
+        self._domain_lock: DomainLock | None = None
         for _ in range(self.DOMAIN_TRIES if domain_id is None else 1):
-            self.domain_id = random_domain_id() if domain_id is None else domain_id
+            self.domain_id: int = random_domain_id() if domain_id is None else domain_id
             if domain_id is None:
                 # the lock ehs-ros run takes too: no other run or Listener of this machine
                 # picks this domain while we hold it (nodes of other tools still show below)
@@ -176,11 +177,12 @@ class Listener:
                 break
             self.node.destroy_node()
             rclpy.try_shutdown(context=self.context)
-            self._domain_lock.release()
+            if self._domain_lock is not None:
+                self._domain_lock.release()
         else:
             raise RuntimeError(f"no free ROS domain found in {self.DOMAIN_TRIES} tries")
         self.rows: dict[str, list[tuple]] = {key: [] for key in topics}
-        self.valve_identities: dict[str, int] = {}      # header.frame_id of valve commands -> count
+        self.valve_identities: dict[str | None, int] = {}  # header.frame_id of valve commands -> count
         self.settings: dict[str, str] = {}
         self._lock = threading.Lock()
         self.subscriptions = {key: self._subscribe(key) for key in topics}
@@ -232,6 +234,8 @@ class Listener:
             def callback(msg: Any, key: str = key) -> None:     # JSON topics: status, events, progress
                 self.settings[key] = msg.data
                 self.rows[key].append((msg.data,))
+        if callback is None:
+            raise ValueError(f"Listener: no handler for topic {key!r} ({spec.type})")
         return self.node.create_subscription(cls, self.topic_name(key), callback, topics.topic_qos(key),
                                              raw=key in self.RAW)
 
@@ -321,7 +325,7 @@ class Listener:
         if self._domain_lock is not None:
             self._domain_lock.release()
 
-    def __enter__(self) -> "Listener":
+    def __enter__(self) -> Listener:
         return self
 
     def __exit__(self, *exc: Any) -> None:

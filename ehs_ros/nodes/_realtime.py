@@ -21,7 +21,8 @@ import os
 import signal
 import threading
 import time
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 PR_SET_TIMERSLACK = 29
 DEFAULT_SPIN_NS = 50_000        # busy-wait the last 50 us before a deadline

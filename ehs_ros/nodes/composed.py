@@ -46,7 +46,8 @@ from __future__ import annotations
 import sys
 import time
 from collections import Counter
-from typing import Any, Callable, Sequence
+from typing import Any
+from collections.abc import Callable, Sequence
 
 from ..config import ConfigError
 from ..loop.channel import Channel
@@ -367,7 +368,7 @@ def _process_helpers() -> Any:
     """The process helpers of the nodes: ``ehs_ros.nodes._spin`` (managed nodes, a context
     per process) where it exists, else ``ehs_ros.nodes._realtime``."""
     try:
-        from . import _spin
+        from . import _spin  # type: ignore[attr-defined, unused-ignore]  # (it may not exist yet)
         return _spin
     except ImportError:
         from . import _realtime

@@ -68,7 +68,8 @@ import sys
 import threading
 import time
 from collections import Counter
-from typing import Any, Mapping, Sequence
+from typing import Any
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 

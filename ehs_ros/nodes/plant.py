@@ -49,7 +49,8 @@ import sys
 import threading
 import time
 from collections import Counter
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 from ..backends import (BackendConfig, backend_class, backend_names, create_backend, load_backend_options,
                         measurement_buffer)

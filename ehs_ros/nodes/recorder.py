@@ -52,9 +52,10 @@ stamped as rosbag2 (jazzy) records them: log_time is the DDS reception timestamp
 clock with ``use_sim_time``), publish_time the DDS source timestamp (when the publisher wrote
 it); the header stamp (the sample time) stays in the message, where the readers take it. A
 timestamp the rmw does not provide (0) is replaced by the receive time. Log-time order is
-receive order, not sample order: readers order by the header stamp. The latched ``controller/settings`` and ``plant/settings`` JSON
-strings are also decoded and flattened into the bag's custom_data (``controller.law``,
-``controller.gains``, ``plant.parameters_file``, ...), next to ``ehs_ros.version``.
+receive order, not sample order: readers order by the header stamp. The latched
+``controller/settings`` and ``plant/settings`` JSON strings are also decoded and flattened
+into the bag's custom_data (``controller.law``, ``controller.gains``,
+``plant.parameters_file``, ...), next to ``ehs_ros.version``.
 
 SIGINT and SIGTERM both end the recording cleanly: the recorder drains (above), the writer
 is closed, the final metadata.yaml written, and the process exits 0 (a second signal skips
@@ -71,7 +72,8 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
+from collections.abc import Callable, Mapping, Sequence
 
 import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
@@ -236,6 +238,8 @@ class _RecordedTopic:
 class Recorder(Node):
     """Subscribes raw to the requested topics and writes every message to a bag."""
 
+    _ready_state: tuple[bool, tuple[str, ...]] | None
+
     def __init__(self, **node_kwargs: Any) -> None:
         super().__init__(NODE_NAME, **node_kwargs)
         self._config = contract.load_config()
@@ -297,7 +301,7 @@ class Recorder(Node):
         self.create_timer(self.settings.discovery_period_s, self._discover, clock=steady)
         self.create_timer(READY_PERIOD_S, self._check_ready, clock=steady)
         self.create_timer(PROGRESS_FLUSH_PERIOD_S, self._flush_progress, clock=steady)
-        self.context.on_shutdown(self.close)
+        self.context.on_shutdown(self.close)  # type: ignore[arg-type]  # (its BagMetadata is dropped)
         self.get_logger().info(
             f"recording {len(self.settings.topics)} topics to {self.settings.output_dir} "
             f"(split: {split.max_bytes or 'off'} bytes, {split.max_duration_s or 'off'} s)")
@@ -371,7 +375,7 @@ class Recorder(Node):
         try:
             split = SplitPolicy(max_bytes=size, max_duration_s=duration)
         except BagConfigError as exc:
-            raise RecorderConfigError(f"parameter max_bag_size_bytes/max_bag_duration_s: {exc}")
+            raise RecorderConfigError(f"parameter max_bag_size_bytes/max_bag_duration_s: {exc}") from None
         executor = get("executor")
         if executor not in EXECUTORS:
             raise RecorderConfigError(
@@ -419,7 +423,8 @@ class Recorder(Node):
     def _subscribe(self, topic: _RecordedTopic) -> None:
         msg_class = contract.message_class(topic.type)
         topic.subscription = _with_message_info(self.create_subscription(
-            msg_class, topic.requested, self._make_callback(topic), topic.qos, raw=True))
+            msg_class, topic.requested, self._make_callback(topic), topic.qos,  # type: ignore[arg-type]
+            raw=True))   # (rclpy's stub omits the (message, MessageInfo) callback form)
         self._topics[topic.name] = topic
 
     def _make_callback(self, topic: _RecordedTopic) -> Callable[[bytes, Mapping[str, int]], None]:
@@ -502,11 +507,10 @@ class Recorder(Node):
             if not had_grid and self.tracker.tau_ns is not None:
                 self._ready_state = None  # the mode decides whether /clock is needed
                 self._progress_due()
-        elif prefix == "controller":
-            if not self._settings_history or self._settings_history[-1] != parsed:
-                self._settings_history.append(parsed)
-                self._writer.set_custom_data({SETTINGS_HISTORY_KEY: json.dumps(
-                    self._settings_history, sort_keys=True, separators=(",", ":"))})
+        elif prefix == "controller" and (not self._settings_history or self._settings_history[-1] != parsed):
+            self._settings_history.append(parsed)
+            self._writer.set_custom_data({SETTINGS_HISTORY_KEY: json.dumps(
+                self._settings_history, sort_keys=True, separators=(",", ":"))})
 
     def _store_status(self, data: bytes) -> None:
         from std_msgs.msg import String
@@ -550,7 +554,7 @@ class Recorder(Node):
         self._progress_pending = True
         self._progress_last_ns = 0
         self._progress_written = -1
-        self._ready_state: tuple[bool, tuple[str, ...]] | None = None
+        self._ready_state = None
         self._ready = False
         self._missing: tuple[str, ...] = tuple(self._required_topics())
 

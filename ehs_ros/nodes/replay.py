@@ -58,7 +58,8 @@ import os
 import sys
 import threading
 import time
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 from .. import topics as contract
 from ..bag.reader import BagReadError, open_bag
@@ -124,7 +125,7 @@ class ReplayNode:
         self._bag = None
         bag_path = declare(n, "bag", "", "bag directory or .mcap/.db3 file (required)", read_only=True)
         rate = declare(n, "rate", 1.0, "playback rate factor; 0 = as fast as possible (settable)")
-        options = dict(
+        options: dict[str, Any] = dict(
             rate=as_float("rate", rate, minimum=0.0),
             loop=as_bool("loop", declare(n, "loop", False, "play again at the end", read_only=True)),
             start_offset_s=as_float("start_offset_s", declare(
@@ -277,7 +278,8 @@ class ReplayNode:
     def _publish_clock(self, bag_time_ns: int) -> None:
         msg = self._clock_msg
         msg.clock.sec, msg.clock.nanosec = divmod(bag_time_ns, NS_PER_S)
-        self.clock_publisher.publish(msg)
+        if self.clock_publisher is not None:
+            self.clock_publisher.publish(msg)
 
     # -- services ------------------------------------------------------------------------------
 

@@ -27,7 +27,8 @@ import re
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any
+from collections.abc import Callable, Iterable, Sequence
 
 from ..config import ConfigError
 
@@ -130,9 +131,8 @@ class MonotonicClock:
             return
         now = time.monotonic_ns
         remaining = deadline_ns - now()
-        if remaining > self.spin_ns:
-            if wake.wait((remaining - self.spin_ns) * 1e-9):
-                return
+        if remaining > self.spin_ns and wake.wait((remaining - self.spin_ns) * 1e-9):
+            return
         while now() < deadline_ns:
             if wake.is_set():
                 return
@@ -442,7 +442,7 @@ class Player:
                 if self._apply_commands():
                     continue
             now = clock.now_ns()
-            if clock_period and now >= next_tick:
+            if clock_period and publish_clock is not None and now >= next_tick:
                 with self._lock:
                     bag_now = self._bag_now(now)
                 publish_clock(bag_now)

@@ -14,7 +14,8 @@ import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -275,7 +276,7 @@ class Comparison:
         for r in self.runs:
             numbers = self.paper.get(r.scenario.id) if r.scenario else None
             paper = None
-            if numbers is not None and r.law in numbers.mean_abs_error_m:
+            if numbers is not None and r.law is not None and r.law in numbers.mean_abs_error_m:
                 paper = {"mean_abs_error_m": numbers.mean_abs_error_m.get(r.law),
                          "convergence_time_s": numbers.convergence_time_s.get(r.law)}
             runs.append({"run": r.label, "source": r.source, "settings": r.settings, "metrics": r.metrics,

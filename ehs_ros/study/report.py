@@ -18,7 +18,8 @@ import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Mapping, Sequence
+from typing import TYPE_CHECKING, Any
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -147,7 +148,7 @@ def text_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[Column] = RE
     header = [c.header for c in columns]
     body = [[c.cell(r) for c in columns] for r in rows]
     widths = [max(len(header[i]), *(len(b[i]) for b in body)) for i in range(len(header))]
-    line = "  ".join("{:<%d}" % w for w in widths)
+    line = "  ".join(f"{{:<{w}}}" for w in widths)
     lines = [line.format(*header), line.format(*("-" * w for w in widths))] + [line.format(*b) for b in body]
     return "\n".join(lines) + "\n"
 
@@ -176,7 +177,7 @@ def write_json(path: Path, payload: Any) -> Path:
     return path
 
 
-def comparison_rows(runs: Mapping[str, Sequence["LawRun"]],
+def comparison_rows(runs: Mapping[str, Sequence[LawRun]],
                     paper: Mapping[str, PaperNumbers] | None = None) -> list[dict[str, Any]]:
     """The reproduction's rows, one per (scenario, law): ours beside the paper's."""
     rows = []

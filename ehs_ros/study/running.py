@@ -7,7 +7,8 @@ Only *calls* the core (:func:`~ehs_ros.simulator.simulate`); the metrics are
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
+from collections.abc import Callable, Mapping, Sequence
 
 from ..config import ConfigError
 from ..control import ControllerSettings

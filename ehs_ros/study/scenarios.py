@@ -8,7 +8,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
+from collections.abc import Iterable, Mapping, Sequence
 
 from ..config import ConfigError, load_mapping
 from ..control import Reference, period_ns
@@ -198,7 +199,7 @@ def match_scenario(reference: Mapping[str, Any] | Reference | None, activation_d
         return None
     try:
         if isinstance(reference, Reference):
-            ref = (reference.amplitude_m, reference.frequency_rad_per_s, reference.offset_m)
+            ref: tuple[float, ...] = (reference.amplitude_m, reference.frequency_rad_per_s, reference.offset_m)
         else:
             ref = tuple(float(reference[k]) for k in ("amplitude_m", "frequency_rad_per_s", "offset_m"))
         act = float(activation_delay_s)

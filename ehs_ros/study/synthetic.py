@@ -13,7 +13,8 @@ import json
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Literal
+from collections.abc import Mapping
 
 import numpy as np
 import yaml
@@ -40,7 +41,8 @@ def series_from_simulation(result: Any) -> dict[str, np.ndarray]:
 
 
 def write_series_bag(path: str | Path, series: Mapping[str, np.ndarray], controller_settings: Mapping[str, Any],
-                     plant_settings: Mapping[str, Any] | None = None, *, version: int = 9, storage: str = "mcap",
+                     plant_settings: Mapping[str, Any] | None = None, *, version: Literal[8, 9] = 9,
+                     storage: str = "mcap",
                      namespace: str = "", split_parts: int = 1, start_ns: int = 1_700_000_000_000_000_000,
                      custom_data: Mapping[str, str] | None = None, compression: str | None = None) -> Path:
     """Write ``series`` (arrays over the samples: t [s], y, y_dot, f_net, P1, P2, e, e_dot,
@@ -68,7 +70,8 @@ def write_series_bag(path: str | Path, series: Mapping[str, np.ndarray], control
 
 
 def _write(path: Path, d: Mapping[str, np.ndarray], a: int, b: int, controller_settings: Mapping[str, Any] | None,
-           plant_settings: Mapping[str, Any] | None, version: int, storage: str, namespace: str, start_ns: int,
+           plant_settings: Mapping[str, Any] | None, version: Literal[8, 9], storage: str, namespace: str,
+           start_ns: int,
            custom_data: Mapping[str, str] | None, compression: str | None = None) -> None:
     from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
@@ -90,14 +93,14 @@ def _write(path: Path, d: Mapping[str, np.ndarray], a: int, b: int, controller_s
                  for key in ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage",
                              "diagnostics", "controller_settings", "plant_settings")}
         if custom_data and hasattr(writer, "set_custom_data"):
-            for k, v in custom_data.items():
-                writer.set_custom_data(k, v)
+            for name, value in custom_data.items():
+                writer.set_custom_data(name, value)
         for key, settings in (("controller_settings", controller_settings), ("plant_settings", plant_settings)):
             if settings is not None:
                 writer.write(conns[key], start_ns, ts.serialize_cdr(String(data=json.dumps(dict(settings))),
                                                                     String.__msgtype__))
-        label = Layout(dim=[Dim(label=",".join(DIAGNOSTIC_FIELDS), size=len(DIAGNOSTIC_FIELDS),
-                                stride=len(DIAGNOSTIC_FIELDS))], data_offset=0)
+        layout = Layout(dim=[Dim(label=",".join(DIAGNOSTIC_FIELDS), size=len(DIAGNOSTIC_FIELDS),
+                                 stride=len(DIAGNOSTIC_FIELDS))], data_offset=0)
         t0 = d["t"][0] if len(d["t"]) else 0.0
         for k in range(a, b):
             stamp_ns = int(round(d["t"][k] * 1e9))
@@ -116,7 +119,7 @@ def _write(path: Path, d: Mapping[str, np.ndarray], a: int, b: int, controller_s
             row = np.array([d["t"][k] - t0, d["e"][k], d["e_dot"][k], d["e_ddot"][k], d["u"][k], d["y_d"][k],
                             1e-6, 1e-3, float("nan")])
             writer.write(conns["diagnostics"], log + 3000,
-                         ts.serialize_cdr(F64Array(layout=label, data=row), F64Array.__msgtype__))
+                         ts.serialize_cdr(F64Array(layout=layout, data=row), F64Array.__msgtype__))
 
 
 def _ros2(name: str) -> str:

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Mapping, Sequence
+from typing import TYPE_CHECKING
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 
@@ -48,7 +49,7 @@ class Envelope:
 
     @classmethod
     def of(cls, t: np.ndarray, signals: Mapping[str, np.ndarray], n_points: int | None = None,
-           bucket: int | None = None) -> "Envelope":
+           bucket: int | None = None) -> Envelope:
         if bucket is None:
             bucket = max(1, int(math.ceil(len(t) / max(1, n_points or DEFAULT_FIGURE_POINTS))))
         low, high = {}, {}
