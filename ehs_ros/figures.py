@@ -12,8 +12,9 @@ plain decimation would alias away; log panels show max |x| per bucket.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from collections.abc import Mapping, Sequence
+from typing import Any
 
 import matplotlib
 
@@ -53,6 +54,15 @@ def _abs_log(ax, env: Envelope, name: str, color: str) -> None:
     ax.semilogy(env.t, y, color=color, linewidth=0.8)
 
 
+#: draws one signal of an envelope on an axes in a colour: _band, _band_scaled(k) or _abs_log
+Draw = Callable[[Any, Envelope, str, str], None]
+
+
+def _band_scaled(scale: float) -> Draw:
+    """:func:`_band` with the signal multiplied by ``scale`` (a unit change: 1e3 for mm)."""
+    return lambda ax, env, name, color: _band(ax, env, name, color, scale)
+
+
 def _handles(runs: Sequence[LawRun]) -> list[Line2D]:
     return [Line2D([], [], color=law_style(r.law)[0], linewidth=2.5, label=law_style(r.law)[1]) for r in runs]
 
@@ -71,7 +81,8 @@ def _title(scenario: Scenario, runs: Sequence[LawRun], what: str) -> str:
 def _save(fig: Figure, path: Path, dpi: int = DPI, fast: bool = False) -> Path:
     """PNG; ``fast``: light zlib compression (the PNG encoder is a third of a figure's time)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=dpi, **({"pil_kwargs": {"compress_level": 1}} if fast else {}))
+    options: dict[str, Any] = {"pil_kwargs": {"compress_level": 1}} if fast else {}
+    fig.savefig(path, dpi=dpi, **options)
     return path
 
 
@@ -282,7 +293,7 @@ def compare_figures(runs: Sequence, diffs: Sequence, out_dir: Path) -> list[tupl
     fig = Figure(figsize=(11, 4.6), layout="constrained")
     ax = fig.subplots()
     drawn_refs: list[np.ndarray] = []
-    for env, c, r in zip(envs, colors, runs):
+    for env, c in zip(envs, colors):
         if "y" in env.low:
             _band(ax, env, "y", c, 1e3)
         if "y_d" in env.high:
@@ -295,31 +306,27 @@ def compare_figures(runs: Sequence, diffs: Sequence, out_dir: Path) -> list[tupl
     finish(fig, ax, "compare_output.png", "Output y and reference y_d",
            [Line2D([], [], color="k", linestyle="--", label="reference y_d")])
 
-    # e: linear and log
-    fig = Figure(figsize=(11, 7), layout="constrained")
-    ax1, ax2 = fig.subplots(2, 1, sharex=True)
-    for env, c in zip(envs, colors):
-        _band(ax1, env, "e", c, 1e3)
-        _abs_log(ax2, env, "e", c)
-    ax1.set_ylabel("tracking error e [mm]")
-    ax1.set_title("tracking error e = y − y_d", fontsize=10)
-    ax2.set_ylabel("max |e| per bucket [m]")
-    ax2.set_title("|e| on a log scale", fontsize=10)
-    finish(fig, (ax1, ax2), "compare_e.png", "Tracking error e (linear) and |e| (log scale)")
+    def stacked(name: str, caption: str, panels: Sequence[tuple[str, str, str, Draw]],
+                layers: Sequence[tuple[Envelope, str]] | None = None) -> None:
+        """Two panels on one time axis. ``panels``: (signal, y label, title, draw) each, with
+        ``draw(ax, envelope, signal, colour)``; every layer (envelope, colour; default: the runs)
+        is drawn in each panel whose signal it holds."""
+        fig = Figure(figsize=(11, 7), layout="constrained")
+        axes = fig.subplots(2, 1, sharex=True)
+        for ax, (signal, ylabel, title, draw) in zip(axes, panels):
+            for env, color in layers if layers is not None else list(zip(envs, colors)):
+                if signal in env.low:
+                    draw(ax, env, signal, color)
+            ax.set_ylabel(ylabel)
+            ax.set_title(title, fontsize=10)
+        finish(fig, axes, name, caption)
 
-    # derivatives
-    fig = Figure(figsize=(11, 7), layout="constrained")
-    ax1, ax2 = fig.subplots(2, 1, sharex=True)
-    for env, c in zip(envs, colors):
-        if "e_dot" in env.low:
-            _band(ax1, env, "e_dot", c, 1e3)
-        if "e_ddot" in env.low:
-            _band(ax2, env, "e_ddot", c)
-    ax1.set_ylabel("ė [mm/s]")
-    ax1.set_title("first derivative ė", fontsize=10)
-    ax2.set_ylabel("ë [m/s²]")
-    ax2.set_title("second derivative ë", fontsize=10)
-    finish(fig, (ax1, ax2), "compare_derivatives.png", "Derivatives of the error: ė and ë")
+    stacked("compare_e.png", "Tracking error e (linear) and |e| (log scale)",
+            [("e", "tracking error e [mm]", "tracking error e = y − y_d", _band_scaled(1e3)),
+             ("e", "max |e| per bucket [m]", "|e| on a log scale", _abs_log)])
+    stacked("compare_derivatives.png", "Derivatives of the error: ė and ë",
+            [("e_dot", "ė [mm/s]", "first derivative ė", _band_scaled(1e3)),
+             ("e_ddot", "ë [m/s²]", "second derivative ë", _band)])
 
     # u
     fig = Figure(figsize=(11, 4.6), layout="constrained")
@@ -330,36 +337,21 @@ def compare_figures(runs: Sequence, diffs: Sequence, out_dir: Path) -> list[tupl
     ax.set_title("control u (min/max band per bucket)", fontsize=10)
     finish(fig, ax, "compare_u.png", "Valve voltage u")
 
-    # pressures
-    fig = Figure(figsize=(11, 7), layout="constrained")
-    ax1, ax2 = fig.subplots(2, 1, sharex=True)
-    any_p = False
-    for env, c in zip(envs, colors):
-        if "P1" in env.low and "P2" in env.low:
-            any_p = True
-            _band(ax1, env, "P1", c, 1e-6)
-            _band(ax2, env, "P2", c, 1e-6)
-    ax1.set_ylabel("P1 [MPa]")
-    ax1.set_title("chamber pressure P1 (cap side)" + ("" if any_p else ": not recorded"), fontsize=10)
-    ax2.set_ylabel("P2 [MPa]")
-    ax2.set_title("chamber pressure P2 (rod side)", fontsize=10)
-    finish(fig, (ax1, ax2), "compare_pressures.png", "Chamber pressures P1 and P2")
+    any_p = any("P1" in env.low or "P2" in env.low for env in envs)
+    stacked("compare_pressures.png", "Chamber pressures P1 and P2",
+            [("P1", "P1 [MPa]", "chamber pressure P1 (cap side)" + ("" if any_p else ": not recorded"),
+              _band_scaled(1e-6)),
+             ("P2", "P2 [MPa]", "chamber pressure P2 (rod side)", _band_scaled(1e-6))])
 
     # run-to-run difference
     if diffs:
-        fig = Figure(figsize=(11, 7), layout="constrained")
-        ax1, ax2 = fig.subplots(2, 1, sharex=True)
-        for d in diffs:
-            c = colors[[r.label for r in runs].index(d.run)]
-            env = Envelope.of(d.t, {"de": d.e_diff, "du": d.u_diff}, n_points=COMPARE_POINTS)
-            _band(ax1, env, "de", c)
-            _band(ax2, env, "du", c)
         ref = diffs[0].reference
-        ax1.set_ylabel("Δe [m]")
-        ax1.set_title(f"run − {ref}: tracking error, on the common time axis", fontsize=10)
-        ax2.set_ylabel("Δu [V]")
-        ax2.set_title(f"run − {ref}: valve voltage", fontsize=10)
-        finish(fig, (ax1, ax2), "compare_difference.png", f"Run-to-run difference (each run minus {ref})")
+        labels = [r.label for r in runs]
+        stacked("compare_difference.png", f"Run-to-run difference (each run minus {ref})",
+                [("de", "Δe [m]", f"run − {ref}: tracking error, on the common time axis", _band),
+                 ("du", "Δu [V]", f"run − {ref}: valve voltage", _band)],
+                [(Envelope.of(d.t, {"de": d.e_diff, "du": d.u_diff}, n_points=COMPARE_POINTS),
+                  colors[labels.index(d.run)]) for d in diffs])
     return made
 
 
