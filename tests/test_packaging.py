@@ -309,3 +309,141 @@ def test_dockerfile_takes_its_pip_bounds_from_pyproject(tmp_path):
     assert not re.search(r'"(numba|mcap)[<>=]', dockerfile), "version bounds belong in pyproject.toml"
     assert (ROOT / ".dockerignore").is_file()
 
+
+# -- declared dependencies ---------------------------------------------------------------------
+
+#: Each third-party top-level module that ehs_ros/, tests/, bench/ or launch/ imports: the
+#: pyproject.toml requirement that installs it, and its package.xml rosdep key (None: no usable
+#: key, so package.xml must name the requirement in its pip-only comment). A module missing here
+#: fails the test below: declare it in both files, then add it.
+THIRD_PARTY: dict[str, tuple[str | None, str | None]] = {
+    "numpy": ("numpy", "python3-numpy"),
+    "yaml": ("pyyaml", "python3-yaml"),
+    "matplotlib": ("matplotlib", "python3-matplotlib"),
+    "tqdm": ("tqdm", "python3-tqdm"),
+    "scipy": ("scipy", "python3-scipy"),
+    "rosbags": ("rosbags", "python3-rosbags-pip"),
+    "numba": ("numba", None),
+    "mcap": ("mcap", None),
+    "pymodbus": ("pymodbus", None),
+    "dask": ("dask", None),
+    "pyarrow": ("pyarrow", None),
+    "apsw": ("apsw", None),
+    "backports": ("backports.zstd", None),
+    "rclpy": ("ros-jazzy-rclpy", "rclpy"),
+    "builtin_interfaces": ("ros-jazzy-builtin-interfaces", "builtin_interfaces"),
+    "diagnostic_msgs": ("ros-jazzy-diagnostic-msgs", "diagnostic_msgs"),
+    "lifecycle_msgs": ("ros-jazzy-lifecycle-msgs", "lifecycle_msgs"),
+    "rcl_interfaces": ("ros-jazzy-rcl-interfaces", "rcl_interfaces"),
+    "rosgraph_msgs": ("ros-jazzy-rosgraph-msgs", "rosgraph_msgs"),
+    "sensor_msgs": ("ros-jazzy-sensor-msgs", "sensor_msgs"),
+    "std_msgs": ("ros-jazzy-std-msgs", "std_msgs"),
+    "std_srvs": ("ros-jazzy-std-srvs", "std_srvs"),
+    "ament_index_python": ("ros-jazzy-ament-index-python", "ament_index_python"),
+    "launch": (None, "launch"),          # the launch file only: apt/colcon path, not on PyPI
+    "launch_ros": (None, "launch_ros"),
+    # tests and benchmarks
+    "pytest": ("pytest", "python3-pytest"),
+    "hypothesis": ("hypothesis", "python3-hypothesis"),
+    "control": ("control", None),
+}
+#: Standard modules of a later Python than this one, imported behind a version check.
+LATER_STDLIB = {"compression"}   # 3.14: compression.zstd (backports.zstd before)
+
+
+def _normalized(name: str) -> str:
+    import re
+
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def _requirement_name(requirement: str) -> str:
+    import re
+
+    return _normalized(re.split(r"[<>=!~;\[ ]", requirement.strip(), maxsplit=1)[0])
+
+
+def _imported_top_level_modules(folder: str) -> dict[str, str]:
+    """module -> one file importing it, for every absolute import under ROOT/folder."""
+    import ast
+
+    local = {p.stem for p in (ROOT / folder).glob("*.py")}  # tests/_bags.py, conftest, ...
+    found: dict[str, str] = {}
+    for path in sorted((ROOT / folder).rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names = [node.module]
+            else:
+                continue
+            for name in names:
+                top = name.split(".")[0]
+                if (top in sys.stdlib_module_names or top in LATER_STDLIB or top == PACKAGE
+                        or top in local):
+                    continue
+                found.setdefault(top, str(path.relative_to(ROOT)))
+    return found
+
+
+def test_every_imported_third_party_module_is_declared():
+    """pyproject.toml (the runtime dependencies for ehs_ros/, plus the test extra for tests/
+    and the bench extra for bench/) and package.xml (exec/test depends, or its pip-only
+    comment; not for bench/, which is no part of the ROS package) declare every third-party
+    module the code imports."""
+    import re
+
+    project = _pyproject()["project"]
+    runtime = {_requirement_name(r) for r in project["dependencies"]}
+    extras = {name: {_requirement_name(r) for r in reqs}
+              for name, reqs in project["optional-dependencies"].items()}
+    scopes = {"ehs_ros": runtime, "tests": runtime | extras["test"], "bench": runtime | extras["bench"],
+              "launch": None}
+    text = (ROOT / "package.xml").read_text(encoding="utf-8")
+    root = ET.fromstring(text)
+    keys = {e.text for e in root.findall("exec_depend")}
+    test_keys = keys | {e.text for e in root.findall("test_depend")}
+    comments = " ".join(text.split("<!--")[i].split("-->")[0] for i in range(1, text.count("<!--") + 1))
+    problems = []
+    for folder, declared in scopes.items():
+        for module, where in sorted(_imported_top_level_modules(folder).items()):
+            if module not in THIRD_PARTY:
+                problems.append(f"{where} imports {module}: declare it in pyproject.toml and package.xml, "
+                                f"then add it to THIRD_PARTY in {Path(__file__).name}")
+                continue
+            dist, key = THIRD_PARTY[module]
+            if declared is not None and (dist is None or _normalized(dist) not in declared):
+                problems.append(f"{where} imports {module}: pyproject.toml does not require {dist} "
+                                f"({'dependencies' if folder == 'ehs_ros' else 'dependencies or the extra'})")
+            if folder == "bench":
+                continue
+            if key is None:
+                if not re.search(rf"(?<![\w.-]){re.escape(str(dist))}(?![\w-])", comments):
+                    problems.append(f"{where} imports {module}: package.xml neither depends on it nor "
+                                    f"names {dist} as pip-only")
+            elif key not in (keys if folder in ("ehs_ros", "launch") else test_keys):
+                problems.append(f"{where} imports {module}: package.xml has no "
+                                f"{'exec' if folder in ('ehs_ros', 'launch') else 'exec or test'}_depend {key}")
+    assert not problems, "\n".join(problems)
+
+
+def test_the_declared_distributions_provide_the_modules():
+    """THIRD_PARTY's distribution of each module is the one that installs it here (directly,
+    or as the ros-jazzy-* wheel that requires the ROS package's own wheel)."""
+    import re
+
+    providers = metadata.packages_distributions()
+    wrong = []
+    for module, (dist, _key) in THIRD_PARTY.items():
+        if dist is None or module not in providers and importlib.util.find_spec(module) is None:
+            continue  # not installed in this environment (e.g. launch): nothing to compare
+        provided_by = {_normalized(d) for d in providers.get(module, [])}
+        try:
+            requires = metadata.requires(dist) or []
+        except metadata.PackageNotFoundError:
+            wrong.append(f"{dist} (for {module}) is not installed")
+            continue
+        required = {_requirement_name(r) for r in requires if not re.search(r"extra\s*==", r)}
+        if _normalized(dist) not in provided_by and not required & provided_by:
+            wrong.append(f"{module} comes from {sorted(provided_by)}, not from {dist}")
+    assert not wrong, "\n".join(wrong)
