@@ -5,7 +5,8 @@ Each subcommand is a module in :mod:`ehs_ros.commands` that defines ``NAME``, ``
 
 Errors: every :class:`ehs_ros.errors.EhsError` becomes one line on stderr and its class's exit
 code (2 for usage and configuration errors, 1 for run-time failures); any other exception is a
-bug or an unforeseen failure: one line, exit 1, and ``EHS_DEBUG=1`` shows the traceback.
+bug or an unforeseen failure: one line, exit 1, and ``--debug`` (or ``EHS_DEBUG=1``) shows the
+traceback. Ctrl-C: one line, exit 130. A usage error found by argparse: its usage, exit 2.
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ def _command_modules():
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="ehs-ros", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"ehs_ros {__version__}")
+    parser.add_argument("--debug", action="store_true",
+                        help=f"print the traceback of an error (as {DEBUG_ENV}=1 does)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for module in _command_modules():
         p = sub.add_parser(module.NAME, help=module.HELP, description=module.HELP)
@@ -47,7 +50,7 @@ def _one_line(exc: BaseException) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    debug = os.environ.get(DEBUG_ENV, "") not in ("", "0")
+    debug = args.debug or os.environ.get(DEBUG_ENV, "") not in ("", "0")
     try:
         return int(args._run(args) or 0)
     except EhsError as exc:
@@ -56,13 +59,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"ehs-ros {args.command}: error: {_one_line(exc)}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
+        if debug:
+            traceback.print_exc()
         print(f"ehs-ros {args.command}: interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # noqa: BLE001 - the last line of defence: no traceback for users
         if debug:
             traceback.print_exc()
         print(f"ehs-ros {args.command}: unexpected error: {type(exc).__name__}: {_one_line(exc)} "
-              f"(a bug? rerun with {DEBUG_ENV}=1 for the traceback)", file=sys.stderr)
+              f"(a bug? rerun with {DEBUG_ENV}=1 or --debug for the traceback)", file=sys.stderr)
         return EXIT_RUN_ERROR
 
 

@@ -15,7 +15,7 @@ from .study.running import (DEFAULT_MAX_SUBSTEP_S, DEFAULT_TAU_S, LawRun, run_la
                             run_scenario, solver_description, solver_label)
 from .study.scenarios import (DEFAULT_LAWS, PAPER_LAWS, PaperNumbers, Scenario, check_tau,  # noqa: F401
                               check_tolerance, load_law_gains, load_paper_results, load_scenarios,
-                              match_scenario, parse_laws, parse_taus, select_scenarios)
+                              match_scenario, parse_laws, parse_taus, select_scenario, select_scenarios)
 from .study.scoring import CONVERGENCE_TOLERANCES_M, series_metrics  # noqa: F401
 from .study.sweep import (CHAIN_DURATION_S, CHAIN_INITIAL_ERROR_M, CHAIN_WINDOW_START_S,  # noqa: F401
                           DEFAULT_FIT_MAX_ERROR_M, DEFAULT_SWEEP_DURATION_S, DEFAULT_SWEEP_TAUS_S,

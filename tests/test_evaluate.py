@@ -94,5 +94,5 @@ def test_bad_options_exit_2(argv, message, tmp_path, capsys):
 
 def test_a_bag_that_is_not_a_run_is_refused_naming_it(tmp_path, capsys):
     code = cli.main(["evaluate", str(tmp_path / "missing"), "--law", "levant", "--out", str(tmp_path / "o")])
-    assert code == 1                                   # a RunReadError (ehs_ros.errors.RunError)
+    assert code == 2                                   # the bag given cannot serve: a usage error
     assert "missing" in capsys.readouterr().err

@@ -86,7 +86,7 @@ def test_sweep_writes_a_png_and_a_table(small_sweep):
     (["--taus", "1e-5,abc"], "'abc' is not a number of seconds"),
     (["--taus", "0,1e-5"], "tau=0.0 s: must be a positive finite number"),
     (["--window-start", "5"], "window start=5.0 s: must lie in [0 s (activation), 4 s (duration))"),
-    (["--scenario", "all"], "the sweep runs one scenario"),
+    (["--scenario", "all"], "this command runs one scenario"),
     (["--scenario", "7"], "scenario '7' unknown"),
     (["--laws", "nested"], "unknown law 'nested'"),
     (["--fit-max-error=-1"], "--fit-max-error=-1.0 m"),

@@ -94,11 +94,11 @@ def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     bags = expand(list(args.bags))
     runs, skipped = load_runs(bags, args.namespace, not args.no_progress)
-    for s in skipped:
-        print(f"ehs-ros compare: left out {s.source}: {s.reason}", file=sys.stderr)
-    if not runs:
+    if not runs:                          # one line that names every bag and its reason
         raise ConfigError(f"no comparable run among {len(bags)} bag(s): " +
                           "; ".join(f"{s.source}: {s.reason}" for s in skipped))
+    for s in skipped:
+        print(f"ehs-ros compare: left out {s.source}: {s.reason}", file=sys.stderr)
     for r in runs:
         r.compute_metrics(tolerance)
     comparison = cmp.compare(runs, load_paper_results(), skipped, tolerance)

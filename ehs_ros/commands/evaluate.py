@@ -54,7 +54,7 @@ def parse_gains(text: str | None) -> dict[str, float]:
 def run(args: argparse.Namespace) -> int:
     from .. import figures as figs
     from ..laws import get_law
-    from ..runs import read_run
+    from ..runs import RunReadError, read_run
     from ..study import comparison as cmp
     from ..study import evaluation as ev
     from ..study.report import Section, html_figure, html_mapping, paragraph, write_json
@@ -64,13 +64,21 @@ def run(args: argparse.Namespace) -> int:
     spec = get_law(args.law)
     overrides = parse_gains(args.gains)
     started = time.perf_counter()
-    recorded_run = read_run(args.bag, namespace=args.namespace, progress=None)
+    try:
+        recorded_run = read_run(args.bag, namespace=args.namespace, progress=None)
+    except RunReadError as exc:           # the bag given cannot serve: fix the command line, exit 2
+        raise ConfigError(str(exc)) from None
     recorded = ev.recorded_controller_settings(recorded_run)
     base = dict(recorded.gains) if args.law == recorded.law else load_law_gains([args.law])[args.law]
     gains = spec.resolve({**base, **overrides})
     new = recorded.with_changes(law=args.law, gains=gains)
     new_label = f"{args.law} {', '.join(f'{k}={v:g}' for k, v in sorted(new.gains.items()))}"
     rec_label = f"{recorded.law} (recorded)"
+    scenarios = load_scenarios()
+    try:                                  # before any work: a bag that is no run is refused first
+        rec_series = cmp.from_recorded(recorded_run, scenarios, label=rec_label)
+    except cmp.NotComparable as exc:
+        raise cmp.NotComparable(f"{args.bag}: {exc}") from None
 
     controller_plant, controller_plant_source = ev.recorded_controller_plant(recorded_run)
     ol = ev.open_loop(recorded_run, new, controller_plant)
@@ -83,8 +91,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"  note: the bag misses samples in {summary['gaps_in_recorded_samples']} place(s); a law with memory "
               "or the differentiator drifts from the recording there")
     args.out.mkdir(parents=True, exist_ok=True)
-    scenarios = load_scenarios()
-    rec_series = cmp.from_recorded(recorded_run, scenarios, label=rec_label)
     runs = [rec_series]
     sim_plant_source = None
     if not args.open_loop_only:

@@ -39,7 +39,7 @@ from .. import preflight, topics
 from ..errors import RunError
 from ..laws import get_law, law_names
 from ..nodes._harness import node_command, node_environment, random_domain_id
-from ..reproduction import load_scenarios, select_scenarios
+from ..reproduction import load_scenarios, select_scenario
 
 NAME = "run"
 HELP = ("closed loop over ROS 2: plant (sim), controller and recorder processes on a private domain; "
@@ -315,7 +315,7 @@ def _check_outputs(bag_dir: Path, json_path: Path | None, figure: Path | None, l
 
 def run(args: argparse.Namespace) -> int:
     _check(args)
-    (scenario,) = select_scenarios(args.scenario, load_scenarios())
+    scenario = select_scenario(args.scenario, load_scenarios())
     duration = scenario.check_duration(args.duration if args.duration is not None else scenario.duration_s)
     stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
     bag_dir = (args.out or Path("bags") / f"run-{args.law}-s{scenario.id}-{stamp}").resolve()

@@ -42,10 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    selected = rp.select_scenarios(args.scenario, rp.load_scenarios())
-    if len(selected) != 1:
-        raise ConfigError(f"--scenario={args.scenario!r}: the sweep runs one scenario; give its id")
-    scenario = selected[0]
+    scenario = rp.select_scenario(args.scenario, rp.load_scenarios())
     laws = rp.parse_laws(args.laws)
     taus = rp.parse_taus(args.taus)
     rp.check_sweep_window(args.duration, args.window_start, scenario.activation_delay_s)

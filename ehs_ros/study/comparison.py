@@ -19,6 +19,7 @@ from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
+from ..errors import ConfigError
 from ..metrics import DEFAULT_CONVERGENCE_TOLERANCE_M
 from .report import (METRIC_COLUMNS, Column, Section, _fmt, csv_table, finite_or_none, format_tau,
                      html_figure, html_mapping, html_table, markdown_table, metric_cells, paragraph,
@@ -41,8 +42,9 @@ DIFFERENCE_COLUMNS: tuple[Column, ...] = (
 )
 
 
-class NotComparable(ValueError):
-    """A run that cannot enter the comparison; the message says why."""
+class NotComparable(ConfigError):
+    """A run that cannot enter the comparison (the bag given is no usable run: a usage error,
+    exit 2); the message says why."""
 
 
 @dataclass

@@ -100,6 +100,15 @@ def select_scenarios(choice: str, scenarios: Mapping[str, Scenario]) -> list[Sce
     return [scenarios[choice]]
 
 
+def select_scenario(choice: str, scenarios: Mapping[str, Scenario], option: str = "--scenario") -> Scenario:
+    """The one scenario ``choice`` names, for a command that runs one ('all' is refused)."""
+    selected = select_scenarios(choice, scenarios)
+    if len(selected) != 1:
+        raise ConfigError(f"{option}={str(choice).strip()!r}: this command runs one scenario; "
+                          f"allowed: {', '.join(sorted(scenarios))}")
+    return selected[0]
+
+
 def parse_laws(text: str | Sequence[str]) -> list[str]:
     """Comma list (or sequence) of registered law names, order kept, no duplicates."""
     items = [s.strip() for s in text.split(",")] if isinstance(text, str) else [str(s).strip() for s in text]
