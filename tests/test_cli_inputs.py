@@ -153,7 +153,7 @@ def test_config_error_is_one_class_everywhere() -> None:
     (errors.RunError("the plant died"), 1, "ehs-ros reproduce: error: the plant died"),
     (ZeroDivisionError("division by zero"), 1,
      "ehs-ros reproduce: unexpected error: ZeroDivisionError: division by zero (a bug? rerun "
-     "with EHS_DEBUG=1 for the traceback)"),
+     "with EHS_DEBUG=1 or --debug for the traceback)"),
 ])
 def test_the_cli_turns_every_error_into_one_line_and_its_exit_code(
         monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture, raised, code, text) -> None:
