@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import struct
+from typing import Any
 
 _NS_PER_S = 1_000_000_000
 _LE = (struct.Struct("<iI"), struct.Struct("<I"), struct.Struct("<d"))
@@ -202,14 +203,14 @@ def serialize_joint_state(msg) -> bytes:
         frame_bytes = frame.encode("utf-8")
         layout.string(frame_bytes)
         layout.u32()
-        constants: list = [len(frame_bytes) + 1, frame_bytes, len(names)]
+        parts: list[Any] = [len(frame_bytes) + 1, frame_bytes, len(names)]
         for name in names:
             encoded = name.encode("utf-8")
             layout.string(encoded)
-            constants += [len(encoded) + 1, encoded]
+            parts += [len(encoded) + 1, encoded]
         for count in key[2:]:
             layout.f64_sequence(count)
-        entry = (layout.struct(), tuple(constants))
+        entry = (layout.struct(), tuple(parts))
         if len(_joint_layouts) < _MAX_CACHED:
             _joint_layouts[key] = entry
     packer, fixed = entry
@@ -253,16 +254,16 @@ def serialize_float64_multi_array(msg) -> bytes:
     if entry is None:
         layout = _Layout()
         layout.u32()
-        constants: list = [len(dims)]
+        parts: list[Any] = [len(dims)]
         for label, size, stride in key[0]:
             encoded = label.encode("utf-8")
             layout.string(encoded)
             layout.u32(2)
-            constants += [len(encoded) + 1, encoded, size, stride]
+            parts += [len(encoded) + 1, encoded, size, stride]
         layout.u32()
-        constants.append(key[1])
+        parts.append(key[1])
         layout.f64_sequence(len(data))
-        entry = (layout.struct(), tuple(constants))
+        entry = (layout.struct(), tuple(parts))
         if len(_array_layouts) < _MAX_CACHED:
             _array_layouts[key] = entry
     packer, fixed = entry
