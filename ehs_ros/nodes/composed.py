@@ -56,7 +56,7 @@ from . import _cdr
 
 NODE_NAME = "composed"
 DISPATCH_BUDGET_S = 0.005     # the channel runs this long per executor task, then yields
-DDS_REFRESH_S = 0.1           # how often outside DDS subscribers of the per-step topics are counted
+DDS_REFRESH_S = 0.02          # how often outside DDS subscribers of the per-step topics are counted
 SPIN_POLL_S = 0.05
 DRAIN_TIMEOUT_S = 10.0
 SERIALIZERS: dict[str, Callable[[Any], bytes]] = {
