@@ -43,6 +43,7 @@ def test_run_on_the_virtual_bench(tmp_path: Path) -> None:
     assert run.plant_settings["backend"] == "modbus" and run.plant_settings["provides_net_force"] is False
     assert run.controller_settings["derivative_source"] == "model"
     assert run.message_counts["joint_state"] > 250
+    assert run.complete is True, run.completeness["problems"]          # no recorded sample lost
     e = np.asarray(run.diagnostics["e_m"])
     # pid over Modbus at 250 Hz on a shared VM: within a few mm of the 50 mm swing (open loop ~32 mm).
     assert np.median(np.abs(e[len(e) // 2:])) < 1e-2

@@ -435,3 +435,18 @@ def test_function_23_writes_the_command_and_reads_the_signals_in_one_transaction
 def test_function_23_needs_the_signals_in_the_holding_table(bench):
     with pytest.raises(ConfigError, match=r"use_fc23=true: function 23 reads holding registers, so every signal"):
         _backend(bench.port, use_fc23=True)
+
+
+def test_a_fault_in_a_reading_no_sample_served_is_still_taken(backend, bench):
+    """A one-reading spike the loop never sampled (nobody called sample() meanwhile) is still
+    handed over by take_faults(), once."""
+    _until(lambda: np.isfinite(_sample(backend)[M_Y]), what="a reading")
+    backend.take_faults()
+    seq = backend.latest().seq
+    bench.inject("spike", "position", value=0.05)
+    _until(lambda: backend.latest().seq > seq + 5, what="readings after the spike")
+    faults = backend.take_faults()
+    assert "position jump" in faults or "position spike" in faults, faults
+    assert len(faults) == len(set(faults))
+    _until(lambda: backend.latest().seq > seq + 10, what="more readings")
+    assert not any(f.startswith("position") for f in backend.take_faults())

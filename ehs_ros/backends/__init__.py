@@ -297,6 +297,13 @@ class PlantBackend(ABC):
         none yet or the backend does not poll (then use ``sample``)."""
         return None
 
+    def take_faults(self) -> tuple[str, ...]:
+        """The sensor faults named in the device readings since the previous call (polling
+        backends; each once, in order), so a fault in a reading no sample served is not lost.
+        By default those of the latest reading."""
+        latest = self.latest()
+        return latest.faults if latest is not None else ()
+
     def sync(self, first_tick_ns: int, period_ns: int) -> None:
         """The loop will call ``sample`` at the CLOCK_MONOTONIC ticks ``first_tick_ns +
         k*period_ns``: a polling backend phase-locks its device reads to them (one reading

@@ -153,6 +153,7 @@ class ModbusBackend(PlantBackend):
         self.waited_samples = 0            # ... that waited (at most late_wait) for their tick's reading
         #: The reading the last sample() served (None: it served NaN).
         self.served: Sample | None = None
+        self._pending_faults: list[str] = []   # named in the readings since the last take_faults()
         self._lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
@@ -200,6 +201,11 @@ class ModbusBackend(PlantBackend):
 
     def latest(self) -> Sample | None:
         return self._latest
+
+    def take_faults(self) -> tuple[str, ...]:
+        with self._reading:
+            faults, self._pending_faults = tuple(self._pending_faults), []
+        return faults
 
     def sync(self, first_tick_ns: int, period_ns: int) -> None:
         """Phase-lock the reads to the loop's ticks ``first_tick_ns + k*period_ns``: one read
@@ -408,6 +414,8 @@ class ModbusBackend(PlantBackend):
                     continue
                 self._checker.reset()
                 self._prev_y = None
+                with self._reading:
+                    self._pending_faults.clear()        # of the old connection: it was lost anyway
                 with self._lock:
                     self._u = 0.0                       # the first write after a (re)connect is neutral
                     self._connection = CONNECTING
@@ -549,6 +557,9 @@ class ModbusBackend(PlantBackend):
         with self._reading:
             self._latest = Sample(t_mono_ns=t_ns, values=values, seq=self.readings, faults=tuple(faults))
             self._cycle = cycle
+            for fault in faults:
+                if fault not in self._pending_faults:
+                    self._pending_faults.append(fault)
             self._reading.notify_all()
 
     def _estimate_velocity(self, t_ns: int, y: float) -> float:

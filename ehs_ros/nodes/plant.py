@@ -577,8 +577,7 @@ class PlantNode:
         m = self.meas
         faults: tuple[str, ...] = ()
         if self._polls:
-            latest = self.backend.latest()
-            faults = latest.faults if latest is not None else ()
+            faults = self.backend.take_faults()     # of every reading since the last sample: none lost
         fault = self.supervisor.check_measurement(self._now(), m[M_Y], m[M_V], m[M_P1], m[M_P2], m[M_FNET], faults)
         if not self.supervisor.armed:
             self.backend.neutral(t_ns)
