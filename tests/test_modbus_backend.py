@@ -256,10 +256,12 @@ def test_without_a_velocity_signal_y_dot_is_estimated(tmp_path):
         try:
             assert b.describe()["velocity"] == "estimated"
             b.activate()
-            b.apply(0, 10.0)                               # about 0.1 m/s: 2.5 s to the end stop
-            _until(lambda: _sample(b)[M_V] > 0.05, what="an estimated velocity")
-            true_v = vb.status()["v_m_per_s"]
-            assert 0.02 < true_v < 0.3 and 0.3 * true_v < _sample(b)[M_V] < 3 * true_v
+            b.apply(0, 5.0)                                # about 0.05 m/s: 5 s to the end stop
+            _until(lambda: _sample(b)[M_V] > 0.02, what="an estimated velocity")
+            # The estimate bracketing the true velocity in time (a host stall between the two
+            # reads of this busy machine must not compare different moments).
+            before, true_v, after = _sample(b)[M_V], vb.status()["v_m_per_s"], _sample(b)[M_V]
+            assert 0.01 < true_v < 0.3 and 0.3 * true_v < 0.5 * (before + after) < 3 * true_v, (before, true_v, after)
         finally:
             b.close()
 
