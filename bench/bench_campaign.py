@@ -34,6 +34,10 @@ from ehs_ros.campaign.spec import parse_spec  # noqa: E402
 from ehs_ros.campaign.study import run_campaign  # noqa: E402
 
 
+WALL_TARGET_S = 30.0     # issue 10: 1,000 runs of 2 s at 1e-5 s on this 2-core machine
+SPEEDUP_TARGET = 1.8     # issue 10: 2 workers over 1
+
+
 def spec_for(runs: int, duration: float, tau: float):
     return parse_spec({
         "name": "bench", "seed": 1, "laws": ["optimal_reaching"], "scenario": 1, "tau_s": tau,
@@ -109,8 +113,12 @@ def main() -> int:
     if 1 in med and 2 in med:
         report["speedup_2_over_1"] = {"wall": med[1]["wall_s"] / med[2]["wall_s"],
                                       "runs": med[1]["runs_s"] / med[2]["runs_s"]}
-        print(f"  speed-up 2 workers over 1: {report['speedup_2_over_1']['runs']:.2f}x (runs), "
-              f"{report['speedup_2_over_1']['wall']:.2f}x (whole campaign)")
+        sp = report["speedup_2_over_1"]
+        print(f"  speed-up 2 workers over 1: {sp['runs']:.2f}x (runs), {sp['wall']:.2f}x (whole campaign); "
+              f"target >= {SPEEDUP_TARGET:g}x: {'met' if sp['runs'] >= SPEEDUP_TARGET else 'NOT met'} on the runs")
+    if 2 in med:
+        print(f"  2 workers, whole campaign {med[2]['wall_s']:.1f} s wall; target <= {WALL_TARGET_S:g} s "
+              f"(for 1000 x 2 s at 1e-5): {'met' if med[2]['wall_s'] <= WALL_TARGET_S else 'NOT met'}")
     report["load_after"] = os.getloadavg()
     print(f"load after {report['load_after']}")
     if args.json:

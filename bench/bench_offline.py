@@ -7,8 +7,10 @@ way a Python user otherwise would.
 
 1. ``ehs_ros.simulator.simulate`` on scenario 1 (y_d = 0.05 sin(0.2 pi t)), tau = 1e-5 s,
    20 s = 2,000,000 control steps, one RK4 substep per step (max substep 1e-5 s), every
-   sample recorded, after JIT warm-up. Median (and min) of ``--runs`` wall times and the
-   process CPU time, in s and ns per control step. Target: <= 0.5 s on the 2-core machine.
+   sample recorded, after JIT warm-up. Median (and min) of ``--runs`` wall times and of the
+   process CPU time (time.process_time: what the run itself used, less sensitive than wall
+   time to the other jobs on a shared machine), in s and ns per control step. Target
+   (issue 10): <= 0.12 s.
 2. Baselines over a short horizon (the same scenario, law, tau and initial state):
    (a) scipy.integrate.solve_ivp between samples: adaptive RK45 (rtol 1e-10) and RK45 with
        max_step = tau; (b) python-control ``nlsys`` + ``input_output_response`` per sample.
@@ -45,7 +47,10 @@ from ehs_ros.config import load_mapping  # noqa: E402
 from ehs_ros.control import ControllerSettings, Reference  # noqa: E402
 from ehs_ros.laws import get_law  # noqa: E402
 from ehs_ros.model import PlantParameters  # noqa: E402
-from ehs_ros.simulator import SimulationSettings, simulate, warm_up  # noqa: E402
+from ehs_ros.simulator import SimulationSettings, simulate, simulate_metrics, warm_up  # noqa: E402
+
+
+TARGET_S = 0.12          # issue 10: the 2,000,000-step run, every sample recorded
 
 
 # ============================================================================ machine
@@ -92,7 +97,7 @@ def time_ours(settings: SimulationSettings, runs: int) -> dict:
     n = settings.n_steps
     return {"steps": n, "substeps_per_step": settings.n_substeps, "runs": runs,
             "wall_median_s": statistics.median(walls), "wall_min_s": min(walls),
-            "cpu_median_s": statistics.median(cpus),
+            "cpu_median_s": statistics.median(cpus), "cpu_min_s": min(cpus),
             "ns_per_step_median": statistics.median(walls) / n * 1e9,
             "ns_per_step_min": min(walls) / n * 1e9,
             "walls_s": walls, "mean_abs_error_m": float(np.mean(np.abs(result.e)))}
@@ -304,6 +309,14 @@ def profile(settings: SimulationSettings, n: int = 2_000_000) -> dict:
         times = [simulate(s).wall_time_s for _ in range(5)]
         out[f"whole loop, decimate={decimate}"] = min(times) / n * 1e9
     out["recording (decimate 1 minus 1000)"] = out["whole loop, decimate=1"] - out["whole loop, decimate=1000"]
+    s = SimulationSettings(c, plant=plant, duration_s=n * c.tau_sample_s)
+    simulate_metrics(s, window_start_s=0.05)
+    times = []
+    for _ in range(5):
+        t0 = time.perf_counter()
+        simulate_metrics(s, window_start_s=0.05)
+        times.append(time.perf_counter() - t0)
+    out["whole loop, metrics in the loop (campaign), no record"] = min(times) / n * 1e9
     return out
 
 
@@ -339,12 +352,13 @@ def main(argv: list[str] | None = None) -> int:
 
     ours = time_ours(settings, args.runs)
     report["ours"] = ours
-    verdict = "meets" if ours["wall_median_s"] <= 0.5 else "MISSES"
+    verdict = (f"{'meets' if ours['cpu_median_s'] <= TARGET_S else 'MISSES'} the {TARGET_S:g} s target "
+               f"in CPU time, {'meets' if ours['wall_median_s'] <= TARGET_S else 'MISSES'} it in wall time")
     print(f"\nours: simulate(), scenario 1, law {args.law}, tau {args.tau:g} s, {ours['steps']:,} steps x "
           f"{ours['substeps_per_step']} RK4 substep, {args.duration:g} s, every sample recorded")
     print(f"  wall median {ours['wall_median_s']:.3f} s (min {ours['wall_min_s']:.3f}, cpu median "
           f"{ours['cpu_median_s']:.3f}) over {args.runs} runs = {ours['ns_per_step_median']:.0f} ns/step "
-          f"(min {ours['ns_per_step_min']:.0f}); {verdict} the 0.5 s target")
+          f"(min {ours['ns_per_step_min']:.0f}); cpu min {ours['cpu_min_s']:.3f} s; {verdict}")
     print(f"  runs [s]: {', '.join(f'{w:.3f}' for w in ours['walls_s'])}; mean |e| = {ours['mean_abs_error_m']:.3g} m")
 
     if not args.skip_baselines:

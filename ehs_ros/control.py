@@ -30,7 +30,7 @@ import numpy as np
 from .config import ConfigError
 from .differentiator import DEFAULT_LAMBDAS, STATE_SIZE as RED_STATE_SIZE, red_step
 from .laws import MEMORY_SIZE, get_law
-from .model import M_FNET, M_P1, M_P2, M_V, M_Y, P_A1, P_A2, P_B, P_FL, P_M, PlantParameters
+from .model import M_FNET, M_P1, M_P2, M_V, M_Y, P_A1, P_A2, P_B, P_FL, P_M, PlantParameters, plant_constants
 
 SOURCE_IDEAL, SOURCE_MODEL, SOURCE_DIFFERENTIATOR = 0, 1, 2
 DERIVATIVE_SOURCES = {"ideal": SOURCE_IDEAL, "model": SOURCE_MODEL, "differentiator": SOURCE_DIFFERENTIATOR}
@@ -61,29 +61,64 @@ def period_ns(tau_s: float) -> int:
 
 
 @nb.njit(cache=True, _nrt=False, inline="always")
-def tracking_errors(t: float, meas: np.ndarray, ref: np.ndarray, plant_p: np.ndarray,
-                    ctrl: np.ndarray, red_state: np.ndarray, tau: float, diag: np.ndarray) -> None:
-    """(e, e_dot, e_ddot, y_d) into diag from the measurement, by the configured source."""
+def errors_c(t: float, y: float, v: float, p1: float, p2: float, fnet: float, ref: tuple, c: tuple,
+             ctrl: tuple, red_state: np.ndarray, tau: float) -> tuple[float, float, float, float]:
+    """(e, e_dot, e_ddot, y_d) from the measurement's values, by the configured source
+    (ref, c, ctrl: the packed reference, plant and controller vectors as tuples)."""
     a = ref[R_AMP]
     w = ref[R_W]
     sin_wt = math.sin(w * t)
     yd0 = a * sin_wt + ref[R_OFF]
-    e = meas[M_Y] - yd0
+    e = y - yd0
     source = int(ctrl[C_SOURCE])
     if source == 2:
         e_dot, e_ddot = red_step(e, tau, ctrl[C_RED_L], ctrl[C_LAM0], ctrl[C_LAM1], ctrl[C_LAM2], red_state)
     else:
-        e_dot = meas[M_V] - a * w * math.cos(w * t)
+        e_dot = v - a * w * math.cos(w * t)
         if source == 0:
-            accel = meas[M_FNET] / plant_p[P_M]
+            accel = fnet / c[P_M]
         else:
-            force = plant_p[P_A1] * meas[M_P1] - plant_p[P_A2] * meas[M_P2]
-            accel = (force - plant_p[P_B] * meas[M_V] - plant_p[P_FL]) / plant_p[P_M]
+            force = c[P_A1] * p1 - c[P_A2] * p2
+            accel = (force - c[P_B] * v - c[P_FL]) / c[P_M]
         e_ddot = accel + a * w * w * sin_wt
-    diag[D_E] = e
-    diag[D_EDOT] = e_dot
-    diag[D_EDDOT] = e_ddot
-    diag[D_YD] = yd0
+    return e, e_dot, e_ddot, yd0
+
+
+@nb.njit(cache=True, _nrt=False, inline="always")
+def reference_constants(ref: np.ndarray) -> tuple:
+    """The packed reference vector as a tuple (index with ``R_*``)."""
+    return (ref[0], ref[1], ref[2])
+
+
+@nb.njit(cache=True, _nrt=False, inline="always")
+def ctrl_constants(ctrl: np.ndarray) -> tuple:
+    """The packed controller vector as a tuple (index with ``C_*``)."""
+    return (ctrl[0], ctrl[1], ctrl[2], ctrl[3], ctrl[4], ctrl[5], ctrl[6])
+
+
+@nb.njit(cache=True, _nrt=False, inline="always")
+def tracking_errors(t: float, meas: np.ndarray, ref: np.ndarray, plant_p: np.ndarray,
+                    ctrl: np.ndarray, red_state: np.ndarray, tau: float, diag: np.ndarray) -> None:
+    """(e, e_dot, e_ddot, y_d) into diag from the measurement, by the configured source."""
+    diag[D_E], diag[D_EDOT], diag[D_EDDOT], diag[D_YD] = errors_c(
+        t, meas[M_Y], meas[M_V], meas[M_P1], meas[M_P2], meas[M_FNET], reference_constants(ref),
+        plant_constants(plant_p), ctrl_constants(ctrl), red_state, tau)
+
+
+@nb.njit(_nrt=False, inline="always")
+def control_c(law, law_params: np.ndarray, memory: np.ndarray, t: float, y: float, v: float, p1: float,
+              p2: float, fnet: float, ref: tuple, c: tuple, ctrl: tuple, red_state: np.ndarray,
+              tau: float) -> tuple[float, float, float, float, float]:
+    """(u [V], e, e_dot, e_ddot, y_d): the scalar body of :func:`control_step` (the offline
+    loop calls it directly with the state in registers; the same source, the same bits)."""
+    e, e_dot, e_ddot, yd0 = errors_c(t, y, v, p1, p2, fnet, ref, c, ctrl, red_state, tau)
+    if t < ctrl[C_TACT]:
+        return 0.0, e, e_dot, e_ddot, yd0
+    u = law(e, e_dot, e_ddot, law_params, memory, tau)
+    u_max = ctrl[C_UMAX]
+    if u != u:                # NaN guard: a law bug must never reach the valve
+        return 0.0, e, e_dot, e_ddot, yd0
+    return min(max(u, -u_max), u_max), e, e_dot, e_ddot, yd0
 
 
 # Not cache=True: numba keys a Dispatcher-typed argument (``law``) by a per-process UUID, so
@@ -96,14 +131,10 @@ def control_step(law, law_params: np.ndarray, memory: np.ndarray, t: float, meas
                  ref: np.ndarray, plant_p: np.ndarray, ctrl: np.ndarray, red_state: np.ndarray,
                  tau: float, diag: np.ndarray) -> float:
     """The valve voltage [V] for the measurement at time t; diagnostics into diag."""
-    tracking_errors(t, meas, ref, plant_p, ctrl, red_state, tau, diag)
-    if t < ctrl[C_TACT]:
-        return 0.0
-    u = law(diag[D_E], diag[D_EDOT], diag[D_EDDOT], law_params, memory, tau)
-    u_max = ctrl[C_UMAX]
-    if u != u:                # NaN guard: a law bug must never reach the valve
-        return 0.0
-    return min(max(u, -u_max), u_max)
+    u, diag[D_E], diag[D_EDOT], diag[D_EDDOT], diag[D_YD] = control_c(
+        law, law_params, memory, t, meas[M_Y], meas[M_V], meas[M_P1], meas[M_P2], meas[M_FNET],
+        reference_constants(ref), plant_constants(plant_p), ctrl_constants(ctrl), red_state, tau)
+    return u
 
 
 @dataclass(frozen=True)

@@ -227,48 +227,36 @@ class PlantParameters:
 
 
 # ====================================================================== numba kernels
+# The arithmetic lives in scalar functions (state as four floats, the parameters as a tuple
+# of floats from plant_constants): compiled inline, they keep the state in registers, and the
+# offline loop (ehs_ros.simulator) and the array API below (what the nodes call) run the SAME
+# source, operation for operation, so both give the same bits. Do not reorder an expression
+# here without checking the lockstep tests: IEEE arithmetic is not associative.
+@nb.njit(cache=True, _nrt=False, inline="always")
+def plant_constants(p: np.ndarray) -> tuple:
+    """The packed parameter vector as a tuple of floats (index it with ``P_*``)."""
+    return (p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], p[11], p[12],
+            p[13], p[14], p[15], p[16], p[17], p[18])
+
+
+@nb.njit(cache=True, _nrt=False, inline="always")
+def d1_at(t: float, c: tuple) -> float:
+    """Matched disturbance in the velocity equation [m/s^2] (c from plant_constants)."""
+    return c[P_D1A] * math.sin(c[P_D1W] * t)
+
+
+@nb.njit(cache=True, _nrt=False, inline="always")
+def d2_at(t: float, c: tuple) -> float:
+    """Disturbance of the force-rate equation [N/s] (0 unless its amplitude is set)."""
+    if c[P_D2A] == 0.0:
+        return 0.0
+    return c[P_D2A] * math.sin(c[P_D2W] * t)
+
+
 @nb.njit(cache=True, _nrt=False, inline="always")
 def disturbance_d1(t: float, p: np.ndarray) -> float:
     """Matched disturbance in the velocity equation [m/s^2]."""
     return p[P_D1A] * math.sin(p[P_D1W] * t)
-
-
-@nb.njit(cache=True, _nrt=False, inline="always")
-def valve_flows(u: float, p1: float, p2: float, p: np.ndarray) -> tuple[float, float]:
-    """Branch flows (Q1 into the rodless chamber, Q2 out of the rod chamber) [m^3/s], eq 2."""
-    ps = p[P_PS]
-    pr = p[P_PR]
-    kt_u = p[P_KT] * u
-    if u > 0.0:
-        return kt_u * math.sqrt(max(ps - p1, 0.0)), kt_u * math.sqrt(max(p2 - pr, 0.0))
-    if u < 0.0:
-        return kt_u * math.sqrt(max(p1 - pr, 0.0)), kt_u * math.sqrt(max(ps - p2, 0.0))
-    return 0.0, 0.0
-
-
-@nb.njit(cache=True, _nrt=False, inline="always")
-def hydraulic_force(x: np.ndarray, p: np.ndarray) -> float:
-    """x3 = A1*P1 - A2*P2 [N]."""
-    return p[P_A1] * x[2] - p[P_A2] * x[3]
-
-
-@nb.njit(cache=True, _nrt=False, inline="always")
-def _derivative(y: float, v: float, p1: float, p2: float, u: float, p: np.ndarray, d1: float,
-                d2: float) -> tuple[float, float, float, float]:
-    """(y_dot, v_dot, P1_dot, P2_dot) with the disturbances' current values d1 [m/s^2], d2 [N/s]."""
-    p1 = min(max(p1, p[P_PR]), p[P_PS])
-    p2 = min(max(p2, p[P_PR]), p[P_PS])
-    q1, q2 = valve_flows(u, p1, p2, p)
-    leak = p[P_CT] * (p1 - p2)
-    a1 = p[P_A1]
-    a2 = p[P_A2]
-    v_dot = (a1 * p1 - a2 * p2 - p[P_B] * v - p[P_FL]) * p[P_INV_M] + d1
-    p1_dot = p[P_BETA] / (p[P_V01] + a1 * y) * (q1 - a1 * v - leak)
-    p2_dot = p[P_BETA] / (p[P_V02] - a2 * y) * (-q2 + a2 * v + leak)
-    if d2 != 0.0:
-        p1_dot += d2 / (2.0 * a1)
-        p2_dot -= d2 / (2.0 * a2)
-    return v, v_dot, p1_dot, p2_dot
 
 
 @nb.njit(cache=True, _nrt=False, inline="always")
@@ -279,26 +267,128 @@ def disturbance_d2(t: float, p: np.ndarray) -> float:
     return p[P_D2A] * math.sin(p[P_D2W] * t)
 
 
+@nb.njit(cache=True, _nrt=False, inline="always")
+def valve_flows_c(u: float, p1: float, p2: float, c: tuple) -> tuple[float, float]:
+    """Branch flows (Q1 into the rodless chamber, Q2 out of the rod chamber) [m^3/s], eq 2."""
+    ps = c[P_PS]
+    pr = c[P_PR]
+    kt_u = c[P_KT] * u
+    if u > 0.0:
+        return kt_u * math.sqrt(max(ps - p1, 0.0)), kt_u * math.sqrt(max(p2 - pr, 0.0))
+    if u < 0.0:
+        return kt_u * math.sqrt(max(p1 - pr, 0.0)), kt_u * math.sqrt(max(ps - p2, 0.0))
+    return 0.0, 0.0
+
+
+@nb.njit(cache=True, _nrt=False, inline="always")
+def valve_flows(u: float, p1: float, p2: float, p: np.ndarray) -> tuple[float, float]:
+    """:func:`valve_flows_c` on the packed parameter vector."""
+    return valve_flows_c(u, p1, p2, plant_constants(p))
+
+
+@nb.njit(cache=True, _nrt=False, inline="always")
+def hydraulic_force(x: np.ndarray, p: np.ndarray) -> float:
+    """x3 = A1*P1 - A2*P2 [N]."""
+    return p[P_A1] * x[2] - p[P_A2] * x[3]
+
+
+@nb.njit(cache=True, _nrt=False, inline="always")
+def derivative_c(y: float, v: float, p1: float, p2: float, u: float, c: tuple, d1: float,
+                 d2: float) -> tuple[float, float, float, float]:
+    """(y_dot, v_dot, P1_dot, P2_dot) with the disturbances' current values d1 [m/s^2], d2 [N/s]."""
+    p1 = min(max(p1, c[P_PR]), c[P_PS])
+    p2 = min(max(p2, c[P_PR]), c[P_PS])
+    q1, q2 = valve_flows_c(u, p1, p2, c)
+    leak = c[P_CT] * (p1 - p2)
+    a1 = c[P_A1]
+    a2 = c[P_A2]
+    v_dot = (a1 * p1 - a2 * p2 - c[P_B] * v - c[P_FL]) * c[P_INV_M] + d1
+    p1_dot = c[P_BETA] / (c[P_V01] + a1 * y) * (q1 - a1 * v - leak)
+    p2_dot = c[P_BETA] / (c[P_V02] - a2 * y) * (-q2 + a2 * v + leak)
+    if d2 != 0.0:
+        p1_dot += d2 / (2.0 * a1)
+        p2_dot -= d2 / (2.0 * a2)
+    return v, v_dot, p1_dot, p2_dot
+
+
 @nb.njit(cache=True, _nrt=False)
 def plant_derivative(t: float, x: np.ndarray, u: float, p: np.ndarray, dx: np.ndarray) -> None:
     """Write dx/dt of the state x = [y, y_dot, P1, P2] under valve voltage u into dx."""
-    dx[0], dx[1], dx[2], dx[3] = _derivative(x[0], x[1], x[2], x[3], u, p, disturbance_d1(t, p),
-                                             disturbance_d2(t, p))
+    c = plant_constants(p)
+    dx[0], dx[1], dx[2], dx[3] = derivative_c(x[0], x[1], x[2], x[3], u, c, d1_at(t, c), d2_at(t, c))
+
+
+@nb.njit(cache=True, _nrt=False, inline="always")
+def limits_c(y: float, v: float, p1: float, p2: float, c: tuple) -> tuple[float, float, float, float]:
+    """Clamp pressures to [Pr, Ps] and stop the piston at the stroke ends (inelastic)."""
+    p1 = min(max(p1, c[P_PR]), c[P_PS])
+    p2 = min(max(p2, c[P_PR]), c[P_PS])
+    if y <= c[P_YMIN]:
+        y = c[P_YMIN]
+        if v < 0.0:
+            v = 0.0
+    elif y >= c[P_YMAX]:
+        y = c[P_YMAX]
+        if v > 0.0:
+            v = 0.0
+    return y, v, p1, p2
 
 
 @nb.njit(cache=True, _nrt=False, inline="always")
 def enforce_limits(x: np.ndarray, p: np.ndarray) -> None:
-    """Clamp pressures to [Pr, Ps] and stop the piston at the stroke ends (inelastic)."""
-    x[2] = min(max(x[2], p[P_PR]), p[P_PS])
-    x[3] = min(max(x[3], p[P_PR]), p[P_PS])
-    if x[0] <= p[P_YMIN]:
-        x[0] = p[P_YMIN]
-        if x[1] < 0.0:
-            x[1] = 0.0
-    elif x[0] >= p[P_YMAX]:
-        x[0] = p[P_YMAX]
-        if x[1] > 0.0:
-            x[1] = 0.0
+    """:func:`limits_c` on the state array x, in place."""
+    x[0], x[1], x[2], x[3] = limits_c(x[0], x[1], x[2], x[3], plant_constants(p))
+
+
+@nb.njit(cache=True, _nrt=False, inline="always")
+def rk4_c(t: float, t_end: float, y: float, v: float, p1: float, p2: float, u: float, c: tuple,
+          d1_t: float, d1_end: float) -> tuple[float, float, float, float]:
+    """One classical Runge-Kutta step from t to t_end [s] (d1 at both ends given: consecutive
+    steps and the measurement share them); returns the new (y, v, P1, P2)."""
+    h = t_end - t
+    th = t + 0.5 * h
+    d1m = d1_at(th, c)
+    d2m = d2_at(th, c)
+    a0, a1, a2, a3 = derivative_c(y, v, p1, p2, u, c, d1_t, d2_at(t, c))
+    b0, b1, b2, b3 = derivative_c(y + 0.5 * h * a0, v + 0.5 * h * a1, p1 + 0.5 * h * a2, p2 + 0.5 * h * a3,
+                                  u, c, d1m, d2m)
+    c0, c1, c2, c3 = derivative_c(y + 0.5 * h * b0, v + 0.5 * h * b1, p1 + 0.5 * h * b2, p2 + 0.5 * h * b3,
+                                  u, c, d1m, d2m)
+    e0, e1, e2, e3 = derivative_c(y + h * c0, v + h * c1, p1 + h * c2, p2 + h * c3,
+                                  u, c, d1_end, d2_at(t_end, c))
+    w = h / 6.0
+    return (y + w * (a0 + 2.0 * b0 + 2.0 * c0 + e0),
+            v + w * (a1 + 2.0 * b1 + 2.0 * c1 + e1),
+            p1 + w * (a2 + 2.0 * b2 + 2.0 * c2 + e2),
+            p2 + w * (a3 + 2.0 * b3 + 2.0 * c3 + e3))
+
+
+@nb.njit(cache=True, _nrt=False)
+def advance_state(t0: float, t1: float, y: float, v: float, p1: float, p2: float, u: float,
+                  n_substeps: int, p: np.ndarray, d1_t0: float) -> tuple[float, float, float, float, float]:
+    """Advance the state from t0 to t1 [s] (one control period) with u held (zero-order hold),
+    by n_substeps RK4 steps; the last one ends exactly at t1; limits enforced after each.
+    d1_t0 = d1(t0); returns (y, v, P1, P2, d1(t1)). Not inlined into the callers at numba's
+    level (inlining it there multiplied the closed loop's compile time by ~10); law-free, so
+    it comes from the disk cache, and LLVM still inlines it into the loop."""
+    c = plant_constants(p)
+    h = (t1 - t0) / n_substeps
+    d1_s = d1_t0
+    for j in range(n_substeps):
+        ts = t0 + j * h
+        te = t1 if j == n_substeps - 1 else t0 + (j + 1) * h
+        d1_e = d1_at(te, c)
+        y, v, p1, p2 = rk4_c(ts, te, y, v, p1, p2, u, c, d1_s, d1_e)
+        y, v, p1, p2 = limits_c(y, v, p1, p2, c)
+        d1_s = d1_e
+    return y, v, p1, p2, d1_s
+
+
+@nb.njit(cache=True, _nrt=False, inline="always")
+def net_force_c(t_d1: float, v: float, p1: float, p2: float, c: tuple) -> float:
+    """The net force on the mass m*y_ddot [N] given d1 at the sample time (t_d1 = d1(t))."""
+    accel = (c[P_A1] * p1 - c[P_A2] * p2 - c[P_B] * v - c[P_FL]) * c[P_INV_M] + t_d1
+    return c[P_M] * accel
 
 
 @nb.njit(cache=True, _nrt=False, inline="always")
@@ -312,40 +402,22 @@ def disturbance_d1_cached(t: float, p: np.ndarray, cache: np.ndarray) -> float:
 
 @nb.njit(cache=True, _nrt=False, inline="always")
 def rk4_step(t: float, t_end: float, x: np.ndarray, u: float, p: np.ndarray, cache: np.ndarray) -> None:
-    """One classical Runge-Kutta step from t to t_end [s] on x, in place. The disturbances are
-    evaluated once per distinct stage time (t, midpoint, t_end); d1 at t and t_end goes
-    through ``cache`` so that consecutive steps and the measurement share it."""
-    h = t_end - t
-    th = t + 0.5 * h
-    d1m = disturbance_d1(th, p)
-    d2m = disturbance_d2(th, p)
-    y, v, p1, p2 = x[0], x[1], x[2], x[3]
-    a0, a1, a2, a3 = _derivative(y, v, p1, p2, u, p, disturbance_d1_cached(t, p, cache),
-                                 disturbance_d2(t, p))
-    b0, b1, b2, b3 = _derivative(y + 0.5 * h * a0, v + 0.5 * h * a1, p1 + 0.5 * h * a2, p2 + 0.5 * h * a3,
-                                 u, p, d1m, d2m)
-    c0, c1, c2, c3 = _derivative(y + 0.5 * h * b0, v + 0.5 * h * b1, p1 + 0.5 * h * b2, p2 + 0.5 * h * b3,
-                                 u, p, d1m, d2m)
-    e0, e1, e2, e3 = _derivative(y + h * c0, v + h * c1, p1 + h * c2, p2 + h * c3,
-                                 u, p, disturbance_d1_cached(t_end, p, cache), disturbance_d2(t_end, p))
-    w = h / 6.0
-    x[0] = y + w * (a0 + 2.0 * b0 + 2.0 * c0 + e0)
-    x[1] = v + w * (a1 + 2.0 * b1 + 2.0 * c1 + e1)
-    x[2] = p1 + w * (a2 + 2.0 * b2 + 2.0 * c2 + e2)
-    x[3] = p2 + w * (a3 + 2.0 * b3 + 2.0 * c3 + e3)
+    """:func:`rk4_c` on the state array x, in place; d1 at t and t_end goes through ``cache``."""
+    c = plant_constants(p)
+    d1_t = disturbance_d1_cached(t, p, cache)
+    d1_end = disturbance_d1_cached(t_end, p, cache)
+    x[0], x[1], x[2], x[3] = rk4_c(t, t_end, x[0], x[1], x[2], x[3], u, c, d1_t, d1_end)
 
 
 @nb.njit(cache=True, _nrt=False)
 def plant_advance(t0: float, t1: float, x: np.ndarray, u: float, n_substeps: int,
                   p: np.ndarray, cache: np.ndarray) -> None:
-    """Advance x from t0 to t1 [s] (one control period) with u held (zero-order hold), by
-    n_substeps RK4 steps; the last one ends exactly at t1. Limits enforced after each."""
-    h = (t1 - t0) / n_substeps
-    for j in range(n_substeps):
-        ts = t0 + j * h
-        te = t1 if j == n_substeps - 1 else t0 + (j + 1) * h
-        rk4_step(ts, te, x, u, p, cache)
-        enforce_limits(x, p)
+    """:func:`advance_state` on the state array x, in place (what the plant node calls); the
+    disturbance memo ``cache`` ends holding d1(t1) for the next measurement."""
+    d1_t0 = disturbance_d1_cached(t0, p, cache)
+    x[0], x[1], x[2], x[3], d1_t1 = advance_state(t0, t1, x[0], x[1], x[2], x[3], u, n_substeps, p, d1_t0)
+    cache[0] = t1
+    cache[1] = d1_t1
 
 
 @nb.njit(cache=True, _nrt=False)
@@ -355,8 +427,7 @@ def plant_measure(t: float, x: np.ndarray, p: np.ndarray, out: np.ndarray, cache
     out[M_V] = x[1]
     out[M_P1] = x[2]
     out[M_P2] = x[3]
-    accel = (hydraulic_force(x, p) - p[P_B] * x[1] - p[P_FL]) * p[P_INV_M] + disturbance_d1_cached(t, p, cache)
-    out[M_FNET] = p[P_M] * accel
+    out[M_FNET] = net_force_c(disturbance_d1_cached(t, p, cache), x[1], x[2], x[3], plant_constants(p))
 
 
 def new_cache() -> np.ndarray:

@@ -20,42 +20,78 @@ import numba as nb
 import numpy as np
 
 from .config import ConfigError
-from .control import D_E, D_EDDOT, D_EDOT, D_YD, N_DIAG, ControllerSettings, control_step
+from .control import ControllerSettings, control_c, ctrl_constants, reference_constants
 from .differentiator import STATE_SIZE as RED_STATE_SIZE
 from .laws import MEMORY_SIZE, get_law
-from .model import N_MEASUREMENTS, PlantParameters, plant_advance, plant_measure, substeps_for
+from .metrics import DEFAULT_CONVERGENCE_TOLERANCE_M, RunningSummary, accumulate_sample
+from .model import PlantParameters, advance_state, d1_at, net_force_c, plant_constants, substeps_for
 
 # Columns of the recorded time series.
 COLUMNS = ("t", "y", "y_d", "e", "e_dot", "e_ddot", "u", "P1", "P2")
 (K_T, K_Y, K_YD, K_E, K_EDOT, K_EDDOT, K_U, K_P1, K_P2) = range(len(COLUMNS))
+# Columns of the optional measurement record (simulate(measurements=True)): what the plant
+# publishes beyond the series above, the true velocity and the net force on the mass.
+MEAS_COLUMNS = ("y_dot", "F_net")
+MEAS_Y_DOT, MEAS_F_NET = range(len(MEAS_COLUMNS))
 
 
 # Not cache=True, as control_step (see there): a Dispatcher argument defeats numba's cache.
-@nb.njit
+# numba compiles one specialization per law (the law is a compile-time constant of the
+# Dispatcher type: a direct call, no dispatch per step). The state lives in registers; the
+# scalar kernels are those behind plant_advance / plant_measure / control_step (what the ROS
+# nodes call), so a lockstep run gives the same bits. nogil: threads of one process (a Dask
+# worker with --nthreads > 1) run loops in parallel on one compiled kernel.
+@nb.njit(_nrt=False, nogil=True)
 def _closed_loop_chunk(law, law_p, memory, ctrl, ref, plant_p, red_state, x,
-                       tau_ns, k_start, k_end, n_sub, decimate, out, row):
-    """Run samples k_start..k_end-1; record every ``decimate``-th into out from ``row``."""
-    meas = np.empty(N_MEASUREMENTS)
-    diag = np.empty(N_DIAG)
-    cache = np.empty(2)
-    cache[0] = np.nan
+                       tau_ns, k_start, k_end, n_sub, decimate, out, meas_out, row, acc, metric_p):
+    """Run samples k_start..k_end-1; record every ``decimate``-th into out from ``row`` (out
+    None: no record; meas_out, None or rows like out: the measured y_dot and F_net), and add every sample to the metrics accumulator ``acc`` (None: no
+    metrics; metric_p = (window_start, tolerance, activation, steady_from, stroke_min,
+    stroke_max), see ehs_ros.metrics.accumulate_sample). numba compiles the combinations
+    used, each without the branches of the other (``is None`` is resolved at compile time)."""
+    c = plant_constants(plant_p)
+    rc = reference_constants(ref)
+    cc = ctrl_constants(ctrl)
     tau = tau_ns * 1e-9
+    y = x[0]
+    v = x[1]
+    p1 = x[2]
+    p2 = x[3]
+    t = float(k_start * tau_ns) * 1e-9
+    d1 = d1_at(t, c)
+    phase = k_start % decimate          # k % decimate, counted instead of divided
     for k in range(k_start, k_end):
-        t = float(k * tau_ns) * 1e-9
-        plant_measure(t, x, plant_p, meas, cache)
-        u = control_step(law, law_p, memory, t, meas, ref, plant_p, ctrl, red_state, tau, diag)
-        if k % decimate == 0:
-            out[row, K_T] = t
-            out[row, K_Y] = x[0]
-            out[row, K_YD] = diag[D_YD]
-            out[row, K_E] = diag[D_E]
-            out[row, K_EDOT] = diag[D_EDOT]
-            out[row, K_EDDOT] = diag[D_EDDOT]
-            out[row, K_U] = u
-            out[row, K_P1] = x[2]
-            out[row, K_P2] = x[3]
-            row += 1
-        plant_advance(t, float((k + 1) * tau_ns) * 1e-9, x, u, n_sub, plant_p, cache)
+        fnet = net_force_c(d1, v, p1, p2, c)
+        u, e, e_dot, e_ddot, yd = control_c(law, law_p, memory, t, y, v, p1, p2, fnet, rc, c, cc,
+                                            red_state, tau)
+        if out is not None:
+            if phase == 0:
+                out[row, K_T] = t
+                out[row, K_Y] = y
+                out[row, K_YD] = yd
+                out[row, K_E] = e
+                out[row, K_EDOT] = e_dot
+                out[row, K_EDDOT] = e_ddot
+                out[row, K_U] = u
+                out[row, K_P1] = p1
+                out[row, K_P2] = p2
+                if meas_out is not None:
+                    meas_out[row, MEAS_Y_DOT] = v
+                    meas_out[row, MEAS_F_NET] = fnet
+                row += 1
+            phase += 1
+            if phase == decimate:
+                phase = 0
+        if acc is not None:
+            accumulate_sample(acc, t, e, u, e_ddot, y, metric_p[0], metric_p[1], metric_p[2],
+                              metric_p[3], metric_p[4], metric_p[5])
+        t1 = float((k + 1) * tau_ns) * 1e-9
+        y, v, p1, p2, d1 = advance_state(t, t1, y, v, p1, p2, u, n_sub, plant_p, d1)
+        t = t1
+    x[0] = y
+    x[1] = v
+    x[2] = p1
+    x[3] = p2
     return row
 
 
@@ -92,6 +128,7 @@ class SimulationResult:
     settings: SimulationSettings
     data: np.ndarray                       # (n, len(COLUMNS))
     wall_time_s: float = 0.0
+    measurements: np.ndarray | None = None  # (n, len(MEAS_COLUMNS)) with measurements=True
 
     def column(self, name: str) -> np.ndarray:
         return self.data[:, COLUMNS.index(name)]
@@ -119,62 +156,92 @@ class SimulationResult:
         return {name: self.data[:, i] for i, name in enumerate(COLUMNS)}
 
 
-def simulate(settings: SimulationSettings, progress: Any = None, chunks: int = 1) -> SimulationResult:
+def _loop_arguments(settings: SimulationSettings) -> tuple:
+    """The leading arguments of _closed_loop_chunk for a fresh run of ``settings``: the law's
+    kernel and packed vectors, new law memory, differentiator state and initial plant state."""
+    c = settings.controller
+    return (get_law(c.law).kernel, c.packed_law(), np.zeros(MEMORY_SIZE), c.packed_ctrl(),
+            c.reference.packed(), settings.plant.packed(), np.zeros(RED_STATE_SIZE),
+            settings.plant.initial_state(), c.tau_ns)
+
+
+def simulate(settings: SimulationSettings, progress: Any = None, chunks: int = 1,
+             measurements: bool = False) -> SimulationResult:
     """Run the closed loop. ``progress``: an object with ``update(n_samples)`` (e.g. tqdm),
-    called after each of ``chunks`` pieces of the horizon."""
-    ctrl_settings = settings.controller
-    law = get_law(ctrl_settings.law)
+    called after each of ``chunks`` pieces of the horizon. ``measurements``: also record the
+    true y_dot and F_net (``result.measurements``, columns MEAS_COLUMNS; what a bag needs)."""
     n_steps = settings.n_steps
     n_rec = (n_steps + settings.decimate - 1) // settings.decimate
     out = np.empty((n_rec, len(COLUMNS)))
-    x = settings.plant.initial_state()
-    memory = np.zeros(MEMORY_SIZE)
-    red_state = np.zeros(RED_STATE_SIZE)
-    args = (law.kernel, ctrl_settings.packed_law(), memory, ctrl_settings.packed_ctrl(),
-            ctrl_settings.reference.packed(), settings.plant.packed(), red_state, x,
-            ctrl_settings.tau_ns)
+    meas_out = np.empty((n_rec, len(MEAS_COLUMNS))) if measurements else None
+    args = _loop_arguments(settings)
     bounds = np.linspace(0, n_steps, max(1, chunks) + 1).round().astype(np.int64)
     row = 0
     start = time.perf_counter()
     for k0, k1 in zip(bounds[:-1], bounds[1:]):
-        row = _closed_loop_chunk(*args, int(k0), int(k1), settings.n_substeps, settings.decimate, out, row)
+        row = _closed_loop_chunk(*args, int(k0), int(k1), settings.n_substeps, settings.decimate, out, meas_out,
+                                 row, None, None)
         if progress is not None:
             progress.update(int(k1 - k0))
     wall = time.perf_counter() - start
-    return SimulationResult(settings=settings, data=out[:row], wall_time_s=wall)
+    return SimulationResult(settings=settings, data=out[:row], wall_time_s=wall,
+                            measurements=None if meas_out is None else meas_out[:row])
 
 
 def simulate_in_pieces(settings: SimulationSettings, piece_samples: int = 32768):
     """Run the closed loop of :func:`simulate` (the same compiled kernel, the same samples bit
     for bit) and yield its record ``piece_samples`` rows at a time, as arrays of shape
     (n, len(COLUMNS)) that are VIEWS of one reused buffer: consume each before asking for the
-    next. Memory stays flat however long the run (for metrics computed in pieces, e.g.
-    :class:`ehs_ros.metrics.RunningSummary`)."""
+    next. Memory stays flat however long the run."""
     if not (isinstance(piece_samples, int) and piece_samples >= 1):
         raise ConfigError(f"piece_samples={piece_samples!r}: must be an integer >= 1")
-    ctrl_settings = settings.controller
-    law = get_law(ctrl_settings.law)
     n_steps = settings.n_steps
     decimate = settings.decimate
     out = np.empty((piece_samples, len(COLUMNS)))
-    x = settings.plant.initial_state()
-    memory = np.zeros(MEMORY_SIZE)
-    red_state = np.zeros(RED_STATE_SIZE)
-    args = (law.kernel, ctrl_settings.packed_law(), memory, ctrl_settings.packed_ctrl(),
-            ctrl_settings.reference.packed(), settings.plant.packed(), red_state, x,
-            ctrl_settings.tau_ns)
+    args = _loop_arguments(settings)
     step = piece_samples * decimate
     for k0 in range(0, n_steps, step):
         k1 = min(n_steps, k0 + step)
-        rows = _closed_loop_chunk(*args, k0, k1, settings.n_substeps, decimate, out, 0)
+        rows = _closed_loop_chunk(*args, k0, k1, settings.n_substeps, decimate, out, None, 0, None, None)
         yield out[:rows]
+
+
+def simulate_metrics(settings: SimulationSettings, *, window_start_s: float = 0.0,
+                     tolerance_m: float = DEFAULT_CONVERGENCE_TOLERANCE_M, activation_s: float = 0.0,
+                     steady_from_s: float = math.inf, chunk_samples: int = 1 << 20,
+                     progress: Any = None) -> RunningSummary:
+    """Run the closed loop of :func:`simulate` (the same samples bit for bit) keeping no
+    record: every sample is added to a :class:`~ehs_ros.metrics.RunningSummary` inside the
+    compiled loop (memory flat, no series), ``chunk_samples`` samples per kernel call
+    (``progress.update(n)`` after each). Its ``result()`` equals :func:`ehs_ros.metrics.summarize`
+    on simulate()'s arrays bit for bit; its ``extras()`` give max |u|, end-stop samples
+    (y at or beyond the plant's stroke bounds) and sup |e| for t >= steady_from_s."""
+    if not (isinstance(chunk_samples, int) and chunk_samples >= 1):
+        raise ConfigError(f"chunk_samples={chunk_samples!r}: must be an integer >= 1")
+    plant = settings.plant
+    summary = RunningSummary(window_start_s=window_start_s, tolerance_m=tolerance_m,
+                             tau_s=settings.controller.tau_s, activation_s=activation_s,
+                             steady_from_s=steady_from_s, stroke_min_m=plant.stroke_min_m,
+                             stroke_max_m=plant.stroke_max_m)
+    metric_p = (summary.window_start_s, summary.tolerance_m, summary.activation_s, summary.steady_from_s,
+                summary.stroke_min_m, summary.stroke_max_m)
+    args = _loop_arguments(settings)
+    n_steps = settings.n_steps
+    for k0 in range(0, n_steps, chunk_samples):
+        k1 = min(n_steps, k0 + chunk_samples)
+        _closed_loop_chunk(*args, k0, k1, settings.n_substeps, 1, None, None, 0, summary.acc, metric_p)
+        if progress is not None:
+            progress.update(k1 - k0)
+    return summary
 
 
 def warm_up(law_names: list[str] | None = None) -> None:
     """Compile (or load from the on-disk cache) the loop for the given laws."""
     from .laws import law_names as all_laws
     for name in law_names or all_laws():
-        simulate(SimulationSettings(ControllerSettings(law=name, tau_s=1e-3), duration_s=2e-3))
+        settings = SimulationSettings(ControllerSettings(law=name, tau_s=1e-3), duration_s=2e-3)
+        simulate(settings)
+        simulate_metrics(settings)
 
 
 # ============================================================= uncertain triple integrator

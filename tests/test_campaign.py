@@ -58,7 +58,8 @@ def two_worker_run(tmp_path_factory):
 # ============================================================================ metrics in pieces
 @pytest.mark.parametrize("seed", range(6))
 def test_running_summary_equals_summarize_whole_and_in_pieces(seed):
-    """One piece: bit-identical to the whole-array numbers; any split: equal to 1e-12 relative.
+    """Any split gives the whole-array numbers bit for bit (one sequential compensated
+    accumulator), and they agree with plain numpy reductions to 1e-12 relative.
     Random errors around the tolerance, including a last-sample dip (not convergence)."""
     rng = np.random.default_rng(seed)
     n = 500
@@ -81,11 +82,13 @@ def test_running_summary_equals_summarize_whole_and_in_pieces(seed):
             r.add(t[i:i + size], e[i:i + size], u[i:i + size], edd[i:i + size])
         got = r.result()
         assert got.keys() == whole.keys()
-        for k, v in whole.items():
-            if v is None:
-                assert got[k] is None, k
-            else:
-                assert got[k] == pytest.approx(v, rel=1e-12, abs=1e-300), (k, size)
+        assert got == whole, size
+    w = t >= 0.05
+    assert whole["mean_abs_error_m"] == pytest.approx(np.mean(np.abs(e[w])), rel=1e-12)
+    assert whole["rms_error_m"] == pytest.approx(np.sqrt(np.mean(e[w] ** 2)), rel=1e-12)
+    assert whole["var_u"] == pytest.approx(np.var(u[w]), rel=1e-12)
+    assert whole["u_total_variation_per_s"] == pytest.approx(np.sum(np.abs(np.diff(u[w]))) / (t[w][-1] - t[w][0]),
+                                                             rel=1e-12)
 
 
 def test_simulate_in_pieces_is_simulate_bit_for_bit():
@@ -99,7 +102,7 @@ def test_simulate_in_pieces_is_simulate_bit_for_bit():
 def test_a_run_outcome_equals_the_core_metrics_of_simulate():
     spec = _spec()
     run = spec.runs[6]                      # optimal reaching: converges within the 0.2 s
-    outcome = run_config(run.config, piece_samples=300)
+    outcome = run_config(run.config, chunk_samples=300)
     r = simulate(build_settings(run.config))
     c = run.config
     m = summarize(r.t, r.e, r.u, r.e_ddot, window_start_s=c["window_start_s"], tolerance_m=c["tolerance_m"],
@@ -107,8 +110,10 @@ def test_a_run_outcome_equals_the_core_metrics_of_simulate():
     assert m["convergence_time_s"] is not None
     for k in ("mean_abs_error_m", "max_abs_error_m", "convergence_time_s", "var_u", "u_total_variation_per_s",
               "max_abs_error_after_convergence_m", "rms_e_ddot_after_convergence_m_per_s2"):
-        assert outcome[k] == pytest.approx(m[k], rel=1e-12), k
+        assert outcome[k] == m[k], k           # the same accumulator, in the loop or on arrays
     assert outcome["max_abs_u_V"] == np.max(np.abs(r.u))
+    steady = r.t >= c["steady_state_from_s"]
+    assert outcome["max_abs_error_steady_m"] == np.max(np.abs(r.e[steady]))
     assert outcome["error"] is None
 
 
@@ -277,6 +282,18 @@ def test_cli_writes_results_report_and_reruns_one_run_alone(tmp_path, two_worker
     assert rerun["outcome"]["mean_abs_error_m"] == row["mean_abs_error_m"]
     series = np.load(out / f"only-{target}" / "series.npz")
     assert series["data"].shape[0] == 2000
+    # ... and records a bag of the loop's topics that read_run reads sample for sample
+    from ehs_ros.runs import read_run
+    from ehs_ros.simulator import K_E, K_U
+    bag = read_run(out / f"only-{target}" / "bag")
+    assert bag.message_counts["diagnostics"] == bag.message_counts["joint_state"] == 2000
+    np.testing.assert_array_equal(bag.diagnostics["e_m"], series["data"][:, K_E])
+    np.testing.assert_array_equal(bag.valve_voltage["u_V"], series["data"][:, K_U])
+    assert bag.custom_data["campaign.run_hash"] == target
+    assert bag.plant_settings["parameters"] == rerun["config"]["plant"]
+    # a second re-run replaces the bag
+    assert cli.main(["campaign", str(spec_path), "--out", str(out), "--only", target]) == 0
+    assert read_run(out / f"only-{target}" / "bag").message_counts["diagnostics"] == 2000
 
 
 def test_worst_case_on_the_nominal_plant_gets_an_ehs_ros_run_command():

@@ -11,8 +11,6 @@ ros_distro. A bag without messages has starting_time 2**63-1, as rosbag2 writes 
 
 from __future__ import annotations
 
-import os
-import tempfile
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -20,6 +18,7 @@ from collections.abc import Mapping
 
 import yaml
 
+from .._atomic import write_text_atomic
 from .errors import BagConfigError, BagFormatError
 from .qos import QosProfileRecord, parse_qos_profiles, qos_profiles_to_list
 from .yaml_style import dump
@@ -147,21 +146,8 @@ def write_metadata(bag_dir: str | Path, metadata: BagMetadata) -> Path:
     """Write ``<bag_dir>/metadata.yaml`` atomically (temporary file, fsync, os.replace)."""
     bag_dir = Path(bag_dir)
     target = bag_dir / METADATA_FILE_NAME
-    text = dump_metadata(metadata)
-    fd, tmp_name = tempfile.mkstemp(prefix=".metadata.", suffix=".yaml.tmp", dir=bag_dir)
-    try:
-        os.fchmod(fd, 0o644)  # mkstemp makes 0600; a bag is read by other users and tools
-        with os.fdopen(fd, "w", encoding="utf-8") as stream:
-            stream.write(text)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(tmp_name, target)
-    except BaseException:
-        try:
-            os.unlink(tmp_name)
-        except FileNotFoundError:
-            pass
-        raise
+    # mode 0644: mkstemp makes 0600; a bag is read by other users and tools
+    write_text_atomic(target, dump_metadata(metadata), mode=0o644, prefix=".metadata.", suffix=".yaml.tmp")
     return target
 
 

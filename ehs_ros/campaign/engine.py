@@ -19,11 +19,11 @@ import json
 import logging
 import os
 import subprocess
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 from collections.abc import Callable, Iterable, Mapping, Sequence
 
+from .._atomic import write_text_atomic
 from ..config import ConfigError
 from .runner import run_batch, warm_up
 
@@ -31,6 +31,11 @@ if TYPE_CHECKING:
     from dask.distributed import Client, LocalCluster
 
 DEFAULT_BATCH = 4
+# A worker process is one core: no library thread pools on top of it (numba's threading
+# layer, OpenMP, BLAS). The campaign's kernels are serial; these keep an import from
+# starting a pool of threads per worker that would oversubscribe the cores.
+SINGLE_THREADED_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                       "MKL_NUM_THREADS": "1"}
 
 
 def git_revision() -> str:
@@ -70,19 +75,8 @@ class ResultCache:
     def put(self, key: str, entry: Mapping[str, Any]) -> None:
         target = self.path(key)
         target.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{key}.", suffix=".tmp")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as stream:
-                json.dump(dict(entry, hash=key), stream, sort_keys=True, allow_nan=False)
-                stream.flush()
-                os.fsync(stream.fileno())
-            os.replace(tmp, target)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            raise
+        write_text_atomic(target, json.dumps(dict(entry, hash=key), sort_keys=True, allow_nan=False),
+                          prefix=f".{key}.")
 
     def __contains__(self, key: str) -> bool:
         return self.get(key) is not None
@@ -118,7 +112,8 @@ class Engine:
                 raise ConfigError(f"--scheduler={self.scheduler!r}: cannot connect ({exc})") from None
         else:
             self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                        dashboard_address=":0", silence_logs=logging.ERROR)
+                                        dashboard_address=":0", silence_logs=logging.ERROR,
+                                        env=dict(SINGLE_THREADED_ENV))
             self.client = Client(self.cluster)
         return self
 

@@ -6,7 +6,8 @@ converged sits at the right edge, so its curve stays below 1); the sensitivity o
 to each uncertain plant parameter (Spearman rank correlation per law, undefined values ranked
 worst); the worst cases by the report metric, each with the one command that re-runs it
 alone: ``ehs-ros run ...`` (records a bag) when the run is expressible with its options, else
-``ehs-ros campaign SPEC --only HASH`` (keeps every sample in series.npz; no bag).
+``ehs-ros campaign SPEC --only HASH`` (records a bag of every sample, readable by
+``ehs-ros evaluate``, plus series.npz).
 """
 
 from __future__ import annotations
@@ -207,8 +208,7 @@ def write_report(spec: CampaignSpec, rows: Sequence[dict[str, Any]], path: Path,
     parts.append(f"<h2>Worst cases by {html.escape(spec.report_metric)}</h2>")
     parts.append("<table><tr><th>hash</th><th>law</th><th>scenario</th><th>τ [s]</th><th>source</th>"
                  f"<th>{html.escape(spec.report_metric)}</th><th>passed</th><th>uncertain parameters</th>"
-                 "<th>re-run alone (<code>ehs-ros run</code> records a bag; "
-                 "<code>--only</code> keeps every sample)</th></tr>")
+                 "<th>re-run alone (records a bag of every sample)</th></tr>")
     for r in worst:
         params = ", ".join(f"{p}={_fmt(r.get('plant.' + p))}" for p in spec.uncertain) or "nominal"
         cmd = run_command(spec_path, by_hash[r["hash"]])

@@ -1,11 +1,13 @@
-"""What a campaign worker does with one run: the compiled closed loop, metrics in pieces.
+"""What a campaign worker does with one run: the compiled closed loop, metrics in the loop.
 
-:func:`run_config` builds the simulator settings from a run's JSON configuration, runs the
-compiled loop of :func:`ehs_ros.simulator.simulate_in_pieces` (the same kernel as
-``simulate``, bit for bit) and feeds each piece to :class:`ehs_ros.metrics.RunningSummary`
-(the core's metrics, one implementation) plus the campaign's own outcomes: max |u|, the
-number of samples at a stroke end, non-finite states. No full-rate series is kept: memory
-stays flat whatever the duration. Everything here is deterministic: the same configuration
+:func:`run_config` builds the simulator settings from a run's JSON configuration and runs
+:func:`ehs_ros.simulator.simulate_metrics`: the compiled closed loop of ``simulate`` (the same
+samples bit for bit) adds every sample to the running accumulator of
+:class:`ehs_ros.metrics.RunningSummary` (the core's metrics, one implementation: the numbers
+equal ``summarize`` on simulate()'s arrays bit for bit) plus the campaign's own outcomes: max
+|u|, the number of samples at a stroke end, sup |e| after the steady-state deadline,
+non-finite values. No series is kept, not even a piece: memory stays flat whatever the
+duration, and the whole run stays inside compiled code. Everything here is deterministic: the same configuration
 gives the same outcome bit for bit on any worker.
 """
 
@@ -18,13 +20,10 @@ from pathlib import Path
 from typing import Any
 from collections.abc import Mapping, Sequence
 
-import numpy as np
-
 from ..config import ConfigError
-from ..metrics import RunningSummary
-from ..simulator import K_E, K_EDDOT, K_T, K_U, K_Y, simulate_in_pieces
+from ..simulator import simulate_metrics
 
-PIECE_SAMPLES = 32768
+CHUNK_SAMPLES = 1 << 20          # samples per kernel call (no buffer: metrics in the loop)
 METRIC_NAMES = ("mean_abs_error_m", "rms_error_m", "max_abs_error_m", "convergence_time_s",
                 "convergence_after_activation_s", "max_abs_error_after_convergence_m", "var_u",
                 "u_total_variation_per_s", "rms_e_ddot_after_convergence_m_per_s2", "max_abs_error_steady_m",
@@ -47,7 +46,7 @@ def core_fingerprint() -> str:
     return h.hexdigest()[:16]
 
 
-def run_config(config: Mapping[str, Any], piece_samples: int = PIECE_SAMPLES) -> dict[str, Any]:
+def run_config(config: Mapping[str, Any], chunk_samples: int = CHUNK_SAMPLES) -> dict[str, Any]:
     """The outcome of one run: the metrics (None where undefined) and ``error`` (None if it ran)."""
     from .spec import build_settings
 
@@ -55,37 +54,18 @@ def run_config(config: Mapping[str, Any], piece_samples: int = PIECE_SAMPLES) ->
         settings = build_settings(config)
     except ConfigError as exc:
         return {"error": str(exc)}
-    plant = settings.plant
-    summary = RunningSummary(window_start_s=config["window_start_s"], tolerance_m=config["tolerance_m"],
-                             tau_s=config["tau_s"], activation_s=config["activation_delay_s"])
-    steady_from = config["steady_state_from_s"]
-    max_steady = -math.inf
-    max_u = 0.0
-    end_stop = 0
-    finite = True
-    for piece in simulate_in_pieces(settings, piece_samples):
-        summary.add(piece[:, K_T], piece[:, K_E], piece[:, K_U], piece[:, K_EDDOT])
-        u = piece[:, K_U]
-        y = piece[:, K_Y]
-        max_u = max(max_u, float(np.max(np.abs(u))))
-        if piece[0, K_T] >= steady_from:
-            max_steady = max(max_steady, float(np.max(np.abs(piece[:, K_E]))))
-        else:
-            steady = piece[:, K_T] >= steady_from
-            if steady.any():
-                max_steady = max(max_steady, float(np.max(np.abs(piece[steady, K_E]))))
-        end_stop += int(np.count_nonzero((y <= plant.stroke_min_m) | (y >= plant.stroke_max_m)))
-        if not (np.isfinite(u).all() and np.isfinite(y).all() and np.isfinite(piece[:, K_E]).all()):
-            finite = False
-            break
+    summary = simulate_metrics(settings, window_start_s=config["window_start_s"], tolerance_m=config["tolerance_m"],
+                               activation_s=config["activation_delay_s"],
+                               steady_from_s=config["steady_state_from_s"], chunk_samples=chunk_samples)
     out = summary.result()
+    extras = summary.extras()
     t_conv = out["convergence_time_s"]
     row = {k: out.get(k) for k in METRIC_NAMES if k in out}
     row["convergence_after_activation_s"] = None if t_conv is None else t_conv - config["activation_delay_s"]
-    row["max_abs_error_steady_m"] = finite_or_none(max_steady)
-    row["max_abs_u_V"] = max_u
-    row["end_stop_samples"] = end_stop
-    row["error"] = None if finite else "non-finite state or output"
+    row["max_abs_error_steady_m"] = extras["max_abs_error_steady_m"]
+    row["max_abs_u_V"] = finite_or_none(extras["max_abs_u_V"])
+    row["end_stop_samples"] = extras["end_stop_samples"]
+    row["error"] = None if extras["non_finite_samples"] == 0 else "non-finite state or output"
     return {k: row.get(k) for k in (*METRIC_NAMES, "error")}
 
 

@@ -3,14 +3,17 @@
 ``ehs-ros campaign SPEC --only HASH`` (the command the report gives for a worst case that
 ``ehs-ros run`` cannot express) re-simulates that run in this process with
 :func:`ehs_ros.simulator.simulate` (the same kernel as the campaign: the metrics equal the
-campaign's row) and writes ``series.npz`` (every sample, columns of
-:data:`ehs_ros.simulator.COLUMNS`), ``metrics.json`` (config + outcome) and ``run.png``.
+campaign's row) and writes into its directory ``bag/`` (every sample as a bag of the ROS
+loop's topics, :func:`ehs_ros.simulation_bag.write_simulation_bag`: ``ehs-ros evaluate`` and
+``ehs_ros.runs.read_run`` read it like a recorded run), ``series.npz`` (every sample, columns
+of :data:`ehs_ros.simulator.COLUMNS`), ``metrics.json`` (config + outcome) and ``run.png``.
 """
 
 from __future__ import annotations
 
 import json
 import shlex
+import shutil
 from pathlib import Path
 from typing import Any
 
@@ -19,9 +22,13 @@ import numpy as np
 from ..config import ConfigError
 from ..reproduction import load_law_gains
 from ..model import PlantParameters
+from ..simulation_bag import write_simulation_bag
 from ..simulator import COLUMNS, simulate
 from .runner import run_config
 from .spec import CampaignSpec, Run, build_settings
+
+
+BAG_NAME = "bag"
 
 
 def run_command(spec_path: str | Path, run: Run, nominal_plant_file: str = "plant_table1.yaml") -> str:
@@ -46,10 +53,16 @@ def run_command(spec_path: str | Path, run: Run, nominal_plant_file: str = "plan
 
 
 def rerun_one(spec: CampaignSpec, run: Run, out_dir: Path) -> Path:
-    """Re-simulate ``run`` keeping every sample; returns the output directory."""
+    """Re-simulate ``run`` keeping every sample (a bag, series.npz, metrics.json, run.png);
+    returns the output directory. A bag left by an earlier re-run is replaced."""
     out_dir.mkdir(parents=True, exist_ok=True)
     settings = build_settings(run.config)
-    result = simulate(settings)
+    result = simulate(settings, measurements=True)
+    bag = out_dir / BAG_NAME
+    if bag.exists():
+        shutil.rmtree(bag)
+    write_simulation_bag(bag, result, custom_data={"campaign.run_hash": run.hash,
+                                                   "campaign.spec": str(spec.source)})
     np.savez_compressed(out_dir / "series.npz", columns=np.array(COLUMNS), data=result.data)
     outcome = run_config(run.config)
     (out_dir / "metrics.json").write_text(json.dumps({"hash": run.hash, "config": run.config,

@@ -28,7 +28,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="results file format (auto: Parquet if pyarrow is installed, else CSV)")
     p.add_argument("--only", default=None, metavar="HASH",
                    help="re-run one run of the spec alone (hash or a unique prefix), in this process, and keep "
-                        "its full-rate series, a figure and a bag under <out>/only-<hash>/")
+                        "and record every sample: a bag (readable by ehs-ros evaluate), series.npz, a figure "
+                        "and metrics.json under <out>/only-<hash>/")
     p.add_argument("--dry-run", action="store_true", help="validate the spec and print the plan, run nothing")
     p.add_argument("--no-report", action="store_true", help="skip the HTML report")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -50,7 +51,8 @@ def run(args: argparse.Namespace) -> int:
         from ..campaign.single import rerun_one
         run_ = spec.by_hash(args.only)
         target = rerun_one(spec, run_, out / f"only-{run_.hash}")
-        print(f"re-ran {run_.hash} ({run_.config['law']}, scenario {run_.config['scenario']}): {target}")
+        print(f"re-ran {run_.hash} ({run_.config['law']}, scenario {run_.config['scenario']}): {target} "
+              f"(bag: {target / 'bag'})")
         return 0
     cache = ResultCache(args.cache or out / "cache")
     engine_factory = lambda: Engine(scheduler=args.scheduler, workers=args.workers, batch=args.batch)  # noqa: E731
