@@ -102,10 +102,12 @@ def _templates() -> dict[str, _Template]:
 
 
 def _topic(writer: BagWriter, key: str) -> Any:
+    """Add topic ``key`` of topics.yaml to the bag, named as the loop's nodes in the root
+    namespace name it, with the QoS its publishers offer."""
     spec = topics.topic(key)
     q = topics.load_config().profile(spec.qos)
     profile = QosProfileRecord(history=q.history, depth=q.depth, reliability=q.reliability, durability=q.durability)
-    return writer.add_topic(TopicMetadata(spec.name, spec.type, offered_qos_profiles=(profile,),
+    return writer.add_topic(TopicMetadata(topics.topic_name(key), spec.type, offered_qos_profiles=(profile,),
                                           type_description_hash=type_description_hash(spec.type)))
 
 
