@@ -97,7 +97,7 @@ def new_accumulator() -> np.ndarray:
     return acc
 
 
-@nb.njit(cache=True, _nrt=False, inline="always")
+@nb.njit(cache=True, _nrt=False, inline="always")  # type: ignore[untyped-decorator]  # numba has no stubs
 def _add_compensated(acc: np.ndarray, i: int, x: float) -> None:
     """acc[i] += x with the rounding error of the addition accumulated in acc[i + 1] (TwoSum)."""
     s = acc[i]
@@ -107,7 +107,7 @@ def _add_compensated(acc: np.ndarray, i: int, x: float) -> None:
     acc[i] = total
 
 
-@nb.njit(cache=True, _nrt=False, inline="always")
+@nb.njit(cache=True, _nrt=False, inline="always")  # type: ignore[untyped-decorator]  # numba has no stubs
 def accumulate_sample(acc: np.ndarray, t: float, e: float, u: float, e_ddot: float, y: float,
                       window_start_s: float, tolerance_m: float, activation_s: float,
                       steady_from_s: float, stroke_min_m: float, stroke_max_m: float) -> None:
@@ -160,7 +160,7 @@ def accumulate_sample(acc: np.ndarray, t: float, e: float, u: float, e_ddot: flo
             _add_compensated(acc, A_SUM_EDD2, e_ddot * e_ddot)
 
 
-@nb.njit(cache=True, _nrt=False)
+@nb.njit(cache=True, _nrt=False)  # type: ignore[untyped-decorator]  # numba has no stubs
 def accumulate_arrays(acc: np.ndarray, t: np.ndarray, e: np.ndarray, u: np.ndarray, e_ddot: np.ndarray,
                       y: np.ndarray, window_start_s: float, tolerance_m: float, activation_s: float,
                       steady_from_s: float, stroke_min_m: float, stroke_max_m: float) -> None:

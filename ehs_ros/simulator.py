@@ -45,9 +45,10 @@ MEAS_Y_DOT, MEAS_F_NET = range(len(MEAS_COLUMNS))
 def _closed_loop_chunk(law, law_p, memory, ctrl, ref, plant_p, red_state, x,
                        tau_ns, k_start, k_end, n_sub, decimate, out, meas_out, row, acc, metric_p):
     """Run samples k_start..k_end-1; record every ``decimate``-th into out from ``row`` (out
-    None: no record; meas_out, None or rows like out: the measured y_dot and F_net), and add every sample to the metrics accumulator ``acc`` (None: no
-    metrics; metric_p = (window_start, tolerance, activation, steady_from, stroke_min,
-    stroke_max), see ehs_ros.metrics.accumulate_sample). numba compiles the combinations
+    None: no record; meas_out, None or rows like out: the measured y_dot and F_net), and add
+    every sample to the metrics accumulator ``acc`` (None: no metrics; metric_p = (window_start,
+    tolerance, activation, steady_from, stroke_min, stroke_max), see
+    ehs_ros.metrics.accumulate_sample). numba compiles the combinations
     used, each without the branches of the other (``is None`` is resolved at compile time)."""
     c = plant_constants(plant_p)
     rc = reference_constants(ref)
