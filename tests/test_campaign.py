@@ -231,6 +231,25 @@ def test_interrupted_campaign_resumes_with_only_the_missing_runs(tmp_path):
     assert resumed.cached == 3 and resumed.computed == 6 and resumed.missing == 0
 
 
+def test_workers_compile_the_loop_once_not_per_task(tmp_path):
+    """After the warm-up every worker holds one compiled loop per law, and running the tasks
+    (several per worker, both laws) compiles nothing more; the workers run single-threaded."""
+    from ehs_ros.campaign.runner import compiled_loops
+    spec = _spec()
+    items = [(r.hash, r.config) for r in spec.runs]
+    results = {}
+    with Engine(workers=2, batch=1) as engine:
+        engine.warm_up({c["law"] for _, c in items})
+        after_warm_up = engine.client.run(compiled_loops)
+        engine.map(items, lambda key, outcome, timing: results.setdefault(key, outcome))
+        after_tasks = engine.client.run(compiled_loops)
+        threads = engine.client.run(lambda: os.environ.get("NUMBA_NUM_THREADS"))
+    assert len(results) == len(items) == 9
+    assert list(after_warm_up.values()) == [2, 2]          # levant and optimal_reaching
+    assert after_tasks == after_warm_up
+    assert set(threads.values()) == {"1"}
+
+
 def test_killed_worker_loses_no_finished_result_and_its_tasks_rerun(two_worker_run, tmp_path):
     spec, _, reference = two_worker_run
     cache = ResultCache(tmp_path / "cache")

@@ -82,12 +82,23 @@ def run_batch(items: Sequence[tuple[str, Mapping[str, Any]]]) -> list[tuple[str,
 
 
 def warm_up(laws: Sequence[str]) -> int:
-    """Compile (once per process) the closed loop for ``laws``; returns the process id."""
+    """Compile (once per process) the closed loop with metrics, the one variant a campaign
+    runs, for ``laws``; returns the process id."""
     import os
 
-    from ..simulator import warm_up as simulator_warm_up
-    simulator_warm_up(list(laws))
+    from ..control import ControllerSettings
+    from ..simulator import SimulationSettings
+    for law in laws:
+        simulate_metrics(SimulationSettings(ControllerSettings(law=law, tau_s=1e-3), duration_s=2e-3),
+                         steady_from_s=0.0)
     return os.getpid()
+
+
+def compiled_loops() -> int:
+    """How many specializations of the closed loop this process has compiled (one per law and
+    variant: a task that compiled again would raise it)."""
+    from ..simulator import _closed_loop_chunk
+    return len(_closed_loop_chunk.signatures)
 
 
 def finite_or_none(value: Any) -> Any:
