@@ -56,6 +56,10 @@ from . import _cdr
 
 NODE_NAME = "composed"
 DISPATCH_BUDGET_S = 0.005     # the channel runs this long per executor task, then yields
+#: The recorder's progress (recorder_progress) in composed mode: nothing paces on it (the
+#: recorder writes each sample as it is published), so it is informative only and published at
+#: most this often (a change of ready/missing at once); ~100 us a message, ~10 % of a step at 2 ms.
+PROGRESS_PERIOD_NS = 100_000_000
 DDS_REFRESH_S = 0.02          # how often outside DDS subscribers of the per-step topics are counted
 SPIN_POLL_S = 0.05
 DRAIN_TIMEOUT_S = 10.0
@@ -225,8 +229,29 @@ class ComposedLoop:
             self.channel.unsubscribe(topic, reader)
         self._links[owner] = []
 
+    def _throttle_progress(self) -> None:
+        """recorder_progress at most every PROGRESS_PERIOD_NS (see there); a change of its
+        readiness at once. A recorder without these internals is left as it is."""
+        recorder = self.recorder
+        publish = getattr(recorder, "_publish_progress", None)
+        if publish is None or not hasattr(recorder, "_progress_pending"):
+            return
+        last: list[Any] = [0, None]
+
+        def throttled() -> None:
+            now = time.monotonic_ns()
+            state = (getattr(recorder, "_ready", None), getattr(recorder, "_missing", None))
+            if state == last[1] and now - last[0] < PROGRESS_PERIOD_NS:
+                recorder._progress_pending = True       # the recorder's flush timer comes back
+                return
+            last[0], last[1] = now, state
+            publish()
+
+        recorder._publish_progress = throttled
+
     def _wire_recorder(self) -> None:
         """The recorder: a sink of every per-step topic it records (written as published)."""
+        self._throttle_progress()
         recorder = self.recorder
         for topic in list(recorder._topics.values()):
             if topic.key not in PER_STEP_KEYS:
