@@ -40,6 +40,7 @@ import numpy as np  # noqa: E402
 from ehs_ros.nodes._harness import Listener  # noqa: E402
 from ehs_ros.nodes.controller import DIAGNOSTIC_FIELDS  # noqa: E402
 
+CPU = re.compile(r"loop CPU time: \S+ s for \d+ steps \(([0-9.]+) us per step\)")
 DONE = re.compile(r"done: t = (\S+) s after (\d+) steps .* in ([0-9.]+) s wall \((\d+) steps/s\)")
 
 
@@ -66,6 +67,9 @@ def run_composed(executor: str, law: str, source: str, tau_s: float, duration_s:
         finally:
             node.stop()
         result = _done(node, executor, law, source, tau_s)
+        cpu = CPU.search(node.output())
+        if cpu is not None:
+            result["cpu_us_per_step"] = float(cpu.group(1))
         run = read_run(f"{tmp}/bag")
         result["complete"] = run.complete
         result["recorded_samples"] = run.message_counts.get("joint_state")
@@ -155,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
             rates.append(r["steps_per_s"])
             loads.append(os.getloadavg()[0])
             extra = f", diagnostics received {r['diagnostics_received']}" if "diagnostics_received" in r else ""
+            if "cpu_us_per_step" in r:
+                extra += f", process CPU {r['cpu_us_per_step']:.1f} us/step"
             if "complete" in r:
                 extra += f", bag complete: {r['complete']} ({r['recorded_samples']} samples)"
             if "compute_us" in r:

@@ -163,6 +163,7 @@ class ComposedLoop:
         self.publishers: list[ChannelPublisher] = []
         self._links: dict[str, list[tuple[str, Callable[[Any], None]]]] = {"plant": [], "controller": []}
         self._command_topic = ""
+        self._cpu: list[float] | None = None     # process CPU time [s] at the first delivery, at the end
         self.context = context
         kwargs = {} if context is None else {"context": context}
         try:
@@ -180,6 +181,7 @@ class ComposedLoop:
         # A plant that has stopped takes no more commands, as a plant process that exited:
         # the answer to its last sample is in the bag, not counted as an ignored command.
         self.plant.stop.add_done_callback(lambda _f: self._unlink("plant"))
+        self.plant.stop.add_done_callback(lambda _f: self._loop_ended())
 
     def start(self) -> None:
         """Managed nodes: configure and activate (autostart), controller first (the plant
@@ -310,7 +312,13 @@ class ComposedLoop:
         if not self.stop.done():
             self.stop.set_result(None)
 
+    def _loop_ended(self) -> None:
+        if self._cpu is not None and not self._cpu[1]:
+            self._cpu[1] = time.process_time()
+
     def _dispatch(self) -> None:
+        if self._cpu is None:
+            self._cpu = [time.process_time(), 0.0]
         try:
             more = self.channel.dispatch(DISPATCH_BUDGET_S)
         except Exception as exc:  # noqa: BLE001 - the nodes' callbacks catch their own faults
@@ -376,6 +384,13 @@ class ComposedLoop:
         dds = Counter({p.topic_name: p.dds_published for p in self.publishers if p.dds_published})
         print(f"[composed] {self.channel.delivered} in-process deliveries, per-step messages also on DDS for "
               f"outside subscribers: {dict(dds) or 'none'}", file=sys.stderr, flush=True)
+        protocol = getattr(self.plant, "protocol", None)
+        if self._cpu is not None and self._cpu[1] and protocol is not None and protocol.k:
+            cpu = self._cpu[1] - self._cpu[0]
+            # The CPU the process spent on the loop (all its threads), from the first in-process
+            # delivery to the last sample: what the loop costs whatever the machine's load.
+            print(f"[composed] loop CPU time: {cpu:.3f} s for {protocol.k} steps ({cpu / protocol.k * 1e6:.1f} us "
+                  "per step)", file=sys.stderr, flush=True)
         self.recorder.close()
         return self.plant.exit_code or self.controller.exit_code
 
