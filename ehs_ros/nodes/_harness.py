@@ -157,7 +157,7 @@ class Listener:
     def __init__(self, domain_id: int | None = None, topics: Sequence[str] = TOPICS, name: str = "ehs_listener"):
         import rclpy
 
-        from . import _realtime
+        from . import _spin
 
         self.prefix = f"ehs_{os.getpid()}_{random.SystemRandom().randrange(16 ** 6):06x}"
 
@@ -191,7 +191,7 @@ class Listener:
 
         self._stop = Future()
         self._executor = EventsExecutor(context=self.context)
-        self._thread = threading.Thread(target=_realtime.spin, args=(self._executor, self.node, self._stop),
+        self._thread = threading.Thread(target=_spin.spin, args=(self._executor, self.node, self._stop),
                                         name="ehs-listener", daemon=True)
         self._thread.start()
 

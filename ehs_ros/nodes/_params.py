@@ -9,9 +9,8 @@ A parameter declared with default ``None`` is *not set* unless given (an optiona
 from __future__ import annotations
 
 import math
-import sys
+from collections.abc import Iterable
 from typing import Any
-from collections.abc import Callable, Iterable, Sequence
 
 from ..config import ConfigError, config_path
 from ..control import period_ns
@@ -31,6 +30,8 @@ def declare(node: Any, name: str, default: Any, description: str, *, read_only: 
     """Declare a dynamically typed parameter and return its value (None if not set)."""
     from rcl_interfaces.msg import ParameterDescriptor
 
+    if node.has_parameter(name):          # a managed node configured again (after cleanup)
+        return node.get_parameter(name).value
     descriptor = ParameterDescriptor(description=description, dynamic_typing=True, read_only=read_only)
     return node.declare_parameter(name, default, descriptor).value
 
@@ -143,30 +144,3 @@ def set_stamp(stamp: Any, t_ns: int) -> None:
     sec, nanosec = divmod(t_ns, NS_PER_S)
     stamp.sec = sec
     stamp.nanosec = nanosec
-
-
-# ------------------------------------------------------------------ process
-def run_node(node_name: str, factory: Callable[[], Any], argv: Sequence[str] | None) -> int:
-    """Init rclpy with ``argv``, build the node object with ``factory()`` (it has ``run() ->
-    exit code``, ``stop()`` and ``destroy()``), stop it on SIGINT/SIGTERM, run it, tear down.
-    A ConfigError becomes a one-line message on stderr and exit code 2."""
-    import rclpy
-
-    from ._realtime import init_rclpy, stop_on_signals
-
-    try:
-        init_rclpy(argv)
-        node = None
-        try:
-            node = factory()
-            stop_on_signals(node.stop)
-            return node.run()
-        finally:
-            if node is not None:
-                node.destroy()
-            rclpy.try_shutdown()
-    except ConfigError as exc:
-        print(f"{node_name}: error: {exc}", file=sys.stderr, flush=True)
-        return 2
-    except KeyboardInterrupt:
-        return 0

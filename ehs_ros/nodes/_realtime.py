@@ -1,15 +1,9 @@
-"""Timing and spinning helpers of the plant and controller nodes.
+"""Timing helpers of the plant and controller nodes (spinning: :mod:`ehs_ros.nodes._spin`).
 
 - :class:`PeriodicThread`: calls a function at absolute CLOCK_MONOTONIC deadlines
   ``first + k*period`` (sleep until shortly before the deadline with 1 ns timer slack, then
   spin on the clock), skipping and counting deadlines it could not meet. It is the
   ``timing: thread`` choice of the nodes; ``timing: ros_timer`` uses an rclpy timer instead.
-- :func:`spin`: spins one node until a stop future completes or rclpy shuts down.
-  rclpy's ``EventsExecutor.spin()`` neither dispatches nor returns on SIGINT in this rclpy
-  (7.1.x), so both executor kinds are driven through ``spin_until_future_complete`` with a
-  short timeout, which does both.
-- :func:`init_rclpy`: rclpy without its own signal handlers; SIGINT/SIGTERM complete the
-  node's stop future instead, so the node ends its loop, logs and shuts down in order.
 - :func:`set_realtime_priority`: SCHED_FIFO for every thread of the process (DDS threads
   included), or nothing when the priority is 0.
 """
@@ -18,15 +12,12 @@ from __future__ import annotations
 
 import ctypes
 import os
-import signal
 import threading
 import time
-from typing import Any
 from collections.abc import Callable
 
 PR_SET_TIMERSLACK = 29
 DEFAULT_SPIN_NS = 50_000        # busy-wait the last 50 us before a deadline
-SPIN_POLL_S = 0.05
 
 
 def reduce_timer_slack() -> bool:
@@ -121,50 +112,3 @@ class PeriodicThread(threading.Thread):
                     deadline += missed * period
         except BaseException as exc:  # noqa: BLE001 - handed to the node, which goes neutral
             self._on_error(exc)
-
-
-def init_rclpy(argv: Any) -> None:
-    """rclpy.init without rclpy's SIGINT/SIGTERM handlers (see :func:`stop_on_signals`)."""
-    import rclpy
-    from rclpy.signals import SignalHandlerOptions
-
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-
-
-def stop_on_signals(stop: Any) -> None:
-    """SIGINT and SIGTERM complete the rclpy future ``stop`` (the spin loop then returns)."""
-    def handler(signum: int, frame: Any) -> None:
-        if not stop.done():
-            stop.set_result(signal.Signals(signum).name)
-
-    signal.signal(signal.SIGINT, handler)
-    signal.signal(signal.SIGTERM, handler)
-
-
-def make_executor(kind: str) -> Any:
-    """'events' (rclpy.experimental.EventsExecutor) or 'single_threaded'."""
-    if kind == "events":
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor()
-    if kind == "single_threaded":
-        from rclpy.executors import SingleThreadedExecutor
-        return SingleThreadedExecutor()
-    raise ValueError(f"executor {kind!r} unknown; allowed: events, single_threaded")
-
-
-def spin(executor: Any, node: Any, stop: Any) -> None:
-    """Spin ``node`` until the rclpy future ``stop`` is done, rclpy shuts down or SIGINT."""
-    import rclpy
-    from rclpy.executors import ExternalShutdownException
-
-    executor.add_node(node)
-    try:
-        while rclpy.ok(context=node.context) and not stop.done():
-            executor.spin_until_future_complete(stop, timeout_sec=SPIN_POLL_S)
-    except (ExternalShutdownException, KeyboardInterrupt):
-        pass
-    finally:
-        try:
-            executor.remove_node(node)
-        except Exception:  # noqa: BLE001 - best effort at shutdown
-            pass

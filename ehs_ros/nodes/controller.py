@@ -63,13 +63,11 @@ from __future__ import annotations
 
 import json
 import math
-import secrets
 import sys
 import threading
 import time
-from collections import Counter
-from typing import Any
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -82,9 +80,10 @@ from ..loop.controller_protocol import (IGNORE, PART_JOINT, PART_P1, PART_P2, RE
 from ..loop.controller_step import bound_step
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
 from ._cdr import read_fluid_pressure, read_joint_state
-from ._params import (DEFAULT_REALTIME_PRIORITY, EXECUTORS, MODES, TIMINGS, as_bool, as_choice, as_file, as_float,
-                      as_int, control_period, declare, fully_qualified_name, run_node, set_stamp,
-                      warn_unknown_parameters)
+from ._managed import ManagedLoopNode
+from ._params import (DEFAULT_REALTIME_PRIORITY, MODES, TIMINGS, as_bool, as_choice, as_file, as_float, as_int,
+                      control_period, declare, set_stamp, warn_unknown_parameters)
+from ._spin import run_node
 
 NODE_NAME = "controller"
 JOINT_NAME = "servo_valve"
@@ -97,7 +96,6 @@ ALIGN_SAMPLES = 20            # realtime thread: samples that place the plant's 
 ALIGN_WINDOW = 500            # then re-checked over windows of this many samples
 ALIGN_TOLERANCE_NS = 20_000   # and the ticks moved if the grid is off by more than this
 STATUS_PERIOD_S = 1.0         # controller_status about once a second (and once more at stop)
-FINAL_ACK_TIMEOUT_S = 2.0
 
 
 # ====================================================================== ROS-free helpers
@@ -161,22 +159,71 @@ def warm_up(laws: Sequence[str], plant: PlantParameters) -> None:
 
 
 # ====================================================================== node
-class ControllerNode:
-    """Owns the rclpy node, the core Controller and the publishing of one run."""
+class ControllerNode(ManagedLoopNode):
+    """Owns the managed rclpy node, the core Controller and the publishing of one run
+    (lifecycle: ehs_ros.nodes._managed; ``ControllerNode(context=...)`` builds it in any
+    process, ``node`` can be added to any executor)."""
 
-    def __init__(self) -> None:
-        from rclpy.node import Node
+    NODE_NAME = NODE_NAME
+    STATUS_KEY = "controller_status"
 
-        self.node = Node(NODE_NAME)
-        self.log = self.node.get_logger()
-        self.exit_code = 0
-        self._lock = threading.RLock()
+    def __init__(self, **node_kwargs: Any) -> None:
+        super().__init__(**node_kwargs)
+        self.controller: Controller | None = None
+        self._thread: Any = None
+        self._rt_timer: Any = None
+        self.steps = 0
+        self.revision = 0
+
+    # ------------------------------------------------------------------ lifecycle
+    def _configure(self) -> None:
+        """Parameters read and checked, the law(s) compiled, the topics made."""
         self._read_parameters()
         warn_unknown_parameters(self.node)
         warm_up([self.settings.law] if self.mode == "lockstep" else law_names(), self.plant)
         self.controller = Controller(self.settings, self.plant)
         self._step = bound_step(self.controller)        # the law resolved once (ehs_ros.loop.controller_step)
         self._make_ros_entities()
+
+    def _activate(self) -> None:
+        """Answer samples from now on (realtime: the ticks start, phase-locked to the plant)."""
+        if self.mode == "realtime":
+            from ._realtime import set_realtime_priority
+
+            if self.realtime_priority:
+                ok, what = set_realtime_priority(self.realtime_priority)
+                (self.log.info if ok else self.log.warning)(f"realtime priority: {what}")
+            if self.timing == "ros_timer":
+                self._rt_timer = self.node.create_timer(self.tau_s, self._tick_from_timer)
+        self.log.info(f"active: answering samples ({self.mode})")
+
+    def _deactivate(self) -> None:
+        """No more answers: the loop stopped, the managed publishers disabled (the plant's
+        watchdog puts its valve neutral without fresh commands)."""
+        self._stop_loop()
+        with self._lock:
+            self.phase = PhaseTracker(self.period_ns, ALIGN_SAMPLES, ALIGN_WINDOW, ALIGN_TOLERANCE_NS)
+            self._latest = None
+            self._last_tick_mono = 0
+            self._last_step_mono = 0
+        self.log.info(f"deactivated after {self.steps} steps")
+
+    def _stop_loop(self) -> None:
+        timer, self._rt_timer = self._rt_timer, None
+        if timer is not None:
+            timer.cancel()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.stop()
+            if thread is not threading.current_thread():
+                thread.join(timeout=1.0)
+
+    def _cleanup(self) -> None:
+        if getattr(self, "_parameter_callbacks", False):       # added by the next configure again
+            self.node.remove_on_set_parameters_callback(self._on_set_parameters)
+            self.node.remove_post_set_parameters_callback(self._post_set_parameters)
+            self._parameter_callbacks = False
+        self.controller = None
 
     # ------------------------------------------------------------------ parameters
     def _read_parameters(self) -> None:
@@ -214,8 +261,6 @@ class ControllerNode:
         late_wait = declare(n, "late_wait_fraction", 0.5,
                             "realtime thread: wait up to this fraction of tau for a sample that is late",
                             read_only=True)
-        executor = declare(n, "executor", "events", f"rclpy executor; allowed: {', '.join(EXECUTORS)}",
-                           read_only=True)
         priority = declare(n, "realtime_priority", DEFAULT_REALTIME_PRIORITY,
                            "realtime mode: SCHED_FIFO priority 1..99 of the process; 0 = normal scheduling",
                            read_only=True)
@@ -239,7 +284,6 @@ class ControllerNode:
         if self.phase_fraction + self.late_wait_fraction >= 1.0:
             raise ConfigError(f"parameters phase_fraction={phase!r} and late_wait_fraction={late_wait!r}: "
                               "their sum must be < 1 (a step must end before the next sample is due)")
-        self.executor_kind = as_choice("executor", executor, EXECUTORS)
         self.realtime_priority = as_int("realtime_priority", priority, minimum=0)
         if self.realtime_priority > 99:
             raise ConfigError(f"parameter realtime_priority={priority!r}: allowed 0 (off) or 1..99")
@@ -248,6 +292,7 @@ class ControllerNode:
         self._pending: tuple[dict[str, Any], ControllerSettings] | None = None
         n.add_on_set_parameters_callback(self._on_set_parameters)
         n.add_post_set_parameters_callback(self._post_set_parameters)
+        self._parameter_callbacks = True
 
     def _on_set_parameters(self, parameters: list[Any]) -> Any:
         from rcl_interfaces.msg import SetParametersResult
@@ -292,7 +337,6 @@ class ControllerNode:
 
     # ------------------------------------------------------------------ ROS entities
     def _make_ros_entities(self) -> None:
-        from rclpy.task import Future
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
 
@@ -300,31 +344,27 @@ class ControllerNode:
 
         n = self.node
 
-        def pub(key: str, cls: type) -> Any:
-            return n.create_publisher(cls, topics.topic(key).name, topics.topic_qos(key))
+        def pub(key: str, cls: type, managed: bool = False) -> Any:
+            create = n.create_lifecycle_publisher if managed else n.create_publisher
+            return create(cls, topics.topic(key).name, topics.topic_qos(key))
 
-        self.pub_valve = pub("valve_voltage", JointState)
-        self.pub_diag = pub("diagnostics", Float64MultiArray)
+        # The per-step topics are managed: they publish only while the node is active.
+        self.pub_valve = pub("valve_voltage", JointState, managed=True)
+        self.pub_diag = pub("diagnostics", Float64MultiArray, managed=True)
         self.pub_settings = pub("controller_settings", String)
-        self.pub_status = pub("controller_status", String)
-        self.published: Counter[str] = Counter()
         for publisher in (self.pub_valve, self.pub_diag, self.pub_settings, self.pub_status):
-            self.published[publisher.topic_name] = 0          # in the counts from the start
+            self.published[publisher.topic_name] += 0          # in the counts from the start
         self._name_valve, self._name_diag = self.pub_valve.topic_name, self.pub_diag.topic_name
-        # Every command names its sender: the plant pairs with one controller identity.
-        self.identity = f"{fully_qualified_name(n)}#{secrets.token_hex(4)}"
+        # Every command names its sender (self.identity): the plant pairs with one controller.
         self.msg_valve = JointState(name=[JOINT_NAME], effort=[0.0])
         self.msg_valve.header.frame_id = self.identity
         self.revision = 0
         self.effective_after_stamp_ns: int | None = None
-        self._final_status_sent = False
         self.msg_diag = Float64MultiArray()
         self.msg_diag.layout.dim = [MultiArrayDimension(label=",".join(DIAGNOSTIC_FIELDS),
                                                         size=len(DIAGNOSTIC_FIELDS), stride=len(DIAGNOSTIC_FIELDS))]
         self.msg_diag.data = [0.0] * len(DIAGNOSTIC_FIELDS)
         self.meas = np.zeros(N_MEASUREMENTS)
-        self.stop = Future()
-        self.steps = 0
         self.stale_ticks = 0
         self._stale_pending = 0
         self.missed_deadlines = 0
@@ -355,15 +395,7 @@ class ControllerNode:
         self.sub_plant_settings = n.create_subscription(String, topics.topic("plant_settings").name,
                                                         self._on_plant_settings, topics.topic_qos("plant_settings"))
         self._publish_settings()
-        self._status_timer = n.create_timer(STATUS_PERIOD_S, self._publish_status)
-        if self.mode == "realtime":
-            from ._realtime import set_realtime_priority
-
-            if self.realtime_priority:
-                ok, what = set_realtime_priority(self.realtime_priority)
-                (self.log.info if ok else self.log.warning)(f"realtime priority: {what}")
-            if self.timing == "ros_timer":
-                self._rt_timer = n.create_timer(self.tau_s, self._tick_from_timer)
+        self._status_timer = n.create_timer(STATUS_PERIOD_S, self.publish_status)
         self.log.info(f"{self.mode} controller at {1.0 / self.tau_s:g} Hz: law {self.settings.law}, "
                       f"source {self.settings.derivative_source}, output limit {self.settings.output_limit():g} V")
 
@@ -411,37 +443,23 @@ class ControllerNode:
     def _publish_settings(self) -> None:
         self._publish_string(self.pub_settings, json.dumps(self.settings_dict(), sort_keys=True))
 
-    def _publish_string(self, publisher: Any, text: str) -> None:
-        from std_msgs.msg import String
-
-        publisher.publish(String(data=text))
-        self.published[publisher.topic_name] += 1
-
     def status(self) -> dict[str, Any]:
-        d = {"node": fully_qualified_name(self.node), "identity": self.identity, "mode": self.mode,
-             "published": dict(sorted(self.published.items())), "steps": self.steps,
+        d = self.base_status()
+        if not hasattr(self, "stamps"):          # never configured
+            return d
+        d.update({"mode": self.mode, "steps": self.steps,
              "repeated": self.stamps.repeated, "restarts": self.stamps.restarts,
              "last_stamp_ns": self.stamps.last if self.stamps.last >= 0 else None,
-             "settings_revision": self.revision}
+             "settings_revision": self.revision})
         if self.mode == "realtime":
             d.update(late_samples=self.late_samples, stale_ticks=self.stale_ticks, arrival_steps=self.arrival_steps,
                      missed_deadlines=self.missed_deadlines, realignments=self.phase.realignments)
         return d
 
-    def _publish_status(self, final: bool = False) -> None:
-        with self._lock:
-            if self._final_status_sent:
-                return
-            status = self.status()
-            status["final"] = final
-            name = self.pub_status.topic_name
-            status["published"][name] = self.published[name] + 1       # this message included
-            self._publish_string(self.pub_status, json.dumps(status, sort_keys=True))
-            if final:
-                self._final_status_sent = True
-
     # ------------------------------------------------------------------ measurements
     def _on_joint_state(self, data: bytes) -> None:
+        if not self.active:                     # inactive (lifecycle): no answers
+            return
         sample = read_joint_state(data)
         if sample is None:
             self.log.warning("joint_state that does not parse: ignored", throttle_duration_sec=1.0)
@@ -457,12 +475,12 @@ class ControllerNode:
 
     def _on_p1(self, data: bytes) -> None:
         sample = read_fluid_pressure(data)
-        if sample is not None and self.settings.derivative_source == "model":
+        if sample is not None and self.active and self.settings.derivative_source == "model":
             self._part(sample[0], PART_P1, sample[1])
 
     def _on_p2(self, data: bytes) -> None:
         sample = read_fluid_pressure(data)
-        if sample is not None and self.settings.derivative_source == "model":
+        if sample is not None and self.active and self.settings.derivative_source == "model":
             self._part(sample[0], PART_P2, sample[1])
 
     def _part(self, s: int, part: int, *values: float) -> None:
@@ -665,46 +683,26 @@ class ControllerNode:
         if not self.stop.done():
             self.stop.set_result(None)
 
-    # ------------------------------------------------------------------ run
-    def run(self) -> int:
-        from ._realtime import make_executor, spin
-
+    # ------------------------------------------------------------------ end
+    def _before_final_status(self) -> None:
+        if not hasattr(self, "stamps"):
+            return
+        extra = ""
+        if self.mode == "realtime":
+            extra = (f", {self.late_samples} late samples waited for, {self.stale_ticks} ticks without a new "
+                     f"sample, {self.missed_deadlines} deadlines missed, {self.phase.realignments} phase corrections")
         try:
-            spin(make_executor(self.executor_kind), self.node, self.stop)
-        finally:
-            if self._thread is not None:
-                self._thread.stop()
-                self._thread.join(timeout=1.0)
-            extra = ""
-            if self.mode == "realtime":
-                overruns = self.missed_deadlines
-                extra = (f", {self.late_samples} late samples waited for, {self.stale_ticks} ticks without a new "
-                         f"sample, {overruns} deadlines missed, {self.phase.realignments} phase corrections")
-            try:
-                self.log.info(f"stopping after {self.steps} steps ({self.stamps.repeated} repeated stamps{extra})")
-            except Exception:  # noqa: BLE001 - logging may be gone at shutdown
-                pass
-            self._final_publications()
-        return self.exit_code
-
-    def _final_publications(self) -> None:
-        """The last status before exiting, acknowledged by its readers."""
-        from rclpy.duration import Duration
-
-        try:
-            self._publish_status(final=True)
-            for publisher in (self.pub_valve, self.pub_diag, self.pub_status):
-                publisher.wait_for_all_acked(Duration(seconds=FINAL_ACK_TIMEOUT_S))
-        except Exception:  # noqa: BLE001 - best effort at shutdown
+            self.log.info(f"stopping after {self.steps} steps ({self.stamps.repeated} repeated stamps{extra})")
+        except Exception:  # noqa: BLE001 - logging may be gone at shutdown
             pass
 
-    def destroy(self) -> None:
-        self.node.destroy_node()
+    def _final_publishers(self) -> list[Any]:
+        return [getattr(self, "pub_valve", None), getattr(self, "pub_diag", None)]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point (``ehs-controller``, ``python -m ehs_ros.nodes.controller --ros-args ...``)."""
-    return run_node(NODE_NAME, ControllerNode, argv)
+    return run_node(NODE_NAME, lambda context: ControllerNode(context=context), argv)
 
 
 if __name__ == "__main__":

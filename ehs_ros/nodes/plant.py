@@ -44,13 +44,11 @@ from __future__ import annotations
 
 import json
 import math
-import secrets
 import sys
 import threading
 import time
-from collections import Counter
-from typing import Any
 from collections.abc import Sequence
+from typing import Any
 
 from ..backends import (BackendConfig, backend_class, backend_names, create_backend, load_backend_options,
                         measurement_buffer)
@@ -61,9 +59,10 @@ from ..loop.plant_realtime import RealtimeCommands
 from ..loop.supervisor import Supervisor, config_for_plant
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, PlantParameters
 from ._cdr import read_frame_id, read_joint_state
-from ._params import (DEFAULT_REALTIME_PRIORITY, EXECUTORS, MODES, TIMINGS, as_bool, as_choice, as_file, as_float,
-                      as_int, control_period, declare, fully_qualified_name, optional_float, run_node, set_stamp,
-                      warn_unknown_parameters)
+from ._managed import ManagedLoopNode, TransitionRefused
+from ._params import (DEFAULT_REALTIME_PRIORITY, MODES, TIMINGS, as_bool, as_choice, as_file, as_float, as_int,
+                      control_period, declare, optional_float, set_stamp, warn_unknown_parameters)
+from ._spin import run_node
 
 NODE_NAME = "plant"
 JOINT_NAME = "cylinder"
@@ -75,7 +74,6 @@ START_SETTLE_S = 0.1
 DEFAULT_STALE_PERIODS = 3
 #: The per-step topics of the recorder's watermark (docs/loop_protocol.md).
 PER_STEP_TOPICS = ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage", "diagnostics", "clock")
-FINAL_ACK_TIMEOUT_S = 2.0
 ARM_RETRY_S = 0.2              # realtime auto_arm: retry a refused arming this often
 #: Events that can come every period under a stall or a rogue: logged at most once per
 #: LOG_THROTTLE_S each (every one is still published on safety_events and counted).
@@ -105,20 +103,78 @@ def read_backend_options(node: Any, backend_name: str) -> dict[str, Any]:
     return load_backend_options(backend_name, values, options_file or None)
 
 
-class PlantNode:
-    """Owns the rclpy node, the backend, the supervisor and the protocol of one run."""
+class PlantNode(ManagedLoopNode):
+    """Owns the managed rclpy node, the backend, the supervisor and the protocol of one run
+    (lifecycle: ehs_ros.nodes._managed; ``PlantNode(context=...)`` builds it in any process,
+    ``node`` can be added to any executor)."""
 
-    def __init__(self) -> None:
-        from rclpy.node import Node
+    NODE_NAME = NODE_NAME
+    STATUS_KEY = "plant_status"
 
-        self.node = Node(NODE_NAME)
-        self.log = self.node.get_logger()
-        self.exit_code = 0
-        self._lock = threading.RLock()
+    def __init__(self, **node_kwargs: Any) -> None:
+        super().__init__(**node_kwargs)
+        self.backend: Any = None
+        self.supervisor: Supervisor | None = None
+        self._thread: Any = None
+        self._loop_ran = False
+
+    # ================================================================== lifecycle
+    def _configure(self) -> None:
+        """Parameters read and checked, the backend configured (connected), topics made."""
         self._read_parameters()
         warn_unknown_parameters(self.node)
         self._build_backend()
         self._make_ros_entities()
+        self.log.info(f"configured: {self.mode} at {1.0 / self.tau_s:g} Hz, backend {self.backend_name}")
+
+    def _activate(self) -> None:
+        """Start the loop: once the subscribers are there, arm (auto_arm) and sample."""
+        if self._loop_ran:
+            raise TransitionRefused(f"the loop has run already ({self.state}); cleanup, then configure, "
+                                    "for a new run")
+        with self._lock:
+            self._auto_armed = False
+            self._arm_refusal = ""
+            self.finished = False
+            self._start_timer = self.node.create_timer(START_POLL_S, self._try_start)
+
+    def _deactivate(self) -> None:
+        """Valve neutral, disarmed, loop stopped (a run that started does not resume)."""
+        with self._lock:
+            if self.started and not self.finished:
+                self.finished = True
+                self.state = "stopped"
+            self.supervisor.disarm(self._now(), "deactivated (lifecycle)")
+        self._stop_loop()
+        self._neutral()
+        with self._lock:
+            if getattr(self.backend, "lifecycle_state", "") == "active":
+                try:
+                    self.backend.deactivate()
+                except Exception as exc:  # noqa: BLE001 - BackendError: logged; the valve is neutral
+                    self.log.warning(f"backend deactivation: {exc}")
+            self._flush_events()
+        self.log.info(f"deactivated: valve neutral (u = 0 V), loop stopped after {self.samples} samples")
+
+    def _stop_loop(self) -> None:
+        for name in ("_start_timer", "_poll_timer", "_rt_timer", "_arm_timer"):
+            timer = getattr(self, name, None)
+            if timer is not None:
+                timer.cancel()
+        thread = self._thread
+        if thread is not None:
+            thread.stop()
+            if thread is not threading.current_thread():
+                thread.join(timeout=1.0)
+
+    def _neutral(self) -> None:
+        if self.backend is not None:
+            self.backend.neutral()
+
+    def _cleanup(self) -> None:
+        """Release the backend (the device connection); a new configure makes a new one."""
+        if self.backend is not None:
+            self.backend.close()
 
     # ================================================================== parameters
     def _read_parameters(self) -> None:
@@ -168,8 +224,6 @@ class PlantNode:
         p_max = declare(n, "pressure_max_Pa", None, "chamber pressure limit [Pa] (not set: Ps_Pa)", read_only=True)
         status_period = declare(n, "status_period_s", 1.0, "plant_status publication period [s]", read_only=True)
         timing = declare(n, "timing", "thread", f"realtime clock; allowed: {', '.join(TIMINGS)}", read_only=True)
-        executor = declare(n, "executor", "events", f"rclpy executor; allowed: {', '.join(EXECUTORS)}",
-                           read_only=True)
         priority = declare(n, "realtime_priority", DEFAULT_REALTIME_PRIORITY,
                            "realtime mode: SCHED_FIFO priority 1..99 of the process; 0 = normal scheduling",
                            read_only=True)
@@ -194,7 +248,6 @@ class PlantNode:
         self.controller_name = controller
         self.status_period_s = as_float("status_period_s", status_period, minimum=0.0, strict=True, unit="s")
         self.timing = as_choice("timing", timing, TIMINGS)
-        self.executor_kind = as_choice("executor", executor, EXECUTORS)
         self.realtime_priority = as_int("realtime_priority", priority, minimum=0)
         if self.realtime_priority > 99:
             raise ConfigError(f"parameter realtime_priority={priority!r}: allowed 0 (off) or 1..99")
@@ -251,7 +304,6 @@ class PlantNode:
     # ================================================================== ROS entities
     def _make_ros_entities(self) -> None:
         from rclpy.qos import QoSProfile
-        from rclpy.task import Future
         from rosgraph_msgs.msg import Clock
         from sensor_msgs.msg import FluidPressure, JointState
         from std_msgs.msg import String
@@ -260,24 +312,24 @@ class PlantNode:
         from .. import topics
 
         n = self.node
-        self.identity = f"{fully_qualified_name(n)}#{secrets.token_hex(4)}"
 
-        def pub(key: str, cls: type) -> Any:
+        def pub(key: str, cls: type, managed: bool = False) -> Any:
             spec = topics.topic(key)
-            return n.create_publisher(cls, spec.name, topics.topic_qos(key))
+            create = n.create_lifecycle_publisher if managed else n.create_publisher
+            return create(cls, spec.name, topics.topic_qos(key))
 
-        self.pub_joint = pub("joint_state", JointState)
-        self.pub_p1 = pub("chamber_pressure_a", FluidPressure)
-        self.pub_p2 = pub("chamber_pressure_b", FluidPressure)
+        # The per-step topics are managed: they publish only while the node is active.
+        self.pub_joint = pub("joint_state", JointState, managed=True)
+        self.pub_p1 = pub("chamber_pressure_a", FluidPressure, managed=True)
+        self.pub_p2 = pub("chamber_pressure_b", FluidPressure, managed=True)
         self.pub_settings = pub("plant_settings", String)
-        self.pub_status = pub("plant_status", String)
         self.pub_events = pub("safety_events", String)
-        self.pub_clock = pub("clock", Clock) if self.mode == "lockstep" else None
-        self.published: Counter[str] = Counter()
-        # Every topic this node publishes is in the counts from the start (0 = none yet).
+        self.pub_clock = pub("clock", Clock, managed=True) if self.mode == "lockstep" else None
+        # Every topic this node publishes is in the counts from the start (0 = none yet);
+        # the counts go on across a cleanup and configure.
         for publisher in (self.pub_joint, self.pub_p1, self.pub_p2, self.pub_settings, self.pub_status,
                           self.pub_events) + ((self.pub_clock,) if self.pub_clock is not None else ()):
-            self.published[publisher.topic_name] = 0
+            self.published[publisher.topic_name] += 0
         self._name_joint, self._name_p1, self._name_p2 = (self.pub_joint.topic_name, self.pub_p1.topic_name,
                                                           self.pub_p2.topic_name)
         self._name_clock = self.pub_clock.topic_name if self.pub_clock is not None else ""
@@ -311,7 +363,6 @@ class PlantNode:
         self.msg_p1 = FluidPressure()
         self.msg_p2 = FluidPressure()
         self.msg_clock = Clock()
-        self.stop = Future()
         self.started = False
         self.finished = False
         self.state = "starting"
@@ -328,7 +379,6 @@ class PlantNode:
         self._last_tick_mono = 0
         self.missed_deadlines = 0
         self._wall_start = 0.0
-        self._final_status_sent = False
         self._arm_refusal = ""
         self._auto_armed = False
         self._arm_timer = None
@@ -336,9 +386,9 @@ class PlantNode:
         self._log_skipped: dict[str, int] = {}
         self._publish_string(self.pub_settings, json.dumps(self.settings(), sort_keys=True))
         self._ready_since: float | None = None
-        self._start_timer = n.create_timer(START_POLL_S, self._try_start)
+        self._start_timer = None
         self._poll_timer = None
-        self._status_timer = n.create_timer(self.status_period_s, self._publish_status)
+        self._status_timer = n.create_timer(self.status_period_s, self.publish_status)
 
     def settings(self) -> dict[str, Any]:
         c = self.supervisor_config
@@ -363,12 +413,6 @@ class PlantNode:
         }
 
     # ================================================================== helpers
-    def _publish_string(self, publisher: Any, text: str) -> None:
-        from std_msgs.msg import String
-
-        publisher.publish(String(data=text))
-        self.published[publisher.topic_name] += 1
-
     def _command_publishers(self) -> list[str]:
         """Fully qualified names of the nodes publishing on the command topic (the graph)."""
         infos = self.node.get_publishers_info_by_topic(self.sub_valve.topic_name)
@@ -406,28 +450,18 @@ class PlantNode:
         return True
 
     def status(self) -> dict[str, Any]:
-        d = {"node": fully_qualified_name(self.node), "identity": self.identity, "mode": self.mode,
-             "state": self.state, "published": dict(sorted(self.published.items())), "samples": self.samples,
-             "t_ns": self._t_ns, "ignored_commands": self.ignored_commands, "withheld_samples": self.withheld_samples,
+        d = self.base_status()
+        if self.supervisor is None:          # never configured
+            return d
+        d.update({"mode": self.mode, "state": self.state, "samples": self.samples, "t_ns": self._t_ns,
+                  "valve_command_V": getattr(self.backend, "command_V", None), "ignored_commands": self.ignored_commands, "withheld_samples": self.withheld_samples,
              "supervisor": self.supervisor.status(),
-             "backend": self.backend.status() if hasattr(self.backend, "status") else {"backend": self.backend_name}}
+             "backend": self.backend.status() if hasattr(self.backend, "status") else {"backend": self.backend_name}})
         if self.protocol is not None:
             d["lockstep"] = self.protocol.describe()
         if self.commands is not None:
             d["realtime"] = {**self.commands.describe(), "missed_deadlines": self.missed_deadlines}
         return d
-
-    def _publish_status(self, final: bool = False) -> None:
-        with self._lock:
-            if self._final_status_sent:
-                return
-            status = self.status()
-            status["final"] = final
-            # Count this status message itself, so the final one is complete.
-            status["published"][self.pub_status.topic_name] = self.published[self.pub_status.topic_name] + 1
-            self._publish_string(self.pub_status, json.dumps(status, sort_keys=True))
-            if final:
-                self._final_status_sent = True
 
     # ================================================================== services
     def _answer(self, response: Any, verdict: Any) -> Any:
@@ -451,7 +485,7 @@ class PlantNode:
 
     def _srv_arm(self, request: Any, response: Any) -> Any:
         with self._lock:
-            verdict = self._arm() if not self.finished else self._refused_after_end()
+            verdict = self._arm() if not self.finished and self.active else self._refused_after_end()
             if verdict.ok:
                 self._auto_armed = True            # armed once: auto_arm has nothing left to do
         return self._answer(response, verdict)
@@ -459,6 +493,8 @@ class PlantNode:
     def _refused_after_end(self) -> Any:
         from ..loop.supervisor import Verdict
 
+        if not self.active:
+            return Verdict(False, f"the node is not active (lifecycle state {self.lifecycle_state})")
         return Verdict(False, f"the run has ended ({self.state})")
 
     def _srv_disarm(self, request: Any, response: Any) -> Any:
@@ -519,7 +555,9 @@ class PlantNode:
                 return
             self._start_timer.cancel()
             self.node.destroy_timer(self._start_timer)
+            self._start_timer = None
             self.started = True
+            self._loop_ran = True
             self.state = "running"
         self.log.info(
             f"starting {self.mode} at {1.0 / self.tau_s:g} Hz (tau = {self.tau_s:g} s), backend "
@@ -876,45 +914,20 @@ class PlantNode:
         if not self.stop.done():
             self.stop.set_result(None)
 
-    def _final_publications(self) -> None:
-        """The last status (and events) before exiting, acknowledged by the readers."""
-        from rclpy.duration import Duration
+    def _before_final_status(self) -> None:
+        if self.supervisor is None:
+            return
+        if self.state == "running" or self.state == "starting":
+            self.state = "stopped"
+        self._flush_events()
 
-        try:
-            with self._lock:
-                if self.state == "running" or self.state == "starting":
-                    self.state = "stopped"
-                self._flush_events()
-            self._publish_status(final=True)
-            for publisher in (self.pub_joint, self.pub_events, self.pub_status):
-                publisher.wait_for_all_acked(Duration(seconds=FINAL_ACK_TIMEOUT_S))
-        except Exception as exc:  # noqa: BLE001 - best effort at shutdown
-            try:
-                self.log.warning(f"final status not published ({type(exc).__name__}: {exc})")
-            except Exception:  # noqa: BLE001
-                pass
-
-    def run(self) -> int:
-        from ._realtime import make_executor, spin
-
-        try:
-            spin(make_executor(self.executor_kind), self.node, self.stop)
-        finally:
-            if self._thread is not None:
-                self._thread.stop()
-                self._thread.join(timeout=1.0)
-            self.backend.neutral()
-            self._final_publications()
-            self.backend.close()
-        return self.exit_code
-
-    def destroy(self) -> None:
-        self.node.destroy_node()
+    def _final_publishers(self) -> list[Any]:
+        return [getattr(self, "pub_joint", None), getattr(self, "pub_events", None)]
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point (``ehs-plant``, ``python -m ehs_ros.nodes.plant --ros-args ...``)."""
-    return run_node(NODE_NAME, PlantNode, argv)
+    return run_node(NODE_NAME, lambda context: PlantNode(context=context), argv)
 
 
 if __name__ == "__main__":

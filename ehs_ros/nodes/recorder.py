@@ -66,7 +66,6 @@ the drain). After SIGKILL, run
 from __future__ import annotations
 
 import json
-import signal
 import sys
 import threading
 import time
@@ -75,15 +74,12 @@ from pathlib import Path
 from typing import Any
 from collections.abc import Callable, Mapping, Sequence
 
-import rclpy
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterUninitializedException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
-from rclpy.signals import SignalHandlerOptions
 from rclpy.task import Future
 
 from ehs_ros import topics as contract
@@ -742,112 +738,55 @@ def _log_completeness(report: dict[str, Any]) -> None:
         print(f"[recorder] warning: {warning}", file=sys.stderr, flush=True)
 
 
-class _StopRequest:
-    """SIGINT/SIGTERM before the executor spins (or with the single-threaded executor)."""
-
-    def __init__(self) -> None:
-        self.signum: int | None = None
-        self.count = 0
-
-    def __call__(self, signum: int, _frame: object) -> None:
-        self.count += 1
-        if self.signum is None:
-            self.signum = signum
-
-
-def _make_executor(kind: str, context: Any) -> Any:
-    if kind == "events":
-        from rclpy.experimental import EventsExecutor
-
-        return EventsExecutor(context=context)
-    return SingleThreadedExecutor(context=context)
-
-
-def _spin(executor: Any, kind: str, stop: _StopRequest, context: Any) -> None:
-    """Spin in slices of TICK_PERIOD_S until a signal arrives or the context shuts down.
-
-    Slices, because neither stop path can interrupt an endless spin: the Python signal
-    handler only runs between callbacks, and the EventsExecutor of this rclpy (7.1.x) does
-    not even dispatch callbacks in ``spin()`` without a timeout. With a timeout it runs every
-    ready callback for the whole slice, so slicing costs nothing in throughput. Where the
-    EventsExecutor's own SIGINT/SIGTERM handling wins over ours, it ends the slice and shuts
-    the context down; either way the loop ends within one slice.
-    """
-    while stop.signum is None and context.ok():
-        if kind == "events":
-            executor.spin_until_future_complete(Future(), timeout_sec=TICK_PERIOD_S)
-        else:
-            executor.spin_once(timeout_sec=TICK_PERIOD_S)
-
-
-def _drain(executor: Any, node: Recorder, stop: _StopRequest, context: Any) -> None:
+def _drain(spin_once: Callable[[float], None], node: Recorder, signals: Any, context: Any) -> None:
     """Keep taking messages after the stop request until drained (see Recorder.drained),
     drain_timeout_s passes or a second signal arrives."""
     deadline = time.monotonic() + node.settings.drain_timeout_s
-    kind = node.settings.executor
-    while stop.count < 2 and context.ok() and time.monotonic() < deadline and not node.drained():
-        if kind == "events":
-            executor.spin_until_future_complete(Future(), timeout_sec=0.05)
-        else:
-            executor.spin_once(timeout_sec=0.05)
+    while signals.count < 2 and context.ok() and time.monotonic() < deadline and not node.drained():
+        spin_once(0.05)
     if not node.drained():
         print(f"[recorder] stopped before draining (statuses from {node.tracker.status_sources}; "
               f"final from all: {node.tracker.all_final})", file=sys.stderr, flush=True)
 
 
+class _RecorderProcess:
+    """The recorder as the one process harness (:func:`ehs_ros.nodes._spin.run_node`) runs it:
+    spun until SIGINT/SIGTERM, then drained, then the bag closed."""
+
+    def __init__(self, context: Any) -> None:
+        self.node = Recorder(context=context)
+        self.stop = Future()
+        self.exit_code = 0
+        self.executor_kind = self.node.settings.executor
+
+    def start(self) -> None:
+        if self.node.settings.realtime_priority:
+            from ._realtime import set_realtime_priority
+
+            ok, what = set_realtime_priority(self.node.settings.realtime_priority)
+            (self.node.get_logger().info if ok else self.node.get_logger().warning)(f"realtime priority: {what}")
+
+    def after_stop(self, spin_once: Callable[[float], None], signals: Any) -> None:
+        if signals.signum is not None:
+            _drain(spin_once, self.node, signals, self.node.context)
+
+    def finish(self) -> None:
+        self.node.close()
+
+    def destroy(self) -> None:
+        self.node.destroy_node()
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run the recorder until SIGINT or SIGTERM; returns the exit code (0 on a clean stop).
+    """Run the recorder until SIGINT or SIGTERM; returns the exit code (0 on a clean stop,
+    2 for a bad parameter, 1 after an error while recording; the bag is closed in every case).
 
     ``argv`` is the full argument vector like ``sys.argv`` (ROS arguments after --ros-args).
     """
-    stop = _StopRequest()
-    previous = {}
-    if threading.current_thread() is threading.main_thread():  # signals need the main thread
-        previous = {sig: signal.signal(sig, stop) for sig in (signal.SIGINT, signal.SIGTERM)}
-    context = rclpy.Context()
-    try:
-        rclpy.init(args=list(sys.argv if argv is None else argv), context=context,
-                   signal_handler_options=SignalHandlerOptions.NO)
-    except Exception as exc:  # noqa: BLE001 - e.g. malformed --ros-args
-        print(f"[recorder] error: cannot initialize ROS: {exc}", file=sys.stderr, flush=True)
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-        return 2
-    node: Recorder | None = None
-    executor: Any = None
-    status = 0
-    try:
-        try:
-            node = Recorder(context=context)
-        except (RecorderConfigError, contract.TopicsConfigError) as exc:
-            print(f"[recorder] error: {exc}", file=sys.stderr, flush=True)
-            return 2
-        executor = _make_executor(node.settings.executor, context)
-        executor.add_node(node)
-        if node.settings.realtime_priority:
-            from ._realtime import set_realtime_priority
+    from ._spin import run_node
 
-            ok, what = set_realtime_priority(node.settings.realtime_priority)
-            (node.get_logger().info if ok else node.get_logger().warning)(f"realtime priority: {what}")
-        _spin(executor, node.settings.executor, stop, context)
-        if stop.signum is not None and context.ok():
-            _drain(executor, node, stop, context)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception as exc:  # noqa: BLE001 - report, but still finalize the bag below
-        print(f"[recorder] error while recording: {exc!r}", file=sys.stderr, flush=True)
-        status = 1
-    finally:
-        if node is not None:
-            node.close()
-        if executor is not None:
-            executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown(context=context)
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-    return status
+    return run_node(NODE_NAME, _RecorderProcess, argv, error_prefix="[recorder] error:",
+                    config_errors=(RecorderConfigError, contract.TopicsConfigError))
 
 
 if __name__ == "__main__":

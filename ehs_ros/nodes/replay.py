@@ -66,7 +66,8 @@ from ..bag.reader import BagReadError, open_bag
 from ..config import ConfigError
 from ..replay.player import NS_PER_S, Player, PlayOptions, PlayStatus, select_topics
 from ..replay.qos import apply_override, load_qos_overrides, replay_qos
-from ._params import DEFAULT_REALTIME_PRIORITY, as_bool, as_float, as_int, declare, run_node
+from ._params import DEFAULT_REALTIME_PRIORITY, as_bool, as_float, as_int, declare
+from ._spin import run_node
 
 NODE_NAME = "replay"
 CLOCK_TOPIC = "/clock"
@@ -112,13 +113,15 @@ def _describe_qos(profile: Any) -> str:
 class ReplayNode:
     """Owns the rclpy node, the bag, the publishers and the player thread."""
 
-    def __init__(self) -> None:
+    executor_kind = "events"
+
+    def __init__(self, context: Any = None) -> None:
         import rclpy
         from rcl_interfaces.msg import SetParametersResult
         from rclpy.task import Future
         from std_srvs.srv import Trigger
 
-        self.node = n = rclpy.create_node(NODE_NAME)
+        self.node = n = rclpy.create_node(NODE_NAME, context=context)
         self.log = n.get_logger()
         self.stop = Future()
         self.exit_code = 0
@@ -268,6 +271,9 @@ class ReplayNode:
         # The player thread waits for the GIL at most this long after its sleep (default 5 ms)
         sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._thread = threading.Thread(target=self._play, name="ehs-replay", daemon=True)
+
+    def start(self) -> None:
+        """Start playing (the player thread), once the process harness spins the node."""
         self._thread.start()
 
     # -- publishing ----------------------------------------------------------------------------
@@ -343,15 +349,11 @@ class ReplayNode:
             if not self.stop.done():
                 self.stop.set_result(None)
 
-    def run(self) -> int:
-        from ._realtime import make_executor, spin
-
-        try:
-            spin(make_executor("events"), self.node, self.stop)
-        finally:
-            self.player.stop()
+    def finish(self) -> None:
+        """After the spin: the player stopped and its thread ended."""
+        self.player.stop()
+        if self._thread.is_alive():
             self._thread.join(timeout=5.0)
-        return self.exit_code
 
     def destroy(self) -> None:
         if self._bag is not None:
@@ -361,7 +363,7 @@ class ReplayNode:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point (``ehs-replay``, ``python -m ehs_ros.nodes.replay --ros-args ...``)."""
-    return run_node(NODE_NAME, ReplayNode, argv)
+    return run_node(NODE_NAME, lambda context: ReplayNode(context=context), argv)
 
 
 if __name__ == "__main__":

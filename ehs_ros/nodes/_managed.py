@@ -1,0 +1,394 @@
+"""The managed (lifecycle) node idiom shared by the plant and the controller.
+
+A :class:`ManagedLoopNode` owns an ``rclpy.lifecycle.LifecycleNode`` (``self.node``) and maps
+its transitions onto the node's hooks (docs/loop_protocol.md, "Managed nodes"):
+
+- ``configure`` (``_configure``): read and check the parameters, compile, connect the backend,
+  create the topics; a bad parameter is refused: FAILURE and one log line naming the value;
+- ``activate`` (``_activate``): arm where the node says so and start the loop; the managed
+  publishers (the per-step topics) are enabled;
+- ``deactivate`` (``_deactivate``): valve neutral, loop stopped, managed publishers disabled;
+- ``cleanup`` (``_cleanup``): release the device/backend and every entity ``configure`` made;
+- ``shutdown``: the above from whatever state, the final status, then the process ends;
+- ``on_error`` (a transition that raised): valve neutral, released, back to unconfigured.
+
+A transition the state machine does not offer in the current state (e.g. ``activate`` while
+unconfigured) is refused with a log line naming the state and the transitions allowed there
+(rclpy would otherwise raise inside its service and stop the executor). The last refusal or
+failure is kept in ``transition_error`` (status JSON ``lifecycle.error``, /diagnostics).
+
+Lives for the whole process (created in the constructor, never released): the node's status
+publisher (``*_status``, so a final status can always be sent) and its ``published`` counts
+(they never go down across a cleanup and configure), the identity, the ``autostart`` and
+``executor`` parameters. ``autostart`` (default true) configures and activates at start, as
+a plain ``ros2 run`` expects; ``ehs-ros run`` and the launch file start the nodes with
+``autostart:=false`` and drive the transitions through ``<node>/change_state``.
+"""
+
+from __future__ import annotations
+
+import json
+import secrets
+import threading
+from collections import Counter
+from typing import Any, Callable
+
+from ..errors import ConfigError, EhsError
+from ._params import EXECUTORS, as_bool, as_choice, declare, fully_qualified_name
+
+FINAL_ACK_TIMEOUT_S = 2.0
+#: rcl's transition ids (lifecycle_msgs/msg/Transition) -> labels, for refusals.
+TRANSITION_LABELS = {1: "configure", 2: "cleanup", 3: "activate", 4: "deactivate", 5: "shutdown",
+                     6: "shutdown", 7: "shutdown"}
+
+
+class TransitionRefused(EhsError):
+    """A hook cannot take its transition now; the message says why (FAILURE, one log line)."""
+
+
+_lifecycle_class: Any = None
+
+
+def _lifecycle_node_class() -> Any:
+    """The LifecycleNode subclass forwarding the transitions to its owner (rclpy imported late)."""
+    global _lifecycle_class
+    if _lifecycle_class is not None:
+        return _lifecycle_class
+    from rclpy.lifecycle import LifecycleNode
+
+    class _Node(LifecycleNode):
+        def __init__(self, name: str, owner: "ManagedLoopNode", **kwargs: Any) -> None:
+            self._owner = owner
+            super().__init__(name, **kwargs)
+            service = self._service_change_state
+            original = service.callback
+
+            def change_state(request: Any, response: Any) -> Any:
+                label = request.transition.label or TRANSITION_LABELS.get(request.transition.id, "")
+                if not owner.transition_available(label, request.transition.id):
+                    response.success = False
+                    return response
+                return original(request, response)
+
+            service.callback = change_state
+
+        def on_configure(self, state: Any) -> Any:
+            return self._owner._on_transition("configure", self._owner._configure, state,
+                                              super().on_configure)
+
+        def on_activate(self, state: Any) -> Any:
+            return self._owner._on_transition("activate", self._owner._activate, state, super().on_activate)
+
+        def on_deactivate(self, state: Any) -> Any:
+            return self._owner._on_transition("deactivate", self._owner._deactivate, state,
+                                              super().on_deactivate)
+
+        def on_cleanup(self, state: Any) -> Any:
+            return self._owner._on_transition("cleanup", self._owner._cleanup_all, state, super().on_cleanup)
+
+        def on_shutdown(self, state: Any) -> Any:
+            return self._owner._on_transition("shutdown", self._owner._shutdown, state, super().on_shutdown)
+
+        def on_error(self, state: Any) -> Any:
+            return self._owner._on_error(state)
+
+    _lifecycle_class = _Node
+    return _Node
+
+
+class ManagedLoopNode:
+    """Base of the plant and controller node objects (see the module docstring).
+
+    Subclasses set NODE_NAME and STATUS_KEY and implement ``_configure``, ``_activate``,
+    ``_deactivate``, ``_cleanup`` (release what configure made besides the ROS entities,
+    which are destroyed here), ``_stop_loop`` (idempotent), ``_neutral`` (never raises),
+    ``status()`` and ``_final_publishers()``.
+    """
+
+    NODE_NAME = ""
+    STATUS_KEY = ""
+
+    def __init__(self, **node_kwargs: Any) -> None:
+        from rclpy.task import Future
+        from std_msgs.msg import String
+
+        from .. import topics
+
+        self.node = _lifecycle_node_class()(self.NODE_NAME, self, **node_kwargs)
+        self.log = self.node.get_logger()
+        self.exit_code = 0
+        self._lock = threading.RLock()
+        self.stop = Future()
+        self.published: Counter[str] = Counter()
+        self.transition_error: str | None = None
+        self._refusal = ""
+        self.configured = False
+        self.active = False
+        self._final_status_sent = False
+        self._autostarting = False
+        self._entities: tuple[set[Any], ...] = ()
+        n = self.node
+        self.identity = f"{fully_qualified_name(n)}#{secrets.token_hex(4)}"
+        self.autostart = as_bool("autostart", declare(
+            n, "autostart", True, "configure and activate at start; false: wait for the lifecycle services "
+            "(<node>/change_state)", read_only=True))
+        executor = declare(n, "executor", "events", f"rclpy executor; allowed: {', '.join(EXECUTORS)}",
+                           read_only=True)
+        self.executor_kind = as_choice("executor", executor, EXECUTORS)
+        self.pub_status = n.create_publisher(String, topics.topic(self.STATUS_KEY).name,
+                                             topics.topic_qos(self.STATUS_KEY))
+        self.published[self.pub_status.topic_name] += 0
+
+    # ================================================================== lifecycle
+    @property
+    def lifecycle_state(self) -> str:
+        """unconfigured, inactive, active, finalized (or a transition state: configuring, ...)."""
+        try:
+            return str(self.node._state_machine.current_state[1])
+        except Exception:  # noqa: BLE001 - node destroyed
+            return "finalized"
+
+    def transition_available(self, label: str, transition_id: int = 0) -> bool:
+        """Whether the state machine offers this transition now; if not, log why (one line)."""
+        try:
+            available = list(self.node._state_machine.available_transitions)
+        except Exception:  # noqa: BLE001 - node destroyed
+            available = []
+        if any((t[1] == label if label else t[0] == transition_id) for t in available):
+            return True
+        allowed = sorted({t[1] for t in available})
+        what = label or f"transition id {transition_id}"
+        reason = (f"{what} is not possible in state {self.lifecycle_state!r}; "
+                  f"allowed there: {', '.join(allowed) or 'none'}")
+        self._refused(what, reason)
+        return False
+
+    def transition(self, label: str) -> bool:
+        """Take transition ``label`` (configure, activate, deactivate, cleanup, shutdown) in
+        this process; False if refused or failed (the reason is logged and kept in
+        ``transition_error``)."""
+        if not self.transition_available(label):
+            return False
+        from rclpy.lifecycle import TransitionCallbackReturn
+
+        node = self.node
+        trigger: Callable[[], Any] = {"configure": node.trigger_configure, "activate": node.trigger_activate,
+                                      "deactivate": node.trigger_deactivate, "cleanup": node.trigger_cleanup,
+                                      "shutdown": node.trigger_shutdown}[label]
+        return bool(trigger() == TransitionCallbackReturn.SUCCESS)
+
+    def start(self) -> None:
+        """After construction: with ``autostart`` configure and activate (a refusal raises
+        ConfigError with its reason: the process exits 2 with that one line)."""
+        if not self.autostart:
+            self.log.info(f"{self.NODE_NAME}: unconfigured, waiting for the lifecycle transitions "
+                          f"({self.node.get_fully_qualified_name()}/change_state)")
+            return
+        self._autostarting = True
+        try:
+            for label in ("configure", "activate"):
+                if not self.transition(label):
+                    raise ConfigError(self._refusal or f"{label} failed")
+        finally:
+            self._autostarting = False
+
+    def _refused(self, what: str, reason: str) -> None:
+        self._refusal = reason
+        self.transition_error = f"{what}: {reason}"
+        if not self._autostarting:
+            self.log.error(f"lifecycle: {what} refused: {reason}")
+
+    def _on_transition(self, what: str, hook: Callable[[], None], state: Any, base: Callable[[Any], Any]) -> Any:
+        from rclpy.lifecycle import TransitionCallbackReturn
+
+        if what == "configure":
+            self._snapshot_entities()
+        try:
+            hook()
+        except (TransitionRefused, EhsError, ValueError) as exc:
+            # A parameter or a device that cannot be taken: refused with the reason; what
+            # this transition made is released again (a failed configure stays unconfigured).
+            self._refused(what, str(exc))
+            if what == "configure":
+                self._release_after_failure()
+            return TransitionCallbackReturn.FAILURE
+        except Exception as exc:  # noqa: BLE001 - unexpected: the error transition (valve neutral)
+            self._refused(what, f"{type(exc).__name__}: {exc}")
+            return TransitionCallbackReturn.ERROR
+        result = base(state)          # the managed publishers follow the node's state
+        if what == "activate":
+            self.active = True
+        elif what in ("deactivate", "cleanup", "shutdown"):
+            self.active = False
+        if what == "configure":
+            self.configured = True
+        elif what in ("cleanup", "shutdown"):
+            self.configured = False
+        self.transition_error = None
+        return result
+
+    def _on_error(self, state: Any) -> Any:
+        """A transition raised: valve neutral, loop stopped, everything released; the node
+        is then unconfigured (and may be configured again)."""
+        from rclpy.lifecycle import TransitionCallbackReturn
+
+        self._neutral()
+        self._release_after_failure()
+        self.active = False
+        self.configured = False
+        self.log.error(f"lifecycle: error processing ({self.transition_error}); valve neutral, released")
+        return TransitionCallbackReturn.SUCCESS
+
+    def _release_after_failure(self) -> None:
+        try:
+            self._stop_loop()
+        except Exception:  # noqa: BLE001 - releasing after a failure is best effort
+            pass
+        try:
+            self._cleanup()
+        except Exception:  # noqa: BLE001
+            pass
+        self._destroy_entities()
+
+    def _cleanup_all(self) -> None:
+        self._cleanup()
+        self._destroy_entities()
+
+    def _shutdown(self) -> None:
+        """Shutdown from any primary state: neutral, loop stopped, final status, released;
+        then the process ends (its stop future completes)."""
+        if self.active:
+            self._deactivate()
+        self._stop_loop()
+        self._neutral()
+        self.final_publications()
+        if self.configured:
+            self._cleanup_all()
+        if not self.stop.done():
+            self.stop.set_result("shutdown")
+
+    # ------------------------------------------------------------------ entities
+    def _entity_sets(self) -> tuple[set[Any], ...]:
+        n = self.node
+        return (set(n.publishers), set(n.subscriptions), set(n.services), set(n.timers), set(n.clients))
+
+    def _snapshot_entities(self) -> None:
+        self._entities = self._entity_sets()
+
+    def _destroy_entities(self) -> None:
+        """Destroy every publisher, subscription, service, timer and client made since the
+        last configure began."""
+        if not self._entities:
+            return
+        from rclpy.lifecycle import LifecyclePublisher
+
+        n = self.node
+        before = self._entities
+        now = self._entity_sets()
+        for pub in now[0] - before[0]:
+            if isinstance(pub, LifecyclePublisher):
+                n.destroy_lifecycle_publisher(pub)
+            else:
+                n.destroy_publisher(pub)
+        for sub in now[1] - before[1]:
+            n.destroy_subscription(sub)
+        for srv in now[2] - before[2]:
+            n.destroy_service(srv)
+        for timer in now[3] - before[3]:
+            timer.cancel()
+            n.destroy_timer(timer)
+        for client in now[4] - before[4]:
+            n.destroy_client(client)
+        self._entities = ()
+
+    # ================================================================== status
+    def _publish_string(self, publisher: Any, text: str) -> None:
+        from std_msgs.msg import String
+
+        publisher.publish(String(data=text))
+        self.published[publisher.topic_name] += 1
+
+    def base_status(self) -> dict[str, Any]:
+        """The fields every status has: node, identity, lifecycle, published counts."""
+        return {"node": fully_qualified_name(self.node), "identity": self.identity,
+                "lifecycle": {"state": self.lifecycle_state, "error": self.transition_error},
+                "published": dict(sorted(self.published.items()))}
+
+    def status(self) -> dict[str, Any]:
+        return self.base_status()
+
+    def publish_status(self, final: bool = False) -> None:
+        """The ``*_status`` JSON (about once a second, and once with ``final: true`` at stop,
+        after which nothing more is sent); the count of this message itself included."""
+        with self._lock:
+            if self._final_status_sent:
+                return
+            status = self.status()
+            status["final"] = final
+            name = self.pub_status.topic_name
+            status["published"][name] = self.published[name] + 1
+            self._publish_string(self.pub_status, json.dumps(status, sort_keys=True))
+            if final:
+                self._final_status_sent = True
+
+    def _final_publishers(self) -> list[Any]:
+        """Publishers whose messages must be acknowledged before the process exits."""
+        return []
+
+    def _before_final_status(self) -> None:
+        """Called with the lock held before the final status (e.g. flush safety events)."""
+
+    def final_publications(self) -> None:
+        """The last status, acknowledged by its readers (bounded); once; never raises."""
+        from rclpy.duration import Duration
+
+        if self._final_status_sent:
+            return
+        try:
+            with self._lock:
+                self._before_final_status()
+            self.publish_status(final=True)
+            # What configure made is gone after a cleanup: only the status is waited for then.
+            for publisher in [*(self._final_publishers() if self.configured else []), self.pub_status]:
+                if publisher is not None:
+                    publisher.wait_for_all_acked(Duration(seconds=FINAL_ACK_TIMEOUT_S))
+        except Exception as exc:  # noqa: BLE001 - best effort at shutdown
+            try:
+                self.log.warning(f"final status not published ({type(exc).__name__}: {exc})")
+            except Exception:  # noqa: BLE001
+                pass
+
+    # ================================================================== process
+    def finish(self) -> None:
+        """At process exit (after the spin): loop stopped, valve neutral, the final status
+        acknowledged, everything released. Never raises."""
+        for step in (self._stop_loop, self._neutral, self.final_publications, self._cleanup):
+            try:
+                step()
+            except Exception as exc:  # noqa: BLE001 - the next steps must still run
+                try:
+                    self.log.warning(f"at exit: {type(exc).__name__}: {exc}")
+                except Exception:  # noqa: BLE001
+                    pass
+
+    def destroy(self) -> None:
+        self.node.destroy_node()
+
+    # ================================================================== hooks
+    def _configure(self) -> None:
+        raise NotImplementedError
+
+    def _activate(self) -> None:
+        raise NotImplementedError
+
+    def _deactivate(self) -> None:
+        raise NotImplementedError
+
+    def _cleanup(self) -> None:
+        """Release what configure made besides ROS entities (idempotent, may run unconfigured)."""
+
+    def _stop_loop(self) -> None:
+        """Stop the periodic work (idempotent, may run unconfigured)."""
+
+    def _neutral(self) -> None:
+        """Valve neutral (never raises; nothing for a node without a valve)."""

@@ -1,0 +1,130 @@
+"""The plant and the controller as managed (lifecycle) nodes, driven through the standard
+services ``<node>/change_state`` and ``<node>/get_state`` (ehs_ros.nodes.lifecycle_client).
+
+In order (configure, activate, deactivate, cleanup, shutdown: the loop runs while both are
+active, the valve is neutral after the plant's deactivate, both processes end after
+shutdown); out of order (activate while unconfigured: refused by the state machine, with
+the reason in the node's log, and the node still answers); a configure that fails on a bad
+parameter (FAILURE, one line naming the value, still unconfigured). Each test on its own
+ROS domain and topic prefix (ehs_ros.nodes._harness).
+"""
+
+from __future__ import annotations
+
+from contextlib import ExitStack
+
+import pytest
+
+from ehs_ros.nodes._harness import Listener
+from ehs_ros.nodes.lifecycle_client import LifecycleClient
+
+pytestmark = [pytest.mark.ros]
+
+START_TIMEOUT_S = 90.0
+CALL_TIMEOUT_S = 60.0
+
+
+def _managed(listener: Listener, node: str, params: dict | None = None):
+    return listener.node_process(node, {"autostart": False, **(params or {})})
+
+
+@pytest.mark.timeout(300)
+def test_lifecycle_transitions_in_order_run_the_loop_and_leave_the_valve_neutral():
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=("joint_state", "valve_voltage", "plant_status",
+                                                        "safety_events")))
+        lc = LifecycleClient(listener.node)
+        controller = stack.enter_context(_managed(listener, "controller"))
+        plant = stack.enter_context(_managed(listener, "plant", {"wait_for_subscribers": 2}))
+        names = {"plant": f"/{listener.prefix}/plant", "controller": f"/{listener.prefix}/controller"}
+        for name, target in names.items():
+            assert lc.wait_for(target, START_TIMEOUT_S), (controller.output(), plant.output())
+            assert lc.state(target) == "unconfigured"
+        for name in ("controller", "plant"):
+            assert lc.change(names[name], "configure", CALL_TIMEOUT_S), (controller.output(), plant.output())
+            assert lc.state(names[name]) == "inactive"
+        joints = listener.rows["joint_state"]
+        assert not joints                     # configured, not active: no sample yet
+        for name in ("controller", "plant"):
+            assert lc.change(names[name], "activate", CALL_TIMEOUT_S), (controller.output(), plant.output())
+            assert lc.state(names[name]) == "active"
+        assert listener.wait_until(lambda: len(joints) >= 200 and listener.count("valve_voltage") >= 200,
+                                   START_TIMEOUT_S), plant.output()
+
+        assert lc.change(names["plant"], "deactivate", CALL_TIMEOUT_S), plant.output()
+        assert lc.state(names["plant"]) == "inactive"
+        assert plant.wait_for_output("deactivated: valve neutral", 10.0), plant.output()
+
+        def neutral_status():
+            status = listener.latest_json("plant_status")
+            return (status is not None and status["lifecycle"]["state"] == "inactive"
+                    and status["valve_command_V"] == 0.0 and status["supervisor"]["state"] == "disarmed")
+        assert listener.wait_until(neutral_status, 10.0), listener.latest_json("plant_status")
+        events = [e["event"] for e in listener.json_rows("safety_events")]
+        assert "disarmed" in events, events
+        count = len(joints)
+        # Inactive: no new sample (the status keeps coming: compare after two more of them).
+        statuses = listener.count("plant_status")
+        assert listener.wait_until(lambda: listener.count("plant_status") >= statuses + 2, 10.0)
+        assert len(joints) == count
+        # The run that started does not resume: activate again is refused with the reason.
+        assert not lc.change(names["plant"], "activate", CALL_TIMEOUT_S)
+        assert plant.wait_for_output("lifecycle: activate refused: the loop has run already", 10.0)
+
+        assert lc.change(names["controller"], "deactivate", CALL_TIMEOUT_S)
+        for name in ("plant", "controller"):
+            assert lc.change(names[name], "cleanup", CALL_TIMEOUT_S), (controller.output(), plant.output())
+            assert lc.state(names[name]) == "unconfigured"
+        # Configured again after cleanup: the same read-only parameters, a fresh backend.
+        assert lc.change(names["plant"], "configure", CALL_TIMEOUT_S), plant.output()
+        assert lc.state(names["plant"]) == "inactive"
+        for name, process in (("plant", plant), ("controller", controller)):
+            assert lc.change(names[name], "shutdown", CALL_TIMEOUT_S), process.output()
+            assert process.wait(timeout=30.0) == 0, process.output()
+        final = [s for s in listener.json_rows("plant_status") if s.get("final")]
+        assert len(final) == 1 and final[0]["lifecycle"]["state"] in ("shuttingdown", "finalized"), final
+
+
+@pytest.mark.timeout(200)
+def test_activate_while_unconfigured_is_refused_with_the_reason():
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=("joint_state",)))
+        lc = LifecycleClient(listener.node)
+        plant = stack.enter_context(_managed(listener, "plant"))
+        target = f"/{listener.prefix}/plant"
+        assert lc.wait_for(target, START_TIMEOUT_S), plant.output()
+        assert not lc.change(target, "activate", CALL_TIMEOUT_S)
+        assert not lc.change(target, "deactivate", CALL_TIMEOUT_S)
+        assert plant.wait_for_output("lifecycle: activate refused: activate is not possible in state "
+                                     "'unconfigured'; allowed there: configure, shutdown", 10.0), plant.output()
+        # The node is still there and answers (a refused request does not stop its executor).
+        assert plant.returncode is None, plant.output()
+        assert lc.state(target) == "unconfigured"
+        assert lc.change(target, "configure", CALL_TIMEOUT_S), plant.output()
+        assert not lc.change(target, "configure", CALL_TIMEOUT_S)       # twice: refused
+        assert lc.state(target) == "inactive"
+        assert not listener.rows["joint_state"]
+        assert lc.change(target, "shutdown", CALL_TIMEOUT_S)
+        assert plant.wait(timeout=30.0) == 0, plant.output()
+
+
+@pytest.mark.timeout(200)
+def test_configure_fails_on_a_bad_parameter_naming_it_and_stays_unconfigured():
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=("plant_status",)))
+        lc = LifecycleClient(listener.node)
+        plant = stack.enter_context(_managed(listener, "plant", {"rate_hz": -100.0}))
+        controller = stack.enter_context(_managed(listener, "controller", {"law": "super_twisting"}))
+        for node, process, message in (
+                ("plant", plant, "parameter rate_hz=-100.0: must be > 0 [Hz]"),
+                ("controller", controller, "unknown law 'super_twisting'")):
+            target = f"/{listener.prefix}/{node}"
+            assert lc.wait_for(target, START_TIMEOUT_S), process.output()
+            assert not lc.change(target, "configure", CALL_TIMEOUT_S)
+            assert lc.state(target) == "unconfigured"
+            assert process.wait_for_output(f"lifecycle: configure refused: {message}", 10.0), process.output()
+            lines = [line for line in process.output().splitlines() if "configure refused" in line]
+            assert len(lines) == 1, lines
+            assert process.returncode is None
+            assert lc.change(target, "shutdown", CALL_TIMEOUT_S)
+            assert process.wait(timeout=30.0) == 0, process.output()
