@@ -104,3 +104,10 @@ topics:
     type: std_msgs/msg/String
     qos: events
     doc: One JSON object per safety event of the plant's supervisor (what, when, the value, the action taken).
+  ros_diagnostics:
+    name: /diagnostics
+    type: diagnostic_msgs/msg/DiagnosticArray
+    qos: events
+    doc: >-
+      ROS diagnostics of the plant and the controller (~1 Hz; levels and keys:
+      ehs_ros/loop/diagnostics.py), absolute like every robot's /diagnostics.

@@ -129,3 +129,9 @@ def test_controller_levels():
                                     _controller())
     assert refused.level == WARN and "transition refused" in refused.message
     assert controller_diagnostic(_controller(), plant=None).values["connection"] == "no plant yet"
+
+
+@pytest.mark.parametrize("loop,text", [("stopped", "stopped"), ("starting", "starting (waiting for the subscribers)"),
+                                       ("done", "done")])
+def test_the_ok_message_says_what_the_loop_does(loop, text):
+    assert plant_diagnostic(_plant(state=loop), _plant()).message == text

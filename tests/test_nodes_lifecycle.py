@@ -128,3 +128,45 @@ def test_configure_fails_on_a_bad_parameter_naming_it_and_stays_unconfigured():
             assert process.returncode is None
             assert lc.change(target, "shutdown", CALL_TIMEOUT_S)
             assert process.wait(timeout=30.0) == 0, process.output()
+
+
+@pytest.mark.timeout(200)
+def test_plain_autostart_runs_the_loop_and_both_nodes_report_on_diagnostics():
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    from ehs_ros import topics
+
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=("joint_state", "valve_voltage")))
+        reports: list = []
+        listener.node.create_subscription(DiagnosticArray, topics.topic_name("ros_diagnostics"),
+                                          lambda msg: reports.extend(msg.status),
+                                          topics.topic_qos("ros_diagnostics"))
+        controller = stack.enter_context(listener.node_process("controller"))     # autostart: the default
+        plant = stack.enter_context(listener.node_process("plant"))
+        assert listener.wait_until(lambda: listener.count("joint_state") >= 300, START_TIMEOUT_S), plant.output()
+        plant_name, controller_name = f"{listener.prefix}/plant: loop", f"{listener.prefix}/controller: loop"
+
+        def seen(name):
+            return [r for r in list(reports) if r.name == name]
+        assert listener.wait_until(lambda: any(r.values and dict((kv.key, kv.value) for kv in r.values).get(
+            "loop_state") == "running" for r in seen(plant_name)) and seen(controller_name), 30.0), \
+            ([r.name for r in reports], plant.output())
+        report = [r for r in seen(plant_name) if {kv.key: kv.value for kv in r.values}["loop_state"] == "running"][-1]
+        values = {kv.key: kv.value for kv in report.values}
+        assert report.level == bytes([0]), report.message          # OK
+        assert report.hardware_id == "sim" and report.message == "running (armed)"
+        for key in ("lifecycle_state", "armed", "deadline_misses", "watchdog_trips", "connection",
+                    "last_safety_event", "samples", "rate_hz", "supervisor_state"):
+            assert key in values, key
+        assert values["lifecycle_state"] == "active" and values["armed"] == "true"
+        assert values["rate_hz"] == "1000" and int(values["samples"]) > 0
+        creport = seen(controller_name)[-1]
+        cvalues = {kv.key: kv.value for kv in creport.values}
+        assert creport.hardware_id == "plant:sim" and cvalues["law"] == "optimal_reaching"
+        for key in ("lifecycle_state", "steps", "deadline_misses", "late_samples", "step_rate_hz"):
+            assert key in cvalues, key
+        # The last report at stop says so.
+        assert plant.stop() == 0, plant.output()
+        assert listener.wait_until(lambda: {kv.key: kv.value for kv in seen(plant_name)[-1].values}
+                                   .get("loop_state") == "stopped", 10.0)

@@ -170,7 +170,8 @@ def plant_diagnostic(status: Mapping[str, Any], previous: Mapping[str, Any] | No
     }
     if mode == "lockstep":
         values["resends"] = _get(status, "lockstep", "resends", default=0)
-    ok_text = "done" if loop == "done" else f"running ({'armed' if supervisor == 'armed' else supervisor})"
+    ok_text = {"done": "done", "stopped": "stopped", "starting": "starting (waiting for the subscribers)"}.get(
+        str(loop), f"running ({'armed' if supervisor == 'armed' else supervisor})")
     return Diagnostic(rules.level, rules.message(ok_text), f"{_node(status, 'plant')}: loop",
                       hardware_id(status, rig), {k: _text(v) for k, v in values.items()})
 

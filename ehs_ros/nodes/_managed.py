@@ -37,6 +37,8 @@ from ..errors import ConfigError, EhsError
 from ._params import EXECUTORS, as_bool, as_choice, declare, fully_qualified_name
 
 FINAL_ACK_TIMEOUT_S = 2.0
+DIAGNOSTICS_KEY = "ros_diagnostics"      # /diagnostics (msgs_config/topics.yaml)
+DIAGNOSTICS_PERIOD_S = 1.0
 #: rcl's transition ids (lifecycle_msgs/msg/Transition) -> labels, for refusals.
 TRANSITION_LABELS = {1: "configure", 2: "cleanup", 3: "activate", 4: "deactivate", 5: "shutdown",
                      6: "shutdown", 7: "shutdown"}
@@ -138,6 +140,49 @@ class ManagedLoopNode:
         self.pub_status = n.create_publisher(String, topics.topic(self.STATUS_KEY).name,
                                              topics.topic_qos(self.STATUS_KEY))
         self.published[self.pub_status.topic_name] += 0
+        self._make_diagnostics()
+
+    # ================================================================== /diagnostics
+    def _make_diagnostics(self) -> None:
+        """/diagnostics (diagnostic_msgs/DiagnosticArray) every DIAGNOSTICS_PERIOD_S, in every
+        lifecycle state (a monitor sees an unconfigured or failed node too)."""
+        import time
+
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        from .. import topics
+
+        self.pub_ros_diagnostics = self.node.create_publisher(
+            DiagnosticArray, topics.topic(DIAGNOSTICS_KEY).name, topics.topic_qos(DIAGNOSTICS_KEY))
+        self.published[self.pub_ros_diagnostics.topic_name] += 0
+        self._diagnostics_previous: tuple[float, dict[str, Any]] | None = None
+        self._monotonic = time.monotonic
+        self._diagnostics_timer = self.node.create_timer(DIAGNOSTICS_PERIOD_S, self.publish_diagnostics)
+
+    def diagnostic(self, status: dict[str, Any], previous: dict[str, Any] | None, elapsed_s: float) -> Any:
+        """The node's :class:`ehs_ros.loop.diagnostics.Diagnostic` from its status (override)."""
+        raise NotImplementedError
+
+    def publish_diagnostics(self) -> None:
+        """One DiagnosticArray of the node's report (never after the final status)."""
+        from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+        with self._lock:
+            if self._final_status_sent:
+                return
+            status = json.loads(json.dumps(self.status()))       # a snapshot of plain values
+            now = self._monotonic()
+            previous = self._diagnostics_previous
+            elapsed = now - previous[0] if previous is not None else 0.0
+            report = self.diagnostic(status, previous[1] if previous is not None else None, elapsed)
+            self._diagnostics_previous = (now, status)
+            msg = DiagnosticArray()
+            msg.header.stamp = self.node.get_clock().now().to_msg()
+            msg.status = [DiagnosticStatus(level=bytes([report.level]), name=report.name, message=report.message,
+                                           hardware_id=report.hardware_id,
+                                           values=[KeyValue(key=k, value=v) for k, v in report.values.items()])]
+            self.pub_ros_diagnostics.publish(msg)
+            self.published[self.pub_ros_diagnostics.topic_name] += 1
 
     # ================================================================== lifecycle
     @property
@@ -347,9 +392,12 @@ class ManagedLoopNode:
         try:
             with self._lock:
                 self._before_final_status()
+            self._diagnostics_timer.cancel()
+            self.publish_diagnostics()                 # the last report: the node's final state
             self.publish_status(final=True)
             # What configure made is gone after a cleanup: only the status is waited for then.
-            for publisher in [*(self._final_publishers() if self.configured else []), self.pub_status]:
+            for publisher in [*(self._final_publishers() if self.configured else []), self.pub_ros_diagnostics,
+                              self.pub_status]:
                 if publisher is not None:
                     publisher.wait_for_all_acked(Duration(seconds=FINAL_ACK_TIMEOUT_S))
         except Exception as exc:  # noqa: BLE001 - best effort at shutdown

@@ -78,6 +78,7 @@ from ..laws import get_law, law_names
 from ..loop.controller_protocol import (IGNORE, PART_JOINT, PART_P1, PART_P2, REPEAT, RESTART, PhaseTracker,
                                         SampleAssembler, StampTracker)
 from ..loop.controller_step import bound_step
+from ..loop.diagnostics import controller_diagnostic
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
 from ._cdr import read_fluid_pressure, read_joint_state
 from ._managed import ManagedLoopNode
@@ -455,6 +456,14 @@ class ControllerNode(ManagedLoopNode):
             d.update(late_samples=self.late_samples, stale_ticks=self.stale_ticks, arrival_steps=self.arrival_steps,
                      missed_deadlines=self.missed_deadlines, realignments=self.phase.realignments)
         return d
+
+    def diagnostic(self, status: dict[str, Any], previous: dict[str, Any] | None, elapsed_s: float) -> Any:
+        """The /diagnostics report (ehs_ros.loop.diagnostics.controller_diagnostic)."""
+        tau = getattr(self, "tau_s", None)
+        plant = getattr(self, "plant_backend", None)
+        settings = getattr(self, "settings", None)
+        return controller_diagnostic(status, previous, elapsed_s, rate_hz=1.0 / tau if tau else None,
+                                     plant=plant[0] if plant else None, law=settings.law if settings else None)
 
     # ------------------------------------------------------------------ measurements
     def _on_joint_state(self, data: bytes) -> None:

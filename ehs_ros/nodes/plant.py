@@ -55,6 +55,7 @@ from ..backends import (BackendConfig, backend_class, backend_names, create_back
 from ..config import ConfigError
 from ..loop.plant_lockstep import (ACCEPT, ADVANCE, DONE, GIVE_UP, HOLD, PUBLISH, RESEND, LockstepProtocol,
                                    parse_progress, window_note)
+from ..loop.diagnostics import plant_diagnostic
 from ..loop.plant_realtime import RealtimeCommands
 from ..loop.supervisor import Supervisor, config_for_plant
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, PlantParameters
@@ -454,7 +455,8 @@ class PlantNode(ManagedLoopNode):
         if self.supervisor is None:          # never configured
             return d
         d.update({"mode": self.mode, "state": self.state, "samples": self.samples, "t_ns": self._t_ns,
-                  "valve_command_V": getattr(self.backend, "command_V", None), "ignored_commands": self.ignored_commands, "withheld_samples": self.withheld_samples,
+                  "valve_command_V": getattr(self.backend, "command_V", None),
+                  "sensors_valid": self.supervisor.sample_ok, "ignored_commands": self.ignored_commands, "withheld_samples": self.withheld_samples,
              "supervisor": self.supervisor.status(),
              "backend": self.backend.status() if hasattr(self.backend, "status") else {"backend": self.backend_name}})
         if self.protocol is not None:
@@ -462,6 +464,16 @@ class PlantNode(ManagedLoopNode):
         if self.commands is not None:
             d["realtime"] = {**self.commands.describe(), "missed_deadlines": self.missed_deadlines}
         return d
+
+    def diagnostic(self, status: dict[str, Any], previous: dict[str, Any] | None, elapsed_s: float) -> Any:
+        """The /diagnostics report (ehs_ros.loop.diagnostics.plant_diagnostic)."""
+        rig = None
+        if self.backend is not None:
+            details = self.backend.describe()
+            if details.get("host"):
+                rig = f"{details['host']}:{details.get('port')}"
+        tau = getattr(self, "tau_s", None)
+        return plant_diagnostic(status, previous, elapsed_s, rate_hz=1.0 / tau if tau else None, rig=rig)
 
     # ================================================================== services
     def _answer(self, response: Any, verdict: Any) -> Any:
