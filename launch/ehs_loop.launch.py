@@ -21,7 +21,13 @@ Arguments:
 
 Each node first gets the values of its own share/ehs_ros/msgs_config/<node>.params.yaml (plant,
 controller) if installed, read here and passed by value so that they apply in any namespace.
-The plant waits for the controller and the recorder before sample 0.
+Plant and controller are managed (lifecycle) nodes started with ``autostart:=false``; the launch
+takes them through their transitions in the order of ``ehs-ros run``: configure the controller,
+then the plant, activate the controller, then the plant (``ros2 lifecycle get /plant`` shows
+where they are; a refused transition is logged by the node with its reason). The plant waits
+for the controller and the recorder before sample 0. At the end every node gets SIGINT at
+once (launch has no stop order); each stops safely: the plant puts the valve neutral first,
+the recorder drains before it closes the bag.
 The pip/venv path has no ``ros2 launch``: there run the nodes as ``lib/ehs_ros/<node>``, or
 ``ehs-ros run --namespace /rig1``.
 """
@@ -31,10 +37,14 @@ import os
 import yaml
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, OpaqueFunction, RegisterEventHandler, Shutdown
+from launch.actions import DeclareLaunchArgument, EmitEvent, OpaqueFunction, RegisterEventHandler, Shutdown
 from launch.event_handlers import OnProcessExit
+from launch.events import matches_action
 from launch.substitutions import LaunchConfiguration
-from launch_ros.actions import Node
+from launch_ros.actions import LifecycleNode, Node
+from launch_ros.event_handlers import OnStateTransition
+from launch_ros.events.lifecycle import ChangeState
+from lifecycle_msgs.msg import Transition
 
 PACKAGE = "ehs_ros"
 MODES = ("lockstep", "realtime")
@@ -76,22 +86,41 @@ def _nodes(context):
     extra_files = [arg["params_file"]] if arg["params_file"] else []
     common = {"use_sim_time": _flag("use_sim_time", arg["use_sim_time"])}
 
-    def node(executable, extra=None):
-        return Node(
+    def node(executable, extra=None, managed=False):
+        # plant and controller are managed nodes: started unconfigured (autostart false), the
+        # transitions below take them through configure and activate
+        kind = LifecycleNode if managed else Node
+        return kind(
             package=PACKAGE,
             executable=executable,
+            name=executable,
             namespace=namespace,
             remappings=[("/clock", "clock")],   # the loop's own sim time (ehs_ros.topics.loop_ros_arguments)
             output="screen",
-            parameters=_node_params(executable) + extra_files + [{**common, **(extra or {})}],
+            parameters=_node_params(executable) + extra_files
+            + [{**common, **(extra or {}), **({"autostart": False} if managed else {})}],
         )
 
+    def change(target, transition_id):
+        return EmitEvent(event=ChangeState(lifecycle_node_matcher=matches_action(target), transition_id=transition_id))
+
+    def then(target, start_state, goal_state, action):
+        return RegisterEventHandler(OnStateTransition(target_lifecycle_node=target, start_state=start_state,
+                                                      goal_state=goal_state, entities=[action]))
+
+    controller = node("controller", {"law": arg["law"], "mode": arg["mode"]}, managed=True)
     plant = node("plant", {"wait_for_subscribers": 2, "mode": arg["mode"], "duration_s": duration,
-                           "exit_when_done": duration > 0})
+                           "exit_when_done": duration > 0}, managed=True)
     return [
         node("recorder"),
-        node("controller", {"law": arg["law"], "mode": arg["mode"]}),
+        controller,
         plant,
+        # the order of ehs-ros run: configure the controller, then the plant; activate the
+        # controller, then the plant (which waits for the recorder and the controller before sample 0)
+        then(controller, "configuring", "inactive", change(plant, Transition.TRANSITION_CONFIGURE)),
+        then(plant, "configuring", "inactive", change(controller, Transition.TRANSITION_ACTIVATE)),
+        then(controller, "activating", "active", change(plant, Transition.TRANSITION_ACTIVATE)),
+        change(controller, Transition.TRANSITION_CONFIGURE),
         # a finite run (or a plant fault) ends the launch: the others get SIGINT, the recorder drains
         RegisterEventHandler(OnProcessExit(target_action=plant,
                                            on_exit=[Shutdown(reason="the plant exited")])),

@@ -90,6 +90,16 @@ def test_run_records_the_offline_loop(tmp_path: Path) -> None:
     assert counted["/plant/joint_state"] == samples
     assert counted["/controller/valve_voltage"] == samples
 
+    # The managed nodes were driven through their lifecycle (started unconfigured, activated
+    # controller first) and the controller deactivated before its process ended; both
+    # reported on /diagnostics, which the bag holds.
+    logs = tmp_path / "bag.logs"
+    controller_log, plant_log = (logs / "controller.log").read_text(), (logs / "plant.log").read_text()
+    assert "waiting for the lifecycle transitions" in plant_log and "configured: lockstep" in plant_log
+    assert controller_log.index("active: answering samples") < controller_log.index("deactivated after")
+    assert "refused" not in controller_log + plant_log
+    assert counted.get("/diagnostics", 0) >= 2, counted
+
 
 def test_run_refuses_an_unknown_law(tmp_path: Path) -> None:
     done = subprocess.run(_run_command(tmp_path, "--law", "bang_bang"), env=_env(), capture_output=True,

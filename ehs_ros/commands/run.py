@@ -12,10 +12,14 @@ logs) is checked, and the loop's place is taken: one loop per namespace per doma
 that namespace: refused; with a random domain, any node) guard it. The nodes run in that
 namespace (``-r __ns:=<ns>``, and ``/clock`` remapped into it: each loop its own sim time), so
 loops in different namespaces share a domain without cross-talk. The nodes run in their own
-process group (a terminal's Ctrl-C reaches this process only) and are stopped in the order
-that loses nothing: the plant, then the controller, then the recorder, which drains (it has
-the final status of both) before it closes the bag. The exit code is non-zero when a lockstep
-bag is incomplete; a realtime one gets a loud warning.
+process group (a terminal's Ctrl-C reaches this process only). As separate processes, plant
+and controller are managed nodes started unconfigured and driven through their lifecycle
+services by a small manager process (ehs_ros.nodes.lifecycle_client): configure the
+controller, then the plant, activate the controller, then the plant. They are stopped in the
+order that loses nothing: the plant (deactivated: valve neutral; then its process ends with
+its final status), then the controller likewise, then the recorder, which drains (it has the
+final status of both) before it closes the bag. The exit code is non-zero when a lockstep bag
+is incomplete; a realtime one gets a loud warning.
 """
 
 from __future__ import annotations
@@ -164,6 +168,84 @@ class _Node:
             return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
         except OSError:
             return ""
+
+
+class _LifecycleManager:
+    """The lifecycle manager process (``python -m ehs_ros.nodes.lifecycle_client``): drives the
+    managed plant and controller through their ``change_state`` services on our behalf (this
+    process keeps no DDS threads of its own: it forks the nodes). Its log is
+    <logs>/lifecycle.log; the reason for a refused transition is in the node's own log."""
+
+    def __init__(self, domain_id: int, log_dir: Path):
+        self._log = (log_dir / "lifecycle.log").open("wb")
+        self.process = subprocess.Popen([sys.executable, "-m", "ehs_ros.nodes.lifecycle_client"],
+                                        env=node_environment(domain_id), stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE, stderr=self._log, preexec_fn=_die_with_parent)
+        self._ready = False
+
+    def request(self, line: str, timeout: float, cancelled: Any = lambda: False,
+                alive: Any = lambda: True) -> dict[str, Any]:
+        """Send one request; its JSON answer, or {"ok": False, "error": ...} when the manager
+        or the node (``alive()`` false) ended, ``cancelled()`` or ``timeout`` s passed."""
+        import select
+
+        deadline = time.monotonic() + timeout
+        stdout, stdin = self.process.stdout, self.process.stdin
+        assert stdout is not None and stdin is not None
+        try:
+            if not self._ready:
+                self._ready = self._read(stdout, deadline, cancelled, alive, select) is not None
+                if not self._ready:
+                    return {"ok": False, "error": "the lifecycle manager did not start"}
+            stdin.write((line + "\n").encode())
+            stdin.flush()
+        except OSError as exc:
+            return {"ok": False, "error": f"the lifecycle manager ended ({exc})"}
+        answer = self._read(stdout, deadline, cancelled, alive, select)
+        if answer is None:
+            # An answer may still come later: this manager can no longer be trusted to be in step.
+            self.close()
+            return {"ok": False, "error": f"{line}: no answer"}
+        return answer
+
+    def _read(self, stdout: Any, deadline: float, cancelled: Any, alive: Any, select: Any) -> dict[str, Any] | None:
+        while time.monotonic() < deadline and not cancelled() and alive() and self.process.poll() is None:
+            ready, _, _ = select.select([stdout], [], [], 0.05)
+            if ready:
+                line = stdout.readline()
+                if not line:
+                    return None
+                try:
+                    return json.loads(line)
+                except ValueError:
+                    continue
+        return None
+
+    def close(self) -> None:
+        if self.process.poll() is None:
+            try:
+                if self.process.stdin is not None:
+                    self.process.stdin.close()
+                self.process.wait(timeout=5.0)
+            except (OSError, subprocess.TimeoutExpired):
+                self.process.kill()
+                self.process.wait()
+        self._log.close()
+
+
+def _transition(manager: _LifecycleManager, node: _Node, target: str, label: str, timeout: float,
+                cancelled: Any = lambda: False) -> None:
+    """Take ``label`` on the managed node ``target``; RunError (with the node's log) if refused."""
+    if label == "configure":
+        answer = manager.request(f"wait {target} {timeout:g}", timeout + 5.0, cancelled, node.running)
+        if not answer.get("ok"):
+            if cancelled():
+                return
+            raise RunError(f"{node.name} did not come up within {timeout:g} s ({answer.get('error')}):\n{node.tail()}")
+    answer = manager.request(f"change {target} {label} {timeout:g}", timeout + 5.0, cancelled, node.running)
+    if not answer.get("ok") and not cancelled():
+        raise RunError(f"{node.name}: {label} refused ({answer.get('error') or 'state ' + str(answer.get('state'))}):"
+                       f"\n{node.tail()}")
 
 
 _PROBE = """
@@ -363,6 +445,7 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
     ros_args = topics.loop_ros_arguments(args.namespace)
 
     nodes: dict[str, _Node] = {}
+    targets = {name: topics.resolve_name(name, args.namespace) for name in ("plant", "controller")}
     interrupted = False
     timed_out = False
     failed = None
@@ -374,27 +457,44 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
     previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     start = time.monotonic()
     wall = 0.0
+    manager = None if args.composed else _LifecycleManager(domain, log_dir)
     try:
         if args.composed:
             nodes["composed"] = _composed_process(plant_params, controller_params, recorder_params, domain, log_dir,
                                                   ros_args)
         # Start in order, each once it is up: the recorder first, so that it matches every
-        # publisher as it appears; the plant waits for the recorder's `ready` before sample 0.
-        for name, params, ready in () if args.composed else (("recorder", recorder_params, "recording"),
-                                    ("controller", controller_params, "controller at"),
-                                    ("plant", plant_params, None)):
+        # publisher as it appears; the controller and the plant are managed nodes started
+        # unconfigured (autostart:=false) and configured one after the other (the recorder
+        # matches the controller's topics before the plant exists), then activated: the
+        # controller first, then the plant, which waits for the recorder's `ready` before sample 0.
+        cancelled = lambda: interrupted  # noqa: E731
+        separate = () if args.composed else (("recorder", recorder_params),
+                                             ("controller", {**controller_params, "autostart": False}),
+                                             ("plant", {**plant_params, "autostart": False}))
+        for name, params in separate:
             node = _Node(name, params, domain, log_dir, ros_args)
             nodes[name] = node
-            if ready is not None and not node.wait_for_log(ready, STARTUP_TIMEOUT_S, lambda: interrupted):
-                if interrupted:
-                    break
-                raise RunError(f"{name} did not start within {STARTUP_TIMEOUT_S:g} s:\n{node.tail()}")
+            if name == "recorder":
+                if not node.wait_for_log("recording", STARTUP_TIMEOUT_S, cancelled):
+                    if interrupted:
+                        break
+                    raise RunError(f"{name} did not start within {STARTUP_TIMEOUT_S:g} s:\n{node.tail()}")
+                continue
+            assert manager is not None                  # separate processes: the manager drives them
+            _transition(manager, node, targets[name], "configure", STARTUP_TIMEOUT_S, cancelled)
+            if interrupted:
+                break
             if name == "controller" and not _recorder_matched(nodes["recorder"], CONTROLLER_TOPICS,
-                                                              args.namespace, lambda: interrupted):
+                                                              args.namespace, cancelled):
                 if interrupted:
                     break
                 raise RunError(f"the recorder did not match the controller's topics within "
                                   f"{STARTUP_TIMEOUT_S:g} s:\n{nodes['recorder'].tail()}")
+        for name in () if args.composed else ("controller", "plant"):
+            if interrupted:
+                break
+            assert manager is not None
+            _transition(manager, nodes[name], targets[name], "activate", STARTUP_TIMEOUT_S, cancelled)
         plant = nodes.get("plant") or nodes.get("composed")
         while not interrupted and plant is not None and plant.running():
             for node in nodes.values():
@@ -408,7 +508,9 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
             time.sleep(0.05)
         wall = time.monotonic() - start
     finally:
-        codes = _stop_in_order(nodes)
+        codes = _stop_in_order(nodes, manager, targets)
+        if manager is not None:
+            manager.close()
         if bench is not None:             # after the plant: it left the valve neutral and disabled
             bench.terminate()
             try:
@@ -494,16 +596,30 @@ def _composed_process(plant: dict[str, Any], controller: dict[str, Any], recorde
     return _Node("composed", {}, domain, log_dir, command=command)
 
 
-def _stop_in_order(nodes: dict[str, _Node]) -> dict[str, int]:
-    """Plant first (no new sample), then the controller (it has answered what it got and
-    sends its final status), then the recorder, which drains before it closes the bag. The
+def _stop_in_order(nodes: dict[str, _Node], manager: _LifecycleManager | None = None,
+                   targets: dict[str, str] | None = None) -> dict[str, int]:
+    """Plant first (deactivated: valve neutral, no new sample; then its process ends with its
+    final status), then the controller likewise (it has answered what it got), then the
+    recorder, which drains before it closes the bag. A node that is not active (or does not
+    answer within STOP_TIMEOUT_S) is stopped by its signal alone: it goes neutral at exit. The
     composed process does the same inside on SIGINT."""
     codes = {}
     if "composed" in nodes:
         codes["composed"] = nodes["composed"].stop(timeout=RECORDER_DRAIN_S + STOP_TIMEOUT_S)
     for name in ("plant", "controller"):
-        if name in nodes:
-            codes[name] = nodes[name].stop()
+        if name not in nodes:
+            continue
+        node = nodes[name]
+        if manager is not None and targets is not None and node.running():
+            state = manager.request(f"state {targets[name]} {STOP_TIMEOUT_S:g}", STOP_TIMEOUT_S + 5.0,
+                                    alive=node.running)
+            if state.get("state") == "active":
+                answer = manager.request(f"change {targets[name]} deactivate {STOP_TIMEOUT_S:g}",
+                                         STOP_TIMEOUT_S + 5.0, alive=node.running)
+                if not answer.get("ok") and node.running():
+                    print(f"ehs-ros run: {name}: deactivate failed ({answer.get('error') or answer.get('state')}); "
+                          "stopping it by signal", file=sys.stderr, flush=True)
+        codes[name] = node.stop()
     if "recorder" in nodes:
         codes["recorder"] = nodes["recorder"].stop(timeout=RECORDER_DRAIN_S + STOP_TIMEOUT_S)
     return codes

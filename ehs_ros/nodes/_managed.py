@@ -17,10 +17,14 @@ unconfigured) is refused with a log line naming the state and the transitions al
 (rclpy would otherwise raise inside its service and stop the executor). The last refusal or
 failure is kept in ``transition_error`` (status JSON ``lifecycle.error``, /diagnostics).
 
+``/diagnostics`` (diagnostic_msgs/DiagnosticArray, absolute): about once a second in every
+lifecycle state and once more at stop, the node's :meth:`diagnostic` of its status JSON
+(ehs_ros.loop.diagnostics); sent only while a subscriber is matched.
+
 Lives for the whole process (created in the constructor, never released): the node's status
 publisher (``*_status``, so a final status can always be sent) and its ``published`` counts
 (they never go down across a cleanup and configure), the identity, the ``autostart`` and
-``executor`` parameters. ``autostart`` (default true) configures and activates at start, as
+``executor`` parameters, /diagnostics. ``autostart`` (default true) configures and activates at start, as
 a plain ``ros2 run`` expects; ``ehs-ros run`` and the launch file start the nodes with
 ``autostart:=false`` and drive the transitions through ``<node>/change_state``.
 """
@@ -168,7 +172,9 @@ class ManagedLoopNode:
         from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 
         with self._lock:
-            if self._final_status_sent:
+            # Nobody listening: nothing sent (a volatile topic drops it anyway, and the count
+            # stays what a reader can receive; the report's deltas then span the silence).
+            if self._final_status_sent or not self.pub_ros_diagnostics.get_subscription_count():
                 return
             status = json.loads(json.dumps(self.status()))       # a snapshot of plain values
             now = self._monotonic()

@@ -4,6 +4,7 @@
 rclpy in a context of its own (without rclpy's signal handlers), builds the node object,
 starts it, spins it until its ``stop`` future completes (a signal, the end of the run, a
 fault), lets it finish (drain, final status acknowledged by the readers) and tears down.
+After the teardown SIGINT/SIGTERM are ignored (only the interpreter's exit is left).
 Exit codes: the node's ``exit_code`` (0 on a clean stop, 1 after a run-time failure); a
 configuration error is one line on stderr and exit code 2; an unexpected exception while
 spinning is one line on stderr and exit code 1 (the node still finishes: valve neutral, bag
@@ -69,6 +70,14 @@ class StopSignals:
     def restore(self) -> None:
         for sig, handler in self._previous.items():
             signal.signal(sig, handler)
+        self._previous = {}
+
+    def ignore_from_now(self) -> None:
+        """Ignore SIGINT/SIGTERM from now on (where they were handled): the node has stopped
+        safely and only the interpreter's exit is left (seconds with numba and DDS loaded; a
+        launcher's SIGTERM then must not turn a clean exit into exit code -15)."""
+        for sig in self._previous:
+            signal.signal(sig, signal.SIG_IGN)
         self._previous = {}
 
 
@@ -179,4 +188,4 @@ def run_node(node_name: str, factory: Callable[[Any], Any], argv: Sequence[str] 
                 obj.destroy()
             rclpy.try_shutdown(context=context)
     finally:
-        signals.restore()
+        signals.ignore_from_now()

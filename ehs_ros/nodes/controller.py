@@ -55,7 +55,12 @@ Parameters (see msgs_config/controller.params.yaml):
   ``late_wait_fraction``, ``executor``,
   ``realtime_priority``.
 
-Invalid values: at start a one-line error on stderr and exit code 2; at run time the
+Lifecycle (a managed node, ehs_ros.nodes._managed): configure checks the parameters,
+compiles the law(s) and makes the topics; activate starts answering (realtime: the ticks);
+deactivate stops; ``autostart`` (default true) takes configure and activate at start.
+/diagnostics about once a second (ehs_ros.loop.diagnostics).
+
+Invalid values: configure fails with one log line (with autostart: on stderr, exit code 2); at run time the
 parameter service answers successful=False with the ConfigError text and nothing changes.
 """
 

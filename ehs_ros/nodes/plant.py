@@ -32,8 +32,14 @@ Modes:
   command within the stale timeout the valve goes neutral. The command subscription keeps
   only the latest command (keep-last-1).
 
-Faults: an invalid parameter is reported at start (message naming the value and what is
-allowed, exit code 2). A plant state that is not finite or outside the physical bounds stops
+Lifecycle (a managed node, ehs_ros.nodes._managed): configure reads and checks the
+parameters, configures the backend and makes the topics; activate starts the loop (auto_arm,
+then the subscribers); deactivate disarms, puts the valve neutral and stops the loop; cleanup
+releases the backend. ``autostart`` (default true) takes configure and activate at start.
+Diagnostics: /diagnostics about once a second (ehs_ros.loop.diagnostics).
+
+Faults: an invalid parameter fails configure (with autostart: the message naming the value
+and what is allowed on stderr, exit code 2). A plant state that is not finite or outside the physical bounds stops
 the run with a message naming the state. Any fault sets the valve to neutral (u = 0 V), is
 logged, and ends the node with exit code 1.
 
