@@ -287,9 +287,12 @@ def topic_name(key: str, namespace: str = ROOT_NAMESPACE, config: TopicsConfig |
 def loop_ros_arguments(namespace: str) -> list[str]:
     """The ROS arguments that put a node into the loop of ``namespace``: ``__ns`` and the
     loop's own ``clock`` (``/clock`` remapped into the namespace), so that two lockstep loops on
-    one domain do not share one simulated time. NamespaceError for an illegal namespace."""
+    one domain do not share one simulated time, and likewise its own ``diagnostics`` (one
+    monitor per rig; ``/diagnostics`` in the root namespace). NamespaceError for an illegal
+    namespace."""
     ns = check_namespace(namespace)
-    return ["-r", f"__ns:={ns}", "-r", f"{topic('clock').name}:=clock"]
+    return ["-r", f"__ns:={ns}", "-r", f"{topic('clock').name}:=clock",
+            "-r", f"{topic('ros_diagnostics').name}:=diagnostics"]
 
 
 def loop_namespaces(names: Iterable[str], config: TopicsConfig | None = None) -> list[str]:

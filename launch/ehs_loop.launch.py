@@ -95,7 +95,8 @@ def _nodes(context):
             executable=executable,
             name=executable,
             namespace=namespace,
-            remappings=[("/clock", "clock")],   # the loop's own sim time (ehs_ros.topics.loop_ros_arguments)
+            # the loop's own sim time and diagnostics (ehs_ros.topics.loop_ros_arguments)
+            remappings=[("/clock", "clock"), ("/diagnostics", "diagnostics")],
             output="screen",
             parameters=_node_params(executable) + extra_files
             + [{**common, **(extra or {}), **({"autostart": False} if managed else {})}],

@@ -71,8 +71,9 @@ def test_namespace_of_and_loop_namespaces() -> None:
 
 
 def test_the_harness_isolates_a_node_by_its_namespace_alone() -> None:
-    assert isolation_args("ehs_1") == ["-r", "__ns:=/ehs_1", "-r", "/clock:=clock"]
-    assert topics.loop_ros_arguments("/rig1") == ["-r", "__ns:=/rig1", "-r", "/clock:=clock"]
+    own = ["-r", "/clock:=clock", "-r", "/diagnostics:=diagnostics"]      # each loop its clock, its diagnostics
+    assert isolation_args("ehs_1") == ["-r", "__ns:=/ehs_1", *own]
+    assert topics.loop_ros_arguments("/rig1") == ["-r", "__ns:=/rig1", *own]
     with pytest.raises(topics.NamespaceError):
         topics.loop_ros_arguments("/rig 1")
 

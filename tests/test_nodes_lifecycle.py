@@ -139,17 +139,17 @@ def test_plain_autostart_runs_the_loop_and_both_nodes_report_on_diagnostics():
     with ExitStack() as stack:
         listener = stack.enter_context(Listener(topics=("joint_state", "valve_voltage")))
         reports: list = []
-        listener.node.create_subscription(DiagnosticArray, topics.topic_name("ros_diagnostics"),
+        listener.node.create_subscription(DiagnosticArray, listener.topic_name("ros_diagnostics"),
                                           lambda msg: reports.extend(msg.status),
                                           topics.topic_qos("ros_diagnostics"))
-        controller = stack.enter_context(listener.node_process("controller"))     # autostart: the default
+        stack.enter_context(listener.node_process("controller"))     # autostart: the default
         plant = stack.enter_context(listener.node_process("plant"))
         assert listener.wait_until(lambda: listener.count("joint_state") >= 300, START_TIMEOUT_S), plant.output()
         plant_name, controller_name = f"{listener.prefix}/plant: loop", f"{listener.prefix}/controller: loop"
 
         def seen(name):
             return [r for r in list(reports) if r.name == name]
-        assert listener.wait_until(lambda: any(r.values and dict((kv.key, kv.value) for kv in r.values).get(
+        assert listener.wait_until(lambda: any(r.values and {kv.key: kv.value for kv in r.values}.get(
             "loop_state") == "running" for r in seen(plant_name)) and seen(controller_name), 30.0), \
             ([r.name for r in reports], plant.output())
         report = [r for r in seen(plant_name) if {kv.key: kv.value for kv in r.values}["loop_state"] == "running"][-1]

@@ -97,7 +97,7 @@ def test_run_records_the_offline_loop(tmp_path: Path) -> None:
     controller_log, plant_log = (logs / "controller.log").read_text(), (logs / "plant.log").read_text()
     assert "waiting for the lifecycle transitions" in plant_log and "configured: lockstep" in plant_log
     assert controller_log.index("active: answering samples") < controller_log.index("deactivated after")
-    assert "refused" not in controller_log + plant_log
+    assert "lifecycle: " not in controller_log + plant_log        # no transition refused or failed
     assert counted.get("/diagnostics", 0) >= 2, counted
 
 

@@ -214,8 +214,9 @@ class Listener:
         """The name of topic ``key`` inside this listener's prefix (its namespace)."""
         from .. import topics
 
-        if key == "clock":                  # remapped into the namespace (isolation_args)
-            return f"/{self.prefix}/clock"
+        name = topics.topic(key).name
+        if name.startswith("/"):            # /clock, /diagnostics: remapped into the namespace (isolation_args)
+            return f"/{self.prefix}{name}"
         return topics.topic_name(key, f"/{self.prefix}")
 
     def node_process(self, node: str, parameters: Mapping[str, Any] | None = None) -> NodeProcess:

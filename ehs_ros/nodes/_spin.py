@@ -142,6 +142,7 @@ def run_node(node_name: str, factory: Callable[[Any], Any], argv: Sequence[str] 
     import rclpy
 
     prefix = f"{node_name}: error:" if error_prefix is None else error_prefix
+    reported: tuple[type[BaseException], ...] = (EhsError, *config_errors)
     signals = StopSignals()
     signals.install()
     try:
@@ -157,7 +158,7 @@ def run_node(node_name: str, factory: Callable[[Any], Any], argv: Sequence[str] 
                 obj = factory(context)
                 signals.attach(obj.stop)
                 obj.start()
-            except (EhsError, *config_errors) as exc:
+            except reported as exc:
                 print(f"{prefix} {exc}", file=sys.stderr, flush=True)
                 if obj is not None:
                     obj.finish()
