@@ -90,15 +90,30 @@ def test_run_records_the_offline_loop(tmp_path: Path) -> None:
     assert counted["/plant/joint_state"] == samples
     assert counted["/controller/valve_voltage"] == samples
 
-    # The managed nodes were driven through their lifecycle (started unconfigured, activated
-    # controller first) and the controller deactivated before its process ended; both
-    # reported on /diagnostics, which the bag holds.
+
+def test_run_of_separate_processes_drives_the_managed_nodes_through_their_lifecycle(tmp_path: Path) -> None:
+    """--no-composed: plant and controller start unconfigured, the run configures and activates
+    them (controller first) and deactivates them at the end (plant first); the bag is complete
+    and holds both nodes' /diagnostics reports."""
+    done = subprocess.run(_run_command(tmp_path, "--duration", "0.5", "--no-composed", "--no-figure"),
+                          env=_env(), capture_output=True, text=True, timeout=240, cwd=tmp_path)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "separate processes" in done.stdout
+    run = read_run(tmp_path / "bag")
+    assert run.complete is True, run.completeness
+    assert run.message_counts["joint_state"] == 501
     logs = tmp_path / "bag.logs"
     controller_log, plant_log = (logs / "controller.log").read_text(), (logs / "plant.log").read_text()
-    assert "waiting for the lifecycle transitions" in plant_log and "configured: lockstep" in plant_log
+    for log in (controller_log, plant_log):
+        assert "waiting for the lifecycle transitions" in log
+    assert "configured: lockstep" in plant_log
     assert controller_log.index("active: answering samples") < controller_log.index("deactivated after")
     assert "lifecycle: " not in controller_log + plant_log        # no transition refused or failed
-    assert counted.get("/diagnostics", 0) >= 2, counted
+    from rosbags.rosbag2 import Reader
+
+    with Reader(tmp_path / "bag") as reader:
+        names = {c.topic: c.msgcount for c in reader.connections}
+    assert names.get("/diagnostics", 0) >= 2, names
 
 
 def test_run_refuses_an_unknown_law(tmp_path: Path) -> None:
