@@ -1,4 +1,4 @@
-"""Parameter, stamp and process helpers shared by the plant and controller nodes.
+"""Parameter and stamp helpers shared by the nodes (the process harness: ehs_ros.nodes._spin).
 
 Every numeric parameter is declared with dynamic typing so that ``-p rate_hz:=1000`` (an
 integer on the command line) and ``-p rate_hz:=1000.0`` mean the same; the value is checked
