@@ -95,13 +95,13 @@ def test_run_of_separate_processes_drives_the_managed_nodes_through_their_lifecy
     """--no-composed: plant and controller start unconfigured, the run configures and activates
     them (controller first) and deactivates them at the end (plant first); the bag is complete
     and holds both nodes' /diagnostics reports."""
-    done = subprocess.run(_run_command(tmp_path, "--duration", "0.5", "--no-composed", "--no-figure"),
+    done = subprocess.run(_run_command(tmp_path, "--duration", "1.0", "--no-composed", "--no-figure"),
                           env=_env(), capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "separate processes" in done.stdout
     run = read_run(tmp_path / "bag")
     assert run.complete is True, run.completeness
-    assert run.message_counts["joint_state"] == 501
+    assert run.message_counts["joint_state"] == 1001
     logs = tmp_path / "bag.logs"
     controller_log, plant_log = (logs / "controller.log").read_text(), (logs / "plant.log").read_text()
     for log in (controller_log, plant_log):
