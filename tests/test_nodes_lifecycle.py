@@ -37,7 +37,7 @@ def test_lifecycle_transitions_in_order_run_the_loop_and_leave_the_valve_neutral
         controller = stack.enter_context(_managed(listener, "controller"))
         plant = stack.enter_context(_managed(listener, "plant", {"wait_for_subscribers": 2}))
         names = {"plant": f"/{listener.prefix}/plant", "controller": f"/{listener.prefix}/controller"}
-        for name, target in names.items():
+        for target in names.values():
             assert lc.wait_for(target, START_TIMEOUT_S), (controller.output(), plant.output())
             assert lc.state(target) == "unconfigured"
         for name in ("controller", "plant"):

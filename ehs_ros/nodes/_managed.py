@@ -35,7 +35,8 @@ import json
 import secrets
 import threading
 from collections import Counter
-from typing import Any, Callable
+from typing import Any
+from collections.abc import Callable
 
 from ..errors import ConfigError, EhsError
 from ._params import EXECUTORS, as_bool, as_choice, declare, fully_qualified_name
@@ -63,7 +64,7 @@ def _lifecycle_node_class() -> Any:
     from rclpy.lifecycle import LifecycleNode
 
     class _Node(LifecycleNode):
-        def __init__(self, name: str, owner: "ManagedLoopNode", **kwargs: Any) -> None:
+        def __init__(self, name: str, owner: ManagedLoopNode, **kwargs: Any) -> None:
             self._owner = owner
             super().__init__(name, **kwargs)
             service = self._service_change_state

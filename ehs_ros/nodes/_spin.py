@@ -31,7 +31,8 @@ from __future__ import annotations
 import signal
 import sys
 import threading
-from typing import Any, Callable, Sequence
+from typing import Any
+from collections.abc import Callable, Sequence
 
 from ..errors import EhsError, exit_code_of
 

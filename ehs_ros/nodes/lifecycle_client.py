@@ -21,7 +21,8 @@ import json
 import sys
 import threading
 import time
-from typing import Any, Sequence
+from typing import Any
+from collections.abc import Sequence
 
 #: Transition labels accepted by change_state (lifecycle_msgs/msg/Transition).
 TRANSITIONS = ("configure", "activate", "deactivate", "cleanup", "shutdown")

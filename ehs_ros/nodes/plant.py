@@ -462,9 +462,10 @@ class PlantNode(ManagedLoopNode):
             return d
         d.update({"mode": self.mode, "state": self.state, "samples": self.samples, "t_ns": self._t_ns,
                   "valve_command_V": getattr(self.backend, "command_V", None),
-                  "sensors_valid": self.supervisor.sample_ok, "ignored_commands": self.ignored_commands, "withheld_samples": self.withheld_samples,
-             "supervisor": self.supervisor.status(),
-             "backend": self.backend.status() if hasattr(self.backend, "status") else {"backend": self.backend_name}})
+                  "sensors_valid": self.supervisor.sample_ok, "ignored_commands": self.ignored_commands,
+                  "withheld_samples": self.withheld_samples, "supervisor": self.supervisor.status(),
+                  "backend": self.backend.status() if hasattr(self.backend, "status")
+                  else {"backend": self.backend_name}})
         if self.protocol is not None:
             d["lockstep"] = self.protocol.describe()
         if self.commands is not None:
