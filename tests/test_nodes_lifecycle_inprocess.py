@@ -1,0 +1,72 @@
+"""The managed plant built in-process (as the composed loop builds it: a given rclpy context,
+added to an executor of the caller), taken through its transitions directly: a realtime
+plant's deactivate stops its sampling thread and leaves the valve neutral; a transition that
+raises goes through error processing (valve neutral, released, unconfigured) and the node can
+be configured again. On its own ROS domain (the harness's Listener)."""
+
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+from ehs_ros.nodes._harness import Listener
+
+pytestmark = [pytest.mark.ros]
+
+
+@pytest.mark.timeout(200)
+def test_in_process_realtime_plant_deactivate_stops_its_thread_and_an_error_goes_neutral():
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+    from rclpy.task import Future
+
+    from ehs_ros.nodes import _spin
+    from ehs_ros.nodes.plant import PlantNode
+
+    with Listener(topics=("joint_state",)) as listener:
+        plant = PlantNode(context=listener.context, namespace=f"/{listener.prefix}", parameter_overrides=[
+            Parameter("autostart", value=False), Parameter("mode", value="realtime"),
+            Parameter("wait_for_subscribers", value=1)])
+        executor = SingleThreadedExecutor(context=listener.context)
+        stop = Future()
+        spinner = threading.Thread(target=_spin.spin, args=(executor, plant.node, stop), daemon=True)
+        spinner.start()
+        try:
+            assert plant.lifecycle_state == "unconfigured"
+            assert plant.transition("configure") and plant.lifecycle_state == "inactive"
+            assert plant.transition("activate") and plant.lifecycle_state == "active"
+            rows = listener.rows["joint_state"]
+            assert listener.wait_until(lambda: len(rows) >= 50, 60.0)
+            thread = plant._thread
+            assert thread is not None and thread.is_alive()
+            assert plant.supervisor.armed                       # auto_arm (sim)
+
+            assert plant.transition("deactivate") and plant.lifecycle_state == "inactive"
+            assert not thread.is_alive()                        # joined: no tick after deactivate
+            assert plant.backend.command_V == 0.0 and not plant.supervisor.armed
+            assert plant.status()["lifecycle"] == {"state": "inactive", "error": None}
+
+            # A hook that raises: error processing puts the valve neutral and releases
+            # everything; the node is unconfigured and can be configured again.
+            assert plant.transition("activate") is False       # the run that started does not resume
+            assert "the loop has run already" in (plant.transition_error or "")
+            plant.backend.apply(plant.backend.time_ns, 7.5)     # a valve that is not neutral
+            backend = plant.backend
+
+            def broken() -> None:
+                raise RuntimeError("device vanished")
+            plant._cleanup = broken                           # type: ignore[method-assign]
+            assert plant.transition("cleanup") is False
+            assert backend.command_V == 0.0
+            assert plant.lifecycle_state == "unconfigured"
+            assert "RuntimeError: device vanished" in (plant.transition_error or "")
+            del plant._cleanup
+            assert plant.transition("configure") and plant.lifecycle_state == "inactive"
+            assert plant.backend is not backend
+            assert plant.transition("shutdown") and plant.stop.done()
+        finally:
+            stop.set_result(None)
+            spinner.join(timeout=5.0)
+            plant.finish()
+            plant.destroy()
