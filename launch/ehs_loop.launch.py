@@ -25,7 +25,8 @@ Plant and controller are managed (lifecycle) nodes started with ``autostart:=fal
 takes them through their transitions in the order of ``ehs-ros run``: configure the controller,
 then the plant, activate the controller, then the plant (``ros2 lifecycle get /plant`` shows
 where they are; a refused transition is logged by the node with its reason). The plant waits
-for the controller and the recorder before sample 0. At the end every node gets SIGINT at
+for the controller and the recorder before sample 0 (in lockstep it paces on the recorder,
+``recorder_window`` 50 as in ``ehs-ros run``: the bag is complete however loaded the machine). At the end every node gets SIGINT at
 once (launch has no stop order); each stops safely: the plant puts the valve neutral first,
 the recorder drains before it closes the bag.
 The pip/venv path has no ``ros2 launch``: there run the nodes as ``lib/ehs_ros/<node>``, or
@@ -48,6 +49,7 @@ from lifecycle_msgs.msg import Transition
 
 PACKAGE = "ehs_ros"
 MODES = ("lockstep", "realtime")
+RECORDER_WINDOW = 50   # samples the lockstep plant may run ahead of the recorder (ehs_ros.commands.run)
 
 
 def _node_params(node: str) -> list:
@@ -110,8 +112,11 @@ def _nodes(context):
                                                       goal_state=goal_state, entities=[action]))
 
     controller = node("controller", {"law": arg["law"], "mode": arg["mode"]}, managed=True)
+    # lockstep: the plant paces on the recorder's watermark as in ehs-ros run (docs/loop_protocol.md):
+    # without it a loaded machine can overflow a per-step queue of the recorder
+    pacing = {"recorder_window": RECORDER_WINDOW} if arg["mode"] == "lockstep" else {}
     plant = node("plant", {"wait_for_subscribers": 2, "mode": arg["mode"], "duration_s": duration,
-                           "exit_when_done": duration > 0}, managed=True)
+                           "exit_when_done": duration > 0, **pacing}, managed=True)
     return [
         node("recorder"),
         controller,
