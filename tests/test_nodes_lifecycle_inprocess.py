@@ -64,7 +64,12 @@ def test_in_process_realtime_plant_deactivate_stops_its_thread_and_an_error_goes
             del plant._cleanup
             assert plant.transition("configure") and plant.lifecycle_state == "inactive"
             assert plant.backend is not backend
+            # ... a new run: it samples again (a fresh backend from the initial state).
+            count = len(rows)
+            assert plant.transition("activate"), plant.transition_error
+            assert listener.wait_until(lambda: len(rows) >= count + 50, 60.0)
             assert plant.transition("shutdown") and plant.stop.done()
+            assert plant.backend.command_V == 0.0
         finally:
             stop.set_result(None)
             spinner.join(timeout=5.0)

@@ -132,6 +132,7 @@ class PlantNode(ManagedLoopNode):
         warn_unknown_parameters(self.node)
         self._build_backend()
         self._make_ros_entities()
+        self._loop_ran = False                   # a new run: activate may start it
         self.log.info(f"configured: {self.mode} at {1.0 / self.tau_s:g} Hz, backend {self.backend_name}")
 
     def _activate(self) -> None:
