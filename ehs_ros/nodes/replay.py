@@ -35,6 +35,10 @@ Parameters (``ros2 bag play`` option in brackets; read once at start unless note
 ``start_paused`` (false) [--start-paused]
 ``best_effort`` (false)                play the readable part of a damaged bag
 ``quiet`` (false)                      no progress lines
+``wait_for_all_acked_s`` (5.0) [--wait-for-all-acked, in ms there]  at the end, wait at most
+                                       this long for every subscriber to acknowledge the
+                                       reliable topics' messages (a reader that lost one asks
+                                       for it again, which needs this node alive); 0 = no wait
 ``realtime_priority`` (50)             SCHED_FIFO priority of the player thread when rate > 0;
                                        0 = normal scheduling (refused without CAP_SYS_NICE: a warning)
 ``seek_s`` (settable at run time)      ``ros2 param set /replay seek_s 3.5`` jumps to 3.5 s
@@ -72,6 +76,7 @@ from ._spin import run_node
 NODE_NAME = "replay"
 CLOCK_TOPIC = "/clock"
 SWITCH_INTERVAL_S = 0.0005
+DEFAULT_ACK_TIMEOUT_S = 5.0     # wait_for_all_acked_s: the end waits for the subscribers' acknowledgements
 
 
 def _names(name: str, value: Any) -> tuple[str, ...]:
@@ -168,6 +173,10 @@ class ReplayNode:
             "SCHED_FIFO priority of the player thread (1-99); 0 = normal scheduling", read_only=True), minimum=0)
         if self.realtime_priority > 99:
             raise ConfigError(f"parameter realtime_priority={self.realtime_priority}: allowed 0 (off) or 1..99")
+        self.ack_timeout_s = as_float("wait_for_all_acked_s", declare(
+            n, "wait_for_all_acked_s", DEFAULT_ACK_TIMEOUT_S, "at the end, wait at most this long for every "
+            "subscriber to acknowledge the reliable messages [s]; 0 = no wait", read_only=True),
+            minimum=0.0, unit="s")
         declare(n, "seek_s", 0.0, "set to seek: seconds after the bag's first message (settable)")
         if not isinstance(bag_path, str) or not bag_path:
             raise ConfigError("parameter bag is required: a bag directory or a .mcap/.db3 file "
@@ -338,6 +347,7 @@ class ReplayNode:
             self.log.info(f"played {status.published} messages of {len(self.player.topics)} topics "
                           f"in {time.monotonic() - self._wall_start:.3f} s"
                           + (" (stopped)" if self.player.stopped else ""))
+            self._wait_for_acks()
         except BagReadError as exc:
             self.log.error(f"cannot read bag: {exc}; played {self.player.published} messages before it "
                            "(best_effort:=true plays the readable part)")
@@ -348,6 +358,20 @@ class ReplayNode:
         finally:
             if not self.stop.done():
                 self.stop.set_result(None)
+
+    def _wait_for_acks(self) -> None:
+        """Before the node ends: every matched subscriber has acknowledged the messages of the
+        reliable topics (bounded by ``wait_for_all_acked_s``), so none is lost at the end."""
+        if self.ack_timeout_s <= 0:
+            return
+        from rclpy.duration import Duration
+
+        deadline = time.monotonic() + self.ack_timeout_s
+        pending = [name for name, publisher in self.publishers.items() if not publisher.wait_for_all_acked(
+            Duration(nanoseconds=max(0, round((deadline - time.monotonic()) * NS_PER_S))))]
+        if pending:
+            self.log.warning(f"not every subscriber acknowledged the last messages of {', '.join(pending)} "
+                             f"within wait_for_all_acked_s = {self.ack_timeout_s:g} s")
 
     def finish(self) -> None:
         """After the spin: the player stopped and its thread ended."""
