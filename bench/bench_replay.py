@@ -61,8 +61,8 @@ def load() -> str:
 def make_bag(path: Path, seconds: float) -> int:
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import FluidPressure, JointState
-    from std_msgs.msg import Float64MultiArray
 
+    from ehs_ros.loop.step_diagnostics import StepDiagnosticsEncoder
     from ehs_ros.bag.qos import QosProfileRecord
     from ehs_ros.nodes.recorder import qos_record
 
@@ -78,7 +78,8 @@ def make_bag(path: Path, seconds: float) -> int:
         js = JointState(name=["cylinder"], position=[0.0], velocity=[0.0], effort=[0.0])
         valve = JointState(name=["servo_valve"], effort=[0.0])
         p = FluidPressure()
-        diag = Float64MultiArray(data=[0.0] * 9)
+        diag = StepDiagnosticsEncoder()
+        row = [0.0] * 9
         for k in range(n):
             t = T0 + k * MS
             sec, nsec = divmod(t, 10**9)
@@ -87,12 +88,12 @@ def make_bag(path: Path, seconds: float) -> int:
             js.position[0] = 1e-3 * k
             p.fluid_pressure = 5e6 + k
             valve.effort[0] = 0.1 * (k % 7)
-            diag.data[0] = k * 1e-3
+            row[0] = k * 1e-3
             bag.write(handles["joint_state"], serialize_message(js), t)
             bag.write(handles["chamber_pressure_a"], serialize_message(p), t + 1000)
             bag.write(handles["chamber_pressure_b"], serialize_message(p), t + 2000)
             bag.write(handles["valve_voltage"], serialize_message(valve), t + 50_000)
-            bag.write(handles["diagnostics"], serialize_message(diag), t + 60_000)
+            bag.write(handles["diagnostics"], diag.encode(t, row), t + 60_000)
             count += 5
     return count
 

@@ -27,6 +27,7 @@ from collections.abc import Iterable, Sequence
 import numpy as np
 
 from . import topics
+from .loop import step_diagnostics
 from .errors import RunError
 from .metrics import DEFAULT_CONVERGENCE_TOLERANCE_M
 
@@ -187,7 +188,8 @@ def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None)
         if info is None:
             continue
         expected = topics.topic_type(key)
-        if _ros2_type(info.type) != _ros2_type(expected):
+        legacy = key == "diagnostics" and _ros2_type(info.type) == step_diagnostics.LEGACY_TYPE_NAME
+        if _ros2_type(info.type) != _ros2_type(expected) and not legacy:
             raise RunReadError(f"{bag_dir}: topic {name} has type {info.type}, the loop's is {expected}")
         types[key] = info.type
     wanted = [name for name, key in by_topic.items() if key in types]
@@ -234,9 +236,13 @@ def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None)
         if key not in settings:          # settings topics not recorded: metadata custom_data holds them
             settings[key] = _unflatten(custom, prefix)
 
-    diag, labels = _decode_diagnostics(raws["diagnostics"], fallback("diagnostics") if raws["diagnostics"] else None)
-    if raws["diagnostics"] and labels is None:
-        raise RunReadError(f"{bag_dir}: diagnostics carry no field labels in layout.dim[0].label")
+    if raws["diagnostics"] and _ros2_type(types["diagnostics"]) == step_diagnostics.LEGACY_TYPE_NAME:
+        diag, labels = _decode_diagnostics(raws["diagnostics"], fallback("diagnostics"))
+        if labels is None:
+            raise RunReadError(f"{bag_dir}: diagnostics carry no field labels in layout.dim[0].label")
+    else:
+        diag, labels = _decode_step_diagnostics(raws["diagnostics"],
+                                                fallback("diagnostics") if raws["diagnostics"] else None)
     js = _decode_joint_state(raws["joint_state"], fallback("joint_state") if raws["joint_state"] else None)
     vv = _decode_joint_state(raws["valve_voltage"], fallback("valve_voltage") if raws["valve_voltage"] else None)
     pa = _decode_pressure(raws["chamber_pressure_a"],
@@ -425,8 +431,31 @@ def _decode_pressure(raws: list[bytes], fallback: Any) -> tuple[np.ndarray, np.n
             np.array([m.fluid_pressure for m in stamps], dtype=float))
 
 
+def _decode_step_diagnostics(raws: list[bytes], fallback: Any) -> tuple[np.ndarray, list[str] | None]:
+    """(rows, field names) of DiagnosticArray diagnostics (:mod:`ehs_ros.loop.step_diagnostics`):
+    the keys of status[0] in the first message's order; a field a message lacks is NaN."""
+    if not raws:
+        return np.empty((0, 0)), None
+    decode, to_float = step_diagnostics.decode, step_diagnostics.to_float
+    labels: list[str] | None = None
+    rows = []
+    for raw in raws:
+        decoded = decode(raw)
+        if decoded is None:                        # big-endian or odd: the full deserializer
+            m = fallback(raw)
+            values = {kv.key: kv.value for kv in m.status[0].values} if len(m.status) else {}
+        else:
+            values = decoded[1]
+        if labels is None:
+            labels = list(values)
+        rows.append([to_float(values.get(name, "nan")) for name in labels])
+    width = len(labels or [])
+    return np.array(rows, dtype=float).reshape(-1, width), labels
+
+
 def _decode_diagnostics(raws: list[bytes], fallback: Any) -> tuple[np.ndarray, list[str] | None]:
-    """(rows of data, labels of layout.dim[0]) of Float64MultiArray diagnostics."""
+    """(rows of data, labels of layout.dim[0]) of Float64MultiArray diagnostics (bags
+    recorded before issue 9)."""
     if not raws:
         return np.empty((0, 0)), None
     try:

@@ -62,11 +62,16 @@ topics:
       common interfaces; JointState is what forward command controllers use).
   diagnostics:
     name: controller/diagnostics
-    type: std_msgs/msg/Float64MultiArray
+    type: diagnostic_msgs/msg/DiagnosticArray
     qos: control
     doc: >-
-      One row per control step; fields in layout.dim[0].label, comma-separated:
+      One message per control step, header.stamp = the sample it answers; status[0] (name
+      "step") holds one KeyValue per field, the value a float's shortest round-trip string:
       t_s, e_m, e_dot_m_per_s, e_ddot_m_per_s2, u_V, y_d_m, compute_s, period_s, latency_s.
+      A standard type that PlotJuggler (<topic>/step/e_m) and Foxglove
+      (status[0].values[:]{key=="e_m"}.value) both plot by name (ehs_ros/loop/step_diagnostics.py).
+      Bags before issue 9 hold a std_msgs/msg/Float64MultiArray here (labels comma-joined in
+      layout.dim[0].label); the readers take both.
   controller_settings:
     name: controller/settings
     type: std_msgs/msg/String

@@ -266,6 +266,27 @@ def test_realtime_counts_are_exact_and_the_gaps_locate_the_loss() -> None:
     assert any("approximate" in p for p in r["problems"])
 
 
+@pytest.mark.parametrize("relative", [False, True])
+def test_realtime_diagnostics_losses_are_placed_by_their_stamps(relative: bool) -> None:
+    """DiagnosticArray diagnostics carry the answered sample's stamp (placed like the valve
+    commands); the former Float64MultiArray ones only t_s from the first step (shifted by the
+    first command's stamp)."""
+    t = realtime_tracker()
+    t.relative_diagnostics = relative
+    t0 = 1_700_000_000 * 10**9
+    stamps = [t0 + k * TAU for k in range(600)]
+    for s in stamps:
+        t.add(N["valve_voltage"], s)
+    for s in stamps[:300] + stamps[320:]:              # 20 lost
+        t.add(N["diagnostics"], s - t0 if relative else s)
+    t.add_status({"node": "/controller", "published": {N["valve_voltage"]: 600, N["diagnostics"]: 600},
+                  "final": True})
+    diag = t.report()["topics"][N["diagnostics"]]
+    assert diag["missing"] == 20
+    (lo, hi), = diag["missing_ranges"]
+    assert stamps[299] < lo <= stamps[300] and stamps[319] <= hi < stamps[320]
+
+
 def test_realtime_plant_deadline_misses_are_not_losses() -> None:
     t = realtime_tracker()
     stamps = [k * TAU for k in range(100) if k not in (30, 31, 32)]

@@ -460,7 +460,9 @@ class LoopPublishers:
     def __init__(self, publisher: Publisher) -> None:
         from rosgraph_msgs.msg import Clock
         from sensor_msgs.msg import FluidPressure, JointState
-        from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+        from std_msgs.msg import String
+
+        from ehs_ros.loop.step_diagnostics import StepDiagnosticsEncoder
 
         node = publisher.node
         self.node = node
@@ -473,9 +475,7 @@ class LoopPublishers:
         self.valve = JointState(name=["servo_valve"], position=[], velocity=[], effort=[0.0])
         self.pressure = FluidPressure()
         self.clock = Clock()
-        labels = "t_s,e_m,u_V"
-        self.diag = Float64MultiArray(data=[0.0, 0.0, 0.0])
-        self.diag.layout.dim = [MultiArrayDimension(label=labels, size=3, stride=3)]
+        self.diag = StepDiagnosticsEncoder(("t_s", "e_m", "u_V"))   # stamped like the controller's
         self.string = String
         self.progress: list[dict] = []
         spec = topics.topic("recorder_progress")
@@ -510,8 +510,7 @@ class LoopPublishers:
         sec, nanosec = divmod(k * tau_ns, 1_000_000_000)
         for key in keys:
             if key == "diagnostics":
-                self.diag.data[0] = k * tau_ns * 1e-9
-                msg = self.diag
+                msg = self.diag.encode(k * tau_ns, (k * tau_ns * 1e-9, 0.0, 0.0))
             elif key == "clock":
                 self.clock.clock.sec, self.clock.clock.nanosec = sec, nanosec
                 msg = self.clock

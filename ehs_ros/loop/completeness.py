@@ -6,8 +6,10 @@ controller's status JSON (``published`` counts); it answers the watermark ``thro
 lockstep plant paces on, and at close the ``ehs_ros.completeness`` record (docs/loop_protocol.md).
 
 Per-step topics and their sample stamps: ``joint_state``, ``chamber_pressure_a``/``_b``,
-``valve_voltage``, ``clock`` (header stamp, ``clock`` for /clock) and ``diagnostics`` (field
-``t_s`` of the Float64MultiArray, labels in ``layout.dim[0].label``, in ns rounded).
+``valve_voltage``, ``diagnostics`` (header stamp: the DiagnosticArray of a step is stamped
+with the sample it answers) and ``clock`` (``clock`` for /clock). The former diagnostics type,
+a Float64MultiArray, carried no stamp: its field ``t_s`` (labels in ``layout.dim[0].label``,
+in ns rounded, :func:`diagnostics_stamp_ns`) stands in, with ``relative_diagnostics``.
 
 What is exact and what is approximate:
 
@@ -22,9 +24,10 @@ What is exact and what is approximate:
 - **Realtime** (stamps are wall-clock sample times, no grid): the number of missing messages
   is exact (``published - written``, from the publishers' final status); where they are is
   approximate: the gaps of more than 1.5 periods between consecutive stamps, which also
-  contain the samples the realtime plant missed by itself (its deadline misses). The
-  diagnostics stamp in realtime is ``t_s`` counted from the controller's first answered
-  sample; its ranges are shifted by the first ``valve_voltage`` stamp written (approximate).
+  contain the samples the realtime plant missed by itself (its deadline misses). With
+  ``relative_diagnostics`` (the former Float64MultiArray), the diagnostics stamp in realtime
+  is ``t_s`` counted from the controller's first answered sample; its ranges are then shifted
+  by the first ``valve_voltage`` stamp written (approximate).
 - Resends (a lockstep plant publishing the current sample again, the controller answering a
   stamp again) are counted as duplicates; they are in ``published`` and ``written`` alike.
 - A status without ``identity`` is told apart from a restarted instance of the same node by
@@ -173,6 +176,9 @@ class CompletenessTracker:
         self._instances: dict[str, _Instance] = {}
         self._retired: list[_Instance] = []
         self.plant_restarts = 0
+        #: True when the diagnostics stamps are ``t_s`` counted from the first step (the
+        #: former Float64MultiArray diagnostics), False for header stamps (DiagnosticArray).
+        self.relative_diagnostics = False
 
     # -- configuration -------------------------------------------------------------------------
 
@@ -428,7 +434,8 @@ class CompletenessTracker:
                                 "reach the plant's planned last sample: its tail is unverified")
         elif tau is not None:  # realtime
             exact = False
-            offset = first_valve if s.key == DIAGNOSTICS_KEY and first_valve is not None else 0
+            offset = first_valve if (s.key == DIAGNOSTICS_KEY and self.relative_diagnostics
+                                     and first_valve is not None) else 0
             if deficit is None:
                 problems.append(f"{s.name}: no status gives its published count: unverified")
             elif deficit > 0:

@@ -223,7 +223,7 @@ class Listener:
         """A (not yet started) node process on this domain, inside this listener's prefix."""
         return NodeProcess(node, parameters, self.domain_id, extra_ros_args=isolation_args(self.prefix))
 
-    RAW = ("joint_state", "valve_voltage")        # read from the CDR bytes (cheaper at 1 kHz)
+    RAW = ("joint_state", "valve_voltage", "diagnostics")   # read from the CDR bytes (cheaper at 1 kHz)
 
     def _subscribe(self, key: str) -> Any:
         from .. import topics
@@ -253,8 +253,13 @@ class Listener:
             identity = read_frame_id(data)
             self.valve_identities[identity] = self.valve_identities.get(identity, 0) + 1
 
-    def _on_diagnostics(self, msg: Any) -> None:      # the diagnostics fields
-        self.rows["diagnostics"].append(tuple(msg.data))
+    def _on_diagnostics(self, data: bytes) -> None:   # the diagnostics fields, in DIAGNOSTIC_FIELDS order
+        from ..loop.step_diagnostics import DIAGNOSTIC_FIELDS, decode, to_float
+
+        decoded = decode(data)
+        if decoded is not None:
+            values = decoded[1]
+            self.rows["diagnostics"].append(tuple(to_float(values.get(f, "nan")) for f in DIAGNOSTIC_FIELDS))
 
     def _on_controller_settings(self, msg: Any) -> None:
         self.settings["controller_settings"] = msg.data

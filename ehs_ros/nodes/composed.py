@@ -69,7 +69,7 @@ SERIALIZERS: dict[str, Callable[[Any], bytes]] = {
     "chamber_pressure_b": _cdr.serialize_fluid_pressure,
     "clock": _cdr.serialize_clock,
     "valve_voltage": _cdr.serialize_joint_state,
-    "diagnostics": _cdr.serialize_float64_multi_array,
+    "diagnostics": bytes,       # published serialized already (ehs_ros.loop.step_diagnostics)
 }
 
 

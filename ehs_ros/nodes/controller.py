@@ -3,8 +3,9 @@
 Subscribes to the plant's ``joint_state`` (y, y_dot, F_net) and, while the derivative source
 is ``model``, ``chamber_pressure_a``/``_b`` (P1, P2; a sample is used once all three parts of
 its stamp have arrived). Publishes ``valve_voltage`` (stamp = the stamp of the measurement it
-answers), ``diagnostics`` (one row per step: t_s, e_m, e_dot_m_per_s, e_ddot_m_per_s2, u_V,
-y_d_m, compute_s, period_s, latency_s) and the latched ``controller_settings`` JSON
+answers), ``diagnostics`` (one DiagnosticArray per step, stamped with the sample it answers,
+one named value per field: t_s, e_m, e_dot_m_per_s, e_ddot_m_per_s2, u_V, y_d_m, compute_s,
+period_s, latency_s; :mod:`ehs_ros.loop.step_diagnostics`) and the latched ``controller_settings`` JSON
 (republished on every change). The step itself is :class:`ehs_ros.control.Controller`.
 
 Modes:
@@ -84,6 +85,7 @@ from ..loop.controller_protocol import (IGNORE, PART_JOINT, PART_P1, PART_P2, RE
                                         SampleAssembler, StampTracker)
 from ..loop.controller_step import bound_step
 from ..loop.diagnostics import controller_diagnostic
+from ..loop.step_diagnostics import DIAGNOSTIC_FIELDS, StepDiagnosticsEncoder
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
 from ._cdr import read_fluid_pressure, read_joint_state
 from ._managed import ManagedLoopNode
@@ -93,8 +95,7 @@ from ._spin import run_node
 
 NODE_NAME = "controller"
 JOINT_NAME = "servo_valve"
-DIAGNOSTIC_FIELDS = ("t_s", "e_m", "e_dot_m_per_s", "e_ddot_m_per_s2", "u_V", "y_d_m", "compute_s", "period_s",
-                     "latency_s")
+# The per-step diagnostics: a DiagnosticArray, one KeyValue per field (ehs_ros.loop.step_diagnostics)
 (DG_T, DG_E, DG_EDOT, DG_EDDOT, DG_U, DG_YD, DG_COMPUTE, DG_PERIOD, DG_LATENCY) = range(len(DIAGNOSTIC_FIELDS))
 REFERENCE_PARAMETERS = ("reference.amplitude_m", "reference.frequency_rad_per_s", "reference.offset_m")
 MAX_PENDING_SAMPLES = 64
@@ -343,8 +344,9 @@ class ControllerNode(ManagedLoopNode):
 
     # ------------------------------------------------------------------ ROS entities
     def _make_ros_entities(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
         from sensor_msgs.msg import JointState
-        from std_msgs.msg import Float64MultiArray, MultiArrayDimension, String
+        from std_msgs.msg import String
 
         from .. import topics
 
@@ -356,7 +358,7 @@ class ControllerNode(ManagedLoopNode):
 
         # The per-step topics are managed: they publish only while the node is active.
         self.pub_valve = pub("valve_voltage", JointState, managed=True)
-        self.pub_diag = pub("diagnostics", Float64MultiArray, managed=True)
+        self.pub_diag = pub("diagnostics", DiagnosticArray, managed=True)
         self.pub_settings = pub("controller_settings", String)
         for publisher in (self.pub_valve, self.pub_diag, self.pub_settings, self.pub_status):
             self.published[publisher.topic_name] += 0          # in the counts from the start
@@ -366,10 +368,9 @@ class ControllerNode(ManagedLoopNode):
         self.msg_valve.header.frame_id = self.identity
         self.revision = 0
         self.effective_after_stamp_ns: int | None = None
-        self.msg_diag = Float64MultiArray()
-        self.msg_diag.layout.dim = [MultiArrayDimension(label=",".join(DIAGNOSTIC_FIELDS),
-                                                        size=len(DIAGNOSTIC_FIELDS), stride=len(DIAGNOSTIC_FIELDS))]
-        self.msg_diag.data = [0.0] * len(DIAGNOSTIC_FIELDS)
+        self.diag_encoder = StepDiagnosticsEncoder(DIAGNOSTIC_FIELDS)
+        self.diag_values = [0.0] * len(DIAGNOSTIC_FIELDS)
+        self.msg_diag = b""                       # the last step's serialized diagnostics
         self.meas = np.zeros(N_MEASUREMENTS)
         self.stale_ticks = 0
         self._stale_pending = 0
@@ -538,7 +539,7 @@ class ControllerNode(ManagedLoopNode):
                 # the sample: a reader, e.g. the recorder, may have missed either).
                 self.pub_valve.publish(self.msg_valve)
                 self.published[self._name_valve] += 1
-                if self.pub_diag.get_subscription_count():
+                if self.msg_diag and self.pub_diag.get_subscription_count():
                     self.pub_diag.publish(self.msg_diag)
                     self.published[self._name_diag] += 1
                 return
@@ -569,16 +570,17 @@ class ControllerNode(ManagedLoopNode):
             self.pub_valve.publish(valve)
             self.published[self._name_valve] += 1
             latency = (time.time_ns() - s) * 1e-9 if self.mode == "realtime" else math.nan
-            self._fill_diagnostics(t, u, c1 - c0, period_ns, latency)
+            self._fill_diagnostics(s, t, u, c1 - c0, period_ns, latency)
             if self.pub_diag.get_subscription_count():      # nobody listening: skip (volatile topic)
                 self.pub_diag.publish(self.msg_diag)
                 self.published[self._name_diag] += 1
             self.stamps.answered(s)
             self.steps += 1
 
-    def _fill_diagnostics(self, t: float, u: float, compute_ns: int, period_ns: int, latency: float) -> None:
+    def _fill_diagnostics(self, s: int, t: float, u: float, compute_ns: int, period_ns: int,
+                          latency: float) -> None:
         diag = self.controller.diag
-        data = self.msg_diag.data
+        data = self.diag_values
         data[DG_T] = t
         data[DG_E] = diag[0]
         data[DG_EDOT] = diag[1]
@@ -588,6 +590,7 @@ class ControllerNode(ManagedLoopNode):
         data[DG_COMPUTE] = compute_ns * 1e-9
         data[DG_PERIOD] = period_ns * 1e-9 if period_ns else math.nan
         data[DG_LATENCY] = latency
+        self.msg_diag = self.diag_encoder.encode(s, data)     # stamped with the answered sample
 
     # ------------------------------------------------------------------ real time
     def _on_realtime_sample(self, sample: tuple) -> None:

@@ -106,6 +106,7 @@ from ehs_ros.loop.completeness import (
     CompletenessTracker,
     diagnostics_stamp_ns,
 )
+from ehs_ros.loop.step_diagnostics import LEGACY_TYPE_NAME as LEGACY_DIAGNOSTICS_TYPE
 
 NODE_NAME = "recorder"
 SETTINGS_KEY_SUFFIX = "_settings"  # topics.yaml keys whose JSON goes into custom_data
@@ -430,8 +431,12 @@ class Recorder(Node):
         lock = self._lock
         settings_prefix = topic.settings_prefix
         per_step = topic.key in PER_STEP_KEYS
-        # /clock (rosgraph_msgs/Clock) starts with its builtin_interfaces/Time like a header
-        sample_stamp = diagnostics_stamp_ns if topic.key == DIAGNOSTICS_KEY else header_stamp_ns
+        # /clock (rosgraph_msgs/Clock) starts with its builtin_interfaces/Time like a header;
+        # so do the DiagnosticArray diagnostics; the former Float64MultiArray ones carry t_s
+        legacy_diagnostics = topic.key == DIAGNOSTICS_KEY and topic.type == LEGACY_DIAGNOSTICS_TYPE
+        sample_stamp = diagnostics_stamp_ns if legacy_diagnostics else header_stamp_ns
+        if legacy_diagnostics:
+            self.tracker.relative_diagnostics = True
         account = self.tracker.add
         name = topic.name
         is_status = topic.key in STATUS_KEYS

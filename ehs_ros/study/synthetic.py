@@ -20,9 +20,9 @@ import numpy as np
 import yaml
 
 from .. import topics
+from ..loop import step_diagnostics
+from ..loop.step_diagnostics import DIAGNOSTIC_FIELDS
 
-DIAGNOSTIC_FIELDS = ("t_s", "e_m", "e_dot_m_per_s", "e_ddot_m_per_s2", "u_V", "y_d_m", "compute_s", "period_s",
-                     "latency_s")
 _SERIES = ("t", "y", "y_dot", "f_net", "P1", "P2", "e", "e_dot", "e_ddot", "u", "y_d")
 
 
@@ -44,17 +44,21 @@ def write_series_bag(path: str | Path, series: Mapping[str, np.ndarray], control
                      plant_settings: Mapping[str, Any] | None = None, *, version: Literal[8, 9] = 9,
                      storage: str = "mcap",
                      namespace: str = "", split_parts: int = 1, start_ns: int = 1_700_000_000_000_000_000,
-                     custom_data: Mapping[str, str] | None = None, compression: str | None = None) -> Path:
+                     custom_data: Mapping[str, str] | None = None, compression: str | None = None,
+                     legacy_diagnostics: bool = False) -> Path:
     """Write ``series`` (arrays over the samples: t [s], y, y_dot, f_net, P1, P2, e, e_dot,
     e_ddot, u, y_d; missing ones are zeros) as a rosbag2 bag at ``path`` with rosbags' Writer.
     Header stamps are t in integer ns (sim time); log times start at ``start_ns``.
-    ``compression``: None, "file" or "message" (rosbag2 zstd compression)."""
+    ``compression``: None, "file" or "message" (rosbag2 zstd compression).
+    ``legacy_diagnostics``: the diagnostics as bags before issue 9 hold them (a
+    Float64MultiArray with comma-joined labels) instead of the DiagnosticArray of
+    :mod:`ehs_ros.loop.step_diagnostics`."""
     path = Path(path)
     n = len(series["t"])
     data = {k: np.asarray(series.get(k, np.zeros(n)), dtype=float) for k in _SERIES}
     if split_parts <= 1:
         _write(path, data, 0, n, controller_settings, plant_settings, version, storage, namespace, start_ns,
-               custom_data, compression)
+               custom_data, compression, legacy_diagnostics)
         return path
     bounds = np.linspace(0, n, split_parts + 1).round().astype(int)
     with tempfile.TemporaryDirectory(prefix="ehs_split_") as tmp:
@@ -63,7 +67,7 @@ def write_series_bag(path: str | Path, series: Mapping[str, np.ndarray], control
             part = Path(tmp) / f"part{i}"
             _write(part, data, int(a), int(b), controller_settings if i == 0 else None,
                    plant_settings if i == 0 else None, version, storage, namespace, start_ns, custom_data,
-                   compression)
+                   compression, legacy_diagnostics)
             parts.append(part)
         _merge(parts, path)
     return path
@@ -72,7 +76,8 @@ def write_series_bag(path: str | Path, series: Mapping[str, np.ndarray], control
 def _write(path: Path, d: Mapping[str, np.ndarray], a: int, b: int, controller_settings: Mapping[str, Any] | None,
            plant_settings: Mapping[str, Any] | None, version: Literal[8, 9], storage: str, namespace: str,
            start_ns: int,
-           custom_data: Mapping[str, str] | None, compression: str | None = None) -> None:
+           custom_data: Mapping[str, str] | None, compression: str | None = None,
+           legacy_diagnostics: bool = False) -> None:
     from rosbags.rosbag2 import CompressionFormat, CompressionMode, StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -89,9 +94,15 @@ def _write(path: Path, d: Mapping[str, np.ndarray], a: int, b: int, controller_s
     if compression:
         writer.set_compression(CompressionMode[compression.upper()], CompressionFormat.ZSTD)
     with writer:
-        conns = {key: writer.add_connection(topics.topic_name(key, ns), _ros2(topics.topic_type(key)), typestore=ts)
+        def msgtype(key: str) -> str:
+            if key == "diagnostics" and legacy_diagnostics:
+                return step_diagnostics.LEGACY_TYPE_NAME
+            return _ros2(topics.topic_type(key))
+
+        conns = {key: writer.add_connection(topics.topic_name(key, ns), msgtype(key), typestore=ts)
                  for key in ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage",
                              "diagnostics", "controller_settings", "plant_settings")}
+        encoder = step_diagnostics.StepDiagnosticsEncoder(DIAGNOSTIC_FIELDS)
         if custom_data and hasattr(writer, "set_custom_data"):
             for name, value in custom_data.items():
                 writer.set_custom_data(name, value)
@@ -118,8 +129,12 @@ def _write(path: Path, d: Mapping[str, np.ndarray], a: int, b: int, controller_s
             writer.write(conns["valve_voltage"], log + 2000, ts.serialize_cdr(vv, JointState.__msgtype__))
             row = np.array([d["t"][k] - t0, d["e"][k], d["e_dot"][k], d["e_ddot"][k], d["u"][k], d["y_d"][k],
                             1e-6, 1e-3, float("nan")])
-            writer.write(conns["diagnostics"], log + 3000,
-                         ts.serialize_cdr(F64Array(layout=layout, data=row), F64Array.__msgtype__))
+            diagnostics: bytes | memoryview
+            if legacy_diagnostics:
+                diagnostics = ts.serialize_cdr(F64Array(layout=layout, data=row), F64Array.__msgtype__)
+            else:
+                diagnostics = encoder.encode(stamp_ns, row.tolist())
+            writer.write(conns["diagnostics"], log + 3000, diagnostics)
 
 
 def _ros2(name: str) -> str:
