@@ -13,7 +13,7 @@ import threading
 import time
 from pathlib import Path
 from typing import Any
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import pytest
@@ -119,10 +119,25 @@ class Probe:
                                      (f"\n--- replay output:\n{process.output()}" if process else ""))
             time.sleep(0.02)
 
-    def wait_matched(self, topics: Sequence[str], process: NodeProcess) -> None:
+    def wait_matched(self, topics: Sequence[str], process: NodeProcess,
+                     subscribers: Mapping[str, int] | None = None) -> None:
+        """Both sides of the match: our readers see the replay's writers, and the replay's
+        writers have matched ``subscribers`` readers per topic (default: ours, one each; the
+        two sides match independently, and a message sent before its writer matched a reader
+        never reaches that reader)."""
+        import json
+
         self.wait_until(lambda: all(self.subscriptions[t].get_publisher_count() for t in topics),
                         what=f"publishers of {topics}", process=process)
-        time.sleep(0.5)   # the publisher's side of the match (it is not always simultaneous)
+        wanted = {**{t: 1 for t in topics}, **(subscribers or {})}
+        seen: dict[str, int] = {}
+
+        def writers_matched() -> bool:
+            seen.update(json.loads(self.call("subscribers").message))
+            return all(seen.get(t, 0) >= n for t, n in wanted.items())
+
+        self.wait_until(writers_matched, what=f"the replay's publishers to match {wanted} (seen {seen})",
+                        process=process)
 
     def call(self, service: str, timeout: float = 30.0) -> Any:
         from std_srvs.srv import Trigger
@@ -228,7 +243,7 @@ def test_record_replay_rerecord_gives_the_same_messages_in_order_on_schedule(tmp
                 return set()
         probe.wait_until(lambda: registered() >= {JS_TOPIC, STRING_TOPIC}, what="the recorder to match",
                          process=replay)
-        probe.wait_matched([JS_TOPIC], replay)
+        probe.wait_matched([JS_TOPIC], replay, {JS_TOPIC: 2, STRING_TOPIC: 1})   # + the recorder's
         assert probe.call("is_paused").success
         assert probe.call("resume").success
         finish(replay)

@@ -47,7 +47,9 @@ Parameters (``ros2 bag play`` option in brackets; read once at start unless note
 Services (``std_srvs/srv/Trigger``; rosbag2_interfaces is not available here): ``~/pause``,
 ``~/resume``, ``~/toggle_paused`` (message: the new state), ``~/is_paused`` (success = paused),
 ``~/play_next`` (while paused; success = a message was published), ``~/seek`` (to the
-current ``seek_s``), ``~/stop``. Run with ``-r __node:=rosbag2_player`` to get rosbag2's
+current ``seek_s``), ``~/stop``, ``~/subscribers`` (message: JSON, each played topic's
+subscriptions matched by its publisher: a message published before a subscriber's match is
+not delivered to it, so wait for this before resuming). Run with ``-r __node:=rosbag2_player`` to get rosbag2's
 service names.
 
 Exit codes: 0 when the bag was played (or stopped), 2 for a bad parameter or a bag that
@@ -57,6 +59,7 @@ middle of playback (the messages before it were played).
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import sys
@@ -262,6 +265,8 @@ class ReplayNode:
         trigger("play_next", self._play_next)
         trigger("seek", lambda: self._seek(n.get_parameter("seek_s").value))
         trigger("stop", self._stop_service)
+        trigger("subscribers", lambda: (True, json.dumps(
+            {p.topic_name: p.get_subscription_count() for p in self.publishers.values()}, sort_keys=True)))
 
         def on_set(parameters: Sequence[Any]) -> Any:
             for p in parameters:
