@@ -21,10 +21,13 @@ They are compiled with ``_nrt=False`` (as are the laws, the differentiator and
 control_step): they allocate nothing, and without numba's runtime the array arguments are
 not reference-counted on every call -- that atomic inc/dec traffic (~40 per control step,
 where a branch kept numba from pruning it) cost 3/4 of the offline loop's time.
-The small kernels that rk4_step, plant_measure and control_step call are ``inline="always"``
-(numba-IR inlining: the same operations in the same order, so bit-identical; measured
-10-20 % off the offline loop). plant_advance and plant_measure themselves are not: inlined
-into the closed loop they made it ~2x slower (register pressure in one huge loop body).
+The arithmetic is in scalar kernels (``*_c``: the state as four floats, the parameters as
+the tuple of :func:`plant_constants`), ``inline="always"`` (numba-IR inlining: the same
+operations in the same order, so bit-identical). :func:`advance_state` (one control period)
+is the exception: a separately compiled, disk-cached kernel, because inlining it into the
+closed loop at numba's level multiplied that loop's compile time by ~10-20 (LLVM inlines it
+anyway). The array API (plant_advance, plant_measure, rk4_step: what the nodes call) and the
+offline loop (ehs_ros.simulator, state in registers) run this same code.
 """
 
 from __future__ import annotations
