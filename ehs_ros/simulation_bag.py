@@ -9,13 +9,16 @@ columns NaN: nothing was timed) — and the latched controller and plant setting
 with the sample times. :func:`ehs_ros.runs.read_run` and ``ehs-ros evaluate`` read it like a
 recorded run; evaluate's closed loop reproduces it exactly (the same simulator).
 
-The messages have a fixed layout, so each topic's CDR is one template (serialized once by
-``rosbags``) with the stamp and the values patched in column-wise with numpy.
+The measurement and command messages have a fixed layout, so each topic's CDR is one
+template (serialized once by ``rosbags``) with the stamp and the values patched in
+column-wise with numpy; the diagnostics are the controller's own DiagnosticArray encoding
+(:class:`ehs_ros.loop.step_diagnostics.StepDiagnosticsEncoder`).
 """
 
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -29,9 +32,8 @@ from .bag.msgdef import type_description_hash
 from .bag.qos import QosProfileRecord
 from .bag.writer import BagWriter, BagWriterOptions, FlushPolicy
 from .errors import RunError
+from .loop.step_diagnostics import DIAGNOSTIC_FIELDS, StepDiagnosticsEncoder
 
-DIAGNOSTIC_FIELDS = ("t_s", "e_m", "e_dot_m_per_s", "e_ddot_m_per_s2", "u_V", "y_d_m", "compute_s", "period_s",
-                     "latency_s")
 PLANT_FRAME = "plant"
 CONTROLLER_FRAME = "offline_simulator#0"
 RECORDED_BY = "ehs_ros.simulation_bag (offline simulator, no ROS)"
@@ -50,19 +52,18 @@ def _find(blob: bytes, value: float) -> int:
 class _Template:
     """One topic's serialized message with the stamp at bytes 4..12 and value slots at offsets."""
 
-    def __init__(self, blob: bytes, slots: list[int], stamped: bool = True):
+    def __init__(self, blob: bytes, slots: list[int]):
         self.blob = np.frombuffer(blob, dtype=np.uint8)
         self.slots = slots
-        self.stamped = stamped
 
     def fill(self, stamps_ns: np.ndarray, columns: list[np.ndarray]) -> np.ndarray:
         """(n, len) uint8: the template per sample with the stamps and the values written in."""
         n = stamps_ns.size
         out = np.empty((n, self.blob.size), dtype=np.uint8)
         out[:] = self.blob
-        if self.stamped:                 # std_msgs/Header first: int32 sec, uint32 nanosec (LE)
-            out[:, 4:8] = (stamps_ns // 1_000_000_000).astype("<i4").view(np.uint8).reshape(n, 4)
-            out[:, 8:12] = (stamps_ns % 1_000_000_000).astype("<u4").view(np.uint8).reshape(n, 4)
+        # std_msgs/Header first: int32 sec, uint32 nanosec (little-endian)
+        out[:, 4:8] = (stamps_ns // 1_000_000_000).astype("<i4").view(np.uint8).reshape(n, 4)
+        out[:, 8:12] = (stamps_ns % 1_000_000_000).astype("<u4").view(np.uint8).reshape(n, 4)
         for at, column in zip(self.slots, columns):
             out[:, at:at + 8] = np.ascontiguousarray(column, dtype="<f8").view(np.uint8).reshape(n, 8)
         return out
@@ -75,8 +76,6 @@ def _templates() -> dict[str, _Template]:
     T = ts.types
     Time, Header = T["builtin_interfaces/msg/Time"], T["std_msgs/msg/Header"]
     JointState, FluidPressure = T["sensor_msgs/msg/JointState"], T["sensor_msgs/msg/FluidPressure"]
-    F64Array, Layout, Dim = (T["std_msgs/msg/Float64MultiArray"], T["std_msgs/msg/MultiArrayLayout"],
-                             T["std_msgs/msg/MultiArrayDimension"])
     s = _SENTINELS
 
     def header(frame: str) -> Any:
@@ -90,15 +89,10 @@ def _templates() -> dict[str, _Template]:
     pressure = cdr(FluidPressure(header=header(PLANT_FRAME), fluid_pressure=s[0], variance=0.0))
     valve = cdr(JointState(header=header(CONTROLLER_FRAME), name=["servo_valve"], position=np.array([]),
                            velocity=np.array([]), effort=np.array([s[0]])))
-    label = Layout(dim=[Dim(label=",".join(DIAGNOSTIC_FIELDS), size=len(DIAGNOSTIC_FIELDS),
-                            stride=len(DIAGNOSTIC_FIELDS))], data_offset=0)
-    diag = cdr(F64Array(layout=label, data=np.array(s[:len(DIAGNOSTIC_FIELDS)])))
-    first = _find(diag, s[0])
     return {
         "joint_state": _Template(joint, [_find(joint, v) for v in s[:3]]),
         "chamber_pressure": _Template(pressure, [_find(pressure, s[0])]),
         "valve_voltage": _Template(valve, [_find(valve, s[0])]),
-        "diagnostics": _Template(diag, [first + 8 * i for i in range(len(DIAGNOSTIC_FIELDS))], stamped=False),
     }
 
 
@@ -144,16 +138,20 @@ def write_simulation_bag(bag_dir: str | Path, result: Any, *, custom_data: Mappi
     base = time.time_ns() if start_time_ns is None else int(start_time_ns)
     controller_json, plant_json = simulation_settings_json(result)
     tpl = _templates()
-    nan = np.full(n, np.nan)
     meas = result.measurements
     rows = {
         "joint_state": tpl["joint_state"].fill(stamps, [d[:, K_Y], meas[:, MEAS_Y_DOT], meas[:, MEAS_F_NET]]),
         "chamber_pressure_a": tpl["chamber_pressure"].fill(stamps, [d[:, K_P1]]),
         "chamber_pressure_b": tpl["chamber_pressure"].fill(stamps, [d[:, K_P2]]),
         "valve_voltage": tpl["valve_voltage"].fill(stamps, [d[:, K_U]]),
-        "diagnostics": tpl["diagnostics"].fill(stamps, [d[:, K_T], d[:, K_E], d[:, K_EDOT], d[:, K_EDDOT],
-                                                        d[:, K_U], d[:, K_YD], nan, nan, nan]),
     }
+    # diagnostics: the controller's DiagnosticArray codec (values as shortest round-trip strings)
+    encoder = StepDiagnosticsEncoder(DIAGNOSTIC_FIELDS)
+    nan = math.nan
+    diag_columns = [d[:, K_T].tolist(), d[:, K_E].tolist(), d[:, K_EDOT].tolist(), d[:, K_EDDOT].tolist(),
+                    d[:, K_U].tolist(), d[:, K_YD].tolist()]
+    diagnostics = [encoder.encode(int(stamps[k]), [c[k] for c in diag_columns] + [nan, nan, nan])
+                   for k in range(n)]
     extra = {"ehs_ros.recorded_by": RECORDED_BY, **dict(custom_data or {})}
     from rosbags.typesys import Stores, get_typestore
     ts = get_typestore(Stores.ROS2_JAZZY)
@@ -162,16 +160,18 @@ def write_simulation_bag(bag_dir: str | Path, result: Any, *, custom_data: Mappi
     options = BagWriterOptions(custom_data=extra, flush=FlushPolicy(chunk_flush_period_s=3600.0,
                                                                     metadata_period_s=3600.0))
     with BagWriter(bag_dir, options) as writer:
-        handles = {key: _topic(writer, key) for key in (*rows, "controller_settings", "plant_settings")}
+        handles = {key: _topic(writer, key) for key in (*rows, "diagnostics", "controller_settings",
+                                                        "plant_settings")}
         for key, settings in (("controller_settings", controller_json), ("plant_settings", plant_json)):
             text = json.dumps(settings, sort_keys=True)
             writer.write(handles[key], bytes(ts.serialize_cdr(String(data=text), String.__msgtype__)), base)
         order = [(handles[k], rows[k], off) for k, off in (("joint_state", 0), ("chamber_pressure_a", 0),
-                                                          ("chamber_pressure_b", 0), ("valve_voltage", 1),
-                                                          ("diagnostics", 1))]
+                                                          ("chamber_pressure_b", 0), ("valve_voltage", 1))]
+        diag_handle = handles["diagnostics"]
         write = writer.write
         for k in range(n):
             log = base + int(stamps[k])
             for handle, data, off in order:
                 write(handle, data[k].tobytes(), log + off)
+            write(diag_handle, diagnostics[k], log + 1)
     return Path(bag_dir)
