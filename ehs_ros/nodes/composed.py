@@ -312,6 +312,10 @@ class ComposedLoop:
         if not self.stop.done():
             self.stop.set_result(None)
 
+    @staticmethod
+    def _report(text: str) -> None:
+        print(f"[composed] error: {text}", file=sys.stderr, flush=True)
+
     def _loop_ended(self) -> None:
         if self._cpu is not None and not self._cpu[1]:
             self._cpu[1] = time.process_time()
@@ -356,31 +360,44 @@ class ComposedLoop:
         return code
 
     def _shutdown(self, wall_s: float) -> int:
-        """Plant, then controller (each through its own run(): final status, valve neutral),
-        then the recorder once it has drained."""
-        while self.channel.pending:                       # the last answers still queued
-            try:
-                self.channel.dispatch(DISPATCH_BUDGET_S)
-            except Exception:  # noqa: BLE001
-                break
-        self.channel.set_wake(None)
-        for node in (self.plant, self.controller):
-            if not node.stop.done():
-                node.stop.set_result(None)
-            finish = getattr(node, "finish", None)
-            if finish is not None:
-                finish()                                  # final status acknowledged, valve neutral
-            else:
-                try:
-                    self.executor.remove_node(node.node)
-                except Exception:  # noqa: BLE001
-                    pass
-                node.run()                                # stop is done: only its shutdown path
-        deadline = time.monotonic() + DRAIN_TIMEOUT_S
+        """In the order of separate processes: the plant stops taking commands (no new
+        sample), the controller answers what it has (the recorder writes it), the plant and
+        then the controller finish (final status, valve neutral), the recorder drains the
+        status topics and closes the bag. Every step runs even if one before failed."""
         from rclpy.task import Future
 
-        while time.monotonic() < deadline and not self.recorder.drained():
-            self.executor.spin_until_future_complete(Future(), timeout_sec=0.05)
+        failed = False
+        self._unlink("plant")
+        try:
+            while self.channel.pending:                   # the controller's last answers
+                self.channel.dispatch(DISPATCH_BUDGET_S)
+        except Exception as exc:  # noqa: BLE001 - reported; the nodes still finish, the bag is closed
+            failed = True
+            self._report(f"in-process delivery failed at stop ({type(exc).__name__}: {exc})")
+        self.channel.set_wake(None)
+        for node in (self.plant, self.controller):
+            try:
+                if not node.stop.done():
+                    node.stop.set_result(None)
+                finish = getattr(node, "finish", None)
+                if finish is not None:
+                    finish()                              # final status acknowledged, valve neutral
+                else:
+                    try:
+                        self.executor.remove_node(node.node)
+                    except Exception:  # noqa: BLE001 - not in the executor any more
+                        pass
+                    node.run()                            # stop is done: only its shutdown path
+            except Exception as exc:  # noqa: BLE001 - the next node and the bag still finish
+                failed = True
+                self._report(f"{getattr(node, 'NODE_NAME', 'node')} did not finish cleanly "
+                             f"({type(exc).__name__}: {exc})")
+        deadline = time.monotonic() + DRAIN_TIMEOUT_S
+        try:
+            while time.monotonic() < deadline and not self.recorder.drained():
+                self.executor.spin_until_future_complete(Future(), timeout_sec=0.05)
+        except Exception as exc:  # noqa: BLE001 - the bag is still closed below
+            self._report(f"recorder drain interrupted ({type(exc).__name__}: {exc})")
         dds = Counter({p.topic_name: p.dds_published for p in self.publishers if p.dds_published})
         print(f"[composed] {self.channel.delivered} in-process deliveries, per-step messages also on DDS for "
               f"outside subscribers: {dict(dds) or 'none'}", file=sys.stderr, flush=True)
@@ -391,7 +408,13 @@ class ComposedLoop:
             # delivery to the last sample: what the loop costs whatever the machine's load.
             print(f"[composed] loop CPU time: {cpu:.3f} s for {protocol.k} steps ({cpu / protocol.k * 1e6:.1f} us "
                   "per step)", file=sys.stderr, flush=True)
-        self.recorder.close()
+        try:
+            self.recorder.close()
+        except Exception as exc:  # noqa: BLE001 - e.g. a full disk: one line, exit 1
+            failed = True
+            self._report(f"the bag could not be closed ({type(exc).__name__}: {exc})")
+        if failed:
+            return self.plant.exit_code or self.controller.exit_code or 1
         return self.plant.exit_code or self.controller.exit_code
 
     def destroy(self) -> None:
