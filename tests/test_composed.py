@@ -177,3 +177,66 @@ def test_an_observer_outside_the_process_gets_the_per_step_topics_on_dds(tmp_pat
     run = read_run(tmp_path / "bag", namespace=None)
     assert run.complete is True, run.completeness
     assert run.message_counts["joint_state"] == 501
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+def test_a_rogue_controller_on_the_domain_never_reaches_the_composed_plant(tmp_path: Path) -> None:
+    """Once the composed loop runs, full-scale commands published on the domain's
+    valve_voltage topic by another node, stamped with every sample of the run, never reach
+    the plant: its command input is in-process only, so they are not even refused (a plant
+    process would refuse and count them). The trajectory stays the offline simulator's."""
+    import json
+    import threading
+
+    from sensor_msgs.msg import JointState
+
+    from ehs_ros.bag.reader import open_bag
+    from ehs_ros.control import ControllerSettings
+    from ehs_ros.nodes._harness import Listener
+    from ehs_ros.runs import read_run
+    from ehs_ros.simulator import SimulationSettings, simulate
+
+    duration, samples = 3.0, 3001
+    with Listener(topics=()) as listener:
+        params = {"duration_s": duration, "exit_when_done": True, "output_dir": str(tmp_path / "bag")}
+        node = listener.node_process("composed", params).start()
+        stop = threading.Event()
+        sent = [0]
+
+        def attack() -> None:
+            rogue = listener.publisher("valve_voltage")   # after arming: arming is refused with it
+            msg = JointState(name=["servo_valve"], effort=[100.0])
+            msg.header.frame_id = "/rogue#00000000"
+            k = 0
+            while not stop.is_set():
+                msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(k * 1_000_000, 1_000_000_000)
+                rogue.publish(msg)
+                sent[0] += 1
+                k = (k + 1) % samples
+                if not k:
+                    stop.wait(0.001)
+
+        thread = threading.Thread(target=attack, daemon=True)
+        try:
+            assert node.wait_for_output("starting lockstep", 180.0), node.output()
+            thread.start()
+            assert node.wait(timeout=300) == 0, node.output()
+        finally:
+            stop.set()
+            node.stop()
+            thread.join(timeout=5.0)
+    assert sent[0] > 0
+    run = read_run(tmp_path / "bag")
+    assert run.complete is True, run.completeness
+    offline = simulate(SimulationSettings(ControllerSettings(law="optimal_reaching", tau_s=1e-3),
+                                          duration_s=duration + 1e-3))
+    np.testing.assert_array_equal(run.diagnostics["u_V"], offline.u[:samples])
+    np.testing.assert_array_equal(run.joint_state["y_m"], offline.y[:samples])
+    with open_bag(tmp_path / "bag") as reader:
+        (name,) = [t for t in reader.topics if t.endswith("plant/status")]
+        status = json.loads(reader.deserialize(list(reader.messages(topics=[name]))[-1]).data)
+    assert status["final"] and status["state"] == "done"
+    refused = {k: v for k, v in status["supervisor"]["counters"].items() if k.startswith("refused") and v}
+    assert refused == {}, status["supervisor"]
+    assert status["supervisor"]["refused_identities"] == {} and status["ignored_commands"] == 0
