@@ -258,6 +258,7 @@ def test_without_a_velocity_signal_y_dot_is_estimated(tmp_path):
             b.activate()
             b.apply(0, 5.0)                                # about 0.05 m/s: 5 s to the end stop
             _until(lambda: _sample(b)[M_V] > 0.02, what="an estimated velocity")
+            time.sleep(0.3)                                # past the acceleration: a steady velocity
             # The estimate bracketing the true velocity in time (a host stall between the two
             # reads of this busy machine must not compare different moments).
             before, true_v, after = _sample(b)[M_V], vb.status()["v_m_per_s"], _sample(b)[M_V]
