@@ -157,7 +157,8 @@ def _rearm(listener: Listener, events: Events, plant: NodeProcess, bench: Bench)
         return answer.success
 
     assert listener.wait_until(armed, WAIT_S, poll=0.3), (answers[-5:], plant.output()[-3000:])
-    assert listener.wait_until(lambda: bench.status()["command_V"] != 0.0, WAIT_S), plant.output()[-3000:]
+    assert listener.wait_until(lambda: bench.status()["command_V"] != 0.0, WAIT_S), (
+        plant.output()[-2000:], listener.latest_json("plant_status"))
 
 
 def _samples_flow(listener: Listener, n: int = 50) -> None:
@@ -263,7 +264,7 @@ def test_one_loop_through_the_fault_list(tmp_path: Path) -> None:
 
         # -- 6: a NaN command (with the paired controller's identity) -> neutral for it, reported.
         mark = len(events.all())
-        identity = next(iter(listener.valve_identities))
+        identity = listener.latest_json("plant_status")["supervisor"]["paired_controller"]
         rogue = listener.publisher("valve_voltage")
         assert listener.wait_until(lambda: rogue.get_subscription_count() >= 1, WAIT_S)
 
