@@ -211,7 +211,7 @@ def test_one_loop_through_the_fault_list(tmp_path: Path) -> None:
         frozen = events.wait("sensor_fault", mark, where=plant.output()[-3000:])
         assert "pressure_a frozen" in frozen["detail"] and frozen["action"].startswith("valve neutral, disarmed")
         events.wait("sensors_valid", mark)
-        assert bench.status()["command_V"] == 0.0
+        assert listener.wait_until(lambda: bench.status()["command_V"] == 0.0, WAIT_S)   # neutral, still disarmed
         _rearm(listener, events, plant, bench)
 
         # -- 2: a spiked reading is detected.
