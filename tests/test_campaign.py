@@ -209,6 +209,15 @@ def test_results_table_parquet_and_csv_round_trip(two_worker_run, tmp_path):
                     assert a[k] == v, (fmt, k)
 
 
+def test_identifier_columns_read_back_as_text_whatever_they_look_like(tmp_path):
+    """A git revision such as 3e2270693976 (or a hash of digits) is not a number."""
+    rows = [{"hash": "12345678", "git_revision": "3e2270693976", "mean_abs_error_m": 1.5e-4},
+            {"hash": "00ff", "git_revision": "1e5", "mean_abs_error_m": None}]
+    back = read_results(write_results(rows, tmp_path / "ids", "csv"))
+    assert [(r["hash"], r["git_revision"]) for r in back] == [("12345678", "3e2270693976"), ("00ff", "1e5")]
+    assert back[0]["mean_abs_error_m"] == 1.5e-4 and back[1]["mean_abs_error_m"] is None
+
+
 def test_interrupted_campaign_resumes_with_only_the_missing_runs(tmp_path):
     spec = _spec()
     cache = ResultCache(tmp_path / "cache")

@@ -153,6 +153,10 @@ def write_results(rows: Sequence[dict[str, Any]], path_stem: Path, fmt: str = "a
     return path
 
 
+#: Columns of identifiers: kept as text when a CSV is read back, whatever they look like.
+TEXT_COLUMNS = frozenset({"hash", "git_revision"})
+
+
 def read_results(path: str | Path) -> list[dict[str, Any]]:
     """Rows of a results file written by :func:`write_results` (Parquet or CSV)."""
     path = Path(path)
@@ -167,6 +171,9 @@ def read_results(path: str | Path) -> list[dict[str, Any]]:
         for k, v in r.items():
             if v == "":
                 conv[k] = None
+                continue
+            if k in TEXT_COLUMNS:          # "3e2270693976" is a revision, not 3e2270693976
+                conv[k] = v
                 continue
             try:
                 conv[k] = int(v) if v.lstrip("-").isdigit() else float(v)
