@@ -28,6 +28,7 @@ import numba as nb
 import numpy as np
 
 from .config import ConfigError
+from .validation import check_choice, check_number, check_period_ns
 from .differentiator import DEFAULT_LAMBDAS, STATE_SIZE as RED_STATE_SIZE, red_step
 from .laws import MEMORY_SIZE, get_law
 from .model import M_FNET, M_P1, M_P2, M_V, M_Y, P_A1, P_A2, P_B, P_FL, P_M, PlantParameters, plant_constants
@@ -51,13 +52,9 @@ def sample_time(k: int, tau_ns: int) -> float:
 
 
 def period_ns(tau_s: float) -> int:
-    """The control period in integer nanoseconds; refuses periods that are not whole ns."""
-    if not (isinstance(tau_s, (int, float)) and math.isfinite(tau_s) and tau_s > 0.0):
-        raise ConfigError(f"control period tau={tau_s!r} s: must be a positive finite number")
-    ns = int(round(tau_s * 1e9))
-    if ns < 1 or abs(ns - tau_s * 1e9) > 1e-6 * max(1.0, ns):
-        raise ConfigError(f"control period tau={tau_s!r} s: must be a whole number of nanoseconds (>= 1 ns)")
-    return ns
+    """The control period in integer nanoseconds; refuses periods that are not whole ns
+    (ehs_ros.validation.check_period, the one check of tau)."""
+    return check_period_ns(tau_s, "control period tau")
 
 
 @nb.njit(cache=True, _nrt=False, inline="always")
@@ -170,16 +167,12 @@ class ControllerSettings:
         spec = get_law(self.law)
         object.__setattr__(self, "gains", spec.resolve(self.gains))
         period_ns(self.tau_s)
-        if self.derivative_source not in DERIVATIVE_SOURCES:
-            raise ConfigError(
-                f"derivative source {self.derivative_source!r} unknown; allowed: {', '.join(DERIVATIVE_SOURCES)}")
-        if not (math.isfinite(self.activation_delay_s) and self.activation_delay_s >= 0.0):
-            raise ConfigError(f"activation_delay_s={self.activation_delay_s!r}: must be >= 0 s")
-        if self.u_max_V is not None and not (math.isfinite(self.u_max_V) and self.u_max_V > 0.0):
-            raise ConfigError(f"u_max_V={self.u_max_V!r}: must be > 0 V (or None for the law's bound)")
-        if not (math.isfinite(self.differentiator_lipschitz_m_per_s3) and self.differentiator_lipschitz_m_per_s3 > 0):
-            raise ConfigError(
-                f"differentiator_lipschitz_m_per_s3={self.differentiator_lipschitz_m_per_s3!r}: must be > 0")
+        check_choice("derivative_source", self.derivative_source, DERIVATIVE_SOURCES)
+        check_number("activation_delay_s", self.activation_delay_s, minimum=0.0, unit="s")
+        if self.u_max_V is not None:          # None: the law's own bound
+            check_number("u_max_V", self.u_max_V, minimum=0.0, min_open=True, unit="V")
+        check_number("differentiator_lipschitz_m_per_s3", self.differentiator_lipschitz_m_per_s3, minimum=0.0,
+                     min_open=True, unit="m/s^3")
         self.reference.packed()
 
     @property

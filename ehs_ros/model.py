@@ -42,6 +42,7 @@ import numba as nb
 import numpy as np
 
 from .config import ConfigError, load_mapping
+from .validation import check_number
 
 # Indices into the packed parameter vector.
 P_M, P_B, P_A1, P_A2, P_V01, P_V02, P_BETA, P_CT, P_KT, P_PS, P_PR = range(11)
@@ -440,10 +441,8 @@ def new_cache() -> np.ndarray:
 
 def substeps_for(tau_s: float, max_substep_s: float) -> int:
     """Number of RK4 substeps per control period so that each is at most max_substep_s."""
-    if not (math.isfinite(tau_s) and tau_s > 0.0):
-        raise ConfigError(f"control period tau={tau_s!r} s: must be a positive finite number")
-    if not (math.isfinite(max_substep_s) and max_substep_s > 0.0):
-        raise ConfigError(f"max_substep_s={max_substep_s!r}: must be a positive finite number of seconds")
+    check_number("control period tau", tau_s, minimum=0.0, min_open=True, unit="s")
+    check_number("max_substep_s", max_substep_s, minimum=0.0, min_open=True, unit="s")
     return max(1, int(math.ceil(tau_s / max_substep_s - 1e-9)))
 
 

@@ -15,6 +15,7 @@ from pathlib import Path
 
 from .errors import ConfigError, RunError
 from .model import substeps_for
+from .validation import check_number
 
 # A command refuses more RK4 substeps than this in total: at the ~2-4 million substeps per
 # second the offline simulator reaches on one core, 1e10 is already one to two hours.
@@ -82,9 +83,7 @@ def output_file(path: str | Path, option: str) -> Path:
 
 def check_substeps_per_period(tau_s: float, max_substep_s: float, option: str = "--max-substep") -> int:
     """RK4 substeps per control period (model.substeps_for), refused above MAX_SUBSTEPS_PER_PERIOD."""
-    if not (isinstance(max_substep_s, (int, float)) and math.isfinite(max_substep_s)
-            and max_substep_s > 0.0):
-        raise ConfigError(f"{option}={max_substep_s!r} s: must be a positive finite number of seconds")
+    check_number(option, max_substep_s, minimum=0.0, min_open=True, unit="s")
     n = substeps_for(tau_s, max_substep_s)
     if n > MAX_SUBSTEPS_PER_PERIOD:
         raise ConfigError(

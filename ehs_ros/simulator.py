@@ -25,6 +25,7 @@ from .differentiator import STATE_SIZE as RED_STATE_SIZE
 from .laws import MEMORY_SIZE, get_law
 from .metrics import DEFAULT_CONVERGENCE_TOLERANCE_M, RunningSummary, accumulate_sample
 from .model import PlantParameters, advance_state, d1_at, net_force_c, plant_constants, substeps_for
+from .validation import check_int, check_number
 
 # Columns of the recorded time series.
 COLUMNS = ("t", "y", "y_d", "e", "e_dot", "e_ddot", "u", "P1", "P2")
@@ -107,10 +108,8 @@ class SimulationSettings:
     decimate: int = 1                      # record every n-th sample
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.duration_s) and self.duration_s > 0.0):
-            raise ConfigError(f"duration_s={self.duration_s!r}: must be > 0 s")
-        if not (isinstance(self.decimate, int) and self.decimate >= 1):
-            raise ConfigError(f"decimate={self.decimate!r}: must be an integer >= 1")
+        check_number("duration_s", self.duration_s, minimum=0.0, min_open=True, unit="s")
+        check_int("decimate", self.decimate, minimum=1)
         substeps_for(self.controller.tau_s, self.max_substep_s)
 
     @property

@@ -131,7 +131,7 @@ def _start_failure(params: dict) -> tuple[int, str]:
 @pytest.mark.parametrize("extra,message", [
     ({"backend.hots": "10.0.0.5"}, "parameter backend.hots: backend 'modbus' has no option 'hots'; allowed: "
                                    "backend.map_file, backend.host"),
-    ({"backend.timeout_s": -1.0}, "backend 'modbus' option timeout_s=-1.0: must be > 0 [s]"),
+    ({"backend.timeout_s": -1.0}, "backend 'modbus' option timeout_s=-1.0: must be in (0, 10] [s]"),
     ({"backend_options_file": "nope.yaml"}, "parameter backend_options_file='nope.yaml': config file"),
     ({"mode": "lockstep"}, "parameter mode='lockstep' needs a steppable backend"),
     ({"backend.connect_timeout_s": 0.5}, "no reading within connect_timeout_s = 0.5 s"),

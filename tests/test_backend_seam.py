@@ -185,14 +185,14 @@ def test_check_options_fills_defaults_and_converts():
 
 @pytest.mark.parametrize("options,message", [
     ({"hots": "x"}, r"backend 'b': unknown option 'hots'; allowed: enable, host, port, timeout_s, word_order"),
-    ({"port": 0}, r"backend 'b' option port=0: must be >= 1"),
-    ({"port": 70000}, r"backend 'b' option port=70000: must be <= 65535"),
-    ({"port": 1.5}, r"backend 'b' option port=1.5: must be a whole number"),
-    ({"port": True}, r"backend 'b' option port=True: must be a whole number"),
+    ({"port": 0}, r"backend 'b' option port=0: must be in \[1, 65535\]"),
+    ({"port": 70000}, r"backend 'b' option port=70000: must be in \[1, 65535\]"),
+    ({"port": 1.5}, r"backend 'b' option port=1.5: must be an integer in \[1, 65535\]"),
+    ({"port": True}, r"backend 'b' option port=True: must be an integer in \[1, 65535\]"),
     ({"timeout_s": 0.0}, r"backend 'b' option timeout_s=0.0: must be > 0 \[s\]"),
-    ({"timeout_s": math.nan}, r"backend 'b' option timeout_s=nan: must be finite \[s\]"),
-    ({"timeout_s": "fast"}, r"backend 'b' option timeout_s='fast': must be a number \[s\]"),
-    ({"word_order": "middle"}, r"backend 'b' option word_order='middle': allowed: big, little"),
+    ({"timeout_s": math.nan}, r"backend 'b' option timeout_s=nan: must be a finite number > 0 \[s\]"),
+    ({"timeout_s": "fast"}, r"backend 'b' option timeout_s='fast': must be a number > 0 \[s\]"),
+    ({"word_order": "middle"}, r"backend 'b' option word_order='middle': must be one of big, little"),
     ({"host": ""}, r"backend 'b' option host='': must be a non-empty string"),
     ({"enable": 3}, r"backend 'b' option enable=3: must be true or false"),
 ])

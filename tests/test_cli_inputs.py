@@ -59,11 +59,11 @@ def reproduce_cases(tmp_path: Path, plant_files: dict[str, Path]) -> list[tuple[
     a_file = tmp_path / "a_file"
     a_file.write_text("x")
     return [
-        (["--max-substep", "nan"], r"--max-substep=nan s: must be a positive finite number"),
-        (["--max-substep", "inf"], r"--max-substep=inf s: must be a positive finite number"),
+        (["--max-substep", "nan"], r"--max-substep=nan: must be a finite number > 0 \[s\]"),
+        (["--max-substep", "inf"], r"--max-substep=inf: must be a finite number > 0 \[s\]"),
         (["--max-substep", "1e-13"], r"100000000 RK4 substeps per control period; at most 1000000"),
         (["--duration", "1e9"], r"1e\+14 RK4 substeps in all; at most 1e\+10 .*would take about 386 days"),
-        (["--duration", "nan"], r"duration=nan s"),
+        (["--duration", "nan"], r"duration=nan: must be a finite number > 0 \[s\]"),
         (["--out", str(a_file)], r"--out .*a_file: exists and is not a directory"),
         (["--out", str(a_file / "sub")], r"cannot be created, .*a_file is not a directory"),
         (["--json", str(tmp_path)], r"--json .*: is a directory; give a file path"),
@@ -94,12 +94,12 @@ def test_sweep_refuses_bad_inputs_before_simulating(
     a_file = tmp_path / "a_file"
     a_file.write_text("x")
     cases = [
-        (["--max-substep", "nan"], r"--max-substep=nan s: must be a positive finite number"),
+        (["--max-substep", "nan"], r"--max-substep=nan: must be a finite number > 0 \[s\]"),
         (["--max-substep", "1e-12"], r"RK4 substeps per control period; at most 1000000"),
         (["--duration", "0.003", "--window-start", "0.0025"],
          r"--window-start=0.0025 s: the metrics window t >= 0.0025 s holds no sample"),
         (["--duration", "2e6", "--window-start", "1"], r"RK4 substeps in all; at most 1e\+10"),
-        (["--window-start", "0.3"], r"steady-state window start=0.3 s: must lie in"),
+        (["--window-start", "0.3"], r"steady-state window start=0.3: must be in"),
         (["--fit-max-error", "nan"], r"--fit-max-error=nan"),
         (["--out", str(a_file)], r"--out .*a_file: exists and is not a directory"),
         (["--json", str(tmp_path)], r"--json .*: is a directory"),
@@ -174,8 +174,7 @@ def test_a_real_process_prints_no_traceback() -> None:
     proc = subprocess.run([sys.executable, "-m", "ehs_ros.cli", *FAST_REPRODUCE, "--max-substep", "nan"],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2
-    assert proc.stderr.strip() == ("ehs-ros reproduce: error: --max-substep=nan s: must be a "
-                                   "positive finite number of seconds")
+    assert proc.stderr.strip() == "ehs-ros reproduce: error: --max-substep=nan: must be a finite number > 0 [s]"
 
 
 def test_results_are_not_lost_when_the_disk_fills_during_the_run(

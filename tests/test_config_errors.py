@@ -166,9 +166,9 @@ def test_unknown_law_lists_the_known_laws():
 @pytest.mark.parametrize("law", ["levant", "quasi_continuous"])
 @pytest.mark.parametrize("gain", ["beta1", "beta2", "alpha", "jerk_scale"])
 def test_non_positive_smc_gains_are_refused(law, gain):
-    with pytest.raises(ConfigError, match=rf"law '{law}': parameter {gain}=-2.0 not allowed; must be > 0"):
+    with pytest.raises(ConfigError, match=rf"law '{law}': parameter {gain}=-2.0: must be > 0"):
         get_law(law).resolve({gain: -2.0})
-    with pytest.raises(ConfigError, match=rf"{gain}=0.0 not allowed"):
+    with pytest.raises(ConfigError, match=rf"{gain}=0.0: must be > 0"):
         ControllerSettings(law=law, gains={gain: 0.0})
 
 
@@ -181,23 +181,23 @@ def test_alpha_r_not_positive_is_refused_by_name():
 def test_other_bad_gains():
     with pytest.raises(ConfigError, match=r"KM=500.0 must be >= Km=1000.0"):
         get_law("optimal_reaching").resolve({"KM": 500.0})
-    with pytest.raises(ConfigError, match=r"C=-1.0 not allowed; must be >= 0"):
+    with pytest.raises(ConfigError, match=r"C=-1.0: must be >= 0"):
         get_law("optimal_reaching").resolve({"C": -1.0})
     with pytest.raises(ConfigError, match=r"unknown parameter 'beta3'; allowed: alpha, beta1, beta2, jerk_scale"):
         get_law("levant").resolve({"beta3": 1.0})
-    with pytest.raises(ConfigError, match=r"beta1='3' must be a number"):
+    with pytest.raises(ConfigError, match=r"beta1='3': must be a number"):
         get_law("levant").resolve({"beta1": "3"})
-    with pytest.raises(ConfigError, match=r"kp=nan must be finite"):
+    with pytest.raises(ConfigError, match=r"kp=nan: must be a finite number"):
         get_law("pid").resolve({"kp": math.nan})
 
 
 # ============================================================================ settings
 @pytest.mark.parametrize("kwargs, pattern", [
-    ({"derivative_source": "oracle"}, r"derivative source 'oracle' unknown; allowed: ideal, model, differentiator"),
-    ({"tau_s": 0.0}, r"control period tau=0.0 s: must be a positive finite number"),
-    ({"tau_s": 1.5e-10}, r"tau=1.5e-10 s: must be a whole number of nanoseconds"),
-    ({"activation_delay_s": -0.5}, r"activation_delay_s=-0.5: must be >= 0 s"),
-    ({"u_max_V": 0.0}, r"u_max_V=0.0: must be > 0 V"),
+    ({"derivative_source": "oracle"}, r"derivative_source='oracle': must be one of ideal, model, differentiator"),
+    ({"tau_s": 0.0}, r"control period tau=0.0: must be > 0 \[s\]"),
+    ({"tau_s": 1.5e-10}, r"tau=1.5e-10: must be a whole number of nanoseconds"),
+    ({"activation_delay_s": -0.5}, r"activation_delay_s=-0.5: must be >= 0 \[s\]"),
+    ({"u_max_V": 0.0}, r"u_max_V=0.0: must be > 0 \[V\]"),
     ({"differentiator_lipschitz_m_per_s3": -1.0}, r"differentiator_lipschitz_m_per_s3=-1.0: must be > 0"),
     ({"reference": Reference(amplitude_m=math.nan)}, r"reference amplitude_m=nan: must be finite"),
 ])
@@ -208,12 +208,12 @@ def test_bad_controller_settings_are_refused(kwargs, pattern):
 
 def test_bad_simulation_settings_are_refused():
     ctrl = ControllerSettings(tau_s=1e-4)
-    with pytest.raises(ConfigError, match=r"duration_s=0.0: must be > 0 s"):
+    with pytest.raises(ConfigError, match=r"duration_s=0.0: must be > 0 \[s\]"):
         SimulationSettings(ctrl, duration_s=0.0)
-    with pytest.raises(ConfigError, match=r"decimate=0: must be an integer >= 1"):
+    with pytest.raises(ConfigError, match=r"decimate=0: must be >= 1"):
         SimulationSettings(ctrl, decimate=0)
-    with pytest.raises(ConfigError, match=r"max_substep_s=-1e-05: must be a positive finite number"):
+    with pytest.raises(ConfigError, match=r"max_substep_s=-1e-05: must be > 0 \[s\]"):
         SimulationSettings(ctrl, max_substep_s=-1e-5)
-    with pytest.raises(ConfigError, match=r"tau=-0.001 s"):
+    with pytest.raises(ConfigError, match=r"tau=-0.001: must be > 0 \[s\]"):
         substeps_for(-1e-3, 1e-5)
     assert period_ns(1e-5) == 10000

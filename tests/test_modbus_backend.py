@@ -147,7 +147,7 @@ def test_no_bench_is_a_backend_error_naming_the_address():
 
 
 def test_options_are_checked_by_name(tmp_path):
-    with pytest.raises(ConfigError, match=r"backend 'modbus' option port=0: must be >= 1"):
+    with pytest.raises(ConfigError, match=r"backend 'modbus' option port=0: must be in \[1, 65535\]"):
         _backend(0)
     with pytest.raises(ConfigError, match=r"backend 'modbus': unknown option 'hots'"):
         _backend(5020, hots="x")

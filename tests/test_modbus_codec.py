@@ -154,18 +154,19 @@ def test_a_minimal_map_and_block_planning(tmp_path):
 
 
 @pytest.mark.parametrize("change,message", [
-    (("type: int32}", "type: int8}"), r"signals.position.type='int8': allowed: int16, uint16, int32, uint32, float32"),
+    (("type: int32}", "type: int8}"),
+     r"signals.position.type='int8': must be one of int16, uint16, int32, uint32, float32"),
     (("address: 2}", "address: 1}"), r"signals.pressure_a overlaps signals.position at input register 1"),
     (("table: input, address: 0,", "table: coil, address: 0,"),
-     r"signals.position.table='coil': allowed: holding, input"),
-    (("valve: {table: holding", "valve: {table: input"), r"commands.valve.table='input': allowed: holding"),
+     r"signals.position.table='coil': must be one of holding, input"),
+    (("valve: {table: holding", "valve: {table: input"), r"commands.valve.table='input': must be one of holding"),
     (("  pressure_b: {table: input, address: 3}\n", ""), r"signals.pressure_b is required"),
-    (("address: 3}", "address: 3, scale: 0}"), r"signals.pressure_b.scale=0: must not be 0"),
+    (("address: 3}", "address: 3, scale: 0}"), r"signals.pressure_b.scale=0: must be non-zero"),
     (("address: 3}", "address: 3, gain: 2}"), r"signals.pressure_b: unknown key 'gain'; allowed: table, address"),
     (("address: 3}", "address: -3}"), r"signals.pressure_b.address=-3: must be >= 0"),
     (("address: 3}", "address: 3, raw_min: 10, raw_max: 5}"), r"raw_min=10.0 must not exceed raw_max=5.0"),
-    (("address: 3}", "address: 3, byte_order: middle}"), r"byte_order='middle': allowed: big, little"),
-    (("pressure_b:", "pressure_c:"), r"signals entry='pressure_c': allowed: position, velocity"),
+    (("address: 3}", "address: 3, byte_order: middle}"), r"byte_order='middle': must be one of big, little"),
+    (("pressure_b:", "pressure_c:"), r"signals entry='pressure_c': must be one of position, velocity"),
     (("commands:", "comands:"), r"unknown key 'comands'"),
 ])
 def test_bad_maps_are_refused_naming_the_key(tmp_path, change, message):

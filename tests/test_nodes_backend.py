@@ -18,7 +18,7 @@ from ehs_ros.config import ConfigError, load_mapping
 from ehs_ros.control import Controller, ControllerSettings, Reference, period_ns
 from ehs_ros.laws import get_law, law_names
 from ehs_ros.model import N_MEASUREMENTS, PlantParameters
-from ehs_ros.nodes._params import control_period, set_stamp, stamp_ns
+from ehs_ros.nodes._params import set_stamp, stamp_ns
 from ehs_ros.nodes.controller import check_parameters, default_gains, gain_parameter, settings_from_parameters
 from ehs_ros.simulator import SimulationSettings, simulate
 
@@ -160,26 +160,6 @@ def test_a_hardware_backend_fits_the_interface():
 
 
 # ---------------------------------------------------------------------- parameters
-def test_control_period_from_rate_or_tau():
-    assert control_period(None, None) == (1e-3, 1_000_000)
-    assert control_period(1000, None) == (1e-3, 1_000_000)
-    assert control_period(None, 1e-4) == (1e-4, 100_000)
-    assert control_period(10000.0, 1e-4) == (1e-4, 100_000)
-
-
-@pytest.mark.parametrize("rate,tau,message", [
-    (0.0, None, r"parameter rate_hz=0.0: must be > 0 \[Hz\]"),
-    (-5, None, r"parameter rate_hz=-5.0: must be > 0 \[Hz\]"),
-    ("fast", None, r"parameter rate_hz='fast': must be a number \[Hz\]"),
-    (None, -1e-3, r"parameter tau_s=-0.001: must be > 0 \[s\]"),
-    (500.0, 1e-3, r"parameters rate_hz=500.0 and tau_s=0.001 disagree"),
-    (3000.0, None, r"parameter rate_hz: .*whole number of nanoseconds"),
-])
-def test_control_period_refuses_bad_values(rate, tau, message):
-    with pytest.raises(ConfigError, match=message):
-        control_period(rate, tau)
-
-
 def test_stamps_round_trip_integer_nanoseconds():
     class Time:
         sec = 0
@@ -195,7 +175,7 @@ def _values(law: str = "optimal_reaching", **changes) -> dict:
     values = {gain_parameter(name, g): v for name in law_names() for g, v in gains[name].items()}
     values.update({"law": law, "reference.amplitude_m": 0.05, "reference.frequency_rad_per_s": 0.2 * math.pi,
                    "reference.offset_m": 0.02, "activation_delay_s": 0.5, "derivative_source": "ideal",
-                   "u_max_V": None, "differentiator_lipschitz_m_per_s3": 330000.0})
+                   "u_max_V": 100.0, "differentiator_lipschitz_m_per_s3": 330000.0})
     values.update(changes)
     return values
 
@@ -220,13 +200,13 @@ def test_settings_from_parameters_builds_the_core_settings():
 @pytest.mark.parametrize("changes,touched,message", [
     ({"law": "sliding"}, (), r"unknown law 'sliding'; known laws: levant, optimal_reaching, pid, quasi_continuous"),
     ({"law": 3}, (), r"parameter law=3: must be a law name; known laws: levant, "),
-    ({"optimal_reaching.Km": -1.0}, (), r"law 'optimal_reaching': parameter Km=-1.0 not allowed; must be > 0"),
+    ({"optimal_reaching.Km": -1.0}, (), r"law 'optimal_reaching': parameter Km=-1.0: must be > 0"),
     ({"optimal_reaching.C": 2e5}, (), r"alpha_r = alpha\*Km - C .* must be > 0"),
-    ({"levant.beta1": "x"}, ("levant",), r"law 'levant': parameter beta1='x' must be a number"),
-    ({"derivative_source": "observer"}, (), r"derivative_source='observer' unknown; allowed: ideal, model, "),
+    ({"levant.beta1": "x"}, ("levant",), r"law 'levant': parameter beta1='x': must be a number > 0"),
+    ({"derivative_source": "observer"}, (), r"parameter derivative_source='observer': must be one of ideal, model, "),
     ({"u_max_V": 0.0}, (), r"parameter u_max_V=0.0: must be > 0 \[V\]"),
-    ({"reference.offset_m": math.nan}, (), r"parameter reference.offset_m=nan: must be finite \[m\]"),
-    ({"activation_delay_s": -1}, (), r"parameter activation_delay_s=-1.0: must be >= 0 \[s\]"),
+    ({"reference.offset_m": math.nan}, (), r"parameter reference.offset_m=nan: must be a finite number \[m\]"),
+    ({"activation_delay_s": -1}, (), r"parameter activation_delay_s=-1: must be >= 0 \[s\]"),
 ])
 def test_check_parameters_refuses_with_the_reason(changes, touched, message):
     with pytest.raises(ConfigError, match=message):
@@ -236,5 +216,5 @@ def test_check_parameters_refuses_with_the_reason(changes, touched, message):
 def test_a_bad_gain_of_an_inactive_law_is_refused_only_when_touched():
     values = _values(**{"levant.alpha": -3.0})
     assert check_parameters(values, 1e-3, ()).law == "optimal_reaching"
-    with pytest.raises(ConfigError, match=r"law 'levant': parameter alpha=-3.0 not allowed"):
+    with pytest.raises(ConfigError, match=r"law 'levant': parameter alpha=-3.0: must be > 0"):
         check_parameters(values, 1e-3, ("levant",))

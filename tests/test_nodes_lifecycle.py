@@ -117,7 +117,7 @@ def test_configure_fails_on_a_bad_parameter_naming_it_and_stays_unconfigured():
         controller = stack.enter_context(_managed(listener, "controller", {"law": "super_twisting"}))
         for node, process, message in (
                 ("plant", plant, "parameter rate_hz=-100.0: must be > 0 [Hz]"),
-                ("controller", controller, "unknown law 'super_twisting'")):
+                ("controller", controller, "parameter law='super_twisting': must be one of levant")):
             target = f"/{listener.prefix}/{node}"
             assert lc.wait_for(target, START_TIMEOUT_S), process.output()
             assert not lc.change(target, "configure", CALL_TIMEOUT_S)

@@ -152,14 +152,14 @@ def _start_failure(node: str, params: dict) -> tuple[int, str]:
 def test_controller_refuses_an_unknown_law_at_start():
     code, output = _start_failure("controller", {"law": "super_twisting"})
     assert code == 2, output
-    assert ("controller: error: unknown law 'super_twisting'; known laws: levant, optimal_reaching, pid, "
+    assert ("controller: error: parameter law='super_twisting': must be one of levant, optimal_reaching, pid, "
             "quasi_continuous") in output
 
 
 @pytest.mark.timeout(200)
 @pytest.mark.parametrize("params,message", [
     ({"optimal_reaching.KM": 500.0}, "law 'optimal_reaching': KM=500.0 must be >= Km=1000.0"),
-    ({"mode": "fast"}, "parameter mode='fast' unknown; allowed: lockstep, realtime"),
+    ({"mode": "fast"}, "parameter mode='fast': must be one of lockstep, realtime"),
 ])
 def test_controller_refuses_invalid_parameters_at_start(params, message):
     code, output = _start_failure("controller", params)
@@ -168,10 +168,10 @@ def test_controller_refuses_invalid_parameters_at_start(params, message):
 
 @pytest.mark.timeout(300)
 @pytest.mark.parametrize("params,message", [
-    ({"backend": "fieldbus"}, f"parameter backend='fieldbus' unknown; allowed: {', '.join(backend_names())}"),
-    ({"mode": "batch"}, "parameter mode='batch' unknown; allowed: lockstep, realtime"),
+    ({"backend": "fieldbus"}, f"parameter backend='fieldbus': must be one of {', '.join(backend_names())}"),
+    ({"mode": "batch"}, "parameter mode='batch': must be one of lockstep, realtime"),
     ({"rate_hz": -100.0}, "parameter rate_hz=-100.0: must be > 0 [Hz]"),
-    ({"rate_hz": 0}, "parameter rate_hz=0.0: must be > 0 [Hz]"),
+    ({"rate_hz": 0}, "parameter rate_hz=0: must be > 0 [Hz]"),
     ({"parameters_file": "no_such_plant.yaml"},
      "parameter parameters_file: config file 'no_such_plant.yaml' not found"),
     ({"y0_m": 0.3}, "plant parameter y0_m=0.3: must lie in the stroke [-0.25, 0.25] m"),
@@ -219,12 +219,16 @@ def test_run_time_parameters_refuse_bad_values_and_switch_laws_safely():
 
         result = _set(listener, client, law="sliding_mode_9000")
         assert not result.successful
-        assert result.reason == ("unknown law 'sliding_mode_9000'; known laws: levant, optimal_reaching, pid, "
+        assert result.reason == ("parameter law='sliding_mode_9000': must be one of levant, optimal_reaching, pid, "
                                  "quasi_continuous")
         assert _get(listener, client, "law") == "levant"
         result = _set(listener, client, **{"levant.alpha": -5.0})
         assert not result.successful
-        assert result.reason == "law 'levant': parameter alpha=-5.0 not allowed; must be > 0 [V]"
+        # outside the descriptor's range [0, inf]: refused by rclpy, naming the range and the value
+        assert result.reason == "Parameter levant.alpha out of range Min: 0.0, Max: inf, value: -5.0"
+        result = _set(listener, client, **{"levant.alpha": 0.0})      # in the range, not > 0: the node's check
+        assert not result.successful
+        assert result.reason == "parameter levant.alpha=0.0: must be > 0 [V]"
         assert _get(listener, client, "levant.alpha") == 100.0
         result = _set(listener, client, mode="realtime")
         assert not result.successful and "read-only" in result.reason

@@ -424,10 +424,8 @@ def test_arm_estop_reset_and_disarm_services():
                 time.sleep(0.002)
 
         threading.Thread(target=controller, daemon=True).start()
-        plant = stack.enter_context(listener.node_process("plant", {"auto_arm": False, "status_period_s": 0.2,
-                                                                    "command_timeout_s": 0.05}))   # retired name
+        plant = stack.enter_context(listener.node_process("plant", {"auto_arm": False, "status_period_s": 0.2}))
         assert plant.wait_for_output("disarmed: waiting for an arm request", START_TIMEOUT_S), plant.output()
-        assert "ignoring parameter(s) this node does not have: command_timeout_s" in plant.output()
 
         def call(name: str):
             client = listener.node.create_client(Trigger, f"/{listener.prefix}/plant/{name}")

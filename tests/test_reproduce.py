@@ -136,10 +136,10 @@ def test_scenario1_or_starts_on_the_reference_levant_overshoots():
     (["--scenario", "3"], "scenario '3' unknown; allowed: 1, 2, all"),
     (["--laws", "levant,sliding"], "unknown law 'sliding'"),
     (["--laws", "levant,levant"], "listed twice"),
-    (["--tau", "0"], "tau=0.0 s: must be a positive finite number"),
-    (["--tau=-1e-5"], "tau=-1e-05 s"),
+    (["--tau", "0"], "--tau=0.0: must be > 0 [s]"),
+    (["--tau=-1e-5"], "--tau=-1e-05: must be > 0 [s]"),
     (["--tau", "1.5e-10"], "whole number of nanoseconds"),
-    (["--tolerance", "0"], "convergence tolerance=0.0 m"),
+    (["--tolerance", "0"], "convergence tolerance=0.0: must be > 0 [m]"),
     (["--scenario", "2", "--duration", "0.5"], "must be > 0.55 s"),
     (["--decimate", "0"], "--decimate=0"),
 ])
@@ -181,7 +181,7 @@ def test_scenario_file_validation(tmp_path):
         rp.load_scenarios(bad)
     bad.write_text("scenario_1:\n  amplitude_m: 0.05\n  frequency_rad_per_s: 1.0\n  offset_m: 0\n"
                    "  activation_delay_s: 0\n  duration_s: -2\n  metrics_window_start_s: 0\n")
-    with pytest.raises(ConfigError, match="duration_s=-2 must be > 0"):
+    with pytest.raises(ConfigError, match="duration_s=-2: must be > 0"):
         rp.load_scenarios(bad)
     scenarios = rp.load_scenarios()
     assert scenarios["2"].reference.offset_m == 0.02 and scenarios["2"].activation_delay_s == 0.5

@@ -84,8 +84,8 @@ def test_sweep_writes_a_png_and_a_table(small_sweep):
 @pytest.mark.parametrize("argv, message", [
     (["--taus", "1e-5"], "at least two distinct periods"),
     (["--taus", "1e-5,abc"], "'abc' is not a number of seconds"),
-    (["--taus", "0,1e-5"], "tau=0.0 s: must be a positive finite number"),
-    (["--window-start", "5"], "window start=5.0 s: must lie in [0 s (activation), 4 s (duration))"),
+    (["--taus", "0,1e-5"], "tau=0.0: must be > 0 [s]"),
+    (["--window-start", "5"], "window start=5.0: must be in [0 s (activation), 4 s (duration))"),
     (["--scenario", "all"], "this command runs one scenario"),
     (["--scenario", "7"], "scenario '7' unknown"),
     (["--laws", "nested"], "unknown law 'nested'"),

@@ -61,7 +61,6 @@ time carried in a ROS header stamp maps to the same float everywhere
 from __future__ import annotations
 
 import importlib
-import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from importlib import metadata
@@ -72,6 +71,7 @@ import numpy as np
 
 from ..config import ConfigError, load_mapping
 from ..errors import RunError
+from ..validation import BOOL, FLOAT, INT, STR, Spec, check_choice, check_string
 from ..model import N_MEASUREMENTS, PlantParameters
 
 #: Entry-point group where separately installed packages register their backends.
@@ -151,39 +151,26 @@ class Option:
     choices: tuple[Any, ...] | None = None
     unit: str = ""
 
+    def spec(self, name: str, default: Any = None) -> Spec:
+        """This option as a :class:`ehs_ros.validation.Spec` named ``name`` (its checks, and
+        the plant node's ``backend.<key>`` parameter)."""
+        kinds = {bool: BOOL, int: INT, float: FLOAT, str: STR}
+        return Spec(name, kinds[self.kind], self.default if default is None else default, self.help,
+                    self.unit, minimum=self.minimum, maximum=self.maximum, min_open=self.strict,
+                    choices=None if self.choices is None else tuple(map(str, self.choices)))
+
     def check(self, backend: str, key: str, value: Any) -> Any:
-        where = f"backend {backend!r} option {key}={value!r}"
-        unit = f" [{self.unit}]" if self.unit else ""
         if value is None:
             return None
-        if self.kind is bool:
-            if isinstance(value, bool):
-                return value
-            if isinstance(value, str) and value.lower() in ("true", "false"):
-                return value.lower() == "true"
-            raise ConfigError(f"{where}: must be true or false")
+        where = f"backend {backend!r} option {key}"
+        if self.kind is bool and isinstance(value, str) and value.lower() in ("true", "false"):
+            return value.lower() == "true"
+        if self.kind is int and isinstance(value, float) and value.is_integer():
+            value = int(value)
         if self.kind is str:
-            if not isinstance(value, str) or not value:
-                raise ConfigError(f"{where}: must be a non-empty string")
-            out: Any = value
-        elif self.kind is int:
-            if isinstance(value, bool) or not (isinstance(value, int)
-                                               or (isinstance(value, float) and value.is_integer())):
-                raise ConfigError(f"{where}: must be a whole number{unit}")
-            out = int(value)
-        else:
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise ConfigError(f"{where}: must be a number{unit}")
-            out = float(value)
-            if not math.isfinite(out):
-                raise ConfigError(f"{where}: must be finite{unit}")
-        if self.choices is not None and out not in self.choices:
-            raise ConfigError(f"{where}: allowed: {', '.join(map(str, self.choices))}")
-        if self.minimum is not None and (out <= self.minimum if self.strict else out < self.minimum):
-            raise ConfigError(f"{where}: must be {'>' if self.strict else '>='} {self.minimum:g}{unit}")
-        if self.maximum is not None and out > self.maximum:
-            raise ConfigError(f"{where}: must be <= {self.maximum:g}{unit}")
-        return out
+            return check_string(f"{where}", value, allow_empty=False) if self.choices is None else \
+                check_choice(where, value, self.choices)
+        return self.spec(key).check(value, where)
 
 
 def check_options(backend: str, spec: Mapping[str, Option], options: Mapping[str, Any]) -> dict[str, Any]:
@@ -403,6 +390,14 @@ class PlantBackend(ABC):
     def validate_options(cls, options: Mapping[str, Any]) -> dict[str, Any]:
         """The checked options (defaults filled in); ConfigError naming the key otherwise."""
         return check_options(cls.name, cls.OPTIONS, options)
+
+    @classmethod
+    def effective_options(cls, options: Mapping[str, Any], period_s: float) -> dict[str, Any]:
+        """The value each option will have with these (validated) options and this control
+        period: a backend whose options default to another source (a device map, the period)
+        fills them in here. What the plant node declares as its ``backend.<key>`` parameters
+        (an option left None is not declared)."""
+        return dict(options)
 
     def describe(self) -> dict[str, Any]:
         """JSON-ready description for the plant settings topic."""

@@ -118,6 +118,18 @@ class ModbusBackend(PlantBackend):
     OPTIONS = {"map_file": Option(str, DEFAULT_MAP, help="register map YAML (path or name in msgs_config/)"),
                **CONNECTION_OPTIONS}
 
+    @classmethod
+    def effective_options(cls, options: Mapping[str, Any], period_s: float) -> dict[str, Any]:
+        """The options with the map's connection section and CONNECTION_DEFAULTS filled in,
+        and poll_lead_s / late_wait_s from the period (as the backend computes them)."""
+        _reg_map, settings = resolve_settings(options)
+        out = {"map_file": options.get("map_file") or DEFAULT_MAP, **{key: settings[key] for key in CONNECTION_OPTIONS}}
+        if out["poll_lead_s"] is None:
+            out["poll_lead_s"] = 0.5 * period_s
+        if out["late_wait_s"] is None:
+            out["late_wait_s"] = 0.25 * period_s
+        return out
+
     def __init__(self, config: BackendConfig):
         self.config = config
         self.options = self.validate_options(config.options)

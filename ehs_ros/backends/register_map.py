@@ -28,6 +28,7 @@ from collections.abc import Iterable, Mapping
 
 from ..config import ConfigError, config_path, load_mapping
 from .plausibility import parse_limits
+from ..validation import check_choice, check_number, refusal
 
 DEFAULT_MAP = "bench_modbus.yaml"
 TABLES = ("holding", "input")
@@ -198,15 +199,12 @@ class RegisterMap:
 # ====================================================================== loading
 def _number(where: str, value: Any, *, integer: bool = False, positive: bool = False,
             nonzero: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{where}={value!r}: must be a finite number")
-    if integer and not float(value).is_integer():
-        raise ConfigError(f"{where}={value!r}: must be a whole number")
-    if positive and value < 0:
-        raise ConfigError(f"{where}={value!r}: must be >= 0")
-    if nonzero and value == 0:
-        raise ConfigError(f"{where}={value!r}: must not be 0")
-    return int(value) if integer else float(value)
+    number = check_number(where, value, minimum=0.0 if positive else None)
+    if integer and not number.is_integer():
+        raise refusal(where, value, "a whole number")
+    if nonzero and number == 0:
+        raise refusal(where, value, "non-zero")
+    return int(number) if integer else number
 
 
 def _whole(where: str, value: Any) -> int:
@@ -215,10 +213,7 @@ def _whole(where: str, value: Any) -> int:
 
 
 def _choice(where: str, value: Any, allowed: Iterable[str]) -> str:
-    allowed = tuple(allowed)
-    if value not in allowed:
-        raise ConfigError(f"{where}={value!r}: allowed: {', '.join(allowed)}")
-    return value
+    return check_choice(where, value, allowed)
 
 
 FIELD_KEYS = ("table", "address", "type", "scale", "offset", "byte_order", "word_order", "raw_min", "raw_max",

@@ -51,7 +51,6 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-import math
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -60,10 +59,11 @@ from collections.abc import Mapping
 import numpy as np
 
 from ..config import ConfigError, load_mapping
-from ..control import DERIVATIVE_SOURCES, ControllerSettings, Reference, period_ns
+from ..control import DERIVATIVE_SOURCES, ControllerSettings, Reference
 from ..laws import get_law, law_names
 from ..model import PlantParameters
 from ..simulator import SimulationSettings
+from ..validation import check_number, check_tau
 
 PLANT_ALIASES = {
     "Be": "beta_e_Pa", "beta_e": "beta_e_Pa", "Ct": "Ct_m3_per_s_Pa", "m": "m_kg",
@@ -93,13 +93,7 @@ def _as_list(value: Any) -> list[Any]:
 
 
 def _number(source: str, key: str, value: Any, *, positive: bool = False, minimum: float | None = None) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{_where(source, key)}={value!r}: must be a finite number")
-    if positive and value <= 0.0:
-        raise ConfigError(f"{_where(source, key)}={value!r}: must be > 0")
-    if minimum is not None and value < minimum:
-        raise ConfigError(f"{_where(source, key)}={value!r}: must be >= {minimum:g}")
-    return float(value)
+    return check_number(_where(source, key), value, minimum=0.0 if positive else minimum, min_open=positive)
 
 
 def plant_field(source: str, key: str, name: str) -> str:
@@ -339,12 +333,7 @@ def parse_spec(data: Mapping[str, Any], source: str = "spec", fingerprint: str =
             raise ConfigError(f"{source}: scenario={sid!r} unknown; allowed: {', '.join(sorted(scenarios))}")
     taus = []
     for tau in _as_list(data.get("tau_s", 1e-5)):
-        tau = _number(source, "tau_s", tau, positive=True)
-        try:
-            period_ns(tau)
-        except ConfigError as exc:
-            raise ConfigError(f"{source}: tau_s: {exc}") from None
-        taus.append(tau)
+        taus.append(check_tau(tau, _where(source, "tau_s")))
     sources = _as_list(data.get("derivative_source", "ideal"))
     for s in sources:
         if s not in DERIVATIVE_SOURCES:

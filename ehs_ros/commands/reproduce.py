@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     # Every input is checked here, before the first simulation (ConfigError: one line, exit 2).
     scenarios = rp.select_scenarios(args.scenario, rp.load_scenarios())
     laws = rp.parse_laws(args.laws)
-    tau = rp.check_tau(args.tau)
+    tau = rp.check_tau(args.tau, "--tau")
     tolerance = rp.check_tolerance(args.tolerance)
     if args.decimate is not None and args.decimate < 1:
         raise ConfigError(f"--decimate={args.decimate!r}: must be an integer >= 1 sample per figure point")

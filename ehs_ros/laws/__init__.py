@@ -39,18 +39,12 @@ class LawParameter:
     minimum_inclusive: bool = True
 
     def check(self, law: str, value: Any) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"law {law!r}: parameter {self.name}={value!r} must be a number [{self.unit}]")
-        value = float(value)
-        if not math.isfinite(value):
-            raise ConfigError(f"law {law!r}: parameter {self.name}={value!r} must be finite [{self.unit}]")
-        ok = value >= self.minimum if self.minimum_inclusive else value > self.minimum
-        if not ok:
-            op = ">=" if self.minimum_inclusive else ">"
-            raise ConfigError(
-                f"law {law!r}: parameter {self.name}={value!r} not allowed; "
-                f"must be {op} {self.minimum:g} [{self.unit}]")
-        return value
+        from ..validation import check_number
+
+        bounded = self.minimum > -math.inf
+        return check_number(f"law {law!r}: parameter {self.name}", value,
+                            minimum=self.minimum if bounded else None, min_open=not self.minimum_inclusive,
+                            unit=self.unit)
 
 
 @dataclass(frozen=True)

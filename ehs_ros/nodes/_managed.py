@@ -39,7 +39,7 @@ from typing import Any
 from collections.abc import Callable
 
 from ..errors import ConfigError, EhsError
-from ._params import EXECUTORS, as_bool, as_choice, declare, fully_qualified_name
+from ._params import NodeParameters, fully_qualified_name
 
 FINAL_ACK_TIMEOUT_S = 2.0
 DIAGNOSTICS_KEY = "ros_diagnostics"      # /diagnostics (msgs_config/topics.yaml)
@@ -115,6 +115,10 @@ class ManagedLoopNode:
     NODE_NAME = ""
     STATUS_KEY = ""
 
+    def parameter_specs(self) -> list[Any]:
+        """The node's parameters (ehs_ros.nodes.parameters Specs), declared by self.parameters."""
+        raise NotImplementedError
+
     def __init__(self, **node_kwargs: Any) -> None:
         from rclpy.task import Future
         from std_msgs.msg import String
@@ -136,12 +140,11 @@ class ManagedLoopNode:
         self._entities: tuple[set[Any], ...] = ()
         n = self.node
         self.identity = f"{fully_qualified_name(n)}#{secrets.token_hex(4)}"
-        self.autostart = as_bool("autostart", declare(
-            n, "autostart", True, "configure and activate at start; false: wait for the lifecycle services "
-            "(<node>/change_state)", read_only=True))
-        executor = declare(n, "executor", "events", f"rclpy executor; allowed: {', '.join(EXECUTORS)}",
-                           read_only=True)
-        self.executor_kind = as_choice("executor", executor, EXECUTORS)
+        # Every parameter from the node's table (ehs_ros.nodes.parameters); these two now, the
+        # rest at configure (NodeParameters.finish then refuses the keys the node does not have).
+        self.parameters = NodeParameters(n, self.parameter_specs())
+        self.autostart = self.parameters.declare("autostart")
+        self.executor_kind = self.parameters.declare("executor")
         self.pub_status = n.create_publisher(String, topics.topic(self.STATUS_KEY).name,
                                              topics.topic_qos(self.STATUS_KEY))
         self.published[self.pub_status.topic_name] += 0

@@ -40,7 +40,8 @@ since the previous measurement arrival (lockstep), NaN for the first; latency_s 
 publish time minus the measurement stamp (system clock, realtime mode; NaN in lockstep,
 where stamps are simulated time).
 
-Parameters (see msgs_config/controller.params.yaml):
+Parameters (msgs_config/controller.params.yaml, generated from ehs_ros/nodes/parameters.py;
+each has a typed default, a range or its choices, and a description):
 
 - ``law``: levant | optimal_reaching | pid | quasi_continuous (the law registry).
 - Gains, one parameter per gain per law, ``<law>.<gain>``: ``levant.alpha``, ``levant.beta1``,
@@ -50,8 +51,10 @@ Parameters (see msgs_config/controller.params.yaml):
   law switch uses that law's tuned values.
 - ``reference.amplitude_m``, ``reference.frequency_rad_per_s``, ``reference.offset_m``
   (y_d = A sin(w t) + offset), ``activation_delay_s``, ``derivative_source`` (ideal | model |
-  differentiator), ``u_max_V`` (not set: the law's bound alpha), ``differentiator_lipschitz_m_per_s3``.
-- Read-only: ``mode``, ``rate_hz`` / ``tau_s`` (default 1 kHz), ``parameters_file`` (the plant
+  differentiator), ``u_max_V`` (|u| <= min(u_max_V, the law's bound alpha); default: the bound
+  of the law at start), ``differentiator_lipschitz_m_per_s3``.
+- Read-only: ``mode``, ``tau_s`` and its alias ``rate_hz`` (default 1 kHz; both always hold the
+  period in use), ``parameters_file`` (the plant
   file giving the nominal m, A1, A2, b, F_l), ``timing``, ``phase_fraction``,
   ``late_wait_fraction``, ``executor``,
   ``realtime_priority``.
@@ -79,7 +82,7 @@ import numpy as np
 
 from ..backends import check_derivative_source
 from ..config import ConfigError, load_mapping
-from ..control import DERIVATIVE_SOURCES, Controller, ControllerSettings, Reference
+from ..control import Controller, ControllerSettings, Reference
 from ..laws import get_law, law_names
 from ..loop.controller_protocol import (IGNORE, PART_JOINT, PART_P1, PART_P2, REPEAT, RESTART, PhaseTracker,
                                         SampleAssembler, StampTracker)
@@ -89,9 +92,9 @@ from ..loop.step_diagnostics import DIAGNOSTIC_FIELDS, StepDiagnosticsEncoder
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
 from ._cdr import read_fluid_pressure, read_joint_state
 from ._managed import ManagedLoopNode
-from ._params import (DEFAULT_REALTIME_PRIORITY, MODES, TIMINGS, as_bool, as_choice, as_file, as_float, as_int,
-                      control_period, declare, set_stamp, warn_unknown_parameters)
+from ._params import as_file, declare_period, set_stamp
 from ._spin import run_node
+from .parameters import controller_specs
 
 NODE_NAME = "controller"
 JOINT_NAME = "servo_valve"
@@ -130,25 +133,33 @@ def law_gains(values: Mapping[str, Any], law: str) -> dict[str, Any]:
     return {p.name: values[gain_parameter(law, p.name)] for p in get_law(law).parameters}
 
 
+def _specs() -> dict[str, Any]:
+    """The controller's settable parameters by name (their checks; gains are checked by the law)."""
+    global _SPEC_TABLE
+    if _SPEC_TABLE is None:
+        _SPEC_TABLE = {s.name: s for s in controller_specs()}
+    return _SPEC_TABLE
+
+
+_SPEC_TABLE: dict[str, Any] | None = None
+
+
 def settings_from_parameters(values: Mapping[str, Any], tau_s: float) -> ControllerSettings:
     """ControllerSettings from the node's flat parameter values (ConfigError if invalid)."""
+    specs = _specs()
+
+    def value(name: str) -> Any:
+        return specs[name].check(values[name], f"parameter {name}")
+
     law = values["law"]
     if not isinstance(law, str):
         raise ConfigError(f"parameter law={law!r}: must be a law name; known laws: {', '.join(law_names())}")
     get_law(law)
-    reference = Reference(*(as_float(name, values[name], unit=unit) for name, unit in
-                            zip(REFERENCE_PARAMETERS, ("m", "rad/s", "m"))))
-    source = values["derivative_source"]
-    if not isinstance(source, str) or source not in DERIVATIVE_SOURCES:
-        raise ConfigError(f"parameter derivative_source={source!r} unknown; allowed: {', '.join(DERIVATIVE_SOURCES)}")
-    u_max = values["u_max_V"]
+    reference = Reference(*(value(name) for name in REFERENCE_PARAMETERS))
     return ControllerSettings(
-        law=law, gains=law_gains(values, law), tau_s=tau_s, derivative_source=source, reference=reference,
-        activation_delay_s=as_float("activation_delay_s", values["activation_delay_s"], minimum=0.0, unit="s"),
-        u_max_V=None if u_max is None else as_float("u_max_V", u_max, minimum=0.0, strict=True, unit="V"),
-        differentiator_lipschitz_m_per_s3=as_float("differentiator_lipschitz_m_per_s3",
-                                                   values["differentiator_lipschitz_m_per_s3"],
-                                                   minimum=0.0, strict=True, unit="m/s^3"))
+        law=law, gains=law_gains(values, law), tau_s=tau_s, derivative_source=value("derivative_source"),
+        reference=reference, activation_delay_s=value("activation_delay_s"), u_max_V=value("u_max_V"),
+        differentiator_lipschitz_m_per_s3=value("differentiator_lipschitz_m_per_s3"))
 
 
 def check_parameters(values: Mapping[str, Any], tau_s: float, touched_laws: Sequence[str] = ()) -> ControllerSettings:
@@ -174,6 +185,10 @@ class ControllerNode(ManagedLoopNode):
     NODE_NAME = NODE_NAME
     STATUS_KEY = "controller_status"
 
+    def parameter_specs(self) -> list[Any]:
+        """The controller's parameters (ehs_ros.nodes.parameters)."""
+        return controller_specs(default_gains())
+
     def __init__(self, **node_kwargs: Any) -> None:
         super().__init__(**node_kwargs)
         self.controller: Controller | None = None
@@ -186,7 +201,6 @@ class ControllerNode(ManagedLoopNode):
     def _configure(self) -> None:
         """Parameters read and checked, the law(s) compiled, the topics made."""
         self._read_parameters()
-        warn_unknown_parameters(self.node)
         warm_up([self.settings.law] if self.mode == "lockstep" else law_names(), self.plant)
         self.controller = Controller(self.settings, self.plant)
         self._step = bound_step(self.controller)        # the law resolved once (ehs_ros.loop.controller_step)
@@ -235,71 +249,34 @@ class ControllerNode(ManagedLoopNode):
     # ------------------------------------------------------------------ parameters
     def _read_parameters(self) -> None:
         n = self.node
-        gains = default_gains()
-        values: dict[str, Any] = {}
-        values["law"] = declare(n, "law", "optimal_reaching", f"control law; allowed: {', '.join(law_names())}")
-        for law in law_names():
-            spec = get_law(law)
-            for p in spec.parameters:
-                name = gain_parameter(law, p.name)
-                values[name] = declare(n, name, gains[law][p.name], f"{law}: {p.doc} [{p.unit}]")
-        defaults = Reference()
-        for name, default, doc in zip(REFERENCE_PARAMETERS,
-                                      (defaults.amplitude_m, defaults.frequency_rad_per_s, defaults.offset_m),
-                                      ("y_d amplitude [m]", "y_d angular frequency [rad/s]", "y_d offset [m]")):
-            values[name] = declare(n, name, default, doc)
-        values["activation_delay_s"] = declare(n, "activation_delay_s", 0.0, "u = 0 before this time [s]")
-        values["derivative_source"] = declare(n, "derivative_source", "ideal",
-                                              f"source of e_dot, e_ddot; allowed: {', '.join(DERIVATIVE_SOURCES)}")
-        values["u_max_V"] = declare(n, "u_max_V", None, "output clamp [V]; not set: the law's bound")
-        values["differentiator_lipschitz_m_per_s3"] = declare(
-            n, "differentiator_lipschitz_m_per_s3", ControllerSettings().differentiator_lipschitz_m_per_s3,
-            "Lipschitz bound L of the robust exact differentiator [m/s^3]")
-        mode = declare(n, "mode", "lockstep", f"allowed: {', '.join(MODES)}", read_only=True)
-        rate_hz = declare(n, "rate_hz", None, "control rate [Hz] (default 1000; or give tau_s)", read_only=True)
-        tau_s = declare(n, "tau_s", None, "control period [s] (alternative to rate_hz)", read_only=True)
-        parameters_file = declare(n, "parameters_file", "plant_table1.yaml",
-                                  "plant file of the nominal parameters (a path or a name in msgs_config/)",
-                                  read_only=True)
-        timing = declare(n, "timing", "thread", f"realtime clock; allowed: {', '.join(TIMINGS)}", read_only=True)
-        phase = declare(n, "phase_fraction", 0.3,
-                        "realtime thread: step this fraction of tau after the plant's sample instant",
-                        read_only=True)
-        late_wait = declare(n, "late_wait_fraction", 0.5,
-                            "realtime thread: wait up to this fraction of tau for a sample that is late",
-                            read_only=True)
-        priority = declare(n, "realtime_priority", DEFAULT_REALTIME_PRIORITY,
-                           "realtime mode: SCHED_FIFO priority 1..99 of the process; 0 = normal scheduling",
-                           read_only=True)
-        on_arrival = declare(n, "compute_on_arrival", True,
-                             "realtime thread: step as soon as a fresh sample arrives (the tick guards the "
-                             "deadline); false: step on the tick only", read_only=True)
-
-        self.mode = as_choice("mode", mode, MODES)
-        self.compute_on_arrival = as_bool("compute_on_arrival", on_arrival)
-        self.tau_s, self.period_ns = control_period(rate_hz, tau_s)
-        self.parameters_file = as_file("parameters_file", parameters_file)
+        params = self.parameters
+        values = params.declare_all([s for s in params.specs if not params.specs[s].read_only and s != "u_max_V"])
+        law = get_law(values["law"])
+        values["u_max_V"] = params.declare("u_max_V", float(law.output_bound(law.resolve(law_gains(values, law.name)))))
+        self.mode = params.declare("mode")
+        period = declare_period(params)
+        self.tau_s, self.period_ns = period.tau_s, period.tau_ns
+        self.parameters_file = as_file("parameters_file", params.declare("parameters_file"))
         try:
             self.plant = PlantParameters.from_yaml(self.parameters_file)
         except ConfigError as exc:
             raise ConfigError(f"parameter parameters_file={self.parameters_file!r}: {exc}") from None
-        self.timing = as_choice("timing", timing, TIMINGS)
-        self.phase_fraction = as_float("phase_fraction", phase, minimum=0.0)
-        if self.phase_fraction >= 1.0:
-            raise ConfigError(f"parameter phase_fraction={phase!r}: must be in [0, 1)")
-        self.late_wait_fraction = as_float("late_wait_fraction", late_wait, minimum=0.0)
+        self.timing = params.declare("timing")
+        self.phase_fraction = params.declare("phase_fraction")
+        self.late_wait_fraction = params.declare("late_wait_fraction")
         if self.phase_fraction + self.late_wait_fraction >= 1.0:
-            raise ConfigError(f"parameters phase_fraction={phase!r} and late_wait_fraction={late_wait!r}: "
-                              "their sum must be < 1 (a step must end before the next sample is due)")
-        self.realtime_priority = as_int("realtime_priority", priority, minimum=0)
-        if self.realtime_priority > 99:
-            raise ConfigError(f"parameter realtime_priority={priority!r}: allowed 0 (off) or 1..99")
+            raise ConfigError(f"parameters phase_fraction={self.phase_fraction!r} and late_wait_fraction="
+                              f"{self.late_wait_fraction!r}: their sum must be < 1 (a step must end before the "
+                              "next sample is due)")
+        self.compute_on_arrival = params.declare("compute_on_arrival")
+        self.realtime_priority = params.declare("realtime_priority")
         self.settings = check_parameters(values, self.tau_s, touched_laws=law_names())
         self._values = values
         self._pending: tuple[dict[str, Any], ControllerSettings] | None = None
         n.add_on_set_parameters_callback(self._on_set_parameters)
         n.add_post_set_parameters_callback(self._post_set_parameters)
         self._parameter_callbacks = True
+        params.finish()      # after: its check of each value runs first (rclpy calls the last added first)
 
     def _on_set_parameters(self, parameters: list[Any]) -> Any:
         from rcl_interfaces.msg import SetParametersResult

@@ -67,18 +67,14 @@ from ..loop.supervisor import Supervisor, config_for_plant
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, PlantParameters
 from ._cdr import read_frame_id, read_joint_state
 from ._managed import ManagedLoopNode, TransitionRefused
-from ._params import (DEFAULT_REALTIME_PRIORITY, MODES, TIMINGS, as_bool, as_choice, as_file, as_float, as_int,
-                      control_period, declare, optional_float, set_stamp, warn_unknown_parameters)
+from ._params import NodeParameters, as_file, declare_period, set_stamp
 from ._spin import run_node
+from .parameters import PLANT_OVERRIDES, plant_derived_defaults, plant_specs
 
 NODE_NAME = "plant"
 JOINT_NAME = "cylinder"
-#: PlantParameters fields that may be overridden by a node parameter of the same name.
-OVERRIDES = ("y0_m", "v0_m_per_s", "P1_0_Pa", "P2_0_Pa", "load_force_N", "d1_amplitude_m_per_s2",
-             "d1_frequency_rad_per_s", "d2_amplitude_N_per_s", "d2_frequency_rad_per_s")
 START_POLL_S = 0.01
 START_SETTLE_S = 0.1
-DEFAULT_STALE_PERIODS = 3
 #: The per-step topics of the recorder's watermark (docs/loop_protocol.md).
 PER_STEP_TOPICS = ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage", "diagnostics", "clock")
 ARM_RETRY_S = 0.2              # realtime auto_arm: retry a refused arming this often
@@ -90,24 +86,32 @@ THROTTLED_EVENTS = frozenset({"no_fresh_command", "commands_back", "command_refu
 LOG_THROTTLE_S = 1.0
 
 
-def read_backend_options(node: Any, backend_name: str) -> dict[str, Any]:
+def read_backend_options(params: NodeParameters, backend_name: str, period_s: float) -> dict[str, Any]:
     """The backend's options from the parameters ``backend_options_file`` (YAML, a path or a
     name in msgs_config/) and ``backend.<key>`` (one per option the backend declares; they win
-    over the file), checked by the backend (ehs_ros.backends.load_backend_options). A
-    ``backend.<key>`` the backend does not know is refused, naming the allowed keys."""
-    options = backend_class(backend_name).OPTIONS
-    options_file = declare(node, "backend_options_file", "",
-                           "YAML of backend options (a path or a name in msgs_config/); '' = none", read_only=True)
-    values = {key: declare(node, f"backend.{key}", None, f"backend option {key}: {opt.help}".rstrip(": "),
-                           read_only=True) for key, opt in options.items()}
-    for name in getattr(node, "_parameter_overrides", {}):
+    over the file), checked by the backend (ehs_ros.backends.load_backend_options), and
+    declared as ``backend.<key>`` with the value each will have. A ``backend.<key>`` the
+    backend does not know is refused, naming the allowed keys."""
+    cls = backend_class(backend_name)
+    options = cls.OPTIONS
+    options_file = params.declare("backend_options_file")
+    for name in params.overrides:
         if name.startswith("backend.") and name[len("backend."):] not in options:
             allowed = ", ".join(f"backend.{k}" for k in options) or "none"
             raise ConfigError(f"parameter {name}: backend {backend_name!r} has no option "
                               f"{name[len('backend.'):]!r}; allowed: {allowed}")
-    if not isinstance(options_file, str):
-        raise ConfigError(f"parameter backend_options_file={options_file!r}: must be a file path or ''")
-    return load_backend_options(backend_name, values, options_file or None)
+    given = {key: params.given_raw(f"backend.{key}") for key in options}
+    checked = load_backend_options(backend_name, given, options_file or None)
+    try:
+        effective = cls.effective_options(checked, period_s)
+    except ValueError as exc:
+        raise ConfigError(f"backend {backend_name!r}: {exc}") from None
+    params.add([opt.spec(f"backend.{key}", effective.get(key)) for key, opt in options.items()
+                if effective.get(key) is not None])
+    for key in options:
+        if f"backend.{key}" in params.specs:
+            params.declare(f"backend.{key}", effective[key])
+    return checked
 
 
 class PlantNode(ManagedLoopNode):
@@ -117,6 +121,10 @@ class PlantNode(ManagedLoopNode):
 
     NODE_NAME = NODE_NAME
     STATUS_KEY = "plant_status"
+
+    def parameter_specs(self) -> list[Any]:
+        """The plant's parameters (ehs_ros.nodes.parameters; backend.<key> added at configure)."""
+        return plant_specs(backend_names())
 
     def __init__(self, **node_kwargs: Any) -> None:
         super().__init__(**node_kwargs)
@@ -129,7 +137,6 @@ class PlantNode(ManagedLoopNode):
     def _configure(self) -> None:
         """Parameters read and checked, the backend configured (connected), topics made."""
         self._read_parameters()
-        warn_unknown_parameters(self.node)
         self._build_backend()
         self._make_ros_entities()
         self._loop_ran = False                   # a new run: activate may start it
@@ -186,109 +193,65 @@ class PlantNode(ManagedLoopNode):
 
     # ================================================================== parameters
     def _read_parameters(self) -> None:
-        n = self.node
-        backend = declare(n, "backend", "sim", f"plant backend; allowed: {', '.join(backend_names())}", read_only=True)
-        parameters_file = declare(n, "parameters_file", "plant_table1.yaml",
-                                  "plant parameter YAML (a path, or a file name in msgs_config/)", read_only=True)
-        mode = declare(n, "mode", "lockstep", f"loop mode; allowed: {', '.join(MODES)}", read_only=True)
-        rate_hz = declare(n, "rate_hz", None, "sample rate [Hz] (default 1000; or give tau_s)", read_only=True)
-        tau_s = declare(n, "tau_s", None, "sample/control period [s] (alternative to rate_hz)", read_only=True)
-        max_substep = declare(n, "max_substep_s", 1e-5, "largest RK4 substep [s]", read_only=True)
-        duration = declare(n, "duration_s", 0.0, "run length [s]; 0 = forever", read_only=True)
-        overrides = {name: declare(n, name, None, f"override of the plant file's {name}", read_only=True)
-                     for name in OVERRIDES}
-        wait_subs = declare(n, "wait_for_subscribers", 1,
-                            "joint_state subscribers to wait for before the first sample", read_only=True)
-        exit_when_done = declare(n, "exit_when_done", False, "exit (code 0) once duration_s is reached",
-                                 read_only=True)
-        resend = declare(n, "lockstep_resend_s", 0.5,
-                         "lockstep: publish the current sample again after this long without its command [s]",
-                         read_only=True)
-        controller_timeout = declare(n, "controller_timeout_s", 10.0,
-                                     "lockstep: give up (valve neutral, exit 1) after this long without an answer "
-                                     "of the paired controller [s]", read_only=True)
-        window = declare(n, "recorder_window", 0,
-                         "lockstep: samples the plant may run ahead of the recorder's watermark; 0 = no pacing",
-                         read_only=True)
-        recorder_timeout = declare(n, "recorder_timeout_s", 30.0,
-                                   "lockstep with recorder_window > 0: give up after the recorder held the loop "
-                                   "this long without progress [s]", read_only=True)
-        auto_arm = declare(n, "auto_arm", None, "arm once at start (not set: true for the sim backend only)",
-                           read_only=True)
-        controller = declare(n, "controller", "",
-                             "the only controller node accepted (fully qualified, or a bare name); '' = the first "
-                             "heard when armed", read_only=True)
-        valve_limit = declare(n, "valve_limit_V", 100.0, "valve command saturation |u| <= this [V]", read_only=True)
-        slew = declare(n, "slew_rate_V_per_s", 0.0, "largest rate of change of the valve command [V/s]; 0 = off",
-                       read_only=True)
-        stale = declare(n, "stale_timeout_s", None,
-                        "realtime: drop commands older than this, neutral without a fresh one [s] (not set: "
-                        f"{DEFAULT_STALE_PERIODS} periods)", read_only=True)
-        soft_min = declare(n, "soft_stroke_min_m", None, "soft stroke limit [m] (not set: 5 % of the stroke inside "
-                           "stroke_min_m)", read_only=True)
-        soft_max = declare(n, "soft_stroke_max_m", None, "soft stroke limit [m] (not set: 5 % of the stroke inside "
-                           "stroke_max_m)", read_only=True)
-        p_min = declare(n, "pressure_min_Pa", None, "chamber pressure limit [Pa] (not set: Pr_Pa)", read_only=True)
-        p_max = declare(n, "pressure_max_Pa", None, "chamber pressure limit [Pa] (not set: Ps_Pa)", read_only=True)
-        status_period = declare(n, "status_period_s", 1.0, "plant_status publication period [s]", read_only=True)
-        timing = declare(n, "timing", "thread", f"realtime clock; allowed: {', '.join(TIMINGS)}", read_only=True)
-        priority = declare(n, "realtime_priority", DEFAULT_REALTIME_PRIORITY,
-                           "realtime mode: SCHED_FIFO priority 1..99 of the process; 0 = normal scheduling",
-                           read_only=True)
-
-        self.backend_name = as_choice("backend", backend, backend_names())
-        self.backend_options = read_backend_options(n, self.backend_name)
-        self.parameters_file = as_file("parameters_file", parameters_file)
-        self.mode = as_choice("mode", mode, MODES)
-        self.tau_s, self.period_ns = control_period(rate_hz, tau_s)
-        self.max_substep_s = as_float("max_substep_s", max_substep, minimum=0.0, strict=True, unit="s")
-        self.duration_s = as_float("duration_s", duration, minimum=0.0, unit="s")
-        self.wait_for_subscribers = as_int("wait_for_subscribers", wait_subs, minimum=0)
-        self.exit_when_done = as_bool("exit_when_done", exit_when_done)
-        self.lockstep_resend_s = as_float("lockstep_resend_s", resend, minimum=0.0, strict=True, unit="s")
-        self.controller_timeout_s = as_float("controller_timeout_s", controller_timeout, minimum=0.0, strict=True,
-                                             unit="s")
-        self.recorder_window = as_int("recorder_window", window, minimum=0)
-        self.recorder_timeout_s = as_float("recorder_timeout_s", recorder_timeout, minimum=0.0, strict=True, unit="s")
-        self.auto_arm = (self.backend_name == "sim") if auto_arm is None else as_bool("auto_arm", auto_arm)
-        if not isinstance(controller, str):
-            raise ConfigError(f"parameter controller={controller!r}: must be a node name (or '' for the first heard)")
-        self.controller_name = controller
-        self.status_period_s = as_float("status_period_s", status_period, minimum=0.0, strict=True, unit="s")
-        self.timing = as_choice("timing", timing, TIMINGS)
-        self.realtime_priority = as_int("realtime_priority", priority, minimum=0)
-        if self.realtime_priority > 99:
-            raise ConfigError(f"parameter realtime_priority={priority!r}: allowed 0 (off) or 1..99")
+        params = self.parameters
+        self.backend_name = params.declare("backend")
+        self.parameters_file = as_file("parameters_file", params.declare("parameters_file"))
+        self.mode = params.declare("mode")
+        period = declare_period(params)
+        self.tau_s, self.period_ns = period.tau_s, period.tau_ns
+        self.backend_options = read_backend_options(params, self.backend_name, self.tau_s)
+        self.max_substep_s = params.declare("max_substep_s")
+        self.duration_s = params.declare("duration_s")
         if self.mode == "lockstep" and not backend_class(self.backend_name).steppable:
             raise ConfigError(f"parameter mode='lockstep' needs a steppable backend; backend "
                               f"{self.backend_name!r} runs in real time only (use mode:=realtime)")
+        try:
+            plant = PlantParameters.from_yaml(self.parameters_file)
+        except ConfigError as exc:
+            raise ConfigError(f"parameter parameters_file={self.parameters_file!r}: {exc}") from None
+        derived = plant_derived_defaults(plant, self.backend_name, self.tau_s)
+        overrides = {name: params.declare(name, derived[name]) for name in PLANT_OVERRIDES}
+        given = {name: value for name, value in overrides.items() if params.given(name)}
+        if params.given("P1_0_Pa") != params.given("P2_0_Pa"):
+            raise ConfigError("parameters P1_0_Pa and P2_0_Pa: give both or neither (default: the plant file's "
+                              f"initial pressures, here {overrides['P1_0_Pa']!r} and {overrides['P2_0_Pa']!r} Pa)")
+        # Only what was given replaces the file's values (the file's null P1_0/P2_0 stays null).
+        self.plant = plant.replace(**given) if given else plant     # ConfigError names the override
+        self.wait_for_subscribers = params.declare("wait_for_subscribers")
+        self.exit_when_done = params.declare("exit_when_done")
+        self.lockstep_resend_s = params.declare("lockstep_resend_s")
+        self.controller_timeout_s = params.declare("controller_timeout_s")
+        self.recorder_window = params.declare("recorder_window")
+        self.recorder_timeout_s = params.declare("recorder_timeout_s")
+        self.auto_arm = params.declare("auto_arm", derived["auto_arm"])
+        self.controller_name = controller = params.declare("controller")
+        valve_limit = params.declare("valve_limit_V")
+        slew = params.declare("slew_rate_V_per_s")
+        self.stale_timeout_s = params.declare("stale_timeout_s", derived["stale_timeout_s"])
+        soft = (params.declare("soft_stroke_min_m", derived["soft_stroke_min_m"]),
+                params.declare("soft_stroke_max_m", derived["soft_stroke_max_m"]))
+        pressures = (params.declare("pressure_min_Pa", derived["pressure_min_Pa"]),
+                     params.declare("pressure_max_Pa", derived["pressure_max_Pa"]))
+        self.status_period_s = params.declare("status_period_s")
+        self.timing = params.declare("timing")
+        self.realtime_priority = params.declare("realtime_priority")
+        params.finish()
         from .. import topics
         # Every per-step topic the recorder waits for (clock has the shallowest queue).
         depth = min(topics.topic_qos(key).depth for key in PER_STEP_TOPICS)
         note = window_note(self.recorder_window, depth)
         if note:
             raise ConfigError(f"parameter {note}")
-        try:
-            plant = PlantParameters.from_yaml(self.parameters_file)
-        except ConfigError as exc:
-            raise ConfigError(f"parameter parameters_file={self.parameters_file!r}: {exc}") from None
-        given = {k: (float(v) if isinstance(v, int) and not isinstance(v, bool) else v)
-                 for k, v in overrides.items() if v is not None}
-        self.plant = plant.replace(**given) if given else plant     # ConfigError names the override
         # Same horizon as the offline simulator's SimulationSettings.n_steps.
         self.n_steps = int(round(self.duration_s / self.tau_s)) if self.duration_s > 0 else 0
-        stale_s = optional_float("stale_timeout_s", stale, minimum=0.0, strict=True, unit="s")
-        self.stale_timeout_s = DEFAULT_STALE_PERIODS * self.tau_s if stale_s is None else stale_s
         realtime = self.mode == "realtime"
         self.supervisor_config = config_for_plant(
             self.plant,
-            valve_limit_V=as_float("valve_limit_V", valve_limit, minimum=0.0, strict=True, unit="V"),
-            slew_rate_V_per_s=as_float("slew_rate_V_per_s", slew, minimum=0.0, unit="V/s"),
+            valve_limit_V=valve_limit,
+            slew_rate_V_per_s=slew,
             stale_timeout_ns=int(round(self.stale_timeout_s * 1e9)) if realtime else 0,
-            soft_stroke_limits_m=(optional_float("soft_stroke_min_m", soft_min, unit="m"),
-                                  optional_float("soft_stroke_max_m", soft_max, unit="m")),
-            pressure_limits_Pa=(optional_float("pressure_min_Pa", p_min, unit="Pa"),
-                                optional_float("pressure_max_Pa", p_max, unit="Pa")),
+            soft_stroke_limits_m=soft,
+            pressure_limits_Pa=pressures,
             pressure_tolerance_Pa=backend_class(self.backend_name).pressure_tolerance_Pa(self.backend_options),
             controller=controller,
             net_force_optional=not backend_class(self.backend_name).provides_net_force,

@@ -74,9 +74,7 @@ from pathlib import Path
 from typing import Any
 from collections.abc import Callable, Mapping, Sequence
 
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.serialization import deserialize_message
@@ -99,6 +97,9 @@ from ehs_ros.bag import (
 )
 from ehs_ros.bag.errors import MessageDefinitionNotFoundError
 from ehs_ros.bag.msgdef import MessageDefinition
+from ehs_ros.errors import ConfigError
+from ehs_ros.nodes._params import NodeParameters
+from ehs_ros.nodes.parameters import recorder_default_topics, recorder_specs
 from ehs_ros.loop.completeness import (
     CUSTOM_DATA_KEY,
     DIAGNOSTICS_KEY,
@@ -112,7 +113,6 @@ NODE_NAME = "recorder"
 SETTINGS_KEY_SUFFIX = "_settings"  # topics.yaml keys whose JSON goes into custom_data
 SETTINGS_TYPE = "std_msgs/msg/String"
 TICK_PERIOD_S = 0.25  # drives the writer's 0.5 s chunk flush when no message arrives
-EXECUTORS = ("events", "single_threaded")
 ADAPTED_DEPTH = 1000  # queue depth for topics outside topics.yaml
 PROGRESS_KEY = "recorder_progress"  # the recorder's own topic: published, never recorded
 STATUS_KEYS = ("plant_status", "controller_status")
@@ -124,7 +124,7 @@ PROGRESS_FLUSH_PERIOD_S = 0.005      # ... and a pending advance is published wi
 DRAIN_QUIET_S = 0.3        # draining ends once nothing arrived for this long
 
 
-class RecorderConfigError(ValueError):
+class RecorderConfigError(ConfigError):
     """A parameter of the recorder is invalid; the message names it and what is allowed."""
 
 
@@ -203,15 +203,6 @@ class RecorderSettings:
     queue_depth: int = 0
     drain_timeout_s: float = 5.0
     realtime_priority: int = 0
-
-
-def _number(name: str, value: Any, *, minimum: float, inclusive: bool) -> float:
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (
-        value >= minimum if inclusive else value > minimum)
-    if not ok:
-        bound = f">= {minimum}" if inclusive else f"> {minimum}"
-        raise RecorderConfigError(f"parameter {name}={value!r} is invalid; allowed: a number {bound}")
-    return float(value)
 
 
 class _RecordedTopic:
@@ -318,27 +309,13 @@ class Recorder(Node):
     # -- parameters ----------------------------------------------------------------------------
 
     def _read_parameters(self) -> RecorderSettings:
-        dynamic = ParameterDescriptor(dynamic_typing=True)
-        default_dir = f"bags/{time.strftime('%Y_%m_%d-%H_%M_%S')}"
-        self.declare_parameter("output_dir", default_dir)
-        self.declare_parameter("topics", self._config.names())
-        self.declare_parameter("max_bag_size_bytes", 0)
-        self.declare_parameter("max_bag_duration_s", 0.0, dynamic)
-        self.declare_parameter("discovery_period_s", 0.5, dynamic)
-        self.declare_parameter("executor", EXECUTORS[0])
-        self.declare_parameter("queue_depth", 0)
-        self.declare_parameter("drain_timeout_s", 5.0, dynamic)
-        self.declare_parameter("realtime_priority", 0)
-        def get(name: str) -> Any:
-            try:
-                return self.get_parameter(name).value
-            except ParameterUninitializedException:  # e.g. topics:=[] (an untyped empty list)
-                return None
-
-        output_dir = get("output_dir") or default_dir
-        names = tuple(get("topics") or ())
+        params = NodeParameters(self, recorder_specs(recorder_default_topics(self._config)))
+        output_dir = params.declare("output_dir", f"bags/{time.strftime('%Y_%m_%d-%H_%M_%S')}")
+        if not output_dir:
+            raise RecorderConfigError("parameter output_dir='': must be a directory path")
+        names = tuple(params.declare("topics"))
         if not names:
-            raise RecorderConfigError("parameter topics=[] is invalid; allowed: >= 1 topic name")
+            raise RecorderConfigError("parameter topics=[]: must be a list of >= 1 topic name")
         own_name = self._config.topic(PROGRESS_KEY).name
         own = self.resolve_topic_name(own_name)
         def is_own(name: Any) -> bool:
@@ -348,8 +325,7 @@ class Recorder(Node):
                 return False
         if any(is_own(n) for n in names):
             names = tuple(n for n in names if not is_own(n))
-            if get("topics") != self._config.names():
-                self.get_logger().warning(f"not recording {own}: the recorder's own progress topic")
+            self.get_logger().warning(f"not recording {own}: the recorder's own progress topic")
             if not names:
                 raise RecorderConfigError(
                     f"parameter topics=[{own!r}] is invalid; the recorder never records its own "
@@ -366,38 +342,21 @@ class Recorder(Node):
                     "('plant/joint_state')") from None
         if len(set(names)) != len(names):
             raise RecorderConfigError(f"parameter topics={list(names)} lists a topic twice")
-        size = get("max_bag_size_bytes")
-        duration = _number("max_bag_duration_s", get("max_bag_duration_s"), minimum=0,
-                           inclusive=True)
+        values = params.declare_all()
+        params.finish()
         try:
-            split = SplitPolicy(max_bytes=size, max_duration_s=duration)
+            split = SplitPolicy(max_bytes=values["max_bag_size_bytes"], max_duration_s=values["max_bag_duration_s"])
         except BagConfigError as exc:
             raise RecorderConfigError(f"parameter max_bag_size_bytes/max_bag_duration_s: {exc}") from None
-        executor = get("executor")
-        if executor not in EXECUTORS:
-            raise RecorderConfigError(
-                f"parameter executor={executor!r} is invalid; allowed: {list(EXECUTORS)}")
-        depth = get("queue_depth")
-        if isinstance(depth, bool) or not isinstance(depth, int) or depth < 0:
-            raise RecorderConfigError(
-                f"parameter queue_depth={depth!r} is invalid; allowed: 0 (the depth of "
-                "topics.yaml) or an integer > 0")
-        priority = get("realtime_priority")
-        if isinstance(priority, bool) or not isinstance(priority, int) or not 0 <= priority <= 99:
-            raise RecorderConfigError(
-                f"parameter realtime_priority={priority!r} is invalid; allowed: 0 (normal "
-                "scheduling) or 1..99 (SCHED_FIFO)")
         return RecorderSettings(
             output_dir=Path(output_dir),
-            realtime_priority=priority,
-            queue_depth=depth,
-            drain_timeout_s=_number("drain_timeout_s", get("drain_timeout_s"), minimum=0,
-                                    inclusive=True),
+            realtime_priority=values["realtime_priority"],
+            queue_depth=values["queue_depth"],
+            drain_timeout_s=values["drain_timeout_s"],
             topics=names,
             split=split,
-            discovery_period_s=_number("discovery_period_s", get("discovery_period_s"),
-                                       minimum=0, inclusive=False),
-            executor=executor,
+            discovery_period_s=values["discovery_period_s"],
+            executor=values["executor"],
         )
 
     def _subscription_qos(self, spec: contract.TopicSpec) -> QoSProfile:

@@ -73,23 +73,13 @@ from ..bag.reader import BagReadError, open_bag
 from ..config import ConfigError
 from ..replay.player import NS_PER_S, Player, PlayOptions, PlayStatus, select_topics
 from ..replay.qos import apply_override, load_qos_overrides, replay_qos
-from ._params import DEFAULT_REALTIME_PRIORITY, as_bool, as_float, as_int, declare
+from ._params import NodeParameters
 from ._spin import run_node
+from .parameters import replay_specs
 
 NODE_NAME = "replay"
 CLOCK_TOPIC = "/clock"
 SWITCH_INTERVAL_S = 0.0005
-DEFAULT_ACK_TIMEOUT_S = 5.0     # wait_for_all_acked_s: the end waits for the subscribers' acknowledgements
-
-
-def _names(name: str, value: Any) -> tuple[str, ...]:
-    if value is None or value == "":
-        return ()
-    if isinstance(value, str):
-        value = [value]
-    if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
-        raise ConfigError(f"parameter {name}={value!r}: must be a list of topic names, e.g. \"['/a', '/b']\"")
-    return tuple(value)
 
 
 def _rclpy_qos(profile: Any) -> Any:
@@ -134,54 +124,21 @@ class ReplayNode:
         self.stop = Future()
         self.exit_code = 0
         self._bag = None
-        bag_path = declare(n, "bag", "", "bag directory or .mcap/.db3 file (required)", read_only=True)
-        rate = declare(n, "rate", 1.0, "playback rate factor; 0 = as fast as possible (settable)")
+        self.parameters = params = NodeParameters(n, replay_specs())
+        values = params.declare_all()
+        params.finish()
+        bag_path, overrides_path = values["bag"], values["qos_profile_overrides_path"]
+        best_effort = values["best_effort"]
+        namespace = values["namespace"]
+        self.quiet = values["quiet"]
+        self.realtime_priority = values["realtime_priority"]
+        self.ack_timeout_s = values["wait_for_all_acked_s"]
         options: dict[str, Any] = dict(
-            rate=as_float("rate", rate, minimum=0.0),
-            loop=as_bool("loop", declare(n, "loop", False, "play again at the end", read_only=True)),
-            start_offset_s=as_float("start_offset_s", declare(
-                n, "start_offset_s", 0.0, "bag seconds skipped from the first message [s]", read_only=True),
-                minimum=0.0, unit="s"),
-            duration_s=as_float("duration_s", declare(
-                n, "duration_s", 0.0, "bag seconds played; 0 = to the end [s]", read_only=True),
-                minimum=0.0, unit="s"),
-            delay_s=as_float("delay_s", declare(
-                n, "delay_s", 0.0, "wall seconds to wait before playing [s]", read_only=True),
-                minimum=0.0, unit="s"),
-            topics=_names("topics", declare(n, "topics", None, "topics to play (default all)", read_only=True)),
-            topics_regex=declare(n, "topics_regex", "", "also play topics matching this regex", read_only=True) or "",
-            exclude_topics=_names("exclude_topics", declare(
-                n, "exclude_topics", None, "topics not to play", read_only=True)),
-            exclude_regex=declare(n, "exclude_regex", "", "do not play topics matching this regex",
-                                  read_only=True) or "",
-            clock_hz=as_float("clock", declare(n, "clock", 0.0, "publish /clock at this rate [Hz]; 0 = off",
-                                               read_only=True), minimum=0.0, unit="Hz"),
-            start_paused=as_bool("start_paused", declare(n, "start_paused", False, "start paused",
-                                                         read_only=True)),
-        )
-        for key in ("topics_regex", "exclude_regex"):
-            if not isinstance(options[key], str):
-                raise ConfigError(f"parameter {key}={options[key]!r}: must be a string (a regex)")
-        overrides_path = declare(n, "qos_profile_overrides_path", "", "rosbag2 QoS overrides YAML",
-                                 read_only=True)
-        namespace = declare(n, "namespace", "", "play only the ehs_ros loop of this namespace "
-                            "(e.g. /rig1); empty: every topic", read_only=True)
-        if not isinstance(namespace, str):
-            raise ConfigError(f"parameter namespace={namespace!r}: must be a ROS namespace such as /rig1, or empty")
-        best_effort = as_bool("best_effort", declare(n, "best_effort", False,
-                                                     "play the readable part of a damaged bag", read_only=True))
-        self.quiet = as_bool("quiet", declare(n, "quiet", False, "no progress lines", read_only=True))
-        self.realtime_priority = as_int("realtime_priority", declare(
-            n, "realtime_priority", DEFAULT_REALTIME_PRIORITY,
-            "SCHED_FIFO priority of the player thread (1-99); 0 = normal scheduling", read_only=True), minimum=0)
-        if self.realtime_priority > 99:
-            raise ConfigError(f"parameter realtime_priority={self.realtime_priority}: allowed 0 (off) or 1..99")
-        self.ack_timeout_s = as_float("wait_for_all_acked_s", declare(
-            n, "wait_for_all_acked_s", DEFAULT_ACK_TIMEOUT_S, "at the end, wait at most this long for every "
-            "subscriber to acknowledge the reliable messages [s]; 0 = no wait", read_only=True),
-            minimum=0.0, unit="s")
-        declare(n, "seek_s", 0.0, "set to seek: seconds after the bag's first message (settable)")
-        if not isinstance(bag_path, str) or not bag_path:
+            rate=values["rate"], loop=values["loop"], start_offset_s=values["start_offset_s"],
+            duration_s=values["duration_s"], delay_s=values["delay_s"], topics=tuple(values["topics"]),
+            topics_regex=values["topics_regex"], exclude_topics=tuple(values["exclude_topics"]),
+            exclude_regex=values["exclude_regex"], clock_hz=values["clock"], start_paused=values["start_paused"])
+        if not bag_path:
             raise ConfigError("parameter bag is required: a bag directory or a .mcap/.db3 file "
                               "(--ros-args -p bag:=bags/<run>)")
         self.options = PlayOptions(**options)
@@ -272,7 +229,7 @@ class ReplayNode:
             for p in parameters:
                 try:
                     if p.name == "rate":
-                        self.player.set_rate(as_float("rate", p.value, minimum=0.0))
+                        self.player.set_rate(p.value)          # checked by the parameter's spec
                     elif p.name == "seek_s":
                         ok, message = self._seek(p.value)
                         if not ok:

@@ -5,14 +5,14 @@ Units are SI throughout: seconds, metres, volts.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 from collections.abc import Iterable, Mapping, Sequence
 
 from ..config import ConfigError, load_mapping
-from ..control import Reference, period_ns
+from ..control import Reference
+from ..validation import check_number, check_tau  # noqa: F401 - check_tau re-exported for the study modules
 from ..laws import get_law
 
 PAPER_LAWS = ("levant", "quasi_continuous", "optimal_reaching")
@@ -39,8 +39,7 @@ class Scenario:
 
     def check_duration(self, duration_s: float) -> float:
         """``duration_s`` if it leaves a non-empty metrics window, else ConfigError."""
-        if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and duration_s > 0.0):
-            raise ConfigError(f"duration={duration_s!r} s: must be a positive finite number of seconds")
+        duration_s = check_number("duration", duration_s, minimum=0.0, min_open=True, unit="s")
         start = max(self.metrics_window_start_s, self.activation_delay_s)
         if duration_s <= start:
             raise ConfigError(
@@ -50,11 +49,7 @@ class Scenario:
 
 
 def _number(source: str, key: str, value: Any, minimum: float | None = 0.0, strict: bool = False) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ConfigError(f"{source}: {key}={value!r} must be a finite number")
-    if minimum is not None and (value <= minimum if strict else value < minimum):
-        raise ConfigError(f"{source}: {key}={value!r} must be {'>' if strict else '>='} {minimum:g}")
-    return float(value)
+    return check_number(f"{source}: {key}", value, minimum=minimum, min_open=strict)
 
 
 def load_scenarios(path: str | Path = "scenarios.yaml") -> dict[str, Scenario]:
@@ -122,14 +117,6 @@ def parse_laws(text: str | Sequence[str]) -> list[str]:
     return items
 
 
-def check_tau(tau_s: Any) -> float:
-    """A control period [s] the kernels accept (positive, finite, a whole number of ns)."""
-    if isinstance(tau_s, bool) or not isinstance(tau_s, (int, float)):
-        raise ConfigError(f"control period tau={tau_s!r} s: must be a number of seconds")
-    period_ns(float(tau_s))
-    return float(tau_s)
-
-
 def parse_taus(text: str | Sequence[float]) -> list[float]:
     """Comma list of control periods [s], sorted ascending, at least two distinct values."""
     if isinstance(text, str):
@@ -150,10 +137,7 @@ def parse_taus(text: str | Sequence[float]) -> list[float]:
 
 
 def check_tolerance(tolerance_m: Any) -> float:
-    if isinstance(tolerance_m, bool) or not isinstance(tolerance_m, (int, float)) \
-            or not math.isfinite(tolerance_m) or tolerance_m <= 0.0:
-        raise ConfigError(f"convergence tolerance={tolerance_m!r} m: must be a positive finite number of metres")
-    return float(tolerance_m)
+    return check_number("convergence tolerance", tolerance_m, minimum=0.0, min_open=True, unit="m")
 
 
 def load_law_gains(laws: Iterable[str], path: str | Path = "controllers.yaml") -> dict[str, dict[str, float]]:

@@ -12,7 +12,6 @@ from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
-from ..config import ConfigError
 from ..control import ControllerSettings
 from ..laws import get_law
 from ..metrics import max_abs, mean_abs_error
@@ -20,6 +19,7 @@ from ..model import PlantParameters
 from ..simulator import SimulationSettings, simulate, simulate_chain
 from .report import _fmt, finite_or_none, format_tau
 from .running import DEFAULT_MAX_SUBSTEP_S
+from ..validation import check_number, refusal
 from .scenarios import Scenario, check_tau
 
 DEFAULT_SWEEP_TAUS_S = (1e-6, 2e-6, 5e-6, 1e-5, 2e-5, 5e-5, 1e-4, 2e-4, 5e-4, 1e-3)
@@ -152,12 +152,11 @@ def sweep_chain(taus_s: Sequence[float], *, gains: Mapping[str, float] | None = 
 
 
 def check_sweep_window(duration_s: float, window_start_s: float, activation_s: float) -> None:
-    if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and duration_s > 0.0):
-        raise ConfigError(f"duration={duration_s!r} s: must be a positive finite number of seconds")
+    duration_s = check_number("duration", duration_s, minimum=0.0, min_open=True, unit="s")
     if not (isinstance(window_start_s, (int, float)) and math.isfinite(window_start_s)
             and activation_s <= window_start_s < duration_s):
-        raise ConfigError(f"steady-state window start={window_start_s!r} s: must lie in "
-                          f"[{activation_s:g} s (activation), {duration_s:g} s (duration))")
+        raise refusal("steady-state window start", window_start_s,
+                      f"in [{activation_s:g} s (activation), {duration_s:g} s (duration))")
 
 
 def sweep_markdown(sweeps: Sequence[LawSweep]) -> str:

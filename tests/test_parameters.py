@@ -1,0 +1,285 @@
+"""Node parameters as ROS 2 users expect them: typed concrete defaults, ranges and choices in
+the descriptors, the dump -> params-file round trip, refusals at start and at run time, and
+msgs_config/<node>.params.yaml held equal to the parameter tables (ehs_ros/nodes/parameters.py).
+
+The dump is what ``ros2 param dump`` does over the parameter services: list_parameters, then
+get_parameters, written as ``{/ns/node: {ros__parameters: {...}}}`` with nested keys.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+
+from ehs_ros.config import config_dir, load_mapping
+from ehs_ros.nodes import parameters as tables
+from ehs_ros.nodes._harness import Listener, NodeProcess, isolation_args
+from ehs_ros.validation import FLOAT, INT, STR
+
+START_TIMEOUT_S = 120.0
+
+
+def _flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in tree.items():
+        if isinstance(value, dict):
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def _nest(flat: dict[str, Any]) -> dict[str, Any]:
+    tree: dict[str, Any] = {}
+    for name, value in flat.items():
+        *heads, leaf = name.split(".")
+        node = tree
+        for head in heads:
+            node = node.setdefault(head, {})
+        node[leaf] = value
+    return tree
+
+
+def _file_values(node: str) -> dict[str, Any]:
+    return _flatten(load_mapping(f"{node}.params.yaml")[node]["ros__parameters"])
+
+
+# ====================================================================== the tables (no ROS)
+@pytest.mark.parametrize("node", tables.NODES)
+def test_the_params_files_are_generated_from_the_tables(node):
+    path = config_dir() / f"{node}.params.yaml"
+    assert path.read_text(encoding="utf-8") == tables.render_params_yaml(node), (
+        f"{path} differs from ehs_ros/nodes/parameters.py: run python -m ehs_ros.nodes.parameters --write")
+    values = _file_values(node)
+    defaults = tables.default_values(node)
+    assert values == defaults
+    for name, value in values.items():       # typed as declared: 1000.0 stays a float, 50 an int
+        assert type(value) is type(defaults[name]), name
+    # rcl reads these files with its own parser: the floats must be floats for PyYAML too
+    assert _flatten(yaml.safe_load(path.read_text())[node]["ros__parameters"]) == values
+
+
+@pytest.mark.parametrize("node", tables.NODES)
+def test_every_parameter_has_a_description_a_type_and_what_is_allowed(node):
+    for spec in tables.specs_of(node):
+        assert spec.description and spec.allowed(), spec.name
+        assert spec.default is not None, spec.name
+        if spec.kind == STR and spec.choices is not None:
+            assert spec.default in spec.choices, spec.name
+        if spec.kind in (FLOAT, INT):
+            spec.check(spec.default)
+
+
+def test_ranges_and_enumerations_where_they_exist():
+    controller = {s.name: s for s in tables.specs_of("controller")}
+    assert controller["levant.alpha"].minimum == 0.0 and controller["levant.alpha"].min_open
+    assert controller["phase_fraction"].allowed().startswith("a number in [0, 1)")
+    assert controller["realtime_priority"].allowed() == "an integer in [0, 99]"
+    assert set(controller["law"].choices) == {"levant", "optimal_reaching", "pid", "quasi_continuous"}
+    assert controller["derivative_source"].choices == ("ideal", "model", "differentiator")
+    assert controller["u_max_V"].derived and not controller["u_max_V"].read_only
+    assert controller["mode"].read_only and controller["mode"].choices == ("lockstep", "realtime")
+    plant = {s.name: s for s in tables.specs_of("plant")}
+    assert plant["valve_limit_V"].minimum == 0.0 and plant["valve_limit_V"].min_open
+    assert all(s.read_only for s in plant.values())
+    assert plant["stale_timeout_s"].derived and plant["auto_arm"].derived
+    recorder = {s.name: s for s in tables.specs_of("recorder")}
+    assert recorder["realtime_priority"].maximum == 99 and recorder["executor"].choices
+
+
+# ====================================================================== over ROS
+def _client(listener: Listener, node: str) -> Any:
+    from rclpy.parameter_client import AsyncParameterClient
+
+    client = AsyncParameterClient(listener.node, node)
+    assert client.wait_for_services(timeout_sec=START_TIMEOUT_S), f"no parameter services of {node}"
+    return client
+
+
+def dump(listener: Listener, node: str) -> dict[str, Any]:
+    """``ros2 param dump``: every parameter name, then every value."""
+    from rclpy.parameter import parameter_value_to_python
+
+    client = _client(listener, node)
+    names = list(listener.call(lambda: client.list_parameters([], 0), timeout=30.0).result.names)
+    values = listener.call(lambda: client.get_parameters(names), timeout=30.0).values
+    return {name: parameter_value_to_python(v) for name, v in zip(names, values)}
+
+
+def describe(listener: Listener, node: str, names: list[str]) -> dict[str, Any]:
+    client = _client(listener, node)
+    return {d.name: d for d in listener.call(lambda: client.describe_parameters(names), timeout=30.0).descriptors}
+
+
+def set_values(listener: Listener, node: str, **values: Any) -> Any:
+    from rclpy.parameter import Parameter
+
+    client = _client(listener, node)
+    return listener.call(lambda: client.set_parameters([Parameter(k, value=v) for k, v in values.items()]),
+                         timeout=30.0).results[0]
+
+
+def write_dump(path: Path, fqn: str, values: dict[str, Any]) -> Path:
+    path.write_text(yaml.safe_dump({fqn: {"ros__parameters": _nest(values)}}, sort_keys=True), encoding="utf-8")
+    return path
+
+
+def _process(listener: Listener, node: str, params: dict[str, Any] | None = None,
+             params_file: Path | None = None) -> NodeProcess:
+    extra = isolation_args(listener.prefix) + (["--params-file", str(params_file)] if params_file else [])
+    return NodeProcess(node, params, listener.domain_id, extra_ros_args=extra)
+
+
+def _replay_bag(tmp_path: Path) -> Path:
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _bags import schedule, write_rosbags
+
+    return write_rosbags(tmp_path / "input_bag", schedule(20))
+
+
+#: What each node needs to start and stay up; the rest are its defaults.
+def _start_params(node: str, tmp_path: Path) -> dict[str, Any]:
+    if node == "recorder":
+        return {"output_dir": str(tmp_path / "bag1")}
+    if node == "replay":
+        return {"bag": str(_replay_bag(tmp_path)), "start_paused": True}
+    return {}
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("node", tables.NODES)
+def test_dump_then_params_file_round_trips_and_the_defaults_are_the_files(node, tmp_path):
+    """Started with its defaults, the node's dump holds msgs_config/<node>.params.yaml's values
+    (and the derived ones, concrete); restarted from the dump, it dumps the same again."""
+    start = _start_params(node, tmp_path)
+    with Listener(topics=()) as listener:
+        fqn = f"/{listener.prefix}/{node}"
+        with _process(listener, node, start) as process:
+            first = dump(listener, node)
+            assert process.returncode is None, process.output()
+        assert None not in first.values(), {k: v for k, v in first.items() if v is None}
+        expected = _file_values(node)
+        expected.update(start)
+        assert {k: first[k] for k in expected} == expected
+        derived = set(first) - set(expected) - set(tables.RCLPY_PARAMETERS)
+        assert derived == {s.name for s in tables.specs_of(node) if s.derived and s.name not in expected}
+        if node == "controller":
+            assert first["rate_hz"] == 1000.0 and first["tau_s"] == 0.001 and first["u_max_V"] == 100.0
+        if node == "plant":
+            assert first["stale_timeout_s"] == 0.003 and first["auto_arm"] is True
+
+        again = dict(first)
+        if node == "recorder":
+            again["output_dir"] = str(tmp_path / "bag2")     # a new bag: the first one exists
+        path = write_dump(tmp_path / f"{node}.dump.yaml", fqn, again)
+        with _process(listener, node, params_file=path) as process:
+            second = dump(listener, node)
+            assert process.returncode is None, process.output()
+        assert second == again
+        assert {k: type(v) for k, v in second.items()} == {k: type(v) for k, v in again.items()}
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_run_time_changes_are_checked_and_integers_are_taken_for_floats(tmp_path):
+    with Listener(topics=()) as listener:
+        with _process(listener, "controller", {"rate_hz": 500, "levant.alpha": 80}) as process:
+            values = dump(listener, "controller")
+            assert values["rate_hz"] == 500.0 and values["tau_s"] == 0.002 and values["levant.alpha"] == 80.0
+            assert isinstance(values["rate_hz"], float)
+            d = describe(listener, "controller", ["levant.alpha", "phase_fraction", "realtime_priority", "law",
+                                                  "mode", "u_max_V"])
+            assert d["levant.alpha"].floating_point_range[0].from_value == 0.0
+            assert d["levant.alpha"].floating_point_range[0].to_value == math.inf
+            assert d["levant.alpha"].description == "levant: control magnitude [V]"
+            assert (d["phase_fraction"].floating_point_range[0].from_value,
+                    d["phase_fraction"].floating_point_range[0].to_value) == (0.0, 1.0)
+            assert d["phase_fraction"].read_only and not d["levant.alpha"].read_only
+            assert (d["realtime_priority"].integer_range[0].from_value,
+                    d["realtime_priority"].integer_range[0].to_value) == (0, 99)
+            assert d["law"].additional_constraints == "one of levant, optimal_reaching, pid, quasi_continuous"
+            assert d["mode"].additional_constraints == "one of lockstep, realtime"
+
+            result = set_values(listener, "controller", **{"levant.alpha": 50})        # an int: 50.0
+            assert result.successful, result.reason
+            assert dump(listener, "controller")["levant.alpha"] == 50.0
+            for values, reason in [
+                ({"levant.alpha": -5.0}, "Parameter levant.alpha out of range Min: 0.0, Max: inf, value: -5.0"),
+                ({"levant.alpha": 0.0}, "parameter levant.alpha=0.0: must be > 0 [V]"),
+                ({"u_max_V": 0.0}, "parameter u_max_V=0.0: must be > 0 [V]"),
+                ({"derivative_source": "oracle"},
+                 "parameter derivative_source='oracle': must be one of ideal, model, differentiator"),
+                ({"law": "bang_bang"}, "parameter law='bang_bang': must be one of levant, optimal_reaching, pid, "
+                                       "quasi_continuous"),
+                ({"phase_fraction": 0.1}, "Trying to set a read-only parameter: phase_fraction."),
+                ({"levant.alpha": "big"}, "Wrong parameter type, expected 'Type.DOUBLE' got 'Type.STRING'"),
+            ]:
+                result = set_values(listener, "controller", **values)
+                assert not result.successful and result.reason == reason, (values, result.reason)
+            assert dump(listener, "controller")["levant.alpha"] == 50.0
+            assert process.returncode is None, process.output()
+
+        bag = _replay_bag(tmp_path)
+        with _process(listener, "replay", {"bag": str(bag), "start_paused": True}) as process:
+            result = set_values(listener, "replay", rate=-1.0)
+            assert not result.successful and "out of range" in result.reason and "-1.0" in result.reason
+            result = set_values(listener, "replay", rate=2)                 # an int: 2.0
+            assert result.successful, result.reason
+            assert dump(listener, "replay")["rate"] == 2.0
+            assert process.returncode is None, process.output()
+
+
+def _refused(listener: Listener, node: str, params: dict[str, Any] | None = None,
+             params_file: Path | None = None) -> str:
+    with _process(listener, node, params, params_file) as process:
+        code = process.wait(timeout=START_TIMEOUT_S)
+        output = process.output()
+    assert code == 2, output
+    assert "Traceback" not in output, output
+    return output
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_bad_values_and_unknown_keys_are_refused_at_start(tmp_path):
+    bag = str(_replay_bag(tmp_path))
+    with Listener(topics=()) as listener:
+        fqn = f"/{listener.prefix}"
+        # an unknown key in a params file (a typo), and a retired parameter: named, known keys listed
+        path = write_dump(tmp_path / "typo.yaml", f"{fqn}/controller", {"levant.alpah": 1.0, "law": "levant"})
+        output = _refused(listener, "controller", params_file=path)
+        assert (f"controller: error: parameter levant.alpah: node {fqn}/controller has no such parameter; "
+                "known: activation_delay_s, compute_on_arrival, derivative_source, ") in output, output
+        assert "levant.alpha, levant.beta1" in output
+        path = write_dump(tmp_path / "recorder.yaml", f"{fqn}/recorder",
+                          {"output_dir": str(tmp_path / "r"), "max_bag_size": 100})
+        output = _refused(listener, "recorder", params_file=path)
+        assert f"parameter max_bag_size: node {fqn}/recorder has no such parameter; known: " in output
+        assert "max_bag_size_bytes" in output
+        for node, params, message in [
+            ("recorder", {"output_dir": str(tmp_path / "r"), "realtime_priority": 120},
+             "parameter realtime_priority=120: must be in [0, 99]"),
+            ("recorder", {"output_dir": str(tmp_path / "r"), "discovery_period_s": 0.0},
+             "parameter discovery_period_s=0.0: must be > 0 [s]"),
+            ("replay", {"bag": bag, "rate": -2.0}, "parameter rate=-2.0: must be >= 0"),
+            ("replay", {"bag": bag, "unknown_option": True}, "parameter unknown_option: node "),
+            ("plant", {"command_timeout_s": 0.05},      # a retired name
+             "parameter command_timeout_s: node "),
+            ("plant", {"P1_0_Pa": 5e6}, "parameters P1_0_Pa and P2_0_Pa: give both or neither"),
+            ("plant", {"rate_hz": 500.0, "tau_s": 0.001},
+             "parameter rate_hz=500.0 and parameter tau_s=0.001: must agree"),
+            ("controller", {"late_wait_fraction": 1.0}, "parameter late_wait_fraction=1.0: must be in [0, 1)"),
+            ("controller", {"rate_hz": "fast"}, "parameter rate_hz='fast': must be a number > 0 [Hz]"),
+        ]:
+            output = _refused(listener, node, params)
+            assert message in output, (node, params, output)
