@@ -36,6 +36,26 @@ def pytest_collection_modifyitems(config: Any, items: list[Any]) -> None:
             item.add_marker(pytest.mark.flaky(reruns=DDS_RERUNS, reruns_delay=2))
 
 
+@pytest.fixture(autouse=True)
+def _pytest_keeps_normal_scheduling():
+    """A test must not leave the pytest process at a real-time policy: a node constructed
+    in-process with realtime_priority > 0 sets SCHED_FIFO on every thread of the process,
+    and everything pytest starts afterwards would inherit it (two busy children at SCHED_FIFO
+    starve a 2-core machine). Found threads are put back to SCHED_OTHER and the test errors."""
+    yield
+    leaked = []
+    for tid in (int(t) for t in os.listdir("/proc/self/task")):
+        try:
+            if os.sched_getscheduler(tid) != os.SCHED_OTHER:
+                leaked.append(tid)
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:                              # the thread ended meanwhile
+            continue
+    if leaked:
+        pytest.fail(f"the test left {len(leaked)} thread(s) of the pytest process at a real-time "
+                    "scheduling policy (set realtime_priority:=0 for nodes made in-process)")
+
+
 @pytest.fixture(scope="session")
 def table1():
     """The plant of the paper's Table 1 as shipped in msgs_config/plant_table1.yaml."""

@@ -27,6 +27,8 @@ def test_in_process_realtime_plant_deactivate_stops_its_thread_and_an_error_goes
     with Listener(topics=("joint_state",)) as listener:
         plant = PlantNode(context=listener.context, namespace=f"/{listener.prefix}", parameter_overrides=[
             Parameter("autostart", value=False), Parameter("mode", value="realtime"),
+            # SCHED_FIFO would apply to every thread of pytest itself (and its children)
+            Parameter("realtime_priority", value=0),
             Parameter("wait_for_subscribers", value=1)])
         executor = SingleThreadedExecutor(context=listener.context)
         stop = Future()

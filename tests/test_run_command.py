@@ -331,7 +331,11 @@ def test_a_lockstep_run_under_cpu_load_records_every_sample(tmp_path: Path) -> N
     every per-step topic (the plant paces on the recorder's watermark)."""
     duration = 5.0
     samples = int(round(duration / 1e-3)) + 1
-    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(os.cpu_count() or 2)]
+    def normal_scheduling() -> None:      # a hog must load the CPU, never starve it (SCHED_FIFO)
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"], preexec_fn=normal_scheduling)
+            for _ in range(os.cpu_count() or 2)]
     try:
         done = subprocess.run(_run_command(tmp_path, "--duration", str(duration), "--no-figure"), env=_env(),
                               capture_output=True, text=True, timeout=900, cwd=tmp_path)
