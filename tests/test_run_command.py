@@ -234,7 +234,7 @@ def test_ctrl_c_mid_lockstep_run_loses_nothing_the_controller_computed(tmp_path:
 
 
 def test_timeout_stops_in_order_keeps_the_json_and_loses_nothing(tmp_path: Path) -> None:
-    done = subprocess.run(_run_command(tmp_path, "--duration", "60", "--timeout", "12", "--no-figure",
+    done = subprocess.run(_run_command(tmp_path, "--duration", "600", "--timeout", "12", "--no-figure",
                                        "--json", str(tmp_path / "m.json")),
                           env=_env(), capture_output=True, text=True, timeout=240, cwd=tmp_path)
     assert done.returncode == 1, done.stdout + done.stderr
