@@ -31,7 +31,6 @@ from .bag.metadata import TopicMetadata
 from .bag.msgdef import type_description_hash
 from .bag.qos import QosProfileRecord
 from .bag.writer import BagWriter, BagWriterOptions, FlushPolicy
-from .loop.step_diagnostics import LEGACY_TYPE_NAME as LEGACY_DIAGNOSTICS_TYPE
 from .errors import RunError
 from .loop.step_diagnostics import DIAGNOSTIC_FIELDS, StepDiagnosticsEncoder
 
@@ -103,9 +102,9 @@ def _topic(writer: BagWriter, key: str) -> Any:
     spec = topics.topic(key)
     q = topics.load_config().profile(spec.qos)
     profile = QosProfileRecord(history=q.history, depth=q.depth, reliability=q.reliability, durability=q.durability)
-    # The diagnostics keep the fixed-layout Float64MultiArray (one numpy template for all
-    # samples); the readers take it beside the loop's DiagnosticArray (ehs_ros.loop.step_diagnostics).
-    type_ = LEGACY_DIAGNOSTICS_TYPE if key == "diagnostics" else spec.type
+    # Every topic, the diagnostics included, is declared as the type written below (the
+    # controller's DiagnosticArray encoding, ehs_ros.loop.step_diagnostics).
+    type_ = spec.type
     return writer.add_topic(TopicMetadata(topics.topic_name(key), type_, offered_qos_profiles=(profile,),
                                           type_description_hash=type_description_hash(type_)))
 

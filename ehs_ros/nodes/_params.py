@@ -66,6 +66,13 @@ def given_value(parameter: Any) -> Any:
     return parameter.value
 
 
+#: Keys a process shares between several of our nodes (the composed loop: a global ``-p`` reaches
+#: plant, controller and recorder alike): not "unknown" to a node that does not declare them,
+#: as long as another node of the process does (set by ehs_ros.nodes.composed).
+SHARED_PROCESS_KEYS: set[str] = set()
+SHARED_PROCESS_PREFIXES: tuple[str, ...] = ()
+
+
 class NodeParameters:
     """The parameters of one rclpy node, declared from their specs (see the module docstring).
 
@@ -146,7 +153,8 @@ class NodeParameters:
     def unknown(self) -> list[str]:
         return sorted(name for name in self.overrides
                       if not self.node.has_parameter(name) and name not in RCLPY_PARAMETERS
-                      and not name.startswith("qos_overrides."))
+                      and not name.startswith("qos_overrides.") and name not in SHARED_PROCESS_KEYS
+                      and not name.startswith(SHARED_PROCESS_PREFIXES))
 
     def finish(self) -> None:
         """Refuse the keys the node does not know; check every run-time change."""

@@ -166,6 +166,7 @@ class ComposedLoop:
         self._cpu: list[float] | None = None     # process CPU time [s] at the first delivery, at the end
         self.context = context
         kwargs = {} if context is None else {"context": context}
+        _share_parameter_keys()
         try:
             self.recorder = Recorder(**kwargs)
         except RecorderConfigError as exc:
@@ -476,5 +477,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             getattr(signals, "ignore_from_now", signals.restore)()
 
 
+def _share_parameter_keys() -> None:
+    """A global ``-p`` of this process reaches all three nodes: each tolerates the keys the other
+    two declare (a key none of them has is still refused, naming the known keys)."""
+    from . import _params, parameters
+
+    names = {spec.name for specs in (parameters.plant_specs(), parameters.controller_specs(),
+                                     parameters.recorder_specs()) for spec in specs}
+    _params.SHARED_PROCESS_KEYS.update(names | {"autostart", "executor"})
+    _params.SHARED_PROCESS_PREFIXES = ("backend.",)
+
+
 if __name__ == "__main__":
     sys.exit(main())
+
