@@ -7,7 +7,15 @@ exclusive lock on it (the Listener; ``DomainLock.acquire(domain)``); a loop in o
 ``domain-<id>@<namespace>.lock`` exclusive, so loops in different namespaces share a domain
 and two loops never share a namespace. Taken before the domain is probed for other nodes, so
 two processes racing for one domain (or namespace) never both pass; the kernel releases the
-locks when the process ends, even on SIGKILL. Plain Python, no ROS.
+locks when the process ends, even on SIGKILL: a lock file left behind by a killed run holds
+nothing (only its last holder's pid, for the messages). A process that passes the lock's file
+descriptors to its children (``ehs-ros run`` to its nodes) keeps the lock held until the last
+of them ends. The files are made writable by every user (one user's runs do not lock out
+another's).
+
+:func:`bound_domains` is the cheap first look at a domain before the probe of its graph: the
+domains on which a DDS participant of this host has bound its UDP ports (the RTPS well-known
+ports, the same for every DDS vendor), read from ``/proc/net/udp``. Plain Python, no ROS.
 """
 
 from __future__ import annotations
@@ -21,9 +29,54 @@ from .errors import ConfigError
 
 LOCK_DIR_NAME = "ehs_ros-domain-locks"
 
+#: RTPS well-known ports (DDS-RTPS 2.x, 9.6.1.1): domain d uses the UDP ports
+#: PORT_BASE + DOMAIN_GAIN * d + [0, DOMAIN_GAIN) (discovery and user traffic, multicast and
+#: per-participant unicast, PARTICIPANT_GAIN = 2 per participant id).
+RTPS_PORT_BASE = 7400
+RTPS_DOMAIN_GAIN = 250
+#: The ports of domains above this reach into Linux's ephemeral range (32768..): ambiguous.
+RTPS_MAX_UNAMBIGUOUS_DOMAIN = 100
+
 
 class DomainLockError(ConfigError):
     """The lock directory or file cannot be created."""
+
+
+def bound_domains(tables: tuple[str, ...] = ("/proc/net/udp", "/proc/net/udp6")) -> set[int]:
+    """The ROS domain ids (0..RTPS_MAX_UNAMBIGUOUS_DOMAIN) on which some process of this host
+    (of this network namespace) has bound an RTPS port: a DDS participant is there, whether or
+    not discovery has shown its nodes yet. Empty when the tables cannot be read (not Linux)."""
+    domains: set[int] = set()
+    for table in tables:
+        try:
+            lines = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for line in lines:
+            fields = line.split()
+            if len(fields) < 2 or ":" not in fields[1]:
+                continue
+            try:
+                port = int(fields[1].rsplit(":", 1)[1], 16)
+            except ValueError:
+                continue
+            domain = (port - RTPS_PORT_BASE) // RTPS_DOMAIN_GAIN
+            if port >= RTPS_PORT_BASE and 0 <= domain <= RTPS_MAX_UNAMBIGUOUS_DOMAIN:
+                domains.add(domain)
+    return domains
+
+
+def process_alive(pid: str) -> bool:
+    """True if ``pid`` (as written in a lock file) names a running process of this host."""
+    if not pid.isdigit():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True        # another user's process
+    return True
 
 
 class DomainLock:
@@ -75,8 +128,17 @@ class DomainLock:
         except OSError as exc:
             raise DomainLockError(f"cannot create the domain lock directory {directory}: {exc.strerror}") from None
         path = directory / file_name
+        writable = True
         try:
             fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        except PermissionError:
+            # another user's file, not writable to us (made by an older version): flock needs
+            # no write access, only the holder's pid is not recorded
+            writable = False
+            try:
+                fd = os.open(path, os.O_RDONLY)
+            except OSError as exc:
+                raise DomainLockError(f"cannot open the domain lock {path}: {exc.strerror}") from None
         except OSError as exc:
             raise DomainLockError(f"cannot open the domain lock {path}: {exc.strerror}") from None
         try:
@@ -84,9 +146,15 @@ class DomainLock:
         except OSError:
             os.close(fd)
             return None
-        if mode == fcntl.LOCK_EX:    # the holder's pid, for the message of a refused run
-            os.ftruncate(fd, 0)
-            os.write(fd, f"{os.getpid()}\n".encode())
+        if writable:
+            try:
+                if os.fstat(fd).st_uid == os.getuid():
+                    os.fchmod(fd, 0o666)     # every user's runs lock the same files (no umask)
+                if mode == fcntl.LOCK_EX:    # the holder's pid, for the message of a refused run
+                    os.ftruncate(fd, 0)
+                    os.write(fd, f"{os.getpid()}\n".encode())
+            except OSError:
+                pass                         # the lock holds all the same; only the pid is lost
         return cls(domain, fd, path)
 
     @classmethod
@@ -97,6 +165,11 @@ class DomainLock:
             return (cls.directory() / name).read_text().strip() or "?"
         except OSError:
             return "?"
+
+    def fds(self) -> tuple[int, ...]:
+        """The open lock file descriptors: passed to a child process (``pass_fds``), they keep
+        the lock held until the child ends too."""
+        return tuple(fd for fd in (self._fd, self._namespace_fd) if fd >= 0)
 
     def release(self) -> None:
         for attr in ("_namespace_fd", "_fd"):

@@ -29,6 +29,7 @@ import ctypes
 import json
 import math
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -39,11 +40,11 @@ from collections.abc import Callable
 from typing import Any
 
 from ..config import ConfigError
-from ..domain_lock import DomainLock
+from ..domain_lock import RTPS_MAX_UNAMBIGUOUS_DOMAIN, DomainLock, bound_domains, process_alive
 from .. import preflight, topics
 from ..errors import RunError
 from ..laws import get_law, law_names
-from ..nodes._harness import node_command, node_environment, random_domain_id
+from ..nodes._harness import node_command, node_environment
 from ..reproduction import load_scenarios, select_scenario
 
 NAME = "run"
@@ -61,6 +62,11 @@ RECORDER_DRAIN_S = 10.0      # the recorder's drain_timeout_s (it stops earlier 
 #: ``recorder_window``): below every per-step queue depth of topics.yaml (clock: 100).
 RECORDER_WINDOW = 50
 PROBE_LISTEN_S = 3.0   # how long the probe listens for other nodes (it stops at the first one)
+PROBE_TIMEOUT_S = 120.0   # a probe's whole life (start-up of rclpy included) on a loaded machine
+#: A random domain: at most this many probes (domains locked or with DDS ports bound cost
+#: none), within DOMAIN_SEARCH_S.
+DOMAIN_PROBES = 12
+DOMAIN_SEARCH_S = 300.0
 CONTROLLER_TOPICS = ("valve_voltage", "diagnostics", "controller_settings")
 #: The recorder's subscription queues (depth takes no part in QoS matching): deeper than the
 #: contract's (/clock: 100) so a busy moment of the recorder never overwrites a sample.
@@ -105,16 +111,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(the default in realtime)")
 
 
-def _die_with_parent() -> None:
+def _die_with_parent(death_signal: int = signal.SIGTERM) -> None:
     """In the child, before exec: its own process group (a terminal's Ctrl-C reaches ehs-ros
-    run only, which stops the nodes in order), and SIGTERM if ehs-ros run dies (no orphan
-    nodes)."""
+    run only, which stops the nodes in order), and ``death_signal`` if ehs-ros run dies (no
+    orphan nodes)."""
     os.setpgid(0, 0)
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+        libc.prctl(1, death_signal)  # PR_SET_PDEATHSIG
     except OSError:
         pass
+
+
+def _killed_with_parent() -> None:
+    """:func:`_die_with_parent` with SIGKILL: for the lifecycle manager, which holds no state
+    (it relays service calls) and, on SIGTERM, would finish the request it is waiting on
+    first (up to a minute, a node on the domain all that time)."""
+    _die_with_parent(signal.SIGKILL)
 
 
 class _Node:
@@ -122,14 +135,15 @@ class _Node:
     command line instead of ``node_command(name, parameters)``."""
 
     def __init__(self, name: str, parameters: dict[str, Any], domain_id: int, log_dir: Path,
-                 ros_args: list[str] | None = None, command: list[str] | None = None):
+                 ros_args: list[str] | None = None, command: list[str] | None = None,
+                 pass_fds: tuple[int, ...] = ()):
         self.name = name
         self.log_path = log_dir / f"{name}.log"
         self._log = self.log_path.open("wb")
         self.process = subprocess.Popen(command or node_command(name, parameters, ros_args or ()),
                                         env=node_environment(domain_id),
                                         stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
-                                        preexec_fn=_die_with_parent)
+                                        preexec_fn=_die_with_parent, pass_fds=pass_fds)
 
     def running(self) -> bool:
         return self.process.poll() is None
@@ -182,7 +196,8 @@ class _LifecycleManager:
         self._log = (log_dir / "lifecycle.log").open("wb")
         self.process = subprocess.Popen([sys.executable, "-m", "ehs_ros.nodes.lifecycle_client"],
                                         env=node_environment(domain_id), stdin=subprocess.PIPE,
-                                        stdout=subprocess.PIPE, stderr=self._log, preexec_fn=_die_with_parent)
+                                        stdout=subprocess.PIPE, stderr=self._log,
+                                        preexec_fn=_killed_with_parent)
         self._ready = False
 
     def request(self, line: str, timeout: float, cancelled: Any = lambda: False,
@@ -250,6 +265,7 @@ def _transition(manager: _LifecycleManager, node: _Node, target: str, label: str
                        f"\n{node.tail()}")
 
 
+_PROBE_MARK = "ehs-ros-probe:"
 _PROBE = """
 import json, sys, time, rclpy
 from rclpy.context import Context
@@ -263,36 +279,74 @@ def others():
 deadline = time.monotonic() + float(sys.argv[2])
 while time.monotonic() < deadline and not others():
     time.sleep(0.05)
-print(json.dumps(others()))
+print(sys.argv[4] + json.dumps(others()), flush=True)
+node.destroy_node()
+rclpy.try_shutdown(context=ctx)
 """
 
 
-def _nodes_on(domain: int, listen_s: float = PROBE_LISTEN_S, namespace: str | None = None) -> list[str] | None:
+def _probe_answer(stdout: str) -> list[str] | None:
+    """The node names in the probe's output: its marked line (the DDS library may log its own
+    lines to stdout too); None without one."""
+    for line in reversed(stdout.splitlines()):
+        if line.startswith(_PROBE_MARK):
+            try:
+                names = json.loads(line[len(_PROBE_MARK):])
+            except ValueError:
+                return None
+            return [str(n) for n in names] if isinstance(names, list) else None
+    return None
+
+
+def _probe(domain: int, listen_s: float = PROBE_LISTEN_S, namespace: str | None = None,
+           timeout_s: float = PROBE_TIMEOUT_S) -> tuple[list[str] | None, str]:
     """The nodes seen on ``domain`` (only those in ``namespace`` if given; a separate process
-    probes it, so this process starts its nodes without DDS threads of its own); None if the
-    probe failed."""
+    probes it, so this process starts its nodes without DDS threads of its own), and "";
+    or None and why the probe failed."""
     try:
-        probe = subprocess.run([sys.executable, "-c", _PROBE, str(domain), str(listen_s), namespace or ""],
-                               env=node_environment(domain), capture_output=True, text=True, timeout=60)
-        return json.loads(probe.stdout) if probe.returncode == 0 else None
-    except (subprocess.TimeoutExpired, ValueError):
-        return None
+        probe = subprocess.run([sys.executable, "-c", _PROBE, str(domain), str(listen_s), namespace or "", _PROBE_MARK],
+                               env=node_environment(domain), capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        return None, f"the probe did not finish within {timeout_s:g} s (machine overloaded?)"
+    except OSError as exc:
+        return None, f"the probe could not start: {exc.strerror or exc}"
+    names = _probe_answer(probe.stdout)
+    if names is not None:
+        return names, ""      # an exit code of a crash in the DDS library's teardown does not matter then
+    last = (probe.stderr.strip().splitlines() or probe.stdout.strip().splitlines() or ["no output"])[-1]
+    return None, f"the probe failed (exit code {probe.returncode}: {last[:200]})"
 
 
-def _take_domain(requested: int | None, namespace: str = "/", tries: int = 8) -> DomainLock:
+def _nodes_on(domain: int, listen_s: float = PROBE_LISTEN_S, namespace: str | None = None) -> list[str] | None:
+    """The nodes seen on ``domain`` (see :func:`_probe`); None if the probe failed."""
+    return _probe(domain, listen_s, namespace)[0]
+
+
+def _lock_message(domain: int, namespace: str) -> str:
+    """Who holds ``namespace`` of ``domain`` (or the whole domain), for a refused run."""
+    holder = DomainLock.holder(domain, namespace)
+    if holder == "?":
+        holder = DomainLock.holder(domain)
+    if holder != "?" and not process_alive(holder):
+        return (f"taken by the nodes of process {holder}, which has exited (killed?): they are still "
+                "stopping; retry in a few seconds")
+    return f"taken by process {holder} (another ehs-ros run in this namespace, or a test holding the whole domain)"
+
+
+def _take_domain(requested: int | None, namespace: str = "/", probes: int = DOMAIN_PROBES,
+                 search_s: float = DOMAIN_SEARCH_S) -> DomainLock:
     """Lock ``namespace`` of a domain: of ``requested`` if no node runs in that namespace
-    there, else of a random domain on which no node is seen at all. The lock is taken before
-    the probe, so two runs never both pass it."""
+    there, else of a domain of 1..100 on which no node is seen at all. The lock is taken before
+    the probe, so two runs never both pass it. Without ``requested`` every domain is a
+    candidate, in random order: those locked by another run or test of this machine, or with
+    a DDS participant's ports bound, are passed over at once; at most ``probes`` of the others
+    are probed, within ``search_s`` s."""
     if requested is not None:
         lock = DomainLock.acquire(requested, namespace)
         if lock is None:
-            holder = DomainLock.holder(requested, namespace)
-            if holder == "?":
-                holder = DomainLock.holder(requested)
-            raise ConfigError(f"--domain-id {requested} --namespace {namespace}: taken by process {holder} "
-                              "(another ehs-ros run in this namespace, or a test holding the whole domain); "
-                              "one loop per namespace per domain")
-        nodes = _nodes_on(requested, namespace=namespace)
+            raise ConfigError(f"--domain-id {requested} --namespace {namespace}: "
+                              f"{_lock_message(requested, namespace)}; one loop per namespace per domain")
+        nodes, why = _probe(requested, namespace=namespace)
         if nodes:
             lock.release()
             shown = ", ".join(nodes[:5]) + (", ..." if len(nodes) > 5 else "")
@@ -301,18 +355,38 @@ def _take_domain(requested: int | None, namespace: str = "/", tries: int = 8) ->
                               "shares the domain)")
         if nodes is None:
             lock.release()
-            raise ConfigError(f"--domain-id {requested}: cannot probe the domain for other nodes")
+            raise RunError(f"--domain-id {requested}: cannot probe the domain for other nodes: {why}")
         return lock
-    for _ in range(tries):
-        domain = random_domain_id()
+    candidates = list(range(1, RTPS_MAX_UNAMBIGUOUS_DOMAIN + 1))
+    random.SystemRandom().shuffle(candidates)
+    bound = bound_domains()
+    locked: list[int] = []
+    busy: list[int] = []
+    failures: list[str] = []
+    deadline = time.monotonic() + search_s
+    for domain in candidates:
+        if domain in bound:
+            continue
+        if len(busy) + len(failures) >= probes or time.monotonic() > deadline:
+            break
         lock = DomainLock.acquire(domain, namespace)
         if lock is None:
+            locked.append(domain)
             continue
-        if _nodes_on(domain) == []:
+        nodes, why = _probe(domain, timeout_s=max(10.0, min(PROBE_TIMEOUT_S, deadline - time.monotonic())))
+        if nodes == []:
             return lock
         lock.release()
-    raise ConfigError(f"no free ROS domain found in {tries} tries (each taken by another run or showing nodes); "
-                      "give one with --domain-id")
+        if nodes is None:
+            failures.append(f"{domain}: {why}")
+        else:
+            busy.append(domain)
+    probed = len(busy) + len(failures)
+    detail = (f"{len(bound)} with DDS participants of this machine, {len(locked)} locked by other runs or tests "
+              f"({DomainLock.directory()}), {probed} probed: {len(busy)} showing nodes, {len(failures)} probe(s) failed"
+              + (f" (last: {failures[-1]})" if failures else ""))
+    raise RunError(f"no free ROS domain in 1..{RTPS_MAX_UNAMBIGUOUS_DOMAIN}: {detail}; give one with --domain-id "
+                   "(loops in different --namespace values share a domain), or retry when fewer runs are active")
 
 
 def _check(args: argparse.Namespace) -> None:
@@ -413,13 +487,15 @@ def run(args: argparse.Namespace) -> int:
     timeout = args.timeout if args.timeout is not None else 10.0 * duration + 60.0
     lock = _take_domain(args.domain_id, args.namespace)
     try:
-        return _run_on(lock.domain, args, scenario, duration, bag_dir, log_dir, figure, timeout)
+        return _run_on(lock.domain, args, scenario, duration, bag_dir, log_dir, figure, timeout, lock.fds())
     finally:
         lock.release()
 
 
 def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: float, bag_dir: Path,
-            log_dir: Path, figure: Path | None, timeout: float) -> int:
+            log_dir: Path, figure: Path | None, timeout: float, lock_fds: tuple[int, ...] = ()) -> int:
+    """The run on ``domain``; the nodes inherit ``lock_fds`` (the domain lock's): a node that
+    outlives this process (killed) keeps the loop's namespace locked until it ends."""
     log_dir.mkdir(parents=True, exist_ok=True)
     ref = scenario.reference
     common = {"mode": args.mode, "rate_hz": float(args.rate)}
@@ -467,7 +543,7 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
     try:
         if args.composed:
             nodes["composed"] = _composed_process(plant_params, controller_params, recorder_params, domain, log_dir,
-                                                  ros_args)
+                                                  ros_args, lock_fds)
         # Start in order, each once it is up: the recorder first, so that it matches every
         # publisher as it appears; the controller and the plant are managed nodes started
         # unconfigured (autostart:=false) and configured one after the other (the recorder
@@ -478,7 +554,7 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
                                              ("controller", {**controller_params, "autostart": False}),
                                              ("plant", {**plant_params, "autostart": False}))
         for name, params in separate:
-            node = _Node(name, params, domain, log_dir, ros_args)
+            node = _Node(name, params, domain, log_dir, ros_args, pass_fds=lock_fds)
             nodes[name] = node
             if name == "recorder":
                 if not node.wait_for_log("recording", STARTUP_TIMEOUT_S, cancelled):
@@ -605,7 +681,7 @@ def _recorder_matched(recorder: _Node, keys: tuple[str, ...], namespace: str, ca
 
 
 def _composed_process(plant: dict[str, Any], controller: dict[str, Any], recorder: dict[str, Any], domain: int,
-                      log_dir: Path, ros_args: list[str]) -> _Node:
+                      log_dir: Path, ros_args: list[str], lock_fds: tuple[int, ...] = ()) -> _Node:
     """The composed loop (ehs_ros.nodes.composed): one process, each node's parameters in its
     section of a params file. The recorder is in-process and writes each sample as it is
     published: no recorder pacing (recorder_window 0)."""
@@ -618,7 +694,7 @@ def _composed_process(plant: dict[str, Any], controller: dict[str, Any], recorde
     path.write_text(yaml.safe_dump({name: {"ros__parameters": values} for name, values in sections.items()},
                                    sort_keys=False))
     command = [sys.executable, "-m", "ehs_ros.nodes.composed", "--ros-args", "--params-file", str(path), *ros_args]
-    return _Node("composed", {}, domain, log_dir, command=command)
+    return _Node("composed", {}, domain, log_dir, command=command, pass_fds=lock_fds)
 
 
 def _stop_in_order(nodes: dict[str, _Node], manager: _LifecycleManager | None = None,
