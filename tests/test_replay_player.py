@@ -329,3 +329,40 @@ def test_cli_options_map_to_the_node_parameters(tmp_path, capsys) -> None:
     assert "best_effort/volatile/depth 10" in out
     assert main(["replay", str(tmp_path / "nope"), "--info"]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_info_shows_the_recorded_qos_and_says_when_history_and_depth_were_not_announced(tmp_path, capsys) -> None:
+    """A bag recorded over DDS discovery (the sample bags, like ros2 bag record's) holds
+    history unknown, depth 0: --info says they were not announced, never "depth 0"; a bag
+    whose writer knew its publishers' profiles (keep_last 1 / 10) shows them; every topic
+    shows the profile the replay publishes with."""
+    import sys as _sys
+
+    _sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
+    from _bags import JS_TOPIC, STRING_TOPIC, schedule, write_rosbags
+
+    from ehs_ros.bag.qos import QosDuration, QosProfileRecord
+    from ehs_ros.cli import main
+    from ehs_ros.replay.qos import describe_offered
+
+    root = __import__("pathlib").Path(__file__).resolve().parents[1]
+    assert main(["replay", str(root / "bags" / "samples" / "optimal_reaching-s2"), "--info"]) == 0
+    out = capsys.readouterr().out
+    lines = out.splitlines()
+    assert not [line for line in lines if "depth 0" in line and not line.startswith("note:")]
+    clock = lines[lines.index("  /clock  rosgraph_msgs/msg/Clock  3001 msgs") + 1]
+    assert clock.strip() == ("offered QoS: [reliable, volatile, history and depth not announced]; "
+                             "replayed as reliable/volatile/depth 10"), clock
+    assert any(line.startswith("note:") and "do not travel over DDS discovery" in line for line in lines)
+
+    bag = write_rosbags(tmp_path / "bag", schedule(20))
+    assert main(["replay", str(bag), "--info"]) == 0
+    out = capsys.readouterr().out
+    assert f"  {JS_TOPIC}  sensor_msgs/msg/JointState  20 msgs" in out
+    assert "offered QoS: [best_effort, volatile, keep_last 10]; replayed as best_effort/volatile/depth 10" in out
+    assert "[reliable, transient_local, keep_last 1]; replayed as reliable/transient_local/depth 1" in out, (
+        STRING_TOPIC, out)
+    assert "not announced" not in out and "note:" not in out
+    assert describe_offered(QosProfileRecord(history="keep_all", deadline=QosDuration(0, 100_000_000),
+                                             liveliness="manual_by_topic")) == \
+        "reliable, volatile, keep_all, deadline 0.1 s, liveliness manual_by_topic"

@@ -80,6 +80,7 @@ def ros_arguments(args: Any) -> list[str]:
 
 def print_info(path: str, best_effort: bool) -> int:
     from ..bag.reader import BagReadError, open_bag
+    from ..replay.qos import DEFAULT_DEPTH, UNANNOUNCED, describe_offered, describe_replayed, replay_qos
 
     try:
         bag = open_bag(path, best_effort=best_effort)
@@ -93,9 +94,17 @@ def print_info(path: str, best_effort: bool) -> int:
         if count:
             print(f"duration:  {bag.duration_ns / 1e9:.6f} s from {bag.start_time_ns / 1e9:.6f}")
         print(f"messages:  {count}")
+        unannounced = False
         for topic in bag.topics.values():
-            qos = ", ".join(f"{q.reliability}/{q.durability}/depth {q.depth}" for q in topic.offered_qos_profiles)
-            print(f"  {topic.name}  {topic.type}  {topic.message_count} msgs  QoS [{qos or 'none recorded'}]")
+            offers = topic.offered_qos_profiles
+            offered = "; ".join(f"[{describe_offered(q)}]" for q in offers) or "none recorded"
+            unannounced = unannounced or any(q.history == "unknown" for q in offers)
+            print(f"  {topic.name}  {topic.type}  {topic.message_count} msgs")
+            print(f"      offered QoS: {offered}; replayed as {describe_replayed(replay_qos(offers))}")
+        if unannounced:
+            print(f"note:      {UNANNOUNCED}: a publisher's history and depth do not travel over DDS discovery, "
+                  f"so a recorder (ros2 bag record too) stores history unknown, depth 0; the replay then "
+                  f"publishes keep_last {DEFAULT_DEPTH} (--qos-profile-overrides-path sets another)")
         for problem in bag.problems:
             print(f"problem:   {problem}")
     return 0

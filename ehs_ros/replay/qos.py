@@ -39,6 +39,7 @@ from ..bag.qos import (
 from ..config import ConfigError
 
 DEFAULT_DEPTH = 10
+INFINITE_NS = 2**63 - 1   # RMW_DURATION_INFINITE
 _POLICIES = {"history": HISTORY_NAMES, "reliability": RELIABILITY_NAMES,
              "durability": DURABILITY_NAMES, "liveliness": LIVELINESS_NAMES}
 _DURATIONS = ("deadline", "lifespan", "liveliness_lease_duration")
@@ -58,6 +59,37 @@ def replay_qos(offered: Sequence[QosProfileRecord]) -> QosProfileRecord:
     return QosProfileRecord(history="keep_last", depth=depth,
                             reliability="reliable" if reliable else "best_effort",
                             durability="transient_local" if latched else "volatile")
+
+
+#: Said of a recorded profile whose history is "unknown": what a recorder learns of a
+#: publisher's QoS over DDS discovery carries no history or depth (rosbag2 records the same).
+UNANNOUNCED = "history and depth not announced"
+
+
+def describe_offered(profile: QosProfileRecord) -> str:
+    """A recorded (offered) profile in words: reliability, durability, history and depth when
+    known, and every policy that is not the default (deadline, lifespan, liveliness)."""
+    parts = [profile.reliability, profile.durability]
+    if profile.history == "keep_last":
+        parts.append(f"keep_last {profile.depth}")
+    elif profile.history == "keep_all":
+        parts.append("keep_all")
+    elif profile.history == "system_default":
+        parts.append("history system_default")
+    else:
+        parts.append(UNANNOUNCED)
+    for field in _DURATIONS:
+        ns = getattr(profile, field).nanoseconds
+        if 0 < ns < INFINITE_NS:
+            parts.append(f"{field.replace('_', ' ')} {ns / 1e9:g} s")
+    if profile.liveliness != "automatic":
+        parts.append(f"liveliness {profile.liveliness}")
+    return ", ".join(parts)
+
+
+def describe_replayed(profile: QosProfileRecord) -> str:
+    """The profile a replay publisher uses, short (``reliable/volatile/depth 10``)."""
+    return f"{profile.reliability}/{profile.durability}/depth {profile.depth}"
 
 
 def apply_override(profile: QosProfileRecord, override: Mapping[str, Any]) -> QosProfileRecord:
