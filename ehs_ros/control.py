@@ -28,7 +28,7 @@ import numba as nb
 import numpy as np
 
 from .config import ConfigError
-from .validation import ControlPeriod, check_choice, check_number, check_period
+from .validation import NODE_CONTROL_PERIOD_S, ControlPeriod, check_choice, check_number, check_period
 from .differentiator import DEFAULT_LAMBDAS, STATE_SIZE as RED_STATE_SIZE, red_step
 from .laws import MEMORY_SIZE, get_law
 from .model import M_FNET, M_P1, M_P2, M_V, M_Y, P_A1, P_A2, P_B, P_FL, P_INV_M, PlantParameters, plant_constants
@@ -51,8 +51,8 @@ def sample_time(k: int, tau_ns: int) -> float:
     return float(k * tau_ns) * 1e-9
 
 
-#: The controller's default control period, 1 ms.
-DEFAULT_PERIOD = check_period(1e-3)
+#: The controller's default control period (NODE_CONTROL_PERIOD_S, 1 ms).
+DEFAULT_PERIOD = check_period(NODE_CONTROL_PERIOD_S)
 
 
 @nb.njit(cache=True, _nrt=False, inline="always", error_model="numpy")

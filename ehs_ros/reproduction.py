@@ -11,7 +11,7 @@ from .study.report import (REPRODUCE_COLUMNS, TABLE_COLUMNS, Column, METRIC_COLU
                            _fmt, claims_markdown, comparison_rows, csv_table, finite_or_none, format_tau,
                            headline_ratios, html_figure, html_report, html_table, markdown_block, markdown_table,
                            paper_headline_ratios, reproduction_json, text_table, write_html, write_json)
-from .study.running import (DEFAULT_MAX_SUBSTEP_S, DEFAULT_TAU_S, LawRun, run_law, run_metrics,  # noqa: F401
+from .study.running import (DEFAULT_MAX_SUBSTEP_S, LawRun, run_law, run_metrics,  # noqa: F401
                             run_scenario, solver_description, solver_label)
 from .study.scenarios import (DEFAULT_LAWS, PAPER_LAWS, PaperNumbers, Scenario, check_period,  # noqa: F401
                               check_tolerance, load_law_gains, load_paper_results, load_scenarios,

@@ -120,6 +120,13 @@ def check_strings(name: str, value: Any) -> tuple[str, ...]:
 # ====================================================================== the period
 NS_PER_S = 1_000_000_000
 
+#: The default control period of the ROS loop (plant and controller nodes, ``ehs-ros run``,
+#: :class:`~ehs_ros.control.ControllerSettings`): 1 ms, 1 kHz, a bench controller's rate.
+NODE_CONTROL_PERIOD_S = 1e-3
+#: The default sampling (= control) period of the offline studies (``reproduce``, ``tune``,
+#: campaigns): the paper's 1e-5 s (see docs/results.md).
+STUDY_SAMPLING_PERIOD_S = 1e-5
+
 
 @dataclass(frozen=True)
 class ControlPeriod:

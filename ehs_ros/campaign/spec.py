@@ -63,7 +63,7 @@ from ..control import DERIVATIVE_SOURCES, ControllerSettings, Reference
 from ..laws import get_law, law_names
 from ..model import PlantParameters
 from ..simulator import SimulationSettings
-from ..validation import ControlPeriod, check_number, check_period
+from ..validation import STUDY_SAMPLING_PERIOD_S, ControlPeriod, check_number, check_period
 
 PLANT_ALIASES = {
     "Be": "beta_e_Pa", "beta_e": "beta_e_Pa", "Ct": "Ct_m3_per_s_Pa", "m": "m_kg",
@@ -336,7 +336,7 @@ def parse_spec(data: Mapping[str, Any], source: str = "spec", fingerprint: str =
         if sid not in scenarios:
             raise ConfigError(f"{source}: scenario={sid!r} unknown; allowed: {', '.join(sorted(scenarios))}")
     taus = []
-    for tau in _as_list(data.get("tau_s", 1e-5)):
+    for tau in _as_list(data.get("tau_s", STUDY_SAMPLING_PERIOD_S)):
         taus.append(check_period(tau, tau_name=_where(source, "tau_s")))
     sources = _as_list(data.get("derivative_source", "ideal"))
     for s in sources:

@@ -17,6 +17,7 @@ from ..laws import get_law
 from ..metrics import DEFAULT_CONVERGENCE_TOLERANCE_M
 from .. import preflight
 from ..model import PlantParameters
+from ..validation import STUDY_SAMPLING_PERIOD_S
 
 NAME = "reproduce"
 HELP = ("Run the paper's scenarios 1/2 for the 3-SMC laws (optionally pid); write a table beside the "
@@ -28,8 +29,8 @@ PROGRESS_MIN_SUBSTEPS = 1_000_000
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="all", help="scenario id from scenarios.yaml: 1, 2 or all (default all)")
-    parser.add_argument("--tau", type=float, default=rp.DEFAULT_TAU_S,
-                        help=f"control period [s] (default {rp.DEFAULT_TAU_S:g}; see docs/results.md)")
+    parser.add_argument("--tau", type=float, default=STUDY_SAMPLING_PERIOD_S,
+                        help=f"control period [s] (default {STUDY_SAMPLING_PERIOD_S:g}; see docs/results.md)")
     parser.add_argument("--duration", type=float, default=None,
                         help="simulated time [s] (default: the scenario's, 20 s)")
     parser.add_argument("--laws", default=",".join(rp.DEFAULT_LAWS),

@@ -46,6 +46,7 @@ from ..errors import RunError
 from ..laws import get_law, law_names
 from ..nodes._harness import node_command, node_environment
 from ..reproduction import load_scenarios, select_scenario
+from ..validation import NODE_CONTROL_PERIOD_S
 
 NAME = "run"
 HELP = ("closed loop over ROS 2: plant (sim or a Modbus bench), controller and recorder on a private "
@@ -82,7 +83,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, help="run length [s] (default: the scenario's, 20 s)")
     p.add_argument("--mode", default="lockstep", choices=MODES,
                    help="lockstep: deterministic, the plant waits for each command; realtime: wall clock")
-    p.add_argument("--rate", type=float, default=1000.0, help="control rate [Hz] (tau = 1/rate)")
+    p.add_argument("--rate", type=float, default=1.0 / NODE_CONTROL_PERIOD_S,
+                   help=f"control rate [Hz] (tau = 1/rate; default {1.0 / NODE_CONTROL_PERIOD_S:g})")
     p.add_argument("--derivative-source", default=None, choices=SOURCES,
                    help="where e_dot, e_ddot come from (default: ideal; model with --backend modbus)")
     p.add_argument("--backend", default="sim", choices=BACKENDS,

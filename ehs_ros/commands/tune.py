@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from ..config import ConfigError
+from ..validation import STUDY_SAMPLING_PERIOD_S
 
 NAME = "tune"
 HELP = ("tune a law's gains (differential evolution, scipy) for J = mean|e| over the scenario's window + "
@@ -21,7 +22,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("law", help=f"law to tune ({', '.join(TUNABLE_LAWS)})")
     p.add_argument("--scenario", default="2", help="scenario id of msgs_config/scenarios.yaml (default 2)")
     p.add_argument("--duration", type=float, default=2.0, help="simulated time per evaluation [s] (default 2)")
-    p.add_argument("--tau", type=float, default=1e-5, help="control period [s] (default 1e-5)")
+    p.add_argument("--tau", type=float, default=STUDY_SAMPLING_PERIOD_S,
+                   help=f"control period [s] (default {STUDY_SAMPLING_PERIOD_S:g})")
     p.add_argument("--weight", type=float, default=DEFAULT_WEIGHT,
                    help=f"weight of TV(u) in J [m/(V/s)] (default {DEFAULT_WEIGHT:g})")
     p.add_argument("--valve-limit", type=float, default=100.0, help="valve limit: alpha <= it, |u| clamped to it [V]")

@@ -22,7 +22,7 @@ import sys
 from typing import Any
 from collections.abc import Iterable, Mapping, Sequence
 
-from ..validation import BOOL, FLOAT, INT, STR, STR_LIST, Spec, by_name
+from ..validation import BOOL, FLOAT, INT, NODE_CONTROL_PERIOD_S, STR, STR_LIST, Spec, by_name
 
 MODES = ("lockstep", "realtime")
 TIMINGS = ("thread", "ros_timer")
@@ -36,7 +36,6 @@ DEFAULT_REALTIME_PRIORITY = 50
 #: It costs the idle CPUs' power while the loop runs, nothing once the node is inactive.
 DEFAULT_CPU_WAKEUP_LATENCY_US = 0
 MAX_CPU_WAKEUP_LATENCY_US = 2_000_000_000     # the kernel's PM QoS bound (s32)
-DEFAULT_TAU_S = 1e-3
 DEFAULT_STALE_PERIODS = 3
 #: PlantParameters fields that a plant node parameter of the same name overrides.
 PLANT_OVERRIDES = ("y0_m", "v0_m_per_s", "P1_0_Pa", "P2_0_Pa", "load_force_N", "d1_amplitude_m_per_s2",
@@ -67,9 +66,9 @@ def _non_negative(name: str, default: float, description: str, unit: str = "", *
 
 def period_specs(what: str) -> list[Spec]:
     return [
-        _positive("tau_s", DEFAULT_TAU_S, f"{what} period tau (a whole number of ns); rate_hz is its alias", "s",
-                  constraints="rate_hz*tau_s = 1"),
-        _positive("rate_hz", 1.0 / DEFAULT_TAU_S, f"{what} rate 1/tau (alias of tau_s)", "Hz",
+        _positive("tau_s", NODE_CONTROL_PERIOD_S, f"{what} period tau (a whole number of ns); rate_hz is its alias",
+                  "s", constraints="rate_hz*tau_s = 1"),
+        _positive("rate_hz", 1.0 / NODE_CONTROL_PERIOD_S, f"{what} rate 1/tau (alias of tau_s)", "Hz",
                   constraints="rate_hz*tau_s = 1"),
     ]
 
@@ -179,7 +178,7 @@ def plant_specs(backend_names: Sequence[str] = ("sim", "modbus"), backend_option
              "first heard when armed"),
         _positive("valve_limit_V", 100.0, "valve command saturation |u| <= this", "V"),
         _non_negative("slew_rate_V_per_s", 0.0, "largest rate of change of the valve command; 0 = off", "V/s"),
-        _positive("stale_timeout_s", DEFAULT_STALE_PERIODS * DEFAULT_TAU_S,
+        _positive("stale_timeout_s", DEFAULT_STALE_PERIODS * NODE_CONTROL_PERIOD_S,
                   f"realtime: drop commands older than this, neutral without a fresh one (default: "
                   f"{DEFAULT_STALE_PERIODS} periods)", "s", derived=f"{DEFAULT_STALE_PERIODS} periods"),
         _f("soft_stroke_min_m", 0.0, "soft stroke limit: neutral and disarmed below (default: 5 % of the stroke "

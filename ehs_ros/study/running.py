@@ -15,13 +15,12 @@ from ..control import ControllerSettings
 from ..metrics import DEFAULT_CONVERGENCE_TOLERANCE_M
 from ..model import PlantParameters
 from ..simulator import SimulationResult, SimulationSettings, simulate
-from ..validation import ControlPeriod, check_period
+from ..validation import STUDY_SAMPLING_PERIOD_S, ControlPeriod, check_period
 from .scenarios import Scenario, check_tolerance
 from .scoring import series_metrics
 from .traces import DEFAULT_FIGURE_POINTS, FigureTraces, reduce_for_figures
 
-DEFAULT_TAU_S = 1e-5
-DEFAULT_PERIOD = check_period(DEFAULT_TAU_S)
+STUDY_PERIOD = check_period(STUDY_SAMPLING_PERIOD_S)
 DEFAULT_MAX_SUBSTEP_S = 1e-5
 
 
@@ -66,7 +65,7 @@ def run_metrics(result: SimulationResult, scenario: Scenario, tolerance_m: float
                           tau_s=result.settings.controller.tau_s)
 
 
-def run_law(scenario: Scenario, law: str, period: ControlPeriod = DEFAULT_PERIOD, *, duration_s: float | None = None,
+def run_law(scenario: Scenario, law: str, period: ControlPeriod = STUDY_PERIOD, *, duration_s: float | None = None,
             tolerance_m: float = DEFAULT_CONVERGENCE_TOLERANCE_M, gains: Mapping[str, float] | None = None,
             plant: PlantParameters | None = None, max_substep_s: float = DEFAULT_MAX_SUBSTEP_S,
             figure_bucket: int | None = None, figure_points: int = DEFAULT_FIGURE_POINTS,
@@ -101,7 +100,7 @@ def run_law(scenario: Scenario, law: str, period: ControlPeriod = DEFAULT_PERIOD
                   wall_time_s=metrics["wall_time_s"])
 
 
-def run_scenario(scenario: Scenario, laws: Sequence[str], period: ControlPeriod = DEFAULT_PERIOD, *,
+def run_scenario(scenario: Scenario, laws: Sequence[str], period: ControlPeriod = STUDY_PERIOD, *,
                  gains: Mapping[str, Mapping[str, float]] | None = None, **kwargs: Any) -> list[LawRun]:
     """:func:`run_law` for each law, in order, one at a time (memory: one full run at once)."""
     gains = gains or {}
