@@ -83,6 +83,29 @@ def test_lifecycle_transitions_in_order_run_the_loop_and_leave_the_valve_neutral
             assert process.wait(timeout=30.0) == 0, process.output()
         final = [s for s in listener.json_rows("plant_status") if s.get("final")]
         assert len(final) == 1 and final[0]["lifecycle"]["state"] in ("shuttingdown", "finalized"), final
+        for process in (plant, controller):              # a clean exit: nothing destroyed is touched again
+            assert "InvalidHandle" not in process.output() and "at exit:" not in process.output(), process.output()
+
+
+@pytest.mark.timeout(200)
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+def test_a_shutdown_of_an_active_plant_exits_cleanly(mode):
+    """configure, activate, shutdown (the plant still waiting for its subscribers): the process
+    ends with 0 and logs no error at exit (its timers were destroyed by the shutdown's cleanup:
+    the exit must not cancel them again, rclpy's InvalidHandle)."""
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=("plant_status",)))
+        lc = LifecycleClient(listener.node)
+        plant = stack.enter_context(_managed(listener, "plant", {"mode": mode, "wait_for_subscribers": 5,
+                                                                 "realtime_priority": 0}))
+        target = f"/{listener.prefix}/plant"
+        assert lc.wait_for(target, START_TIMEOUT_S), plant.output()
+        for transition in ("configure", "activate", "shutdown"):
+            assert lc.change(target, transition, CALL_TIMEOUT_S), plant.output()
+        assert plant.wait(timeout=30.0) == 0, plant.output()
+        output = plant.output()
+        assert "InvalidHandle" not in output and "at exit:" not in output, output
+        assert "[ERROR]" not in output and "[WARN]" not in output.replace("safety: disarmed", ""), output
 
 
 @pytest.mark.timeout(200)

@@ -179,9 +179,13 @@ class PlantNode(ManagedLoopNode):
         self.log.info(f"deactivated: valve neutral (u = 0 V), loop stopped after {self.samples} samples")
 
     def _stop_loop(self) -> None:
+        # Each timer is forgotten once cancelled: a cleanup destroys it (ManagedLoopNode), and a
+        # later _stop_loop (the process's finish after a lifecycle shutdown) must not touch it
+        # again (rclpy: InvalidHandle, "destruction was requested").
         for name in ("_start_timer", "_poll_timer", "_rt_timer", "_arm_timer"):
             timer = getattr(self, name, None)
             if timer is not None:
+                setattr(self, name, None)
                 timer.cancel()
         thread = self._thread
         if thread is not None:
