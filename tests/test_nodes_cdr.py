@@ -195,3 +195,59 @@ def test_a_valve_command_layout_effort_only_is_read_fast_too():
     assert read_joint_state(shorter_frame)[3] == 1.0
     empty = valve(1, 2, "/controller#a1", [])                       # no value at all: NaN, full parse
     assert all(math.isnan(v) for v in read_joint_state(empty)[1:])
+
+
+# ---------------------------------------------------------------- writers of plain values (the nodes' hot path)
+from ehs_ros.nodes._cdr import fluid_pressure_writer, joint_state_writer, write_clock  # noqa: E402
+
+
+@given(secs, nanosecs, text, st.lists(text, max_size=3), arrays, arrays, arrays)
+def test_a_joint_state_writer_gives_the_bytes_of_the_message_of_its_values(sec, nanosec, frame_id, names, position,
+                                                                           velocity, effort):
+    msg = JointState(name=names, position=position, velocity=velocity, effort=effort)
+    msg.header.stamp.sec = sec
+    msg.header.stamp.nanosec = nanosec
+    msg.header.frame_id = frame_id
+    write = joint_state_writer(frame_id, names, len(position), len(velocity), len(effort))
+    data = write(sec, nanosec, *position, *velocity, *effort)
+    assert data == serialize_joint_state(msg)
+    assert deserialize_message(data, JointState) == msg
+
+
+@pytest.mark.parametrize("shape", [(1, 1, 1), (0, 0, 1)])     # the plant's and the controller's (own code paths)
+@given(secs, nanosecs, text, st.lists(floats, min_size=3, max_size=3))
+def test_the_nodes_joint_state_shapes_are_written_exactly(shape, sec, nanosec, frame_id, values):
+    names = ["cylinder"] if shape == (1, 1, 1) else ["servo_valve"]
+    arrays = [values[i:i + 1] if n else [] for i, n in enumerate(shape)]
+    msg = JointState(name=names, position=arrays[0], velocity=arrays[1], effort=arrays[2])
+    msg.header.stamp.sec = sec
+    msg.header.stamp.nanosec = nanosec
+    msg.header.frame_id = frame_id
+    data = joint_state_writer(frame_id, names, *shape)(sec, nanosec, *[v for a in arrays for v in a])
+    assert data == serialize_joint_state(msg)
+    assert deserialize_message(data, JointState) == msg
+    assert read_frame_id(data) == frame_id
+
+
+def test_a_joint_state_writer_refuses_a_wrong_number_of_values():
+    with pytest.raises(ValueError, match="3 values for arrays of lengths"):
+        joint_state_writer("", ["a", "b"], 2, 2, 0)(0, 0, 1.0, 2.0, 3.0)
+
+
+@given(secs, nanosecs, text, floats)
+def test_a_fluid_pressure_writer_gives_the_bytes_of_the_message_of_its_value(sec, nanosec, frame_id, pressure):
+    msg = FluidPressure(fluid_pressure=pressure, variance=0.0)
+    msg.header.stamp.sec = sec
+    msg.header.stamp.nanosec = nanosec
+    msg.header.frame_id = frame_id
+    data = fluid_pressure_writer(frame_id)(sec, nanosec, pressure)
+    assert data == serialize_fluid_pressure(msg)
+    assert deserialize_message(data, FluidPressure) == msg
+
+
+@given(secs, nanosecs)
+def test_write_clock_gives_the_bytes_of_the_clock_message(sec, nanosec):
+    msg = Clock()
+    msg.clock.sec = sec
+    msg.clock.nanosec = nanosec
+    assert write_clock(sec, nanosec) == serialize_clock(msg)

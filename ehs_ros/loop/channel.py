@@ -72,8 +72,9 @@ class Channel:
     # ------------------------------------------------------------------ graph
     def add_publisher(self, name: str, encode: Callable[[Any], Any] | None = None) -> Callable[[Any], None]:
         """Declare a publisher on ``name``; returns its publish function, which hands
-        ``encode(message)`` (the message itself without ``encode``) to the topic's sinks and
-        readers: one call per publication on the hot path (what :meth:`publish` does)."""
+        ``encode(message)`` (the message itself without ``encode``, or if it is ``bytes``
+        already: a serialized message) to the topic's sinks and readers: one call per
+        publication on the hot path (what :meth:`publish` does)."""
         topic = self._topic(name)
         topic.publishers += 1
         return self._publish_function(topic, encode)
@@ -82,7 +83,7 @@ class Channel:
         sinks, readers, gated, queue = topic.sinks, topic.readers, topic.gated, self._queue
 
         def publish(message: Any) -> None:
-            if encode is not None:
+            if encode is not None and type(message) is not bytes:
                 message = encode(message)
             topic.published += 1
             for sink in sinks:

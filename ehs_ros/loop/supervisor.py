@@ -196,6 +196,7 @@ class Supervisor:
         self.state = STATE_DISARMED
         self.paired: str | None = None          # the paired identity ("node#session")
         self.counters: Counter[str] = Counter()
+        self.repairs = 0                        # counters["repaired"], read per command by the node
         self.events: list[SafetyEvent] = []     # not yet published; the node drains them
         self.event_count = 0
         self.last_event: SafetyEvent | None = None
@@ -349,6 +350,7 @@ class Supervisor:
             self._last_heard_ns = now_ns
             self._last_stamp_ns = None          # a new session numbers its answers anew
             self.counters["repaired"] += 1
+            self.repairs += 1
             self._event("repaired", now_ns, frame_id, "the restarted controller drives the valve",
                         f"replaces {old} (silent for {(silent or 0) * 1e-9:.3f} s)")
             return True

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable, Sequence
 from typing import Any
 
 _NS_PER_S = 1_000_000_000
@@ -354,3 +355,78 @@ def serialize_float64_multi_array(msg) -> bytes:
             _array_layouts[key] = entry
     packer, fixed = entry
     return packer.pack(_ENCAPSULATION, *fixed, len(data), *data)
+
+
+# ------------------------------------------------------------------ writers of plain values
+# The nodes' per-step messages have one shape each for a whole run (the same frame_id, names
+# and array lengths): their bytes are written straight from the stamp and plain floats, with
+# no message object in between (the same bytes as serialize_joint_state/_fluid_pressure/_clock
+# of the message those values make; tests/test_nodes_cdr.py). What the nodes publish, in both
+# layouts: rclpy publishes bytes as they are (publish_raw), the composed loop hands them on.
+
+def joint_state_writer(frame_id: str, names: Sequence[str], position: int, velocity: int,
+                       effort: int) -> Callable[..., bytes]:
+    """``write(sec, nanosec, *values) -> bytes``: a sensor_msgs/JointState with this
+    ``frame_id``, ``names`` and these array lengths; ``values`` are the position values, then
+    the velocity values, then the effort values (floats)."""
+    frame_bytes = frame_id.encode("utf-8")
+    layout = _Layout()
+    layout.i32_u32()
+    layout.string(frame_bytes)
+    layout.u32()
+    fixed: list[Any] = [len(frame_bytes) + 1, frame_bytes, len(names)]
+    for name in names:
+        encoded = name.encode("utf-8")
+        layout.string(encoded)
+        fixed += [len(encoded) + 1, encoded]
+    counts = (position, velocity, effort)
+    for count in counts:
+        layout.f64_sequence(count)
+    pack = layout.struct().pack
+    head = tuple(fixed)
+    if counts == (1, 1, 1):                 # the plant's joint_state
+        def write_one_each(sec: int, nanosec: int, p: float, v: float, e: float) -> bytes:
+            return pack(_ENCAPSULATION, sec, nanosec, *head, 1, p, 1, v, 1, e)
+
+        return write_one_each
+    if counts == (0, 0, 1):                 # the controller's valve command
+        def write_effort(sec: int, nanosec: int, e: float) -> bytes:
+            return pack(_ENCAPSULATION, sec, nanosec, *head, 0, 0, 1, e)
+
+        return write_effort
+    total = sum(counts)
+
+    def write(sec: int, nanosec: int, *values: float) -> bytes:
+        if len(values) != total:
+            raise ValueError(f"{len(values)} values for arrays of lengths {counts}")
+        args: list[Any] = [_ENCAPSULATION, sec, nanosec, *head]
+        start = 0
+        for count in counts:
+            args.append(count)
+            args += values[start:start + count]
+            start += count
+        return pack(*args)
+
+    return write
+
+
+def fluid_pressure_writer(frame_id: str = "") -> Callable[[int, int, float], bytes]:
+    """``write(sec, nanosec, fluid_pressure) -> bytes``: a sensor_msgs/FluidPressure with this
+    ``frame_id`` and variance 0 (unknown)."""
+    frame_bytes = frame_id.encode("utf-8")
+    layout = _Layout()
+    layout.i32_u32()
+    layout.string(frame_bytes)
+    layout.f64(2)
+    pack = layout.struct().pack
+    length = len(frame_bytes) + 1
+
+    def write(sec: int, nanosec: int, pressure: float) -> bytes:
+        return pack(_ENCAPSULATION, sec, nanosec, length, frame_bytes, pressure, 0.0)
+
+    return write
+
+
+def write_clock(sec: int, nanosec: int) -> bytes:
+    """A rosgraph_msgs/Clock of this time."""
+    return _CLOCK.pack(_ENCAPSULATION, sec, nanosec)

@@ -65,13 +65,15 @@ PROGRESS_PERIOD_NS = 100_000_000
 DDS_REFRESH_S = 0.02          # how often outside DDS subscribers of the per-step topics are counted
 SPIN_POLL_S = 0.05
 DRAIN_TIMEOUT_S = 10.0
-SERIALIZERS: dict[str, Callable[[Any], bytes] | None] = {
+#: The plant and the controller publish their per-step messages serialized already (CDR
+#: bytes: ehs_ros.nodes._cdr's writers, ehs_ros.loop.step_diagnostics); a message object (a
+#: node that publishes one) is serialized by the channel, so it always carries bytes.
+SERIALIZERS: dict[str, Callable[[Any], bytes]] = {
     "joint_state": _cdr.serialize_joint_state,
     "chamber_pressure_a": _cdr.serialize_fluid_pressure,
     "chamber_pressure_b": _cdr.serialize_fluid_pressure,
     "clock": _cdr.serialize_clock,
     "valve_voltage": _cdr.serialize_joint_state,
-    "diagnostics": None,        # published serialized already (ehs_ros.loop.step_diagnostics)
 }
 
 
@@ -212,7 +214,7 @@ class ComposedLoop:
         key = _per_step_key(publisher.topic_name)
         if key is None:
             raise ConfigError(f"composed: {publisher.topic_name} is not a per-step topic of topics.yaml")
-        replacement = ChannelPublisher(self.channel, publisher, SERIALIZERS[key])
+        replacement = ChannelPublisher(self.channel, publisher, SERIALIZERS.get(key))
         replacement.refresh()
         self.publishers = [p for p in self.publishers if p.topic_name != replacement.topic_name]
         self.publishers.append(replacement)

@@ -93,9 +93,9 @@ from ..loop.controller_step import bound_step
 from ..loop.diagnostics import controller_diagnostic
 from ..loop.step_diagnostics import DIAGNOSTIC_FIELDS, StepDiagnosticsEncoder
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
-from ._cdr import read_fluid_pressure, read_joint_state
+from ._cdr import joint_state_writer, read_fluid_pressure, read_joint_state
 from ._managed import ManagedLoopNode
-from ._params import OWN_PROCESS, as_file, declare_period, set_stamp
+from ._params import NS_PER_S, OWN_PROCESS, as_file, declare_period
 from ._realtime import CpuWakeupLatencyRequest, hold_wakeup_latency
 from ._spin import run_node
 from .parameters import controller_specs
@@ -359,8 +359,10 @@ class ControllerNode(ManagedLoopNode):
             self.published[publisher.topic_name] += 0          # in the counts from the start
         self._name_valve, self._name_diag = self.pub_valve.topic_name, self.pub_diag.topic_name
         # Every command names its sender (self.identity): the plant pairs with one controller.
-        self.msg_valve = JointState(name=[JOINT_NAME], effort=[0.0])
-        self.msg_valve.header.frame_id = self.identity
+        # Commands are written as CDR bytes from the stamp and u (ehs_ros.nodes._cdr) and
+        # published so (rclpy publishes bytes as they are; the composed loop hands them on).
+        self._write_valve = joint_state_writer(self.identity, (JOINT_NAME,), 0, 0, 1)
+        self.msg_valve = b""                      # the last step's serialized command
         self.revision = 0
         self.effective_after_stamp_ns = None
         self.diag_encoder = StepDiagnosticsEncoder(DIAGNOSTIC_FIELDS)
@@ -542,8 +544,9 @@ class ControllerNode(ManagedLoopNode):
             if decision == REPEAT:
                 # Same stamp, same command and the same diagnostics row (the plant re-sent
                 # the sample: a reader, e.g. the recorder, may have missed either).
-                self.pub_valve.publish(self.msg_valve)
-                self.published[self._name_valve] += 1
+                if self.msg_valve:
+                    self.pub_valve.publish(self.msg_valve)
+                    self.published[self._name_valve] += 1
                 if self.msg_diag and self.pub_diag.get_subscription_count():
                     self.pub_diag.publish(self.msg_diag)
                     self.published[self._name_diag] += 1
@@ -571,9 +574,8 @@ class ControllerNode(ManagedLoopNode):
                     self.log.error(f"control step failed at t = {t:.6f} s ({type(exc).__name__}: {exc}); "
                                    "commanding u = 0 V (neutral)")
             c1 = time.perf_counter_ns()
-            valve = self.msg_valve
-            set_stamp(valve.header.stamp, s)
-            valve.effort[0] = u
+            sec, nanosec = divmod(s, NS_PER_S)
+            valve = self.msg_valve = self._write_valve(sec, nanosec, u)
             self.pub_valve.publish(valve)
             self.published[self._name_valve] += 1
             latency = (time.time_ns() - s) * 1e-9 if self.mode == "realtime" else math.nan
@@ -587,14 +589,14 @@ class ControllerNode(ManagedLoopNode):
     def _fill_diagnostics(self, s: int, t: float, u: float, compute_ns: int, period_ns: int,
                           latency: float) -> None:
         assert self.controller is not None               # configured: it steps
-        diag = self.controller.diag
+        e, e_dot, e_ddot, y_d = self.controller.diag.tolist()[:4]     # plain floats
         data = self.diag_values
         data[DG_T] = t
-        data[DG_E] = diag[0]
-        data[DG_EDOT] = diag[1]
-        data[DG_EDDOT] = diag[2]
+        data[DG_E] = e
+        data[DG_EDOT] = e_dot
+        data[DG_EDDOT] = e_ddot
         data[DG_U] = u
-        data[DG_YD] = diag[3]
+        data[DG_YD] = y_d
         data[DG_COMPUTE] = compute_ns * 1e-9
         data[DG_PERIOD] = period_ns * 1e-9 if period_ns else math.nan
         data[DG_LATENCY] = latency

@@ -66,9 +66,9 @@ from ..loop.diagnostics import plant_diagnostic
 from ..loop.plant_realtime import RealtimeCommands
 from ..loop.supervisor import Supervisor, config_for_plant
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, PlantParameters
-from ._cdr import read_frame_id, read_joint_state
+from ._cdr import fluid_pressure_writer, joint_state_writer, read_frame_id, read_joint_state, write_clock
 from ._managed import ManagedLoopNode, TransitionRefused
-from ._params import OWN_PROCESS, NodeParameters, as_file, declare_period, set_stamp
+from ._params import NS_PER_S, OWN_PROCESS, NodeParameters, as_file, declare_period
 from ._realtime import CpuWakeupLatencyRequest, hold_wakeup_latency
 from ._spin import run_node
 from .parameters import PLANT_OVERRIDES, plant_derived_defaults, plant_specs
@@ -342,10 +342,12 @@ class PlantNode(ManagedLoopNode):
         for name, handler in (("arm", self._srv_arm), ("disarm", self._srv_disarm), ("estop", self._srv_estop),
                               ("reset", self._srv_reset)):
             n.create_service(Trigger, f"~/{name}", handler)
-        self.msg_joint = JointState(name=[JOINT_NAME], position=[0.0], velocity=[0.0], effort=[0.0])
-        self.msg_p1 = FluidPressure()
-        self.msg_p2 = FluidPressure()
-        self.msg_clock = Clock()
+        # The per-step messages are written as CDR bytes from plain floats (ehs_ros.nodes._cdr)
+        # and published so (rclpy publishes bytes as they are; the composed loop hands them on).
+        self._write_joint = joint_state_writer("", (JOINT_NAME,), 1, 1, 1)
+        self._write_pressure = fluid_pressure_writer("")
+        self._stamp = (0, 0)                     # (sec, nanosec) of the last published sample
+        self._values = (0.0, 0.0, 0.0, 0.0, 0.0)  # (y, y_dot, P1, P2, F_net) of the last sample taken
         self.started = False
         self.finished = False
         self.state = "starting"
@@ -404,6 +406,8 @@ class PlantNode(ManagedLoopNode):
 
     def _flush_events(self) -> None:
         """Publish and log the supervisor's new events."""
+        if not self.supervisor.events:                   # the usual case, once per step
+            return
         for event in self.supervisor.drain_events():
             record = event.as_dict()
             record["node"] = NODE_NAME
@@ -613,11 +617,12 @@ class PlantNode(ManagedLoopNode):
         self.backend.sample(t_ns, self.meas)
         if not self._device_reachable():
             return False
-        m = self.meas
+        m = self.meas.tolist()                       # plain floats: cheaper to compare and to write
+        y, v, p1, p2, f = self._values = m[M_Y], m[M_V], m[M_P1], m[M_P2], m[M_FNET]
         faults: tuple[str, ...] = ()
         if self._polls:
             faults = self.backend.take_faults()     # of every reading since the last sample: none lost
-        fault = self.supervisor.check_measurement(self._now(), m[M_Y], m[M_V], m[M_P1], m[M_P2], m[M_FNET], faults)
+        fault = self.supervisor.check_measurement(self._now(), y, v, p1, p2, f, faults)
         if not self.supervisor.armed:
             self.backend.neutral(t_ns)
         self._t_ns = stamp_ns
@@ -660,29 +665,18 @@ class PlantNode(ManagedLoopNode):
         return connected and self.backend.fresh     # fresh: of the sample just taken
 
     def _publish(self, stamp_ns: int) -> None:
-        meas = self.meas
-        joint = self.msg_joint
-        set_stamp(joint.header.stamp, stamp_ns)
-        joint.position[0] = meas[M_Y]
-        joint.velocity[0] = meas[M_V]
-        joint.effort[0] = meas[M_FNET]
-        stamp = joint.header.stamp
-        p1 = self.msg_p1
-        p1.header.stamp = stamp
-        p1.fluid_pressure = meas[M_P1]
-        p2 = self.msg_p2
-        p2.header.stamp = stamp
-        p2.fluid_pressure = meas[M_P2]
+        y, v, p1, p2, f = self._values               # of the last sample taken (_sample)
+        sec, nanosec = self._stamp = divmod(stamp_ns, NS_PER_S)
         published = self.published
-        self.pub_joint.publish(joint)
+        self.pub_joint.publish(self._write_joint(sec, nanosec, y, v, f))
         published[self._name_joint] += 1
         # A volatile topic with no matched reader drops the sample anyway; asking is cheaper
         # (0.6 us) than publishing (4 us) in the lockstep hot path.
         if self.pub_p1.get_subscription_count():
-            self.pub_p1.publish(p1)
+            self.pub_p1.publish(self._write_pressure(sec, nanosec, p1))
             published[self._name_p1] += 1
         if self.pub_p2.get_subscription_count():
-            self.pub_p2.publish(p2)
+            self.pub_p2.publish(self._write_pressure(sec, nanosec, p2))
             published[self._name_p2] += 1
 
     # ================================================================== lockstep
@@ -696,9 +690,7 @@ class PlantNode(ManagedLoopNode):
         pub_clock = self.pub_clock
         assert pub_clock is not None                             # lockstep: made at configure
         if pub_clock.get_subscription_count():
-            clock = self.msg_clock
-            clock.clock = self.msg_joint.header.stamp
-            pub_clock.publish(clock)
+            pub_clock.publish(write_clock(*self._stamp))
             self.published[self._name_clock] += 1
         return True
 
@@ -769,11 +761,11 @@ class PlantNode(ManagedLoopNode):
                     return
                 now = time.monotonic_ns()
                 supervisor = self.supervisor
-                repaired = supervisor.counters["repaired"]
+                repairs = supervisor.repairs
                 if not supervisor.identity_accepted(now, frame_id):
                     self._flush_events()
                     return
-                if supervisor.counters["repaired"] != repaired:
+                if supervisor.repairs != repairs:
                     protocol.hold_for_recorder()
                 stamp = command[0]
                 if stamp != protocol.stamp_ns or not (protocol.awaiting_answer or self._held_u is not None):
