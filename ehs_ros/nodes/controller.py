@@ -368,6 +368,7 @@ class ControllerNode(ManagedLoopNode):
         self.diag_encoder = StepDiagnosticsEncoder(DIAGNOSTIC_FIELDS)
         self.diag_values = [0.0] * len(DIAGNOSTIC_FIELDS)
         self.msg_diag = b""                       # the last step's serialized diagnostics
+        self._publish_all = self.mode == "realtime"      # diagnostics also to no matched reader
         self.meas = np.zeros(N_MEASUREMENTS)
         self.stale_ticks = 0
         self._stale_pending = 0
@@ -547,7 +548,7 @@ class ControllerNode(ManagedLoopNode):
                 if self.msg_valve:
                     self.pub_valve.publish(self.msg_valve)
                     self.published[self._name_valve] += 1
-                if self.msg_diag and self.pub_diag.get_subscription_count():
+                if self.msg_diag and (self._publish_all or self.pub_diag.get_subscription_count()):
                     self.pub_diag.publish(self.msg_diag)
                     self.published[self._name_diag] += 1
                 return
@@ -580,7 +581,10 @@ class ControllerNode(ManagedLoopNode):
             self.published[self._name_valve] += 1
             latency = (time.time_ns() - s) * 1e-9 if self.mode == "realtime" else math.nan
             self._fill_diagnostics(s, t, u, c1 - c0, period_ns, latency)
-            if self.pub_diag.get_subscription_count():      # nobody listening: skip (volatile topic)
+            # Lockstep, nobody listening: skipped (a volatile topic; a reader that matches late
+            # sees the hole in the stamp grid). Realtime: always published and counted, so a
+            # row lost before a reader matched is in the counts the bag is checked against.
+            if self._publish_all or self.pub_diag.get_subscription_count():
                 self.pub_diag.publish(self.msg_diag)
                 self.published[self._name_diag] += 1
             self.stamps.answered(s)

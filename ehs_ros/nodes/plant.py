@@ -347,6 +347,7 @@ class PlantNode(ManagedLoopNode):
         self._write_joint = joint_state_writer("", (JOINT_NAME,), 1, 1, 1)
         self._write_pressure = fluid_pressure_writer("")
         self._stamp = (0, 0)                     # (sec, nanosec) of the last published sample
+        self._publish_all = self.mode == "realtime"      # _publish: also to no matched reader
         self._values = (0.0, 0.0, 0.0, 0.0, 0.0)  # (y, y_dot, P1, P2, F_net) of the last sample taken
         self.started = False
         self.finished = False
@@ -670,12 +671,16 @@ class PlantNode(ManagedLoopNode):
         published = self.published
         self.pub_joint.publish(self._write_joint(sec, nanosec, y, v, f))
         published[self._name_joint] += 1
-        # A volatile topic with no matched reader drops the sample anyway; asking is cheaper
-        # (0.6 us) than publishing (4 us) in the lockstep hot path.
-        if self.pub_p1.get_subscription_count():
+        # Lockstep: a volatile topic with no matched reader drops the sample anyway; asking is
+        # cheaper (0.6 us) than publishing (4 us) in the hot path, and a reader that matches
+        # late misses no sample unseen (the stamps are on a grid: the recorder sees the hole).
+        # Realtime: always published and counted, so a sample lost before a reader matched
+        # (the recorder's pressure readers at start) is in the counts the bag is checked
+        # against (its completeness record), never lost silently.
+        if self._publish_all or self.pub_p1.get_subscription_count():
             self.pub_p1.publish(self._write_pressure(sec, nanosec, p1))
             published[self._name_p1] += 1
-        if self.pub_p2.get_subscription_count():
+        if self._publish_all or self.pub_p2.get_subscription_count():
             self.pub_p2.publish(self._write_pressure(sec, nanosec, p2))
             published[self._name_p2] += 1
 
