@@ -74,7 +74,8 @@ from ehs_ros.backends import BackendConfig, create_backend  # noqa: E402
 from ehs_ros.backends.modbus import LATE_WAIT_FRACTION, POLL_LEAD_FRACTION  # noqa: E402
 from ehs_ros.control import Controller, ControllerSettings, Reference  # noqa: E402
 from ehs_ros.model import N_MEASUREMENTS, PlantParameters  # noqa: E402
-from ehs_ros.nodes._realtime import PeriodicThread, hold_cpu_wakeup_latency, set_realtime_priority  # noqa: E402
+from ehs_ros.nodes._realtime import (  # noqa: E402
+    PeriodicThread, freeze_startup_objects, hold_cpu_wakeup_latency, set_realtime_priority)
 from ehs_ros.virtual_bench import spawn  # noqa: E402
 from ehs_ros.validation import check_period  # noqa: E402
 
@@ -124,7 +125,8 @@ CAUSES = ("loop_stalled", "read_skipped", "after_late_read", "behind_write", "po
 
 def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, late: np.ndarray,
                   poll_log: np.ndarray, write_log: np.ndarray, first_ns: int, tau_ns: int,
-                  late_wait_ns: int, served_cycle: np.ndarray | None = None) -> dict[str, Any]:
+                  late_wait_ns: int, served_cycle: np.ndarray | None = None,
+                  gc_log: np.ndarray | None = None) -> dict[str, Any]:
     """Why each control tick that got no reading of its own (``late``: the backend counted a
     late sample in its sample() call) did not.
 
@@ -156,8 +158,12 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
     Each event also says whether the loop thread itself woke more than STALL_NS late on the
     tick or a neighbour (``loop_stall``: the whole process, or the machine, stopped), and
     with ``served_cycle`` (the tick each tick's reading was taken for) what this tick and the
-    one before were served.
-    Returns {"late": n, "causes": {cause: n}, "with_loop_stall": n, "events": [...]}."""
+    one before were served. With ``gc_log`` (rows: start, end [ns] of this process's garbage
+    collections) each event says how long collections ran in its window (from the scheduled
+    start of the read before the tick to the end of its wait; ``gc_us``), and ``stalls`` lists
+    every stretch where the loop thread skipped deadlines (overruns) with the collections in it.
+    Returns {"late": n, "causes": {cause: n}, "with_loop_stall": n, "with_gc": n, "events":
+    [...], "stalls": [...]}."""
     deadline = first_ns + grid * tau_ns
     lateness = wake_ns - deadline
     late_idx = np.nonzero(late)[0]
@@ -173,12 +179,29 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
     def in_flight(log: np.ndarray, a: int, b: int) -> np.ndarray:
         return log[(log[:, 0] < b) & (log[:, 1] > a)] if len(log) else log
 
+    def gc_us(a: int, b: int) -> float:
+        """Microseconds of garbage collection between a and b [ns]."""
+        if gc_log is None or not len(gc_log):
+            return 0.0
+        overlap = np.minimum(gc_log[:, 1], b) - np.maximum(gc_log[:, 0], a)
+        return float(overlap[overlap > 0].sum() * 1e-3)
+
+    with_gc = 0
+    stall_list = []
+    for i in np.nonzero(np.diff(grid) > 1)[0]:           # deadlines skipped between tick i and i + 1
+        a, b = int(deadline[i]), int(wake_ns[i + 1])
+        stall_list.append({"after_tick": int(grid[i]), "skipped": int(grid[i + 1] - grid[i] - 1),
+                           "stall_ms": (b - a) * 1e-6, "gc_us": gc_us(a, b)})
+
     for i in late_idx:
         g = int(grid[i])
         row = by_cycle.get(g)
         stall = bool(lateness[max(0, i - 1):i + 2].max() > STALL_NS)
         stalls += stall
         event: dict[str, Any] = {"tick": g, "loop_woke_late_us": float(lateness[i] * 1e-3), "loop_stall": stall}
+        if gc_log is not None:
+            event["gc_us"] = gc_us(int(deadline[i]) - tau_ns, int(deadline[i]) + late_wait_ns)
+            with_gc += event["gc_us"] > 0
         if served_cycle is not None:
             event["served"] = int(served_cycle[i])
             if i > 0:
@@ -217,11 +240,12 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
         event["cause"] = cause
         causes[cause] += 1
         events.append(event)
-    return {"late": int(len(late_idx)), "causes": causes, "with_loop_stall": stalls, "events": events}
+    return {"late": int(len(late_idx)), "causes": causes, "with_loop_stall": stalls, "with_gc": with_gc,
+            "events": events, "stalls": stall_list}
 
 
 def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_file: str | None = None,
-        server_priority: int = 0, options: dict[str, Any] | None = None) -> dict:
+        server_priority: int = 0, options: dict[str, Any] | None = None, keep_gc: bool = False) -> dict:
     tau = 1.0 / rate_hz
     period = check_period(tau)
     tau_ns = period.tau_ns
@@ -256,6 +280,8 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
     try:
         backend.configure()
         backend.activate()
+        if not keep_gc:
+            freeze_startup_objects()               # as the plant node does when its realtime loop starts
         t0 = time.monotonic_ns() + tau_ns
         if not free:
             backend.sync(t0, tau_ns)
@@ -354,7 +380,8 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
         cycle_of = dict(zip(poll_log[:, 0].tolist(), poll_log[:, 1].tolist()))
         served_cycle = np.array([cycle_of.get(int(q), -2) for q in seqs], dtype=np.int64)
         result["why_late"] = classify_late(grid, ticks, ends, late_flags, poll_log, write_log, t0, tau_ns,
-                                           int(round(described["late_wait_s"] * 1e9)), served_cycle)
+                                           int(round(described["late_wait_s"] * 1e9)), served_cycle,
+                                           np.array([(a, b) for a, b, _ in gc_log], dtype=np.int64).reshape(-1, 2))
         # Phase-locked, a missed reading is a tick of the run's span for which no reading was
         # taken, or a reading taken for one that no tick was served (the loop never got it).
         span = poll_log[(poll_log[:, 1] >= grid[0]) & (poll_log[:, 1] <= grid[-1])]
@@ -598,6 +625,9 @@ def main(argv: list[str] | None = None) -> int:
                              "without and with the CPU wake-up latency request")
     parser.add_argument("--floor-duration", type=float, default=None, help="seconds per floor run (default --duration)")
     parser.add_argument("--verbose", action="store_true", help="print every late sample with its cause")
+    parser.add_argument("--no-gc-freeze", action="store_true",
+                        help="do not freeze this process's start-up objects out of the garbage collector before "
+                             "the loop (the plant node does; for comparison)")
     parser.add_argument("--floor-child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--echo-child", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -639,7 +669,8 @@ def main(argv: list[str] | None = None) -> int:
             if args.floor:               # the machine's floor for this pipeline, right before each run
                 echoes.append(echo_floor(args.rate, args.floor_duration or args.duration, priority, lead, wait))
                 _print_echo_floor(echoes[-1])
-            runs.append(run(args.rate, args.duration, args.law, args.free, map_file, server_priority, options))
+            runs.append(run(args.rate, args.duration, args.law, args.free, map_file, server_priority, options,
+                            args.no_gc_freeze))
             if args.repeat > 1:
                 _print_run(runs[-1], 1, priority, brief=True)
         floors.extend(echoes)
@@ -656,6 +687,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.verbose and "why_late" in median:
             for event in median["why_late"]["events"]:
                 print("  late:", json.dumps(event), file=sys.stderr)
+            for stall in median["why_late"]["stalls"]:
+                print("  stall:", json.dumps(stall), file=sys.stderr)
     if args.json:
         args.json.write_text(json.dumps({"floor": floors, "runs": results}, indent=2))
     return 0
@@ -686,8 +719,15 @@ def _print_run(r: dict[str, Any], n_runs: int, priority: int, brief: bool = Fals
     why = r.get("why_late")
     causes = ", ".join(f"{k} {v}" for k, v in why["causes"].items() if v) if why else "n/a"
     if why:
-        causes = f"{causes or 'none'}; {why['with_loop_stall']} with the loop thread stalled"
+        causes = (f"{causes or 'none'}; {why['with_loop_stall']} with the loop thread stalled, "
+                  f"{why.get('with_gc', 0)} with a garbage collection")
     load = f"load {r['loadavg_before'][0]:.2f} -> {r['loadavg_after'][0]:.2f}"
+    g = r["gc"]
+    gen = "/".join(str(n) for n in g["by_generation"])
+    stalls = why.get("stalls", []) if why else []
+    load = (f"garbage collections {g['collections']} (gen 0/1/2: {gen}), longest {g['longest_us']:.0f} us; "
+            f"{len(stalls)} stalls with skipped deadlines ({sum(1 for x in stalls if x['gc_us'] > 0)} with a "
+            f"collection); {load}")
     if brief:
         print(f"  run: missed samples {r['missed_samples']} ({r['missed_samples_pct']:.3f} %): late samples "
               f"{r['late_samples']} ({causes}) + overruns {r['overruns']}, missed readings "

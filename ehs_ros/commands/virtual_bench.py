@@ -75,6 +75,9 @@ def run(args: argparse.Namespace) -> int:
             print(f"ehs-ros virtual-bench: warning: {realtime}", file=sys.stderr, flush=True)
 
     def ready(b: VirtualBench) -> None:
+        from ..nodes._realtime import freeze_startup_objects
+
+        freeze_startup_objects()        # this process's own: no full collection walks the start-up objects
         print(json.dumps({"virtual_bench": "listening", "host": b.host, "port": b.port,
                           "control_port": b.control_port, "map": reg_map.source, "scheduling": realtime,
                           "device_id": b.device_id, "faults_scheduled": [r for _, r in schedule]}), flush=True)

@@ -253,10 +253,16 @@ class ManagedLoopNode:
     def _apply_realtime_priority(self, priority: int) -> None:
         """SCHED_FIFO at ``priority`` (0: nothing) for this node's process if the node owns it
         (:attr:`process`), else refused; one log line either way (ehs_ros.nodes._realtime). The
-        CPU wake-up latency request is the node's own (``cpu_wakeup_latency_us``), not taken here."""
+        CPU wake-up latency request is the node's own (``cpu_wakeup_latency_us``), not taken here.
+        Called as the realtime loop starts: a node that owns its process first freezes the
+        start-up objects out of the garbage collector (:func:`~ehs_ros.nodes._realtime.
+        freeze_startup_objects`; a full collection would stop the loop for tens of ms)."""
+        from ._realtime import freeze_startup_objects, set_realtime_priority
+
+        if self.process.owned:
+            freeze_startup_objects()
         if not priority:
             return
-        from ._realtime import set_realtime_priority
 
         ok, what = set_realtime_priority(priority, wakeup_latency_us=None, owns_process=self.process.owned)
         (self.log.info if ok else self.log.warning)(f"realtime priority: {what}")

@@ -17,6 +17,9 @@
   ``cpu_wakeup_latency_us`` parameter): held while the node is active, released after.
 - :class:`TickLateness`: how late a periodic thread woke for its deadlines (1 us bins), the
   timer jitter the nodes report.
+- :func:`freeze_startup_objects`: the process's objects so far moved out of the garbage
+  collector's sight before a loop starts (a full collection would otherwise walk them all,
+  stopping every thread of the process for tens of milliseconds).
 """
 
 from __future__ import annotations
@@ -31,6 +34,22 @@ from typing import Any
 
 PR_SET_TIMERSLACK = 29
 DEFAULT_SPIN_NS = 50_000        # busy-wait the last 50 us before a deadline
+
+
+def freeze_startup_objects() -> None:
+    """Collect, then move every object this process holds so far out of the garbage
+    collector's sight (``gc.freeze``): called by a process owner just before its loop runs,
+    after the start-up (imports, compiled kernels, connections). A process with numpy, numba,
+    pymodbus and rclpy loaded holds a few hundred thousand objects; a full (generation 2)
+    collection walks them all and holds the interpreter lock meanwhile: 16-46 ms at 500 Hz on
+    this project's VM (bench/bench_modbus.py: one such pause = 8-23 skipped deadlines of every
+    thread of the process). Objects made afterwards are collected as before; garbage among the
+    frozen ones is never freed (start-up objects live as long as the process anyway).
+    Idempotent (a second call freezes what came since)."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
 
 
 def reduce_timer_slack() -> bool:

@@ -435,10 +435,9 @@ def _freeze_startup_objects() -> None:
     allocates a few objects per message, and each full collection would otherwise walk them
     all again (~10 % of the loop's CPU time). What the loop makes is collected as before. The
     process owner's choice: only ``main`` does it, not a ComposedLoop made in another program."""
-    import gc
+    from ._realtime import freeze_startup_objects
 
-    gc.collect()
-    gc.freeze()
+    freeze_startup_objects()
 
 
 def _process_helpers() -> Any:

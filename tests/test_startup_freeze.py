@@ -1,0 +1,46 @@
+"""The garbage-collector freeze a process owner makes before its realtime loop runs
+(ehs_ros.nodes._realtime.freeze_startup_objects): a full collection of a process with numpy,
+numba and pymodbus loaded stops every thread of it for tens of milliseconds (a 500 Hz loop
+skips deadlines), so the objects of the start-up are moved out of the collector's sight."""
+
+from __future__ import annotations
+
+import gc
+from types import SimpleNamespace
+
+import pytest
+
+from ehs_ros.nodes import _realtime
+
+
+def test_freeze_moves_the_objects_so_far_out_of_the_collectors_sight() -> None:
+    gc.unfreeze()
+    try:
+        kept = [[i] for i in range(1000)]          # tracked containers that outlive the call
+        _realtime.freeze_startup_objects()
+        assert gc.get_freeze_count() >= len(kept)
+        assert gc.get_count()[0] < 700              # the collection ran first: generation 0 was emptied
+    finally:
+        gc.unfreeze()
+
+
+@pytest.mark.parametrize("process, frozen", [("embedded", False), ("composed", False), ("own", True)])
+@pytest.mark.parametrize("priority", [0, 50])
+def test_a_node_freezes_at_its_loop_start_only_in_its_own_process(monkeypatch: pytest.MonkeyPatch, process: str,
+                                                                    frozen: bool, priority: int) -> None:
+    """The hook the plant (_start_realtime) and the controller (_activate) call as their
+    realtime loop starts: the node freezes only a process it owns, with or without SCHED_FIFO."""
+    from ehs_ros.nodes._managed import ManagedLoopNode
+    from ehs_ros.nodes._params import EMBEDDED, OWN_PROCESS
+    from ehs_ros.nodes.composed import companion_processes
+
+    calls: list[str] = []
+    monkeypatch.setattr(_realtime, "freeze_startup_objects", lambda: calls.append("freeze"))
+    monkeypatch.setattr(_realtime, "set_realtime_priority",
+                        lambda priority, wakeup_latency_us=None, *, owns_process: (owns_process, "stub"))
+    told = {"embedded": EMBEDDED, "composed": companion_processes()["plant"], "own": OWN_PROCESS}[process]
+    lines: list[str] = []
+    node = SimpleNamespace(process=told, log=SimpleNamespace(info=lines.append, warning=lines.append))
+    ManagedLoopNode._apply_realtime_priority(node, priority)
+    assert calls == (["freeze"] if frozen else [])
+    assert len(lines) == (1 if priority else 0)
