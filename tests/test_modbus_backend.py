@@ -566,3 +566,111 @@ def test_the_benchmark_names_why_each_late_sample_was_late():
     assert [e["tick"] for e in why["events"] if e["loop_stall"]] == [1, 9, 10, 11] == \
         [1, 9, 10, 11][:why["with_loop_stall"]]
     assert why["events"][-1]["in_flight_tick"] == 11
+
+
+# ====================================================================== the command connection
+def _server_side(bench, client) -> object:
+    """The virtual bench's transport of the backend's connection ``client``."""
+    local = client.socket.getsockname()
+    for conn in bench._server.active_connections.values():
+        if conn.transport is not None and conn.transport.get_extra_info("peername") == local:
+            return conn.transport
+    raise AssertionError(f"no server-side connection from {local}")
+
+
+def test_the_command_has_a_connection_and_a_thread_of_its_own(backend, bench):
+    """Default: reads on one TCP connection (the polling thread), valve and enable writes on a
+    second (the command thread), so that a read never queues behind a write."""
+    assert backend.describe()["command_connection"] == "own"
+    backend.activate()
+    _until(lambda: bench.status()["enabled"], what="the enable word, written on the command connection")
+    assert backend._wclient is not None and backend._wclient is not backend._client
+    assert backend._wclient.socket.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
+    assert len(bench._server.active_connections) == 2
+    backend.apply(0, 12.0)
+    _until(lambda: bench.status()["command_V"] > 11.0, what="the command on the bench")
+    status = backend.status()
+    assert status["command_transactions"] > 0 and status["poll_transactions"] >= status["readings"]
+    assert status["transactions"] == status["command_transactions"] + status["poll_transactions"]
+
+
+def test_reads_go_on_while_a_valve_write_hangs(backend, bench):
+    """The point of the own command connection: a write that takes long (here held on purpose
+    in the client) delays no reading; the reading counter keeps going meanwhile."""
+    import threading
+
+    backend.activate()
+    _until(lambda: bench.status()["enabled"], what="enabled")
+    client = backend._wclient
+    held, release = threading.Event(), threading.Event()
+    write = client.write_registers
+
+    def slow_write(*args, **kwargs):
+        held.set()
+        release.wait(10.0)
+        return write(*args, **kwargs)
+
+    client.write_registers = slow_write
+    try:
+        backend.apply(0, 3.0)
+        assert held.wait(WAIT_S), "the command thread did not write"
+        readings = backend.status()["readings"]
+        _until(lambda: backend.status()["readings"] >= readings + 20, what="readings while the write hangs")
+        assert backend.status()["connected"]
+    finally:
+        release.set()
+        client.write_registers = write
+    _until(lambda: bench.status()["command_V"] > 2.5, what="the held command on the bench")
+
+
+@pytest.mark.parametrize("which", ["command", "read"])
+def test_losing_either_connection_goes_neutral_and_reconnects_both(backend, bench, which):
+    """One connection reset by the bench (the other left open): a connection loss like any
+    other: neutral requested, both connections closed and made again, neutral written first,
+    the enable word restored, readings fresh again."""
+    backend.activate()
+    backend.apply(0, 20.0)
+    _until(lambda: bench.status()["command_V"] > 19.0, what="the command on the bench")
+    old = backend._wclient if which == "command" else backend._client
+    transport = _server_side(bench, old)
+    bench.call(transport.abort)
+    _until(lambda: backend.status()["connection_losses"] >= 1, what="the loss being seen", info=backend.status)
+    _until(lambda: backend.status()["connected"], what="the reconnect", info=backend.status)
+    _until(lambda: bench.status()["command_V"] == 0.0, what="neutral after the reconnect")
+    status = backend.status()
+    assert status["connection_losses"] == 1 and status["connects"] == 2, status
+    assert backend._client is not old and backend._wclient is not old
+    _until(lambda: len(bench._server.active_connections) == 2, what="two connections again")
+    assert bench.status()["enabled"]
+    _until(lambda: np.isfinite(_sample(backend)[:4]).all(), what="fresh readings")
+    backend.apply(0, 5.0)                                  # the new command connection writes
+    _until(lambda: bench.status()["command_V"] > 4.5, what="a command after the reconnect")
+
+
+def test_a_shared_connection_reads_and_writes_on_one(bench):
+    b = _backend(bench.port, command_connection="shared")
+    b.configure()
+    try:
+        assert b.describe()["command_connection"] == "shared" and b._wclient is None
+        b.activate()
+        b.apply(0, 8.0)
+        _until(lambda: bench.status()["command_V"] > 7.5, what="the command on the bench")
+        assert len(bench._server.active_connections) == 1
+        assert b.status()["command_transactions"] == 0
+        bench.inject("drop", duration_s=0.3)
+        _until(lambda: b.status()["connection_losses"] >= 1, what="the loss")
+        _until(lambda: b.status()["connected"], what="the reconnect")
+        _until(lambda: bench.status()["command_V"] == 0.0, what="neutral after the reconnect")
+    finally:
+        b.close()
+    status = bench.status()
+    assert status["command_V"] == 0.0 and status["enabled"] is False
+
+
+def test_the_command_connection_option_is_checked(bench, tmp_path):
+    with pytest.raises(ConfigError, match=r"command_connection.*'both'.*own, shared"):
+        _backend(bench.port, command_connection="both")
+    path = _fc23_map(tmp_path)
+    with pytest.raises(ConfigError, match=r"command_connection='own': with use_fc23=true .* allowed with it: shared"):
+        _backend(bench.port, map_file=path, command_connection="own")
+    assert _backend(bench.port, map_file=path).describe()["command_connection"] == "shared"

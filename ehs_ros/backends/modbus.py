@@ -4,12 +4,19 @@ The register map (``map_file``, default ``msgs_config/bench_modbus.yaml``) says 
 P1, P2, the optional velocity and the status word are read, and where the valve command and
 the amplifier enable word are written; :mod:`ehs_ros.backends.register_map` converts.
 
-One polling thread owns the connection. Every ``1/poll_rate_hz`` it reads the signals (as few
-requests as the map allows), decodes and checks them (:mod:`~ehs_ros.backends.plausibility`),
-stores the reading with its CLOCK_MONOTONIC time (:meth:`ModbusBackend.latest`), then writes
-the valve command (every cycle: the bench's command watchdog sees a live master). ``apply`` and
-``neutral`` only store the command and wake the thread, ``sample`` only copies the latest
-reading: the node's periodic thread never waits on the bus.
+Two threads, two TCP connections (``command_connection: own``, the default). The polling
+thread makes and owns the connections; every ``1/poll_rate_hz`` it reads the signals (as few
+requests as the map allows), decodes and checks them (:mod:`~ehs_ros.backends.plausibility`)
+and stores the reading with its CLOCK_MONOTONIC time (:meth:`ModbusBackend.latest`). The
+command thread writes the valve command on the second connection as soon as ``apply`` or
+``neutral`` stores one (and again after a poll period without one: the bench's command
+watchdog sees a live master), and the enable word when asked. So a read never queues behind
+a valve write on the client's side (on one connection, a write whose reply came ~1-2 ms late
+delayed the next tick's read: the top cause of late samples at 500 Hz, bench/bench_modbus.py).
+``command_connection: shared`` (a device that takes a single client; implied by ``use_fc23``):
+one connection, the polling thread writes the command when woken and as keep-alive after a
+read. ``apply`` and ``neutral`` only store the command and wake a thread, ``sample`` only
+copies the latest reading: the node's periodic thread never waits on the bus.
 
 Phase lock. A loop on a tick grid calls ``sync(first_tick_ns, period_ns)`` (the plant node
 does, in real time with ``timing: thread``): the thread then reads once per tick, starting
@@ -23,8 +30,9 @@ every reading and valve write (``bench/bench_modbus.py`` tells from them why a s
 thread polls on its own grid at ``poll_rate_hz``.
 
 Faults. A request without a reply within ``timeout_s``, a device exception or a dropped
-connection is a connection loss: the command is set to neutral (0 V), the socket is closed
-(no late reply can be taken for a new one), and the thread reconnects with back-off
+connection, on either connection, is a connection loss: the command is set to neutral (0 V),
+both sockets are shut and closed (no late reply can be taken for a new one; a thread blocked
+on one wakes), and the polling thread reconnects both with back-off
 (``reconnect_min_s`` doubling to ``reconnect_max_s``); the first write after a reconnect is
 neutral. ``sample`` serves NaN while there is no reading younger than ``stale_after_s``.
 ``status()`` reports the state and counters (connected, connection_losses, last_error, ...);
@@ -76,6 +84,11 @@ CONNECTION_OPTIONS: dict[str, Option] = {
     "poll_lead_s": Option(float, minimum=0.0, unit="s",
                           help="phase-locked: a read starts this long before each control tick (default: three "
                                "quarters of the control period)"),
+    "command_connection": Option(str, choices=("own", "shared"),
+                                 help="own (default): the valve command and the enable word go over a second TCP "
+                                      "connection, written by a thread of their own, so a read never waits behind "
+                                      "a write; shared: one connection for reads and writes (a device that takes "
+                                      "a single client; implied by use_fc23)"),
     "use_fc23": Option(bool, help="one Modbus function 23 (read/write multiple registers) per poll: writes the "
                                   "valve command and reads the signals, which must then all lie in one block of "
                                   "holding registers (a PLC that mirrors its inputs there)"),
@@ -87,7 +100,7 @@ CONNECTION_OPTIONS: dict[str, Option] = {
 CONNECTION_DEFAULTS = {"host": "127.0.0.1", "port": 502, "device_id": 1, "timeout_s": 0.05, "poll_rate_hz": 500.0,
                        "stale_after_s": 0.02, "reconnect_min_s": 0.05, "reconnect_max_s": 2.0,
                        "connect_timeout_s": 1.0, "velocity_filter_s": 0.005, "poll_lead_s": None,
-                       "late_wait_s": None, "use_fc23": False}
+                       "late_wait_s": None, "use_fc23": False, "command_connection": None}
 
 READING_LOG = 120_000                  # 4 min at 500 Hz
 #: Phase-locked defaults, as fractions of the control period: a read starts POLL_LEAD_FRACTION
@@ -159,7 +172,14 @@ class ModbusBackend(PlantBackend):
             raise ConfigError(f"backend 'modbus' option use_fc23=true: function 23 reads holding registers, so every "
                               f"signal of {self.map.source} must lie in one block of the holding table (found: "
                               f"{where})")
-        self.transactions = 0              # Modbus requests sent (a function 23 counts once)
+        connection = s["command_connection"]
+        if self._fc23 and connection == "own":
+            raise ConfigError("backend 'modbus' option command_connection='own': with use_fc23=true the valve "
+                              "command goes with each read (one transaction); allowed with it: shared")
+        #: The valve command and enable word have a connection (and a thread) of their own.
+        self._own_writer = connection != "shared" and not self._fc23
+        self.poll_transactions = 0         # Modbus requests sent by the polling thread (a function 23 counts once)
+        self.command_transactions = 0      # ... by the command thread (own command connection)
         self._checker = PlausibilityChecker(self.map.plausibility, period_s=1.0 / s["poll_rate_hz"])
         # Phase lock (sync): reads at tick - lead; sample() waits up to late_wait after its tick.
         period = config.period.tau_s
@@ -182,10 +202,14 @@ class ModbusBackend(PlantBackend):
         self.served: Sample | None = None
         self._pending_faults: list[str] = []   # named in the readings since the last take_faults()
         self._lock = threading.Lock()
-        self._wake = threading.Event()
+        self._wake = threading.Event()     # a new command (or enable) to write
+        self._poll_wake = threading.Event()   # own command connection: wakes the polling thread (sync, loss, stop)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._client: ModbusTcpClient | None = None
+        self._writer: threading.Thread | None = None
+        self._client: ModbusTcpClient | None = None      # reads (and, shared, writes)
+        self._wclient: ModbusTcpClient | None = None     # own command connection: valve and enable writes
+        self._epoch = 0                    # connections made so far (under _lock; a loss of an older one is moot)
         # Shared with the polling thread (under _lock):
         self._latest: Sample | None = None
         self._served_fresh = False
@@ -193,7 +217,6 @@ class ModbusBackend(PlantBackend):
         self._want_enabled = False
         self._enabled_written: bool | None = None
         self._connection = DISCONNECTED
-        self._fresh_connection = False
         self.connection_losses = 0
         self.connects = 0
         self.readings = 0
@@ -253,7 +276,10 @@ class ModbusBackend(PlantBackend):
             self._resync = True
             self._cycle = self._served_cycle = -1
             self._recent.clear()
-        self._wake.set()
+        self._wake_poller()
+
+    def _wake_poller(self) -> None:
+        (self._poll_wake if self._own_writer else self._wake).set()
 
     def _reading_for_tick(self, first_ns: int, period_ns: int) -> Sample | None:
         """The reading taken for the tick being served, waiting for it until late_wait after
@@ -320,6 +346,9 @@ class ModbusBackend(PlantBackend):
     # ================================================================== life cycle
     def on_configure(self) -> None:
         self._stop.clear()
+        if self._own_writer:
+            self._writer = threading.Thread(target=self._write_loop, name="ehs-modbus-command", daemon=True)
+            self._writer.start()
         self._thread = threading.Thread(target=self._poll_loop, name="ehs-modbus-poll", daemon=True)
         self._thread.start()
         deadline = time.monotonic() + self.settings["connect_timeout_s"]
@@ -360,9 +389,17 @@ class ModbusBackend(PlantBackend):
     def _stop_thread(self) -> None:
         self._stop.set()
         self._wake.set()
+        self._poll_wake.set()
         if self._thread is not None and self._thread is not threading.current_thread():
-            self._thread.join(timeout=5.0)
+            self._thread.join(timeout=5.0)      # it joins the command thread, then leaves the valve neutral
         self._thread = None
+        self._stop_writer()
+
+    def _stop_writer(self) -> None:
+        writer = self._writer
+        if writer is not None and writer is not threading.current_thread():
+            writer.join(timeout=5.0)
+            self._writer = None
 
     # ================================================================== reporting
     @classmethod
@@ -377,7 +414,7 @@ class ModbusBackend(PlantBackend):
                 "velocity": "measured" if "velocity" in self.map.signals else "estimated",
                 "valve_limits_V": [self._u_min, self._u_max],
                 "poll_lead_s": self._lead_ns * 1e-9, "late_wait_s": self._late_wait_ns * 1e-9,
-                "use_fc23": self._fc23,
+                "use_fc23": self._fc23, "command_connection": "own" if self._own_writer else "shared",
                 **{k: self.settings[k] for k in ("host", "port", "device_id", "timeout_s", "poll_rate_hz",
                                                  "stale_after_s", "reconnect_min_s", "reconnect_max_s")}}
 
@@ -387,7 +424,9 @@ class ModbusBackend(PlantBackend):
         return {"backend": self.name, "state": self._lifecycle, "connection": self._connection,
                 "connected": self._connection == CONNECTED, "connection_losses": self.connection_losses,
                 "connects": self.connects, "reconnect_wait_s": self.reconnect_wait_s, "readings": self.readings,
-                "writes": self.writes, "transactions": self.transactions, "phase_locked": self._sync is not None,
+                "writes": self.writes, "transactions": self.transactions,
+                "poll_transactions": self.poll_transactions, "command_transactions": self.command_transactions,
+                "phase_locked": self._sync is not None,
                 "synced_ticks": self.synced_ticks,
                 "late_samples": self.late_samples, "waited_samples": self.waited_samples,
                 "reading_age_s": age, "last_error": self.last_error, "status_word": self.last_status_word,
@@ -403,14 +442,9 @@ class ModbusBackend(PlantBackend):
         return bool(self.last_status_word & mask)
 
     # ================================================================== polling thread
-    def _connect(self) -> None:
+    def _open(self) -> ModbusTcpClient:
         from pymodbus.client import ModbusTcpClient
 
-        # pymodbus logs each time-out and reconnect itself; here they are counted and reported in
-        # status() (last_error), so keep its logger quiet unless the application configured it.
-        logger = logging.getLogger("pymodbus")
-        if logger.level == logging.NOTSET:
-            logger.setLevel(logging.CRITICAL)
         s = self.settings
         client = ModbusTcpClient(s["host"], port=s["port"], timeout=s["timeout_s"], retries=0,
                                  reconnect_delay=0.0, reconnect_delay_max=0.0)
@@ -422,24 +456,59 @@ class ModbusBackend(PlantBackend):
                 client.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         except OSError:
             pass
-        self._client = client
+        return client
 
-    def _drop(self, exc: BaseException) -> None:
-        # Order for status() readers: the error, then the state, then the counter.
-        self.last_error = f"{type(exc).__name__}: {exc}"
+    def _connect(self) -> int:
+        """Open the connection(s): reads, and with an own command connection the second one
+        (both or neither). Returns the new connection epoch."""
+        # pymodbus logs each time-out and reconnect itself; here they are counted and reported in
+        # status() (last_error), so keep its logger quiet unless the application configured it.
+        logger = logging.getLogger("pymodbus")
+        if logger.level == logging.NOTSET:
+            logger.setLevel(logging.CRITICAL)
+        client = self._open()
+        wclient = None
+        if self._own_writer:
+            try:
+                wclient = self._open()
+            except Exception:
+                client.close()
+                raise
         with self._lock:
+            self._epoch += 1
+            self._client, self._wclient = client, wclient
+            return self._epoch
+
+    def _drop(self, exc: BaseException, epoch: int | None = None) -> None:
+        """A connection loss (of either connection): neutral requested, both connections shut
+        (a thread blocked on one wakes with an error), the polling thread reconnects. A failure
+        seen on an older connection (``epoch``) than the current one is moot."""
+        with self._lock:
+            if epoch is not None and epoch != self._epoch:
+                return
+            self._epoch += 1
+            # Order for status() readers: the error, then the state, then the counter.
+            self.last_error = f"{type(exc).__name__}: {exc}"
             self._u = 0.0                               # neutral requested
             was = self._connection
             self._connection = DISCONNECTED
             self._enabled_written = None
+            clients, self._client, self._wclient = (self._client, self._wclient), None, None
         if was == CONNECTED:
             self.connection_losses += 1
-        if self._client is not None:
+        for client in clients:
+            if client is None:
+                continue
             try:
-                self._client.close()
+                if client.socket is not None:
+                    client.socket.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            try:
+                client.close()
             except Exception:  # noqa: BLE001
                 pass
-        self._client = None
+        self._poll_wake.set()
 
     def _poll_loop(self) -> None:
         s = self.settings
@@ -448,10 +517,12 @@ class ModbusBackend(PlantBackend):
         backoff = s["reconnect_min_s"]
         next_ns = time.monotonic_ns()
         cycle = -1                                      # the tick the next read is for (phase-locked)
+        epoch = 0
+        wake = self._poll_wake if self._own_writer else self._wake
         while not self._stop.is_set():
             if self._client is None:
                 try:
-                    self._connect()
+                    epoch = self._connect()
                 except Exception as exc:  # noqa: BLE001
                     self.last_error = f"{type(exc).__name__}: {exc}"
                     self.reconnect_wait_s = backoff
@@ -469,12 +540,13 @@ class ModbusBackend(PlantBackend):
                 cycle = self._tick_ahead(next_ns)
             try:
                 self._read_once(cycle)
-                if (self._connection != CONNECTED
-                        or time.monotonic_ns() - self._last_write_ns > period_ns):   # the bench watchdog's keep-alive
-                    self._write_once()
+                if self._connection != CONNECTED:       # the first write (neutral), from this thread
+                    self._write_once(self._wclient if self._own_writer else self._client, epoch)
+                elif not self._own_writer and time.monotonic_ns() - self._last_write_ns > period_ns:
+                    self._write_once(self._client, epoch)   # the bench watchdog's keep-alive
             except Exception as exc:  # noqa: BLE001 - any bus failure is a connection loss
                 failed_to_connect = self._connection != CONNECTED
-                self._drop(exc)
+                self._drop(exc, epoch)
                 if failed_to_connect:                   # accepted, then nothing: back off as for a refusal
                     self.reconnect_wait_s = backoff
                     self._stop.wait(backoff)
@@ -485,7 +557,9 @@ class ModbusBackend(PlantBackend):
                 backoff = s["reconnect_min_s"]
                 self.reconnect_wait_s = 0.0
                 with self._lock:
-                    self._connection = CONNECTED
+                    if epoch == self._epoch:            # not lost meanwhile (the command thread)
+                        self._connection = CONNECTED
+                self._wake.set()                        # the command thread: write the latest command now
             now = time.monotonic_ns()
             sync = self._sync
             if sync is not None:                        # the next tick not yet passed, after this one
@@ -497,7 +571,7 @@ class ModbusBackend(PlantBackend):
                 next_ns += period_ns
                 if next_ns < now - period_ns:           # fell behind (host stall): restart the grid
                     next_ns = now
-            # Wait for the next poll; a new command wakes the thread to write it at once.
+            # Wait for the next poll; shared, a new command wakes the thread to write it at once.
             while not self._stop.is_set():
                 if self._resync:                        # sync() was called: read for the next tick
                     with self._reading:
@@ -511,16 +585,44 @@ class ModbusBackend(PlantBackend):
                 if remaining <= 0:
                     self._scheduled_ns, self._woke_ns = next_ns, now
                     break
-                if self._wake.wait(remaining):
-                    self._wake.clear()
+                if wake.wait(remaining):
+                    wake.clear()
+                    if self._own_writer:                # sync, stop, or a loss seen by the command thread
+                        if self._client is None:
+                            break
+                        continue
                     if self._fc23 and self._enabled_written is self._want_enabled:
                         continue                        # the command goes with the next read (function 23)
                     try:
-                        self._write_once()
+                        self._write_once(self._client, epoch)
                     except Exception as exc:  # noqa: BLE001
-                        self._drop(exc)
+                        self._drop(exc, epoch)
                         break
+        self._stop_writer()
         self._close_client()
+
+    def _write_loop(self) -> None:
+        """The command thread (own command connection): writes the valve command at once when
+        a new one comes (``apply``/``neutral`` wake it), the enable word when asked, and the
+        command again when none came for a poll period (the bench watchdog's keep-alive).
+        Writes only while connected: the polling thread writes the first command (neutral)
+        after a (re)connect itself; a failed write is a connection loss (:meth:`_drop`)."""
+        while not self._stop.is_set():
+            sync = self._sync
+            keep_alive_s = (sync[1] if sync is not None else 1e9 / self.settings["poll_rate_hz"]) * 1e-9
+            self._wake.wait(keep_alive_s)
+            self._wake.clear()                          # before the command is read: a newer one wakes again
+            if self._stop.is_set():
+                break
+            with self._lock:
+                epoch, client = self._epoch, self._wclient
+                live = self._connection == CONNECTED
+            if not live or client is None:
+                continue
+            try:
+                self._write_once(client, epoch)
+            except Exception as exc:  # noqa: BLE001 - any bus failure is a connection loss
+                self._drop(exc, epoch)
 
     def _tick_ahead(self, now_ns: int) -> int:
         """Phase-locked: the index of the first tick at or after now_ns; -1 when free running."""
@@ -531,24 +633,43 @@ class ModbusBackend(PlantBackend):
         return max(0, -(-(now_ns - first) // period))
 
     def _close_client(self) -> None:
-        client = self._client
-        if client is not None:
-            try:                                        # leave the valve neutral and disabled
-                regs, _ = self._valve.encode(0.0)
-                client.write_registers(self._valve.address, regs, device_id=self.settings["device_id"])
-                if "enable" in self.map.commands:
-                    f = self.map.commands["enable"]
-                    client.write_registers(f.address, f.raw_to_registers(self.map.enable_off),
-                                           device_id=self.settings["device_id"])
-            except Exception:  # noqa: BLE001
-                pass
+        with self._lock:
+            clients, self._client, self._wclient = [c for c in (self._wclient, self._client) if c is not None], \
+                None, None
+            self._epoch += 1
+        neutral_left = False
+        for client in clients:
+            if not neutral_left:
+                try:                                    # leave the valve neutral and disabled
+                    regs, _ = self._valve.encode(0.0)
+                    client.write_registers(self._valve.address, regs, device_id=self.settings["device_id"])
+                    if "enable" in self.map.commands:
+                        f = self.map.commands["enable"]
+                        client.write_registers(f.address, f.raw_to_registers(self.map.enable_off),
+                                               device_id=self.settings["device_id"])
+                    neutral_left = True
+                except Exception:  # noqa: BLE001 - the other connection, if any, tries
+                    pass
             client.close()
-        self._client = None
         with self._lock:
             self._connection = DISCONNECTED
 
+    @property
+    def transactions(self) -> int:
+        """Modbus requests sent on both connections (a function 23 counts once)."""
+        return self.poll_transactions + self.command_transactions
+
     def _request(self, fn, *args, **kwargs):
-        self.transactions += 1
+        self.poll_transactions += 1
+        response = fn(*args, device_id=self.settings["device_id"], **kwargs)
+        if response.isError():
+            raise BackendError(f"{self.where}: device answered {response}")
+        return response
+
+    def _write_request(self, fn, *args, **kwargs):
+        if not self._own_writer:
+            return self._request(fn, *args, **kwargs)
+        self.command_transactions += 1
         response = fn(*args, device_id=self.settings["device_id"], **kwargs)
         if response.isError():
             raise BackendError(f"{self.where}: device answered {response}")
@@ -627,8 +748,9 @@ class ModbusBackend(PlantBackend):
         self._v_est += dt / (tf + dt) * ((y - prev[1]) / dt - self._v_est)
         return self._v_est
 
-    def _write_once(self) -> None:
-        client = self._client
+    def _write_once(self, client: ModbusTcpClient | None, epoch: int) -> None:
+        """Write the command (after the enable word, if that is to change) on ``client``, the
+        connection of ``epoch``."""
         if client is None:
             return
         with self._lock:
@@ -638,16 +760,17 @@ class ModbusBackend(PlantBackend):
         if "enable" in self.map.commands and enabled_written is not want:
             f = self.map.commands["enable"]
             # Valve neutral before the amplifier goes on or off; confirmed only after both.
-            self._request(client.write_registers, self._valve.address, self._valve.encode(0.0)[0])
+            self._write_request(client.write_registers, self._valve.address, self._valve.encode(0.0)[0])
             raw = self.map.enable_on if want else self.map.enable_off
-            self._request(client.write_registers, f.address, f.raw_to_registers(raw))
+            self._write_request(client.write_registers, f.address, f.raw_to_registers(raw))
             if not want:
                 u = 0.0
             with self._lock:
-                self._enabled_written = want
+                if epoch == self._epoch:                # not for a connection lost meanwhile
+                    self._enabled_written = want
         regs, _ = self._valve.encode(u)
         t0 = time.monotonic_ns()
-        self._request(client.write_registers, self._valve.address, regs)
+        self._write_request(client.write_registers, self._valve.address, regs)
         self._last_write_ns = t1 = time.monotonic_ns()
         self.write_log.append((t0, t1))
         self.writes += 1
