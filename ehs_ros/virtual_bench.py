@@ -141,6 +141,9 @@ class BenchModel:
             regs, _ = f.encode(value)
             self._put(f, regs)
         self._frozen: dict[str, list[int]] = {}
+        # Compile (or load) the integrator now, on a copy: else the first request after the
+        # start waits for it (0.3-3 s, a connect time-out on a loaded machine).
+        plant_advance(0.0, 1e-6, self.x.copy(), 0.0, 1, self._p, new_cache())
         self.refresh()
 
     # ------------------------------------------------------------------ model
