@@ -75,7 +75,7 @@ from ehs_ros.backends.modbus import LATE_WAIT_FRACTION, POLL_LEAD_FRACTION  # no
 from ehs_ros.control import Controller, ControllerSettings, Reference  # noqa: E402
 from ehs_ros.model import N_MEASUREMENTS, PlantParameters  # noqa: E402
 from ehs_ros.nodes._realtime import (  # noqa: E402
-    PeriodicThread, freeze_startup_objects, hold_cpu_wakeup_latency, set_realtime_priority)
+    PeriodicThread, hold_cpu_wakeup_latency, prepare_loop_process, set_realtime_priority)
 from ehs_ros.virtual_bench import spawn  # noqa: E402
 from ehs_ros.validation import check_period  # noqa: E402
 
@@ -281,7 +281,7 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
         backend.configure()
         backend.activate()
         if not keep_gc:
-            freeze_startup_objects()               # as the plant node does when its realtime loop starts
+            prepare_loop_process()                 # as the plant node does when its realtime loop starts
         t0 = time.monotonic_ns() + tau_ns
         if not free:
             backend.sync(t0, tau_ns)
@@ -626,8 +626,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--floor-duration", type=float, default=None, help="seconds per floor run (default --duration)")
     parser.add_argument("--verbose", action="store_true", help="print every late sample with its cause")
     parser.add_argument("--no-gc-freeze", action="store_true",
-                        help="do not freeze this process's start-up objects out of the garbage collector before "
-                             "the loop (the plant node does; for comparison)")
+                        help="do not prepare this process as the plant node does before its loop "
+                             "(ehs_ros.nodes._realtime.prepare_loop_process: start-up objects frozen out of the "
+                             "garbage collector, 0.1 ms switch interval); for comparison")
     parser.add_argument("--floor-child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--echo-child", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)

@@ -1,7 +1,7 @@
-"""The garbage-collector freeze a process owner makes before its realtime loop runs
-(ehs_ros.nodes._realtime.freeze_startup_objects): a full collection of a process with numpy,
-numba and pymodbus loaded stops every thread of it for tens of milliseconds (a 500 Hz loop
-skips deadlines), so the objects of the start-up are moved out of the collector's sight."""
+"""What a process owner does before its realtime loop runs (ehs_ros.nodes._realtime.
+prepare_loop_process): the garbage-collector freeze (a full collection of a process with numpy,
+numba and pymodbus loaded stops every thread of it for tens of milliseconds: a 500 Hz loop skips
+deadlines) and a short interpreter switch interval (a loop thread never waits ms for the lock)."""
 
 from __future__ import annotations
 
@@ -35,7 +35,7 @@ def test_a_node_freezes_at_its_loop_start_only_in_its_own_process(monkeypatch: p
     from ehs_ros.nodes.composed import companion_processes
 
     calls: list[str] = []
-    monkeypatch.setattr(_realtime, "freeze_startup_objects", lambda: calls.append("freeze"))
+    monkeypatch.setattr(_realtime, "prepare_loop_process", lambda: calls.append("freeze"))
     monkeypatch.setattr(_realtime, "set_realtime_priority",
                         lambda priority, wakeup_latency_us=None, *, owns_process: (owns_process, "stub"))
     told = {"embedded": EMBEDDED, "composed": companion_processes()["plant"], "own": OWN_PROCESS}[process]
@@ -44,3 +44,19 @@ def test_a_node_freezes_at_its_loop_start_only_in_its_own_process(monkeypatch: p
     ManagedLoopNode._apply_realtime_priority(node, priority)
     assert calls == (["freeze"] if frozen else [])
     assert len(lines) == (1 if priority else 0)
+
+
+def test_the_loop_process_gets_a_short_switch_interval_never_a_longer_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sys
+
+    monkeypatch.setattr(_realtime, "freeze_startup_objects", lambda: None)
+    before = sys.getswitchinterval()
+    try:
+        sys.setswitchinterval(0.005)
+        _realtime.prepare_loop_process()
+        assert sys.getswitchinterval() == pytest.approx(_realtime.LOOP_SWITCH_INTERVAL_S, abs=2e-6)
+        sys.setswitchinterval(5e-5)                 # already shorter: kept
+        _realtime.prepare_loop_process()
+        assert sys.getswitchinterval() == pytest.approx(5e-5, abs=2e-6)  # (kept to the microsecond)
+    finally:
+        sys.setswitchinterval(before)

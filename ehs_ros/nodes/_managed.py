@@ -254,13 +254,14 @@ class ManagedLoopNode:
         """SCHED_FIFO at ``priority`` (0: nothing) for this node's process if the node owns it
         (:attr:`process`), else refused; one log line either way (ehs_ros.nodes._realtime). The
         CPU wake-up latency request is the node's own (``cpu_wakeup_latency_us``), not taken here.
-        Called as the realtime loop starts: a node that owns its process first freezes the
-        start-up objects out of the garbage collector (:func:`~ehs_ros.nodes._realtime.
-        freeze_startup_objects`; a full collection would stop the loop for tens of ms)."""
-        from ._realtime import freeze_startup_objects, set_realtime_priority
+        Called as the realtime loop starts: a node that owns its process first prepares it
+        (:func:`~ehs_ros.nodes._realtime.prepare_loop_process`: the start-up objects frozen out
+        of the garbage collector, whose full collection would stop the loop for tens of ms; a
+        0.1 ms interpreter switch interval, so the loop thread never waits ms for the lock)."""
+        from ._realtime import prepare_loop_process, set_realtime_priority
 
         if self.process.owned:
-            freeze_startup_objects()
+            prepare_loop_process()
         if not priority:
             return
 

@@ -20,6 +20,9 @@
 - :func:`freeze_startup_objects`: the process's objects so far moved out of the garbage
   collector's sight before a loop starts (a full collection would otherwise walk them all,
   stopping every thread of the process for tens of milliseconds).
+- :func:`prepare_loop_process`: what a process owner does as its realtime loop starts: that
+  freeze, and a short interpreter switch interval (:data:`LOOP_SWITCH_INTERVAL_S`), so that
+  the loop thread waits at most ~0.1 ms for the interpreter lock held by a busy thread.
 """
 
 from __future__ import annotations
@@ -50,6 +53,26 @@ def freeze_startup_objects() -> None:
 
     gc.collect()
     gc.freeze()
+
+
+#: The interpreter's switch interval in a process running a realtime loop [s] (Python's default
+#: 5 ms): how long a thread that wants the interpreter lock waits before the thread holding it
+#: is made to let go. A loop thread woken for its tick while another thread runs Python code
+#: (a ROS executor's callbacks, a polling thread decoding) waits that long at worst: with a
+#: thread running 2 ms of Python every 20 ms beside a 500 Hz SCHED_FIFO loop, the loop woke
+#: p99 1.9 ms late with 5 ms, 0.64 ms with 0.5 ms, 0.21-0.24 ms with 0.1 ms (load ~7). The
+#: cost, a forced switch now and then between two busy threads, is a few microseconds.
+LOOP_SWITCH_INTERVAL_S = 1e-4
+
+
+def prepare_loop_process() -> None:
+    """A process owner's set-up just before its realtime loop runs (the plant and controller
+    nodes in their own process, ``bench/bench_modbus.py``): :func:`freeze_startup_objects`
+    and the interpreter switch interval :data:`LOOP_SWITCH_INTERVAL_S` (never lengthened)."""
+    import sys
+
+    freeze_startup_objects()
+    sys.setswitchinterval(min(sys.getswitchinterval(), LOOP_SWITCH_INTERVAL_S))
 
 
 def reduce_timer_slack() -> bool:
