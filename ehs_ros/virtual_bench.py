@@ -4,7 +4,7 @@
 loopback, so that the whole hardware-in-the-loop path, fieldbus included, runs without
 hardware. The cylinder is the core model (:func:`ehs_ros.model.plant_advance` /
 :func:`~ehs_ros.model.plant_measure`) integrated in wall-clock time (CLOCK_MONOTONIC): at
-every request and at ``tick_hz`` in between, the state is advanced from the last time to now
+every request and at ``tick_hz`` while none comes, the state is advanced from the last time to now
 with the valve command held, RK4 substeps of at most ``max_substep_s``. The valve acts only
 while the enable word holds ``enabled``; the bench's own watchdog puts it neutral when no
 valve write came for ``watchdog_s`` (status bit ``watchdog``) until the next write.
@@ -58,6 +58,8 @@ if TYPE_CHECKING:
 
 FAULTS = ("drop", "silence", "delay", "freeze", "spike", "fault")
 SIGNAL_INDEX = {"position": M_Y, "velocity": M_V, "pressure_a": M_P1, "pressure_b": M_P2}
+#: While clients send requests, the integration tick only measures the event loop's lag, this often [s].
+BUSY_TICK_S = 0.01
 #: Longest span integrated in one go [s]: after a host stall, the model catches up at most this
 #: much (the rest of the stall is skipped, as a real bench would not have stalled).
 MAX_CATCH_UP_S = 0.5
@@ -292,8 +294,8 @@ class BenchModel:
 class ServerTiming:
     """How promptly the server answered (``status`` on the control port: ``server``), counted
     from the first request on: each request's service time (its bytes handed to the server
-    until its reply written), the 1/tick_hz refresh coming more than 2 ms late (the event loop
-    was busy, or the process did not run) and this process's garbage-collector pauses (which
+    until its reply written), the integration tick's wake-up coming more than 2 ms late (the
+    event loop was busy, or the process did not run) and this process's garbage-collector pauses (which
     hold every request)."""
 
     LATE_LAG_NS = 2_000_000
@@ -446,15 +448,22 @@ class VirtualBench:
         self._tasks.append(asyncio.create_task(self._tick()))
 
     async def _tick(self) -> None:
+        """Integrate at tick_hz while no request comes (every request advances the model to
+        its own time); while requests come, only wake every BUSY_TICK_S to measure the event
+        loop's lag: a 1 kHz refresh beside a client polling at 500 Hz woke the event loop a
+        thousand times a second for nothing (this process's CPU time per request ~250 us
+        without, 270-330 us with it; loaded machine, load 5-8)."""
         clock = time.monotonic_ns
-        tick_ns = int(self.tick_s * 1e9)
-        last = clock()
+        seen = -1
         while True:
-            self.model.refresh()
-            await asyncio.sleep(self.tick_s)
-            now = clock()
-            self.timing.loop_lag(now - last - tick_ns)
-            last = now
+            busy = self.model.requests != seen
+            seen = self.model.requests
+            if not busy:
+                self.model.refresh()
+            delay_s = BUSY_TICK_S if busy else self.tick_s
+            before = clock()
+            await asyncio.sleep(delay_s)
+            self.timing.loop_lag(clock() - before - int(delay_s * 1e9))
 
     def _on_gc(self, phase: str, info: dict[str, Any]) -> None:
         if phase == "start":
