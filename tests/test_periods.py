@@ -32,7 +32,8 @@ def test_each_default_period_has_one_name_and_one_home() -> None:
 
 def test_the_defaults_read_the_canonical_periods() -> None:
     node = {spec.name: spec.default for spec in period_specs("controller")}
-    assert node["tau_s"] == validation.NODE_CONTROL_PERIOD_S and node["rate_hz"] == 1.0 / validation.NODE_CONTROL_PERIOD_S
+    assert node["tau_s"] == validation.NODE_CONTROL_PERIOD_S
+    assert node["rate_hz"] == 1.0 / validation.NODE_CONTROL_PERIOD_S
     assert ControllerSettings().tau_s == validation.NODE_CONTROL_PERIOD_S
     assert running.STUDY_PERIOD.tau_s == validation.STUDY_SAMPLING_PERIOD_S
     parser = build_parser()
