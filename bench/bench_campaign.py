@@ -11,6 +11,14 @@ the runs, the results) and of the runs alone (first task submitted to last resul
 steps per second, the workers' peak RSS (memory stays flat: metrics in pieces, no full-rate
 series), the speed-up of 2 workers over 1, and the load average before and after. The
 machine is shared: read medians and ratios together with the load.
+
+CPU accounting over the runs' window (Linux /proc; what the wall times cannot show on a busy
+machine): the CPU of the client process (it also hosts the local cluster's scheduler and
+nannies), of the workers' task threads (the simulations) and of their other threads (Dask's
+event loop: messages, heartbeats, monitors), the workers' busy fraction (task-thread CPU over
+the window x workers) and the CPU the rest of the machine used meanwhile (other processes:
+the load). With as many workers as cores, every CPU-second of the client, of the workers'
+other threads or of the load is taken from the simulations.
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from ehs_ros.campaign.engine import Engine, ResultCache  # noqa: E402
+from ehs_ros.campaign.engine import Engine, ResultCache, plan_batches, run_cost  # noqa: E402
 from ehs_ros.campaign.runner import core_fingerprint  # noqa: E402
 from ehs_ros.campaign.spec import parse_spec  # noqa: E402
 from ehs_ros.campaign.study import run_campaign  # noqa: E402
@@ -50,16 +58,81 @@ def spec_for(runs: int, duration: float, tau: float):
         "criteria": {"converged_within_s": 0.1, "no_end_stop": True}}, "bench", core_fingerprint())
 
 
+_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def _thread_cpu(pid: int) -> dict[int, float]:
+    """tid -> CPU seconds (user + system) of every thread of ``pid`` (empty without /proc)."""
+    out = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/{pid}/task/{tid}/stat", encoding="ascii") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out[int(tid)] = (int(fields[11]) + int(fields[12])) / _TICK
+    return out
+
+
+def _machine_busy_s() -> float:
+    """CPU seconds the whole machine has been busy (all but idle and iowait), from /proc/stat."""
+    try:
+        with open("/proc/stat", encoding="ascii") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+    except OSError:
+        return float("nan")
+    return (sum(v[:8]) - v[3] - v[4]) / _TICK
+
+
+def _task_threads() -> list[int]:
+    """In a worker: the native ids of the threads that run tasks (Dask's executor)."""
+    import threading
+    return [t.native_id for t in threading.enumerate()
+            if "Dask-Default-Threads" in t.name and t.native_id is not None]
+
+
+class AccountedEngine(Engine):
+    """The engine, with the CPU of the client and of each worker's threads taken over map()."""
+
+    accounting: dict
+
+    def map(self, items, on_result):  # type: ignore[no-untyped-def]
+        client_pid = os.getpid()
+        pids = sorted(self.worker_pids().values())
+        before = {pid: _thread_cpu(pid) for pid in (client_pid, *pids)}
+        busy0, t0 = _machine_busy_s(), time.perf_counter()
+        super().map(items, on_result)
+        window = time.perf_counter() - t0
+        busy = _machine_busy_s() - busy0
+        after = {pid: _thread_cpu(pid) for pid in (client_pid, *pids)}
+        task_tids = {tid for tids in self._connected().run(_task_threads).values() for tid in tids}
+
+        def cpu(pid: int, which) -> float:  # type: ignore[no-untyped-def]
+            return sum(c - before[pid].get(tid, 0.0) for tid, c in after[pid].items() if which(tid))
+
+        client_cpu = cpu(client_pid, lambda tid: True)
+        task = sum(cpu(pid, lambda tid: tid in task_tids) for pid in pids)
+        other = sum(cpu(pid, lambda tid: tid not in task_tids) for pid in pids)
+        self.accounting = {"window_s": window, "client_cpu_s": client_cpu, "worker_task_cpu_s": task,
+                           "worker_other_cpu_s": other, "busy_fraction": task / (window * len(pids)),
+                           "machine_busy_s": busy, "rest_of_machine_cpu_s": busy - client_cpu - task - other,
+                           "tasks": len(plan_batches([run_cost(c) for _, c in items], len(pids), self.batch))}
+
+
 def _peak_rss_mb() -> float:
     import resource
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def one(spec, workers: int, batch: int) -> dict:
+def one(spec, workers: int, batch: int | None) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         cache = ResultCache(tmp)
         t0 = time.perf_counter()
-        engine = Engine(workers=workers, batch=batch)
+        engine = AccountedEngine(workers=workers, batch=batch)
         rss: dict = {}
         done = [0]
 
@@ -76,7 +149,7 @@ def one(spec, workers: int, batch: int) -> dict:
             "steps_per_s_runs": steps / outcome.compute_s,
             "ns_per_step_per_worker": outcome.compute_s * workers / steps * 1e9,
             "worker_peak_rss_mb": sorted(rss.values()), "passed": sum(bool(r["passed"]) for r in outcome.rows),
-            "load_after": os.getloadavg()}
+            "cpu": getattr(engine, "accounting", None), "load_after": os.getloadavg()}
 
 
 def main() -> int:
@@ -85,7 +158,8 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=2.0)
     ap.add_argument("--tau", type=float, default=1e-5)
     ap.add_argument("--workers", default="1,2")
-    ap.add_argument("--batch", type=int, default=4)
+    ap.add_argument("--batch", type=int, default=None,
+                    help="runs per task (default: the engine's, tasks sized by work)")
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
@@ -103,6 +177,12 @@ def main() -> int:
                   f"workers' CPU {r['run_cpu_s']:.1f} s = {r['cpu_ns_per_step']:.0f} ns/step), "
                   f"worker peak RSS {', '.join(f'{m:.0f}' for m in r['worker_peak_rss_mb'])} MB, "
                   f"{r['passed']} passed; load {tuple(round(v, 1) for v in r['load_after'])}", flush=True)
+            a = r["cpu"]
+            if a:
+                print(f"    CPU over the runs' {a['window_s']:.1f} s ({a['tasks']} tasks): workers' simulations "
+                      f"{a['worker_task_cpu_s']:.2f} s (busy {a['busy_fraction'] * 100:.1f} %), workers' other "
+                      f"threads {a['worker_other_cpu_s']:.2f} s, client+scheduler+nannies {a['client_cpu_s']:.2f} s, "
+                      f"rest of the machine {a['rest_of_machine_cpu_s']:.2f} s", flush=True)
     by_w: dict[int, list[dict]] = {}
     for r in report["results"]:
         by_w.setdefault(r["workers"], []).append(r)

@@ -183,7 +183,8 @@ def test_invalid_spec_via_the_cli_exits_2_before_anything_runs(tmp_path, capsys)
 def test_one_and_two_workers_and_the_cache_give_identical_results(two_worker_run, tmp_path):
     spec, cache2, outcome2 = two_worker_run
     assert outcome2.computed == 9 and outcome2.missing == 0
-    one = run_campaign(spec, ResultCache(tmp_path / "cache1"), lambda: Engine(workers=1, batch=3), progress=False)
+    # one worker with tasks sized by work (the default: several runs a task), two with one run a task
+    one = run_campaign(spec, ResultCache(tmp_path / "cache1"), lambda: Engine(workers=1), progress=False)
     assert one.computed == 9
     assert _physics(one.rows) == _physics(outcome2.rows)
     again = run_campaign(spec, cache2, lambda: pytest.fail("the engine must not start"), progress=False)
@@ -230,9 +231,13 @@ def test_interrupted_campaign_resumes_with_only_the_missing_runs(tmp_path):
         if len(seen) == 3:
             raise KeyboardInterrupt
 
+    flushed = []
+    real_flush = cache.flush
+    cache.flush = lambda: (flushed.append(len(seen)), real_flush())[1]   # type: ignore[method-assign]
     with pytest.raises(KeyboardInterrupt):
         run_campaign(spec, cache, lambda: Engine(workers=2, batch=1), progress=False, on_result=interrupt_after_three)
     assert all(k in cache for k in seen)
+    assert flushed == [3]            # the entries written before the interrupt were made durable
     # a torn entry (a crash mid-write before the rename would leave only a temp file; a
     # truncated file must not count either)
     victim = next(r.hash for r in spec.runs if r.hash not in seen)
@@ -242,23 +247,39 @@ def test_interrupted_campaign_resumes_with_only_the_missing_runs(tmp_path):
     assert resumed.cached == 3 and resumed.computed == 6 and resumed.missing == 0
 
 
+def _worker_settings():
+    import dask
+    return (os.environ.get("NUMBA_NUM_THREADS"), dask.config.get("distributed.worker.profile.enabled"),
+            dask.config.get("distributed.worker.memory.monitor-interval"))
+
+
 def test_workers_compile_the_loop_once_not_per_task(tmp_path):
     """After the warm-up every worker holds one compiled loop per law, and running the tasks
-    (several per worker, both laws) compiles nothing more; the workers run single-threaded."""
+    (several per worker, both laws; sized by work) compiles nothing more; the workers run
+    single-threaded, without Dask's profiler, and the client's Dask settings are restored after."""
+    import dask
+    from dask.distributed import get_task_stream
+
+    from ehs_ros.campaign.engine import plan_batches, run_cost
     from ehs_ros.campaign.runner import compiled_loops
     spec = _spec()
     items = [(r.hash, r.config) for r in spec.runs]
     results = {}
-    with Engine(workers=2, batch=1) as engine:
+    before = dask.config.get("distributed.worker.profile.enabled")
+    with Engine(workers=2) as engine:
         engine.warm_up({c["law"] for _, c in items})
         after_warm_up = engine.client.run(compiled_loops)
-        engine.map(items, lambda key, outcome, timing: results.setdefault(key, outcome))
+        with get_task_stream(engine.client) as stream:
+            engine.map(items, lambda key, outcome, timing: results.setdefault(key, outcome))
         after_tasks = engine.client.run(compiled_loops)
-        threads = engine.client.run(lambda: os.environ.get("NUMBA_NUM_THREADS"))
+        settings = engine.client.run(_worker_settings)
+    assert dask.config.get("distributed.worker.profile.enabled") == before
     assert len(results) == len(items) == 9
+    sizes = plan_batches([run_cost(c) for _, c in items], 2)
+    assert len(stream.data) == len(sizes) and 2 < len(sizes) < 9     # some tasks of several runs
     assert list(after_warm_up.values()) == [2, 2]          # levant and optimal_reaching
     assert after_tasks == after_warm_up
-    assert set(threads.values()) == {"1"}
+    assert set(settings.values()) == {("1", False, "1s")}
 
 
 def test_killed_worker_loses_no_finished_result_and_its_tasks_rerun(two_worker_run, tmp_path):

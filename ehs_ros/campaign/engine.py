@@ -6,17 +6,32 @@ a running scheduler (``tcp://host:8786``), warms the compiled loop up once per w
 process, and maps :func:`ehs_ros.campaign.runner.run_batch` over the runs with a bounded
 number of tasks in flight (a million-run campaign does not flood the scheduler).
 
+Tasks are sized by work, not by a fixed count (unless ``batch`` is given): each task holds
+runs worth about :data:`TASK_COST` plant substeps (~1 s of one core), and towards the end of
+the campaign the tasks shrink (guided self-scheduling: at most the remaining work over
+``GUIDED_FACTOR`` x workers), down to one run, so the workers finish together. Every Dask
+task costs ~10 ms of CPU in the scheduler, the client and the worker; on a machine whose
+every core runs a worker that CPU is taken from the workers, so few large tasks matter
+(measured: batches of 4 runs cost ~14 % of the campaign's CPU on 2 cores). The local
+cluster also runs with Dask's statistical profiler off and its monitors at a slower pace
+(:data:`LOCAL_CLUSTER_CONFIG`): they cost a few % of every core for nothing a campaign uses.
+
 :class:`ResultCache` keeps one small JSON file per finished run, named by the run's hash
 and written atomically (temporary file + rename) by the client as each task returns: an
-interrupted campaign, a killed client or a killed worker loses no finished run, and the
+interrupted campaign, a killed client or a killed worker loses no finished task's runs, and the
 next invocation computes only what is missing. Dask reschedules the tasks of a worker that
-dies; its finished tasks were already stored.
+dies; its finished tasks were already stored. The files are not fsynced one by one (that was
+~0.2 ms of CPU per run in the client): a killed process loses nothing (the data is in the
+kernel's page cache), a power loss may lose the last entries, and a torn entry is refused
+by :meth:`ResultCache.get` and recomputed. :meth:`ResultCache.flush` makes the entries
+written so far durable (once, at the end of a campaign or a tuning, interrupted or not).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import subprocess
 from pathlib import Path
@@ -30,7 +45,19 @@ from .runner import run_batch, warm_up
 if TYPE_CHECKING:
     from dask.distributed import Client, LocalCluster
 
-DEFAULT_BATCH = 4
+#: Plant substeps (control periods x RK4 substeps per period) a task holds at most: ~1 s of
+#: one core at ~100 ns per substep. A killed worker loses at most its task in progress.
+TASK_COST = 10_000_000
+#: Guided self-scheduling: a task holds at most the remaining work / (this x workers).
+GUIDED_FACTOR = 2
+#: Dask settings of the local cluster (its scheduler, nannies and workers): no statistical
+#: profiler (a 10 ms callback in every worker's event loop; nothing reads it, no dashboard),
+#: the memory monitors, event-loop ticks and system monitor at a slower pace.
+LOCAL_CLUSTER_CONFIG = {"distributed.worker.profile.enabled": False,
+                        "distributed.worker.memory.monitor-interval": "1s",
+                        "distributed.admin.tick.interval": "1s",
+                        "distributed.admin.system-monitor.interval": "5s",
+                        "distributed.scheduler.work-stealing": False}
 # A worker process is one core: no library thread pools on top of it (numba's threading
 # layer, OpenMP, BLAS). The campaign's kernels are serial; these keep an import from
 # starting a pool of threads per worker that would oversubscribe the cores.
@@ -60,6 +87,7 @@ class ResultCache:
             raise ConfigError(f"cache directory {str(self.dir)!r}: cannot create it ({exc.strerror})") from None
         if not os.access(self.dir, os.W_OK):
             raise ConfigError(f"cache directory {str(self.dir)!r}: not writable")
+        self._unflushed = False
 
     def path(self, key: str) -> Path:
         return self.dir / key[:2] / f"{key}.json"
@@ -76,16 +104,75 @@ class ResultCache:
         target = self.path(key)
         target.parent.mkdir(parents=True, exist_ok=True)
         write_text_atomic(target, json.dumps(dict(entry, hash=key), sort_keys=True, allow_nan=False),
-                          prefix=f".{key}.")
+                          prefix=f".{key}.", fsync=False)
+        self._unflushed = True
+
+    def flush(self) -> None:
+        """Make every entry written so far durable (one ``syncfs`` of the cache's file system
+        where the platform has it, else ``sync``); a no-op when nothing was written."""
+        if not self._unflushed:
+            return
+        fd = os.open(self.dir, os.O_RDONLY)
+        try:
+            _syncfs(fd)
+        finally:
+            os.close(fd)
+        self._unflushed = False
 
     def __contains__(self, key: str) -> bool:
         return self.get(key) is not None
 
 
+def _syncfs(fd: int) -> None:
+    try:
+        import ctypes
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.syncfs(fd) == 0:
+            return
+    except (OSError, AttributeError):
+        pass
+    os.sync()
+
+
+def run_cost(config: Mapping[str, Any]) -> int:
+    """The work of one run in plant substeps (control periods x RK4 substeps per period), the
+    measure tasks are sized by; 1 for a configuration it cannot read (it fails at once)."""
+    try:
+        tau = float(config["tau_s"])
+        periods = round(float(config["duration_s"]) / tau)
+        substeps = max(1, math.ceil(tau / float(config["max_substep_s"]) - 1e-9))
+    except (KeyError, TypeError, ValueError, ZeroDivisionError, OverflowError):
+        return 1
+    return max(1, periods * substeps)
+
+
+def plan_batches(costs: Sequence[int], workers: int, batch: int | None = None, task_cost: int = TASK_COST,
+                 guided_factor: int = GUIDED_FACTOR) -> list[int]:
+    """The sizes (runs per task, in order) of the tasks over runs of ``costs``: ``batch`` runs
+    each when given, else runs worth up to ``task_cost`` per task and at most the remaining
+    cost / (``guided_factor`` x ``workers``), at least one run. Sums to ``len(costs)``."""
+    n = len(costs)
+    if batch is not None:
+        return [min(batch, n - i) for i in range(0, n, batch)]
+    sizes: list[int] = []
+    remaining = sum(costs)
+    i = 0
+    while i < n:
+        limit = min(task_cost, remaining / (guided_factor * max(1, workers)))
+        j, acc = i, 0
+        while j < n and (j == i or acc + costs[j] <= limit):
+            acc += costs[j]
+            j += 1
+        sizes.append(j - i)
+        remaining -= acc
+        i = j
+    return sizes
+
+
 class Engine:
     """A Dask client: ``scheduler`` (``tcp://host:8786``) or a LocalCluster of ``workers``."""
 
-    def __init__(self, scheduler: str | None = None, workers: int | None = None, batch: int = DEFAULT_BATCH,
+    def __init__(self, scheduler: str | None = None, workers: int | None = None, batch: int | None = None,
                  in_flight_per_worker: int = 4):
         if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
             raise ConfigError(f"--workers={workers!r}: must be an integer >= 1")
@@ -93,14 +180,15 @@ class Engine:
             raise ConfigError("--workers applies to the local cluster; with --scheduler the cluster's workers run")
         if scheduler is not None and not (isinstance(scheduler, str) and "://" in scheduler):
             raise ConfigError(f"--scheduler={scheduler!r}: give an address like tcp://host:8786")
-        if not (isinstance(batch, int) and batch >= 1):
-            raise ConfigError(f"--batch={batch!r}: must be an integer >= 1")
+        if batch is not None and (isinstance(batch, bool) or not isinstance(batch, int) or batch < 1):
+            raise ConfigError(f"--batch={batch!r}: must be an integer >= 1 (or absent: tasks sized by work)")
         self.scheduler = scheduler
         self.workers = workers if workers is not None else (len(os.sched_getaffinity(0)) or 1)
         self.batch = batch
         self.in_flight_per_worker = in_flight_per_worker
         self.client: Client | None = None
         self.cluster: LocalCluster | None = None
+        self._config: Any = None
         self._warm: set[str] = set()
 
     def __enter__(self) -> Engine:
@@ -111,18 +199,31 @@ class Engine:
             except (OSError, TimeoutError) as exc:
                 raise ConfigError(f"--scheduler={self.scheduler!r}: cannot connect ({exc})") from None
         else:
-            self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                        dashboard_address=":0", silence_logs=logging.ERROR,
-                                        env=dict(SINGLE_THREADED_ENV))
-            self.client = Client(self.cluster)
+            import dask
+            # set for the cluster's lifetime: the in-process scheduler and nannies read it,
+            # the nannies hand it to the worker processes they start (and restart)
+            self._config = dask.config.set(LOCAL_CLUSTER_CONFIG)
+            try:
+                self.cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
+                                            dashboard_address=":0", silence_logs=logging.ERROR,
+                                            env=dict(SINGLE_THREADED_ENV))
+                self.client = Client(self.cluster)
+            except BaseException:
+                self.__exit__()
+                raise
         return self
 
     def __exit__(self, *exc: Any) -> None:
-        if self.client is not None:
-            self.client.close()
-        if self.cluster is not None:
-            self.cluster.close()
-        self.client = self.cluster = None
+        try:
+            if self.client is not None:
+                self.client.close()
+            if self.cluster is not None:
+                self.cluster.close()
+        finally:
+            self.client = self.cluster = None
+            if self._config is not None:
+                self._config.__exit__(None, None, None)
+                self._config = None
 
     def n_workers(self) -> int:
         return max(1, len(self.client.scheduler_info(n_workers=-1)["workers"])) if self.client else self.workers
@@ -145,16 +246,20 @@ class Engine:
     def map(self, items: Sequence[tuple[str, Mapping[str, Any]]],
             on_result: Callable[[str, dict[str, Any], dict[str, float]], None]) -> None:
         """Run every (hash, config) of ``items``; ``on_result(hash, outcome, timing)`` is called
-        in the client as each finishes (in completion order)."""
+        in the client as each task returns (in completion order), for each of its runs."""
         from dask.distributed import as_completed
-        batches = [list(items[i:i + self.batch]) for i in range(0, len(items), self.batch)]
-        if not batches:
+        if not items:
             return
-        limit = max(2, self.in_flight_per_worker * self.n_workers())
-        pending = iter(batches)
         client = self._connected()
+        workers = self.n_workers()
+        sizes = plan_batches([run_cost(c) for _, c in items], workers, self.batch)
+        starts = [0]
+        for size in sizes:
+            starts.append(starts[-1] + size)
+        pending = iter(list(items[a:b]) for a, b in zip(starts, starts[1:]))
+        limit = max(2, self.in_flight_per_worker * workers)
         submitted = []
-        for _ in range(min(limit, len(batches))):
+        for _ in range(min(limit, len(sizes))):
             submitted.append(client.submit(run_batch, next(pending), pure=False))
         queue = as_completed(submitted)
         for future in queue:

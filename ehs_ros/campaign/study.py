@@ -112,6 +112,7 @@ def run_campaign(spec: CampaignSpec, cache: ResultCache, engine_factory: Callabl
         finally:
             if bar is not None:
                 bar.close()
+            cache.flush()
     rows = [make_row(spec, r, cache.get(r.hash)) for r in runs]
     missing = sum(1 for r in rows if r["error"] == "not run")
     return CampaignOutcome(rows=rows, computed=len(todo), cached=cached, missing=missing,

@@ -163,8 +163,11 @@ class _EngineMap:
             if k not in todo and k not in self.cache:
                 todo[k] = c
         if todo:
-            self.engine.map(list(todo.items()), lambda key, outcome, timing: self.cache.put(
-                key, {"config": todo[key], "outcome": outcome, "git_revision": self.revision, **timing}))
+            try:
+                self.engine.map(list(todo.items()), lambda key, outcome, timing: self.cache.put(
+                    key, {"config": todo[key], "outcome": outcome, "git_revision": self.revision, **timing}))
+            finally:
+                self.cache.flush()
         self.evaluations += len(configs)
         out = []
         for g, k in zip(gain_sets, keys):

@@ -23,7 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://host:8786 "
                    "(default: a LocalCluster of this machine)")
     p.add_argument("--workers", type=int, default=None, help="local cluster worker processes (default: every core)")
-    p.add_argument("--batch", type=int, default=4, help="runs per Dask task (default 4)")
+    p.add_argument("--batch", type=int, default=None,
+                   help="runs per Dask task (default: tasks sized by work, ~1 s of a core each, shrinking "
+                        "towards the end so the workers finish together)")
     p.add_argument("--format", default="auto", choices=("auto", "parquet", "csv"),
                    help="results file format (auto: Parquet if pyarrow is installed, else CSV)")
     p.add_argument("--only", default=None, metavar="HASH",
