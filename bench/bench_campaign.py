@@ -96,11 +96,35 @@ def _task_threads() -> list[int]:
 
 
 class AccountedEngine(Engine):
-    """The engine, with the CPU of the client and of each worker's threads taken over map()."""
+    """The engine, with the CPU of the client and of each worker's threads taken over map(),
+    and the wall time of its phases (cluster start, warm-up, runs, cluster close)."""
 
     accounting: dict
 
+    def __init__(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        super().__init__(*args, **kwargs)
+        self.phases: dict[str, float] = {}
+
+    def _timed(self, phase: str, call, *args):  # type: ignore[no-untyped-def]
+        t0 = time.perf_counter()
+        try:
+            return call(*args)
+        finally:
+            self.phases[phase] = self.phases.get(phase, 0.0) + time.perf_counter() - t0
+
+    def __enter__(self):  # type: ignore[no-untyped-def]
+        return self._timed("cluster_start_s", super().__enter__)
+
+    def __exit__(self, *exc):  # type: ignore[no-untyped-def]
+        return self._timed("cluster_close_s", super().__exit__, *exc)
+
+    def warm_up(self, laws):  # type: ignore[no-untyped-def]
+        return self._timed("warm_up_s", super().warm_up, laws)
+
     def map(self, items, on_result):  # type: ignore[no-untyped-def]
+        return self._timed("map_s", self._accounted_map, items, on_result)
+
+    def _accounted_map(self, items, on_result):  # type: ignore[no-untyped-def]
         client_pid = os.getpid()
         pids = sorted(self.worker_pids().values())
         before = {pid: _thread_cpu(pid) for pid in (client_pid, *pids)}
@@ -149,7 +173,8 @@ def one(spec, workers: int, batch: int | None) -> dict:
             "steps_per_s_runs": steps / outcome.compute_s,
             "ns_per_step_per_worker": outcome.compute_s * workers / steps * 1e9,
             "worker_peak_rss_mb": sorted(rss.values()), "passed": sum(bool(r["passed"]) for r in outcome.rows),
-            "cpu": getattr(engine, "accounting", None), "load_after": os.getloadavg()}
+            "cpu": getattr(engine, "accounting", None), "phases": dict(engine.phases),
+            "load_after": os.getloadavg()}
 
 
 def main() -> int:
@@ -183,6 +208,11 @@ def main() -> int:
                       f"{a['worker_task_cpu_s']:.2f} s (busy {a['busy_fraction'] * 100:.1f} %), workers' other "
                       f"threads {a['worker_other_cpu_s']:.2f} s, client+scheduler+nannies {a['client_cpu_s']:.2f} s, "
                       f"rest of the machine {a['rest_of_machine_cpu_s']:.2f} s", flush=True)
+            ph = r["phases"]
+            rest = r["wall_s"] - sum(ph.values())
+            print(f"    wall by phase: cluster start {ph.get('cluster_start_s', 0):.2f} s, warm-up (compile) "
+                  f"{ph.get('warm_up_s', 0):.2f} s, runs {ph.get('map_s', 0):.2f} s, cluster close "
+                  f"{ph.get('cluster_close_s', 0):.2f} s, the rest (cache look-ups, rows) {rest:.2f} s", flush=True)
     by_w: dict[int, list[dict]] = {}
     for r in report["results"]:
         by_w.setdefault(r["workers"], []).append(r)

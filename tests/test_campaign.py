@@ -282,11 +282,14 @@ def test_workers_compile_the_loop_once_not_per_task(tmp_path):
     assert set(settings.values()) == {("1", False, "1s")}
 
 
-def test_killed_worker_loses_no_finished_result_and_its_tasks_rerun(two_worker_run, tmp_path):
+@pytest.mark.parametrize("batch", [1, None], ids=["one-run-tasks", "tasks-sized-by-work"])
+def test_killed_worker_loses_no_finished_result_and_its_tasks_rerun(two_worker_run, tmp_path, batch):
+    """SIGKILL of a worker once two runs are stored: what was stored stays as it was, the
+    killed worker's task in progress runs again, the results equal the reference's."""
     spec, _, reference = two_worker_run
     cache = ResultCache(tmp_path / "cache")
     killed = {}
-    engine = Engine(workers=2, batch=1, in_flight_per_worker=8)
+    engine = Engine(workers=2, batch=batch, in_flight_per_worker=8)
     finished_before_kill = {}
 
     def kill_one(key):
