@@ -129,3 +129,27 @@ def test_an_entry_cut_short_by_a_crash_is_not_a_result(tmp_path):
     for torn in ("", whole[: len(whole) // 2], whole.replace(key, "00" * 12)):
         cache.path(key).write_text(torn)
         assert cache.get(key) is None and key not in cache
+
+
+def test_a_cache_directory_removed_meanwhile_is_made_again(tmp_path, monkeypatch):
+    """put() tries the write first and makes <hash[:2]>/ only when it is missing: removed
+    under a running campaign, it is made again; the cache's path is absolute (a later chdir
+    changes nothing)."""
+    import shutil
+    monkeypatch.chdir(tmp_path)
+    cache = ResultCache("cache")
+    assert cache.dir.is_absolute() and cache.dir == tmp_path / "cache"
+    key = "a1" * 12
+    cache.put(key, _entry(1))
+    shutil.rmtree(cache.path(key).parent)
+    monkeypatch.chdir("/")
+    cache.put(key, _entry(2))
+    assert cache.get(key) == dict(_entry(2), hash=key)
+    assert [p.name for p in cache.path(key).parent.iterdir()] == [f"{key}.json"]
+
+
+def test_a_cache_directory_that_cannot_be_made_is_refused_naming_it(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    with pytest.raises(ConfigError, match=r"cache directory '.*file/cache': cannot create it"):
+        ResultCache(blocker / "cache")

@@ -80,13 +80,13 @@ class ResultCache:
     """One JSON file per finished run: ``<dir>/<hash[:2]>/<hash>.json``."""
 
     def __init__(self, directory: str | Path):
-        self.dir = Path(directory)
+        self.dir = Path(os.path.abspath(directory))     # absolute: no getcwd per entry written
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
         except OSError as exc:
-            raise ConfigError(f"cache directory {str(self.dir)!r}: cannot create it ({exc.strerror})") from None
+            raise ConfigError(f"cache directory {str(directory)!r}: cannot create it ({exc.strerror})") from None
         if not os.access(self.dir, os.W_OK):
-            raise ConfigError(f"cache directory {str(self.dir)!r}: not writable")
+            raise ConfigError(f"cache directory {str(directory)!r}: not writable")
         self._unflushed = False
 
     def path(self, key: str) -> Path:
@@ -102,9 +102,12 @@ class ResultCache:
 
     def put(self, key: str, entry: Mapping[str, Any]) -> None:
         target = self.path(key)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        write_text_atomic(target, json.dumps(dict(entry, hash=key), sort_keys=True, allow_nan=False),
-                          prefix=f".{key}.", fsync=False)
+        text = json.dumps(dict(entry, hash=key), sort_keys=True, allow_nan=False)
+        try:
+            write_text_atomic(target, text, prefix=f".{key}.", fsync=False)
+        except FileNotFoundError:      # its directory <hash[:2]> is not there yet (or was removed)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            write_text_atomic(target, text, prefix=f".{key}.", fsync=False)
         self._unflushed = True
 
     def flush(self) -> None:
