@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 import yaml
 from mcap.reader import make_reader
 from mcap.stream_reader import StreamReader
@@ -523,10 +525,13 @@ def test_the_fast_message_appender_writes_the_library_s_bytes(tmp_path: Path) ->
     assert len(fast) > 100_000 and fast == library
 
 
-def test_a_batch_of_messages_makes_the_file_of_one_message_at_a_time(tmp_path: Path) -> None:
+@pytest.mark.parametrize("channel_order", ["random", "periodic"])
+def test_a_batch_of_messages_makes_the_file_of_one_message_at_a_time(tmp_path: Path, channel_order: str) -> None:
     """McapFile.add_messages (the composed loop's recorder) gives the bytes add_message gives
     for each message, in batches of every size, chunks closing inside a batch included; its
-    message indexes (one struct.pack) are the library's bytes."""
+    message indexes (one struct.pack) are the library's bytes. Channels in random order, or
+    repeating (the composed loop's per-step topics, with a break now and then: the index
+    entries are then cut by slices)."""
     import random
 
     from ehs_ros.bag.mcap_file import ChannelSpec, McapFile
@@ -541,8 +546,10 @@ def test_a_batch_of_messages_makes_the_file_of_one_message_at_a_time(tmp_path: P
         definition = load_message_definition("sensor_msgs/msg/JointState")
         channels = [file.add_channel(ChannelSpec(f"/t{i}", definition)) for i in range(3)]
         rng = random.Random(11)
-        messages = [(rng.choice(channels), bytes(rng.randrange(300)), 10**9 + rng.randrange(10**6),
-                     rng.randrange(10**9)) for _ in range(3000)]
+        order = [rng.choice(channels) for _ in range(3000)] if channel_order == "random" else \
+            [channels[i % 3] if i % 997 else channels[0] for i in range(3000)]
+        messages = [(channel, bytes(rng.randrange(300)), 10**9 + rng.randrange(10**6),
+                     rng.randrange(10**9)) for channel in order]
         if batched:
             i = 0
             while i < len(messages):
@@ -652,3 +659,18 @@ def test_the_periodic_metadata_rewrite_does_not_fsync_but_close_does(tmp_path: P
     assert len(synced) == at_start
     bag.close()
     assert len(synced) >= at_start + 2                    # the .mcap and the final metadata.yaml
+
+
+@given(st.lists(st.integers(0, 5), max_size=60), st.integers(1, 8), st.integers(0, 40))
+def test_index_entries_are_grouped_by_channel_in_order(prefix: list[int], period: int, repeats: int) -> None:
+    """The message index entries of a batch, by channel in order of first appearance: the
+    slices taken for a periodic batch give what one pass per channel gives, for any batch."""
+    from itertools import compress
+
+    from ehs_ros.bag.mcap_file import _entries_by_channel
+
+    for ids in (prefix, list(range(period)) * repeats, list(range(period)) * repeats + prefix,
+                [7 - i % period for i in range(repeats)]):
+        entries = [(1000 + i, 10 * i) for i in range(len(ids))]
+        expected = [(c, list(compress(entries, [x == c for x in ids]))) for c in dict.fromkeys(ids)]
+        assert [(c, list(e)) for c, e in _entries_by_channel(ids, entries)] == expected

@@ -317,17 +317,39 @@ class _MessageAppender:
             builder.message_end_time = last                            # type: ignore[attr-defined]
         indices = builder.message_indices                              # type: ignore[attr-defined]
         entries = list(zip(log_times, ends))                           # (log_time, record offset)
-        for channel_id in dict.fromkeys(channel_ids):                  # in order of first appearance
+        for channel_id, channel_entries in _entries_by_channel(channel_ids, entries):
             index = indices.get(channel_id)
             if not index:
                 index = indices[channel_id] = _PackedMessageIndex(channel_id=channel_id, records=[])
-            index.records.extend(compress(entries, map(channel_id.__eq__, channel_ids)))
+            index.records.extend(channel_entries)
         builder.num_messages += n                                      # type: ignore[attr-defined]
         records = map(_MESSAGE_RECORD.pack, repeat(_OPCODE_MESSAGE, n), map(_RECORD_LENGTH.__add__, sizes),
                       channel_ids, repeat(0, n), log_times, publish_times)
         builder.record_writer._buffer.write(b"".join(chain.from_iterable(zip(records, datas))))  # type: ignore
         if ends[-1] > self._chunk_size:
             self._finalize()                                           # type: ignore[operator]
+
+
+#: _entries_by_channel: the longest period of channels looked for in a batch (the composed
+#: loop's per-step topics repeat every 6 messages).
+_MAX_PERIOD = 16
+
+
+def _entries_by_channel(channel_ids: Sequence[int], entries: list[tuple[int, int]]) \
+        -> list[tuple[int, Sequence[tuple[int, int]]]]:
+    """``entries[i]`` grouped by ``channel_ids[i]``: (channel, its entries in order), the
+    channels in order of first appearance. A batch whose channels repeat with a short period
+    of distinct channels (the composed loop's: one message per per-step topic and step) is
+    cut by slices; any other by one pass per channel (both loops in C)."""
+    ids = list(channel_ids)
+    for period in range(1, _MAX_PERIOD + 1):
+        if ids[period:] == ids[:-period]:
+            head = ids[:period]
+            if len(set(head)) == len(head):
+                return [(channel_id, entries[j::period]) for j, channel_id in enumerate(head)]
+            break
+    return [(channel_id, list(compress(entries, map(channel_id.__eq__, ids))))
+            for channel_id in dict.fromkeys(ids)]
 
 
 class _PackedMessageIndex(MessageIndex):
