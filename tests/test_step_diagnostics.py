@@ -82,3 +82,29 @@ def test_new_and_former_diagnostics_read_the_same(tmp_path: Path, storage: str) 
         np.testing.assert_array_equal(new.diagnostics[name], old.diagnostics[name], err_msg=name)
     np.testing.assert_array_equal(new.diagnostics["e_m"], series["e"])       # exact, through the strings
     assert new.metrics()["mean_abs_error_m"] == old.metrics()["mean_abs_error_m"]
+
+
+def test_the_controller_writes_the_fields_in_their_order() -> None:
+    from ehs_ros.nodes.controller import WRITTEN_FIELDS
+
+    assert WRITTEN_FIELDS == DIAGNOSTIC_FIELDS
+
+
+@pytest.mark.parametrize("t_ns", [0, 1, 2345, 999_999_999, 1_000_000_000, 3_600_123_456_789, -2345, -1_000_000_001])
+def test_seconds_text_is_the_exact_decimal_of_whole_nanoseconds(t_ns: int) -> None:
+    from decimal import Decimal
+
+    from ehs_ros.loop.step_diagnostics import seconds_text
+
+    text = seconds_text(t_ns)
+    assert Decimal(text) == Decimal(t_ns) / Decimal(10**9)          # exact
+    assert float(text) == float(f"{t_ns}e-9")                        # read back: the nearest double
+
+
+def test_encode_texts_is_encode_of_the_values_written_as_text() -> None:
+    encoder = StepDiagnosticsEncoder(DIAGNOSTIC_FIELDS)
+    assert encoder.encode_texts(12345, [repr(v) for v in VALUES]) == encoder.encode(12345, VALUES)
+    data = encoder.encode_texts(7, ["0.5"] * 6 + ["0.000002345", "nan", "nan"])
+    assert decode(data)[1]["compute_s"] == "0.000002345" and to_float("0.000002345") == 2.345e-06
+    with pytest.raises(ValueError, match="3 values for 9 fields"):
+        encoder.encode_texts(0, ["1", "2", "3"])

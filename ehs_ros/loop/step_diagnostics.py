@@ -4,7 +4,9 @@ One message per control step: ``header.stamp`` = the stamp of the sample the ste
 (the same as the ``valve_voltage`` command's), one ``DiagnosticStatus`` (level OK, name
 ``step``) whose ``values`` are one ``KeyValue`` per field of :data:`DIAGNOSTIC_FIELDS`, the
 value written with Python's ``repr`` (the shortest string that reads back to the same float,
-so nothing is lost; ``nan`` where a field does not apply).
+so nothing is lost; ``nan`` where a field does not apply); the controller's timing columns
+``compute_s`` and ``period_s``, measured in whole nanoseconds, as their exact decimal number
+of seconds (:func:`seconds_text`, e.g. ``0.000002345``: cheaper than a float's repr).
 
 Why this type (README "Per-step diagnostics"): it is the one standard message whose fields
 both tools plot *by name*. PlotJuggler's ROS parser turns a DiagnosticArray into series
@@ -65,24 +67,34 @@ class StepDiagnosticsEncoder:
         self._key_text = tuple(key.decode("latin-1") for key in self._keys)
 
     def encode(self, stamp_ns: int, values: Sequence[float]) -> bytes:
-        if len(values) != len(self._keys):
-            raise ValueError(f"{len(values)} values for {len(self._keys)} fields {self.fields}")
+        try:
+            texts = list(map(_float_repr, values))          # numpy floats are floats too
+        except TypeError:                                   # an int or another number
+            texts = [repr(float(value)) for value in values]
+        return self.encode_texts(stamp_ns, texts)
+
+    def encode_texts(self, stamp_ns: int, texts: Sequence[str]) -> bytes:
+        """:meth:`encode` of values already written as text (ASCII, each read back by
+        ``float``: e.g. :func:`seconds_text` of a time measured in whole nanoseconds)."""
+        if len(texts) != len(self._keys):
+            raise ValueError(f"{len(texts)} values for {len(self._keys)} fields {self.fields}")
         sec, nanosec = divmod(int(stamp_ns), NS_PER_S)
         # The keys, length prefixes and paddings as latin-1 text (one code point a byte), the
-        # values' reprs (ASCII) between them: one str, encoded once.
+        # values' texts (ASCII) between them: one str, encoded once.
         lengths, pads = _LENGTH_TEXT, _PAD_TEXT
         out: list[str] = []
-        try:
-            for key, text in zip(self._key_text, map(_float_repr, values)):   # numpy floats are floats too
-                n = len(text)
-                out += (key, lengths[n], text, pads[n])
-        except TypeError:                          # an int or another number
-            out = []
-            for key, value in zip(self._key_text, values):
-                text = repr(float(value))
-                n = len(text)
-                out += (key, lengths[n], text, pads[n])
+        for key, text in zip(self._key_text, texts):
+            n = len(text)
+            out += (key, lengths[n], text, pads[n])
         return b"".join((_ENCAPSULATION, _STAMP.pack(sec, nanosec), self._head, "".join(out).encode("latin-1")))
+
+
+def seconds_text(t_ns: int) -> str:
+    """A whole number of nanoseconds as the exact decimal number of seconds (``2345`` ->
+    ``'0.000002345'``; read back by ``float``, it is the double nearest to t_ns * 1e-9):
+    cheaper than the repr of the float ``t_ns * 1e-9`` (the controller's timing columns)."""
+    sec, nanosec = divmod(abs(t_ns), NS_PER_S)
+    return f"{'-' if t_ns < 0 else ''}{sec}.{nanosec:09d}"
 
 
 _float_repr = float.__repr__

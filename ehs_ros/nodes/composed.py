@@ -271,6 +271,9 @@ class ComposedLoop:
         plant.pub_p1 = self._channel_publisher(plant.pub_p1)
         plant.pub_p2 = self._channel_publisher(plant.pub_p2)
         plant.pub_clock = self._channel_publisher(plant.pub_clock)
+        # The recorder's sinks read every per-step topic for the whole run: the plant need not
+        # ask before each publication (where one has no reader here, it still asks).
+        plant._publish_all = all(p.get_subscription_count() for p in (plant.pub_p1, plant.pub_p2, plant.pub_clock))
         valve = self._command_topic = plant.sub_valve.topic_name
         plant.node.destroy_subscription(plant.sub_valve)
         plant.sub_valve = ChannelSubscription(self.channel, valve)
@@ -287,6 +290,7 @@ class ComposedLoop:
         self._unlink("controller")
         controller.pub_valve = self._channel_publisher(controller.pub_valve)
         controller.pub_diag = self._channel_publisher(controller.pub_diag)
+        controller._publish_all = controller.pub_diag.get_subscription_count() > 0     # as the plant's
         joint = controller.sub_joint.topic_name
         controller.node.destroy_subscription(controller.sub_joint)
         controller.sub_joint = ChannelSubscription(self.channel, joint)

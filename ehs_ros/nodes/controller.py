@@ -91,7 +91,7 @@ from ..loop.controller_protocol import (ANSWER, IGNORE, MISSING, PART_JOINT, PAR
                                         ArrivalWindow, PhaseTracker, SampleAssembler, StampTracker)
 from ..loop.controller_step import bound_step
 from ..loop.diagnostics import controller_diagnostic
-from ..loop.step_diagnostics import DIAGNOSTIC_FIELDS, StepDiagnosticsEncoder
+from ..loop.step_diagnostics import DIAGNOSTIC_FIELDS, StepDiagnosticsEncoder, seconds_text  # noqa: F401 - DIAGNOSTIC_FIELDS re-exported (tests, bench)
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
 from ._cdr import joint_state_writer, read_fluid_pressure, read_joint_state
 from ._managed import ManagedLoopNode
@@ -106,13 +106,16 @@ NODE_NAME = "controller"
 Sample = tuple[int, float, float, float, float, float]
 JOINT_NAME = "servo_valve"
 # The per-step diagnostics: a DiagnosticArray, one KeyValue per field (ehs_ros.loop.step_diagnostics)
-(DG_T, DG_E, DG_EDOT, DG_EDDOT, DG_U, DG_YD, DG_COMPUTE, DG_PERIOD, DG_LATENCY) = range(len(DIAGNOSTIC_FIELDS))
+# (the order _fill_diagnostics writes them in)
+WRITTEN_FIELDS = ("t_s", "e_m", "e_dot_m_per_s", "e_ddot_m_per_s2", "u_V", "y_d_m", "compute_s", "period_s",
+                  "latency_s")
 REFERENCE_PARAMETERS = ("reference.amplitude_m", "reference.frequency_rad_per_s", "reference.offset_m")
 MAX_PENDING_SAMPLES = 64
 ALIGN_SAMPLES = 20            # realtime thread: samples that place the plant's sample grid at start
 ALIGN_WINDOW = 500            # then re-checked over windows of this many samples
 ALIGN_TOLERANCE_NS = 20_000   # and the ticks moved if the grid is off by more than this
 STATUS_PERIOD_S = 1.0         # controller_status about once a second (and once more at stop)
+_float_repr = float.__repr__
 
 
 # ====================================================================== ROS-free helpers
@@ -365,11 +368,13 @@ class ControllerNode(ManagedLoopNode):
         self.msg_valve = b""                      # the last step's serialized command
         self.revision = 0
         self.effective_after_stamp_ns = None
-        self.diag_encoder = StepDiagnosticsEncoder(DIAGNOSTIC_FIELDS)
-        self.diag_values = [0.0] * len(DIAGNOSTIC_FIELDS)
+        self.diag_encoder = StepDiagnosticsEncoder(WRITTEN_FIELDS)     # = DIAGNOSTIC_FIELDS (a test holds it)
         self.msg_diag = b""                       # the last step's serialized diagnostics
-        self._publish_all = self.mode == "realtime"      # diagnostics also to no matched reader
+        # diagnostics also to no matched reader (realtime; the composed loop sets it where they
+        # have a reader in the process: asking would only cost time)
+        self._publish_all = self.mode == "realtime"
         self.meas = np.zeros(N_MEASUREMENTS)
+        self._meas_view: Any = self.meas.data      # a memoryview of its float64 items
         self.stale_ticks = 0
         self._stale_pending = 0
         self.missed_deadlines = 0
@@ -558,12 +563,13 @@ class ControllerNode(ManagedLoopNode):
                 self._t0_ns = s
             if not self.steps:
                 self._cpu_start = time.process_time()
+            view = self._meas_view                  # the buffer's memory: cheaper to fill than the array
+            view[M_Y] = y
+            view[M_V] = v
+            view[M_P1] = p1
+            view[M_P2] = p2
+            view[M_FNET] = f
             meas = self.meas
-            meas[M_Y] = y
-            meas[M_V] = v
-            meas[M_P1] = p1
-            meas[M_P2] = p2
-            meas[M_FNET] = f
             t = float(s - self._t0_ns) * 1e-9
             c0 = time.perf_counter_ns()
             try:
@@ -594,17 +600,12 @@ class ControllerNode(ManagedLoopNode):
                           latency: float) -> None:
         assert self.controller is not None               # configured: it steps
         e, e_dot, e_ddot, y_d = self.controller.diag.tolist()[:4]     # plain floats
-        data = self.diag_values
-        data[DG_T] = t
-        data[DG_E] = e
-        data[DG_EDOT] = e_dot
-        data[DG_EDDOT] = e_ddot
-        data[DG_U] = u
-        data[DG_YD] = y_d
-        data[DG_COMPUTE] = compute_ns * 1e-9
-        data[DG_PERIOD] = period_ns * 1e-9 if period_ns else math.nan
-        data[DG_LATENCY] = latency
-        self.msg_diag = self.diag_encoder.encode(s, data)     # stamped with the answered sample
+        # DIAGNOSTIC_FIELDS in order; the timing columns from their whole nanoseconds (exact
+        # decimal seconds, cheaper than a float's repr), latency NaN in lockstep.
+        texts = list(map(_float_repr, (t, e, e_dot, e_ddot, u, y_d)))
+        texts += (seconds_text(compute_ns), seconds_text(period_ns) if period_ns else "nan",
+                  _float_repr(latency) if latency == latency else "nan")
+        self.msg_diag = self.diag_encoder.encode_texts(s, texts)     # stamped with the answered sample
 
     # ------------------------------------------------------------------ real time
     def _on_realtime_sample(self, sample: Sample) -> None:

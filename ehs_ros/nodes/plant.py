@@ -347,7 +347,9 @@ class PlantNode(ManagedLoopNode):
         self._write_joint = joint_state_writer("", (JOINT_NAME,), 1, 1, 1)
         self._write_pressure = fluid_pressure_writer("")
         self._stamp = (0, 0)                     # (sec, nanosec) of the last published sample
-        self._publish_all = self.mode == "realtime"      # _publish: also to no matched reader
+        # _publish: also to no matched reader (realtime; the composed loop sets it where every
+        # per-step topic has a reader in the process: asking would only cost time)
+        self._publish_all = self.mode == "realtime"
         self._values = (0.0, 0.0, 0.0, 0.0, 0.0)  # (y, y_dot, P1, P2, F_net) of the last sample taken
         self.started = False
         self.finished = False
@@ -694,7 +696,7 @@ class PlantNode(ManagedLoopNode):
         self._publish(t_ns)
         pub_clock = self.pub_clock
         assert pub_clock is not None                             # lockstep: made at configure
-        if pub_clock.get_subscription_count():
+        if self._publish_all or pub_clock.get_subscription_count():
             pub_clock.publish(write_clock(*self._stamp))
             self.published[self._name_clock] += 1
         return True
