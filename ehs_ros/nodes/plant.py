@@ -57,8 +57,8 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-from ..backends import (BackendConfig, backend_class, backend_names, create_backend, load_backend_options,
-                        measurement_buffer)
+from ..backends import (BackendConfig, PlantBackend, backend_class, backend_names, create_backend,
+                        load_backend_options, measurement_buffer)
 from ..config import ConfigError
 from ..loop.plant_lockstep import (ACCEPT, ADVANCE, DONE, GIVE_UP, HOLD, PUBLISH, RESEND, LockstepProtocol,
                                    parse_progress, window_note)
@@ -282,6 +282,11 @@ class PlantNode(ManagedLoopNode):
             raise ConfigError(f"backend {self.backend_name!r}: {exc}") from None
         self.meas = measurement_buffer()
         self._device_was_connected = True
+        # A backend with the interface's own answers (always connected and fresh: a
+        # simulation) needs no reachability check per sample.
+        cls = type(self.backend)
+        self._may_be_unreachable = not (getattr(cls, "fresh", None) is PlantBackend.fresh
+                                        and getattr(cls, "connected", None) is PlantBackend.connected)
         self.stale_device_samples = 0
 
     # ================================================================== ROS entities
@@ -618,7 +623,7 @@ class PlantNode(ManagedLoopNode):
         published (after a state fault, which stops the run, a bench's sensor fault, or while
         the backend's device is unreachable)."""
         self.backend.sample(t_ns, self.meas)
-        if not self._device_reachable():
+        if self._may_be_unreachable and not self._device_reachable():
             return False
         m = self.meas.tolist()                       # plain floats: cheaper to compare and to write
         y, v, p1, p2, f = self._values = m[M_Y], m[M_V], m[M_P1], m[M_P2], m[M_FNET]
