@@ -431,6 +431,14 @@ class VirtualBench:
                     timing.answered(time.monotonic_ns())
 
                 handler.callback_data, handler.server_send = on_data, on_send
+
+                def handle_later() -> None:
+                    # pymodbus hands each request to its loop with run_coroutine_threadsafe (a
+                    # write to the loop's self-pipe and one more event-loop pass per request,
+                    # from the loop's own thread); a task of this loop does the same.
+                    handler.loop.create_task(handler.handle_request())
+
+                handler.handle_later = handle_later
                 return handler
 
         self.loop = asyncio.get_running_loop()
