@@ -271,3 +271,38 @@ def test_the_command_schedules_normally_by_default():
     finally:
         proc.terminate()
         proc.wait(60)
+
+
+def test_requests_are_tasks_of_the_bench_loop_without_a_self_pipe_wake_up(monkeypatch):
+    """Each request runs as a task of the bench's own event loop, not through
+    run_coroutine_threadsafe (pymodbus's default, a self-pipe write and one more loop pass per
+    request); the answers are still right, with a delay fault too (the request awaits)."""
+    import asyncio
+    import threading
+
+    from pymodbus.client import ModbusTcpClient
+
+    calls = []
+    original = asyncio.run_coroutine_threadsafe
+
+    def counting(coro, loop):
+        if threading.current_thread().name == "virtual-bench":
+            calls.append(coro)
+        return original(coro, loop)
+
+    monkeypatch.setattr(asyncio, "run_coroutine_threadsafe", counting)
+    with VirtualBench(port=0, seed=1) as vb:
+        client = ModbusTcpClient("127.0.0.1", port=vb.port, timeout=5.0, retries=0)
+        assert client.connect()
+        try:
+            position = MAP.signals["position"]
+            for _ in range(20):
+                reply = client.read_input_registers(0, count=position.address + position.count, device_id=1)
+                assert not reply.isError() and len(reply.registers) == position.address + position.count
+            vb.inject("delay", value=0.05, duration_s=5.0)
+            assert not client.read_input_registers(0, count=2, device_id=1).isError()
+            valve = MAP.commands["valve"]
+            assert not client.write_registers(valve.address, valve.encode(0.0)[0], device_id=1).isError()
+        finally:
+            client.close()
+    assert calls == []
