@@ -454,29 +454,45 @@ def _set_fifo(priority: int) -> None:
 
 def echo_child(priority: int) -> None:
     """The echo server of :func:`echo_floor_child`: at SCHED_FIFO ``priority``, on loopback TCP,
-    it sends back each 8-byte message of its one client at once. Prints its port, then serves."""
+    one thread (as the virtual bench's one event loop) sends back each 8-byte message of its
+    client's connections (two: reads and commands) at once. Prints its port, then serves until
+    the connections it took are closed."""
+    import selectors
     import socket
 
     _set_fifo(priority)
-    with socket.socket() as server:
+    with socket.socket() as server, selectors.DefaultSelector() as selector:
         server.bind(("127.0.0.1", 0))
-        server.listen(1)
+        server.listen(2)
         print(server.getsockname()[1], flush=True)
-        conn, _ = server.accept()
-        with conn:
-            conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            while data := conn.recv(8):
-                conn.sendall(data)
+        selector.register(server, selectors.EVENT_READ)
+        served = 0
+        while served == 0 or len(selector.get_map()) > 1:
+            for key, _ in selector.select():
+                sock = key.fileobj
+                assert isinstance(sock, socket.socket)
+                if sock is server:
+                    conn, _ = server.accept()
+                    conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                    selector.register(conn, selectors.EVENT_READ)
+                    served += 1
+                elif data := sock.recv(8):
+                    sock.sendall(data)
+                else:
+                    selector.unregister(sock)
+                    sock.close()
 
 
 def echo_floor_child(rate_hz: float, duration_s: float, priority: int, lead_s: float,
                      late_wait_s: float) -> dict[str, Any]:
-    """The Modbus loop's pipeline with nothing in it: the same three threads in two processes
-    at the same priority, with the CPU wake-up latency request, and no Modbus, no model, no
+    """The Modbus loop's pipeline with nothing in it: the same threads in two processes at the
+    same priority, with the CPU wake-up latency request, and no Modbus, no model, no
     controller. A polling thread sends an 8-byte request ``lead_s`` before each tick to an echo
     process (:func:`echo_child`) over loopback TCP and waits for the echo; a PeriodicThread tick
-    waits for the echo of its own request at most ``late_wait_s``. Ticks without it are the
-    *late samples the machine itself makes* for this pipeline at this load (run in a child)."""
+    waits for the echo of its own request at most ``late_wait_s``, then wakes a command thread
+    that sends an 8-byte "command" on a second connection and waits for its echo (as the modbus
+    backend's command thread writes the valve). Ticks without their echo are the *late samples
+    the machine itself makes* for this pipeline at this load (run in a child)."""
     import socket
 
     _set_fifo(priority)
@@ -488,6 +504,9 @@ def echo_floor_child(rate_hz: float, duration_s: float, priority: int, lead_s: f
         port = int(echo.stdout.readline())
         sock = socket.create_connection(("127.0.0.1", port))
         sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        csock = socket.create_connection(("127.0.0.1", port))
+        csock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        command = threading.Event()
         tau_ns = check_period(1.0 / rate_hz).tau_ns
         lead_ns, wait_ns = int(lead_s * 1e9), int(late_wait_s * 1e9)
         n = int(duration_s * rate_hz)
@@ -516,6 +535,16 @@ def echo_floor_child(rate_hz: float, duration_s: float, priority: int, lead_s: f
                     state["cycle"] = cycle
                     echoed.notify_all()
 
+        def write() -> None:
+            while not stop.is_set():
+                if not command.wait(0.1):
+                    continue
+                command.clear()
+                csock.sendall(b"command!")
+                got = b""
+                while len(got) < 8:
+                    got += csock.recv(8 - len(got))
+
         def tick(deadline_ns: int) -> None:
             k = state["k"]
             if k >= n:
@@ -530,10 +559,13 @@ def echo_floor_child(rate_hz: float, duration_s: float, priority: int, lead_s: f
                     echoed.wait(remaining)
                 late[k] = state["cycle"] < g
             state["k"] = k + 1
+            command.set()
 
         load = os.getloadavg()
         poller = threading.Thread(target=poll, daemon=True, name="floor-poll")
         poller.start()
+        writer = threading.Thread(target=write, daemon=True, name="floor-command")
+        writer.start()
         thread = PeriodicThread(tau_ns, tick, first, on_error=lambda exc: done.set(), name="floor-loop")
         thread.start()
         done.wait(duration_s * 3 + 30)
@@ -541,7 +573,9 @@ def echo_floor_child(rate_hz: float, duration_s: float, priority: int, lead_s: f
         stop.set()
         thread.join(5)
         poller.join(5)
+        writer.join(5)
         sock.close()
+        csock.close()
     finally:
         echo.kill()
         echo.wait(10)
