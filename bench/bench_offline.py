@@ -102,7 +102,8 @@ def time_ours(settings: SimulationSettings, runs: int) -> dict:
             "cpu_median_s": statistics.median(cpus), "cpu_min_s": min(cpus),
             "ns_per_step_median": statistics.median(walls) / n * 1e9,
             "ns_per_step_min": min(walls) / n * 1e9,
-            "walls_s": walls, "mean_abs_error_m": float(np.mean(np.abs(result.e)))}
+            "walls_s": walls, "cpus_s": cpus, "wall_first_s": walls[0], "cpu_first_s": cpus[0],
+            "mean_abs_error_m": float(np.mean(np.abs(result.e)))}
 
 
 # ============================================================================ baselines
@@ -364,6 +365,8 @@ def main(argv: list[str] | None = None) -> int:
           f"{ours['cpu_median_s']:.3f}) over {args.runs} runs = {ours['ns_per_step_median']:.0f} ns/step "
           f"(min {ours['ns_per_step_min']:.0f}); cpu min {ours['cpu_min_s']:.3f} s; {verdict}")
     print(f"  runs [s]: {', '.join(f'{w:.3f}' for w in ours['walls_s'])}; mean |e| = {ours['mean_abs_error_m']:.3g} m")
+    print(f"  CPU of each run [s]: {', '.join(f'{c:.3f}' for c in ours['cpus_s'])} (the first is the first "
+          f"touch of fresh record memory, what a user running once sees)")
 
     if not args.skip_baselines:
         report["baselines"] = {}

@@ -12,6 +12,7 @@ kernels one sample at a time.
 from __future__ import annotations
 
 import math
+import mmap
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -166,6 +167,33 @@ def _loop_arguments(settings: SimulationSettings) -> tuple:
             settings.plant.initial_state(), c.tau_ns)
 
 
+# Below this size numpy's own allocation is used (numpy asks for transparent huge pages only
+# from 4 MiB on, and small arrays come from malloc's recycled memory anyway).
+_SMALL_RECORD_BYTES = 1 << 22
+
+
+def record_array(rows: int, columns: int) -> np.ndarray:
+    """An uninitialized float64 array (rows, columns) for a run's record, in memory that is NOT
+    advised for transparent huge pages (``MADV_NOHUGEPAGE``) when it is large.
+
+    numpy advises every allocation of 4 MiB or more for huge pages. On this project's VM (and
+    any guest with virtio-balloon free page reporting, ``page_reporting_order`` 9) the kernel
+    hands the host every free 2 MiB block after ~2 s, so a fresh huge page is a fresh host
+    page: the first touch of the 144 MB record of a 2,000,000-step run cost ~0.3 s of kernel
+    time (the first runs of a process, or a run after a pause; later runs reuse the huge pages
+    the previous record just freed, ~0.02 s). In 4 KiB pages, which come from the kernel's
+    recently freed (host-backed) pages, the same first touch costs ~0.04 s every time. The
+    values written are the same; only where the memory comes from changes."""
+    n_bytes = rows * columns * 8
+    if n_bytes < _SMALL_RECORD_BYTES:
+        return np.empty((rows, columns))
+    buffer = mmap.mmap(-1, n_bytes)                  # anonymous, private to this process
+    if hasattr(mmap, "MADV_NOHUGEPAGE"):
+        buffer.madvise(mmap.MADV_NOHUGEPAGE)
+    # The array keeps the mapping alive; it is unmapped when the last view of it goes.
+    return np.frombuffer(buffer, dtype=np.float64, count=rows * columns).reshape(rows, columns)
+
+
 def simulate(settings: SimulationSettings, progress: Any = None, chunks: int = 1,
              measurements: bool = False) -> SimulationResult:
     """Run the closed loop. ``progress``: an object with ``update(n_samples)`` (e.g. tqdm),
@@ -173,8 +201,8 @@ def simulate(settings: SimulationSettings, progress: Any = None, chunks: int = 1
     true y_dot and F_net (``result.measurements``, columns MEAS_COLUMNS; what a bag needs)."""
     n_steps = settings.n_steps
     n_rec = (n_steps + settings.decimate - 1) // settings.decimate
-    out = np.empty((n_rec, len(COLUMNS)))
-    meas_out = np.empty((n_rec, len(MEAS_COLUMNS))) if measurements else None
+    out = record_array(n_rec, len(COLUMNS))
+    meas_out = record_array(n_rec, len(MEAS_COLUMNS)) if measurements else None
     args = _loop_arguments(settings)
     bounds = np.linspace(0, n_steps, max(1, chunks) + 1).round().astype(np.int64)
     row = 0

@@ -7,6 +7,9 @@ when the test was written (tau and max substep given with every number, as laws.
 from __future__ import annotations
 
 import math
+import mmap
+import pickle
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,8 +17,8 @@ import pytest
 from ehs_ros import metrics
 from ehs_ros.control import Controller, ControllerSettings, sample_time
 from ehs_ros.model import N_MEASUREMENTS, PlantParameters, new_cache, plant_advance, plant_measure
-from ehs_ros.simulator import (CHAIN_COLUMNS, COLUMNS, SimulationSettings, simulate, simulate_chain,
-                               warm_up)
+from ehs_ros.simulator import (CHAIN_COLUMNS, COLUMNS, MEAS_COLUMNS, SimulationSettings, record_array, simulate,
+                               simulate_chain, simulate_in_pieces, warm_up)
 from ehs_ros.validation import check_period
 
 ALPHA_R = 70000.0
@@ -117,6 +120,53 @@ def test_chunks_and_progress_do_not_change_the_run(scenario):
     chunked = simulate(settings, progress=progress, chunks=5)
     assert np.array_equal(chunked.data, simulate(settings).data)
     assert len(progress.calls) == 5 and sum(progress.calls) == settings.n_steps
+
+
+def _vm_flags(address: int) -> list[str] | None:
+    """The VmFlags of the mapping of this process holding ``address`` (/proc/self/smaps)."""
+    smaps = Path("/proc/self/smaps")
+    if not smaps.exists():
+        return None
+    inside = False
+    for line in smaps.read_text().splitlines():
+        head = line.split()[0]
+        if "-" in head and not head.endswith(":"):
+            lo, hi = (int(x, 16) for x in head.split("-"))
+            inside = lo <= address < hi
+        elif inside and line.startswith("VmFlags:"):
+            return line.split()[1:]
+    return None
+
+
+def test_a_large_record_is_not_advised_for_huge_pages():
+    """record_array: a large record lives in 4 KiB pages (VmFlags 'nh', never 'hg'), a small one
+    is a plain numpy array; both are writable C-contiguous float64 and pickle like any array."""
+    big = record_array(60_000, len(COLUMNS))                # 4.3 MiB, above numpy's huge-page size
+    small = record_array(10, len(MEAS_COLUMNS))
+    for array, rows, cols in ((big, 60_000, len(COLUMNS)), (small, 10, len(MEAS_COLUMNS))):
+        assert array.shape == (rows, cols) and array.dtype == np.float64
+        assert array.flags.c_contiguous and array.flags.writeable
+        array[:] = 1.5
+        assert np.array_equal(pickle.loads(pickle.dumps(array)), array)
+    assert small.flags.owndata
+    flags = _vm_flags(big.__array_interface__["data"][0])
+    if flags is None or not hasattr(mmap, "MADV_NOHUGEPAGE"):
+        pytest.skip("no /proc/self/smaps VmFlags or no MADV_NOHUGEPAGE on this system")
+    assert "nh" in flags and "hg" not in flags
+
+
+def test_a_large_recorded_run_equals_the_run_in_small_pieces(scenario):
+    """A run whose record is above the huge-page size (simulate, record_array's mapping) gives
+    the same samples bit for bit as the same run recorded in small numpy buffers, and its
+    arrays outlive the call (views of the mapping keep it alive)."""
+    settings = _settings(scenario("scenario_1"), 0.6, period=check_period(1e-5))
+    assert settings.n_steps * len(COLUMNS) * 8 > 4 << 20
+    result = simulate(settings, measurements=True)
+    pieces = np.concatenate([piece.copy() for piece in simulate_in_pieces(settings, piece_samples=4096)])
+    assert np.array_equal(result.data, pieces)
+    y = result.y
+    del result
+    assert np.array_equal(y, pieces[:, COLUMNS.index("y")])
 
 
 def test_sample_times_are_integer_nanoseconds(scenario):
