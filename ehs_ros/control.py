@@ -31,6 +31,7 @@ from .config import ConfigError
 from .validation import NODE_CONTROL_PERIOD_S, ControlPeriod, check_choice, check_number, check_period
 from .differentiator import DEFAULT_LAMBDAS, STATE_SIZE as RED_STATE_SIZE, red_step
 from .laws import MEMORY_SIZE, get_law
+from .numerics import cold_path
 from .model import M_FNET, M_P1, M_P2, M_V, M_Y, P_A1, P_A2, P_B, P_FL, P_INV_M, PlantParameters, plant_constants
 
 SOURCE_IDEAL, SOURCE_MODEL, SOURCE_DIFFERENTIATOR = 0, 1, 2
@@ -114,7 +115,13 @@ def control_c(law, law_params: np.ndarray, memory: np.ndarray, t: float, y: floa
     u_max = ctrl[C_UMAX]
     if u != u:                # NaN guard: a law bug must never reach the valve
         return 0.0, e, e_dot, e_ddot, yd0
-    return min(max(u, -u_max), u_max), e, e_dot, e_ddot, yd0
+    # The clamp as a predicted branch: within the limit (a bang-bang law's +-alpha, always with
+    # u_max = alpha) min/max return u itself, bit for bit, and u goes on to the plant without
+    # two min/max on the loop's dependency chain (ehs_ros.numerics.cold_path).
+    if not ((u >= -u_max) & (u <= u_max)):
+        cold_path()
+        u = min(max(u, -u_max), u_max)
+    return u, e, e_dot, e_ddot, yd0
 
 
 # Not cache=True: numba keys a Dispatcher-typed argument (``law``) by a per-process UUID, so

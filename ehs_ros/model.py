@@ -46,7 +46,7 @@ import numba as nb
 import numpy as np
 
 from .config import ConfigError, load_mapping
-from .numerics import fma
+from .numerics import cold_path, fma, sqrt2
 from .validation import check_number
 
 # Indices into the packed parameter vector.
@@ -294,7 +294,11 @@ def valve_roots_c(u: float, p1: float, p2: float, c: tuple) -> tuple[float, floa
     opening = u > 0.0
     rad1 = ps - p1 if opening else p1 - pr
     rad2 = p2 - pr if opening else ps - p2
-    return math.sqrt(min(max(rad1, 0.0), span)), math.sqrt(min(max(rad2, 0.0), span))
+    if not ((rad1 >= 0.0) & (rad1 <= span) & (rad2 >= 0.0) & (rad2 <= span)):
+        cold_path()
+        rad1 = min(max(rad1, 0.0), span)
+        rad2 = min(max(rad2, 0.0), span)
+    return sqrt2(rad1, rad2)
 
 
 @nb.njit(cache=True, _nrt=False, error_model="numpy")
@@ -330,8 +334,10 @@ def derivative_c(y: float, v: float, p1: float, p2: float, u: float, c: tuple, d
     pr = c[P_PR]
     ps = c[P_PS]
     r1, r2 = valve_roots_c(u, p1, p2, c)
-    p1 = min(max(p1, pr), ps)
-    p2 = min(max(p2, pr), ps)
+    if not ((p1 >= pr) & (p1 <= ps) & (p2 >= pr) & (p2 <= ps)):
+        cold_path()
+        p1 = min(max(p1, pr), ps)
+        p2 = min(max(p2, pr), ps)
     leak = c[P_CT] * (p1 - p2)
     a1 = c[P_A1]
     a2 = c[P_A2]

@@ -26,3 +26,42 @@ def fma(typingctx, a, b, c):
         fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.fma.f64")
         return builder.call(fn, args)
     return sig, codegen
+
+
+@intrinsic
+def cold_path(typingctx):
+    """Mark the block it is in as a rarely taken branch that the compiler must keep a branch:
+    an empty ``asm sideeffect`` (no instruction is emitted), which LLVM can neither hoist nor
+    speculate, so ``if rare: cold_path(); x = fix(x)`` is not turned into a select of
+    ``fix(x)`` (min/max instructions on the dependency chain). The CPU then predicts the branch
+    and runs on with the unfixed x: the test leaves the dependency chain. Use it only where the
+    fixed value equals x bit for bit whenever the test is false."""
+    sig = types.void()
+
+    def codegen(context, builder, signature, args):
+        fnty = cgutils.ir.FunctionType(cgutils.ir.VoidType(), [])
+        builder.asm(fnty, "", "", [], True)
+        return context.get_dummy_value()
+    return sig, codegen
+
+
+@intrinsic
+def sqrt2(typingctx, a, b):
+    """(sqrt(a), sqrt(b)) by ONE packed square root (``llvm.sqrt.v2f64``, vsqrtpd on x86-64):
+    IEEE sqrt is correctly rounded lane by lane, so the same bits as two ``math.sqrt``; the
+    divider unit, shared by square roots and divisions and not fully pipelined, does one
+    operation instead of two."""
+    sig = types.UniTuple(types.float64, 2)(types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        ir = cgutils.ir
+        vec_t = ir.VectorType(ir.DoubleType(), 2)
+        lane0 = ir.Constant(ir.IntType(32), 0)
+        lane1 = ir.Constant(ir.IntType(32), 1)
+        vec = builder.insert_element(ir.Constant(vec_t, ir.Undefined), args[0], lane0)
+        vec = builder.insert_element(vec, args[1], lane1)
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec_t, [vec_t]), "llvm.sqrt.v2f64")
+        root = builder.call(fn, [vec])
+        return context.make_tuple(builder, signature.return_type,
+                                  [builder.extract_element(root, lane0), builder.extract_element(root, lane1)])
+    return sig, codegen

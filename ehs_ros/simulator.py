@@ -170,6 +170,9 @@ def _loop_arguments(settings: SimulationSettings) -> tuple:
 # Below this size numpy's own allocation is used (numpy asks for transparent huge pages only
 # from 4 MiB on, and small arrays come from malloc's recycled memory anyway).
 _SMALL_RECORD_BYTES = 1 << 22
+# madvise(2) advice of Linux >= 5.14 (not in Python's mmap module before 3.13): fault every page
+# of the range in for writing now, in one call, instead of one page fault per 4 KiB later.
+_MADV_POPULATE_WRITE = getattr(mmap, "MADV_POPULATE_WRITE", 23)
 
 
 def record_array(rows: int, columns: int) -> np.ndarray:
@@ -190,6 +193,10 @@ def record_array(rows: int, columns: int) -> np.ndarray:
     buffer = mmap.mmap(-1, n_bytes)                  # anonymous, private to this process
     if hasattr(mmap, "MADV_NOHUGEPAGE"):
         buffer.madvise(mmap.MADV_NOHUGEPAGE)
+        try:
+            buffer.madvise(_MADV_POPULATE_WRITE)
+        except OSError:                              # Linux < 5.14: the pages come on first touch
+            pass
     # The array keeps the mapping alive; it is unmapped when the last view of it goes.
     return np.frombuffer(buffer, dtype=np.float64, count=rows * columns).reshape(rows, columns)
 

@@ -150,6 +150,66 @@ def test_optimal_reaching_on_m1_applies_minus_alpha_sgn_e_ddot(k, sign):
     assert _kernel("optimal_reaching", _or_gains_with_alpha_r(alpha_r))(e, e_dot, a) == -100.0 * sign
 
 
+def _sgn(x: float) -> float:
+    return (1.0 if x > 0.0 else 0.0) - (1.0 if x < 0.0 else 0.0)
+
+
+def _surface_as_written(e: float, ed: float, edd: float, alpha_r: float) -> tuple[float, ...]:
+    """(s, u1, u2, M1 residuals) by the law's formula (module docstring, laws.md) in plain
+    Python floats, operation for operation as printed, u2 multiplying."""
+    inv_ar, inv_2ar = 1.0 / alpha_r, 0.5 / alpha_r
+    u1 = _sgn(edd)
+    a2 = edd * abs(edd) * inv_2ar
+    u2 = _sgn(ed + a2)
+    radicand = max(u2 * ed + edd * edd * inv_2ar, 0.0)
+    cube = edd * edd * edd * (inv_ar * inv_ar)
+    s = e + cube / 3.0 + u2 * (radicand * math.sqrt(radicand * inv_ar) + ed * edd * inv_ar)
+    return s, u1, u2, e - cube / 6.0, ed + a2
+
+
+def _optimal_reaching_as_written(e: float, ed: float, edd: float, alpha: float, alpha_r: float) -> float:
+    """The law on _surface_as_written, the choice by sgn(s) as printed: the reference the
+    compiled kernel (which computes s for both signs of u2 before u2 is known and picks u among
+    its values) must equal bit for bit."""
+    s, u1, u2, r1, r2 = _surface_as_written(e, ed, edd, alpha_r)
+    direction = _sgn(s)
+    if s == 0.0:
+        direction = u2
+    if r1 == 0.0 and r2 == 0.0:
+        direction = u1
+    if e == 0.0 and ed == 0.0 and edd == 0.0:
+        return 0.0
+    return -alpha * direction
+
+
+def test_optimal_reaching_kernel_is_the_formula_as_written_bit_for_bit():
+    """Random points over fourteen decades and every sign, with zeros mixed in, plus the special
+    sets (origin, u2 = 0 exactly, M1 exactly): the kernel's value and its switching surface
+    have the formula's bits (the sign of a zero included)."""
+    alpha_r = 65536.0
+    gains = _or_gains_with_alpha_r(alpha_r)
+    alpha = get_law("optimal_reaching").resolve(gains)["alpha"]
+    u = _kernel("optimal_reaching", gains)
+    rng = np.random.default_rng(11)
+    n = 6000
+    points = rng.normal(size=(n, 3)) * 10.0 ** rng.uniform(-12.0, 2.0, size=(n, 3))
+    points[rng.random((n, 3)) < 0.1] = 0.0
+    special = [(0.0, 0.0, 0.0), (-0.0, 0.0, -0.0), (1e-9, 0.0, 0.0), (0.0, -1e-9, 0.0), (0.0, 0.0, 1e-9)]
+    for k in (-12, -6, -1, 0, 3):
+        for sign in (1.0, -1.0):
+            a = sign * 3.0 * 2.0 ** k
+            e_dot = -a * abs(a) / (2.0 * alpha_r)          # u2 = 0 exactly
+            special += [(a ** 3 / (6.0 * alpha_r ** 2), e_dot, a), (1e-3, e_dot, a), (-1e-3, e_dot, a)]
+    for e, ed, edd in [*map(tuple, points), *special]:
+        got = u(float(e), float(ed), float(edd))
+        want = _optimal_reaching_as_written(float(e), float(ed), float(edd), alpha, alpha_r)
+        assert np.float64(got).view(np.int64) == np.float64(want).view(np.int64), (e, ed, edd, got, want)
+        got_surface = optimal_reaching_surface(float(e), float(ed), float(edd), alpha_r)
+        want_surface = _surface_as_written(float(e), float(ed), float(edd), alpha_r)
+        assert (np.array(got_surface).view(np.int64) == np.array(want_surface).view(np.int64)).all(), (
+            e, ed, edd, got_surface, want_surface)
+
+
 def _rest_to_rest(d: float, alpha_r: float, t: float) -> tuple[float, float, float, float]:
     """The time-optimal rest-to-rest trajectory from e = d (laws.md): jerk -sgn(d)*alpha_r*(+1,
     -1, +1) on arcs of T/4, T/2, T/4, T = (32|d|/alpha_r)^(1/3). Returns (e, e', e'', jerk)."""

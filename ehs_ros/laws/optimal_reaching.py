@@ -21,6 +21,7 @@ import numba as nb
 
 from ..config import ConfigError
 from . import LawParameter, LawSpec, register
+from ..numerics import cold_path, sqrt2
 from ._common import sgn
 
 
@@ -31,16 +32,31 @@ def optimal_reaching_surface(e, e_dot, e_ddot, alpha_r):
     The divisions by alpha_r on the sample's dependency chain are multiplications by its
     reciprocals (1/alpha_r and 1/(2 alpha_r) = 0.5/alpha_r, computed from the gains alone,
     off the chain); cube/3 and cube/6 stay divisions (off the chain, and exact where M1's
-    test needs them exact)."""
+    test needs them exact).
+
+    s is computed for both u2 = +1 and u2 = -1 while u2 itself is being found (u2*x is x or
+    -x exactly, so each is the formula's value bit for bit) and u2 picks one: the square root
+    no longer waits for sgn(e_dot + a2). u2 = 0 (e_dot + a2 exactly 0, or NaN) takes the
+    formula as written, on a branch of its own (ehs_ros.numerics.cold_path)."""
     inv_ar = 1.0 / alpha_r
     inv_2ar = 0.5 / alpha_r
     u1 = sgn(e_ddot)
     a2 = e_ddot * abs(e_ddot) * inv_2ar
     u2 = sgn(e_dot + a2)
-    radicand = max(u2 * e_dot + e_ddot * e_ddot * inv_2ar, 0.0)
+    half_square = e_ddot * e_ddot * inv_2ar
     cube = e_ddot * e_ddot * e_ddot * (inv_ar * inv_ar)
-    s = (e + cube / 3.0
-         + u2 * (radicand * math.sqrt(radicand * inv_ar) + e_dot * e_ddot * inv_ar))
+    base = e + cube / 3.0
+    cross = e_dot * e_ddot * inv_ar
+    radicand_p = max(e_dot + half_square, 0.0)          # u2 = +1
+    radicand_m = max(-e_dot + half_square, 0.0)         # u2 = -1
+    root_p, root_m = sqrt2(radicand_p * inv_ar, radicand_m * inv_ar)
+    s_p = base + (radicand_p * root_p + cross)
+    s_m = base + -(radicand_m * root_m + cross)
+    s = s_p if u2 > 0.0 else s_m
+    if u2 == 0.0:
+        cold_path()
+        radicand = max(u2 * e_dot + half_square, 0.0)
+        s = base + u2 * (radicand * math.sqrt(radicand * inv_ar) + cross)
     return s, u1, u2, e - cube / 6.0, e_dot + a2
 
 
@@ -50,12 +66,16 @@ def optimal_reaching(e, e_dot, e_ddot, params, memory, tau):
     alpha_r = alpha * params[1] - params[3]
     s, u1, u2, r1, r2 = optimal_reaching_surface(e, e_dot, e_ddot, alpha_r)
     # U = 0 at the origin, -alpha*u1 on M1, -alpha*u2 on M2 (s = 0), else -alpha*sgn(s):
-    # selects, not branches (the sign of s is a coin toss from sample to sample).
-    direction = sgn(s)
-    direction = u2 if s == 0.0 else direction
-    direction = u1 if (r1 == 0.0) & (r2 == 0.0) else direction
+    # selects, not branches (the sign of s is a coin toss from sample to sample). -alpha*sgn(s)
+    # is picked among its three values (-alpha*1 = -alpha, -alpha*-1 = alpha, -alpha*0 = -0
+    # for s NaN, all exact), so s is one compare from u.
+    neg_alpha = -alpha
+    u = alpha if s < 0.0 else neg_alpha * 0.0
+    u = neg_alpha * u2 if s == 0.0 else u
+    u = neg_alpha if s > 0.0 else u
+    u = neg_alpha * u1 if (r1 == 0.0) & (r2 == 0.0) else u
     origin = (e == 0.0) & (e_dot == 0.0) & (e_ddot == 0.0)
-    return 0.0 if origin else -alpha * direction
+    return 0.0 if origin else u
 
 
 def _check(g: dict[str, float]) -> None:
