@@ -185,8 +185,9 @@ def record_array(rows: int, columns: int) -> np.ndarray:
     page: the first touch of the 144 MB record of a 2,000,000-step run cost ~0.3 s of kernel
     time (the first runs of a process, or a run after a pause; later runs reuse the huge pages
     the previous record just freed, ~0.02 s). In 4 KiB pages, which come from the kernel's
-    recently freed (host-backed) pages, the same first touch costs ~0.04 s every time. The
-    values written are the same; only where the memory comes from changes."""
+    recently freed pages, the same first touch costs ~0.03-0.07 s every time. The pages are
+    faulted in by one ``MADV_POPULATE_WRITE`` (Linux >= 5.14), not one fault per 4 KiB inside
+    the loop. The values written are the same; only where the memory comes from changes."""
     n_bytes = rows * columns * 8
     if n_bytes < _SMALL_RECORD_BYTES:
         return np.empty((rows, columns))
@@ -208,12 +209,12 @@ def simulate(settings: SimulationSettings, progress: Any = None, chunks: int = 1
     true y_dot and F_net (``result.measurements``, columns MEAS_COLUMNS; what a bag needs)."""
     n_steps = settings.n_steps
     n_rec = (n_steps + settings.decimate - 1) // settings.decimate
+    start = time.perf_counter()          # the record's allocation (its pages) is part of the run
     out = record_array(n_rec, len(COLUMNS))
     meas_out = record_array(n_rec, len(MEAS_COLUMNS)) if measurements else None
     args = _loop_arguments(settings)
     bounds = np.linspace(0, n_steps, max(1, chunks) + 1).round().astype(np.int64)
     row = 0
-    start = time.perf_counter()
     for k0, k1 in zip(bounds[:-1], bounds[1:]):
         row = _closed_loop_chunk(*args, int(k0), int(k1), settings.n_substeps, settings.decimate, out, meas_out,
                                  row, None, None)
