@@ -122,12 +122,14 @@ class ManagedLoopNode:
     def __init__(self, process: NodeHost = EMBEDDED, **node_kwargs: Any) -> None:
         """``process``: what the process tells the node (:class:`~ehs_ros.nodes._params.NodeHost`:
         whether the node owns it, its companions' parameter keys); ``node_kwargs``: rclpy's."""
+        from rclpy.clock import Clock, ClockType
         from rclpy.task import Future
         from std_msgs.msg import String
 
         from .. import topics
 
         self.node = _lifecycle_node_class()(self.NODE_NAME, self, **node_kwargs)
+        self.steady_clock = Clock(clock_type=ClockType.STEADY_TIME)      # see create_wall_timer
         self.log = self.node.get_logger()
         self.exit_code = 0
         self._lock = threading.RLock()
@@ -153,6 +155,14 @@ class ManagedLoopNode:
         self.published[self.pub_status.topic_name] += 0
         self._make_diagnostics()
 
+    def create_wall_timer(self, period_s: float, callback: Callable[[], Any]) -> Any:
+        """A timer of the node on the steady clock, whatever ``use_sim_time`` says: the loop's
+        and the housekeeping's timers (start poll, lockstep poll, realtime tick, status,
+        /diagnostics) run in wall time. With ``use_sim_time`` a timer on the node's ROS clock
+        would not fire before the first /clock, and the lockstep plant, the source of /clock,
+        would never start. Header stamps still come from the node's clock (sim time there)."""
+        return self.node.create_timer(period_s, callback, clock=self.steady_clock)
+
     # ================================================================== /diagnostics
     def _make_diagnostics(self) -> None:
         """/diagnostics (diagnostic_msgs/DiagnosticArray) every DIAGNOSTICS_PERIOD_S, in every
@@ -168,7 +178,7 @@ class ManagedLoopNode:
         self.published[self.pub_ros_diagnostics.topic_name] += 0
         self._diagnostics_previous: tuple[float, dict[str, Any]] | None = None
         self._monotonic = time.monotonic
-        self._diagnostics_timer = self.node.create_timer(DIAGNOSTICS_PERIOD_S, self.publish_diagnostics)
+        self._diagnostics_timer = self.create_wall_timer(DIAGNOSTICS_PERIOD_S, self.publish_diagnostics)
 
     def diagnostic(self, status: dict[str, Any], previous: dict[str, Any] | None, elapsed_s: float) -> Any:
         """The node's :class:`ehs_ros.loop.diagnostics.Diagnostic` from its status (override)."""

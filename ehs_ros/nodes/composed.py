@@ -278,7 +278,7 @@ class ComposedLoop:
         plant.node.destroy_subscription(plant.sub_valve)
         plant.sub_valve = ChannelSubscription(self.channel, valve)
         self._link("plant", valve, plant._on_command_lockstep)
-        plant.node.create_timer(DDS_REFRESH_S, self._refresh_outside)
+        plant.create_wall_timer(DDS_REFRESH_S, self._refresh_outside)
 
     def _wire_controller(self) -> None:
         """The controller's per-step publishers, and its measurement inputs from the channel

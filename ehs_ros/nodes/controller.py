@@ -231,7 +231,7 @@ class ControllerNode(ManagedLoopNode):
         if self.mode == "realtime":
             self._apply_realtime_priority(self.realtime_priority)
             if self.timing == "ros_timer":
-                self._rt_timer = self.node.create_timer(self.period.tau_s, self._tick_from_timer)
+                self._rt_timer = self.create_wall_timer(self.period.tau_s, self._tick_from_timer)
         self.log.info(f"active: answering samples ({self.mode})")
 
     def _deactivate(self) -> None:
@@ -407,7 +407,7 @@ class ControllerNode(ManagedLoopNode):
         self.sub_plant_settings = n.create_subscription(String, topics.topic("plant_settings").name,
                                                         self._on_plant_settings, topics.topic_qos("plant_settings"))
         self._publish_settings()
-        self._status_timer = n.create_timer(STATUS_PERIOD_S, self.publish_status)
+        self._status_timer = self.create_wall_timer(STATUS_PERIOD_S, self.publish_status)
         self.log.info(f"{self.mode} controller at {self.period.rate_hz:g} Hz: law {self.settings.law}, "
                       f"source {self.settings.derivative_source}, output limit {self.settings.output_limit():g} V")
 

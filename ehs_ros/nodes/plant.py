@@ -158,7 +158,7 @@ class PlantNode(ManagedLoopNode):
             self._auto_armed = False
             self._arm_refusal = ""
             self.finished = False
-            self._start_timer = self.node.create_timer(START_POLL_S, self._try_start)
+            self._start_timer = self.create_wall_timer(START_POLL_S, self._try_start)
 
     def _deactivate(self) -> None:
         """Valve neutral, disarmed, loop stopped (a run that started does not resume)."""
@@ -382,7 +382,7 @@ class PlantNode(ManagedLoopNode):
         self._ready_since: float | None = None
         self._start_timer = None
         self._poll_timer = None
-        self._status_timer = n.create_timer(self.status_period_s, self.publish_status)
+        self._status_timer = self.create_wall_timer(self.status_period_s, self.publish_status)
 
     def settings(self) -> dict[str, Any]:
         c = self.supervisor_config
@@ -583,11 +583,11 @@ class PlantNode(ManagedLoopNode):
                 with self._lock:
                     protocol.start(time.monotonic_ns())
                     self._pump()
-                self._poll_timer = self.node.create_timer(protocol.poll_interval_s(), self._poll)
+                self._poll_timer = self.create_wall_timer(protocol.poll_interval_s(), self._poll)
             else:
                 self._start_realtime()
                 if self.auto_arm and not self._auto_armed:
-                    self._arm_timer = self.node.create_timer(ARM_RETRY_S, self._retry_auto_arm)
+                    self._arm_timer = self.create_wall_timer(ARM_RETRY_S, self._retry_auto_arm)
         except Exception as exc:  # noqa: BLE001
             self._fault(f"{type(exc).__name__}: {exc}")
 
@@ -816,7 +816,7 @@ class PlantNode(ManagedLoopNode):
             self._thread.start()
         else:
             self._tick_realtime(self._t0_mono)
-            self._rt_timer = self.node.create_timer(self.period.tau_s, self._tick_from_timer)
+            self._rt_timer = self.create_wall_timer(self.period.tau_s, self._tick_from_timer)
 
     def _tick_from_timer(self) -> None:
         try:
