@@ -14,7 +14,8 @@ Arguments:
 - ``use_sim_time`` (default false): the ``use_sim_time`` parameter of all three nodes.
 - ``duration_s`` (default 0 = forever): the plant's run length; a finite run ends the launch
   when the plant exits (the controller, then the recorder are stopped: "Stop order" below).
-  The launch also ends whenever the plant exits (e.g. a fault).
+  The launch also ends whenever the plant exits (e.g. a fault), and when the recorder or the
+  controller fails (exits with an error) while the plant runs: the plant is stopped first.
 - ``params_file``: an extra ROS 2 parameters file given to all three nodes after their own.
   Its node keys must match the nodes' fully qualified names: in a namespace, write
   ``/**/controller:`` (or ``/rig1/controller:``) rather than ``controller:``.
@@ -148,9 +149,14 @@ def _nodes(context):
     def stop_in_order(name):
         # once the plant has exited: SIGINT the next node of STOP_ORDER still running, each only
         # after the one before it has exited; the launch ends after the last
-        def on_exit(_event, context):
+        def on_exit(event, context):
             exited.add(name)
             following = next_to_stop(exited)
+            if following is None and getattr(event, "returncode", 0) and not context.is_shutdown:
+                # the recorder or the controller failed (e.g. a bag directory that exists)
+                # while the plant runs or waits for it: stop the plant (valve neutral), the
+                # rest follows in order; a clean exit leaves the decision to the plant
+                return [EmitEvent(event=ShutdownProcess(process_matcher=matches_action(actions["plant"])))]
             if following is None or context.is_shutdown:
                 # the loop goes on; or launch is shutting down already (Ctrl-C): it stops every
                 # process itself, and a second Shutdown would fail ("Cannot shutdown a ROS

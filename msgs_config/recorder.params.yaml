@@ -5,7 +5,7 @@
 # set); every other parameter is read-only. SI units; each comment says what is allowed.
 recorder:
   ros__parameters:
-    # output_dir: (not written: bags/<start time>) # bag directory to create (default: bags/<YYYY_MM_DD-HH_MM_SS> at start); a string
+    # output_dir: (not written: bags/<start time>) # bag directory to create (default: bags/<YYYY_MM_DD-HH_MM_SS> at start; in a namespace bags/<namespace>_<YYYY_MM_DD-HH_MM_SS>, e.g. bags/rig1_..., so rigs side by side differ); a string
     # topics: (not written: every topic of topics.yaml) # topics to record (default: every topic of topics.yaml but the recorder's own progress topic); a list of strings
     max_bag_size_bytes: 0  # split the bag at this size; 0 = no split by size; an integer >= 0 [B]
     max_bag_duration_s: 0.0  # split the bag after this long; 0 = no split by time; a number >= 0 [s]

@@ -90,9 +90,9 @@ def loop(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, Any]:
     return {"module": module, "nodes": nodes, "on_exit": on_exit, "context": context}
 
 
-def _exit(loop: dict[str, Any], name: str) -> str | None:
-    """What launch does when ``name`` exits: 'stop <node>', 'shutdown' or None."""
-    actions = loop["on_exit"][name](object(), loop["context"])
+def _exit(loop: dict[str, Any], name: str, returncode: int = 0) -> str | None:
+    """What launch does when ``name`` exits (with ``returncode``): 'stop <node>', 'shutdown' or None."""
+    actions = loop["on_exit"][name](types.SimpleNamespace(returncode=returncode), loop["context"])
     if not actions:
         return None
     (action,) = actions
@@ -113,9 +113,25 @@ def test_when_the_plant_exits_the_controller_then_the_recorder_are_stopped_one_a
 
 
 def test_a_node_that_exits_first_is_skipped_and_the_loop_runs_on_without_the_plant_exiting(loop) -> None:
-    assert _exit(loop, "controller") is None                  # a crashed controller: the plant decides
+    assert _exit(loop, "controller") is None                  # a controller gone cleanly: the plant decides
     assert _exit(loop, "plant") == "stop recorder"            # (a lockstep plant gives up, exit 1)
     assert _exit(loop, "recorder") == "shutdown"
+
+
+@pytest.mark.parametrize("failed", ["recorder", "controller"])
+def test_a_node_that_fails_while_the_plant_runs_stops_the_plant_then_the_rest(loop, failed) -> None:
+    """E.g. a recorder refusing its bag directory at start (exit 2): the plant, waiting for its
+    subscribers, would wait forever and the launch never end; it is stopped (valve neutral),
+    then the node still running."""
+    assert _exit(loop, failed, returncode=2) == "stop plant"
+    other = "controller" if failed == "recorder" else "recorder"
+    assert _exit(loop, "plant", returncode=130) == f"stop {other}"
+    assert _exit(loop, other) == "shutdown"
+
+
+def test_a_failure_during_a_shutdown_of_launch_adds_nothing(loop) -> None:
+    loop["context"].is_shutdown = True
+    assert _exit(loop, "recorder", returncode=1) is None
 
 
 def test_during_a_shutdown_of_launch_itself_the_handlers_add_nothing(loop) -> None:

@@ -91,6 +91,40 @@ def test_ranges_and_enumerations_where_they_exist():
     assert recorder["realtime_priority"].maximum == 99 and recorder["executor"].choices
 
 
+def test_the_default_bag_directory_names_the_namespace():
+    """Two rigs started in the same second from one directory (two launches) get a bag each."""
+    import time
+
+    when = time.strptime("2026-12-15 02:31:52", "%Y-%m-%d %H:%M:%S")
+    assert tables.default_bag_dir("/", when) == "bags/2026_12_15-02_31_52"
+    assert tables.default_bag_dir("/rig1", when) == "bags/rig1_2026_12_15-02_31_52"
+    assert tables.default_bag_dir("/lab/rig2", when) == "bags/lab_rig2_2026_12_15-02_31_52"
+
+
+@pytest.mark.ros
+def test_a_recorder_in_a_namespace_writes_its_default_bag_under_the_namespace_s_name(tmp_path, monkeypatch):
+    import rclpy
+
+    from ehs_ros.nodes._harness import random_domain_id
+    from ehs_ros.nodes.recorder import Recorder
+
+    monkeypatch.chdir(tmp_path)                     # the default output_dir is relative: bags/...
+    context = rclpy.Context()
+    rclpy.init(context=context, domain_id=random_domain_id())
+    try:
+        recorders = [Recorder(context=context, namespace=namespace) for namespace in ("/rig1", "/rig2")]
+        try:
+            dirs = [Path(r.get_parameter("output_dir").value) for r in recorders]
+            assert [d.name.split("_")[0] for d in dirs] == ["rig1", "rig2"]
+            assert all(d.parent == Path("bags") and (tmp_path / d).is_dir() for d in dirs)
+        finally:
+            for recorder in recorders:
+                recorder.close()
+                recorder.destroy_node()
+    finally:
+        rclpy.shutdown(context=context)
+
+
 # ====================================================================== over ROS
 def _client(listener: Listener, node: str) -> Any:
     from rclpy.parameter_client import AsyncParameterClient

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import sys
+import time
 from typing import Any
 from collections.abc import Iterable, Mapping, Sequence
 
@@ -213,7 +214,8 @@ def plant_derived_defaults(plant: Any, backend: str, tau_s: float) -> dict[str, 
 # ====================================================================== recorder
 def recorder_specs(topic_names: Sequence[str] = ()) -> list[Spec]:
     return [
-        Spec("output_dir", STR, "", "bag directory to create (default: bags/<YYYY_MM_DD-HH_MM_SS> at start)",
+        Spec("output_dir", STR, "", "bag directory to create (default: bags/<YYYY_MM_DD-HH_MM_SS> at start; in a "
+             "namespace bags/<namespace>_<YYYY_MM_DD-HH_MM_SS>, e.g. bags/rig1_..., so rigs side by side differ)",
              derived="bags/<start time>"),
         Spec("topics", STR_LIST, list(topic_names), "topics to record (default: every topic of topics.yaml but the "
              "recorder's own progress topic)", derived="every topic of topics.yaml"),
@@ -290,6 +292,16 @@ def default_values(node: str) -> dict[str, Any]:
     if node == "replay":
         return {s.name: s.default for s in replay_specs()}
     raise KeyError(node)
+
+
+def default_bag_dir(namespace: str, when: time.struct_time | None = None) -> str:
+    """The recorder's default ``output_dir``: ``bags/<YYYY_MM_DD-HH_MM_SS>`` (local time), and in a
+    namespace ``bags/<namespace>_<...>`` (``/lab/rig1`` -> ``bags/lab_rig1_...``): two rigs
+    started in the same second from one directory (two launches) get a bag each, not one
+    refused for an existing directory."""
+    stamp = time.strftime("%Y_%m_%d-%H_%M_%S", time.localtime() if when is None else when)
+    prefix = "_".join(token for token in namespace.split("/") if token)
+    return f"bags/{prefix}_{stamp}" if prefix else f"bags/{stamp}"
 
 
 def recorder_default_topics(config: Any) -> list[str]:

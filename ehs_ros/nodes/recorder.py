@@ -8,7 +8,8 @@ Run::
 
 Parameters (all read once at start):
 
-``output_dir`` (string, default ``bags/<YYYY_MM_DD-HH_MM_SS>``)
+``output_dir`` (string, default ``bags/<YYYY_MM_DD-HH_MM_SS>``, in a namespace
+    ``bags/<namespace>_<YYYY_MM_DD-HH_MM_SS>``)
     Bag directory to create; it must not exist yet.
 ``topics`` (string array, default every topic of msgs_config/topics.yaml)
     Topic names to record, relative ones resolved under the recorder's namespace (as
@@ -100,7 +101,7 @@ from ehs_ros.bag.errors import MessageDefinitionNotFoundError
 from ehs_ros.bag.msgdef import MessageDefinition
 from ehs_ros.errors import ConfigError
 from ehs_ros.nodes._params import EMBEDDED, OWN_PROCESS, NodeHost, NodeParameters
-from ehs_ros.nodes.parameters import recorder_default_topics, recorder_specs
+from ehs_ros.nodes.parameters import default_bag_dir, recorder_default_topics, recorder_specs
 from ehs_ros.loop.completeness import (
     CUSTOM_DATA_KEY,
     DIAGNOSTICS_KEY,
@@ -321,7 +322,7 @@ class Recorder(Node):
 
     def _read_parameters(self) -> RecorderSettings:
         params = NodeParameters(self, recorder_specs(recorder_default_topics(self._config)), self.process)
-        output_dir = params.declare("output_dir", f"bags/{time.strftime('%Y_%m_%d-%H_%M_%S')}")
+        output_dir = params.declare("output_dir", default_bag_dir(self.get_namespace()))
         if not output_dir:
             raise RecorderConfigError("parameter output_dir='': must be a directory path")
         names = tuple(params.declare("topics"))
