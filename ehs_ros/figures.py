@@ -42,6 +42,54 @@ def law_style(law: str) -> tuple[str, str]:
     return LAW_STYLE.get(law, ("tab:green", law))
 
 
+#: Mantissas of the labelled ticks of a log axis, densest first (readable_log_ticks).
+LOG_TICK_MANTISSAS = ((1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0), (1.0, 2.0, 3.0, 5.0), (1.0, 2.0, 5.0),
+                      (1.0, 3.0), (1.0,))
+
+
+def _log_ticks_in(lo: float, hi: float, mantissas: Sequence[float]) -> list[float]:
+    first, last = math.floor(math.log10(lo)), math.ceil(math.log10(hi))
+    return [m * 10.0 ** k for k in range(first, last + 1) for m in mantissas if lo <= m * 10.0 ** k <= hi]
+
+
+def readable_log_ticks(ax: Any, axis: str = "x", max_labels: int = 5, min_gap: float = 0.18) -> None:
+    """Labels on a log axis that never overlap: major ticks at the densest of
+    LOG_TICK_MANTISSAS x 10^k that puts 2..``max_labels`` in view, no two closer than
+    ``min_gap`` of the view (2 and 3 x 10^k are too close over a decade; a label such as
+    ``2x10^-3`` takes ~15 % of a panel a third of a page wide), labelled so; every few
+    decades when even the decades are too many; plain evenly spaced values (``1.2``,
+    ``1.4`` x 10^6) when the view is too narrow for two of them. The minor ticks are
+    unlabelled. Call it once the data (and the limits) are set."""
+    from matplotlib import ticker
+
+    target = ax.xaxis if axis == "x" else ax.yaxis
+    ax.autoscale_view()          # the limits of the log scale (matplotlib updates them lazily)
+    lo, hi = sorted(ax.get_xlim() if axis == "x" else ax.get_ylim())
+    if not (lo > 0.0 and math.isfinite(hi) and hi > lo):
+        return
+    span = math.log10(hi / lo)
+
+    def readable(ticks: list[float]) -> bool:
+        gaps = np.diff(np.log10(ticks))
+        return 2 <= len(ticks) <= max_labels and bool(np.all(gaps >= min_gap * span))
+
+    chosen = next((t for t in (_log_ticks_in(lo, hi, m) for m in LOG_TICK_MANTISSAS) if readable(t)), None)
+    if chosen is not None:
+        target.set_major_locator(ticker.FixedLocator(chosen))
+        target.set_major_formatter(ticker.LogFormatterSciNotation(labelOnlyBase=False,
+                                                                  minor_thresholds=(math.inf, math.inf)))
+    elif span >= 1.0:                                          # many decades: every one or few
+        target.set_major_locator(ticker.LogLocator(base=10.0, numticks=max_labels))
+        target.set_major_formatter(ticker.LogFormatterSciNotation())
+    else:                                                      # narrow: evenly spaced values
+        target.set_major_locator(ticker.MaxNLocator(nbins=max_labels - 1, steps=[1, 2, 2.5, 5, 10]))
+        formatter = ticker.ScalarFormatter(useMathText=True)
+        formatter.set_powerlimits((-2, 3))
+        target.set_major_formatter(formatter)
+    target.set_minor_locator(ticker.LogLocator(base=10.0, subs="auto", numticks=100))
+    target.set_minor_formatter(ticker.NullFormatter())
+
+
 def _band(ax, env: Envelope, name: str, color: str, scale: float = 1.0, t_offset: float = 0.0) -> None:
     t = env.t - t_offset
     lo, hi = env.low[name] * scale, env.high[name] * scale
@@ -282,11 +330,13 @@ def compare_figures(runs: Sequence, diffs: Sequence, out_dir: Path) -> list[tupl
     handles = [Line2D([], [], color=c, linewidth=2.5, label=_run_label(r)) for r, c in zip(runs, colors)]
     made: list[tuple[Path, str]] = []
 
-    def finish(fig: Figure, axes, name: str, caption: str, legend_extra: Sequence[Line2D] = ()) -> None:
+    def finish(fig: Figure, axes, name: str, caption: str, legend_extra: Sequence[Line2D] = (),
+               shown: Sequence[Line2D] | None = None) -> None:
         for ax in np.ravel(axes):
             ax.grid(True, which="both", alpha=0.25)
         np.ravel(axes)[-1].set_xlabel("time since the first sample t [s]")
-        np.ravel(axes)[0].legend(handles=[*handles, *legend_extra], fontsize=8, loc="best")
+        np.ravel(axes)[0].legend(handles=[*(handles if shown is None else shown), *legend_extra], fontsize=8,
+                                 loc="best")
         made.append((_save(fig, out_dir / name, COMPARE_DPI, fast=True), caption))
 
     # y with y_d
@@ -307,10 +357,10 @@ def compare_figures(runs: Sequence, diffs: Sequence, out_dir: Path) -> list[tupl
            [Line2D([], [], color="k", linestyle="--", label="reference y_d")])
 
     def stacked(name: str, caption: str, panels: Sequence[tuple[str, str, str, Draw]],
-                layers: Sequence[tuple[Envelope, str]] | None = None) -> None:
+                layers: Sequence[tuple[Envelope, str]] | None = None, shown: Sequence[Line2D] | None = None) -> None:
         """Two panels on one time axis. ``panels``: (signal, y label, title, draw) each, with
         ``draw(ax, envelope, signal, colour)``; every layer (envelope, colour; default: the runs)
-        is drawn in each panel whose signal it holds."""
+        is drawn in each panel whose signal it holds; ``shown``: the legend's runs (default all)."""
         fig = Figure(figsize=(11, 7), layout="constrained")
         axes = fig.subplots(2, 1, sharex=True)
         for ax, (signal, ylabel, title, draw) in zip(axes, panels):
@@ -319,7 +369,7 @@ def compare_figures(runs: Sequence, diffs: Sequence, out_dir: Path) -> list[tupl
                     draw(ax, env, signal, color)
             ax.set_ylabel(ylabel)
             ax.set_title(title, fontsize=10)
-        finish(fig, axes, name, caption)
+        finish(fig, axes, name, caption, shown=shown)
 
     stacked("compare_e.png", "Tracking error e (linear) and |e| (log scale)",
             [("e", "tracking error e [mm]", "tracking error e = y − y_d", _band_scaled(1e3)),
@@ -351,7 +401,8 @@ def compare_figures(runs: Sequence, diffs: Sequence, out_dir: Path) -> list[tupl
                 [("de", "Δe [m]", f"run − {ref}: tracking error, on the common time axis", _band),
                  ("du", "Δu [V]", f"run − {ref}: valve voltage", _band)],
                 [(Envelope.of(d.t, {"de": d.e_diff, "du": d.u_diff}, n_points=COMPARE_POINTS),
-                  colors[labels.index(d.run)]) for d in diffs])
+                  colors[labels.index(d.run)]) for d in diffs],
+                shown=[handles[labels.index(d.run)] for d in diffs])   # the reference has no curve here
     return made
 
 

@@ -28,7 +28,7 @@ matplotlib.use("Agg")
 import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
-from ..figures import law_style  # noqa: E402
+from ..figures import law_style, readable_log_ticks  # noqa: E402
 from .single import run_command  # noqa: E402
 from .spec import CampaignSpec  # noqa: E402
 from .study import success_rates  # noqa: E402
@@ -61,6 +61,11 @@ def _values(rows: Sequence[dict[str, Any]], key: str) -> np.ndarray:
 
 
 def success_figure(spec: CampaignSpec, rows: Sequence[dict[str, Any]]) -> str:
+    return _png(success_plot(spec, rows))
+
+
+def success_plot(spec: CampaignSpec, rows: Sequence[dict[str, Any]]) -> Figure:
+    """Bars of the success rate per law, overall and per criterion; the legend below the x label."""
     laws = list(dict.fromkeys(r["law"] for r in rows))
     rates = success_rates(rows)
     criteria = [f"pass_{c}" for c in spec.criteria.checked()]
@@ -81,18 +86,24 @@ def success_figure(spec: CampaignSpec, rows: Sequence[dict[str, Any]]) -> str:
     ax.invert_yaxis()
     ax.set_xlim(0, 100)
     ax.set_xlabel("runs passing [%]")
-    import textwrap
     ax.set_title("\n".join(textwrap.wrap("Success rate per law — " + spec.criteria.describe(), 110)), fontsize=9)
-    if criteria:
-        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=3, fontsize=8)
-    return _png(fig)
+    if criteria:     # below the x label, in the layout (an axes legend out there would cover it)
+        fig.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncol=3, fontsize=8)
+    return fig
 
 
 def distribution_figure(rows: Sequence[dict[str, Any]]) -> str:
+    return _png(distribution_plot(rows))
+
+
+def distribution_plot(rows: Sequence[dict[str, Any]]) -> Figure:
+    """Empirical CDFs of DISTRIBUTION_METRICS per law (log axes with readable ticks); a law
+    without one defined value in a panel is named in its legend."""
     laws = list(dict.fromkeys(r["law"] for r in rows))
     fig = Figure(figsize=(12, 7.5), layout="constrained")
     axes = fig.subplots(2, 3).ravel()
     for ax, (key, label, log) in zip(axes, DISTRIBUTION_METRICS):
+        nothing = []          # laws without one finite (or, on a log axis, positive) value
         for law in laws:
             v = _values([r for r in rows if r["law"] == law], key)
             n = v.size
@@ -103,16 +114,21 @@ def distribution_figure(rows: Sequence[dict[str, Any]]) -> str:
                 y = np.arange(1, fin.size + 1) / n
                 ax.step(np.concatenate([fin, fin[-1:]]), np.concatenate([y, y[-1:]]), where="post",
                         color=law_style(law)[0], label=f"{law} ({n - fin.size} undefined)" if fin.size < n else law)
-        if log:
+            else:
+                nothing.append(f"{law}: undefined in {'all ' * (n > 1)}{n} run{'s' * (n > 1)}")
+        for note in nothing:     # in the legend: nothing to draw, and the legend never covers it
+            ax.plot([], [], " ", label=note)
+        if log and len(nothing) < len(laws):
             ax.set_xscale("log")
+            readable_log_ticks(ax, "x", max_labels=5)
         ax.set_ylim(0, 1.02)
         ax.set_xlabel(label)
         ax.set_ylabel("fraction of runs ≤ x")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="lower right")
+        ax.legend(fontsize=7, loc="best")
     fig.suptitle("Metric distributions per law, all its grid points pooled (empirical CDF; "
                  "undefined = never converged or failed: the curve stays below 1)", fontsize=10)
-    return _png(fig)
+    return fig
 
 
 def _ranks(x: np.ndarray) -> np.ndarray:

@@ -279,16 +279,28 @@ def claims_markdown(runs: Mapping[str, Sequence[LawRun]], paper: Mapping[str, Pa
 
 
 # ============================================================================ HTML
+#: The page's width: the body (padding included) is at most this wide, a table wider than it
+#: scrolls inside its own box (.scroll), a figure shrinks to it.
+PAGE_MAX_WIDTH_PX = 1200
 _CSS = """
-body { font-family: system-ui, sans-serif; margin: 1.5em auto; max-width: 1300px; color: #222; }
+body { font-family: system-ui, sans-serif; margin: 1.5em auto; max-width: PAGE_MAX_WIDTHpx; padding: 0 1em;
+       box-sizing: border-box; color: #222; }
+.scroll { overflow-x: auto; max-width: 100%; }
+table.settings td { overflow-wrap: anywhere; }
 h1 { font-size: 1.5em; } h2 { font-size: 1.2em; margin-top: 1.6em; border-bottom: 1px solid #ccc; }
 table { border-collapse: collapse; font-size: 0.85em; margin: 0.5em 0; }
 th, td { border: 1px solid #bbb; padding: 3px 7px; text-align: left; vertical-align: top; }
+table.metrics { font-size: 0.8em; } table.metrics th, table.metrics td { padding: 2px 5px; }
 th { background: #eef; } td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
 figure { margin: 1em 0; } figure img { max-width: 100%; border: 1px solid #ddd; }
 figcaption { font-size: 0.85em; color: #555; } .note { font-size: 0.85em; color: #444; }
 .skipped { color: #a00; } pre { background: #f6f6f6; padding: 0.5em; overflow-x: auto; font-size: 0.8em; }
-"""
+""".replace("PAGE_MAX_WIDTH", str(PAGE_MAX_WIDTH_PX))
+
+
+def scroll_box(table: str) -> str:
+    """``table`` (HTML) in a box of the page's width that scrolls sideways if the table is wider."""
+    return f'<div class="scroll">{table}</div>'
 
 
 def html_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[Column]) -> str:
@@ -302,7 +314,7 @@ def html_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[Column]) -> 
             cls = "" if isinstance(r.get(c.key), str) else ' class="num"'
             cells.append(f"<td{cls}>{html.escape(text)}</td>")
         body.append("<tr>" + "".join(cells) + "</tr>")
-    return f'<table class="metrics"><thead><tr>{head}</tr></thead><tbody>{"".join(body)}</tbody></table>'
+    return scroll_box(f'<table class="metrics"><thead><tr>{head}</tr></thead><tbody>{"".join(body)}</tbody></table>')
 
 
 def html_mapping(mapping: Mapping[str, Any]) -> str:
@@ -311,7 +323,7 @@ def html_mapping(mapping: Mapping[str, Any]) -> str:
     for k, v in mapping.items():
         text = v if isinstance(v, str) else json.dumps(finite_or_none(v), sort_keys=True)
         rows.append(f"<tr><th>{html.escape(str(k))}</th><td>{html.escape(text)}</td></tr>")
-    return f'<table class="settings">{"".join(rows)}</table>'
+    return scroll_box(f'<table class="settings">{"".join(rows)}</table>')
 
 
 def html_figure(path: Path, caption: str = "") -> str:
@@ -360,10 +372,12 @@ def markdown_block(text: str) -> str:
     def flush() -> None:
         if rows:
             head, body = rows[0], [r for r in rows[1:] if not all(set(c) <= set("-: ") for c in r)]
-            out.append('<table class="metrics"><thead><tr>' + "".join(f"<th>{html.escape(c)}</th>" for c in head)
-                       + "</tr></thead><tbody>" + "".join(
-                           "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in body)
-                       + "</tbody></table>")
+            out.append(scroll_box('<table class="metrics"><thead><tr>'
+                                  + "".join(f"<th>{html.escape(c)}</th>" for c in head)
+                                  + "</tr></thead><tbody>" + "".join(
+                                      "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>"
+                                      for r in body)
+                                  + "</tbody></table>"))
             rows.clear()
 
     for line in text.splitlines():
