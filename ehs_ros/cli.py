@@ -22,6 +22,12 @@ from . import __version__, commands
 from .errors import EXIT_RUN_ERROR, EhsError
 
 DEBUG_ENV = "EHS_DEBUG"
+DESCRIPTION = ("Electro-hydraulic servo control with third-order sliding-mode laws: the paper's offline "
+               "reproduction, campaigns and tuning, the closed loop over ROS 2, and its bags (compare, "
+               "evaluate, replay, repair).")
+EPILOG = ("`ehs-ros COMMAND --help` shows a command's options. Exit codes: 0 done, 1 a run-time failure, "
+          f"2 a usage or configuration error (a bad option, value or input file), 130 interrupted; "
+          f"--debug or {DEBUG_ENV}=1 shows the traceback of an error.")
 
 
 def _command_modules():
@@ -31,7 +37,7 @@ def _command_modules():
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ehs-ros", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="ehs-ros", description=DESCRIPTION, epilog=EPILOG)
     parser.add_argument("--version", action="version", version=f"ehs_ros {__version__}")
     parser.add_argument("--debug", action="store_true",
                         help=f"print the traceback of an error (as {DEBUG_ENV}=1 does)")

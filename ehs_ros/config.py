@@ -11,7 +11,17 @@ import yaml
 
 from .errors import ConfigError
 
-__all__ = ["ConfigError", "config_dir", "config_path", "load_mapping", "load_yaml"]
+__all__ = ["ConfigError", "config_dir", "config_path", "load_mapping", "load_yaml", "yaml_error_text"]
+
+
+def yaml_error_text(exc: yaml.YAMLError) -> str:
+    """A YAML parse error on one line: ``(line L, column C): what`` (PyYAML's own message
+    spans lines, with a drawing of the place)."""
+    if isinstance(exc, yaml.MarkedYAMLError):
+        mark = exc.problem_mark or exc.context_mark
+        where = f"(line {mark.line + 1}, column {mark.column + 1}): " if mark is not None else ""
+        return where + " ".join(str(exc.problem or exc.context or "syntax error").split())
+    return " ".join(str(exc).split())
 
 
 class _Loader(yaml.SafeLoader):
@@ -105,13 +115,8 @@ def load_yaml(name: str | Path) -> Any:
         raise ConfigError(f"{path}: cannot read: {exc.strerror or exc}") from None
     except _DuplicateKey as exc:
         raise ConfigError(f"{path}: {exc.problem}") from None
-    except yaml.MarkedYAMLError as exc:
-        mark = exc.problem_mark or exc.context_mark
-        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
-        what = " ".join(str(exc.problem or exc.context or "syntax error").split())
-        raise ConfigError(f"{path}: not valid YAML{where}: {what}") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {' '.join(str(exc).split())}") from None
+        raise ConfigError(f"{path}: not valid YAML {yaml_error_text(exc)}") from None
 
 
 def load_mapping(name: str | Path) -> dict[str, Any]:

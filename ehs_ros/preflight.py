@@ -58,11 +58,12 @@ def _probe(directory: Path, option: str, shown: Path) -> None:
         raise ConfigError(f"{option} {shown}: cannot write in {directory}: {_describe(exc)}") from None
 
 
-def output_dir(path: str | Path, option: str) -> Path:
-    """``path`` as a directory the command can write into (created now if missing)."""
+def output_dir(path: str | Path, option: str, shown: str | Path | None = None) -> Path:
+    """``path`` as a directory the command can write into (created now if missing); the
+    messages name ``shown`` (default ``path``: e.g. the directory to be made inside it)."""
     path = Path(path)
-    _creatable_dir(path, option)
-    _probe(path, option, path)
+    _creatable_dir(path, option, None if shown is None else Path(shown))
+    _probe(path, option, Path(shown) if shown is not None else path)
     return path
 
 

@@ -38,7 +38,7 @@ from collections.abc import Iterable, Mapping
 
 import yaml
 
-from ehs_ros.config import ConfigError
+from ehs_ros.config import ConfigError, yaml_error_text
 from ehs_ros.config import config_dir as _project_config_dir
 
 if TYPE_CHECKING:  # pragma: no cover - typing only
@@ -227,7 +227,7 @@ def parse_config(text: str, path: Path) -> TopicsConfig:
     try:
         raw = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise TopicsConfigError(f"{path}: not valid YAML: {exc}") from None
+        raise TopicsConfigError(f"{path}: not valid YAML {yaml_error_text(exc)}") from None
     if not isinstance(raw, Mapping):
         raise TopicsConfigError(f"{path}: top level must be a mapping with qos_profiles, topics")
     raw_profiles = raw.get("qos_profiles")

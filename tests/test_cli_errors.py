@@ -55,6 +55,13 @@ def inputs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
         paths["truncated_bag"] = truncated
         paths["no_diagnostics_bag"] = _without_diagnostics(SAMPLE, d / "no_diagnostics")
+        paths["sample_bag"] = SAMPLE
+        bad_metadata = d / "bad_metadata"
+        shutil.copytree(SAMPLE, bad_metadata)
+        (bad_metadata / "metadata.yaml").write_text("rosbag2_bagfile_information: [\n")   # PyYAML: a 4-line message
+        paths["bad_metadata_bag"] = bad_metadata
+    if Path("/proc/self").is_dir():
+        paths["unwritable_dir"] = Path("/proc/ehs_ros_no_such_dir")       # cannot be created, even by root
     return paths
 
 
@@ -91,6 +98,10 @@ CASES: dict[str, list[tuple[list[str], int, str]]] = {
         (["{truncated_bag}", "--no-progress"], 2, "truncated"),
         (["{no_diagnostics_bag}", "--no-progress"], 2, "no controller diagnostics topic"),
         (["{no_diagnostics_bag}", "--tolerance", "-1"], 2, "tolerance"),
+        (["{bad_metadata_bag}", "--no-progress"], 2, "not valid YAML (line 2, column 1)"),
+        (["{sample_bag}", "--namespace", "bad//ns"], 2, "--namespace='bad//ns' is invalid"),
+        (["{sample_bag}", "--out", "{unparsable_yaml}"], 2, "exists and is not a directory"),
+        (["{sample_bag}", "--out", "{unwritable_dir}"], 2, "cannot create the directory"),
         ([], 2, USAGE),
     ],
     "evaluate": [
@@ -99,12 +110,16 @@ CASES: dict[str, list[tuple[list[str], int, str]]] = {
         (["{truncated_bag}", "--law", "levant"], 2, "truncated"),
         (["{no_diagnostics_bag}", "--law", "levant"], 2, "no controller diagnostics topic"),
         (["{no_diagnostics_bag}", "--law", "bang_bang"], 2, "unknown law 'bang_bang'"),
+        (["{bad_metadata_bag}", "--law", "levant"], 2, "not valid YAML (line 2, column 1)"),
+        (["{sample_bag}", "--law", "levant", "--out", "{unparsable_yaml}"], 2, "exists and is not a directory"),
+        (["{sample_bag}", "--law", "levant", "--out", "{unwritable_dir}"], 2, "cannot create the directory"),
         (["{no_diagnostics_bag}"], 2, USAGE),
     ],
     "repair": [
         (["{missing_bag}"], 2, "does not exist"),
         (["{garbage_bag}", "--check"], 2, "is not a directory"),
         (["{garbage_bag_dir}", "--check"], 1, REPORT + "DAMAGED"),   # its report (stdout), exit 1
+        (["{sample_bag}", "--output", "{unwritable_dir}"], 2, "--output /proc/ehs_ros_no_such_dir: cannot"),
         ([], 2, USAGE),
     ],
     "replay": [
@@ -112,6 +127,8 @@ CASES: dict[str, list[tuple[list[str], int, str]]] = {
         (["{garbage_bag}", "--info"], 2, "garbage.mcap"),
         (["{truncated_bag}", "--rate", "-1"], 2, NODE + "parameter rate=-1.0: must be >= 0"),
         (["{truncated_bag}", "--rate", "fast"], 2, USAGE),
+        (["{bad_metadata_bag}", "--info"], 2, "not valid YAML (line 2, column 1)"),
+        (["{sample_bag}", "--topics", "/nope", "/nix"], 2, "--topics /nope /nix: none of them is in the bag"),
     ],
     "reproduce": [
         (["--plant", "{unparsable_yaml}", "--no-progress"], 2, "unparsable_yaml.yaml"),
@@ -137,6 +154,8 @@ CASES: dict[str, list[tuple[list[str], int, str]]] = {
         (["bang_bang"], 2, "bang_bang"),
         (["levant", "--params-file", "{unparsable_yaml}"], 2, "unparsable_yaml.yaml"),
         (["levant", "--maxiter", "many"], 2, USAGE),
+        (["levant", "--out", "{garbage_bag_dir}"], 2, "is a directory"),          # refused before the work
+        (["levant", "--json", "{unwritable_dir}"], 2, "--json /proc/ehs_ros_no_such_dir: cannot write"),
     ],
     "virtual-bench": [
         (["--map", "{unparsable_yaml}"], 2, "unparsable_yaml.yaml"),
@@ -324,3 +343,32 @@ def test_a_ctrl_c_while_run_reads_its_bag_back_names_the_finalized_bag(tmp_path,
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "interrupted while reading the bag back" in err[0] and str(tmp_path / "bag") in err[0]
     assert _interruptible_read_back(tmp_path / "bag", lambda: 1) == 1      # the run's own code otherwise
+
+
+@needs_sample
+@pytest.mark.parametrize("command", ["compare", "evaluate"])
+def test_a_disk_that_fills_while_writing_the_results_is_one_line_exit_1(command, tmp_path, monkeypatch,
+                                                                        capsys) -> None:
+    import errno
+
+    from ehs_ros.study import comparison
+
+    def full(*_args, **_kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "out" / "table.md"))
+
+    monkeypatch.setattr(comparison, "write_outputs", full)
+    monkeypatch.delenv("EHS_DEBUG", raising=False)
+    argv = [command, str(SAMPLE), "--out", str(tmp_path / "out"), "--no-figures"]
+    argv += ["--law", "levant", "--open-loop-only"] if command == "evaluate" else ["--no-progress"]
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err
+    check_error_output(err, command, 1, "cannot write the results: No space left on device")
+
+
+def test_the_top_level_help_describes_the_tool_and_the_exit_codes(capsys) -> None:
+    with pytest.raises(SystemExit) as exited:
+        cli.main(["--help"])
+    assert exited.value.code == 0
+    out = capsys.readouterr().out
+    assert "``" not in out and "sliding-mode" in out
+    assert "Exit codes: 0 done, 1 a run-time failure, 2 a usage or configuration error" in " ".join(out.split())

@@ -19,6 +19,7 @@ from collections.abc import Mapping
 import yaml
 
 from .._atomic import write_text_atomic
+from ..config import yaml_error_text
 from .errors import BagConfigError, BagFormatError
 from .qos import QosProfileRecord, parse_qos_profiles, qos_profiles_to_list
 from .yaml_style import dump
@@ -158,7 +159,7 @@ def parse_metadata(text: str, source: str = METADATA_FILE_NAME) -> BagMetadata:
     try:
         document = yaml.safe_load(text)
     except yaml.YAMLError as exc:
-        raise BagFormatError(f"{source}: not valid YAML: {exc}") from None
+        raise BagFormatError(f"{source}: not valid YAML {yaml_error_text(exc)}") from None
     if not isinstance(document, Mapping) or not isinstance(document.get(ROOT_KEY), Mapping):
         raise BagFormatError(f"{source}: top level must be a mapping with key {ROOT_KEY!r}")
     raw = document[ROOT_KEY]

@@ -19,6 +19,7 @@ from collections.abc import Iterable, Mapping, Sequence
 
 import yaml
 
+from ..config import yaml_error_text
 from .errors import BagConfigError, BagFormatError
 from .yaml_style import dump
 
@@ -156,7 +157,7 @@ def parse_qos_profiles(value: str | Sequence[Any] | None) -> tuple[QosProfileRec
         try:
             value = yaml.safe_load(value)
         except yaml.YAMLError as exc:
-            raise BagFormatError(f"offered_qos_profiles is not valid YAML: {exc}") from None
+            raise BagFormatError(f"offered_qos_profiles is not valid YAML {yaml_error_text(exc)}") from None
         if value is None:
             return ()
     if not isinstance(value, Sequence) or isinstance(value, (str, bytes)):

@@ -8,7 +8,9 @@ import sys
 import time
 from pathlib import Path
 
+from .. import preflight, topics
 from ..config import ConfigError
+from ..errors import RunError
 from ..metrics import DEFAULT_CONVERGENCE_TOLERANCE_M
 
 NAME = "compare"
@@ -91,6 +93,9 @@ def run(args: argparse.Namespace) -> int:
     from ..study.scenarios import check_tolerance, load_paper_results
 
     tolerance = check_tolerance(args.tolerance)
+    if args.namespace is not None:
+        args.namespace = topics.check_namespace(args.namespace, "--namespace")
+    preflight.output_dir(args.out, "--out")          # before reading any bag
     started = time.perf_counter()
     bags = expand(list(args.bags))
     runs, skipped = load_runs(bags, args.namespace, not args.no_progress)
@@ -103,8 +108,12 @@ def run(args: argparse.Namespace) -> int:
         r.compute_metrics(tolerance)
     comparison = cmp.compare(runs, load_paper_results(), skipped, tolerance)
     command = " ".join(["ehs-ros", NAME, *(sys.argv[2:] if sys.argv[1:2] == [NAME] else [])])
-    paths = cmp.write_outputs(comparison, args.out, f"ehs-ros compare: {len(runs)} run(s)",
-                              figures=not args.no_figures, command=command)
+    try:
+        paths = cmp.write_outputs(comparison, args.out, f"ehs-ros compare: {len(runs)} run(s)",
+                                  figures=not args.no_figures, command=command)
+    except OSError as exc:
+        raise RunError(f"--out {args.out}: cannot write the results: {exc.strerror or exc}"
+                       f"{f' ({exc.filename})' if exc.filename else ''}") from None
     print(cmp.print_summary(comparison))
     print(f"wrote {paths['html']}, {paths['markdown']}, {paths['csv']}, {paths['json']}"
           f" in {time.perf_counter() - started:.2f} s")

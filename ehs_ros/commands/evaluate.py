@@ -10,7 +10,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+from .. import preflight, topics
 from ..config import ConfigError
+from ..errors import RunError
 from ..metrics import DEFAULT_CONVERGENCE_TOLERANCE_M
 
 NAME = "evaluate"
@@ -63,6 +65,9 @@ def run(args: argparse.Namespace) -> int:
     tolerance = check_tolerance(args.tolerance)
     spec = get_law(args.law)
     overrides = parse_gains(args.gains)
+    if args.namespace is not None:
+        args.namespace = topics.check_namespace(args.namespace, "--namespace")
+    preflight.output_dir(args.out, "--out")          # before the work
     started = time.perf_counter()
     try:
         recorded_run = read_run(args.bag, namespace=args.namespace, progress=None)
@@ -90,7 +95,6 @@ def run(args: argparse.Namespace) -> int:
     if summary["gaps_in_recorded_samples"]:
         print(f"  note: the bag misses samples in {summary['gaps_in_recorded_samples']} place(s); a law with memory "
               "or the differentiator drifts from the recording there")
-    args.out.mkdir(parents=True, exist_ok=True)
     runs = [rec_series]
     sim_plant_source = None
     if not args.open_loop_only:
@@ -106,20 +110,25 @@ def run(args: argparse.Namespace) -> int:
     ol_rows = {"law evaluated": new_label, "recorded law": f"{recorded.law} {dict(recorded.gains)}",
                "same law and gains as recorded": same, **summary,
                "controller's plant model": controller_plant_source}
-    body = html_mapping(ol_rows)
-    if not args.no_figures and ol.t.size:
-        png = figs.open_loop_figure(ol.t, ol.u_recorded, ol.u_new, args.out / "open_loop_u.png", rec_label, new_label)
-        body += html_figure(png, "Open loop: recorded command and the evaluated law's, sample by sample")
-    body += paragraph("Open loop: the law runs on the recorded measurements (y, ẏ, force, pressures) with the "
-                      "recorded time base; the plant does not react to its commands.")
-    sections.append(Section("Open loop on the recorded measurements", body))
-    command = " ".join(["ehs-ros", NAME, *(sys.argv[2:] if sys.argv[1:2] == [NAME] else [])])
-    paths = cmp.write_outputs(comparison, args.out, f"ehs-ros evaluate: {new_label} on {args.bag.name}",
-                              figures=not args.no_figures, command=command, extra_sections=sections)
-    payload: dict[str, Any] = {"bag": str(args.bag), "law": args.law, "gains": dict(new.gains),
-                               "open_loop": {**summary, "same_law_and_gains_as_recorded": same},
-                               "closed_loop": None if args.open_loop_only else comparison.as_json()}
-    write_json(args.out / "evaluate.json", payload)
+    try:                                  # a full disk or a vanished --out: one line, exit 1
+        body = html_mapping(ol_rows)
+        if not args.no_figures and ol.t.size:
+            png = figs.open_loop_figure(ol.t, ol.u_recorded, ol.u_new, args.out / "open_loop_u.png", rec_label,
+                                        new_label)
+            body += html_figure(png, "Open loop: recorded command and the evaluated law's, sample by sample")
+        body += paragraph("Open loop: the law runs on the recorded measurements (y, ẏ, force, pressures) with the "
+                          "recorded time base; the plant does not react to its commands.")
+        sections.append(Section("Open loop on the recorded measurements", body))
+        command = " ".join(["ehs-ros", NAME, *(sys.argv[2:] if sys.argv[1:2] == [NAME] else [])])
+        paths = cmp.write_outputs(comparison, args.out, f"ehs-ros evaluate: {new_label} on {args.bag.name}",
+                                  figures=not args.no_figures, command=command, extra_sections=sections)
+        payload: dict[str, Any] = {"bag": str(args.bag), "law": args.law, "gains": dict(new.gains),
+                                   "open_loop": {**summary, "same_law_and_gains_as_recorded": same},
+                                   "closed_loop": None if args.open_loop_only else comparison.as_json()}
+        write_json(args.out / "evaluate.json", payload)
+    except OSError as exc:
+        raise RunError(f"--out {args.out}: cannot write the results: {exc.strerror or exc}"
+                       f"{f' ({exc.filename})' if exc.filename else ''}") from None
     print(cmp.print_summary(comparison))
     print(f"wrote {paths['html']}, {args.out / 'evaluate.json'} in {time.perf_counter() - started:.2f} s")
     return 0

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from .. import preflight
 from ..bag import repair as bag_repair
+from ..errors import RunError
 
 NAME = "repair"
 HELP = ("Check a bag (every chunk CRC-checked) and repair it: rewrite damaged or unclosed .mcap "
@@ -17,4 +19,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    return bag_repair.run(args)
+    if args.output is not None and not args.check:
+        # where --output DIR goes must be writable before anything is read (DIR itself: new or empty)
+        preflight.output_dir(args.output.resolve().parent, "--output", shown=args.output)
+    try:
+        return bag_repair.run(args)
+    except OSError as exc:          # a failure the repair does not report itself (e.g. --output vanished)
+        raise RunError(f"{exc.strerror or exc}{f': {exc.filename}' if exc.filename else ''}") from None

@@ -110,9 +110,27 @@ def print_info(path: str, best_effort: bool) -> int:
     return 0
 
 
+def check_topics(path: str, topics: list[str], best_effort: bool) -> None:
+    """``--topics`` given alone (no --regex) and none of them in the bag: nothing would play;
+    refused naming the bag's topics. (A bag that cannot be read is the node's to report.)"""
+    from ..bag.reader import BagReadError, open_bag
+
+    try:
+        bag = open_bag(path, best_effort=best_effort)
+    except BagReadError:
+        return
+    with bag:
+        names = sorted(bag.topics)
+    if not set(topics) & set(names):
+        raise ConfigError(f"--topics {' '.join(topics)}: none of them is in the bag {path}; its topics: "
+                          f"{', '.join(names) or 'none'}")
+
+
 def run(args: argparse.Namespace) -> int:
     if args.info:
         return print_info(args.bag, args.best_effort)
+    if args.topics and not args.regex:
+        check_topics(args.bag, args.topics, args.best_effort)
     from ..nodes import replay
 
     return replay.main([sys.argv[0], *ros_arguments(args)])

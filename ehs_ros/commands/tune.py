@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+from .. import preflight
 from ..config import ConfigError
 from ..validation import STUDY_SAMPLING_PERIOD_S
 
@@ -58,11 +59,10 @@ def run(args: argparse.Namespace) -> int:
     from ..control import DERIVATIVE_SOURCES
     if args.derivative_source not in DERIVATIVE_SOURCES:
         raise ConfigError(f"--derivative-source={args.derivative_source!r}: allowed: {', '.join(DERIVATIVE_SOURCES)}")
-    out = args.out or Path("out/tune") / f"{args.law}-s{problem.scenario.id}.params.yaml"
-    try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ConfigError(f"--out={str(out)!r}: cannot create its directory ({exc.strerror})") from None
+    out = preflight.output_file(args.out or Path("out/tune") / f"{args.law}-s{problem.scenario.id}.params.yaml",
+                                "--out")                      # before the work, like --json
+    if args.json is not None:
+        preflight.output_file(args.json, "--json")
     cache = ResultCache(args.cache)
     engine = Engine(scheduler=args.scheduler, workers=args.workers, batch=1)
     bar = None
@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
             bar.close()
     wall = time.perf_counter() - t0
     command = " ".join(["ehs-ros", NAME, *(sys.argv[2:] if sys.argv[1:2] == [NAME] else [])])
-    out.write_text(params_yaml(result, command), encoding="utf-8")
+    preflight.write_results(out, params_yaml(result, command), "gains file")
     for label, ev in (("start", result.start), ("tuned", result.best)):
         m = ev.outcome
         print(f"{label:<6} J = {ev.criterion_m:.4g} m  mean|e| = {m['mean_abs_error_m']:.4g} m  "
@@ -87,13 +87,12 @@ def run(args: argparse.Namespace) -> int:
               f"gains {json.dumps({k: float(f'{v:.6g}') for k, v in ev.gains.items()})}")
     print(f"{result.evaluations} runs ({result.generations} generations) in {wall:.1f} s; wrote {out}")
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({
+        preflight.write_results(args.json, json.dumps({
             "law": args.law, "scenario": problem.scenario.id, "duration_s": problem.duration_s, "tau_s": problem.tau_s,
             "weight_m_per_V_per_s": problem.weight, "valve_limit_V": problem.valve_limit_V,
             "start": {"gains": result.start.gains, "criterion_m": result.start.criterion_m,
                       "metrics": result.start.outcome},
             "tuned": {"gains": result.best.gains, "criterion_m": result.best.criterion_m,
                       "metrics": result.best.outcome},
-            "evaluations": result.evaluations, "wall_s": wall}, indent=2) + "\n", encoding="utf-8")
+            "evaluations": result.evaluations, "wall_s": wall}, indent=2) + "\n", "metrics JSON")
     return 0

@@ -36,7 +36,7 @@ from ..bag.qos import (
     QosDuration,
     QosProfileRecord,
 )
-from ..config import ConfigError
+from ..config import ConfigError, yaml_error_text
 
 DEFAULT_DEPTH = 10
 INFINITE_NS = 2**63 - 1   # RMW_DURATION_INFINITE
@@ -146,7 +146,8 @@ def load_qos_overrides(path: str | Path) -> dict[str, dict[str, Any]]:
     except OSError as exc:
         raise ConfigError(f"parameter qos_profile_overrides_path={str(path)!r}: cannot read ({exc.strerror})") from None
     except yaml.YAMLError as exc:
-        raise ConfigError(f"parameter qos_profile_overrides_path={str(path)!r}: not valid YAML ({exc})") from None
+        raise ConfigError(f"parameter qos_profile_overrides_path={str(path)!r}: not valid YAML "
+                          f"{yaml_error_text(exc)}") from None
     try:
         return parse_qos_overrides(document, str(path))
     except BagFormatError as exc:  # pragma: no cover - defensive
