@@ -30,6 +30,9 @@ connection:                 # defaults of the backend options (node parameters b
   reconnect_max_s: 2.0      # ... up to this
   connect_timeout_s: 1.0    # configure() fails (BackendError) if the bench does not answer in this time
   velocity_filter_s: 0.005  # time constant of the y_dot estimate when there is no velocity signal
+  # Valve command and enable word on a second TCP connection of their own (a read never waits
+  # behind a write), the default; "shared" for a device that takes a single client.
+  # command_connection: own
   # Phase lock to the plant's ticks (real time, timing: thread): each read starts poll_lead_s
   # before a tick (default 3/4 of the period); sample() waits at most late_wait_s after its tick
   # for that reading (default a quarter period), else counts a late sample.

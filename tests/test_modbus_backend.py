@@ -674,3 +674,23 @@ def test_the_command_connection_option_is_checked(bench, tmp_path):
     with pytest.raises(ConfigError, match=r"command_connection='own': with use_fc23=true .* allowed with it: shared"):
         _backend(bench.port, map_file=path, command_connection="own")
     assert _backend(bench.port, map_file=path).describe()["command_connection"] == "shared"
+
+
+def test_a_refused_command_connection_names_the_shared_option(bench, monkeypatch):
+    """A device that takes a single client: the first connection is taken, the second refused;
+    configure fails with a BackendError saying what to set (and nothing is left open)."""
+    opened, calls = [], []
+    real_open = ModbusBackend._open
+
+    def one_client_only(self):
+        calls.append(1)
+        if len(calls) % 2 == 0:                            # each second connection of an attempt
+            raise ConnectionError("connection refused or no answer")
+        opened.append(real_open(self))
+        return opened[-1]
+
+    monkeypatch.setattr(ModbusBackend, "_open", one_client_only)
+    b = _backend(bench.port, connect_timeout_s=0.5, reconnect_min_s=0.01)
+    with pytest.raises(BackendError, match=r"second connection \(valve commands\) failed.*command_connection: shared"):
+        b.configure()
+    assert opened and all(c.socket is None for c in opened)

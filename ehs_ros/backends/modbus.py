@@ -471,9 +471,11 @@ class ModbusBackend(PlantBackend):
         if self._own_writer:
             try:
                 wclient = self._open()
-            except Exception:
+            except Exception as exc:  # noqa: BLE001 - re-raised with the reason
                 client.close()
-                raise
+                raise ConnectionError(f"the second connection (valve commands) failed, the first was taken: {exc}; "
+                                      f"a device that takes a single client needs command_connection: shared") \
+                    from None
         with self._lock:
             self._epoch += 1
             self._client, self._wclient = client, wclient
