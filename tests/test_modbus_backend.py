@@ -694,3 +694,31 @@ def test_a_refused_command_connection_names_the_shared_option(bench, monkeypatch
     with pytest.raises(BackendError, match=r"second connection \(valve commands\) failed.*command_connection: shared"):
         b.configure()
     assert opened and all(c.socket is None for c in opened)
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnhandledThreadExceptionWarning")    # the thread ending
+def test_a_command_thread_that_ends_is_a_connection_loss_and_is_replaced(backend, bench, monkeypatch):
+    """Should the command thread ever end (here: an error no handler catches), no command would
+    reach the bench while readings still came: the polling thread sees it, counts a connection
+    loss (neutral, reconnect, disarmed above), and a new command thread writes again."""
+    backend.activate()
+    _until(lambda: bench.status()["enabled"], what="enabled")
+    import threading
+
+    original = ModbusBackend._write_once
+    ended = []
+
+    def end_once(self, client, epoch):
+        if not ended:
+            ended.append(threading.current_thread())
+            raise SystemExit("the command thread ends")
+        return original(self, client, epoch)
+
+    monkeypatch.setattr(ModbusBackend, "_write_once", end_once)
+    backend.apply(0, 6.0)
+    _until(lambda: backend.status()["connection_losses"] >= 1, what="the loss", info=backend.status)
+    _until(lambda: backend.status()["connected"], what="the reconnect", info=backend.status)
+    assert ended and not ended[0].is_alive() and backend._writer is not ended[0] and backend._writer.is_alive()
+    assert "command thread ended" in backend.status()["last_error"]
+    backend.apply(0, 6.0)
+    _until(lambda: bench.status()["command_V"] > 5.5, what="a command from the new command thread")

@@ -344,11 +344,14 @@ class ModbusBackend(PlantBackend):
             pass
 
     # ================================================================== life cycle
+    def _start_writer(self) -> None:
+        self._writer = threading.Thread(target=self._write_loop, name="ehs-modbus-command", daemon=True)
+        self._writer.start()
+
     def on_configure(self) -> None:
         self._stop.clear()
         if self._own_writer:
-            self._writer = threading.Thread(target=self._write_loop, name="ehs-modbus-command", daemon=True)
-            self._writer.start()
+            self._start_writer()
         self._thread = threading.Thread(target=self._poll_loop, name="ehs-modbus-poll", daemon=True)
         self._thread.start()
         deadline = time.monotonic() + self.settings["connect_timeout_s"]
@@ -522,6 +525,12 @@ class ModbusBackend(PlantBackend):
         epoch = 0
         wake = self._poll_wake if self._own_writer else self._wake
         while not self._stop.is_set():
+            if self._own_writer and not (self._writer is not None and self._writer.is_alive()):
+                # The command thread ended (it never should): no command reaches the bench, so
+                # this is a connection loss like any other, and a new command thread takes over.
+                if self._client is not None:
+                    self._drop(BackendError(f"{self.where}: the command thread ended"), epoch)
+                self._start_writer()
             if self._client is None:
                 try:
                     epoch = self._connect()
