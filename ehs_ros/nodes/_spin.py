@@ -140,13 +140,13 @@ def run_node(node_name: str, factory: Callable[[Any], Any], argv: Sequence[str] 
     (ConfigError: 2); ``config_errors``: other exceptions reported so, with exit code 2.
     ``error_prefix``: the start of that line (default ``<node_name>: error:``).
     """
-    import rclpy
-
     prefix = f"{node_name}: error:" if error_prefix is None else error_prefix
     reported: tuple[type[BaseException], ...] = (EhsError, *config_errors)
     signals = StopSignals()
-    signals.install()
+    signals.install()       # before rclpy loads (seconds): a SIGINT meanwhile stops the node, no traceback
     try:
+        import rclpy
+
         try:
             context = init_context(argv)
         except Exception as exc:  # noqa: BLE001 - e.g. malformed --ros-args
