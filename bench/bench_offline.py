@@ -318,6 +318,9 @@ def profile(settings: SimulationSettings, n: int = 2_000_000) -> dict:
         times = [cpu_of(simulate, s) for _ in range(5)]
         out[f"whole loop, decimate={decimate}"] = min(times) / n * 1e9
     out["recording (decimate 1 minus 1000)"] = out["whole loop, decimate=1"] - out["whole loop, decimate=1000"]
+    from ehs_ros.simulator import COLUMNS, record_array
+    out["  of which record_array (fresh pages) alone"] = min(cpu_of(record_array, n, len(COLUMNS))
+                                                           for _ in range(5)) / n * 1e9
     s = SimulationSettings(c, plant=plant, duration_s=n * c.period.sample_s)
     simulate_metrics(s, window_start_s=0.05)
     times = [cpu_of(simulate_metrics, s, window_start_s=0.05) for _ in range(5)]

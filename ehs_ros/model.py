@@ -414,7 +414,13 @@ def advance_state(t0: float, t1: float, y: float, v: float, p1: float, p2: float
     by n_substeps RK4 steps; the last one ends exactly at t1; limits enforced after each.
     d1_t0 = d1(t0); returns (y, v, P1, P2, d1(t1))."""
     c = plant_constants(p)
-    h = (t1 - t0) / n_substeps
+    # One substep (tau = max substep, the offline benchmark's case): the division by 1 is the
+    # difference itself, bit for bit; the branch is the same every period (predicted), and
+    # keeps the division off the divider unit, which the square roots and stiffnesses share.
+    h = t1 - t0
+    if n_substeps != 1:
+        cold_path()
+        h = (t1 - t0) / n_substeps
     d1_s = d1_t0
     d2_s = d2_at(t0, c)
     for j in range(n_substeps):
