@@ -296,8 +296,8 @@ def sweep_figure(sweeps: Sequence[LawSweep], path: Path, chain: LawSweep | None 
                   fontsize=9)
     ax2.set_ylabel("steady-state mean |e| [m]")
     ax2.set_title(f"mean |e| over {window}", fontsize=9)
-    ax1.legend(fontsize=8, loc="upper left")
-    ax2.legend(fontsize=8, loc="upper left")
+    ax1.legend(fontsize=8, loc="best")
+    ax2.legend(fontsize=8, loc="best")        # the paper's lines run across the whole panel
     return _save(fig, path)
 
 

@@ -132,6 +132,10 @@ def test_every_table_of_an_html_report_scrolls_in_its_own_box_of_the_page_width(
     assert re.search(r"\.scroll \{ overflow-x: auto;", css)
     assert f"max-width: {PAGE_MAX_WIDTH_PX}px" in css and "box-sizing: border-box" in css
     assert PAGE_MAX_WIDTH_PX <= 1200
+    # numbers of a Markdown table (the sweep's) are right-aligned and never broken ("1e-" / "04")
+    cells = markdown_block("| τ [s] | fitted on |\n|---|---|\n| 1e-04 | 1e-04, 2e-04 |\n| — | x |")
+    assert '<td class="num">1e-04</td>' in cells and '<td class="num">—</td>' in cells
+    assert "<td>1e-04, 2e-04</td>" in cells and "<td>x</td>" in cells
 
 
 _MEASURE = """<script>

@@ -363,6 +363,16 @@ def write_html(path: Path, title: str, sections: Sequence[Section], subtitle: st
     return path
 
 
+def _num_class(cell: str) -> str:
+    """' class="num"' for a cell of a Markdown table that is a number (or the dash of none):
+    right-aligned and never broken ("1e-04" split over two lines in the sweep's table)."""
+    try:
+        float(cell)
+    except ValueError:
+        return ' class="num"' if cell in ("—", "-") else ""
+    return ' class="num"'
+
+
 def markdown_block(text: str) -> str:
     """Markdown tables (and plain paragraphs) of the text outputs as HTML, for the reports that
     build their tables as Markdown (the sweep)."""
@@ -375,7 +385,8 @@ def markdown_block(text: str) -> str:
             out.append(scroll_box('<table class="metrics"><thead><tr>'
                                   + "".join(f"<th>{html.escape(c)}</th>" for c in head)
                                   + "</tr></thead><tbody>" + "".join(
-                                      "<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>"
+                                      "<tr>" + "".join(f"<td{_num_class(c)}>{html.escape(c)}</td>" for c in r)
+                                      + "</tr>"
                                       for r in body)
                                   + "</tbody></table>"))
             rows.clear()
