@@ -361,7 +361,7 @@ def _take_domain(requested: int | None, namespace: str = "/", probes: int = DOMA
         return lock
     candidates = list(range(1, RTPS_MAX_UNAMBIGUOUS_DOMAIN + 1))
     random.SystemRandom().shuffle(candidates)
-    bound = bound_domains()
+    bound = bound_domains() & set(candidates)
     locked: list[int] = []
     busy: list[int] = []
     failures: list[str] = []
