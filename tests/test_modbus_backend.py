@@ -242,7 +242,9 @@ def test_an_out_of_range_transducer_is_nan(backend, bench):
     bench.inject("spike", signal="pressure_a", value=-20e6, duration_s=5.0)   # below 3.8 mA: wire break
     _until(lambda: "pressure_a out of range" in backend.latest().faults, what="wire break detected")
     assert math.isnan(backend.latest().values[M_P1]) and math.isnan(_sample(backend)[M_P1])
-    assert np.isfinite(_sample(backend)[M_P2])
+    # P2 is still read (a host stall longer than stale_after_s would make this one sample NaN)
+    _until(lambda: np.isfinite(_sample(backend)[M_P2]) and math.isnan(_sample(backend)[M_P1]),
+           what="P2 read while P1 is out of range")
 
 
 def test_without_a_velocity_signal_y_dot_is_estimated(tmp_path):

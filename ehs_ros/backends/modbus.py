@@ -526,6 +526,8 @@ class ModbusBackend(PlantBackend):
         wake = self._poll_wake if self._own_writer else self._wake
         while not self._stop.is_set():
             if self._own_writer and not (self._writer is not None and self._writer.is_alive()):
+                if self._stop.is_set():                 # it ended because we stop (set before it ends)
+                    break
                 # The command thread ended (it never should): no command reaches the bench, so
                 # this is a connection loss like any other, and a new command thread takes over.
                 if self._client is not None:
