@@ -269,8 +269,9 @@ def test_the_command_schedules_normally_by_default():
         assert ready["scheduling"] == "normal scheduling"
         assert _policy(proc.pid)[0] == os.SCHED_OTHER
     finally:
-        proc.terminate()
+        proc.terminate()            # at once after the 'listening' line: its SIGTERM handler is already there
         proc.wait(60)
+    assert proc.returncode == 0
 
 
 def test_requests_are_tasks_of_the_bench_loop_without_a_self_pipe_wake_up(monkeypatch):

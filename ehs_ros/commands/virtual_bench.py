@@ -77,16 +77,16 @@ def run(args: argparse.Namespace) -> int:
     def ready(b: VirtualBench) -> None:
         from ..nodes._realtime import freeze_startup_objects
 
+        loop, stopped = asyncio.get_running_loop(), b._stopped
+        assert stopped is not None  # ready() is called once the bench serves
+        for sig in (signal.SIGINT, signal.SIGTERM):     # before the line: a SIGTERM right after it stops cleanly
+            loop.add_signal_handler(sig, stopped.set)
+        if args.duration:
+            loop.call_later(args.duration, stopped.set)
         freeze_startup_objects()        # this process's own: no full collection walks the start-up objects
         print(json.dumps({"virtual_bench": "listening", "host": b.host, "port": b.port,
                           "control_port": b.control_port, "map": reg_map.source, "scheduling": realtime,
                           "device_id": b.device_id, "faults_scheduled": [r for _, r in schedule]}), flush=True)
-        loop, stopped = asyncio.get_running_loop(), b._stopped
-        assert stopped is not None  # ready() is called once the bench serves
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, stopped.set)
-        if args.duration:
-            loop.call_later(args.duration, stopped.set)
 
     try:
         asyncio.run(bench.serve(on_ready=ready, schedule=schedule))
