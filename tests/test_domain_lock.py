@@ -170,6 +170,9 @@ def test_the_search_passes_over_bound_and_locked_domains_without_probing(monkeyp
 def test_no_free_domain_is_one_line_naming_why_and_what_to_do(monkeypatch: pytest.MonkeyPatch, tmp_path: Path,
                                                               capsys: pytest.CaptureFixture) -> None:
     monkeypatch.setattr(run_command, "bound_domains", lambda: set(range(1, 91)))
+    # a lock directory of its own: a run or test elsewhere on the machine holding a domain
+    # lock would change the counts below
+    monkeypatch.setattr(DomainLock, "directory", staticmethod(lambda: tmp_path / "locks"))
     calls: list[int] = []
 
     def probe(domain: int, *_a: object, **_k: object) -> tuple[list[str] | None, str]:
