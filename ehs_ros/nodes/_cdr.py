@@ -263,6 +263,26 @@ def _time(stamp) -> tuple[int, int]:
     return stamp.sec, stamp.nanosec
 
 
+def _joint_state_layout(frame: str, names: Sequence[str],
+                        counts: Sequence[int]) -> tuple[struct.Struct, tuple]:
+    """The packer of a sensor_msgs/JointState with this frame, these names and these
+    (position, velocity, effort) lengths, and its fixed fields after the stamp (the frame's and
+    the names' lengths and bytes)."""
+    layout = _Layout()
+    layout.i32_u32()
+    frame_bytes = frame.encode("utf-8")
+    layout.string(frame_bytes)
+    layout.u32()
+    parts: list[Any] = [len(frame_bytes) + 1, frame_bytes, len(names)]
+    for name in names:
+        encoded = name.encode("utf-8")
+        layout.string(encoded)
+        parts += [len(encoded) + 1, encoded]
+    for count in counts:
+        layout.f64_sequence(count)
+    return layout.struct(), tuple(parts)
+
+
 def serialize_joint_state(msg) -> bytes:
     """CDR bytes of a sensor_msgs/JointState message object."""
     try:        # the fields of a rosidl-generated message, without its property getters
@@ -277,19 +297,7 @@ def serialize_joint_state(msg) -> bytes:
     key = (frame, tuple(names), len(position), len(velocity), len(effort))
     entry = _joint_layouts.get(key)
     if entry is None:
-        layout = _Layout()
-        layout.i32_u32()
-        frame_bytes = frame.encode("utf-8")
-        layout.string(frame_bytes)
-        layout.u32()
-        parts: list[Any] = [len(frame_bytes) + 1, frame_bytes, len(names)]
-        for name in names:
-            encoded = name.encode("utf-8")
-            layout.string(encoded)
-            parts += [len(encoded) + 1, encoded]
-        for count in key[2:]:
-            layout.f64_sequence(count)
-        entry = (layout.struct(), tuple(parts))
+        entry = _joint_state_layout(frame, names, key[2:])
         if len(_joint_layouts) < _MAX_CACHED:
             _joint_layouts[key] = entry
     packer, fixed = entry
@@ -369,21 +377,9 @@ def joint_state_writer(frame_id: str, names: Sequence[str], position: int, veloc
     """``write(sec, nanosec, *values) -> bytes``: a sensor_msgs/JointState with this
     ``frame_id``, ``names`` and these array lengths; ``values`` are the position values, then
     the velocity values, then the effort values (floats)."""
-    frame_bytes = frame_id.encode("utf-8")
-    layout = _Layout()
-    layout.i32_u32()
-    layout.string(frame_bytes)
-    layout.u32()
-    fixed: list[Any] = [len(frame_bytes) + 1, frame_bytes, len(names)]
-    for name in names:
-        encoded = name.encode("utf-8")
-        layout.string(encoded)
-        fixed += [len(encoded) + 1, encoded]
     counts = (position, velocity, effort)
-    for count in counts:
-        layout.f64_sequence(count)
-    pack = layout.struct().pack
-    head = tuple(fixed)
+    packer, head = _joint_state_layout(frame_id, names, counts)
+    pack = packer.pack
     if counts == (1, 1, 1):                 # the plant's joint_state
         def write_one_each(sec: int, nanosec: int, p: float, v: float, e: float) -> bytes:
             return pack(_ENCAPSULATION, sec, nanosec, *head, 1, p, 1, v, 1, e)
