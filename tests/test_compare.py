@@ -295,7 +295,7 @@ def test_reproduce_and_sweep_write_the_shared_html_report(tmp_path):
     assert cli.main(["sweep", "--taus", "5e-5,1e-4", "--duration", "0.6", "--window-start", "0.3", "--laws",
                      "optimal_reaching", "--no-chain", "--out", str(out), "--no-progress"]) == 0
     html = (out / "report.html").read_text()
-    assert "<td>1e-04</td>" in html and html.count("data:image/png;base64,") == 1
+    assert '<td class="num">1e-04</td>' in html and html.count("data:image/png;base64,") == 1
 
 
 def test_long_reads_show_a_progress_bar(tmp_path, monkeypatch, capsys):
