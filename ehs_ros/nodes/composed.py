@@ -433,17 +433,6 @@ class ComposedLoop:
             self.recorder.destroy_node()
 
 
-def _freeze_startup_objects() -> None:
-    """This process's objects from start-up (rclpy, numpy, numba, the nodes: a few hundred
-    thousand) are moved out of the garbage collector's sight (``gc.freeze``): the loop
-    allocates a few objects per message, and each full collection would otherwise walk them
-    all again (~10 % of the loop's CPU time). What the loop makes is collected as before. The
-    process owner's choice: only ``main`` does it, not a ComposedLoop made in another program."""
-    from ._realtime import freeze_startup_objects
-
-    freeze_startup_objects()
-
-
 def _process_helpers() -> Any:
     """The process helpers of the nodes: ``ehs_ros.nodes._spin`` (managed nodes, a context
     per process) where it exists, else ``ehs_ros.nodes._realtime``."""
@@ -478,7 +467,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             else:
                 helpers.stop_on_signals(loop.stop)
             loop.start()
-            _freeze_startup_objects()
+            # the process owner's choice (only main, not a ComposedLoop made in another
+            # program): the start-up objects out of the collector's sight, or each full
+            # collection walks them all again (~10 % of the loop's CPU time)
+            from ._realtime import freeze_startup_objects
+
+            freeze_startup_objects()
             return loop.run()
         finally:
             if loop is not None:
