@@ -27,7 +27,8 @@ takes them through their transitions in the order of ``ehs-ros run``: configure 
 then the plant, activate the controller, then the plant (``ros2 lifecycle get /plant`` shows
 where they are; a refused transition is logged by the node with its reason). The plant waits
 for the controller and the recorder before sample 0 (in lockstep it paces on the recorder,
-``recorder_window`` 50 as in ``ehs-ros run``: the bag is complete however loaded the machine).
+``recorder_window`` 50 as in ``ehs-ros run``: the bag is complete however loaded the machine; in
+realtime, ``wait_for_recorder``: no sample before the recorder is ready and matched).
 
 Stop order. When the plant exits (a finite run ends, or a fault) the loop stops in the order
 that loses nothing, one process after the other: the plant has put the valve neutral and
@@ -139,7 +140,8 @@ def _nodes(context):
     controller = node("controller", {"law": arg["law"], "mode": arg["mode"]}, managed=True)
     # lockstep: the plant paces on the recorder's watermark as in ehs-ros run (docs/loop_protocol.md):
     # without it a loaded machine can overflow a per-step queue of the recorder
-    pacing = {"recorder_window": RECORDER_WINDOW} if arg["mode"] == "lockstep" else {}
+    # realtime: no sample before the recorder is ready and matched (a realtime sample cannot be re-sent)
+    pacing = {"recorder_window": RECORDER_WINDOW} if arg["mode"] == "lockstep" else {"wait_for_recorder": True}
     plant = node("plant", {"wait_for_subscribers": 2, "mode": arg["mode"], "duration_s": duration,
                            "exit_when_done": duration > 0, **pacing}, managed=True)
     recorder = node("recorder", sigterm_timeout=str(RECORDER_SIGTERM_TIMEOUT_S))

@@ -27,7 +27,8 @@ plant:
     lockstep_resend_s: 0.5  # lockstep: publish the current sample again after this long without its command; a number > 0 [s]
     controller_timeout_s: 10.0  # lockstep: give up (valve neutral, exit 1) after this long without an answer of the paired controller; a number > 0 [s]
     recorder_window: 0  # lockstep: samples the plant may run ahead of the recorder's watermark; 0 = no pacing; an integer >= 0; below the per-step topics' queue depth
-    recorder_timeout_s: 30.0  # lockstep with recorder_window > 0: give up after the recorder held the loop this long without progress; a number > 0 [s]
+    wait_for_recorder: false  # realtime: take no sample before the recorder is ready and matched by every per-step publisher (a realtime sample cannot be re-sent); give up after recorder_timeout_s; true or false
+    recorder_timeout_s: 30.0  # lockstep with recorder_window > 0: give up after the recorder held the loop this long without progress; realtime with wait_for_recorder: after this long without the recorder at start; a number > 0 [s]
     auto_arm: true  # arm once at start (default: true for the sim backend, false otherwise); true or false
     controller: ''  # the only controller node accepted (fully qualified, or a bare name); '' = the first heard when armed; a string
     valve_limit_V: 100.0  # valve command saturation |u| <= this; a number > 0 [V]

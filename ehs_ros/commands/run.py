@@ -514,8 +514,10 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
         controller_params.update({f"{args.law}.{k}": float(v) for k, v in file_gains[args.law].items()})
     # recorder_window: the lockstep plant paces on the recorder's watermark
     # (docs/loop_protocol.md); a plant without the parameter ignores it.
+    # wait_for_recorder: a realtime plant takes no sample before the recorder is ready and matched
+    # (ehs_ros.loop.recorder_gate): a realtime sample cannot be re-sent, one before would be lost.
     plant_params = {**common, "duration_s": float(duration), "wait_for_subscribers": 2, "exit_when_done": True,
-                    "recorder_window": RECORDER_WINDOW}
+                    "recorder_window": RECORDER_WINDOW, "wait_for_recorder": args.mode == "realtime"}
     recorder_params = {"output_dir": str(bag_dir), "drain_timeout_s": RECORDER_DRAIN_S,
                        "queue_depth": RECORDER_QUEUE_DEPTH,
                        "realtime_priority": RECORDER_REALTIME_PRIORITY if args.mode == "realtime" else 0}

@@ -171,8 +171,11 @@ def plant_specs(backend_names: Sequence[str] = ("sim", "modbus"), backend_option
                   "an answer of the paired controller", "s"),
         Spec("recorder_window", INT, 0, "lockstep: samples the plant may run ahead of the recorder's watermark; "
              "0 = no pacing", minimum=0, constraints="below the per-step topics' queue depth"),
+        Spec("wait_for_recorder", BOOL, False, "realtime: take no sample before the recorder is ready and matched "
+             "by every per-step publisher (a realtime sample cannot be re-sent); give up after recorder_timeout_s"),
         _positive("recorder_timeout_s", 30.0, "lockstep with recorder_window > 0: give up after the recorder held "
-                  "the loop this long without progress", "s"),
+                  "the loop this long without progress; realtime with wait_for_recorder: after this long without "
+                  "the recorder at start", "s"),
         Spec("auto_arm", BOOL, True, "arm once at start (default: true for the sim backend, false otherwise)",
              derived="backend == sim"),
         Spec("controller", STR, "", "the only controller node accepted (fully qualified, or a bare name); '' = the "

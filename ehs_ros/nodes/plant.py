@@ -4,7 +4,8 @@ Topics (msgs_config/topics.yaml): publishes ``joint_state`` (y, y_dot, F_net), `
 (P1) and ``chamber_pressure_b`` (P2), all three with the same stamp per sample, the latched
 ``plant_settings`` JSON, ``plant_status`` (JSON counters, about once a second and once more at
 stop), ``safety_events`` (one JSON object per supervisor event) and, in lockstep, ``clock``;
-subscribes to ``valve_voltage`` and, with ``recorder_window`` > 0, ``recorder_progress``.
+subscribes to ``valve_voltage`` and, with ``recorder_window`` > 0 (lockstep) or
+``wait_for_recorder`` (realtime, until the first sample), ``recorder_progress``.
 Services (std_srvs/srv/Trigger, private to the node): ``~/arm``, ``~/disarm``, ``~/estop``,
 ``~/reset``; a refused request answers success=False with the reason.
 
@@ -27,8 +28,12 @@ Modes:
   holds sample 0 on every per-step topic, sample 0 re-sent meanwhile).
 - ``realtime``: sampling starts once the subscribers are there, armed or not (disarmed, the
   valve stays neutral and commands are not applied, but the sensors are published and
-  recorded). The backend is integrated in CLOCK_MONOTONIC time and sampled every tau; stamps
-  are the system (wall) time of each sample. A command is applied when it arrives if it is
+  recorded). With ``wait_for_recorder`` (``ehs-ros run`` and the launch file set it) no sample
+  is taken before the recorder is ready and every per-step publisher has matched it
+  (:mod:`ehs_ros.loop.recorder_gate`; a realtime sample cannot be re-sent); a recorder not
+  there within ``recorder_timeout_s`` is a fault (valve neutral, exit 1). The backend is
+  integrated in CLOCK_MONOTONIC time and sampled every tau; stamps are the system (wall) time
+  of each sample. A command is applied when it arrives if it is
   newer than the last applied one and not older than ``stale_timeout_s``; without a fresh
   command within the stale timeout the valve goes neutral. The command subscription keeps
   only the latest command (keep-last-1).
@@ -64,6 +69,7 @@ from ..loop.plant_lockstep import (ACCEPT, ADVANCE, DONE, GIVE_UP, HOLD, PUBLISH
                                    parse_progress, window_note)
 from ..loop.diagnostics import plant_diagnostic
 from ..loop.plant_realtime import RealtimeCommands
+from ..loop.recorder_gate import GIVE_UP as GATE_GIVE_UP, OPEN as GATE_OPEN, RecorderGate, TopicMatch
 from ..loop.supervisor import Supervisor, config_for_plant
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, PlantParameters
 from ._cdr import fluid_pressure_writer, joint_state_writer, read_frame_id, read_joint_state, write_clock
@@ -234,6 +240,7 @@ class PlantNode(ManagedLoopNode):
         self.controller_timeout_s = params.declare("controller_timeout_s")
         self.recorder_window = params.declare("recorder_window")
         self.recorder_timeout_s = params.declare("recorder_timeout_s")
+        self.wait_for_recorder = params.declare("wait_for_recorder")
         self.auto_arm = params.declare("auto_arm", derived["auto_arm"])
         self.controller_name = controller = params.declare("controller")
         valve_limit = params.declare("valve_limit_V")
@@ -341,7 +348,11 @@ class PlantNode(ManagedLoopNode):
         # raw=True: the stamp, frame_id and effort[0] are read from the CDR bytes (ehs_ros.nodes._cdr).
         self.sub_valve = n.create_subscription(JointState, topics.topic("valve_voltage").name, callback, qos, raw=True)
         self.sub_progress = None
-        if self.mode == "lockstep" and self.recorder_window:
+        # realtime with wait_for_recorder: no sample before the recorder can take every one
+        # (ehs_ros.loop.recorder_gate); the subscription goes once the gate has opened
+        self.recorder_gate = (RecorderGate(int(round(self.recorder_timeout_s * 1e9)))
+                              if self.mode == "realtime" and self.wait_for_recorder else None)
+        if (self.mode == "lockstep" and self.recorder_window) or self.recorder_gate is not None:
             self.sub_progress = n.create_subscription(String, topics.topic("recorder_progress").name,
                                                       self._on_progress, topics.topic_qos("recorder_progress"))
         for name, handler in (("arm", self._srv_arm), ("disarm", self._srv_disarm), ("estop", self._srv_estop),
@@ -396,6 +407,7 @@ class PlantNode(ManagedLoopNode):
             "timing": self.timing if self.mode == "realtime" else None,
             "stale_timeout_s": self.stale_timeout_s if self.mode == "realtime" else None,
             "recorder_window": self.recorder_window if self.mode == "lockstep" else None,
+            "wait_for_recorder": self.wait_for_recorder if self.mode == "realtime" else None,
             "controller_timeout_s": self.controller_timeout_s if self.mode == "lockstep" else None,
             "supervisor": {"auto_arm": self.auto_arm, "controller": c.controller or None,
                            "valve_limit_V": c.valve_limit_V, "slew_rate_V_per_s": c.slew_rate_V_per_s or None,
@@ -546,6 +558,9 @@ class PlantNode(ManagedLoopNode):
     def _try_start(self) -> None:
         if self.finished:
             return
+        # the recorder first (its time-out counts from activate), then the subscribers
+        if self.recorder_gate is not None and not self._recorder_gate_open():
+            return
         if (self.pub_joint.get_subscription_count() < self.wait_for_subscribers
                 or (self.mode == "lockstep" and self.sub_valve.get_publisher_count() < 1)):
             self._ready_since = None
@@ -590,6 +605,31 @@ class PlantNode(ManagedLoopNode):
                     self._arm_timer = self.create_wall_timer(ARM_RETRY_S, self._retry_auto_arm)
         except Exception as exc:  # noqa: BLE001
             self._fault(f"{type(exc).__name__}: {exc}")
+
+    def _recorder_gate_open(self) -> bool:
+        """Realtime with wait_for_recorder: the recorder ready and matched by every per-step
+        publisher (ehs_ros.loop.recorder_gate); a recorder not there in time faults the run."""
+        gate = self.recorder_gate
+        assert gate is not None
+        recorder = gate.recorder
+        matches = {}
+        for pub in (self.pub_joint, self.pub_p1, self.pub_p2):
+            readers = self.node.get_subscriptions_info_by_topic(pub.topic_name)
+            names = {f"{info.node_namespace.rstrip('/')}/{info.node_name}" for info in readers}
+            matches[pub.topic_name] = TopicMatch(bool(recorder) and recorder in names, len(readers),
+                                                 pub.get_subscription_count())
+        verdict = gate.check(time.monotonic_ns(), matches)
+        if verdict == GATE_GIVE_UP:
+            self._fault(gate.failure)
+            return False
+        if verdict != GATE_OPEN:
+            return False
+        self.log.info(f"recorder {recorder} ready and matched on every per-step topic")
+        if self.sub_progress is not None:
+            # the recorder's progress is for the lockstep pacing; a realtime plant needs it no more
+            self.node.destroy_subscription(self.sub_progress)
+            self.sub_progress = None
+        return True
 
     def _try_auto_arm(self) -> bool:
         """Armed already, or armed now by ``auto_arm`` (once per run); logs why not."""
@@ -753,6 +793,9 @@ class PlantNode(ManagedLoopNode):
             return
         try:
             with self._lock:
+                if self.recorder_gate is not None:               # realtime: the start gate only
+                    self.recorder_gate.on_progress(progress)
+                    return
                 protocol = self.protocol
                 assert protocol is not None                      # lockstep: made at configure
                 protocol.on_progress(time.monotonic_ns(), progress)
