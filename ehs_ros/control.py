@@ -31,7 +31,7 @@ from .config import ConfigError
 from .validation import NODE_CONTROL_PERIOD_S, ControlPeriod, check_choice, check_number, check_period
 from .differentiator import DEFAULT_LAMBDAS, STATE_SIZE as RED_STATE_SIZE, red_step
 from .laws import MEMORY_SIZE, get_law
-from .numerics import cold_path
+from .numerics import cold_path, sincos
 from .model import M_FNET, M_P1, M_P2, M_V, M_Y, P_A1, P_A2, P_B, P_FL, P_INV_M, PlantParameters, plant_constants
 
 SOURCE_IDEAL, SOURCE_MODEL, SOURCE_DIFFERENTIATOR = 0, 1, 2
@@ -63,8 +63,7 @@ def errors_c(t: float, y: float, v: float, p1: float, p2: float, fnet: float, re
     (ref, c, ctrl: the packed reference, plant and controller vectors as tuples)."""
     a = ref[R_AMP]
     w = ref[R_W]
-    sin_wt = math.sin(w * t)
-    cos_wt = math.cos(w * t)           # LLVM makes the two one sincos call
+    sin_wt, cos_wt = sincos(w * t)     # one libm call, the bits of math.sin and math.cos
     yd0 = a * sin_wt + ref[R_OFF]
     e = y - yd0
     source = int(ctrl[C_SOURCE])

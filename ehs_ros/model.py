@@ -366,9 +366,18 @@ def plant_derivative(t: float, x: np.ndarray, u: float, p: np.ndarray, dx: np.nd
 
 @nb.njit(cache=True, _nrt=False, error_model="numpy")
 def limits_c(y: float, v: float, p1: float, p2: float, c: tuple) -> tuple[float, float, float, float]:
-    """Clamp pressures to [Pr, Ps] and stop the piston at the stroke ends (inelastic)."""
-    p1 = min(max(p1, c[P_PR]), c[P_PS])
-    p2 = min(max(p2, c[P_PR]), c[P_PS])
+    """Clamp pressures to [Pr, Ps] and stop the piston at the stroke ends (inelastic).
+
+    The clamp is a predicted branch (:func:`ehs_ros.numerics.cold_path`): in range (nearly
+    always) min/max return the pressure itself, bit for bit, and the next sample's
+    measurement does not wait for two min/max on the dependency chain; out of range or NaN
+    the same min/max as always."""
+    pr = c[P_PR]
+    ps = c[P_PS]
+    if not ((p1 >= pr) & (p1 <= ps) & (p2 >= pr) & (p2 <= ps)):
+        cold_path()
+        p1 = min(max(p1, pr), ps)
+        p2 = min(max(p2, pr), ps)
     if y <= c[P_YMIN]:
         y = c[P_YMIN]
         if v < 0.0:

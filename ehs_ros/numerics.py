@@ -65,3 +65,26 @@ def sqrt2(typingctx, a, b):
         return context.make_tuple(builder, signature.return_type,
                                   [builder.extract_element(root, lane0), builder.extract_element(root, lane1)])
     return sig, codegen
+
+
+@intrinsic
+def sincos(typingctx, x):
+    """(sin(x), cos(x)) by ONE library call (``llvm.sincos.f64``: glibc's ``sincos``, which
+    shares the argument reduction). glibc's sincos returns the bits of its sin and cos
+    (checked on 785,715 arguments, the control loop's sample times among them, and by the
+    record digests of ``bench/record_digest.py``). Written out because LLVM only merges a sin
+    and a cos of one argument that sit in the same basic block: in the controller's step the
+    cos was sunk into the branch of the derivative sources that use it, and stayed a second
+    call."""
+    sig = types.UniTuple(types.float64, 2)(types.float64)
+
+    def codegen(context, builder, signature, args):
+        ir = cgutils.ir
+        double = ir.DoubleType()
+        pair = ir.LiteralStructType([double, double])
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(pair, [double]), "llvm.sincos.f64")
+        both = builder.call(fn, [args[0]])
+        return context.make_tuple(builder, signature.return_type,
+                                  [builder.extract_value(both, 0), builder.extract_value(both, 1)])
+    return sig, codegen
+

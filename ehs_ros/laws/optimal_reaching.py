@@ -47,8 +47,12 @@ def optimal_reaching_surface(e, e_dot, e_ddot, alpha_r):
     cube = e_ddot * e_ddot * e_ddot * (inv_ar * inv_ar)
     base = e + cube / 3.0
     cross = e_dot * e_ddot * inv_ar
-    radicand_p = max(e_dot + half_square, 0.0)          # u2 = +1
-    radicand_m = max(-e_dot + half_square, 0.0)         # u2 = -1
+    # The radicand of the u2 the sign picks is > 0 (u2 = +1: e_dot + a2 > 0 and a2 is
+    # +-half_square exactly, so e_dot + half_square >= e_dot + a2 > 0; u2 = -1 likewise), so
+    # its clamp at 0 never binds and is left out: one max less on the chain, the same bits.
+    # The other one may be negative; its root is NaN and the select below drops it.
+    radicand_p = e_dot + half_square                    # u2 = +1
+    radicand_m = -e_dot + half_square                   # u2 = -1
     root_p, root_m = sqrt2(radicand_p * inv_ar, radicand_m * inv_ar)
     s_p = base + (radicand_p * root_p + cross)
     s_m = base + -(radicand_m * root_m + cross)
