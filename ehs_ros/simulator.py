@@ -11,8 +11,10 @@ kernels one sample at a time.
 
 from __future__ import annotations
 
+import ctypes
 import math
 import mmap
+import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -173,6 +175,47 @@ _SMALL_RECORD_BYTES = 1 << 22
 # madvise(2) advice of Linux >= 5.14 (not in Python's mmap module before 3.13): fault every page
 # of the range in for writing now, in one call, instead of one page fault per 4 KiB later.
 _MADV_POPULATE_WRITE = getattr(mmap, "MADV_POPULATE_WRITE", 23)
+# A large record is faulted in by a second thread in pieces of about this size while the loop
+# fills the pieces before (see _RecordPages).
+_PAGE_PIECE_BYTES = 4 << 20
+
+
+def _mapped_record(rows: int, columns: int) -> tuple[np.ndarray, mmap.mmap | None]:
+    """An uninitialized float64 array (rows, columns) and, when it is large, the anonymous
+    mapping behind it, advised ``MADV_NOHUGEPAGE`` and not yet faulted in (see record_array)."""
+    n_bytes = rows * columns * 8
+    if n_bytes < _SMALL_RECORD_BYTES:
+        return np.empty((rows, columns)), None
+    buffer = mmap.mmap(-1, n_bytes)                  # anonymous, private to this process
+    if hasattr(mmap, "MADV_NOHUGEPAGE"):
+        buffer.madvise(mmap.MADV_NOHUGEPAGE)
+    # The array keeps the mapping alive; it is unmapped when the last view of it goes.
+    array = np.frombuffer(buffer, dtype=np.float64, count=rows * columns).reshape(rows, columns)
+    return array, buffer
+
+
+def _populate(buffer: mmap.mmap, start: int, stop: int) -> bool:
+    """Fault bytes [start, stop) of ``buffer`` in for writing (MADV_POPULATE_WRITE, widened to
+    whole pages); False where the kernel does not know the advice (Linux < 5.14)."""
+    start -= start % mmap.PAGESIZE
+    try:
+        buffer.madvise(_MADV_POPULATE_WRITE, start, min(stop, len(buffer)) - start)
+    except OSError:
+        return False
+    return True
+
+
+def _libc_madvise() -> Any:
+    """libc's madvise through ctypes (a ctypes call releases the GIL, Python's mmap.madvise
+    does not), or None where there is no such function."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.madvise
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    fn.restype = ctypes.c_int
+    return fn
 
 
 def record_array(rows: int, columns: int) -> np.ndarray:
@@ -187,39 +230,120 @@ def record_array(rows: int, columns: int) -> np.ndarray:
     the previous record just freed, ~0.02 s). In 4 KiB pages, which come from the kernel's
     recently freed pages, the same first touch costs ~0.03-0.07 s every time. The pages are
     faulted in by one ``MADV_POPULATE_WRITE`` (Linux >= 5.14), not one fault per 4 KiB inside
-    the loop. The values written are the same; only where the memory comes from changes."""
-    n_bytes = rows * columns * 8
-    if n_bytes < _SMALL_RECORD_BYTES:
-        return np.empty((rows, columns))
-    buffer = mmap.mmap(-1, n_bytes)                  # anonymous, private to this process
-    if hasattr(mmap, "MADV_NOHUGEPAGE"):
-        buffer.madvise(mmap.MADV_NOHUGEPAGE)
-        try:
-            buffer.madvise(_MADV_POPULATE_WRITE)
-        except OSError:                              # Linux < 5.14: the pages come on first touch
-            pass
-    # The array keeps the mapping alive; it is unmapped when the last view of it goes.
-    return np.frombuffer(buffer, dtype=np.float64, count=rows * columns).reshape(rows, columns)
+    the loop. The values written are the same; only where the memory comes from changes.
+    (:func:`simulate` faults its record in on a second thread instead, see _RecordPages.)"""
+    array, buffer = _mapped_record(rows, columns)
+    if buffer is not None:
+        _populate(buffer, 0, len(buffer))            # Linux < 5.14: the pages come on first touch
+    return array
+
+
+class _RecordPages:
+    """Faults the pages of a run's record(s) in on a second thread, piece by piece, while the
+    compiled loop (nogil) fills the pieces before: the kernel's cost of 35,000 fresh 4 KiB
+    pages (~30 ns per recorded sample of a 2,000,000-step run, a quarter of its time) leaves
+    the run's wall time when a second core is free, and costs what it did before when none is.
+
+    ``bounds`` are row bounds 0 = b0 < b1 < ... < bn (the record's rows); :meth:`wait` (i)
+    returns once rows [0, b_i) of every record are faulted in, so the loop never writes into a
+    page that is not (nor faults one in itself). The madvise calls go through ctypes, which
+    releases the GIL (the main thread needs it between the loop's pieces). Where the kernel
+    does not know MADV_POPULATE_WRITE (Linux < 5.14) every piece is marked done at once and
+    the loop's writes fault the pages in, as before. The record's values do not depend on
+    any of this, only when its pages are provided."""
+
+    def __init__(self, arrays: list[np.ndarray], bounds: list[int]):
+        # (address, bytes, bytes per row) of each record; the arrays keep their mappings alive.
+        self._arrays = arrays
+        self._spans = [(a.__array_interface__["data"][0], a.nbytes, a.shape[1] * 8) for a in arrays]
+        self._bounds = bounds
+        self._done = 0                               # pieces faulted in
+        self._cond = threading.Condition()
+        self._stop = False
+        self._madvise = _libc_madvise()
+        self._thread = threading.Thread(target=self._run, name="ehs-record-pages", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        ok = self._madvise is not None
+        page = mmap.PAGESIZE
+        for i in range(1, len(self._bounds)):
+            if ok and not self._stop:
+                for address, n_bytes, row_bytes in self._spans:
+                    lo = self._bounds[i - 1] * row_bytes
+                    lo -= lo % page                  # the mapping starts on a page
+                    hi = min(n_bytes, self._bounds[i] * row_bytes)
+                    if ok and hi > lo and self._madvise(address + lo, hi - lo, _MADV_POPULATE_WRITE) != 0:
+                        ok = False                   # EINVAL: no such advice here
+            with self._cond:
+                self._done = len(self._bounds) - 1 if not ok else i
+                self._cond.notify_all()
+            if not ok:
+                break
+
+    def wait(self, i: int) -> None:
+        with self._cond:
+            while self._done < i:
+                self._cond.wait()
+
+    def close(self) -> None:
+        """Stop faulting in (the loop ended or failed) and wait for the thread."""
+        self._stop = True
+        self._thread.join()
+
+
+def _page_bounds(n_rec: int, row_bytes: int) -> list[int]:
+    """Row bounds of the pieces _RecordPages faults in: 0, ..., n_rec, ~_PAGE_PIECE_BYTES each."""
+    step = max(1, _PAGE_PIECE_BYTES // row_bytes)
+    return list(range(0, n_rec, step)) + [n_rec]
 
 
 def simulate(settings: SimulationSettings, progress: Any = None, chunks: int = 1,
              measurements: bool = False) -> SimulationResult:
     """Run the closed loop. ``progress``: an object with ``update(n_samples)`` (e.g. tqdm),
     called after each of ``chunks`` pieces of the horizon. ``measurements``: also record the
-    true y_dot and F_net (``result.measurements``, columns MEAS_COLUMNS; what a bag needs)."""
+    true y_dot and F_net (``result.measurements``, columns MEAS_COLUMNS; what a bag needs).
+
+    A large record is faulted in on a second thread while the loop runs (_RecordPages); the
+    loop is called piece by piece behind it (the same samples bit for bit as in one call)."""
     n_steps = settings.n_steps
-    n_rec = (n_steps + settings.decimate - 1) // settings.decimate
+    decimate = settings.decimate
+    n_rec = (n_steps + decimate - 1) // decimate
     start = time.perf_counter()          # the record's allocation (its pages) is part of the run
-    out = record_array(n_rec, len(COLUMNS))
-    meas_out = record_array(n_rec, len(MEAS_COLUMNS)) if measurements else None
+    out, buffer = _mapped_record(n_rec, len(COLUMNS))
+    meas_out, meas_buffer = _mapped_record(n_rec, len(MEAS_COLUMNS)) if measurements else (None, None)
+    mapped = [a for a, b in ((out, buffer), (meas_out, meas_buffer)) if a is not None and b is not None]
     args = _loop_arguments(settings)
-    bounds = np.linspace(0, n_steps, max(1, chunks) + 1).round().astype(np.int64)
+    # Sample bounds: the progress chunks, and where a record's pages are faulted in, the
+    # pieces of _RecordPages (sample k is recorded in row k // decimate when k % decimate == 0).
+    bounds = set(np.linspace(0, n_steps, max(1, chunks) + 1).round().astype(np.int64).tolist())
+    progress_at = set(bounds)
+    pages = None
+    row_bounds: list[int] = []
+    if mapped:
+        row_bounds = _page_bounds(n_rec, len(COLUMNS) * 8)
+        bounds.update(min(n_steps, r * decimate) for r in row_bounds)
+        pages = _RecordPages(mapped, row_bounds)
+    edges = sorted(bounds)
     row = 0
-    for k0, k1 in zip(bounds[:-1], bounds[1:]):
-        row = _closed_loop_chunk(*args, int(k0), int(k1), settings.n_substeps, settings.decimate, out, meas_out,
-                                 row, None, None)
-        if progress is not None:
-            progress.update(int(k1 - k0))
+    piece = 0
+    done = 0
+    try:
+        for k0, k1 in zip(edges[:-1], edges[1:]):
+            if pages is not None:
+                # Rows [row, last row of this span] must be faulted in: wait for their piece.
+                last_row = (k1 - 1) // decimate
+                while row_bounds[piece] <= last_row:
+                    piece += 1
+                pages.wait(piece)
+            row = _closed_loop_chunk(*args, k0, k1, settings.n_substeps, decimate, out, meas_out,
+                                     row, None, None)
+            if progress is not None and k1 in progress_at:
+                progress.update(k1 - done)
+                done = k1
+    finally:
+        if pages is not None:
+            pages.close()
     wall = time.perf_counter() - start
     return SimulationResult(settings=settings, data=out[:row], wall_time_s=wall,
                             measurements=None if meas_out is None else meas_out[:row])

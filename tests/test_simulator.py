@@ -169,6 +169,79 @@ def test_a_large_recorded_run_equals_the_run_in_small_pieces(scenario):
     assert np.array_equal(y, pieces[:, COLUMNS.index("y")])
 
 
+class _SlowPages:
+    """Stands in for libc's madvise in simulator._RecordPages: records the byte ranges it was
+    asked to fault in (relative to each mapping), slowly, so a loop that ran ahead would show."""
+
+    def __init__(self, fail: bool = False):
+        self.ranges: list[tuple[int, int]] = []
+        self.fail = fail
+
+    def __call__(self, address: int, length: int, advice: int) -> int:
+        import time
+        time.sleep(0.002)
+        self.ranges.append((address, address + length))
+        return -1 if self.fail else 0
+
+    def covers(self, lo: int, hi: int) -> bool:
+        return any(a <= lo and hi <= b for a, b in self.ranges)
+
+
+@pytest.mark.parametrize("fail", [False, True])
+def test_the_loop_never_writes_rows_whose_pages_are_not_faulted_in(scenario, monkeypatch, fail):
+    """simulate() faults a large record's pages in on a second thread (simulator._RecordPages)
+    and runs the loop piece by piece behind it: every call of the loop finds every row it will
+    write already faulted in (with a slow stand-in for madvise), the record equals the one of
+    a run in small numpy buffers bit for bit, and the thread is gone after the run. Where the
+    kernel refuses the advice (fail: Linux < 5.14) the run goes on and gives the same record."""
+    import threading
+
+    from ehs_ros import simulator
+
+    slow = _SlowPages(fail=fail)
+    monkeypatch.setattr(simulator, "_libc_madvise", lambda: slow)
+    monkeypatch.setattr(simulator, "_PAGE_PIECE_BYTES", 1 << 20)
+    real = simulator._closed_loop_chunk
+    calls = []
+
+    def checked(*args):
+        k0, k1, out, row = args[9], args[10], args[13], args[15]
+        decimate = args[12]
+        last_row = (k1 - 1) // decimate
+        base = out.__array_interface__["data"][0]
+        row_bytes = out.shape[1] * 8
+        if not fail:
+            assert slow.covers(base + row * row_bytes, base + (last_row + 1) * row_bytes), (k0, k1)
+        calls.append((k0, k1))
+        return real(*args)
+
+    monkeypatch.setattr(simulator, "_closed_loop_chunk", checked)
+    settings = _settings(scenario("scenario_1"), 0.6, period=check_period(1e-5))
+    result = simulate(settings, measurements=True, chunks=3)
+    assert len(calls) > 5 and calls[0][0] == 0 and calls[-1][1] == settings.n_steps
+    assert all(a[1] == b[0] for a, b in zip(calls[:-1], calls[1:]))
+    assert (len(slow.ranges) == 1) if fail else (len(slow.ranges) >= 4)       # 4.3 MB in 1 MiB pieces
+    monkeypatch.setattr(simulator, "_closed_loop_chunk", real)
+    pieces = np.concatenate([piece.copy() for piece in simulate_in_pieces(settings, piece_samples=4096)])
+    assert np.array_equal(result.data, pieces)
+    assert not [t for t in threading.enumerate() if t.name == "ehs-record-pages"]
+
+
+def test_a_failing_run_stops_the_page_thread(scenario, monkeypatch):
+    """A run that fails mid-way (here the progress callback raises) raises to the caller and
+    leaves no page-faulting thread behind."""
+    import threading
+
+    class Broken:
+        def update(self, n):
+            raise KeyboardInterrupt
+
+    settings = _settings(scenario("scenario_1"), 0.6, period=check_period(1e-5))
+    with pytest.raises(KeyboardInterrupt):
+        simulate(settings, progress=Broken(), chunks=4)
+    assert not [t for t in threading.enumerate() if t.name == "ehs-record-pages"]
+
+
 def test_sample_times_are_integer_nanoseconds(scenario):
     settings = _settings(scenario("scenario_1"), 0.01, period=check_period(3e-5))
     result = simulate(settings)
