@@ -190,7 +190,7 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
     stall_list = []
     for i in np.nonzero(np.diff(grid) > 1)[0]:           # deadlines skipped between tick i and i + 1
         a, b = int(deadline[i]), int(wake_ns[i + 1])
-        stall_list.append({"after_tick": int(grid[i]), "skipped": int(grid[i + 1] - grid[i] - 1),
+        stall_list.append({"after_tick": int(grid[i]), "deadline_ns": a, "skipped": int(grid[i + 1] - grid[i] - 1),
                            "stall_ms": (b - a) * 1e-6, "gc_us": gc_us(a, b)})
 
     for i in late_idx:
@@ -198,7 +198,8 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
         row = by_cycle.get(g)
         stall = bool(lateness[max(0, i - 1):i + 2].max() > STALL_NS)
         stalls += stall
-        event: dict[str, Any] = {"tick": g, "loop_woke_late_us": float(lateness[i] * 1e-3), "loop_stall": stall}
+        event: dict[str, Any] = {"tick": g, "deadline_ns": int(deadline[i]),
+                                 "loop_woke_late_us": float(lateness[i] * 1e-3), "loop_stall": stall}
         if gc_log is not None:
             event["gc_us"] = gc_us(int(deadline[i]) - tau_ns, int(deadline[i]) + late_wait_ns)
             with_gc += event["gc_us"] > 0
@@ -218,7 +219,9 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
             else:
                 cause = "read_skipped"
         else:
-            _, _, scheduled, woke, sent, reply = (int(v) for v in row)
+            _, _, scheduled, woke, sent, reply = (int(v) for v in row[:6])
+            if len(row) > 6 and row[6]:
+                event["backup_read"] = True
             event.update(start_delay_us=(sent - scheduled) * 1e-3, woke_late_us=(woke - scheduled) * 1e-3,
                          rtt_us=(reply - sent) * 1e-3, reply_after_tick_us=(reply - deadline[i]) * 1e-3)
             before = by_cycle.get(g - 1)
@@ -245,7 +248,8 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
 
 
 def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_file: str | None = None,
-        server_priority: int = 0, options: dict[str, Any] | None = None, keep_gc: bool = False) -> dict:
+        server_priority: int = 0, options: dict[str, Any] | None = None, keep_gc: bool = False,
+        backup: bool = True) -> dict:
     tau = 1.0 / rate_hz
     period = check_period(tau)
     tau_ns = period.tau_ns
@@ -259,7 +263,7 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
     proc, ready = spawn(server_args, **popen)
     port = ready["port"]
     backend = create_backend("modbus", BackendConfig(plant, period, options={
-        "port": port, "poll_rate_hz": rate_hz, "connect_timeout_s": 10.0,
+        "port": port, "poll_rate_hz": rate_hz, "connect_timeout_s": 10.0, "backup_reader": backup,
         **({"map_file": map_file} if map_file else {}), **(options or {})}))
     settings = ControllerSettings(law=law, period=period, derivative_source="model",
                                   reference=Reference(0.05, 0.2 * math.pi, 0.0))
@@ -320,8 +324,11 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
 
         gc.callbacks.append(on_gc)
         cpu0, server_cpu0, wall0 = _cpu_s(), _cpu_s(proc.pid), time.monotonic()
-        thread = PeriodicThread(tau_ns, tick, t0, on_error=lambda exc: done.set(), name="bench-modbus")
+        thread = PeriodicThread(tau_ns, tick, t0, on_error=lambda exc: done.set(), name="bench-modbus",
+                                backup_after_ns=None if backup else 0)
         thread.start()
+        tids = {"loop": thread.native_id, "poll": getattr(backend._thread, "native_id", None),
+                "command": getattr(backend._writer, "native_id", None), "server_pid": proc.pid}
         done.wait(duration_s * 3 + 30)
         thread.stop()
         thread.join(5)
@@ -333,7 +340,7 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
         described = backend.describe()
         server = _server_timing(ready)
         log = np.array(backend.reading_log, dtype=np.int64)
-        poll_log = np.array(backend.poll_log, dtype=np.int64).reshape(-1, 6)
+        poll_log = np.array(backend.poll_log, dtype=np.int64).reshape(-1, 7)
         write_log = np.array(backend.write_log, dtype=np.int64).reshape(-1, 2)
     finally:
         backend.close()
@@ -351,6 +358,9 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
     result: dict[str, Any] = {
         "rate_hz": rate_hz, "duration_s": duration_s, "law": law, "phase_locked": not free, "ticks": k,
         "overruns": thread.overruns, "late_samples": status["late_samples"], "fc23": described["use_fc23"],
+        "backup": {"ticks": thread.backup_ticks, "reads": status["backup_reads"],
+                   "loop_after_us": thread.backup_after_ns * 1e-3 if thread.cpus else None,
+                   "reader": backup and described["command_connection"] == "own"},
         "server_priority": server_priority, "poll_lead_s": described["poll_lead_s"],
         "late_wait_s": described["late_wait_s"],
         "transactions_per_tick": status["transactions"] / max(k, 1),
@@ -373,7 +383,7 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
         "gc": {"collections": len(gc_log), "by_generation": [sum(1 for g in gc_log if g[2] == n) for n in range(3)],
                "longest_us": max(((b - a) * 1e-3 for a, b, _ in gc_log), default=0.0),
                "log": [(g, (b - a) * 1e-3) for a, b, g in gc_log]},
-        "loadavg_before": load_before, "loadavg_after": load_after,
+        "loadavg_before": load_before, "loadavg_after": load_after, "tids": tids, "first_tick_ns": t0,
     }
     if not free and len(poll_log):
         grid = (deadlines - t0) // tau_ns
@@ -663,6 +673,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="do not prepare this process as the plant node does before its loop "
                              "(ehs_ros.nodes._realtime.prepare_loop_process: start-up objects frozen out of the "
                              "garbage collector, 0.1 ms switch interval); for comparison")
+    parser.add_argument("--no-backup", action="store_true",
+                        help="no backup threads (the loop's, ehs_ros.nodes._realtime.PeriodicThread, and the "
+                             "backend's backup reader); for comparison")
     parser.add_argument("--floor-child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--echo-child", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -705,7 +718,7 @@ def main(argv: list[str] | None = None) -> int:
                 echoes.append(echo_floor(args.rate, args.floor_duration or args.duration, priority, lead, wait))
                 _print_echo_floor(echoes[-1])
             runs.append(run(args.rate, args.duration, args.law, args.free, map_file, server_priority, options,
-                            args.no_gc_freeze))
+                            args.no_gc_freeze, not args.no_backup))
             if args.repeat > 1:
                 _print_run(runs[-1], 1, priority, brief=True)
         floors.extend(echoes)
@@ -760,7 +773,9 @@ def _print_run(r: dict[str, Any], n_runs: int, priority: int, brief: bool = Fals
     g = r["gc"]
     gen = "/".join(str(n) for n in g["by_generation"])
     stalls = why.get("stalls", []) if why else []
-    load = (f"garbage collections {g['collections']} (gen 0/1/2: {gen}), longest {g['longest_us']:.0f} us; "
+    b = r["backup"]
+    load = (f"backup threads: {b['ticks']} ticks, {b['reads']} reads; "
+            f"garbage collections {g['collections']} (gen 0/1/2: {gen}), longest {g['longest_us']:.0f} us; "
             f"{len(stalls)} stalls with skipped deadlines ({sum(1 for x in stalls if x['gc_us'] > 0)} with a "
             f"collection); {load}")
     if brief:

@@ -458,6 +458,75 @@ def test_a_tick_run_late_still_gets_its_own_reading_and_so_does_the_next(bench):
         b.close()
 
 
+class _StuckPoller(ModbusBackend):
+    """The polling thread "kept off its CPU" for the ticks in ``stuck``: it waits there until
+    the backup reader took that tick's read, or the tick and its wait are long past."""
+
+    stuck: set[int] = set()
+
+    def _read_claimed(self, cycle: int) -> bool:
+        if cycle in self.stuck and self._sync is not None:
+            first, period = self._sync
+            give_up = first + (cycle + 5) * period
+            while self._claimed < cycle and time.monotonic_ns() < give_up and not self._stop.is_set():
+                time.sleep(0.0005)
+        return super()._read_claimed(cycle)
+
+
+def test_the_backup_reader_takes_the_reads_the_polling_thread_cannot_start(bench, monkeypatch):
+    """Phase-locked at 100 Hz, the polling thread and the backup reader each bound to a CPU of
+    their own: the reads of the ticks whose polling thread is kept from running are taken by
+    the backup reader (logged as its, counted in status), once per tick, in tick order, and
+    the polling thread goes on with the next tick."""
+    from ehs_ros.nodes import _realtime
+
+    monkeypatch.setattr(_realtime, "backup_cpus", lambda: (0, 1))
+    pinned: list[tuple[int, int]] = []
+    monkeypatch.setattr(_realtime, "pin_thread", lambda tid, cpu: pinned.append((tid, cpu)) or True)
+    tau_ns = 10_000_000
+    b = _StuckPoller(BackendConfig(PLANT, check_period(tau_ns * 1e-9), options={
+        "port": bench.port, "connect_timeout_s": 10.0, "timeout_s": 0.5, "poll_rate_hz": 100.0,
+        "stale_after_s": 1.0}))
+    first = time.monotonic_ns() + 20 * tau_ns
+    b.stuck = set(range(10, 200, 7))
+    b.configure()
+    try:
+        b.sync(first, tau_ns)
+        assert b._backup is not None and b._backup.is_alive()
+        _until(lambda: (b._thread.native_id, 1) in pinned and (0, 0) in pinned, what="the threads bound")
+        _until(lambda: b._claimed >= 200, 60.0, "200 ticks read")
+        log = np.array(b.poll_log, dtype=np.int64)
+        status = b.status()
+    finally:
+        b.close()
+    assert b._backup is None                                            # joined by close()
+    locked = log[log[:, 1] >= 0]
+    assert np.all(np.diff(locked[:, 1]) > 0) and np.all(np.diff(locked[:, 0]) > 0)   # each tick once, in order
+    by_backup = set(locked[locked[:, 6] == 1, 1].tolist())
+    assert status["backup_reads"] == len(by_backup), status
+    # (on a busy machine it also takes reads the polling thread was merely late for)
+    assert by_backup & b.stuck, (by_backup, b.stuck)
+    assert np.all(locked[:, 2] == first + locked[:, 1] * tau_ns - 7_500_000)       # on the poll schedule
+    assert np.all(locked[:, 2] <= locked[:, 3]) and np.all(locked[:, 4] < locked[:, 5])
+    assert status["connection_losses"] == 0
+
+
+def test_no_backup_reader_when_asked_for_none_or_sharing_one_connection(bench, monkeypatch):
+    from ehs_ros.nodes import _realtime
+
+    monkeypatch.setattr(_realtime, "backup_cpus", lambda: (0, 1))
+    monkeypatch.setattr(_realtime, "pin_thread", lambda tid, cpu: True)
+    for options in ({"backup_reader": False}, {"command_connection": "shared"}):
+        b = _backend(bench.port, 10e-3, poll_rate_hz=100.0, **options)
+        b.configure()
+        try:
+            b.sync(time.monotonic_ns() + 50_000_000, 10_000_000)
+            assert b._backup is None, options
+            assert b.status()["backup_reads"] == 0
+        finally:
+            b.close()
+
+
 def test_a_poll_lead_not_below_the_period_is_refused_by_name(bench):
     with pytest.raises(ConfigError, match=r"option poll_lead_s=0\.004: must be below the control period 0\.004 s"):
         _backend(bench.port, 4e-3, poll_lead_s=0.004)

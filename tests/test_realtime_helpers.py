@@ -244,3 +244,109 @@ def test_the_node_classes_default_to_a_process_they_do_not_own() -> None:
     for module in (plant, controller):
         assert "process=OWN_PROCESS" in inspect.getsource(module.main)
     assert "Recorder(OWN_PROCESS" in inspect.getsource(recorder._RecorderProcess)
+
+
+class _StuckMain(_realtime.PeriodicThread):
+    """A PeriodicThread whose main thread is "kept off its CPU" for the deadlines in
+    ``stuck``: it waits there until the backup has run that deadline (or 30 s)."""
+
+    def __init__(self, stuck: set[int], *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.stuck = stuck
+        self.ran: dict[int, str] = {}
+        self.progress = __import__("threading").Condition()
+
+    def _wait_for(self, deadline: int) -> None:
+        super()._wait_for(deadline)
+        index = (deadline - self.first_deadline_ns) // self.period_ns
+        if index in self.stuck:
+            with self.progress:
+                self.progress.wait_for(lambda: index in self.ran or self._stop_event.is_set(), 30.0)
+
+
+def _backup_run(stuck: set[int], n: int, fail_at: int | None = None, backup_after_ns: int = 250_000):
+    import threading
+    import time
+
+    done = threading.Event()
+    errors: list[BaseException] = []
+    running = [0]
+    overlaps = [0]
+    period = 5_000_000
+
+    def tick(deadline_ns: int) -> None:
+        running[0] += 1
+        overlaps[0] += running[0] > 1
+        index = (deadline_ns - thread.first_deadline_ns) // period
+        try:
+            if index == fail_at:
+                raise RuntimeError(f"tick {index} failed")
+            with thread.progress:
+                thread.ran[index] = threading.current_thread().name
+                thread.progress.notify_all()
+            if len(thread.ran) >= n:
+                done.set()
+        finally:
+            running[0] -= 1
+
+    def on_error(exc: BaseException) -> None:
+        errors.append(exc)
+        done.set()
+        with thread.progress:                          # (the stop event is set: a stuck main thread goes on)
+            thread.progress.notify_all()
+
+    thread = _StuckMain(stuck, period, tick, time.monotonic_ns() + period, on_error=on_error, name="test-main",
+                        backup_after_ns=backup_after_ns)
+    thread.start()
+    try:
+        assert done.wait(60.0)
+    finally:
+        thread.stop()
+        thread.join(10.0)
+    assert not thread.is_alive()
+    return thread, errors, overlaps[0]
+
+
+def test_the_backup_runs_the_ticks_the_main_thread_cannot_start(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two CPUs: the main thread and its backup are bound one to each; a tick whose main
+    thread is kept off its CPU is run by the backup, once (never again by the main thread,
+    never two ticks at once), and counted; the others by the main thread."""
+    monkeypatch.setattr(_realtime.os, "sched_getaffinity", lambda pid: {0, 1})
+    pinned: list[int] = []
+    monkeypatch.setattr(_realtime, "pin_this_thread", lambda cpu: pinned.append(cpu) or True)
+    stuck = {3, 4, 9}
+    thread, errors, overlaps = _backup_run(stuck, 15)
+    assert not errors and overlaps == 0
+    assert sorted(pinned) == [0, 1]                                  # one thread on each CPU
+    ran = dict(sorted(thread.ran.items()))
+    assert {i for i, name in ran.items() if name == "test-main-backup"} >= stuck
+    assert thread.backup_ticks == sum(name == "test-main-backup" for name in ran.values())
+    # each deadline at most once, in order: every index up to the last run, bar counted overruns
+    assert len(ran) == thread.ticks and max(ran) + 1 == thread.ticks + thread.overruns
+
+
+def test_no_backup_with_one_cpu_or_when_asked_for_none(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(_realtime.os, "sched_getaffinity", lambda pid: {3})
+    assert _realtime.backup_cpus() is None
+    thread = _realtime.PeriodicThread(1_000_000, lambda d: None, 0, on_error=lambda e: None, backup_after_ns=250_000)
+    assert thread.cpus is None
+    monkeypatch.setattr(_realtime.os, "sched_getaffinity", lambda pid: {2, 5, 7})
+    assert _realtime.backup_cpus() == (2, 5)
+    assert _realtime.PeriodicThread(1_000_000, lambda d: None, 0, on_error=lambda e: None,
+                                    backup_after_ns=0).cpus is None
+    monkeypatch.setattr(_realtime, "_backup_after_ns", 0)            # the default outside a loop process
+    assert _realtime.PeriodicThread(1_000_000, lambda d: None, 0, on_error=lambda e: None).cpus is None
+    monkeypatch.setattr(_realtime, "_backup_after_ns", _realtime.BACKUP_AFTER_NS)   # prepare_loop_process's
+    assert _realtime.PeriodicThread(1_000_000, lambda d: None, 0, on_error=lambda e: None).cpus == (2, 5)
+    with pytest.raises(ValueError, match="backup_after_ns=-1"):
+        _realtime.PeriodicThread(1_000_000, lambda d: None, 0, on_error=lambda e: None, backup_after_ns=-1)
+
+
+def test_a_tick_failing_in_the_backup_stops_both_threads_once(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The failing tick is run by the backup (the main thread is kept off it): on_error once,
+    no later tick, and both threads end (join from inside a tick never waits on itself)."""
+    monkeypatch.setattr(_realtime.os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(_realtime, "pin_this_thread", lambda cpu: True)
+    thread, errors, overlaps = _backup_run({5}, 1_000, fail_at=5)
+    assert [str(e) for e in errors] == ["tick 5 failed"] and overlaps == 0
+    assert max(thread.ran) == 4 and thread._backup is not None and not thread._backup.is_alive()

@@ -95,12 +95,16 @@ CONNECTION_OPTIONS: dict[str, Option] = {
     "late_wait_s": Option(float, minimum=0.0, unit="s",
                           help="phase-locked: the longest sample() waits after its tick for that tick's reading "
                                "(default: a quarter of the control period)"),
+    "backup_reader": Option(bool, help="phase-locked, own command connection, two CPUs or more (default true): a "
+                                       "second thread on another CPU than the polling thread takes a read the "
+                                       "polling thread has not started backup_after_s after its scheduled start "
+                                       "(its CPU was taken)"),
 }
 #: Used when neither the options nor the map give a value.
 CONNECTION_DEFAULTS = {"host": "127.0.0.1", "port": 502, "device_id": 1, "timeout_s": 0.05, "poll_rate_hz": 500.0,
                        "stale_after_s": 0.02, "reconnect_min_s": 0.05, "reconnect_max_s": 2.0,
                        "connect_timeout_s": 1.0, "velocity_filter_s": 0.005, "poll_lead_s": None,
-                       "late_wait_s": None, "use_fc23": False, "command_connection": None}
+                       "late_wait_s": None, "use_fc23": False, "command_connection": None, "backup_reader": True}
 
 READING_LOG = 120_000                  # 4 min at 500 Hz
 #: Phase-locked defaults, as fractions of the control period: a read starts POLL_LEAD_FRACTION
@@ -114,6 +118,10 @@ LATE_WAIT_FRACTION = 0.25
 #: Phase-locked: sample() called at most this fraction of a period before a tick counts as that
 #: tick (a periodic thread is never early; this only absorbs clock read-out noise).
 TICK_EARLY_FRACTION = 0.05
+#: Phase-locked, with the backup reader: it takes a read the polling thread has not started
+#: this long after its scheduled start [ns] (the polling thread's wake-up on a free CPU: p99
+#: ~0.1 ms on this project's VM; the lead leaves ~1.3 ms for the read at 500 Hz).
+BACKUP_READ_AFTER_NS = 200_000
 
 DISCONNECTED, CONNECTING, CONNECTED = "disconnected", "connecting", "connected"
 
@@ -231,12 +239,19 @@ class ModbusBackend(PlantBackend):
         #: (reading time, read round trip) [ns] of the latest readings, for diagnostics and bench/.
         self.reading_log: deque[tuple[int, int]] = deque(maxlen=READING_LOG)
         #: Per reading: (its seq, the tick it was taken for (-1: free running), the start the
-        #: schedule asked for, the polling thread woke for it, request sent, reply decoded) [ns];
+        #: schedule asked for, the thread taking it woke for it, request sent, reply decoded [ns],
+        #: which thread took it: 0 the polling thread, 1 the backup reader);
         #: per valve write apart from a reading: (request sent, reply) [ns]. For bench/ (where a
         #: reading came late, and why).
-        self.poll_log: deque[tuple[int, int, int, int, int, int]] = deque(maxlen=READING_LOG)
+        self.poll_log: deque[tuple[int, int, int, int, int, int, int]] = deque(maxlen=READING_LOG)
         self.write_log: deque[tuple[int, int]] = deque(maxlen=READING_LOG)
         self._scheduled_ns = self._woke_ns = 0
+        # The backup reader (phase-locked): reads on the read connection, by either thread,
+        # under _io, each tick's at most once (_claimed: the last tick whose read was started).
+        self._io = threading.Lock()
+        self._claimed = -1
+        self._backup: threading.Thread | None = None
+        self.backup_reads = 0              # readings taken by the backup reader
         self._prev_y: tuple[int, float] | None = None
 
     # ================================================================== interface
@@ -276,8 +291,30 @@ class ModbusBackend(PlantBackend):
             self._resync = True
             self._cycle = self._served_cycle = -1
             self._recent.clear()
+        self._start_backup_reader()
         self._wake_poller()
 
+    def _start_backup_reader(self) -> None:
+        """Phase-locked with an own command connection on two CPUs or more (``backup_reader``):
+        the polling thread is bound to one CPU and the backup reader, started here (it inherits
+        the caller's scheduling policy: the loop's), to another. Why: this project's VM runs a
+        kernel without preemption (``PREEMPT_NONE``) that wakes a SCHED_FIFO thread on the CPU
+        it last ran on when a normal task runs there, even while that task stays in the kernel
+        for milliseconds (the DAMON ``kdamond`` thread, 1-4 ms every ~0.5 s), and the other CPU
+        idles: the polling thread woke 1.1-1.2 ms late every few seconds on the quiet machine
+        (``bench/bench_modbus.py``, cause ``poll_late``)."""
+        from ..nodes._realtime import backup_cpus, pin_thread
+
+        cpus = backup_cpus()
+        if (not self._own_writer or not self.settings["backup_reader"] or cpus is None
+                or (self._backup is not None and self._backup.is_alive())):
+            return
+        thread = self._thread
+        if thread is not None and thread.native_id is not None:
+            pin_thread(thread.native_id, cpus[1])
+        self._backup = threading.Thread(target=self._backup_loop, args=(cpus[0],), name="ehs-modbus-backup-read",
+                                        daemon=True)
+        self._backup.start()
     def _wake_poller(self) -> None:
         (self._poll_wake if self._own_writer else self._wake).set()
 
@@ -393,6 +430,9 @@ class ModbusBackend(PlantBackend):
         self._stop.set()
         self._wake.set()
         self._poll_wake.set()
+        backup, self._backup = self._backup, None
+        if backup is not None and backup is not threading.current_thread():
+            backup.join(timeout=5.0)            # before the connections close: it reads on one
         if self._thread is not None and self._thread is not threading.current_thread():
             self._thread.join(timeout=5.0)      # it joins the command thread, then leaves the valve neutral
         self._thread = None
@@ -432,6 +472,7 @@ class ModbusBackend(PlantBackend):
                 "phase_locked": self._sync is not None,
                 "synced_ticks": self.synced_ticks,
                 "late_samples": self.late_samples, "waited_samples": self.waited_samples,
+                "backup_reads": self.backup_reads,
                 "reading_age_s": age, "last_error": self.last_error, "status_word": self.last_status_word,
                 "bench_ready": self._bit("ready"), "bench_fault": self._bit("fault"),
                 "bench_watchdog": self._bit("watchdog"), "clamped_commands": self.clamped_commands,
@@ -551,8 +592,11 @@ class ModbusBackend(PlantBackend):
                     self._connection = CONNECTING
                 next_ns = self._scheduled_ns = self._woke_ns = time.monotonic_ns()
                 cycle = self._tick_ahead(next_ns)
+                with self._io:
+                    self._claimed = -1                  # ticks of the new connection
             try:
-                self._read_once(cycle)
+                if not self._read_claimed(cycle):       # the backup reader took this tick's read
+                    cycle = max(cycle, self._claimed)
                 if self._connection != CONNECTED:       # the first write (neutral), from this thread
                     self._write_once(self._wclient if self._own_writer else self._client, epoch)
                 elif not self._own_writer and time.monotonic_ns() - self._last_write_ns > period_ns:
@@ -688,7 +732,58 @@ class ModbusBackend(PlantBackend):
             raise BackendError(f"{self.where}: device answered {response}")
         return response
 
-    def _read_once(self, cycle: int = -1) -> None:
+    def _read_claimed(self, cycle: int) -> bool:
+        """The polling thread's read for ``cycle`` (the tick it is for; -1 free running),
+        unless the backup reader took it (then False)."""
+        with self._io:
+            if cycle >= 0:
+                if cycle <= self._claimed:
+                    return False
+                self._claimed = cycle
+            self._read_once(cycle, self._scheduled_ns, self._woke_ns)
+        return True
+
+    def _backup_loop(self, cpu: int) -> None:
+        """The backup reader: wakes BACKUP_READ_AFTER_NS after each phase-locked read's
+        scheduled start on its own CPU and takes the read if the polling thread has not started
+        it (and none is in flight) while it can still serve its tick; a failure is a
+        connection loss like the polling thread's."""
+        from ..nodes._realtime import pin_this_thread, reduce_timer_slack
+
+        reduce_timer_slack()
+        pin_this_thread(cpu)
+        tried = -1
+        while not self._stop.is_set():
+            sync = self._sync
+            if sync is None or self._connection != CONNECTED:
+                self._stop.wait(0.01)
+                continue
+            first, period = sync
+            cycle = max(self._claimed + 1, tried + 1, self._tick_ahead(time.monotonic_ns() - period))
+            scheduled = first + cycle * period - self._lead_ns
+            remaining = scheduled + BACKUP_READ_AFTER_NS - time.monotonic_ns()
+            if remaining > 0:
+                self._stop.wait(remaining * 1e-9)
+            tried = cycle
+            woke = time.monotonic_ns()
+            if (self._claimed >= cycle or woke > first + cycle * period + self._late_wait_ns
+                    or not self._io.acquire(blocking=False)):
+                continue                                # taken, too late for its tick, or a read in flight
+            try:
+                with self._lock:
+                    epoch, live = self._epoch, self._connection == CONNECTED and self._client is not None
+                if self._claimed >= cycle or not live or self._sync != sync or self._stop.is_set():
+                    continue
+                self._claimed = cycle
+                try:
+                    self._read_once(cycle, scheduled, woke, by=1)
+                    self.backup_reads += 1
+                except Exception as exc:  # noqa: BLE001 - any bus failure is a connection loss
+                    self._drop(exc, epoch)
+            finally:
+                self._io.release()
+
+    def _read_once(self, cycle: int = -1, scheduled_ns: int = 0, woke_ns: int = 0, by: int = 0) -> None:
         client = self._client
         if client is None:
             raise BackendError(f"{self.where}: not connected")
@@ -736,7 +831,7 @@ class ModbusBackend(PlantBackend):
         values[M_FNET] = math.nan
         self.readings += 1
         self.reading_log.append((t_ns, t1 - t0))
-        self.poll_log.append((self.readings, cycle, self._scheduled_ns or t0, self._woke_ns or t0, t0, t1))
+        self.poll_log.append((self.readings, cycle, scheduled_ns or t0, woke_ns or t0, t0, t1, by))
         with self._reading:
             self._latest = Sample(t_mono_ns=t_ns, values=values, seq=self.readings, faults=tuple(faults))
             self._cycle = cycle

@@ -71,8 +71,10 @@ def prepare_loop_process() -> None:
     and the interpreter switch interval :data:`LOOP_SWITCH_INTERVAL_S` (never lengthened)."""
     import sys
 
+    global _backup_after_ns
     freeze_startup_objects()
     sys.setswitchinterval(min(sys.getswitchinterval(), LOOP_SWITCH_INTERVAL_S))
+    _backup_after_ns = BACKUP_AFTER_NS
 
 
 def reduce_timer_slack() -> bool:
@@ -236,6 +238,40 @@ class TickLateness:
         return f"woke p50 {s['p50_us']:.0f} us, p99 {s['p99_us']:.0f} us, max {s['max_us']:.0f} us after the deadline"
 
 
+#: A :class:`PeriodicThread` with a backup (:func:`prepare_loop_process` turns it on for the
+#: process): the backup runs a tick the main thread has not started this long after its
+#: deadline [ns]. Above the wake-up lateness of a free CPU (this VM: p99 ~0.1 ms), below what
+#: a tick may be late (a 500 Hz Modbus tick waits up to 0.5 ms for its reading after its
+#: deadline).
+BACKUP_AFTER_NS = 250_000
+_backup_after_ns = 0            # the process's default for PeriodicThread (0: no backup)
+
+
+def backup_cpus() -> tuple[int, int] | None:
+    """Two CPUs this process may run on (the first two allowed), for a thread and its backup
+    pinned one on each; None with fewer than two."""
+    try:
+        allowed = sorted(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None
+    return (allowed[0], allowed[1]) if len(allowed) >= 2 else None
+
+
+def pin_thread(tid: int, cpu: int) -> bool:
+    """Bind the thread ``tid`` (its native id; 0: the calling thread) to ``cpu``; False if
+    refused (the thread runs on as it was)."""
+    try:
+        os.sched_setaffinity(tid, {cpu})
+        return True
+    except (AttributeError, OSError):
+        return False
+
+
+def pin_this_thread(cpu: int) -> bool:
+    """Bind the calling thread to ``cpu``; False if refused (the thread runs on as it was)."""
+    return pin_thread(0, cpu)
+
+
 class PeriodicThread(threading.Thread):
     """Call ``tick(deadline_ns)`` at ``first_deadline_ns + k*period_ns`` (CLOCK_MONOTONIC).
 
@@ -243,65 +279,139 @@ class PeriodicThread(threading.Thread):
     past (counted in ``overruns``) instead of bunching calls. ``tick`` exceptions stop the
     thread and are handed to ``on_error``. ``lateness`` (:class:`TickLateness`): how long
     after its deadline each tick began (the timer's jitter).
+
+    ``backup_after_ns`` (None: the process's default, set by :func:`prepare_loop_process`;
+    0: none): a second thread, bound to another CPU than this one (both pinned, one each), runs
+    a tick this thread has not started ``backup_after_ns`` after its deadline (counted in
+    ``backup_ticks``). Why: the kernel of this project's VM does not preempt a task running in
+    the kernel (``PREEMPT_NONE``), and it wakes a SCHED_FIFO thread on the CPU the thread
+    last ran on when a normal task runs there — even while that task stays in the kernel for
+    milliseconds (the DAMON ``kdamond`` thread: 1-4 ms every ~0.5 s; a process exiting or
+    mapping memory), and the other CPU idles. The backup on the other CPU then runs the tick.
+    Ticks never run concurrently (one lock), and each deadline runs once at most.
     """
 
     def __init__(self, period_ns: int, tick: Callable[[int], None], first_deadline_ns: int,
                  on_error: Callable[[BaseException], None], spin_ns: int = DEFAULT_SPIN_NS,
-                 name: str = "ehs-periodic"):
+                 name: str = "ehs-periodic", backup_after_ns: int | None = None):
         super().__init__(name=name, daemon=True)
         if period_ns <= 0:
             raise ValueError(f"period_ns={period_ns!r}: must be > 0")
+        backup = _backup_after_ns if backup_after_ns is None else backup_after_ns
+        if backup < 0:
+            raise ValueError(f"backup_after_ns={backup_after_ns!r}: must be >= 0 (0: no backup)")
         self.period_ns = period_ns
         self.first_deadline_ns = first_deadline_ns
         self.spin_ns = max(0, min(spin_ns, period_ns // 2))
         self.overruns = 0
         self.ticks = 0
+        self.backup_ticks = 0              # ... of them run by the backup thread
         self.lateness = TickLateness()
+        self.backup_after_ns = min(backup, period_ns // 2)
+        self.cpus = backup_cpus() if self.backup_after_ns else None
+        self._backup: threading.Thread | None = None
         self._tick = tick
         self._on_error = on_error
         self._stop_event = threading.Event()
         self._shift_lock = threading.Lock()
         self._shift_ns = 0
+        self._run_lock = threading.Lock()  # held while a tick runs (and while the next deadline moves)
+        self._deadline = first_deadline_ns  # the next deadline to run (under _run_lock)
 
     def stop(self) -> None:
         self._stop_event.set()
+
+    def join(self, timeout: float | None = None) -> None:
+        """As Thread.join; from the backup thread (a tick it runs stops the loop) a no-op: this
+        thread waits for the backup as it ends."""
+        if self._backup is not None and threading.current_thread() is self._backup:
+            return
+        super().join(timeout)
 
     def shift(self, delta_ns: int) -> None:
         """Move all later deadlines by delta_ns (taken before the next sleep)."""
         with self._shift_lock:
             self._shift_ns += delta_ns
 
+    def _run_tick(self, deadline: int, now: int) -> None:
+        """Run the tick of ``deadline`` (under _run_lock), then move to the next deadline not
+        yet past, counting the ones skipped."""
+        self.lateness.add(now - deadline)
+        self._tick(deadline)
+        self.ticks += 1
+        deadline += self.period_ns
+        now = time.monotonic_ns()
+        if now >= deadline:
+            missed = (now - deadline) // self.period_ns + 1
+            self.overruns += missed
+            deadline += missed * self.period_ns
+        self._deadline = deadline
+
+    def _wait_for(self, deadline: int) -> None:
+        """Sleep until shortly before ``deadline``, then spin on the clock until it."""
+        monotonic_ns = time.monotonic_ns
+        remaining = deadline - monotonic_ns()
+        if remaining > self.spin_ns:
+            time.sleep((remaining - self.spin_ns) * 1e-9)
+        while monotonic_ns() < deadline:
+            pass
+
     def run(self) -> None:
         reduce_timer_slack()
         monotonic_ns = time.monotonic_ns
-        sleep = time.sleep
-        period = self.period_ns
-        spin = self.spin_ns
-        deadline = self.first_deadline_ns
         stopped = self._stop_event.is_set
-        add_lateness = self.lateness.add
+        run_lock = self._run_lock
         try:
+            if self.cpus is not None:
+                pin_this_thread(self.cpus[0])
+                # Started from this thread: it inherits this thread's scheduling policy.
+                self._backup = threading.Thread(target=self._run_backup, name=f"{self.name}-backup", daemon=True)
+                self._backup.start()
             while not stopped():
                 if self._shift_ns:
-                    with self._shift_lock:
-                        deadline += self._shift_ns
+                    with self._shift_lock, run_lock:
+                        self._deadline += self._shift_ns
                         self._shift_ns = 0
-                remaining = deadline - monotonic_ns()
-                if remaining > spin:
-                    sleep((remaining - spin) * 1e-9)
-                now = monotonic_ns()
-                while now < deadline:
-                    now = monotonic_ns()
-                add_lateness(now - deadline)
-                self._tick(deadline)
-                self.ticks += 1
-                deadline += period
-                now = monotonic_ns()
-                if now >= deadline:
-                    missed = (now - deadline) // period + 1
-                    self.overruns += missed
-                    deadline += missed * period
+                deadline = self._deadline
+                self._wait_for(deadline)
+                with run_lock:
+                    if self._deadline != deadline or stopped():
+                        continue                # the backup ran it (or the deadlines moved)
+                    self._run_tick(deadline, monotonic_ns())
         except BaseException as exc:  # noqa: BLE001 - handed to the node, which goes neutral
+            self._stop_event.set()
+            self._on_error(exc)
+        finally:
+            self._stop_event.set()
+            if self._backup is not None:
+                self._backup.join(5.0)
+
+    def _run_backup(self) -> None:
+        """The backup thread: wakes ``backup_after_ns`` after each deadline on the other CPU
+        and runs the tick if the main thread has not (its CPU was taken); never while a tick
+        runs (the main thread's tick that is late is its own overrun)."""
+        assert self.cpus is not None
+        reduce_timer_slack()
+        pin_this_thread(self.cpus[1])
+        monotonic_ns = time.monotonic_ns
+        tried = -1 << 62
+        try:
+            while not self._stop_event.is_set():
+                deadline = max(self._deadline, tried + self.period_ns)
+                remaining = deadline + self.backup_after_ns - monotonic_ns()
+                if remaining > 0:
+                    time.sleep(remaining * 1e-9)
+                tried = deadline
+                if self._deadline != deadline or not self._run_lock.acquire(blocking=False):
+                    continue                    # run already, or a tick is running
+                try:
+                    if self._deadline == deadline and not self._stop_event.is_set():
+                        self.backup_ticks += 1
+                        self._run_tick(deadline, monotonic_ns())
+                finally:
+                    self._run_lock.release()
+        except BaseException as exc:  # noqa: BLE001 - as the main thread's
+            self._stop_event.set()
             self._on_error(exc)
 
 
