@@ -104,6 +104,20 @@ def _server_timing(ready: dict[str, Any]) -> dict[str, Any]:
         return {"error": str(exc)}
 
 
+def _server_log(ready: dict[str, Any]) -> np.ndarray:
+    """The virtual bench's per-request log (its control port's ``timing_log``): rows (request
+    handed to the server, reply written [CLOCK_MONOTONIC ns], function code); empty if none."""
+    import socket
+
+    try:
+        with socket.create_connection((ready["host"], ready["control_port"]), timeout=10) as sock:
+            sock.sendall(b'{"timing_log": true}\n')
+            rows = json.loads(sock.makefile().readline()).get("log", [])
+    except (OSError, ValueError):
+        rows = []
+    return np.array(rows, dtype=np.int64).reshape(-1, 3)
+
+
 def _server_text(server: dict[str, Any]) -> str:
     service = server.get("service_us")
     if not service:
@@ -119,14 +133,20 @@ def _cpu_s(pid: int | str = "self") -> float:
     return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
 
 
-CAUSES = ("loop_stalled", "read_skipped", "after_late_read", "behind_write", "poll_late_loop_busy", "poll_late",
-          "slow_reply", "taken_by_late_tick", "loop_missed_it")
+CAUSES = ("loop_stalled", "read_skipped", "after_late_read", "behind_write", "poll_late_loop_busy",
+          "poll_late_command_busy", "poll_late", "slow_reply", "taken_by_late_tick", "loop_missed_it")
+#: Where a slow reply's time went (with the server's per-request log): the server took the
+#: request late (it woke late: its CPU taken, or its event loop busy), served it slowly, or the
+#: client took the reply late (the polling thread woke late for it).
+SLOW_REPLY_PARTS = ("server_woke_late", "server_slow", "client_woke_late")
+READ_FUNCTIONS = (3, 4, 23)
 
 
 def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, late: np.ndarray,
                   poll_log: np.ndarray, write_log: np.ndarray, first_ns: int, tau_ns: int,
                   late_wait_ns: int, served_cycle: np.ndarray | None = None,
-                  gc_log: np.ndarray | None = None) -> dict[str, Any]:
+                  gc_log: np.ndarray | None = None, shared_connection: bool = True,
+                  server_log: np.ndarray | None = None, command_log: np.ndarray | None = None) -> dict[str, Any]:
     """Why each control tick that got no reading of its own (``late``: the backend counted a
     late sample in its sample() call) did not.
 
@@ -142,11 +162,15 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
     - ``slow_reply`` also when no read was taken for the tick because an earlier one was still
       in flight at the tick (its reply came late);
     - ``after_late_read``: the read before was still in flight at this one's scheduled start;
-    - ``behind_write``: the read started more than LATE_START_NS late because a valve write
-      was in flight between its scheduled start and its start;
+    - ``behind_write``: one connection for reads and writes (``shared_connection``): the read
+      started more than LATE_START_NS late because a valve write was in flight between its
+      scheduled start and its start;
     - ``poll_late_loop_busy``: it started that late with no request in the way while the loop
       thread was running a tick (the polling thread waited for this process's interpreter lock,
       or for a CPU);
+    - ``poll_late_command_busy``: own command connection: it started that late while the
+      command thread was writing the valve (``command_log`` rows: the command thread woke,
+      reply; the interpreter lock, or both threads' CPU taken);
     - ``poll_late``: it started that late with nothing of this process in the way (the kernel
       ran the polling thread late: both CPUs busy, or the virtual CPU not running);
     - ``slow_reply``: it started in time and the reply came after the tick's wait window
@@ -158,17 +182,42 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
     Each event also says whether the loop thread itself woke more than STALL_NS late on the
     tick or a neighbour (``loop_stall``: the whole process, or the machine, stopped), and
     with ``served_cycle`` (the tick each tick's reading was taken for) what this tick and the
-    one before were served. With ``gc_log`` (rows: start, end [ns] of this process's garbage
-    collections) each event says how long collections ran in its window (from the scheduled
+    one before were served; with ``poll_log``'s 7th column, whether the backup reader took the
+    read (``backup_read``). With ``server_log`` (the virtual bench's per-request rows: handed
+    to the server, reply written, function code) a ``slow_reply`` says where its time went
+    (``slow_reply_part``, one of SLOW_REPLY_PARTS, and ``to_server_us`` / ``service_us`` /
+    ``from_server_us``; counted in ``slow_reply_parts``). With ``gc_log`` (rows: start, end [ns]
+    of this process's garbage collections) each event says how long collections ran in its window (from the scheduled
     start of the read before the tick to the end of its wait; ``gc_us``), and ``stalls`` lists
     every stretch where the loop thread skipped deadlines (overruns) with the collections in it.
-    Returns {"late": n, "causes": {cause: n}, "with_loop_stall": n, "with_gc": n, "events":
-    [...], "stalls": [...]}."""
+    Returns {"late": n, "causes": {cause: n}, "slow_reply_parts": {part: n}, "with_loop_stall": n,
+    "with_gc": n, "events": [...], "stalls": [...]}."""
     deadline = first_ns + grid * tau_ns
     lateness = wake_ns - deadline
     late_idx = np.nonzero(late)[0]
     by_cycle = {int(row[1]): row for row in poll_log}
     causes = dict.fromkeys(CAUSES, 0)
+    parts = dict.fromkeys(SLOW_REPLY_PARTS, 0)
+    reads = server_log[np.isin(server_log[:, 2], READ_FUNCTIONS)] if server_log is not None and len(server_log) \
+        else None
+    if reads is not None:
+        reads = reads[np.argsort(reads[:, 0])]
+
+    def slow_reply_part(event: dict[str, Any], sent: int, reply: int) -> None:
+        """Where the time of the read sent at ``sent`` and answered at ``reply`` went."""
+        if reads is None:
+            return
+        j = int(np.searchsorted(reads[:, 0], sent))
+        if j >= len(reads) or reads[j, 0] > reply:
+            return
+        arrived, answered = int(reads[j, 0]), int(reads[j, 1])
+        split = {"server_woke_late": arrived - sent, "server_slow": answered - arrived,
+                 "client_woke_late": reply - answered}
+        part = max(split, key=lambda k: split[k])
+        event.update(to_server_us=split["server_woke_late"] * 1e-3, service_us=split["server_slow"] * 1e-3,
+                     from_server_us=split["client_woke_late"] * 1e-3, slow_reply_part=part)
+        parts[part] += 1
+
     events = []
     stalls = 0
 
@@ -216,6 +265,7 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
             if len(pending):
                 cause = "slow_reply"
                 event.update(in_flight_tick=int(pending[0, 1]), rtt_us=float((pending[0, 5] - pending[0, 4]) * 1e-3))
+                slow_reply_part(event, int(pending[0, 4]), int(pending[0, 5]))
             else:
                 cause = "read_skipped"
         else:
@@ -232,18 +282,23 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
             elif sent - scheduled > LATE_START_NS:
                 writes = in_flight(write_log, scheduled, sent)
                 if len(writes):
-                    cause = "behind_write"
                     event["write_rtt_us"] = float((writes[0, 1] - writes[0, 0]) * 1e-3)
+                if shared_connection and len(writes):
+                    cause = "behind_write"
                 elif loop_busy(scheduled) or loop_busy(woke):
                     cause = "poll_late_loop_busy"
+                elif len(writes) or (command_log is not None and len(in_flight(command_log, scheduled, sent))):
+                    cause = "poll_late_command_busy"
                 else:
                     cause = "poll_late"
             else:
                 cause = "slow_reply"
+                slow_reply_part(event, sent, reply)
         event["cause"] = cause
         causes[cause] += 1
         events.append(event)
-    return {"late": int(len(late_idx)), "causes": causes, "with_loop_stall": stalls, "with_gc": with_gc,
+    return {"late": int(len(late_idx)), "causes": causes, "slow_reply_parts": parts if reads is not None else None,
+            "with_loop_stall": stalls, "with_gc": with_gc,
             "events": events, "stalls": stall_list}
 
 
@@ -339,6 +394,7 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
         status = backend.status()
         described = backend.describe()
         server = _server_timing(ready)
+        server_log = _server_log(ready)
         log = np.array(backend.reading_log, dtype=np.int64)
         poll_log = np.array(backend.poll_log, dtype=np.int64).reshape(-1, 7)
         write_log = np.array(backend.write_log, dtype=np.int64).reshape(-1, 2)
@@ -391,7 +447,9 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
         served_cycle = np.array([cycle_of.get(int(q), -2) for q in seqs], dtype=np.int64)
         result["why_late"] = classify_late(grid, ticks, ends, late_flags, poll_log, write_log, t0, tau_ns,
                                            int(round(described["late_wait_s"] * 1e9)), served_cycle,
-                                           np.array([(a, b) for a, b, _ in gc_log], dtype=np.int64).reshape(-1, 2))
+                                           np.array([(a, b) for a, b, _ in gc_log], dtype=np.int64).reshape(-1, 2),
+                                           shared_connection=described["command_connection"] == "shared",
+                                           server_log=server_log)
         # Phase-locked, a missed reading is a tick of the run's span for which no reading was
         # taken, or a reading taken for one that no tick was served (the loop never got it).
         span = poll_log[(poll_log[:, 1] >= grid[0]) & (poll_log[:, 1] <= grid[-1])]
@@ -766,6 +824,8 @@ def _print_verdict(r: dict[str, Any], echoes: list[dict[str, Any]]) -> None:
 def _print_run(r: dict[str, Any], n_runs: int, priority: int, brief: bool = False) -> None:
     why = r.get("why_late")
     causes = ", ".join(f"{k} {v}" for k, v in why["causes"].items() if v) if why else "n/a"
+    if why and why.get("slow_reply_parts") and why["causes"]["slow_reply"]:
+        causes += " (slow replies: " + ", ".join(f"{k} {v}" for k, v in why["slow_reply_parts"].items() if v) + ")"
     if why:
         causes = (f"{causes or 'none'}; {why['with_loop_stall']} with the loop thread stalled, "
                   f"{why.get('with_gc', 0)} with a garbage collection")

@@ -22,7 +22,8 @@ Faults, injected on request (:meth:`VirtualBench.inject`, the JSON-lines control
 
 Control port: one JSON object per line, one JSON reply per line, e.g.
 ``{"inject": "freeze", "signal": "pressure_a", "duration_s": 2}``, ``{"clear": "freeze"}``,
-``{"clear": "all"}``, ``{"status": true}``.
+``{"clear": "all"}``, ``{"status": true}``, ``{"timing_log": true}`` (each recent request's
+arrival and reply times, :class:`ServerTiming`).
 
 ROS-free. :class:`BenchModel` is the I/O-free core (model, registers, faults), unit-testable
 without sockets; :class:`VirtualBench` puts it behind the server in an asyncio loop (its own
@@ -294,15 +295,21 @@ class BenchModel:
 class ServerTiming:
     """How promptly the server answered (``status`` on the control port: ``server``), counted
     from the first request on: each request's service time (its bytes handed to the server
-    until its reply written), the integration tick's wake-up coming more than 2 ms late (the
-    event loop was busy, or the process did not run) and this process's garbage-collector pauses (which
-    hold every request)."""
+    until its reply written, per connection), the integration tick's wake-up coming more than
+    2 ms late (the event loop was busy, or the process did not run) and this process's
+    garbage-collector pauses (which hold every request). ``log``: (bytes handed to the server,
+    reply written [CLOCK_MONOTONIC ns], function code) of the latest requests (the control
+    port's ``timing_log``): ``bench/bench_modbus.py`` tells from it whether a slow reply was
+    the server's (it woke late for the request, or took long) or the client's (it took the
+    reply late)."""
 
     LATE_LAG_NS = 2_000_000
 
     def __init__(self) -> None:
         self.requests = 0
         self.service_ns: deque[int] = deque(maxlen=120_000)
+        self.log: deque[tuple[int, int, int]] = deque(maxlen=120_000)
+        self._arrived: dict[int, int] = {}     # per connection: its request's bytes handed over [ns]
         self.arrived_ns = 0
         self.lags = 0
         self.lag_max_ns = 0
@@ -312,14 +319,17 @@ class ServerTiming:
         self.gc_total_ns = 0
         self.gc_started_ns = 0
 
-    def arrived(self, now_ns: int) -> None:
+    def arrived(self, now_ns: int, connection: int = 0) -> None:
         self.arrived_ns = now_ns
+        self._arrived.setdefault(connection, now_ns)    # the first bytes of the request
 
-    def answered(self, now_ns: int) -> None:
-        if self.arrived_ns:
+    def answered(self, now_ns: int, connection: int = 0, function_code: int = 0) -> None:
+        arrived = self._arrived.pop(connection, 0)
+        if arrived:
             self.requests += 1
-            self.service_ns.append(now_ns - self.arrived_ns)
-            self.arrived_ns = 0
+            self.service_ns.append(now_ns - arrived)
+            self.log.append((arrived, now_ns, function_code))
+        self.arrived_ns = 0
 
     def loop_lag(self, lag_ns: int) -> None:
         if self.requests:
@@ -422,13 +432,15 @@ class VirtualBench:
                 timing = bench.timing
                 received, send = handler.callback_data, handler.server_send
 
+                key = id(handler)
+
                 def on_data(data: bytes, addr: tuple | None = None) -> int:
-                    timing.arrived(time.monotonic_ns())
+                    timing.arrived(time.monotonic_ns(), key)
                     return received(data, addr)
 
                 def on_send(pdu, addr) -> None:
                     send(pdu, addr)
-                    timing.answered(time.monotonic_ns())
+                    timing.answered(time.monotonic_ns(), key, int(getattr(pdu, "function_code", 0) or 0))
 
                 handler.callback_data, handler.server_send = on_data, on_send
 
@@ -514,7 +526,9 @@ class VirtualBench:
             return {"ok": True, "cleared": self.model.clear(request["clear"])}
         if "status" in request:
             return {"ok": True, "status": self.model.status(), "server": self.timing.report()}
-        raise ConfigError(f"control request {request!r}: expected a key inject, clear or status")
+        if "timing_log" in request:
+            return {"ok": True, "log": [list(row) for row in self.timing.log]}
+        raise ConfigError(f"control request {request!r}: expected a key inject, clear, status or timing_log")
 
     def _inject_now(self, kind, signal=None, value=None, duration_s=None, reads=None) -> None:
         self.model.inject(kind, signal, value, duration_s, reads)

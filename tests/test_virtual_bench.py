@@ -307,3 +307,33 @@ def test_requests_are_tasks_of_the_bench_loop_without_a_self_pipe_wake_up(monkey
         finally:
             client.close()
     assert calls == []
+
+
+def test_the_timing_log_holds_each_request_with_its_function_code():
+    """The control port's timing_log (bench/bench_modbus.py tells a slow reply's part from it):
+    one row per request, handed over before answered, in order, on two connections at once."""
+    import time
+
+    from pymodbus.client import ModbusTcpClient
+
+    with VirtualBench(port=0, seed=1) as vb:
+        reader = ModbusTcpClient("127.0.0.1", port=vb.port, timeout=5.0, retries=0)
+        writer = ModbusTcpClient("127.0.0.1", port=vb.port, timeout=5.0, retries=0)
+        assert reader.connect() and writer.connect()
+        before = time.monotonic_ns()
+        try:
+            valve = MAP.commands["valve"]
+            for _ in range(10):
+                assert not reader.read_input_registers(0, count=2, device_id=1).isError()
+                assert not writer.write_registers(valve.address, valve.encode(0.0)[0], device_id=1).isError()
+        finally:
+            reader.close()
+            writer.close()
+        with socket.create_connection(("127.0.0.1", vb.control_port), timeout=10) as s:
+            s.sendall(b'{"timing_log": true}\n')
+            reply = json.loads(s.makefile().readline())
+    assert reply["ok"] is True
+    log = reply["log"]
+    assert [fc for _, _, fc in log] == [4, 16] * 10
+    assert all(before <= arrived <= answered for arrived, answered, _ in log)
+    assert all(a[1] <= b[0] for a, b in zip(log, log[1:]))        # one request after the other

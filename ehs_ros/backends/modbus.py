@@ -27,7 +27,10 @@ of its own period, taken a fixed time before it. ``sample`` serves the reading o
 anyway and counts a *late sample* (``status()['late_samples']``: every tick served a reading
 that is not its own, a reused one included). ``poll_log`` / ``write_log`` hold the timing of
 every reading and valve write (``bench/bench_modbus.py`` tells from them why a sample was late). Without ``sync`` the
-thread polls on its own grid at ``poll_rate_hz``.
+thread polls on its own grid at ``poll_rate_hz``. Phase-locked with an own command connection,
+a backup reader bound to another CPU than the polling thread takes a read the polling thread
+has not started ``BACKUP_READ_AFTER_NS`` after its scheduled start (``backup_reader``; see
+:meth:`ModbusBackend._start_backup_reader`).
 
 Faults. A request without a reply within ``timeout_s``, a device exception or a dropped
 connection, on either connection, is a connection loss: the command is set to neutral (0 V),

@@ -2,8 +2,11 @@
 
 - :class:`PeriodicThread`: calls a function at absolute CLOCK_MONOTONIC deadlines
   ``first + k*period`` (sleep until shortly before the deadline with 1 ns timer slack, then
-  spin on the clock), skipping and counting deadlines it could not meet. It is the
-  ``timing: thread`` choice of the nodes; ``timing: ros_timer`` uses an rclpy timer instead.
+  spin on the clock), skipping and counting deadlines it could not meet; in a loop process
+  with a backup thread on another CPU that runs a tick the main thread could not start (its
+  CPU taken by a task the kernel does not preempt). It is the ``timing: thread`` choice of the
+  nodes; ``timing: ros_timer`` uses an rclpy timer instead. :func:`backup_cpus`,
+  :func:`pin_thread`: the two CPUs of such a pair, binding a thread to one.
 - :func:`set_realtime_priority`: SCHED_FIFO for every thread of the process (DDS threads
   included), or nothing when the priority is 0; with it, :func:`hold_cpu_wakeup_latency`.
   Only for a node in its own process: a node made in a process it does not own (the composed
@@ -21,8 +24,9 @@
   collector's sight before a loop starts (a full collection would otherwise walk them all,
   stopping every thread of the process for tens of milliseconds).
 - :func:`prepare_loop_process`: what a process owner does as its realtime loop starts: that
-  freeze, and a short interpreter switch interval (:data:`LOOP_SWITCH_INTERVAL_S`), so that
-  the loop thread waits at most ~0.1 ms for the interpreter lock held by a busy thread.
+  freeze, a short interpreter switch interval (:data:`LOOP_SWITCH_INTERVAL_S`), so that
+  the loop thread waits at most ~0.1 ms for the interpreter lock held by a busy thread, and
+  the PeriodicThread backup (:data:`BACKUP_AFTER_NS`) for the loops started afterwards.
 """
 
 from __future__ import annotations
@@ -67,8 +71,10 @@ LOOP_SWITCH_INTERVAL_S = 1e-4
 
 def prepare_loop_process() -> None:
     """A process owner's set-up just before its realtime loop runs (the plant and controller
-    nodes in their own process, ``bench/bench_modbus.py``): :func:`freeze_startup_objects`
-    and the interpreter switch interval :data:`LOOP_SWITCH_INTERVAL_S` (never lengthened)."""
+    nodes in their own process, ``bench/bench_modbus.py``): :func:`freeze_startup_objects`,
+    the interpreter switch interval :data:`LOOP_SWITCH_INTERVAL_S` (never lengthened), and
+    a backup thread for every :class:`PeriodicThread` made afterwards (:data:`BACKUP_AFTER_NS`;
+    a process that does not own itself, e.g. a test runner, keeps the single thread)."""
     import sys
 
     global _backup_after_ns
