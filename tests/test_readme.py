@@ -1,0 +1,91 @@
+"""The README is the user's manual: its commands must exist and parse, its Python example must
+run, and every command-line entry point must be documented in it.
+
+Only what can be checked without running the commands (that is the other tests' job): each
+``bash scripts/run ...`` / ``ehs-ros ...`` line of a ``sh`` block goes through the real
+``ehs-ros`` argument parser, so a renamed or removed option fails here.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import re
+import shlex
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from ehs_ros.cli import build_parser
+
+ROOT = Path(__file__).resolve().parents[1]
+README = (ROOT / "README.md").read_text(encoding="utf-8")
+
+
+def _blocks(language: str) -> list[str]:
+    return re.findall(rf"^```{language}\n(.*?)^```", README, re.S | re.M)
+
+
+def _readme_commands() -> list[str]:
+    """The ehs-ros command lines of the README's sh blocks, without comments."""
+    lines = []
+    for block in _blocks("sh"):
+        for line in block.splitlines():
+            line = line.split(" # ", 1)[0].split("  #", 1)[0].strip()
+            if line.startswith(("bash scripts/run ", "ehs-ros ")):
+                lines.append(line)
+    return lines
+
+
+def _subcommands() -> dict[str, argparse.ArgumentParser]:
+    parser = build_parser()
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return dict(action.choices)
+
+
+def test_the_readme_has_commands_of_every_kind():
+    commands = _readme_commands()
+    assert len(commands) >= 20, commands
+    assert commands[0] == "bash scripts/run run", "the quick start's main job comes first"
+
+
+@pytest.mark.parametrize("line", _readme_commands())
+def test_each_readme_command_parses(line):
+    words = shlex.split(line)
+    argv = words[2:] if words[0] == "bash" else words[1:]
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr):
+        try:
+            build_parser().parse_args(argv)
+        except SystemExit as exc:
+            pytest.fail(f"README command does not parse: {line}\n{stderr.getvalue()} (exit {exc.code})")
+
+
+def test_every_subcommand_is_documented():
+    missing = [name for name in _subcommands()
+               if not re.search(rf"(scripts/run|ehs-ros) {re.escape(name)}\b", README)]
+    assert not missing, f"ehs-ros subcommands the README never shows: {missing}"
+
+
+def test_every_console_script_is_documented():
+    scripts = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]
+    missing = [name for name in scripts if name not in README]
+    assert not missing, f"console scripts of pyproject.toml the README does not name: {missing}"
+
+
+def test_every_benchmark_is_listed():
+    names = sorted(p.name for p in (ROOT / "bench").glob("*.py") if not p.name.startswith("_"))
+    bench_readme = (ROOT / "bench" / "README.md").read_text(encoding="utf-8")
+    assert [n for n in names if f"bench/{n}" not in README] == [], "benchmarks the README does not list"
+    assert [n for n in names if n not in bench_readme] == [], "benchmarks bench/README.md does not list"
+
+
+def test_the_python_example_runs():
+    (example,) = [b for b in _blocks("python") if "simulate(" in b]
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        exec(compile(example, "README.md", "exec"), {})
+    printed = out.getvalue()
+    assert "mean_abs_error_m" in printed and "convergence_time_s" in printed, printed
