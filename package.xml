@@ -27,15 +27,15 @@
   <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
   <!-- pip-only (docker/Dockerfile pip-installs them with pyproject.toml's bounds):
        no rosdep key: mcap, dask (dask[distributed]), pyarrow, apsw, backports.zstd;
        keys whose Ubuntu 24.04 packages are older than pyproject.toml's bounds: numba
-       (python3-numba), pymodbus (python3-pymodbus; python3-pymodbus-pip takes no version
-       bound, and pymodbus's minor versions change its API). -->
+       (python3-numba), matplotlib (python3-matplotlib is 3.6.3, below >=3.8), pymodbus
+       (python3-pymodbus; python3-pymodbus-pip takes no version bound, and pymodbus's minor
+       versions change its API). -->
 
   <test_depend>python3-pytest</test_depend>
   <test_depend>python3-pytest-timeout</test_depend>

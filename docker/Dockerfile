@@ -1,7 +1,7 @@
 # syntax=docker/dockerfile:1
 # ehs_ros on an apt ROS 2 Jazzy (Ubuntu 24.04) image, built with colcon (ament_python).
 # Build from the repository root:  docker build -f docker/Dockerfile -t ehs_ros .
-# Run the main job:                docker run --rm -v "$PWD/out:/ws/out" ehs_ros
+# Run the reproduction:            docker run --rm -v "$PWD/out:/ws/out" ehs_ros
 # See docker/README.md.
 FROM ros:jazzy
 
@@ -19,7 +19,6 @@ RUN apt-get update && apt-get install -y --no-install-recommends \
         python3-colcon-common-extensions \
         python3-numpy \
         python3-yaml \
-        python3-matplotlib \
         python3-tqdm \
         python3-scipy \
         ros-jazzy-rclpy \
@@ -44,7 +43,7 @@ RUN apt-get update && apt-get install -y --no-install-recommends \
 COPY pyproject.toml /tmp/ehs_pyproject.toml
 RUN python3 - <<'PY' > /tmp/pip-deps.txt
 import re, tomllib
-apt = {"numpy", "pyyaml", "matplotlib", "tqdm", "scipy"}
+apt = {"numpy", "pyyaml", "tqdm", "scipy"}
 for dep in tomllib.load(open("/tmp/ehs_pyproject.toml", "rb"))["project"]["dependencies"]:
     name = re.split(r"[<>=!~;\[ ]", dep, maxsplit=1)[0].lower()
     if not name.startswith("ros-") and name not in apt:

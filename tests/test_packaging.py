@@ -304,10 +304,19 @@ def test_dockerfile_takes_its_pip_bounds_from_pyproject(tmp_path):
                             text=True).stdout.split("\n")
     deps = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
     assert [d for d in chosen if d] == [d for d in deps if not d.startswith("ros-")
-                                        and not re.match(r"(numpy|pyyaml|matplotlib|tqdm|scipy)\b", d)]
+                                        and not re.match(r"(numpy|pyyaml|tqdm|scipy)\b", d)]
     assert any(d.startswith("numba") for d in chosen) and any(d.startswith("mcap") for d in chosen)
     assert not re.search(r'"(numba|mcap)[<>=]', dockerfile), "version bounds belong in pyproject.toml"
     assert (ROOT / ".dockerignore").is_file()
+
+
+def test_the_two_dockerignore_files_agree():
+    """BuildKit reads docker/Dockerfile.dockerignore, the legacy builder the root .dockerignore:
+    the build context must not depend on the builder."""
+    def rules(path):
+        return [line for line in path.read_text().splitlines() if line and not line.startswith("#")]
+
+    assert rules(ROOT / ".dockerignore") == rules(ROOT / "docker" / "Dockerfile.dockerignore")
 
 
 def _dockerfile_apt_packages() -> list[str]:
@@ -355,7 +364,7 @@ def test_the_dockerfile_installs_every_exec_depend_of_package_xml():
 THIRD_PARTY: dict[str, tuple[str | None, str | None]] = {
     "numpy": ("numpy", "python3-numpy"),
     "yaml": ("pyyaml", "python3-yaml"),
-    "matplotlib": ("matplotlib", "python3-matplotlib"),
+    "matplotlib": ("matplotlib", None),      # python3-matplotlib of Ubuntu 24.04 is 3.6.3 (< 3.8)
     "tqdm": ("tqdm", "python3-tqdm"),
     "scipy": ("scipy", "python3-scipy"),
     "rosbags": ("rosbags", "python3-rosbags-pip"),
