@@ -96,7 +96,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="--bench: arm the plant at start (the virtual bench is always armed at start)")
     p.add_argument("--params-file", type=Path, default=None,
                    help="the law's gains from a controller params YAML (e.g. the output of ehs-ros tune)")
-    p.add_argument("--out", type=Path, default=None, help="bag directory (default bags/run-<law>-<time>)")
+    p.add_argument("--out", type=Path, default=None, help="bag directory (default bags/run-<law>-s<scenario>-<time>)")
     p.add_argument("--json", type=Path, default=None, help="also write the metrics as JSON here")
     p.add_argument("--tolerance", type=float, default=1e-4, help="convergence tolerance on |e| [m]")
     p.add_argument("--domain-id", type=int, default=None,
