@@ -76,10 +76,11 @@ def test_every_console_script_is_documented():
 
 
 def test_every_benchmark_is_listed():
+    """bench/README.md is the index of the benchmark scripts (the README points there)."""
     names = sorted(p.name for p in (ROOT / "bench").glob("*.py") if not p.name.startswith("_"))
     bench_readme = (ROOT / "bench" / "README.md").read_text(encoding="utf-8")
-    assert [n for n in names if f"bench/{n}" not in README] == [], "benchmarks the README does not list"
-    assert [n for n in names if n not in bench_readme] == [], "benchmarks bench/README.md does not list"
+    assert [n for n in names if f"`{n}`" not in bench_readme] == [], "benchmarks bench/README.md does not list"
+    assert "bench/README.md" in README
 
 
 def test_the_python_example_runs():
