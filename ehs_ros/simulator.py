@@ -26,6 +26,7 @@ from .config import ConfigError
 from .control import ControllerSettings, control_c, ctrl_constants, reference_constants
 from .differentiator import STATE_SIZE as RED_STATE_SIZE
 from .laws import MEMORY_SIZE, get_law
+from .law_loop import law_loop
 from .metrics import DEFAULT_CONVERGENCE_TOLERANCE_M, RunningSummary, accumulate_sample
 from .model import PlantParameters, advance_state, d1_at, net_force_c, plant_constants, substeps_for
 from .validation import check_int, check_number
@@ -40,6 +41,8 @@ MEAS_Y_DOT, MEAS_F_NET = range(len(MEAS_COLUMNS))
 
 
 # Not cache=True, as control_step (see there): a Dispatcher argument defeats numba's cache.
+# The simulate* functions run it through ehs_ros.law_loop, which inlines it into one wrapper
+# per law that numba does cache on disk.
 # numba compiles one specialization per law (the law is a compile-time constant of the
 # Dispatcher type: a direct call, no dispatch per step). The state lives in registers; the
 # scalar kernels are those behind plant_advance / plant_measure / control_step (what the ROS
@@ -159,14 +162,14 @@ class SimulationResult:
         return {name: self.data[:, i] for i, name in enumerate(COLUMNS)}
 
 
-def _loop_arguments(settings: SimulationSettings) -> tuple:
-    """The leading arguments of _closed_loop_chunk for a fresh run of ``settings``: the law's
-    kernel and packed vectors, new law memory, differentiator state and initial plant state."""
+def _loop_arguments(settings: SimulationSettings) -> tuple[Any, tuple]:
+    """The loop for the law of ``settings`` (_closed_loop_chunk specialized for it, from numba's
+    disk cache: ehs_ros.law_loop) and its leading arguments for a fresh run: the packed vectors,
+    new law memory, differentiator state and initial plant state."""
     c = settings.controller
-    spec = get_law(c.law)
-    return (spec.kernel, c.packed_law(), np.zeros(MEMORY_SIZE), c.packed_ctrl(),
-            c.reference.packed(), settings.plant.packed(), np.zeros(RED_STATE_SIZE),
-            settings.plant.initial_state(), c.tau_ns)
+    return law_loop(c.law), (c.packed_law(), np.zeros(MEMORY_SIZE), c.packed_ctrl(),
+                             c.reference.packed(), settings.plant.packed(), np.zeros(RED_STATE_SIZE),
+                             settings.plant.initial_state(), c.tau_ns)
 
 
 # Below this size numpy's own allocation is used (numpy asks for transparent huge pages only
@@ -313,7 +316,7 @@ def simulate(settings: SimulationSettings, progress: Any = None, chunks: int = 1
     out, buffer = _mapped_record(n_rec, len(COLUMNS))
     meas_out, meas_buffer = _mapped_record(n_rec, len(MEAS_COLUMNS)) if measurements else (None, None)
     mapped = [a for a, b in ((out, buffer), (meas_out, meas_buffer)) if a is not None and b is not None]
-    args = _loop_arguments(settings)
+    loop, args = _loop_arguments(settings)
     # Sample bounds: the progress chunks, and where a record's pages are faulted in, the
     # pieces of _RecordPages (sample k is recorded in row k // decimate when k % decimate == 0).
     bounds = set(np.linspace(0, n_steps, max(1, chunks) + 1).round().astype(np.int64).tolist())
@@ -336,8 +339,7 @@ def simulate(settings: SimulationSettings, progress: Any = None, chunks: int = 1
                 while row_bounds[piece] <= last_row:
                     piece += 1
                 pages.wait(piece)
-            row = _closed_loop_chunk(*args, k0, k1, settings.n_substeps, decimate, out, meas_out,
-                                     row, None, None)
+            row = loop(*args, k0, k1, settings.n_substeps, decimate, out, meas_out, row, None, None)
             if progress is not None and k1 in progress_at:
                 progress.update(k1 - done)
                 done = k1
@@ -359,11 +361,11 @@ def simulate_in_pieces(settings: SimulationSettings, piece_samples: int = 32768)
     n_steps = settings.n_steps
     decimate = settings.decimate
     out = np.empty((piece_samples, len(COLUMNS)))
-    args = _loop_arguments(settings)
+    loop, args = _loop_arguments(settings)
     step = piece_samples * decimate
     for k0 in range(0, n_steps, step):
         k1 = min(n_steps, k0 + step)
-        rows = _closed_loop_chunk(*args, k0, k1, settings.n_substeps, decimate, out, None, 0, None, None)
+        rows = loop(*args, k0, k1, settings.n_substeps, decimate, out, None, 0, None, None)
         yield out[:rows]
 
 
@@ -386,11 +388,11 @@ def simulate_metrics(settings: SimulationSettings, *, window_start_s: float = 0.
                              stroke_max_m=plant.stroke_max_m)
     metric_p = (summary.window_start_s, summary.tolerance_m, summary.activation_s, summary.steady_from_s,
                 summary.stroke_min_m, summary.stroke_max_m)
-    args = _loop_arguments(settings)
+    loop, args = _loop_arguments(settings)
     n_steps = settings.n_steps
     for k0 in range(0, n_steps, chunk_samples):
         k1 = min(n_steps, k0 + chunk_samples)
-        _closed_loop_chunk(*args, k0, k1, settings.n_substeps, 1, None, None, 0, summary.acc, metric_p)
+        loop(*args, k0, k1, settings.n_substeps, 1, None, None, 0, summary.acc, metric_p)
         if progress is not None:
             progress.update(k1 - k0)
     return summary

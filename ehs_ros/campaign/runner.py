@@ -13,10 +13,8 @@ gives the same outcome bit for bit on any worker.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import time
-from pathlib import Path
 from typing import Any
 from collections.abc import Mapping, Sequence
 
@@ -28,22 +26,13 @@ METRIC_NAMES = ("mean_abs_error_m", "rms_error_m", "max_abs_error_m", "convergen
                 "convergence_after_activation_s", "max_abs_error_after_convergence_m", "var_u",
                 "u_total_variation_per_s", "rms_e_ddot_after_convergence_m_per_s2", "max_abs_error_steady_m",
                 "max_abs_u_V", "end_stop_samples")
-# The core's sources: a change in any of them changes the cache key of every run.
-_CORE_FILES = ("model.py", "control.py", "simulator.py", "metrics.py", "differentiator.py",
-               "campaign/runner.py", "laws")
 
 
 def core_fingerprint() -> str:
-    """sha256 over the source of the model, laws, controller, simulator, metrics and this runner."""
-    root = Path(__file__).resolve().parents[1]
-    h = hashlib.sha256()
-    for name in _CORE_FILES:
-        path = root / name
-        files = sorted(path.glob("*.py")) if path.is_dir() else [path]
-        for f in files:
-            h.update(f.relative_to(root).as_posix().encode())
-            h.update(f.read_bytes())
-    return h.hexdigest()[:16]
+    """sha256 over the sources compiled into the closed loop (model, laws, controller,
+    differentiator, numerics, simulator, metrics: ehs_ros.law_loop.KERNEL_SOURCES) and this runner."""
+    from ..law_loop import KERNEL_SOURCES, hash_files, source_files
+    return hash_files(source_files((*KERNEL_SOURCES, "campaign/runner.py")))
 
 
 def run_config(config: Mapping[str, Any], chunk_samples: int = CHUNK_SAMPLES) -> dict[str, Any]:
@@ -95,10 +84,10 @@ def warm_up(laws: Sequence[str]) -> int:
 
 
 def compiled_loops() -> int:
-    """How many specializations of the closed loop this process has compiled (one per law and
-    variant: a task that compiled again would raise it)."""
-    from ..simulator import _closed_loop_chunk
-    return len(_closed_loop_chunk.signatures)
+    """How many specializations of the closed loop this process holds, compiled or loaded from
+    numba's disk cache (one per law and variant: a task that compiled again would raise it)."""
+    from ..law_loop import compiled_law_loops
+    return compiled_law_loops()
 
 
 def finite_or_none(value: Any) -> Any:
