@@ -119,7 +119,12 @@ class AccountedEngine(Engine):
         return self._timed("cluster_close_s", super().__exit__, *exc)
 
     def warm_up(self, laws):  # type: ignore[no-untyped-def]
-        return self._timed("warm_up_s", super().warm_up, laws)
+        """Timed, with each worker's CPU over it (the compile, or the load from numba's disk cache)."""
+        pids = sorted(self.worker_pids().values())
+        before = {pid: sum(_thread_cpu(pid).values()) for pid in pids}
+        result = self._timed("warm_up_s", super().warm_up, laws)
+        self.warm_up_cpu_s = [sum(_thread_cpu(pid).values()) - before[pid] for pid in pids]
+        return result
 
     def map(self, items, on_result):  # type: ignore[no-untyped-def]
         return self._timed("map_s", self._accounted_map, items, on_result)
@@ -174,6 +179,7 @@ def one(spec, workers: int, batch: int | None) -> dict:
             "ns_per_step_per_worker": outcome.compute_s * workers / steps * 1e9,
             "worker_peak_rss_mb": sorted(rss.values()), "passed": sum(bool(r["passed"]) for r in outcome.rows),
             "cpu": getattr(engine, "accounting", None), "phases": dict(engine.phases),
+            "warm_up_cpu_s": getattr(engine, "warm_up_cpu_s", []),
             "load_after": os.getloadavg()}
 
 
@@ -210,8 +216,10 @@ def main() -> int:
                       f"rest of the machine {a['rest_of_machine_cpu_s']:.2f} s", flush=True)
             ph = r["phases"]
             rest = r["wall_s"] - sum(ph.values())
-            print(f"    wall by phase: cluster start {ph.get('cluster_start_s', 0):.2f} s, warm-up (compile) "
-                  f"{ph.get('warm_up_s', 0):.2f} s, runs {ph.get('map_s', 0):.2f} s, cluster close "
+            warm_cpu = ", ".join(f"{c:.2f}" for c in r["warm_up_cpu_s"])
+            print(f"    wall by phase: cluster start {ph.get('cluster_start_s', 0):.2f} s, warm-up (compile or "
+                  f"load from numba's cache) {ph.get('warm_up_s', 0):.2f} s (CPU per worker {warm_cpu} s), "
+                  f"runs {ph.get('map_s', 0):.2f} s, cluster close "
                   f"{ph.get('cluster_close_s', 0):.2f} s, the rest (cache look-ups, rows) {rest:.2f} s", flush=True)
     by_w: dict[int, list[dict]] = {}
     for r in report["results"]:
