@@ -21,7 +21,7 @@ from ehs_ros.validation import check_period
 
 @pytest.fixture(scope="module")
 def engine():
-    with Engine(workers=2, batch=1) as e:
+    with Engine(workers=2) as e:              # tasks sized by work, as the tune command's
         yield e
 
 
@@ -92,3 +92,42 @@ def test_bad_tune_arguments_are_refused(capsys):
     assert "scenario" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="valve limit"):
         TuneProblem(law="levant", scenario_id="1", duration_s=0.3, tau_s=1e-4, valve_limit_V=50.0)
+
+
+def test_the_tune_command_sizes_its_tasks_by_work_not_one_run_each(tmp_path, monkeypatch):
+    """A generation's candidates go to the engine in tasks of several runs (like a campaign's),
+    not one Dask task per run; the gains file is written."""
+    from ehs_ros.campaign import engine as engine_module
+    sizes: list[list[int]] = []
+    real = engine_module.plan_batches
+
+    def spy(costs, workers, batch=None, **kw):  # type: ignore[no-untyped-def]
+        out = real(costs, workers, batch, **kw)
+        sizes.append(out)
+        return out
+
+    monkeypatch.setattr(engine_module, "plan_batches", spy)
+    out = tmp_path / "g.yaml"
+    assert cli.main(["tune", "levant", "--scenario", "1", "--duration", "0.3", "--tau", "1e-4", "--maxiter", "2",
+                     "--popsize", "3", "--workers", "1", "--cache", str(tmp_path / "c"), "--out", str(out),
+                     "--no-progress"]) == 0
+    assert out.exists()
+    generations = [s for s in sizes if sum(s) > 1]
+    assert generations, sizes
+    for s in generations:
+        assert len(s) < sum(s), s            # fewer tasks than runs
+        assert max(s) > 1, s
+
+
+def test_tune_gives_the_same_gains_whatever_the_tasks_and_workers(engine, tmp_path):
+    problem = TuneProblem(law="optimal_reaching", scenario_id="1", duration_s=0.3, tau_s=1e-4, valve_limit_V=80.0,
+                          start_gains={"alpha": 80.0})
+    results = [tune(problem, engine, ResultCache(tmp_path / "work-sized"), maxiter=3, popsize=3, seed=4)]
+    with Engine(workers=1, batch=1) as single:
+        results.append(tune(problem, single, ResultCache(tmp_path / "one-a-task"), maxiter=3, popsize=3, seed=4))
+    a, b = results
+    assert a.best.gains == b.best.gains and a.best.criterion_m == b.best.criterion_m
+    assert a.best.outcome == b.best.outcome
+    assert (a.evaluations, a.generations) == (b.evaluations, b.generations)
+    other_seed = tune(problem, engine, ResultCache(tmp_path / "work-sized"), maxiter=3, popsize=3, seed=5)
+    assert other_seed.best.gains != a.best.gains          # the seed matters: the test can fail

@@ -39,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--cache", type=Path, default=Path("out/tune/cache"), help="run cache (default out/tune/cache)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address (default: a local cluster)")
     p.add_argument("--workers", type=int, default=None, help="local cluster worker processes (default: every core)")
+    p.add_argument("--batch", type=int, default=None,
+                   help="runs per Dask task (default: a generation's candidates in tasks sized by work, like "
+                        "campaign's; the result does not depend on it)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -64,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json is not None:
         preflight.output_file(args.json, "--json")
     cache = ResultCache(args.cache)
-    engine = Engine(scheduler=args.scheduler, workers=args.workers, batch=1)
+    engine = Engine(scheduler=args.scheduler, workers=args.workers, batch=args.batch)
     bar = None
     if not args.no_progress:
         from tqdm import tqdm
