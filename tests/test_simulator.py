@@ -201,12 +201,13 @@ def test_the_loop_never_writes_rows_whose_pages_are_not_faulted_in(scenario, mon
     slow = _SlowPages(fail=fail)
     monkeypatch.setattr(simulator, "_libc_madvise", lambda: slow)
     monkeypatch.setattr(simulator, "_PAGE_PIECE_BYTES", 1 << 20)
-    real = simulator._closed_loop_chunk
+    settings = _settings(scenario("scenario_1"), 0.6, period=check_period(1e-5))
+    real = simulator.law_loop(settings.controller.law)      # the loop simulate() calls
     calls = []
 
     def checked(*args):
-        k0, k1, out, row = args[9], args[10], args[13], args[15]
-        decimate = args[12]
+        k0, k1, out, row = args[8], args[9], args[12], args[14]
+        decimate = args[11]
         last_row = (k1 - 1) // decimate
         base = out.__array_interface__["data"][0]
         row_bytes = out.shape[1] * 8
@@ -215,13 +216,12 @@ def test_the_loop_never_writes_rows_whose_pages_are_not_faulted_in(scenario, mon
         calls.append((k0, k1))
         return real(*args)
 
-    monkeypatch.setattr(simulator, "_closed_loop_chunk", checked)
-    settings = _settings(scenario("scenario_1"), 0.6, period=check_period(1e-5))
+    monkeypatch.setattr(simulator, "law_loop", lambda law: checked)
     result = simulate(settings, measurements=True, chunks=3)
     assert len(calls) > 5 and calls[0][0] == 0 and calls[-1][1] == settings.n_steps
     assert all(a[1] == b[0] for a, b in zip(calls[:-1], calls[1:]))
     assert (len(slow.ranges) == 1) if fail else (len(slow.ranges) >= 4)       # 4.3 MB in 1 MiB pieces
-    monkeypatch.setattr(simulator, "_closed_loop_chunk", real)
+    monkeypatch.setattr(simulator, "law_loop", lambda law: real)
     pieces = np.concatenate([piece.copy() for piece in simulate_in_pieces(settings, piece_samples=4096)])
     assert np.array_equal(result.data, pieces)
     assert not [t for t in threading.enumerate() if t.name == "ehs-record-pages"]
