@@ -118,7 +118,8 @@ def main(argv: list[str] | None = None) -> int:
         child(args.child, args.rows, args.repeats, args.pause)
         return 0
     print(f"record {args.rows:,} x 9 float64 = {args.rows * 72 / 1e6:.0f} MB; load {os.getloadavg()}")
-    print(f"{'source':16s} {'first: get+write wall (cpu) [ms]':38s} steady (min of {args.repeats}): get+write wall (cpu)")
+    print(f"{'source':16s} {'first: get+write wall (cpu) [ms]':38s} "
+          f"steady (min of {args.repeats}): get+write wall (cpu)")
     for source in SOURCES:
         out = subprocess.run([sys.executable, __file__, "--child", source, "--rows", str(args.rows), "--repeats",
                               str(args.repeats), "--pause", str(args.pause)], capture_output=True, text=True,
