@@ -415,6 +415,8 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
         "rate_hz": rate_hz, "duration_s": duration_s, "law": law, "phase_locked": not free, "ticks": k,
         "overruns": thread.overruns, "late_samples": status["late_samples"], "fc23": described["use_fc23"],
         "backup": {"ticks": thread.backup_ticks, "reads": status["backup_reads"],
+                   "loop_wakeups": thread.backup_wake.wakeups if thread.backup_wake else 0,
+                   "reader_wakeups": backend._backup_wake.wakeups if backend._backup_wake else 0,
                    "loop_after_us": thread.backup_after_ns * 1e-3 if thread.cpus else None,
                    "reader": backup and described["command_connection"] == "own"},
         "server_priority": server_priority, "poll_lead_s": described["poll_lead_s"],
@@ -834,7 +836,8 @@ def _print_run(r: dict[str, Any], n_runs: int, priority: int, brief: bool = Fals
     gen = "/".join(str(n) for n in g["by_generation"])
     stalls = why.get("stalls", []) if why else []
     b = r["backup"]
-    load = (f"backup threads: {b['ticks']} ticks, {b['reads']} reads; "
+    load = (f"backup threads: {b['ticks']} ticks, {b['reads']} reads (woke {b.get('loop_wakeups', 0)} / "
+            f"{b.get('reader_wakeups', 0)} times); "
             f"garbage collections {g['collections']} (gen 0/1/2: {gen}), longest {g['longest_us']:.0f} us; "
             f"{len(stalls)} stalls with skipped deadlines ({sum(1 for x in stalls if x['gc_us'] > 0)} with a "
             f"collection); {load}")

@@ -474,10 +474,10 @@ class _StuckPoller(ModbusBackend):
 
 
 def test_the_backup_reader_takes_the_reads_the_polling_thread_cannot_start(bench, monkeypatch):
-    """Phase-locked at 100 Hz, the polling thread and the backup reader each bound to a CPU of
-    their own: the reads of the ticks whose polling thread is kept from running are taken by
-    the backup reader (logged as its, counted in status), once per tick, in tick order, and
-    the polling thread goes on with the next tick."""
+    """Phase-locked at 100 Hz, the backup reader bound to a CPU (moved off the polling
+    thread's whenever the polling thread runs there): the reads of the ticks whose polling
+    thread is kept from running are taken by the backup reader (logged as its, counted in
+    status), once per tick, in tick order, and the polling thread goes on with the next tick."""
     from ehs_ros.nodes import _realtime
 
     monkeypatch.setattr(_realtime, "backup_cpus", lambda: (0, 1))
@@ -493,7 +493,7 @@ def test_the_backup_reader_takes_the_reads_the_polling_thread_cannot_start(bench
     try:
         b.sync(first, tau_ns)
         assert b._backup is not None and b._backup.is_alive()
-        _until(lambda: (b._thread.native_id, 1) in pinned and (0, 0) in pinned, what="the threads bound")
+        _until(lambda: (0, 1) in pinned, what="the backup reader bound to a CPU")
         _until(lambda: b._claimed >= 200, 60.0, "200 ticks read")
         log = np.array(b.poll_log, dtype=np.int64)
         status = b.status()

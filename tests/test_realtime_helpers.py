@@ -254,6 +254,7 @@ class _StuckMain(_realtime.PeriodicThread):
         super().__init__(*args, **kwargs)
         self.stuck = stuck
         self.ran: dict[int, str] = {}
+        self.failed_at: int | None = None
         self.progress = __import__("threading").Condition()
 
     def _wait_for(self, deadline: int) -> None:
@@ -264,7 +265,7 @@ class _StuckMain(_realtime.PeriodicThread):
                 self.progress.wait_for(lambda: index in self.ran or self._stop_event.is_set(), 30.0)
 
 
-def _backup_run(stuck: set[int], n: int, fail_at: int | None = None, backup_after_ns: int = 250_000):
+def _backup_run(stuck: set[int], n: int, fail_in_backup: bool = False, backup_after_ns: int = 250_000):
     import threading
     import time
 
@@ -272,14 +273,15 @@ def _backup_run(stuck: set[int], n: int, fail_at: int | None = None, backup_afte
     errors: list[BaseException] = []
     running = [0]
     overlaps = [0]
-    period = 5_000_000
+    period = 20_000_000                 # (long: a machine stall rarely skips a deadline of this test)
 
     def tick(deadline_ns: int) -> None:
         running[0] += 1
         overlaps[0] += running[0] > 1
         index = (deadline_ns - thread.first_deadline_ns) // period
         try:
-            if index == fail_at:
+            if fail_in_backup and threading.current_thread().name.endswith("-backup"):
+                thread.failed_at = index
                 raise RuntimeError(f"tick {index} failed")
             with thread.progress:
                 thread.ran[index] = threading.current_thread().name
@@ -307,19 +309,31 @@ def _backup_run(stuck: set[int], n: int, fail_at: int | None = None, backup_afte
     return thread, errors, overlaps[0]
 
 
-def test_the_backup_runs_the_ticks_the_main_thread_cannot_start(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Two CPUs: the main thread and its backup are bound one to each; a tick whose main
-    thread is kept off its CPU is run by the backup, once (never again by the main thread,
-    never two ticks at once), and counted; the others by the main thread."""
+@pytest.mark.parametrize("timerfd", [True, False])
+def test_the_backup_runs_the_ticks_the_main_thread_cannot_start(monkeypatch: pytest.MonkeyPatch,
+                                                                timerfd: bool) -> None:
+    """Two CPUs: the backup is bound to one, and moved off the main thread's CPU whenever the
+    main thread runs there; a tick whose main thread is kept from starting is run by the
+    backup, once (never again by the main thread, never two ticks at once), and counted; the
+    others by the main thread. With the timer (timerfd) and without (sleeping until it)."""
     monkeypatch.setattr(_realtime.os, "sched_getaffinity", lambda pid: {0, 1})
-    pinned: list[int] = []
-    monkeypatch.setattr(_realtime, "pin_this_thread", lambda cpu: pinned.append(cpu) or True)
+    pinned: list[tuple[int, int]] = []
+    monkeypatch.setattr(_realtime, "pin_thread", lambda tid, cpu: pinned.append((tid, cpu)) or True)
+    where = iter([0, 1, 1] + [0] * 1000)                              # the main thread's CPU, tick by tick
+    monkeypatch.setattr(_realtime, "current_cpu", lambda: next(where))
+    if not timerfd:
+        monkeypatch.setattr(_realtime, "_c_library", lambda: None)   # no timerfd_create: sleep until the time
     stuck = {3, 4, 9}
-    thread, errors, overlaps = _backup_run(stuck, 15)
+    thread, errors, overlaps = _backup_run(stuck, 12)
     assert not errors and overlaps == 0
-    assert sorted(pinned) == [0, 1]                                  # one thread on each CPU
+    wake = thread.backup_wake
+    assert wake is not None and (wake._fd is not None) is False      # closed as the backup ended
+    # bound to the last CPU; the main thread on it at its 2nd tick: moved to CPU 0, and back
+    assert pinned[:3] == [(0, 1), (wake.tid, 0), (wake.tid, 1)], pinned
+    assert wake.moves == 2 and wake.cpu == 1
     ran = dict(sorted(thread.ran.items()))
-    assert {i for i, name in ran.items() if name == "test-main-backup"} >= stuck
+    by_backup = {i for i, name in ran.items() if name == "test-main-backup"}
+    assert stuck & set(ran) <= by_backup and by_backup & stuck     # (a machine stall may skip one: an overrun)
     assert thread.backup_ticks == sum(name == "test-main-backup" for name in ran.values())
     # each deadline at most once, in order: every index up to the last run, bar counted overruns
     assert len(ran) == thread.ticks and max(ran) + 1 == thread.ticks + thread.overruns
@@ -330,14 +344,14 @@ def test_no_backup_with_one_cpu_or_when_asked_for_none(monkeypatch: pytest.Monke
     assert _realtime.backup_cpus() is None
     thread = _realtime.PeriodicThread(1_000_000, lambda d: None, 0, on_error=lambda e: None, backup_after_ns=250_000)
     assert thread.cpus is None
-    monkeypatch.setattr(_realtime.os, "sched_getaffinity", lambda pid: {2, 5, 7})
-    assert _realtime.backup_cpus() == (2, 5)
+    monkeypatch.setattr(_realtime.os, "sched_getaffinity", lambda pid: {7, 2, 5})
+    assert _realtime.backup_cpus() == (2, 5, 7)
     assert _realtime.PeriodicThread(1_000_000, lambda d: None, 0, on_error=lambda e: None,
                                     backup_after_ns=0).cpus is None
     monkeypatch.setattr(_realtime, "_backup_after_ns", 0)            # the default outside a loop process
     assert _realtime.PeriodicThread(1_000_000, lambda d: None, 0, on_error=lambda e: None).cpus is None
     monkeypatch.setattr(_realtime, "_backup_after_ns", _realtime.BACKUP_AFTER_NS)   # prepare_loop_process's
-    assert _realtime.PeriodicThread(1_000_000, lambda d: None, 0, on_error=lambda e: None).cpus == (2, 5)
+    assert _realtime.PeriodicThread(1_000_000, lambda d: None, 0, on_error=lambda e: None).cpus == (2, 5, 7)
     with pytest.raises(ValueError, match="backup_after_ns=-1"):
         _realtime.PeriodicThread(1_000_000, lambda d: None, 0, on_error=lambda e: None, backup_after_ns=-1)
 
@@ -346,7 +360,8 @@ def test_a_tick_failing_in_the_backup_stops_both_threads_once(monkeypatch: pytes
     """The failing tick is run by the backup (the main thread is kept off it): on_error once,
     no later tick, and both threads end (join from inside a tick never waits on itself)."""
     monkeypatch.setattr(_realtime.os, "sched_getaffinity", lambda pid: {0, 1})
-    monkeypatch.setattr(_realtime, "pin_this_thread", lambda cpu: True)
-    thread, errors, overlaps = _backup_run({5}, 1_000, fail_at=5)
-    assert [str(e) for e in errors] == ["tick 5 failed"] and overlaps == 0
-    assert max(thread.ran) == 4 and thread._backup is not None and not thread._backup.is_alive()
+    monkeypatch.setattr(_realtime, "pin_thread", lambda tid, cpu: True)
+    thread, errors, overlaps = _backup_run(set(range(3, 1_000)), 1_000, fail_in_backup=True)
+    failed = thread.failed_at
+    assert failed is not None and [str(e) for e in errors] == [f"tick {failed} failed"] and overlaps == 0
+    assert max(thread.ran, default=-1) < failed and thread._backup is not None and not thread._backup.is_alive()

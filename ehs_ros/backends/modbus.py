@@ -70,6 +70,8 @@ from .register_map import DEFAULT_MAP, RegisterMap, load_register_map
 if TYPE_CHECKING:
     from pymodbus.client import ModbusTcpClient
 
+    from ..nodes._realtime import BackupWake
+
 SIGNAL_INDEX = {"position": M_Y, "velocity": M_V, "pressure_a": M_P1, "pressure_b": M_P2}
 
 #: Options that may also be given in the map's ``connection`` section (node parameters win).
@@ -254,6 +256,7 @@ class ModbusBackend(PlantBackend):
         self._io = threading.Lock()
         self._claimed = -1
         self._backup: threading.Thread | None = None
+        self._backup_wake: BackupWake | None = None
         self.backup_reads = 0              # readings taken by the backup reader
         self._prev_y: tuple[int, float] | None = None
 
@@ -306,17 +309,15 @@ class ModbusBackend(PlantBackend):
         for milliseconds (the DAMON ``kdamond`` thread, 1-4 ms every ~0.5 s), and the other CPU
         idles: the polling thread woke 1.1-1.2 ms late every few seconds on the quiet machine
         (``bench/bench_modbus.py``, cause ``poll_late``)."""
-        from ..nodes._realtime import backup_cpus, pin_thread
+        from ..nodes._realtime import BackupWake, backup_cpus
 
         cpus = backup_cpus()
         if (not self._own_writer or not self.settings["backup_reader"] or cpus is None
                 or (self._backup is not None and self._backup.is_alive())):
             return
-        thread = self._thread
-        if thread is not None and thread.native_id is not None:
-            pin_thread(thread.native_id, cpus[1])
-        self._backup = threading.Thread(target=self._backup_loop, args=(cpus[0],), name="ehs-modbus-backup-read",
-                                        daemon=True)
+        self._backup_wake = BackupWake(cpus)
+        self._backup_wake.arm(1)                        # at once: it looks for the first read due
+        self._backup = threading.Thread(target=self._backup_loop, name="ehs-modbus-backup-read", daemon=True)
         self._backup.start()
     def _wake_poller(self) -> None:
         (self._poll_wake if self._own_writer else self._wake).set()
@@ -434,6 +435,8 @@ class ModbusBackend(PlantBackend):
         self._wake.set()
         self._poll_wake.set()
         backup, self._backup = self._backup, None
+        if self._backup_wake is not None:
+            self._backup_wake.arm(1)            # it sees the stop at once
         if backup is not None and backup is not threading.current_thread():
             backup.join(timeout=5.0)            # before the connections close: it reads on one
         if self._thread is not None and self._thread is not threading.current_thread():
@@ -737,54 +740,71 @@ class ModbusBackend(PlantBackend):
 
     def _read_claimed(self, cycle: int) -> bool:
         """The polling thread's read for ``cycle`` (the tick it is for; -1 free running),
-        unless the backup reader took it (then False)."""
+        unless the backup reader took it (then False). Claiming a tick arms the backup reader
+        for the next one; after the read, the backup is moved off this thread's CPU if it is on
+        it (:meth:`~ehs_ros.nodes._realtime.BackupWake.follow`)."""
+        wake = self._backup_wake
         with self._io:
             if cycle >= 0:
                 if cycle <= self._claimed:
                     return False
                 self._claimed = cycle
+                sync = self._sync
+                if wake is not None and sync is not None:
+                    wake.arm(sync[0] + (cycle + 1) * sync[1] - self._lead_ns + BACKUP_READ_AFTER_NS)
             self._read_once(cycle, self._scheduled_ns, self._woke_ns)
+        if wake is not None:
+            wake.follow()
         return True
 
-    def _backup_loop(self, cpu: int) -> None:
-        """The backup reader: wakes BACKUP_READ_AFTER_NS after each phase-locked read's
-        scheduled start on its own CPU and takes the read if the polling thread has not started
-        it (and none is in flight) while it can still serve its tick; a failure is a
-        connection loss like the polling thread's."""
-        from ..nodes._realtime import pin_this_thread, reduce_timer_slack
+    def _backup_loop(self) -> None:
+        """The backup reader: woken (its timer, which the polling thread re-arms as it claims
+        each tick's read) when the polling thread has not started the next read
+        BACKUP_READ_AFTER_NS after its scheduled start; it takes the read if none is in flight
+        and it can still serve its tick. A failure is a connection loss like the polling
+        thread's."""
+        from ..nodes._realtime import reduce_timer_slack
 
+        wake = self._backup_wake
+        assert wake is not None
         reduce_timer_slack()
-        pin_this_thread(cpu)
-        tried = -1
-        while not self._stop.is_set():
-            sync = self._sync
-            if sync is None or self._connection != CONNECTED:
-                self._stop.wait(0.01)
-                continue
-            first, period = sync
-            cycle = max(self._claimed + 1, tried + 1, self._tick_ahead(time.monotonic_ns() - period))
-            scheduled = first + cycle * period - self._lead_ns
-            remaining = scheduled + BACKUP_READ_AFTER_NS - time.monotonic_ns()
-            if remaining > 0:
-                self._stop.wait(remaining * 1e-9)
-            tried = cycle
-            woke = time.monotonic_ns()
-            if (self._claimed >= cycle or woke > first + cycle * period + self._late_wait_ns
-                    or not self._io.acquire(blocking=False)):
-                continue                                # taken, too late for its tick, or a read in flight
-            try:
-                with self._lock:
-                    epoch, live = self._epoch, self._connection == CONNECTED and self._client is not None
-                if self._claimed >= cycle or not live or self._sync != sync or self._stop.is_set():
+        wake.bind()
+        try:
+            while not self._stop.is_set():
+                wake.wait()
+                sync = self._sync
+                now = time.monotonic_ns()
+                if self._stop.is_set():
+                    break
+                if sync is None or self._connection != CONNECTED:
+                    wake.arm(now + 10_000_000)          # look again in 10 ms
                     continue
-                self._claimed = cycle
+                first, period = sync
+                cycle = max(self._claimed + 1, self._tick_ahead(now - self._late_wait_ns))
+                due = first + cycle * period - self._lead_ns + BACKUP_READ_AFTER_NS
+                if now < due:
+                    wake.arm(due)
+                    continue
+                if not self._io.acquire(blocking=False):
+                    wake.arm(now + BACKUP_READ_AFTER_NS)   # a read in flight (late): look again soon
+                    continue
                 try:
-                    self._read_once(cycle, scheduled, woke, by=1)
-                    self.backup_reads += 1
-                except Exception as exc:  # noqa: BLE001 - any bus failure is a connection loss
-                    self._drop(exc, epoch)
-            finally:
-                self._io.release()
+                    with self._lock:
+                        epoch, live = self._epoch, self._connection == CONNECTED and self._client is not None
+                    if self._claimed >= cycle or not live or self._sync != sync or self._stop.is_set():
+                        wake.arm(now)                   # moved on meanwhile: look again
+                        continue
+                    self._claimed = cycle
+                    wake.arm(due + period)
+                    try:
+                        self._read_once(cycle, due - BACKUP_READ_AFTER_NS, now, by=1)
+                        self.backup_reads += 1
+                    except Exception as exc:  # noqa: BLE001 - any bus failure is a connection loss
+                        self._drop(exc, epoch)
+                finally:
+                    self._io.release()
+        finally:
+            wake.close()
 
     def _read_once(self, cycle: int = -1, scheduled_ns: int = 0, woke_ns: int = 0, by: int = 0) -> None:
         client = self._client

@@ -5,8 +5,9 @@
   spin on the clock), skipping and counting deadlines it could not meet; in a loop process
   with a backup thread on another CPU that runs a tick the main thread could not start (its
   CPU taken by a task the kernel does not preempt). It is the ``timing: thread`` choice of the
-  nodes; ``timing: ros_timer`` uses an rclpy timer instead. :func:`backup_cpus`,
-  :func:`pin_thread`: the two CPUs of such a pair, binding a thread to one.
+  nodes; ``timing: ros_timer`` uses an rclpy timer instead. :class:`BackupWake`: a backup
+  thread's wake-up (a timer its main thread re-arms, on another CPU than it), also the modbus
+  backend's backup reader's.
 - :func:`set_realtime_priority`: SCHED_FIFO for every thread of the process (DDS threads
   included), or nothing when the priority is 0; with it, :func:`hold_cpu_wakeup_latency`.
   Only for a node in its own process: a node made in a process it does not own (the composed
@@ -253,14 +254,14 @@ BACKUP_AFTER_NS = 250_000
 _backup_after_ns = 0            # the process's default for PeriodicThread (0: no backup)
 
 
-def backup_cpus() -> tuple[int, int] | None:
-    """Two CPUs this process may run on (the first two allowed), for a thread and its backup
-    pinned one on each; None with fewer than two."""
+def backup_cpus() -> tuple[int, ...] | None:
+    """The CPUs this process may run on, if two or more (a thread and its backup are kept on
+    two of them); None with fewer."""
     try:
-        allowed = sorted(os.sched_getaffinity(0))
+        allowed = tuple(sorted(os.sched_getaffinity(0)))
     except (AttributeError, OSError):
         return None
-    return (allowed[0], allowed[1]) if len(allowed) >= 2 else None
+    return allowed if len(allowed) >= 2 else None
 
 
 def pin_thread(tid: int, cpu: int) -> bool:
@@ -273,9 +274,111 @@ def pin_thread(tid: int, cpu: int) -> bool:
         return False
 
 
-def pin_this_thread(cpu: int) -> bool:
-    """Bind the calling thread to ``cpu``; False if refused (the thread runs on as it was)."""
-    return pin_thread(0, cpu)
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+class _Itimerspec(ctypes.Structure):
+    _fields_ = [("it_interval", _Timespec), ("it_value", _Timespec)]
+
+
+_CLOCK_MONOTONIC, _TFD_CLOEXEC, _TFD_TIMER_ABSTIME = 1, 0o2000000, 1
+_libc: Any = None
+
+
+def _c_library() -> Any:
+    global _libc
+    if _libc is None:
+        _libc = ctypes.CDLL(None, use_errno=True)
+    return _libc
+
+
+def current_cpu() -> int | None:
+    """The CPU the calling thread runs on now (``sched_getcpu``, ~0.5 us), None if unknown."""
+    try:
+        cpu = int(_c_library().sched_getcpu())
+    except (OSError, AttributeError):
+        return None
+    return cpu if cpu >= 0 else None
+
+
+class BackupWake:
+    """The wake-up of a backup thread, kept on another CPU than its main thread.
+
+    The backup waits (:meth:`wait`) for the time last given to :meth:`arm`; the main thread
+    arms it for "my next deadline plus a margin" each time it starts one, so on Linux (a
+    CLOCK_MONOTONIC ``timerfd``, re-armed for ~1 us) the backup wakes only when the main
+    thread did not start in time; elsewhere it sleeps until the armed time and looks.
+    :meth:`follow` (the main thread, each time it runs): if the main thread now runs on the
+    backup's CPU, the backup is bound to another one (the main thread itself stays free, so
+    the kernel may still move it away from a CPU busy with a thread of equal priority).
+    ``cpus``: the CPUs allowed (:func:`backup_cpus`)."""
+
+    def __init__(self, cpus: tuple[int, ...]):
+        self.cpus = cpus
+        self.cpu: int | None = None            # the backup's CPU
+        self.tid: int | None = None
+        self.moves = 0                         # times the backup was moved off the main thread's CPU
+        self.wakeups = 0                       # times the backup woke
+        self._at = 0
+        self._fd: int | None = None
+        self._spec = _Itimerspec()
+        try:
+            fd = int(_c_library().timerfd_create(_CLOCK_MONOTONIC, _TFD_CLOEXEC))
+        except (OSError, AttributeError):
+            fd = -1
+        if fd >= 0:
+            self._fd = fd
+            self._settime = _c_library().timerfd_settime
+
+    def bind(self) -> None:
+        """In the backup thread, as it starts: bound to a CPU the main thread is not on."""
+        self.tid = threading.get_native_id()
+        if self.cpu is None:
+            self.cpu = self.cpus[-1]
+        pin_thread(0, self.cpu)
+
+    def follow(self) -> None:
+        """In the main thread: move the backup off the CPU the main thread runs on."""
+        if self.tid is None or self.cpu is None:
+            return
+        cpu = current_cpu()
+        if cpu is None or cpu != self.cpu:
+            return
+        other = next(c for c in self.cpus if c != cpu)
+        if pin_thread(self.tid, other):
+            self.cpu = other
+            self.moves += 1
+
+    def arm(self, at_ns: int) -> None:
+        """Wake the backup at ``at_ns`` (CLOCK_MONOTONIC; a time past: at once) — replacing
+        the time armed before."""
+        self._at = at_ns
+        if self._fd is not None:
+            at = max(int(at_ns), 1)
+            self._spec.it_value.tv_sec, self._spec.it_value.tv_nsec = divmod(at, 1_000_000_000)
+            self._settime(self._fd, _TFD_TIMER_ABSTIME, ctypes.byref(self._spec), None)
+
+    def wait(self) -> None:
+        """Block until the armed time (or a later re-arm's time passed)."""
+        self.wakeups += 1
+        if self._fd is not None:
+            try:
+                os.read(self._fd, 8)
+            except OSError:
+                time.sleep(1e-3)
+            return
+        while True:
+            remaining = self._at - time.monotonic_ns()
+            if remaining <= 0:
+                return
+            time.sleep(remaining * 1e-9)
+
+    def close(self) -> None:
+        """In the backup thread, as it ends."""
+        fd, self._fd = self._fd, None
+        if fd is not None:
+            os.close(fd)
 
 
 class PeriodicThread(threading.Thread):
@@ -287,14 +390,16 @@ class PeriodicThread(threading.Thread):
     after its deadline each tick began (the timer's jitter).
 
     ``backup_after_ns`` (None: the process's default, set by :func:`prepare_loop_process`;
-    0: none): a second thread, bound to another CPU than this one (both pinned, one each), runs
-    a tick this thread has not started ``backup_after_ns`` after its deadline (counted in
-    ``backup_ticks``). Why: the kernel of this project's VM does not preempt a task running in
-    the kernel (``PREEMPT_NONE``), and it wakes a SCHED_FIFO thread on the CPU the thread
-    last ran on when a normal task runs there — even while that task stays in the kernel for
-    milliseconds (the DAMON ``kdamond`` thread: 1-4 ms every ~0.5 s; a process exiting or
-    mapping memory), and the other CPU idles. The backup on the other CPU then runs the tick.
-    Ticks never run concurrently (one lock), and each deadline runs once at most.
+    0: none): on two CPUs or more, a backup thread kept on another CPU than this one
+    (:class:`BackupWake`) runs a tick this thread has not started ``backup_after_ns`` after
+    its deadline (counted in ``backup_ticks``). Why: the kernel of this project's VM does not
+    preempt a task running in the kernel (``PREEMPT_NONE``), and it wakes a SCHED_FIFO thread
+    on the CPU the thread last ran on when a normal task runs there — even while that task
+    stays in the kernel for milliseconds (the DAMON ``kdamond`` thread: slices of 1-4 ms every
+    ~0.5 s; a process exiting or mapping memory), and the other CPU idles. The backup on the
+    other CPU then runs the tick; it wakes only then (this thread re-arms its timer as it
+    starts each tick). Ticks never run concurrently (one lock), and each deadline runs once at
+    most.
     """
 
     def __init__(self, period_ns: int, tick: Callable[[int], None], first_deadline_ns: int,
@@ -315,6 +420,7 @@ class PeriodicThread(threading.Thread):
         self.lateness = TickLateness()
         self.backup_after_ns = min(backup, period_ns // 2)
         self.cpus = backup_cpus() if self.backup_after_ns else None
+        self.backup_wake: BackupWake | None = None
         self._backup: threading.Thread | None = None
         self._tick = tick
         self._on_error = on_error
@@ -326,6 +432,9 @@ class PeriodicThread(threading.Thread):
 
     def stop(self) -> None:
         self._stop_event.set()
+        wake = self.backup_wake
+        if wake is not None:
+            wake.arm(1)                        # the backup sees the stop at once
 
     def join(self, timeout: float | None = None) -> None:
         """As Thread.join; from the backup thread (a tick it runs stops the loop) a no-op: this
@@ -341,7 +450,10 @@ class PeriodicThread(threading.Thread):
 
     def _run_tick(self, deadline: int, now: int) -> None:
         """Run the tick of ``deadline`` (under _run_lock), then move to the next deadline not
-        yet past, counting the ones skipped."""
+        yet past, counting the ones skipped; the backup is armed for the one after."""
+        wake = self.backup_wake
+        if wake is not None:
+            wake.arm(deadline + self.period_ns + self.backup_after_ns)
         self.lateness.add(now - deadline)
         self._tick(deadline)
         self.ticks += 1
@@ -351,6 +463,8 @@ class PeriodicThread(threading.Thread):
             missed = (now - deadline) // self.period_ns + 1
             self.overruns += missed
             deadline += missed * self.period_ns
+            if wake is not None:
+                wake.arm(deadline + self.backup_after_ns)
         self._deadline = deadline
 
     def _wait_for(self, deadline: int) -> None:
@@ -364,12 +478,12 @@ class PeriodicThread(threading.Thread):
 
     def run(self) -> None:
         reduce_timer_slack()
-        monotonic_ns = time.monotonic_ns
         stopped = self._stop_event.is_set
         run_lock = self._run_lock
         try:
             if self.cpus is not None:
-                pin_this_thread(self.cpus[0])
+                self.backup_wake = BackupWake(self.cpus)
+                self.backup_wake.arm(self._deadline + self.backup_after_ns)
                 # Started from this thread: it inherits this thread's scheduling policy.
                 self._backup = threading.Thread(target=self._run_backup, name=f"{self.name}-backup", daemon=True)
                 self._backup.start()
@@ -378,47 +492,52 @@ class PeriodicThread(threading.Thread):
                     with self._shift_lock, run_lock:
                         self._deadline += self._shift_ns
                         self._shift_ns = 0
+                        if self.backup_wake is not None:
+                            self.backup_wake.arm(self._deadline + self.backup_after_ns)
                 deadline = self._deadline
                 self._wait_for(deadline)
                 with run_lock:
                     if self._deadline != deadline or stopped():
                         continue                # the backup ran it (or the deadlines moved)
-                    self._run_tick(deadline, monotonic_ns())
+                    if self.backup_wake is not None:
+                        self.backup_wake.follow()
+                    self._run_tick(deadline, time.monotonic_ns())
         except BaseException as exc:  # noqa: BLE001 - handed to the node, which goes neutral
             self._stop_event.set()
             self._on_error(exc)
         finally:
-            self._stop_event.set()
+            self.stop()
             if self._backup is not None:
                 self._backup.join(5.0)
 
     def _run_backup(self) -> None:
-        """The backup thread: wakes ``backup_after_ns`` after each deadline on the other CPU
-        and runs the tick if the main thread has not (its CPU was taken); never while a tick
-        runs (the main thread's tick that is late is its own overrun)."""
-        assert self.cpus is not None
+        """The backup thread: wakes when the main thread has not started a tick
+        ``backup_after_ns`` after its deadline (its CPU was taken) and runs it; never while a
+        tick runs (a tick of the main thread that runs late is its own overrun)."""
+        wake = self.backup_wake
+        assert wake is not None
         reduce_timer_slack()
-        pin_this_thread(self.cpus[1])
-        monotonic_ns = time.monotonic_ns
-        tried = -1 << 62
+        wake.bind()
         try:
             while not self._stop_event.is_set():
-                deadline = max(self._deadline, tried + self.period_ns)
-                remaining = deadline + self.backup_after_ns - monotonic_ns()
-                if remaining > 0:
-                    time.sleep(remaining * 1e-9)
-                tried = deadline
-                if self._deadline != deadline or not self._run_lock.acquire(blocking=False):
-                    continue                    # run already, or a tick is running
+                wake.wait()
+                if self._stop_event.is_set() or not self._run_lock.acquire(blocking=False):
+                    continue                    # a tick is running: it arms the next wake-up
                 try:
-                    if self._deadline == deadline and not self._stop_event.is_set():
+                    deadline = self._deadline
+                    now = time.monotonic_ns()
+                    if now < deadline + self.backup_after_ns:
+                        wake.arm(deadline + self.backup_after_ns)     # woke early: the main thread went on
+                    elif not self._stop_event.is_set():
                         self.backup_ticks += 1
-                        self._run_tick(deadline, monotonic_ns())
+                        self._run_tick(deadline, now)
                 finally:
                     self._run_lock.release()
         except BaseException as exc:  # noqa: BLE001 - as the main thread's
             self._stop_event.set()
             self._on_error(exc)
+        finally:
+            wake.close()
 
 
 def hold_wakeup_latency(request: CpuWakeupLatencyRequest, latency_us: int, log: Any) -> bool:
