@@ -133,6 +133,12 @@ def _cpu_s(pid: int | str = "self") -> float:
     return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
 
 
+def _steal_s() -> list[float]:
+    """Each CPU's steal time so far [s] (/proc/stat: the host ran something else on its vCPU)."""
+    rows = [line.split() for line in Path("/proc/stat").read_text().splitlines() if line.startswith("cpu")]
+    return [int(r[8]) / CLOCK_TICKS if len(r) > 8 else 0.0 for r in rows if r[0] != "cpu"]
+
+
 CAUSES = ("loop_stalled", "read_skipped", "after_late_read", "behind_write", "poll_late_loop_busy",
           "poll_late_command_busy", "poll_late", "slow_reply", "taken_by_late_tick", "loop_missed_it")
 #: Where a slow reply's time went (with the server's per-request log): the server took the
@@ -379,6 +385,7 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
 
         gc.callbacks.append(on_gc)
         cpu0, server_cpu0, wall0 = _cpu_s(), _cpu_s(proc.pid), time.monotonic()
+        steal0 = _steal_s()
         thread = PeriodicThread(tau_ns, tick, t0, on_error=lambda exc: done.set(), name="bench-modbus",
                                 backup_after_ns=None if backup else 0)
         thread.start()
@@ -388,6 +395,7 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
         thread.stop()
         thread.join(5)
         wall = time.monotonic() - wall0
+        steal_ms = [1e3 * (b - a) for a, b in zip(steal0, _steal_s())]
         gc.callbacks.remove(on_gc)
         cpu_pct = 100.0 * (_cpu_s() - cpu0) / wall
         server_cpu_pct = 100.0 * (_cpu_s(proc.pid) - server_cpu0) / wall
@@ -442,6 +450,7 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
                "longest_us": max(((b - a) * 1e-3 for a, b, _ in gc_log), default=0.0),
                "log": [(g, (b - a) * 1e-3) for a, b, g in gc_log]},
         "loadavg_before": load_before, "loadavg_after": load_after, "tids": tids, "first_tick_ns": t0,
+        "steal_ms": steal_ms,
     }
     if not free and len(poll_log):
         grid = (deadlines - t0) // tau_ns
@@ -840,7 +849,7 @@ def _print_run(r: dict[str, Any], n_runs: int, priority: int, brief: bool = Fals
             f"{b.get('reader_wakeups', 0)} times); "
             f"garbage collections {g['collections']} (gen 0/1/2: {gen}), longest {g['longest_us']:.0f} us; "
             f"{len(stalls)} stalls with skipped deadlines ({sum(1 for x in stalls if x['gc_us'] > 0)} with a "
-            f"collection); {load}")
+            f"collection); steal time {' + '.join(f'{v:.0f}' for v in r.get('steal_ms', []))} ms; {load}")
     if brief:
         print(f"  run: missed samples {r['missed_samples']} ({r['missed_samples_pct']:.3f} %): late samples "
               f"{r['late_samples']} ({causes}) + overruns {r['overruns']}, missed readings "

@@ -28,7 +28,7 @@ anyway and counts a *late sample* (``status()['late_samples']``: every tick serv
 that is not its own, a reused one included). ``poll_log`` / ``write_log`` hold the timing of
 every reading and valve write (``bench/bench_modbus.py`` tells from them why a sample was late). Without ``sync`` the
 thread polls on its own grid at ``poll_rate_hz``. Phase-locked with an own command connection,
-a backup reader bound to another CPU than the polling thread takes a read the polling thread
+a backup reader kept on another CPU than the polling thread takes a read the polling thread
 has not started ``BACKUP_READ_AFTER_NS`` after its scheduled start (``backup_reader``; see
 :meth:`ModbusBackend._start_backup_reader`).
 
@@ -102,8 +102,8 @@ CONNECTION_OPTIONS: dict[str, Option] = {
                                "(default: a quarter of the control period)"),
     "backup_reader": Option(bool, help="phase-locked, own command connection, two CPUs or more (default true): a "
                                        "second thread on another CPU than the polling thread takes a read the "
-                                       "polling thread has not started backup_after_s after its scheduled start "
-                                       "(its CPU was taken)"),
+                                       "polling thread has not started 0.2 ms after its scheduled start (its "
+                                       "CPU was taken)"),
 }
 #: Used when neither the options nor the map give a value.
 CONNECTION_DEFAULTS = {"host": "127.0.0.1", "port": 502, "device_id": 1, "timeout_s": 0.05, "poll_rate_hz": 500.0,
@@ -302,8 +302,10 @@ class ModbusBackend(PlantBackend):
 
     def _start_backup_reader(self) -> None:
         """Phase-locked with an own command connection on two CPUs or more (``backup_reader``):
-        the polling thread is bound to one CPU and the backup reader, started here (it inherits
-        the caller's scheduling policy: the loop's), to another. Why: this project's VM runs a
+        the backup reader, started here (it inherits the caller's scheduling policy: the
+        loop's), kept on another CPU than the polling thread and woken only when the polling
+        thread has not started a read in time (:class:`~ehs_ros.nodes._realtime.BackupWake`,
+        :meth:`_backup_loop`). Why: this project's VM runs a
         kernel without preemption (``PREEMPT_NONE``) that wakes a SCHED_FIFO thread on the CPU
         it last ran on when a normal task runs there, even while that task stays in the kernel
         for milliseconds (the DAMON ``kdamond`` thread, 1-4 ms every ~0.5 s), and the other CPU
@@ -319,6 +321,7 @@ class ModbusBackend(PlantBackend):
         self._backup_wake.arm(1)                        # at once: it looks for the first read due
         self._backup = threading.Thread(target=self._backup_loop, name="ehs-modbus-backup-read", daemon=True)
         self._backup.start()
+
     def _wake_poller(self) -> None:
         (self._poll_wake if self._own_writer else self._wake).set()
 

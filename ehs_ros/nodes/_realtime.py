@@ -430,6 +430,16 @@ class PeriodicThread(threading.Thread):
         self._run_lock = threading.Lock()  # held while a tick runs (and while the next deadline moves)
         self._deadline = first_deadline_ns  # the next deadline to run (under _run_lock)
 
+    def start(self) -> None:
+        """Start this thread and, with a backup, the backup first (both inherit the calling
+        thread's scheduling policy; made here, not in the first period)."""
+        if self.cpus is not None:
+            self.backup_wake = BackupWake(self.cpus)
+            self.backup_wake.arm(self._deadline + self.backup_after_ns)
+            self._backup = threading.Thread(target=self._run_backup, name=f"{self.name}-backup", daemon=True)
+            self._backup.start()
+        super().start()
+
     def stop(self) -> None:
         self._stop_event.set()
         wake = self.backup_wake
@@ -481,12 +491,6 @@ class PeriodicThread(threading.Thread):
         stopped = self._stop_event.is_set
         run_lock = self._run_lock
         try:
-            if self.cpus is not None:
-                self.backup_wake = BackupWake(self.cpus)
-                self.backup_wake.arm(self._deadline + self.backup_after_ns)
-                # Started from this thread: it inherits this thread's scheduling policy.
-                self._backup = threading.Thread(target=self._run_backup, name=f"{self.name}-backup", daemon=True)
-                self._backup.start()
             while not stopped():
                 if self._shift_ns:
                     with self._shift_lock, run_lock:
