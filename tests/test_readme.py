@@ -90,3 +90,17 @@ def test_the_python_example_runs():
         exec(compile(example, "README.md", "exec"), {})
     printed = out.getvalue()
     assert "mean_abs_error_m" in printed and "convergence_time_s" in printed, printed
+
+
+def test_inline_commands_name_existing_options():
+    """`ehs-ros run --mode realtime`, `reproduce --params-file`: each option an inline command of
+    the README names is one of that subcommand's."""
+    subcommands = _subcommands()
+    names = "|".join(map(re.escape, subcommands))
+    unknown = set()
+    for match in re.finditer(rf"`(?:ehs-ros |bash scripts/run )?({names})((?: [^`\n]*)?)`", README):
+        command, rest = match.group(1), match.group(2)
+        options = {o for action in subcommands[command]._actions for o in action.option_strings}
+        unknown |= {(command, option) for option in re.findall(r"(?<![\w-])(--?[A-Za-z][\w-]*)", rest)
+                    if option not in options}
+    assert not unknown, f"options the README gives to a subcommand that does not have them: {sorted(unknown)}"
