@@ -23,7 +23,8 @@ Real time (rate 1): the Player with the node's publishers (rclpy, raw CDR) in th
 scheduled time (wall anchor + log-time offset). p50, p99, max over all messages. With
 ``--realtime-priority N`` (default 50, the node's default) the player thread runs SCHED_FIFO N
 as the node's ``realtime_priority`` parameter does; 0 = normal scheduling. The process's GIL
-switch interval is the node's (0.5 ms) unless ``--switch-interval``.
+switch interval is the node's (ehs_ros.nodes._realtime.LOOP_SWITCH_INTERVAL_S, which
+``prepare_loop_process`` sets) unless ``--switch-interval``.
 """
 
 from __future__ import annotations
@@ -74,7 +75,8 @@ def make_bag(path: Path, seconds: float) -> int:
         for key in keys:
             spec = contract.topic(key)
             profile: QosProfileRecord = qos_record(contract.topic_qos(key))
-            handles[key] = bag.add_topic(TopicMetadata(spec.name, spec.type, offered_qos_profiles=(profile,)))
+            handles[key] = bag.add_topic(TopicMetadata(contract.topic_name(key), spec.type,
+                                                       offered_qos_profiles=(profile,)))
         js = JointState(name=["cylinder"], position=[0.0], velocity=[0.0], effort=[0.0])
         valve = JointState(name=["servo_valve"], effort=[0.0])
         p = FluidPressure()
@@ -164,13 +166,21 @@ def bench_publish(bag_dir: Path, ros: RosSide, n: int = 100_000):
 _PLAYED = re.compile(r"played (\d+) messages of \d+ topics in ([0-9.]+) s")
 
 
-def bench_node(bag_dir: Path, domain: int):
+def bench_node(bag_dir: Path, domain: int, cpu: list[float] | None = None):
+    """The node's messages and its play time; ``cpu`` gets the process's whole CPU time [s]
+    (user + system, start-up included: rusage of the reaped child)."""
+    import resource
+
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     process = NodeProcess("replay", {"bag": str(bag_dir), "rate": 0.0, "quiet": True}, domain)
     with process:
         process.wait(600)
         match = _PLAYED.search(process.output())
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if not match:
         raise RuntimeError(process.output())
+    if cpu is not None:
+        cpu.append(after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime)
     return int(match.group(1)), float(match.group(2))
 
 
@@ -275,6 +285,13 @@ def bench_realtime(bag_dir: Path, ros: RosSide, seconds: float, priority: int):
         return wall - scheduled, note
 
 
+def _node_switch_interval() -> float:
+    """The interpreter switch interval the replay node's process runs with [s]."""
+    from ehs_ros.nodes._realtime import LOOP_SWITCH_INTERVAL_S
+
+    return LOOP_SWITCH_INTERVAL_S
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=20.0, help="bag length [s] (5,000 msg/s)")
@@ -284,13 +301,11 @@ def main() -> int:
                         help="SCHED_FIFO of the player thread, as the node's default; 0 = normal scheduling")
     parser.add_argument("--skip-recorder", action="store_true")
     parser.add_argument("--switch-interval", type=float, default=None,
-                        help="sys.setswitchinterval for this process [s] (default: as the replay node sets it)")
+                        help="sys.setswitchinterval for this process [s] (default: as the replay node's process runs)")
     parser.add_argument("--only-realtime", action="store_true")
     args = parser.parse_args()
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    from ehs_ros.nodes.replay import SWITCH_INTERVAL_S
-
-    sys.setswitchinterval(SWITCH_INTERVAL_S if args.switch_interval is None else args.switch_interval)
+    sys.setswitchinterval(_node_switch_interval() if args.switch_interval is None else args.switch_interval)
     work = Path(tempfile.mkdtemp(prefix="bench_replay_"))
     bag_dir = work / "loop"
     n = make_bag(bag_dir, args.seconds)
@@ -315,8 +330,19 @@ def main() -> int:
     try:
         value, ld = rate_of(args.runs, lambda: bench_publish(bag_dir, ros))
         print(f"3. rclpy publish(bytes) alone  {value:12,.0f} msg/s   ({ld})")
-        value, ld = rate_of(args.runs, lambda: bench_node(bag_dir, random.randint(101, 200)))
-        print(f"4. replay node, rate 0         {value:12,.0f} msg/s   ({ld})")
+        cpu: list[float] = []
+        value, ld = rate_of(args.runs, lambda: bench_node(bag_dir, random.randint(101, 200), cpu))
+        # CPU per message: the process's CPU time less that of a node playing a 1,000-message
+        # bag (start-up and teardown), over the messages in between
+        tiny = work / "tiny"
+        n_tiny = make_bag(tiny, 0.2)
+        startup: list[float] = []
+        for _ in range(args.runs):
+            bench_node(tiny, random.randint(101, 200), startup)
+        per_message = (statistics.median(cpu) - statistics.median(startup)) / (n - n_tiny)
+        print(f"4. replay node, rate 0         {value:12,.0f} msg/s   (process CPU {per_message * 1e6:.2f} us/msg "
+              f"beyond its start-up {statistics.median(startup):.2f} s; switch interval "
+              f"{_node_switch_interval() * 1e3:g} ms; {ld})")
         if not args.skip_recorder:
             received, span, _ = bench_node_to_recorder(bag_dir, n, 0.0)
             print(f"5. node -> recorder, rate 0    {received / span:12,.0f} msg/s   "

@@ -19,7 +19,7 @@ import sys
 import traceback
 
 from . import __version__, commands
-from .errors import EXIT_RUN_ERROR, EhsError
+from .errors import EXIT_RUN_ERROR, EhsError, error_line
 
 DEBUG_ENV = "EHS_DEBUG"
 DESCRIPTION = ("Electro-hydraulic servo control with third-order sliding-mode laws: the paper's offline "
@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     except EhsError as exc:
         if debug:
             traceback.print_exc()
-        print(f"ehs-ros {args.command}: error: {_one_line(exc)}", file=sys.stderr)
+        print(error_line(f"ehs-ros {args.command}", _one_line(exc)), file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         if debug:

@@ -7,7 +7,8 @@
 Every message names the bad value and what is allowed (or what failed and what to do).
 ``ehs_ros.config.ConfigError`` is this ConfigError (same class, re-exported). Other modules'
 error classes derive from these, so ``ehs-ros`` turns each of them into one line and the exit
-code of its class (:func:`exit_code_of`).
+code of its class (:func:`exit_code_of`), in one shape (:func:`error_line`), as every node
+process does for its own errors.
 """
 
 from __future__ import annotations
@@ -32,6 +33,12 @@ class RunError(EhsError, RuntimeError):
     """The work started and failed (a node died, a disk filled, a bag is damaged): exit 1."""
 
     exit_code = EXIT_RUN_ERROR
+
+
+def error_line(who: str, message: object) -> str:
+    """The one shape of an error line on stderr, the CLI's and every node process's:
+    ``<who>: error: <message>`` (``who``: ``ehs-ros <command>``, or the node's name)."""
+    return f"{who}: error: {message}"
 
 
 def exit_code_of(error: BaseException) -> int:

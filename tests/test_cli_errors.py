@@ -279,6 +279,22 @@ def test_issue_9_run_with_scenario_all(tmp_path):
     assert not (tmp_path / "bags").exists()        # refused before anything was made
 
 
+def test_an_unknown_scenario_lists_only_what_the_command_allows(tmp_path):
+    """run takes one scenario: its refusal of an unknown one does not offer 'all' (reproduce does)."""
+    from ehs_ros.errors import ConfigError
+    from ehs_ros.reproduction import load_scenarios, select_scenario, select_scenarios
+
+    with pytest.raises(ConfigError) as one:
+        select_scenario("7", load_scenarios())
+    assert str(one.value) == "scenario '7' unknown; allowed: 1, 2"
+    with pytest.raises(ConfigError) as many:
+        select_scenarios("7", load_scenarios())
+    assert str(many.value) == "scenario '7' unknown; allowed: 1, 2, all"
+    proc = _ehs_ros("run", "--scenario", "7", cwd=tmp_path)
+    check_error_output(proc.stderr, "run", 2, "scenario '7' unknown; allowed: 1, 2")
+    assert proc.returncode == 2 and not (tmp_path / "bags").exists()
+
+
 @needs_sample
 @pytest.mark.parametrize("command, code", [("compare", 2), ("evaluate", 2)])
 def test_issue_9_a_bag_without_diagnostics(command, code, inputs, tmp_path):

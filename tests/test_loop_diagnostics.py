@@ -50,6 +50,21 @@ def test_a_running_armed_plant_is_ok_with_every_key():
     assert all(isinstance(v, str) for v in d.values.values())
 
 
+def test_the_first_report_has_no_empty_rate_field():
+    """The first report has no interval to measure a rate over: the measured rate's key is
+    absent (never an empty string), the configured one is there; both from the second on."""
+    first = plant_diagnostic(_plant(samples=2000), None, 0.0, rate_hz=1000.0)
+    assert "sample_rate_hz" not in first.values and first.values["rate_hz"] == "1000"
+    second = plant_diagnostic(_plant(samples=3000), _plant(samples=2000), 1.0, rate_hz=1000.0)
+    assert second.values["sample_rate_hz"] == "1000"
+    controller = controller_diagnostic(_controller(steps=1500), None, 0.0, rate_hz=1000.0)
+    assert "step_rate_hz" not in controller.values and controller.values["rate_hz"] == "1000"
+    unconfigured = plant_diagnostic(_plant(lifecycle={"state": "unconfigured", "error": None}))
+    assert "rate_hz" not in unconfigured.values and "sample_rate_hz" not in unconfigured.values
+    for d in (first, controller, unconfigured):
+        assert all(d.values[k] != "" for k in d.values if "rate" in k), d.values
+
+
 @pytest.mark.parametrize("changes,reason", [
     ({"state": "fault"}, "fault: the loop stopped"),
     ({"supervisor__state": "estop"}, "e-stop latched"),

@@ -184,7 +184,13 @@ def test_plain_autostart_runs_the_loop_and_both_nodes_report_on_diagnostics():
             assert key in values, key
         assert values["lifecycle_state"] == "active" and values["armed"] == "true"
         assert values["rate_hz"] == "1000" and int(values["samples"]) > 0
-        creport = seen(controller_name)[-1]
+        # a report after the controller heard the plant's settings, and not its first (which has
+        # no measured rate yet: no interval to measure over)
+        def measured() -> list:
+            return [r for r in seen(controller_name) if r.hardware_id == "plant:sim"
+                    and "step_rate_hz" in {kv.key for kv in r.values}]
+        assert listener.wait_until(lambda: bool(measured()), 30.0), [r.hardware_id for r in seen(controller_name)]
+        creport = measured()[-1]
         cvalues = {kv.key: kv.value for kv in creport.values}
         assert creport.hardware_id == "plant:sim" and cvalues["law"] == "optimal_reaching"
         for key in ("lifecycle_state", "steps", "deadline_misses", "late_samples", "step_rate_hz"):

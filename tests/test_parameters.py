@@ -299,7 +299,10 @@ def test_bad_values_and_unknown_keys_are_refused_at_start(tmp_path):
         path = write_dump(tmp_path / "recorder.yaml", f"{fqn}/recorder",
                           {"output_dir": str(tmp_path / "r"), "max_bag_size": 100})
         output = _refused(listener, "recorder", params_file=path)
-        assert f"parameter max_bag_size: node {fqn}/recorder has no such parameter; known: " in output
+        # one error shape for every node, the CLI's (ehs_ros.errors.error_line): "<node>: error: ..."
+        assert f"recorder: error: parameter max_bag_size: node {fqn}/recorder has no such parameter; known: " \
+            in output, output
+        assert "[recorder]" not in output
         assert "max_bag_size_bytes" in output
         for node, params, message in [
             ("recorder", {"output_dir": str(tmp_path / "r"), "realtime_priority": 120},
@@ -317,4 +320,60 @@ def test_bad_values_and_unknown_keys_are_refused_at_start(tmp_path):
             ("controller", {"rate_hz": "fast"}, "parameter rate_hz='fast': must be a number > 0 [Hz]"),
         ]:
             output = _refused(listener, node, params)
-            assert message in output, (node, params, output)
+            assert f"{node}: error: {message}" in output, (node, params, output)
+
+
+@pytest.mark.ros
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+@pytest.mark.parametrize("node", ["plant", "controller"])
+def test_an_unconfigured_managed_node_shows_every_parameter_and_configure_reads_them(node, tmp_path):
+    """Started with autostart:=false (as ehs-ros run and the launch file do), a managed node
+    answers list/describe/dump with every parameter of its table before configure (the derived
+    ones at their values in use); configure reads them (a value set before it counts) and the
+    unconfigured dump round-trips as --params-file."""
+    from ehs_ros.nodes.lifecycle_client import LifecycleClient
+
+    with Listener(topics=("controller_settings",)) as listener:
+        fqn = f"/{listener.prefix}/{node}"
+        lifecycle = LifecycleClient(listener.node)
+        with _process(listener, node, {"autostart": False}) as process:
+            unconfigured = dump(listener, node)
+            assert lifecycle.state(fqn, 30.0) == "unconfigured", process.output()
+            descriptors = describe(listener, node, ["rate_hz", "mode", "realtime_priority"])
+        expected = {**_file_values(node), "autostart": False}
+        assert {k: unconfigured.get(k) for k in expected} == expected
+        derived = set(unconfigured) - set(expected) - set(tables.RCLPY_PARAMETERS)
+        assert derived == {s.name for s in tables.specs_of(node) if s.derived and s.name not in expected}
+        assert None not in unconfigured.values()
+        rate = descriptors["rate_hz"]
+        assert rate.floating_point_range[0].from_value == 0.0 and "Hz" in rate.description
+        assert "lockstep" in descriptors["mode"].additional_constraints
+        assert descriptors["realtime_priority"].integer_range[0].to_value == 99
+        assert descriptors["mode"].read_only
+
+        path = write_dump(tmp_path / f"{node}.dump.yaml", fqn, unconfigured)
+        with _process(listener, node, params_file=path) as process:
+            again = dump(listener, node)
+            if node == "controller":   # a settable value set before configure is what configure reads
+                assert set_values(listener, node, law="levant").successful
+            assert lifecycle.wait_for(fqn, 30.0) and lifecycle.change(fqn, "configure"), process.output()
+            configured = dump(listener, node)
+            assert process.returncode is None, process.output()
+            if node == "controller":
+                assert listener.wait_until(lambda: "controller_settings" in listener.settings, 30.0)
+                import json
+
+                assert json.loads(listener.settings["controller_settings"])["law"] == "levant"
+    assert again == unconfigured
+    if node == "controller":
+        from ehs_ros.laws import get_law
+
+        levant = get_law("levant")
+        bound = float(levant.output_bound(levant.resolve({g: configured[f"levant.{g}"] for g in
+                                                          (p.name for p in levant.parameters)})))
+        assert configured["law"] == "levant" and configured["u_max_V"] == bound   # derived again
+        assert {k: v for k, v in configured.items() if k not in ("law", "u_max_V")} == \
+            {k: v for k, v in unconfigured.items() if k not in ("law", "u_max_V")}
+    else:
+        assert configured == unconfigured

@@ -161,6 +161,10 @@ class Probe:
         raise AssertionError(f"{name}: no answer")
 
     def set_parameter(self, name: str, value: float, timeout: float = 30.0) -> Any:
+        return self.set_parameters({name: value}, timeout)[0]
+
+    def set_parameters(self, values: Mapping[str, float], timeout: float = 30.0) -> list[Any]:
+        """One set_parameters request (as ``ros2 param load`` sends a file's values); the results."""
         from rcl_interfaces.msg import Parameter, ParameterType, ParameterValue
         from rcl_interfaces.srv import SetParameters
 
@@ -170,14 +174,14 @@ class Probe:
             client = self._clients[service] = self.node.create_client(SetParameters, service)
         assert client.wait_for_service(timeout_sec=timeout)
         request = SetParameters.Request(parameters=[Parameter(name=name, value=ParameterValue(
-            type=ParameterType.PARAMETER_DOUBLE, double_value=float(value)))])
+            type=ParameterType.PARAMETER_DOUBLE, double_value=float(value))) for name, value in values.items()])
         for attempt in range(3):   # idempotent: sent again if the answer was lost (see call)
             future = client.call_async(request)
             deadline = time.monotonic() + (timeout if attempt == 2 else 10.0)
             while not future.done() and time.monotonic() < deadline:
                 time.sleep(0.01)
             if future.done():
-                return future.result().results[0]
+                return list(future.result().results)
             client.remove_pending_request(future)
         raise AssertionError(f"{service}: no answer")
 
@@ -329,6 +333,35 @@ def test_pause_resume_play_next_seek_and_clock(tmp_path, probe_factory):
     clocks = [c for _, c in probe.clock]
     assert clocks == sorted(clocks)
     assert clocks[0] == T0 and T0 + 900 * MS <= clocks[-1] <= T0 + 999 * MS
+
+
+def test_a_parameter_load_with_the_values_in_use_neither_seeks_nor_re_anchors(tmp_path, probe_factory):
+    """`ros2 param load /replay` (a dump: every settable parameter at its value in use) must not
+    seek back to seek_s; only a change of seek_s seeks."""
+    source = write_project_bag(tmp_path / "source", schedule(1000, period_ns=MS, every_string=0))
+    probe = probe_factory(topics=(JS_TOPIC,))
+    replay = probe.replay(source, "start_paused:=true", "quiet:=true")
+    with replay:
+        probe.wait_matched([JS_TOPIC], replay)
+        assert probe.set_parameter("seek_s", 0.5).successful
+        assert probe.call("play_next").success
+        assert probe.call("play_next").success
+        probe.wait_until(lambda: len(probe.seqs()) >= 2, what="two messages after the seek")
+        results = probe.set_parameters({"rate": 1.0, "seek_s": 0.5})      # the values in use
+        assert all(r.successful for r in results), [r.reason for r in results]
+        assert probe.call("play_next").success
+        probe.wait_until(lambda: len(probe.seqs()) >= 3, what="the next message")
+        assert probe.seqs() == [500, 501, 502]                           # not 500 again
+        assert probe.set_parameter("seek_s", 0.25).successful             # a change seeks
+        assert probe.call("play_next").success
+        probe.wait_until(lambda: len(probe.seqs()) >= 4, what="the message at 0.25 s")
+        assert probe.seqs() == [500, 501, 502, 250]
+        assert probe.call("seek").success                                 # the service seeks again
+        assert probe.call("play_next").success
+        probe.wait_until(lambda: len(probe.seqs()) >= 5, what="the message at 0.25 s again")
+        assert probe.seqs() == [500, 501, 502, 250, 250]
+        assert probe.call("stop").success
+        finish(replay)
 
 
 @pytest.mark.parametrize("kind", ["rosbags-v8-sqlite3", "rosbags-v9-mcap-split", "rosbags-v9-zstd-message"])

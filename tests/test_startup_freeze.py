@@ -62,3 +62,55 @@ def test_the_loop_process_gets_a_short_switch_interval_never_a_longer_one(monkey
         assert sys.getswitchinterval() == pytest.approx(5e-5, abs=2e-6)  # (kept to the microsecond)
     finally:
         sys.setswitchinterval(before)
+
+
+def test_the_replay_node_prepares_its_own_process_only_before_its_player_starts(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """One home of the loop process's set-up: the replay node calls prepare_loop_process (no
+    switch interval of its own), in its own process only, before the player thread starts."""
+    from ehs_ros.nodes import replay
+
+    assert not hasattr(replay, "SWITCH_INTERVAL_S")
+    calls: list[str] = []
+    monkeypatch.setattr(_realtime, "prepare_loop_process", lambda: calls.append("prepare"))
+    thread = SimpleNamespace(start=lambda: calls.append("player"))
+    replay.ReplayNode.start(SimpleNamespace(owns_process=True, _thread=thread))   # type: ignore[arg-type]
+    assert calls == ["prepare", "player"]
+    calls.clear()
+    replay.ReplayNode.start(SimpleNamespace(owns_process=False, _thread=thread))  # type: ignore[arg-type]
+    assert calls == ["player"]
+    made: list[dict] = []
+    monkeypatch.setattr(replay, "ReplayNode", lambda **kwargs: made.append(kwargs))
+    monkeypatch.setattr(replay, "run_node", lambda name, factory, argv: factory("context") or 0)
+    replay.main([])
+    assert made == [{"context": "context", "owns_process": True}]     # main: the process is the node's
+
+
+def test_the_composed_loop_process_gets_the_same_set_up(monkeypatch: pytest.MonkeyPatch) -> None:
+    """composed.main prepares its process like the other loop processes (the gc freeze and the
+    switch interval), after the loop's start-up and before it runs."""
+    from rclpy.task import Future
+
+    from ehs_ros.nodes import composed
+
+    calls: list[str] = []
+
+    class Loop:
+        def __init__(self, context: object) -> None:
+            self.stop = Future()
+
+        def start(self) -> None:
+            calls.append("start")
+
+        def run(self) -> int:
+            calls.append("run")
+            return 0
+
+        def destroy(self) -> None:
+            calls.append("destroy")
+
+    monkeypatch.setattr(composed, "ComposedLoop", Loop)
+    monkeypatch.setattr(_realtime, "prepare_loop_process", lambda: calls.append("prepare"))
+    monkeypatch.setattr(_realtime, "freeze_startup_objects", lambda: calls.append("freeze only"))
+    assert composed.main(["composed"]) == 0
+    assert calls == ["start", "prepare", "run", "destroy"]

@@ -19,6 +19,10 @@ every rule that applies is named in the message:
   fresh command), stale or foreign commands refused, samples withheld, late samples, resent
   lockstep samples; a transition refused.
 - OK otherwise (running, or done).
+
+Values are text (``DiagnosticStatus.values``); a rate is there only once it has a value: the
+measured ``sample_rate_hz`` / ``step_rate_hz`` from a node's second report on (the first has
+no interval to measure over), the configured ``rate_hz`` once the period is known.
 """
 
 from __future__ import annotations
@@ -171,6 +175,7 @@ def plant_diagnostic(status: Mapping[str, Any], previous: Mapping[str, Any] | No
     }
     if mode == "lockstep":
         values["resends"] = _get(status, "lockstep", "resends", default=0)
+    _omit_unmeasured(values, "rate_hz", "sample_rate_hz")
     ok_text = {"done": "done", "stopped": "stopped", "starting": "starting (waiting for the subscribers)"}.get(
         str(loop), f"running ({'armed' if supervisor == 'armed' else supervisor})")
     return Diagnostic(rules.level, rules.message(ok_text), f"{_node(status, 'plant')}: loop",
@@ -205,9 +210,19 @@ def controller_diagnostic(status: Mapping[str, Any], previous: Mapping[str, Any]
         "settings_revision": _get(status, "settings_revision"), "plant": plant,
         "connection": "plant seen" if plant else "no plant yet",
     }
+    _omit_unmeasured(values, "rate_hz", "step_rate_hz")
     ok_text = f"running ({law})" if law else "running"
     return Diagnostic(rules.level, rules.message(ok_text), f"{_node(status, 'controller')}: loop",
                       f"plant:{plant}" if plant else "plant:none", {k: _text(v) for k, v in values.items()})
+
+
+def _omit_unmeasured(values: dict[str, Any], *keys: str) -> None:
+    """Drop the rates that have no value yet (the measured one in a node's first report: no
+    interval to measure over; the configured one before the period is known): a monitor then
+    sees no key rather than an empty, unplottable string."""
+    for key in keys:
+        if values.get(key) is None:
+            values.pop(key, None)
 
 
 def _node(status: Mapping[str, Any], default: str) -> str:

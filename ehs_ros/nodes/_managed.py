@@ -144,8 +144,9 @@ class ManagedLoopNode:
         self._entities: tuple[set[Any], ...] = ()
         n = self.node
         self.identity = f"{fully_qualified_name(n)}#{secrets.token_hex(4)}"
-        # Every parameter from the node's table (ehs_ros.nodes.parameters); these two now, the
-        # rest at configure (NodeParameters.finish then refuses the keys the node does not have).
+        # Every parameter from the node's table (ehs_ros.nodes.parameters), declared now, so an
+        # unconfigured node answers `ros2 param list/describe/dump` with all of them; configure
+        # reads and checks them again (NodeParameters.declare: the value in use then).
         self.process = process
         self.parameters = NodeParameters(n, self.parameter_specs(), process)
         self.autostart = self.parameters.declare("autostart")
@@ -154,6 +155,22 @@ class ManagedLoopNode:
                                              topics.topic_qos(self.STATUS_KEY))
         self.published[self.pub_status.topic_name] += 0
         self._make_diagnostics()
+        self._declare_at_construction()
+
+    def _declare_parameters(self) -> None:
+        """Declare and check every parameter (override): at construction, and again at each
+        configure, which then takes the values in use (idempotent, no ROS entity made)."""
+        raise NotImplementedError
+
+    def _declare_at_construction(self) -> None:
+        """:meth:`_declare_parameters` before configure, for the parameter services. A value
+        that is refused leaves the rest undeclared: configure refuses it again, with the
+        reason (one log line; with autostart, one line and exit 2)."""
+        try:
+            self._declare_parameters()
+            self.parameters.finish()
+        except Exception as exc:  # noqa: BLE001 - configure reports it
+            self.log.debug(f"parameters not all declared before configure: {exc}")
 
     def create_wall_timer(self, period_s: float, callback: Callable[[], Any]) -> Any:
         """A timer of the node on the steady clock, whatever ``use_sim_time`` says: the loop's

@@ -107,6 +107,7 @@ class NodeParameters:
         self.process = process
         self.overrides: dict[str, Any] = dict(getattr(node, "_parameter_overrides", None) or {})
         self.values: dict[str, Any] = {}
+        self._derived: dict[str, Any] = {}      # derived defaults declared: name -> value
         previous = getattr(node, "_ehs_node_parameters", None)
         if previous is not None:            # configured again: one set of callbacks only
             node.remove_pre_set_parameters_callback(previous._coerce)
@@ -139,14 +140,26 @@ class NodeParameters:
         """Declare ``name`` with the value given by the user, else ``default`` (else the
         spec's), checked; returns it."""
         spec = self.specs[name]
-        if self.node.has_parameter(name):   # a managed node configured again (after cleanup)
+        if self.node.has_parameter(name):   # declared before (a managed node: at construction)
             value = self.check(name, self.node.get_parameter(name).value)
+            if (default is not _UNSET and not spec.read_only and name not in self.overrides
+                    and self._derived.get(name, _UNSET) == value):
+                # a derived default nobody set since: derived again from the values in use now
+                # (the controller's u_max_V after a `ros2 param set law` before configure)
+                fresh = self.check(name, default)
+                if fresh != value:
+                    from rclpy.parameter import Parameter
+
+                    self.node.set_parameters([Parameter(name, value=fresh)])
+                    value = self._derived[name] = fresh
             self.values[name] = value
             return value
         if name in self.overrides:
             value = self.check(name, given_value(self.overrides[name]))
         else:
             value = self.check(name, spec.default if default is _UNSET else default)
+            if default is not _UNSET:
+                self._derived[name] = value
         self._declare(spec, value)
         self.values[name] = value
         return value
@@ -186,9 +199,12 @@ class NodeParameters:
             raise ConfigError(
                 f"parameter {unknown[0]}: node {fully_qualified_name(self.node)} has no such parameter"
                 + (f" (nor {', '.join(unknown[1:])})" if unknown[1:] else "") + f"; known: {', '.join(known)}")
-        if not self._finished:          # configured again: the callback is there
-            self.node.add_on_set_parameters_callback(self._on_set)
-            self._finished = True
+        # Added (again) last: rclpy calls the last added callback first, so every value is
+        # checked here before a node's own callback (added at configure) sees it.
+        if self._finished:
+            self.node.remove_on_set_parameters_callback(self._on_set)
+        self.node.add_on_set_parameters_callback(self._on_set)
+        self._finished = True
 
     # -- run time ------------------------------------------------------------------------------
     def _coerce(self, parameters: list[Any]) -> list[Any]:

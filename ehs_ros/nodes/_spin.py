@@ -34,7 +34,7 @@ import threading
 from typing import Any
 from collections.abc import Callable, Sequence
 
-from ..errors import EhsError, exit_code_of
+from ..errors import EhsError, error_line, exit_code_of
 
 SPIN_SLICE_S = 0.05
 EXECUTORS = ("events", "single_threaded")
@@ -132,15 +132,13 @@ def spin(executor: Any, node: Any, stop: Any) -> None:
 
 
 def run_node(node_name: str, factory: Callable[[Any], Any], argv: Sequence[str] | None, *,
-             config_errors: tuple[type[BaseException], ...] = (),
-             error_prefix: str | None = None) -> int:
+             config_errors: tuple[type[BaseException], ...] = ()) -> int:
     """Run one node process (see the module docstring); the process exit code.
 
-    An EhsError of ``factory`` or ``start()`` is one line on stderr and its class's exit code
+    An EhsError of ``factory`` or ``start()`` is one line on stderr, ``<node_name>: error: ...``
+    (:func:`ehs_ros.errors.error_line`, the CLI's shape too), and its class's exit code
     (ConfigError: 2); ``config_errors``: other exceptions reported so, with exit code 2.
-    ``error_prefix``: the start of that line (default ``<node_name>: error:``).
     """
-    prefix = f"{node_name}: error:" if error_prefix is None else error_prefix
     reported: tuple[type[BaseException], ...] = (EhsError, *config_errors)
     signals = StopSignals()
     signals.install()       # before rclpy loads (seconds): a SIGINT meanwhile stops the node, no traceback
@@ -150,7 +148,7 @@ def run_node(node_name: str, factory: Callable[[Any], Any], argv: Sequence[str] 
         try:
             context = init_context(argv)
         except Exception as exc:  # noqa: BLE001 - e.g. malformed --ros-args
-            print(f"{prefix} cannot initialize ROS: {exc}", file=sys.stderr, flush=True)
+            print(error_line(node_name, f"cannot initialize ROS: {exc}"), file=sys.stderr, flush=True)
             return 2
         obj = None
         executor = None
@@ -160,7 +158,7 @@ def run_node(node_name: str, factory: Callable[[Any], Any], argv: Sequence[str] 
                 signals.attach(obj.stop)
                 obj.start()
             except reported as exc:
-                print(f"{prefix} {exc}", file=sys.stderr, flush=True)
+                print(error_line(node_name, exc), file=sys.stderr, flush=True)
                 if obj is not None:
                     obj.finish()
                 return exit_code_of(exc) if isinstance(exc, EhsError) else 2
@@ -174,7 +172,8 @@ def run_node(node_name: str, factory: Callable[[Any], Any], argv: Sequence[str] 
             except KeyboardInterrupt:
                 pass
             except Exception as exc:  # noqa: BLE001 - one line; the node still finishes below
-                print(f"{prefix} while running: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+                print(error_line(node_name, f"while running: {type(exc).__name__}: {exc}"), file=sys.stderr,
+                      flush=True)
                 obj.exit_code = 1
             obj.finish()
             return int(obj.exit_code)

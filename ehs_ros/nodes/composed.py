@@ -51,6 +51,7 @@ from typing import Any
 from collections.abc import Callable, Sequence
 
 from ..config import ConfigError
+from ..errors import error_line
 from ..loop.channel import Channel
 from ..loop.completeness import PER_STEP_KEYS
 from . import _cdr
@@ -319,7 +320,7 @@ class ComposedLoop:
 
     @staticmethod
     def _report(text: str) -> None:
-        print(f"[composed] error: {text}", file=sys.stderr, flush=True)
+        print(error_line(NODE_NAME, text), file=sys.stderr, flush=True)
 
     def _loop_ended(self) -> None:
         if self._cpu is not None and not self._cpu[1]:
@@ -405,14 +406,14 @@ class ComposedLoop:
         except Exception as exc:  # noqa: BLE001 - the bag is still closed below
             self._report(f"recorder drain interrupted ({type(exc).__name__}: {exc})")
         dds = Counter({p.topic_name: p.dds_published for p in self.publishers if p.dds_published})
-        print(f"[composed] {self.channel.delivered} in-process deliveries, per-step messages also on DDS for "
+        print(f"{NODE_NAME}: {self.channel.delivered} in-process deliveries, per-step messages also on DDS for "
               f"outside subscribers: {dict(dds) or 'none'}", file=sys.stderr, flush=True)
         protocol = getattr(self.plant, "protocol", None)
         if self._cpu is not None and self._cpu[1] and protocol is not None and protocol.k:
             cpu = self._cpu[1] - self._cpu[0]
             # The CPU the process spent on the loop (all its threads), from the first in-process
             # delivery to the last sample: what the loop costs whatever the machine's load.
-            print(f"[composed] loop CPU time: {cpu:.3f} s for {protocol.k} steps ({cpu / protocol.k * 1e6:.1f} us "
+            print(f"{NODE_NAME}: loop CPU time: {cpu:.3f} s for {protocol.k} steps ({cpu / protocol.k * 1e6:.1f} us "
                   "per step)", file=sys.stderr, flush=True)
         try:
             self.recorder.close()
@@ -468,18 +469,19 @@ def main(argv: Sequence[str] | None = None) -> int:
                 helpers.stop_on_signals(loop.stop)
             loop.start()
             # the process owner's choice (only main, not a ComposedLoop made in another
-            # program): the start-up objects out of the collector's sight, or each full
-            # collection walks them all again (~10 % of the loop's CPU time)
-            from ._realtime import freeze_startup_objects
+            # program), the one set-up of every loop process (ehs_ros.nodes._realtime): the
+            # start-up objects out of the collector's sight, or each full collection walks
+            # them all again (~10 % of the loop's CPU time), and the interpreter switch interval
+            from ._realtime import prepare_loop_process
 
-            freeze_startup_objects()
+            prepare_loop_process()
             return loop.run()
         finally:
             if loop is not None:
                 loop.destroy()
             rclpy.try_shutdown(context=context)
     except ConfigError as exc:
-        print(f"{NODE_NAME}: error: {exc}", file=sys.stderr, flush=True)
+        print(error_line(NODE_NAME, exc), file=sys.stderr, flush=True)
         return 2
     except KeyboardInterrupt:
         return 0

@@ -267,7 +267,17 @@ class ControllerNode(ManagedLoopNode):
 
     # ------------------------------------------------------------------ parameters
     def _read_parameters(self) -> None:
+        """Every parameter declared and checked (:meth:`_declare_parameters`), then the
+        run-time callbacks (a law switch needs the configured controller)."""
         n = self.node
+        self._declare_parameters()
+        self._pending: tuple[dict[str, Any], ControllerSettings] | None = None
+        n.add_on_set_parameters_callback(self._on_set_parameters)
+        n.add_post_set_parameters_callback(self._post_set_parameters)
+        self._parameter_callbacks = True
+        self.parameters.finish()      # after: its check of each value runs first (rclpy calls the last added first)
+
+    def _declare_parameters(self) -> None:
         params = self.parameters
         values = params.declare_all([s for s in params.specs if not params.specs[s].read_only and s != "u_max_V"])
         law = get_law(values["law"])
@@ -291,11 +301,6 @@ class ControllerNode(ManagedLoopNode):
         self.cpu_wakeup_latency_us = params.declare("cpu_wakeup_latency_us")
         self.settings = check_parameters(values, self.period, touched_laws=law_names())
         self._values = values
-        self._pending: tuple[dict[str, Any], ControllerSettings] | None = None
-        n.add_on_set_parameters_callback(self._on_set_parameters)
-        n.add_post_set_parameters_callback(self._post_set_parameters)
-        self._parameter_callbacks = True
-        params.finish()      # after: its check of each value runs first (rclpy calls the last added first)
 
     def _on_set_parameters(self, parameters: list[Any]) -> Any:
         from rcl_interfaces.msg import SetParametersResult

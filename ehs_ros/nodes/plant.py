@@ -148,7 +148,7 @@ class PlantNode(ManagedLoopNode):
     # ================================================================== lifecycle
     def _configure(self) -> None:
         """Parameters read and checked, the backend configured (connected), topics made."""
-        self._read_parameters()
+        self._declare_parameters()
         self._build_backend()
         self._make_ros_entities()
         self._loop_ran = False                   # a new run: activate may start it
@@ -210,7 +210,9 @@ class PlantNode(ManagedLoopNode):
             self.backend.close()
 
     # ================================================================== parameters
-    def _read_parameters(self) -> None:
+    def _declare_parameters(self) -> None:
+        """Every parameter declared and checked (at construction, and again at configure:
+        ManagedLoopNode), the run's settings derived from them."""
         params = self.parameters
         self.backend_name = params.declare("backend")
         self.parameters_file = as_file("parameters_file", params.declare("parameters_file"))

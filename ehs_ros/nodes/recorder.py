@@ -99,7 +99,7 @@ from ehs_ros.bag import (
 from ehs_ros.bag.cdr import header_stamps_ns
 from ehs_ros.bag.errors import MessageDefinitionNotFoundError
 from ehs_ros.bag.msgdef import MessageDefinition
-from ehs_ros.errors import ConfigError
+from ehs_ros.errors import ConfigError, error_line
 from ehs_ros.nodes._params import EMBEDDED, OWN_PROCESS, NodeHost, NodeParameters
 from ehs_ros.nodes.parameters import default_bag_dir, recorder_default_topics, recorder_specs
 from ehs_ros.loop.completeness import (
@@ -738,7 +738,8 @@ class Recorder(Node):
                 try:
                     self._write_pending_locked()
                 except Exception as exc:  # noqa: BLE001 - the bag must still be closed
-                    print(f"[recorder] error: in-process messages not written: {exc!r}", file=sys.stderr, flush=True)
+                    print(error_line(NODE_NAME, f"in-process messages not written: {exc!r}"), file=sys.stderr,
+                          flush=True)
                 self._closed = True
                 report = None
                 try:
@@ -746,12 +747,12 @@ class Recorder(Node):
                     self._writer.set_custom_data({CUSTOM_DATA_KEY: json.dumps(
                         report, sort_keys=True, separators=(",", ":"))})
                 except Exception as exc:  # noqa: BLE001 - the bag must still be closed
-                    print(f"[recorder] error: completeness record not written: {exc!r}",
+                    print(error_line(NODE_NAME, f"completeness record not written: {exc!r}"),
                           file=sys.stderr, flush=True)
                 self._final = self._writer.close()
                 counts = ", ".join(f"{info.topic_metadata.name}: {info.message_count}"
                                    for info in self._final.topics_with_message_count)
-                print(f"[recorder] wrote {self._final.message_count} messages to "
+                print(f"{NODE_NAME}: wrote {self._final.message_count} messages to "
                       f"{self._writer.bag_dir} ({counts or 'no topics'})", file=sys.stderr,
                       flush=True)
                 if report is not None:
@@ -782,14 +783,14 @@ def _with_message_info(subscription: Any) -> Any:
 def _log_completeness(report: dict[str, Any]) -> None:
     """One line when complete; loud and line by line when not."""
     if report.get("complete"):
-        print("[recorder] bag complete: every published sample is in the bag", file=sys.stderr,
+        print(f"{NODE_NAME}: bag complete: every published sample is in the bag", file=sys.stderr,
               flush=True)
     else:
-        print("[recorder] WARNING: BAG INCOMPLETE:", file=sys.stderr, flush=True)
+        print(f"{NODE_NAME}: WARNING: BAG INCOMPLETE:", file=sys.stderr, flush=True)
         for problem in report.get("problems", []):
-            print(f"[recorder] WARNING:   {problem}", file=sys.stderr, flush=True)
+            print(f"{NODE_NAME}: WARNING:   {problem}", file=sys.stderr, flush=True)
     for warning in report.get("warnings", []):
-        print(f"[recorder] warning: {warning}", file=sys.stderr, flush=True)
+        print(f"{NODE_NAME}: warning: {warning}", file=sys.stderr, flush=True)
 
 
 def _drain(spin_once: Callable[[float], None], node: Recorder, signals: Any, context: Any) -> None:
@@ -799,7 +800,7 @@ def _drain(spin_once: Callable[[float], None], node: Recorder, signals: Any, con
     while signals.count < 2 and context.ok() and time.monotonic() < deadline and not node.drained():
         spin_once(0.05)
     if not node.drained():
-        print(f"[recorder] stopped before draining (statuses from {node.tracker.status_sources}; "
+        print(f"{NODE_NAME}: stopped before draining (statuses from {node.tracker.status_sources}; "
               f"final from all: {node.tracker.all_final})", file=sys.stderr, flush=True)
 
 
@@ -840,7 +841,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     from ._spin import run_node
 
-    return run_node(NODE_NAME, _RecorderProcess, argv, error_prefix="[recorder] error:",
+    return run_node(NODE_NAME, _RecorderProcess, argv,
                     config_errors=(RecorderConfigError, contract.TopicsConfigError))
 
 

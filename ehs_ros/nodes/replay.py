@@ -42,7 +42,9 @@ Parameters (``ros2 bag play`` option in brackets; read once at start unless note
 ``realtime_priority`` (50)             SCHED_FIFO priority of the player thread when rate > 0;
                                        0 = normal scheduling (refused without CAP_SYS_NICE: a warning)
 ``seek_s`` (settable at run time)      ``ros2 param set /replay seek_s 3.5`` jumps to 3.5 s
-                                       after the bag's first message (seek)
+                                       after the bag's first message (seek); only a change
+                                       seeks (``ros2 param load`` with the values in use does
+                                       not; ``~/seek`` seeks to the current value again)
 
 Services (``std_srvs/srv/Trigger``; rosbag2_interfaces is not available here): ``~/pause``,
 ``~/resume``, ``~/toggle_paused`` (message: the new state), ``~/is_paused`` (success = paused),
@@ -79,7 +81,6 @@ from .parameters import replay_specs
 
 NODE_NAME = "replay"
 CLOCK_TOPIC = "/clock"
-SWITCH_INTERVAL_S = 0.0005
 
 
 def _rclpy_qos(profile: Any) -> Any:
@@ -113,12 +114,15 @@ class ReplayNode:
 
     executor_kind = "events"
 
-    def __init__(self, context: Any = None) -> None:
+    def __init__(self, context: Any = None, owns_process: bool = False) -> None:
+        """``owns_process``: this node is its process's only one (its ``main``): :meth:`start`
+        then prepares the process for the player thread (ehs_ros.nodes._realtime)."""
         import rclpy
         from rcl_interfaces.msg import SetParametersResult
         from rclpy.task import Future
         from std_srvs.srv import Trigger
 
+        self.owns_process = owns_process
         self.node = n = rclpy.create_node(NODE_NAME, context=context)
         self.log = n.get_logger()
         self.stop = Future()
@@ -226,11 +230,16 @@ class ReplayNode:
             {p.topic_name: p.get_subscription_count() for p in self.publishers.values()}, sort_keys=True)))
 
         def on_set(parameters: Sequence[Any]) -> Any:
+            # Only a change acts: `ros2 param load` (or a set of every parameter) gives each its
+            # value in use again, which must neither seek nor re-anchor the schedule (the
+            # ~/seek service seeks to the current seek_s again).
             for p in parameters:
                 try:
+                    if p.name not in ("rate", "seek_s") or p.value == n.get_parameter(p.name).value:
+                        continue
                     if p.name == "rate":
                         self.player.set_rate(p.value)          # checked by the parameter's spec
-                    elif p.name == "seek_s":
+                    else:
                         ok, message = self._seek(p.value)
                         if not ok:
                             return SetParametersResult(successful=False, reason=message)
@@ -239,12 +248,18 @@ class ReplayNode:
             return SetParametersResult(successful=True)
 
         n.add_on_set_parameters_callback(on_set)
-        # The player thread waits for the GIL at most this long after its sleep (default 5 ms)
-        sys.setswitchinterval(SWITCH_INTERVAL_S)
         self._thread = threading.Thread(target=self._play, name="ehs-replay", daemon=True)
 
     def start(self) -> None:
-        """Start playing (the player thread), once the process harness spins the node."""
+        """Start playing (the player thread), once the process harness spins the node. In a
+        process of its own, first the loop process's set-up (the one home of it,
+        :func:`ehs_ros.nodes._realtime.prepare_loop_process`: the start-up objects out of the
+        garbage collector's sight, and the interpreter switch interval, so the player thread
+        woken for a message does not wait milliseconds for the interpreter lock)."""
+        if self.owns_process:
+            from ._realtime import prepare_loop_process
+
+            prepare_loop_process()
         self._thread.start()
 
     # -- publishing ----------------------------------------------------------------------------
@@ -349,7 +364,7 @@ class ReplayNode:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point (``ehs-replay``, ``python -m ehs_ros.nodes.replay --ros-args ...``)."""
-    return run_node(NODE_NAME, lambda context: ReplayNode(context=context), argv)
+    return run_node(NODE_NAME, lambda context: ReplayNode(context=context, owns_process=True), argv)
 
 
 if __name__ == "__main__":

@@ -85,23 +85,24 @@ def load_scenarios(path: str | Path = "scenarios.yaml") -> dict[str, Scenario]:
     return scenarios
 
 
-def select_scenarios(choice: str, scenarios: Mapping[str, Scenario]) -> list[Scenario]:
-    """``choice`` is a scenario id or 'all'; an unknown one is refused with the known ids."""
+def select_scenarios(choice: str, scenarios: Mapping[str, Scenario], *, allow_all: bool = True) -> list[Scenario]:
+    """``choice`` is a scenario id or (``allow_all``) 'all'; an unknown one is refused with
+    what is allowed (the known ids, and 'all' only where it is)."""
     choice = str(choice).strip()
-    if choice == "all":
+    if choice == "all" and allow_all:
         return [scenarios[k] for k in sorted(scenarios)]
     if choice not in scenarios:
-        raise ConfigError(f"scenario {choice!r} unknown; allowed: {', '.join(sorted(scenarios))}, all")
+        allowed = ", ".join(sorted(scenarios)) + (", all" if allow_all else "")
+        raise ConfigError(f"scenario {choice!r} unknown; allowed: {allowed}")
     return [scenarios[choice]]
 
 
 def select_scenario(choice: str, scenarios: Mapping[str, Scenario], option: str = "--scenario") -> Scenario:
     """The one scenario ``choice`` names, for a command that runs one ('all' is refused)."""
-    selected = select_scenarios(choice, scenarios)
-    if len(selected) != 1:
+    if str(choice).strip() == "all":
         raise ConfigError(f"{option}={str(choice).strip()!r}: this command runs one scenario; "
                           f"allowed: {', '.join(sorted(scenarios))}")
-    return selected[0]
+    return select_scenarios(choice, scenarios, allow_all=False)[0]
 
 
 def parse_laws(text: str | Sequence[str]) -> list[str]:
