@@ -78,13 +78,13 @@ def machine_info() -> dict:
     return info
 
 
-def scenario_settings(law: str, tau_s: float, duration_s: float) -> SimulationSettings:
+def scenario_settings(law: str, tau_s: float, duration_s: float, integrator: str = "rk4") -> SimulationSettings:
     s1 = load_mapping("scenarios.yaml")["scenario_1"]
     reference = Reference(s1["amplitude_m"], s1["frequency_rad_per_s"], s1["offset_m"])
     controller = ControllerSettings(law=law, period=check_period(tau_s), reference=reference,
                                     activation_delay_s=s1["activation_delay_s"])
     return SimulationSettings(controller, plant=PlantParameters.from_yaml("plant_table1.yaml"),
-                              duration_s=duration_s, max_substep_s=1e-5)
+                              duration_s=duration_s, max_substep_s=1e-5, integrator=integrator)
 
 
 # ============================================================================ ours
@@ -242,24 +242,24 @@ def profile(settings: SimulationSettings, n: int = 2_000_000) -> dict:
     """ns per control step of each part, by compiled loops around the core kernels."""
     import numba as nb
     from ehs_ros.control import control_step
-    from ehs_ros.model import new_cache, plant_advance, plant_measure
+    from ehs_ros.model import INTEGRATORS, new_cache, plant_advance, plant_measure
 
     @nb.njit
-    def plant_only(x, p, cache, n, tau_ns, u_amp):
+    def plant_only(x, p, cache, n, tau_ns, u_amp, integrator):
         for k in range(n):
             plant_advance(float(k * tau_ns) * 1e-9, float((k + 1) * tau_ns) * 1e-9, x,
-                          u_amp * (1.0 if (k // 7) % 2 == 0 else -1.0), 1, p, cache)
+                          u_amp * (1.0 if (k // 7) % 2 == 0 else -1.0), 1, p, cache, integrator)
         return x[0]
 
     @nb.njit
-    def plant_and_measure(x, p, cache, meas, n, tau_ns, u_amp):
+    def plant_and_measure(x, p, cache, meas, n, tau_ns, u_amp, integrator):
         s = 0.0
         for k in range(n):
             t = float(k * tau_ns) * 1e-9
             plant_measure(t, x, p, meas, cache)
             s += meas[4]
             plant_advance(t, float((k + 1) * tau_ns) * 1e-9, x,
-                          u_amp * (1.0 if (k // 7) % 2 == 0 else -1.0), 1, p, cache)
+                          u_amp * (1.0 if (k // 7) % 2 == 0 else -1.0), 1, p, cache, integrator)
         return s
 
     @nb.njit
@@ -304,16 +304,19 @@ def profile(settings: SimulationSettings, n: int = 2_000_000) -> dict:
         fn(*args, **kwargs)
         return time.process_time() - t0
 
-    run("plant RK4 step (plant_advance, 1 substep)", plant_only,
-        lambda m: (plant.initial_state(), p, new_cache(), m, tau_ns, 20.0))
-    run("plant RK4 + plant_measure", plant_and_measure,
-        lambda m: (plant.initial_state(), p, new_cache(), meas.copy(), m, tau_ns, 20.0))
+    integrator = INTEGRATORS[settings.integrator]
+    method = settings.integrator.upper()
+    run(f"plant {method} step (plant_advance, 1 substep)", plant_only,
+        lambda m: (plant.initial_state(), p, new_cache(), m, tau_ns, 20.0, integrator))
+    run(f"plant {method} + plant_measure", plant_and_measure,
+        lambda m: (plant.initial_state(), p, new_cache(), meas.copy(), m, tau_ns, 20.0, integrator))
     run("control_step (reference, ideal source, law, clamp)", controller_only,
         lambda m: (spec.kernel, c.packed_law(), np.zeros(4), c.reference.packed(), p, c.packed_ctrl(),
                    np.zeros(4), np.zeros(4), meas.copy(), m, tau_ns, c.period.sample_s))
     run("law kernel alone", law_only, lambda m: (spec.kernel, c.packed_law(), np.zeros(4), m, c.period.sample_s))
     for decimate in (1, 1000):
-        s = SimulationSettings(c, plant=plant, duration_s=n * c.period.sample_s, decimate=decimate)
+        s = SimulationSettings(c, plant=plant, duration_s=n * c.period.sample_s, decimate=decimate,
+                               integrator=settings.integrator)
         simulate(s)
         times = [cpu_of(simulate, s) for _ in range(5)]
         out[f"whole loop, decimate={decimate}"] = min(times) / n * 1e9
@@ -321,7 +324,7 @@ def profile(settings: SimulationSettings, n: int = 2_000_000) -> dict:
     from ehs_ros.simulator import COLUMNS, record_array
     out["  of which record_array (fresh pages) alone"] = min(cpu_of(record_array, n, len(COLUMNS))
                                                            for _ in range(5)) / n * 1e9
-    s = SimulationSettings(c, plant=plant, duration_s=n * c.period.sample_s)
+    s = SimulationSettings(c, plant=plant, duration_s=n * c.period.sample_s, integrator=settings.integrator)
     simulate_metrics(s, window_start_s=0.05)
     times = [cpu_of(simulate_metrics, s, window_start_s=0.05) for _ in range(5)]
     out["whole loop, metrics in the loop (campaign), no record"] = min(times) / n * 1e9
@@ -335,6 +338,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=5, help="timed runs of simulate() (>= 5)")
     parser.add_argument("--duration", type=float, default=20.0, help="horizon of our runs [s]")
     parser.add_argument("--tau", type=float, default=1e-5, help="control period [s]")
+    parser.add_argument("--integrator", default="rk4", choices=("rk4", "rk3", "rk2"),
+                        help="the plant's integrator (SimulationSettings.integrator; rk4 is the default)")
     parser.add_argument("--scipy-horizon", type=float, default=0.02, help="solve_ivp baselines' horizon [s]")
     parser.add_argument("--control-horizon", type=float, default=0.01, help="python-control baseline's horizon [s]")
     parser.add_argument("--skip-baselines", action="store_true")
@@ -350,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
           f"load average {m['load_average_1_5_15']}; python {m['python']}, numpy {m['numpy']}, "
           f"numba {m['numba']}, scipy {m['scipy']}, control {m['control']}")
 
-    settings = scenario_settings(args.law, args.tau, args.duration)
+    settings = scenario_settings(args.law, args.tau, args.duration, args.integrator)
     t0 = time.perf_counter()
     warm_up([args.law])
     simulate(SimulationSettings(settings.controller, plant=settings.plant, duration_s=0.01))
@@ -363,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
     verdict = (f"{'meets' if ours['cpu_median_s'] <= TARGET_S else 'MISSES'} the {TARGET_S:g} s target "
                f"in CPU time, {'meets' if ours['wall_median_s'] <= TARGET_S else 'MISSES'} it in wall time")
     print(f"\nours: simulate(), scenario 1, law {args.law}, tau {args.tau:g} s, {ours['steps']:,} steps x "
-          f"{ours['substeps_per_step']} RK4 substep, {args.duration:g} s, every sample recorded")
+          f"{ours['substeps_per_step']} {args.integrator.upper()} substep, {args.duration:g} s, every sample recorded")
     print(f"  wall median {ours['wall_median_s']:.3f} s (min {ours['wall_min_s']:.3f}, cpu median "
           f"{ours['cpu_median_s']:.3f}) over {args.runs} runs = {ours['ns_per_step_median']:.0f} ns/step "
           f"(min {ours['ns_per_step_min']:.0f}); cpu min {ours['cpu_min_s']:.3f} s; {verdict}")

@@ -93,10 +93,10 @@ _LAW: Any = None
 _LOOP: Any = None
 
 
-def _template(law_p, memory, ctrl, ref, plant_p, red_state, x, tau_ns, k_start, k_end, n_sub,
+def _template(law_p, memory, ctrl, ref, plant_p, red_state, x, integrator, tau_ns, k_start, k_end, n_sub,
               decimate, out, meas_out, row, acc, metric_p):
     """_closed_loop_chunk(_LAW, ...): the arguments after ``law``, in its order (tested)."""
-    return _LOOP(_LAW, law_p, memory, ctrl, ref, plant_p, red_state, x, tau_ns,
+    return _LOOP(_LAW, law_p, memory, ctrl, ref, plant_p, red_state, x, integrator, tau_ns,
                  k_start, k_end, n_sub, decimate, out, meas_out, row, acc, metric_p)
 
 

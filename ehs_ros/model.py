@@ -417,11 +417,54 @@ def rk4_c(h: float, y: float, v: float, p1: float, p2: float, u: float, c: tuple
 
 
 @nb.njit(cache=True, _nrt=False, inline="always", error_model="numpy")
+def rk3_c(h: float, y: float, v: float, p1: float, p2: float, u: float, c: tuple, d1_0: float,
+          d1_m: float, d1_e: float, d2_0: float, d2_m: float,
+          d2_e: float) -> tuple[float, float, float, float]:
+    """One step of Kutta's third-order method (stages at 0, h/2, h; weights 1/6, 4/6, 1/6):
+    three derivative evaluations instead of four. An option (``integrator="rk3"``), not the
+    default: see README, 'Cheaper integrators'."""
+    hh = 0.5 * h
+    a0, a1, a2, a3 = derivative_c(y, v, p1, p2, u, c, d1_0, d2_0)
+    b0, b1, b2, b3 = derivative_c(fma(hh, a0, y), fma(hh, a1, v), fma(hh, a2, p1), fma(hh, a3, p2),
+                                  u, c, d1_m, d2_m)
+    e0, e1, e2, e3 = derivative_c(fma(h, fma(2.0, b0, -a0), y), fma(h, fma(2.0, b1, -a1), v),
+                                  fma(h, fma(2.0, b2, -a2), p1), fma(h, fma(2.0, b3, -a3), p2),
+                                  u, c, d1_e, d2_e)
+    w = h / 6.0
+    return (fma(w, fma(4.0, b0, a0 + e0), y),
+            fma(w, fma(4.0, b1, a1 + e1), v),
+            fma(w, fma(4.0, b2, a2 + e2), p1),
+            fma(w, fma(4.0, b3, a3 + e3), p2))
+
+
+@nb.njit(cache=True, _nrt=False, inline="always", error_model="numpy")
+def rk2_c(h: float, y: float, v: float, p1: float, p2: float, u: float, c: tuple, d1_0: float,
+          d1_e: float, d2_0: float, d2_e: float) -> tuple[float, float, float, float]:
+    """One step of Heun's second-order method (explicit trapezoid: stages at 0 and h, weights
+    1/2, 1/2): two derivative evaluations, and no disturbance at mid-step. An option
+    (``integrator="rk2"``), not the default: see README, 'Cheaper integrators'."""
+    a0, a1, a2, a3 = derivative_c(y, v, p1, p2, u, c, d1_0, d2_0)
+    b0, b1, b2, b3 = derivative_c(fma(h, a0, y), fma(h, a1, v), fma(h, a2, p1), fma(h, a3, p2),
+                                  u, c, d1_e, d2_e)
+    hh = 0.5 * h
+    return fma(hh, a0 + b0, y), fma(hh, a1 + b1, v), fma(hh, a2 + b2, p1), fma(hh, a3 + b3, p2)
+
+
+# The plant's integrators (SimulationSettings.integrator); RK4 is the default and the only one
+# the ROS nodes use.
+INTEGRATOR_RK4, INTEGRATOR_RK3, INTEGRATOR_RK2 = 0, 1, 2
+INTEGRATORS = {"rk4": INTEGRATOR_RK4, "rk3": INTEGRATOR_RK3, "rk2": INTEGRATOR_RK2}
+
+
+@nb.njit(cache=True, _nrt=False, inline="always", error_model="numpy")
 def advance_state(t0: float, t1: float, y: float, v: float, p1: float, p2: float, u: float,
-                  n_substeps: int, p: np.ndarray, d1_t0: float) -> tuple[float, float, float, float, float]:
+                  n_substeps: int, p: np.ndarray, d1_t0: float,
+                  integrator: int) -> tuple[float, float, float, float, float]:
     """Advance the state from t0 to t1 [s] (one control period) with u held (zero-order hold),
-    by n_substeps RK4 steps; the last one ends exactly at t1; limits enforced after each.
-    d1_t0 = d1(t0); returns (y, v, P1, P2, d1(t1))."""
+    by n_substeps steps of the integrator (``INTEGRATOR_*``: RK4, the default everywhere, or
+    the cheaper RK3 / RK2 options); the last one ends exactly at t1; limits enforced after each.
+    d1_t0 = d1(t0); returns (y, v, P1, P2, d1(t1)). The integrator is a runtime value: one
+    predicted branch a substep, RK4's operations as they were."""
     c = plant_constants(p)
     # One substep (tau = max substep, the offline benchmark's case): the division by 1 is the
     # difference itself, bit for bit; the branch is the same every period (predicted), and
@@ -436,12 +479,16 @@ def advance_state(t0: float, t1: float, y: float, v: float, p1: float, p2: float
         ts = t0 + j * h
         te = t1 if j == n_substeps - 1 else t0 + (j + 1) * h
         hs = te - ts
-        tm = ts + 0.5 * hs
-        d1_m = d1_at(tm, c)
         d1_e = d1_at(te, c)
-        d2_m = d2_at(tm, c)
         d2_e = d2_at(te, c)
-        y, v, p1, p2 = rk4_c(hs, y, v, p1, p2, u, c, d1_s, d1_m, d1_e, d2_s, d2_m, d2_e)
+        if integrator == INTEGRATOR_RK4:
+            tm = ts + 0.5 * hs
+            y, v, p1, p2 = rk4_c(hs, y, v, p1, p2, u, c, d1_s, d1_at(tm, c), d1_e, d2_s, d2_at(tm, c), d2_e)
+        elif integrator == INTEGRATOR_RK3:
+            tm = ts + 0.5 * hs
+            y, v, p1, p2 = rk3_c(hs, y, v, p1, p2, u, c, d1_s, d1_at(tm, c), d1_e, d2_s, d2_at(tm, c), d2_e)
+        else:
+            y, v, p1, p2 = rk2_c(hs, y, v, p1, p2, u, c, d1_s, d1_e, d2_s, d2_e)
         y, v, p1, p2 = limits_c(y, v, p1, p2, c)
         d1_s = d1_e
         d2_s = d2_e
@@ -477,11 +524,12 @@ def rk4_step(t: float, t_end: float, x: np.ndarray, u: float, p: np.ndarray, cac
 
 @nb.njit(cache=True, _nrt=False, error_model="numpy")
 def plant_advance(t0: float, t1: float, x: np.ndarray, u: float, n_substeps: int,
-                  p: np.ndarray, cache: np.ndarray) -> None:
+                  p: np.ndarray, cache: np.ndarray, integrator: int = INTEGRATOR_RK4) -> None:
     """:func:`advance_state` on the state array x, in place (what the plant node calls); the
     disturbance memo ``cache`` ends holding d1(t1) for the next measurement."""
     d1_t0 = disturbance_d1_cached(t0, p, cache)
-    x[0], x[1], x[2], x[3], d1_t1 = advance_state(t0, t1, x[0], x[1], x[2], x[3], u, n_substeps, p, d1_t0)
+    x[0], x[1], x[2], x[3], d1_t1 = advance_state(t0, t1, x[0], x[1], x[2], x[3], u, n_substeps, p, d1_t0,
+                                                  integrator)
     cache[0] = t1
     cache[1] = d1_t1
 

@@ -28,8 +28,8 @@ from .differentiator import STATE_SIZE as RED_STATE_SIZE
 from .laws import MEMORY_SIZE, get_law
 from .law_loop import law_loop
 from .metrics import DEFAULT_CONVERGENCE_TOLERANCE_M, RunningSummary, accumulate_sample
-from .model import PlantParameters, advance_state, d1_at, net_force_c, plant_constants, substeps_for
-from .validation import check_int, check_number
+from .model import INTEGRATORS, PlantParameters, advance_state, d1_at, net_force_c, plant_constants, substeps_for
+from .validation import check_choice, check_int, check_number
 
 # Columns of the recorded time series.
 COLUMNS = ("t", "y", "y_d", "e", "e_dot", "e_ddot", "u", "P1", "P2")
@@ -49,7 +49,7 @@ MEAS_Y_DOT, MEAS_F_NET = range(len(MEAS_COLUMNS))
 # nodes call), so a lockstep run gives the same bits. nogil: threads of one process (a Dask
 # worker with --nthreads > 1) run loops in parallel on one compiled kernel.
 @nb.njit(_nrt=False, nogil=True, error_model="numpy")
-def _closed_loop_chunk(law, law_p, memory, ctrl, ref, plant_p, red_state, x,
+def _closed_loop_chunk(law, law_p, memory, ctrl, ref, plant_p, red_state, x, integrator,
                        tau_ns, k_start, k_end, n_sub, decimate, out, meas_out, row, acc, metric_p):
     """Run samples k_start..k_end-1; record every ``decimate``-th into out from ``row`` (out
     None: no record; meas_out, None or rows like out: the measured y_dot and F_net), and add
@@ -94,7 +94,7 @@ def _closed_loop_chunk(law, law_p, memory, ctrl, ref, plant_p, red_state, x,
             accumulate_sample(acc, t, e, u, e_ddot, y, metric_p[0], metric_p[1], metric_p[2],
                               metric_p[3], metric_p[4], metric_p[5])
         t1 = float((k + 1) * tau_ns) * 1e-9
-        y, v, p1, p2, d1 = advance_state(t, t1, y, v, p1, p2, u, n_sub, plant_p, d1)
+        y, v, p1, p2, d1 = advance_state(t, t1, y, v, p1, p2, u, n_sub, plant_p, d1, integrator)
         t = t1
     x[0] = y
     x[1] = v
@@ -112,10 +112,15 @@ class SimulationSettings:
     duration_s: float = 20.0
     max_substep_s: float = 1e-5
     decimate: int = 1                      # record every n-th sample
+    # The plant's integrator (ehs_ros.model.INTEGRATORS): "rk4" (the default, what every
+    # published number and the ROS nodes use), or the cheaper options "rk3" (Kutta) and "rk2"
+    # (Heun); see README, 'Cheaper integrators', for their accuracy.
+    integrator: str = "rk4"
 
     def __post_init__(self) -> None:
         check_number("duration_s", self.duration_s, minimum=0.0, min_open=True, unit="s")
         check_int("decimate", self.decimate, minimum=1)
+        check_choice("integrator", self.integrator, INTEGRATORS)
         substeps_for(self.controller.tau_s, self.max_substep_s)
 
     @property
@@ -165,11 +170,11 @@ class SimulationResult:
 def _loop_arguments(settings: SimulationSettings) -> tuple[Any, tuple]:
     """The loop for the law of ``settings`` (_closed_loop_chunk specialized for it, from numba's
     disk cache: ehs_ros.law_loop) and its leading arguments for a fresh run: the packed vectors,
-    new law memory, differentiator state and initial plant state."""
+    new law memory, differentiator state, initial plant state, integrator and period [ns]."""
     c = settings.controller
     return law_loop(c.law), (c.packed_law(), np.zeros(MEMORY_SIZE), c.packed_ctrl(),
                              c.reference.packed(), settings.plant.packed(), np.zeros(RED_STATE_SIZE),
-                             settings.plant.initial_state(), c.tau_ns)
+                             settings.plant.initial_state(), INTEGRATORS[settings.integrator], c.tau_ns)
 
 
 # Below this size numpy's own allocation is used (numpy asks for transparent huge pages only

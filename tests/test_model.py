@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from ehs_ros.model import (M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters,
+from ehs_ros.model import (INTEGRATORS, M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters,
                            chain_coefficients, new_cache, plant_advance, plant_derivative,
                            plant_measure, rk4_step, substeps_for)
 
@@ -250,6 +250,30 @@ def test_rk4_step_is_fourth_order():
     errors = [abs(advance(n)[0] - reference[0]) for n in (16, 32, 64)]
     ratios = [errors[0] / errors[1], errors[1] / errors[2]]
     assert all(12.0 < r < 20.0 for r in ratios), (errors, ratios)
+
+
+@pytest.mark.parametrize("integrator, order", [(INTEGRATORS["rk4"], 4), (INTEGRATORS["rk3"], 3),
+                                               (INTEGRATORS["rk2"], 2)])
+def test_each_integrator_has_its_order(integrator, order):
+    """plant_advance over one 4 ms period in n substeps of each integrator: halving the
+    substep divides the global error by ~2^order (smooth trajectory as above; the reference
+    is RK4 in 4096 substeps). The default integrator is RK4, bit for bit."""
+    plant = PlantParameters()
+    p = plant.packed()
+    x0 = np.array([0.0, 0.05, 5.5e6, 8.5e6])
+
+    def advance(n: int, method: int) -> np.ndarray:
+        x = x0.copy()
+        plant_advance(0.0, 4e-3, x, 20.0, n, p, new_cache(), method)
+        return x
+
+    reference = advance(4096, INTEGRATORS["rk4"])
+    errors = [abs(advance(n, integrator)[0] - reference[0]) for n in (16, 32, 64)]
+    ratios = [errors[0] / errors[1], errors[1] / errors[2]]
+    assert all(0.75 * 2 ** order < r < 1.25 * 2 ** order for r in ratios), (errors, ratios)
+    default = x0.copy()
+    plant_advance(0.0, 4e-3, default, 20.0, 16, p, new_cache())
+    assert np.array_equal(default, advance(16, INTEGRATORS["rk4"]))
 
 
 def test_plant_advance_ends_exactly_on_the_period_boundary_and_reuses_d1():

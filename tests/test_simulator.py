@@ -206,8 +206,7 @@ def test_the_loop_never_writes_rows_whose_pages_are_not_faulted_in(scenario, mon
     calls = []
 
     def checked(*args):
-        k0, k1, out, row = args[8], args[9], args[12], args[14]
-        decimate = args[11]
+        k0, k1, decimate, out, row = args[9], args[10], args[12], args[13], args[15]
         last_row = (k1 - 1) // decimate
         base = out.__array_interface__["data"][0]
         row_bytes = out.shape[1] * 8
@@ -240,6 +239,28 @@ def test_a_failing_run_stops_the_page_thread(scenario, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         simulate(settings, progress=Broken(), chunks=4)
     assert not [t for t in threading.enumerate() if t.name == "ehs-record-pages"]
+
+
+def test_the_integrator_option(scenario):
+    """SimulationSettings.integrator: rk4 by default; rk3 and rk2 are other integrations of the
+    same loop (different bits, the same trajectory to well within the tracking error: OR on
+    scenario 1 at tau = 1e-5 s, 0.3 s, max |y - y_rk4| measured 3.3e-9 m for both, the size of
+    OR's own error there; the bang-bang u differs in some samples, each moving P1 by ~1e4 Pa);
+    an unknown name is refused with the allowed ones."""
+    from ehs_ros.config import ConfigError
+
+    base = _settings(scenario("scenario_1"), 0.3, period=check_period(1e-5))
+    assert base.integrator == "rk4"
+    rk4 = simulate(base)
+    assert np.array_equal(rk4.data, simulate(SimulationSettings(base.controller, duration_s=0.3,
+                                                                integrator="rk4")).data)
+    for name in ("rk3", "rk2"):
+        other = simulate(SimulationSettings(base.controller, duration_s=0.3, integrator=name))
+        assert not np.array_equal(other.data, rk4.data)
+        assert np.max(np.abs(other.y - rk4.y)) < 1e-7
+        assert np.max(np.abs(other.P1 - rk4.P1)) < 2e5         # measured 4.3e4 Pa (rk2): 0.3 % of Ps
+    with pytest.raises(ConfigError, match="integrator.*rk4, rk3, rk2"):
+        SimulationSettings(base.controller, integrator="euler")
 
 
 def test_sample_times_are_integer_nanoseconds(scenario):

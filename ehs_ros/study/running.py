@@ -24,17 +24,20 @@ STUDY_PERIOD = check_period(STUDY_SAMPLING_PERIOD_S)
 DEFAULT_MAX_SUBSTEP_S = 1e-5
 
 
+_METHODS = {"rk4": "RK4", "rk3": "RK3 (Kutta)", "rk2": "RK2 (Heun)"}     # SimulationSettings.integrator
+
+
 def solver_description(settings: SimulationSettings) -> dict[str, Any]:
     """How the plant was integrated, for every reported number."""
     n_sub = settings.n_substeps
-    return {"method": "RK4 (fixed step), zero-order hold of u over each control period",
+    return {"method": f"{_METHODS[settings.integrator]} (fixed step), zero-order hold of u over each control period",
             "max_substep_s": settings.max_substep_s, "substeps_per_period": n_sub,
             "substep_s": settings.controller.tau_s / n_sub}
 
 
 def solver_label(settings: SimulationSettings) -> str:
     n_sub = settings.n_substeps
-    return f"RK4 {n_sub}x{settings.controller.tau_s / n_sub:.3g} s"
+    return f"{_METHODS[settings.integrator]} {n_sub}x{settings.controller.tau_s / n_sub:.3g} s"
 
 
 @dataclass
