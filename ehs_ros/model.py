@@ -46,7 +46,7 @@ import numba as nb
 import numpy as np
 
 from .config import ConfigError, load_mapping
-from .numerics import cold_path, fma, sqrt2
+from .numerics import cold_path, fma, sqrt2, sqrt4
 from .validation import check_number
 
 # Indices into the packed parameter vector.
@@ -323,9 +323,43 @@ def hydraulic_force(x: np.ndarray, p: np.ndarray) -> float:
 
 
 @nb.njit(cache=True, _nrt=False, error_model="numpy")
+def valve_roots_both_c(p1: float, p2: float, c: tuple) -> tuple[float, float, float, float]:
+    """The valve roots of :func:`valve_roots_c` for both signs of u, by one 4-lane square root
+    (:func:`ehs_ros.numerics.sqrt4`): (root1, root2) for u > 0, then for u <= 0. Picking a
+    pair by the sign of u gives valve_roots_c's values bit for bit (each lane clamped only
+    when out of range, as there), and the roots need not wait for u: RK2's first stage takes
+    them (RK4's and RK3's gain nothing from it, measured: their divider unit is busier)."""
+    ps = c[P_PS]
+    pr = c[P_PR]
+    span = c[P_SPAN]
+    rad1p = ps - p1
+    rad2p = p2 - pr
+    rad1m = p1 - pr
+    rad2m = ps - p2
+    if not ((rad1p >= 0.0) & (rad1p <= span) & (rad2p >= 0.0) & (rad2p <= span)
+            & (rad1m >= 0.0) & (rad1m <= span) & (rad2m >= 0.0) & (rad2m <= span)):
+        cold_path()
+        rad1p = min(max(rad1p, 0.0), span)
+        rad2p = min(max(rad2p, 0.0), span)
+        rad1m = min(max(rad1m, 0.0), span)
+        rad2m = min(max(rad2m, 0.0), span)
+    return sqrt4(rad1p, rad2p, rad1m, rad2m)
+
+
+@nb.njit(cache=True, _nrt=False, error_model="numpy")
 def derivative_c(y: float, v: float, p1: float, p2: float, u: float, c: tuple, d1: float,
                  d2: float) -> tuple[float, float, float, float]:
-    """(y_dot, v_dot, P1_dot, P2_dot) with the disturbances' current values d1 [m/s^2], d2 [N/s].
+    """(y_dot, v_dot, P1_dot, P2_dot) with the disturbances' current values d1 [m/s^2], d2 [N/s]:
+    :func:`derivative_roots_c` at the valve roots of (u, p1, p2)."""
+    r1, r2 = valve_roots_c(u, p1, p2, c)
+    return derivative_roots_c(y, v, p1, p2, u, r1, r2, c, d1, d2)
+
+
+@nb.njit(cache=True, _nrt=False, error_model="numpy")
+def derivative_roots_c(y: float, v: float, p1: float, p2: float, u: float, r1: float, r2: float, c: tuple,
+                       d1: float, d2: float) -> tuple[float, float, float, float]:
+    """(y_dot, v_dot, P1_dot, P2_dot) with the disturbances' current values d1 [m/s^2], d2 [N/s],
+    given the valve roots r1, r2 of (u, p1, p2) (:func:`valve_roots_c`).
 
     Written for a short dependency chain (the RK4 step is four of these in sequence): fused
     multiply-adds (:func:`ehs_ros.numerics.fma`, one rounding, the same on every machine), one
@@ -333,7 +367,6 @@ def derivative_c(y: float, v: float, p1: float, p2: float, u: float, c: tuple, d
     (:func:`valve_roots_c`) and Q = kt*u*root folded into the rate's last fused multiply-add."""
     pr = c[P_PR]
     ps = c[P_PS]
-    r1, r2 = valve_roots_c(u, p1, p2, c)
     if not ((p1 >= pr) & (p1 <= ps) & (p2 >= pr) & (p2 <= ps)):
         cold_path()
         p1 = min(max(p1, pr), ps)
@@ -442,8 +475,12 @@ def rk2_c(h: float, y: float, v: float, p1: float, p2: float, u: float, c: tuple
           d1_e: float, d2_0: float, d2_e: float) -> tuple[float, float, float, float]:
     """One step of Heun's second-order method (explicit trapezoid: stages at 0 and h, weights
     1/2, 1/2): two derivative evaluations, and no disturbance at mid-step. An option
-    (``integrator="rk2"``), not the default: see README, 'Cheaper integrators'."""
-    a0, a1, a2, a3 = derivative_c(y, v, p1, p2, u, c, d1_0, d2_0)
+    (``integrator="rk2"``), not the default: see README, 'Cheaper integrators'. The first
+    stage's valve roots are taken for both signs of u before u is known (valve_roots_both_c)."""
+    r1p, r2p, r1m, r2m = valve_roots_both_c(p1, p2, c)
+    opening = u > 0.0
+    a0, a1, a2, a3 = derivative_roots_c(y, v, p1, p2, u, r1p if opening else r1m, r2p if opening else r2m, c,
+                                        d1_0, d2_0)
     b0, b1, b2, b3 = derivative_c(fma(h, a0, y), fma(h, a1, v), fma(h, a2, p1), fma(h, a3, p2),
                                   u, c, d1_e, d2_e)
     hh = 0.5 * h

@@ -88,3 +88,23 @@ def sincos(typingctx, x):
                                   [builder.extract_value(both, 0), builder.extract_value(both, 1)])
     return sig, codegen
 
+
+
+@intrinsic
+def sqrt4(typingctx, a, b, c, d):
+    """(sqrt(a), sqrt(b), sqrt(c), sqrt(d)) by ONE packed square root (``llvm.sqrt.v4f64``:
+    vsqrtpd on a 256-bit register with AVX, two 128-bit ones otherwise): correctly rounded
+    lane by lane, the same bits as four ``math.sqrt``."""
+    sig = types.UniTuple(types.float64, 4)(types.float64, types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        ir = cgutils.ir
+        vec_t = ir.VectorType(ir.DoubleType(), 4)
+        lanes = [ir.Constant(ir.IntType(32), i) for i in range(4)]
+        vec = ir.Constant(vec_t, ir.Undefined)
+        for lane, value in zip(lanes, args):
+            vec = builder.insert_element(vec, value, lane)
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec_t, [vec_t]), "llvm.sqrt.v4f64")
+        root = builder.call(fn, [vec])
+        return context.make_tuple(builder, signature.return_type, [builder.extract_element(root, lane) for lane in lanes])
+    return sig, codegen

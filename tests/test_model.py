@@ -252,6 +252,23 @@ def test_rk4_step_is_fourth_order():
     assert all(12.0 < r < 20.0 for r in ratios), (errors, ratios)
 
 
+def test_the_valve_roots_for_both_signs_are_valve_roots_c_bit_for_bit():
+    """valve_roots_both_c (RK2's first stage: both signs' roots before u is known) picked by
+    the sign of u equals valve_roots_c, bit for bit, inside and outside [Pr, Ps] and for NaN."""
+    from ehs_ros.model import plant_constants, valve_roots_both_c, valve_roots_c
+
+    plant = PlantParameters(Pr_Pa=2.0e5)
+    c = plant_constants(plant.packed())
+    rng = np.random.default_rng(7)
+    pressures = np.concatenate([rng.uniform(2.0e5, 14.0e6, (500, 2)), rng.uniform(-1e6, 16e6, (500, 2)),
+                                [[2.0e5, 14.0e6], [14.0e6, 2.0e5], [np.nan, 5e6], [5e6, np.inf]]])
+    for p1, p2 in pressures:
+        both = valve_roots_both_c(p1, p2, c)
+        for u in (30.0, -30.0, 0.0):
+            pick = both[:2] if u > 0.0 else both[2:]
+            assert np.array_equal(np.array(pick), np.array(valve_roots_c(u, p1, p2, c)), equal_nan=True), (p1, p2, u)
+
+
 @pytest.mark.parametrize("integrator, order", [(INTEGRATORS["rk4"], 4), (INTEGRATORS["rk3"], 3),
                                                (INTEGRATORS["rk2"], 2)])
 def test_each_integrator_has_its_order(integrator, order):
