@@ -106,5 +106,6 @@ def sqrt4(typingctx, a, b, c, d):
             vec = builder.insert_element(vec, value, lane)
         fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(vec_t, [vec_t]), "llvm.sqrt.v4f64")
         root = builder.call(fn, [vec])
-        return context.make_tuple(builder, signature.return_type, [builder.extract_element(root, lane) for lane in lanes])
+        roots = [builder.extract_element(root, lane) for lane in lanes]
+        return context.make_tuple(builder, signature.return_type, roots)
     return sig, codegen
