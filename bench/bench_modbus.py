@@ -169,8 +169,9 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
       in flight at the tick (its reply came late);
     - ``after_late_read``: the read before was still in flight at this one's scheduled start;
     - ``behind_write``: one connection for reads and writes (``shared_connection``): the read
-      started more than LATE_START_NS late because a valve write was in flight between its
-      scheduled start and its start;
+      started more than LATE_START_NS late — so late that a round trip of the run's median
+      would have missed the tick's wait too (this holds for all the ``poll_late*`` causes) —
+      because a valve write was in flight between its scheduled start and its start;
     - ``poll_late_loop_busy``: it started that late with no request in the way while the loop
       thread was running a tick (the polling thread waited for this process's interpreter lock,
       or for a CPU);
@@ -200,6 +201,9 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
     "with_gc": n, "events": [...], "stalls": [...]}."""
     deadline = first_ns + grid * tau_ns
     lateness = wake_ns - deadline
+    # a read started late is late because of its start only if a usual round trip from then
+    # would have missed the tick's wait too (else its reply was slow)
+    typical_rtt = int(np.median(poll_log[:, 5] - poll_log[:, 4])) if len(poll_log) else 0
     late_idx = np.nonzero(late)[0]
     by_cycle = {int(row[1]): row for row in poll_log}
     causes = dict.fromkeys(CAUSES, 0)
@@ -214,8 +218,8 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
         if reads is None:
             return
         j = int(np.searchsorted(reads[:, 0], sent))
-        if j >= len(reads) or reads[j, 0] > reply:
-            return
+        if j >= len(reads) or reads[j, 0] > reply or reads[j, 1] > reply:
+            return                                      # no server request between the two (not this read's)
         arrived, answered = int(reads[j, 0]), int(reads[j, 1])
         split = {"server_woke_late": arrived - sent, "server_slow": answered - arrived,
                  "client_woke_late": reply - answered}
@@ -285,7 +289,7 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
                 cause = "taken_by_late_tick" if i > 0 and end_ns[i - 1] > reply else "loop_missed_it"
             elif before is not None and int(before[5]) > scheduled:
                 cause = "after_late_read"
-            elif sent - scheduled > LATE_START_NS:
+            elif sent - scheduled > LATE_START_NS and sent + typical_rtt > deadline[i] + late_wait_ns:
                 writes = in_flight(write_log, scheduled, sent)
                 if len(writes):
                     event["write_rtt_us"] = float((writes[0, 1] - writes[0, 0]) * 1e-3)
