@@ -169,9 +169,10 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
       in flight at the tick (its reply came late);
     - ``after_late_read``: the read before was still in flight at this one's scheduled start;
     - ``behind_write``: one connection for reads and writes (``shared_connection``): the read
-      started more than LATE_START_NS late — so late that a round trip of the run's median
-      would have missed the tick's wait too (this holds for all the ``poll_late*`` causes) —
-      because a valve write was in flight between its scheduled start and its start;
+      started more than LATE_START_NS late — and later than its reply came after the run's
+      median round trip (this holds for all the ``poll_late*`` causes; else the reply was the
+      larger delay: ``slow_reply``) — because a valve write was in flight between its scheduled
+      start and its start;
     - ``poll_late_loop_busy``: it started that late with no request in the way while the loop
       thread was running a tick (the polling thread waited for this process's interpreter lock,
       or for a CPU);
@@ -201,8 +202,8 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
     "with_gc": n, "events": [...], "stalls": [...]}."""
     deadline = first_ns + grid * tau_ns
     lateness = wake_ns - deadline
-    # a read started late is late because of its start only if a usual round trip from then
-    # would have missed the tick's wait too (else its reply was slow)
+    # a late read started late is late because of its start if it started later than its reply
+    # came after a usual round trip (else: its reply was slow)
     typical_rtt = int(np.median(poll_log[:, 5] - poll_log[:, 4])) if len(poll_log) else 0
     late_idx = np.nonzero(late)[0]
     by_cycle = {int(row[1]): row for row in poll_log}
@@ -289,7 +290,7 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
                 cause = "taken_by_late_tick" if i > 0 and end_ns[i - 1] > reply else "loop_missed_it"
             elif before is not None and int(before[5]) > scheduled:
                 cause = "after_late_read"
-            elif sent - scheduled > LATE_START_NS and sent + typical_rtt > deadline[i] + late_wait_ns:
+            elif sent - scheduled > LATE_START_NS and sent - scheduled > reply - sent - typical_rtt:
                 writes = in_flight(write_log, scheduled, sent)
                 if len(writes):
                     event["write_rtt_us"] = float((writes[0, 1] - writes[0, 0]) * 1e-3)

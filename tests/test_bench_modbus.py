@@ -59,8 +59,8 @@ def test_a_read_whose_thread_woke_too_late_is_poll_late():
 
 
 def test_a_backup_read_started_late_by_design_with_a_slow_reply_is_a_slow_reply():
-    """The backup reader starts 0.2 ms after the schedule: had the reply come in the usual
-    time the read was in time, so the slow reply is the cause, split by the server's log."""
+    """The backup reader starts 0.2 ms after the schedule; its reply came 2.1 ms later than
+    usual: the slow reply is the cause (the larger delay), split by the server's log."""
     logs = _logs(20, woke_late=250_000, rtt=2_400_000, by=1)
     sent = FIRST + 20 * TAU - LEAD + 255_000
     server_log = np.array([(sent + 2_000_000, sent + 2_300_000, 4), (sent + 2_310_000, sent + 2_350_000, 16)])

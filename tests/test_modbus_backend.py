@@ -527,6 +527,31 @@ def test_no_backup_reader_when_asked_for_none_or_sharing_one_connection(bench, m
             b.close()
 
 
+def test_the_first_tick_is_served_a_reading_of_its_period_taken_before_sync(bench):
+    """The loop's first tick comes right after sync(): a reading taken within the period
+    before it (after the tick before it would have been) is its own, also when the polling
+    thread's read for it is held up (here: every reply delayed 1 s)."""
+    tau_ns = 1_000_000_000
+    b = _backend(bench.port, tau_ns * 1e-9, poll_rate_hz=100.0, timeout_s=5.0, stale_after_s=10.0)
+    b.configure()
+    try:
+        _until(lambda: b.latest() is not None, what="a reading")
+        bench.inject("delay", value=1.0, duration_s=30.0)
+        latest = b.latest()
+        first = latest.t_mono_ns + tau_ns // 2
+        if time.monotonic_ns() > first - tau_ns // 10:
+            pytest.skip("the machine stalled past the first tick")
+        b.sync(first, tau_ns)
+        time.sleep(max(0.0, (first - time.monotonic_ns()) * 1e-9))
+        out = np.empty(N_MEASUREMENTS)
+        b.sample(0, out)
+        assert b.served is not None and b.served.seq >= latest.seq and np.isfinite(out[:4]).all()
+        assert b.late_samples == 0 and b.waited_samples == 0, b.status()
+    finally:
+        bench.clear()
+        b.close()
+
+
 def test_a_poll_lead_not_below_the_period_is_refused_by_name(bench):
     with pytest.raises(ConfigError, match=r"option poll_lead_s=0\.004: must be below the control period 0\.004 s"):
         _backend(bench.port, 4e-3, poll_lead_s=0.004)
@@ -625,7 +650,7 @@ def test_the_benchmark_names_why_each_late_sample_was_late():
     rows[7][5] = deadline[7] + 1_100_000                                  # reply after read 8's start
     rows[8][5] = deadline[8] + 700_000
     end[8] = deadline[8] + 1_200_000                                      # the loop busy at read 9's start
-    rows[9][3:6] = [deadline[9] - 600_000, deadline[9] - 590_000, deadline[9] + 600_000]
+    rows[9][3:6] = [deadline[9] - 300_000, deadline[9] - 290_000, deadline[9] + 600_000]
     poll = np.array([rows[g] for g in sorted(rows)], dtype=np.int64)
     writes = np.array([[deadline[3] - 900_000, deadline[3] + 400_000]], dtype=np.int64)
     why = classify_late(grid, wake, end, late, poll, writes, first, tau, 500_000)

@@ -292,11 +292,19 @@ class ModbusBackend(PlantBackend):
             raise ConfigError(f"backend 'modbus' option poll_lead_s={self._lead_ns * 1e-9!r}: must be below the "
                               f"control period {period_ns * 1e-9:g} s")
         self._checker.period_ns = int(period_ns)
+        first, period = int(first_tick_ns), int(period_ns)
         with self._reading:
-            self._sync = (int(first_tick_ns), int(period_ns))
+            self._sync = (first, period)
             self._resync = True
             self._cycle = self._served_cycle = -1
             self._recent.clear()
+            latest = self._latest
+            if latest is not None and first - period < latest.t_mono_ns <= first:
+                # taken in the period before the first tick (after the tick before it would be):
+                # the first tick's own reading (else the first tick, often right after sync,
+                # always waited for a read of its own and was late)
+                self._cycle = 0
+                self._recent.append((0, latest))
         self._start_backup_reader()
         self._wake_poller()
 
@@ -855,12 +863,18 @@ class ModbusBackend(PlantBackend):
             values[M_V] = self._estimate_velocity(t_ns, values[M_Y])
         faults.extend(self._checker.check(t_ns, si, regs, (t0, t1)))
         values[M_FNET] = math.nan
+        sync = self._sync
+        if cycle < 0 and sync is not None:              # free running when sync() came
+            k = max(0, -(-(t_ns - sync[0]) // sync[1]))  # the tick at or after the reading
+            if t_ns > sync[0] + (k - 1) * sync[1] and k > self._claimed:
+                cycle = self._claimed = k               # taken in that tick's period: its own (under _io)
         self.readings += 1
         self.reading_log.append((t_ns, t1 - t0))
         self.poll_log.append((self.readings, cycle, scheduled_ns or t0, woke_ns or t0, t0, t1, by))
         with self._reading:
             self._latest = Sample(t_mono_ns=t_ns, values=values, seq=self.readings, faults=tuple(faults))
-            self._cycle = cycle
+            if cycle >= 0 or self._sync is None:        # (an older free-running one does not undo a tick's)
+                self._cycle = cycle
             if cycle >= 0:
                 self._recent.append((cycle, self._latest))
             for fault in faults:
