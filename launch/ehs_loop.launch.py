@@ -25,7 +25,12 @@ controller) if installed, read here and passed by value so that they apply in an
 Plant and controller are managed (lifecycle) nodes started with ``autostart:=false``; the launch
 takes them through their transitions in the order of ``ehs-ros run``: configure the controller,
 then the plant, activate the controller, then the plant (``ros2 lifecycle get /plant`` shows
-where they are; a refused transition is logged by the node with its reason). The plant waits
+where they are), each requested from a timer of launch's own ROS node once the one before was
+taken and the node's ``change_state`` service is ready (launch_ros's ``ChangeState`` event is
+not used: it waits for the service in a thread that the end of the launch tears down under it,
+"cannot use Destroyable because destruction was requested" and exit code 1, e.g. when the
+recorder refused its bag directory at start). A refused transition is logged by the node with
+its reason and stops the loop (plant first, then the rest in order: the launch ends). The plant waits
 for the controller and the recorder before sample 0 (in lockstep it paces on the recorder,
 ``recorder_window`` 50 as in ``ehs-ros run``: the bag is complete however loaded the machine; in
 realtime, ``wait_for_recorder``: no sample before the recorder is ready and matched).
@@ -56,8 +61,6 @@ from launch.events import matches_action
 from launch.events.process import ShutdownProcess
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import LifecycleNode, Node
-from launch_ros.event_handlers import OnStateTransition
-from launch_ros.events.lifecycle import ChangeState
 from lifecycle_msgs.msg import Transition
 
 PACKAGE = "ehs_ros"
@@ -67,6 +70,13 @@ RECORDER_WINDOW = 50   # samples the lockstep plant may run ahead of the recorde
 RECORDER_SIGTERM_TIMEOUT_S = 20
 #: Who stops after whom once the plant has exited (each after the one before it has exited).
 STOP_ORDER = ("plant", "controller", "recorder")
+#: The lifecycle transitions the launch requests, in ehs-ros run's order (each once the one
+#: before it was taken).
+START_SEQUENCE = (("controller", "configure"), ("plant", "configure"), ("controller", "activate"),
+                  ("plant", "activate"))
+TRANSITION_IDS = {"configure": Transition.TRANSITION_CONFIGURE, "activate": Transition.TRANSITION_ACTIVATE}
+#: How often the launch's lifecycle driver looks at its pending request [s].
+START_POLL_S = 0.05
 
 
 def next_to_stop(exited):
@@ -130,13 +140,6 @@ def _nodes(context):
             + [{**common, **(extra or {}), **({"autostart": False} if managed else {})}],
         )
 
-    def change(target, transition_id):
-        return EmitEvent(event=ChangeState(lifecycle_node_matcher=matches_action(target), transition_id=transition_id))
-
-    def then(target, start_state, goal_state, action):
-        return RegisterEventHandler(OnStateTransition(target_lifecycle_node=target, start_state=start_state,
-                                                      goal_state=goal_state, entities=[action]))
-
     controller = node("controller", {"law": arg["law"], "mode": arg["mode"]}, managed=True)
     # lockstep: the plant paces on the recorder's watermark as in ehs-ros run (docs/loop_protocol.md):
     # without it a loaded machine can overflow a per-step queue of the recorder
@@ -169,16 +172,58 @@ def _nodes(context):
             return [EmitEvent(event=ShutdownProcess(process_matcher=matches_action(actions[following])))]
         return on_exit
 
+    def drive_lifecycle(context):
+        # START_SEQUENCE from a timer of launch's own ROS node: each request once the one before
+        # it was taken and the node's change_state service is ready, none once a node has exited
+        # or launch shuts down. Nothing waits in a thread: launch_ros's ChangeState event waits
+        # for the service in one, which the end of the launch tears down under it ("cannot use
+        # Destroyable because destruction was requested", launch exit code 1, e.g. when the
+        # recorder refused its bag directory at start). A refused transition (the node logs why)
+        # stops the plant, and the rest in order: the launch ends instead of waiting forever.
+        from launch_ros.ros_adapters import get_ros_node
+        from lifecycle_msgs.srv import ChangeState
+
+        ros = get_ros_node(context)
+        prefix = "/" + namespace.strip("/")
+        clients = {name: ros.create_client(ChangeState, f"{prefix.rstrip('/')}/{name}/change_state")
+                   for name in ("controller", "plant")}
+        progress = {"step": 0, "pending": None}
+
+        def tick():
+            if exited or context.is_shutdown or progress["step"] >= len(START_SEQUENCE):
+                timer.cancel()
+                return
+            name, label = START_SEQUENCE[progress["step"]]
+            pending = progress["pending"]
+            if pending is None:
+                if clients[name].service_is_ready():
+                    request = ChangeState.Request()
+                    request.transition.id = TRANSITION_IDS[label]
+                    progress["pending"] = clients[name].call_async(request)
+                return
+            if not pending.done():
+                return
+            progress["pending"] = None
+            if pending.exception() is not None or not pending.result().success:
+                ros.get_logger().error(f"{name}: {label} refused (its log says why); stopping the loop")
+                timer.cancel()
+                stop = ShutdownProcess(process_matcher=matches_action(actions["plant"]))
+                context.asyncio_loop.call_soon_threadsafe(lambda: context.emit_event_sync(stop))
+                return
+            progress["step"] += 1
+            if progress["step"] == len(START_SEQUENCE):
+                timer.cancel()                                   # all taken: the loop runs
+
+        timer = ros.create_timer(START_POLL_S, tick)
+        return None
+
     return [
         recorder,
         controller,
         plant,
         # the order of ehs-ros run: configure the controller, then the plant; activate the
         # controller, then the plant (which waits for the recorder and the controller before sample 0)
-        then(controller, "configuring", "inactive", change(plant, Transition.TRANSITION_CONFIGURE)),
-        then(plant, "configuring", "inactive", change(controller, Transition.TRANSITION_ACTIVATE)),
-        then(controller, "activating", "active", change(plant, Transition.TRANSITION_ACTIVATE)),
-        change(controller, Transition.TRANSITION_CONFIGURE),
+        OpaqueFunction(function=drive_lifecycle),
         # a finite run (or a plant fault) ends the launch, the nodes stopped one after the other
         *(RegisterEventHandler(OnProcessExit(target_action=action, on_exit=stop_in_order(name)))
           for name, action in actions.items()),

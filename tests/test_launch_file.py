@@ -48,9 +48,7 @@ def _fake_modules() -> dict[str, types.ModuleType]:
         "launch.substitutions": [],
         "launch_ros": [],
         "launch_ros.actions": ["LifecycleNode", "Node"],
-        "launch_ros.event_handlers": ["OnStateTransition"],
-        "launch_ros.events": [],
-        "launch_ros.events.lifecycle": ["ChangeState"],
+        "launch_ros.ros_adapters": [],
     }
     modules = {}
     for module_name, classes in names.items():
@@ -60,6 +58,7 @@ def _fake_modules() -> dict[str, types.ModuleType]:
         modules[module_name] = module
     modules["launch.events"].matches_action = lambda action: ("matches", action)
     modules["launch.substitutions"].LaunchConfiguration = _LaunchConfiguration
+    modules["launch_ros.ros_adapters"].get_ros_node = lambda context: context.ros_node
     return modules
 
 
@@ -78,6 +77,7 @@ def loop(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, Any]:
                        use_sim_time="false", duration_s="2.0")
     entities = opaque.kwargs["function"](context)
     nodes = {e.kwargs["name"]: e for e in entities if type(e).__name__ in ("Node", "LifecycleNode")}
+    drivers = [e.kwargs["function"] for e in entities if type(e).__name__ == "OpaqueFunction"]
     on_exit = {}
     for entity in entities:
         if type(entity).__name__ != "RegisterEventHandler":
@@ -87,7 +87,7 @@ def loop(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> dict[str, Any]:
             target = handler.kwargs["target_action"]
             name = next(n for n, node in nodes.items() if node is target)
             on_exit[name] = handler.kwargs["on_exit"]
-    return {"module": module, "nodes": nodes, "on_exit": on_exit, "context": context}
+    return {"module": module, "nodes": nodes, "on_exit": on_exit, "context": context, "drivers": drivers}
 
 
 def _exit(loop: dict[str, Any], name: str, returncode: int = 0) -> str | None:
@@ -154,3 +154,145 @@ def test_next_to_stop(loop) -> None:
     assert next_to_stop({"plant", "controller"}) == "recorder"
     assert next_to_stop({"plant", "recorder"}) == "controller"
     assert next_to_stop({"plant", "controller", "recorder"}) == ""
+
+
+# ---------------------------------------------------------------- the start sequence
+class _Future:
+    def __init__(self) -> None:
+        self.result_value: Any = None
+
+    def done(self) -> bool:
+        return self.result_value is not None
+
+    def exception(self) -> Any:
+        return None
+
+    def result(self) -> Any:
+        return self.result_value
+
+
+class _Client:
+    def __init__(self, name: str, calls: list) -> None:
+        self.name, self.calls, self.ready = name, calls, False
+
+    def service_is_ready(self) -> bool:
+        return self.ready
+
+    def call_async(self, request: Any) -> _Future:
+        future = _Future()
+        self.calls.append((self.name, request.transition.id, future))
+        return future
+
+
+class _RosNode:
+    """launch's own ROS node: clients, one timer (ticked by hand), a logger."""
+
+    def __init__(self) -> None:
+        self.calls: list = []
+        self.clients: dict[str, _Client] = {}
+        self.timer: Any = None
+        self.errors: list[str] = []
+
+    def create_client(self, _type: Any, name: str) -> _Client:
+        self.clients[name] = _Client(name, self.calls)
+        return self.clients[name]
+
+    def create_timer(self, _period: float, callback: Any) -> Any:
+        self.timer = types.SimpleNamespace(callback=callback, cancelled=False)
+        self.timer.cancel = lambda: setattr(self.timer, "cancelled", True)
+        return self.timer
+
+    def get_logger(self) -> Any:
+        return types.SimpleNamespace(error=self.errors.append)
+
+    def tick(self, times: int = 1) -> None:
+        for _ in range(times):
+            if not self.timer.cancelled:
+                self.timer.callback()
+
+
+def _driven(loop: dict[str, Any]) -> _RosNode:
+    """Run the launch file's lifecycle driver on a stand-in of launch's ROS node."""
+    ros = _RosNode()
+    context = loop["context"]
+    context.ros_node = ros
+    context.events = []
+    context.emit_event_sync = context.events.append
+    context.asyncio_loop = types.SimpleNamespace(call_soon_threadsafe=lambda fn: fn())
+    (driver,) = loop["drivers"]
+    assert driver(context) is None
+    return ros
+
+
+def _answer(ros: _RosNode, success: bool = True) -> None:
+    ros.calls[-1][2].result_value = types.SimpleNamespace(success=success)
+
+
+def test_the_start_sequence_is_run_s_order_each_once_its_service_is_ready(loop) -> None:
+    """configure the controller, then the plant, activate the controller, then the plant; each
+    request once the one before was taken and the node's change_state service is ready (no
+    thread waits for a service: launch_ros's ChangeState event did, and the end of a launch
+    tore it down under it: "cannot use Destroyable because destruction was requested")."""
+    from lifecycle_msgs.msg import Transition
+
+    ros = _driven(loop)
+    controller, plant = ros.clients["/controller/change_state"], ros.clients["/plant/change_state"]
+    ros.tick(3)
+    assert ros.calls == []                                   # no service yet: nothing requested
+    plant.ready = True
+    ros.tick()
+    assert ros.calls == []                                   # the controller first
+    controller.ready = True
+    ros.tick(3)
+    assert [(n, t) for n, t, _ in ros.calls] == [("/controller/change_state", Transition.TRANSITION_CONFIGURE)]
+    for target, transition in [("/plant/change_state", Transition.TRANSITION_CONFIGURE),
+                               ("/controller/change_state", Transition.TRANSITION_ACTIVATE),
+                               ("/plant/change_state", Transition.TRANSITION_ACTIVATE)]:
+        _answer(ros)
+        ros.tick(2)
+        assert (ros.calls[-1][0], ros.calls[-1][1]) == (target, transition)
+    _answer(ros)
+    ros.tick()
+    assert len(ros.calls) == 4 and ros.timer.cancelled and ros.errors == []
+
+
+def test_nothing_is_requested_once_a_node_has_exited(loop) -> None:
+    ros = _driven(loop)
+    assert _exit(loop, "recorder", returncode=2) == "stop plant"     # e.g. its bag directory exists
+    ros.clients["/controller/change_state"].ready = True
+    ros.tick()
+    assert ros.calls == [] and ros.timer.cancelled
+
+
+def test_a_pending_request_is_left_when_launch_shuts_down(loop) -> None:
+    ros = _driven(loop)
+    ros.clients["/controller/change_state"].ready = True
+    ros.tick()
+    loop["context"].is_shutdown = True                      # Ctrl-C: launch stops everything itself
+    _answer(ros)
+    ros.tick()
+    assert len(ros.calls) == 1 and ros.timer.cancelled and loop["context"].events == []
+
+
+def test_a_refused_transition_stops_the_plant_and_so_the_loop(loop) -> None:
+    ros = _driven(loop)
+    ros.clients["/controller/change_state"].ready = True
+    ros.tick()
+    _answer(ros, success=False)                              # e.g. a bad parameter: the node says why
+    ros.tick(3)
+    assert len(ros.calls) == 1 and ros.timer.cancelled
+    assert ros.errors == ["controller: configure refused (its log says why); stopping the loop"]
+    (event,) = loop["context"].events
+    assert type(event).__name__ == "ShutdownProcess"
+    assert event.kwargs["process_matcher"] == ("matches", loop["nodes"]["plant"])
+    assert _exit(loop, "plant") == "stop controller"        # then the rest in order
+
+
+def test_in_a_namespace_the_services_are_the_namespace_s(loop, monkeypatch: pytest.MonkeyPatch) -> None:
+    loop["context"]["namespace"] = "/rig1"
+    opaque = next(e for e in loop["module"].generate_launch_description().args[0]
+                  if type(e).__name__ == "OpaqueFunction")
+    entities = opaque.kwargs["function"](loop["context"])
+    loop["drivers"] = [e.kwargs["function"] for e in entities if type(e).__name__ == "OpaqueFunction"]
+    ros = _driven(loop)
+    assert set(ros.clients) == {"/rig1/controller/change_state", "/rig1/plant/change_state"}

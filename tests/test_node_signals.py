@@ -39,3 +39,34 @@ def test_a_sigint_while_rclpy_loads_stops_the_node_cleanly(node):
     output = done.stdout + done.stderr
     assert "Traceback" not in output and "KeyboardInterrupt" not in output, output
     assert done.returncode == 0, output
+
+
+# The node module run as the main program (python -m, as lib/ehs_ros/<node> and ehs-ros run do)
+# and SIGINT delivered during its own imports (the first of numpy or rclpy: seconds in all).
+MAIN_PROGRAM = """
+import importlib.abc, os, runpy, signal, sys
+
+class SigintOnImport(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name in ("numpy", "rclpy"):
+            sys.meta_path.remove(self)
+            os.kill(os.getpid(), signal.SIGINT)
+        return None
+
+sys.meta_path.insert(0, SigintOnImport())
+sys.argv = ["{node}", "--ros-args", "-p", "autostart:=false"]
+runpy.run_module("ehs_ros.nodes.{node}", run_name="__main__", alter_sys=True)
+"""
+
+
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("node", ["plant", "controller", "recorder", "composed"])  # replay imports rclpy in main
+def test_a_sigint_during_the_node_modules_imports_ends_it_in_one_line(node):
+    """launch stopping a loop whose recorder failed at once: the plant and the controller may
+    still be importing numba (seconds); they end with one line, exit code 0, no traceback."""
+    done = subprocess.run([sys.executable, "-c", MAIN_PROGRAM.format(node=node)], cwd=str(ROOT),
+                          env=node_environment(random_domain_id()), capture_output=True, text=True, timeout=240)
+    output = done.stdout + done.stderr
+    assert "Traceback" not in output and "KeyboardInterrupt" not in output, output
+    assert output.strip() == f"{node}: stopped by SIGINT while starting (nothing had started)", output
+    assert done.returncode == 0, output

@@ -40,8 +40,9 @@ def test_the_gate_waits_for_the_recorders_progress_then_its_readiness_then_the_w
     absent = {**MATCHED, "/plant/joint_state": TopicMatch(False, 1, 1)}
     assert gate.check(3 * S, absent) == WAIT
     assert "recorder not among its readers" in gate.waiting_for(absent)
+    assert not gate.opened
     assert gate.check(4 * S, MATCHED) == OPEN
-    assert gate.check(5 * S, late) == OPEN          # once open it stays open
+    assert gate.opened and gate.check(5 * S, late) == OPEN          # once open it stays open
 
 
 def test_the_gate_gives_up_with_the_reason_after_its_timeout() -> None:
@@ -77,7 +78,7 @@ def test_a_realtime_run_whose_recorder_starts_late_gives_a_complete_bag(tmp_path
         assert "starting realtime" not in plant.output()
         recorder = stack.enter_context(listener.node_process("recorder", {"output_dir": str(bag_dir)}))
         assert plant.wait(timeout=START_TIMEOUT_S + 60.0) == 0, plant.output() + recorder.output()
-        assert "ready and matched on every per-step topic" in plant.output()
+        assert plant.output().count("ready and matched on every per-step topic") == 1, plant.output()
         assert controller.stop(timeout=30.0) in (0, -2), controller.output()
         assert recorder.stop(timeout=60.0) == 0, recorder.output()
         recorder_log = recorder.output()

@@ -56,6 +56,11 @@ class RecorderGate:
         self._opened = False
 
     @property
+    def opened(self) -> bool:
+        """The gate has opened (it stays open)."""
+        return self._opened
+
+    @property
     def recorder(self) -> str:
         """The recorder's fully qualified node name ('' before its first progress)."""
         return "" if self.progress is None else self.progress.node

@@ -82,6 +82,23 @@ class StopSignals:
         self._previous = {}
 
 
+def exit_on_signals_while_starting(node_name: str) -> None:
+    """A node module run as its process's main program, before its imports (numba, rclpy: a
+    few seconds): SIGINT/SIGTERM then end the process at once with one line and exit code 0,
+    not a KeyboardInterrupt traceback from inside an import (nothing has started yet: no ROS
+    node, no valve command, no bag). :func:`run_node` installs the real handling."""
+    import os
+
+    def leave(signum: int, _frame: object) -> None:
+        os.write(2, f"{node_name}: stopped by {signal.Signals(signum).name} while starting (nothing had "
+                    "started)\n".encode())
+        os._exit(0)
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, leave)
+
+
 def init_context(argv: Sequence[str] | None) -> Any:
     """A fresh rclpy context initialized with ``argv`` (ROS arguments after --ros-args),
     without rclpy's own signal handlers (:class:`StopSignals` handles them)."""

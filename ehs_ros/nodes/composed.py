@@ -42,6 +42,7 @@ drains the status topics and closes the bag; the exit code is the plant's or the
 controller's (1 on a fault), 2 for a configuration error.
 """
 
+# ruff: noqa: E402 - the imports after the start-up signal handling below
 from __future__ import annotations
 
 import sys
@@ -49,6 +50,13 @@ import time
 from collections import Counter
 from typing import Any
 from collections.abc import Callable, Sequence
+
+# The composed process (python -m ehs_ros.nodes.composed): a signal during the imports below
+# (seconds) ends it with one line, not a traceback (ehs_ros.nodes._spin).
+if __name__ == "__main__":
+    from ehs_ros.nodes._spin import exit_on_signals_while_starting
+
+    exit_on_signals_while_starting("composed")
 
 from ..config import ConfigError
 from ..errors import error_line

@@ -71,6 +71,7 @@ Invalid values: configure fails with one log line (with autostart: on stderr, ex
 parameter service answers successful=False with the ConfigError text and nothing changes.
 """
 
+# ruff: noqa: E402 - the imports after the start-up signal handling below
 from __future__ import annotations
 
 import json
@@ -80,6 +81,13 @@ import threading
 import time
 from collections.abc import Mapping, Sequence
 from typing import Any
+
+# A node process (python -m ehs_ros.nodes.controller, lib/ehs_ros/controller): a signal during the imports below
+# (seconds) ends it with one line, not a traceback (ehs_ros.nodes._spin).
+if __name__ == "__main__":
+    from ehs_ros.nodes._spin import exit_on_signals_while_starting
+
+    exit_on_signals_while_starting("controller")
 
 import numpy as np
 

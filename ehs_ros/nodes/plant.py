@@ -52,6 +52,7 @@ logged, and ends the node with exit code 1.
 Parameters: see msgs_config/plant.params.yaml (all read-only).
 """
 
+# ruff: noqa: E402 - the imports after the start-up signal handling below
 from __future__ import annotations
 
 import json
@@ -61,6 +62,13 @@ import threading
 import time
 from collections.abc import Sequence
 from typing import Any
+
+# A node process (python -m ehs_ros.nodes.plant, lib/ehs_ros/plant): a signal during the imports below
+# (seconds) ends it with one line, not a traceback (ehs_ros.nodes._spin).
+if __name__ == "__main__":
+    from ehs_ros.nodes._spin import exit_on_signals_while_starting
+
+    exit_on_signals_while_starting("plant")
 
 from ..backends import (BackendConfig, PlantBackend, backend_class, backend_names, create_backend,
                         load_backend_options, measurement_buffer)
@@ -613,6 +621,8 @@ class PlantNode(ManagedLoopNode):
         publisher (ehs_ros.loop.recorder_gate); a recorder not there in time faults the run."""
         gate = self.recorder_gate
         assert gate is not None
+        if gate.opened:
+            return True
         recorder = gate.recorder
         matches = {}
         for pub in (self.pub_joint, self.pub_p1, self.pub_p2):

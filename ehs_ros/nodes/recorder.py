@@ -64,6 +64,7 @@ the drain). After SIGKILL, run
 ``python -m ehs_ros.bag.repair <output_dir>``.
 """
 
+# ruff: noqa: E402 - the imports after the start-up signal handling below
 from __future__ import annotations
 
 import json
@@ -74,6 +75,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 from collections.abc import Callable, Mapping, Sequence
+
+# A node process (python -m ehs_ros.nodes.recorder, lib/ehs_ros/recorder): a signal during the imports below
+# (seconds) ends it with one line, not a traceback (ehs_ros.nodes._spin).
+if __name__ == "__main__":
+    from ehs_ros.nodes._spin import exit_on_signals_while_starting
+
+    exit_on_signals_while_starting("recorder")
 
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
