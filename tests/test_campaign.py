@@ -326,7 +326,7 @@ def test_cli_writes_results_report_and_reruns_one_run_alone(tmp_path, two_worker
     for _, data in images:
         assert base64.b64decode(data)[:8] == b"\x89PNG\r\n\x1a\n"
     assert "src=\"http" not in text and "<script" not in text        # self-contained
-    commands = re.findall(r"<td><code>(ehs-ros [^<]+)</code></td>", text)
+    commands = re.findall(r"<tr class=\"command\"><td colspan=\"8\">[^<]*<code>(ehs-ros [^<]+)</code></td>", text)
     assert len(commands) == min(10, 9) and all("--only" in c for c in commands)   # MC plants: not `run`
     # --only re-runs one of them alone and keeps every sample
     target = commands[0].split("--only ")[1]

@@ -144,6 +144,7 @@ window.addEventListener('load', () => {
              body: document.body.getBoundingClientRect().width, boxes: [], imgs: []};
   document.querySelectorAll('table').forEach(t => r.boxes.push(t.parentElement.getBoundingClientRect().width));
   document.querySelectorAll('img').forEach(i => r.imgs.push(i.getBoundingClientRect().width));
+  r.tables = [...document.querySelectorAll('table')].map(t => t.getBoundingClientRect().width);
   const pre = document.createElement('pre'); pre.id = 'measured'; pre.textContent = JSON.stringify(r);
   document.body.appendChild(pre);
 });
@@ -166,3 +167,61 @@ def test_the_compare_report_of_the_sample_bags_fits_a_1280_px_window(tmp_path: P
     assert measured["body"] <= PAGE_MAX_WIDTH_PX, measured
     assert len(measured["boxes"]) >= 2 and max(measured["boxes"]) <= PAGE_MAX_WIDTH_PX, measured
     assert len(measured["imgs"]) == 6 and max(measured["imgs"]) <= PAGE_MAX_WIDTH_PX, measured
+
+
+def _campaign_report(tmp_path: Path, spec_dir: Path) -> Path:
+    """The report of a small campaign like msgs_config/campaign.example.yaml (three laws, two
+    periods, seven uncertain parameters), its runs computed in this process; its spec file in
+    ``spec_dir`` (a long path: the re-run commands hold it)."""
+    from ehs_ros.campaign.report import write_report
+    from ehs_ros.campaign.runner import run_config
+    from ehs_ros.campaign.study import make_row
+    from ehs_ros.config import load_mapping
+    import yaml
+
+    data = dict(load_mapping(ROOT / "msgs_config" / "campaign.example.yaml"))
+    data.update(duration_s=0.6, tau_s=[1e-4, 5e-5])
+    data["monte_carlo"]["samples"] = 2
+    spec_dir.mkdir(parents=True, exist_ok=True)
+    spec_path = spec_dir / "campaign.example.yaml"
+    spec_path.write_text(yaml.safe_dump(data))
+    spec = parse_spec(data, str(spec_path), core_fingerprint())
+    rows = [make_row(spec, run, {"outcome": run_config(run.config), "git_revision": "0123456789ab"})
+            for run in spec.runs]
+    return write_report(spec, rows, tmp_path / "report.html", spec_path=spec_path)
+
+
+def _measured(page: Path, width: int, tmp_path: Path) -> dict:
+    probe = tmp_path / f"measured-{width}.html"
+    probe.write_text(page.read_text().replace("</body>", _MEASURE + "</body>"))
+    done = subprocess.run(["chromium", "--headless", "--no-sandbox", "--disable-gpu", f"--window-size={width},2000",
+                           "--virtual-time-budget=10000", "--dump-dom", probe.as_uri()],
+                          capture_output=True, text=True, timeout=300)
+    found = re.search(r'<pre id="measured">(.*?)</pre>', done.stdout, re.S)
+    assert found, done.stderr[-2000:]
+    return json.loads(found.group(1).replace("&quot;", '"'))
+
+
+def test_the_campaign_report_puts_its_tables_in_scrolling_boxes_and_keeps_numbers_whole(tmp_path: Path) -> None:
+    page = _campaign_report(tmp_path, tmp_path / "spec").read_text()
+    assert page.count("<table") == 2 and page.count('<div class="scroll"><table') == 2
+    css = re.search(r"<style>(.*)</style>", page, re.S).group(1)
+    assert f"max-width: {PAGE_MAX_WIDTH_PX}px" in css and re.search(r"img \{[^}]*max-width: 100%", css)
+    assert '<meta name="viewport"' in page
+    assert re.search(r'<td class="num">5e-05</td>', page)           # tau: never "5e-" / "05"
+    # a parameter's value is never broken either ("9.95e-" / "08"): each name=value on one line
+    assert re.search(r'<span class="key">kt_m3_per_s_V_sqrtPa=[-0-9.e+]+</span>', page)
+    assert ".key { white-space: nowrap; }" in css
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("chromium") is None, reason="no chromium to render the report")
+@pytest.mark.parametrize("width", [1280, 1024])
+def test_the_campaign_report_fits_a_1280_px_window_and_a_laptops(tmp_path: Path, width: int) -> None:
+    deep = tmp_path.joinpath(*["a-rather-long-directory-name"] * 4)
+    measured = _measured(_campaign_report(tmp_path, deep), width, tmp_path)
+    assert measured["doc"] <= measured["view"], measured             # no sideways scroll of the page
+    assert measured["body"] <= PAGE_MAX_WIDTH_PX, measured
+    assert len(measured["boxes"]) == 2 and max(measured["boxes"]) <= measured["body"], measured
+    assert len(measured["imgs"]) == 3 and max(measured["imgs"]) <= measured["body"], measured
+    assert max(measured["tables"]) <= measured["body"], measured   # the tables fit too: nothing to scroll

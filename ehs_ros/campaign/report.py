@@ -29,6 +29,7 @@ import numpy as np  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from ..figures import law_style, readable_log_ticks  # noqa: E402
+from ..study.report import Section, html_report, scroll_box  # noqa: E402
 from .single import run_command  # noqa: E402
 from .spec import CampaignSpec  # noqa: E402
 from .study import success_rates  # noqa: E402
@@ -205,46 +206,49 @@ def _fmt(v: Any) -> str:
 
 def write_report(spec: CampaignSpec, rows: Sequence[dict[str, Any]], path: Path, *, spec_path: str | Path,
                  out_dir: Path | None = None) -> Path:
+    """The report as one self-contained HTML page in the style of every report of the project
+    (ehs_ros.study.report: the page at most PAGE_MAX_WIDTH_PX wide, each table in a box that
+    scrolls sideways if it must, figures shrunk to the page, numbers never broken)."""
     by_hash = {r.hash: r for r in spec.runs}
     rates = success_rates(rows)
     revisions = sorted({str(r.get("git_revision")) for r in rows if r.get("git_revision")})
-    parts = [f"<h1>Campaign {html.escape(spec.name)}</h1>",
-             f"<p>Spec <code>{html.escape(str(spec_path))}</code>: {len(rows)} runs, "
+    intro = (f"<p>Spec <code>{html.escape(str(spec_path))}</code>: {len(rows)} runs, "
              f"{len({r['grid_point'] for r in rows})} grid points"
              + (f" × {1 + max(r['mc_sample'] for r in rows if r['mc_sample'] is not None)} Monte Carlo samples"
                 if any(r["mc_sample"] is not None for r in rows) else "")
              + f". Pass criteria: {html.escape(spec.criteria.describe())}. Computed by git revision(s) "
-             f"{html.escape(', '.join(revisions) or 'unknown')}.</p>",
-             "<h2>Success rate per law</h2><table><tr><th>law</th><th>passed</th><th>runs</th><th>rate</th></tr>"]
+             f"{html.escape(', '.join(revisions) or 'unknown')}.</p>")
+    success = ["<table><tr><th>law</th><th>passed</th><th>runs</th><th>rate</th></tr>"]
     for law, (p, n) in rates.items():
-        parts.append(f"<tr><td>{law}</td><td>{p}</td><td>{n}</td><td>{100.0 * p / n:.1f} %</td></tr>")
-    parts.append("</table>")
-    parts.append(f'<img alt="success rate per law" src="{success_figure(spec, rows)}">')
-    parts.append("<h2>Metric distributions</h2>")
-    parts.append(f'<img alt="metric distributions" src="{distribution_figure(rows)}">')
-    parts.append("<h2>Sensitivity to the uncertain parameters</h2>")
-    if spec.uncertain:
-        parts.append(f'<img alt="sensitivity" src="{sensitivity_figure(rows, spec.uncertain)}">')
-    else:
-        parts.append("<p>No plant parameter varies in this campaign: no sensitivity to show.</p>")
+        success.append(f'<tr><td>{html.escape(law)}</td><td class="num">{p}</td><td class="num">{n}</td>'
+                       f'<td class="num">{100.0 * p / n:.1f} %</td></tr>')
+    success.append("</table>")
+    sections = [
+        Section("Success rate per law", scroll_box("".join(success))
+                + f'<img alt="success rate per law" src="{success_figure(spec, rows)}">'),
+        Section("Metric distributions", f'<img alt="metric distributions" src="{distribution_figure(rows)}">'),
+        Section("Sensitivity to the uncertain parameters",
+                f'<img alt="sensitivity" src="{sensitivity_figure(rows, spec.uncertain)}">' if spec.uncertain
+                else "<p>No plant parameter varies in this campaign: no sensitivity to show.</p>"),
+    ]
     worst = worst_cases(spec, rows, spec.report_worst, spec.report_metric)
-    parts.append(f"<h2>Worst cases by {html.escape(spec.report_metric)}</h2>")
-    parts.append("<table><tr><th>hash</th><th>law</th><th>scenario</th><th>τ [s]</th><th>source</th>"
-                 f"<th>{html.escape(spec.report_metric)}</th><th>passed</th><th>uncertain parameters</th>"
-                 "<th>re-run alone (records a bag of every sample)</th></tr>")
+    # Each worst case is two rows: its values, then the command that re-runs it on a line of
+    # its own, the table's full width (a column of commands made the table too wide for a laptop).
+    table = ["<table><tr><th>hash</th><th>law</th><th>scenario</th><th>τ [s]</th><th>source</th>"
+             f"<th>{html.escape(spec.report_metric)}</th><th>passed</th><th>uncertain parameters</th></tr>"]
     for r in worst:
-        params = ", ".join(f"{p}={_fmt(r.get('plant.' + p))}" for p in spec.uncertain) or "nominal"
+        params = ", ".join(f'<span class="key">{html.escape(p)}={_fmt(r.get("plant." + p))}</span>'
+                           for p in spec.uncertain) or "nominal"
         cmd = run_command(spec_path, by_hash[r["hash"]])
-        parts.append(f"<tr><td><code>{r['hash']}</code></td><td>{r['law']}</td><td>{r['scenario']}</td>"
-                     f"<td>{_fmt(r['tau_s'])}</td><td>{r['derivative_source']}</td>"
-                     f"<td>{_fmt(r.get(spec.report_metric))}</td><td>{_fmt(r.get('passed'))}"
+        table.append(f'<tr><td class="key"><code>{r["hash"]}</code></td><td>{html.escape(str(r["law"]))}</td>'
+                     f'<td class="num">{html.escape(str(r["scenario"]))}</td><td class="num">{_fmt(r["tau_s"])}</td>'
+                     f'<td>{html.escape(str(r["derivative_source"]))}</td>'
+                     f'<td class="num">{_fmt(r.get(spec.report_metric))}</td><td>{_fmt(r.get("passed"))}'
                      f"{' (' + html.escape(str(r['error'])) + ')' if r.get('error') else ''}</td>"
-                     f"<td>{params}</td><td><code>{html.escape(cmd)}</code></td></tr>")
-    parts.append("</table>")
-    style = ("body{font-family:sans-serif;max-width:1300px;margin:1em auto;padding:0 1em}"
-             "table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #bbb;padding:2px 6px;"
-             "font-size:13px}img{max-width:100%;display:block;margin:0.5em 0}code{font-size:12px}")
-    text = (f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>Campaign {html.escape(spec.name)}</title>"
-            f"<style>{style}</style></head><body>{''.join(parts)}</body></html>\n")
-    path.write_text(text, encoding="utf-8")
+                     f"<td>{params}</td></tr>"
+                     f'<tr class="command"><td colspan="8">re-run alone (records a bag of every sample): '
+                     f"<code>{html.escape(cmd)}</code></td></tr>")
+    table.append("</table>")
+    sections.append(Section(f"Worst cases by {spec.report_metric}", scroll_box("".join(table))))
+    path.write_text(html_report(f"Campaign {spec.name}", sections, intro_html=intro), encoding="utf-8")
     return path

@@ -282,7 +282,10 @@ def claims_markdown(runs: Mapping[str, Sequence[LawRun]], paper: Mapping[str, Pa
 #: The page's width: the body (padding included) is at most this wide, a table wider than it
 #: scrolls inside its own box (.scroll), a figure shrinks to it.
 PAGE_MAX_WIDTH_PX = 1200
-_CSS = """
+#: The style of every HTML report (sweep, compare, reproduce, campaign). .key: an identifier
+#: (or name=value) kept on one line; tr.command: a table row holding a command
+#: under its run's row (a long path in it wraps rather than widen the table).
+PAGE_CSS = """
 body { font-family: system-ui, sans-serif; margin: 1.5em auto; max-width: PAGE_MAX_WIDTHpx; padding: 0 1em;
        box-sizing: border-box; color: #222; }
 .scroll { overflow-x: auto; max-width: 100%; }
@@ -293,6 +296,8 @@ th, td { border: 1px solid #bbb; padding: 3px 7px; text-align: left; vertical-al
 table.metrics { font-size: 0.8em; } table.metrics th, table.metrics td { padding: 2px 5px; }
 th { background: #eef; } td.num { text-align: right; font-variant-numeric: tabular-nums; white-space: nowrap; }
 figure { margin: 1em 0; } figure img { max-width: 100%; border: 1px solid #ddd; }
+img { max-width: 100%; height: auto; } .key { white-space: nowrap; }
+tr.command td { border-top: none; padding-bottom: 6px; color: #444; } tr.command code { overflow-wrap: anywhere; }
 figcaption { font-size: 0.85em; color: #555; } .note { font-size: 0.85em; color: #444; }
 .skipped { color: #a00; } pre { background: #f6f6f6; padding: 0.5em; overflow-x: auto; font-size: 0.8em; }
 """.replace("PAGE_MAX_WIDTH", str(PAGE_MAX_WIDTH_PX))
@@ -343,13 +348,17 @@ class Section:
     body: str
 
 
-def html_report(title: str, sections: Sequence[Section], subtitle: str = "") -> str:
-    """A single self-contained HTML page (inline CSS, embedded figures, no scripts)."""
+def html_report(title: str, sections: Sequence[Section], subtitle: str = "", intro_html: str = "") -> str:
+    """A single self-contained HTML page (inline CSS, embedded figures, no scripts);
+    ``intro_html``: markup (already escaped) between the subtitle and the first section."""
     parts = ["<!DOCTYPE html>", '<html lang="en"><head><meta charset="utf-8">',
-             f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>",
+             '<meta name="viewport" content="width=device-width, initial-scale=1">',
+             f"<title>{html.escape(title)}</title><style>{PAGE_CSS}</style></head><body>",
              f"<h1>{html.escape(title)}</h1>"]
     if subtitle:
         parts.append(f'<p class="note">{html.escape(subtitle)}</p>')
+    if intro_html:
+        parts.append(intro_html)
     for s in sections:
         parts.append(f"<h2>{html.escape(s.heading)}</h2>\n{s.body}")
     parts.append("</body></html>\n")
