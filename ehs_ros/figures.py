@@ -248,10 +248,13 @@ def sweep_figure(sweeps: Sequence[LawSweep], path: Path, chain: LawSweep | None 
                  paper_mean_m: Mapping[str, float] | None = None, a0_over_alpha_r: float = 50.0) -> Path:
     """Log-log accuracy against the control period: steady-state sup|e| with the fitted
     lines (slope in the legend) and mean|e|; the OR law on its nominal chain and the
-    a0*tau^3 bound beside them; the paper's mean |e| dotted; 1 kHz marked."""
-    fig = Figure(figsize=(12, 5.5), layout="constrained")
-    ax1 = fig.add_subplot(1, 2, 1)
-    ax2 = fig.add_subplot(1, 2, 2)
+    a0*tau^3 bound beside them; the paper's mean |e| dotted; 1 kHz marked. Each panel's
+    legend sits below it, outside the axes: inside, wherever it went, it hid data points (a
+    Levant point, the PID baseline) or the 1 kHz mark for some set of laws."""
+    fig = Figure(figsize=(12, 6.4), layout="constrained")
+    left, right = fig.subfigures(1, 2)
+    ax1 = left.add_subplot()
+    ax2 = right.add_subplot()
     all_taus = sorted({t for s in sweeps for t in s.taus_s} | (set(chain.taus_s) if chain else set()))
     for s in sweeps:
         color, label = law_style(s.law)
@@ -296,8 +299,8 @@ def sweep_figure(sweeps: Sequence[LawSweep], path: Path, chain: LawSweep | None 
                   fontsize=9)
     ax2.set_ylabel("steady-state mean |e| [m]")
     ax2.set_title(f"mean |e| over {window}", fontsize=9)
-    ax1.legend(fontsize=8, loc="best")
-    ax2.legend(fontsize=8, loc="best")        # the paper's lines run across the whole panel
+    for panel, ax in ((left, ax1), (right, ax2)):
+        panel.legend(*ax.get_legend_handles_labels(), loc="outside lower center", ncol=2, fontsize=8)
     return _save(fig, path)
 
 

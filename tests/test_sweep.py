@@ -103,3 +103,81 @@ def test_parse_taus_sorts_and_deduplicates():
     assert [p.tau_s for p in rp.parse_taus("1e-4, 1e-6,1e-5,1e-4")] == [1e-6, 1e-5, 1e-4]
     with pytest.raises(ConfigError, match="whole number of nanoseconds"):
         rp.parse_taus("1e-5,1.5e-10")
+
+
+# The numbers of `ehs-ros sweep --laws levant,quasi_continuous,optimal_reaching,pid` (README),
+# rounded: the layout the legends must keep clear of.
+_TAUS = [1e-06, 2e-06, 5e-06, 1e-05, 2e-05, 5e-05, 1e-04, 2e-04, 5e-04, 1e-03]
+_SWEPT = {
+    "levant": ([1.35e-08, 8.7e-08, 1.46e-06, 1.35e-05, 1.13e-04, 2.12e-03, 0.017, 0.132, 0.2, 0.221],
+               [5.91e-09, 4.71e-08, 7.26e-07, 5.91e-06, 5e-05, 9.5e-04, 8.14e-03, 0.0985, 0.18, 0.205], 4),
+    "quasi_continuous": ([9.97e-11, 7.97e-10, 1.25e-08, 9.96e-08, 7.97e-07, 1.24e-05, 9.94e-05, 7.94e-04, 0.0123,
+                          0.0884],
+                         [9e-11, 7.2e-10, 1.13e-08, 9e-08, 7.2e-07, 1.12e-05, 8.96e-05, 7.14e-04, 0.0109, 0.0713], 7),
+    "optimal_reaching": ([3.05e-12, 2.46e-11, 3.76e-10, 2.99e-09, 2.37e-08, 3.55e-07, 2.74e-06, 1.99e-05, 2.26e-04,
+                          3.73e-04],
+                         [5.78e-13, 4.65e-12, 7.19e-11, 5.74e-10, 4.53e-09, 6.95e-08, 5.32e-07, 3.99e-06, 4.41e-05,
+                          1.25e-04], 8),
+    "pid": ([3.19e-03] * 8 + [3.2e-03, 3.17e-03], [1.25e-03] * 10, 0),
+}
+_CHAIN = [3.46e-12, 9.26e-11, 9.75e-10, 3.56e-09, 6.24e-08, 3.83e-08, 3.56e-06, 9.26e-05, 1.26e-03, 7.8e-03]
+
+
+def _readme_sweep(laws):
+    from ehs_ros.study.sweep import LawSweep, fit_loglog_slope
+    from ehs_ros.figures import law_style
+    extra = {"scenario": "1", "duration_s": 4.0, "window_start_s": 2.0, "fit_max_error_m": 1e-4}
+    sweeps = []
+    for law in laws:
+        sup, mean, n_fit = _SWEPT[law]
+        fit = fit_loglog_slope(_TAUS[:n_fit], sup[:n_fit]) if n_fit else None
+        sweeps.append(LawSweep(law, law_style(law)[1], list(_TAUS), list(sup), list(mean), [0.0] * 10, fit=fit,
+                               extra=dict(extra)))
+    chain = LawSweep("optimal_reaching", "nominal chain", list(_TAUS), list(_CHAIN), [None] * 10, [0.0] * 10,
+                     fit=fit_loglog_slope(_TAUS, _CHAIN), extra={"alpha_r_m_per_s3": 70000.0})
+    return sweeps, chain
+
+
+@pytest.mark.parametrize("laws", [("levant", "quasi_continuous", "optimal_reaching"),
+                                  ("levant", "quasi_continuous", "optimal_reaching", "pid")])
+def test_the_sweep_figures_legends_cover_no_data_point_and_no_label(laws, tmp_path):
+    """Each panel's legend covers none of the panel's markers or line vertices, nor its
+    x label, ticks or the 1 kHz mark, and lies inside the figure (a legend once hid a Levant point)."""
+    from matplotlib.figure import Figure
+
+    from ehs_ros import figures as figs
+    made: list[Figure] = []
+    real_save = figs._save
+    figs_save = lambda fig, path: (made.append(fig), real_save(fig, path))[1]  # noqa: E731
+    sweeps, chain = _readme_sweep(laws)
+    paper = {"levant": 3.3e-5, "quasi_continuous": 1.4e-3, "optimal_reaching": 8.5e-11}
+    import unittest.mock
+    with unittest.mock.patch.object(figs, "_save", figs_save):
+        figs.sweep_figure(sweeps, tmp_path / "sweep.png", chain=chain, paper_mean_m=paper)
+    (fig,) = made
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    FigureCanvasAgg(fig)
+    fig.draw_without_rendering()
+    renderer = fig.canvas.get_renderer()
+    legends = ([ax.get_legend() for ax in fig.axes if ax.get_legend() is not None] + list(fig.legends)
+               + [legend for sub in fig.subfigs for legend in sub.legends])
+    assert len(legends) >= 2
+    page = fig.bbox
+    for legend in legends:
+        box = legend.get_window_extent(renderer)
+        assert page.x0 <= box.x0 and box.x1 <= page.x1 and page.y0 <= box.y0 and box.y1 <= page.y1
+        for ax in fig.axes:
+            for line in ax.get_lines():
+                xy = line.get_xydata()
+                xy = xy[np.all(np.isfinite(xy), axis=1)]
+                if not len(xy) or line.get_linestyle() in ("None", "") and line.get_marker() in ("None", "", None):
+                    continue
+                if len(xy) == 2 and (xy[0, 0] == xy[1, 0] or xy[0, 1] == xy[1, 1]) and line.get_marker() == "None":
+                    continue          # an axhline / axvline across the panel: drawn under everything
+                points = ax.transData.transform(xy)
+                inside = [(float(x), float(y)) for (x, y), (px, py) in zip(xy, points)
+                          if box.x0 <= px <= box.x1 and box.y0 <= py <= box.y1]
+                assert not inside, (line.get_label(), inside)
+            for label in [ax.xaxis.label, *ax.get_xticklabels(), *ax.texts]:
+                if label.get_visible() and label.get_text():
+                    assert not box.overlaps(label.get_window_extent(renderer)), label.get_text()
