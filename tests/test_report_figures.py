@@ -84,9 +84,23 @@ def test_no_tick_label_of_the_distribution_figure_overlaps_another(ranges) -> No
 def test_a_law_without_a_defined_value_is_named_in_the_panel() -> None:
     fig = distribution_plot(_rows({}, undefined=("levant",)))
     _drawn(fig)
-    by_label = {ax.get_xlabel(): [t.get_text() for t in ax.get_legend().get_texts()] for ax in fig.axes}
+    by_label = {ax.get_xlabel(): ax.get_title() for ax in fig.axes}
     assert "levant: undefined in all 12 runs" in by_label["convergence after activation [s]"]
-    assert "levant" in by_label["mean |e| over the window [m]"]
+    assert by_label["mean |e| over the window [m]"] == ""           # defined everywhere: no note
+    (legend,) = fig.legends
+    assert [t.get_text() for t in legend.get_texts()] == list(LAWS)
+
+
+def test_the_distribution_legend_covers_no_panel() -> None:
+    """One legend of the laws, below the panels: inside a panel ('best') it covered curves."""
+    fig = distribution_plot(_rows(RANGES[0], undefined=("levant",)))
+    renderer = _drawn(fig)
+    assert all(ax.get_legend() is None for ax in fig.axes)
+    (legend,) = fig.legends
+    box = legend.get_window_extent(renderer)
+    assert box.y0 >= 0 and box.x0 >= 0 and box.x1 <= fig.bbox.width
+    for ax in fig.axes:
+        assert not box.overlaps(ax.get_tightbbox(renderer)), ax.get_xlabel()
 
 
 @pytest.mark.parametrize("laws", [LAWS[:1], LAWS])

@@ -98,13 +98,17 @@ def distribution_figure(rows: Sequence[dict[str, Any]]) -> str:
 
 
 def distribution_plot(rows: Sequence[dict[str, Any]]) -> Figure:
-    """Empirical CDFs of DISTRIBUTION_METRICS per law (log axes with readable ticks); a law
-    without one defined value in a panel is named in its legend."""
+    """Empirical CDFs of DISTRIBUTION_METRICS per law (log axes with readable ticks). The laws'
+    legend is one, below the panels (inside a panel it covered curves); a law with undefined
+    values in a panel (never converged, failed) is named in that panel's title."""
+    from matplotlib.lines import Line2D
+
     laws = list(dict.fromkeys(r["law"] for r in rows))
-    fig = Figure(figsize=(12, 7.5), layout="constrained")
+    fig = Figure(figsize=(12, 8.0), layout="constrained")
     axes = fig.subplots(2, 3).ravel()
     for ax, (key, label, log) in zip(axes, DISTRIBUTION_METRICS):
-        nothing = []          # laws without one finite (or, on a log axis, positive) value
+        notes = []            # laws with undefined values here (or, on a log axis, not positive)
+        drawn = 0
         for law in laws:
             v = _values([r for r in rows if r["law"] == law], key)
             n = v.size
@@ -112,21 +116,25 @@ def distribution_plot(rows: Sequence[dict[str, Any]]) -> Figure:
             if log:
                 fin = fin[fin > 0]
             if fin.size:
+                drawn += 1
                 y = np.arange(1, fin.size + 1) / n
                 ax.step(np.concatenate([fin, fin[-1:]]), np.concatenate([y, y[-1:]]), where="post",
-                        color=law_style(law)[0], label=f"{law} ({n - fin.size} undefined)" if fin.size < n else law)
-            else:
-                nothing.append(f"{law}: undefined in {'all ' * (n > 1)}{n} run{'s' * (n > 1)}")
-        for note in nothing:     # in the legend: nothing to draw, and the legend never covers it
-            ax.plot([], [], " ", label=note)
-        if log and len(nothing) < len(laws):
+                        color=law_style(law)[0], label=law)
+            if fin.size == 0:
+                notes.append(f"{law}: undefined in {'all ' * (n > 1)}{n} run{'s' * (n > 1)}")
+            elif fin.size < n:
+                notes.append(f"{law}: {n - fin.size} of {n} undefined")
+        if log and drawn:
             ax.set_xscale("log")
             readable_log_ticks(ax, "x", max_labels=5)
         ax.set_ylim(0, 1.02)
         ax.set_xlabel(label)
         ax.set_ylabel("fraction of runs ≤ x")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="best")
+        if notes:
+            ax.set_title("\n".join(textwrap.wrap("; ".join(notes), 60)), fontsize=8)
+    handles = [Line2D([], [], color=law_style(law)[0], label=law) for law in laws]
+    fig.legend(handles=handles, loc="outside lower center", ncol=max(1, len(laws)), fontsize=9)
     fig.suptitle("Metric distributions per law, all its grid points pooled (empirical CDF; "
                  "undefined = never converged or failed: the curve stays below 1)", fontsize=10)
     return fig
