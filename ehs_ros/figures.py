@@ -252,7 +252,8 @@ def sweep_figure(sweeps: Sequence[LawSweep], path: Path, chain: LawSweep | None 
     legend sits below it, outside the axes: inside, wherever it went, it hid data points (a
     Levant point, the PID baseline) or the 1 kHz mark for some set of laws."""
     fig = Figure(figsize=(12, 6.4), layout="constrained")
-    left, right = fig.subfigures(1, 2)
+    panels: Any = fig.subfigures(1, 2)            # an array of the two SubFigures
+    left, right = panels
     ax1 = left.add_subplot()
     ax2 = right.add_subplot()
     all_taus = sorted({t for s in sweeps for t in s.taus_s} | (set(chain.taus_s) if chain else set()))
