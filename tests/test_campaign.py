@@ -8,6 +8,7 @@ that the Dask local cluster's start dominates; no assertion depends on timing.
 from __future__ import annotations
 
 import base64
+import html
 import json
 import os
 import re
@@ -328,9 +329,13 @@ def test_cli_writes_results_report_and_reruns_one_run_alone(tmp_path, two_worker
     assert "src=\"http" not in text and "<script" not in text        # self-contained
     commands = re.findall(r"<tr class=\"command\"><td colspan=\"8\">[^<]*<code>(ehs-ros [^<]+)</code></td>", text)
     assert len(commands) == min(10, 9) and all("--only" in c for c in commands)   # MC plants: not `run`
-    # --only re-runs one of them alone and keeps every sample
-    target = commands[0].split("--only ")[1]
-    assert cli.main(["campaign", str(spec_path), "--out", str(out), "--only", target[:10]]) == 0
+    # the report's command, as printed, re-runs one of them alone (beside the report: its --out
+    # is the campaign's) and keeps every sample
+    import shlex
+    argv = shlex.split(html.unescape(commands[0]))
+    assert argv[:2] == ["ehs-ros", "campaign"] and argv[argv.index("--out") + 1] == str(out)
+    target = argv[argv.index("--only") + 1]
+    assert cli.main(argv[1:]) == 0
     rerun = json.loads((out / f"only-{target}" / "metrics.json").read_text())
     row = next(r for r in rows if r["hash"] == target)
     assert rerun["outcome"]["mean_abs_error_m"] == row["mean_abs_error_m"]

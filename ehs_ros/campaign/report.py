@@ -216,7 +216,8 @@ def write_report(spec: CampaignSpec, rows: Sequence[dict[str, Any]], path: Path,
                  out_dir: Path | None = None) -> Path:
     """The report as one self-contained HTML page in the style of every report of the project
     (ehs_ros.study.report: the page at most PAGE_MAX_WIDTH_PX wide, each table in a box that
-    scrolls sideways if it must, figures shrunk to the page, numbers never broken)."""
+    scrolls sideways if it must, figures shrunk to the page, numbers never broken).
+    ``out_dir``: the campaign's --out when one was given (the re-run commands name it)."""
     by_hash = {r.hash: r for r in spec.runs}
     rates = success_rates(rows)
     revisions = sorted({str(r.get("git_revision")) for r in rows if r.get("git_revision")})
@@ -247,7 +248,7 @@ def write_report(spec: CampaignSpec, rows: Sequence[dict[str, Any]], path: Path,
     for r in worst:
         params = ", ".join(f'<span class="key">{html.escape(p)}={_fmt(r.get("plant." + p))}</span>'
                            for p in spec.uncertain) or "nominal"
-        cmd = run_command(spec_path, by_hash[r["hash"]])
+        cmd = run_command(spec_path, by_hash[r["hash"]], out_dir=out_dir)
         table.append(f'<tr><td class="key"><code>{r["hash"]}</code></td><td>{html.escape(str(r["law"]))}</td>'
                      f'<td class="num">{html.escape(str(r["scenario"]))}</td><td class="num">{_fmt(r["tau_s"])}</td>'
                      f'<td>{html.escape(str(r["derivative_source"]))}</td>'

@@ -31,10 +31,13 @@ from .spec import CampaignSpec, Run, build_settings
 BAG_NAME = "bag"
 
 
-def run_command(spec_path: str | Path, run: Run, nominal_plant_file: str = "plant_table1.yaml") -> str:
+def run_command(spec_path: str | Path, run: Run, nominal_plant_file: str = "plant_table1.yaml",
+                out_dir: str | Path | None = None) -> str:
     """The one command that re-runs ``run`` alone and records it: ``ehs-ros run ...`` when its
     parameters are options of that command (nominal plant, the default gains, no extra output
-    clamp, the default substep, a rate whose period is tau), else ``ehs-ros campaign --only``."""
+    clamp, the default substep, a rate whose period is tau), else ``ehs-ros campaign --only``
+    (with ``--out out_dir`` when given: the campaign's own --out, so the re-run lands beside its
+    report, in ``<out_dir>/only-<hash>/``)."""
     c = run.config
     mappable = False
     try:
@@ -49,7 +52,8 @@ def run_command(spec_path: str | Path, run: Run, nominal_plant_file: str = "plan
         return " ".join(["ehs-ros", "run", "--law", c["law"], "--scenario", str(c["scenario"]),
                          "--duration", repr(c["duration_s"]), "--rate", repr(rate),
                          "--derivative-source", c["derivative_source"], "--tolerance", repr(c["tolerance_m"])])
-    return " ".join(["ehs-ros", "campaign", shlex.quote(str(spec_path)), "--only", run.hash])
+    out = [] if out_dir is None else ["--out", shlex.quote(str(out_dir))]
+    return " ".join(["ehs-ros", "campaign", shlex.quote(str(spec_path)), *out, "--only", run.hash])
 
 
 def rerun_one(spec: CampaignSpec, run: Run, out_dir: Path) -> Path:

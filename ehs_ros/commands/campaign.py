@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
     report = None
     if not args.no_report and rows:
         from ..campaign.report import write_report
-        report = write_report(spec, rows, out / "report.html", spec_path=args.spec, out_dir=out)
+        report = write_report(spec, rows, out / "report.html", spec_path=args.spec, out_dir=args.out)
         summary["report"] = str(report)
     (out / "campaign.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     for law, (p, n) in success_rates(rows).items():
