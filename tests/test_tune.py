@@ -90,8 +90,28 @@ def test_bad_tune_arguments_are_refused(capsys):
     assert "pid" in capsys.readouterr().err
     assert cli.main(["tune", "levant", "--scenario", "7"]) == 2
     assert "scenario" in capsys.readouterr().err
-    with pytest.raises(ConfigError, match="valve limit"):
-        TuneProblem(law="levant", scenario_id="1", duration_s=0.3, tau_s=1e-4, valve_limit_V=50.0)
+    with pytest.raises(ConfigError, match="valve limit"):       # the user's own start above the limit
+        TuneProblem(law="levant", scenario_id="1", duration_s=0.3, tau_s=1e-4, valve_limit_V=50.0,
+                    start_gains={"alpha": 100.0})
+
+
+@pytest.mark.parametrize("law", ["levant", "optimal_reaching"])
+def test_the_papers_alpha_above_the_valve_limit_starts_at_the_limit(law):
+    """`tune optimal_reaching --valve-limit 80` (README) with the paper's alpha = 100 V: the start
+    is the paper's gains with alpha at the limit (OR: C scaled, C/(alpha*Km) and alpha_r > 0 kept), said so."""
+    from ehs_ros.reproduction import load_law_gains
+    paper = load_law_gains([law])[law]
+    problem = TuneProblem(law=law, scenario_id="1", duration_s=0.3, tau_s=1e-4, valve_limit_V=80.0)
+    start = problem.start_gains
+    assert start["alpha"] == pytest.approx(80.0, rel=1e-12) and paper["alpha"] == 100.0
+    assert "valve limit" in problem.start_note and "80" in problem.start_note
+    for name in paper:
+        if name not in ("alpha", "C"):
+            assert start[name] == pytest.approx(paper[name], rel=1e-12), name
+    if law == "optimal_reaching":
+        assert start["C"] / (start["alpha"] * start["Km"]) == pytest.approx(paper["C"] / (100.0 * paper["Km"]))
+    at_limit = TuneProblem(law=law, scenario_id="1", duration_s=0.3, tau_s=1e-4, valve_limit_V=100.0)
+    assert at_limit.start_gains == get_law(law).resolve(paper) and at_limit.start_note == ""
 
 
 def test_the_tune_command_sizes_its_tasks_by_work_not_one_run_each(tmp_path, monkeypatch):
@@ -108,10 +128,13 @@ def test_the_tune_command_sizes_its_tasks_by_work_not_one_run_each(tmp_path, mon
 
     monkeypatch.setattr(engine_module, "plan_batches", spy)
     out = tmp_path / "g.yaml"
-    assert cli.main(["tune", "levant", "--scenario", "1", "--duration", "0.3", "--tau", "1e-4", "--maxiter", "2",
-                     "--popsize", "3", "--workers", "1", "--cache", str(tmp_path / "c"), "--out", str(out),
-                     "--no-progress"]) == 0
-    assert out.exists()
+    # the README's `tune optimal_reaching --scenario 1 --weight 0 --valve-limit 80`, shortened
+    assert cli.main(["tune", "optimal_reaching", "--scenario", "1", "--weight", "0", "--valve-limit", "80",
+                     "--duration", "0.3", "--tau", "1e-4", "--maxiter", "2", "--popsize", "3", "--workers", "1",
+                     "--cache", str(tmp_path / "c"), "--out", str(out), "--no-progress"]) == 0
+    text = out.read_text()
+    assert "# Start: the paper's alpha = 100 V is above the valve limit" in text
+    assert yaml.safe_load(text)["controller"]["ros__parameters"]["optimal_reaching"]["alpha"] <= 80.0
     generations = [s for s in sizes if sum(s) > 1]
     assert generations, sizes
     for s in generations:

@@ -108,14 +108,25 @@ class TuneProblem:
         if not (math.isfinite(self.valve_limit_V) and self.valve_limit_V > 0.0):
             raise ConfigError(f"--valve-limit={self.valve_limit_V!r} V: must be > 0")
         start = load_law_gains([self.law])[self.law]
+        alpha_given = "alpha" in self.start_gains
         start.update(self.start_gains)
         self.start_gains = get_law(self.law).resolve(start)
+        self.bounds = variables(self.law, self.valve_limit_V)
+        self.start_note = ""
         if self.start_gains["alpha"] > self.valve_limit_V:
-            raise ConfigError(f"starting alpha={self.start_gains['alpha']!r} V exceeds the valve limit "
-                              f"{self.valve_limit_V!r} V")
+            if alpha_given:           # the user's own start: not changed behind their back
+                raise ConfigError(f"starting alpha={self.start_gains['alpha']!r} V exceeds the valve limit "
+                                  f"{self.valve_limit_V!r} V")
+            # The paper's alpha above the limit: start from the paper's gains brought into the
+            # search space (alpha = the limit; optimal reaching keeps C / (alpha*Km), so alpha_r > 0).
+            paper_alpha = self.start_gains["alpha"]
+            self.start_gains = gains_of(self.law, vector_of(self.law, self.start_gains, self.bounds),
+                                        self.start_gains)
+            self.start_note = (f"the paper's alpha = {paper_alpha:g} V is above the valve limit: the start is the "
+                               f"paper's gains with alpha = {self.start_gains['alpha']:g} V"
+                               + (" (C scaled with it, C/(alpha*Km) kept)" if self.law == "optimal_reaching" else ""))
         if not self.plant:
             self.plant = PlantParameters.from_yaml().as_dict()
-        self.bounds = variables(self.law, self.valve_limit_V)
         self.fingerprint = core_fingerprint()
 
     def config(self, gains: Mapping[str, float]) -> dict[str, Any]:
@@ -232,6 +243,7 @@ def params_yaml(result: TuneResult, command: str) -> str:
         f"# Criterion J = mean|e| over t >= {p.scenario.metrics_window_start_s:g} s + {p.weight:g} m/(V/s) * TV(u), "
         f"scenario {p.scenario.id}, {p.duration_s:g} s at tau = {p.tau_s:g} s, derivative source "
         f"{p.derivative_source}, valve limit {p.valve_limit_V:g} V (|u| clamp).",
+        *([f"# Start: {p.start_note}"] if p.start_note else []),
         f"# Start: J = {result.start.criterion_m:.6g} m (mean|e| {result.start.outcome['mean_abs_error_m']:.6g} m, "
         f"TV(u) {result.start.outcome['u_total_variation_per_s']:.6g} V/s)",
         f"# Tuned: J = {result.best.criterion_m:.6g} m (mean|e| {result.best.outcome['mean_abs_error_m']:.6g} m, "

@@ -62,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
     from ..control import DERIVATIVE_SOURCES
     if args.derivative_source not in DERIVATIVE_SOURCES:
         raise ConfigError(f"--derivative-source={args.derivative_source!r}: allowed: {', '.join(DERIVATIVE_SOURCES)}")
+    if problem.start_note:
+        print(f"tune: {problem.start_note}", file=sys.stderr)
     out = preflight.output_file(args.out or Path("out/tune") / f"{args.law}-s{problem.scenario.id}.params.yaml",
                                 "--out")                      # before the work, like --json
     if args.json is not None:
