@@ -187,8 +187,8 @@ class _SlowPages:
         return any(a <= lo and hi <= b for a, b in self.ranges)
 
 
-@pytest.mark.parametrize("fail", [False, True])
-def test_the_loop_never_writes_rows_whose_pages_are_not_faulted_in(scenario, monkeypatch, fail):
+@pytest.mark.parametrize("fail, decimate", [(False, 1), (True, 1), (False, 3)])
+def test_the_loop_never_writes_rows_whose_pages_are_not_faulted_in(scenario, monkeypatch, fail, decimate):
     """simulate() faults a large record's pages in on a second thread (simulator._RecordPages)
     and runs the loop piece by piece behind it: every call of the loop finds every row it will
     write already faulted in (with a slow stand-in for madvise), the record equals the one of
@@ -200,8 +200,10 @@ def test_the_loop_never_writes_rows_whose_pages_are_not_faulted_in(scenario, mon
 
     slow = _SlowPages(fail=fail)
     monkeypatch.setattr(simulator, "_libc_madvise", lambda: slow)
-    monkeypatch.setattr(simulator, "_PAGE_PIECE_BYTES", 1 << 20)
+    monkeypatch.setattr(simulator, "_PAGE_PIECE_BYTES", 1 << 20 if decimate == 1 else 1 << 18)
+    monkeypatch.setattr(simulator, "_SMALL_RECORD_BYTES", 1 << 20)      # decimate 3: a 1.4 MB record
     settings = _settings(scenario("scenario_1"), 0.6, period=check_period(1e-5))
+    settings = SimulationSettings(settings.controller, duration_s=0.6, decimate=decimate)
     real = simulator.law_loop(settings.controller.law)      # the loop simulate() calls
     calls = []
 
