@@ -89,11 +89,16 @@ def scenario_settings(law: str, tau_s: float, duration_s: float, integrator: str
 
 # ============================================================================ ours
 def time_ours(settings: SimulationSettings, runs: int) -> dict:
-    walls, cpus = [], []
+    walls, cpus, main_cpus = [], [], []
     result = None
     for _ in range(runs):
+        # The previous run's record is released here, not inside the timed call (unmapping
+        # 144 MB costs the main thread ~20 ms of CPU; it is not part of a run).
+        result = None
         c0 = time.process_time()
+        m0 = time.thread_time()
         result = simulate(settings)
+        main_cpus.append(time.thread_time() - m0)
         cpus.append(time.process_time() - c0)
         walls.append(result.wall_time_s)
     n = settings.n_steps
@@ -103,6 +108,8 @@ def time_ours(settings: SimulationSettings, runs: int) -> dict:
             "ns_per_step_median": statistics.median(walls) / n * 1e9,
             "ns_per_step_min": min(walls) / n * 1e9,
             "walls_s": walls, "cpus_s": cpus, "wall_first_s": walls[0], "cpu_first_s": cpus[0],
+            "main_thread_cpus_s": main_cpus, "main_thread_cpu_min_s": min(main_cpus),
+            "main_thread_cpu_median_s": statistics.median(main_cpus),
             "mean_abs_error_m": float(np.mean(np.abs(result.e)))}
 
 
@@ -301,8 +308,10 @@ def profile(settings: SimulationSettings, n: int = 2_000_000) -> dict:
 
     def cpu_of(fn, *args, **kwargs) -> float:
         t0 = time.process_time()
-        fn(*args, **kwargs)
-        return time.process_time() - t0
+        kept = fn(*args, **kwargs)          # released after the timing (unmapping is not part of a run)
+        cpu = time.process_time() - t0
+        del kept
+        return cpu
 
     integrator = INTEGRATORS[settings.integrator]
     method = settings.integrator.upper()
@@ -375,6 +384,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  runs [s]: {', '.join(f'{w:.3f}' for w in ours['walls_s'])}; mean |e| = {ours['mean_abs_error_m']:.3g} m")
     print(f"  CPU of each run [s]: {', '.join(f'{c:.3f}' for c in ours['cpus_s'])} (the first is the first "
           f"touch of fresh record memory, what a user running once sees)")
+    print(f"  of which the main thread (the loop; the record's pages are faulted in on a second thread) [s]: "
+          f"{', '.join(f'{c:.3f}' for c in ours['main_thread_cpus_s'])}: the run's wall time on a machine with "
+          f"a free core, whatever the load now")
 
     if not args.skip_baselines:
         report["baselines"] = {}
