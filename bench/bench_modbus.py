@@ -39,12 +39,15 @@ backend option (e.g. ``poll_lead_s=0.001``).
 
 ``--floor``: what the machine itself allows, beside the result. First a bare PeriodicThread at
 the same rate and priority that does nothing, in a child process, without and with the CPU
-wake-up latency request (:func:`ehs_ros.nodes._realtime.hold_cpu_wakeup_latency`): its wake-up
-lateness (p99 / max) and the share of periods it woke more than 0.5 ms / 1 ms late. Then, right
-before each Modbus run, the *echo floor* (:func:`echo_floor_child`): the same pipeline (loop
-thread, polling thread, a server process, loopback TCP, the same lead and wait) with an 8-byte
-echo in place of Modbus, the model and the controller; its missed share is the machine's for
-this pipeline at that moment (VM freezes come in bursts, so a run and its floor can differ).
+wake-up latency request (:func:`ehs_ros.nodes._realtime.hold_cpu_wakeup_latency`), then with
+it and the loop's backup thread on the other CPU: how late its ticks start (p99 / max) and the
+share of periods started more than 0.5 ms / 1 ms late (what the backup thread buys on a bare
+loop: the ticks a CPU held by a task in the kernel delayed). Then, right before each Modbus
+run, the *echo floor* (:func:`echo_floor_child`): the same pipeline (loop thread, polling
+thread, a server process, loopback TCP, the same lead and wait) with an 8-byte echo in place of
+Modbus, the model and the controller, without backup threads; its missed share is the
+machine's for this pipeline at that moment (VM freezes come in bursts, so a run and its floor
+can differ).
 
 Target (issue 8): p99 period jitter <= 1 ms and <= 0.1 % missed samples on a quiet machine.
 The machine's load average is printed beside the numbers (a shared 2-core VM).
@@ -75,7 +78,7 @@ from ehs_ros.backends.modbus import LATE_WAIT_FRACTION, POLL_LEAD_FRACTION  # no
 from ehs_ros.control import Controller, ControllerSettings, Reference  # noqa: E402
 from ehs_ros.model import N_MEASUREMENTS, PlantParameters  # noqa: E402
 from ehs_ros.nodes._realtime import (  # noqa: E402
-    PeriodicThread, hold_cpu_wakeup_latency, prepare_loop_process, set_realtime_priority)
+    BACKUP_AFTER_NS, PeriodicThread, hold_cpu_wakeup_latency, prepare_loop_process, set_realtime_priority)
 from ehs_ros.virtual_bench import spawn  # noqa: E402
 from ehs_ros.validation import check_period  # noqa: E402
 
@@ -486,10 +489,12 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
 
 
 # ====================================================================== the machine's floor
-def floor_child(rate_hz: float, duration_s: float, priority: int, qos: bool) -> dict[str, Any]:
+def floor_child(rate_hz: float, duration_s: float, priority: int, qos: bool, backup: bool = False) -> dict[str, Any]:
     """A bare PeriodicThread at rate_hz doing nothing, at SCHED_FIFO priority (0: normal), with
-    or without the CPU wake-up latency request: how late it wakes (run in a child process, so
-    that the request, held for a process's life, does not leak into the other runs)."""
+    or without the CPU wake-up latency request, and with ``backup`` its backup thread on the
+    other CPU (ehs_ros.nodes._realtime.BACKUP_AFTER_NS, as in a loop process): how late its
+    ticks start (run in a child process, so that the request, held for a process's life, does
+    not leak into the other runs)."""
     _set_fifo(priority)
     held = hold_cpu_wakeup_latency(0)[0] if qos else False
     tau_ns = check_period(1.0 / rate_hz).tau_ns
@@ -510,7 +515,7 @@ def floor_child(rate_hz: float, duration_s: float, priority: int, qos: bool) -> 
 
     load = os.getloadavg()
     thread = PeriodicThread(tau_ns, tick, time.monotonic_ns() + tau_ns, on_error=lambda exc: done.set(),
-                            name="bench-floor")
+                            name="bench-floor", backup_after_ns=BACKUP_AFTER_NS if backup else 0)
     thread.start()
     done.wait(duration_s * 3 + 30)
     thread.stop()
@@ -518,7 +523,9 @@ def floor_child(rate_hz: float, duration_s: float, priority: int, qos: bool) -> 
     k = state["k"]
     lateness = (wake[:k] - deadlines[:k]) * 1e-3
     return {"rate_hz": rate_hz, "duration_s": duration_s, "priority": priority, "qos_requested": qos,
-            "qos_held": held, "periods": k, "overruns": thread.overruns,
+            "qos_held": held, "periods": k, "overruns": thread.overruns, "backup": backup,
+            "backup_ticks": thread.backup_ticks,
+            "backup_moves": thread.backup_wake.moves if thread.backup_wake else 0,
             "lateness_us": {"p50": float(np.percentile(lateness, 50)), "p99": float(np.percentile(lateness, 99)),
                             "max": float(lateness.max())},
             "loop_jitter_us": _jitter_us(wake[:k], tau_ns),
@@ -673,10 +680,10 @@ def echo_floor_child(rate_hz: float, duration_s: float, priority: int, lead_s: f
             "loadavg_before": load, "loadavg_after": os.getloadavg()}
 
 
-def floor(rate_hz: float, duration_s: float, priority: int, qos: bool) -> dict[str, Any]:
+def floor(rate_hz: float, duration_s: float, priority: int, qos: bool, backup: bool = False) -> dict[str, Any]:
     """:func:`floor_child` in a fresh interpreter (this script with --floor-child)."""
-    return _in_child({"rate_hz": rate_hz, "duration_s": duration_s, "priority": priority, "qos": qos},
-                     duration_s)
+    return _in_child({"rate_hz": rate_hz, "duration_s": duration_s, "priority": priority, "qos": qos,
+                      "backup": backup}, duration_s)
 
 
 def echo_floor(rate_hz: float, duration_s: float, priority: int, lead_s: float, late_wait_s: float) -> dict[str, Any]:
@@ -693,7 +700,8 @@ def _in_child(spec: dict[str, Any], duration_s: float) -> dict[str, Any]:
 
 def _print_echo_floor(f: dict[str, Any]) -> None:
     rtt = f["rtt_us"]
-    print(f"floor: the same pipeline with an echo instead of Modbus ({f['rate_hz']:g} Hz, {f['duration_s']:g} s, "
+    print(f"floor: the same pipeline with an echo instead of Modbus, no backup threads ({f['rate_hz']:g} Hz, "
+          f"{f['duration_s']:g} s, "
           f"priority {f['priority']}, lead {f['lead_s'] * 1e6:.0f} us, wait {f['late_wait_s'] * 1e6:.0f} us, "
           f"{'with' if f['qos_held'] else 'without'} the latency request): echo rtt p50/p99/max "
           f"{rtt['p50']:.0f}/{rtt['p99']:.0f}/{rtt['max']:.0f} us; missed samples {f['late'] + f['overruns']} "
@@ -704,7 +712,9 @@ def _print_echo_floor(f: dict[str, Any]) -> None:
 def _print_floor(f: dict[str, Any]) -> None:
     la = f["lateness_us"]
     print(f"floor: bare {f['rate_hz']:g} Hz loop, {f['duration_s']:g} s, priority {f['priority']}, "
-          f"{'with' if f['qos_held'] else 'without'} the CPU wake-up latency request: woke late p50/p99/max "
+          f"{'with' if f['qos_held'] else 'without'} the CPU wake-up latency request"
+          + (f", with its backup thread ({f['backup_ticks']} ticks run by it)" if f.get("backup") else "")
+          + ": started late p50/p99/max "
           f"{la['p50']:.0f}/{la['p99']:.0f}/{la['max']:.0f} us, period jitter p99 {f['loop_jitter_us']['p99']:.0f} us; "
           f"> 0.5 ms late {f['late_0_5ms_pct']:.3f} %, > 1 ms late {f['late_1ms_pct']:.3f} % of {f['periods']} "
           f"periods (+ {f['overruns']} skipped, counted late); "
@@ -740,7 +750,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="a modbus backend option, e.g. poll_lead_s=0.0015 (repeatable)")
     parser.add_argument("--floor", action="store_true",
                         help="first measure the machine's floor: a bare loop at the same rate and priority, "
-                             "without and with the CPU wake-up latency request")
+                             "without and with the CPU wake-up latency request, and with it and a backup thread; "
+                             "before each run the echo floor")
     parser.add_argument("--floor-duration", type=float, default=None, help="seconds per floor run (default --duration)")
     parser.add_argument("--verbose", action="store_true", help="print every late sample with its cause")
     parser.add_argument("--no-gc-freeze", action="store_true",
@@ -766,8 +777,8 @@ def main(argv: list[str] | None = None) -> int:
     options = dict(args.option)
     if args.floor:                       # before this process holds the latency request
         for priority in args.priority:
-            for qos in (False, True):
-                floors.append(floor(args.rate, args.floor_duration or args.duration, priority, qos))
+            for qos, backup in ((False, False), (True, False), (True, True)):
+                floors.append(floor(args.rate, args.floor_duration or args.duration, priority, qos, backup))
                 _print_floor(floors[-1])
     tau = 1.0 / args.rate
     lead = options.get("poll_lead_s", POLL_LEAD_FRACTION * tau)

@@ -306,9 +306,10 @@ class BackupWake:
     """The wake-up of a backup thread, kept on another CPU than its main thread.
 
     The backup waits (:meth:`wait`) for the time last given to :meth:`arm`; the main thread
-    arms it for "my next deadline plus a margin" each time it starts one, so on Linux (a
-    CLOCK_MONOTONIC ``timerfd``, re-armed for ~1 us) the backup wakes only when the main
-    thread did not start in time; elsewhere it sleeps until the armed time and looks.
+    arms it for "my next deadline plus a margin" each time it has run one, so on Linux (a
+    CLOCK_MONOTONIC ``timerfd``; ~1.3 us of CPU, 6-14 us of wall time on this VM, so never
+    before the work) the backup wakes only when the main thread did not start in time;
+    elsewhere it sleeps until the armed time and looks.
     :meth:`follow` (the main thread, each time it runs): if the main thread now runs on the
     backup's CPU, the backup is bound to another one (the main thread itself stays free, so
     the kernel may still move it away from a CPU busy with a thread of equal priority).
@@ -397,9 +398,8 @@ class PeriodicThread(threading.Thread):
     on the CPU the thread last ran on when a normal task runs there — even while that task
     stays in the kernel for milliseconds (the DAMON ``kdamond`` thread: slices of 1-4 ms every
     ~0.5 s; a process exiting or mapping memory), and the other CPU idles. The backup on the
-    other CPU then runs the tick; it wakes only then (this thread re-arms its timer as it
-    starts each tick). Ticks never run concurrently (one lock), and each deadline runs once at
-    most.
+    other CPU then runs the tick; it wakes only then (this thread re-arms its timer after each
+    tick). Ticks never run concurrently (one lock), and each deadline runs once at most.
     """
 
     def __init__(self, period_ns: int, tick: Callable[[int], None], first_deadline_ns: int,
@@ -460,10 +460,10 @@ class PeriodicThread(threading.Thread):
 
     def _run_tick(self, deadline: int, now: int) -> None:
         """Run the tick of ``deadline`` (under _run_lock), then move to the next deadline not
-        yet past, counting the ones skipped; the backup is armed for the one after."""
-        wake = self.backup_wake
-        if wake is not None:
-            wake.arm(deadline + self.period_ns + self.backup_after_ns)
+        yet past, counting the ones skipped, and arm the backup for it — after the tick: re-arming
+        a timer costs 6-14 us of wall time on this VM (the timer hardware is the host's), which
+        the tick's start must not wait for (a backup woken meanwhile finds the tick running and
+        waits again)."""
         self.lateness.add(now - deadline)
         self._tick(deadline)
         self.ticks += 1
@@ -473,9 +473,11 @@ class PeriodicThread(threading.Thread):
             missed = (now - deadline) // self.period_ns + 1
             self.overruns += missed
             deadline += missed * self.period_ns
-            if wake is not None:
-                wake.arm(deadline + self.backup_after_ns)
         self._deadline = deadline
+        wake = self.backup_wake
+        if wake is not None:
+            wake.arm(deadline + self.backup_after_ns)
+            wake.follow()
 
     def _wait_for(self, deadline: int) -> None:
         """Sleep until shortly before ``deadline``, then spin on the clock until it."""
@@ -503,8 +505,6 @@ class PeriodicThread(threading.Thread):
                 with run_lock:
                     if self._deadline != deadline or stopped():
                         continue                # the backup ran it (or the deadlines moved)
-                    if self.backup_wake is not None:
-                        self.backup_wake.follow()
                     self._run_tick(deadline, time.monotonic_ns())
         except BaseException as exc:  # noqa: BLE001 - handed to the node, which goes neutral
             self._stop_event.set()
