@@ -247,22 +247,28 @@ def test_the_node_classes_default_to_a_process_they_do_not_own() -> None:
 
 
 class _StuckMain(_realtime.PeriodicThread):
-    """A PeriodicThread whose main thread is "kept off its CPU" for the deadlines in
-    ``stuck``: it waits there until the backup has run that deadline (or 30 s)."""
+    """A PeriodicThread whose main thread is "kept off its CPU" the n-th times it waits for a
+    deadline, n in ``stuck``: it waits there until the backup has run that deadline (or it
+    was skipped, or 30 s). ``stuck_ticks``: the deadlines' indices."""
 
     def __init__(self, stuck: set[int], *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.stuck = stuck
+        self.stuck_ticks: set[int] = set()
+        self.waits = 0
         self.ran: dict[int, str] = {}
         self.failed_at: int | None = None
         self.progress = __import__("threading").Condition()
 
     def _wait_for(self, deadline: int) -> None:
         super()._wait_for(deadline)
-        index = (deadline - self.first_deadline_ns) // self.period_ns
-        if index in self.stuck:
+        self.waits += 1
+        if self.waits in self.stuck:
+            index = (deadline - self.first_deadline_ns) // self.period_ns
+            self.stuck_ticks.add(index)
             with self.progress:
-                self.progress.wait_for(lambda: index in self.ran or self._stop_event.is_set(), 30.0)
+                self.progress.wait_for(lambda: index in self.ran or self._stop_event.is_set()
+                                       or self._deadline > deadline, 30.0)
 
 
 def _backup_run(stuck: set[int], n: int, fail_in_backup: bool = False, backup_after_ns: int = 250_000):
@@ -323,8 +329,8 @@ def test_the_backup_runs_the_ticks_the_main_thread_cannot_start(monkeypatch: pyt
     monkeypatch.setattr(_realtime, "current_cpu", lambda: next(where))
     if not timerfd:
         monkeypatch.setattr(_realtime, "_c_library", lambda: None)   # no timerfd_create: sleep until the time
-    stuck = {3, 4, 9}
-    thread, errors, overlaps = _backup_run(stuck, 12)
+    thread, errors, overlaps = _backup_run({3, 4, 9}, 12)
+    stuck = thread.stuck_ticks
     assert not errors and overlaps == 0
     wake = thread.backup_wake
     assert wake is not None and (wake._fd is not None) is False      # closed as the backup ended
@@ -361,7 +367,7 @@ def test_a_tick_failing_in_the_backup_stops_both_threads_once(monkeypatch: pytes
     no later tick, and both threads end (join from inside a tick never waits on itself)."""
     monkeypatch.setattr(_realtime.os, "sched_getaffinity", lambda pid: {0, 1})
     monkeypatch.setattr(_realtime, "pin_thread", lambda tid, cpu: True)
-    thread, errors, overlaps = _backup_run(set(range(3, 1_000)), 1_000, fail_in_backup=True)
+    thread, errors, overlaps = _backup_run(set(range(3, 2_000)), 1_000, fail_in_backup=True)
     failed = thread.failed_at
     assert failed is not None and [str(e) for e in errors] == [f"tick {failed} failed"] and overlaps == 0
     assert max(thread.ran, default=-1) < failed and thread._backup is not None and not thread._backup.is_alive()
