@@ -751,20 +751,22 @@ class ModbusBackend(PlantBackend):
 
     def _read_claimed(self, cycle: int) -> bool:
         """The polling thread's read for ``cycle`` (the tick it is for; -1 free running),
-        unless the backup reader took it (then False). After the read, the backup reader is
-        armed for the next tick and moved off this thread's CPU if it is on it
-        (:meth:`~ehs_ros.nodes._realtime.BackupWake.follow`)."""
+        unless the backup reader took it (then False). Claiming a tick arms the backup reader
+        for the next one; after the read, the backup is moved off this thread's CPU if it is on
+        it (:meth:`~ehs_ros.nodes._realtime.BackupWake.follow`)."""
         wake = self._backup_wake
         with self._io:
             if cycle >= 0:
                 if cycle <= self._claimed:
                     return False
                 self._claimed = cycle
+                sync = self._sync
+                if wake is not None and sync is not None:
+                    # before the read (which takes longer than the backup's margin, so after it
+                    # would be too late: the backup would wake at every read); 6-14 us of wall
+                    # time on this VM, against the ~1.3 ms a 500 Hz read has
+                    wake.arm(sync[0] + (cycle + 1) * sync[1] - self._lead_ns + BACKUP_READ_AFTER_NS)
             self._read_once(cycle, self._scheduled_ns, self._woke_ns)
-            sync = self._sync
-            if wake is not None and sync is not None and cycle >= 0:
-                # after the read: re-arming a timer costs 6-14 us of wall time on this VM
-                wake.arm(sync[0] + (cycle + 1) * sync[1] - self._lead_ns + BACKUP_READ_AFTER_NS)
         if wake is not None:
             wake.follow()
         return True
