@@ -758,6 +758,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="do not prepare this process as the plant node does before its loop "
                              "(ehs_ros.nodes._realtime.prepare_loop_process: start-up objects frozen out of the "
                              "garbage collector, 0.1 ms switch interval); for comparison")
+    parser.add_argument("--backup-variant", choices=("pinned-sleep", "pinned-timer", "follow-timer", "follow-sleep"),
+                        default=None, help="how the backup threads wait and where they run (default: "
+                                           "ehs_ros.nodes._realtime's BACKUP_PLACEMENT / BACKUP_TIMER)")
     parser.add_argument("--no-backup", action="store_true",
                         help="no backup threads (the loop's, ehs_ros.nodes._realtime.PeriodicThread, and the "
                              "backend's backup reader); for comparison")
@@ -772,6 +775,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.echo_child is not None:
         echo_child(args.echo_child)
         return 0
+    if args.backup_variant:
+        import ehs_ros.nodes._realtime as realtime
+
+        placement, wait = args.backup_variant.split("-")
+        realtime.BACKUP_PLACEMENT, realtime.BACKUP_TIMER = placement, wait == "timer"
     results: list[dict[str, Any]] = []
     floors: list[dict[str, Any]] = []
     options = dict(args.option)

@@ -474,8 +474,8 @@ class _StuckPoller(ModbusBackend):
 
 
 def test_the_backup_reader_takes_the_reads_the_polling_thread_cannot_start(bench, monkeypatch):
-    """Phase-locked at 100 Hz, the backup reader bound to a CPU (moved off the polling
-    thread's whenever the polling thread runs there): the reads of the ticks whose polling
+    """Phase-locked at 100 Hz, the polling thread and the backup reader bound to a CPU each
+    (placement "pinned", the default): the reads of the ticks whose polling
     thread is kept from running are taken by the backup reader (logged as its, counted in
     status), once per tick, in tick order, and the polling thread goes on with the next tick."""
     from ehs_ros.nodes import _realtime
@@ -483,6 +483,7 @@ def test_the_backup_reader_takes_the_reads_the_polling_thread_cannot_start(bench
     monkeypatch.setattr(_realtime, "backup_cpus", lambda: (0, 1))
     pinned: list[tuple[int, int]] = []
     monkeypatch.setattr(_realtime, "pin_thread", lambda tid, cpu: pinned.append((tid, cpu)) or True)
+    monkeypatch.setattr(_realtime, "BACKUP_PLACEMENT", "pinned")
     tau_ns = 10_000_000
     b = _StuckPoller(BackendConfig(PLANT, check_period(tau_ns * 1e-9), options={
         "port": bench.port, "connect_timeout_s": 10.0, "timeout_s": 0.5, "poll_rate_hz": 100.0,
@@ -493,7 +494,8 @@ def test_the_backup_reader_takes_the_reads_the_polling_thread_cannot_start(bench
     try:
         b.sync(first, tau_ns)
         assert b._backup is not None and b._backup.is_alive()
-        _until(lambda: (0, 1) in pinned, what="the backup reader bound to a CPU")
+        _until(lambda: (0, 0) in pinned and (b._thread.native_id, 1) in pinned,
+               what="the polling thread bound to the last CPU, the backup reader to the other")
         _until(lambda: b._claimed >= 200, 60.0, "200 ticks read")
         log = np.array(b.poll_log, dtype=np.int64)
         status = b.status()

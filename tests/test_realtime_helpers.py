@@ -315,28 +315,32 @@ def _backup_run(stuck: set[int], n: int, fail_in_backup: bool = False, backup_af
     return thread, errors, overlaps[0]
 
 
-@pytest.mark.parametrize("timerfd", [True, False])
+@pytest.mark.parametrize("placement, timer", [("pinned", False), ("pinned", True), ("follow", True),
+                                              ("follow", False)])
 def test_the_backup_runs_the_ticks_the_main_thread_cannot_start(monkeypatch: pytest.MonkeyPatch,
-                                                                timerfd: bool) -> None:
-    """Two CPUs: the backup is bound to one, and moved off the main thread's CPU whenever the
-    main thread runs there; a tick whose main thread is kept from starting is run by the
-    backup, once (never again by the main thread, never two ticks at once), and counted; the
-    others by the main thread. With the timer (timerfd) and without (sleeping until it)."""
+                                                                placement: str, timer: bool) -> None:
+    """Two CPUs: pinned, the main thread on the first and the backup on the second; follow, the
+    backup moved off the main thread's CPU whenever the main thread runs there. A tick whose
+    main thread is kept from starting is run by the backup, once (never again by the main
+    thread, never two ticks at once), and counted; the others by the main thread. Waiting on a
+    timer (timerfd) or sleeping until the time armed."""
     monkeypatch.setattr(_realtime.os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(_realtime, "BACKUP_PLACEMENT", placement)
+    monkeypatch.setattr(_realtime, "BACKUP_TIMER", timer)
     pinned: list[tuple[int, int]] = []
     monkeypatch.setattr(_realtime, "pin_thread", lambda tid, cpu: pinned.append((tid, cpu)) or True)
     where = iter([0, 1, 1] + [0] * 1000)                              # the main thread's CPU, tick by tick
     monkeypatch.setattr(_realtime, "current_cpu", lambda: next(where))
-    if not timerfd:
-        monkeypatch.setattr(_realtime, "_c_library", lambda: None)   # no timerfd_create: sleep until the time
     thread, errors, overlaps = _backup_run({3, 4, 9}, 12)
     stuck = thread.stuck_ticks
     assert not errors and overlaps == 0
     wake = thread.backup_wake
-    assert wake is not None and (wake._fd is not None) is False      # closed as the backup ended
-    # bound to the last CPU; the main thread on it at its 2nd tick: moved to CPU 0, and back
-    assert pinned[:3] == [(0, 1), (wake.tid, 0), (wake.tid, 1)], pinned
-    assert wake.moves == 2 and wake.cpu == 1
+    assert wake is not None and wake._fd is None                      # (closed as the backup ended)
+    if placement == "pinned":
+        assert sorted(pinned) == [(0, 0), (0, 1)] and wake.moves == 0, pinned    # each bound by itself
+    else:       # bound to CPU 1; the main thread on it after its 2nd and 3rd tick: moved to 0, and back
+        assert pinned[:3] == [(0, 1), (wake.tid, 0), (wake.tid, 1)], pinned
+        assert wake.moves == 2 and wake.cpu == 1
     ran = dict(sorted(thread.ran.items()))
     by_backup = {i for i, name in ran.items() if name == "test-main-backup"}
     assert stuck & set(ran) <= by_backup and by_backup & stuck     # (a machine stall may skip one: an overrun)

@@ -325,7 +325,11 @@ class ModbusBackend(PlantBackend):
         if (not self._own_writer or not self.settings["backup_reader"] or cpus is None
                 or (self._backup is not None and self._backup.is_alive())):
             return
-        self._backup_wake = BackupWake(cpus)
+        # (the polling thread on the last CPU, the loop's PeriodicThread on the first)
+        self._backup_wake = BackupWake(cpus, main_cpu=cpus[-1])
+        thread = self._thread
+        if thread is not None and thread.native_id is not None:
+            self._backup_wake.pin_main(thread.native_id)
         self._backup_wake.arm(1)                        # at once: it looks for the first read due
         self._backup = threading.Thread(target=self._backup_loop, name="ehs-modbus-backup-read", daemon=True)
         self._backup.start()

@@ -302,6 +302,15 @@ def current_cpu() -> int | None:
     return cpu if cpu >= 0 else None
 
 
+#: How a backup thread waits: on a timer its main thread re-arms (True: it wakes only when
+#: the main thread was late; each re-arm costs the main thread 6-14 us of wall time on this VM)
+#: or sleeping until the time armed (False: it wakes once per tick or read and looks).
+BACKUP_TIMER = False
+#: Where a backup thread and its main thread run: "pinned" (each bound to a CPU of its own) or
+#: "follow" (the main thread free, the backup moved off the main thread's CPU after each tick).
+BACKUP_PLACEMENT = "pinned"
+
+
 class BackupWake:
     """The wake-up of a backup thread, kept on another CPU than its main thread.
 
@@ -313,11 +322,15 @@ class BackupWake:
     :meth:`follow` (the main thread, each time it runs): if the main thread now runs on the
     backup's CPU, the backup is bound to another one (the main thread itself stays free, so
     the kernel may still move it away from a CPU busy with a thread of equal priority).
-    ``cpus``: the CPUs allowed (:func:`backup_cpus`)."""
+    ``cpus``: the CPUs allowed (:func:`backup_cpus`); ``main_cpu``: the main thread's CPU
+    when pinned (default the first), the backup on another. :data:`BACKUP_TIMER` and
+    :data:`BACKUP_PLACEMENT` choose the variant."""
 
-    def __init__(self, cpus: tuple[int, ...]):
+    def __init__(self, cpus: tuple[int, ...], main_cpu: int | None = None):
         self.cpus = cpus
-        self.cpu: int | None = None            # the backup's CPU
+        self.placement = BACKUP_PLACEMENT
+        self.main_cpu = cpus[0] if main_cpu is None else main_cpu
+        self.cpu: int | None = next(c for c in cpus if c != self.main_cpu)   # the backup's CPU
         self.tid: int | None = None
         self.moves = 0                         # times the backup was moved off the main thread's CPU
         self.wakeups = 0                       # times the backup woke
@@ -325,7 +338,7 @@ class BackupWake:
         self._fd: int | None = None
         self._spec = _Itimerspec()
         try:
-            fd = int(_c_library().timerfd_create(_CLOCK_MONOTONIC, _TFD_CLOEXEC))
+            fd = int(_c_library().timerfd_create(_CLOCK_MONOTONIC, _TFD_CLOEXEC)) if BACKUP_TIMER else -1
         except (OSError, AttributeError):
             fd = -1
         if fd >= 0:
@@ -335,13 +348,18 @@ class BackupWake:
     def bind(self) -> None:
         """In the backup thread, as it starts: bound to a CPU the main thread is not on."""
         self.tid = threading.get_native_id()
-        if self.cpu is None:
-            self.cpu = self.cpus[-1]
-        pin_thread(0, self.cpu)
+        if self.cpu is not None:
+            pin_thread(0, self.cpu)
+
+    def pin_main(self, tid: int = 0) -> None:
+        """Placement "pinned": bind the main thread (``tid``; 0: the calling thread) to its CPU."""
+        if self.placement == "pinned":
+            pin_thread(tid, self.main_cpu)
 
     def follow(self) -> None:
-        """In the main thread: move the backup off the CPU the main thread runs on."""
-        if self.tid is None or self.cpu is None:
+        """In the main thread (placement "follow"): move the backup off the CPU the main
+        thread runs on."""
+        if self.placement != "follow" or self.tid is None or self.cpu is None:
             return
         cpu = current_cpu()
         if cpu is None or cpu != self.cpu:
@@ -493,6 +511,8 @@ class PeriodicThread(threading.Thread):
         stopped = self._stop_event.is_set
         run_lock = self._run_lock
         try:
+            if self.backup_wake is not None:
+                self.backup_wake.pin_main()
             while not stopped():
                 if self._shift_ns:
                     with self._shift_lock, run_lock:
@@ -525,8 +545,9 @@ class PeriodicThread(threading.Thread):
         try:
             while not self._stop_event.is_set():
                 wake.wait()
-                if self._stop_event.is_set() or not self._run_lock.acquire(blocking=False):
-                    continue                    # a tick is running: it arms the next wake-up
+                # a tick running: wait for its end (it arms the next wake-up), then look
+                if self._stop_event.is_set() or not self._run_lock.acquire(timeout=self.period_ns * 1e-9):
+                    continue
                 try:
                     deadline = self._deadline
                     now = time.monotonic_ns()
