@@ -333,7 +333,7 @@ class BackupWake:
         self.cpu: int | None = next(c for c in cpus if c != self.main_cpu)   # the backup's CPU
         self.tid: int | None = None
         self.moves = 0                         # times the backup was moved off the main thread's CPU
-        self.wakeups = 0                       # times the backup woke
+        self.wakeups = 0                       # times the backup woke (sleeping: each sleep's end)
         self._at = 0
         self._fd: int | None = None
         self._spec = _Itimerspec()
@@ -392,6 +392,7 @@ class BackupWake:
             if remaining <= 0:
                 return
             time.sleep(remaining * 1e-9)
+            self.wakeups += 1
 
     def close(self) -> None:
         """In the backup thread, as it ends."""
