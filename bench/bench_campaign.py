@@ -126,15 +126,15 @@ class AccountedEngine(Engine):
         self.warm_up_cpu_s = [sum(_thread_cpu(pid).values()) - before[pid] for pid in pids]
         return result
 
-    def map(self, items, on_result):  # type: ignore[no-untyped-def]
-        return self._timed("map_s", self._accounted_map, items, on_result)
+    def map(self, items, on_result, on_task=None):  # type: ignore[no-untyped-def]
+        return self._timed("map_s", self._accounted_map, items, on_result, on_task)
 
-    def _accounted_map(self, items, on_result):  # type: ignore[no-untyped-def]
+    def _accounted_map(self, items, on_result, on_task=None):  # type: ignore[no-untyped-def]
         client_pid = os.getpid()
         pids = sorted(self.worker_pids().values())
         before = {pid: _thread_cpu(pid) for pid in (client_pid, *pids)}
         busy0, t0 = _machine_busy_s(), time.perf_counter()
-        super().map(items, on_result)
+        super().map(items, on_result, on_task)
         window = time.perf_counter() - t0
         busy = _machine_busy_s() - busy0
         after = {pid: _thread_cpu(pid) for pid in (client_pid, *pids)}

@@ -271,13 +271,15 @@ def test_workers_compile_the_loop_once_not_per_task(tmp_path):
         engine.warm_up({c["law"] for _, c in items})
         after_warm_up = engine.client.run(compiled_loops)
         with get_task_stream(engine.client) as stream:
-            engine.map(items, lambda key, outcome, timing: results.setdefault(key, outcome))
+            tasks: list[int] = []
+            engine.map(items, lambda key, outcome, timing: results.setdefault(key, outcome), tasks.append)
         after_tasks = engine.client.run(compiled_loops)
         settings = engine.client.run(_worker_settings)
     assert dask.config.get("distributed.worker.profile.enabled") == before
     assert len(results) == len(items) == 9
     sizes = plan_batches([run_cost(c) for _, c in items], 2)
     assert len(stream.data) == len(sizes) and 2 < len(sizes) < 9     # some tasks of several runs
+    assert sorted(tasks) == sorted(sizes)                          # on_task: each task's runs once
     assert list(after_warm_up.values()) == [2, 2]          # levant and optimal_reaching
     assert after_tasks == after_warm_up
     assert set(settings.values()) == {("1", False, "1s")}
@@ -379,3 +381,56 @@ def test_sensitivity_title_fits_in_its_figure(n_params):
     fig.draw_without_rendering()
     box = fig._suptitle.get_window_extent()
     assert box.x0 >= 0 and box.x1 <= fig.bbox.width, (box, fig.bbox)
+
+
+def test_the_progress_bar_times_the_runs_not_the_cluster_start(tmp_path, monkeypatch):
+    """The bar exists from the start (it says the workers are starting), its clock, rate and
+    ETA restart once the workers are warm, and it counts each task's runs at once: the first
+    ETA once counted the cluster's start and a whole task's time per run (22 min shown for a
+    10 s campaign)."""
+    import tqdm as tqdm_module
+
+    events: list[str] = []
+
+    class Bar:
+        def __init__(self, total, initial=0, **kw):  # type: ignore[no-untyped-def]
+            events.append(f"bar total={total} initial={initial} postfix={kw.get('postfix')}")
+
+        def reset(self, total=None):  # type: ignore[no-untyped-def]
+            events.append(f"reset total={total}")
+
+        def set_postfix_str(self, text, refresh=True):  # type: ignore[no-untyped-def]
+            events.append(f"postfix {text!r}")
+
+        def update(self, n=1):  # type: ignore[no-untyped-def]
+            events.append(f"update {n}")
+
+        def close(self):  # type: ignore[no-untyped-def]
+            events.append("close")
+
+    class FakeEngine:
+        def __enter__(self):  # type: ignore[no-untyped-def]
+            events.append("cluster start")
+            return self
+
+        def __exit__(self, *exc):  # type: ignore[no-untyped-def]
+            events.append("cluster close")
+
+        def warm_up(self, laws):  # type: ignore[no-untyped-def]
+            events.append("warm-up")
+
+        def map(self, items, on_result, on_task=None):  # type: ignore[no-untyped-def]
+            for key, config in items:       # one task of every run
+                on_result(key, run_config(config), {"wall_s": 0.0, "cpu_s": 0.0})
+            on_task(len(items))
+
+    monkeypatch.setattr(tqdm_module, "tqdm", Bar)
+    spec = _spec({**SMALL, "laws": ["pid"], "grid": {}, "monte_carlo": {"samples": 3, "parameters": {
+        "Be": {"distribution": "uniform", "relative": 0.3}}}})
+    cache = ResultCache(tmp_path / "cache")
+    run_campaign(spec, cache, FakeEngine, progress=True, runs=spec.runs[:1])     # one in the cache
+    events.clear()
+    run_campaign(spec, cache, FakeEngine, progress=True)
+    assert events[:5] == ["bar total=3 initial=1 postfix=starting the workers", "cluster start", "warm-up",
+                          "reset total=3", "postfix ''"]
+    assert events[5:] == ["update 1", "update 2", "cluster close", "close"]    # the cached, then a task's runs

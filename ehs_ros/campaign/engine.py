@@ -247,9 +247,11 @@ class Engine:
             self._warm.update(laws)
 
     def map(self, items: Sequence[tuple[str, Mapping[str, Any]]],
-            on_result: Callable[[str, dict[str, Any], dict[str, float]], None]) -> None:
+            on_result: Callable[[str, dict[str, Any], dict[str, float]], None],
+            on_task: Callable[[int], None] | None = None) -> None:
         """Run every (hash, config) of ``items``; ``on_result(hash, outcome, timing)`` is called
-        in the client as each task returns (in completion order), for each of its runs."""
+        in the client as each task returns (in completion order), for each of its runs, then
+        ``on_task(number of its runs)`` once (a progress bar counts a task's runs at once)."""
         from dask.distributed import as_completed
         if not items:
             return
@@ -270,6 +272,8 @@ class Engine:
             future.release()
             for key, outcome, timing in results:
                 on_result(key, outcome, timing)
+            if on_task is not None:
+                on_task(len(results))
             nxt = next(pending, None)
             if nxt is not None:
                 queue.add(client.submit(run_batch, nxt, pure=False))

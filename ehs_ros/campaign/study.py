@@ -92,22 +92,26 @@ def run_campaign(spec: CampaignSpec, cache: ResultCache, engine_factory: Callabl
         if progress:
             from tqdm import tqdm
             bar = tqdm(total=len(unique), initial=cached, desc=spec.name, unit="run", file=sys.stderr,
-                       dynamic_ncols=True, smoothing=0.1)
+                       dynamic_ncols=True, smoothing=0.1, postfix="starting the workers")
         try:
             with engine:
                 engine.warm_up({c["law"] for _, c in todo})
+                if bar is not None:     # the rate and ETA from the runs on, not the cluster's start
+                    bar.reset(total=len(unique))
+                    bar.set_postfix_str("", refresh=False)
+                    bar.update(cached)
                 t0 = time.perf_counter()
 
                 def store(key: str, outcome: dict[str, Any], timing: dict[str, float]) -> None:
                     cache.put(key, {"config": unique[key].config, "outcome": outcome, "git_revision": revision,
                                     **timing})
                     run_cpu[0] += timing["cpu_s"]
-                    if bar is not None:
-                        bar.update(1)
                     if on_result is not None:
                         on_result(key)
 
-                engine.map(todo, store)
+                # the bar counts a task's runs at once: one by one, its first refresh saw 1 run
+                # after a whole task's time, and showed an ETA of that time per run
+                engine.map(todo, store, on_task=None if bar is None else bar.update)
                 compute_s = time.perf_counter() - t0
         finally:
             if bar is not None:
