@@ -214,7 +214,7 @@ def test_a_killed_run_leaves_no_node_behind_and_its_domain_is_free_again(tmp_pat
         while time.monotonic() < deadline and not (log.exists() and "recording" in log.read_text(errors="replace")):
             assert run.poll() is None, "the run ended before its recorder started"
             time.sleep(0.2)
-        ps = subprocess.run(["ps", "-o", "pid=,args=", "--ppid", str(run.pid)], capture_output=True, text=True)
+        ps = subprocess.run(["ps", "-ww", "-o", "pid=,args=", "--ppid", str(run.pid)], capture_output=True, text=True)
         children = {int(line.split()[0]): line for line in ps.stdout.strip().splitlines()}
         managers = [pid for pid, line in children.items() if "lifecycle_client" in line]
         assert len(managers) == 1 and len(children) >= 2, children   # the manager and the recorder at least
