@@ -318,7 +318,7 @@ def classify_late(grid: np.ndarray, wake_ns: np.ndarray, end_ns: np.ndarray, lat
 
 def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_file: str | None = None,
         server_priority: int = 0, options: dict[str, Any] | None = None, keep_gc: bool = False,
-        backup: bool = True) -> dict:
+        backup: bool = False) -> dict:
     tau = 1.0 / rate_hz
     period = check_period(tau)
     tau_ns = period.tau_ns
@@ -354,7 +354,7 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
         backend.configure()
         backend.activate()
         if not keep_gc:
-            prepare_loop_process()                 # as the plant node does when its realtime loop starts
+            prepare_loop_process(backup)           # as the plant node does when its realtime loop starts
         t0 = time.monotonic_ns() + tau_ns
         if not free:
             backend.sync(t0, tau_ns)
@@ -395,7 +395,7 @@ def run(rate_hz: float, duration_s: float, law: str, free: bool = False, map_fil
         cpu0, server_cpu0, wall0 = _cpu_s(), _cpu_s(proc.pid), time.monotonic()
         steal0 = _steal_s()
         thread = PeriodicThread(tau_ns, tick, t0, on_error=lambda exc: done.set(), name="bench-modbus",
-                                backup_after_ns=None if backup else 0)
+                                backup_after_ns=BACKUP_AFTER_NS if backup else 0)
         thread.start()
         tids = {"loop": thread.native_id, "poll": getattr(backend._thread, "native_id", None),
                 "command": getattr(backend._writer, "native_id", None), "server_pid": proc.pid}
@@ -761,9 +761,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backup-variant", choices=("pinned-sleep", "pinned-timer", "follow-timer", "follow-sleep"),
                         default=None, help="how the backup threads wait and where they run (default: "
                                            "ehs_ros.nodes._realtime's BACKUP_PLACEMENT / BACKUP_TIMER)")
-    parser.add_argument("--no-backup", action="store_true",
-                        help="no backup threads (the loop's, ehs_ros.nodes._realtime.PeriodicThread, and the "
-                             "backend's backup reader); for comparison")
+    parser.add_argument("--backup", action="store_true",
+                        help="with backup threads (the loop's, ehs_ros.nodes._realtime.PeriodicThread, and the "
+                             "backend's backup reader; off by default, as in the nodes); for comparison")
     parser.add_argument("--floor-child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--echo-child", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -811,7 +811,7 @@ def main(argv: list[str] | None = None) -> int:
                 echoes.append(echo_floor(args.rate, args.floor_duration or args.duration, priority, lead, wait))
                 _print_echo_floor(echoes[-1])
             runs.append(run(args.rate, args.duration, args.law, args.free, map_file, server_priority, options,
-                            args.no_gc_freeze, not args.no_backup))
+                            args.no_gc_freeze, args.backup))
             if args.repeat > 1:
                 _print_run(runs[-1], 1, priority, brief=True)
         floors.extend(echoes)

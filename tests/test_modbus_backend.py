@@ -487,7 +487,7 @@ def test_the_backup_reader_takes_the_reads_the_polling_thread_cannot_start(bench
     tau_ns = 10_000_000
     b = _StuckPoller(BackendConfig(PLANT, check_period(tau_ns * 1e-9), options={
         "port": bench.port, "connect_timeout_s": 10.0, "timeout_s": 0.5, "poll_rate_hz": 100.0,
-        "stale_after_s": 1.0}))
+        "stale_after_s": 1.0, "backup_reader": True}))
     first = time.monotonic_ns() + 20 * tau_ns
     b.stuck = set(range(10, 200, 7))
     b.configure()
@@ -518,7 +518,7 @@ def test_no_backup_reader_when_asked_for_none_or_sharing_one_connection(bench, m
 
     monkeypatch.setattr(_realtime, "backup_cpus", lambda: (0, 1))
     monkeypatch.setattr(_realtime, "pin_thread", lambda tid, cpu: True)
-    for options in ({"backup_reader": False}, {"command_connection": "shared"}):
+    for options in ({}, {"backup_reader": False}, {"command_connection": "shared", "backup_reader": True}):
         b = _backend(bench.port, 10e-3, poll_rate_hz=100.0, **options)
         b.configure()
         try:

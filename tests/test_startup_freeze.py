@@ -56,6 +56,8 @@ def test_the_loop_process_gets_a_short_switch_interval_never_a_longer_one(monkey
         sys.setswitchinterval(0.005)
         _realtime.prepare_loop_process()
         assert sys.getswitchinterval() == pytest.approx(_realtime.LOOP_SWITCH_INTERVAL_S, abs=2e-6)
+        assert _realtime._backup_after_ns == 0                   # no backup threads unless asked for
+        _realtime.prepare_loop_process(backup=True)
         assert _realtime._backup_after_ns == _realtime.BACKUP_AFTER_NS      # PeriodicThreads get a backup
         sys.setswitchinterval(5e-5)                 # already shorter: kept
         _realtime.prepare_loop_process()

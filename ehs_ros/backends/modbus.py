@@ -100,7 +100,7 @@ CONNECTION_OPTIONS: dict[str, Option] = {
     "late_wait_s": Option(float, minimum=0.0, unit="s",
                           help="phase-locked: the longest sample() waits after its tick for that tick's reading "
                                "(default: a quarter of the control period)"),
-    "backup_reader": Option(bool, help="phase-locked, own command connection, two CPUs or more (default true): a "
+    "backup_reader": Option(bool, help="phase-locked, own command connection, two CPUs or more (default false): a "
                                        "second thread on another CPU than the polling thread takes a read the "
                                        "polling thread has not started 0.2 ms after its scheduled start (its "
                                        "CPU was taken)"),
@@ -109,7 +109,7 @@ CONNECTION_OPTIONS: dict[str, Option] = {
 CONNECTION_DEFAULTS = {"host": "127.0.0.1", "port": 502, "device_id": 1, "timeout_s": 0.05, "poll_rate_hz": 500.0,
                        "stale_after_s": 0.02, "reconnect_min_s": 0.05, "reconnect_max_s": 2.0,
                        "connect_timeout_s": 1.0, "velocity_filter_s": 0.005, "poll_lead_s": None,
-                       "late_wait_s": None, "use_fc23": False, "command_connection": None, "backup_reader": True}
+                       "late_wait_s": None, "use_fc23": False, "command_connection": None, "backup_reader": False}
 
 READING_LOG = 120_000                  # 4 min at 500 Hz
 #: Phase-locked defaults, as fractions of the control period: a read starts POLL_LEAD_FRACTION

@@ -70,18 +70,24 @@ def freeze_startup_objects() -> None:
 LOOP_SWITCH_INTERVAL_S = 1e-4
 
 
-def prepare_loop_process() -> None:
+def prepare_loop_process(backup: bool = False) -> None:
     """A process owner's set-up just before its realtime loop runs (the plant and controller
     nodes in their own process, ``bench/bench_modbus.py``): :func:`freeze_startup_objects`,
-    the interpreter switch interval :data:`LOOP_SWITCH_INTERVAL_S` (never lengthened), and
-    a backup thread for every :class:`PeriodicThread` made afterwards (:data:`BACKUP_AFTER_NS`;
-    a process that does not own itself, e.g. a test runner, keeps the single thread)."""
+    the interpreter switch interval :data:`LOOP_SWITCH_INTERVAL_S` (never lengthened), and,
+    with ``backup``, a backup thread for every :class:`PeriodicThread` made afterwards
+    (:data:`BACKUP_AFTER_NS`).
+
+    Backups are off by default: each main thread is then bound to the process's first CPU, so
+    the plant's and the controller's loops (two processes, one SCHED_FIFO thread each) shared
+    CPU 0 and a tick waited for the other loop until its backup took it 0.25 ms late (1 kHz
+    realtime bench, quiet machine: controller guard timer p99 287 us with them; 50-186 us
+    without, the earlier six runs). The Modbus benchmark opts in with ``--backup``."""
     import sys
 
     global _backup_after_ns
     freeze_startup_objects()
     sys.setswitchinterval(min(sys.getswitchinterval(), LOOP_SWITCH_INTERVAL_S))
-    _backup_after_ns = BACKUP_AFTER_NS
+    _backup_after_ns = BACKUP_AFTER_NS if backup else 0
 
 
 def reduce_timer_slack() -> bool:
