@@ -27,7 +27,8 @@ division-by-zero test and branch on every division; no division here can see a z
 volumes, m and the areas are validated > 0). The small kernels are plain cached njit
 functions that LLVM inlines into their callers; only :func:`rk4_c` and :func:`advance_state`
 are ``inline="always"`` (numba-IR inlining), so that the closed loop holds the whole period
-in registers -- inlining every small kernel at numba's level as well multiplied the loop's
+in registers, and :func:`clamp_pressures_c`, the one pressure clamp of the derivative and of
+the limits after each substep -- inlining every small kernel at numba's level as well multiplied the loop's
 compile time by ~10-20. IEEE arithmetic without fast-math is the same wherever it is
 inlined, and the fused multiply-adds are explicit (:func:`ehs_ros.numerics.fma`), so the
 array API (plant_advance, plant_measure, rk4_step: what the nodes call) and the
@@ -346,6 +347,25 @@ def valve_roots_both_c(p1: float, p2: float, c: tuple) -> tuple[float, float, fl
     return sqrt4(rad1p, rad2p, rad1m, rad2m)
 
 
+@nb.njit(cache=True, _nrt=False, inline="always", error_model="numpy")
+def clamp_pressures_c(p1: float, p2: float, c: tuple) -> tuple[float, float]:
+    """The chamber pressures (P1, P2) [Pa] clamped to [Pr, Ps]: of the derivative's inputs
+    (:func:`derivative_roots_c`) and of the state after each substep (:func:`limits_c`).
+
+    The clamp is a predicted branch (:func:`ehs_ros.numerics.cold_path`): in range (nearly
+    always) min/max would return the pressure itself, bit for bit, so the in-range pressures
+    go on without waiting for two min/max on the dependency chain; out of range or NaN the
+    same min/max as always. ``inline="always"`` (numba-IR inlining): the branch stays in its
+    callers' code as it was written there before this helper served both."""
+    pr = c[P_PR]
+    ps = c[P_PS]
+    if not ((p1 >= pr) & (p1 <= ps) & (p2 >= pr) & (p2 <= ps)):
+        cold_path()
+        p1 = min(max(p1, pr), ps)
+        p2 = min(max(p2, pr), ps)
+    return p1, p2
+
+
 @nb.njit(cache=True, _nrt=False, error_model="numpy")
 def derivative_c(y: float, v: float, p1: float, p2: float, u: float, c: tuple, d1: float,
                  d2: float) -> tuple[float, float, float, float]:
@@ -365,12 +385,7 @@ def derivative_roots_c(y: float, v: float, p1: float, p2: float, u: float, r1: f
     multiply-adds (:func:`ehs_ros.numerics.fma`, one rounding, the same on every machine), one
     division for both chamber stiffnesses, the valve root from the unclamped pressure
     (:func:`valve_roots_c`) and Q = kt*u*root folded into the rate's last fused multiply-add."""
-    pr = c[P_PR]
-    ps = c[P_PS]
-    if not ((p1 >= pr) & (p1 <= ps) & (p2 >= pr) & (p2 <= ps)):
-        cold_path()
-        p1 = min(max(p1, pr), ps)
-        p2 = min(max(p2, pr), ps)
+    p1, p2 = clamp_pressures_c(p1, p2, c)
     leak = c[P_CT] * (p1 - p2)
     a1 = c[P_A1]
     a2 = c[P_A2]
@@ -399,18 +414,9 @@ def plant_derivative(t: float, x: np.ndarray, u: float, p: np.ndarray, dx: np.nd
 
 @nb.njit(cache=True, _nrt=False, error_model="numpy")
 def limits_c(y: float, v: float, p1: float, p2: float, c: tuple) -> tuple[float, float, float, float]:
-    """Clamp pressures to [Pr, Ps] and stop the piston at the stroke ends (inelastic).
-
-    The clamp is a predicted branch (:func:`ehs_ros.numerics.cold_path`): in range (nearly
-    always) min/max return the pressure itself, bit for bit, and the next sample's
-    measurement does not wait for two min/max on the dependency chain; out of range or NaN
-    the same min/max as always."""
-    pr = c[P_PR]
-    ps = c[P_PS]
-    if not ((p1 >= pr) & (p1 <= ps) & (p2 >= pr) & (p2 <= ps)):
-        cold_path()
-        p1 = min(max(p1, pr), ps)
-        p2 = min(max(p2, pr), ps)
+    """Clamp pressures to [Pr, Ps] (:func:`clamp_pressures_c`) and stop the piston at the
+    stroke ends (inelastic)."""
+    p1, p2 = clamp_pressures_c(p1, p2, c)
     if y <= c[P_YMIN]:
         y = c[P_YMIN]
         if v < 0.0:

@@ -269,6 +269,28 @@ def test_the_valve_roots_for_both_signs_are_valve_roots_c_bit_for_bit():
             assert np.array_equal(np.array(pick), np.array(valve_roots_c(u, p1, p2, c)), equal_nan=True), (p1, p2, u)
 
 
+def test_one_pressure_clamp_serves_the_derivative_and_the_limits():
+    """clamp_pressures_c is min(max(p, Pr), Ps) on each chamber pressure (in range: the very
+    same bits); the derivative sees the clamped pressures and the limits after a substep
+    return them, both through that one helper."""
+    from ehs_ros.model import clamp_pressures_c, derivative_roots_c, limits_c, plant_constants
+
+    plant = PlantParameters(Pr_Pa=2.0e5)
+    pr, ps = plant.Pr_Pa, plant.Ps_Pa
+    c = plant_constants(plant.packed())
+    rng = np.random.default_rng(11)
+    pressures = np.concatenate([rng.uniform(pr, ps, (200, 2)), rng.uniform(-1e6, 16e6, (200, 2)),
+                                [[pr, ps], [ps, pr], [math.nextafter(pr, 0.0), math.nextafter(ps, math.inf)],
+                                 [-math.inf, math.inf]]])
+    for p1, p2 in pressures:
+        expected = (min(max(p1, pr), ps), min(max(p2, pr), ps))
+        clamped = clamp_pressures_c(p1, p2, c)
+        assert np.array_equal(np.array(clamped), np.array(expected)), (p1, p2, clamped)
+        assert limits_c(0.01, 0.2, p1, p2, c) == (0.01, 0.2) + clamped
+        assert (derivative_roots_c(0.01, 0.2, p1, p2, 30.0, 1500.0, 1200.0, c, 3.0, 2.0e5)
+                == derivative_roots_c(0.01, 0.2, *clamped, 30.0, 1500.0, 1200.0, c, 3.0, 2.0e5)), (p1, p2)
+
+
 @pytest.mark.parametrize("integrator, order", [(INTEGRATORS["rk4"], 4), (INTEGRATORS["rk3"], 3),
                                                (INTEGRATORS["rk2"], 2)])
 def test_each_integrator_has_its_order(integrator, order):
