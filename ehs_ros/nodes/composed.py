@@ -62,7 +62,7 @@ from ..config import ConfigError
 from ..errors import error_line
 from ..loop.channel import Channel
 from ..loop.completeness import PER_STEP_KEYS
-from . import _cdr
+from . import _cdr, _spin
 from ._params import NodeHost
 
 NODE_NAME = "composed"
@@ -355,11 +355,7 @@ class ComposedLoop:
     def run(self) -> int:
         from rclpy.executors import ExternalShutdownException
 
-        helpers = _process_helpers()
-        if self.context is not None:
-            self.executor = helpers.make_executor(self.plant.executor_kind, self.context)
-        else:
-            self.executor = helpers.make_executor(self.plant.executor_kind)
+        self.executor = _spin.make_executor(self.plant.executor_kind, self.context)
         self.channel.set_wake(self._wake)
         for node in (self.recorder, self.controller.node, self.plant.node):
             self.executor.add_node(node)
@@ -442,39 +438,20 @@ class ComposedLoop:
             self.recorder.destroy_node()
 
 
-def _process_helpers() -> Any:
-    """The process helpers of the nodes: ``ehs_ros.nodes._spin`` (managed nodes, a context
-    per process) where it exists, else ``ehs_ros.nodes._realtime``."""
-    try:
-        from . import _spin  # type: ignore[attr-defined, unused-ignore]  # (it may not exist yet)
-        return _spin
-    except ImportError:
-        from . import _realtime
-        return _realtime
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point (``python -m ehs_ros.nodes.composed --ros-args ...``)."""
     import rclpy
 
-    helpers = _process_helpers()
     args = list(sys.argv if argv is None else argv)
     loop: ComposedLoop | None = None
     context = None
-    signals = None
+    signals = _spin.StopSignals()
+    signals.install()
     try:
-        if hasattr(helpers, "init_context"):
-            signals = helpers.StopSignals()
-            signals.install()
-            context = helpers.init_context(args)
-        else:
-            helpers.init_rclpy(args)
+        context = _spin.init_context(args)
         try:
             loop = ComposedLoop(context)
-            if signals is not None:
-                signals.attach(loop.stop)
-            else:
-                helpers.stop_on_signals(loop.stop)
+            signals.attach(loop.stop)
             loop.start()
             # the process owner's choice (only main, not a ComposedLoop made in another
             # program), the one set-up of every loop process (ehs_ros.nodes._realtime): the
@@ -494,8 +471,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         return 0
     finally:
-        if signals is not None:
-            getattr(signals, "ignore_from_now", signals.restore)()
+        signals.ignore_from_now()
 
 
 def companion_processes() -> dict[str, NodeHost]:
