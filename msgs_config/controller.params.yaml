@@ -1,6 +1,6 @@
-# ROS 2 parameters of the controller node (ehs_ros.nodes.controller), usable as
-#   python -m ehs_ros.nodes.controller --ros-args --params-file msgs_config/controller.params.yaml
-# GENERATED from ehs_ros/nodes/parameters.py (python -m ehs_ros.nodes.parameters --write); do not edit.
+# ROS 2 parameters of the controller node (ehs_ros.nodes.controller), usable (after bash scripts/setup) as
+#   .venv/bin/ehs-controller --ros-args --params-file msgs_config/controller.params.yaml
+# GENERATED from ehs_ros/nodes/parameters.py (.venv/bin/python -m ehs_ros.nodes.parameters --write); do not edit.
 # Every value is the node's default. "settable": may be changed while the node runs (ros2 param
 # set); every other parameter is read-only. SI units; each comment says what is allowed.
 controller:

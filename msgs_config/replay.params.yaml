@@ -1,6 +1,6 @@
-# ROS 2 parameters of the replay node (ehs_ros.nodes.replay), usable as
-#   python -m ehs_ros.nodes.replay --ros-args --params-file msgs_config/replay.params.yaml
-# GENERATED from ehs_ros/nodes/parameters.py (python -m ehs_ros.nodes.parameters --write); do not edit.
+# ROS 2 parameters of the replay node (ehs_ros.nodes.replay), usable (after bash scripts/setup) as
+#   .venv/bin/ehs-replay --ros-args --params-file msgs_config/replay.params.yaml
+# GENERATED from ehs_ros/nodes/parameters.py (.venv/bin/python -m ehs_ros.nodes.parameters --write); do not edit.
 # Every value is the node's default. "settable": may be changed while the node runs (ros2 param
 # set); every other parameter is read-only. SI units; each comment says what is allowed.
 replay:

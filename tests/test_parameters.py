@@ -53,7 +53,7 @@ def _file_values(node: str) -> dict[str, Any]:
 def test_the_params_files_are_generated_from_the_tables(node):
     path = config_dir() / f"{node}.params.yaml"
     assert path.read_text(encoding="utf-8") == tables.render_params_yaml(node), (
-        f"{path} differs from ehs_ros/nodes/parameters.py: run python -m ehs_ros.nodes.parameters --write")
+        f"{path} differs from ehs_ros/nodes/parameters.py: run {tables.REGENERATE_COMMAND}")
     values = _file_values(node)
     defaults = tables.default_values(node)
     assert values == defaults
@@ -61,6 +61,30 @@ def test_the_params_files_are_generated_from_the_tables(node):
         assert type(value) is type(defaults[name]), name
     # rcl reads these files with its own parser: the floats must be floats for PyYAML too
     assert _flatten(yaml.safe_load(path.read_text())[node]["ros__parameters"]) == values
+
+
+@pytest.mark.parametrize("node", tables.NODES)
+def test_the_params_files_headers_give_commands_that_work_from_a_clone(node):
+    """The header's two commands are the venv's (what scripts/setup creates, as the README's
+    quick start works), not a bare ``python -m`` that needs the package on some Python's path:
+    the node's console script is in pyproject.toml, and the generator's command, with --check
+    for --write, finds every file current."""
+    import subprocess
+    import sys
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    header = (config_dir() / f"{node}.params.yaml").read_text(encoding="utf-8").splitlines()[:3]
+    use = header[1].removeprefix("#").strip()
+    regenerate = header[2].partition("(")[2].partition(")")[0]
+    assert use == f".venv/bin/ehs-{node} --ros-args --params-file msgs_config/{node}.params.yaml", header
+    assert regenerate == ".venv/bin/python -m ehs_ros.nodes.parameters --write", header
+    scripts = tomllib.loads((root / "pyproject.toml").read_text(encoding="utf-8"))["project"]["scripts"]
+    assert scripts[f"ehs-{node}"] == f"ehs_ros.nodes.{node}:main"
+    module = regenerate.split()[2]
+    check = subprocess.run([sys.executable, "-m", module, "--check"], cwd=root, capture_output=True, text=True,
+                           timeout=120)
+    assert check.returncode == 0, check.stdout + check.stderr
 
 
 @pytest.mark.parametrize("node", tables.NODES)

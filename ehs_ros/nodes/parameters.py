@@ -5,7 +5,7 @@ The nodes declare exactly these (:class:`ehs_ros.nodes._params.NodeParameters`: 
 descriptors with ``FloatingPointRange``/``IntegerRange``, ``additional_constraints`` and
 ``read_only``), check every value with them at start and at run time, and refuse a key they do
 not know. ``msgs_config/<node>.params.yaml`` is generated from these tables
-(``python -m ehs_ros.nodes.parameters --write``; a test holds the files equal to them).
+(``.venv/bin/python -m ehs_ros.nodes.parameters --write``; a test holds the files equal to them).
 
 Every parameter has a concrete typed default, so ``ros2 param dump`` and ``--params-file``
 round-trip. A default that depends on other settings (``derived``) is computed at start and
@@ -332,10 +332,15 @@ def specs_of(node: str) -> list[Spec]:
 
 
 NODES = ("plant", "controller", "recorder", "replay")
+#: The commands the generated files' headers give, from the repository's root after
+#: ``bash scripts/setup`` (or the first ``bash scripts/run`` / ``bash scripts/test``), which
+#: creates ``.venv`` with the nodes' console scripts (pyproject.toml's [project.scripts]).
+NODE_COMMAND = ".venv/bin/ehs-{node} --ros-args --params-file msgs_config/{node}.params.yaml"
+REGENERATE_COMMAND = ".venv/bin/python -m ehs_ros.nodes.parameters --write"
 HEADER = """\
-# ROS 2 parameters of the {node} node (ehs_ros.nodes.{node}), usable as
-#   python -m ehs_ros.nodes.{node} --ros-args --params-file msgs_config/{node}.params.yaml
-# GENERATED from ehs_ros/nodes/parameters.py (python -m ehs_ros.nodes.parameters --write); do not edit.
+# ROS 2 parameters of the {node} node (ehs_ros.nodes.{node}), usable (after bash scripts/setup) as
+#   """ + NODE_COMMAND + """
+# GENERATED from ehs_ros/nodes/parameters.py (""" + REGENERATE_COMMAND + """); do not edit.
 # Every value is the node's default. "settable": may be changed while the node runs (ros2 param
 # set); every other parameter is read-only. SI units; each comment says what is allowed.
 """
