@@ -35,6 +35,12 @@ NS_PER_S = 1_000_000_000
 # The loop's topics a run is read from (keys of topics.yaml).
 RUN_TOPIC_KEYS = ("diagnostics", "joint_state", "valve_voltage", "chamber_pressure_a", "chamber_pressure_b",
                   "controller_settings", "plant_settings")
+# The plant supervisor's events (JSON strings), read beside the run's topics.
+SAFETY_EVENTS_KEY = "safety_events"
+#: What the supervisor's action says when it put the valve neutral (e-stop, disarm, a soft
+#: stroke or pressure limit, a sensor or state fault, a stale or non-finite command:
+#: ehs_ros/loop/supervisor.py): from then on the recording is not the law's closed loop.
+VALVE_NEUTRAL_ACTION = "valve neutral"
 # A read is worth a progress bar from this many messages on.
 PROGRESS_MIN_MESSAGES = 50_000
 
@@ -67,6 +73,15 @@ class RecordedRun:
     #: Every controller settings revision, in the order recorded (custom_data
     #: ``controller.settings_history``, else the bag's controller settings messages).
     settings_history: list[Any] = field(default_factory=list)
+    #: The plant supervisor's events (topic ``safety_events``) in the order recorded, each its
+    #: JSON object (event, action, detail, value, stamp_ns: the sample time, t_ns) plus
+    #: ``t_s``: seconds from the run's first sample (the diagnostics' t), None where unknown.
+    safety_events: list[dict[str, Any]] = field(default_factory=list)
+
+    def valve_neutral_events(self) -> list[dict[str, Any]]:
+        """The safety events in which the supervisor put the valve neutral: after the first,
+        the recorded run is not the law's closed loop any more (a run the supervisor cut)."""
+        return [e for e in self.safety_events if VALVE_NEUTRAL_ACTION in str(e.get("action", ""))]
 
     @property
     def complete(self) -> bool | None:
@@ -130,6 +145,30 @@ def completeness_summary(record: dict[str, Any] | None) -> str:
     return "INCOMPLETE: " + "; ".join(problems[:3]) + more
 
 
+def safety_event_text(event: Mapping[str, Any]) -> str:
+    """One safety event in words: ``estop at t = 1.5 s: valve neutral, latched until reset
+    (estop service)``."""
+    t_s = event.get("t_s")
+    when = f"t = {t_s:.6g} s" if isinstance(t_s, (int, float)) else "an unknown time"
+    detail = event.get("detail")
+    return (f"{event.get('event', '?')} at {when}: {event.get('action', '?')}"
+            + (f" ({detail})" if detail else ""))
+
+
+def _safety_events(texts: Sequence[str], first_stamp_ns: int | None) -> list[dict[str, Any]]:
+    """The recorded safety_events strings as dicts, with t_s from the first sample's stamp; a
+    string that is not a JSON object is kept as its text (event "unreadable")."""
+    events = []
+    for text in texts:
+        value = _json_or_none(text)
+        event = dict(value) if isinstance(value, dict) else {"event": "unreadable", "action": "?", "detail": text}
+        stamp = event.get("stamp_ns")
+        event["t_s"] = ((stamp - first_stamp_ns) * 1e-9 if isinstance(stamp, int) and not isinstance(stamp, bool)
+                        and first_stamp_ns is not None else None)
+        events.append(event)
+    return events
+
+
 def _json_or_none(text: str | None) -> Any:
     if text is None:
         return None
@@ -183,7 +222,7 @@ def read_run(bag_dir: str | Path, namespace: str | None = None, progress: bool |
 def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None) -> RecordedRun:
     present = bag.topics
     ns = _resolve_namespace(bag_dir, present, namespace)
-    by_topic = {topics.topic_name(k, ns): k for k in RUN_TOPIC_KEYS}
+    by_topic = {topics.topic_name(k, ns): k for k in (*RUN_TOPIC_KEYS, SAFETY_EVENTS_KEY)}
     types: dict[str, str] = {}
     for name, key in by_topic.items():
         info = present.get(name)
@@ -195,8 +234,8 @@ def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None)
             raise RunReadError(f"{bag_dir}: topic {name} has type {info.type}, the loop's is {expected}")
         types[key] = info.type
     wanted = [name for name, key in by_topic.items() if key in types]
-    raws: dict[str, list[bytes]] = {k: [] for k in RUN_TOPIC_KEYS}
-    log_ns: dict[str, list[int]] = {k: [] for k in RUN_TOPIC_KEYS}
+    raws: dict[str, list[bytes]] = {k: [] for k in by_topic.values()}
+    log_ns: dict[str, list[int]] = {k: [] for k in by_topic.values()}
     total = sum(present[name].message_count for name in wanted)
     bar = None
     if progress is not False and total >= PROGRESS_MIN_MESSAGES:
@@ -268,6 +307,8 @@ def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None)
         # P1 and P2 of the same sample share its stamp; a sample with only one of them is left out.
         stamps, ia, ib = np.intersect1d(pa[0], pb[0], assume_unique=False, return_indices=True)
         chamber = {"stamp_ns": stamps, "stamp_s": _seconds(stamps), "P1_Pa": pa[1][ia], "P2_Pa": pb[1][ib]}
+    first_stamp = int(joint_state["stamp_ns"][0]) if joint_state["stamp_ns"].size else None
+    safety = _safety_events([fallback(SAFETY_EVENTS_KEY)(raw).data for raw in raws[SAFETY_EVENTS_KEY]], first_stamp)
     return RecordedRun(
         bag_dir=bag_dir, diagnostics=diagnostics, joint_state=joint_state, valve_voltage=valve_voltage,
         controller_settings=settings.get("controller_settings", {}),
@@ -275,7 +316,8 @@ def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None)
         message_counts={**{k: len(raws[k]) for k in RUN_TOPIC_KEYS}, "clock": _clock_count(present, ns)},
         chamber_pressure=chamber, custom_data=custom, namespace=ns,
         topics={name: info.type for name, info in present.items()},
-        completeness=completeness if isinstance(completeness, dict) else None, settings_history=history)
+        completeness=completeness if isinstance(completeness, dict) else None, settings_history=history,
+        safety_events=safety)
 
 
 def _clock_count(present: Mapping[str, Any], namespace: str) -> int:

@@ -56,7 +56,7 @@ def parse_gains(text: str | None) -> dict[str, float]:
 def run(args: argparse.Namespace) -> int:
     from .. import figures as figs
     from ..laws import get_law
-    from ..runs import RunReadError, read_run
+    from ..runs import RunReadError, read_run, safety_event_text
     from ..study import comparison as cmp
     from ..study import evaluation as ev
     from ..study.report import Section, html_figure, html_mapping, paragraph, write_json
@@ -104,6 +104,13 @@ def run(args: argparse.Namespace) -> int:
                                         {"plant": sim_plant_source}))
         print(f"closed loop: {new_label} on the simulated plant ({sim_plant_source}), "
               f"{result.t.size} samples in {result.wall_time_s:.2f} s")
+    cut = recorded_run.valve_neutral_events()
+    if cut:
+        first = cut[0].get("t_s")
+        until = f" before t = {first:.6g} s" if isinstance(first, (int, float)) else " before the first of them"
+        print(f"  note: the recording was cut by the plant's safety supervisor: "
+              f"{'; '.join(safety_event_text(e) for e in cut)}. The recorded run is not a complete run of "
+              f"{recorded.law}; the simulated closed loop has no supervisor, so the two compare only{until}")
     comparison = cmp.compare(runs, load_paper_results(), [], tolerance)
 
     sections = []
@@ -124,6 +131,8 @@ def run(args: argparse.Namespace) -> int:
                                   figures=not args.no_figures, command=command, extra_sections=sections)
         payload: dict[str, Any] = {"bag": str(args.bag), "law": args.law, "gains": dict(new.gains),
                                    "open_loop": {**summary, "same_law_and_gains_as_recorded": same},
+                                   "recorded_safety_events": recorded_run.safety_events,
+                                   "cut_by_safety_supervisor": cut,
                                    "closed_loop": None if args.open_loop_only else comparison.as_json()}
         write_json(args.out / "evaluate.json", payload)
     except OSError as exc:

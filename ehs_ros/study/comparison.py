@@ -64,6 +64,9 @@ class RunSeries:
     metrics: dict[str, Any] = field(default_factory=dict)
     loop_metrics: dict[str, Any] = field(default_factory=dict)   # recorded: latency, period, wall time
     details: dict[str, Any] = field(default_factory=dict)   # full settings (JSON), for the report
+    #: A recorded run's safety events in which the plant's supervisor put the valve neutral
+    #: (:meth:`ehs_ros.runs.RecordedRun.valve_neutral_events`): the run was cut there.
+    safety_events: list[dict[str, Any]] = field(default_factory=list)
 
     @property
     def sample_period_s(self) -> float:
@@ -171,7 +174,8 @@ def from_recorded(run: Any, scenarios: Mapping[str, Scenario], label: str | None
                        settings=summary, law=summary.get("law"), tau_s=None if tau is None else float(tau),
                        mode=summary.get("mode"), activation_s=act, scenario=scenario,
                        loop_metrics=run.loop_statistics(), details={"controller_settings": run.controller_settings,
-                                "plant_settings": run.plant_settings, "custom_data": run.custom_data})
+                                "plant_settings": run.plant_settings, "custom_data": run.custom_data},
+                       safety_events=list(run.valve_neutral_events()) if hasattr(run, "valve_neutral_events") else [])
     return series
 
 
@@ -282,7 +286,7 @@ class Comparison:
                 paper = {"mean_abs_error_m": numbers.mean_abs_error_m.get(r.law),
                          "convergence_time_s": numbers.convergence_time_s.get(r.law)}
             runs.append({"run": r.label, "source": r.source, "settings": r.settings, "metrics": r.metrics,
-                         "paper": paper})
+                         "paper": paper, "safety_events": r.safety_events})
         return finite_or_none({"runs": runs, "skipped": [{"source": s.source, "reason": s.reason}
                                                          for s in self.skipped],
                                "differences": self.difference_rows()})
@@ -298,8 +302,25 @@ def compare(runs: Sequence[RunSeries], paper: Mapping[str, PaperNumbers], skippe
 
 
 # ============================================================================ outputs
-def compare_notes(comparison: Comparison) -> list[str]:
+def safety_notes(comparison: Comparison) -> list[str]:
+    """One line per recorded run that the plant's supervisor cut (valve neutral): its events
+    with their times, so that it is not read as a complete run of its law."""
+    from ..runs import safety_event_text
+
     notes = []
+    for r in comparison.runs:
+        if r.safety_events:
+            first = r.safety_events[0].get("t_s")
+            since = f" from t = {first:.6g} s on" if isinstance(first, (int, float)) else ""
+            notes.append(f"{r.label}: CUT BY THE PLANT'S SAFETY SUPERVISOR: "
+                         + "; ".join(safety_event_text(e) for e in r.safety_events)
+                         + f". Its metrics and differences include the time{since} when the valve did not follow "
+                           "the law: not a complete run of its law.")
+    return notes
+
+
+def compare_notes(comparison: Comparison) -> list[str]:
+    notes = safety_notes(comparison)
     for r in comparison.runs:
         m = r.metrics
         where = f"scenario {r.scenario.id}'s window" if r.scenario else "activation"
@@ -365,4 +386,5 @@ def print_summary(comparison: Comparison) -> str:
         out += ["", text_table(comparison.difference_rows(), DIFFERENCE_COLUMNS)]
     for s in comparison.skipped:
         out.append(f"left out: {s.source}: {s.reason}")
+    out += [f"note: {n}" for n in safety_notes(comparison)]
     return "\n".join(out)
