@@ -388,3 +388,23 @@ def test_the_top_level_help_describes_the_tool_and_the_exit_codes(capsys) -> Non
     out = capsys.readouterr().out
     assert "``" not in out and "sliding-mode" in out
     assert "Exit codes: 0 done, 1 a run-time failure, 2 a usage or configuration error" in " ".join(out.split())
+
+
+def test_the_subcommands_one_line_helps_share_one_style(capsys, monkeypatch) -> None:
+    """`ehs-ros --help` lists every command with one line in one style: lower case, an
+    imperative, no final full stop, on one line of an 80-column terminal; `ehs-ros CMD --help`
+    gives the longer description, as sentences."""
+    monkeypatch.setenv("COLUMNS", "80")
+    with pytest.raises(SystemExit):
+        cli.main(["--help"])
+    listed = [" ".join(line.split()) for line in capsys.readouterr().out.splitlines()]
+    modules = list(cli._command_modules())
+    assert len(modules) >= 10
+    for module in modules:
+        text = module.HELP
+        assert text[0].islower() and not text.endswith("."), (module.NAME, text)
+        assert text.split()[0] not in (module.NAME + "s", "the", "a"), (module.NAME, text)  # a verb, not a noun
+        assert f"{module.NAME} {text}" in listed or text in listed, (module.NAME, text)   # one line, unwrapped
+        description = module.DESCRIPTION
+        assert description[0].isupper() and description.endswith("."), (module.NAME, description)
+

@@ -11,9 +11,10 @@ from pathlib import Path
 from ..config import ConfigError
 
 NAME = "campaign"
-HELP = ("robustness campaign over laws, gains, tau, derivative source, scenario and plant parameters "
-        "(grid and/or seeded Monte Carlo), on a local Dask cluster or a cluster's scheduler; cached per run, "
-        "results in Parquet/CSV and an HTML report")
+HELP = "run a robustness campaign over laws, gains, plant parameters"
+DESCRIPTION = ("Run a robustness campaign over laws, gains, tau, derivative source, scenario and plant "
+               "parameters (a grid and/or a seeded Monte Carlo) on a local Dask cluster or a cluster's "
+               "scheduler. Every run is cached; the results go into Parquet/CSV and an HTML report.")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

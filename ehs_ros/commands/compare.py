@@ -14,8 +14,9 @@ from ..errors import RunError
 from ..metrics import DEFAULT_CONVERGENCE_TOLERANCE_M
 
 NAME = "compare"
-HELP = ("Compare recorded runs (bags or directories of bags): metrics table (text, CSV, JSON, Markdown) with "
-        "the paper's numbers, overlaid figures and a self-contained report.html.")
+HELP = "compare recorded runs: metrics beside the paper's, figures"
+DESCRIPTION = ("Compare recorded runs (bags or directories of bags): a metrics table (text, CSV, JSON, Markdown) "
+               "beside the paper's numbers, overlaid figures and a self-contained report.html.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -16,8 +16,10 @@ from ..errors import RunError
 from ..metrics import DEFAULT_CONVERGENCE_TOLERANCE_M
 
 NAME = "evaluate"
-HELP = ("Run another law on a recorded bag: open loop on its measurements beside the recorded commands, and "
-        "closed loop on the sim plant with the bag's settings, compared with the recording (report.html).")
+HELP = "try another law or gains on a recorded run"
+DESCRIPTION = ("Run another law (or other gains) on a recorded run: open loop on its measurements beside the "
+               "recorded commands, and closed loop on the simulated plant with the bag's settings, compared with "
+               "the recording (report.html).")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

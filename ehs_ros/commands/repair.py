@@ -9,9 +9,10 @@ from ..bag import repair as bag_repair
 from ..errors import RunError
 
 NAME = "repair"
-HELP = ("Check a bag (every chunk CRC-checked) and repair it: rewrite damaged or unclosed .mcap "
-        "files from every readable chunk, report what was lost, rebuild metadata.yaml. "
-        "In place (originals kept as .damaged) or into --output DIR.")
+HELP = "check a bag chunk by chunk and repair what is damaged"
+DESCRIPTION = ("Check a bag (every chunk CRC-checked) and repair it: rewrite damaged or unclosed .mcap files "
+               "from every readable chunk, report what was lost, rebuild metadata.yaml. In place (originals kept "
+               "as .damaged) or into --output DIR.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

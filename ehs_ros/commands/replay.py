@@ -9,7 +9,9 @@ from typing import Any
 from ..config import ConfigError
 
 NAME = "replay"
-HELP = "play a rosbag2 bag into ROS 2 with its recorded timing (the replay node; options as ros2 bag play)"
+HELP = "play a bag into ROS 2 with its recorded timing"
+DESCRIPTION = ("Play a rosbag2 bag into ROS 2 with its recorded timing (the replay node; options as ros2 bag "
+               "play).")
 DEFAULT_CLOCK_HZ = 40.0   # ros2 bag play --clock without a value
 
 

@@ -20,8 +20,9 @@ from ..model import PlantParameters
 from ..validation import STUDY_SAMPLING_PERIOD_S
 
 NAME = "reproduce"
-HELP = ("Run the paper's scenarios 1/2 for the 3-SMC laws (optionally pid); write a table beside the "
-        "paper's numbers, figures like Figs 4-11 and JSON.")
+HELP = "reproduce the paper's scenarios 1 and 2 offline"
+DESCRIPTION = ("Run the paper's scenarios 1 and 2 with the 3-SMC laws (optionally pid) offline and write a table "
+               "beside the paper's numbers, figures like its Figs 4-11 and JSON.")
 
 # A run is worth a progress bar when it takes more than about a second (~1e6 RK4 substeps).
 PROGRESS_MIN_SUBSTEPS = 1_000_000

@@ -49,9 +49,10 @@ from ..reproduction import load_scenarios, select_scenario
 from ..validation import NODE_CONTROL_PERIOD_S
 
 NAME = "run"
-HELP = ("closed loop over ROS 2: plant (sim or a Modbus bench), controller and recorder on a private "
-        "domain (one process in lockstep, separate processes with --no-composed or in realtime); "
-        "prints the recorded run's metrics, writes the bag and a figure")
+HELP = "run the closed loop over ROS 2 and record it in a bag"
+DESCRIPTION = ("Run the closed loop over ROS 2: plant (simulated or a Modbus bench), controller and recorder on "
+               "a private domain (one process in lockstep; separate processes with --no-composed or in "
+               "realtime). Prints the recorded run's metrics and writes the bag and a figure.")
 
 MODES = ("lockstep", "realtime")
 BACKENDS = ("sim", "modbus")

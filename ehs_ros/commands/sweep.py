@@ -15,8 +15,9 @@ from ..model import PlantParameters
 from .reproduce import machine_description
 
 NAME = "sweep"
-HELP = ("Accuracy vs control period: steady-state sup|e| and mean|e| per law and tau, fitted log-log slopes, "
-        "and the optimal-reaching law on its nominal triple integrator (theory: slope 3).")
+HELP = "sweep the control period: tracking accuracy against tau"
+DESCRIPTION = ("Accuracy against the control period: steady-state sup|e| and mean|e| per law and tau, fitted "
+               "log-log slopes, and the optimal-reaching law on its nominal triple integrator (theory: slope 3).")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -13,9 +13,10 @@ from ..config import ConfigError
 from ..validation import STUDY_SAMPLING_PERIOD_S
 
 NAME = "tune"
-HELP = ("tune a law's gains (differential evolution, scipy) for J = mean|e| over the scenario's window + "
-        "weight * total variation of u, under the valve limit, through the campaign engine; writes a gains "
-        "file (ROS 2 params YAML) for the controller node, reproduce and run")
+HELP = "tune a law's gains on a scenario and write a gains file"
+DESCRIPTION = ("Tune a law's gains (differential evolution, scipy) for J = mean|e| over the scenario's window + "
+               "weight * total variation of u, under the valve limit, through the campaign engine. Writes a "
+               "gains file (ROS 2 params YAML) for the controller node, reproduce and run.")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

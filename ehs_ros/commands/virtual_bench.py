@@ -13,8 +13,9 @@ from ..config import ConfigError
 from ..model import PlantParameters
 
 NAME = "virtual-bench"
-HELP = ("Serve the simulated cylinder (wall-clock time) on Modbus TCP with the bench register map, for the "
-        "modbus backend without hardware; faults on request (--fault, and a JSON-lines control port).")
+HELP = "serve the simulated cylinder as a Modbus TCP bench"
+DESCRIPTION = ("Serve the simulated cylinder (wall-clock time) on Modbus TCP with the bench register map, for "
+               "the modbus backend without hardware; faults on request (--fault, and a JSON-lines control port).")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
