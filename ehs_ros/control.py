@@ -31,6 +31,7 @@ from .config import ConfigError
 from .validation import NODE_CONTROL_PERIOD_S, ControlPeriod, check_choice, check_number, check_period
 from .differentiator import DEFAULT_LAMBDAS, STATE_SIZE as RED_STATE_SIZE, red_step
 from .laws import MEMORY_SIZE, get_law
+from .law_loop import law_step
 from .numerics import cold_path, sincos
 from .model import M_FNET, M_P1, M_P2, M_V, M_Y, P_A1, P_A2, P_B, P_FL, P_INV_M, PlantParameters, plant_constants
 
@@ -125,8 +126,9 @@ def control_c(law, law_params: np.ndarray, memory: np.ndarray, t: float, y: floa
 
 # Not cache=True: numba keys a Dispatcher-typed argument (``law``) by a per-process UUID, so
 # the on-disk cache never hits, gains one entry per process, and saving its index can fail
-# with "ReferenceError: underlying object has vanished" (numba issues #6264, #9348). The
-# law-free kernels it calls stay cached; this compiles in well under a second per law.
+# with "ReferenceError: underlying object has vanished" (numba issues #6264, #9348).
+# Controller calls it through ehs_ros.law_loop.law_step, which inlines it into one wrapper per
+# law that numba does cache on disk (the same code, the same bits).
 # _nrt=False as for every kernel (see ehs_ros.model): no allocation, no refcount traffic.
 @nb.njit(_nrt=False, error_model="numpy")
 def control_step(law, law_params: np.ndarray, memory: np.ndarray, t: float, meas: np.ndarray,
@@ -227,7 +229,9 @@ class ControllerSettings:
 
 
 class Controller:
-    """Stateful wrapper of :func:`control_step` (what the ROS controller node holds).
+    """Stateful wrapper of :func:`control_step` (what the ROS controller node holds), called
+    through its per-law specialization (ehs_ros.law_loop.law_step: loaded from numba's disk
+    cache, not compiled in every process).
 
     ``switch_law`` changes law and gains between samples; the output stays within the
     output limit, the law memory restarts, the differentiator keeps its state.
@@ -242,7 +246,7 @@ class Controller:
 
     def _apply(self, settings: ControllerSettings) -> None:
         self.settings = settings
-        self._kernel = get_law(settings.law).kernel
+        self._step_kernel = law_step(settings.law)      # control_step for this law (from the disk cache)
         self._law_p = settings.packed_law()
         self._ctrl = settings.packed_ctrl()
         self._ref = settings.reference.packed()
@@ -257,13 +261,14 @@ class Controller:
 
     def step(self, t: float, meas: np.ndarray) -> float:
         """Valve voltage [V] for measurement ``meas`` ([y, y_dot, P1, P2, F_net]) at time t [s]."""
-        return control_step(self._kernel, self._law_p, self.memory, float(t), meas, self._ref,
-                            self._plant_p, self._ctrl, self.red_state, self._tau, self.diag)
+        return self._step_kernel(self._law_p, self.memory, float(t), meas, self._ref, self._plant_p,
+                                 self._ctrl, self.red_state, self._tau, self.diag)
 
     def step_arguments(self) -> tuple[Any, ...]:
-        """The arguments :meth:`step` passes to :func:`control_step`, without ``t`` and ``meas``:
-        ``(law kernel, law_params, memory, ref, plant_p, ctrl, red_state, tau, diag)``, valid
-        until the next :meth:`switch` (which replaces ``memory``). For a caller that binds the
-        step once (ehs_ros.loop.controller_step)."""
-        return (self._kernel, self._law_p, self.memory, self._ref, self._plant_p, self._ctrl, self.red_state,
-                self._tau, self.diag)
+        """What :meth:`step` calls and its arguments, without ``t`` and ``meas``: ``(step
+        kernel, law_params, memory, ref, plant_p, ctrl, red_state, tau, diag)``, the step kernel
+        :func:`control_step` for the law (ehs_ros.law_loop.law_step: the same arguments without
+        the law's kernel), valid until the next :meth:`switch` (which replaces ``memory``). For
+        a caller that binds the step once (ehs_ros.loop.controller_step)."""
+        return (self._step_kernel, self._law_p, self.memory, self._ref, self._plant_p, self._ctrl,
+                self.red_state, self._tau, self.diag)

@@ -12,6 +12,8 @@ from typing import Any
 import numba as nb
 import numpy as np
 
+from . import kernel_cache  # noqa: F401 - numba's disk-cache guard, before the first kernel
+
 DEFAULT_CONVERGENCE_TOLERANCE_M = 1e-4
 
 

@@ -14,6 +14,8 @@ from __future__ import annotations
 from numba.core import cgutils, types
 from numba.extending import intrinsic
 
+from . import kernel_cache  # noqa: F401 - numba's disk-cache guard, before the first kernel
+
 
 @intrinsic
 def fma(typingctx, a, b, c):

@@ -1,5 +1,6 @@
-"""The law-specialized closed loop from numba's disk cache (ehs_ros.law_loop): the same bits as
-the loop it wraps, loaded (not compiled) by a second process, compiled again when a source changes."""
+"""The law-specialized closed loop and control step from numba's disk cache (ehs_ros.law_loop):
+the same bits as the kernel they wrap, loaded (not compiled) by a second process, compiled again
+when a source changes."""
 
 from __future__ import annotations
 
@@ -13,9 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ehs_ros import law_loop, simulator
-from ehs_ros.control import ControllerSettings
-from ehs_ros.laws import get_law, law_names
+from ehs_ros import kernel_cache, law_loop, simulator
+from ehs_ros.control import N_DIAG, Controller, ControllerSettings, control_step
+from ehs_ros.differentiator import STATE_SIZE as RED_STATE_SIZE
+from ehs_ros.laws import MEMORY_SIZE, get_law, law_names
 from ehs_ros.metrics import RunningSummary
 from ehs_ros.model import PlantParameters
 from ehs_ros.validation import check_period
@@ -65,9 +67,46 @@ def test_the_cached_law_loop_records_the_bits_of_the_loop_it_wraps():
     assert _bits(_run(settings, direct=False, record=True)) == _bits(_run(settings, direct=True, record=True))
 
 
-def test_the_template_takes_the_loops_arguments_after_the_law():
+def test_the_templates_take_their_kernels_arguments_after_the_law():
     loop_args = list(inspect.signature(simulator._closed_loop_chunk.py_func).parameters)
-    assert list(inspect.signature(law_loop._template).parameters) == loop_args[1:]
+    assert list(inspect.signature(law_loop._loop_template).parameters) == loop_args[1:]
+    step_args = list(inspect.signature(control_step.py_func).parameters)
+    assert list(inspect.signature(law_loop._step_template).parameters) == step_args[1:]
+
+
+def _step_run(law: str, source: str, direct: bool) -> list[np.ndarray]:
+    """u and every state array over 3000 random measurements, through law_step or the plain
+    control_step with the law's kernel as its first argument."""
+    settings = ControllerSettings(law=law, derivative_source=source, activation_delay_s=0.01)
+    plant = PlantParameters()
+    kernel = get_law(law).kernel
+    step = law_loop.law_step(law)
+    law_p, memory, ref, ctrl = settings.packed_law(), np.zeros(MEMORY_SIZE), settings.reference.packed(), \
+        settings.packed_ctrl()
+    plant_p, red, diag = plant.packed(), np.zeros(RED_STATE_SIZE), np.zeros(N_DIAG)
+    rng = np.random.default_rng(1)
+    meas_all = rng.normal(size=(3000, 5)) * [0.01, 0.1, 1e5, 1e5, 100.0] + [0.0, 0.0, 5e6, 5e6, 0.0]
+    u = np.zeros(len(meas_all))
+    diags = np.zeros((len(meas_all), N_DIAG))
+    for k, meas in enumerate(meas_all):
+        t = k * 1e-3
+        if direct:
+            u[k] = control_step(kernel, law_p, memory, t, meas, ref, plant_p, ctrl, red, settings.tau_s, diag)
+        else:
+            u[k] = step(law_p, memory, t, meas, ref, plant_p, ctrl, red, settings.tau_s, diag)
+        diags[k] = diag
+    return [u, diags, memory, red]
+
+
+@pytest.mark.parametrize("law", law_names())
+@pytest.mark.parametrize("source", ["ideal", "model", "differentiator"])
+def test_the_cached_control_step_gives_the_bits_of_control_step(law, source):
+    assert _bits(_step_run(law, source, direct=False)) == _bits(_step_run(law, source, direct=True))
+
+
+def test_the_controller_steps_through_the_cached_control_step():
+    controller = Controller(ControllerSettings(law="pid"), PlantParameters())
+    assert controller.step_arguments()[0] is law_loop.law_step("pid")
 
 
 _CHILD = r"""
@@ -85,9 +124,26 @@ print(json.dumps({"stats": law_loop.cache_stats(), "loops": compiled_loops(), "o
 """
 
 
-def _child(cache_dir: Path, mode: str) -> dict:
+_STEP_CHILD = r"""
+import json, sys
+import numpy as np
+from ehs_ros import law_loop
+if sys.argv[1] == "changed":
+    law_loop.kernel_fingerprint = lambda kernel: "another source"
+from ehs_ros.control import Controller, ControllerSettings
+from ehs_ros.model import PlantParameters
+from ehs_ros.loop.controller_step import bound_step
+from ehs_ros.nodes.controller import warm_up
+warm_up(["pid", "levant"], PlantParameters())
+step = bound_step(Controller(ControllerSettings(law="levant"), PlantParameters()))
+u = [step(k * 1e-3, np.array([0.01 * k, 0.0, 5e6, 4e6, 0.0])) for k in range(50)]
+print(json.dumps({"stats": law_loop.cache_stats("control_step"), "u": [x.hex() for x in u]}))
+"""
+
+
+def _child(cache_dir: Path, mode: str, code: str = _CHILD) -> dict:
     env = dict(os.environ, NUMBA_CACHE_DIR=str(cache_dir))
-    out = subprocess.run([sys.executable, "-c", _CHILD, mode], env=env, capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", code, mode], env=env, capture_output=True, text=True,
                          timeout=600, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -104,8 +160,22 @@ def test_a_second_process_loads_the_law_loop_from_the_disk_cache_and_a_source_ch
     assert changed["outcome"] == first["outcome"]
 
 
+@pytest.mark.slow
+def test_a_second_process_loads_the_controllers_step_from_the_disk_cache_and_a_source_change_compiles_it(
+        tmp_path):
+    first = _child(tmp_path, "fresh", _STEP_CHILD)
+    compiled = {"pid": {"hits": 0, "misses": 1}, "levant": {"hits": 0, "misses": 1}}
+    assert first["stats"] == compiled                                           # an empty cache
+    second = _child(tmp_path, "fresh", _STEP_CHILD)
+    assert second["stats"] == {"pid": {"hits": 1, "misses": 0}, "levant": {"hits": 1, "misses": 0}}
+    assert second["u"] == first["u"]
+    changed = _child(tmp_path, "changed", _STEP_CHILD)
+    assert changed["stats"] == compiled                                         # stale code is not loaded
+    assert changed["u"] == first["u"]
+
+
 def test_the_fingerprint_covers_every_kernel_source_and_the_law_file(tmp_path):
-    files = law_loop.source_files()
+    files = kernel_cache.source_files()
     names = {f.name for f in files}
     assert {"simulator.py", "model.py", "control.py", "metrics.py", "differentiator.py", "numerics.py",
             "levant.py", "optimal_reaching.py", "_common.py"} <= names
@@ -114,6 +184,6 @@ def test_the_fingerprint_covers_every_kernel_source_and_the_law_file(tmp_path):
         copy = tmp_path / f"{i}.py"
         copy.write_bytes(f.read_bytes())
         copies.append(copy)
-    before = law_loop.hash_files(copies)
+    before = kernel_cache.hash_files(copies)
     copies[-1].write_bytes(copies[-1].read_bytes() + b"\n# changed\n")
-    assert law_loop.hash_files(copies) != before
+    assert kernel_cache.hash_files(copies) != before

@@ -30,8 +30,9 @@ METRIC_NAMES = ("mean_abs_error_m", "rms_error_m", "max_abs_error_m", "convergen
 
 def core_fingerprint() -> str:
     """sha256 over the sources compiled into the closed loop (model, laws, controller,
-    differentiator, numerics, simulator, metrics: ehs_ros.law_loop.KERNEL_SOURCES) and this runner."""
-    from ..law_loop import KERNEL_SOURCES, hash_files, source_files
+    differentiator, numerics, simulator, metrics, law_loop: ehs_ros.kernel_cache.KERNEL_SOURCES,
+    whose hash also guards numba's disk cache) and this runner."""
+    from ..kernel_cache import KERNEL_SOURCES, hash_files, source_files
     return hash_files(source_files((*KERNEL_SOURCES, "campaign/runner.py")))
 
 

@@ -22,6 +22,7 @@ from collections.abc import Callable, Mapping
 
 import numpy as np
 
+from .. import kernel_cache  # noqa: F401 - numba's disk-cache guard, before the first kernel
 from ..config import ConfigError
 
 MEMORY_SIZE = 4

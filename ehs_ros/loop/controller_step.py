@@ -1,11 +1,11 @@
 """The controller's step bound once: the law resolved into its compiled code, not at every call.
 
 :meth:`ehs_ros.control.Controller.step` calls the numba dispatcher of
-:func:`ehs_ros.control.control_step` with the law's kernel as a first-class argument. The
-dispatcher types all eleven arguments and looks the compiled version up again at every call:
-4-7 us of the step on this machine, against ~0.2 us for the compiled code itself.
-:func:`bound_step` does that once: it resolves (compiling if needed) the machine code of
-``control_step`` for the controller's argument types and returns ``step(t, meas) -> u``, a
+:func:`ehs_ros.control.control_step` for its law (ehs_ros.law_loop.law_step). The dispatcher
+types all ten arguments and looks the compiled version up again at every call: 4-7 us of the
+step on this machine, against ~0.2 us for the compiled code itself. :func:`bound_step` does
+that once: it resolves (loading from numba's disk cache or compiling if needed) the machine
+code of that dispatcher for the controller's argument types and returns ``step(t, meas) -> u``, a
 closure calling that code with the controller's arrays bound. It is the same
 ``control_step`` (the offline simulator's), with the same arguments, so the result and the
 controller's state (law memory, differentiator, diagnostics) are bit-identical to
@@ -24,7 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from ..control import Controller, control_step
+from ..control import Controller
 
 Step = Callable[[float, np.ndarray], float]
 
@@ -50,13 +50,12 @@ def bound_step(controller: Controller) -> Step:
 
     def bind() -> Step:
         kernel, law_p, memory, ref, plant_p, ctrl, red_state, tau, diag = controller.step_arguments()
-        entry = compiled_entry(control_step, (kernel, law_p, memory, 0.0, np.zeros(5), ref, plant_p, ctrl,
-                                              red_state, tau, diag))
+        entry = compiled_entry(kernel, (law_p, memory, 0.0, np.zeros(5), ref, plant_p, ctrl, red_state, tau, diag))
         if entry is None:
             fn: Step = controller.step
         else:
             def fn(t: float, meas: np.ndarray) -> float:
-                u: float = entry(kernel, law_p, memory, t, meas, ref, plant_p, ctrl, red_state, tau, diag)
+                u: float = entry(law_p, memory, t, meas, ref, plant_p, ctrl, red_state, tau, diag)
                 return u
         bound[0], bound[1] = memory, fn
         return fn

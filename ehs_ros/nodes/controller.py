@@ -190,7 +190,8 @@ def check_parameters(values: Mapping[str, Any], period: ControlPeriod,
 
 
 def warm_up(laws: Sequence[str], plant: PlantParameters) -> None:
-    """Compile control_step for these laws (numba compiles one specialization per law)."""
+    """Make control_step for these laws ready: one specialization per law, loaded from numba's
+    disk cache when it holds it (ehs_ros.law_loop.law_step), else compiled (and saved)."""
     meas = np.zeros(N_MEASUREMENTS)
     for law in laws:
         Controller(ControllerSettings(law=law), plant).step(0.0, meas)
