@@ -91,6 +91,30 @@ def test_a_law_without_a_defined_value_is_named_in_the_panel() -> None:
     assert [t.get_text() for t in legend.get_texts()] == list(LAWS)
 
 
+def test_coinciding_curves_are_drawn_side_by_side_and_named() -> None:
+    """Every law's max |u| at the valve limit: three identical CDFs, which on top of each other
+    looked like one law's. They are drawn side by side (each law's line at its own place on
+    the page, its own style) and the panel says they coincide; distinct curves are not."""
+    rows = _rows(RANGES[0])
+    for row in rows:
+        row["max_abs_u_V"] = 100.0
+    fig = distribution_plot(rows)
+    _drawn(fig)
+    by_label = {ax.get_xlabel(): ax for ax in fig.axes}
+    ax = by_label["max |u| [V]"]
+    assert " ".join(ax.get_title().split()) == ("levant = quasi_continuous = optimal_reaching (the same curve: "
+                                                "every run at 100 V)")
+    lines = ax.get_lines()
+    assert [line.get_label() for line in lines] == list(LAWS)
+    assert len({line.get_linestyle() for line in lines}) == 3
+    drawn_x = sorted(float(line.get_transform().transform(line.get_xydata())[0, 0]) for line in lines)
+    assert all(b - a >= 2.0 for a, b in zip(drawn_x, drawn_x[1:])), drawn_x       # pixels apart
+    assert all(x == 100.0 for line in lines for x in line.get_xdata())            # the data stay the data
+    for label, other in by_label.items():
+        if label != "max |u| [V]":
+            assert "the same curve" not in other.get_title(), label
+
+
 def test_the_distribution_legend_covers_no_panel() -> None:
     """One legend of the laws, below the panels: inside a panel ('best') it covered curves."""
     fig = distribution_plot(_rows(RANGES[0], undefined=("levant",)))

@@ -97,18 +97,34 @@ def distribution_figure(rows: Sequence[dict[str, Any]]) -> str:
     return _png(distribution_plot(rows))
 
 
+#: Curves that coincide (the same empirical CDF, e.g. every law's max |u| at the valve limit)
+#: are drawn side by side, this far apart [points] across the page, each law in its colour
+#: and a line style of its own (one on top of another they looked like one law's curve).
+COINCIDENT_OFFSET_PT = 3.5
+COINCIDENT_STYLES = ("-", "--", ":", "-.")
+
+
+def _unit(label: str) -> str:
+    """'max |u| [V]' -> ' V' (the axis label's unit, with its space), '' without one."""
+    head, sep, tail = label.rpartition("[")
+    return f" {tail.rstrip(']')}" if sep and head and tail.endswith("]") else ""
+
+
 def distribution_plot(rows: Sequence[dict[str, Any]]) -> Figure:
     """Empirical CDFs of DISTRIBUTION_METRICS per law (log axes with readable ticks). The laws'
     legend is one, below the panels (inside a panel it covered curves); a law with undefined
-    values in a panel (never converged, failed) is named in that panel's title."""
+    values in a panel (never converged, failed) is named in that panel's title, and so are laws
+    whose curves coincide (drawn side by side, COINCIDENT_OFFSET_PT apart, in COINCIDENT_STYLES:
+    every law's max |u| at the valve limit looked like one law's curve)."""
     from matplotlib.lines import Line2D
+    from matplotlib.transforms import offset_copy
 
     laws = list(dict.fromkeys(r["law"] for r in rows))
     fig = Figure(figsize=(12, 8.0), layout="constrained")
     axes = fig.subplots(2, 3).ravel()
     for ax, (key, label, log) in zip(axes, DISTRIBUTION_METRICS):
         notes = []            # laws with undefined values here (or, on a log axis, not positive)
-        drawn = 0
+        curves: list[tuple[list[str], np.ndarray, np.ndarray]] = []      # laws sharing one curve, x, y
         for law in laws:
             v = _values([r for r in rows if r["law"] == law], key)
             n = v.size
@@ -116,15 +132,29 @@ def distribution_plot(rows: Sequence[dict[str, Any]]) -> Figure:
             if log:
                 fin = fin[fin > 0]
             if fin.size:
-                drawn += 1
                 y = np.arange(1, fin.size + 1) / n
-                ax.step(np.concatenate([fin, fin[-1:]]), np.concatenate([y, y[-1:]]), where="post",
-                        color=law_style(law)[0], label=law)
+                same = next((c for c in curves if np.array_equal(c[1], fin) and np.array_equal(c[2], y)), None)
+                if same is None:
+                    curves.append(([law], fin, y))
+                else:
+                    same[0].append(law)
             if fin.size == 0:
                 notes.append(f"{law}: undefined in {'all ' * (n > 1)}{n} run{'s' * (n > 1)}")
             elif fin.size < n:
                 notes.append(f"{law}: {n - fin.size} of {n} undefined")
-        if log and drawn:
+        for group, fin, y in curves:
+            for k, law in enumerate(group):
+                shift = (k - (len(group) - 1) / 2) * COINCIDENT_OFFSET_PT
+                beside: dict[str, Any] = {"linewidth": 2.0} if len(group) > 1 else {}
+                if shift:
+                    beside["transform"] = offset_copy(ax.transData, fig=fig, x=shift, units="points")
+                ax.step(np.concatenate([fin, fin[-1:]]), np.concatenate([y, y[-1:]]), where="post",
+                        color=law_style(law)[0], label=law, linestyle=COINCIDENT_STYLES[k % len(COINCIDENT_STYLES)],
+                        **beside)
+            if len(group) > 1:
+                where = f": every run at {fin[0]:.4g}{_unit(label)}" if fin[0] == fin[-1] and y[-1] == 1.0 else ""
+                notes.append(f"{' = '.join(group)} (the same curve{where})")
+        if log and curves:
             ax.set_xscale("log")
             readable_log_ticks(ax, "x", max_labels=5)
         ax.set_ylim(0, 1.02)
