@@ -745,6 +745,42 @@ def test_losing_either_connection_goes_neutral_and_reconnects_both(backend, benc
     _until(lambda: bench.status()["command_V"] > 4.5, what="a command after the reconnect")
 
 
+class _LostRightAfterARead(ModbusBackend):
+    """The command thread's connection loss lands right after a read of the polling thread
+    (between the reply and the polling thread's next look at the connection state): what a
+    reset of the command connection does when the polling thread is preempted there (the
+    flaky ``[command]`` case above under FIFO benchmarks)."""
+
+    lose_after: int = 0                 # the reading after which the loss comes (0: none)
+
+    def _read_once(self, *args, **kwargs) -> None:
+        super()._read_once(*args, **kwargs)
+        if self.readings == self.lose_after:
+            self._drop(ConnectionResetError("reset (the command connection, in the test)"), self._epoch)
+
+
+@pytest.mark.parametrize("when", ["connected", "connecting"])
+def test_a_loss_right_after_a_read_is_one_loss_and_one_reconnect(bench, when):
+    """Connected: the loss is counted once and the reconnect once (connects 2; it used to
+    count a connect for the lost connection too, then the reconnect: 3). Connecting (the loss
+    after the first read of a new connection, before it was up): no loss (it never was up),
+    no connect for it; the next connection is the one counted."""
+    b = _LostRightAfterARead(BackendConfig(PLANT, check_period(2e-3), options={
+        "port": bench.port, "connect_timeout_s": 10.0, "timeout_s": 0.5, "reconnect_min_s": 0.01}))
+    b.lose_after = 1 if when == "connecting" else 20
+    try:
+        b.configure()
+        _until(lambda: b.readings > b.lose_after + 5 and b.status()["connected"], what="readings after the loss",
+               info=b.status)
+        status = b.status()
+        expected = (0, 1) if when == "connecting" else (1, 2)
+        assert (status["connection_losses"], status["connects"]) == expected, status
+        assert "reset (the command connection, in the test)" in status["last_error"]
+        _until(lambda: len(bench._server.active_connections) == 2, what="two connections")
+    finally:
+        b.close()
+
+
 def test_a_shared_connection_reads_and_writes_on_one(bench):
     b = _backend(bench.port, command_connection="shared")
     b.configure()

@@ -231,3 +231,63 @@ def test_the_function_23_map_of_any_map_from_the_command_line(tmp_path, monkeypa
     (tmp_path / FC23_MAP).write_text("# edited by hand\n", encoding="utf-8")
     assert main(["--check"]) == 1
     assert main(["--write"]) == 0 and main(["--check"]) == 0
+
+
+# ------------------------------------------------------------------ the backend's reply decoder
+def _block_bytes(regs: list[int]) -> bytes:
+    return b"".join(int(r).to_bytes(2, "big") for r in regs)      # registers as on the wire
+
+
+@pytest.mark.parametrize("type_", sorted(TYPES))
+@pytest.mark.parametrize("byte,word", ORDERS)
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_the_block_decoder_agrees_with_field_decode(type_, byte, word, data):
+    """ehs_ros.backends.modbus_link.BlockDecoder (the backend's decode of a reply's bytes) gives
+    what Field.decode gives, for every type and order, at any place in a block, with scale,
+    offset and raw limits: the same SI value, the same validity (NaN when invalid)."""
+    from ehs_ros.backends.modbus_link import BlockDecoder
+
+    raw = data.draw(_RAW[type_])
+    lo, hi = sorted(data.draw(_RAW[type_]) for _ in range(2))
+    limited = data.draw(st.booleans())
+    f = Field(name="pressure_a", table="input", address=data.draw(st.integers(3, 9)), type=type_, byte_order=byte,
+              word_order=word, scale=data.draw(st.sampled_from([1.0, -0.5, 904.2245370370371, 1e-6])),
+              offset=data.draw(st.sampled_from([0.0, -0.25, 3.0])),
+              raw_min=lo if limited else None, raw_max=hi if limited else None)
+    block = Block("input", 2, f.address - 2 + f.count + data.draw(st.integers(0, 3)))
+    regs = [data.draw(st.integers(0, 0xFFFF)) for _ in range(block.count)]
+    regs[f.address - block.start:f.address - block.start + f.count] = f.raw_to_registers(raw)
+    si: dict[str, float] = {}
+    got_raw: dict[str, bytes] = {}
+    invalid: list[str] = []
+    BlockDecoder(block, {f.name: f}).decode(_block_bytes(regs), si, got_raw, invalid)
+    value, valid = f.decode(regs[f.address - block.start:f.address - block.start + f.count])
+    assert (f.name not in invalid) is valid
+    assert (math.isnan(si[f.name]) and math.isnan(value)) if not valid else si[f.name] == value
+    assert got_raw[f.name] == _block_bytes(f.raw_to_registers(raw))
+
+
+@pytest.mark.parametrize("byte,word", ORDERS)
+def test_the_block_decoder_on_a_whole_map_and_nan_floats(byte, word):
+    from ehs_ros.backends.modbus_link import BlockDecoder
+
+    m = load_register_map()
+    fields = {name: Field(name=name, table=f.table, address=f.address, type=f.type, scale=f.scale, offset=f.offset,
+                          byte_order=byte, word_order=word, raw_min=f.raw_min, raw_max=f.raw_max)
+              for name, f in m.signals.items()}
+    values = {"position": 0.01, "velocity": -0.125, "pressure_a": 4.7e6, "pressure_b": 30e6, "status": 5}
+    regs = [0] * 7
+    for name, f in fields.items():
+        regs[f.address:f.address + f.count] = f.encode(values[name], within_limits=False)[0]
+    si: dict[str, float] = {}
+    invalid: list[str] = []
+    (decoder,) = [BlockDecoder(b, fields) for b in m.read_blocks()]
+    decoder.decode(_block_bytes(regs), si, {}, invalid)
+    assert si["position"] == pytest.approx(0.01, abs=1e-6) and si["velocity"] == -0.125
+    assert si["pressure_a"] == pytest.approx(4.7e6, abs=1e3) and si["status"] == 5
+    assert math.isnan(si["pressure_b"]) and invalid == ["pressure_b"]          # 30 MPa: over 20.5 mA
+    regs[2:4] = fields["velocity"].raw_to_registers(math.nan)
+    invalid.clear()
+    decoder.decode(_block_bytes(regs), si, {}, invalid)
+    assert math.isnan(si["velocity"]) and "velocity" in invalid

@@ -1,8 +1,14 @@
-"""Modbus TCP bench backend (pymodbus client): a real test bench, or ``ehs-ros virtual-bench``.
+"""Modbus TCP bench backend: a real test bench, or ``ehs-ros virtual-bench``.
 
 The register map (``map_file``, default ``msgs_config/bench_modbus.yaml``) says where position,
 P1, P2, the optional velocity and the status word are read, and where the valve command and
-the amplifier enable word are written; :mod:`ehs_ros.backends.register_map` converts.
+the amplifier enable word are written; :mod:`ehs_ros.backends.register_map` converts. The
+client side of the wire is :mod:`ehs_ros.backends.modbus_link` (functions 3, 4, 16 and 23
+framed with ``struct`` on a socket the backend owns, each reply checked against its request,
+a read block's reply decoded straight from its bytes): pymodbus's ``ModbusTcpClient`` cost
+~2x the CPU per transaction at 500 Hz, and it reopened a connection the backend had just
+closed when a thread still held it. pymodbus is the virtual bench's server, and the tests'
+reference for the frames.
 
 Two threads, two TCP connections (``command_connection: own``, the default). The polling
 thread makes and owns the connections; every ``1/poll_rate_hz`` it reads the signals (as few
@@ -50,9 +56,7 @@ differences (first-order filter, ``velocity_filter_s``).
 
 from __future__ import annotations
 
-import logging
 import math
-import socket
 import threading
 import time
 from collections import deque
@@ -64,12 +68,11 @@ import numpy as np
 from ..config import ConfigError
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS
 from . import ACTIVE, BackendConfig, BackendError, Option, PlantBackend, Sample, check_options
+from .modbus_link import BlockDecoder, ModbusLink
 from .plausibility import PlausibilityChecker
 from .register_map import DEFAULT_MAP, RegisterMap, load_register_map
 
 if TYPE_CHECKING:
-    from pymodbus.client import ModbusTcpClient
-
     from ..nodes._realtime import BackupWake
 
 SIGNAL_INDEX = {"position": M_Y, "velocity": M_V, "pressure_a": M_P1, "pressure_b": M_P2}
@@ -179,6 +182,7 @@ class ModbusBackend(PlantBackend):
         self._valve = self.map.commands["valve"]
         self._u_min, self._u_max = self._valve.si_limits()
         self._blocks = self.map.read_blocks()
+        self._decoders = [BlockDecoder(block, self.map.signals) for block in self._blocks]
         self._fc23 = bool(s["use_fc23"])
         if self._fc23 and [b.table for b in self._blocks] != ["holding"]:
             where = ", ".join(f"{b.table} {b.start}..{b.start + b.count - 1}" for b in self._blocks)
@@ -220,8 +224,8 @@ class ModbusBackend(PlantBackend):
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._writer: threading.Thread | None = None
-        self._client: ModbusTcpClient | None = None      # reads (and, shared, writes)
-        self._wclient: ModbusTcpClient | None = None     # own command connection: valve and enable writes
+        self._client: ModbusLink | None = None      # reads (and, shared, writes)
+        self._wclient: ModbusLink | None = None     # own command connection: valve and enable writes
         self._epoch = 0                    # connections made so far (under _lock; a loss of an older one is moot)
         # Shared with the polling thread (under _lock):
         self._latest: Sample | None = None
@@ -507,30 +511,15 @@ class ModbusBackend(PlantBackend):
         return bool(self.last_status_word & mask)
 
     # ================================================================== polling thread
-    def _open(self) -> ModbusTcpClient:
-        from pymodbus.client import ModbusTcpClient
-
+    def _open(self) -> ModbusLink:
+        """A new connection to the device (TCP_NODELAY: request and reply are one segment
+        each, sent at once, never batched)."""
         s = self.settings
-        client = ModbusTcpClient(s["host"], port=s["port"], timeout=s["timeout_s"], retries=0,
-                                 reconnect_delay=0.0, reconnect_delay_max=0.0)
-        if not client.connect():
-            client.close()
-            raise ConnectionError("connection refused or no answer")
-        try:                         # request and reply are one segment each: send at once, never batch
-            if client.socket is not None:
-                client.socket.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        except OSError:
-            pass
-        return client
+        return ModbusLink(s["host"], s["port"], s["timeout_s"], s["device_id"])
 
     def _connect(self) -> int:
         """Open the connection(s): reads, and with an own command connection the second one
         (both or neither). Returns the new connection epoch."""
-        # pymodbus logs each time-out and reconnect itself; here they are counted and reported in
-        # status() (last_error), so keep its logger quiet unless the application configured it.
-        logger = logging.getLogger("pymodbus")
-        if logger.level == logging.NOTSET:
-            logger.setLevel(logging.CRITICAL)
         client = self._open()
         wclient = None
         if self._own_writer:
@@ -566,14 +555,10 @@ class ModbusBackend(PlantBackend):
         for client in clients:
             if client is None:
                 continue
-            try:
-                if client.socket is not None:
-                    client.socket.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
+            client.shutdown()
             try:
                 client.close()
-            except Exception:  # noqa: BLE001
+            except OSError:
                 pass
         self._poll_wake.set()
 
@@ -615,29 +600,40 @@ class ModbusBackend(PlantBackend):
                 cycle = self._tick_ahead(next_ns)
                 with self._io:
                     self._claimed = -1                  # ticks of the new connection
+            # This connection's state (DISCONNECTED: lost meanwhile, by the command thread).
+            with self._lock:
+                state = self._connection if epoch == self._epoch else DISCONNECTED
             try:
                 if not self._read_claimed(cycle):       # the backup reader took this tick's read
                     cycle = max(cycle, self._claimed)
-                if self._connection != CONNECTED:       # the first write (neutral), from this thread
+                if state == CONNECTING:                 # the first write (neutral), from this thread
                     self._write_once(self._wclient if self._own_writer else self._client, epoch)
                 elif not self._own_writer and time.monotonic_ns() - self._last_write_ns > period_ns:
                     self._write_once(self._client, epoch)   # the bench watchdog's keep-alive
             except Exception as exc:  # noqa: BLE001 - any bus failure is a connection loss
-                failed_to_connect = self._connection != CONNECTED
                 self._drop(exc, epoch)
-                if failed_to_connect:                   # accepted, then nothing: back off as for a refusal
+                if state == CONNECTING:                 # accepted, then nothing: back off as for a refusal
                     self.reconnect_wait_s = backoff
                     self._stop.wait(backoff)
                     backoff = min(2 * backoff, s["reconnect_max_s"])
                 continue
-            if self._connection != CONNECTED:
-                self.connects += 1                      # counters first: status() readers see them
-                backoff = s["reconnect_min_s"]
-                self.reconnect_wait_s = 0.0
+            if state == CONNECTING:
+                # Connected only if this connection was not lost meanwhile (the command thread
+                # saw a failure on its connection): a connection lost before it was up is no
+                # connect (it used to be counted, and the reconnect counted again). Counters
+                # first: status() readers that see "connected" see them.
                 with self._lock:
-                    if epoch == self._epoch:            # not lost meanwhile (the command thread)
+                    made = epoch == self._epoch
+                    if made:
+                        self.connects += 1
+                        self.reconnect_wait_s = 0.0
                         self._connection = CONNECTED
+                if not made:
+                    continue                            # reconnect
+                backoff = s["reconnect_min_s"]
                 self._wake.set()                        # the command thread: write the latest command now
+            elif state != CONNECTED:
+                continue                                # lost meanwhile: reconnect
             now = time.monotonic_ns()
             sync = self._sync
             if sync is not None:                        # the next tick not yet passed, after this one
@@ -720,11 +716,10 @@ class ModbusBackend(PlantBackend):
             if not neutral_left:
                 try:                                    # leave the valve neutral and disabled
                     regs, _ = self._valve.encode(0.0)
-                    client.write_registers(self._valve.address, regs, device_id=self.settings["device_id"])
+                    client.write_registers(self._valve.address, regs)
                     if "enable" in self.map.commands:
                         f = self.map.commands["enable"]
-                        client.write_registers(f.address, f.raw_to_registers(self.map.enable_off),
-                                               device_id=self.settings["device_id"])
+                        client.write_registers(f.address, f.raw_to_registers(self.map.enable_off))
                     neutral_left = True
                 except Exception:  # noqa: BLE001 - the other connection, if any, tries
                     pass
@@ -737,21 +732,13 @@ class ModbusBackend(PlantBackend):
         """Modbus requests sent on both connections (a function 23 counts once)."""
         return self.poll_transactions + self.command_transactions
 
-    def _request(self, fn, *args, **kwargs):
-        self.poll_transactions += 1
-        response = fn(*args, device_id=self.settings["device_id"], **kwargs)
-        if response.isError():
-            raise BackendError(f"{self.where}: device answered {response}")
-        return response
-
-    def _write_request(self, fn, *args, **kwargs):
-        if not self._own_writer:
-            return self._request(fn, *args, **kwargs)
-        self.command_transactions += 1
-        response = fn(*args, device_id=self.settings["device_id"], **kwargs)
-        if response.isError():
-            raise BackendError(f"{self.where}: device answered {response}")
-        return response
+    def _write_request(self, client: ModbusLink, address: int, registers: list[int]) -> None:
+        """A register write (function 16) on ``client``, counted for its connection."""
+        if self._own_writer:
+            self.command_transactions += 1
+        else:
+            self.poll_transactions += 1
+        client.write_registers(address, registers)
 
     def _read_claimed(self, cycle: int) -> bool:
         """The polling thread's read for ``cycle`` (the tick it is for; -1 free running),
@@ -828,47 +815,40 @@ class ModbusBackend(PlantBackend):
         client = self._client
         if client is None:
             raise BackendError(f"{self.where}: not connected")
-        regs: dict[str, list[int]] = {}
         fc23 = self._fc23 and self._enabled_written is self._want_enabled    # an enable change: written apart
         if fc23:
             with self._lock:
                 u = self._u
             written, _ = self._valve.encode(u)
+        replies: list[bytes] = []
         t0 = time.monotonic_ns()
         for block in self._blocks:
+            self.poll_transactions += 1
             if fc23:                                    # write the command, then read, in one transaction
-                data = self._request(client.readwrite_registers, read_address=block.start, read_count=block.count,
-                                     write_address=self._valve.address, values=written).registers
+                replies.append(client.read_write_registers(block.start, block.count, self._valve.address, written))
             else:
-                fn = client.read_input_registers if block.table == "input" else client.read_holding_registers
-                data = self._request(fn, block.start, count=block.count).registers
-            if len(data) != block.count:
-                raise BackendError(f"{self.where}: asked {block.count} registers at {block.table} {block.start}, "
-                                   f"got {len(data)}")
-            for name, f in self.map.signals.items():
-                if f.table == block.table and block.start <= f.address < block.start + block.count:
-                    regs[name] = self.map.slice(f, block, data)
+                replies.append(client.read_registers(block.table, block.start, block.count))
         t1 = time.monotonic_ns()
         if fc23:
             self._last_write_ns = t1
             self.writes += 1
         t_ns = (t0 + t1) // 2
-        values = np.full(N_MEASUREMENTS, math.nan)
         si: dict[str, float] = {}
-        faults: list[str] = []
-        for name, f in self.map.signals.items():
-            if name == "status":
-                self.last_status_word = int(f.registers_to_raw(regs[name]))
-                continue
-            value, valid = f.decode(regs[name])
-            if not valid:
-                faults.append(f"{name} out of range")
-                self.invalid_readings += 1
-            si[name] = value
+        raw: dict[str, bytes] = {}
+        invalid: list[str] = []
+        for decoder, data in zip(self._decoders, replies):
+            decoder.decode(data, si, raw, invalid)
+        status = si.pop("status", None)
+        if status is not None:
+            self.last_status_word = int(status)
+        faults = [f"{name} out of range" for name in invalid]
+        self.invalid_readings += len(invalid)
+        values = np.full(N_MEASUREMENTS, math.nan)
+        for name, value in si.items():
             values[SIGNAL_INDEX[name]] = value
         if "velocity" not in self.map.signals:
             values[M_V] = self._estimate_velocity(t_ns, values[M_Y])
-        faults.extend(self._checker.check(t_ns, si, regs, (t0, t1)))
+        faults.extend(self._checker.check(t_ns, si, raw, (t0, t1)))
         values[M_FNET] = math.nan
         sync = self._sync
         if cycle < 0 and sync is not None:              # free running when sync() came
@@ -903,7 +883,7 @@ class ModbusBackend(PlantBackend):
         self._v_est += dt / (tf + dt) * ((y - prev[1]) / dt - self._v_est)
         return self._v_est
 
-    def _write_once(self, client: ModbusTcpClient | None, epoch: int) -> None:
+    def _write_once(self, client: ModbusLink | None, epoch: int) -> None:
         """Write the command (after the enable word, if that is to change) on ``client``, the
         connection of ``epoch``."""
         if client is None:
@@ -915,9 +895,9 @@ class ModbusBackend(PlantBackend):
         if "enable" in self.map.commands and enabled_written is not want:
             f = self.map.commands["enable"]
             # Valve neutral before the amplifier goes on or off; confirmed only after both.
-            self._write_request(client.write_registers, self._valve.address, self._valve.encode(0.0)[0])
+            self._write_request(client, self._valve.address, self._valve.encode(0.0)[0])
             raw = self.map.enable_on if want else self.map.enable_off
-            self._write_request(client.write_registers, f.address, f.raw_to_registers(raw))
+            self._write_request(client, f.address, f.raw_to_registers(raw))
             if not want:
                 u = 0.0
             with self._lock:
@@ -925,7 +905,7 @@ class ModbusBackend(PlantBackend):
                     self._enabled_written = want
         regs, _ = self._valve.encode(u)
         t0 = time.monotonic_ns()
-        self._write_request(client.write_registers, self._valve.address, regs)
+        self._write_request(client, self._valve.address, regs)
         self._last_write_ns = t1 = time.monotonic_ns()
         self.write_log.append((t0, t1))
         self.writes += 1
