@@ -1,4 +1,4 @@
-"""The virtual bench: a Modbus TCP server (pymodbus) with the simulated cylinder behind it.
+"""The virtual bench: a Modbus TCP server with the simulated cylinder behind it.
 
 ``ehs-ros virtual-bench`` serves the register map (``msgs_config/bench_modbus.yaml``) on
 loopback, so that the whole hardware-in-the-loop path, fieldbus included, runs without
@@ -12,7 +12,7 @@ valve write came for ``watchdog_s`` (status bit ``watchdog``) until the next wri
 Faults, injected on request (:meth:`VirtualBench.inject`, the JSON-lines control port, or
 ``--fault`` on the command line; each for ``duration_s``, or until cleared when omitted):
 
-- ``drop``: close every client connection (TCP reset); for the duration new ones are reset too;
+- ``drop``: close every client connection at once; for the duration new ones are closed too;
 - ``silence``: stop answering (requests are read, no reply is sent until the fault ends);
 - ``delay`` (value = seconds): every reply waits that long;
 - ``freeze`` (signal): the signal's registers stop updating (a stuck sensor);
@@ -25,20 +25,28 @@ Control port: one JSON object per line, one JSON reply per line, e.g.
 ``{"clear": "all"}``, ``{"status": true}``, ``{"timing_log": true}`` (each recent request's
 arrival and reply times, :class:`ServerTiming`).
 
+The server (:mod:`ehs_ros.modbus_server`) is this project's own, not pymodbus's: a thread per
+client connection on a blocking socket (TCP_NODELAY) and a struct codec for the functions the
+map uses (3, 4, 6, 16, 23; a Modbus exception reply for anything else). pymodbus's asyncio
+server cost 180-260 us of server CPU per request here, this one ~110 us with the same model
+(the module's docstring has the numbers); each microsecond is exposure to the host's stalls at
+500 Hz. The backend's client is still pymodbus (the tests drive this server with it).
+
 ROS-free. :class:`BenchModel` is the I/O-free core (model, registers, faults), unit-testable
-without sockets; :class:`VirtualBench` puts it behind the server in an asyncio loop (its own
-thread with :meth:`VirtualBench.start`, or the caller's with :meth:`VirtualBench.serve`).
+without sockets; :class:`VirtualBench` puts it, under a lock, behind the server's connection
+threads, a control-port thread per client and an integration-tick thread (:meth:`VirtualBench.start`:
+daemon threads of this process, all at the scheduling of the thread that starts them).
 """
 
 from __future__ import annotations
 
-import asyncio
 import gc
 import json
-import logging
 import math
 import os
 import re
+import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -46,16 +54,14 @@ import time
 from collections import deque
 from dataclasses import dataclass
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any, cast
+from typing import Any
 
 import numpy as np
 
-from .backends.register_map import Field, RegisterMap, load_register_map
+from .backends.register_map import TYPES, Field, RegisterMap, load_register_map
 from .config import ConfigError
 from .model import M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters, new_cache, plant_advance, plant_measure
-
-if TYPE_CHECKING:
-    from pymodbus.server import ModbusTcpServer
+from .modbus_server import GATEWAY_TARGET_FAILED, Connection, ModbusTcpServer, exception_pdu, serve_pdu
 
 FAULTS = ("drop", "silence", "delay", "freeze", "spike", "fault")
 SIGNAL_INDEX = {"position": M_Y, "velocity": M_V, "pressure_a": M_P1, "pressure_b": M_P2}
@@ -109,9 +115,39 @@ def check_fault(reg_map: RegisterMap, kind: str, signal: str | None = None, valu
         raise ConfigError(f"fault {kind}: reads={reads!r}: only a spike takes reads, a whole number >= 1")
 
 
+def signal_encoder(f: Field, raw: bool = False) -> Callable[[float], list[int]]:
+    """``f.encode(value, within_limits=False)[0]`` (``raw``: ``f.raw_to_registers(value)``) as
+    one closure over precomputed struct formats: the same registers at a quarter of the cost
+    (the refresh of every request encodes every signal)."""
+    code, count, lo, hi = TYPES[f.type]
+    pack = struct.Struct(">" + code).pack
+    unpack = struct.Struct(("<" if f.byte_order == "little" else ">") + "H" * count).unpack
+    reverse = f.word_order == "little" and count > 1
+    offset, scale, is_float = f.offset, f.scale, code == "f"
+
+    def encode_raw(value: float) -> list[int]:
+        words = list(unpack(pack(value if is_float else int(value))))
+        if reverse:
+            words.reverse()
+        return words
+
+    if raw:
+        return encode_raw
+
+    def encode(value: float) -> list[int]:
+        if not math.isfinite(value):
+            return f.encode(value, within_limits=False)[0]      # refuses it (ValueError)
+        raw_value = (value - offset) / scale
+        if not is_float:
+            raw_value = float(round(raw_value))
+        return encode_raw(min(max(raw_value, lo), hi))
+
+    return encode
+
+
 class BenchModel:
     """The simulated bench behind the registers: plant state in wall-clock time, the register
-    images, the enable word, the watchdog and the faults. Not thread-safe (one asyncio loop)."""
+    images, the enable word, the watchdog and the faults. Not thread-safe (VirtualBench locks it)."""
 
     def __init__(self, reg_map: RegisterMap, plant: PlantParameters, *, max_substep_s: float = 1e-5,
                  watchdog_s: float = 0.1, noise_counts: float = 0.0, seed: int | None = None,
@@ -144,6 +180,12 @@ class BenchModel:
             regs, _ = f.encode(value)
             self._put(f, regs)
         self._frozen: dict[str, list[int]] = {}
+        # (name, field, measurement index or -1 for the status word, encoder, image, first, end)
+        self._signal_slots = [(name, f, SIGNAL_INDEX.get(name, -1), signal_encoder(f, raw=name == "status"),
+                               self.images[f.table], f.address, f.address + f.count)
+                              for name, f in reg_map.signals.items()]
+        self._ready_mask, self._fault_mask, self._watchdog_mask = (
+            reg_map.status_mask(bit) for bit in ("ready", "fault", "watchdog"))
         # Compile (or load) the integrator now, on a copy: else the first request after the
         # start waits for it (0.3-3 s, a connect time-out on a loaded machine).
         plant_advance(0.0, 1e-6, self.x.copy(), 0.0, 1, self._p, new_cache())
@@ -183,33 +225,39 @@ class BenchModel:
         now = self.clock() if now_ns is None else now_ns
         self.advance(now)
         plant_measure((self._t_ns - self.t0_ns) * 1e-9, self.x, self._p, self.meas, self._cache)
-        for name, f in self.map.signals.items():
-            if name == "status":
-                regs = f.raw_to_registers(self.status_word(now))
-            else:
-                value = float(self.meas[SIGNAL_INDEX[name]])
-                if self.noise_counts and f.type != "float32":
-                    value += self.noise_counts * f.scale * float(self._rng.standard_normal())
-                for spike in self._active("spike", now):
-                    if spike.signal == name:
+        faults = self._live(now)
+        meas, noise = self.meas, self.noise_counts
+        for name, f, index, encode, image, lo, hi in self._signal_slots:
+            if index < 0:                                  # the status word
+                image[lo:hi] = encode(self._status_word(now, faults))
+                continue
+            value = float(meas[index])
+            if noise and f.type != "float32":
+                value += noise * f.scale * float(self._rng.standard_normal())
+            if faults:
+                for spike in faults:
+                    if spike.kind == "spike" and spike.signal == name:
                         value += spike.value or 0.0
-                if self.fault_active("freeze", now, name):
-                    regs = self._frozen.setdefault(name, self._get(f))
-                    self._put(f, regs)
+                if any(x.kind == "freeze" and x.signal == name for x in faults):
+                    image[lo:hi] = self._frozen.setdefault(name, image[lo:hi])
                     continue
+            if self._frozen:
                 self._frozen.pop(name, None)
-                regs, _ = f.encode(value, within_limits=False)   # a failed sensor reads out of range
-            self._put(f, regs)
+            image[lo:hi] = encode(value)                   # a failed sensor reads out of range
 
     def status_word(self, now_ns: int) -> int:
-        m = self.map
+        return self._status_word(now_ns, self._live(now_ns))
+
+    def _status_word(self, now_ns: int, faults: list[Fault]) -> int:
         word = 0
-        if self.valve_live(now_ns):
-            word |= m.status_mask("ready")
-        if self.fault_active("fault", now_ns):
-            word |= m.status_mask("fault")
-        if self.watchdog_tripped(now_ns):
-            word |= m.status_mask("watchdog")
+        fault = any(f.kind == "fault" for f in faults)
+        watchdog = self.watchdog_tripped(now_ns)
+        if self.enabled and not watchdog and not fault:    # valve_live
+            word |= self._ready_mask
+        if fault:
+            word |= self._fault_mask
+        if watchdog:
+            word |= self._watchdog_mask
         return word
 
     # ------------------------------------------------------------------ registers
@@ -269,9 +317,14 @@ class BenchModel:
         self.faults = [f for f in self.faults if kind != "all" and f.kind != kind]
         return before - len(self.faults)
 
+    def _live(self, now_ns: int) -> list[Fault]:
+        """The faults active at ``now_ns`` (the ended ones dropped)."""
+        if self.faults and not all(f.active(now_ns) for f in self.faults):
+            self.faults = [f for f in self.faults if f.active(now_ns)]
+        return self.faults
+
     def _active(self, kind: str, now_ns: int) -> list[Fault]:
-        self.faults = [f for f in self.faults if f.active(now_ns)]
-        return [f for f in self.faults if f.kind == kind]
+        return [f for f in self._live(now_ns) if f.kind == kind] if self.faults else []
 
     def fault_active(self, kind: str, now_ns: int | None = None, signal: str | None = None) -> bool:
         now = self.clock() if now_ns is None else now_ns
@@ -294,14 +347,15 @@ class BenchModel:
 # ====================================================================== the server
 class ServerTiming:
     """How promptly the server answered (``status`` on the control port: ``server``), counted
-    from the first request on: each request's service time (its bytes handed to the server
-    until its reply written, per connection), the integration tick's wake-up coming more than
-    2 ms late (the event loop was busy, or the process did not run) and this process's
-    garbage-collector pauses (which hold every request). ``log``: (bytes handed to the server,
-    reply written [CLOCK_MONOTONIC ns], function code) of the latest requests (the control
-    port's ``timing_log``): ``bench/bench_modbus.py`` tells from it whether a slow reply was
-    the server's (it woke late for the request, or took long) or the client's (it took the
-    reply late)."""
+    from the first request on: each request's service time (its first bytes handed over by
+    ``recv`` until its reply is handed to ``sendall``, in its connection's thread), the integration tick
+    thread's wake-up coming more than 2 ms late (the process, or that thread, did not run) and
+    this process's garbage-collector pauses (which hold every request). ``log``: (bytes handed
+    to the server, reply handed to ``sendall`` [CLOCK_MONOTONIC ns], reply function code) of
+    the latest requests (the control port's ``timing_log``; in the order the replies were
+    made: two connections' rows may interleave out of order by microseconds): ``bench/bench_modbus.py`` tells from it
+    whether a slow reply was the server's (it woke late for the request, or took long) or the
+    client's (it took the reply late). Thread-safe."""
 
     LATE_LAG_NS = 2_000_000
 
@@ -309,8 +363,6 @@ class ServerTiming:
         self.requests = 0
         self.service_ns: deque[int] = deque(maxlen=120_000)
         self.log: deque[tuple[int, int, int]] = deque(maxlen=120_000)
-        self._arrived: dict[int, int] = {}     # per connection: its request's bytes handed over [ns]
-        self.arrived_ns = 0
         self.lags = 0
         self.lag_max_ns = 0
         self.lags_late = 0
@@ -318,18 +370,20 @@ class ServerTiming:
         self.gc_max_ns = 0
         self.gc_total_ns = 0
         self.gc_started_ns = 0
+        self._lock = threading.Lock()
 
-    def arrived(self, now_ns: int, connection: int = 0) -> None:
-        self.arrived_ns = now_ns
-        self._arrived.setdefault(connection, now_ns)    # the first bytes of the request
-
-    def answered(self, now_ns: int, connection: int = 0, function_code: int = 0) -> None:
-        arrived = self._arrived.pop(connection, 0)
-        if arrived:
+    def served(self, arrived_ns: int, answered_ns: int, function_code: int = 0) -> None:
+        """One reply: its request's first bytes handed over at ``arrived_ns``, the reply
+        written at ``answered_ns``."""
+        with self._lock:
             self.requests += 1
-            self.service_ns.append(now_ns - arrived)
-            self.log.append((arrived, now_ns, function_code))
-        self.arrived_ns = 0
+            self.service_ns.append(answered_ns - arrived_ns)
+            self.log.append((arrived_ns, answered_ns, function_code))
+
+    def rows(self) -> list[tuple[int, int, int]]:
+        """A copy of the log."""
+        with self._lock:
+            return list(self.log)
 
     def loop_lag(self, lag_ns: int) -> None:
         if self.requests:
@@ -344,7 +398,8 @@ class ServerTiming:
             self.gc_total_ns += pause_ns
 
     def report(self) -> dict[str, Any]:
-        service = np.array(self.service_ns, dtype=np.int64) * 1e-3
+        with self._lock:
+            service = np.array(self.service_ns, dtype=np.int64) * 1e-3
         return {"requests": self.requests,
                 "service_us": {"p50": float(np.percentile(service, 50)), "p99": float(np.percentile(service, 99)),
                                "max": float(service.max()), "over_1ms": int(np.sum(service > 1000))}
@@ -355,12 +410,16 @@ class ServerTiming:
 
 
 class VirtualBench:
-    """The BenchModel behind a pymodbus Modbus TCP server and a JSON-lines control port."""
+    """The BenchModel behind a Modbus TCP server (:class:`ehs_ros.modbus_server.ModbusTcpServer`:
+    a thread per connection) and a JSON-lines control port (a thread per control client), the
+    model under one lock; the integration tick in a thread of its own. Threads started by a
+    SCHED_FIFO thread inherit its policy: set the priority before :meth:`start`."""
 
     def __init__(self, reg_map: RegisterMap | str = "bench_modbus.yaml", *, host: str = "127.0.0.1",
                  port: int | None = None, control_port: int | None = None, plant: PlantParameters | None = None,
                  watchdog_s: float | None = None, tick_hz: float | None = None,
-                 noise_counts: float | None = None, seed: int | None = None):
+                 noise_counts: float | None = None, seed: int | None = None,
+                 clock: Callable[[], int] = time.monotonic_ns):
         self.map = load_register_map(reg_map) if isinstance(reg_map, str) else reg_map
         vb = self.map.virtual_bench
         self.host = host
@@ -371,118 +430,68 @@ class VirtualBench:
         self.model = BenchModel(self.map, plant, max_substep_s=float(vb.get("max_substep_s", 1e-5)),
                                 watchdog_s=float(vb.get("watchdog_s", 0.1) if watchdog_s is None else watchdog_s),
                                 noise_counts=float(vb.get("sensor_noise_counts", 0.0) if noise_counts is None
-                                                   else noise_counts), seed=seed)
+                                                   else noise_counts), seed=seed, clock=clock)
         self.tick_s = 1.0 / float(vb.get("tick_hz", 1000) if tick_hz is None else tick_hz)
         self.device_id = int(self.map.connection.get("device_id", 1))
-        self.loop: asyncio.AbstractEventLoop | None = None
+        self._lock = threading.RLock()          # the model, its faults, the connections' drop
         self._server: ModbusTcpServer | None = None
-        self._control: asyncio.Server | None = None
-        self._tasks: list[asyncio.Task] = []
-        self._stopped: asyncio.Event | None = None
-        self._thread: threading.Thread | None = None
-        self._ready = threading.Event()
-        self._error: BaseException | None = None
+        self._control: socket.socket | None = None
+        self._control_clients: list[socket.socket] = []
+        self._threads: list[threading.Thread] = []
+        self._stopping = threading.Event()
         self.connections_dropped = 0
         self.timing = ServerTiming()
 
-    # ------------------------------------------------------------------ asyncio side
-    async def _action(self, function_code: int, start_address: int, address: int, count: int,
-                      registers: list[int], set_values: list[int] | list[bool] | None):
+    # ------------------------------------------------------------------ Modbus requests
+    def _handle(self, conn: Connection, unit: int, pdu: bytes) -> bytes | None:
+        """One request (in its connection's thread): the faults silence and delay, then the
+        register function on the model, under the lock."""
+        if unit != self.device_id:
+            return exception_pdu(pdu[0], GATEWAY_TARGET_FAILED)
         model = self.model
-        table = "input" if function_code == 4 else "holding"
-        while model.fault_active("silence"):
-            await asyncio.sleep(0.005)
-        delay = model.delay_s()
-        if delay > 0 and not (function_code == 23 and set_values is not None):   # once per function 23
-            await asyncio.sleep(delay)
-        # Function 23 (read/write multiple registers) comes as its write, then its read.
-        if set_values is not None and function_code in (6, 16, 23):
-            model.write(address, [int(v) for v in set_values])
-            return None
-        if set_values is None and function_code in (3, 4, 23):
-            fresh = model.read(table, address, count)
-            registers[address - start_address:address - start_address + count] = fresh
-        return None
+        while self._fault_active("silence"):
+            if conn.closed or self._stopping.is_set():
+                return None
+            time.sleep(0.005)
+        with self._lock:
+            delay = model.delay_s()
+        if delay > 0:
+            time.sleep(delay)
+        with self._lock:
+            return serve_pdu(model, pdu)
 
-    async def start_async(self) -> None:
-        from pymodbus.server import ModbusTcpServer
-        from pymodbus.simulator import DataType, SimData, SimDevice
+    def _fault_active(self, kind: str) -> bool:
+        with self._lock:
+            return self.model.fault_active(kind)
 
-        logging.getLogger("pymodbus").setLevel(logging.CRITICAL)   # our faults are its "errors"
-        bench = self
-        sizes = self.model.size
-        simdata = ([SimData(0, count=16, values=False, datatype=DataType.BITS)],
-                   [SimData(0, count=16, values=False, datatype=DataType.BITS)],
-                   [SimData(0, count=sizes["holding"], values=0, datatype=DataType.REGISTERS)],
-                   [SimData(0, count=sizes["input"], values=0, datatype=DataType.REGISTERS)])
-        device = SimDevice(self.device_id, simdata=simdata, action=self._action)
+    def _on_connect(self, conn: Connection) -> bool:
+        with self._lock:
+            if self.model.fault_active("drop"):
+                self.connections_dropped += 1
+                return False
+        return True
 
-        class Server(ModbusTcpServer):
-            def callback_new_connection(self):
-                handler = super().callback_new_connection()
-                connected = handler.callback_connected
+    def connections(self) -> list[Connection]:
+        """The Modbus clients' open connections (:meth:`Connection.abort` closes one)."""
+        return self._server.connections() if self._server is not None else []
 
-                def on_connected() -> None:
-                    connected()
-                    if bench.model.fault_active("drop"):
-                        bench.connections_dropped += 1
-                        handler.transport.abort()
-
-                handler.callback_connected = on_connected
-                timing = bench.timing
-                received, send = handler.callback_data, handler.server_send
-
-                key = id(handler)
-
-                def on_data(data: bytes, addr: tuple | None = None) -> int:
-                    timing.arrived(time.monotonic_ns(), key)
-                    return received(data, addr)
-
-                def on_send(pdu, addr) -> None:
-                    send(pdu, addr)
-                    timing.answered(time.monotonic_ns(), key, int(getattr(pdu, "function_code", 0) or 0))
-
-                handler.callback_data, handler.server_send = on_data, on_send
-
-                def handle_later() -> None:
-                    # pymodbus hands each request to its loop with run_coroutine_threadsafe (a
-                    # write to the loop's self-pipe and one more event-loop pass per request,
-                    # from the loop's own thread); a task of this loop does the same.
-                    handler.loop.create_task(handler.handle_request())
-
-                handler.handle_later = handle_later
-                return handler
-
-        self.loop = asyncio.get_running_loop()
-        self._stopped = asyncio.Event()
-        gc.callbacks.append(self._on_gc)
-        self._server = Server(device, address=(self.host, self.port))
-        await self._server.serve_forever(background=True)
-        sock = self._server.transport.sockets[0] if hasattr(self._server.transport, "sockets") else None
-        if sock is not None:
-            self.port = sock.getsockname()[1]
-        # control port 0: the Modbus port + 1, or any free port if the Modbus port was.
-        cport = self.control_port or (0 if self._ephemeral else self.port + 1)
-        self._control = await asyncio.start_server(self._serve_control, self.host, cport)
-        self.control_port = self._control.sockets[0].getsockname()[1]
-        self._tasks.append(asyncio.create_task(self._tick()))
-
-    async def _tick(self) -> None:
+    # ------------------------------------------------------------------ integration tick
+    def _tick(self) -> None:
         """Integrate at tick_hz while no request comes (every request advances the model to
-        its own time); while requests come, only wake every BUSY_TICK_S to measure the event
-        loop's lag: a 1 kHz refresh beside a client polling at 500 Hz woke the event loop a
-        thousand times a second for nothing (this process's CPU time per request ~250 us
-        without, 270-330 us with it; loaded machine, load 5-8)."""
+        its own time); while requests come, only wake every BUSY_TICK_S to measure this
+        thread's wake-up lag (a 1 kHz refresh beside a client polling at 500 Hz costs a
+        thousand wake-ups a second for nothing)."""
         clock = time.monotonic_ns
         seen = -1
-        while True:
+        while not self._stopping.is_set():
             busy = self.model.requests != seen
             seen = self.model.requests
             if not busy:
-                self.model.refresh()
+                with self._lock:
+                    self.model.refresh()
             delay_s = BUSY_TICK_S if busy else self.tick_s
             before = clock()
-            await asyncio.sleep(delay_s)
+            time.sleep(delay_s)
             self.timing.loop_lag(clock() - before - int(delay_s * 1e9))
 
     def _on_gc(self, phase: str, info: dict[str, Any]) -> None:
@@ -491,26 +500,46 @@ class VirtualBench:
         elif self.timing.gc_started_ns:
             self.timing.gc_pause(time.monotonic_ns() - self.timing.gc_started_ns)
 
-    async def _serve_control(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+    # ------------------------------------------------------------------ control port
+    def _accept_control(self) -> None:
+        listener = self._control
+        assert listener is not None  # set by start()
+        while not self._stopping.is_set():
+            try:
+                sock, _ = listener.accept()
+            except TimeoutError:
+                continue
+            except OSError:
+                if self._stopping.is_set():
+                    break
+                time.sleep(0.05)
+                continue
+            sock.settimeout(None)
+            with self._lock:
+                self._control_clients.append(sock)
+            threading.Thread(target=self._serve_control, args=(sock,), name="virtual-bench-control",
+                             daemon=True).start()
+
+    def _serve_control(self, sock: socket.socket) -> None:
         try:
-            while line := await reader.readline():
+            stream = sock.makefile("rwb")
+            while line := stream.readline():
                 try:
                     reply = self.control(json.loads(line))
                 except (ConfigError, ValueError, TypeError) as exc:
                     reply = {"ok": False, "error": str(exc)}
-                writer.write((json.dumps(reply) + "\n").encode())
-                await writer.drain()
-        except (ConnectionError, asyncio.IncompleteReadError):
-            pass
-        except asyncio.CancelledError:
-            # the server is stopping with a client still connected: end quietly (re-raising here
-            # makes asyncio's stream callback print a CancelledError traceback on Python 3.11)
+                stream.write((json.dumps(reply) + "\n").encode())
+                stream.flush()
+        except OSError:
             pass
         finally:
-            writer.close()
+            with self._lock:
+                if sock in self._control_clients:
+                    self._control_clients.remove(sock)
+            sock.close()
 
     def control(self, request: Any) -> dict[str, Any]:
-        """One control request (the JSON-lines port's handler; also callable in the loop)."""
+        """One control request (the JSON-lines port's handler; thread-safe)."""
         if not isinstance(request, dict):
             raise ConfigError(f"control request {request!r}: must be a JSON object")
         if "inject" in request:
@@ -523,48 +552,64 @@ class VirtualBench:
                              request.get("duration_s"), request.get("reads"))
             return {"ok": True}
         if "clear" in request:
-            return {"ok": True, "cleared": self.model.clear(request["clear"])}
+            return {"ok": True, "cleared": self.call(lambda: self.model.clear(request["clear"]))}
         if "status" in request:
-            return {"ok": True, "status": self.model.status(), "server": self.timing.report()}
+            return {"ok": True, "status": self.call(self.model.status), "server": self.timing.report()}
         if "timing_log" in request:
-            return {"ok": True, "log": [list(row) for row in self.timing.log]}
+            return {"ok": True, "log": [list(row) for row in self.timing.rows()]}
         raise ConfigError(f"control request {request!r}: expected a key inject, clear, status or timing_log")
 
     def _inject_now(self, kind, signal=None, value=None, duration_s=None, reads=None) -> None:
-        self.model.inject(kind, signal, value, duration_s, reads)
-        if kind == "drop" and self._server is not None:
-            for conn in list(self._server.active_connections.values()):
-                if conn.transport is not None:
+        with self._lock:
+            self.model.inject(kind, signal, value, duration_s, reads)
+            if kind == "drop":
+                for conn in self.connections():
                     self.connections_dropped += 1
-                    cast(asyncio.Transport, conn.transport).abort()   # a TCP connection's transport
+                    conn.abort()
 
-    async def stop_async(self) -> None:
-        if self._on_gc in gc.callbacks:
-            gc.callbacks.remove(self._on_gc)
-        for task in self._tasks:
-            task.cancel()
-        if self._control is not None:
-            self._control.close()
-        if self._server is not None:
-            await self._server.shutdown()
-        if self._stopped is not None:
-            self._stopped.set()
-
-    async def serve(self, on_ready: Callable[[VirtualBench], None] | None = None,
-                    schedule: Sequence[tuple[float, dict[str, Any]]] = ()) -> None:
-        """Run until :meth:`stop` (or cancelled) in the running loop; ``schedule`` = [(t_s,
-        inject request)] relative to the start."""
-        await self.start_async()
-        loop, stopped = self.loop, self._stopped
-        assert loop is not None and stopped is not None  # set by start_async
-        for at_s, request in schedule:
-            loop.call_later(at_s, self._scheduled, request)
-        if on_ready is not None:
-            on_ready(self)
+    # ------------------------------------------------------------------ life cycle
+    def start(self) -> VirtualBench:
+        """Listen (Modbus port, control port) and serve in daemon threads of this process;
+        returns once listening. ConfigError if a port cannot be had."""
         try:
-            await stopped.wait()
-        finally:
-            await self.stop_async()
+            self._server = ModbusTcpServer(self._handle, self.host, self.port, name="virtual-bench",
+                                           on_connect=self._on_connect, on_served=self.timing.served)
+        except OSError as exc:
+            raise ConfigError(f"virtual bench on {self.host}:{self.port}: {exc.strerror or exc}") from None
+        self.port = self._server.port
+        # control port 0: the Modbus port + 1, or any free port if the Modbus port was.
+        cport = self.control_port or (0 if self._ephemeral else self.port + 1)
+        try:
+            self._control = socket.create_server((self.host, cport))
+        except OSError as exc:
+            self._server.stop()
+            raise ConfigError(f"virtual bench control port on {self.host}:{cport}: {exc.strerror or exc}") from None
+        self._control.settimeout(1.0)
+        self.control_port = self._control.getsockname()[1]
+        gc.callbacks.append(self._on_gc)
+        self._server.start()
+        for target, name in ((self._accept_control, "virtual-bench-control-accept"),
+                             (self._tick, "virtual-bench-tick")):
+            thread = threading.Thread(target=target, name=name, daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        return self
+
+    def serve(self, schedule: Sequence[tuple[float, dict[str, Any]]] = (), duration_s: float = 0.0,
+              should_stop: Callable[[], bool] = lambda: False) -> None:
+        """In the calling thread, after :meth:`start`: apply ``schedule`` = [(t_s, inject
+        request)] relative to now, until :meth:`stop`, ``duration_s`` (0: no end) or
+        ``should_stop()`` (checked at least every 0.1 s: e.g. a flag a signal handler sets)."""
+        t0 = time.monotonic()
+        pending = sorted(schedule, key=lambda item: item[0])
+        while not (self._stopping.is_set() or should_stop()):
+            now = time.monotonic() - t0
+            while pending and pending[0][0] <= now:
+                self._scheduled(pending.pop(0)[1])
+            if duration_s and now >= duration_s:
+                break
+            until = min(([pending[0][0]] if pending else []) + [duration_s or math.inf, now + 0.1])
+            time.sleep(max(0.0, min(0.1, until - now)))
 
     def _scheduled(self, request: dict[str, Any]) -> None:
         try:
@@ -572,38 +617,15 @@ class VirtualBench:
         except ConfigError:
             pass                       # checked when the schedule was parsed
 
-    # ------------------------------------------------------------------ thread side
-    def start(self, timeout_s: float = 30.0) -> VirtualBench:
-        """Serve in a daemon thread of this process; returns once listening."""
-        def run() -> None:
-            try:
-                asyncio.run(self.serve(on_ready=lambda _: self._ready.set()))
-            except BaseException as exc:  # noqa: BLE001 - handed to start()'s caller
-                self._error = exc
-                self._ready.set()
-
-        self._thread = threading.Thread(target=run, name="virtual-bench", daemon=True)
-        self._thread.start()
-        if not self._ready.wait(timeout_s):
-            raise RuntimeError(f"virtual bench did not start within {timeout_s} s")
-        if self._error is not None:
-            raise ConfigError(f"virtual bench on {self.host}:{self.port}: {self._error}")
-        return self
-
-    def call(self, fn: Callable[[], Any], timeout_s: float = 10.0) -> Any:
-        """Run ``fn`` in the bench's loop (thread-safe) and return its result; directly once
-        the loop has stopped (the model stays readable)."""
-        if self.loop is None or not self.loop.is_running():
+    def call(self, fn: Callable[[], Any]) -> Any:
+        """Run ``fn`` under the bench's lock (thread-safe) and return its result."""
+        with self._lock:
             return fn()
-
-        async def wrapper():
-            return fn()
-        return asyncio.run_coroutine_threadsafe(wrapper(), self.loop).result(timeout_s)
 
     def inject(self, kind: str, signal: str | None = None, value: float | None = None,
                duration_s: float | None = None, reads: int | None = None) -> None:
         """Inject a fault (thread-safe)."""
-        self.call(lambda: self._inject_now(kind, signal, value, duration_s, reads))
+        self._inject_now(kind, signal, value, duration_s, reads)
 
     def clear(self, kind: str = "all") -> int:
         return self.call(lambda: self.model.clear(kind))
@@ -612,10 +634,27 @@ class VirtualBench:
         return self.call(self.model.status)
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        if self.loop is not None and self._stopped is not None and self.loop.is_running():
-            self.loop.call_soon_threadsafe(self._stopped.set)
-        if self._thread is not None:
-            self._thread.join(timeout_s)
+        """Stop serving: the connections closed, the threads joined (the model stays readable)."""
+        self._stopping.set()
+        if self._on_gc in gc.callbacks:
+            gc.callbacks.remove(self._on_gc)
+        if self._control is not None:
+            try:
+                self._control.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            self._control.close()
+        with self._lock:
+            clients = list(self._control_clients)
+        for sock in clients:
+            try:
+                sock.shutdown(socket.SHUT_RDWR)     # wakes its thread's readline
+            except OSError:
+                pass
+        if self._server is not None:
+            self._server.stop(timeout_s)
+        for thread in self._threads:
+            thread.join(timeout_s)
 
     def __enter__(self) -> VirtualBench:
         return self.start()

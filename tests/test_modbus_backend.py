@@ -411,10 +411,10 @@ def test_phase_locked_reads_land_before_their_tick_and_late_ones_are_counted():
 
 def test_the_client_sends_each_request_at_once(backend, bench):
     """TCP_NODELAY on the backend's socket (a request never waits for the previous segment's
-    acknowledgement) and on the virtual bench's side of the connection (asyncio sets it)."""
+    acknowledgement) and on the virtual bench's side of the connection (its server sets it)."""
     _until(lambda: backend.latest() is not None, what="a reading")
     assert backend._client.socket.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
-    server_side = [c.transport.get_extra_info("socket") for c in bench._server.active_connections.values()]
+    server_side = [c.sock for c in bench.connections()]
     assert server_side and all(s.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) for s in server_side)
 
 
@@ -668,11 +668,11 @@ def test_the_benchmark_names_why_each_late_sample_was_late():
 
 # ====================================================================== the command connection
 def _server_side(bench, client) -> object:
-    """The virtual bench's transport of the backend's connection ``client``."""
+    """The virtual bench's side of the backend's connection ``client``."""
     local = client.socket.getsockname()
-    for conn in bench._server.active_connections.values():
-        if conn.transport is not None and conn.transport.get_extra_info("peername") == local:
-            return conn.transport
+    for conn in bench.connections():
+        if conn.peername == local:
+            return conn
     raise AssertionError(f"no server-side connection from {local}")
 
 
@@ -684,7 +684,7 @@ def test_the_command_has_a_connection_and_a_thread_of_its_own(backend, bench):
     _until(lambda: bench.status()["enabled"], what="the enable word, written on the command connection")
     assert backend._wclient is not None and backend._wclient is not backend._client
     assert backend._wclient.socket.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY)
-    assert len(bench._server.active_connections) == 2
+    assert len(bench.connections()) == 2
     backend.apply(0, 12.0)
     _until(lambda: bench.status()["command_V"] > 11.0, what="the command on the bench")
     status = backend.status()
@@ -730,15 +730,14 @@ def test_losing_either_connection_goes_neutral_and_reconnects_both(backend, benc
     backend.apply(0, 20.0)
     _until(lambda: bench.status()["command_V"] > 19.0, what="the command on the bench")
     old = backend._wclient if which == "command" else backend._client
-    transport = _server_side(bench, old)
-    bench.call(transport.abort)
+    _server_side(bench, old).abort()
     _until(lambda: backend.status()["connection_losses"] >= 1, what="the loss being seen", info=backend.status)
     _until(lambda: backend.status()["connected"], what="the reconnect", info=backend.status)
     _until(lambda: bench.status()["command_V"] == 0.0, what="neutral after the reconnect")
     status = backend.status()
     assert status["connection_losses"] == 1 and status["connects"] == 2, status
     assert backend._client is not old and backend._wclient is not old
-    _until(lambda: len(bench._server.active_connections) == 2, what="two connections again")
+    _until(lambda: len(bench.connections()) == 2, what="two connections again")
     assert bench.status()["enabled"]
     _until(lambda: np.isfinite(_sample(backend)[:4]).all(), what="fresh readings")
     backend.apply(0, 5.0)                                  # the new command connection writes
@@ -789,7 +788,7 @@ def test_a_shared_connection_reads_and_writes_on_one(bench):
         b.activate()
         b.apply(0, 8.0)
         _until(lambda: bench.status()["command_V"] > 7.5, what="the command on the bench")
-        assert len(bench._server.active_connections) == 1
+        assert len(bench.connections()) == 1
         assert b.status()["command_transactions"] == 0
         bench.inject("drop", duration_s=0.3)
         _until(lambda: b.status()["connection_losses"] >= 1, what="the loss")

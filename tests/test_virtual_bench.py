@@ -104,6 +104,26 @@ def test_freeze_holds_the_registers_and_spike_offsets_one_reading():
     assert model.status()["faults"] == []
 
 
+@pytest.mark.parametrize("type_", ["int16", "uint16", "int32", "uint32", "float32"])
+@pytest.mark.parametrize("byte_order,word_order", [("big", "big"), ("big", "little"), ("little", "big"),
+                                                   ("little", "little")])
+def test_the_fast_signal_encoder_gives_the_field_s_own_registers(type_, byte_order, word_order):
+    from ehs_ros.backends.register_map import Field
+    from ehs_ros.virtual_bench import signal_encoder
+
+    f = Field("x", "input", 0, type=type_, scale=1e-3 if type_ != "float32" else 1.0, offset=-0.5,
+              byte_order=byte_order, word_order=word_order, raw_min=0 if type_ != "float32" else None)
+    encode, raw = signal_encoder(f), signal_encoder(f, raw=True)
+    rng = np.random.default_rng(3)
+    values = [0.0, -0.5, 0.4995, 1e12, -1e12, 3.0e38, 12.3456, -7.25, *rng.normal(0, 50, 200)]
+    for value in values:
+        assert encode(value) == f.encode(value, within_limits=False)[0], value
+    for value in (0, 1, 7, 0x7FFF, 65535 if type_.startswith("u") else -3):
+        assert raw(value) == f.raw_to_registers(value)
+    with pytest.raises(ValueError, match="must be finite"):
+        encode(float("nan"))
+
+
 def test_noise_flickers_the_integer_signals():
     model, clock = _model(noise_counts=1.0, seed=1)
     f = MAP.signals["pressure_a"]
@@ -240,21 +260,36 @@ def _policy(pid: int) -> tuple[int, int]:
 
 def test_the_command_serves_at_the_realtime_priority_asked_for():
     """--realtime-priority N: every thread of the server at SCHED_FIFO N (it has to wake up to
-    answer each poll) and the CPU wake-up latency request held; where SCHED_FIFO is refused,
+    answer each poll), the connections' and the control client's threads started later too,
+    and the CPU wake-up latency request held; where SCHED_FIFO is refused,
     a warning and normal scheduling (the bench still serves)."""
     from ehs_ros.virtual_bench import spawn
 
+    from pymodbus.client import ModbusTcpClient
+
     proc, ready = spawn(["--realtime-priority", "7", "--duration", "60"], stderr=subprocess.PIPE)
+    clients = [ModbusTcpClient("127.0.0.1", port=ready["port"], timeout=10.0, retries=0) for _ in range(2)]
     try:
+        for client in clients:          # each connection's serving thread, started after the priority
+            assert client.connect()
+            assert not client.read_input_registers(0, count=2, device_id=1).isError()
+        control = socket.create_connection(("127.0.0.1", ready["control_port"]), timeout=10)
+        control.sendall(b'{"status": true}\n')
+        assert json.loads(control.makefile().readline())["ok"]
+        tasks = os.listdir(f"/proc/{proc.pid}/task")
+        assert len(tasks) >= 7          # main, tick, accept, control accept, control client, two connections
         granted = ready["scheduling"].startswith("SCHED_FIFO 7")
         if granted:
             assert "CPU wake-up latency" in ready["scheduling"]
-            for tid in os.listdir(f"/proc/{proc.pid}/task"):
+            for tid in tasks:
                 policy, priority = _policy(int(tid))
                 assert policy == os.SCHED_FIFO and priority == 7, (tid, policy, priority)
         else:
             assert "refused" in ready["scheduling"], ready
+        control.close()
     finally:
+        for client in clients:
+            client.close()
         proc.terminate()
         _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0
@@ -274,44 +309,52 @@ def test_the_command_schedules_normally_by_default():
     assert proc.returncode == 0
 
 
-def test_requests_are_tasks_of_the_bench_loop_without_a_self_pipe_wake_up(monkeypatch):
-    """Each request runs as a task of the bench's own event loop, not through
-    run_coroutine_threadsafe (pymodbus's default, a self-pipe write and one more loop pass per
-    request); the answers are still right, with a delay fault too (the request awaits)."""
-    import asyncio
+def test_each_connection_has_a_thread_of_its_own_and_a_held_request_holds_only_it():
+    """A thread per connection: a read held by a delay fault on one connection's thread does
+    not hold the other connection's requests (the silence fault below holds both: it is the
+    bench's); TCP_NODELAY on the server's side; a connection closed by its client ends its
+    thread."""
     import threading
+    import time
 
     from pymodbus.client import ModbusTcpClient
 
-    calls = []
-    original = asyncio.run_coroutine_threadsafe
-
-    def counting(coro, loop):
-        if threading.current_thread().name == "virtual-bench":
-            calls.append(coro)
-        return original(coro, loop)
-
-    monkeypatch.setattr(asyncio, "run_coroutine_threadsafe", counting)
     with VirtualBench(port=0, seed=1) as vb:
-        client = ModbusTcpClient("127.0.0.1", port=vb.port, timeout=5.0, retries=0)
-        assert client.connect()
+        a = ModbusTcpClient("127.0.0.1", port=vb.port, timeout=10.0, retries=0)
+        b = ModbusTcpClient("127.0.0.1", port=vb.port, timeout=10.0, retries=0)
+        assert a.connect() and b.connect()
         try:
-            position = MAP.signals["position"]
-            for _ in range(20):
-                reply = client.read_input_registers(0, count=position.address + position.count, device_id=1)
-                assert not reply.isError() and len(reply.registers) == position.address + position.count
-            vb.inject("delay", value=0.05, duration_s=5.0)
-            assert not client.read_input_registers(0, count=2, device_id=1).isError()
+            assert not a.read_input_registers(0, count=2, device_id=1).isError()
+            assert not b.read_input_registers(0, count=2, device_id=1).isError()
+            conns = vb.connections()
+            assert len(conns) == 2 and len({c.thread.name for c in conns}) == 2
+            assert all(c.thread.name.startswith("virtual-bench-conn-") and c.thread.is_alive() for c in conns)
+            assert all(c.sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) for c in conns)
+            vb.inject("delay", value=3.0, duration_s=0.2)     # a's next read waits 3 s
+            held = threading.Thread(target=lambda: a.read_input_registers(0, count=2, device_id=1))
+            held.start()
+            time.sleep(0.3)                                    # the delay fault is over; a's read still held
+            assert held.is_alive()
             valve = MAP.commands["valve"]
-            assert not client.write_registers(valve.address, valve.encode(0.0)[0], device_id=1).isError()
+            assert not b.write_registers(valve.address, valve.encode(1.0)[0], device_id=1).isError()
+            assert held.is_alive()                             # b was answered meanwhile
+            held.join(30)
         finally:
-            client.close()
-    assert calls == []
+            a.close()
+            b.close()
+        deadline = time.monotonic() + 30
+        while vb.connections() and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert vb.connections() == []
+        for conn in conns:
+            conn.thread.join(30)
+            assert not conn.thread.is_alive()
 
 
 def test_the_timing_log_holds_each_request_with_its_function_code():
     """The control port's timing_log (bench/bench_modbus.py tells a slow reply's part from it):
-    one row per request, handed over before answered, in order, on two connections at once."""
+    one row per request, handed over before answered, one after the other, on two connections
+    at once."""
     import time
 
     from pymodbus.client import ModbusTcpClient
@@ -333,7 +376,7 @@ def test_the_timing_log_holds_each_request_with_its_function_code():
             s.sendall(b'{"timing_log": true}\n')
             reply = json.loads(s.makefile().readline())
     assert reply["ok"] is True
-    log = reply["log"]
+    log = sorted(reply["log"])            # two connections' threads: the rows in arrival order
     assert [fc for _, _, fc in log] == [4, 16] * 10
     assert all(before <= arrived <= answered for arrived, answered, _ in log)
     assert all(a[1] <= b[0] for a, b in zip(log, log[1:]))        # one request after the other

@@ -1,9 +1,9 @@
-"""``ehs-ros virtual-bench``: a simulated hydraulic bench behind a Modbus TCP server."""
+"""``ehs-ros virtual-bench``: a simulated hydraulic bench behind a Modbus TCP server
+(:mod:`ehs_ros.virtual_bench`; a thread per connection, all at the process's scheduling)."""
 
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import signal
 import sys
@@ -75,28 +75,21 @@ def run(args: argparse.Namespace) -> int:
         if not ok:
             print(f"ehs-ros virtual-bench: warning: {realtime}", file=sys.stderr, flush=True)
 
-    def ready(b: VirtualBench) -> None:
-        from ..nodes._realtime import freeze_startup_objects
+    from ..nodes._realtime import freeze_startup_objects
 
-        loop, stopped = asyncio.get_running_loop(), b._stopped
-        assert stopped is not None  # ready() is called once the bench serves
-        for sig in (signal.SIGINT, signal.SIGTERM):     # before the line: a SIGTERM right after it stops cleanly
-            loop.add_signal_handler(sig, stopped.set)
-        if args.duration:
-            loop.call_later(args.duration, stopped.set)
-        freeze_startup_objects()        # this process's own: no full collection walks the start-up objects
-        print(json.dumps({"virtual_bench": "listening", "host": b.host, "port": b.port,
-                          "control_port": b.control_port, "map": reg_map.source, "scheduling": realtime,
-                          "device_id": b.device_id, "faults_scheduled": [r for _, r in schedule]}), flush=True)
-
+    bench.start()                       # ConfigError (one line) if a port cannot be had
+    stop = []
     try:
-        asyncio.run(bench.serve(on_ready=ready, schedule=schedule))
-    except OSError as exc:
-        raise ConfigError(f"virtual bench on {args.host}:{bench.port}: {exc.strerror or exc}") from None
-    except RuntimeError as exc:         # pymodbus: "Could not start listen, please check address."
-        raise ConfigError(f"virtual bench on {args.host}:{bench.port}: {exc}") from None
+        for sig in (signal.SIGINT, signal.SIGTERM):     # before the line: a SIGTERM right after it stops cleanly
+            signal.signal(sig, lambda *_: stop.append(True))
+        freeze_startup_objects()        # this process's own: no full collection walks the start-up objects
+        print(json.dumps({"virtual_bench": "listening", "host": bench.host, "port": bench.port,
+                          "control_port": bench.control_port, "map": reg_map.source, "scheduling": realtime,
+                          "device_id": bench.device_id, "faults_scheduled": [r for _, r in schedule]}), flush=True)
+        bench.serve(schedule, duration_s=args.duration, should_stop=lambda: bool(stop))
+    finally:
+        bench.stop()
     status = bench.model.status()
     print(json.dumps({"virtual_bench": "stopped", "requests": status["requests"], "writes": status["writes"],
                       "connections_dropped": bench.connections_dropped}), flush=True)
     return 0
-
