@@ -775,7 +775,7 @@ def test_a_loss_right_after_a_read_is_one_loss_and_one_reconnect(bench, when):
         expected = (0, 1) if when == "connecting" else (1, 2)
         assert (status["connection_losses"], status["connects"]) == expected, status
         assert "reset (the command connection, in the test)" in status["last_error"]
-        _until(lambda: len(bench._server.active_connections) == 2, what="two connections")
+        _until(lambda: len(bench.connections()) == 2, what="two connections")
     finally:
         b.close()
 
