@@ -369,8 +369,8 @@ def main(argv: list[str] | None = None) -> int:
     warm_up([args.law])
     simulate(SimulationSettings(settings.controller, plant=settings.plant, duration_s=0.01))
     report["warm_up_s"] = time.perf_counter() - t0
-    print(f"JIT warm-up (compile control_step + loop for {args.law!r}; leaf kernels from the "
-          f"disk cache): {report['warm_up_s']:.2f} s")
+    print(f"JIT warm-up (the loops for {args.law!r} and the kernels they call: from numba's disk "
+          f"cache, compiled where it misses): {report['warm_up_s']:.2f} s")
 
     ours = time_ours(settings, args.runs)
     report["ours"] = ours
