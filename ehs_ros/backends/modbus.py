@@ -139,6 +139,32 @@ READER_PRIORITY_BOOST = 1
 DISCONNECTED, CONNECTING, CONNECTED = "disconnected", "connecting", "connected"
 
 
+class Signal:
+    """A wake-up for one waiting thread on one lock: :meth:`set` wakes the thread waiting in
+    :meth:`wait` (or the next wait returns at once; sets before it coalesce), and a wait that
+    returns True has taken the signal. ``threading.Event`` does the same with a Condition run
+    in Python (its ``set`` and ``wait`` take and release three locks each, and allocate one),
+    on the loop thread's path at every ``apply``: this is one C-level lock operation on each
+    side."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._lock.acquire()                    # held: not set
+
+    def set(self) -> None:
+        try:
+            self._lock.release()
+        except RuntimeError:                    # already set
+            pass
+
+    def wait(self, timeout_s: float) -> bool:
+        """Wait until set, at most ``timeout_s``; True (and the signal taken) if it was set."""
+        return self._lock.acquire(timeout=max(0.0, timeout_s))
+
+    def clear(self) -> None:
+        self._lock.acquire(blocking=False)
+
+
 def _set_fifo(thread: threading.Thread | None, priority: int) -> bool:
     """SCHED_FIFO ``priority`` for ``thread`` (a started one); False if not started or refused."""
     if thread is None or thread.native_id is None or not thread.is_alive():
@@ -235,8 +261,8 @@ class ModbusBackend(PlantBackend):
         self.served: Sample | None = None
         self._pending_faults: list[str] = []   # named in the readings since the last take_faults()
         self._lock = threading.Lock()
-        self._wake = threading.Event()     # a new command (or enable) to write
-        self._poll_wake = threading.Event()   # own command connection: wakes the polling thread (sync, loss, stop)
+        self._wake = Signal()              # a new command (or enable) to write
+        self._poll_wake = Signal()         # own command connection: wakes the polling thread (sync, loss, stop)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._writer: threading.Thread | None = None
@@ -702,8 +728,7 @@ class ModbusBackend(PlantBackend):
                 if remaining <= 0:
                     self._scheduled_ns, self._woke_ns = next_ns, now
                     break
-                if wake.wait(remaining):
-                    wake.clear()
+                if wake.wait(remaining):                # (the wake-up taken)
                     if self._own_writer:                # sync, stop, or a loss seen by the command thread
                         if self._client is None:
                             break
@@ -727,8 +752,7 @@ class ModbusBackend(PlantBackend):
         while not self._stop.is_set():
             sync = self._sync
             keep_alive_s = (sync[1] if sync is not None else 1e9 / self.settings["poll_rate_hz"]) * 1e-9
-            self._wake.wait(keep_alive_s)
-            self._wake.clear()                          # before the command is read: a newer one wakes again
+            self._wake.wait(keep_alive_s)               # (taken: a newer command wakes it again)
             if self._stop.is_set():
                 break
             with self._lock:
@@ -806,53 +830,48 @@ class ModbusBackend(PlantBackend):
         return True
 
     def _backup_loop(self) -> None:
-        """The backup reader: woken (its timer, which the polling thread re-arms as it claims
-        each tick's read) when the polling thread has not started the next read
-        BACKUP_READ_AFTER_NS after its scheduled start; it takes the read if none is in flight
-        and it can still serve its tick. A failure is a connection loss like the polling
-        thread's."""
-        from ..nodes._realtime import reduce_timer_slack
-
+        """The backup reader (:meth:`~ehs_ros.nodes._realtime.BackupWake.serve`): woken (its
+        timer, which the polling thread re-arms as it claims each tick's read) when the
+        polling thread has not started the next read BACKUP_READ_AFTER_NS after its scheduled
+        start; it takes the read if none is in flight and it can still serve its tick. A
+        failure is a connection loss like the polling thread's."""
         wake = self._backup_wake
         assert wake is not None
-        reduce_timer_slack()
-        wake.bind()
+        wake.serve(self._stop.is_set, self._backup_turn)
+
+    def _backup_turn(self) -> None:
+        """One wake-up of the backup reader: take the read due, or re-arm for it."""
+        wake = self._backup_wake
+        assert wake is not None
+        sync = self._sync
+        now = time.monotonic_ns()
+        if sync is None or self._connection != CONNECTED:
+            wake.arm(now + 10_000_000)                  # look again in 10 ms
+            return
+        first, period = sync
+        cycle = max(self._claimed + 1, self._tick_ahead(now - self._late_wait_ns))
+        due = first + cycle * period - self._lead_ns + BACKUP_READ_AFTER_NS
+        if now < due:
+            wake.arm(due)
+            return
+        if not self._io.acquire(blocking=False):
+            wake.arm(now + BACKUP_READ_AFTER_NS)        # a read in flight (late): look again soon
+            return
         try:
-            while not self._stop.is_set():
-                wake.wait()
-                sync = self._sync
-                now = time.monotonic_ns()
-                if self._stop.is_set():
-                    break
-                if sync is None or self._connection != CONNECTED:
-                    wake.arm(now + 10_000_000)          # look again in 10 ms
-                    continue
-                first, period = sync
-                cycle = max(self._claimed + 1, self._tick_ahead(now - self._late_wait_ns))
-                due = first + cycle * period - self._lead_ns + BACKUP_READ_AFTER_NS
-                if now < due:
-                    wake.arm(due)
-                    continue
-                if not self._io.acquire(blocking=False):
-                    wake.arm(now + BACKUP_READ_AFTER_NS)   # a read in flight (late): look again soon
-                    continue
-                try:
-                    with self._lock:
-                        epoch, live = self._epoch, self._connection == CONNECTED and self._client is not None
-                    if self._claimed >= cycle or not live or self._sync != sync or self._stop.is_set():
-                        wake.arm(now)                   # moved on meanwhile: look again
-                        continue
-                    self._claimed = cycle
-                    wake.arm(due + period)
-                    try:
-                        self._read_once(cycle, due - BACKUP_READ_AFTER_NS, now, by=1)
-                        self.backup_reads += 1
-                    except Exception as exc:  # noqa: BLE001 - any bus failure is a connection loss
-                        self._drop(exc, epoch)
-                finally:
-                    self._io.release()
+            with self._lock:
+                epoch, live = self._epoch, self._connection == CONNECTED and self._client is not None
+            if self._claimed >= cycle or not live or self._sync != sync or self._stop.is_set():
+                wake.arm(now)                           # moved on meanwhile: look again
+                return
+            self._claimed = cycle
+            wake.arm(due + period)
+            try:
+                self._read_once(cycle, due - BACKUP_READ_AFTER_NS, now, by=1)
+                self.backup_reads += 1
+            except Exception as exc:  # noqa: BLE001 - any bus failure is a connection loss
+                self._drop(exc, epoch)
         finally:
-            wake.close()
+            self._io.release()
 
     def _read_once(self, cycle: int = -1, scheduled_ns: int = 0, woke_ns: int = 0, by: int = 0) -> None:
         client = self._client

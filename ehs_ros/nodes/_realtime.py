@@ -400,6 +400,22 @@ class BackupWake:
             time.sleep(remaining * 1e-9)
             self.wakeups += 1
 
+    def serve(self, stopped: Callable[[], bool], turn: Callable[[], None]) -> None:
+        """The backup thread's body: its timer slack at 1 ns, bound to its CPU (:meth:`bind`),
+        then, until ``stopped()``: wait for the armed time (:meth:`wait`) and, unless stopped
+        meanwhile, run ``turn()`` (which re-arms); closed (:meth:`close`) as it ends, however
+        it ends (an exception of ``turn`` is raised on)."""
+        reduce_timer_slack()
+        self.bind()
+        try:
+            while not stopped():
+                self.wait()
+                if stopped():
+                    break
+                turn()
+        finally:
+            self.close()
+
     def close(self) -> None:
         """In the backup thread, as it ends."""
         fd, self._fd = self._fd, None
@@ -542,34 +558,34 @@ class PeriodicThread(threading.Thread):
                 self._backup.join(5.0)
 
     def _run_backup(self) -> None:
-        """The backup thread: wakes when the main thread has not started a tick
-        ``backup_after_ns`` after its deadline (its CPU was taken) and runs it; never while a
-        tick runs (a tick of the main thread that runs late is its own overrun)."""
+        """The backup thread (:meth:`BackupWake.serve`): wakes when the main thread has not
+        started a tick ``backup_after_ns`` after its deadline (its CPU was taken) and runs it;
+        never while a tick runs (a tick of the main thread that runs late is its own overrun)."""
         wake = self.backup_wake
         assert wake is not None
-        reduce_timer_slack()
-        wake.bind()
         try:
-            while not self._stop_event.is_set():
-                wake.wait()
-                # a tick running: wait for its end (it arms the next wake-up), then look
-                if self._stop_event.is_set() or not self._run_lock.acquire(timeout=self.period_ns * 1e-9):
-                    continue
-                try:
-                    deadline = self._deadline
-                    now = time.monotonic_ns()
-                    if now < deadline + self.backup_after_ns:
-                        wake.arm(deadline + self.backup_after_ns)     # woke early: the main thread went on
-                    elif not self._stop_event.is_set():
-                        self.backup_ticks += 1
-                        self._run_tick(deadline, now)
-                finally:
-                    self._run_lock.release()
+            wake.serve(self._stop_event.is_set, self._backup_turn)
         except BaseException as exc:  # noqa: BLE001 - as the main thread's
             self._stop_event.set()
             self._on_error(exc)
+
+    def _backup_turn(self) -> None:
+        """One wake-up of the backup thread: a tick running, wait for its end (it arms the next
+        wake-up), then run the tick due if the main thread has not started it."""
+        wake = self.backup_wake
+        assert wake is not None
+        if not self._run_lock.acquire(timeout=self.period_ns * 1e-9):
+            return
+        try:
+            deadline = self._deadline
+            now = time.monotonic_ns()
+            if now < deadline + self.backup_after_ns:
+                wake.arm(deadline + self.backup_after_ns)     # woke early: the main thread went on
+            elif not self._stop_event.is_set():
+                self.backup_ticks += 1
+                self._run_tick(deadline, now)
         finally:
-            wake.close()
+            self._run_lock.release()
 
 
 def hold_wakeup_latency(request: CpuWakeupLatencyRequest, latency_us: int, log: Any) -> bool:
