@@ -764,9 +764,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backup", action="store_true",
                         help="with backup threads (the loop's, ehs_ros.nodes._realtime.PeriodicThread, and the "
                              "backend's backup reader; off by default, as in the nodes); for comparison")
-    parser.add_argument("--reader-boost", type=int, default=None, metavar="N",
-                        help="SCHED_FIFO levels the backend's polling thread and backup reader run above the loop "
-                             "(default: ehs_ros.backends.modbus.READER_PRIORITY_BOOST; 0: the loop's); for comparison")
     parser.add_argument("--floor-child", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--echo-child", type=int, default=None, help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -778,10 +775,6 @@ def main(argv: list[str] | None = None) -> int:
     if args.echo_child is not None:
         echo_child(args.echo_child)
         return 0
-    if args.reader_boost is not None:
-        import ehs_ros.backends.modbus as modbus
-
-        modbus.READER_PRIORITY_BOOST = args.reader_boost
     if args.backup_variant:
         import ehs_ros.nodes._realtime as realtime
 

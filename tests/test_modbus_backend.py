@@ -529,36 +529,6 @@ def test_no_backup_reader_when_asked_for_none_or_sharing_one_connection(bench, m
             b.close()
 
 
-@pytest.mark.parametrize("policy", ["fifo", "normal"])
-def test_phase_locked_in_a_fifo_loop_the_readers_run_one_level_above_it(bench, monkeypatch, policy):
-    """sync() from a SCHED_FIFO 50 thread (faked: no real-time policy in tests): the polling
-    thread and the backup reader at 51, the command thread at 50, also a command thread the
-    polling thread makes anew; from a normal thread nothing is changed."""
-    import os
-
-    from ehs_ros.nodes import _realtime
-
-    monkeypatch.setattr(_realtime, "backup_cpus", lambda: (0, 1))
-    monkeypatch.setattr(_realtime, "pin_thread", lambda tid, cpu: True)
-    set_calls: list[tuple[int, int]] = []
-    monkeypatch.setattr(os, "sched_getscheduler",
-                        lambda pid: os.SCHED_FIFO if policy == "fifo" else os.SCHED_OTHER)
-    monkeypatch.setattr(os, "sched_getparam", lambda pid: os.sched_param(50))
-    monkeypatch.setattr(os, "sched_setscheduler", lambda tid, pol, param: set_calls.append((tid, param.sched_priority)))
-    b = _backend(bench.port, 10e-3, poll_rate_hz=100.0, backup_reader=True)
-    b.configure()
-    try:
-        b.sync(time.monotonic_ns() + 50_000_000, 10_000_000)
-        if policy == "normal":
-            assert set_calls == []
-            return
-        assert dict(set_calls) == {b._thread.native_id: 51, b._backup.native_id: 51, b._writer.native_id: 50}
-        set_calls.clear()
-        b._start_writer()                                   # as the polling thread does if the old one ended
-        assert set_calls == [(b._writer.native_id, 50)]
-    finally:
-        b.close()
-
 def test_the_first_tick_is_served_a_reading_of_its_period_taken_before_sync(bench):
     """The loop's first tick comes right after sync(): a reading taken within the period
     before it (after the tick before it would have been) is its own, also when the polling

@@ -57,7 +57,6 @@ differences (first-order filter, ``velocity_filter_s``).
 from __future__ import annotations
 
 import math
-import os
 import threading
 import time
 from collections import deque
@@ -131,10 +130,6 @@ TICK_EARLY_FRACTION = 0.05
 #: this long after its scheduled start [ns] (the polling thread's wake-up on a free CPU: p99
 #: ~0.1 ms on this project's VM; the lead leaves ~1.3 ms for the read at 500 Hz).
 BACKUP_READ_AFTER_NS = 200_000
-#: Phase-locked in a SCHED_FIFO process: the polling thread and the backup reader run this many
-#: priority levels above the thread that called sync() (the loop's), the command thread at the
-#: loop's level (see :meth:`ModbusBackend._raise_reader_priority`).
-READER_PRIORITY_BOOST = 1
 
 DISCONNECTED, CONNECTING, CONNECTED = "disconnected", "connecting", "connected"
 
@@ -163,17 +158,6 @@ class Signal:
 
     def clear(self) -> None:
         self._lock.acquire(blocking=False)
-
-
-def _set_fifo(thread: threading.Thread | None, priority: int) -> bool:
-    """SCHED_FIFO ``priority`` for ``thread`` (a started one); False if not started or refused."""
-    if thread is None or thread.native_id is None or not thread.is_alive():
-        return False
-    try:
-        os.sched_setscheduler(thread.native_id, os.SCHED_FIFO, os.sched_param(priority))
-        return True
-    except (AttributeError, OSError):
-        return False
 
 
 def resolve_settings(options: Mapping[str, Any]) -> tuple[RegisterMap, dict[str, Any]]:
@@ -304,7 +288,6 @@ class ModbusBackend(PlantBackend):
         self._backup: threading.Thread | None = None
         self._backup_wake: BackupWake | None = None
         self.backup_reads = 0              # readings taken by the backup reader
-        self._loop_priority: int | None = None   # SCHED_FIFO priority of the loop (sync()'s caller), if any
         self._prev_y: tuple[int, float] | None = None
 
     # ================================================================== interface
@@ -353,7 +336,6 @@ class ModbusBackend(PlantBackend):
                 self._cycle = 0
                 self._recent.append((0, latest))
         self._start_backup_reader()
-        self._raise_reader_priority()
         self._wake_poller()
 
     def _start_backup_reader(self) -> None:
@@ -381,29 +363,6 @@ class ModbusBackend(PlantBackend):
         self._backup_wake.arm(1)                        # at once: it looks for the first read due
         self._backup = threading.Thread(target=self._backup_loop, name="ehs-modbus-backup-read", daemon=True)
         self._backup.start()
-
-    def _raise_reader_priority(self) -> None:
-        """Phase-locked, when the caller (the loop's thread) runs at SCHED_FIFO p: the polling
-        thread and the backup reader at p + READER_PRIORITY_BOOST (at most 99), the command
-        thread at p. Why: every thread of the loop process and the virtual bench run at the
-        same priority, and a SCHED_FIFO thread woken on a CPU that runs another one of equal
-        priority waits until that one blocks: the reply of a read (or its scheduled start)
-        found the polling thread's CPU held by the server finishing its reply, the command
-        thread or the loop thread, and the reading came late (``client_woke_late``,
-        ``poll_late_*`` in ``bench/bench_modbus.py``). One level up, it preempts them (a task
-        in the kernel only at its next preemption point: this VM's kernel has none); its work
-        is ~0.1 ms per tick, so it takes nothing from them in the normal case. Without
-        SCHED_FIFO, or if refused, nothing changes."""
-        try:
-            if os.sched_getscheduler(0) != os.SCHED_FIFO:
-                return
-            loop = os.sched_getparam(0).sched_priority
-        except (AttributeError, OSError):
-            return
-        self._loop_priority = loop
-        boosted = min(99, loop + READER_PRIORITY_BOOST)
-        for thread, priority in ((self._thread, boosted), (self._backup, boosted), (self._writer, loop)):
-            _set_fifo(thread, priority)
 
     def _wake_poller(self) -> None:
         (self._poll_wake if self._own_writer else self._wake).set()
@@ -474,8 +433,6 @@ class ModbusBackend(PlantBackend):
     def _start_writer(self) -> None:
         self._writer = threading.Thread(target=self._write_loop, name="ehs-modbus-command", daemon=True)
         self._writer.start()
-        if self._loop_priority is not None:     # made by the polling thread: not at its (raised) priority
-            _set_fifo(self._writer, self._loop_priority)
 
     def on_configure(self) -> None:
         self._stop.clear()
