@@ -7,8 +7,7 @@ client side of the wire is :mod:`ehs_ros.backends.modbus_link` (functions 3, 4, 
 framed with ``struct`` on a socket the backend owns, each reply checked against its request,
 a read block's reply decoded straight from its bytes): pymodbus's ``ModbusTcpClient`` cost
 ~2x the CPU per transaction at 500 Hz, and it reopened a connection the backend had just
-closed when a thread still held it. pymodbus is the virtual bench's server, and the tests'
-reference for the frames.
+closed when a thread still held it. pymodbus remains the tests' reference for the frames.
 
 Two threads, two TCP connections (``command_connection: own``, the default). The polling
 thread makes and owns the connections; every ``1/poll_rate_hz`` it reads the signals (as few

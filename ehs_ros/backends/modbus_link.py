@@ -12,9 +12,10 @@ thread may need (``bench/bench_modbus.py``). The backend uses only functions 3 a
 holding / input registers), 16 (write multiple registers) and 23 (read/write multiple
 registers), so the framing here is that small part of the Modbus TCP specification
 (MBAP header: transaction id, protocol id 0, length, unit id; then the PDU). pymodbus stays
-the server (``ehs-ros virtual-bench``) and the reference: the tests check these frames
-against pymodbus's own framer and PDU encoders (``tests/test_modbus_codec.py``), and the
-backend against the virtual bench over TCP (``tests/test_modbus_backend.py``).
+the tests' reference: ``tests/test_modbus_link.py`` checks these frames against pymodbus's own
+framer and PDU encoders and reads replies they encode; ``tests/test_modbus_codec.py`` holds
+:class:`BlockDecoder` equal to the register map's ``Field.decode``; ``tests/test_modbus_backend.py``
+runs the backend against the virtual bench over TCP.
 
 One request in flight per connection (its reply read before the next request): a reply with
 another transaction id, protocol id, unit id, function code or length than its request's is
