@@ -155,6 +155,17 @@ def safety_event_text(event: Mapping[str, Any]) -> str:
             + (f" ({detail})" if detail else ""))
 
 
+def safety_cut_note(events: Sequence[Mapping[str, Any]], what: str = "metrics") -> str:
+    """The note for a run the plant's supervisor cut (``events``: its valve-neutral events,
+    :meth:`RecordedRun.valve_neutral_events`), in the words every command uses beside the
+    run's ``what`` (ehs-ros run: its metrics; compare: its metrics and differences)."""
+    first = events[0].get("t_s") if events else None
+    since = f" from t = {first:.6g} s on" if isinstance(first, (int, float)) else ""
+    return ("CUT BY THE PLANT'S SAFETY SUPERVISOR: " + "; ".join(safety_event_text(e) for e in events)
+            + f". Its {what} include the time{since} when the valve did not follow "
+              "the law: not a complete run of its law.")
+
+
 def _safety_events(texts: Sequence[str], first_stamp_ns: int | None) -> list[dict[str, Any]]:
     """The recorded safety_events strings as dicts, with t_s from the first sample's stamp; a
     string that is not a JSON object is kept as its text (event "unreadable")."""

@@ -3,7 +3,8 @@ bench started here), controller and recorder as separate
 processes on a private ROS domain, or (``--composed``, the default in lockstep) as three nodes
 in one process whose per-step topics go through an in-process channel
 (ehs_ros.nodes.composed) — for one of the paper's scenarios; then the recorded run's
-metrics, the bag's completeness, the bag and a figure.
+metrics (with a note when the plant's safety supervisor cut the run: valve neutral), the bag's
+completeness, the bag and a figure.
 
 Before anything starts: every option and every output path (bag directory, JSON, figure,
 logs) is checked, and the loop's place is taken: one loop per namespace per domain
@@ -637,10 +638,11 @@ def _interruptible_read_back(bag_dir: Path, read_back: Callable[[], int]) -> int
 def _read_back(args: argparse.Namespace, scenario: Any, bag_dir: Path, figure: Path | None, wall: float,
                interrupted: bool, timed_out: bool, timeout: float | None) -> int:
     """Read the bag back: metrics, completeness, figure, JSON; the exit code of the run."""
-    from ..runs import RunReadError, read_run, run_figure
+    from ..runs import RunReadError, read_run, run_figure, safety_cut_note
 
     recorded = read_run(bag_dir, namespace=args.namespace)
     complete = recorded.complete
+    cut = recorded.valve_neutral_events()
     summary = recorded.completeness_summary()
     try:
         metrics = recorded.metrics(window_start_s=scenario.metrics_window_start_s, tolerance_m=args.tolerance)
@@ -649,11 +651,13 @@ def _read_back(args: argparse.Namespace, scenario: Any, bag_dir: Path, figure: P
     metrics.update({"law": args.law, "scenario": scenario.id, "mode": args.mode, "wall_time_s": wall,
                     "bag": str(bag_dir), "message_counts": recorded.message_counts,
                     "complete": complete, "completeness": recorded.completeness,
-                    "interrupted": interrupted, "timed_out": timed_out})
+                    "interrupted": interrupted, "timed_out": timed_out, "cut_by_safety_supervisor": cut})
     if "error" not in metrics:
         _print_metrics(metrics)
     else:
         print(f"ehs-ros run: no metrics: {metrics['error']}", file=sys.stderr)
+    if cut:
+        print(f"  note: {safety_cut_note(cut)}")
     _print_completeness(recorded.completeness, summary, args.mode)
     if figure is not None and "error" not in metrics:
         png = run_figure(recorded, figure,

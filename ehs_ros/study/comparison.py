@@ -305,18 +305,10 @@ def compare(runs: Sequence[RunSeries], paper: Mapping[str, PaperNumbers], skippe
 def safety_notes(comparison: Comparison) -> list[str]:
     """One line per recorded run that the plant's supervisor cut (valve neutral): its events
     with their times, so that it is not read as a complete run of its law."""
-    from ..runs import safety_event_text
+    from ..runs import safety_cut_note
 
-    notes = []
-    for r in comparison.runs:
-        if r.safety_events:
-            first = r.safety_events[0].get("t_s")
-            since = f" from t = {first:.6g} s on" if isinstance(first, (int, float)) else ""
-            notes.append(f"{r.label}: CUT BY THE PLANT'S SAFETY SUPERVISOR: "
-                         + "; ".join(safety_event_text(e) for e in r.safety_events)
-                         + f". Its metrics and differences include the time{since} when the valve did not follow "
-                           "the law: not a complete run of its law.")
-    return notes
+    return [f"{r.label}: {safety_cut_note(r.safety_events, 'metrics and differences')}"
+            for r in comparison.runs if r.safety_events]
 
 
 def compare_notes(comparison: Comparison) -> list[str]:
