@@ -1,8 +1,8 @@
 # Register map for function 23 (connection.use_fc23: true): bench_modbus.yaml with its signals mirrored
 # into holding registers from 16 on (a PLC that copies its inputs there), so one
 # read/write-multiple-registers transaction per poll writes the valve and reads the signals.
-# Generated, do not edit: python -m ehs_ros.backends.register_map --fc23 --map bench_modbus.yaml
-# (bench_modbus_fc23.yaml of msgs_config/: python -m ehs_ros.backends.register_map --write).
+# Generated, do not edit: .venv/bin/python -m ehs_ros.backends.register_map --fc23 --map bench_modbus.yaml
+# (bench_modbus_fc23.yaml of msgs_config/: .venv/bin/python -m ehs_ros.backends.register_map --write).
 # Every key is documented in bench_modbus.yaml.
 connection:
   host: 127.0.0.1

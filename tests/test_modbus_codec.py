@@ -205,6 +205,34 @@ def test_the_shipped_function_23_map_equals_its_generator_and_is_one_holding_blo
     assert [b.table for b in fc23.read_blocks()] == ["holding"]        # what use_fc23 requires
 
 
+def test_the_function_23_map_file_header_gives_the_venvs_commands_that_work_from_a_clone():
+    """The shipped file equals its generator's output, and its header's commands are the venv's
+    (what scripts/setup creates in a clone), not a bare ``python -m`` that needs the package on
+    some Python's path; the regenerate command, with --check for --write, finds the file current
+    when run from the clone's root."""
+    import subprocess
+    import sys
+
+    from ehs_ros.backends.register_map import FC23_MAP, fc23_map_text
+    from ehs_ros.config import config_dir
+
+    root = Path(__file__).resolve().parents[1]
+    text = (root / "msgs_config" / FC23_MAP).read_text(encoding="utf-8")
+    assert text == fc23_map_text() == (config_dir() / FC23_MAP).read_text(encoding="utf-8")
+    header = [line for line in text.splitlines() if line.startswith("#")]
+    variant = next(line for line in header if line.startswith("# Generated, do not edit: "))
+    assert variant == ("# Generated, do not edit: .venv/bin/python -m ehs_ros.backends.register_map --fc23 "
+                       "--map bench_modbus.yaml"), header
+    regenerate = next(line for line in header if FC23_MAP in line and "--write" in line)
+    regenerate = regenerate.partition(": ")[2].removesuffix(").")
+    assert regenerate == ".venv/bin/python -m ehs_ros.backends.register_map --write", header
+    assert not any(" python -m" in line for line in header), header
+    module = regenerate.split()[2]
+    check = subprocess.run([sys.executable, "-m", module, "--check"], cwd=root, capture_output=True, text=True,
+                           timeout=120)
+    assert check.returncode == 0, check.stdout + check.stderr
+
+
 def test_the_function_23_map_of_any_map_from_the_command_line(tmp_path, monkeypatch, capsys):
     import shutil
 

@@ -32,7 +32,10 @@ from .plausibility import parse_limits
 from ..validation import check_choice, check_number, refusal
 
 DEFAULT_MAP = "bench_modbus.yaml"
-#: The function-23 variant of DEFAULT_MAP, generated (``python -m ehs_ros.backends.register_map --write``).
+#: The generator's command as a generated file's header gives it: the venv's Python (what
+#: ``bash scripts/setup`` creates in a clone), as ehs_ros.nodes.parameters' headers do.
+GENERATOR_COMMAND = ".venv/bin/python -m ehs_ros.backends.register_map"
+#: The function-23 variant of DEFAULT_MAP, generated (``GENERATOR_COMMAND --write``).
 FC23_MAP = "bench_modbus_fc23.yaml"
 TABLES = ("holding", "input")
 ORDERS = ("big", "little")
@@ -350,9 +353,9 @@ def fc23_map_text(name: str = DEFAULT_MAP, offset: int = 16) -> str:
     header = (f"# Register map for function 23 (connection.use_fc23: true): {source} with its signals mirrored\n"
               f"# into holding registers from {offset} on (a PLC that copies its inputs there), so one\n"
               "# read/write-multiple-registers transaction per poll writes the valve and reads the signals.\n"
-              f"# Generated, do not edit: python -m ehs_ros.backends.register_map --fc23 --map {source}"
+              f"# Generated, do not edit: {GENERATOR_COMMAND} --fc23 --map {source}"
               f"{'' if offset == 16 else f' --offset {offset}'}\n"
-              f"# ({FC23_MAP} of msgs_config/: python -m ehs_ros.backends.register_map --write).\n"
+              f"# ({FC23_MAP} of msgs_config/: {GENERATOR_COMMAND} --write).\n"
               f"# Every key is documented in {source}.\n")
     return header + yaml.safe_dump(fc23_variant(name, offset), sort_keys=False, allow_unicode=True)
 
@@ -393,7 +396,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if path.is_file() and path.read_text(encoding="utf-8") == text:
             return 0
         if args.check:
-            print(f"differs from its generator (python -m ehs_ros.backends.register_map --write): {path}")
+            print(f"differs from its generator ({GENERATOR_COMMAND} --write): {path}")
             return 1
         path.write_text(text, encoding="utf-8")
         print(f"wrote {path}")
