@@ -20,7 +20,9 @@ way a Python user otherwise would.
    and max |y_baseline - y_ours| over the horizon (apples to apples).
 3. ``--profile``: where a step's time goes (plant RK4, plant measurement, reference +
    derivative source, law, recording), from small compiled loops around the core kernels,
-   each the minimum of 5 runs' process CPU time.
+   each the minimum of 5 runs' process CPU time. The control step is the product's: the
+   kernel ``Controller.step_arguments()`` binds (ehs_ros.law_loop.law_step, from numba's disk
+   cache), as the controller node and the offline loop use it.
 
 The machine is shared and noisy: read medians and ratios, together with the load average
 printed with them. Nothing here is a test.
@@ -248,7 +250,7 @@ def baseline_python_control(settings: SimulationSettings, n_steps: int) -> dict:
 def profile(settings: SimulationSettings, n: int = 2_000_000) -> dict:
     """ns per control step of each part, by compiled loops around the core kernels."""
     import numba as nb
-    from ehs_ros.control import control_step
+    from ehs_ros.control import Controller
     from ehs_ros.model import INTEGRATORS, new_cache, plant_advance, plant_measure
 
     @nb.njit
@@ -269,13 +271,16 @@ def profile(settings: SimulationSettings, n: int = 2_000_000) -> dict:
                           u_amp * (1.0 if (k // 7) % 2 == 0 else -1.0), 1, p, cache, integrator)
         return s
 
+    # The controller's step as the product calls it: Controller.step_arguments(), the step
+    # kernel from ehs_ros.law_loop.law_step (numba's disk cache, not compiled here), in a
+    # compiled loop so that the number is the step's own cost, not the interpreter's.
     @nb.njit
-    def controller_only(law, law_p, memory, ref, p, ctrl, red, diag, meas, n, tau_ns, tau):
+    def controller_only(step, law_p, memory, ref, p, ctrl, red, tau, diag, meas, n, tau_ns):
         s = 0.0
         for k in range(n):
             t = float(k * tau_ns) * 1e-9
             meas[0] = 1e-9 * ((k % 13) - 6)
-            s += control_step(law, law_p, memory, t, meas, ref, p, ctrl, red, tau, diag)
+            s += step(law_p, memory, t, meas, ref, p, ctrl, red, tau, diag)
         return s
 
     @nb.njit
@@ -320,8 +325,7 @@ def profile(settings: SimulationSettings, n: int = 2_000_000) -> dict:
     run(f"plant {method} + plant_measure", plant_and_measure,
         lambda m: (plant.initial_state(), p, new_cache(), meas.copy(), m, tau_ns, 20.0, integrator))
     run("control_step (reference, ideal source, law, clamp)", controller_only,
-        lambda m: (spec.kernel, c.packed_law(), np.zeros(4), c.reference.packed(), p, c.packed_ctrl(),
-                   np.zeros(4), np.zeros(4), meas.copy(), m, tau_ns, c.period.sample_s))
+        lambda m: (*Controller(c, plant).step_arguments(), meas.copy(), m, tau_ns))
     run("law kernel alone", law_only, lambda m: (spec.kernel, c.packed_law(), np.zeros(4), m, c.period.sample_s))
     for decimate in (1, 1000):
         s = SimulationSettings(c, plant=plant, duration_s=n * c.period.sample_s, decimate=decimate,
