@@ -17,9 +17,11 @@ function* (01); an address range outside the table *illegal data address* (02); 
 of range, a byte count that does not match, or a PDU of the wrong length *illegal data value*
 (03); a unit id other than the server's *gateway target device failed to respond* (0B). A
 frame with a protocol id other than 0 is discarded; a length field outside 2..254 (no Modbus
-frame) closes the connection. ``tests/test_modbus_server.py`` compares the replies byte for
-byte with pymodbus's own ModbusTcpServer where pymodbus follows the specification and names
-the cases where it does not.
+frame) closes the connection; a request the handler fails on (an exception) gets *server
+device failure* (04), counted in ``handler_errors`` with ``last_error``.
+``tests/test_modbus_server.py`` compares the replies byte for byte with pymodbus's own
+ModbusTcpServer where pymodbus follows the specification and names the cases where it does
+not.
 
 ROS-free, model-free: the caller hands a ``handler(connection, unit, pdu) -> reply PDU | None``
 (:func:`serve_pdu` does the register functions on a :class:`RegisterStore`).
@@ -37,6 +39,7 @@ from typing import Protocol
 ILLEGAL_FUNCTION = 0x01
 ILLEGAL_DATA_ADDRESS = 0x02
 ILLEGAL_DATA_VALUE = 0x03
+SERVER_DEVICE_FAILURE = 0x04
 GATEWAY_TARGET_FAILED = 0x0B
 #: Function codes served by :func:`serve_pdu`.
 FUNCTIONS = (3, 4, 6, 16, 23)
@@ -172,6 +175,8 @@ class ModbusTcpServer:
         self._stopping = False
         self._count = 0
         self._thread: threading.Thread | None = None
+        self.handler_errors = 0                   # requests the handler failed on (answered 04)
+        self.last_error: str | None = None
 
     def start(self) -> ModbusTcpServer:
         self._thread = threading.Thread(target=self._accept, name=f"{self.name}-accept", daemon=True)
@@ -232,7 +237,12 @@ class ModbusTcpServer:
                     arrived, since = since, now
                     if protocol != 0:
                         continue                   # not Modbus: discarded
-                    reply = handler(conn, unit, pdu)
+                    try:
+                        reply = handler(conn, unit, pdu)
+                    except Exception as exc:  # noqa: BLE001 - answered as the device's failure, counted
+                        self.handler_errors += 1
+                        self.last_error = f"{type(exc).__name__}: {exc}"
+                        reply = exception_pdu(pdu[0], SERVER_DEVICE_FAILURE)
                     if conn.closed:
                         return
                     if reply is None:

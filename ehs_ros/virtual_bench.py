@@ -449,14 +449,17 @@ class VirtualBench:
         if unit != self.device_id:
             return exception_pdu(pdu[0], GATEWAY_TARGET_FAILED)
         model = self.model
+        with self._lock:
+            if not model.faults:                        # the usual case: one pass under the lock
+                return serve_pdu(model, pdu)
         while self._fault_active("silence"):
             if conn.closed or self._stopping.is_set():
                 return None
             time.sleep(0.005)
         with self._lock:
             delay = model.delay_s()
-        if delay > 0:
-            time.sleep(delay)
+        if delay > 0 and self._stopping.wait(delay):     # a stop does not wait for a long delay
+            return None
         with self._lock:
             return serve_pdu(model, pdu)
 
@@ -554,7 +557,10 @@ class VirtualBench:
         if "clear" in request:
             return {"ok": True, "cleared": self.call(lambda: self.model.clear(request["clear"]))}
         if "status" in request:
-            return {"ok": True, "status": self.call(self.model.status), "server": self.timing.report()}
+            server = self.timing.report()
+            if self._server is not None:
+                server.update(handler_errors=self._server.handler_errors, last_handler_error=self._server.last_error)
+            return {"ok": True, "status": self.call(self.model.status), "server": server}
         if "timing_log" in request:
             return {"ok": True, "log": [list(row) for row in self.timing.rows()]}
         raise ConfigError(f"control request {request!r}: expected a key inject, clear, status or timing_log")

@@ -260,3 +260,26 @@ def test_the_server_closes_its_connections_and_threads_on_stop():
     assert sock.recv(16) == b""
     sock.close()
     assert not [t for t in threading.enumerate() if t.name.startswith("t-")]
+
+
+def test_a_request_the_handler_fails_on_is_a_device_failure_and_counted():
+    """An exception in the handler (e.g. the model's state gone NaN): exception 04 for that
+    request, counted with its reason; the connection goes on serving."""
+    calls = []
+
+    def handler(conn, unit, pdu):
+        calls.append(pdu)
+        if len(calls) == 1:
+            raise ValueError("field position: value nan must be finite")
+        return serve_pdu(Registers(), pdu)
+
+    server = ModbusTcpServer(handler, port=0, name="f").start()
+    try:
+        with socket.create_connection(("127.0.0.1", server.port), timeout=10) as sock:
+            sock.sendall(_frame(_read(4, 0, 1), tid=1))
+            assert _reply(sock) == struct.pack(">HHHBBB", 1, 0, 3, 1, 0x84, 0x04)
+            sock.sendall(_frame(_read(4, 0, 1), tid=2))
+            assert _reply(sock) == struct.pack(">HHHBBBH", 2, 0, 5, 1, 4, 2, 10)
+        assert server.handler_errors == 1 and "must be finite" in (server.last_error or "")
+    finally:
+        server.stop()
