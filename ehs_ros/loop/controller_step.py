@@ -6,10 +6,10 @@ types all ten arguments and looks the compiled version up again at every call: ~
 more than the compiled code on this machine (4-7 us while the law's kernel was an argument:
 typing a Dispatcher argument is the slow part). :func:`bound_step` does that once: it resolves
 (loading from numba's disk cache or compiling if needed) the machine code of that dispatcher for
-the controller's argument types and returns ``step(t, meas) -> u``, a closure calling that code with the controller's arrays bound. It is the same
-``control_step`` (the offline simulator's), with the same arguments, so the result and the
-controller's state (law memory, differentiator, diagnostics) are bit-identical to
-``Controller.step``.
+the controller's argument types and returns ``step(t, meas) -> u``, a closure calling that code
+with the controller's arrays bound. It is the same ``control_step`` (the offline simulator's), with
+the same arguments, so the result and the controller's state (law memory, differentiator,
+diagnostics) are bit-identical to ``Controller.step``.
 
 The binding follows the controller: after :meth:`~ehs_ros.control.Controller.switch` (new
 settings, a new law memory) the next call binds again. ``meas`` must be a C-contiguous float64
