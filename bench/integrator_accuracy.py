@@ -18,7 +18,7 @@ TV(u)/s, RMS ë after convergence) of:
 and, per candidate, each metric's relative deviation from the reference (the convergence
 time's absolute one, in s), plus max |y - y_ref| and max |P1 - P1_ref| over the run. The
 deviation of the default ``rk4`` is the yardstick: a sliding-mode loop follows a different,
-equally valid trajectory after any change in the last bits (README, offline core), so a
+equally valid trajectory after any change in the last bits (docs/lab/2026-12-15-speed-tables.md, the offline core), so a
 candidate whose deviations are of the same size is as good as RK4 for these metrics.
 Accuracy only: the numbers do not depend on the machine's load. Takes ~1 min.
 """

@@ -461,7 +461,7 @@ def rk3_c(h: float, y: float, v: float, p1: float, p2: float, u: float, c: tuple
           d2_e: float) -> tuple[float, float, float, float]:
     """One step of Kutta's third-order method (stages at 0, h/2, h; weights 1/6, 4/6, 1/6):
     three derivative evaluations instead of four. An option (``integrator="rk3"``), not the
-    default: see README, 'Cheaper integrators'."""
+    default: see docs/lab/2026-12-15-speed-tables.md, 'Cheaper integrators'."""
     hh = 0.5 * h
     a0, a1, a2, a3 = derivative_c(y, v, p1, p2, u, c, d1_0, d2_0)
     b0, b1, b2, b3 = derivative_c(fma(hh, a0, y), fma(hh, a1, v), fma(hh, a2, p1), fma(hh, a3, p2),
@@ -481,7 +481,7 @@ def rk2_c(h: float, y: float, v: float, p1: float, p2: float, u: float, c: tuple
           d1_e: float, d2_0: float, d2_e: float) -> tuple[float, float, float, float]:
     """One step of Heun's second-order method (explicit trapezoid: stages at 0 and h, weights
     1/2, 1/2): two derivative evaluations, and no disturbance at mid-step. An option
-    (``integrator="rk2"``), not the default: see README, 'Cheaper integrators'. The first
+    (``integrator="rk2"``), not the default: see docs/lab/2026-12-15-speed-tables.md, 'Cheaper integrators'. The first
     stage's valve roots are taken for both signs of u before u is known (valve_roots_both_c)."""
     r1p, r2p, r1m, r2m = valve_roots_both_c(p1, p2, c)
     opening = u > 0.0

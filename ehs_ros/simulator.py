@@ -114,7 +114,7 @@ class SimulationSettings:
     decimate: int = 1                      # record every n-th sample
     # The plant's integrator (ehs_ros.model.INTEGRATORS): "rk4" (the default, what every
     # published number and the ROS nodes use), or the cheaper options "rk3" (Kutta) and "rk2"
-    # (Heun); see README, 'Cheaper integrators', for their accuracy.
+    # (Heun); see docs/lab/2026-12-15-speed-tables.md, 'Cheaper integrators', for their accuracy.
     integrator: str = "rk4"
 
     def __post_init__(self) -> None:

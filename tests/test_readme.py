@@ -1,5 +1,6 @@
 """The README is the user's manual: its commands must exist and parse, its Python example must
-run, and every command-line entry point must be documented in it.
+run, and every command-line entry point must be documented in it. The reference pages it links
+(docs/*.md, not the dated measurements of docs/lab/) are held to the same rules for their commands.
 
 Only what can be checked without running the commands (that is the other tests' job): each
 ``bash scripts/run ...`` / ``ehs-ros ...`` line of a ``sh`` block goes through the real
@@ -22,16 +23,18 @@ from ehs_ros.cli import build_parser
 
 ROOT = Path(__file__).resolve().parents[1]
 README = (ROOT / "README.md").read_text(encoding="utf-8")
+DOC_PAGES = {f"docs/{p.name}": p.read_text(encoding="utf-8") for p in sorted((ROOT / "docs").glob("*.md"))}
+MANUAL = {"README.md": README, **DOC_PAGES}
 
 
-def _blocks(language: str) -> list[str]:
-    return re.findall(rf"^```{language}\n(.*?)^```", README, re.S | re.M)
+def _blocks(language: str, text: str = README) -> list[str]:
+    return re.findall(rf"^```{language}\n(.*?)^```", text, re.S | re.M)
 
 
-def _readme_commands() -> list[str]:
-    """The ehs-ros command lines of the README's sh blocks, without comments."""
+def _readme_commands(text: str = README) -> list[str]:
+    """The ehs-ros command lines of a page's sh blocks (the README's by default), without comments."""
     lines = []
-    for block in _blocks("sh"):
+    for block in _blocks("sh", text):
         for line in block.splitlines():
             line = line.split(" # ", 1)[0].split("  #", 1)[0].strip()
             if line.startswith(("bash scripts/run ", "ehs-ros ")):
@@ -51,7 +54,12 @@ def test_the_readme_has_commands_of_every_kind():
     assert commands[0] == "bash scripts/run run", "the quick start's main job comes first"
 
 
-@pytest.mark.parametrize("line", _readme_commands())
+def test_the_readme_links_its_reference_pages():
+    unlinked = [page for page in DOC_PAGES if page not in README]
+    assert not unlinked, f"docs pages the README does not link: {unlinked}"
+
+
+@pytest.mark.parametrize("line", sorted({line for text in MANUAL.values() for line in _readme_commands(text)}))
 def test_each_readme_command_parses(line):
     words = shlex.split(line)
     argv = words[2:] if words[0] == "bash" else words[1:]
@@ -92,13 +100,14 @@ def test_the_python_example_runs():
     assert "mean_abs_error_m" in printed and "convergence_time_s" in printed, printed
 
 
-def test_inline_commands_name_existing_options():
+@pytest.mark.parametrize("page", list(MANUAL))
+def test_inline_commands_name_existing_options(page):
     """`ehs-ros run --mode realtime`, `reproduce --params-file`: each option an inline command of
-    the README names is one of that subcommand's."""
+    the README (or of a docs page) names is one of that subcommand's."""
     subcommands = _subcommands()
     names = "|".join(map(re.escape, subcommands))
     unknown = set()
-    for match in re.finditer(rf"`(?:ehs-ros |bash scripts/run )?({names})((?: [^`\n]*)?)`", README):
+    for match in re.finditer(rf"`(?:ehs-ros |bash scripts/run )?({names})((?: [^`\n]*)?)`", MANUAL[page]):
         command, rest = match.group(1), match.group(2)
         options = {o for action in subcommands[command]._actions for o in action.option_strings}
         unknown |= {(command, option) for option in re.findall(r"(?<![\w-])(--?[A-Za-z][\w-]*)", rest)

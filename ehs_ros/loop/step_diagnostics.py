@@ -8,7 +8,7 @@ so nothing is lost; ``nan`` where a field does not apply); the controller's timi
 ``compute_s`` and ``period_s``, measured in whole nanoseconds, as their exact decimal number
 of seconds (:func:`seconds_text`, e.g. ``0.000002345``: cheaper than a float's repr).
 
-Why this type (README "Per-step diagnostics"): it is the one standard message whose fields
+Why this type (docs/ros_loop.md, "Per-step diagnostics"): it is the one standard message whose fields
 both tools plot *by name*. PlotJuggler's ROS parser turns a DiagnosticArray into series
 ``<topic>/<status name>/<key>`` (values parsed as numbers), e.g. ``/controller/diagnostics/
 step/e_m``; Foxglove filters arrays of messages by a field, ``/controller/diagnostics.status[0]
