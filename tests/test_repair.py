@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import errno
 import hashlib
+import json
 import os
 import shutil
 import struct
@@ -145,7 +146,10 @@ def test_corrupted_middle_chunk_is_found_and_every_other_chunk_salvaged(
     first_lost = (damage.log_time_span_ns[0] - T0 - 1)
     assert seqs == [s for s in range(N_MESSAGES) if not first_lost <= s < first_lost + lost]
     assert total == N_MESSAGES + 1 - lost == report.message_count
-    assert read_metadata(bag).custom_data == {"controller.law": "levant"}
+    custom = dict(read_metadata(bag).custom_data)
+    assert custom.pop("ehs_ros.repaired") == f"repaired: {lost} of {N_MESSAGES + 1} messages lost"
+    assert json.loads(custom.pop("ehs_ros.completeness"))["complete"] is False
+    assert custom == {"controller.law": "levant"}
     assert verify_bag(bag).intact
     assert not repair_bag(bag).changed  # a second repair finds it whole
 
@@ -513,3 +517,96 @@ def test_the_leftover_of_a_killed_repair_is_ignored_by_verify_and_replaced(tmp_p
     assert report.message_count == 101
     _no_leftovers(bag)
     assert seqs_read_by_rosbags(bag) == (list(range(100)), 101)
+
+
+# -- what the repaired bag says of itself -----------------------------------------------------
+
+SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "samples" / "quasi_continuous-s2"
+
+
+def mcap_counts(path: Path) -> dict[str, int]:
+    """Messages per topic, read with the mcap library (no code of ehs_ros)."""
+    from mcap.reader import make_reader
+
+    counts: dict[str, int] = {}
+    with path.open("rb") as stream:
+        for _schema, channel, _message in make_reader(stream).iter_messages():
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+    return counts
+
+
+def test_a_loss_across_a_chunk_and_its_indexes_is_counted_exactly_and_the_bag_says_incomplete(
+        tmp_path: Path) -> None:
+    """4 KiB zeroed across the end of a chunk and the start of its message indexes: the indexes
+    that would count the lost chunk's messages are gone too. The repair still counts the loss
+    exactly (the file's summary statistics), marks the bag "repaired: N of M messages lost",
+    and read_run and compare say incomplete, with the counts (issue 18, case 4)."""
+    from mcap.reader import make_reader
+
+    from ehs_ros.runs import read_run
+
+    if not SAMPLE.is_dir():
+        pytest.skip("bags/samples not generated")
+    bag = tmp_path / "damaged"
+    shutil.copytree(SAMPLE, bag)
+    (path,) = bag.glob("*.mcap")
+    with path.open("rb") as stream:
+        summary = make_reader(stream).get_summary()
+    assert summary is not None and summary.chunk_indexes
+    chunk = min(summary.chunk_indexes, key=lambda c: c.chunk_start_offset)
+    chunk_end = chunk.chunk_start_offset + chunk.chunk_length
+    assert chunk.message_index_length > 4096  # the zeroed bytes end among its indexes
+    data = bytearray(path.read_bytes())
+    data[chunk_end - 2048:chunk_end + 2048] = bytes(4096)
+    path.write_bytes(bytes(data))
+
+    original = mcap_counts(next(SAMPLE.glob("*.mcap")))
+    report = repair_bag(bag, output_dir=tmp_path / "fixed")
+    kept = mcap_counts(tmp_path / "fixed" / path.name)
+    true_lost = {t: n - kept.get(t, 0) for t, n in original.items() if n > kept.get(t, 0)}
+    total, lost = sum(original.values()), sum(true_lost.values())
+    assert lost > 0 and report.messages_lost == lost
+    assert dict(report.files[0].lost_by_topic) == true_lost
+    marker = f"repaired: {lost} of {total} messages lost"
+    assert report.marker == marker and marker in report.describe()
+
+    run = read_run(tmp_path / "fixed")
+    assert run.custom_data["ehs_ros.repaired"] == marker
+    assert run.complete is False
+    assert run.completeness_summary().startswith(f"INCOMPLETE: {marker}")
+    assert run.completeness["topics"]["/plant/joint_state"]["written"] == kept["/plant/joint_state"]
+    code = cli.main(["compare", str(tmp_path / "fixed"), "--out", str(tmp_path / "cmp"), "--no-progress",
+                     "--no-figures"])
+    assert code == 0
+    (entry,) = json.loads((tmp_path / "cmp" / "compare.json").read_text())["runs"]
+    assert entry["settings"]["completeness"].startswith(f"INCOMPLETE: {marker}")
+
+
+def test_a_bag_cut_by_a_file_size_limit_is_incomplete_after_repair(tmp_path: Path) -> None:
+    """The recorder counted every message and closed its record as complete, but the file was
+    cut at the file-size limit: the repair counts the loss from those counts and the bag says
+    incomplete (issue 18, cases 4 and 6)."""
+    from ehs_ros.runs import completeness_summary
+
+    bag = tmp_path / "cut"
+    options = BagWriterOptions(chunk_size_bytes=4096, custom_data={"ehs_ros.completeness": json.dumps(
+        {"complete": True, "problems": [], "warnings": [],
+         "topics": {JS_TOPIC: {"published": N_MESSAGES, "written": N_MESSAGES}}})})
+    with BagWriter(bag, options) as writer:
+        js = writer.add_topic(TopicMetadata(JS_TOPIC, JOINT_STATE))
+        for seq in range(N_MESSAGES):
+            writer.write(js, joint_state_cdr(seq), T0 + 1 + seq)
+    path = bag / "cut_0.mcap"
+    offset, _length = chunk_offsets(path)[len(chunk_offsets(path)) // 2]
+    path.write_bytes(path.read_bytes()[:offset])           # cut between two chunks
+    report = repair_bag(bag)
+    kept = mcap_counts(path)[JS_TOPIC]
+    assert 0 < kept < N_MESSAGES
+    marker = f"repaired: at least {N_MESSAGES - kept} of {N_MESSAGES} messages lost"
+    assert report.marker == marker
+    metadata = read_metadata(bag)
+    record = json.loads(metadata.custom_data["ehs_ros.completeness"])
+    assert record["complete"] is False
+    assert record["topics"][JS_TOPIC] == {"published": N_MESSAGES, "written": kept,
+                                          "recorded": N_MESSAGES, "lost_in_repair": N_MESSAGES - kept}
+    assert completeness_summary(record).startswith(f"INCOMPLETE: {marker}")

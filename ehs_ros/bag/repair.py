@@ -29,15 +29,18 @@ Command line: ``ehs-ros repair BAG [--output DIR] [--check] [--no-backup]``, als
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import shutil
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from mcap.records import Channel, Schema
 from mcap.writer import CompressionType, Writer
 
+from ..loop import completeness
 from .errors import BagError, BagFormatError, RepairError
 from .mcap_file import (
     CHANNEL_QOS_KEY,
@@ -61,6 +64,7 @@ from .qos import parse_qos_profiles
 from .verify import (
     BagHealth,
     Damage,
+    FileHealth,
     FileScan,
     iter_attachments,
     iter_messages,
@@ -91,6 +95,7 @@ class FileReport:
     damage: tuple[Damage, ...] = ()
     problems: tuple[str, ...] = ()
     lost_by_topic: tuple[tuple[str, int], ...] = ()
+    lost_exact: bool = True         # False: messages_lost is a lower bound
 
     def describe(self) -> str:
         if self.intact:
@@ -99,7 +104,8 @@ class FileReport:
             lost = ("messages lost: the ones the recorder had not yet flushed when it stopped "
                     "(not in the file)")
         else:
-            lost = f"messages lost: {'unknown' if self.messages_lost is None else self.messages_lost}"
+            lost = ("messages lost: " + ("unknown" if self.messages_lost is None else
+                                         f"{'' if self.lost_exact else 'at least '}{self.messages_lost}"))
             if self.lost_by_topic:
                 lost += " (" + ", ".join(f"{t}: {c}" for t, c in self.lost_by_topic) + ")"
         lines = [f"{self.path.name}: {self.message_count} messages kept, REWRITTEN "
@@ -121,6 +127,9 @@ class RepairReport:
     output_dir: Path | None = None  # where the repaired bag is (None: in place)
     metadata_problems: tuple[str, ...] = ()  # what was wrong with the old metadata.yaml
     changed: bool = True            # False: the bag was intact, nothing written
+    #: "repaired: N of M messages lost" as marked in the bag (custom_data ehs_ros.repaired);
+    #: "" when nothing was lost
+    marker: str = ""
 
     @property
     def message_count(self) -> int:
@@ -153,6 +162,9 @@ class RepairReport:
                          f"{len(self.rewritten)} of {len(self.files)} files rewritten, "
                          f"messages lost: {'unknown' if lost is None else lost}; "
                          "metadata.yaml rebuilt")
+            if self.marker:
+                lines.append(f"bag marked {self.marker!r}; its completeness record says "
+                             "incomplete")
         return "\n".join(lines)
 
 
@@ -360,6 +372,7 @@ def repair_bag(bag_dir: str | Path, *, output_dir: str | Path | None = None,
             infos.append(_file_info(name, count, first, last))
             plan.append((scan, tmp, target / name))
         metadata = _bag_metadata(topics, infos, old_metadata, rosbag2_records)
+        metadata, marker = _mark_repaired(metadata, [s.health for s in scans], old_metadata)
         meta_tmp = target / f"{METADATA_FILE_NAME}{TEMP_SUFFIX}"
         temps.append(meta_tmp)
         with meta_tmp.open("w", encoding="utf-8") as stream:
@@ -393,16 +406,11 @@ def repair_bag(bag_dir: str | Path, *, output_dir: str | Path | None = None,
         os.replace(tmp, final)  # atomic: the bag never lacks the file
         if h.intact:
             continue
-        lost_by_topic: dict[str, int] = {}
-        for damage in h.damage:
-            for cid, n in damage.lost_by_channel:
-                topic = scan.channels[cid].topic if cid in scan.channels else f"channel {cid}"
-                lost_by_topic[topic] = lost_by_topic.get(topic, 0) + n
         reports.append(FileReport(
             final, False, _count_of(infos, final.name), damaged_copy,
             error=(h.problems + tuple(d.describe() for d in h.damage) + ("",))[0],
             status=h.status, messages_lost=h.messages_lost, damage=h.damage, problems=h.problems,
-            lost_by_topic=tuple(sorted(lost_by_topic.items()))))
+            lost_by_topic=h.lost_by_topic, lost_exact=h.lost_exact))
     meta_final = target / METADATA_FILE_NAME
     if in_place and keep_damaged and meta_final.exists() and old_metadata is None:
         _keep_original(meta_final, _free_name(meta_final.with_name(METADATA_FILE_NAME + DAMAGED_SUFFIX)))
@@ -410,7 +418,64 @@ def repair_bag(bag_dir: str | Path, *, output_dir: str | Path | None = None,
     by_name = {r.path.name: r for r in reports}
     ordered = tuple(by_name.get(s.health.path.name) or FileReport(
         target / s.health.path.name, True, s.health.messages) for s in scans)
-    return RepairReport(bag_dir, ordered, metadata, out_dir, tuple(meta_problems), changed=True)
+    return RepairReport(bag_dir, ordered, metadata, out_dir, tuple(meta_problems), changed=True,
+                        marker=marker)
+
+
+def _mark_repaired(metadata: BagMetadata, files: list[FileHealth],
+                   old: BagMetadata | None) -> tuple[BagMetadata, str]:
+    """``metadata`` with the completeness record rewritten from what the repair kept, and the
+    bag marked ``repaired: N of M messages lost`` (custom_data), when anything was lost.
+
+    The loss per topic is the larger of what the files say (their summary statistics, else the
+    lost chunks' message indexes) and what the bag said before (the old metadata.yaml's and
+    the recorder's record's counts, which a file that lost its summary cannot contradict).
+    """
+    kept = {t.topic_metadata.name: t.message_count for t in metadata.topics_with_message_count}
+    from_files: dict[str, int] = {}
+    exact, unknown = True, False
+    for health in files:
+        if health.intact:
+            continue
+        exact &= health.lost_exact
+        unknown |= health.messages_lost is None
+        for topic, n in health.lost_by_topic:
+            from_files[topic] = from_files.get(topic, 0) + n
+    custom = dict(metadata.custom_data)
+    record = _json_dict(custom.get(completeness.CUSTOM_DATA_KEY))
+    before: dict[str, int] = {}
+    if old is not None:
+        before = {t.topic_metadata.name: t.message_count for t in old.topics_with_message_count}
+    recorded = record.get("topics") if record is not None else None
+    for name, entry in (recorded.items() if isinstance(recorded, dict) else ()):
+        written = entry.get("recorded", entry.get("written")) if isinstance(entry, dict) else None
+        if isinstance(written, int) and not isinstance(written, bool):
+            before[name] = max(before.get(name, 0), written)
+    lost: dict[str, int] = {}
+    for name in set(kept) | set(from_files) | set(before):
+        n = max(from_files.get(name, 0), before.get(name, 0) - kept.get(name, 0))
+        if n > from_files.get(name, 0):
+            exact = False   # the files cannot count this loss: the old counts are all we have
+        if n > 0:
+            lost[name] = n
+    if unknown and lost:
+        exact, unknown = False, False   # a lower bound, from the old counts
+    if not lost and not unknown:
+        return metadata, ""
+    new_record = completeness.record_after_repair(record, kept, lost, exact, unknown)
+    marker = str(new_record["repaired"]["text"])
+    custom[completeness.CUSTOM_DATA_KEY] = json.dumps(new_record, sort_keys=True,
+                                                      separators=(",", ":"))
+    custom[completeness.REPAIRED_KEY] = marker
+    return metadata.with_custom_data(custom), marker
+
+
+def _json_dict(text: str | None) -> dict[str, Any] | None:
+    try:
+        value = json.loads(text) if text else None
+    except ValueError:
+        return None
+    return value if isinstance(value, dict) else None
 
 
 def _keep_original(path: Path, backup: Path) -> None:

@@ -88,10 +88,11 @@ class Damage:
     messages_lost: int | None = None            # None: the file does not say
     log_time_span_ns: tuple[int, int] | None = None  # messages' log times, from the chunk header
     lost_by_channel: tuple[tuple[int, int], ...] = ()  # (channel id, messages), when known
+    exact: bool = True      # False: some of the chunk's message indexes were lost too (a lower bound)
 
     def describe(self) -> str:
         lost = "messages lost: unknown" if self.messages_lost is None else \
-            f"{self.messages_lost} messages lost"
+            f"{'' if self.exact else 'at least '}{self.messages_lost} messages lost"
         span = ""
         if self.log_time_span_ns is not None:
             first, last = self.log_time_span_ns
@@ -113,6 +114,10 @@ class FileHealth:
     messages_lost: int | None = 0               # None: some loss the file cannot count
     messages_by_topic: tuple[tuple[str, int], ...] = ()
     chunks_without_crc: int = 0                 # good chunks whose content no CRC vouches for
+    #: False: ``messages_lost`` is a lower bound (the summary's statistics are gone and some
+    #: message indexes of a lost chunk went with it)
+    lost_exact: bool = True
+    lost_by_topic: tuple[tuple[str, int], ...] = ()  # messages_lost by topic (same exactness)
 
     @property
     def intact(self) -> bool:
@@ -128,7 +133,8 @@ class FileHealth:
         if self.intact:
             return (f"{self.path.name}: intact, {self.messages} messages in {self.chunks} "
                     f"chunks{unchecked}")
-        lost = "unknown" if self.messages_lost is None else str(self.messages_lost)
+        lost = "unknown" if self.messages_lost is None else \
+            f"{'' if self.lost_exact else 'at least '}{self.messages_lost}"
         lines = [f"{self.path.name}: {self.status.upper()} ({self.size_bytes} bytes): "
                  f"{self.messages} messages readable in {self.chunks} good chunks, "
                  f"{self.bad_chunks} bad chunks, messages lost: {lost}"]
@@ -374,9 +380,13 @@ class _Damages:
         self.indexed: dict | None = None
 
     def add(self, start: int, end: int, what: str, *, chunk: bool = False,
-            span: tuple[int, int] | None = None) -> None:
+            span: tuple[int, int] | None = None, exact: bool = True) -> None:
+        """``exact``: a lost chunk's own length led to the next record, so the message indexes
+        that follow it are all there to count its messages (else some went with the damage)."""
         entry = {"start": start, "end": end, "what": what, "chunk": chunk, "span": span,
-                 "lost": None, "by_channel": {}}
+                 "lost": None, "by_channel": {}, "exact": exact}
+        if self.indexed is not None:  # damage among a lost chunk's indexes: some went with it
+            self.indexed["exact"] = False
         self.items.append(entry)
         self.indexed = entry if chunk else None
 
@@ -386,9 +396,13 @@ class _Damages:
             by = self.indexed["by_channel"]
             by[index.channel_id] = by.get(index.channel_id, 0) + len(index.records)
 
+    @property
+    def exact(self) -> bool:
+        return all(d["exact"] for d in self.items if d["chunk"])
+
     def frozen(self) -> tuple[Damage, ...]:
         return tuple(Damage(d["start"], d["end"], d["what"], d["lost"], d["span"],
-                            tuple(sorted(d["by_channel"].items()))) for d in self.items)
+                            tuple(sorted(d["by_channel"].items())), d["exact"]) for d in self.items)
 
 
 def _scan(path: Path, data: bytes) -> FileScan:  # noqa: C901 - one pass over the record kinds
@@ -437,7 +451,8 @@ def _scan(path: Path, data: bytes) -> FileScan:  # noqa: C901 - one pass over th
             nxt = end if is_chunk and _chain_follows(data, end, 1) else _resync(
                 data, pos + 1, messages=chunks == 0 and not is_chunk)
             damages.add(pos, nxt, f"{'chunk' if is_chunk else _OPCODE_NAMES[opcode] + ' record'}: "
-                        f"{exc}", chunk=is_chunk, span=_time_span(content) if is_chunk else None)
+                        f"{exc}", chunk=is_chunk, span=_time_span(content) if is_chunk else None,
+                        exact=nxt == end)
             pos = nxt
             continue
         if opcode == Opcode.MESSAGE_INDEX:
@@ -502,11 +517,17 @@ def _scan(path: Path, data: bytes) -> FileScan:  # noqa: C901 - one pass over th
         problems.append("only the MCAP magic (8 bytes), no record" if n == 8
                         else "no MCAP header record")
     known_lost = sum(orphans.values()) + sum(d.messages_lost or 0 for d in damage)
+    # The summary's statistics count every message the writer wrote, per channel: when the
+    # summary is intact they give the loss exactly, whatever took the lost chunk's indexes.
+    trusted = statistics is not None and "summary CRC mismatch" not in problems and \
+        statistics.message_count >= readable and \
+        sum(statistics.channel_message_counts.values()) == statistics.message_count and \
+        all(statistics.channel_message_counts.get(cid, 0) >= c for cid, c in counts.items())
     if footer_at is not None:
         if statistics is None:
             problems.append("the summary has no statistics record")
         else:
-            if not any(d.messages_lost is None for d in damage) and \
+            if not damage and not any(d.messages_lost is None for d in damage) and \
                     statistics.message_count != readable + known_lost:
                 problems.append(f"the summary counts {statistics.message_count} messages; "
                                 f"{readable} are readable, {known_lost} known lost")
@@ -514,14 +535,28 @@ def _scan(path: Path, data: bytes) -> FileScan:  # noqa: C901 - one pass over th
                 problems.append(f"the summary counts {statistics.chunk_count} chunks; "
                                 f"{chunks} are readable")
     lost: int | None = known_lost
-    if any(d.messages_lost is None for d in damage):
+    exact = damages.exact
+    lost_by_channel: dict[int, int] = dict(orphans)
+    for d in damage:
+        for cid, count in d.lost_by_channel:
+            lost_by_channel[cid] = lost_by_channel.get(cid, 0) + count
+    if trusted and statistics is not None:
+        lost, exact = statistics.message_count - readable, True  # the summary knows the total
+        lost_by_channel = {cid: c - counts.get(cid, 0)
+                           for cid, c in statistics.channel_message_counts.items()
+                           if c > counts.get(cid, 0)}
+    elif any(d.messages_lost is None for d in damage):
         lost = None
         if statistics is not None and statistics.message_count >= readable:
-            lost = statistics.message_count - readable  # the summary knows the total
+            lost = statistics.message_count - readable
     by_topic: dict[str, int] = {}
     for cid, count in counts.items():
         topic = scan.channels[cid].topic
         by_topic[topic] = by_topic.get(topic, 0) + count
+    lost_by_topic: dict[str, int] = {}
+    for cid, count in lost_by_channel.items():
+        topic = scan.channels[cid].topic if cid in scan.channels else f"channel {cid}"
+        lost_by_topic[topic] = lost_by_topic.get(topic, 0) + count
 
     if not problems and not damage:
         status = "intact"
@@ -536,6 +571,8 @@ def _scan(path: Path, data: bytes) -> FileScan:  # noqa: C901 - one pass over th
         path=path, size_bytes=n, status=status, messages=readable, chunks=chunks, damage=damage,
         problems=tuple(problems), messages_lost=0 if status == "intact" else lost,
         messages_by_topic=tuple(sorted(by_topic.items())), chunks_without_crc=without_crc,
+        lost_exact=status == "intact" or (exact and lost is not None),
+        lost_by_topic=() if status == "intact" else tuple(sorted(lost_by_topic.items())),
     )
     return scan
 

@@ -503,3 +503,57 @@ class CompletenessTracker:
         if k <= end_k:
             holes.append((k, end_k))
         return holes
+
+
+# ------------------------------------------------------------------ after a repair
+REPAIRED_KEY = "ehs_ros.repaired"   # custom_data: "repaired: N of M messages lost" (ehs-ros repair)
+
+
+def repaired_text(lost: int | None, expected: int, exact: bool) -> str:
+    """``repaired: N of M messages lost`` (``at least N`` when ``exact`` is False; an unknown
+    number when ``lost`` is None: the messages a killed recorder had not yet flushed)."""
+    if lost is None:
+        return (f"repaired: an unknown number of messages lost (not flushed when the recording "
+                f"stopped), {expected} kept")
+    return f"repaired: {'' if exact else 'at least '}{lost} of {expected} messages lost"
+
+
+def record_after_repair(record: Mapping[str, Any] | None, kept: Mapping[str, int],
+                        lost: Mapping[str, int], exact: bool, unknown: bool) -> dict[str, Any]:
+    """The ``ehs_ros.completeness`` record of a repaired bag, from what the repair kept.
+
+    ``kept``: messages per topic the repaired bag holds; ``lost``: messages per topic the
+    repair could not save (a lower bound unless ``exact``); ``unknown``: some loss could not be
+    counted at all. The recorder's record (None: the bag had none) is kept with ``written``
+    set to what the bag now holds (the recorder's count in ``recorded``), ``lost_in_repair``
+    per topic, the summary line first in ``problems`` and ``repaired``; any loss makes the bag
+    incomplete, whatever the recorder found at close.
+    """
+    out: dict[str, Any] = json.loads(json.dumps(dict(record))) if record is not None else {
+        "complete": None, "problems": [], "warnings": [], "topics": {}}
+    total_lost = sum(lost.values())
+    expected = sum(kept.values()) + total_lost
+    text = repaired_text(None if unknown and not total_lost else total_lost, expected,
+                         exact and not unknown)
+    found = out.get("topics")
+    topics: dict[str, Any] = found if isinstance(found, dict) else {}
+    for name in sorted(set(kept) | set(lost)):
+        old = topics.get(name)
+        entry: dict[str, Any] = old if isinstance(old, dict) else {}
+        if "written" in entry and "recorded" not in entry:
+            entry["recorded"] = entry["written"]
+        entry["written"] = kept.get(name, 0)
+        if lost.get(name):
+            entry["lost_in_repair"] = lost[name]
+        topics[name] = entry
+    out["topics"] = topics
+    problems = [p for p in (out.get("problems") or []) if not str(p).startswith("repaired: ")]
+    if total_lost or unknown:
+        problems.insert(0, text + (" (" + ", ".join(f"{t}: {n}" for t, n in sorted(lost.items()) if n)
+                                   + ")" if total_lost else ""))
+        out["complete"] = False
+    out["problems"] = problems
+    out["repaired"] = {"text": text, "lost": None if unknown and not total_lost else total_lost,
+                       "of": expected, "exact": exact and not unknown,
+                       "lost_by_topic": {t: n for t, n in sorted(lost.items()) if n}}
+    return out
