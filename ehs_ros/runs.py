@@ -84,6 +84,19 @@ class RecordedRun:
         return [e for e in self.safety_events if VALVE_NEUTRAL_ACTION in str(e.get("action", ""))]
 
     @property
+    def missed_ticks(self) -> dict[str, Any] | None:
+        """The realtime plant's missed ticks (:mod:`ehs_ros.loop.missed_ticks`), from the
+        completeness record; None when the bag does not say (lockstep, an older recorder)."""
+        record = (self.completeness or {}).get("missed_ticks")
+        return record if isinstance(record, dict) else None
+
+    def missed_ticks_line(self) -> str | None:
+        """One line on the plant's missed ticks, loud above 0.1 %; None when there were none."""
+        from .loop.missed_ticks import missed_ticks_line
+
+        return missed_ticks_line(self.missed_ticks)
+
+    @property
     def complete(self) -> bool | None:
         """True/False as the recorder checked the bag at close; None when unknown."""
         return None if self.completeness is None else bool(self.completeness.get("complete"))

@@ -516,3 +516,23 @@ def fast(monkeypatch: pytest.MonkeyPatch) -> list[int]:
 
     monkeypatch.setattr(completeness.CompletenessTracker, "add_stamps", add_stamps)
     return taken
+
+
+def test_the_realtime_plants_missed_ticks_are_in_the_record_beside_a_complete_bag() -> None:
+    """The plant's own missed ticks (its status's realtime.missed_ticks) go into the record, and
+    a plant restarted under the same name adds its own; they never make the bag incomplete."""
+    t = realtime_tracker()
+    stamps = [k * TAU for k in range(100) if k not in (30, 31, 32)]
+    for key in PLANT[:3] + CONTROLLER:
+        for s in stamps:
+            t.add(N[key], s)
+    missed = {"due": 100, "taken": 97, "missed": 3, "share": 0.03, "longest_gap_s": 0.004, "period_s": 0.001}
+    status(t, "/plant", {k: len(stamps) for k in PLANT[:3]}, realtime={"missed_ticks": missed})
+    status(t, "/controller", {k: len(stamps) for k in CONTROLLER})
+    r = t.report()
+    assert r["complete"] and r["missed_ticks"] == missed
+    status(t, "/plant", {k: 10 for k in PLANT[:3]}, realtime={"missed_ticks": {**missed, "due": 10, "taken": 9,
+                                                                                  "missed": 1, "longest_gap_s": 0.002}})
+    both = t.report()["missed_ticks"]
+    assert (both["due"], both["missed"], both["longest_gap_s"]) == (110, 4, 0.004)
+    assert lockstep_tracker().report()["missed_ticks"] is None

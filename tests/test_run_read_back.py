@@ -52,3 +52,58 @@ def test_run_of_a_run_not_cut_has_no_note(tmp_path: Path, capsys: pytest.Capture
     assert "recorded run (optimal_reaching, scenario 2, lockstep):" in out
     assert "safety supervisor" not in out.lower()
     assert json.loads((tmp_path / "m.json").read_text())["cut_by_safety_supervisor"] == []
+
+
+MISSED = {"due": 5001, "taken": 4650, "missed": 351, "share": 351 / 5001, "longest_gap_s": 0.0123,
+          "period_s": 0.001}
+
+
+def _with_missed_ticks(monkeypatch: pytest.MonkeyPatch, record: dict | None) -> None:
+    """The sample bag as if its completeness record carried the realtime plant's missed ticks."""
+    import ehs_ros.runs as runs
+
+    real = runs.read_run
+
+    def read(*args, **kwargs):
+        run = real(*args, **kwargs)
+        run.completeness = {**(run.completeness or {}), "missed_ticks": record}
+        return run
+
+    monkeypatch.setattr(runs, "read_run", read)
+
+
+def test_run_says_its_missed_ticks_in_one_loud_line_apart_from_the_cuts(tmp_path: Path, capsys, monkeypatch) -> None:
+    _with_missed_ticks(monkeypatch, MISSED)
+    _read_back_of(SAMPLES / "optimal_reaching-s2", "optimal_reaching", tmp_path / "m.json")
+    out = capsys.readouterr().out
+    lines = [line for line in out.splitlines() if "MISSED TICKS" in line]
+    assert len(lines) == 1, out
+    assert "missed 351 of 5001 ticks at 1000 Hz (7.02 %), longest gap 12.3 ms" in lines[0]
+    assert "not safety cuts" in lines[0] and "safety supervisor" not in out.lower()
+    assert json.loads((tmp_path / "m.json").read_text())["missed_ticks"] == MISSED
+
+
+def test_run_without_missed_ticks_says_nothing_of_them(tmp_path: Path, capsys, monkeypatch) -> None:
+    _with_missed_ticks(monkeypatch, {**MISSED, "missed": 0, "taken": 5001, "share": 0.0})
+    _read_back_of(SAMPLES / "optimal_reaching-s2", "optimal_reaching", tmp_path / "m.json")
+    out = capsys.readouterr().out
+    assert "missed ticks" not in out.lower() and "note:" not in out
+
+
+def test_compare_and_evaluate_name_the_missed_ticks_beside_the_cut(tmp_path: Path, monkeypatch) -> None:
+    from ehs_ros.study import comparison as cmp
+    from ehs_ros.study.scenarios import load_paper_results, load_scenarios
+
+    _with_missed_ticks(monkeypatch, MISSED)
+    import ehs_ros.runs as runs
+
+    series = [cmp.from_recorded(runs.read_run(SAMPLES / name), load_scenarios(), label=name)
+              for name in ("levant-s2", "optimal_reaching-s2")]
+    series[1].missed_ticks = None                      # the second run: none recorded
+    comparison = cmp.compare(series, load_paper_results())
+    text = cmp.print_summary(comparison)
+    notes = [line for line in text.splitlines() if line.startswith("note: ")]
+    assert any("levant-s2: CUT BY THE PLANT'S SAFETY SUPERVISOR" in n for n in notes)
+    (missed,) = [n for n in notes if "MISSED TICKS" in n]
+    assert missed.startswith("note: levant-s2: MISSED TICKS: the plant missed 351 of 5001")
+    assert comparison.as_json()["runs"][0]["missed_ticks"] == MISSED

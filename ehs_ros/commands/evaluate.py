@@ -113,6 +113,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"  note: the recording was cut by the plant's safety supervisor: "
               f"{'; '.join(safety_event_text(e) for e in cut)}. The recorded run is not a complete run of "
               f"{recorded.law}; the simulated closed loop has no supervisor, so the two compare only{until}")
+    missed = recorded_run.missed_ticks_line()
+    if missed is not None:
+        print(f"  note: the recording: {missed}")
     comparison = cmp.compare(runs, load_paper_results(), [], tolerance)
 
     sections = []
@@ -135,6 +138,7 @@ def run(args: argparse.Namespace) -> int:
                                    "open_loop": {**summary, "same_law_and_gains_as_recorded": same},
                                    "recorded_safety_events": recorded_run.safety_events,
                                    "cut_by_safety_supervisor": cut,
+                                   "missed_ticks": recorded_run.missed_ticks,
                                    "closed_loop": None if args.open_loop_only else comparison.as_json()}
         write_json(args.out / "evaluate.json", payload)
     except OSError as exc:

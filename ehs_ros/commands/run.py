@@ -651,13 +651,17 @@ def _read_back(args: argparse.Namespace, scenario: Any, bag_dir: Path, figure: P
     metrics.update({"law": args.law, "scenario": scenario.id, "mode": args.mode, "wall_time_s": wall,
                     "bag": str(bag_dir), "message_counts": recorded.message_counts,
                     "complete": complete, "completeness": recorded.completeness,
-                    "interrupted": interrupted, "timed_out": timed_out, "cut_by_safety_supervisor": cut})
+                    "interrupted": interrupted, "timed_out": timed_out, "cut_by_safety_supervisor": cut,
+                    "missed_ticks": recorded.missed_ticks})
     if "error" not in metrics:
         _print_metrics(metrics)
     else:
         print(f"ehs-ros run: no metrics: {metrics['error']}", file=sys.stderr)
     if cut:
         print(f"  note: {safety_cut_note(cut)}")
+    missed = recorded.missed_ticks_line()
+    if missed is not None:
+        print(f"  note: {missed}")
     _print_completeness(recorded.completeness, summary, args.mode)
     if figure is not None and "error" not in metrics:
         png = run_figure(recorded, figure,

@@ -33,6 +33,10 @@ What is exact and what is approximate:
 - A status without ``identity`` is told apart from a restarted instance of the same node by
   its counts: a count that goes down starts a new instance (the old counts are kept).
 
+The record also carries the realtime plant's ``missed_ticks`` (from its status: ticks it
+should have taken and did not, :mod:`ehs_ros.loop.missed_ticks`): samples never published, so
+not a problem of the bag, but part of the run's result.
+
 The bag is ``complete`` when ``problems`` is empty. Only the per-step topics decide it; a
 count deficit on another topic (a status or settings message published before the recorder
 joined: latched topics keep the last one only) is a warning.
@@ -142,6 +146,7 @@ class _Instance:
     identity: str
     published: dict[str, int] = field(default_factory=dict)
     final: bool = False
+    missed_ticks: dict[str, Any] | None = None      # a realtime plant's (realtime.missed_ticks)
 
 
 def _ranges(missing: Iterable[int]) -> list[list[int]]:
@@ -362,8 +367,27 @@ class CompletenessTracker:
         previous = self._instances.get(identity)
         if previous is not None and any(counts.get(t, 0) < c for t, c in previous.published.items()):
             self._retired.append(previous)   # the same name counting from 0: a new instance
-        self._instances[identity] = _Instance(identity, counts, bool(status.get("final")))
+        realtime = status.get("realtime")
+        missed = realtime.get("missed_ticks") if isinstance(realtime, Mapping) else None
+        if previous is not None and missed is None:
+            missed = previous.missed_ticks
+        self._instances[identity] = _Instance(identity, counts, bool(status.get("final")),
+                                              dict(missed) if isinstance(missed, Mapping) else None)
         return True
+
+    def missed_ticks(self) -> dict[str, Any] | None:
+        """The realtime plant's missed ticks (its status's ``realtime.missed_ticks``,
+        :mod:`ehs_ros.loop.missed_ticks`), summed over its instances; None if no status
+        carried them (lockstep, or an older plant)."""
+        records = [i.missed_ticks for i in [*self._retired, *self._instances.values()] if i.missed_ticks]
+        if not records:
+            return None
+        out: dict[str, Any] = dict(records[-1])
+        for key in ("due", "taken", "missed"):
+            out[key] = sum(int(r.get(key) or 0) for r in records)
+        out["longest_gap_s"] = max(float(r.get("longest_gap_s") or 0.0) for r in records)
+        out["share"] = out["missed"] / out["due"] if out["due"] else 0.0
+        return out
 
     def add_status_text(self, text: str) -> bool:
         try:
@@ -434,6 +458,8 @@ class CompletenessTracker:
             "problems": problems,
             "warnings": warnings,
             "topics": topics,
+            # Not a problem of the bag (those samples were never published): the run's own result.
+            "missed_ticks": self.missed_ticks(),
         }
 
     def _series_entry(self, s: _Series, published: int | None, problems: list[str],

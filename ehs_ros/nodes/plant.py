@@ -76,6 +76,7 @@ from ..config import ConfigError
 from ..loop.plant_lockstep import (ACCEPT, ADVANCE, DONE, GIVE_UP, HOLD, PUBLISH, RESEND, LockstepProtocol,
                                    parse_progress, window_note)
 from ..loop.diagnostics import plant_diagnostic
+from ..loop.missed_ticks import LOUD_SHARE, MissedTicks, missed_ticks_line
 from ..loop.plant_realtime import RealtimeCommands
 from ..loop.recorder_gate import GIVE_UP as GATE_GIVE_UP, OPEN as GATE_OPEN, RecorderGate, TopicMatch
 from ..loop.supervisor import Supervisor, config_for_plant
@@ -390,8 +391,7 @@ class PlantNode(ManagedLoopNode):
         self._rt_timer = None
         self._t0_mono = 0
         self._wall_offset_ns = 0
-        self._last_tick_mono = 0
-        self.missed_deadlines = 0
+        self.missed_ticks = MissedTicks(self.period.tau_ns)
         self._wall_start = 0.0
         self._cpu_start = 0.0
         self._arm_refusal = ""
@@ -480,7 +480,8 @@ class PlantNode(ManagedLoopNode):
         if self.protocol is not None:
             d["lockstep"] = self.protocol.describe()
         if self.commands is not None:
-            d["realtime"] = {**self.commands.describe(), "missed_deadlines": self.missed_deadlines,
+            d["realtime"] = {**self.commands.describe(), "missed_deadlines": self.missed_ticks.missed,
+                             "missed_ticks": self.missed_ticks.summary(),
                              "timer_lateness": self._thread.lateness.summary() if self._thread is not None else None}
         return d
 
@@ -890,11 +891,7 @@ class PlantNode(ManagedLoopNode):
             now = time.monotonic_ns()
             wall = time.time_ns()
             t_ns = now - self._t0_mono
-            if self._last_tick_mono:
-                gap = now - self._last_tick_mono
-                if 2 * gap > 3 * self.period.tau_ns:          # more than 1.5 periods: samples missed
-                    self.missed_deadlines += (gap + self.period.tau_ns // 2) // self.period.tau_ns - 1
-            self._last_tick_mono = now
+            self.missed_ticks.tick(now)           # ticks not taken before this one (overrun, stall)
             if self.n_steps and t_ns >= self.n_steps * self.period.tau_ns + self.period.tau_ns // 2:
                 self._finish()
                 return
@@ -957,8 +954,13 @@ class PlantNode(ManagedLoopNode):
         else:
             c = self.supervisor.counters
             timer = f"; sampling timer {self._thread.lateness.text()}" if self._thread is not None else ""
-            self.log.info(f"done: {self.samples} samples in {wall:.3f} s wall, {self.missed_deadlines} deadlines "
-                          f"missed, {c['dropped_stale']} stale commands dropped, {self._counts_text()}{timer}")
+            missed = self.missed_ticks
+            self.log.info(f"done: {self.samples} samples in {wall:.3f} s wall, {missed.missed} deadlines "
+                          f"missed (longest gap {missed.longest_gap_ns * 1e-6:.3g} ms), {c['dropped_stale']} stale "
+                          f"commands dropped, {self._counts_text()}{timer}")
+            line = missed_ticks_line(missed.summary())
+            if line is not None:
+                (self.log.warning if missed.share > LOUD_SHARE else self.log.info)(line)
             if self._thread is not None:
                 self._thread.stop()
             if self._rt_timer is not None:

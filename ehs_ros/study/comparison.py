@@ -67,6 +67,9 @@ class RunSeries:
     #: A recorded run's safety events in which the plant's supervisor put the valve neutral
     #: (:meth:`ehs_ros.runs.RecordedRun.valve_neutral_events`): the run was cut there.
     safety_events: list[dict[str, Any]] = field(default_factory=list)
+    #: A recorded realtime run's missed ticks (:attr:`ehs_ros.runs.RecordedRun.missed_ticks`):
+    #: samples the plant never took; None when the bag does not say.
+    missed_ticks: dict[str, Any] | None = None
 
     @property
     def sample_period_s(self) -> float:
@@ -175,7 +178,8 @@ def from_recorded(run: Any, scenarios: Mapping[str, Scenario], label: str | None
                        mode=summary.get("mode"), activation_s=act, scenario=scenario,
                        loop_metrics=run.loop_statistics(), details={"controller_settings": run.controller_settings,
                                 "plant_settings": run.plant_settings, "custom_data": run.custom_data},
-                       safety_events=list(run.valve_neutral_events()) if hasattr(run, "valve_neutral_events") else [])
+                       safety_events=list(run.valve_neutral_events()) if hasattr(run, "valve_neutral_events") else [],
+                       missed_ticks=getattr(run, "missed_ticks", None))
     return series
 
 
@@ -286,7 +290,7 @@ class Comparison:
                 paper = {"mean_abs_error_m": numbers.mean_abs_error_m.get(r.law),
                          "convergence_time_s": numbers.convergence_time_s.get(r.law)}
             runs.append({"run": r.label, "source": r.source, "settings": r.settings, "metrics": r.metrics,
-                         "paper": paper, "safety_events": r.safety_events})
+                         "paper": paper, "safety_events": r.safety_events, "missed_ticks": r.missed_ticks})
         return finite_or_none({"runs": runs, "skipped": [{"source": s.source, "reason": s.reason}
                                                          for s in self.skipped],
                                "differences": self.difference_rows()})
@@ -311,8 +315,17 @@ def safety_notes(comparison: Comparison) -> list[str]:
             for r in comparison.runs if r.safety_events]
 
 
+def missed_ticks_notes(comparison: Comparison) -> list[str]:
+    """One line per recorded realtime run whose plant missed ticks (loud above 0.1 %), told
+    apart from the safety cuts: those samples were never taken."""
+    from ..loop.missed_ticks import missed_ticks_line
+
+    lines = ((r.label, missed_ticks_line(r.missed_ticks)) for r in comparison.runs)
+    return [f"{label}: {line}" for label, line in lines if line is not None]
+
+
 def compare_notes(comparison: Comparison) -> list[str]:
-    notes = safety_notes(comparison)
+    notes = safety_notes(comparison) + missed_ticks_notes(comparison)
     for r in comparison.runs:
         m = r.metrics
         where = f"scenario {r.scenario.id}'s window" if r.scenario else "activation"
@@ -378,5 +391,5 @@ def print_summary(comparison: Comparison) -> str:
         out += ["", text_table(comparison.difference_rows(), DIFFERENCE_COLUMNS)]
     for s in comparison.skipped:
         out.append(f"left out: {s.source}: {s.reason}")
-    out += [f"note: {n}" for n in safety_notes(comparison)]
+    out += [f"note: {n}" for n in safety_notes(comparison) + missed_ticks_notes(comparison)]
     return "\n".join(out)
