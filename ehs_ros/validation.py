@@ -126,6 +126,18 @@ NODE_CONTROL_PERIOD_S = 1e-3
 #: The default sampling (= control) period of the offline studies (``reproduce``, ``tune``,
 #: campaigns): the paper's 1e-5 s (see docs/results.md).
 STUDY_SAMPLING_PERIOD_S = 1e-5
+#: The valve's full-scale command [V]: the paper's Table 1 model counts the proportional valve's
+#: input as u in +-100 V (the bench's register map scales its +-10 V amplifier input onto it,
+#: msgs_config/bench_modbus.yaml). A valve limit is in (0, this]: more is no valve.
+VALVE_FULL_SCALE_V = 100.0
+#: The longest run [s] (a plant's duration_s, ``ehs-ros run --duration``): 1e6 s, 11.6 days,
+#: longer than any bench session. Sample times k*tau_ns are exact in float64 nanoseconds up to
+#: 2**53 ns (104 days); this keeps a tenfold margin (and a 1 kHz run would record 1e9 samples).
+MAX_RUN_DURATION_S = 1e6
+#: The longest span of bag time [s] a replay option may name (start offset, duration, delay):
+#: 1e9 s, 31.7 years. Bag stamps are int64 nanoseconds (292 years); a value beyond them is no
+#: place in any bag, and a wait beyond them overflows the clocks.
+MAX_BAG_SPAN_S = 1e9
 
 
 @dataclass(frozen=True)

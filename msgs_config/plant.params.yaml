@@ -12,7 +12,7 @@ plant:
     tau_s: 0.001  # sample/control period tau (a whole number of ns); rate_hz is its alias; a number > 0 [s]; rate_hz*tau_s = 1
     rate_hz: 1000.0  # sample/control rate 1/tau (alias of tau_s); a number > 0 [Hz]; rate_hz*tau_s = 1
     max_substep_s: 1.0e-05  # largest RK4 substep; a number > 0 [s]
-    duration_s: 0.0  # run length; 0 = forever (lockstep: samples k = 0..round(duration/tau)); a number >= 0 [s]
+    duration_s: 0.0  # run length; 0 = forever (lockstep: samples k = 0..round(duration/tau)); bounded (11.6 days): sample times stay exact in float64 ns; a number in [0, 1e+06] [s]
     y0_m: 0.0  # initial position (default: the plant file's y0_m); a number [m]
     v0_m_per_s: 0.0  # initial velocity (default: the plant file's v0_m_per_s); a number [m/s]
     P1_0_Pa: 4728476.821192053  # initial pressure of chamber A (both or neither) (default: the plant file's P1_0_Pa, else its x3(0) = 0 choice with P1 + P2 = Ps + Pr); a number [Pa]
@@ -31,7 +31,7 @@ plant:
     recorder_timeout_s: 30.0  # lockstep with recorder_window > 0: give up after the recorder held the loop this long without progress; realtime with wait_for_recorder: after this long without the recorder at start; a number > 0 [s]
     auto_arm: true  # arm once at start (default: true for the sim backend, false otherwise); true or false
     controller: ''  # the only controller node accepted (fully qualified, or a bare name); '' = the first heard when armed; a string
-    valve_limit_V: 100.0  # valve command saturation |u| <= this; a number > 0 [V]
+    valve_limit_V: 100.0  # valve command saturation |u| <= this; at most the valve's full scale (Table 1); a number in (0, 100] [V]
     slew_rate_V_per_s: 0.0  # largest rate of change of the valve command; 0 = off; a number >= 0 [V/s]
     stale_timeout_s: 0.003  # realtime: drop commands older than this, neutral without a fresh one (default: 3 periods); a number > 0 [s]
     soft_stroke_min_m: -0.225  # soft stroke limit: neutral and disarmed below (default: 5 % of the stroke inside stroke_min_m); a number [m]

@@ -8,9 +8,9 @@ replay:
     bag: ''  # bag directory or .mcap/.db3 file (required); a string
     rate: 1.0  # playback rate factor; 0 = as fast as possible (settable: set_rate); a number >= 0, settable
     loop: false  # play again at the end; true or false
-    start_offset_s: 0.0  # bag seconds skipped from the first message; a number >= 0 [s]
-    duration_s: 0.0  # bag seconds played; 0 = to the end; a number >= 0 [s]
-    delay_s: 0.0  # wall seconds to wait before playing; a number >= 0 [s]
+    start_offset_s: 0.0  # bag seconds skipped from the first message; a number in [0, 1e+09] [s]
+    duration_s: 0.0  # bag seconds played; 0 = to the end; a number in [0, 1e+09] [s]
+    delay_s: 0.0  # wall seconds to wait before playing; a number in [0, 1e+09] [s]
     topics: []  # topics to play; [] = all; a list of strings
     topics_regex: ''  # also play topics matching this regex; '' = none; a string
     exclude_topics: []  # topics not to play; a list of strings
@@ -23,4 +23,4 @@ replay:
     quiet: false  # no progress lines; true or false
     realtime_priority: 50  # SCHED_FIFO priority 1..99 of the player thread when rate > 0; 0 = normal scheduling; an integer in [0, 99]
     wait_for_all_acked_s: 5.0  # at the end, wait at most this long for every subscriber to acknowledge the reliable messages; 0 = no wait; a number >= 0 [s]
-    seek_s: 0.0  # set to seek: seconds after the bag's first message (settable); a number >= 0 [s], settable
+    seek_s: 0.0  # set to seek: seconds after the bag's first message (settable); a number in [0, 1e+09] [s], settable

@@ -129,6 +129,9 @@ CASES: dict[str, list[tuple[list[str], int, str]]] = {
         (["{truncated_bag}", "--rate", "fast"], 2, USAGE),
         (["{bad_metadata_bag}", "--info"], 2, "not valid YAML (line 2, column 1)"),
         (["{sample_bag}", "--topics", "/nope", "/nix"], 2, "--topics /nope /nix: none of them is in the bag"),
+        (["{truncated_bag}", "--start-offset", "1e300"], 2,       # was: OverflowError, "unexpected error", rc 1
+         NODE + "parameter start_offset_s=1e+300: must be in [0, 1e+09] [s]"),
+        (["{truncated_bag}", "--delay", "1e300"], 2, NODE + "parameter delay_s=1e+300: must be in [0, 1e+09] [s]"),
     ],
     "reproduce": [
         (["--plant", "{unparsable_yaml}", "--no-progress"], 2, "unparsable_yaml.yaml"),
@@ -144,6 +147,10 @@ CASES: dict[str, list[tuple[list[str], int, str]]] = {
         (["--params-file", "{list_yaml}"], 2, "list_yaml.yaml"),
         (["--law", "bang_bang"], 2, "bang_bang"),
         (["--mode", "sometimes"], 2, USAGE),
+        # the nodes' own checks, before any work (was: the node refused 1e12 Hz after the bag was made)
+        (["--rate", "1e12"], 2, "--rate=1000000000000.0: must be a rate whose period 1/rate_hz is a whole number"),
+        (["--duration", "1e12"], 2, "--duration=1000000000000.0: must be in (0, 1e+06] [s]"),
+        (["--duration", "0"], 2, "--duration=0.0: must be in (0, 1e+06] [s]"),
     ],
     "sweep": [
         (["--scenario", "all"], 2, "this command runs one scenario"),
@@ -156,6 +163,7 @@ CASES: dict[str, list[tuple[list[str], int, str]]] = {
         (["levant", "--maxiter", "many"], 2, USAGE),
         (["levant", "--out", "{garbage_bag_dir}"], 2, "is a directory"),          # refused before the work
         (["levant", "--json", "{unwritable_dir}"], 2, "--json /proc/ehs_ros_no_such_dir: cannot write"),
+        (["levant", "--valve-limit", "1e9"], 2, "--valve-limit=1000000000.0: must be in (0, 100] [V]"),
     ],
     "virtual-bench": [
         (["--map", "{unparsable_yaml}"], 2, "unparsable_yaml.yaml"),

@@ -115,6 +115,26 @@ def test_ranges_and_enumerations_where_they_exist():
     assert recorder["realtime_priority"].maximum == 99 and recorder["executor"].choices
 
 
+def test_the_valve_limit_and_the_times_have_physical_bounds():
+    """valve_limit_V in (0, the valve's full scale 100 V]; a run's duration_s at most 1e6 s;
+    a replay's times at most 1e9 s (beyond, the ns clocks overflow: 'unexpected error' before)."""
+    from ehs_ros.config import ConfigError
+    from ehs_ros.nodes._params import descriptor
+
+    plant = {s.name: s for s in tables.specs_of("plant")}
+    assert plant["valve_limit_V"].check(100.0) == 100.0
+    with pytest.raises(ConfigError, match=r"^valve_limit_V=1000000000.0: must be in \(0, 100\] \[V\]$"):
+        plant["valve_limit_V"].check(1e9)
+    assert descriptor(plant["valve_limit_V"]).floating_point_range[0].to_value == 100.0
+    with pytest.raises(ConfigError, match=r"^duration_s=1000000000000.0: must be in \[0, 1e\+06\] \[s\]$"):
+        plant["duration_s"].check(1e12)
+    replay = {s.name: s for s in tables.specs_of("replay")}
+    for name in ("start_offset_s", "duration_s", "delay_s", "seek_s"):
+        with pytest.raises(ConfigError, match=r"must be in \[0, 1e\+09\] \[s\]"):
+            replay[name].check(1e300)
+        assert replay[name].check(1e9) == 1e9
+
+
 def test_the_default_bag_directory_names_the_namespace():
     """Two rigs started in the same second from one directory (two launches) get a bag each."""
     import time

@@ -105,8 +105,9 @@ class TuneProblem:
         self.tolerance_m = check_tolerance(self.tolerance_m)
         if not (math.isfinite(self.weight) and self.weight >= 0.0):
             raise ConfigError(f"--weight={self.weight!r} m/(V/s): must be >= 0")
-        if not (math.isfinite(self.valve_limit_V) and self.valve_limit_V > 0.0):
-            raise ConfigError(f"--valve-limit={self.valve_limit_V!r} V: must be > 0")
+        from ..nodes.parameters import plant_specs      # the plant's own check of its valve limit
+        from ..validation import by_name
+        self.valve_limit_V = by_name(plant_specs())["valve_limit_V"].check(self.valve_limit_V, "--valve-limit")
         start = load_law_gains([self.law])[self.law]
         alpha_given = "alpha" in self.start_gains
         start.update(self.start_gains)

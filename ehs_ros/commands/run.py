@@ -35,6 +35,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from datetime import datetime
 from pathlib import Path
 from collections.abc import Callable
@@ -47,7 +48,8 @@ from ..errors import RunError
 from ..laws import get_law, law_names
 from ..nodes._harness import node_command, node_environment
 from ..reproduction import load_scenarios, select_scenario
-from ..validation import NODE_CONTROL_PERIOD_S
+from ..nodes.parameters import plant_specs
+from ..validation import NODE_CONTROL_PERIOD_S, by_name, check_period
 
 NAME = "run"
 HELP = "run the closed loop over ROS 2 and record it in a bag"
@@ -396,16 +398,17 @@ def _take_domain(requested: int | None, namespace: str = "/", probes: int = DOMA
 def _check(args: argparse.Namespace) -> None:
     get_law(args.law)
     args.namespace = topics.check_namespace(args.namespace, "--namespace")
-    if not (math.isfinite(args.rate) and args.rate > 0):
-        raise ConfigError(f"--rate={args.rate!r} Hz: must be > 0")
+    # The plant's and the controller's own checks (one check, in one place), named as typed here:
+    # a rate they would refuse at start is refused before any work (no empty bag left behind).
+    check_period(rate_hz=args.rate, rate_name="--rate")
     if args.tolerance <= 0 or not math.isfinite(args.tolerance):
         raise ConfigError(f"--tolerance={args.tolerance!r} m: must be > 0")
     if args.domain_id is not None and not 0 <= args.domain_id <= 101:
         raise ConfigError(f"--domain-id={args.domain_id!r}: must be in 0..101")
     if args.timeout is not None and not (math.isfinite(args.timeout) and args.timeout > 0):
         raise ConfigError(f"--timeout={args.timeout!r} s: must be a finite number of seconds > 0")
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        raise ConfigError(f"--duration={args.duration!r} s: must be a finite number of seconds > 0")
+    if args.duration is not None:       # the plant's duration_s, but > 0 (0 is its "forever")
+        replace(by_name(plant_specs())["duration_s"], min_open=True).check(args.duration, "--duration")
     _check_backend(args)
     if args.composed is None:
         args.composed = args.mode == "lockstep"

@@ -23,7 +23,8 @@ import time
 from typing import Any
 from collections.abc import Iterable, Mapping, Sequence
 
-from ..validation import BOOL, FLOAT, INT, NODE_CONTROL_PERIOD_S, STR, STR_LIST, Spec, by_name
+from ..validation import (BOOL, FLOAT, INT, MAX_BAG_SPAN_S, MAX_RUN_DURATION_S, NODE_CONTROL_PERIOD_S, STR, STR_LIST,
+                          VALVE_FULL_SCALE_V, Spec, by_name)
 
 MODES = ("lockstep", "realtime")
 TIMINGS = ("thread", "ros_timer")
@@ -159,7 +160,9 @@ def plant_specs(backend_names: Sequence[str] = ("sim", "modbus"), backend_option
         *backend_options,
         common["parameters_file"], common["mode"], *period_specs("sample/control"),
         _positive("max_substep_s", 1e-5, "largest RK4 substep", "s"),
-        _non_negative("duration_s", 0.0, "run length; 0 = forever (lockstep: samples k = 0..round(duration/tau))", "s"),
+        _non_negative("duration_s", 0.0, "run length; 0 = forever (lockstep: samples k = 0..round(duration/tau)); "
+                      "bounded (11.6 days): sample times stay exact in float64 ns", "s",
+                      maximum=MAX_RUN_DURATION_S),
         *(_f(name, 0.0, plant_doc[name], _OVERRIDE_DOC[name][1], derived=f"the plant file's {name}")
           for name in PLANT_OVERRIDES),
         Spec("wait_for_subscribers", INT, 1, "joint_state subscribers to wait for before the first sample",
@@ -180,7 +183,8 @@ def plant_specs(backend_names: Sequence[str] = ("sim", "modbus"), backend_option
              derived="backend == sim"),
         Spec("controller", STR, "", "the only controller node accepted (fully qualified, or a bare name); '' = the "
              "first heard when armed"),
-        _positive("valve_limit_V", 100.0, "valve command saturation |u| <= this", "V"),
+        _positive("valve_limit_V", VALVE_FULL_SCALE_V, "valve command saturation |u| <= this; at most the valve's "
+                  "full scale (Table 1)", "V", maximum=VALVE_FULL_SCALE_V),
         _non_negative("slew_rate_V_per_s", 0.0, "largest rate of change of the valve command; 0 = off", "V/s"),
         _positive("stale_timeout_s", DEFAULT_STALE_PERIODS * NODE_CONTROL_PERIOD_S,
                   f"realtime: drop commands older than this, neutral without a fresh one (default: "
@@ -242,9 +246,9 @@ def replay_specs() -> list[Spec]:
         _non_negative("rate", 1.0, "playback rate factor; 0 = as fast as possible (settable: set_rate)",
                       read_only=False),
         Spec("loop", BOOL, False, "play again at the end"),
-        _non_negative("start_offset_s", 0.0, "bag seconds skipped from the first message", "s"),
-        _non_negative("duration_s", 0.0, "bag seconds played; 0 = to the end", "s"),
-        _non_negative("delay_s", 0.0, "wall seconds to wait before playing", "s"),
+        _non_negative("start_offset_s", 0.0, "bag seconds skipped from the first message", "s", maximum=MAX_BAG_SPAN_S),
+        _non_negative("duration_s", 0.0, "bag seconds played; 0 = to the end", "s", maximum=MAX_BAG_SPAN_S),
+        _non_negative("delay_s", 0.0, "wall seconds to wait before playing", "s", maximum=MAX_BAG_SPAN_S),
         Spec("topics", STR_LIST, [], "topics to play; [] = all"),
         Spec("topics_regex", STR, "", "also play topics matching this regex; '' = none"),
         Spec("exclude_topics", STR_LIST, [], "topics not to play"),
@@ -261,7 +265,7 @@ def replay_specs() -> list[Spec]:
         _non_negative("wait_for_all_acked_s", 5.0, "at the end, wait at most this long for every subscriber to "
                       "acknowledge the reliable messages; 0 = no wait", "s"),
         _non_negative("seek_s", 0.0, "set to seek: seconds after the bag's first message (settable)", "s",
-                      read_only=False),
+                      maximum=MAX_BAG_SPAN_S, read_only=False),
     ]
 
 
