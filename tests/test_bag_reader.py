@@ -187,7 +187,7 @@ def test_truncated_mcap_is_a_clear_error_and_best_effort_reads_the_prefix(tmp_pa
     assert got == full[: len(got)]          # the readable part, in order, nothing invented
 
 
-def test_corrupted_chunk_is_a_clear_error_and_best_effort_stops_there(tmp_path: Path) -> None:
+def test_corrupted_chunk_is_a_clear_error_and_best_effort_skips_only_it(tmp_path: Path) -> None:
     bag_dir = many_chunk_bag(tmp_path)
     (mcap,) = bag_dir.glob("*.mcap")
     data = bytearray(mcap.read_bytes())
@@ -200,9 +200,12 @@ def test_corrupted_chunk_is_a_clear_error_and_best_effort_stops_there(tmp_path: 
     with open_bag(bag_dir, best_effort=True) as bag:
         got = read_all(bag)
         assert bag.problems, "best effort must say what it skipped"
+        assert bag.message_count == len(got)
     full = expected(schedule(2000))
     assert 0 < len(got) < len(full)
-    assert got == full[: len(got)]
+    kept = set(got)
+    assert got == [m for m in full if m in kept]   # in order, nothing invented
+    assert got[-1] == full[-1]                     # the chunks after the damaged one too
 
 
 @pytest.mark.parametrize("damage", ["empty", "garbage", "truncated"])
@@ -255,3 +258,71 @@ def test_copied_bag_directory_under_another_name(tmp_path: Path) -> None:
     shutil.copytree(bag_dir, moved)
     with open_bag(moved) as bag:
         assert read_all(bag) == expected()
+
+
+def _records(data: bytes, start: int):
+    """(offset, opcode, length) of the MCAP records from ``start`` (the framing walked here)."""
+    pos = start
+    while pos + 9 <= len(data):
+        opcode, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
+        yield pos, opcode, length
+        if opcode == 0x02:      # footer
+            return
+        pos += 9 + length
+
+
+def _summary_start(data: bytes) -> int:
+    footer = len(data) - 8 - 9 - 20            # closing magic, footer record (8 + 8 + 4 bytes)
+    assert data[footer] == 0x02
+    return int.from_bytes(data[footer + 9:footer + 17], "little")
+
+
+def test_a_damaged_statistics_record_is_read_by_scanning_with_a_warning(tmp_path: Path, capsys) -> None:
+    """The summary's Statistics record zeroed (it then says 0 messages): the reader scans the
+    data section instead, reads every message, and says so in one line (issue 18, case 5)."""
+    from ehs_ros.cli import main
+
+    bag_dir = many_chunk_bag(tmp_path)
+    (mcap,) = bag_dir.glob("*.mcap")
+    data = bytearray(mcap.read_bytes())
+    pos, _op, length = next(r for r in _records(bytes(data), _summary_start(bytes(data))) if r[1] == 0x0B)
+    data[pos + 9:pos + 9 + length] = bytes(length)
+    mcap.write_bytes(bytes(data))
+    full = expected(schedule(2000))
+    with open_bag(bag_dir) as bag:
+        assert bag.message_count == len(full)
+        assert bag.topics[JS_TOPIC].message_count == sum(1 for m in full if m[0] == JS_TOPIC)
+        assert read_all(bag) == full
+        (warning,) = bag.problems
+        assert "damaged summary" in warning and "\n" not in warning
+    assert main(["replay", str(bag_dir), "--info"]) == 0
+    out = capsys.readouterr().out
+    assert f"messages:  {len(full)}\n" in out and "damaged summary" in out
+
+
+def test_a_chunk_whose_crc_fails_is_refused_or_skipped_with_a_warning(tmp_path: Path, capsys) -> None:
+    """Only the stored CRC of a chunk changed (its data still decompresses): strict refuses the
+    file naming the chunk; best effort and ``--info --best-effort`` count only the other chunks."""
+    from ehs_ros.cli import main
+
+    bag_dir = many_chunk_bag(tmp_path)
+    (mcap,) = bag_dir.glob("*.mcap")
+    data = bytearray(mcap.read_bytes())
+    chunks = [r for r in _records(bytes(data), 8) if r[1] == 0x06]
+    pos = chunks[len(chunks) // 2][0]
+    data[pos + 9 + 24:pos + 9 + 28] = bytes(b ^ 0xFF for b in data[pos + 9 + 24:pos + 9 + 28])  # uncompressed_crc
+    mcap.write_bytes(bytes(data))
+    with pytest.raises(BagReadError, match="CRC mismatch") as info:
+        open_bag(bag_dir)
+    assert info.value.path == mcap
+    with open_bag(bag_dir, best_effort=True) as bag:
+        got = read_all(bag)
+        (problem,) = bag.problems
+        assert "CRC mismatch" in problem and bag.message_count == len(got)
+    full = expected(schedule(2000))
+    assert 0 < len(got) < len(full) and got[-1] == full[-1]
+    assert main(["replay", str(bag_dir), "--info"]) == 2
+    assert "CRC mismatch" in capsys.readouterr().err
+    assert main(["replay", str(bag_dir), "--info", "--best-effort"]) == 0
+    out = capsys.readouterr().out
+    assert f"messages:  {len(got)}\n" in out and "CRC mismatch" in out

@@ -178,51 +178,35 @@ def _definition(msgdef: Any) -> tuple[str, str]:
 
 
 class _SalvagedMcap:
-    """The readable prefix of an MCAP file that rosbags refuses (no footer, bad chunk):
-    schemas, channels and messages read in file order with the mcap stream reader, which
-    checks chunk CRCs and stops at the first damaged or missing record."""
+    """What an MCAP file holds that its own index cannot be trusted for (no footer, a damaged
+    summary or Statistics record, a chunk whose CRC fails): schemas, channels and the messages
+    of every good chunk, found by scanning the data section record by record
+    (:func:`ehs_ros.bag.verify.scan_file`: every chunk CRC-checked, a damaged one skipped and
+    the scan resumed at the next valid record; the mcap library's stream reader stops at the
+    first)."""
 
-    def __init__(self, path: Path, errors: tuple[type[BaseException], ...]) -> None:
+    def __init__(self, path: Path, scan: Any) -> None:
         self.path = path
-        self._errors = errors
+        self._scan = scan
         self.channels: dict[int, tuple[str, str, str, str, str]] = {}  # id -> topic, type, enc, def, qos
         self.counts: dict[int, int] = {}
+        by_topic = dict(scan.health.messages_by_topic)
+        for cid, channel in sorted(scan.channels.items()):
+            schema = scan.schemas.get(channel.schema_id)
+            self.channels[cid] = (
+                channel.topic, schema.name if schema else "", schema.encoding if schema else "",
+                schema.data.decode("utf-8", "replace") if schema else "",
+                channel.metadata.get("offered_qos_profiles", ""))
+            self.counts[cid] = by_topic.pop(channel.topic, 0)  # the topic's count on its first channel
         self.error = ""
-        for _record in self._records():
-            pass  # one pass for channels and counts (messages are read again on demand)
-
-    def _records(self, want: Callable[[Any], bool] | None = None) -> Iterator[Any]:
-        from mcap.records import Channel, Footer, Message, Schema
-        from mcap.stream_reader import StreamReader
-
-        schemas: dict[int, Any] = {}
-        try:
-            with self.path.open("rb") as stream:
-                for record in StreamReader(stream, skip_magic=False, validate_crcs=True).records:
-                    if isinstance(record, Schema):
-                        schemas[record.id] = record
-                    elif isinstance(record, Channel) and record.id not in self.channels:
-                        schema = schemas.get(record.schema_id)
-                        self.channels[record.id] = (
-                            record.topic, schema.name if schema else "",
-                            schema.encoding if schema else "",
-                            schema.data.decode("utf-8", "replace") if schema else "",
-                            record.metadata.get("offered_qos_profiles", ""))
-                    elif isinstance(record, Message):
-                        if want is None:
-                            self.counts[record.channel_id] = self.counts.get(record.channel_id, 0) + 1
-                        elif want(record):
-                            yield record
-                    elif isinstance(record, Footer):
-                        break
-        except self._errors as exc:
-            if want is None:
-                self.error = f"{type(exc).__name__}: {exc}"
 
     def messages(self, channel_ids: set[int], start: int, stop: int) -> Iterator[Any]:
-        """Messages of ``channel_ids`` with start <= log_time < stop, sorted by log time per
-        chunk-free run (a salvaged file is re-sorted as a whole: it is small enough)."""
-        found = list(self._records(lambda r: r.channel_id in channel_ids and start <= r.log_time < stop))
+        """Messages of ``channel_ids`` with start <= log_time < stop, in log-time order (a
+        salvaged file is sorted as a whole: it is small enough)."""
+        from .verify import iter_messages
+
+        found = [m for m in iter_messages(self.path, self._scan)
+                 if m.channel_id in channel_ids and start <= m.log_time < stop]
         found.sort(key=lambda r: r.log_time)
         return iter(found)
 
@@ -349,16 +333,48 @@ class BagReader:
             if not self.best_effort or kind != "mcap":
                 self._fail(file, problem)
                 return
-            salvaged = _SalvagedMcap(actual, self._errors)
-            if not salvaged.channels:
-                self._fail(file, problem + "; nothing readable")
-                return
-            self.problems.append(f"{file}: {problem}; read "
-                                 f"{sum(salvaged.counts.values())} messages before the damage")
-            self._storages.append(_Storage(file, kind, salvaged, compression_mode == "message",
-                                           salvaged=True))
+            self._salvage(file, actual, compression_mode, problem)
             return
+        if kind == "mcap":
+            from .verify import scan_file
+
+            scan = scan_file(actual)   # the summary and every chunk CRC-checked (see verify)
+            health = scan.health
+            if not health.intact:
+                reader.close()
+                if not health.damage and health.messages_lost == 0:
+                    # Only the summary (index, Statistics) is bad: every message is readable.
+                    self.problems.append(
+                        f"{file}: WARNING: damaged summary ({'; '.join(health.problems)}): "
+                        f"read by scanning the data section instead, {health.messages} messages")
+                    self._storages.append(_Storage(file, kind, _SalvagedMcap(actual, scan),
+                                                   compression_mode == "message", salvaged=True))
+                    return
+                lost = "an unknown number of" if health.messages_lost is None else \
+                    f"{'' if health.lost_exact else 'at least '}{health.messages_lost}"
+                problem = (f"corrupt: {(health.problems + tuple(d.describe() for d in health.damage))[0]}"
+                           f"; {lost} messages unreadable, {health.messages} readable "
+                           "(best_effort plays the readable ones; `ehs-ros repair` salvages them)")
+                if not self.best_effort:
+                    self._fail(file, problem)
+                    return
+                self._salvage(file, actual, compression_mode, problem, scan)
+                return
         self._storages.append(_Storage(file, kind, reader, compression_mode == "message"))
+
+    def _salvage(self, file: Path, actual: Path, compression_mode: str, problem: str,
+                 scan: Any = None) -> None:
+        """Best effort: the good chunks of a damaged MCAP file, found by scanning it."""
+        from .verify import scan_file
+
+        salvaged = _SalvagedMcap(actual, scan if scan is not None else scan_file(actual))
+        if not salvaged.channels:
+            self._fail(file, problem + "; nothing readable")
+            return
+        self.problems.append(f"{file}: {problem}; read {sum(salvaged.counts.values())} messages "
+                             "of its good chunks")
+        self._storages.append(_Storage(file, "mcap", salvaged, compression_mode == "message",
+                                       salvaged=True))
 
     def _decompress(self, file: Path) -> Path:
         try:

@@ -154,7 +154,7 @@ class ReplayNode:
         except BagReadError as exc:
             raise ConfigError(f"cannot read bag: {exc}") from None
         for problem in bag.problems:
-            self.log.warning(f"best effort: {problem}")
+            self.log.warning(f"best effort: {problem}" if best_effort else problem)
         chosen, missing = select_topics(bag_topics, self.options)
         if namespace:
             try:
