@@ -67,6 +67,21 @@ def output_dir(path: str | Path, option: str, shown: str | Path | None = None) -
     return path
 
 
+def contained(base: str | Path, *parts: str, option: str) -> Path:
+    """``base/parts...`` after resolving (``..``, symbolic links), refused unless it is inside
+    ``base`` (resolved): the one check that a path built from a user's name stays under its
+    output directory. Every writer of a user-named path takes its path from here."""
+    root = Path(base).resolve()
+    try:
+        target = root.joinpath(*parts).resolve()
+    except ValueError as exc:              # an embedded NUL byte
+        raise ConfigError(f"{option} {Path(base).joinpath(*parts)!s}: {exc}") from None
+    if target != root and root not in target.parents:
+        raise ConfigError(f"{option} {Path(base).joinpath(*parts)!s}: resolves to {target}, outside {root}; "
+                          "a name must stay inside its output directory")
+    return target
+
+
 def output_file(path: str | Path, option: str) -> Path:
     """``path`` as a file the command can create or replace (its directory is created now)."""
     path = Path(path)

@@ -28,8 +28,8 @@ from collections.abc import Iterable, Sequence
 
 from .errors import ConfigError
 
-__all__ = ["ConfigError", "ControlPeriod", "Spec", "check_bool", "check_choice", "check_int", "check_number",
-           "check_period", "check_string", "check_strings", "describe_range", "refusal"]
+__all__ = ["ConfigError", "ControlPeriod", "Spec", "check_bool", "check_choice", "check_int", "check_name",
+           "check_number", "check_period", "check_string", "check_strings", "describe_range", "refusal"]
 
 BOOL, INT, FLOAT, STR, STR_LIST = "bool", "int", "float", "str", "str_list"
 KINDS = (BOOL, INT, FLOAT, STR, STR_LIST)
@@ -105,6 +105,17 @@ def check_choice(name: str, value: Any, choices: Iterable[str]) -> str:
 def check_string(name: str, value: Any, *, allow_empty: bool = True) -> str:
     if not isinstance(value, str) or (not allow_empty and not value):
         raise refusal(name, value, "a string" if allow_empty else "a non-empty string")
+    return value
+
+
+def check_name(name: str, value: Any) -> str:
+    """A user's name that becomes one path component (a campaign's name: out/campaign/<name>):
+    a non-empty string with no path separator, no NUL and no other control character, and
+    not ``.`` or ``..`` (so it names a directory inside its parent, never outside)."""
+    allowed = "a plain name (no '/' or '\\', no NUL or control character, not '.' or '..')"
+    if (not isinstance(value, str) or value in ("", ".", "..") or "/" in value or "\\" in value
+            or any(ord(c) < 32 or ord(c) == 127 for c in value)):
+        raise refusal(name, value, allowed)
     return value
 
 

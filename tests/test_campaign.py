@@ -169,6 +169,29 @@ def test_invalid_spec_is_refused_naming_the_key(change, key):
     assert key in str(info.value), str(info.value)
 
 
+@pytest.mark.parametrize("name", ["../../../escape", "a/b", "a\\b", "..", ".", "x\x00y", "tab\tname", ""])
+def test_a_campaign_name_that_is_not_one_plain_path_component_is_refused(name, tmp_path, monkeypatch, capsys):
+    """The name makes out/campaign/<name>: '../../../escape' wrote outside out/ (issue 18)."""
+    work = tmp_path / "a" / "b" / "c"
+    work.mkdir(parents=True)
+    monkeypatch.chdir(work)
+    (work / "spec.yaml").write_text(json.dumps({"name": name, "laws": ["levant"]}))   # JSON is YAML
+    assert cli.main(["campaign", "spec.yaml", "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"spec.yaml: name={name!r}: must be a plain name" in err, err
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["a", "b", "c", "spec.yaml"]
+
+
+def test_a_path_built_from_a_name_must_stay_inside_its_directory(tmp_path):
+    from ehs_ros import preflight
+
+    assert preflight.contained(tmp_path, "x", option="name") == (tmp_path / "x").resolve()
+    (tmp_path / "link").symlink_to(tmp_path.parent)                  # a link out is refused too
+    for parts in (("..", "x"), ("link", "x"), ("a\x00",)):
+        with pytest.raises(ConfigError, match="^name "):
+            preflight.contained(tmp_path, *parts, option="name")
+
+
 def test_invalid_spec_via_the_cli_exits_2_before_anything_runs(tmp_path, capsys):
     path = tmp_path / "bad.yaml"
     path.write_text("laws: [levant]\nmonte_carlo: {samples: 2, parameters: {Ps: {distribution: uniform}}}\n"

@@ -63,7 +63,7 @@ from ..control import DERIVATIVE_SOURCES, ControllerSettings, Reference
 from ..laws import get_law, law_names
 from ..model import PlantParameters
 from ..simulator import SimulationSettings
-from ..validation import STUDY_SAMPLING_PERIOD_S, ControlPeriod, check_number, check_period
+from ..validation import STUDY_SAMPLING_PERIOD_S, ControlPeriod, check_name, check_number, check_period
 
 PLANT_ALIASES = {
     "Be": "beta_e_Pa", "beta_e": "beta_e_Pa", "Ct": "Ct_m3_per_s_Pa", "m": "m_kg",
@@ -320,7 +320,8 @@ def parse_spec(data: Mapping[str, Any], source: str = "spec", fingerprint: str =
             raise ConfigError(f"{source}: unknown key {key!r}; allowed keys: {', '.join(TOP_KEYS)}")
     if "laws" not in data:
         raise ConfigError(f"{source}: missing key 'laws' (a law name or a list of them: {', '.join(law_names())})")
-    name = str(data.get("name") or Path(source).stem)
+    name = check_name(_where(source, "name"), str(data["name"]) if data.get("name") is not None
+                      else Path(source).stem)   # it names out/campaign/<name>: one plain component
     laws = _as_list(data["laws"])
     if not laws:
         raise ConfigError(f"{source}: laws: give at least one law")

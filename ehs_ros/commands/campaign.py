@@ -8,6 +8,7 @@ import math
 import sys
 from pathlib import Path
 
+from .. import preflight
 from ..config import ConfigError
 
 NAME = "campaign"
@@ -45,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     from ..campaign.study import run_campaign, success_rates, write_results
 
     spec = load_spec(args.spec, fingerprint=core_fingerprint())
-    out = args.out or Path("out/campaign") / spec.name
+    out = args.out or preflight.contained("out/campaign", spec.name, option=f"{args.spec}: name")
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -53,7 +54,7 @@ def run(args: argparse.Namespace) -> int:
     if args.only is not None:
         from ..campaign.single import rerun_one
         run_ = spec.by_hash(args.only)
-        target = rerun_one(spec, run_, out / f"only-{run_.hash}")
+        target = rerun_one(spec, run_, preflight.contained(out, f"only-{run_.hash}", option="--only"))
         print(f"re-ran {run_.hash} ({run_.config['law']}, scenario {run_.config['scenario']}): {target} "
               f"(bag: {target / 'bag'})")
         return 0
