@@ -92,6 +92,13 @@ CASES: dict[str, list[tuple[list[str], int, str]]] = {
         (["{list_yaml}"], 2, "list_yaml.yaml"),
         (["{empty_yaml}", "--workers", "two"], 2, USAGE),
     ],
+    "check-realtime": [
+        (["--rate", "-1"], 2, "--rate=-1.0 Hz: must be a number > 0"),
+        (["--duration", "0"], 2, "--duration=0.0 s: must be a number > 0"),
+        (["--priority", "120"], 2, "--priority=120: allowed 0 (normal scheduling) or 1..99"),
+        (["--json", "{unwritable_dir}"], 2, "--json /proc/ehs_ros_no_such_dir: cannot"),
+        (["--rate", "fast"], 2, USAGE),
+    ],
     "compare": [
         (["{missing_bag}", "--no-progress"], 2, "does not exist"),
         (["{garbage_bag}", "--no-progress"], 2, "garbage.mcap"),

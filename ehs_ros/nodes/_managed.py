@@ -285,15 +285,12 @@ class ManagedLoopNode:
         (:func:`~ehs_ros.nodes._realtime.prepare_loop_process`: the start-up objects frozen out
         of the garbage collector, whose full collection would stop the loop for tens of ms; a
         0.1 ms interpreter switch interval, so the loop thread never waits ms for the lock)."""
-        from ._realtime import prepare_loop_process, set_realtime_priority
+        from ._realtime import set_up_loop_scheduling
 
-        if self.process.owned:
-            prepare_loop_process()
-        if not priority:
-            return
-
-        ok, what = set_realtime_priority(priority, wakeup_latency_us=None, owns_process=self.process.owned)
-        (self.log.info if ok else self.log.warning)(f"realtime priority: {what}")
+        granted = set_up_loop_scheduling(priority, owns_process=self.process.owned)
+        if granted is not None:
+            ok, what = granted
+            (self.log.info if ok else self.log.warning)(f"realtime priority: {what}")
 
     def _refused(self, what: str, reason: str) -> None:
         self._refusal = reason

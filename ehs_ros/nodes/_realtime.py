@@ -90,6 +90,20 @@ def prepare_loop_process(backup: bool = False) -> None:
     _backup_after_ns = BACKUP_AFTER_NS if backup else 0
 
 
+def set_up_loop_scheduling(priority: int, *, owns_process: bool) -> tuple[bool, str] | None:
+    """The real-time set-up of a process as its loop starts, one for every realtime loop (the
+    plant's and the controller's nodes, ``ehs-ros check-realtime``'s bare loop, so that the
+    check measures what the nodes get): :func:`prepare_loop_process` when the caller owns its
+    process, then :func:`set_realtime_priority` (SCHED_FIFO at ``priority``; the CPU wake-up
+    latency request is the caller's own :class:`CpuWakeupLatencyRequest`). Returns (granted,
+    a line for the log), or None for ``priority`` 0 (normal scheduling: nothing to say)."""
+    if owns_process:
+        prepare_loop_process()
+    if not priority:
+        return None
+    return set_realtime_priority(priority, wakeup_latency_us=None, owns_process=owns_process)
+
+
 def reduce_timer_slack() -> bool:
     """Set this thread's timer slack to 1 ns (Linux default 50 us); False if unsupported."""
     try:
