@@ -326,3 +326,42 @@ def test_a_chunk_whose_crc_fails_is_refused_or_skipped_with_a_warning(tmp_path: 
     assert main(["replay", str(bag_dir), "--info", "--best-effort"]) == 0
     out = capsys.readouterr().out
     assert f"messages:  {len(got)}\n" in out and "CRC mismatch" in out
+
+
+def write_relative_names_bag(path: Path, messages) -> Path:
+    """A bag whose topics are stored as relative names ("ehs/plant/joint_state", "chatter"), as
+    older rosbag2 versions wrote them (rosbags' Writer stores the names it is given)."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    from _bags import BEST_EFFORT, RELIABLE_LATCHED, TS
+
+    with Writer(path, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        conns = {JS_TOPIC: writer.add_connection(JS_TOPIC[1:], JOINT_STATE, typestore=TS,
+                                                 offered_qos_profiles=[BEST_EFFORT]),
+                 STRING_TOPIC: writer.add_connection(STRING_TOPIC[1:], STRING, typestore=TS,
+                                                     offered_qos_profiles=[RELIABLE_LATCHED])}
+        for topic, t, data in messages:
+            writer.write(conns[topic], t, data)
+    return path
+
+
+@pytest.mark.parametrize("best_effort", [False, True])
+def test_relative_topic_names_read_as_rosbag2_plays_them(tmp_path: Path, best_effort: bool) -> None:
+    """rosbag2 resolves a stored relative name against the player's namespace ("/" + name at
+    the root): strict mode accepts the bag, and every message plays under that name, through
+    the topic selection of the replay too (issue 18, case 5)."""
+    from ehs_ros.replay import Player, PlayOptions, select_topics
+
+    bag_dir = write_relative_names_bag(tmp_path / "rel", MESSAGES)
+    assert "name: ehs/plant/joint_state" in (bag_dir / "metadata.yaml").read_text()
+    with open_bag(bag_dir, best_effort=best_effort) as bag:
+        assert sorted(bag.topics) == sorted([JS_TOPIC, STRING_TOPIC]) and not bag.problems
+        assert bag.topics[JS_TOPIC].message_count == N
+        assert read_all(bag) == expected()
+        assert read_all(bag, topics=[JS_TOPIC], publish_time=True) == expected(topics=[JS_TOPIC])
+        chosen, missing = select_topics(bag.topics, PlayOptions(rate=0.0))
+        assert sorted(chosen) == sorted(bag.topics) and not missing
+        got = []
+        status = Player(bag, got.append, PlayOptions(rate=0.0)).run()
+    assert status.published == len(got) == len(MESSAGES)
+    assert [(m.topic, m.log_time_ns, m.data) for m in got] == expected()

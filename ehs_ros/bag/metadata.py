@@ -154,6 +154,13 @@ def write_metadata(bag_dir: str | Path, metadata: BagMetadata, *, fsync: bool = 
     return target
 
 
+def absolute_name(name: str) -> str:
+    """A topic name as stored in a bag, as rosbag2 plays it: older rosbag2 versions stored
+    relative names (no leading ``/``), which its player resolves against its own namespace,
+    the root: ``"/" + name``."""
+    return name if name.startswith("/") or not name else "/" + name
+
+
 def parse_metadata(text: str, source: str = METADATA_FILE_NAME) -> BagMetadata:
     """Parse metadata.yaml text (any version rosbag2 reads: 4..9)."""
     try:
@@ -167,7 +174,7 @@ def parse_metadata(text: str, source: str = METADATA_FILE_NAME) -> BagMetadata:
         topics = tuple(
             TopicInformation(
                 TopicMetadata(
-                    name=item["topic_metadata"]["name"],
+                    name=absolute_name(item["topic_metadata"]["name"]),
                     type=item["topic_metadata"]["type"],
                     serialization_format=item["topic_metadata"]["serialization_format"],
                     offered_qos_profiles=parse_qos_profiles(

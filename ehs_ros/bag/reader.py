@@ -48,7 +48,7 @@ from typing import Any, NamedTuple
 from collections.abc import Callable, Iterable, Iterator, Sequence
 
 from .errors import BagFormatError
-from .metadata import METADATA_FILE_NAME, NO_START_TIME_NS, BagMetadata, parse_metadata
+from .metadata import METADATA_FILE_NAME, NO_START_TIME_NS, BagMetadata, absolute_name, parse_metadata
 from .msgdef import ENCODING_NONE, ENCODING_ROS2MSG
 from .qos import QosDuration, QosProfileRecord
 
@@ -194,7 +194,8 @@ class _SalvagedMcap:
         for cid, channel in sorted(scan.channels.items()):
             schema = scan.schemas.get(channel.schema_id)
             self.channels[cid] = (
-                channel.topic, schema.name if schema else "", schema.encoding if schema else "",
+                absolute_name(channel.topic), schema.name if schema else "",
+                schema.encoding if schema else "",
                 schema.data.decode("utf-8", "replace") if schema else "",
                 channel.metadata.get("offered_qos_profiles", ""))
             self.counts[cid] = by_topic.pop(channel.topic, 0)  # the topic's count on its first channel
@@ -443,7 +444,7 @@ class BagReader:
             encoding, text = _definition(conn.msgdef)
             qos = tuple(q for q in map(_qos_record, getattr(conn.ext, "offered_qos_profiles", ()))
                         if q is not None)
-            yield conn.topic, _normal_type(conn.msgtype), encoding, text, qos, conn.msgcount
+            yield absolute_name(conn.topic), _normal_type(conn.msgtype), encoding, text, qos, conn.msgcount
 
     # -- times and counts ----------------------------------------------------------------------
 
@@ -540,7 +541,7 @@ class BagReader:
                     data = m.data if decompress is None else decompress(m.data)
                     yield RawMessage(topic_of[m.channel_id], data, m.log_time, m.publish_time)
                 return
-            conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
+            conns = [c for c in reader.connections if wanted is None or absolute_name(c.topic) in wanted]
             if not conns or start >= stop:
                 return
             if publish_time and storage.kind == "mcap":
@@ -549,7 +550,7 @@ class BagReader:
             for conn, log_time, data in reader.messages(conns, start, stop):
                 if decompress is not None:
                     data = decompress(data)
-                yield RawMessage(conn.topic, data, log_time)
+                yield RawMessage(absolute_name(conn.topic), data, log_time)
         except self._errors as exc:
             problem = _classify(str(exc) or type(exc).__name__)
             if not self.best_effort:
@@ -565,7 +566,7 @@ class BagReader:
             for _schema, channel, message in make_reader(stream).iter_messages(
                     topics=names, starting_at=start, ending_before=stop, log_time_order=True):
                 data = message.data if decompress is None else decompress(message.data)
-                yield RawMessage(channel.topic, data, message.log_time, message.publish_time)
+                yield RawMessage(absolute_name(channel.topic), data, message.log_time, message.publish_time)
 
     # -- deserializing (optional) -------------------------------------------------------------
 
