@@ -536,3 +536,22 @@ def test_the_realtime_plants_missed_ticks_are_in_the_record_beside_a_complete_ba
     both = t.report()["missed_ticks"]
     assert (both["due"], both["missed"], both["longest_gap_s"]) == (110, 4, 0.004)
     assert lockstep_tracker().report()["missed_ticks"] is None
+
+
+def test_realtime_controller_killed_before_its_final_status_is_incomplete_and_named() -> None:
+    """The controller's last periodic status counted 600 of its 1000 answers, then it was
+    killed: no final status. The bag is not called complete, and the record names the cause
+    instead of blaming another publisher for the 400 written after that status (issue 18)."""
+    t = realtime_tracker()
+    for k in range(1000):
+        for key in ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage", "diagnostics"):
+            t.add(N[key], k * TAU)
+    status(t, "/plant", {k: 1000 for k in ("joint_state", "chamber_pressure_a", "chamber_pressure_b")})
+    status(t, "/controller", {k: 600 for k in CONTROLLER}, final=False)
+    r = t.report()
+    assert r["complete"] is False
+    assert any(p.startswith("the controller's final status never arrived: it died or was killed")
+               for p in r["problems"]), r["problems"]
+    assert not any("another publisher" in w for w in r["warnings"]), r["warnings"]
+    status(t, "/controller", {k: 1000 for k in CONTROLLER})     # had it arrived: complete
+    assert t.report()["complete"] is True

@@ -430,6 +430,18 @@ class CompletenessTracker:
                               if s.key in CONTROLLER_KEYS), default=-1)
         first_valve = next((s.first_ns for s in self._series.values()
                             if s.key == "valve_voltage" and s.first_ns is not None), None)
+        # A publisher whose final status never came counted only up to its last status: more
+        # written than that is its own later messages, not another publisher's.
+        unfinished = [i for i in self._instances.values() if not i.final]
+        counted_early = {name for i in unfinished for name in i.published}
+        if mode == "realtime":   # (lockstep: the sample grid finds the holes without the counts)
+            for instance in unfinished:
+                keys = {self._keys.get(name) for name in instance.published}
+                role = ("the controller's" if keys & set(CONTROLLER_KEYS) else
+                        "the plant's" if keys & set(PLANT_KEYS) else f"{instance.identity}'s")
+                problems.append(f"{role} final status never arrived: it died or was killed "
+                                f"({instance.identity}); its messages after its last status are "
+                                "unverified")
         for name, written in self._written.items():
             entry: dict[str, Any] = {"published": published.get(name), "written": written}
             series = self._series.get(name)
@@ -441,7 +453,8 @@ class CompletenessTracker:
                 planned = self._planned_samples
                 entry.update(self._series_entry(
                     series, published.get(name), problems, warnings, end_k,
-                    planned is not None and end_k == planned - 1, first_valve))
+                    planned is not None and end_k == planned - 1, first_valve,
+                    counted_to_the_end=name not in counted_early))
             elif name in published and written < published[name]:
                 # latched or event topics (status, settings): a late joiner gets the last one only
                 warnings.append(f"{name}: {published[name] - written} of {published[name]} "
@@ -464,7 +477,7 @@ class CompletenessTracker:
 
     def _series_entry(self, s: _Series, published: int | None, problems: list[str],
                       warnings: list[str], end_k: int, planned_reached: bool,
-                      first_valve: int | None) -> dict[str, Any]:
+                      first_valve: int | None, counted_to_the_end: bool = True) -> dict[str, Any]:
         tau = self._tau_ns
         entry: dict[str, Any] = {"duplicates": s.duplicates}
         ranges: list[list[int]] = []
@@ -507,7 +520,7 @@ class CompletenessTracker:
                                 f"the bag (realtime: where is approximate, {len(ranges)} gap(s))")
             if s.gap_count:
                 entry["gaps"] = s.gap_count
-        if deficit is not None and deficit < 0:
+        if deficit is not None and deficit < 0 and counted_to_the_end:
             warnings.append(f"{s.name}: {-deficit} more messages written than the statuses count "
                             "(another publisher on the topic?)")
         entry.update({"missing": missing, "missing_ranges": ranges, "exact": exact})
