@@ -39,6 +39,7 @@ plant:
     pressure_min_Pa: 0.0  # chamber pressure limit: neutral and disarmed below (default: the plant file's Pr_Pa); a number [Pa]
     pressure_max_Pa: 14000000.0  # chamber pressure limit: neutral and disarmed above (default: the plant file's Ps_Pa); a number [Pa]
     status_period_s: 1.0  # plant_status publication period; a number > 0 [s]
+    machine_check: ''  # realtime: the machine check this run is made on (JSON of ehs-ros check-realtime; ehs-ros run sets it), kept in plant_settings and so in the bag; '' = none; a string
     timing: thread  # realtime clock: thread (absolute deadlines, CLOCK_MONOTONIC) or ros_timer; one of thread, ros_timer
     executor: events  # rclpy executor: events (EventsExecutor) or single_threaded; one of events, single_threaded
     autostart: true  # configure and activate at start; false: wait for the lifecycle services (<node>/change_state); true or false

@@ -107,3 +107,28 @@ def test_compare_and_evaluate_name_the_missed_ticks_beside_the_cut(tmp_path: Pat
     (missed,) = [n for n in notes if "MISSED TICKS" in n]
     assert missed.startswith("note: levant-s2: MISSED TICKS: the plant missed 351 of 5001")
     assert comparison.as_json()["runs"][0]["missed_ticks"] == MISSED
+
+
+def test_a_realtime_run_quotes_the_machine_check_it_was_made_on(tmp_path: Path, capsys) -> None:
+    """ehs-ros run --mode realtime makes the check first (args.machine_check): the summary
+    quotes its floor, the JSON holds it; the plant gets it as one parameter string."""
+    from ehs_ros.nodes._harness import format_parameter
+    from ehs_ros.realtime_check import from_dict
+
+    check = {"rate_hz": 1000.0, "duration_s": 2.0, "priority": 50, "fifo_granted": True, "fifo": "granted",
+             "wakeup_request_granted": True, "wakeup_request": "held", "due": 2001, "taken": 2001, "missed": 0,
+             "late": 2, "lateness_us": {"p50": 2.0, "p99": 13.0, "p99.9": 419.0, "max": 1017.8},
+             "distribution": {"0-10 us": 1990}, "longest_gap_ms": 2.0,
+             "machine": {"load_before": 0.3, "load_after": 0.3, "idle_pct": 80.0, "steal_pct": 0.1},
+             "floor_us": 419.0, "max_rate_hz": 1193.3, "held": True, "notes": ["it's quoted"]}
+    bag = SAMPLES / "optimal_reaching-s2"
+    args = argparse.Namespace(namespace=read_run(bag).namespace, tolerance=1e-4, law="optimal_reaching",
+                              mode="realtime", rate=1000.0, json=tmp_path / "m.json", machine_check=check)
+    _read_back(args, select_scenario("2", load_scenarios()), bag, None, 1.0, False, False, None)
+    out = capsys.readouterr().out
+    assert f"  {from_dict(check).summary_line()}" in out.splitlines()
+    assert "machine check (2 s bare loop at 1000 Hz, SCHED_FIFO 50): floor 419 us, holds about 1193 Hz" in out
+    assert json.loads((tmp_path / "m.json").read_text())["machine_check"] == check
+    import yaml
+    text = json.dumps(check)
+    assert yaml.safe_load(format_parameter(text)) == text      # -p machine_check:=<this> reads back as the string

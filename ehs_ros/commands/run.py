@@ -111,6 +111,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-figure", action="store_true", help="skip the PNG")
     p.add_argument("--timeout", type=float, default=None,
                    help="give up after this many seconds of wall time (default: 10x the duration + 60 s)")
+    p.add_argument("--no-check", action="store_true",
+                   help="--mode realtime: skip the short machine check (ehs-ros check-realtime) made before the "
+                        "nodes start, whose floor the summary and the bag quote")
     p.add_argument("--composed", action=argparse.BooleanOptionalAction, default=None,
                    help="plant, controller and recorder as three nodes in one process, the per-step topics "
                         "in-process (lockstep only; the default in lockstep); --no-composed: separate processes "
@@ -222,7 +225,7 @@ class _LifecycleManager:
                     return {"ok": False, "error": "the lifecycle manager did not start"}
             stdin.write((line + "\n").encode())
             stdin.flush()
-        except OSError as exc:
+        except (OSError, ValueError) as exc:            # ValueError: closed already (an earlier request's end)
             return {"ok": False, "error": f"the lifecycle manager ended ({exc})"}
         answer = self._read(stdout, deadline, cancelled, alive, select)
         if answer is None:
@@ -464,6 +467,31 @@ def _modbus_plant(args: argparse.Namespace, log_dir: Path) -> tuple[dict[str, An
     return params, process
 
 
+def _machine_check(rate_hz: float, log_dir: Path) -> dict[str, Any] | None:
+    """``ehs-ros check-realtime`` at the run's rate for RUN_CHECK_S, in a process of its own
+    (it sets up its process as a node's); its lines printed (a warning naming the floor when the
+    rate is beyond it), its result returned for the plant's settings and the summary, or None
+    (one line) if it could not be made: the run goes on without a floor."""
+    from ..realtime_check import RUN_CHECK_S, from_dict
+
+    log_dir.mkdir(parents=True, exist_ok=True)
+    path = log_dir / "check-realtime.json"
+    command = [sys.executable, "-m", "ehs_ros.cli", "check-realtime", "--rate", repr(float(rate_hz)),
+               "--duration", repr(RUN_CHECK_S), "--json", str(path)]
+    try:
+        done = subprocess.run(command, capture_output=True, text=True, timeout=60.0 + 2 * RUN_CHECK_S)
+        result = from_dict(json.loads(path.read_text()))
+    except (OSError, ValueError, TypeError, subprocess.TimeoutExpired) as exc:
+        print(f"ehs-ros run: machine check not made ({type(exc).__name__}: {exc}); running without a floor",
+              file=sys.stderr, flush=True)
+        return None
+    (log_dir / "check-realtime.log").write_text(done.stdout + done.stderr)
+    print(f"ehs-ros run: {result.summary_line()}", flush=True)
+    if result.warning:
+        print(f"ehs-ros run: {result.warning}", file=sys.stderr, flush=True)
+    return result.as_dict()
+
+
 def _check_outputs(bag_dir: Path, json_path: Path | None, figure: Path | None, log_dir: Path) -> None:
     """Every path the run will write, before anything starts (one line per problem; the bag's
     parent directory and the JSON's are created and write-probed by ehs_ros.preflight)."""
@@ -492,6 +520,9 @@ def run(args: argparse.Namespace) -> int:
     figure = None if args.no_figure else bag_dir.parent / f"{bag_dir.name}.png"
     _check_outputs(bag_dir, args.json, figure, log_dir)
     timeout = args.timeout if args.timeout is not None else 10.0 * duration + 60.0
+    args.machine_check = None
+    if args.mode == "realtime" and not args.no_check:
+        args.machine_check = _machine_check(args.rate, log_dir)
     lock = _take_domain(args.domain_id, args.namespace)
     try:
         return _run_on(lock.domain, args, scenario, duration, bag_dir, log_dir, figure, timeout, lock.fds())
@@ -523,6 +554,9 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
     # (ehs_ros.loop.recorder_gate): a realtime sample cannot be re-sent, one before would be lost.
     plant_params = {**common, "duration_s": float(duration), "wait_for_subscribers": 2, "exit_when_done": True,
                     "recorder_window": RECORDER_WINDOW, "wait_for_recorder": args.mode == "realtime"}
+    check = getattr(args, "machine_check", None)
+    if check is not None:             # the floor this run is measured on, in its plant settings (the bag)
+        plant_params["machine_check"] = json.dumps(check, sort_keys=True, separators=(",", ":"))
     recorder_params = {"output_dir": str(bag_dir), "drain_timeout_s": RECORDER_DRAIN_S,
                        "queue_depth": RECORDER_QUEUE_DEPTH,
                        "realtime_priority": RECORDER_REALTIME_PRIORITY if args.mode == "realtime" else 0}
@@ -665,6 +699,12 @@ def _read_back(args: argparse.Namespace, scenario: Any, bag_dir: Path, figure: P
     missed = recorded.missed_ticks_line()
     if missed is not None:
         print(f"  note: {missed}")
+    check = getattr(args, "machine_check", None)
+    if check is not None:
+        from ..realtime_check import from_dict
+
+        print(f"  {from_dict(check).summary_line()}")
+    metrics["machine_check"] = check
     _print_completeness(recorded.completeness, summary, args.mode)
     if figure is not None and "error" not in metrics:
         png = run_figure(recorded, figure,

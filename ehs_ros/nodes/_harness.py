@@ -39,11 +39,15 @@ def random_domain_id() -> int:
 
 
 def format_parameter(value: Any) -> str:
-    """A value as rcl parses it on the command line (-p name:=value)."""
+    """A value as rcl parses it on the command line (-p name:=value). A string that starts
+    with ``{`` (a JSON object: no ROS 2 parameter value is a mapping) is passed YAML-quoted,
+    so that it arrives as that string."""
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, float):
         return repr(value)
+    if isinstance(value, str) and value.startswith("{"):
+        return "'" + value.replace("'", "''") + "'"
     return str(value)
 
 

@@ -198,6 +198,8 @@ def plant_specs(backend_names: Sequence[str] = ("sim", "modbus"), backend_option
         _f("pressure_max_Pa", 0.0, "chamber pressure limit: neutral and disarmed above (default: the plant file's "
            "Ps_Pa)", "Pa", derived="the plant file's Ps_Pa"),
         _positive("status_period_s", 1.0, "plant_status publication period", "s"),
+        Spec("machine_check", STR, "", "realtime: the machine check this run is made on (JSON of ehs-ros "
+             "check-realtime; ehs-ros run sets it), kept in plant_settings and so in the bag; '' = none"),
         common["timing"], common["executor"], common["autostart"], common["realtime_priority"],
         common["cpu_wakeup_latency_us"],
     ]

@@ -103,6 +103,20 @@ THROTTLED_EVENTS = frozenset({"no_fresh_command", "commands_back", "command_refu
 LOG_THROTTLE_S = 1.0
 
 
+def _machine_check(text: str) -> dict[str, Any] | None:
+    """The parameter ``machine_check`` (JSON of ehs-ros check-realtime, '' = none) as a dict."""
+    if not text:
+        return None
+    try:
+        value = json.loads(text)
+    except ValueError:
+        value = None
+    if not isinstance(value, dict):
+        raise ConfigError(f"parameter machine_check={text[:80]!r}: must be the JSON object of ehs-ros "
+                          "check-realtime, or '' (none)")
+    return value
+
+
 def read_backend_options(params: NodeParameters, backend_name: str, period_s: float) -> dict[str, Any]:
     """The backend's options from the parameters ``backend_options_file`` (YAML, a path or a
     name in msgs_config/) and ``backend.<key>`` (one per option the backend declares; they win
@@ -262,6 +276,7 @@ class PlantNode(ManagedLoopNode):
         pressures = (params.declare("pressure_min_Pa", derived["pressure_min_Pa"]),
                      params.declare("pressure_max_Pa", derived["pressure_max_Pa"]))
         self.status_period_s = params.declare("status_period_s")
+        self.machine_check = _machine_check(params.declare("machine_check"))
         self.timing = params.declare("timing")
         self.realtime_priority = params.declare("realtime_priority")
         self.cpu_wakeup_latency_us = params.declare("cpu_wakeup_latency_us")
@@ -426,6 +441,7 @@ class PlantNode(ManagedLoopNode):
                            "pressure_tolerance_Pa": c.pressure_tolerance_Pa,
                            "pressure_debounce_samples": c.pressure_debounce_samples},
             "backend_details": self.backend.describe(),
+            "machine_check": self.machine_check,
         }
 
     # ================================================================== helpers

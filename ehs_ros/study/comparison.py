@@ -124,6 +124,14 @@ def settings_summary(controller: Mapping[str, Any], plant: Mapping[str, Any],
         "plant_max_substep_s": pick("max_substep_s", plant, "plant"),
         "initial_state": pick("initial_state", plant, "plant"),
     }
+    check = pick("machine_check", plant, "plant")
+    if isinstance(check, Mapping):                  # the floor of the machine a realtime run was made on
+        from ..realtime_check import from_dict
+
+        try:
+            out["machine_check"] = from_dict(dict(check)).summary_line()
+        except TypeError:
+            out["machine_check"] = check
     if custom.get("ehs_ros.version"):
         out["ehs_ros_version"] = custom["ehs_ros.version"]
     return {k: v for k, v in out.items() if v is not None}
