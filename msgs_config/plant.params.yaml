@@ -33,6 +33,7 @@ plant:
     controller: ''  # the only controller node accepted (fully qualified, or a bare name); '' = the first heard when armed; a string
     valve_limit_V: 100.0  # valve command saturation |u| <= this; at most the valve's full scale (Table 1); a number in (0, 100] [V]
     slew_rate_V_per_s: 0.0  # largest rate of change of the valve command; 0 = off; a number >= 0 [V/s]
+    neutral_ramp_V_per_s: 736.1  # realtime: after every neutral phase (arm, re-arm, a fresh command after the stale-command neutral) the command ramps in from 0 V: |u| grows at most this fast; 0 = off; not used in lockstep (default: 100 V in 10 periods of the hydraulic natural frequency of the plant file, ehs_ros/loop/supervisor.py); a number >= 0 [V/s]
     stale_timeout_s: 0.003  # realtime: drop commands older than this, neutral without a fresh one (default: 3 periods); a number > 0 [s]
     soft_stroke_min_m: -0.225  # soft stroke limit: neutral and disarmed below (default: 5 % of the stroke inside stroke_min_m); a number [m]
     soft_stroke_max_m: 0.225  # soft stroke limit: neutral and disarmed above (default: 5 % of the stroke inside stroke_max_m); a number [m]

@@ -43,6 +43,24 @@ Rules (issue 6 item 4, issue 8 item 5; docs/loop_protocol.md "One controller per
   overpressure trips within 3 samples): then valve neutral and disarmed; arming is refused
   while the latest reading is beyond.
 - **E-stop.** :meth:`estop` latches neutral; :meth:`arm` is refused until :meth:`reset`.
+- **Ramp-in** (realtime; ``neutral_ramp_V_per_s`` > 0). Whenever a neutral phase ends (an
+  arm, a fresh command after the stale-command watchdog's neutral, a re-arm after a fault,
+  an e-stop or a disarm), the first applied command is 0 V and |u| may then grow by at most
+  the ramp rate: |u| <= rate * (now - the first command after the phase), until that bound
+  reaches ``valve_limit_V`` (the ramp is over). So the valve never jumps from neutral to what
+  the controller asks, whatever its law (a bang-bang law's +-alpha grows linearly too).
+  Default (:func:`default_neutral_ramp_V_per_s`): the valve's full scale in
+  :data:`RAMP_HYDRAULIC_PERIODS` periods of the cylinder's hydraulic natural frequency (Table
+  1: 73.6 Hz at y = 0, so 736 V/s, 0.14 s for 100 V): a ramp that slow excites the oil
+  column's resonance with a few per cent of what a step does. Lockstep: off (its supervisor
+  clock is not the sample time; the loop reproduces the offline simulator).
+
+Ramp API (one implementation, for every rule that ramps the valve): :class:`Ramp` holds a
+rate and a start; :meth:`Ramp.bound` is the largest |u| allowed at a time after a ramp-in
+began (:meth:`Ramp.begin`), :meth:`Ramp.limit` clamps a command to it, and
+:meth:`Ramp.toward_neutral` is the command a ramp *to* neutral holds at a time (from a held
+value, at the same rate). The supervisor's ramp-in is ``Supervisor.ramp`` (rate
+``neutral_ramp_V_per_s``).
 
 Every event is a structured record (:class:`SafetyEvent`: what, time, value, action, detail)
 kept in :attr:`Supervisor.events` for the node to publish (``safety_events``) and counted in
@@ -67,6 +85,14 @@ REFUSAL_REPORT_INTERVAL_NS = 1_000_000_000
 #: conversion) do not trip.
 PRESSURE_DEBOUNCE_SAMPLES = 3
 
+#: The ramp-in's default: the valve's full scale in this many periods of the cylinder's
+#: hydraulic natural frequency (:func:`default_neutral_ramp_V_per_s`).
+RAMP_HYDRAULIC_PERIODS = 10
+#: The largest default ramp-in rate [V/s]: full scale per millisecond.
+RAMP_RATE_MAX_V_PER_S = 1e5
+#: The valve's full-scale command [V] (the model's +-100 V, the register map's +-10 V input).
+VALVE_FULL_SCALE_V = 100.0
+
 STATE_DISARMED = "disarmed"
 STATE_ARMED = "armed"
 STATE_ESTOP = "estop"
@@ -78,6 +104,8 @@ class SupervisorConfig:
 
     valve_limit_V: saturation bound of the valve command [V] (> 0).
     slew_rate_V_per_s: largest rate of change of the applied command [V/s]; 0 = no limit.
+    neutral_ramp_V_per_s: ramp-in after every neutral phase: |u| grows at most this fast from
+        0 V [V/s]; 0 = off (see the module docstring).
     stale_timeout_ns: realtime: commands older than this are dropped, and the valve goes
         neutral when the applied one gets older [ns]; 0 = no age check (lockstep).
     stroke_min_m / stroke_max_m: physical end stops (a state beyond them is a fault) [m].
@@ -98,6 +126,7 @@ class SupervisorConfig:
 
     valve_limit_V: float = 100.0
     slew_rate_V_per_s: float = 0.0
+    neutral_ramp_V_per_s: float = 0.0
     stale_timeout_ns: int = 0
     stroke_min_m: float = -math.inf
     stroke_max_m: float = math.inf
@@ -119,6 +148,9 @@ class SupervisorConfig:
             raise ConfigError(f"valve_limit_V={self.valve_limit_V!r}: must be a finite number > 0 [V]")
         if not (math.isfinite(self.slew_rate_V_per_s) and self.slew_rate_V_per_s >= 0):
             raise ConfigError(f"slew_rate_V_per_s={self.slew_rate_V_per_s!r}: must be >= 0 [V/s] (0 = no limit)")
+        if not (math.isfinite(self.neutral_ramp_V_per_s) and self.neutral_ramp_V_per_s >= 0):
+            raise ConfigError(f"neutral_ramp_V_per_s={self.neutral_ramp_V_per_s!r}: must be a finite number >= 0 "
+                              "[V/s] (0 = no ramp-in)")
         if self.stale_timeout_ns < 0:
             raise ConfigError(f"stale_timeout_s={self.stale_timeout_ns * 1e-9!r}: must be >= 0 [s]")
         if not self.soft_stroke_min_m < self.soft_stroke_max_m:
@@ -137,6 +169,72 @@ class SupervisorConfig:
         if not self.pressure_min_Pa < self.pressure_max_Pa:
             raise ConfigError(f"pressure limits [{self.pressure_min_Pa!r}, {self.pressure_max_Pa!r}] Pa: "
                               "the minimum must be below the maximum")
+
+
+class Ramp:
+    """A linear ramp of the valve command's magnitude at ``rate_V_per_s`` [V/s] (see the
+    module docstring's "Ramp API"). Plain arithmetic on the caller's times [ns]."""
+
+    def __init__(self, rate_V_per_s: float):
+        self.rate_V_per_s = float(rate_V_per_s)
+        self.start_ns: int | None = None        # when the ramp-in began; None: no ramp-in running
+
+    @property
+    def active(self) -> bool:
+        """A ramp-in is running."""
+        return self.start_ns is not None
+
+    def begin(self, t_ns: int) -> None:
+        """Start a ramp-in at ``t_ns``: |u| <= 0 V then, growing at the rate."""
+        self.start_ns = int(t_ns)
+
+    def stop(self) -> None:
+        self.start_ns = None
+
+    def bound(self, t_ns: int) -> float:
+        """The largest |u| [V] the running ramp-in allows at ``t_ns`` (inf without one)."""
+        if self.start_ns is None:
+            return math.inf
+        return self.rate_V_per_s * max(t_ns - self.start_ns, 0) * 1e-9
+
+    def limit(self, t_ns: int, u_V: float, full_scale_V: float) -> tuple[float, bool]:
+        """(u clamped to the ramp-in's bound at ``t_ns``, whether it was clamped); the ramp-in
+        ends once its bound reaches ``full_scale_V``."""
+        bound = self.bound(t_ns)
+        if bound >= full_scale_V:
+            self.start_ns = None
+            return u_V, False
+        if -bound <= u_V <= bound:
+            return u_V, False
+        return math.copysign(bound, u_V), True
+
+    def toward_neutral(self, u_from_V: float, from_ns: int, t_ns: int) -> float:
+        """The command [V] at ``t_ns`` of a ramp to neutral that left ``u_from_V`` at
+        ``from_ns``: its magnitude falls at the rate, to 0 V and no further."""
+        left = abs(u_from_V) - self.rate_V_per_s * max(t_ns - from_ns, 0) * 1e-9
+        return math.copysign(left, u_from_V) if left > 0 else 0.0
+
+
+def hydraulic_natural_frequency_hz(plant: Any, y_m: float = 0.0) -> float:
+    """The cylinder's hydraulic natural frequency [Hz] at position ``y_m``: the oil columns of
+    both chambers as springs on the moving mass, f = sqrt(beta_e/m * (A1^2/V1 + A2^2/V2))/(2 pi),
+    V1 = V01 + A1*y, V2 = V02 - A2*y (Table 1 at y = 0: 73.6 Hz)."""
+    p = plant
+    v1, v2 = p.V01_m3 + p.A1_m2 * y_m, p.V02_m3 - p.A2_m2 * y_m
+    return math.sqrt(p.beta_e_Pa / p.m_kg * (p.A1_m2 ** 2 / v1 + p.A2_m2 ** 2 / v2)) / (2 * math.pi)
+
+
+def default_neutral_ramp_V_per_s(plant: Any) -> float:
+    """The ramp-in's default rate [V/s]: the valve's full scale (:data:`VALVE_FULL_SCALE_V`)
+    in :data:`RAMP_HYDRAULIC_PERIODS` periods of the hydraulic natural frequency at y = 0. A
+    ramp over N periods of a lightly damped resonance leaves it ~1/(pi N) of a step's
+    excitation (3 % for N = 10); Table 1: 736 V/s. At most full scale per millisecond (a plant
+    file with an absurd stiffness or mass still gets a finite ramp)."""
+    try:
+        rate = VALVE_FULL_SCALE_V * hydraulic_natural_frequency_hz(plant) / RAMP_HYDRAULIC_PERIODS
+    except (ArithmeticError, ValueError):
+        rate = math.inf
+    return rate if math.isfinite(rate) and rate <= RAMP_RATE_MAX_V_PER_S else RAMP_RATE_MAX_V_PER_S
 
 
 @dataclass(frozen=True)
@@ -208,6 +306,8 @@ class Supervisor:
         self._last_stamp_ns: int | None = None   # stamp of the last applied command (keep-last-1)
         self._expires_ns: int | None = None      # the applied command's age limit (realtime)
         self._neutral_by_watchdog = False
+        self.ramp = Ramp(config.neutral_ramp_V_per_s)   # the ramp-in after every neutral phase
+        self._ramp_pending = False               # a neutral phase ended: the next applied command starts it
         self._limits_ok = True                   # the last measurement was inside the soft limits
         self._limit_reason = ""
         self.sample_ok = True                    # the last sample may be published (bench: sensors valid)
@@ -281,6 +381,7 @@ class Supervisor:
             return Verdict(True, "already armed")
         self.state = STATE_ARMED
         self._neutral_by_watchdog = False
+        self._neutral_phase_ended()
         self._event("armed", now_ns, None, "valve follows the paired controller",
                     f"paired with {self.paired}" if self.paired else "pairs with the first controller heard")
         return Verdict(True, "armed")
@@ -320,6 +421,13 @@ class Supervisor:
     def _neutral(self) -> None:
         self._last_u = 0.0
         self._expires_ns = None
+        self.ramp.stop()
+        self._ramp_pending = False
+
+    def _neutral_phase_ended(self) -> None:
+        """The valve may follow the controller again: the next applied command starts the
+        ramp-in (if there is one)."""
+        self._ramp_pending = self.config.neutral_ramp_V_per_s > 0
 
     # ------------------------------------------------------------------ commands
     def identity_accepted(self, now_ns: int, frame_id: str) -> bool:
@@ -401,7 +509,8 @@ class Supervisor:
             self.counters["not_finite_command"] += 1
             self._event("command_not_finite", now_ns, u, "valve neutral for this command",
                         f"from {frame_id}")
-            self._last_u = 0.0
+            self._neutral()
+            self._neutral_phase_ended()          # the next finite command ramps in
             self._last_applied_ns = now_ns
             self._note_applied(now_ns, stamp_ns)
             return 0.0
@@ -412,6 +521,16 @@ class Supervisor:
                 self._event("command_saturated", now_ns, u, f"saturated to {math.copysign(limit, u):g} V",
                             f"{self.counters['saturated']} saturated so far")
             u = math.copysign(limit, u)
+        if self._neutral_by_watchdog:            # this fresh command ends the watchdog's neutral
+            self._neutral_phase_ended()
+        if self._ramp_pending:
+            self._ramp_pending = False
+            self.ramp.begin(now_ns)
+            self.counters["ramp_ins"] += 1
+        if self.ramp.start_ns is not None:
+            u, clamped = self.ramp.limit(now_ns, u, limit)
+            if clamped:
+                self.counters["ramp_limited"] += 1
         rate = self.config.slew_rate_V_per_s
         if rate and self._last_applied_ns is not None:
             step = rate * max(now_ns - self._last_applied_ns, 0) * 1e-9
@@ -444,8 +563,7 @@ class Supervisor:
         if expires is None or now_ns <= expires or self._neutral_by_watchdog:
             return None
         self._neutral_by_watchdog = True
-        self._last_u = 0.0
-        self._expires_ns = None
+        self._neutral()
         self.counters["watchdog_neutral"] += 1
         self._event("no_fresh_command", now_ns, (now_ns - expires) * 1e-9 + self.config.stale_timeout_ns * 1e-9,
                     "valve neutral until a fresh command",
@@ -550,7 +668,8 @@ class Supervisor:
 
 
 def config_for_plant(plant: Any, *, valve_limit_V: float = 100.0, slew_rate_V_per_s: float = 0.0,
-                     stale_timeout_ns: int = 0, soft_stroke_margin_m: float | None = None,
+                     neutral_ramp_V_per_s: float = 0.0, stale_timeout_ns: int = 0,
+                     soft_stroke_margin_m: float | None = None,
                      soft_stroke_limits_m: Sequence[float | None] = (None, None),
                      pressure_limits_Pa: Sequence[float | None] = (None, None),
                      pressure_tolerance_Pa: float = 0.0,
@@ -579,7 +698,8 @@ def config_for_plant(plant: Any, *, valve_limit_V: float = 100.0, slew_rate_V_pe
     p_slack = 0.05 * (plant.Ps_Pa - plant.Pr_Pa)
     y_slack = 0.01 * length
     return SupervisorConfig(
-        valve_limit_V=valve_limit_V, slew_rate_V_per_s=slew_rate_V_per_s, stale_timeout_ns=stale_timeout_ns,
+        valve_limit_V=valve_limit_V, slew_rate_V_per_s=slew_rate_V_per_s,
+        neutral_ramp_V_per_s=neutral_ramp_V_per_s, stale_timeout_ns=stale_timeout_ns,
         stroke_min_m=plant.stroke_min_m - y_slack, stroke_max_m=plant.stroke_max_m + y_slack,
         soft_stroke_min_m=plant.stroke_min_m + margin if low is None else low,
         soft_stroke_max_m=plant.stroke_max_m - margin if high is None else high,

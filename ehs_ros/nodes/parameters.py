@@ -186,6 +186,11 @@ def plant_specs(backend_names: Sequence[str] = ("sim", "modbus"), backend_option
         _positive("valve_limit_V", VALVE_FULL_SCALE_V, "valve command saturation |u| <= this; at most the valve's "
                   "full scale (Table 1)", "V", maximum=VALVE_FULL_SCALE_V),
         _non_negative("slew_rate_V_per_s", 0.0, "largest rate of change of the valve command; 0 = off", "V/s"),
+        _non_negative("neutral_ramp_V_per_s", 736.1, "realtime: after every neutral phase (arm, re-arm, a fresh "
+                      "command after the stale-command neutral) the command ramps in from 0 V: |u| grows at most "
+                      "this fast; 0 = off; not used in lockstep (default: 100 V in 10 periods of the hydraulic "
+                      "natural frequency of the plant file, ehs_ros/loop/supervisor.py)", "V/s",
+                      derived="100 V in 10 hydraulic periods"),
         _positive("stale_timeout_s", DEFAULT_STALE_PERIODS * NODE_CONTROL_PERIOD_S,
                   f"realtime: drop commands older than this, neutral without a fresh one (default: "
                   f"{DEFAULT_STALE_PERIODS} periods)", "s", derived=f"{DEFAULT_STALE_PERIODS} periods"),
@@ -208,12 +213,13 @@ def plant_specs(backend_names: Sequence[str] = ("sim", "modbus"), backend_option
 def plant_derived_defaults(plant: Any, backend: str, tau_s: float) -> dict[str, Any]:
     """The derived defaults of the plant's parameters for this plant file (PlantParameters),
     backend and period: what the node declares when they are not given."""
-    from ..loop.supervisor import config_for_plant
+    from ..loop.supervisor import config_for_plant, default_neutral_ramp_V_per_s
 
     p1, p2 = plant.initial_pressures()
     values = {name: float(getattr(plant, name)) for name in PLANT_OVERRIDES if name not in ("P1_0_Pa", "P2_0_Pa")}
     values.update(P1_0_Pa=float(p1), P2_0_Pa=float(p2), auto_arm=backend == "sim",
-                  stale_timeout_s=DEFAULT_STALE_PERIODS * tau_s)
+                  stale_timeout_s=DEFAULT_STALE_PERIODS * tau_s,
+                  neutral_ramp_V_per_s=round(default_neutral_ramp_V_per_s(plant), 1))
     limits = config_for_plant(plant)
     values.update(soft_stroke_min_m=limits.soft_stroke_min_m, soft_stroke_max_m=limits.soft_stroke_max_m,
                   pressure_min_Pa=limits.pressure_min_Pa, pressure_max_Pa=limits.pressure_max_Pa)

@@ -270,6 +270,7 @@ class PlantNode(ManagedLoopNode):
         self.controller_name = controller = params.declare("controller")
         valve_limit = params.declare("valve_limit_V")
         slew = params.declare("slew_rate_V_per_s")
+        ramp = params.declare("neutral_ramp_V_per_s", derived["neutral_ramp_V_per_s"])
         self.stale_timeout_s = params.declare("stale_timeout_s", derived["stale_timeout_s"])
         soft = (params.declare("soft_stroke_min_m", derived["soft_stroke_min_m"]),
                 params.declare("soft_stroke_max_m", derived["soft_stroke_max_m"]))
@@ -294,6 +295,7 @@ class PlantNode(ManagedLoopNode):
             self.plant,
             valve_limit_V=valve_limit,
             slew_rate_V_per_s=slew,
+            neutral_ramp_V_per_s=ramp if realtime else 0.0,
             stale_timeout_ns=int(round(self.stale_timeout_s * 1e9)) if realtime else 0,
             soft_stroke_limits_m=soft,
             pressure_limits_Pa=pressures,
@@ -436,6 +438,7 @@ class PlantNode(ManagedLoopNode):
             "controller_timeout_s": self.controller_timeout_s if self.mode == "lockstep" else None,
             "supervisor": {"auto_arm": self.auto_arm, "controller": c.controller or None,
                            "valve_limit_V": c.valve_limit_V, "slew_rate_V_per_s": c.slew_rate_V_per_s or None,
+                           "neutral_ramp_V_per_s": c.neutral_ramp_V_per_s or None,
                            "soft_stroke_limits_m": [c.soft_stroke_min_m, c.soft_stroke_max_m],
                            "pressure_limits_Pa": [c.pressure_min_Pa, c.pressure_max_Pa],
                            "pressure_tolerance_Pa": c.pressure_tolerance_Pa,
