@@ -82,7 +82,7 @@ def main() -> int:
         with open(os.devnull, "w") as null:
             stdout, sys.stdout = sys.stdout, null
             try:
-                assert cli.main(["compare", *map(str, bags), "--out", str(out), "--no-progress"]) == 0
+                assert cli.main(["compare", *map(str, bags), "--out", str(out), "--no-progress", "--force"]) == 0
             finally:
                 sys.stdout = stdout
 

@@ -1,5 +1,8 @@
 """Checks made before the work starts: output paths that can be written, work that can finish.
 
+Outputs follow one rule (:func:`refuse_existing`): no command overwrites an existing file unless
+``--force`` is given (:func:`add_force_argument`); the results are then written atomically.
+
 A command calls these right after parsing its options, so a bad ``--out`` or ``--json``, an
 empty metrics window or a run that would never finish is refused in one line (ConfigError,
 exit 2) before minutes of simulation, not after them. Each message names the option, the bad
@@ -8,11 +11,14 @@ value and what is allowed.
 
 from __future__ import annotations
 
+import argparse
 import math
 import os
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
+from ._atomic import write_text_atomic
 from .errors import ConfigError, RunError
 from .model import substeps_for
 from .validation import check_number
@@ -58,11 +64,32 @@ def _probe(directory: Path, option: str, shown: Path) -> None:
         raise ConfigError(f"{option} {shown}: cannot write in {directory}: {_describe(exc)}") from None
 
 
-def output_dir(path: str | Path, option: str, shown: str | Path | None = None) -> Path:
+FORCE_HELP = "overwrite output files that exist already (without it, a command refuses to overwrite any file)"
+
+
+def add_force_argument(parser: argparse.ArgumentParser) -> None:
+    """The ``--force`` option of every command that writes files (one name, one meaning)."""
+    parser.add_argument("--force", action="store_true", help=FORCE_HELP)
+
+
+def refuse_existing(path: str | Path, option: str, force: bool) -> None:
+    """The one rule for outputs: no command overwrites an existing file unless ``--force`` is
+    given. ``path`` existing (a file, a link, anything) is refused, naming it, before the work."""
+    path = Path(path)
+    if not force and (path.exists() or path.is_symlink()):
+        raise ConfigError(f"{option} {path}: already exists; give another path, or --force to overwrite")
+
+
+def output_dir(path: str | Path, option: str, shown: str | Path | None = None, *, files: Sequence[str] = (),
+               force: bool = False) -> Path:
     """``path`` as a directory the command can write into (created now if missing); the
-    messages name ``shown`` (default ``path``: e.g. the directory to be made inside it)."""
+    messages name ``shown`` (default ``path``: e.g. the directory to be made inside it).
+    ``files``: the names the command will write into it; one that exists is refused
+    (:func:`refuse_existing`) unless ``force``."""
     path = Path(path)
     _creatable_dir(path, option, None if shown is None else Path(shown))
+    for name in files:
+        refuse_existing(path / name, option, force)
     _probe(path, option, Path(shown) if shown is not None else path)
     return path
 
@@ -82,14 +109,16 @@ def contained(base: str | Path, *parts: str, option: str) -> Path:
     return target
 
 
-def output_file(path: str | Path, option: str) -> Path:
-    """``path`` as a file the command can create or replace (its directory is created now)."""
+def output_file(path: str | Path, option: str, *, force: bool = False) -> Path:
+    """``path`` as a file the command can create (its directory is created now); an existing
+    file is refused unless ``force`` (:func:`refuse_existing`), then it will be replaced."""
     path = Path(path)
     if path.is_dir():
         raise ConfigError(f"{option} {path}: is a directory; give a file path, e.g. "
                           f"{path / 'results.json'}")
     if str(path).endswith(os.sep):
         raise ConfigError(f"{option} {path}: ends with '{os.sep}'; give a file path")
+    refuse_existing(path, option, force)
     _creatable_dir(path.parent, option, path)
     if path.exists() and not os.access(path, os.W_OK):
         raise ConfigError(f"{option} {path}: exists and is not writable")
@@ -161,20 +190,10 @@ def write_results(path: Path, text: str, what: str) -> Path:
     go to a file in the system's temporary directory, and RunError (exit 1) says where.
     """
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        with tmp.open("w", encoding="utf-8") as stream:
-            stream.write(text)
-            stream.flush()
-            os.fsync(stream.fileno())
-        os.replace(tmp, path)
-        return path
+        return write_text_atomic(path, text, mode=0o644)
     except OSError as exc:
-        try:
-            tmp.unlink()
-        except OSError:
-            pass
         fd, rescue = tempfile.mkstemp(prefix=f"ehs-ros-{path.stem}-", suffix=path.suffix)
         with os.fdopen(fd, "w", encoding="utf-8") as stream:
             stream.write(text)

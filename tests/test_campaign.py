@@ -336,7 +336,7 @@ def test_killed_worker_loses_no_finished_result_and_its_tasks_rerun(two_worker_r
 
 
 # ============================================================================ CLI and report
-def test_cli_writes_results_report_and_reruns_one_run_alone(tmp_path, two_worker_run):
+def test_cli_writes_results_report_and_reruns_one_run_alone(tmp_path, two_worker_run, capsys):
     import yaml
     spec_path = tmp_path / "small.yaml"
     spec_path.write_text(yaml.safe_dump(SMALL))
@@ -375,8 +375,11 @@ def test_cli_writes_results_report_and_reruns_one_run_alone(tmp_path, two_worker
     np.testing.assert_array_equal(bag.valve_voltage["u_V"], series["data"][:, K_U])
     assert bag.custom_data["campaign.run_hash"] == target
     assert bag.plant_settings["parameters"] == rerun["config"]["plant"]
-    # a second re-run replaces the bag
-    assert cli.main(["campaign", str(spec_path), "--out", str(out), "--only", target]) == 0
+    # a second re-run is refused (its directory exists), and with --force replaces the bag
+    capsys.readouterr()
+    assert cli.main(["campaign", str(spec_path), "--out", str(out), "--only", target]) == 2
+    assert f"only-{target}: already exists; give another path, or --force to overwrite" in capsys.readouterr().err
+    assert cli.main(["campaign", str(spec_path), "--out", str(out), "--only", target, "--force"]) == 0
     assert read_run(out / f"only-{target}" / "bag").message_counts["diagnostics"] == 2000
 
 

@@ -187,14 +187,14 @@ def test_results_are_not_lost_when_the_disk_fills_during_the_run(
     import tempfile
 
     from ehs_ros import preflight
-    real_open = Path.open
+    real_write = preflight.write_text_atomic
 
-    def full_open(self, mode="r", *args, **kwargs):
-        if "w" in mode and self.name.startswith(".reproduce.json"):
-            raise OSError(errno.ENOSPC, "No space left on device", str(self))
-        return real_open(self, mode, *args, **kwargs)
+    def full_write(target, text, **kwargs):
+        if Path(target).name == "reproduce.json":
+            raise OSError(errno.ENOSPC, "No space left on device", str(target))
+        return real_write(target, text, **kwargs)
 
-    monkeypatch.setattr(Path, "open", full_open)
+    monkeypatch.setattr(preflight, "write_text_atomic", full_write)
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "rescue"))
     (tmp_path / "rescue").mkdir()
     code = cli.main([*FAST_REPRODUCE[:-2], "--no-progress", "--out", str(tmp_path / "out")])
@@ -207,3 +207,57 @@ def test_results_are_not_lost_when_the_disk_fills_during_the_run(
     assert json.loads(rescued.read_text())["scenario"]["1"]["pid"]["mean_abs_error_m"] > 0
     assert not list((tmp_path / "out").glob("*.png"))  # figures come after the results
     assert preflight.write_results(tmp_path / "ok.json", "{}", "x").read_text() == "{}"
+
+
+SAMPLE_BAG = Path(__file__).resolve().parents[1] / "bags" / "samples" / "levant-s2"
+
+
+def _overwrite_cases() -> list[tuple[list[str], str]]:
+    """(command line, the existing file it would overwrite): every output option of every command.
+    {f} is an existing file, {d} a directory holding the file the command writes first."""
+    return [
+        (["tune", "levant", "--out", "{f}"], "{f}"),          # `tune --out README.md` overwrote it, rc 0
+        (["tune", "levant", "--json", "{f}"], "{f}"),
+        ([*FAST_REPRODUCE, "--json", "{f}", "--out", "{d}"], "{f}"),
+        ([*FAST_REPRODUCE, "--out", "{d}"], "{d}/table.md"),
+        ([*FAST_SWEEP, "--json", "{f}", "--out", "{d}"], "{f}"),
+        ([*FAST_SWEEP, "--out", "{d}"], "{d}/table.md"),
+        (["run", "--json", "{f}", "--out", "{d}/bag", "--no-figure"], "{f}"),
+        (["run", "--out", "{d}/table.md"], "{d}/table.md"),          # a bag directory: never replaced
+        (["compare", str(SAMPLE_BAG), "--out", "{d}"], "{d}/table.md"),
+        (["evaluate", str(SAMPLE_BAG), "--law", "levant", "--out", "{d}"], "{d}/table.md"),
+        (["campaign", str(Path(config.config_dir()) / "campaign.example.yaml"), "--out", "{d}"],
+         "{d}/campaign.json"),
+    ]
+
+
+@pytest.mark.parametrize("argv, existing", _overwrite_cases(), ids=[" ".join(a[:2]) + " " + e
+                                                                      for a, e in _overwrite_cases()])
+def test_no_command_overwrites_an_existing_file_without_force(argv, existing, tmp_path, monkeypatch, capsys,
+                                                              no_work) -> None:
+    if ("compare" in argv or "evaluate" in argv) and not SAMPLE_BAG.is_dir():
+        pytest.skip("bags/samples not generated (bags/make_samples.py)")
+    monkeypatch.chdir(tmp_path)
+    d = tmp_path / "d"
+    d.mkdir()
+    f = tmp_path / "README.md"
+    fill = {"{f}": str(f), "{d}": str(d)}
+    target = Path(existing.replace("{f}", str(f)).replace("{d}", str(d)))
+    target.write_text("the user's own file\n")
+    argv = [a.replace("{f}", fill["{f}"]).replace("{d}", fill["{d}"]) for a in argv]
+    assert cli.main(argv) == 2
+    line = one_error_line(capsys, argv[0])
+    assert f"{target}: already exists; give a" in line, line
+    if argv[0] != "run" or "--json" in argv:
+        assert line.endswith("give another path, or --force to overwrite"), line
+    assert target.read_text() == "the user's own file\n"
+    assert sorted(p.name for p in d.iterdir()) in ([], [target.name]), "nothing written before the refusal"
+
+
+def test_with_force_an_existing_output_is_replaced(tmp_path, capsys) -> None:
+    target = tmp_path / "r.json"
+    target.write_text("old\n")
+    argv = [*FAST_REPRODUCE, "--json", str(target), "--out", str(tmp_path / "out")]
+    assert cli.main(argv) == 2 and "--force to overwrite" in capsys.readouterr().err
+    assert cli.main([*argv, "--force"]) == 0
+    assert target.read_text().startswith("{") and not list(tmp_path.glob(".r.json*"))   # atomic: no temporary

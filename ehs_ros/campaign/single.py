@@ -58,7 +58,8 @@ def run_command(spec_path: str | Path, run: Run, nominal_plant_file: str = "plan
 
 def rerun_one(spec: CampaignSpec, run: Run, out_dir: Path) -> Path:
     """Re-simulate ``run`` keeping every sample (a bag, series.npz, metrics.json, run.png);
-    returns the output directory. A bag left by an earlier re-run is replaced."""
+    returns the output directory. A bag left by an earlier re-run is replaced (``ehs-ros campaign
+    --only`` refuses an existing directory without ``--force``)."""
     out_dir.mkdir(parents=True, exist_ok=True)
     settings = build_settings(run.config)
     result = simulate(settings, measurements=True)

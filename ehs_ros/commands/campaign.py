@@ -9,9 +9,12 @@ import sys
 from pathlib import Path
 
 from .. import preflight
+from .._atomic import write_text_atomic
 from ..config import ConfigError
 
 NAME = "campaign"
+#: What a campaign writes into --out besides its cache (results: .parquet or .csv).
+OUTPUT_FILES = ("campaign.json", "results.parquet", "results.csv", "report.html")
 HELP = "run a robustness campaign over laws, gains, plant parameters"
 DESCRIPTION = ("Run a robustness campaign over laws, gains, tau, derivative source, scenario and plant "
                "parameters (a grid and/or a seeded Monte Carlo) on a local Dask cluster or a cluster's "
@@ -37,6 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--dry-run", action="store_true", help="validate the spec and print the plan, run nothing")
     p.add_argument("--no-report", action="store_true", help="skip the HTML report")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    preflight.add_force_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -54,10 +58,14 @@ def run(args: argparse.Namespace) -> int:
     if args.only is not None:
         from ..campaign.single import rerun_one
         run_ = spec.by_hash(args.only)
-        target = rerun_one(spec, run_, preflight.contained(out, f"only-{run_.hash}", option="--only"))
+        only_dir = preflight.contained(out, f"only-{run_.hash}", option="--only")
+        preflight.refuse_existing(only_dir, "--only", args.force)
+        target = rerun_one(spec, run_, only_dir)
         print(f"re-ran {run_.hash} ({run_.config['law']}, scenario {run_.config['scenario']}): {target} "
               f"(bag: {target / 'bag'})")
         return 0
+    if not args.dry_run:   # the cache is kept and added to (a re-run resumes); former results are not replaced
+        preflight.output_dir(out, "--out", files=OUTPUT_FILES, force=args.force)
     cache = ResultCache(args.cache or out / "cache")
     engine_factory = lambda: Engine(scheduler=args.scheduler, workers=args.workers, batch=args.batch)  # noqa: E731
     engine_factory()                       # check the engine options before anything runs
@@ -85,13 +93,13 @@ def run(args: argparse.Namespace) -> int:
         from ..campaign.report import write_report
         report = write_report(spec, rows, out / "report.html", spec_path=args.spec, out_dir=args.out)
         summary["report"] = str(report)
-    (out / "campaign.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+    write_text_atomic(out / "campaign.json", json.dumps(summary, indent=2) + "\n", mode=0o644)
     for law, (p, n) in success_rates(rows).items():
         print(f"  {law:<17} passed {p}/{n} ({100.0 * p / n if n else math.nan:.1f} %)")
     print(f"{outcome.computed} computed, {outcome.cached} from the cache, {outcome.wall_s:.1f} s wall; "
           f"wrote {results}" + (f", {report}" if report else ""))
     if interrupted:
         print(f"ehs-ros campaign: interrupted; {len(rows)} of {len(spec.runs)} runs done, run the same command "
-              "again to resume", file=sys.stderr)
+              "again with --force to resume (the cache keeps every finished run)", file=sys.stderr)
         return 130
     return 0

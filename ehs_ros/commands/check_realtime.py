@@ -33,6 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--priority", type=int, default=None,
                    help="SCHED_FIFO priority 1..99, 0 = normal scheduling (default: the nodes', 50)")
     p.add_argument("--json", type=Path, default=None, help="also write the result as JSON here")
+    preflight.add_force_argument(p)
 
 
 def check_arguments(args: argparse.Namespace) -> None:
@@ -44,7 +45,7 @@ def check_arguments(args: argparse.Namespace) -> None:
     if args.priority is not None and not 0 <= args.priority <= 99:
         raise ConfigError(f"--priority={args.priority!r}: allowed 0 (normal scheduling) or 1..99 (SCHED_FIFO)")
     if args.json is not None:
-        preflight.output_file(args.json, "--json")
+        preflight.output_file(args.json, "--json", force=getattr(args, "force", False))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -55,5 +56,5 @@ def run(args: argparse.Namespace) -> int:
     for line in result.lines():
         print(line, file=sys.stderr if line.startswith("WARNING") else sys.stdout, flush=True)
     if args.json is not None:
-        args.json.write_text(json.dumps(result.as_dict(), indent=2, sort_keys=True))
+        preflight.write_results(args.json, json.dumps(result.as_dict(), indent=2, sort_keys=True), "result")
     return 0

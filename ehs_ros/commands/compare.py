@@ -30,6 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tolerance", type=float, default=DEFAULT_CONVERGENCE_TOLERANCE_M,
                         help=f"convergence tolerance on |e| [m] (default {DEFAULT_CONVERGENCE_TOLERANCE_M:g})")
     parser.add_argument("--no-figures", action="store_true", help="skip the figures (report.html without them)")
+    preflight.add_force_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -96,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
     tolerance = check_tolerance(args.tolerance)
     if args.namespace is not None:
         args.namespace = topics.check_namespace(args.namespace, "--namespace")
-    preflight.output_dir(args.out, "--out")          # before reading any bag
+    preflight.output_dir(args.out, "--out", files=cmp.OUTPUT_FILES, force=args.force)   # before reading any bag
     started = time.perf_counter()
     bags = expand(list(args.bags))
     runs, skipped = load_runs(bags, args.namespace, not args.no_progress)

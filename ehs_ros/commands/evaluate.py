@@ -35,6 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"convergence tolerance on |e| [m] (default {DEFAULT_CONVERGENCE_TOLERANCE_M:g})")
     parser.add_argument("--open-loop-only", action="store_true", help="skip the closed-loop simulation")
     parser.add_argument("--no-figures", action="store_true", help="skip the figures")
+    preflight.add_force_argument(parser)
 
 
 def parse_gains(text: str | None) -> dict[str, float]:
@@ -69,7 +70,7 @@ def run(args: argparse.Namespace) -> int:
     overrides = parse_gains(args.gains)
     if args.namespace is not None:
         args.namespace = topics.check_namespace(args.namespace, "--namespace")
-    preflight.output_dir(args.out, "--out")          # before the work
+    preflight.output_dir(args.out, "--out", files=(*cmp.OUTPUT_FILES, "evaluate.json"), force=args.force)
     started = time.perf_counter()
     try:
         recorded_run = read_run(args.bag, namespace=args.namespace, progress=None)

@@ -55,6 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="plant parameter YAML (path or name in msgs_config/; default plant_table1.yaml)")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    preflight.add_force_argument(parser)
 
 
 def progress_factory(enabled: bool, substeps_per_sample: int):
@@ -103,9 +104,9 @@ def run(args: argparse.Namespace) -> int:
             if law in gains:
                 gains[law] = get_law(law).resolve({**gains[law], **values})
     paper = rp.load_paper_results()
-    preflight.output_dir(args.out, "--out")
-    preflight.output_file(args.out / "table.md", "--out")
-    json_path = preflight.output_file(args.json or args.out / "reproduce.json", "--json")
+    preflight.output_dir(args.out, "--out", files=("table.md", "table.csv", "report.html"), force=args.force)
+    preflight.output_file(args.out / "table.md", "--out", force=args.force)
+    json_path = preflight.output_file(args.json or args.out / "reproduce.json", "--json", force=args.force)
     factory = progress_factory(not args.no_progress, n_sub)
 
     started = time.perf_counter()

@@ -118,6 +118,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="plant, controller and recorder as three nodes in one process, the per-step topics "
                         "in-process (lockstep only; the default in lockstep); --no-composed: separate processes "
                         "(the default in realtime)")
+    preflight.add_force_argument(p)        # --json and the figure; the bag directory --out is always new
 
 
 def _die_with_parent(death_signal: int = signal.SIGTERM) -> None:
@@ -492,11 +493,13 @@ def _machine_check(rate_hz: float, log_dir: Path) -> dict[str, Any] | None:
     return result.as_dict()
 
 
-def _check_outputs(bag_dir: Path, json_path: Path | None, figure: Path | None, log_dir: Path) -> None:
+def _check_outputs(bag_dir: Path, json_path: Path | None, figure: Path | None, log_dir: Path,
+                   force: bool = False) -> None:
     """Every path the run will write, before anything starts (one line per problem; the bag's
     parent directory and the JSON's are created and write-probed by ehs_ros.preflight)."""
     if bag_dir.exists() or bag_dir.is_symlink():
-        raise ConfigError(f"--out {bag_dir}: already exists; give a new directory")
+        raise ConfigError(f"--out {bag_dir}: already exists; give a new directory (a bag is never replaced, "
+                          "not even with --force)")
     if json_path is not None:
         resolved = json_path.resolve()
         if resolved in (bag_dir, log_dir) or bag_dir in resolved.parents or log_dir in resolved.parents:
@@ -505,9 +508,9 @@ def _check_outputs(bag_dir: Path, json_path: Path | None, figure: Path | None, l
     if log_dir.exists() and not log_dir.is_dir():
         raise ConfigError(f"--out {bag_dir}: the log directory {log_dir} exists and is not a directory")
     if json_path is not None:
-        preflight.output_file(json_path, "--json")
+        preflight.output_file(json_path, "--json", force=force)
     if figure is not None:
-        preflight.output_file(figure, "--out (figure)")
+        preflight.output_file(figure, "--out (figure)", force=force)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -518,7 +521,7 @@ def run(args: argparse.Namespace) -> int:
     bag_dir = (args.out or Path("bags") / f"run-{args.law}-s{scenario.id}-{stamp}").resolve()
     log_dir = bag_dir.parent / f"{bag_dir.name}.logs"
     figure = None if args.no_figure else bag_dir.parent / f"{bag_dir.name}.png"
-    _check_outputs(bag_dir, args.json, figure, log_dir)
+    _check_outputs(bag_dir, args.json, figure, log_dir, args.force)
     timeout = args.timeout if args.timeout is not None else 10.0 * duration + 60.0
     args.machine_check = None
     if args.mode == "realtime" and not args.no_check:

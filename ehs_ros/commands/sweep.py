@@ -40,6 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", type=Path, default=None, help="JSON results path (default <out>/sweep.json)")
     parser.add_argument("--no-figures", action="store_true", help="skip the PNG figure")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    preflight.add_force_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -63,10 +64,10 @@ def run(args: argparse.Namespace) -> int:
     plant = PlantParameters.from_yaml()
     gains = rp.load_law_gains(laws)
     paper = rp.load_paper_results().get(scenario.id)
-    preflight.output_dir(args.out, "--out")
+    preflight.output_dir(args.out, "--out", files=("report.html",), force=args.force)
     for name in ("table.md", "sweep.png"):
-        preflight.output_file(args.out / name, "--out")
-    json_path = preflight.output_file(args.json or args.out / "sweep.json", "--json")
+        preflight.output_file(args.out / name, "--out", force=args.force)
+    json_path = preflight.output_file(args.json or args.out / "sweep.json", "--json", force=args.force)
 
     total = sum(int(round(args.duration / t)) for t in taus) * len(laws)
     bar = None

@@ -44,6 +44,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="runs per Dask task (default: a generation's candidates in tasks sized by work, like "
                         "campaign's; the result does not depend on it)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    preflight.add_force_argument(p)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,9 +67,9 @@ def run(args: argparse.Namespace) -> int:
     if problem.start_note:
         print(f"tune: {problem.start_note}", file=sys.stderr)
     out = preflight.output_file(args.out or Path("out/tune") / f"{args.law}-s{problem.scenario.id}.params.yaml",
-                                "--out")                      # before the work, like --json
+                                "--out", force=args.force)    # before the work, like --json
     if args.json is not None:
-        preflight.output_file(args.json, "--json")
+        preflight.output_file(args.json, "--json", force=args.force)
     cache = ResultCache(args.cache)
     engine = Engine(scheduler=args.scheduler, workers=args.workers, batch=args.batch)
     bar = None

@@ -344,6 +344,10 @@ def compare_notes(comparison: Comparison) -> list[str]:
     return notes
 
 
+#: The files write_outputs writes into its directory (besides the figures), checked before the work.
+OUTPUT_FILES = ("table.md", "table.csv", "compare.json", "report.html")
+
+
 def write_outputs(comparison: Comparison, out_dir: Path, title: str, *, figures: bool = True,
                   command: str = "", extra_sections: Sequence[Section] = ()) -> dict[str, Path]:
     """table.md, table.csv, compare.json, the figures and report.html into ``out_dir``."""
