@@ -1,14 +1,11 @@
 """A lean Modbus TCP server: one thread per client connection on a blocking socket, and a
 small struct codec for exactly the register functions the bench's map uses.
 
-Why not pymodbus's server (what the virtual bench used before): measured on this project's VM
-(bench in its own process, a raw-socket client polling at ~600 Hz, 8 input registers, with and
-without a valve write on a second connection; load 2.8-4), the pymodbus asyncio server cost
-159-285 us of server CPU per request, this server 79-120 us with the same model behind it
-(~55-70 us without the model; an 8-byte echo ~30-40 us). pymodbus's framer
-and PDU classes alone cost ~45 us per request when called once per 1.5 ms (cold caches; 6 us in
-a hot loop), the struct codec ~16 us. Every request's cost is exposure to the host's stalls, so
-the serving path is kept short: ``recv`` -> decode -> the register store -> ``sendall``, in the
+Why not pymodbus's server (what the virtual bench used before): its asyncio server, framer and
+PDU classes cost the server several times the CPU per request of a blocking socket and a
+struct codec with the same model behind it (measured: docs/lab/2026-12-15-code-timings.md).
+Every request's cost is exposure to the host's stalls, so the serving path is kept short:
+``recv`` -> decode -> the register store -> ``sendall``, in the
 connection's own thread (a thread created by a SCHED_FIFO thread inherits its policy).
 
 Functions served (Modbus Application Protocol V1.1b3): 3 read holding registers, 4 read input

@@ -248,8 +248,8 @@ def record_array(rows: int, columns: int) -> np.ndarray:
 
 class _RecordPages:
     """Faults the pages of a run's record(s) in on a second thread, piece by piece, while the
-    compiled loop (nogil) fills the pieces before: the kernel's cost of 35,000 fresh 4 KiB
-    pages (~30 ns per recorded sample of a 2,000,000-step run, a quarter of its time) leaves
+    compiled loop (nogil) fills the pieces before: the kernel's cost of the fresh 4 KiB pages
+    (a quarter of a 2,000,000-step run's time, docs/lab/2026-12-15-performance.md) leaves
     the run's wall time when a second core is free, and costs what it did before when none is.
 
     ``bounds`` are row bounds 0 = b0 < b1 < ... < bn (the record's rows); :meth:`wait` (i)

@@ -27,10 +27,10 @@ arrival and reply times, :class:`ServerTiming`).
 
 The server (:mod:`ehs_ros.modbus_server`) is this project's own, not pymodbus's: a thread per
 client connection on a blocking socket (TCP_NODELAY) and a struct codec for the functions the
-map uses (3, 4, 6, 16, 23; a Modbus exception reply for anything else). pymodbus's asyncio
-server cost 159-285 us of server CPU per request here, this one 79-120 us with the same model
-(the module's docstring and the README have the numbers); each microsecond is exposure to the host's stalls at
-500 Hz. The tests drive it with pymodbus's client as well as with the backend's own.
+map uses (3, 4, 6, 16, 23; a Modbus exception reply for anything else): it costs a fraction of
+pymodbus's asyncio server's CPU per request (docs/lab/2026-12-15-code-timings.md), and each
+microsecond is exposure to the host's stalls at 500 Hz. The tests drive it with pymodbus's
+client as well as with the backend's own.
 
 ROS-free. :class:`BenchModel` is the I/O-free core (model, registers, faults), unit-testable
 without sockets; :class:`VirtualBench` puts it, under a lock, behind the server's connection

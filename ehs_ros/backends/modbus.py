@@ -117,17 +117,16 @@ READING_LOG = 120_000                  # 4 min at 500 Hz
 #: Phase-locked defaults, as fractions of the control period: a read starts POLL_LEAD_FRACTION
 #: before its tick; sample() waits for it at most LATE_WAIT_FRACTION after the tick. Together one
 #: period: a read may be delayed by up to a period less its round trip and still serve its tick
-#: (interleaved 20 s runs at 500 Hz, load 9-12, bench/bench_modbus.py: the late samples of the
-#: fieldbus path, the loop thread on time, were 0.05-0.15 % of the ticks with 0.5, 0.01-0.02 %
-#: with 0.75); the reading is then ~0.5 ms older at its tick.
+#: (bench/bench_modbus.py: a lead of 0.75 instead of 0.5 cut the fieldbus path's late samples
+#: several-fold; docs/bench.md); the reading is then a quarter period older at its tick.
 POLL_LEAD_FRACTION = 0.75
 LATE_WAIT_FRACTION = 0.25
 #: Phase-locked: sample() called at most this fraction of a period before a tick counts as that
 #: tick (a periodic thread is never early; this only absorbs clock read-out noise).
 TICK_EARLY_FRACTION = 0.05
 #: Phase-locked, with the backup reader: it takes a read the polling thread has not started
-#: this long after its scheduled start [ns] (the polling thread's wake-up on a free CPU: p99
-#: ~0.1 ms on this project's VM; the lead leaves ~1.3 ms for the read at 500 Hz).
+#: this long after its scheduled start [ns]: above the polling thread's wake-up lateness on a
+#: free CPU, well below the ¾ period the lead leaves for the read.
 BACKUP_READ_AFTER_NS = 200_000
 
 DISCONNECTED, CONNECTING, CONNECTED = "disconnected", "connecting", "connected"
@@ -345,9 +344,8 @@ class ModbusBackend(PlantBackend):
         :meth:`_backup_loop`). Why: this project's VM runs a
         kernel without preemption (``PREEMPT_NONE``) that wakes a SCHED_FIFO thread on the CPU
         it last ran on when a normal task runs there, even while that task stays in the kernel
-        for milliseconds (the DAMON ``kdamond`` thread, 1-4 ms every ~0.5 s), and the other CPU
-        idles: the polling thread woke 1.1-1.2 ms late every few seconds on the quiet machine
-        (``bench/bench_modbus.py``, cause ``poll_late``)."""
+        for milliseconds (the DAMON ``kdamond`` thread), and the other CPU idles: the polling
+        thread then wakes late (``bench/bench_modbus.py``, cause ``poll_late``; docs/bench.md)."""
         from ..nodes._realtime import BackupWake, backup_cpus
 
         cpus = backup_cpus()
@@ -777,8 +775,8 @@ class ModbusBackend(PlantBackend):
                 sync = self._sync
                 if wake is not None and sync is not None:
                     # before the read (which takes longer than the backup's margin, so after it
-                    # would be too late: the backup would wake at every read); 6-14 us of wall
-                    # time on this VM, against the ~1.3 ms a 500 Hz read has
+                    # would be too late: the backup would wake at every read); a timer system
+                    # call, small against the ¾ period a read has
                     wake.arm(sync[0] + (cycle + 1) * sync[1] - self._lead_ns + BACKUP_READ_AFTER_NS)
             self._read_once(cycle, self._scheduled_ns, self._woke_ns)
         if wake is not None:

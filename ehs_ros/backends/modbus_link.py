@@ -4,9 +4,9 @@ connection (:class:`ModbusLink`) and the reply decoder of a read block (:class:`
 ROS-free. Why not pymodbus's ``ModbusTcpClient``: at 500 Hz the backend makes two
 transactions per control tick, and the library's path for one (request object, transaction
 manager with its retry loop and re-connect check, a ``select`` before each ``recv``, the
-framer's buffer search, a response object, debug-log calls) cost ~85-110 us of CPU per
-transaction on this project's VM (one every 2 ms, caches cold), against ~30 us for a request
-packed with one ``struct`` call and its reply checked and unpacked from one buffer; and every
+framer's buffer search, a response object, debug-log calls) costs several times the CPU of a
+request packed with one ``struct`` call and its reply checked and unpacked from one buffer
+(docs/lab/2026-12-15-code-timings.md); and every
 microsecond the client runs per tick it holds the interpreter lock and a CPU that the loop
 thread may need (``bench/bench_modbus.py``). The backend uses only functions 3 and 4 (read
 holding / input registers), 16 (write multiple registers) and 23 (read/write multiple

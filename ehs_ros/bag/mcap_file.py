@@ -14,8 +14,8 @@ The file is then readable up to that chunk even if the process dies without clos
 without it, :func:`_close_open_chunk` falls back to the Writer's private chunk finalizer.
 
 Speed: the library's ``Writer.add_message`` builds a ``Message`` record object and writes it
-field by field (~3.7 us a message). :class:`_MessageAppender` appends the same bytes to the open
-chunk with one ``struct.pack`` and keeps the same statistics and message index (~1 us), using
+field by field. :class:`_MessageAppender` appends the same bytes to the open chunk with one
+``struct.pack`` and keeps the same statistics and message index (a few times faster), using
 the Writer's private chunk builder, statistics and chunk finalizer; it is used only when those
 are there with the expected shape (checked at open, else the library's method is used), and a
 test holds its files byte-identical to the library's. :meth:`McapFile.add_messages` appends a

@@ -2,9 +2,9 @@
 
 :meth:`ehs_ros.control.Controller.step` calls the numba dispatcher of
 :func:`ehs_ros.control.control_step` for its law (ehs_ros.law_loop.law_step). The dispatcher
-types all ten arguments and looks the compiled version up again at every call: ~0.1-0.2 us
-more than the compiled code on this machine (4-7 us while the law's kernel was an argument:
-typing a Dispatcher argument is the slow part). :func:`bound_step` does that once: it resolves
+types all ten arguments and looks the compiled version up again at every call (much more
+while the law's kernel was an argument: typing a Dispatcher argument is the slow part).
+:func:`bound_step` does that once: it resolves
 (loading from numba's disk cache or compiling if needed) the machine code of that dispatcher for
 the controller's argument types and returns ``step(t, meas) -> u``, a closure calling that code
 with the controller's arrays bound. It is the same ``control_step`` (the offline simulator's), with

@@ -1,8 +1,8 @@
 """Reading the few fields the nodes use straight from serialized (CDR) messages.
 
 The nodes subscribe with ``raw=True`` and take the stamp and the first element of each
-JointState array (or the FluidPressure value) with ``struct``: 0.2 us instead of the 10 us
-rclpy spends building the Python message, on the hot path of every lockstep step.
+JointState array (or the FluidPressure value) with ``struct``, a small fraction of what rclpy
+spends building the Python message, on the hot path of every lockstep step.
 
 Layout (XCDR1, as rmw_fastrtps serializes): a 4-byte encapsulation header (``00 01``
 little-endian, ``00 00`` big-endian), then the fields, each aligned to its own size counted
@@ -99,8 +99,8 @@ def read_joint_state(data: bytes) -> tuple[int, float, float, float] | None:
 
     A little-endian message with at most one element per array whose bytes but the stamp and
     the values are those of one read before (the same frame_id, names, counts, padding and
-    length: a publisher's every message) is read with one ``struct`` call (~0.5 us, against
-    ~2 us): the same answer, as the parse depends on nothing else."""
+    length: a publisher's every message) is read with one ``struct`` call, a few times faster
+    than the full parse: the same answer, as the parse depends on nothing else."""
     for unpack, regions, shape in _joint_fast.get(len(data), ()):
         for start, end, expected in regions:
             if data[start:end] != expected:
@@ -204,7 +204,7 @@ def read_fluid_pressure(data: bytes) -> tuple[int, float] | None:
 # The per-step messages the composed loop hands to its in-process readers (ehs_ros.nodes.composed)
 # are serialized here, byte for byte as rmw_fastrtps does (XCDR1 little-endian; tested against
 # rclpy.serialization.serialize_message): one struct.pack per message, with a layout cached per
-# message shape (frame_id, names and array lengths), 1-2 us against ~8 us for rclpy.
+# message shape (frame_id, names and array lengths), several times faster than rclpy's.
 
 _ENCAPSULATION = b"\x00\x01\x00\x00"
 

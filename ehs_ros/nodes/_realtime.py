@@ -15,8 +15,7 @@
 - :func:`hold_cpu_wakeup_latency`: a PM QoS request on ``/dev/cpu_dma_latency`` (as
   cyclictest makes by default) so that idle CPUs stay in their shallowest idle state while the
   process runs. Without it an idle CPU halts, and waking it costs up to milliseconds — on a
-  virtual machine (this project's 2-vCPU VM: 0.06-0.34 % of the 2 ms periods of a bare
-  SCHED_FIFO sleep loop woke more than 1 ms late) more than on bare metal.
+  virtual machine more than on bare metal (docs/lab/2026-12-15-code-timings.md).
   :class:`CpuWakeupLatencyRequest` is the same request owned by one node (the nodes'
   ``cpu_wakeup_latency_us`` parameter): held while the node is active, released after.
 - :class:`TickLateness`: how late a periodic thread woke for its deadlines (1 us bins), the
@@ -49,9 +48,9 @@ def freeze_startup_objects() -> None:
     collector's sight (``gc.freeze``): called by a process owner just before its loop runs,
     after the start-up (imports, compiled kernels, connections). A process with numpy, numba,
     pymodbus and rclpy loaded holds a few hundred thousand objects; a full (generation 2)
-    collection walks them all and holds the interpreter lock meanwhile: 16-46 ms at 500 Hz on
-    this project's VM (bench/bench_modbus.py: one such pause = 8-23 skipped deadlines of every
-    thread of the process). Objects made afterwards are collected as before; garbage among the
+    collection walks them all and holds the interpreter lock meanwhile, tens of milliseconds in
+    which every thread of the process skips its deadlines (bench/bench_modbus.py). Objects
+    made afterwards are collected as before; garbage among the
     frozen ones is never freed (start-up objects live as long as the process anyway).
     Idempotent (a second call freezes what came since)."""
     import gc
@@ -63,10 +62,9 @@ def freeze_startup_objects() -> None:
 #: The interpreter's switch interval in a process running a realtime loop [s] (Python's default
 #: 5 ms): how long a thread that wants the interpreter lock waits before the thread holding it
 #: is made to let go. A loop thread woken for its tick while another thread runs Python code
-#: (a ROS executor's callbacks, a polling thread decoding) waits that long at worst: with a
-#: thread running 2 ms of Python every 20 ms beside a 500 Hz SCHED_FIFO loop, the loop woke
-#: p99 1.9 ms late with 5 ms, 0.64 ms with 0.5 ms, 0.21-0.24 ms with 0.1 ms (load ~7). The
-#: cost, a forced switch now and then between two busy threads, is a few microseconds.
+#: (a ROS executor's callbacks, a polling thread decoding) waits that long at worst, so a
+#: shorter interval bounds the loop thread's wait (measured: docs/lab/2026-12-15-code-timings.md).
+#: The cost is a forced switch now and then between two busy threads.
 LOOP_SWITCH_INTERVAL_S = 1e-4
 
 
@@ -79,9 +77,9 @@ def prepare_loop_process(backup: bool = False) -> None:
 
     Backups are off by default: each main thread is then bound to the process's first CPU, so
     the plant's and the controller's loops (two processes, one SCHED_FIFO thread each) shared
-    CPU 0 and a tick waited for the other loop until its backup took it 0.25 ms late (1 kHz
-    realtime bench, quiet machine: controller guard timer p99 287 us with them; 50-186 us
-    without, the earlier six runs). The Modbus benchmark opts in with ``--backup``."""
+    CPU 0 and a tick waited for the other loop until its backup took it (the 1 kHz realtime
+    bench's guard timer was later with them than without). The Modbus benchmark opts in with
+    ``--backup``."""
     import sys
 
     global _backup_after_ns
@@ -219,7 +217,7 @@ def set_realtime_priority(priority: int, wakeup_latency_us: int | None = 0, *, o
 class TickLateness:
     """Lateness of a periodic thread's ticks: how long after its deadline each tick began,
     counted in 1 us bins up to ``max_us`` (later ones in the last bin; the maximum is kept
-    exactly). ``add`` costs ~0.2 us; percentiles are the bins' upper edges (exact to 1 us)."""
+    exactly). ``add`` is cheap; percentiles are the bins' upper edges (exact to 1 us)."""
 
     def __init__(self, max_us: int = 20_000):
         if max_us < 1:
@@ -267,7 +265,7 @@ class TickLateness:
 
 #: A :class:`PeriodicThread` with a backup (:func:`prepare_loop_process` turns it on for the
 #: process): the backup runs a tick the main thread has not started this long after its
-#: deadline [ns]. Above the wake-up lateness of a free CPU (this VM: p99 ~0.1 ms), below what
+#: deadline [ns]. Above the wake-up lateness of a free CPU, below what
 #: a tick may be late (a 500 Hz Modbus tick waits up to 0.5 ms for its reading after its
 #: deadline).
 BACKUP_AFTER_NS = 250_000
@@ -314,7 +312,7 @@ def _c_library() -> Any:
 
 
 def current_cpu() -> int | None:
-    """The CPU the calling thread runs on now (``sched_getcpu``, ~0.5 us), None if unknown."""
+    """The CPU the calling thread runs on now (``sched_getcpu``), None if unknown."""
     try:
         cpu = int(_c_library().sched_getcpu())
     except (OSError, AttributeError):
@@ -323,7 +321,7 @@ def current_cpu() -> int | None:
 
 
 #: How a backup thread waits: on a timer its main thread re-arms (True: it wakes only when
-#: the main thread was late; each re-arm costs the main thread 6-14 us of wall time on this VM)
+#: the main thread was late; each re-arm costs the main thread a timer system call's wall time)
 #: or sleeping until the time armed (False: it wakes once per tick or read and looks).
 BACKUP_TIMER = False
 #: Where a backup thread and its main thread run: "pinned" (each bound to a CPU of its own) or
@@ -336,8 +334,8 @@ class BackupWake:
 
     The backup waits (:meth:`wait`) for the time last given to :meth:`arm`; the main thread
     arms it for "my next deadline plus a margin" each time it has run one, so on Linux (a
-    CLOCK_MONOTONIC ``timerfd``; ~1.3 us of CPU, 6-14 us of wall time on this VM, so never
-    before the work) the backup wakes only when the main thread did not start in time;
+    CLOCK_MONOTONIC ``timerfd``, re-armed after the work, never before it) the backup wakes
+    only when the main thread did not start in time;
     elsewhere it sleeps until the armed time and looks.
     :meth:`follow` (the main thread, each time it runs): if the main thread now runs on the
     backup's CPU, the backup is bound to another one (the main thread itself stays free, so
@@ -451,8 +449,8 @@ class PeriodicThread(threading.Thread):
     its deadline (counted in ``backup_ticks``). Why: the kernel of this project's VM does not
     preempt a task running in the kernel (``PREEMPT_NONE``), and it wakes a SCHED_FIFO thread
     on the CPU the thread last ran on when a normal task runs there — even while that task
-    stays in the kernel for milliseconds (the DAMON ``kdamond`` thread: slices of 1-4 ms every
-    ~0.5 s; a process exiting or mapping memory), and the other CPU idles. The backup on the
+    stays in the kernel for milliseconds (the DAMON ``kdamond`` thread; a process exiting or
+    mapping memory), and the other CPU idles. The backup on the
     other CPU then runs the tick; it wakes only then (this thread re-arms its timer after each
     tick). Ticks never run concurrently (one lock), and each deadline runs once at most.
     """
@@ -516,7 +514,7 @@ class PeriodicThread(threading.Thread):
     def _run_tick(self, deadline: int, now: int) -> None:
         """Run the tick of ``deadline`` (under _run_lock), then move to the next deadline not
         yet past, counting the ones skipped, and arm the backup for it — after the tick: re-arming
-        a timer costs 6-14 us of wall time on this VM (the timer hardware is the host's), which
+        a timer costs wall time on a VM (the timer hardware is the host's), which
         the tick's start must not wait for (a backup woken meanwhile finds the tick running and
         waits again)."""
         self.lateness.add(now - deadline)

@@ -69,7 +69,7 @@ NODE_NAME = "composed"
 DISPATCH_BUDGET_S = 0.005     # the channel runs this long per executor task, then yields
 #: The recorder's progress (recorder_progress) in composed mode: nothing paces on it (the
 #: recorder writes each sample as it is published), so it is informative only and published at
-#: most this often (a change of ready/missing at once); ~100 us a message, ~10 % of a step at 2 ms.
+#: most this often (a change of ready/missing at once): a message costs a good part of a step.
 PROGRESS_PERIOD_NS = 100_000_000
 DDS_REFRESH_S = 0.02          # how often outside DDS subscribers of the per-step topics are counted
 SPIN_POLL_S = 0.05

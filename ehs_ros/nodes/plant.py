@@ -751,7 +751,7 @@ class PlantNode(ManagedLoopNode):
         self.pub_joint.publish(self._write_joint(sec, nanosec, y, v, f))
         published[self._name_joint] += 1
         # Lockstep: a volatile topic with no matched reader drops the sample anyway; asking is
-        # cheaper (0.6 us) than publishing (4 us) in the hot path, and a reader that matches
+        # cheaper than publishing in the hot path, and a reader that matches
         # late misses no sample unseen (the stamps are on a grid: the recorder sees the hole).
         # Realtime: always published and counted, so a sample lost before a reader matched
         # (the recorder's pressure readers at start) is in the counts the bag is checked
