@@ -23,12 +23,18 @@ kernels (``ehs_ros.law_loop``).
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import hashlib
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 from numba.core import caching
+from numba.core import event as _event
 
 _PACKAGE = Path(__file__).resolve().parent
 #: Every module that defines or builds numba kernels, and this one (package-relative; a folder:
@@ -133,3 +139,59 @@ def guarded(dispatcher: Any) -> bool:
 
 
 install()
+
+
+#: The line said once, when a process starts compiling kernels (a cold or stale disk cache).
+COMPILING_LINE = "compiling the kernels, first run only (numba; later runs load them from the disk cache)"
+
+
+class CompileWatch(_event.Listener):
+    """Counts the time this process spends compiling kernels (numba's ``numba:compile`` events,
+    which fire on a compile only, never on a load from the disk cache; nested compiles count
+    once) and calls ``announce`` with :data:`COMPILING_LINE` when the first compile starts."""
+
+    def __init__(self, announce: Callable[[str], None] | None = None):
+        super().__init__()
+        self.announce = announce
+        self.seconds = 0.0                      # wall time inside outermost compiles [s]
+        self.compiles = 0                       # outermost compiles
+        self._depth: dict[int, int] = {}
+        self._started: dict[int, float] = {}
+        self._lock = threading.Lock()
+
+    def on_start(self, event: Any) -> None:
+        thread = threading.get_ident()
+        with self._lock:
+            depth = self._depth.get(thread, 0)
+            self._depth[thread] = depth + 1
+            if depth:
+                return
+            self._started[thread] = time.perf_counter()
+            first = self.compiles == 0
+            self.compiles += 1
+        if first and self.announce is not None:
+            self.announce(COMPILING_LINE)
+
+    def on_end(self, event: Any) -> None:
+        thread = threading.get_ident()
+        with self._lock:
+            depth = self._depth.get(thread, 1) - 1
+            self._depth[thread] = depth
+            if depth == 0 and thread in self._started:
+                self.seconds += time.perf_counter() - self._started.pop(thread)
+
+
+def say_on_stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+@contextlib.contextmanager
+def watch_compiles(announce: Callable[[str], None] | None = say_on_stderr) -> Iterator[CompileWatch]:
+    """A :class:`CompileWatch` listening while the block runs (``announce``: where the one
+    line goes, stderr by default; None: count only)."""
+    watch = CompileWatch(announce)
+    _event.register("numba:compile", watch)
+    try:
+        yield watch
+    finally:
+        _event.unregister("numba:compile", watch)

@@ -21,7 +21,7 @@ from ehs_ros import cli
 from ehs_ros.campaign.engine import Engine, ResultCache
 from ehs_ros.campaign.runner import core_fingerprint, run_config
 from ehs_ros.campaign.spec import build_settings, parse_spec
-from ehs_ros.campaign.study import read_results, run_campaign, write_results
+from ehs_ros.campaign.study import STARTING_WORKERS, read_results, run_campaign, write_results
 from ehs_ros.config import ConfigError
 from ehs_ros.control import ControllerSettings, Reference
 from ehs_ros.metrics import RunningSummary, summarize
@@ -457,6 +457,34 @@ def test_the_progress_bar_times_the_runs_not_the_cluster_start(tmp_path, monkeyp
     run_campaign(spec, cache, FakeEngine, progress=True, runs=spec.runs[:1])     # one in the cache
     events.clear()
     run_campaign(spec, cache, FakeEngine, progress=True)
-    assert events[:5] == ["bar total=3 initial=1 postfix=starting the workers", "cluster start", "warm-up",
+    assert events[:5] == [f"bar total=3 initial=1 postfix={STARTING_WORKERS}", "cluster start", "warm-up",
                           "reset total=3", "postfix ''"]
     assert events[5:] == ["update 1", "update 2", "cluster close", "close"]    # the cached, then a task's runs
+
+
+def test_a_warm_up_that_compiled_says_so_and_is_counted_apart(tmp_path, capsys):
+    """The workers' compile (a first run) is one line and the outcome's compile_s; a warm-up
+    that only loaded the loop from numba's cache says nothing."""
+    class FakeEngine:
+        def __init__(self, compile_s):  # type: ignore[no-untyped-def]
+            self.compile_s = compile_s
+
+        def __enter__(self):  # type: ignore[no-untyped-def]
+            return self
+
+        def __exit__(self, *exc):  # type: ignore[no-untyped-def]
+            pass
+
+        def warm_up(self, laws):  # type: ignore[no-untyped-def]
+            return self.compile_s
+
+        def map(self, items, on_result, on_task=None):  # type: ignore[no-untyped-def]
+            for key, config in items:
+                on_result(key, run_config(config), {"wall_s": 0.0, "cpu_s": 0.0})
+
+    spec = _spec({**SMALL, "laws": ["pid"], "grid": {}})
+    outcome = run_campaign(spec, ResultCache(tmp_path / "a"), lambda: FakeEngine(12.5), progress=False)
+    assert outcome.compile_s == 12.5
+    assert "compiling the kernels, first run only: 12.5 s in the workers" in capsys.readouterr().err
+    outcome = run_campaign(spec, ResultCache(tmp_path / "b"), lambda: FakeEngine(0.0), progress=False)
+    assert outcome.compile_s == 0.0 and "compiling" not in capsys.readouterr().err

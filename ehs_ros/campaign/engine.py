@@ -239,12 +239,15 @@ class Engine:
     def worker_pids(self) -> dict[str, int]:
         return self._connected().run(os.getpid)
 
-    def warm_up(self, laws: Iterable[str]) -> None:
-        """Compile the loop for ``laws`` once in every worker process now connected."""
+    def warm_up(self, laws: Iterable[str]) -> float:
+        """Load (or compile) the loop for ``laws`` once in every worker process now connected;
+        returns the longest time a worker spent compiling [s] (0 when every one loaded it)."""
         laws = sorted(set(laws) - self._warm)
+        compile_s = 0.0
         if laws:
-            self._connected().run(warm_up, laws)
+            compile_s = max(self._connected().run(warm_up, laws).values(), default=0.0)
             self._warm.update(laws)
+        return compile_s
 
     def map(self, items: Sequence[tuple[str, Mapping[str, Any]]],
             on_result: Callable[[str, dict[str, Any], dict[str, float]], None],

@@ -71,17 +71,17 @@ def run_batch(items: Sequence[tuple[str, Mapping[str, Any]]]) -> list[tuple[str,
     return results
 
 
-def warm_up(laws: Sequence[str]) -> int:
-    """Compile (once per process) the closed loop with metrics, the one variant a campaign
-    runs, for ``laws``; returns the process id."""
-    import os
-
+def warm_up(laws: Sequence[str]) -> float:
+    """Load (or, on a cold disk cache, compile) once per process the closed loop with metrics,
+    the one variant a campaign runs, for ``laws``; returns the seconds spent compiling."""
     from ..control import ControllerSettings
+    from ..kernel_cache import watch_compiles
     from ..simulator import SimulationSettings
-    for law in laws:
-        simulate_metrics(SimulationSettings(ControllerSettings(law=law), duration_s=2e-3),
-                         steady_from_s=0.0)
-    return os.getpid()
+    with watch_compiles(announce=None) as compiles:
+        for law in laws:
+            simulate_metrics(SimulationSettings(ControllerSettings(law=law), duration_s=2e-3),
+                             steady_from_s=0.0)
+    return compiles.seconds
 
 
 def compiled_loops() -> int:

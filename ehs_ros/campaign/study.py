@@ -29,6 +29,10 @@ from .spec import CampaignSpec, Run
 PLANT_COLUMNS = tuple(f"plant.{name}" for name in PlantParameters.__dataclass_fields__)
 
 
+#: The progress bar's word while the workers start (and, on a first run, compile the loop).
+STARTING_WORKERS = "starting the workers (a first run compiles the kernels)"
+
+
 @dataclass
 class CampaignOutcome:
     rows: list[dict[str, Any]]
@@ -38,6 +42,7 @@ class CampaignOutcome:
     wall_s: float
     compute_s: float
     run_cpu_s: float = 0.0           # the workers' process CPU time in the runs computed
+    compile_s: float = 0.0           # the longest time a worker spent compiling the kernels (a first run)
 
 
 def gain_columns(spec: CampaignSpec) -> list[str]:
@@ -85,6 +90,7 @@ def run_campaign(spec: CampaignSpec, cache: ResultCache, engine_factory: Callabl
     cached = len(unique) - len(todo)
     revision = git_revision()
     compute_s = 0.0
+    compile_s = 0.0
     run_cpu = [0.0]
     if todo:
         engine = (engine_factory or Engine)()
@@ -92,10 +98,14 @@ def run_campaign(spec: CampaignSpec, cache: ResultCache, engine_factory: Callabl
         if progress:
             from tqdm import tqdm
             bar = tqdm(total=len(unique), initial=cached, desc=spec.name, unit="run", file=sys.stderr,
-                       dynamic_ncols=True, smoothing=0.1, postfix="starting the workers")
+                       dynamic_ncols=True, smoothing=0.1,
+                       postfix=STARTING_WORKERS)
         try:
             with engine:
-                engine.warm_up({c["law"] for _, c in todo})
+                compile_s = engine.warm_up({c["law"] for _, c in todo}) or 0.0
+                if compile_s >= 0.05:
+                    line = f"compiling the kernels, first run only: {compile_s:.1f} s in the workers"
+                    (getattr(bar, "write", None) or print)(line, file=sys.stderr)
                 if bar is not None:     # the rate and ETA from the runs on, not the cluster's start
                     bar.reset(total=len(unique))
                     bar.set_postfix_str("", refresh=False)
@@ -120,7 +130,8 @@ def run_campaign(spec: CampaignSpec, cache: ResultCache, engine_factory: Callabl
     rows = [make_row(spec, r, cache.get(r.hash)) for r in runs]
     missing = sum(1 for r in rows if r["error"] == "not run")
     return CampaignOutcome(rows=rows, computed=len(todo), cached=cached, missing=missing,
-                           wall_s=time.perf_counter() - started, compute_s=compute_s, run_cpu_s=run_cpu[0])
+                           wall_s=time.perf_counter() - started, compute_s=compute_s, run_cpu_s=run_cpu[0],
+                           compile_s=compile_s)
 
 
 def columns_of(rows: Sequence[dict[str, Any]]) -> list[str]:

@@ -11,6 +11,7 @@ from pathlib import Path
 from .. import preflight
 from .._atomic import write_text_atomic
 from ..config import ConfigError
+from ._timing import total_line
 
 NAME = "campaign"
 #: What a campaign writes into --out besides its cache (results: .parquet or .csv).
@@ -96,8 +97,9 @@ def run(args: argparse.Namespace) -> int:
     write_text_atomic(out / "campaign.json", json.dumps(summary, indent=2) + "\n", mode=0o644)
     for law, (p, n) in success_rates(rows).items():
         print(f"  {law:<17} passed {p}/{n} ({100.0 * p / n if n else math.nan:.1f} %)")
-    print(f"{outcome.computed} computed, {outcome.cached} from the cache, {outcome.wall_s:.1f} s wall; "
-          f"wrote {results}" + (f", {report}" if report else ""))
+    print(f"{outcome.computed} computed, {outcome.cached} from the cache, {outcome.wall_s:.1f} s wall for the "
+          f"runs (the workers' start included); wrote {results}" + (f", {report}" if report else ""))
+    print(total_line(outcome.compile_s, " in the workers", campaign=outcome.wall_s))
     if interrupted:
         print(f"ehs-ros campaign: interrupted; {len(rows)} of {len(spec.runs)} runs done, run the same command "
               "again with --force to resume (the cache keeps every finished run)", file=sys.stderr)

@@ -12,6 +12,8 @@ from .. import reproduction as rp
 from .. import preflight
 from ..config import ConfigError
 from ..model import PlantParameters
+from ..kernel_cache import watch_compiles
+from ._timing import compile_note, total_line
 from .reproduce import machine_description
 
 NAME = "sweep"
@@ -77,22 +79,26 @@ def run(args: argparse.Namespace) -> int:
                    file=sys.stderr)
     started = time.perf_counter()
     sweeps = []
-    try:
-        for law in laws:
-            t0 = time.perf_counter()
-            sweep = rp.sweep_law(scenario, law, periods, duration_s=args.duration, window_start_s=args.window_start,
-                                 gains=gains[law], plant=plant, max_substep_s=args.max_substep,
-                                 fit_max_error_m=fit_max, on_run=bar.update if bar is not None else None)
-            slope = "—" if sweep.fit is None else f"{sweep.fit.slope:.2f}"
-            print(f"{law:<17} {len(taus)} periods in {time.perf_counter() - t0:6.1f} s: slope {slope}", flush=True)
-            sweeps.append(sweep)
-    finally:
-        if bar is not None:
-            bar.close()
-    chain = None
-    if not args.no_chain:
-        chain = rp.sweep_chain(periods, gains=rp.load_law_gains(["optimal_reaching"])["optimal_reaching"])
-        print(f"{'OR nominal chain':<17} slope {'—' if chain.fit is None else f'{chain.fit.slope:.2f}'}")
+    with watch_compiles() as compiles:
+        try:
+            for law in laws:
+                t0, compiled_before = time.perf_counter(), compiles.seconds
+                sweep = rp.sweep_law(scenario, law, periods, duration_s=args.duration,
+                                     window_start_s=args.window_start, gains=gains[law], plant=plant,
+                                     max_substep_s=args.max_substep, fit_max_error_m=fit_max,
+                                     on_run=bar.update if bar is not None else None)
+                slope = "—" if sweep.fit is None else f"{sweep.fit.slope:.2f}"
+                compile_s = compiles.seconds - compiled_before
+                print(f"{law:<17} {len(taus)} periods in {time.perf_counter() - t0 - compile_s:6.1f} s"
+                      f"{compile_note(compile_s)}: slope {slope}", flush=True)
+                sweeps.append(sweep)
+        finally:
+            if bar is not None:
+                bar.close()
+        chain = None
+        if not args.no_chain:
+            chain = rp.sweep_chain(periods, gains=rp.load_law_gains(["optimal_reaching"])["optimal_reaching"])
+            print(f"{'OR nominal chain':<17} slope {'—' if chain.fit is None else f'{chain.fit.slope:.2f}'}")
     elapsed = time.perf_counter() - started
 
     table = rp.sweep_markdown(sweeps + ([chain] if chain else []))
@@ -112,7 +118,8 @@ def run(args: argparse.Namespace) -> int:
         args.out / "table.md",
         f"# ehs-ros sweep\n\nCommand: `{command}`  \nMachine: {machine_description()}  \n"
         f"Scenario {scenario.id}, {args.duration:g} s per run, steady state t >= {args.window_start:g} s; "
-        f"total wall time {elapsed:.1f} s\n\n{table}", "table")
+        f"wall time of the runs {elapsed:.1f} s (compiling the kernels {compiles.seconds:.1f} s)\n\n{table}",
+        "table")
     figure = None
     if not args.no_figures:
         from .. import figures as figs
@@ -123,5 +130,5 @@ def run(args: argparse.Namespace) -> int:
         rp.Section("Accuracy against the control period", rp.markdown_block(table)),
         *([rp.Section("Figure", rp.html_figure(figure))] if figure else [])], subtitle=command), "HTML report")
     print(f"wrote {args.out / 'table.md'}, {json_path}, {html}" + (f", {figure}" if figure else ""))
-    print(f"total wall time {elapsed:.1f} s")
+    print(total_line(compiles.seconds, runs=elapsed - compiles.seconds))
     return 0
