@@ -27,6 +27,7 @@ from pathlib import Path
 import pytest
 
 from ehs_ros import cli
+from ehs_ros.kernel_cache import COMPILING_LINE
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "bags" / "samples" / "levant-s2"
@@ -361,7 +362,8 @@ def test_ctrl_c_in_a_real_process_exits_130_with_one_line(tmp_path):
     if proc.returncode == 0:                       # it finished before the signal came: no verdict
         pytest.skip("reproduce finished before SIGINT arrived")
     assert proc.returncode == 130, err
-    assert err.strip().splitlines() == ["ehs-ros reproduce: interrupted"], err
+    said = [line for line in err.strip().splitlines() if line != COMPILING_LINE]   # a first run says so
+    assert said == ["ehs-ros reproduce: interrupted"], err
 
 
 def test_a_ctrl_c_while_run_reads_its_bag_back_names_the_finalized_bag(tmp_path, capsys) -> None:

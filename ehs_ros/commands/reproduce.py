@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from html import escape as html_escape
 import json
 import os
 import platform
@@ -13,11 +14,14 @@ from typing import Any
 
 from .. import reproduction as rp
 from ..config import ConfigError
+from ..kernel_cache import watch_compiles
 from ..laws import get_law
 from ..metrics import DEFAULT_CONVERGENCE_TOLERANCE_M
 from .. import preflight
 from ..model import PlantParameters
+from ..study.scoring import not_comparable_with_paper, why_no_value
 from ..validation import STUDY_SAMPLING_PERIOD_S
+from ._timing import compile_note, total_line
 
 NAME = "reproduce"
 HELP = "reproduce the paper's scenarios 1 and 2 offline"
@@ -74,6 +78,27 @@ def machine_description() -> str:
             f"Python {platform.python_version()}")
 
 
+def table_notes(runs: dict[str, list[rp.LawRun]], paper: dict[str, Any]) -> list[str]:
+    """The lines under the table: each row set beside the paper's numbers that is not comparable
+    with them (another duration or τ), and why each metric without a value ("—") has none."""
+    notes = []
+    for sid, law_runs in runs.items():
+        numbers = paper.get(sid)
+        for run in law_runs:
+            if numbers is not None and run.law in numbers.mean_abs_error_m:
+                reason = not_comparable_with_paper(run.metrics, run.scenario.duration_s, STUDY_SAMPLING_PERIOD_S)
+                if reason:
+                    notes.append(f"scenario {sid} {run.law}: not comparable with the paper's numbers: {reason}")
+            elif numbers is not None:
+                notes.append(f"scenario {sid} {run.law}: — : the paper reports no {run.law} run")
+            notes += [f"scenario {sid} {run.law}: — : {why}" for why in why_no_value(run.metrics, run.law)]
+    return notes
+
+
+def _md_escape(text: str) -> str:
+    return text.replace("|", "\\|").replace("*", "\\*")
+
+
 def run(args: argparse.Namespace) -> int:
     # Every input is checked here, before the first simulation (ConfigError: one line, exit 2).
     scenarios = rp.select_scenarios(args.scenario, rp.load_scenarios())
@@ -112,30 +137,38 @@ def run(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     runs: dict[str, list[rp.LawRun]] = {}
     figures: list[Path] = []
-    for scenario in scenarios:
-        runs[scenario.id] = []
-        for law in laws:
-            run_ = rp.run_law(scenario, law, period, duration_s=args.duration, tolerance_m=tolerance,
-                              gains=gains[law], plant=plant, max_substep_s=args.max_substep,
-                              figure_bucket=args.decimate, progress_factory=factory)
-            m = run_.metrics
-            print(f"scenario {scenario.id} {law:<17} {m['n_samples']} samples in {run_.wall_time_s:6.2f} s: "
-                  f"mean|e| = {m['mean_abs_error_m']:.4g} m, t_conv = {rp._fmt(m['convergence_time_s'], '.4g')} s",
-                  flush=True)
-            runs[scenario.id].append(run_)
+    with watch_compiles() as compiles:
+        for scenario in scenarios:
+            runs[scenario.id] = []
+            for law in laws:
+                compiled_before = compiles.seconds
+                run_ = rp.run_law(scenario, law, period, duration_s=args.duration, tolerance_m=tolerance,
+                                  gains=gains[law], plant=plant, max_substep_s=args.max_substep,
+                                  figure_bucket=args.decimate, progress_factory=factory)
+                m = run_.metrics
+                compile_s = compiles.seconds - compiled_before
+                print(f"scenario {scenario.id} {law:<17} {m['n_samples']} samples in "
+                      f"{max(0.0, run_.wall_time_s - compile_s):6.2f} s{compile_note(compile_s)}: "
+                      f"mean|e| = {m['mean_abs_error_m']:.4g} m, "
+                      f"t_conv = {rp._fmt(m['convergence_time_s'], '.4g')} s", flush=True)
+                runs[scenario.id].append(run_)
     elapsed = time.perf_counter() - started
+    simulations_s = max(0.0, sum(r.wall_time_s for rs in runs.values() for r in rs) - compiles.seconds)
 
     rows = rp.comparison_rows(runs, paper)
+    notes = table_notes(runs, paper)
     print()
-    print(rp.text_table(rows))
+    print(rp.text_table(rows) + "".join(f"  {note}\n" for note in notes))
     claims = rp.claims_markdown(runs, paper)
     print(claims)
     args.out.mkdir(parents=True, exist_ok=True)
     command = " ".join(["ehs-ros", NAME, *(sys.argv[2:] if sys.argv[1:2] == [NAME] else [])])
     table_md = (f"# ehs-ros reproduce\n\nCommand: `{command}`  \nMachine: {machine_description()}  \n"
-                f"Total wall time: {elapsed:.1f} s (simulation: "
-                f"{sum(r.wall_time_s for rs in runs.values() for r in rs):.1f} s)\n\n"
-                f"## Ours beside the paper's\n\n{rp.markdown_table(rows)}\n## Headline claims\n\n{claims}")
+                f"Wall time of the runs: {elapsed:.1f} s (simulations {simulations_s:.1f} s, "
+                f"compiling the kernels {compiles.seconds:.1f} s)\n\n"
+                f"## Ours beside the paper's\n\n{rp.markdown_table(rows)}"
+                + "".join(f"\n{_md_escape(note)}\n" for note in notes)
+                + f"\n## Headline claims\n\n{claims}")
     # The results first (nothing computed is lost if a figure fails), then the figures.
     preflight.write_results(json_path, json.dumps(rp.reproduction_json(runs, paper), indent=2,
                                                   allow_nan=False) + "\n", "JSON results")
@@ -147,9 +180,10 @@ def run(args: argparse.Namespace) -> int:
             figures += figs.scenario_figures(scenario, runs[scenario.id], args.out, paper.get(scenario.id))
     html = args.out / "report.html"
     preflight.write_results(html, rp.html_report("ehs-ros reproduce", [
-        rp.Section("Ours beside the paper's", rp.html_table(rows, rp.REPRODUCE_COLUMNS)),
+        rp.Section("Ours beside the paper's", rp.html_table(rows, rp.REPRODUCE_COLUMNS)
+                   + "".join(f"<p>{html_escape(note)}</p>" for note in notes)),
         rp.Section("Figures", "".join(rp.html_figure(f) for f in figures))], subtitle=command), "HTML report")
     print(f"wrote {args.out / 'table.md'}, {json_path}, {html}"
           + (f" and {len(figures)} figures in {args.out}" if figures else ""))
-    print(f"total wall time {elapsed:.1f} s")
+    print(total_line(compiles.seconds, simulations=simulations_s))
     return 0

@@ -49,6 +49,7 @@ from ..laws import get_law, law_names
 from ..nodes._harness import node_command, node_environment
 from ..reproduction import load_scenarios, select_scenario
 from ..nodes.parameters import plant_specs
+from ..study.scoring import why_no_value
 from ..validation import NODE_CONTROL_PERIOD_S, by_name, check_period
 
 NAME = "run"
@@ -842,4 +843,8 @@ def _print_metrics(m: dict[str, Any]) -> None:
     print(f"recorded run ({m['law']}, scenario {m['scenario']}, {m['mode']}):")
     for name, value in rows:
         print(f"  {name:<{width}}  {fmt(value)}")
+    for why in why_no_value(m, str(m["law"])):
+        print(f"  — : {why}")
+    if m.get("latency_p99_s") is None and m.get("mode") == "lockstep":
+        print("  — : no latency in lockstep: the stamps are simulated time")
     print(f"bag: {m['bag']}  ({', '.join(f'{k} {v}' for k, v in m['message_counts'].items())})")

@@ -8,6 +8,8 @@ at several tolerances. ``reproduce``, ``compare``, ``evaluate`` and
 
 from __future__ import annotations
 
+import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -37,3 +39,36 @@ def series_metrics(t: np.ndarray, e: np.ndarray, u: np.ndarray, e_ddot: np.ndarr
     m["convergence_time_by_tolerance_s"] = {
         f"{tol:.0e}": convergence_time(t, e, tol, activation_s) for tol in CONVERGENCE_TOLERANCES_M}
     return finite_or_none(m)
+
+
+def _rate(tau_s: float | None) -> str:
+    if not tau_s:
+        return "its rate"
+    hz = 1.0 / tau_s
+    return f"{hz / 1e3:g} kHz" if hz >= 1e3 else f"{hz:g} Hz"
+
+
+def why_no_value(metrics: Mapping[str, Any], law: str) -> list[str]:
+    """One line for each reported metric of a run that has no value (printed "—"), saying why."""
+    lines = []
+    if metrics.get("convergence_time_s") is None and "convergence_time_s" in metrics:
+        tolerance = metrics.get("convergence_tolerance_m")
+        within = f"within {tolerance:g} m" if tolerance else "within the tolerance"
+        lines.append(f"{law} never stays {within} at {_rate(metrics.get('tau_s'))} to the end of the run, so "
+                     f"there is no convergence time (nor anything 'after convergence'); see --tolerance")
+    return lines
+
+
+def not_comparable_with_paper(metrics: Mapping[str, Any], scenario_duration_s: float,
+                              reference_tau_s: float) -> str | None:
+    """Why a run set beside the paper's numbers is not comparable with them (None: it is): its
+    duration is not the scenario's, or its control period is not the reproduction's
+    (``reference_tau_s``; the paper states no step, and the errors scale like τ³)."""
+    reasons = []
+    duration = metrics.get("duration_s")
+    if duration is not None and not math.isclose(duration, scenario_duration_s, rel_tol=1e-9):
+        reasons.append(f"it ran {duration:g} s, the paper's scenario {scenario_duration_s:g} s")
+    tau = metrics.get("tau_s")
+    if tau is not None and not math.isclose(tau, reference_tau_s, rel_tol=1e-9):
+        reasons.append(f"τ = {tau:g} s, not the reproduction's {reference_tau_s:g} s (the errors scale like τ³)")
+    return "; ".join(reasons) or None

@@ -1,0 +1,40 @@
+"""A result explains itself: a metric without a value says why, and a run set beside the
+paper's numbers that is not comparable with them is flagged (study.scoring, reproduce)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ehs_ros.commands import reproduce
+from ehs_ros.study.scoring import not_comparable_with_paper, why_no_value
+
+
+def test_a_run_that_never_converges_says_why_its_convergence_time_is_missing():
+    metrics = {"convergence_time_s": None, "convergence_tolerance_m": 1e-4, "tau_s": 1e-3}
+    (line,) = why_no_value(metrics, "optimal_reaching")
+    assert line.startswith("optimal_reaching never stays within 0.0001 m at 1 kHz")
+    assert "--tolerance" in line
+    assert why_no_value({**metrics, "convergence_time_s": 0.5}, "optimal_reaching") == []
+
+
+def test_another_duration_or_period_is_not_comparable_with_the_paper():
+    same = {"duration_s": 20.0, "tau_s": 1e-5}
+    assert not_comparable_with_paper(same, 20.0, 1e-5) is None
+    assert "ran 5 s" in not_comparable_with_paper({**same, "duration_s": 5.0}, 20.0, 1e-5)
+    assert "τ = 0.001 s" in not_comparable_with_paper({**same, "tau_s": 1e-3}, 20.0, 1e-5)
+
+
+def test_reproduce_prints_the_notes_under_its_table(tmp_path: Path, capsys):
+    parser = argparse.ArgumentParser()
+    reproduce.add_arguments(parser)
+    args = parser.parse_args(["--scenario", "1", "--laws", "optimal_reaching,pid", "--tau", "1e-3",
+                              "--duration", "2", "--out", str(tmp_path), "--no-figures", "--no-progress"])
+    assert reproduce.run(args) == 0
+    out = capsys.readouterr().out
+    assert "scenario 1 optimal_reaching: not comparable with the paper's numbers: it ran 2 s" in out
+    assert "scenario 1 pid: — : pid never stays within 0.0001 m at 1 kHz" in out
+    assert "scenario 1 pid: — : the paper reports no pid run" in out
+    table = (tmp_path / "table.md").read_text(encoding="utf-8")
+    assert "not comparable with the paper's numbers" in table
+    assert "not comparable with the paper&#x27;s numbers" in (tmp_path / "report.html").read_text(encoding="utf-8")
