@@ -74,3 +74,16 @@ def test_the_timing_lines_say_what_they_count():
     assert "(simulations 0.2 s; compiling the kernels 1.5 s)" in line or "(simulations 0.3 s" in line
     assert ("the whole command" if age is not None else "after Python's start-up") in line
     assert "compiling the kernels in the workers 2.0 s" in total_line(2.0, " in the workers", campaign=3.0)
+
+
+def test_run_finds_the_nodes_compile_in_their_logs(tmp_path: Path):
+    from ehs_ros.commands.run import nodes_compile_seconds
+    from ehs_ros.nodes._managed import COMPILED_LOG
+
+    (tmp_path / "composed.log").write_text(f"[INFO] [1.0] [controller]: {COMPILING_LINE}\n"
+                                           f"[INFO] [2.0] [controller]: {COMPILED_LOG} 9.0 s\n"
+                                           f"[INFO] [3.0] [plant]: {COMPILED_LOG} 12.5 s\n")
+    (tmp_path / "recorder.log").write_text("[INFO] [1.0] [recorder]: registered /plant/joint_state\n")
+    logs = {"composed": tmp_path / "composed.log", "recorder": tmp_path / "recorder.log",
+            "gone": tmp_path / "missing.log"}
+    assert nodes_compile_seconds(logs) == {"composed": 21.5}

@@ -31,6 +31,7 @@ import json
 import math
 import os
 import random
+import re
 import signal
 import subprocess
 import sys
@@ -660,8 +661,29 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
             print(f"--- {node.name} log ({node.log_path}):\n{node.tail()}", file=sys.stderr)
         raise RunError("; ".join(problems))
 
+    compiled = nodes_compile_seconds({name: node.log_path for name, node in nodes.items()})
+    if compiled:
+        print("the nodes compiled the kernels (first run only; the start-up time includes it): "
+              + ", ".join(f"{name} {seconds:.1f} s" for name, seconds in compiled.items()))
     return _interruptible_read_back(bag_dir, lambda: _read_back(args, scenario, bag_dir, figure, wall, interrupted,
                                                                 timed_out, timeout))
+
+
+def nodes_compile_seconds(logs: dict[str, Path]) -> dict[str, float]:
+    """{node process: seconds} of the kernels' compile its log reports (COMPILED_LOG), for the
+    processes that compiled; a log that cannot be read counts as none."""
+    from ..nodes._managed import COMPILED_LOG
+
+    found: dict[str, float] = {}
+    pattern = re.compile(re.escape(COMPILED_LOG) + r" ([0-9.]+) s")
+    for name, path in logs.items():
+        try:
+            seconds = [float(s) for s in pattern.findall(path.read_text(errors="replace"))]
+        except OSError:
+            continue
+        if seconds:
+            found[name] = sum(seconds)
+    return found
 
 
 def _interruptible_read_back(bag_dir: Path, read_back: Callable[[], int]) -> int:

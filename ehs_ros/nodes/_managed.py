@@ -80,7 +80,7 @@ def _lifecycle_node_class() -> Any:
             service.callback = change_state
 
         def on_configure(self, state: Any) -> Any:
-            return self._owner._on_transition("configure", self._owner._configure, state,
+            return self._owner._on_transition("configure", self._owner._configure_saying_compiles, state,
                                               super().on_configure)
 
         def on_activate(self, state: Any) -> Any:
@@ -101,6 +101,11 @@ def _lifecycle_node_class() -> Any:
 
     _lifecycle_class = _Node
     return _Node
+
+
+#: The log line a node writes after a configure that compiled kernels, before the seconds
+#: (``ehs-ros run`` finds it in the nodes' logs and says it beside its start-up time).
+COMPILED_LOG = "compiled the kernels (first run only) in"
 
 
 class ManagedLoopNode:
@@ -297,6 +302,16 @@ class ManagedLoopNode:
         self.transition_error = f"{what}: {reason}"
         if not self._autostarting:
             self.log.error(f"lifecycle: {what} refused: {reason}")
+
+    def _configure_saying_compiles(self) -> None:
+        """``_configure``, with a log line when it compiles numba kernels (a first run, or the
+        first after a change of the core) and one with the time it took (COMPILED_LOG)."""
+        from ..kernel_cache import watch_compiles
+
+        with watch_compiles(announce=self.log.info) as compiles:
+            self._configure()
+        if compiles.compiles:
+            self.log.info(f"{COMPILED_LOG} {compiles.seconds:.1f} s")
 
     def _on_transition(self, what: str, hook: Callable[[], None], state: Any, base: Callable[[Any], Any]) -> Any:
         from rclpy.lifecycle import TransitionCallbackReturn
