@@ -290,7 +290,7 @@ def test_one_loop_through_the_fault_list(tmp_path: Path) -> None:
         controller.process.kill()
         controller.process.wait(timeout=30)
         lapse = events.wait("no_fresh_command", mark, where=plant.output()[-3000:])
-        assert lapse["action"] == "valve neutral until a fresh command"
+        assert lapse["action"].startswith("valve neutral") and lapse["action"].endswith("until a fresh command")
         assert listener.wait_until(lambda: bench.status()["command_V"] == 0.0, WAIT_S)
         assert "no fresh valve command within stale_timeout_s = 0.1 s: valve neutral" in plant.output()
         time.sleep(0.5)

@@ -283,10 +283,12 @@ def test_the_plant_waits_for_the_recorder_and_stays_within_its_window():
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_realtime_commands_older_than_the_stale_timeout_are_never_applied_after_a_controller_stall():
-    """SIGSTOP the realtime controller for 1.5 s, then SIGCONT: the valve went neutral within
-    the stale timeout (3 periods), no applied command was older than it, and the loop resumed."""
+    """SIGSTOP the realtime controller for 1.5 s, then SIGCONT: the valve went neutral after
+    the stale timeout (its default), no applied command was older than it, and the loop resumed."""
+    from ehs_ros.nodes.parameters import stale_timeout_default_s
+
     tau = 1e-3
-    stale = 3 * tau
+    stale = stale_timeout_default_s(tau)
     with ExitStack() as stack:
         listener = stack.enter_context(Listener(topics=STATUS_TOPICS))
         controller = _start_controller(stack, listener, {"mode": "realtime", "reference.offset_m": 0.0})
@@ -309,7 +311,7 @@ def test_realtime_commands_older_than_the_stale_timeout_are_never_applied_after_
     assert supervisor["stale_timeout_s"] == pytest.approx(stale)
     assert 0 < supervisor["applied_command_age_max_s"] <= stale
     assert counters["watchdog_neutral"] >= 1 and counters["applied"] > 1000
-    assert "no fresh valve command within stale_timeout_s = 0.003 s: valve neutral (u = 0 V)" in plant.output()
+    assert f"no fresh valve command within stale_timeout_s = {stale:g} s" in plant.output()
     assert before is not None and status["realtime"]["commands_received"] >= before["realtime"]["commands_received"]
     # The controller did send commands during its catch-up that were older than the timeout
     # when the listener got them, or it did not: either way none was applied (age max above).

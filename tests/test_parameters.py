@@ -252,7 +252,7 @@ def test_dump_then_params_file_round_trips_and_the_defaults_are_the_files(node, 
         if node == "controller":
             assert first["rate_hz"] == 1000.0 and first["tau_s"] == 0.001 and first["u_max_V"] == 100.0
         if node == "plant":
-            assert first["stale_timeout_s"] == 0.003 and first["auto_arm"] is True
+            assert first["stale_timeout_s"] == 0.02 and first["auto_arm"] is True
 
         again = dict(first)
         if node == "recorder":

@@ -335,3 +335,76 @@ def test_on_a_bench_a_bad_sensor_value_disarms_and_withholds_the_sample_instead_
     events = [e.event for e in sup.events]
     assert events == ["armed", "paired", "sensor_fault", "arm_refused", "sensors_valid", "armed", "sensor_fault"]
     assert sup.counters["sensor_faults"] == 2 and sup.counters["sensor_fault_samples"] == 3
+
+
+# ---------------------------------------------------------------------- stale policy: hold, then ramp
+def test_a_stale_command_is_held_to_the_timeout_then_ramps_to_neutral_within_the_bound():
+    """Hold the last command up to the stale timeout after its sample, then fade it to 0 V at
+    the ramp rate: neutral at stale timeout + |u| / rate, one neutral_reached event then."""
+    sup = armed(stale_timeout_ns=20 * MS, stale_ramp_V_per_s=5000.0)     # 100 V in 20 ms
+    assert sup.command(10 * MS, CTRL, 80.0, stamp_ns=10 * MS) == 80.0
+    assert sup.watchdog(30 * MS) is None and sup.stale_ramp(30 * MS) is None       # held to the timeout
+    assert sup.watchdog(31 * MS) == 30 * MS
+    (cut,) = [e for e in sup.drain_events() if e.event == "no_fresh_command"]
+    assert "valve neutral by a ramp from 80 V at 5000 V/s (within 0.016 s)" in cut.action
+    assert sup.stale_ramp_end_ns() == 46 * MS                      # 30 ms + 80 V / 5000 V/s
+    assert sup.stale_ramp(31 * MS) == pytest.approx(75.0)
+    assert sup.stale_ramp(38 * MS) == pytest.approx(40.0)
+    assert sup.stale_ramp(46 * MS) == 0.0                         # neutral at the bound
+    (done,) = sup.drain_events()
+    assert done.event == "neutral_reached" and done.value == pytest.approx(0.036)
+    assert sup.stale_ramp(47 * MS) is None and sup.stale_ramp_end_ns() is None
+
+
+def test_a_fresh_command_during_the_ramp_ends_it_and_a_negative_command_ramps_up_to_zero():
+    sup = armed(stale_timeout_ns=20 * MS, stale_ramp_V_per_s=5000.0)
+    sup.command(10 * MS, CTRL, -60.0, stamp_ns=10 * MS)
+    assert sup.watchdog(31 * MS) == 30 * MS
+    assert sup.stale_ramp(34 * MS) == pytest.approx(-40.0)
+    assert sup.command(35 * MS, CTRL, -50.0, stamp_ns=34 * MS) == -50.0
+    assert sup.stale_ramp(36 * MS) is None                         # the controller is back: no ramp
+    assert [e.event for e in sup.drain_events()][-1] == "commands_back"
+    sup.disarm(40 * MS)                                            # a neutral phase also ends a ramp
+    assert sup.stale_ramp_end_ns() is None
+
+
+def test_without_a_ramp_rate_the_valve_steps_to_neutral_as_before():
+    sup = armed(stale_timeout_ns=3 * MS)
+    sup.command(10 * MS, CTRL, 50.0, stamp_ns=10 * MS)
+    assert sup.watchdog(14 * MS) == 13 * MS
+    assert sup.stale_ramp_end_ns() is None and sup.stale_ramp(14 * MS) is None
+
+
+def test_a_lapse_across_a_stall_of_the_plant_itself_is_a_host_stall_not_a_silent_controller():
+    """The plant's ticks stopped (it missed ticks) from before the expiry to after it: the
+    machine stalled the plant, which could not look; named host_stall, counted apart."""
+    sup = armed(stale_timeout_ns=20 * MS, stale_ramp_V_per_s=5000.0)
+    sup.command(10 * MS, CTRL, 50.0, stamp_ns=10 * MS)
+    assert sup.watchdog(45 * MS, stalled_since_ns=25 * MS) == 30 * MS
+    (event,) = [e for e in sup.drain_events() if e.event in ("host_stall", "no_fresh_command")]
+    assert event.event == "host_stall" and "the plant's own ticks stopped for 0.02 s" in event.detail
+    assert "valve neutral" in event.action                         # still a cut: the valve did not follow
+    assert sup.counters["host_stall_neutral"] == 1 and sup.counters["watchdog_neutral"] == 1
+    # a stall that began after the expiry does not excuse it: the controller was silent first
+    sup.command(50 * MS, CTRL, 50.0, stamp_ns=50 * MS)
+    assert sup.watchdog(80 * MS, stalled_since_ns=75 * MS) == 70 * MS
+    assert [e.event for e in sup.drain_events()][-1] == "no_fresh_command"
+
+
+def test_a_negative_or_infinite_ramp_rate_is_refused():
+    for bad in (-1.0, math.inf):
+        with pytest.raises(ConfigError, match="stale_ramp_V_per_s"):
+            SupervisorConfig(stale_ramp_V_per_s=bad)
+
+
+def test_a_fresh_command_during_the_ramp_to_neutral_ramps_in_from_where_the_valve_is():
+    """With the ramp-in on, the controller coming back mid-fade neither steps the valve down to
+    0 V nor up to its command: the ramp-in starts at the fade's |u| then."""
+    sup = armed(stale_timeout_ns=20 * MS, stale_ramp_V_per_s=5000.0, neutral_ramp_V_per_s=1000.0)
+    sup.command(1 * MS, CTRL, -60.0, stamp_ns=1 * MS)               # (the first command ramps in itself)
+    sup.ramp.stop()
+    sup.command(10 * MS, CTRL, -60.0, stamp_ns=10 * MS)
+    assert sup.watchdog(31 * MS) == 30 * MS
+    assert sup.stale_ramp(34 * MS) == pytest.approx(-40.0)
+    assert sup.command(34 * MS, CTRL, -50.0, stamp_ns=33 * MS) == pytest.approx(-40.0)
+    assert sup.command(35 * MS, CTRL, -50.0, stamp_ns=34 * MS) == pytest.approx(-41.0)   # 1000 V/s from there

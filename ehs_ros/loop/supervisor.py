@@ -28,6 +28,20 @@ Rules (issue 6 item 4, issue 8 item 5; docs/loop_protocol.md "One controller per
   is dropped (keep-last-1: a backlog is never applied one after another). When the applied
   command gets older than the stale timeout without a fresh one, :meth:`watchdog` says go
   neutral (once, until a fresh command comes).
+  The policy, explicit: the last command is **held** up to the stale timeout after its sample,
+  then the valve **ramps** to neutral at ``stale_ramp_V_per_s`` (:meth:`stale_ramp`, each
+  tick, by :meth:`Ramp.toward_neutral`; 0: a step, as before; faster than the ramp-in: its
+  purpose is to end a dead controller's command soon, without a step; a fresh command during
+  it ramps in from the valve's command then), so a dead controller leaves the valve neutral at most
+  ``stale_timeout + |u| / stale_ramp_V_per_s`` after its last command's sample (plus the
+  plant's own tick). The trade-off: the timeout protects against a dead controller, but one
+  shorter than the machine's stalls turns every host stall into a cut (and a bump in the
+  tracking); one longer lets a dead controller's last command act longer (the piston moves
+  up to its speed at that command times timeout + ramp / 2). The ramp makes the cut a
+  short, bounded fade instead of a step of the valve (and of the chamber pressures).
+  A lapse the plant could not see in time because its own ticks stopped (``stalled_since_ns``:
+  the host stalled the plant's process across the expiry) is the event ``host_stall``, told
+  apart from ``no_fresh_command`` (a silent controller).
 - **Non-finite values.** NaN/Inf in a command: neutral for that command, reported. NaN/Inf
   in a sensor value, or a state outside the physical bounds (stroke, [Pr, Ps]): a plant
   state fault, the run must stop (:meth:`check_measurement` returns the message).
@@ -108,6 +122,8 @@ class SupervisorConfig:
         0 V [V/s]; 0 = off (see the module docstring).
     stale_timeout_ns: realtime: commands older than this are dropped, and the valve goes
         neutral when the applied one gets older [ns]; 0 = no age check (lockstep).
+    stale_ramp_V_per_s: realtime: after the stale timeout the held command ramps to neutral
+        this fast [V/s]; 0 = a step to neutral.
     stroke_min_m / stroke_max_m: physical end stops (a state beyond them is a fault) [m].
     soft_stroke_min_m / soft_stroke_max_m: soft limits, inside the stroke (neutral, disarm) [m].
     pressure_min_Pa / pressure_max_Pa: pressure limits (neutral, disarm) [Pa].
@@ -128,6 +144,7 @@ class SupervisorConfig:
     slew_rate_V_per_s: float = 0.0
     neutral_ramp_V_per_s: float = 0.0
     stale_timeout_ns: int = 0
+    stale_ramp_V_per_s: float = 0.0
     stroke_min_m: float = -math.inf
     stroke_max_m: float = math.inf
     soft_stroke_min_m: float = -math.inf
@@ -151,6 +168,9 @@ class SupervisorConfig:
         if not (math.isfinite(self.neutral_ramp_V_per_s) and self.neutral_ramp_V_per_s >= 0):
             raise ConfigError(f"neutral_ramp_V_per_s={self.neutral_ramp_V_per_s!r}: must be a finite number >= 0 "
                               "[V/s] (0 = no ramp-in)")
+        if not (math.isfinite(self.stale_ramp_V_per_s) and self.stale_ramp_V_per_s >= 0):
+            raise ConfigError(f"stale_ramp_V_per_s={self.stale_ramp_V_per_s!r}: must be a finite number >= 0 [V/s] "
+                              "(0 = a step to neutral)")
         if self.stale_timeout_ns < 0:
             raise ConfigError(f"stale_timeout_s={self.stale_timeout_ns * 1e-9!r}: must be >= 0 [s]")
         if not self.soft_stroke_min_m < self.soft_stroke_max_m:
@@ -308,6 +328,8 @@ class Supervisor:
         self._neutral_by_watchdog = False
         self.ramp = Ramp(config.neutral_ramp_V_per_s)   # the ramp-in after every neutral phase
         self._ramp_pending = False               # a neutral phase ended: the next applied command starts it
+        self._stale_ramp: tuple[float, int] | None = None   # (held u, from when) of a ramp to neutral running
+        self._stale_fade = Ramp(config.stale_ramp_V_per_s)    # its rate (the ramp mechanism of the ramp-in)
         self._limits_ok = True                   # the last measurement was inside the soft limits
         self._limit_reason = ""
         self.sample_ok = True                    # the last sample may be published (bench: sensors valid)
@@ -348,6 +370,7 @@ class Supervisor:
             "refused_identities": {k: v.count for k, v in sorted(self._refused.items())},
             "valve_limit_V": self.config.valve_limit_V,
             "stale_timeout_s": self.config.stale_timeout_ns * 1e-9 if self.config.stale_timeout_ns else None,
+            "stale_ramp_V_per_s": self.config.stale_ramp_V_per_s or None,
         }
 
     # ------------------------------------------------------------------ requests
@@ -423,6 +446,7 @@ class Supervisor:
         self._expires_ns = None
         self.ramp.stop()
         self._ramp_pending = False
+        self._stale_ramp = None
 
     def _neutral_phase_ended(self) -> None:
         """The valve may follow the controller again: the next applied command starts the
@@ -521,11 +545,15 @@ class Supervisor:
                 self._event("command_saturated", now_ns, u, f"saturated to {math.copysign(limit, u):g} V",
                             f"{self.counters['saturated']} saturated so far")
             u = math.copysign(limit, u)
+        fading = self._stale_level(now_ns)       # the valve's command in a ramp to neutral (0 V without one)
         if self._neutral_by_watchdog:            # this fresh command ends the watchdog's neutral
             self._neutral_phase_ended()
+            self._last_u = fading                # the slew limit starts from where the valve is
         if self._ramp_pending:
             self._ramp_pending = False
-            self.ramp.begin(now_ns)
+            # After a ramp to neutral caught midway, the ramp-in starts from the valve's |u| then
+            # (never a step down to 0 V and up again): its bound is |fading| now.
+            self.ramp.begin(now_ns - int(abs(fading) / self.config.neutral_ramp_V_per_s * 1e9))
             self.counters["ramp_ins"] += 1
         if self.ramp.start_ns is not None:
             u, clamped = self.ramp.limit(now_ns, u, limit)
@@ -552,23 +580,75 @@ class Supervisor:
         self._last_stamp_ns = stamp_ns
         timeout = self.config.stale_timeout_ns
         self._expires_ns = stamp_ns + timeout if timeout else None
+        self._stale_ramp = None
         if self._neutral_by_watchdog:
             self._neutral_by_watchdog = False
             self._event("commands_back", now_ns, age * 1e-9, "valve follows the controller again")
 
-    def watchdog(self, now_ns: int) -> int | None:
+    def watchdog(self, now_ns: int, stalled_since_ns: int | None = None) -> int | None:
         """Realtime: if the applied command has outlived the stale timeout with no fresh one,
-        the time [ns] from which the valve must be neutral (once per lapse); else None."""
+        the time [ns] from which the valve must be neutral, or start its ramp to neutral
+        (:meth:`stale_ramp`), once per lapse; else None. ``stalled_since_ns``: the caller's
+        previous tick when its ticks stopped before this one (it missed some): a lapse that
+        began after it is a ``host_stall`` (the host stopped the plant, which could not look),
+        else ``no_fresh_command`` (a silent controller)."""
         expires = self._expires_ns
         if expires is None or now_ns <= expires or self._neutral_by_watchdog:
             return None
+        held = self._last_u
         self._neutral_by_watchdog = True
         self._neutral()
         self.counters["watchdog_neutral"] += 1
-        self._event("no_fresh_command", now_ns, (now_ns - expires) * 1e-9 + self.config.stale_timeout_ns * 1e-9,
-                    "valve neutral until a fresh command",
-                    f"no command within the stale timeout {self.config.stale_timeout_ns * 1e-9:g} s")
+        rate = self.config.stale_ramp_V_per_s
+        timeout_s = self.config.stale_timeout_ns * 1e-9
+        if rate and held:
+            self._stale_ramp = (held, expires)
+            action = (f"valve neutral by a ramp from {held:.4g} V at {rate:g} V/s (within "
+                      f"{abs(held) / rate:.3g} s) until a fresh command")
+        else:
+            action = "valve neutral until a fresh command"
+        age_s = (now_ns - expires) * 1e-9 + timeout_s
+        if stalled_since_ns is not None and stalled_since_ns <= expires:
+            self.counters["host_stall_neutral"] += 1
+            self._event("host_stall", now_ns, age_s, action,
+                        f"the plant's own ticks stopped for {(now_ns - stalled_since_ns) * 1e-9:.4g} s across the "
+                        f"stale timeout {timeout_s:g} s: the machine stalled the plant (not a silent controller)")
+        else:
+            self._event("no_fresh_command", now_ns, age_s, action,
+                        f"no command within the stale timeout {timeout_s:g} s")
         return expires
+
+    def stale_ramp(self, now_ns: int) -> float | None:
+        """Realtime, each tick after :meth:`watchdog`: the voltage of the ramp to neutral at
+        ``now_ns`` (its magnitude falling at ``stale_ramp_V_per_s`` from the held command since
+        the expiry), 0.0 once when it has reached neutral, None when no ramp runs (a fresh
+        command ends it)."""
+        ramp = self._stale_ramp
+        if ramp is None:
+            return None
+        held, since = ramp
+        u = self._stale_fade.toward_neutral(held, since, now_ns)
+        if u != 0.0:
+            return u
+        self._stale_ramp = None
+        last = self._last_stamp_ns
+        self._event("neutral_reached", now_ns, None if last is None else (now_ns - last) * 1e-9,
+                    "the ramp ended: u = 0 V", f"from {held:.4g} V; value: seconds since the last applied "
+                    "command's sample")
+        return 0.0
+
+    def _stale_level(self, now_ns: int) -> float:
+        """The command [V] the running ramp to neutral holds at ``now_ns``; 0.0 without one."""
+        ramp = self._stale_ramp
+        return 0.0 if ramp is None else self._stale_fade.toward_neutral(ramp[0], ramp[1], now_ns)
+
+    def stale_ramp_end_ns(self) -> int | None:
+        """When the running ramp to neutral reaches 0 V [ns], None without one."""
+        ramp = self._stale_ramp
+        if ramp is None:
+            return None
+        held, since = ramp
+        return since + int(math.ceil(abs(held) / self.config.stale_ramp_V_per_s * 1e9))
 
     # ------------------------------------------------------------------ measurements
     def check_measurement(self, now_ns: int, y_m: float, v_m_per_s: float, p1_Pa: float, p2_Pa: float,
@@ -668,7 +748,7 @@ class Supervisor:
 
 
 def config_for_plant(plant: Any, *, valve_limit_V: float = 100.0, slew_rate_V_per_s: float = 0.0,
-                     neutral_ramp_V_per_s: float = 0.0, stale_timeout_ns: int = 0,
+                     neutral_ramp_V_per_s: float = 0.0, stale_timeout_ns: int = 0, stale_ramp_V_per_s: float = 0.0,
                      soft_stroke_margin_m: float | None = None,
                      soft_stroke_limits_m: Sequence[float | None] = (None, None),
                      pressure_limits_Pa: Sequence[float | None] = (None, None),
@@ -700,6 +780,7 @@ def config_for_plant(plant: Any, *, valve_limit_V: float = 100.0, slew_rate_V_pe
     return SupervisorConfig(
         valve_limit_V=valve_limit_V, slew_rate_V_per_s=slew_rate_V_per_s,
         neutral_ramp_V_per_s=neutral_ramp_V_per_s, stale_timeout_ns=stale_timeout_ns,
+        stale_ramp_V_per_s=stale_ramp_V_per_s,
         stroke_min_m=plant.stroke_min_m - y_slack, stroke_max_m=plant.stroke_max_m + y_slack,
         soft_stroke_min_m=plant.stroke_min_m + margin if low is None else low,
         soft_stroke_max_m=plant.stroke_max_m - margin if high is None else high,

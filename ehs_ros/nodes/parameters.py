@@ -39,6 +39,17 @@ DEFAULT_REALTIME_PRIORITY = 50
 DEFAULT_CPU_WAKEUP_LATENCY_US = 0
 MAX_CPU_WAKEUP_LATENCY_US = 2_000_000_000     # the kernel's PM QoS bound (s32)
 DEFAULT_STALE_PERIODS = 3
+#: The stale timeout's floor [s]: the default is the larger of DEFAULT_STALE_PERIODS periods and
+#: this. A timeout below the machine's stalls turns each host stall into a cut: a shared VM
+#: stops a process for several milliseconds now and then (ehs-ros check-realtime shows the
+#: longest gap), so 3 periods at 1 kHz (3 ms) cut realtime runs every second or so; a dead
+#: controller's last command then acts this long before the ramp to neutral
+#: (ehs_ros.loop.supervisor, "Stale commands").
+STALE_TIMEOUT_MIN_S = 0.02
+#: The valve's bandwidth [Hz] the ramp to neutral after the stale timeout is set from: full
+#: scale (valve_limit_V) to 0 V in one period of it (a proportional valve: 20-100 Hz). The
+#: spool follows such a ramp, so the valve closes about as fast as it can without a step.
+DEFAULT_VALVE_BANDWIDTH_HZ = 50.0
 #: PlantParameters fields that a plant node parameter of the same name overrides.
 PLANT_OVERRIDES = ("y0_m", "v0_m_per_s", "P1_0_Pa", "P2_0_Pa", "load_force_N", "d1_amplitude_m_per_s2",
                    "d1_frequency_rad_per_s", "d2_amplitude_N_per_s", "d2_frequency_rad_per_s")
@@ -191,9 +202,14 @@ def plant_specs(backend_names: Sequence[str] = ("sim", "modbus"), backend_option
                       "this fast; 0 = off; not used in lockstep (default: 100 V in 10 periods of the hydraulic "
                       "natural frequency of the plant file, ehs_ros/loop/supervisor.py)", "V/s",
                       derived="100 V in 10 hydraulic periods"),
-        _positive("stale_timeout_s", DEFAULT_STALE_PERIODS * NODE_CONTROL_PERIOD_S,
-                  f"realtime: drop commands older than this, neutral without a fresh one (default: "
-                  f"{DEFAULT_STALE_PERIODS} periods)", "s", derived=f"{DEFAULT_STALE_PERIODS} periods"),
+        _positive("stale_timeout_s", stale_timeout_default_s(NODE_CONTROL_PERIOD_S),
+                  f"realtime: drop commands older than this; hold the last one this long after its sample, then "
+                  f"ramp to neutral (default: {DEFAULT_STALE_PERIODS} periods, at least {STALE_TIMEOUT_MIN_S:g} s)",
+                  "s", derived=f"{DEFAULT_STALE_PERIODS} periods, at least {STALE_TIMEOUT_MIN_S:g} s"),
+        _non_negative("valve_bandwidth_hz", DEFAULT_VALVE_BANDWIDTH_HZ,
+                      "realtime: after the stale timeout the valve ramps to neutral at valve_limit_V * this (full "
+                      "scale in one period of the valve's bandwidth; under slew_rate_V_per_s if set); 0 = a step",
+                      "Hz"),
         _f("soft_stroke_min_m", 0.0, "soft stroke limit: neutral and disarmed below (default: 5 % of the stroke "
            "inside stroke_min_m)", "m", derived="5 % of the stroke inside stroke_min_m"),
         _f("soft_stroke_max_m", 0.0, "soft stroke limit: neutral and disarmed above (default: 5 % of the stroke "
@@ -210,6 +226,19 @@ def plant_specs(backend_names: Sequence[str] = ("sim", "modbus"), backend_option
     ]
 
 
+def stale_timeout_default_s(tau_s: float) -> float:
+    """The plant's default stale timeout [s]: DEFAULT_STALE_PERIODS periods, at least
+    STALE_TIMEOUT_MIN_S."""
+    return max(DEFAULT_STALE_PERIODS * tau_s, STALE_TIMEOUT_MIN_S)
+
+
+def stale_ramp_V_per_s(valve_limit_V: float, valve_bandwidth_hz: float, slew_rate_V_per_s: float) -> float:
+    """The ramp to neutral after the stale timeout [V/s]: full scale in one period of the
+    valve's bandwidth, no faster than the slew limit (0: none); 0 (a step) without a bandwidth."""
+    rate = valve_limit_V * valve_bandwidth_hz
+    return min(rate, slew_rate_V_per_s) if rate and slew_rate_V_per_s else rate
+
+
 def plant_derived_defaults(plant: Any, backend: str, tau_s: float) -> dict[str, Any]:
     """The derived defaults of the plant's parameters for this plant file (PlantParameters),
     backend and period: what the node declares when they are not given."""
@@ -218,7 +247,7 @@ def plant_derived_defaults(plant: Any, backend: str, tau_s: float) -> dict[str, 
     p1, p2 = plant.initial_pressures()
     values = {name: float(getattr(plant, name)) for name in PLANT_OVERRIDES if name not in ("P1_0_Pa", "P2_0_Pa")}
     values.update(P1_0_Pa=float(p1), P2_0_Pa=float(p2), auto_arm=backend == "sim",
-                  stale_timeout_s=DEFAULT_STALE_PERIODS * tau_s,
+                  stale_timeout_s=stale_timeout_default_s(tau_s),
                   neutral_ramp_V_per_s=round(default_neutral_ramp_V_per_s(plant), 1))
     limits = config_for_plant(plant)
     values.update(soft_stroke_min_m=limits.soft_stroke_min_m, soft_stroke_max_m=limits.soft_stroke_max_m,

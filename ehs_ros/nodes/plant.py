@@ -86,7 +86,7 @@ from ._managed import ManagedLoopNode, TransitionRefused
 from ._params import NS_PER_S, OWN_PROCESS, NodeParameters, as_file, declare_period
 from ._realtime import CpuWakeupLatencyRequest, hold_wakeup_latency
 from ._spin import run_node
-from .parameters import PLANT_OVERRIDES, plant_derived_defaults, plant_specs
+from .parameters import PLANT_OVERRIDES, plant_derived_defaults, plant_specs, stale_ramp_V_per_s
 
 NODE_NAME = "plant"
 JOINT_NAME = "cylinder"
@@ -99,7 +99,7 @@ ARM_RETRY_S = 0.2              # realtime auto_arm: retry a refused arming this 
 #: LOG_THROTTLE_S each (every one is still published on safety_events and counted).
 THROTTLED_EVENTS = frozenset({"no_fresh_command", "commands_back", "command_refused", "stale_command",
                               "command_saturated", "command_not_finite", "sensor_fault", "sensors_valid",
-                              "watchdog"})
+                              "watchdog", "host_stall", "neutral_reached"})
 LOG_THROTTLE_S = 1.0
 
 
@@ -272,6 +272,7 @@ class PlantNode(ManagedLoopNode):
         slew = params.declare("slew_rate_V_per_s")
         ramp = params.declare("neutral_ramp_V_per_s", derived["neutral_ramp_V_per_s"])
         self.stale_timeout_s = params.declare("stale_timeout_s", derived["stale_timeout_s"])
+        self.valve_bandwidth_hz = params.declare("valve_bandwidth_hz")
         soft = (params.declare("soft_stroke_min_m", derived["soft_stroke_min_m"]),
                 params.declare("soft_stroke_max_m", derived["soft_stroke_max_m"]))
         pressures = (params.declare("pressure_min_Pa", derived["pressure_min_Pa"]),
@@ -297,6 +298,7 @@ class PlantNode(ManagedLoopNode):
             slew_rate_V_per_s=slew,
             neutral_ramp_V_per_s=ramp if realtime else 0.0,
             stale_timeout_ns=int(round(self.stale_timeout_s * 1e9)) if realtime else 0,
+            stale_ramp_V_per_s=stale_ramp_V_per_s(valve_limit, self.valve_bandwidth_hz, slew) if realtime else 0.0,
             soft_stroke_limits_m=soft,
             pressure_limits_Pa=pressures,
             pressure_tolerance_Pa=backend_class(self.backend_name).pressure_tolerance_Pa(self.backend_options),
@@ -439,6 +441,7 @@ class PlantNode(ManagedLoopNode):
             "supervisor": {"auto_arm": self.auto_arm, "controller": c.controller or None,
                            "valve_limit_V": c.valve_limit_V, "slew_rate_V_per_s": c.slew_rate_V_per_s or None,
                            "neutral_ramp_V_per_s": c.neutral_ramp_V_per_s or None,
+                           "stale_ramp_V_per_s": c.stale_ramp_V_per_s or None,
                            "soft_stroke_limits_m": [c.soft_stroke_min_m, c.soft_stroke_max_m],
                            "pressure_limits_Pa": [c.pressure_min_Pa, c.pressure_max_Pa],
                            "pressure_tolerance_Pa": c.pressure_tolerance_Pa,
@@ -910,18 +913,33 @@ class PlantNode(ManagedLoopNode):
             now = time.monotonic_ns()
             wall = time.time_ns()
             t_ns = now - self._t0_mono
-            self.missed_ticks.tick(now)           # ticks not taken before this one (overrun, stall)
+            previous = self.missed_ticks.last_ns
+            # Ticks not taken before this one (overrun, stall): the plant itself was stopped.
+            stalled_since = (wall - (now - previous) if self.missed_ticks.tick(now) and previous is not None
+                             else None)
             if self.n_steps and t_ns >= self.n_steps * self.period.tau_ns + self.period.tau_ns // 2:
                 self._finish()
                 return
-            expired = self.supervisor.watchdog(wall)
+            supervisor = self.supervisor
+            expired = supervisor.watchdog(wall, stalled_since)
+            ramp_end = supervisor.stale_ramp_end_ns()
             if expired is not None:
-                # Like a valve-side watchdog: the held command acts until the stale timeout
-                # after its sample, neutral from then on (also across a host stall).
-                self.backend.neutral(min(self._backend_time(expired, now, wall), t_ns))
+                if ramp_end is None:
+                    # Like a valve-side watchdog: the held command acts until the stale timeout
+                    # after its sample, neutral from then on (also across a host stall).
+                    self.backend.neutral(min(self._backend_time(expired, now, wall), t_ns))
                 if self._log_allowed("watchdog"):
-                    self.log.warning(f"no fresh valve command within stale_timeout_s = {self.stale_timeout_s:g} s: "
-                                     "valve neutral (u = 0 V)")
+                    what = ("valve neutral (u = 0 V)" if ramp_end is None else
+                            f"valve neutral by a ramp (u = 0 V within {(ramp_end - expired) * 1e-9:.3g} s)")
+                    cause = "" if stalled_since is None else " (a host stall: the plant's own ticks stopped)"
+                    self.log.warning(f"no fresh valve command within stale_timeout_s = {self.stale_timeout_s:g} s"
+                                     f"{cause}: {what}")
+            u_ramp = supervisor.stale_ramp(wall) if ramp_end is not None else None
+            if u_ramp is not None:
+                if u_ramp == 0.0 and ramp_end is not None:
+                    self.backend.neutral(min(self._backend_time(ramp_end, now, wall), t_ns))
+                else:
+                    self.backend.apply(t_ns, u_ramp)
             if not self._sample(t_ns, wall):
                 return
             self.samples += 1
