@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"  {x['kind']:5}  latency p50 {x['latency_p50_us']:7.1f} us  p99 {x['latency_p99_us']:7.1f} us  "
                       f"missed {x['missed']} of {x['due']} ({100 * (x['missed'] or 0) / (x['due'] or 1):.3f} %)  "
                       f"[{x['machine']}]")
-            print("  within {:.0f} %: ".format(100 * args.tolerance)
+            print(f"  within {100 * args.tolerance:.0f} %: "
                   + ", ".join(f"{k} {'yes' if v else 'no' if v is not None else '?'}" for k, v in verdict.items()),
                   flush=True)
     if args.json:
