@@ -38,3 +38,17 @@ def test_reproduce_prints_the_notes_under_its_table(tmp_path: Path, capsys):
     table = (tmp_path / "table.md").read_text(encoding="utf-8")
     assert "not comparable with the paper's numbers" in table
     assert "not comparable with the paper&#x27;s numbers" in (tmp_path / "report.html").read_text(encoding="utf-8")
+
+
+def test_compare_flags_the_sample_bags_beside_the_paper_and_says_why_t_conv_is_missing(tmp_path: Path, capsys):
+    from ehs_ros import cli
+
+    root = Path(__file__).resolve().parents[1]
+    assert cli.main(["compare", str(root / "bags" / "samples"), "--out", str(tmp_path), "--no-figures",
+                     "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert ("note: optimal_reaching-s2: not comparable with the paper's numbers: it ran 3 s, "
+            "the paper's scenario 20 s") in out
+    assert "note: optimal_reaching-s2: — : optimal_reaching never stays within 0.0001 m at 1 kHz" in out
+    assert "note: levant-s2: CUT BY THE PLANT'S SAFETY SUPERVISOR: stroke_limit at t = 1.896 s" in out
+    assert "not comparable with the paper's numbers" in (tmp_path / "table.md").read_text(encoding="utf-8")

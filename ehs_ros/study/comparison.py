@@ -25,7 +25,7 @@ from .report import (METRIC_COLUMNS, Column, Section, _fmt, csv_table, finite_or
                      html_figure, html_mapping, html_table, markdown_table, metric_cells, paragraph,
                      text_table, write_html, write_json)
 from .scenarios import PaperNumbers, Scenario, match_scenario
-from .scoring import series_metrics
+from .scoring import not_comparable_with_paper, series_metrics, why_no_value
 
 SIGNALS = ("y", "y_d", "e", "e_dot", "e_ddot", "u", "P1", "P2")
 
@@ -339,8 +339,29 @@ def compare_notes(comparison: Comparison) -> list[str]:
         where = f"scenario {r.scenario.id}'s window" if r.scenario else "activation"
         notes.append(f"{r.label}: mean|e|, RMS e, var(u), TV(u) over t >= {_fmt(m.get('window_start_s'), 'g')} s "
                      f"({where}); t_conv: |e| < {_fmt(m.get('convergence_tolerance_m'), 'g')} m from then on.")
+    notes += paper_notes(comparison)
     notes.append("paper columns: the seed paper's numbers for the run's law when its reference and activation "
                  "match a paper scenario (the paper's step is unstated; see docs/results.md).")
+    return notes
+
+
+def paper_notes(comparison: Comparison) -> list[str]:
+    """A line per run set beside the paper's numbers that is not comparable with them (another
+    duration, or a τ other than the reproduction's), and why each of its metrics printed "—" has
+    no value."""
+    from ..validation import STUDY_SAMPLING_PERIOD_S
+
+    notes = []
+    for r in comparison.runs:
+        numbers = comparison.paper.get(r.scenario.id) if r.scenario else None
+        if r.scenario is not None and numbers is not None and r.law in numbers.mean_abs_error_m and len(r.t) > 1:
+            span = float(r.t[-1] - r.t[0])
+            duration = round(span / r.tau_s) * r.tau_s if r.tau_s else span
+            reason = not_comparable_with_paper({"duration_s": duration, "tau_s": r.tau_s},
+                                               r.scenario.duration_s, STUDY_SAMPLING_PERIOD_S)
+            if reason:
+                notes.append(f"{r.label}: not comparable with the paper's numbers: {reason}")
+        notes += [f"{r.label}: — : {why}" for why in why_no_value({**r.metrics, "tau_s": r.tau_s}, r.law or "?")]
     return notes
 
 
@@ -403,5 +424,5 @@ def print_summary(comparison: Comparison) -> str:
         out += ["", text_table(comparison.difference_rows(), DIFFERENCE_COLUMNS)]
     for s in comparison.skipped:
         out.append(f"left out: {s.source}: {s.reason}")
-    out += [f"note: {n}" for n in safety_notes(comparison) + missed_ticks_notes(comparison)]
+    out += [f"note: {n}" for n in safety_notes(comparison) + missed_ticks_notes(comparison) + paper_notes(comparison)]
     return "\n".join(out)
