@@ -113,3 +113,12 @@ def test_inline_commands_name_existing_options(page):
         unknown |= {(command, option) for option in re.findall(r"(?<![\w-])(--?[A-Za-z][\w-]*)", rest)
                     if option not in options}
     assert not unknown, f"options the README gives to a subcommand that does not have them: {sorted(unknown)}"
+
+
+def test_every_relative_link_of_the_manual_resolves():
+    """README, docs/*.md and docs/lab/*.md link each other and the tree: no link points nowhere."""
+    pages = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), *sorted((ROOT / "docs" / "lab").glob("*.md"))]
+    broken = [(page.relative_to(ROOT).as_posix(), target) for page in pages
+              for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text(encoding="utf-8"))
+              if "://" not in target and not (page.parent / target).exists()]
+    assert not broken, f"links to nothing: {broken}"
