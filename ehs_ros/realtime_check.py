@@ -237,6 +237,29 @@ def check(rate_hz: float = DEFAULT_RATE_HZ, duration_s: float = DEFAULT_DURATION
         floor_us=floor, max_rate_hz=max_rate, held=held, notes=notes)
 
 
+#: ``ehs-ros run`` sizes the plant's stale timeout to the machine: at least this many times the
+#: check's longest gap between two ticks (a host stall of that length then holds the last
+#: command instead of cutting it) ...
+STALL_MARGIN = 3.0
+#: ... and never more than this [s] from a check (a dead controller's command acts this long).
+STALE_TIMEOUT_MAX_S = 0.1
+
+
+def stale_timeout_for(result: CheckResult, default_s: float) -> tuple[float, str | None]:
+    """The stale timeout [s] for a run on the machine ``result`` measured: ``default_s``, or
+    :data:`STALL_MARGIN` x the check's longest gap where that is longer (at most
+    :data:`STALE_TIMEOUT_MAX_S`); and a line saying why when it is not the default."""
+    gap_s = result.longest_gap_ms * 1e-3
+    wanted = STALL_MARGIN * gap_s
+    if wanted <= default_s:
+        return default_s, None
+    chosen = min(wanted, STALE_TIMEOUT_MAX_S)
+    capped = f", capped at {STALE_TIMEOUT_MAX_S:g} s" if wanted > STALE_TIMEOUT_MAX_S else ""
+    return chosen, (f"stale timeout {chosen:.3g} s ({STALL_MARGIN:g} x the check's longest gap {gap_s * 1e3:.3g} ms"
+                    f"{capped}; the default {default_s:g} s would turn such host stalls into cuts; a dead controller's "
+                    "last command acts that long before the ramp to neutral)")
+
+
 def from_dict(d: dict[str, Any]) -> CheckResult:
     """A :meth:`CheckResult.as_dict` read back (``ehs-ros run``: the check made in a process of its own)."""
     return CheckResult(**d)

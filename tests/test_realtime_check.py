@@ -76,3 +76,15 @@ def test_check_realtime_runs_and_reports_its_set_up(tmp_path) -> None:
     data = json.loads(out.read_text())
     assert data["due"] == data["taken"] + data["missed"] and data["due"] >= 90
     assert data["fifo_granted"] is False
+
+
+def test_the_run_sizes_the_stale_timeout_to_the_checks_stalls_within_a_cap() -> None:
+    from ehs_ros.realtime_check import STALE_TIMEOUT_MAX_S, STALL_MARGIN, stale_timeout_for
+
+    quiet = _result(longest_gap_ms=1.2)
+    assert stale_timeout_for(quiet, 0.02) == (0.02, None)                 # the default holds: unchanged
+    stalled, why = stale_timeout_for(_result(longest_gap_ms=10.0), 0.02)
+    assert stalled == pytest.approx(STALL_MARGIN * 0.01) and why is not None
+    assert "3 x the check's longest gap 10 ms" in why and "default 0.02 s" in why
+    capped, why = stale_timeout_for(_result(longest_gap_ms=500.0), 0.02)
+    assert capped == STALE_TIMEOUT_MAX_S and why is not None and "capped at 0.1 s" in why

@@ -561,7 +561,14 @@ def _run_on(domain: int, args: argparse.Namespace, scenario: Any, duration: floa
                     "recorder_window": RECORDER_WINDOW, "wait_for_recorder": args.mode == "realtime"}
     check = getattr(args, "machine_check", None)
     if check is not None:             # the floor this run is measured on, in its plant settings (the bag)
+        from ..nodes.parameters import stale_timeout_default_s
+        from ..realtime_check import from_dict, stale_timeout_for
+
         plant_params["machine_check"] = json.dumps(check, sort_keys=True, separators=(",", ":"))
+        stale, why = stale_timeout_for(from_dict(check), stale_timeout_default_s(1.0 / float(args.rate)))
+        if why is not None:           # sized to this machine's stalls (the plant's settings record it)
+            plant_params["stale_timeout_s"] = stale
+            print(f"ehs-ros run: {why}", flush=True)
     recorder_params = {"output_dir": str(bag_dir), "drain_timeout_s": RECORDER_DRAIN_S,
                        "queue_depth": RECORDER_QUEUE_DEPTH,
                        "realtime_priority": RECORDER_REALTIME_PRIORITY if args.mode == "realtime" else 0}

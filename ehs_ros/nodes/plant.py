@@ -35,8 +35,11 @@ Modes:
   integrated in CLOCK_MONOTONIC time and sampled every tau; stamps are the system (wall) time
   of each sample. A command is applied when it arrives if it is
   newer than the last applied one and not older than ``stale_timeout_s``; without a fresh
-  command within the stale timeout the valve goes neutral. The command subscription keeps
-  only the latest command (keep-last-1).
+  command the last one is held up to the stale timeout after its sample, then the valve ramps
+  to neutral (ehs_ros.loop.supervisor, "Stale commands"). The command subscription keeps
+  only the latest command (keep-last-1). Every tick the plant should have taken and did not
+  (overrun, late wake-up, host stall) is counted with the longest gap (ehs_ros.loop.missed_ticks;
+  its status's ``realtime.missed_ticks``).
 
 Lifecycle (a managed node, ehs_ros.nodes._managed): configure reads and checks the
 parameters, configures the backend and makes the topics; activate starts the loop (auto_arm,
