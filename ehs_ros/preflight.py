@@ -170,6 +170,39 @@ def check_work(total_substeps: float, what: str, *, largest_run_samples: float =
             "shorten the duration or use a larger tau")
 
 
+#: A recorded message of a per-step topic takes about this much of a bag [B], its MCAP record,
+#: chunk and index overhead included: 152 B on average on a lockstep run of 3001 samples (six
+#: per-step topics, 910 B per sample), rounded up so that the estimate errs on the large side.
+BAG_BYTES_PER_STEP_MESSAGE = 200
+#: Kept free besides the bag (its metadata.yaml rewrites, the logs, the figure) [B].
+DISK_RESERVE_BYTES = 64 * 2**20
+
+
+def check_disk_space(directory: str | Path, rate_hz: float, duration_s: float, per_step_topics: int,
+                     what: str) -> int:
+    """Refuse a run whose bag will not fit: ``rate_hz * duration_s`` samples, each one message
+    on each of ``per_step_topics`` topics of BAG_BYTES_PER_STEP_MESSAGE, plus DISK_RESERVE_BYTES,
+    against the free space of ``directory``'s file system (and the file-size limit RLIMIT_FSIZE
+    of this process, which its children inherit). Returns the estimate [B]."""
+    import resource
+
+    needed = rate_hz * duration_s * per_step_topics * BAG_BYTES_PER_STEP_MESSAGE
+    try:
+        stat = os.statvfs(directory)
+    except OSError:
+        return int(needed)
+    free = stat.f_bavail * stat.f_frsize
+    if needed + DISK_RESERVE_BYTES > free:
+        raise ConfigError(f"{what}: the bag needs about {needed / 1e9:.3g} GB ({rate_hz * duration_s:.3g} samples x "
+                          f"{per_step_topics} topics x ~{BAG_BYTES_PER_STEP_MESSAGE} B) and {directory} has "
+                          f"{free / 1e9:.3g} GB free; shorten the duration, lower the rate or free disk space")
+    limit = resource.getrlimit(resource.RLIMIT_FSIZE)[0]
+    if limit != resource.RLIM_INFINITY and needed > limit:
+        raise ConfigError(f"{what}: the bag needs about {needed / 1e6:.3g} MB and the file-size limit (ulimit -f) "
+                          f"is {limit / 1e6:.3g} MB; shorten the duration or raise the limit")
+    return int(needed)
+
+
 def check_window_has_samples(window_start_s: float, duration_s: float, tau_s: float,
                              what: str) -> None:
     """Refuse a metrics window t >= window_start_s that holds no sample (samples at k*tau,

@@ -524,6 +524,9 @@ def run(args: argparse.Namespace) -> int:
     log_dir = bag_dir.parent / f"{bag_dir.name}.logs"
     figure = None if args.no_figure else bag_dir.parent / f"{bag_dir.name}.png"
     _check_outputs(bag_dir, args.json, figure, log_dir, args.force)
+    from ..loop.completeness import PER_STEP_KEYS
+    preflight.check_disk_space(bag_dir.parent, args.rate, duration, len(PER_STEP_KEYS),
+                               f"--duration={duration:g} s at --rate={args.rate:g} Hz")
     timeout = args.timeout if args.timeout is not None else 10.0 * duration + 60.0
     args.machine_check = None
     if args.mode == "realtime" and not args.no_check:

@@ -341,7 +341,8 @@ class ComposedLoop:
             more = self.channel.dispatch(DISPATCH_BUDGET_S)
             self.recorder.write_pending()           # what the slice published, into the bag
         except Exception as exc:  # noqa: BLE001 - the nodes' callbacks catch their own faults
-            self.log.error(f"composed loop: in-process delivery failed ({type(exc).__name__}: {exc}); stopping")
+            self.log.error(f"composed loop: in-process delivery failed ({type(exc).__name__}: {exc}); stopping: "
+                           "the plant finishes with the valve neutral")
             self.plant.exit_code = self.plant.exit_code or 1
             self._set_stop()
             return
@@ -424,6 +425,8 @@ class ComposedLoop:
         except Exception as exc:  # noqa: BLE001 - e.g. a full disk: one line, exit 1
             failed = True
             self._report(f"the bag could not be closed ({type(exc).__name__}: {exc})")
+        if self.recorder.write_error is not None:      # said by the recorder, in its own line
+            failed = True
         if failed:
             return self.plant.exit_code or self.controller.exit_code or 1
         return self.plant.exit_code or self.controller.exit_code

@@ -67,7 +67,10 @@ the drain). After SIGKILL, run
 # ruff: noqa: E402 - the imports after the start-up signal handling below
 from __future__ import annotations
 
+import dataclasses
+import errno
 import json
+import signal
 import sys
 import threading
 import time
@@ -107,7 +110,7 @@ from ehs_ros.bag import (
 from ehs_ros.bag.cdr import header_stamps_ns
 from ehs_ros.bag.errors import MessageDefinitionNotFoundError
 from ehs_ros.bag.msgdef import MessageDefinition
-from ehs_ros.errors import ConfigError, error_line
+from ehs_ros.errors import ConfigError, RunError, error_line
 from ehs_ros.nodes._params import EMBEDDED, OWN_PROCESS, NodeHost, NodeParameters
 from ehs_ros.nodes.parameters import default_bag_dir, recorder_default_topics, recorder_specs
 from ehs_ros.loop.completeness import (
@@ -246,10 +249,19 @@ class Recorder(Node):
         ``node_kwargs``: rclpy's."""
         super().__init__(NODE_NAME, **node_kwargs)
         self.process = process
+        if threading.current_thread() is threading.main_thread():
+            # A file-size limit (ulimit -f) then fails the write with EFBIG, which the recorder
+            # reports and stops on, instead of SIGXFSZ killing the process (and the bag with it).
+            signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
         self._config = contract.load_config()
         self.settings = self._read_parameters()
         self._lock = threading.Lock()  # write vs. close from a shutdown callback's thread
         self._closed = False
+        #: The bag could not be written (a full disk, a file-size limit): the first OSError; the
+        #: recorder writes nothing more, counts what it is handed as lost, and asks to stop.
+        self.write_error: OSError | None = None
+        self._lost_after_error = 0
+        self.on_write_error: Callable[[], None] | None = None      # the process's stop request
         self._final: BagMetadata | None = None
         split = self.settings.split
         try:
@@ -427,10 +439,20 @@ class Recorder(Node):
             with lock:
                 if self._closed:
                     return
-                if self._sink_batch:      # in-process messages first: the bag in arrival order
-                    self._write_pending_locked()
-                handle = topic.handle or self._register(topic)
-                write(handle, data, log_time, publish_time)
+                if self.write_error is not None:
+                    self._lost_after_error += 1
+                    return
+                try:
+                    if self._sink_batch:      # in-process messages first: the bag in arrival order
+                        self._write_pending_locked()
+                    handle = topic.handle or self._register(topic)
+                    write(handle, data, log_time, publish_time)
+                except OSError as exc:        # no exception into rclpy (it prints its stack frames)
+                    self._write_failed(exc, 1)
+                    return
+                except RecorderWriteError:
+                    self._lost_after_error += 1
+                    return
                 self._last_message_mono = mono()
                 if per_step:
                     if account(name, sample_stamp(data)):
@@ -486,7 +508,8 @@ class Recorder(Node):
         return sink
 
     def write_pending(self) -> None:
-        """Write the in-process messages the sinks hold (see :meth:`make_sink`)."""
+        """Write the in-process messages the sinks hold (see :meth:`make_sink`); the bag cannot
+        be written (RecorderWriteError): the loop must stop (the composed plant goes neutral)."""
         if self._sink_batch:
             with self._lock:
                 self._write_pending_locked()
@@ -498,11 +521,19 @@ class Recorder(Node):
         items = batch[:]
         batch.clear()
         sinks = self._sinks
-        if self._closed:                 # as a DDS message after close: not written
+        if self._closed or self.write_error is not None:   # as a DDS message after close: not written
             for _, _, datas in sinks:
                 datas.clear()
+            if self.write_error is not None:
+                self._lost_after_error += len(items)
             return
-        self._writer.write_batch(items)
+        try:
+            self._writer.write_batch(items)
+        except OSError as exc:
+            for _, _, datas in sinks:
+                datas.clear()
+            self._write_failed(exc, len(items))
+            raise RecorderWriteError(f"the bag cannot be written ({os_error_text(exc)})") from None
         self._last_message_mono = time.monotonic()
         tracker = self.tracker
         advanced = False
@@ -683,11 +714,19 @@ class Recorder(Node):
 
     def _tick(self) -> None:
         with self._lock:
-            self._write_pending_locked()
-            if not self._closed:
-                self._writer.tick()
-                if self._writer.message_count != self._progress_written:
-                    self._publish_progress()  # `written` stays fresh even without an advance
+            if self.write_error is not None:
+                return
+            try:
+                self._write_pending_locked()
+                if not self._closed:
+                    self._writer.tick()
+            except OSError as exc:
+                self._write_failed(exc, 0)
+                return
+            except RecorderWriteError:
+                return
+            if not self._closed and self._writer.message_count != self._progress_written:
+                self._publish_progress()  # `written` stays fresh even without an advance
 
     def _discover(self) -> None:
         """Register topics whose publishers matched; subscribe to names outside topics.yaml.
@@ -696,13 +735,17 @@ class Recorder(Node):
         write, so a test or tool can tell that the recorder is connected to a publisher.
         """
         with self._lock:
-            if self._closed:
+            if self._closed or self.write_error is not None:
                 return
             for topic in self._topics.values():
                 # matched at the DDS level (not only seen in the graph) and the offer is known
                 if topic.handle is None and topic.subscription.get_publisher_count() and \
                         self.count_publishers(topic.name):
-                    self._register(topic)
+                    try:
+                        self._register(topic)
+                    except OSError as exc:
+                        self._write_failed(exc, 0)
+                        return
             clock = self._topics.get(self._resolved("clock"))
             if clock is not None and not self._clock_warned:
                 self._warn_shared_clock(clock)
@@ -745,6 +788,8 @@ class Recorder(Node):
             if self._final is None:
                 try:
                     self._write_pending_locked()
+                except RecorderWriteError:
+                    pass                  # said once by _write_failed
                 except Exception as exc:  # noqa: BLE001 - the bag must still be closed
                     print(error_line(NODE_NAME, f"in-process messages not written: {exc!r}"), file=sys.stderr,
                           flush=True)
@@ -757,7 +802,15 @@ class Recorder(Node):
                 except Exception as exc:  # noqa: BLE001 - the bag must still be closed
                     print(error_line(NODE_NAME, f"completeness record not written: {exc!r}"),
                           file=sys.stderr, flush=True)
-                self._final = self._writer.close()
+                try:
+                    self._final = self._writer.close()
+                except OSError as exc:      # the writer is closed (as far as it could) all the same
+                    if self.write_error is None:
+                        self.write_error = exc
+                    self._final = self._writer.metadata()
+                if self.write_error is not None:
+                    self._close_failed(report)
+                    return self._final
                 counts = ", ".join(f"{info.topic_metadata.name}: {info.message_count}"
                                    for info in self._final.topics_with_message_count)
                 print(f"{NODE_NAME}: wrote {self._final.message_count} messages to "
@@ -766,6 +819,63 @@ class Recorder(Node):
                 if report is not None:
                     _log_completeness(report)
             return self._final
+
+
+    def _write_failed(self, exc: OSError, lost: int) -> None:
+        """The bag cannot be written (lock held): ``lost`` messages were not; from now on none
+        is. Said once, in one line, and the process is asked to stop (the run then stops the
+        plant: valve neutral)."""
+        self._lost_after_error += lost
+        if self.write_error is not None:
+            return
+        self.write_error = exc
+        print(error_line(NODE_NAME, f"cannot write the bag ({os_error_text(exc)}) after "
+                                    f"{self._writer.message_count} messages: recording stopped"),
+              file=sys.stderr, flush=True)
+        if self.on_write_error is not None:
+            self.on_write_error()
+
+    def _close_failed(self, report: dict[str, Any] | None) -> None:
+        """The bag could not be written whole: count what is readable in its files (a scan, as
+        ``ehs-ros repair --check`` does), say it in one line, and record the bag as incomplete
+        in metadata.yaml (if that can still be written). Never "complete"."""
+        from ehs_ros.bag import write_metadata
+        from ehs_ros.bag.verify import scan_file
+
+        assert self.write_error is not None and self._final is not None
+        taken = self._writer.message_count + self._lost_after_error
+        try:
+            readable: int | None = sum(scan_file(path).health.messages for path in self._writer.file_paths)
+        except Exception:  # noqa: BLE001 - the count is then unknown, said so
+            readable = None
+        held = "an unknown number" if readable is None else f"{readable} of {taken}"
+        lost = "" if readable is None else f", {taken - readable} lost"
+        why = os_error_text(self.write_error)
+        print(error_line(NODE_NAME, f"the bag could not be closed ({why}): {held} messages taken are readable"
+                                    f"{lost}; `ehs-ros repair {self._writer.bag_dir}` rebuilds it"),
+              file=sys.stderr, flush=True)
+        print(f"{NODE_NAME}: WARNING: BAG INCOMPLETE: the bag could not be written whole ({why})",
+              file=sys.stderr, flush=True)
+        record = dict(report or {})
+        record["complete"] = False
+        record["problems"] = [*record.get("problems", []), f"the bag could not be written whole ({why}): "
+                              f"{held} messages taken are readable{lost}"]
+        try:
+            write_metadata(self._writer.bag_dir, dataclasses.replace(self._final, custom_data={
+                **self._final.custom_data, CUSTOM_DATA_KEY: json.dumps(record, sort_keys=True,
+                                                                      separators=(",", ":"))}))
+        except OSError:
+            pass                       # a full disk: metadata.yaml stays as last written
+
+
+class RecorderWriteError(RunError):
+    """The bag cannot be written (a full disk, a file-size limit): the loop must stop."""
+
+
+def os_error_text(exc: OSError) -> str:
+    """``File too large [EFBIG]``: the error's words and its errno name."""
+    name = errno.errorcode.get(exc.errno or 0, "")
+    return f"{exc.strerror or exc}{f' [{name}]' if name else ''}"
 
 
 _NO_INFO: Mapping[str, int] = {}
@@ -819,6 +929,7 @@ class _RecorderProcess:
     def __init__(self, context: Any) -> None:
         self.node = Recorder(OWN_PROCESS, context=context)
         self.stop = Future()
+        self.node.on_write_error = lambda: None if self.stop.done() else self.stop.set_result(None)
         self.exit_code = 0
         self.executor_kind = self.node.settings.executor
 
@@ -836,6 +947,8 @@ class _RecorderProcess:
 
     def finish(self) -> None:
         self.node.close()
+        if self.node.write_error is not None:
+            self.exit_code = 1
 
     def destroy(self) -> None:
         self.node.destroy_node()
