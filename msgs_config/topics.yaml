@@ -2,7 +2,7 @@
 # The nodes read this file (ehs_ros/topics.py); change a name here and every node follows.
 # Names are relative (resolved under the node's namespace: with `-r __ns:=/rig1`,
 # `plant/joint_state` is /rig1/plant/joint_state), so each namespace holds one complete loop;
-# only /clock is absolute (the ROS sim-time convention; see README "Namespaces").
+# only /clock is absolute (the ROS sim-time convention; see docs/ros_loop.md "Namespaces").
 # Units are SI throughout.
 qos_profiles:
   control:

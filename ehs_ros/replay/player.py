@@ -42,7 +42,7 @@ STEP_TIMEOUT_S = 10.0
 # ------------------------------------------------------------------ options
 @dataclass(frozen=True)
 class PlayOptions:
-    """What to play and how; names as ``ros2 bag play``'s options (see the README)."""
+    """What to play and how; names as ``ros2 bag play``'s options (docs/replay_compare.md)."""
 
     rate: float = 1.0                    # factor; 0 = as fast as possible
     loop: bool = False
