@@ -132,3 +132,14 @@ def test_a_realtime_run_quotes_the_machine_check_it_was_made_on(tmp_path: Path, 
     import yaml
     text = json.dumps(check)
     assert yaml.safe_load(format_parameter(text)) == text      # -p machine_check:=<this> reads back as the string
+
+
+def test_evaluate_says_the_recordings_missed_ticks_once(tmp_path: Path, capsys, monkeypatch) -> None:
+    from ehs_ros import cli
+
+    _with_missed_ticks(monkeypatch, MISSED)
+    assert cli.main(["evaluate", str(SAMPLES / "optimal_reaching-s2"), "--law", "pid", "--open-loop-only",
+                     "--no-figures", "--out", str(tmp_path / "ev")]) == 0
+    out = capsys.readouterr().out
+    assert out.count("MISSED TICKS") == 1 and "missed 351 of 5001 ticks" in out
+    assert json.loads((tmp_path / "ev" / "evaluate.json").read_text())["missed_ticks"] == MISSED

@@ -114,9 +114,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"  note: the recording was cut by the plant's safety supervisor: "
               f"{'; '.join(safety_event_text(e) for e in cut)}. The recorded run is not a complete run of "
               f"{recorded.law}; the simulated closed loop has no supervisor, so the two compare only{until}")
-    missed = recorded_run.missed_ticks_line()
-    if missed is not None:
-        print(f"  note: the recording: {missed}")
     comparison = cmp.compare(runs, load_paper_results(), [], tolerance)
 
     sections = []
