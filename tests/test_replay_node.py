@@ -500,3 +500,49 @@ def test_namespace_plays_one_loop_only_and_a_wrong_one_is_refused(tmp_path, prob
         probe.wait_until(lambda: len(probe.received[JS_TOPIC]) >= 200, what="200 joint states")
     assert probe.seqs() == list(range(200))
     assert probe.received[STRING_TOPIC] == []           # not a topic of the loop
+
+
+def test_rate_zero_delivers_every_message_to_a_reliable_subscriber_and_strict_counts_the_rest(
+        tmp_path, probe_factory):
+    """As fast as possible into a reliable subscriber, 3000 messages recorded with depth 10:
+    the replay waits for the acknowledgements whenever its history is full, so every message
+    arrives (it used to publish faster than the subscriber acknowledged and overwrite messages
+    it never got). A topic whose type is
+    not installed is not delivered: its count is in the final line, and ``strict`` makes it
+    exit 1 (issue 18, case 5)."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    from _bags import INFINITE
+
+    n = 3000
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(get_types_from_msg("float64 pressure_pa", "acme_msgs/msg/Gauge"))
+    reliable = Qos(QosHistory.KEEP_LAST, 10, QosReliability.RELIABLE, QosDurability.VOLATILE,
+                   INFINITE, INFINITE, QosLiveliness.AUTOMATIC, INFINITE, False)
+    path = tmp_path / "bag"
+    with Writer(path, version=9) as writer:
+        gauge = writer.add_connection("/gauge", "acme_msgs/msg/Gauge", typestore=store)
+        js = writer.add_connection(JS_TOPIC, "sensor_msgs/msg/JointState", typestore=store,
+                                   offered_qos_profiles=[reliable])
+        for k in range(n):
+            t = T0 + k * MS
+            writer.write(js, t, joint_state_cdr(k, t))
+            if k % 150 == 0:
+                writer.write(gauge, t + 1, bytes(store.serialize_cdr(
+                    store.types["acme_msgs/msg/Gauge"](pressure_pa=1.0 * k), "acme_msgs/msg/Gauge")))
+    probe = probe_factory(topics=(JS_TOPIC,))
+    replay = probe.replay(path, "rate:=0.0", "start_paused:=true", "quiet:=true", "strict:=true")
+    with replay:
+        probe.wait_matched([JS_TOPIC], replay)
+        probe.call("resume")
+        code = replay.wait(TIMEOUT_S)
+        output = replay.output()
+        probe.wait_until(lambda: len(probe.received[JS_TOPIC]) >= n, what=f"{n} joint states", process=replay)
+    assert probe.seqs() == list(range(n))
+    assert code == 1 and "Traceback" not in output, output
+    (line,) = [text for text in output.splitlines() if f"played {n} messages" in text]
+    assert f"{n} acknowledged by every matched subscriber" in line, output
+    assert "NOT PLAYED (/gauge: 20, type acme_msgs/msg/Gauge not installed)" in line, output
+    assert "strict: 20 messages not delivered" in line, output

@@ -312,12 +312,12 @@ def test_cli_options_map_to_the_node_parameters(tmp_path, capsys) -> None:
     args = build_parser().parse_args(["replay", "bags/x", "-r", "2", "-l", "--start-offset", "1.5",
                                       "--playback-duration", "3", "-d", "0.5", "--topics", "/a", "/b",
                                       "-x", "/c.*", "-e", "[a-z]+", "--clock", "-p", "-m", "/a:=/z",
-                                      "--best-effort", "--node-name", "rosbag2_player"])
+                                      "--best-effort", "--strict", "--node-name", "rosbag2_player"])
     ros = ros_arguments(args)
     params = dict(ros[i + 1].split(":=", 1) for i in range(len(ros)) if ros[i] == "-p")
     assert params == {"bag": "'bags/x'", "rate": "2.0", "loop": "true", "start_offset_s": "1.5",
                       "duration_s": "3.0", "delay_s": "0.5", "clock": "40.0", "start_paused": "true",
-                      "best_effort": "true", "quiet": "false", "topics": "['/a', '/b']",
+                      "best_effort": "true", "strict": "true", "quiet": "false", "topics": "['/a', '/b']",
                       "topics_regex": "'[a-z]+'", "exclude_regex": "'/c.*'"}
     remaps = [ros[i + 1] for i in range(len(ros)) if ros[i] == "-r"]
     assert remaps == ["/a:=/z", "__node:=rosbag2_player"]

@@ -36,6 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-p", "--start-paused", action="store_true", help="start paused (services ~/resume, ~/play_next)")
     p.add_argument("-m", "--remap", nargs="+", default=[], metavar="OLD:=NEW", help="remap topics")
     p.add_argument("--best-effort", action="store_true", help="play the readable part of a damaged bag")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 if any message was not delivered (not played, not acknowledged by a matched "
+                        "subscriber, or published while none was matched)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--node-name", default="",
                    help="node name (default replay; rosbag2_player gives rosbag2's services)")
@@ -60,6 +63,7 @@ def ros_arguments(args: Any) -> list[str]:
            "-p", f"clock:={float(args.clock)!r}",
            "-p", f"start_paused:={'true' if args.start_paused else 'false'}",
            "-p", f"best_effort:={'true' if args.best_effort else 'false'}",
+           "-p", f"strict:={'true' if args.strict else 'false'}",
            "-p", f"quiet:={'true' if args.quiet else 'false'}"]
     if args.topics:
         out += ["-p", f"topics:={_list(args.topics)}"]

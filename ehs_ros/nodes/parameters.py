@@ -295,6 +295,8 @@ def replay_specs() -> list[Spec]:
         Spec("qos_profile_overrides_path", STR, "", "rosbag2 QoS overrides YAML; '' = none"),
         Spec("namespace", STR, "", "play only the ehs_ros loop of this namespace (e.g. /rig1); '' = every topic"),
         Spec("best_effort", BOOL, False, "play the readable part of a damaged bag"),
+        Spec("strict", BOOL, False, "any message not delivered (not played, not acknowledged, published "
+             "with no subscriber matched) is an error: exit 1"),
         Spec("quiet", BOOL, False, "no progress lines"),
         Spec("realtime_priority", INT, DEFAULT_REALTIME_PRIORITY,
              "SCHED_FIFO priority 1..99 of the player thread when rate > 0; 0 = normal scheduling",

@@ -34,6 +34,7 @@ Parameters (``ros2 bag play`` option in brackets; read once at start unless note
 ``clock`` (0 = off) [--clock]          publish /clock at this rate [Hz] with the bag time
 ``start_paused`` (false) [--start-paused]
 ``best_effort`` (false)                play the readable part of a damaged bag
+``strict`` (false)                     any message not delivered is an error (exit 1)
 ``quiet`` (false)                      no progress lines
 ``wait_for_all_acked_s`` (5.0) [--wait-for-all-acked, in ms there]  at the end, wait at most
                                        this long for every subscriber to acknowledge the
@@ -54,13 +55,23 @@ subscriptions matched by its publisher: a message published before a subscriber'
 not delivered to it, so wait for this before resuming). Run with ``-r __node:=rosbag2_player`` to get rosbag2's
 service names.
 
+Delivery (:mod:`ehs_ros.replay.delivery`): on a reliable topic the node waits for the
+matched subscribers' acknowledgements each time the publisher's history is full of
+unacknowledged messages, so none is overwritten (``rate:=0`` included: it then goes as fast as
+the slowest reliable subscriber takes them). The last line counts what was not delivered:
+topics not played (type not installed, not CDR), messages not acknowledged within
+``wait_for_all_acked_s``, messages published while no subscriber was matched, and the
+best-effort messages nobody can confirm.
+
 Exit codes: 0 when the bag was played (or stopped), 2 for a bad parameter or a bag that
 cannot be read (one line naming the file and what is wrong), 1 for a read error in the
-middle of playback (the messages before it were played).
+middle of playback (the messages before it were played), and with ``strict`` for any
+message not delivered.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -73,6 +84,7 @@ from collections.abc import Sequence
 from .. import topics as contract
 from ..bag.reader import BagReadError, open_bag
 from ..config import ConfigError
+from ..replay.delivery import DeliveryLedger, TopicDelivery, delivery_depth
 from ..replay.player import NS_PER_S, Player, PlayOptions, PlayStatus, select_topics
 from ..replay.qos import apply_override, load_qos_overrides, replay_qos
 from ._params import NodeParameters
@@ -137,6 +149,7 @@ class ReplayNode:
         self.quiet = values["quiet"]
         self.realtime_priority = values["realtime_priority"]
         self.ack_timeout_s = values["wait_for_all_acked_s"]
+        self.strict = values["strict"]
         options: dict[str, Any] = dict(
             rate=values["rate"], loop=values["loop"], start_offset_s=values["start_offset_s"],
             duration_s=values["duration_s"], delay_s=values["delay_s"], topics=tuple(values["topics"]),
@@ -170,31 +183,46 @@ class ReplayNode:
 
         self._publish_raw: dict[str, Any] = {}
         self.publishers: dict[str, Any] = {}
+        self.ledger = DeliveryLedger()
+        self._delivery: dict[str, TopicDelivery] = {}
+        average_bytes = sum(p.stat().st_size for p in bag.files if p.exists()) / max(1, bag.message_count)
         playable = []
         for name in chosen:
             info = bag_topics[name]
             if self.options.clock_hz > 0 and name == CLOCK_TOPIC:
                 self.log.warning(f"skipping the bag's {CLOCK_TOPIC}: clock:={self.options.clock_hz:g} "
                                  "publishes it from the bag time")
+                self.ledger.replace(name, info.message_count)
                 continue
             if info.serialization_format not in ("cdr", ""):
                 self.log.warning(f"skipping {name}: serialization {info.serialization_format!r}; allowed: cdr")
+                self.ledger.skip(name, info.message_count, f"serialization {info.serialization_format!r}")
                 continue
             try:
                 cls = contract.message_class(info.type)
             except contract.TopicsConfigError:
                 self.log.warning(f"skipping {name}: message type {info.type} is not installed here "
                                  f"({info.message_count} messages not played)")
+                self.ledger.skip(name, info.message_count, f"type {info.type} not installed")
                 continue
             profile = replay_qos(info.offered_qos_profiles)
             if name in overrides:
                 profile = apply_override(profile, overrides[name])
-            publisher = n.create_publisher(cls, name, _rclpy_qos(profile))
+            history = ""
+            kept = profile
+            if profile.reliability == "reliable" and profile.history == "keep_last" and name not in overrides:
+                kept = dataclasses.replace(profile, depth=delivery_depth(
+                    profile.depth, profile.durability, average_bytes))
+                if kept.depth != profile.depth:
+                    history = f" (history of {kept.depth} kept until acknowledged)"
+            publisher = n.create_publisher(cls, name, _rclpy_qos(kept))
             self.publishers[name] = publisher
+            self._delivery[name] = self.ledger.add_topic(name, kept.reliability == "reliable",
+                                                         kept.depth, kept.history == "keep_all")
             self._publish_raw[name] = publisher.publish   # publish(bytes): raw CDR (publish_raw)
             playable.append(name)
             self.log.info(f"{publisher.topic_name}: {info.type}, {info.message_count} messages, "
-                          f"QoS {_describe_qos(profile)}")
+                          f"QoS {_describe_qos(profile)}{history}")
         if not playable:
             self.log.warning("no topic to play")
         self.clock_publisher = None
@@ -265,7 +293,23 @@ class ReplayNode:
     # -- publishing ----------------------------------------------------------------------------
 
     def _publish(self, message: Any) -> None:
+        delivery = self._delivery[message.topic]
+        if delivery.batch_starts:
+            delivery.start_batch(self.publishers[message.topic].get_subscription_count())
         self._publish_raw[message.topic](message.data)
+        if delivery.note_published():   # its history is full: acknowledgements first
+            self._settle(message.topic, self.ack_timeout_s)
+
+    def _settle(self, name: str, timeout_s: float) -> None:
+        """The pending messages of ``name`` acknowledged (waiting at most ``timeout_s``) or
+        counted as not (:mod:`ehs_ros.replay.delivery`)."""
+        from rclpy.duration import Duration
+
+        publisher = self.publishers[name]
+        self._delivery[name].settle(
+            publisher.get_subscription_count(),
+            lambda t: bool(publisher.wait_for_all_acked(Duration(nanoseconds=max(0, round(t * NS_PER_S))))),
+            timeout_s)
 
     def _publish_clock(self, bag_time_ns: int) -> None:
         msg = self._clock_msg
@@ -318,13 +362,20 @@ class ReplayNode:
                                  "(realtime_priority:=0 silences this)")
         self._wall_start = time.monotonic()
         try:
-            status = self.player.run()
+            self.player.run()
             if self._tty and not self.quiet:
                 print(file=sys.stderr)
-            self.log.info(f"played {status.published} messages of {len(self.player.topics)} topics "
-                          f"in {time.monotonic() - self._wall_start:.3f} s"
-                          + (" (stopped)" if self.player.stopped else ""))
             self._wait_for_acks()
+            line = self.ledger.final_line(len(self.player.topics), time.monotonic() - self._wall_start,
+                                          self.player.stopped)
+            lost = self.ledger.losses(self.strict)
+            if lost and self.strict:
+                self.log.error(f"{line} (strict: {lost} messages not delivered)")
+                self.exit_code = 1
+            elif "NOT DELIVERED" in line:
+                self.log.warning(line)
+            else:
+                self.log.info(line)
         except BagReadError as exc:
             self.log.error(f"cannot read bag: {exc}; played {self.player.published} messages before it "
                            "(best_effort:=true plays the readable part)")
@@ -338,17 +389,11 @@ class ReplayNode:
 
     def _wait_for_acks(self) -> None:
         """Before the node ends: every matched subscriber has acknowledged the messages of the
-        reliable topics (bounded by ``wait_for_all_acked_s``), so none is lost at the end."""
-        if self.ack_timeout_s <= 0:
-            return
-        from rclpy.duration import Duration
-
+        reliable topics (bounded by ``wait_for_all_acked_s`` in all), so none is lost at the
+        end; the ones that are not are counted (the final line names them)."""
         deadline = time.monotonic() + self.ack_timeout_s
-        pending = [name for name, publisher in self.publishers.items() if not publisher.wait_for_all_acked(
-            Duration(nanoseconds=max(0, round((deadline - time.monotonic()) * NS_PER_S))))]
-        if pending:
-            self.log.warning(f"not every subscriber acknowledged the last messages of {', '.join(pending)} "
-                             f"within wait_for_all_acked_s = {self.ack_timeout_s:g} s")
+        for name in self.publishers:
+            self._settle(name, max(0.0, deadline - time.monotonic()))
 
     def finish(self) -> None:
         """After the spin: the player stopped and its thread ended."""
