@@ -10,9 +10,9 @@ Tasks are sized by work, not by a fixed count (unless ``batch`` is given): each 
 runs worth about :data:`TASK_COST` plant substeps (~1 s of one core), and towards the end of
 the campaign the tasks shrink (guided self-scheduling: at most the remaining work over
 ``GUIDED_FACTOR`` x workers), down to one run, so the workers finish together. Every Dask
-task costs ~10 ms of CPU in the scheduler, the client and the worker; on a machine whose
+task costs milliseconds of CPU in the scheduler, the client and the worker; on a machine whose
 every core runs a worker that CPU is taken from the workers, so few large tasks matter
-(measured: batches of 4 runs cost ~14 % of the campaign's CPU on 2 cores). The local
+(measured: docs/lab/2026-12-15-performance.md). The local
 cluster also runs with Dask's statistical profiler off and its monitors at a slower pace
 (:data:`LOCAL_CLUSTER_CONFIG`): they cost a few % of every core for nothing a campaign uses.
 
@@ -20,8 +20,8 @@ cluster also runs with Dask's statistical profiler off and its monitors at a slo
 and written atomically (temporary file + rename) by the client as each task returns: an
 interrupted campaign, a killed client or a killed worker loses no finished task's runs, and the
 next invocation computes only what is missing. Dask reschedules the tasks of a worker that
-dies; its finished tasks were already stored. The files are not fsynced one by one (that was
-~0.2 ms of CPU per run in the client): a killed process loses nothing (the data is in the
+dies; its finished tasks were already stored. The files are not fsynced one by one (that cost
+the client CPU per run): a killed process loses nothing (the data is in the
 kernel's page cache), a power loss may lose the last entries, and a torn entry is refused
 by :meth:`ResultCache.get` and recomputed. :meth:`ResultCache.flush` makes the entries
 written so far durable (once, at the end of a campaign or a tuning, interrupted or not).
@@ -45,8 +45,8 @@ from .runner import run_batch, warm_up
 if TYPE_CHECKING:
     from dask.distributed import Client, LocalCluster
 
-#: Plant substeps (control periods x RK4 substeps per period) a task holds at most: ~1 s of
-#: one core at ~100 ns per substep. A killed worker loses at most its task in progress.
+#: Plant substeps (control periods x RK4 substeps per period) a task holds at most: about a
+#: second of one core. A killed worker loses at most its task in progress.
 TASK_COST = 10_000_000
 #: Guided self-scheduling: a task holds at most the remaining work / (this x workers).
 GUIDED_FACTOR = 2
