@@ -19,7 +19,7 @@ import sys
 import traceback
 
 from . import __version__, commands
-from .errors import EXIT_RUN_ERROR, EhsError, error_line
+from .errors import EXIT_RUN_ERROR, EXIT_USAGE_ERROR, EhsError, error_line
 
 DEBUG_ENV = "EHS_DEBUG"
 DESCRIPTION = ("Electro-hydraulic servo control with third-order sliding-mode laws: the paper's offline "
@@ -54,9 +54,19 @@ def _one_line(exc: BaseException) -> str:
     return str(exc) or type(exc).__name__
 
 
+def _nul_argument(argv: list[str]) -> str | None:
+    """The first argument holding a NUL byte (no path, name or value may: a shell cannot even
+    pass one, a program calling main() can; the OS would refuse it later, past the checks)."""
+    return next((a for a in argv if "\0" in a), None)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     debug = args.debug or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+    bad = _nul_argument(list(sys.argv[1:] if argv is None else argv))
+    if bad is not None:
+        print(error_line(f"ehs-ros {args.command}", f"argument {bad!r}: must hold no NUL byte"), file=sys.stderr)
+        return EXIT_USAGE_ERROR
     try:
         return int(args._run(args) or 0)
     except EhsError as exc:

@@ -117,6 +117,9 @@ def load_yaml(name: str | Path) -> Any:
         raise ConfigError(f"{path}: {exc.problem}") from None
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML {yaml_error_text(exc)}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: nested too deeply to be read (lists or mappings thousands of levels deep); "
+                          "a configuration file is expected") from None
 
 
 def load_mapping(name: str | Path) -> dict[str, Any]:

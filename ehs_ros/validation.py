@@ -172,6 +172,8 @@ class ControlPeriod:
 
 
 def _whole_ns(name: str, tau_s: float, unit: str = "s") -> int:
+    if not tau_s * 1e9 < 2**63:          # beyond int64 nanoseconds (292 years), or inf
+        raise refusal(name, tau_s, "a whole number of nanoseconds (>= 1 ns, < 2**63 ns)", unit)
     ns = int(round(tau_s * 1e9))
     if ns < 1 or abs(ns - tau_s * 1e9) > 1e-6 * max(1.0, ns):
         raise refusal(name, tau_s, "a whole number of nanoseconds (>= 1 ns)", unit)
