@@ -353,8 +353,10 @@ class BagReader:
                     return
                 lost = "an unknown number of" if health.messages_lost is None else \
                     f"{'' if health.lost_exact else 'at least '}{health.messages_lost}"
-                problem = (f"corrupt: {(health.problems + tuple(d.describe() for d in health.damage))[0]}"
-                           f"; {lost} messages unreadable, {health.messages} readable "
+                where = tuple(f"{d.what} (bytes {d.start}..{d.end})" for d in health.damage)
+                problem = (f"corrupt: {(where + health.problems)[0]}"
+                           + (f" and {len(where) - 1} more damaged stretch(es)" if len(where) > 1 else "")
+                           + f"; {lost} messages unreadable, {health.messages} readable "
                            "(best_effort plays the readable ones; `ehs-ros repair` salvages them)")
                 if not self.best_effort:
                     self._fail(file, problem)
