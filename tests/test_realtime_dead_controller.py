@@ -70,3 +70,44 @@ def test_a_sigkilled_realtime_controller_leaves_the_valve_neutral_within_the_sta
     # previous sample) was still within the bound: the first tick after the bound did it.
     before = [s for s in stamps if s < done["stamp_ns"]]
     assert before and before[-1] - last_command_ns <= bound_s * 1e9, (done, bound_s, before[-3:])
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_stalled_plant_counts_its_missed_ticks_and_names_the_cut_a_host_stall():
+    """SIGSTOP the realtime plant itself for 0.3 s (a host stall, as far as the plant can tell):
+    its final status counts the ticks it missed with the gap, and the lapse of the controller's
+    command across the stall is a host_stall, not a silent controller. Lower bounds only: the
+    plant was stopped at least as long as the test slept."""
+    import os
+    import signal
+    import time
+
+    stop_s = 0.3
+    with ExitStack() as stack:
+        listener = stack.enter_context(Listener(topics=("joint_state", "valve_voltage", "plant_status",
+                                                        "safety_events")))
+        controller = stack.enter_context(listener.node_process("controller", {
+            "mode": "realtime", "realtime_priority": 0, "reference.offset_m": 0.0}))
+        assert controller.wait_for_output("controller at", START_TIMEOUT_S), controller.output()
+        plant = stack.enter_context(listener.node_process("plant", {
+            "mode": "realtime", "realtime_priority": 0, "wait_for_subscribers": 2}))
+        assert listener.wait_until(lambda: listener.count("valve_voltage") > 500, START_TIMEOUT_S + 30), (
+            plant.output(), controller.output())
+        os.kill(plant.process.pid, signal.SIGSTOP)
+        try:
+            time.sleep(stop_s)
+        finally:
+            os.kill(plant.process.pid, signal.SIGCONT)
+        assert listener.wait_until(lambda: any(e["event"] == "host_stall" for e in listener.json_rows("safety_events")),
+                                   30.0), (listener.json_rows("safety_events"), plant.output())
+        assert plant.stop() == 0, plant.output()
+        assert listener.wait_until(lambda: (listener.latest_json("plant_status") or {}).get("final") is True, 20.0)
+        status = listener.latest_json("plant_status")
+    missed = status["realtime"]["missed_ticks"]
+    assert missed["longest_gap_s"] >= stop_s
+    assert missed["missed"] >= round(stop_s / TAU_S) - 1 and missed["due"] == missed["taken"] + missed["missed"]
+    counters = status["supervisor"]["counters"]
+    assert counters["host_stall_neutral"] >= 1
+    (stall,) = [e for e in listener.json_rows("safety_events") if e["event"] == "host_stall"][:1]
+    assert "the machine stalled the plant (not a silent controller)" in stall["detail"]
