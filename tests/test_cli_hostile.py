@@ -47,6 +47,8 @@ CASES: list[tuple[list[str], str]] = [
     *[(["compare", str(SAMPLE), "--tolerance", v, "--out", "{tmp}/o"], "tolerance") for v in NUMBERS],
     *[(["evaluate", str(SAMPLE), "--law", "levant", "--tolerance", v, "--out", "{tmp}/o"], "tolerance")
       for v in NUMBERS],
+    (["replay", str(SAMPLE), "--node-name", "a" * 300], "must be a ROS node name"),   # was: RCLError, rc 1
+    (["replay", str(SAMPLE), "--node-name", "9lives"], "must be a ROS node name"),
     # path traversal and names
     (["campaign", "{spec_traversal}", "--dry-run"], "must be a plain name"),
     (["compare", str(SAMPLE), "--out", "{tmp}/a_file"], "exists and is not a directory"),

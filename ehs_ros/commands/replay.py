@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from typing import Any
 
@@ -80,6 +81,9 @@ def ros_arguments(args: Any) -> list[str]:
             raise ConfigError(f"--remap {remap!r}: allowed OLD:=NEW")
         out += ["-r", remap]
     if args.node_name:
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]{0,254}", args.node_name):   # rcl's rule (was: RCLError, rc 1)
+            raise ConfigError(f"--node-name={args.node_name!r}: must be a ROS node name: letters, digits and '_', "
+                              "not starting with a digit, at most 255 characters")
         out += ["-r", f"__node:={args.node_name}"]
     return out
 
