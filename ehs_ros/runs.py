@@ -77,6 +77,9 @@ class RecordedRun:
     #: JSON object (event, action, detail, value, stamp_ns: the sample time, t_ns) plus
     #: ``t_s``: seconds from the run's first sample (the diagnostics' t), None where unknown.
     safety_events: list[dict[str, Any]] = field(default_factory=list)
+    #: What the reader found wrong with the bag and read around (a damaged summary read by
+    #: scanning; best effort: what it skipped), one line each.
+    bag_warnings: list[str] = field(default_factory=list)
 
     def valve_neutral_events(self) -> list[dict[str, Any]]:
         """The safety events in which the supervisor put the valve neutral: after the first,
@@ -232,13 +235,19 @@ def read_run(bag_dir: str | Path, namespace: str | None = None, progress: bool |
         # A bag without metadata.yaml is allowed (the storage files say what they hold); damaged
         # storage files, or a metadata.yaml that disagrees with them, are not.
         metadata_absent = not (bag_dir / "metadata.yaml").exists()
-        if health.files and (not all(f.intact for f in health.files)
+        # A file whose only fault is its summary (index, Statistics) loses nothing: the reader
+        # scans its data section instead, and the run says so (RecordedRun.bag_warnings).
+        if health.files and (not all(f.intact or (not f.damage and f.messages_lost == 0)
+                                     for f in health.files)
                              or (health.metadata_problems and not metadata_absent)):
             raise RunReadError(f"{health.summary()}; see `ehs-ros repair --check {bag_dir}`, repair "
                                f"it with `ehs-ros repair {bag_dir}`")
     try:
         with open_bag(bag_dir, best_effort=best_effort) as bag:
-            return _read(bag, bag_dir, namespace, progress)
+            run = _read(bag, bag_dir, namespace, progress)
+        for warning in run.bag_warnings:     # one line each, whichever tool reads the run
+            print(f"warning: {warning}", file=sys.stderr, flush=True)
+        return run
     except BagReadError as exc:
         raise RunReadError(str(exc)) from exc
 
@@ -341,7 +350,7 @@ def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None)
         chamber_pressure=chamber, custom_data=custom, namespace=ns,
         topics={name: info.type for name, info in present.items()},
         completeness=completeness if isinstance(completeness, dict) else None, settings_history=history,
-        safety_events=safety)
+        safety_events=safety, bag_warnings=list(bag.problems))
 
 
 def _clock_count(present: Mapping[str, Any], namespace: str) -> int:

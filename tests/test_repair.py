@@ -610,3 +610,30 @@ def test_a_bag_cut_by_a_file_size_limit_is_incomplete_after_repair(tmp_path: Pat
     assert record["topics"][JS_TOPIC] == {"published": N_MESSAGES, "written": kept,
                                           "recorded": N_MESSAGES, "lost_in_repair": N_MESSAGES - kept}
     assert completeness_summary(record).startswith(f"INCOMPLETE: {marker}")
+
+
+def test_read_run_reads_a_bag_whose_summary_statistics_are_damaged_by_scanning_and_warns(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """Only the summary's Statistics record is zeroed (it then says 0 messages): nothing is
+    lost, so read_run (compare, evaluate) reads every sample by scanning the data section and
+    says so in one line, instead of reading 0 or refusing the bag (issue 18, case 5)."""
+    from ehs_ros.runs import read_run
+
+    if not SAMPLE.is_dir():
+        pytest.skip("bags/samples not generated")
+    bag = tmp_path / "stats"
+    shutil.copytree(SAMPLE, bag)
+    (path,) = bag.glob("*.mcap")
+    data = bytearray(path.read_bytes())
+    footer = len(data) - 8 - 9 - 20
+    pos = struct.unpack_from("<Q", data, footer + 9)[0]        # the summary's start
+    while data[pos] != 0x0B:                                    # its Statistics record
+        pos += 9 + struct.unpack_from("<Q", data, pos + 1)[0]
+    length = struct.unpack_from("<Q", data, pos + 1)[0]
+    data[pos + 9:pos + 9 + length] = bytes(length)
+    path.write_bytes(bytes(data))
+    run = read_run(bag)
+    assert run.message_counts["joint_state"] == read_run(SAMPLE).message_counts["joint_state"] == 3001
+    (warning,) = run.bag_warnings
+    assert "damaged summary" in warning
+    assert f"warning: {warning}\n" in capsys.readouterr().err

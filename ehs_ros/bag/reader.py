@@ -346,7 +346,7 @@ class BagReader:
                 if not health.damage and health.messages_lost == 0:
                     # Only the summary (index, Statistics) is bad: every message is readable.
                     self.problems.append(
-                        f"{file}: WARNING: damaged summary ({'; '.join(health.problems)}): "
+                        f"{file}: damaged summary ({'; '.join(health.problems)}): "
                         f"read by scanning the data section instead, {health.messages} messages")
                     self._storages.append(_Storage(file, kind, _SalvagedMcap(actual, scan),
                                                    compression_mode == "message", salvaged=True))

@@ -177,6 +177,8 @@ def from_recorded(run: Any, scenarios: Mapping[str, Scenario], label: str | None
     summary["message_counts"] = dict(run.message_counts)
     if hasattr(run, "completeness_summary"):
         summary["completeness"] = run.completeness_summary()
+    if getattr(run, "bag_warnings", None):
+        summary["bag_warnings"] = list(run.bag_warnings)
     history = getattr(run, "settings_history", None) or []
     if len(history) > 1:
         summary["settings_revisions"] = len(history)     # the law or gains changed during the run
