@@ -106,8 +106,8 @@ def run(args: argparse.Namespace) -> int:
     period = rp.check_period(args.tau, tau_name="--tau")
     tau = period.tau_s
     tolerance = rp.check_tolerance(args.tolerance)
-    if args.decimate is not None and args.decimate < 1:
-        raise ConfigError(f"--decimate={args.decimate!r}: must be an integer >= 1 sample per figure point")
+    if args.decimate is not None and not 1 <= args.decimate <= 2**31:     # more: numpy's indices overflow
+        raise ConfigError(f"--decimate={args.decimate!r}: must be an integer in [1, 2**31] samples per figure point")
     n_sub = preflight.check_substeps_per_period(tau, args.max_substep)
     steps = []
     for scenario in scenarios:
