@@ -63,15 +63,31 @@ def percentiles(x: np.ndarray) -> dict:
 
 def run_once(timing: str, priority: int, duration_s: float, rate_hz: float, executor: str,
              phase_fraction: float | None = None, start_timeout_s: float = 120.0,
-             compute_on_arrival: bool = True) -> dict:
+             compute_on_arrival: bool = True, recorder: bool = False) -> dict:
+    """One run. ``recorder``: with the recorder node as ``ehs-ros run`` starts it (its
+    priority, queue depth and drain; the plant waits for it, ``wait_for_recorder``), into a
+    temporary bag: the loop a user's realtime run is (its readers cost the plant's ticks)."""
+    import tempfile
+
+    from ehs_ros.commands.run import RECORDER_DRAIN_S, RECORDER_QUEUE_DEPTH, RECORDER_REALTIME_PRIORITY
+
     tau = 1.0 / rate_hz
     common = {"mode": "realtime", "rate_hz": rate_hz, "timing": timing, "realtime_priority": priority,
               "executor": executor}
     load_before = os.getloadavg()[0]
     machine = MachineWatch().start()
-    with Listener(topics=("joint_state", "valve_voltage", "diagnostics")) as listener:
+    with Listener(topics=("joint_state", "valve_voltage", "diagnostics")) as listener, \
+            tempfile.TemporaryDirectory(prefix="ehs-bench-rt-") as tmp:
         phase = {} if phase_fraction is None else {"phase_fraction": phase_fraction}
         phase["compute_on_arrival"] = compute_on_arrival
+        bag = None
+        if recorder:
+            bag = listener.node_process("recorder", {
+                "output_dir": str(Path(tmp) / "bag"), "drain_timeout_s": RECORDER_DRAIN_S,
+                "queue_depth": RECORDER_QUEUE_DEPTH,
+                "realtime_priority": RECORDER_REALTIME_PRIORITY if priority else 0}).start()
+            if not bag.wait_for_output("recording", start_timeout_s):
+                raise RuntimeError(f"recorder did not start:\n{bag.output()}")
         controller = listener.node_process("controller", {**common, **phase}).start()
         plant = None
         try:
@@ -80,16 +96,26 @@ def run_once(timing: str, priority: int, duration_s: float, rate_hz: float, exec
             listener.wait_until(lambda: listener.matched("diagnostics") >= 1, 30.0)
             time.sleep(0.3)
             plant = listener.node_process("plant", {**common, "duration_s": duration_s, "exit_when_done": True,
-                                                    "wait_for_subscribers": 2}).start()
+                                                    "wait_for_subscribers": 2, "wait_for_recorder": recorder}).start()
             plant.wait(timeout=start_timeout_s + duration_s + 30.0)
             time.sleep(0.3)
         finally:
             if plant is not None:
                 plant.stop()
             controller.stop()
+            if bag is not None:
+                bag.stop(timeout=RECORDER_DRAIN_S + 15.0)
         diag = listener.array("diagnostics")
         joint = listener.array("joint_state")
         valve = listener.array("valve_voltage")
+        bag_latency = None
+        if bag is not None:
+            # The bag holds every step (the listener, a normal process, may lose some under load):
+            # the latency as ehs-ros run reads it back.
+            from ehs_ros.runs import read_run
+
+            column = read_run(Path(tmp) / "bag").diagnostics.get("latency_s")
+            bag_latency = None if column is None else percentiles(column * 1e6)
     during = machine.summary()
     plant_log, controller_log = plant.output(), controller.output()
     p = PLANT_DONE.search(plant_log)
@@ -129,6 +155,7 @@ def run_once(timing: str, priority: int, duration_s: float, rate_hz: float, exec
         # two steps follows the samples' arrival, so this is the plant's and DDS's jitter too.
         "controller_timer_jitter_us": percentiles(np.abs(diag[:, COL["period_s"]] - tau) * 1e6),
         "latency_us": percentiles(diag[:, COL["latency_s"]] * 1e6),
+        "bag_latency_us": bag_latency,          # --recorder: over every recorded step
         "plant_sample_jitter_us": percentiles(np.abs(np.diff(stamps) * 1e-9 - tau) * 1e6),
         "out_of_order_samples": foreign,
         "stalls_over_10ms": int(stalls.size), "samples_lost_in_stalls": stalled_samples,
@@ -159,6 +186,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--phase", type=float, help="controller phase_fraction (default: the node's, 0.3)")
     parser.add_argument("--no-compute-on-arrival", action="store_true",
                         help="controller steps on its tick only (compute_on_arrival:=false)")
+    parser.add_argument("--recorder", action="store_true",
+                        help="with the recorder node, as ehs-ros run --mode realtime starts it (its readers of every "
+                             "per-step topic cost the plant's ticks)")
     parser.add_argument("--json", type=Path, help="write the results here")
     args = parser.parse_args(argv)
     timings = ("thread", "ros_timer") if args.timing == "both" else (args.timing,)
@@ -168,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
     for priority in args.priority:
         for timing in timings:
             r = run_once(timing, priority, args.duration, args.rate, args.executor, args.phase,
-                         compute_on_arrival=not args.no_compute_on_arrival)
+                         compute_on_arrival=not args.no_compute_on_arrival, recorder=args.recorder)
             results.append(r)
             print(f"\n== timing {timing}, realtime_priority {priority} ({r['machine_text']})")
             print(f"  plant sampling timer lateness [us]   {_fmt(r['plant_timer_lateness_us'])}")

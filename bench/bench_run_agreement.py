@@ -13,6 +13,11 @@ and duration, and compares
 - the plant's missed ticks (its ``deadlines missed`` / ``missed_ticks``: the same counter),
   as a share of the ticks due;
 
+the bench with the recorder node as the run starts it (``bench_realtime.py --recorder``; its
+readers of the chamber pressures make every plant tick publish to a matched reader, which the
+bench's own listener does not ask for: without it, ``--no-recorder``, the plant misses fewer
+ticks than in a user's run);
+
 each pair within ``--tolerance`` (default 20 %) of each other or not. The machine's load and
 steal time are printed with every run (a missed-tick share of a few per mille is a handful of
 host stalls: two runs of either kind differ by more than that on a shared machine).
@@ -38,10 +43,11 @@ from _machine import MachineWatch  # noqa: E402 - bench/_machine.py, beside this
 from bench_realtime import run_once  # noqa: E402
 
 
-def bench_figures(rate: float, duration: float) -> dict:
-    r = run_once("thread", 50, duration, rate, "events")
+def bench_figures(rate: float, duration: float, recorder: bool) -> dict:
+    r = run_once("thread", 50, duration, rate, "events", recorder=recorder)
     due = r["plant_samples"] + r["plant_deadlines_missed"]
-    return {"kind": "bench", "latency_p50_us": r["latency_us"]["p50"], "latency_p99_us": r["latency_us"]["p99"],
+    latency = r.get("bag_latency_us") or r["latency_us"]        # with the recorder: every step, as the run reads
+    return {"kind": "bench", "latency_p50_us": latency["p50"], "latency_p99_us": latency["p99"],
             "missed": r["plant_deadlines_missed"], "due": due, "machine": r["machine_text"]}
 
 
@@ -73,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=20.0)
     parser.add_argument("--pairs", type=int, default=2)
     parser.add_argument("--tolerance", type=float, default=0.2)
+    parser.add_argument("--no-recorder", action="store_true",
+                        help="the bench without the recorder the run has (bench_realtime.py's default)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args(argv)
     print(f"bench vs run: {args.rate:g} Hz, {args.duration:g} s each, {args.pairs} pair(s), load "
@@ -81,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="ehs-agreement-") as tmp:
         for i in range(args.pairs):
             started = time.strftime("%H:%M:%S", time.gmtime())
-            b = bench_figures(args.rate, args.duration)
+            b = bench_figures(args.rate, args.duration, not args.no_recorder)
             r = run_figures(args.rate, args.duration, Path(tmp), i)
             share = {k: (x["missed"] / x["due"] if x["due"] else None) for k, x in (("bench", b), ("run", r))}
             verdict = {"latency_p50": _within(b["latency_p50_us"], r["latency_p50_us"], args.tolerance),
