@@ -305,12 +305,13 @@ def test_real_time_loop_at_1khz_reports_jitter_and_latency_and_goes_neutral_with
     with ExitStack() as stack:
         listener = stack.enter_context(Listener(topics=Listener.TOPICS + ("controller_status",)))
         controller = _start_controller(stack, listener, {"mode": "realtime", "reference.offset_m": 0.0})
-        # The stale timeout is the default, 3 periods (3 ms).
+        # The stale timeout is the default (3 periods, at least 20 ms), then a ramp to neutral.
         plant = stack.enter_context(listener.node_process("plant", {"mode": "realtime", "wait_for_subscribers": 2}))
         assert listener.wait_until(lambda: listener.count("diagnostics") > 3000, START_TIMEOUT_S + 20), (
             plant.output(), controller.output())
         assert controller.stop() == 0
-        assert plant.wait_for_output("valve neutral (u = 0 V)", 10.0), plant.output()
+        assert plant.wait_for_output("no fresh valve command within stale_timeout_s", 10.0), plant.output()
+        assert plant.wait_for_output("neutral_reached: the ramp ended: u = 0 V", 10.0), plant.output()
         assert listener.wait_until(lambda: (listener.latest_json("controller_status") or {}).get("final"), 20.0)
         status = listener.latest_json("controller_status")
         diag = listener.array("diagnostics")
