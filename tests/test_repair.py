@@ -536,7 +536,7 @@ def mcap_counts(path: Path) -> dict[str, int]:
 
 
 def test_a_loss_across_a_chunk_and_its_indexes_is_counted_exactly_and_the_bag_says_incomplete(
-        tmp_path: Path) -> None:
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     """4 KiB zeroed across the end of a chunk and the start of its message indexes: the indexes
     that would count the lost chunk's messages are gone too. The repair still counts the loss
     exactly (the file's summary statistics), marks the bag "repaired: N of M messages lost",
@@ -578,6 +578,7 @@ def test_a_loss_across_a_chunk_and_its_indexes_is_counted_exactly_and_the_bag_sa
     code = cli.main(["compare", str(tmp_path / "fixed"), "--out", str(tmp_path / "cmp"), "--no-progress",
                      "--no-figures"])
     assert code == 0
+    assert f"bag INCOMPLETE: {marker}" in capsys.readouterr().out
     (entry,) = json.loads((tmp_path / "cmp" / "compare.json").read_text())["runs"]
     assert entry["settings"]["completeness"].startswith(f"INCOMPLETE: {marker}")
 

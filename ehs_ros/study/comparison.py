@@ -334,8 +334,15 @@ def missed_ticks_notes(comparison: Comparison) -> list[str]:
     return [f"{label}: {line}" for label, line in lines if line is not None]
 
 
+def incomplete_notes(comparison: Comparison) -> list[str]:
+    """One line per recorded run whose bag is not complete (its completeness record: samples
+    lost in the recording, or a repair that lost messages), with the counts."""
+    return [f"{r.label}: bag {r.settings['completeness']}" for r in comparison.runs
+            if str(r.settings.get("completeness", "")).startswith("INCOMPLETE")]
+
+
 def compare_notes(comparison: Comparison) -> list[str]:
-    notes = safety_notes(comparison) + missed_ticks_notes(comparison)
+    notes = incomplete_notes(comparison) + safety_notes(comparison) + missed_ticks_notes(comparison)
     for r in comparison.runs:
         m = r.metrics
         where = f"scenario {r.scenario.id}'s window" if r.scenario else "activation"
@@ -426,5 +433,6 @@ def print_summary(comparison: Comparison) -> str:
         out += ["", text_table(comparison.difference_rows(), DIFFERENCE_COLUMNS)]
     for s in comparison.skipped:
         out.append(f"left out: {s.source}: {s.reason}")
-    out += [f"note: {n}" for n in safety_notes(comparison) + missed_ticks_notes(comparison) + paper_notes(comparison)]
+    out += [f"note: {n}" for n in incomplete_notes(comparison) + safety_notes(comparison)
+            + missed_ticks_notes(comparison) + paper_notes(comparison)]
     return "\n".join(out)
