@@ -127,10 +127,22 @@ def _title(scenario: Scenario, runs: Sequence[LawRun], what: str) -> str:
 
 
 def _save(fig: Figure, path: Path, dpi: int = DPI, fast: bool = False) -> Path:
-    """PNG; ``fast``: light zlib compression (the PNG encoder is a third of a figure's time)."""
+    """PNG at ``dpi``, drawn once: the pixels of ``fig.savefig(path, dpi=dpi)`` (tested), without
+    its second pass over every artist (savefig draws once with rendering off so that the layout
+    engine can place the axes, then again; Agg's canvas draw runs the layout and renders in one
+    pass). ``fast``: light zlib compression."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from PIL import Image, PngImagePlugin
+
     path.parent.mkdir(parents=True, exist_ok=True)
-    options: dict[str, Any] = {"pil_kwargs": {"compress_level": 1}} if fast else {}
-    fig.savefig(path, dpi=dpi, **options)
+    fig.set_dpi(dpi)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    info = PngImagePlugin.PngInfo()
+    info.add_text("Software", f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/")
+    options: dict[str, Any] = {"compress_level": 1} if fast else {}
+    Image.fromarray(np.asarray(canvas.buffer_rgba())).save(path, format="png", pnginfo=info,
+                                                            dpi=(dpi, dpi), **options)
     return path
 
 

@@ -52,3 +52,32 @@ def test_compare_flags_the_sample_bags_beside_the_paper_and_says_why_t_conv_is_m
     assert "note: optimal_reaching-s2: — : optimal_reaching never stays within 0.0001 m at 1 kHz" in out
     assert "note: levant-s2: CUT BY THE PLANT'S SAFETY SUPERVISOR: stroke_limit at t = 1.896 s" in out
     assert "not comparable with the paper's numbers" in (tmp_path / "table.md").read_text(encoding="utf-8")
+
+
+def test_a_figure_drawn_once_has_the_pixels_of_savefig(tmp_path: Path, monkeypatch):
+    """figures._save draws each figure once (Agg canvas) instead of savefig's two passes: the
+    PNGs of a scenario's figures are pixel for pixel those of ``fig.savefig``."""
+    import numpy as np
+    from PIL import Image
+
+    from ehs_ros import figures as figs
+    from ehs_ros import reproduction as rp
+    from ehs_ros.validation import check_period
+
+    scenario = rp.select_scenarios("2", rp.load_scenarios())[0]
+    run = rp.run_law(scenario, "optimal_reaching", check_period(tau_s=1e-4), duration_s=1.0)
+    paper = rp.load_paper_results().get("2")
+    paths = figs.scenario_figures(scenario, [run], tmp_path / "once", paper)
+
+    def with_savefig(fig, path, dpi=figs.DPI, fast=False):  # type: ignore[no-untyped-def]
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, dpi=dpi)
+        return path
+
+    monkeypatch.setattr(figs, "_save", with_savefig)
+    references = figs.scenario_figures(scenario, [run], tmp_path / "savefig", paper)
+    assert len(paths) == len(references) == 5
+    for path, ref in zip(paths, references):
+        once = np.asarray(Image.open(path).convert("RGBA"))
+        reference = np.asarray(Image.open(ref).convert("RGBA"))
+        assert once.shape == reference.shape and np.array_equal(once, reference), path.name
