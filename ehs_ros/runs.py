@@ -93,6 +93,22 @@ class RecordedRun:
         record = (self.completeness or {}).get("missed_ticks")
         return record if isinstance(record, dict) else None
 
+    def stale_policy_line(self) -> str | None:
+        """A realtime run's stale-command policy in one line (from the plant's settings: hold
+        up to ``stale_timeout_s``, then the ramp to 0 V) with the bound a dead controller's
+        valve is neutral within; None for a run without one (lockstep)."""
+        settings = self.plant_settings
+        stale = settings.get("stale_timeout_s")
+        supervisor = settings.get("supervisor") or {}
+        if not isinstance(stale, (int, float)) or isinstance(stale, bool) or stale <= 0:
+            return None
+        rate, limit = supervisor.get("stale_ramp_V_per_s"), supervisor.get("valve_limit_V")
+        if isinstance(rate, (int, float)) and rate > 0 and isinstance(limit, (int, float)):
+            ramp = limit / rate
+            return (f"stale policy: hold the last command {stale:g} s, then ramp to 0 V within {ramp:.3g} s (a dead "
+                    f"controller: valve neutral within {stale + ramp:.3g} s of its last command's sample)")
+        return f"stale policy: hold the last command {stale:g} s, then neutral (a step)"
+
     def missed_ticks_line(self) -> str | None:
         """One line on the plant's missed ticks, loud above 0.1 %; None when there were none."""
         from .loop.missed_ticks import missed_ticks_line

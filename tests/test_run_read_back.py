@@ -143,3 +143,12 @@ def test_evaluate_says_the_recordings_missed_ticks_once(tmp_path: Path, capsys, 
     out = capsys.readouterr().out
     assert out.count("MISSED TICKS") == 1 and "missed 351 of 5001 ticks" in out
     assert json.loads((tmp_path / "ev" / "evaluate.json").read_text())["missed_ticks"] == MISSED
+
+
+def test_a_realtime_runs_stale_policy_and_its_bound_are_one_line() -> None:
+    run = read_run(SAMPLES / "optimal_reaching-s2")
+    assert run.stale_policy_line() is None                           # lockstep: no stale timeout
+    run.plant_settings = {**run.plant_settings, "stale_timeout_s": 0.02,
+                          "supervisor": {"valve_limit_V": 100.0, "stale_ramp_V_per_s": 5000.0}}
+    assert run.stale_policy_line() == ("stale policy: hold the last command 0.02 s, then ramp to 0 V within 0.02 s "
+                                       "(a dead controller: valve neutral within 0.04 s of its last command's sample)")

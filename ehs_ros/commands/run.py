@@ -735,6 +735,9 @@ def _read_back(args: argparse.Namespace, scenario: Any, bag_dir: Path, figure: P
     missed = recorded.missed_ticks_line()
     if missed is not None:
         print(f"  note: {missed}")
+    policy = recorded.stale_policy_line() if args.mode == "realtime" else None
+    if policy is not None:
+        print(f"  {policy}")
     check = getattr(args, "machine_check", None)
     if check is not None:
         from ..realtime_check import from_dict
