@@ -934,7 +934,9 @@ class PlantNode(ManagedLoopNode):
                 if self._log_allowed("watchdog"):
                     what = ("valve neutral (u = 0 V)" if ramp_end is None else
                             f"valve neutral by a ramp (u = 0 V within {(ramp_end - expired) * 1e-9:.3g} s)")
-                    cause = "" if stalled_since is None else " (a host stall: the plant's own ticks stopped)"
+                    last = supervisor.last_event
+                    cause = (" (a host stall: the plant's own ticks stopped)"
+                             if last is not None and last.event == "host_stall" else "")
                     self.log.warning(f"no fresh valve command within stale_timeout_s = {self.stale_timeout_s:g} s"
                                      f"{cause}: {what}")
             u_ramp = supervisor.stale_ramp(wall) if ramp_end is not None else None
