@@ -211,9 +211,12 @@ def main() -> int:
         codes = ", ".join(f"{k}: {v}" for k, v in sorted(counts.items()) if k != "BAD")
         print(f"{name:<15} {total:>5}  {codes}; BAD {counts['BAD']}")
     bad = sum(r["verdict"] == "BAD" for r in results)
-    escaped = Path("/tmp/ehs_hostile_escape").exists()
+    # A '../' path given as an option (--cache, --out) is the user's own choice and is honoured; a name
+    # read from a file (a campaign's name) must never lead outside its directory (it is refused).
+    honoured = Path("/tmp/ehs_hostile_escape").exists()
+    shutil.rmtree("/tmp/ehs_hostile_escape", ignore_errors=True)
     print(f"\n{len(results)} cases, {bad} BAD (a traceback, 'unexpected error' or not one error line); "
-          f"traversal escaped: {escaped}; load after {os.getloadavg()}")
+          f"an explicit ../ option path honoured: {honoured}; load after {os.getloadavg()}")
     if args.json is not None:
         args.json.write_text(json.dumps(results, indent=1))
     shutil.rmtree(tmp, ignore_errors=True)

@@ -212,7 +212,7 @@ def test_the_command_serves_and_stops_after_its_duration():
     (("--fault", "boom"), "fault 'boom' unknown"),
     (("--port", "70000"), "--port=70000: must be 0..65535"),
     (("--map", "nope.yaml"), "config file 'nope.yaml' not found"),
-    (("--watchdog", "nan"), "--watchdog=nan: must be a finite number >= 0"),
+    (("--watchdog", "nan"), "--watchdog=nan: must be a finite number in [0, 1e+09]"),
     (("--realtime-priority", "100"), "--realtime-priority=100: allowed 0 (off) or 1..99 (SCHED_FIFO)"),
 ])
 def test_the_command_refuses_bad_input_in_one_line(args, message):

@@ -48,6 +48,8 @@ if TYPE_CHECKING:
 #: Plant substeps (control periods x RK4 substeps per period) a task holds at most: about a
 #: second of one core. A killed worker loses at most its task in progress.
 TASK_COST = 10_000_000
+#: The most worker processes a local cluster may start (more on one machine is a typo, not a plan).
+MAX_LOCAL_WORKERS = 256
 #: Guided self-scheduling: a task holds at most the remaining work / (this x workers).
 GUIDED_FACTOR = 2
 #: Dask settings of the local cluster (its scheduler, nannies and workers): no statistical
@@ -177,8 +179,10 @@ class Engine:
 
     def __init__(self, scheduler: str | None = None, workers: int | None = None, batch: int | None = None,
                  in_flight_per_worker: int = 4):
-        if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-            raise ConfigError(f"--workers={workers!r}: must be an integer >= 1")
+        if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
+                                    or not 1 <= workers <= MAX_LOCAL_WORKERS):
+            raise ConfigError(f"--workers={workers!r}: must be an integer in [1, {MAX_LOCAL_WORKERS}] "
+                              "(worker processes of this machine)")
         if scheduler is not None and workers is not None:
             raise ConfigError("--workers applies to the local cluster; with --scheduler the cluster's workers run")
         if scheduler is not None and not (isinstance(scheduler, str) and "://" in scheduler):

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from .. import preflight
 from ..config import ConfigError
-from ..validation import STUDY_SAMPLING_PERIOD_S
+from ..validation import STUDY_SAMPLING_PERIOD_S, check_int
 
 NAME = "tune"
 HELP = "tune a law's gains on a scenario and write a gains file"
@@ -52,6 +52,9 @@ def run(args: argparse.Namespace) -> int:
     from ..campaign.tune import TuneProblem, params_yaml, tune
     from ..laws import gains_from_params_file
 
+    check_int("--maxiter", args.maxiter, minimum=1, maximum=10_000)
+    check_int("--popsize", args.popsize, minimum=2, maximum=10_000)
+    check_int("--seed", args.seed, minimum=0, maximum=2**32 - 1)     # numpy's seed range
     start = {}
     if args.params_file is not None:
         _, by_law = gains_from_params_file(args.params_file)

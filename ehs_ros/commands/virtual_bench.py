@@ -50,6 +50,10 @@ def _check_port(name: str, value: int | None) -> None:
         raise ConfigError(f"{name}={value}: must be 0..65535 (0 = any free port)")
 
 
+#: The largest --watchdog, --noise or --duration: 1e9 (s; counts), beyond it the clocks overflow.
+MAX_TIME_S = 1e9
+
+
 def run(args: argparse.Namespace) -> int:
     from ..virtual_bench import VirtualBench, parse_fault_spec
 
@@ -57,8 +61,10 @@ def run(args: argparse.Namespace) -> int:
     _check_port("--control-port", args.control_port)
     for name in ("watchdog", "noise", "duration"):
         value = getattr(args, name)
-        if value is not None and not (value == value and 0 <= value < float("inf")):
-            raise ConfigError(f"--{name}={value}: must be a finite number >= 0")
+        if value is not None and not (value == value and 0 <= value <= MAX_TIME_S):
+            raise ConfigError(f"--{name}={value}: must be a finite number in [0, {MAX_TIME_S:g}]")
+    if args.seed is not None and not 0 <= args.seed < 2**32:
+        raise ConfigError(f"--seed={args.seed}: must be an integer in [0, 2**32 - 1] (numpy's seed range)")
     if not 0 <= args.realtime_priority <= 99:
         raise ConfigError(f"--realtime-priority={args.realtime_priority}: allowed 0 (off) or 1..99 (SCHED_FIFO)")
     reg_map = load_register_map(args.map)
