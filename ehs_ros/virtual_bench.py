@@ -18,7 +18,8 @@ Faults, injected on request (:meth:`VirtualBench.inject`, the JSON-lines control
 - ``freeze`` (signal): the signal's registers stop updating (a stuck sensor);
 - ``spike`` (signal, value = SI offset): the value is added to the signal's reading, for
   ``reads`` readings (default 1) or for the duration;
-- ``fault``: the bench's fault bit (e-stop pressed): valve neutral while it lasts.
+- ``fault``: the bench's fault bit (a pump or amplifier fault): valve neutral while it lasts;
+- ``estop``: the bench's e-stop bit (e-stop pressed): valve neutral while it lasts.
 
 Control port: one JSON object per line, one JSON reply per line, e.g.
 ``{"inject": "freeze", "signal": "pressure_a", "duration_s": 2}``, ``{"clear": "freeze"}``,
@@ -63,7 +64,7 @@ from .config import ConfigError
 from .model import M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters, new_cache, plant_advance, plant_measure
 from .modbus_server import GATEWAY_TARGET_FAILED, Connection, ModbusTcpServer, exception_pdu, serve_pdu
 
-FAULTS = ("drop", "silence", "delay", "freeze", "spike", "fault")
+FAULTS = ("drop", "silence", "delay", "freeze", "spike", "fault", "estop")
 SIGNAL_INDEX = {"position": M_Y, "velocity": M_V, "pressure_a": M_P1, "pressure_b": M_P2}
 #: While clients send requests, the integration tick only measures the event loop's lag, this often [s].
 BUSY_TICK_S = 0.01
@@ -184,8 +185,8 @@ class BenchModel:
         self._signal_slots = [(name, f, SIGNAL_INDEX.get(name, -1), signal_encoder(f, raw=name == "status"),
                                self.images[f.table], f.address, f.address + f.count)
                               for name, f in reg_map.signals.items()]
-        self._ready_mask, self._fault_mask, self._watchdog_mask = (
-            reg_map.status_mask(bit) for bit in ("ready", "fault", "watchdog"))
+        self._ready_mask, self._fault_mask, self._watchdog_mask, self._estop_mask = (
+            reg_map.status_mask(bit) for bit in ("ready", "fault", "watchdog", "estop"))
         # Compile (or load) the integrator now, on a copy: else the first request after the
         # start waits for it (0.3-3 s, a connect time-out on a loaded machine).
         plant_advance(0.0, 1e-6, self.x.copy(), 0.0, 1, self._p, new_cache())
@@ -199,7 +200,8 @@ class BenchModel:
 
     def valve_live(self, now_ns: int | None = None) -> bool:
         now = self.clock() if now_ns is None else now_ns
-        return self.enabled and not self.watchdog_tripped(now) and not self.fault_active("fault", now)
+        return (self.enabled and not self.watchdog_tripped(now) and not self.fault_active("fault", now)
+                and not self.fault_active("estop", now))
 
     def watchdog_tripped(self, now_ns: int) -> bool:
         if not self.watchdog_ns:
@@ -251,11 +253,14 @@ class BenchModel:
     def _status_word(self, now_ns: int, faults: list[Fault]) -> int:
         word = 0
         fault = any(f.kind == "fault" for f in faults)
+        estop = any(f.kind == "estop" for f in faults)
         watchdog = self.watchdog_tripped(now_ns)
-        if self.enabled and not watchdog and not fault:    # valve_live
+        if self.enabled and not watchdog and not fault and not estop:    # valve_live
             word |= self._ready_mask
         if fault:
             word |= self._fault_mask
+        if estop:
+            word |= self._estop_mask
         if watchdog:
             word |= self._watchdog_mask
         return word

@@ -83,10 +83,14 @@ signals:
     address: 6
     type: uint16
 
-status_bits:
-  ready: 0                  # amplifier enabled and pump running: the valve follows the command
-  fault: 1                  # bench fault (e-stop pressed, pump tripped): the valve is neutral
-  watchdog: 2               # the bench's own command watchdog tripped (no command write in time)
+status_bits:                # every bit of the status word: its number, and what it means to the stack
+  # meaning: fault | estop (latch the plant neutral and disarmed; ~/reset once the bit has
+  # cleared, then ~/arm) | not_ready (while armed: neutral, disarmed; ~/arm once ready again) |
+  # ignore (read and reported only). when: set (default) | clear: which state of the bit is it.
+  ready: {bit: 0, meaning: not_ready, when: clear}   # amplifier enabled and pump running: the valve follows
+  fault: {bit: 1, meaning: fault}       # bench fault (pump tripped, amplifier fault): the valve is neutral
+  watchdog: {bit: 2, meaning: not_ready}   # the bench's own command watchdog tripped (no write in time)
+  estop: {bit: 3, meaning: estop}       # the bench's e-stop is pressed: the valve is neutral
 
 commands:
   valve:                    # valve command u [V] as the model counts it (Table 1: +-100 V full scale)

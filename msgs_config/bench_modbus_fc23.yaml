@@ -59,9 +59,19 @@ signals:
     address: 22
     type: uint16
 status_bits:
-  ready: 0
-  fault: 1
-  watchdog: 2
+  ready:
+    bit: 0
+    meaning: not_ready
+    when: clear
+  fault:
+    bit: 1
+    meaning: fault
+  watchdog:
+    bit: 2
+    meaning: not_ready
+  estop:
+    bit: 3
+    meaning: estop
 commands:
   valve:
     table: holding

@@ -180,8 +180,40 @@ def test_map_file_errors(tmp_path):
         load_register_map("no_such_map.yaml")
     with pytest.raises(ConfigError, match="missing section 'commands'"):
         load_register_map(_write(tmp_path, "signals: {}\n"))
-    with pytest.raises(ConfigError, match=r"status_bits.fault=16: must be a bit number"):
-        load_register_map(_write(tmp_path, BASE + "status_bits: {fault: 16}\n"))
+    status = BASE.replace("commands:", "  status: {table: input, address: 4}\ncommands:")
+    with pytest.raises(ConfigError, match=r"status_bits.fault.bit=16: must be a bit number"):
+        load_register_map(_write(tmp_path, status + "status_bits: {fault: {bit: 16, meaning: fault}}\n"))
+
+
+@pytest.mark.parametrize("bits,message", [
+    ("{fault: 1}", r"status_bits.fault=1: must be a mapping \{bit: 0..15, meaning: fault \| estop \| not_ready \| "
+                   r"ignore\}"),                                    # the old form: a bit with no meaning
+    ("{fault: {bit: 1, meaning: broken}}", r"status_bits.fault.meaning='broken': must be one of fault, estop, "
+                                           r"not_ready, ignore"),
+    ("{fault: {bit: 1}}", r"status_bits.fault: missing key 'meaning'"),
+    ("{fault: {bit: 1, meaning: fault, when: low}}", r"status_bits.fault.when='low': must be one of set, clear"),
+    ("{fault: {bit: 1, meaning: fault, polarity: set}}", r"status_bits.fault: unknown key 'polarity'"),
+    ("{fault: {bit: 1, meaning: fault}, pump: {bit: 1, meaning: ignore}}",
+     r"status_bits.pump: bit 1 is status_bits.fault already"),
+])
+def test_every_status_bit_declares_a_known_meaning(tmp_path, bits, message):
+    status = BASE.replace("commands:", "  status: {table: input, address: 4}\ncommands:")
+    with pytest.raises(ConfigError, match=message) as refused:
+        load_register_map(_write(tmp_path, status + f"status_bits: {bits}\n"))
+    assert "\n" not in str(refused.value)
+    with pytest.raises(ConfigError, match=r"status_bits: the map reads no status word"):
+        load_register_map(_write(tmp_path, BASE + "status_bits: {fault: {bit: 1, meaning: fault}}\n"))
+
+
+def test_the_default_map_s_bits_and_their_conditions():
+    m = load_register_map()
+    assert {name: (b.bit, b.meaning, b.when) for name, b in m.status_bits.items()} == {
+        "ready": (0, "not_ready", "clear"), "fault": (1, "fault", "set"), "watchdog": (2, "not_ready", "set"),
+        "estop": (3, "estop", "set")}
+    assert m.status_conditions(0b0001) == {}                            # ready, nothing else
+    assert m.status_conditions(0b0000) == {"not_ready": "status bit 0 'ready' clear"}
+    assert m.status_conditions(0b1110) == {"fault": "status bit 1 'fault' set", "estop": "status bit 3 'estop' set",
+                                           "not_ready": "status bit 0 'ready' clear, status bit 2 'watchdog' set"}
 
 
 # ------------------------------------------------------------------ the function-23 map file

@@ -34,6 +34,10 @@ is the safe state. For compatibility the sim backend also serves them unconfigur
 lockstep bit-identity tests and the current plant node rely on that); a hardware backend
 refuses ``apply`` unless active.
 
+Bench status: ``take_conditions()`` names the device's status conditions (fault, e-stop,
+not ready) each sample; the plant's supervisor treats them as safety inputs (fault and e-stop
+latch the valve neutral and disarmed until a reset after they cleared).
+
 Net force: a bench measures y, (maybe) y_dot, P1 and P2 but has no sensor for the net force on
 the moving mass; a backend with ``provides_net_force = False`` writes NaN in ``F_net``. The
 controller's derivative source must then be ``model`` or ``differentiator``; ``ideal`` is
@@ -289,6 +293,15 @@ class PlantBackend(ABC):
         By default those of the latest reading."""
         latest = self.latest()
         return latest.faults if latest is not None else ()
+
+    def take_conditions(self) -> Mapping[str, str]:
+        """The device's status conditions now, by meaning (``fault``, ``estop``, ``not_ready``;
+        :data:`ehs_ros.backends.register_map.STATUS_MEANINGS`) -> one line naming what says so
+        (e.g. "status bit 1 'fault' set"); a latching one (fault, estop) seen since the
+        previous call is included even if it has gone. The plant's supervisor takes them per
+        sample as safety inputs. None (an empty mapping) by default: a simulation has no
+        bench status."""
+        return {}
 
     def sync(self, first_tick_ns: int, period_ns: int) -> None:
         """The loop will call ``sample`` at the CLOCK_MONOTONIC ticks ``first_tick_ns +

@@ -43,6 +43,9 @@ both sockets are shut and closed (no late reply can be taken for a new one; a th
 on one wakes), and the polling thread reconnects both with back-off
 (``reconnect_min_s`` doubling to ``reconnect_max_s``); the first write after a reconnect is
 neutral. ``sample`` serves NaN while there is no reading younger than ``stale_after_s``.
+The status word's bits mean what the map declares (``status_bits``: fault, estop, not_ready,
+ignore); :meth:`ModbusBackend.take_conditions` hands them to the plant's supervisor, a fault
+or e-stop bit seen in any reading since the previous sample included.
 ``status()`` reports the state and counters (connected, connection_losses, last_error, ...);
 the supervisor keeps the plant disarmed until re-armed. ``configure`` fails with BackendError
 if no reading arrives within ``connect_timeout_s``; ``activate`` writes the enable word and
@@ -74,6 +77,8 @@ from .register_map import DEFAULT_MAP, RegisterMap, load_register_map
 if TYPE_CHECKING:
     from ..nodes._realtime import BackupWake
 
+#: Status conditions that latch the plant (ehs_ros.loop.supervisor): kept until taken.
+LATCHING_CONDITIONS = ("fault", "estop")
 SIGNAL_INDEX = {"position": M_Y, "velocity": M_V, "pressure_a": M_P1, "pressure_b": M_P2}
 
 #: Options that may also be given in the map's ``connection`` section (node parameters win).
@@ -242,6 +247,10 @@ class ModbusBackend(PlantBackend):
         #: The reading the last sample() served (None: it served NaN).
         self.served: Sample | None = None
         self._pending_faults: list[str] = []   # named in the readings since the last take_faults()
+        # The status word's conditions (register_map.StatusBit meanings) in the latest reading, and
+        # the latching ones (fault, estop) seen in any reading since the last take_conditions().
+        self._conditions: dict[str, str] = {}
+        self._pending_conditions: dict[str, str] = {}
         self._lock = threading.Lock()
         self._wake = Signal()              # a new command (or enable) to write
         self._poll_wake = Signal()         # own command connection: wakes the polling thread (sync, loss, stop)
@@ -267,6 +276,7 @@ class ModbusBackend(PlantBackend):
         self.last_error: str | None = None
         self.reconnect_wait_s = 0.0        # the current reconnect back-off (0 while connected)
         self.last_status_word: int | None = None
+        self._conditions_word: int | None = None      # the word self._conditions was made from
         self._v_est = 0.0
         self._last_write_ns = 0
         #: (reading time, read round trip) [ns] of the latest readings, for diagnostics and bench/.
@@ -312,6 +322,14 @@ class ModbusBackend(PlantBackend):
         with self._reading:
             faults, self._pending_faults = tuple(self._pending_faults), []
         return faults
+
+    def take_conditions(self) -> dict[str, str]:
+        """The status word's conditions of the latest reading, with a fault or e-stop bit seen
+        in any reading since the previous call (a pulse between two samples is not lost)."""
+        with self._reading:
+            pending, self._pending_conditions = self._pending_conditions, {}
+            conditions = self._conditions
+        return {**pending, **conditions} if pending else conditions
 
     def sync(self, first_tick_ns: int, period_ns: int) -> None:
         """Phase-lock the reads to the loop's ticks ``first_tick_ns + k*period_ns``: one read
@@ -523,7 +541,8 @@ class ModbusBackend(PlantBackend):
                 "backup_reads": self.backup_reads,
                 "reading_age_s": age, "last_error": self.last_error, "status_word": self.last_status_word,
                 "bench_ready": self._bit("ready"), "bench_fault": self._bit("fault"),
-                "bench_watchdog": self._bit("watchdog"), "clamped_commands": self.clamped_commands,
+                "bench_watchdog": self._bit("watchdog"), "bench_conditions": dict(self._conditions),
+                "clamped_commands": self.clamped_commands,
                 "invalid_readings": self.invalid_readings, "sensor_faults": dict(self._checker.counts),
                 "last_faults": list(latest.faults) if latest is not None else []}
 
@@ -616,6 +635,7 @@ class ModbusBackend(PlantBackend):
                 self._prev_y = None
                 with self._reading:
                     self._pending_faults.clear()        # of the old connection: it was lost anyway
+                    self._conditions = {}               # unknown until a reading of the new one
                 with self._lock:
                     self._u = 0.0                       # the first write after a (re)connect is neutral
                     self._connection = CONNECTING
@@ -855,8 +875,12 @@ class ModbusBackend(PlantBackend):
         for decoder, data in zip(self._decoders, replies):
             decoder.decode(data, si, raw, invalid)
         status = si.pop("status", None)
+        conditions = self._conditions
         if status is not None:
-            self.last_status_word = int(status)
+            word = self.last_status_word = int(status)
+            if word != self._conditions_word:
+                self._conditions_word = word
+                conditions = self.map.status_conditions(word)
         faults = [f"{name} out of range" for name in invalid]
         self.invalid_readings += len(invalid)
         values = np.full(N_MEASUREMENTS, math.nan)
@@ -883,6 +907,10 @@ class ModbusBackend(PlantBackend):
             for fault in faults:
                 if fault not in self._pending_faults:
                     self._pending_faults.append(fault)
+            self._conditions = conditions
+            for meaning in LATCHING_CONDITIONS:
+                if meaning in conditions:
+                    self._pending_conditions[meaning] = conditions[meaning]
             self._reading.notify_all()
 
     def _estimate_velocity(self, t_ns: int, y: float) -> float:

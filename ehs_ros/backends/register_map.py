@@ -53,8 +53,14 @@ REQUIRED_SIGNALS = ("position", "pressure_a", "pressure_b")
 #: What the backend writes (enable is optional).
 COMMANDS = ("valve", "enable")
 REQUIRED_COMMANDS = ("valve",)
-#: Status word bits the backend understands (bit numbers in the map).
-STATUS_BITS = ("ready", "fault", "watchdog")
+#: What a status bit means to the stack (each bit of the map declares one; ``when`` says
+#: whether the bit *set* or *clear* is that condition):
+#: ``fault`` and ``estop`` latch the plant neutral and disarmed until a reset after the bit
+#: cleared; ``not_ready`` while armed disarms it (neutral, re-arm once ready; no reset);
+#: ``ignore`` is read and reported only (ehs_ros.loop.supervisor, "Bench status").
+STATUS_MEANINGS = ("fault", "estop", "not_ready", "ignore")
+STATUS_WHEN = ("set", "clear")
+STATUS_BIT_KEYS = ("bit", "meaning", "when")
 #: Modbus allows at most 125 registers in one read request.
 MAX_READ = 125
 
@@ -149,6 +155,29 @@ class Field:
 
 
 @dataclass(frozen=True)
+class StatusBit:
+    """One bit of the status word: its ``name`` in the map, its number ``bit`` (0..15), its
+    ``meaning`` (:data:`STATUS_MEANINGS`) and ``when`` the condition holds (``set``: the bit
+    is 1; ``clear``: the bit is 0, e.g. a ready bit that means not ready when clear)."""
+
+    name: str
+    bit: int
+    meaning: str
+    when: str = "set"
+
+    @property
+    def mask(self) -> int:
+        return 1 << self.bit
+
+    def holds(self, word: int) -> bool:
+        """The bit's condition holds in status ``word``."""
+        return bool(word & self.mask) == (self.when == "set")
+
+    def describe(self) -> str:
+        return f"status bit {self.bit} {self.name!r} {'set' if self.when == 'set' else 'clear'}"
+
+
+@dataclass(frozen=True)
 class Block:
     """One read request: ``count`` registers of ``table`` from ``start``."""
 
@@ -167,7 +196,7 @@ class RegisterMap:
     commands: Mapping[str, Field]
     enable_on: int = 1
     enable_off: int = 0
-    status_bits: Mapping[str, int] = field(default_factory=dict)
+    status_bits: Mapping[str, StatusBit] = field(default_factory=dict)
     virtual_bench: Mapping[str, Any] = field(default_factory=dict)
     plausibility: Mapping[str, Any] = field(default_factory=dict)
 
@@ -196,7 +225,16 @@ class RegisterMap:
         return registers[i:i + field_.count]
 
     def status_mask(self, bit: str) -> int:
-        return 1 << self.status_bits[bit] if bit in self.status_bits else 0
+        return self.status_bits[bit].mask if bit in self.status_bits else 0
+
+    def status_conditions(self, word: int) -> dict[str, str]:
+        """The conditions (meaning -> the bits that say so, one line) that status ``word``
+        holds; ``ignore`` bits are left out."""
+        found: dict[str, list[str]] = {}
+        for b in self.status_bits.values():
+            if b.meaning != "ignore" and b.holds(word):
+                found.setdefault(b.meaning, []).append(b.describe())
+        return {meaning: ", ".join(bits) for meaning, bits in found.items()}
 
     def with_connection(self, **changes: Any) -> RegisterMap:
         return replace(self, connection={**self.connection, **changes})
@@ -260,6 +298,28 @@ def parse_field(where: str, name: str, data: Any, defaults: Mapping[str, Any], t
     return f
 
 
+def parse_status_bit(where: str, name: Any, data: Any) -> StatusBit:
+    """A StatusBit from its map entry ``{bit: 0..15, meaning: ..., when: set|clear}``; errors
+    name ``where`` (e.g. 'bench_modbus.yaml: status_bits.fault')."""
+    form = (f"a mapping {{bit: 0..15, meaning: {' | '.join(STATUS_MEANINGS)}}}, and optionally "
+            f"when: {' | '.join(STATUS_WHEN)} (default set)")
+    if not isinstance(name, str) or not name.isidentifier():
+        raise ConfigError(f"{where}: the name {name!r} must be a word (letters, digits, _)")
+    if not isinstance(data, Mapping):
+        raise ConfigError(f"{where}={data!r}: must be {form}")
+    for key in data:
+        if key not in STATUS_BIT_KEYS:
+            raise ConfigError(f"{where}: unknown key {key!r}; allowed: {', '.join(STATUS_BIT_KEYS)}")
+    for key in ("bit", "meaning"):
+        if key not in data:
+            raise ConfigError(f"{where}: missing key {key!r} (each status bit is {form})")
+    bit = _whole(f"{where}.bit", data["bit"])
+    if bit > 15:
+        raise ConfigError(f"{where}.bit={data['bit']!r}: must be a bit number 0..15")
+    return StatusBit(name=name, bit=bit, meaning=_choice(f"{where}.meaning", data["meaning"], STATUS_MEANINGS),
+                     when=_choice(f"{where}.when", data.get("when", "set"), STATUS_WHEN))
+
+
 TOP_KEYS = ("connection", "defaults", "signals", "commands", "enable_values", "status_bits", "plausibility",
             "virtual_bench")
 
@@ -318,11 +378,14 @@ def load_register_map(name: str = DEFAULT_MAP) -> RegisterMap:
     enable_on = _whole(f"{where}: enable_values.enabled", enable.get("enabled", 1))
     enable_off = _whole(f"{where}: enable_values.disabled", enable.get("disabled", 0))
     bits = {}
-    for key, bit in section("status_bits").items():
-        _choice(f"{where}: status_bits entry", key, STATUS_BITS)
-        bits[key] = _whole(f"{where}: status_bits.{key}", bit)
-        if bits[key] > 15:
-            raise ConfigError(f"{where}: status_bits.{key}={bit!r}: must be a bit number 0..15")
+    used_bits: dict[int, str] = {}
+    for key, entry in section("status_bits").items():
+        bits[key] = parse_status_bit(f"{where}: status_bits.{key}", key, entry)
+        other = used_bits.setdefault(bits[key].bit, key)
+        if other != key:
+            raise ConfigError(f"{where}: status_bits.{key}: bit {bits[key].bit} is status_bits.{other} already")
+    if bits and "status" not in parsed["signals"]:
+        raise ConfigError(f"{where}: status_bits: the map reads no status word (signals.status)")
     return RegisterMap(source=str(config_path(name)), connection=dict(section("connection")),
                        signals=parsed["signals"], commands=parsed["commands"], enable_on=enable_on,
                        enable_off=enable_off, status_bits=bits, virtual_bench=dict(section("virtual_bench")),

@@ -41,6 +41,9 @@ class SimBackend(PlantBackend):
         # The simulator's substep count for one control period, from the period as given.
         self._period_ns = config.period.tau_ns
         self._period_substeps = substeps_for(config.period.tau_s, config.max_substep_s)
+        #: Bench status conditions to report (meaning -> detail), set by a test to exercise the
+        #: supervisor's rules for a bench's fault, e-stop or not-ready bit (none by default).
+        self.conditions: dict[str, str] = {}
 
     # ------------------------------------------------------------------ interface
     def sample(self, t_ns: int, out: np.ndarray) -> None:
@@ -53,6 +56,9 @@ class SimBackend(PlantBackend):
             raise ValueError(f"valve command u={u_V!r} V at t={t_ns} ns: must be finite")
         self._advance_to(t_ns)
         self._u = u
+
+    def take_conditions(self) -> dict[str, str]:
+        return self.conditions
 
     def neutral(self, t_ns: int | None = None) -> None:
         try:

@@ -138,6 +138,8 @@ def plant_diagnostic(status: Mapping[str, Any], previous: Mapping[str, Any] | No
         rules.add(ERROR, "fault: the loop stopped (valve neutral)")
     if supervisor == "estop":
         rules.add(ERROR, "e-stop latched (valve neutral until ~/reset)")
+    if supervisor == "fault":
+        rules.add(ERROR, "bench fault latched (valve neutral until the bit clears and ~/reset)")
     if not connected:
         rules.add(ERROR, f"bench connection lost ({backend.get('last_error') or 'no reply'})")
     if _get(status, "sensors_valid") is False:
