@@ -235,6 +235,15 @@ class Controller:
 
     ``switch_law`` changes law and gains between samples; the output stays within the
     output limit, the law memory restarts, the differentiator keeps its state.
+
+    Anti-windup (:attr:`hold`): while the valve does not follow the controller (the plant
+    disarmed, e-stopped, a bench fault or not ready, the stale-command neutral: the plant's
+    ``valve_follows``), ``hold`` is True and each step leaves the law's memory as it found
+    it, so no law's state winds up against a valve that is not moving: the PID's integral
+    is held (the 3-SMC laws keep no state; each law's module says what it holds). The output
+    is still computed from the current errors. The differentiator's state is *not* held:
+    it estimates the derivatives of the measured error, which stay true whatever the valve
+    does, so it stays converged for the moment the valve follows again.
     """
 
     def __init__(self, settings: ControllerSettings, plant: PlantParameters):
@@ -242,6 +251,8 @@ class Controller:
         self._plant_p = plant.packed()
         self.red_state = np.zeros(RED_STATE_SIZE)
         self.diag = np.zeros(N_DIAG)
+        #: True while the valve does not follow: the law memory is held (see the class docstring).
+        self.hold = False
         self._apply(settings)
 
     def _apply(self, settings: ControllerSettings) -> None:
@@ -260,7 +271,14 @@ class Controller:
         self._apply(settings)
 
     def step(self, t: float, meas: np.ndarray) -> float:
-        """Valve voltage [V] for measurement ``meas`` ([y, y_dot, P1, P2, F_net]) at time t [s]."""
+        """Valve voltage [V] for measurement ``meas`` ([y, y_dot, P1, P2, F_net]) at time t [s];
+        with :attr:`hold` the law memory is left as it was."""
+        if self.hold:
+            held = self.memory.copy()
+            u: float = self._step_kernel(self._law_p, self.memory, float(t), meas, self._ref, self._plant_p,
+                                         self._ctrl, self.red_state, self._tau, self.diag)
+            self.memory[:] = held
+            return u
         return self._step_kernel(self._law_p, self.memory, float(t), meas, self._ref, self._plant_p,
                                  self._ctrl, self.red_state, self._tau, self.diag)
 

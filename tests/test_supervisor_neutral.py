@@ -105,3 +105,126 @@ def test_a_bad_ramp_rate_is_refused_with_one_line():
     for bad in (-1.0, math.inf, math.nan):
         with pytest.raises(ConfigError, match=r"neutral_ramp_V_per_s=.*must be a finite number >= 0"):
             SupervisorConfig(neutral_ramp_V_per_s=bad)
+
+
+# ---------------------------------------------------------------------- bench status
+FAULT = {"fault": "status bit 1 'fault' set"}
+ESTOP = {"estop": "status bit 3 'estop' set"}
+NOT_READY = {"not_ready": "status bit 0 'ready' clear"}
+
+
+def running(**kwargs) -> Supervisor:
+    sup = Supervisor(config_for_plant(PLANT, **kwargs))
+    sup.bench_conditions(0, {})
+    assert sup.arm(0).ok and sup.command(MS, CTRL, 20.0) == 20.0 and sup.valve_follows
+    return sup
+
+
+@pytest.mark.parametrize("bit,state", [(FAULT, "fault"), (ESTOP, "estop")])
+def test_a_fault_or_estop_bit_latches_neutral_and_disarmed_until_a_reset_after_it_cleared(bit, state):
+    sup = running()
+    sup.bench_conditions(2 * MS, bit)
+    assert sup.state == state and not sup.armed and not sup.valve_follows
+    meaning = next(iter(bit))
+    event = [e for e in sup.events if e.event == f"bench_{meaning}"]
+    assert len(event) == 1 and event[0].detail == bit[meaning] and "latched" in event[0].action
+    assert event[0].valve_follows is False and sup.counters[f"bench_{meaning}"] == 1
+    assert sup.command(3 * MS, CTRL, 20.0) == 0.0                       # the controller's command: neutral
+    for t in range(3, 10):                                             # the bit stays: one event only
+        sup.bench_conditions(t * MS, bit)
+    assert sup.counters[f"event.bench_{meaning}"] == 1
+    assert not sup.arm(10 * MS).ok                                     # latched: no arm
+    verdict = sup.reset(11 * MS)
+    assert not verdict.ok and "still reports" in verdict.reason and bit[meaning] in verdict.reason
+    sup.bench_conditions(12 * MS, {})                                  # the bit cleared ...
+    assert sup.state == state and not sup.arm(13 * MS).ok              # ... still latched
+    assert [e.event for e in sup.events][-1] == "arm_refused"
+    assert sup.reset(14 * MS).ok and sup.state == "disarmed"           # reset: disarmed, not armed
+    assert sup.command(15 * MS, CTRL, 20.0) == 0.0
+    assert sup.arm(16 * MS).ok and sup.valve_follows
+
+
+def test_a_fault_pulse_while_disarmed_latches_too():
+    sup = Supervisor(config_for_plant(PLANT))
+    sup.bench_conditions(0, FAULT)
+    sup.bench_conditions(MS, {})
+    assert sup.state == "fault" and not sup.arm(2 * MS).ok and sup.reset(3 * MS).ok and sup.arm(4 * MS).ok
+
+
+def test_the_estop_service_is_not_reset_while_the_bench_reports_a_fault():
+    sup = running()
+    sup.estop(2 * MS)
+    sup.bench_conditions(3 * MS, FAULT)
+    assert sup.state == "estop" and not sup.reset(4 * MS).ok
+    sup.bench_conditions(5 * MS, {})
+    assert sup.reset(6 * MS).ok
+
+
+def test_not_ready_while_armed_disarms_without_a_latch():
+    sup = running()
+    sup.bench_conditions(2 * MS, NOT_READY)
+    assert sup.state == "disarmed" and not sup.valve_follows
+    assert [e.event for e in sup.events][-1] == "bench_not_ready"
+    assert not sup.reset(3 * MS).ok                                    # nothing latched
+    sup.bench_conditions(4 * MS, {})
+    assert sup.arm(5 * MS).ok and sup.valve_follows                    # ready again: arm is enough
+
+
+def test_not_ready_right_after_the_arm_waits_for_the_bench_to_enable():
+    """The arm enables the amplifier: the bench reports ready a few readings later."""
+    sup = Supervisor(config_for_plant(PLANT))
+    sup.bench_conditions(0, NOT_READY)                                 # disarmed, amplifier off: normal
+    assert sup.state == "disarmed" and sup.events == [] and sup.arm(MS).ok
+    sup.bench_conditions(2 * MS, NOT_READY)
+    assert sup.armed and not sup.valve_follows                         # armed, not yet following
+    sup.bench_conditions(3 * MS, {})
+    assert sup.valve_follows
+    sup.bench_conditions(4 * MS, NOT_READY)                            # ready seen: not ready counts now
+    assert sup.state == "disarmed"
+    sup2 = Supervisor(config_for_plant(PLANT))
+    sup2.bench_conditions(0, NOT_READY)
+    sup2.arm(0)
+    sup2.bench_conditions(1_999 * MS, NOT_READY)
+    assert sup2.armed
+    sup2.bench_conditions(2_000 * MS, NOT_READY)                       # never ready within the grace
+    assert sup2.state == "disarmed"
+
+
+def test_valve_follows_goes_with_the_stale_command_watchdog_and_is_in_every_event():
+    sup = running(stale_timeout_ns=3 * MS)
+    sup.command(10 * MS, CTRL, 1.0, stamp_ns=10 * MS)
+    assert sup.watchdog(20 * MS) is not None and not sup.valve_follows
+    assert sup.events[-1].event == "no_fresh_command" and sup.events[-1].valve_follows is False
+    sup.command(21 * MS, CTRL, 1.0, stamp_ns=21 * MS)
+    assert sup.valve_follows and sup.events[-1].event == "commands_back" and sup.events[-1].valve_follows
+    seqs = [e.seq for e in sup.events]
+    assert seqs == list(range(1, len(seqs) + 1)) and sup.status()["events"] == seqs[-1]
+    assert sup.status()["valve_follows"] is True
+
+
+def test_the_sim_backend_reports_the_conditions_a_test_sets():
+    from ehs_ros.backends import BackendConfig
+    from ehs_ros.backends.sim import SimBackend
+    from ehs_ros.validation import check_period
+
+    backend = SimBackend(BackendConfig(plant=PLANT, period=check_period(1e-3)))
+    assert backend.take_conditions() == {}
+    backend.conditions.update(FAULT)
+    sup = running()
+    sup.bench_conditions(2 * MS, backend.take_conditions())
+    assert sup.state == "fault"
+
+
+# ---------------------------------------------------------------------- anti-windup
+def test_the_valve_follows_tracker_takes_the_newest_of_events_and_status():
+    import json
+
+    from ehs_ros.loop.controller_step import ValveFollows
+
+    vf = ValveFollows()
+    assert vf.follows and vf.on_message("not json") is None
+    assert vf.on_message(json.dumps({"event": "bench_fault", "valve_follows": False, "seq": 5})) is False
+    # an older status (4 events) arriving late changes nothing
+    assert vf.on_message(json.dumps({"supervisor": {"valve_follows": True, "events": 4}})) is None
+    assert not vf.follows
+    assert vf.on_message(json.dumps({"supervisor": {"valve_follows": True, "events": 7}})) is True

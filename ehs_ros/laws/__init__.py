@@ -6,6 +6,12 @@ array the law may use for internal state (only the baseline ``pid`` does; the 3-
 pure functions of (e, e_dot, e_ddot) and ignore it), and the control period tau [s].
 It returns the valve voltage u [V], finite for every finite input.
 
+Anti-windup: ``memory`` is all the state a law may keep, and the controller holds it (restores
+it after each step) while the valve does not follow (:attr:`ehs_ros.control.Controller.hold`),
+so a law with an integrator does not wind up against a neutral valve. Each law's module says
+what its memory holds: ``pid`` its integral; the 3-SMC laws nothing (a pure function of the
+current errors cannot wind up).
+
 Every module in this package registers its law with :func:`register` on import, so a new
 law is one new file here. Compile a kernel with ``@nb.njit(cache=True, _nrt=False)`` like the
 others (it must not allocate; see ehs_ros.model on why NRT is off in the hot loop).

@@ -4,6 +4,9 @@
                         * sgn( e_dot + beta1*J^(1/3)*|e|^(2/3)*sgn e ) )
 
 J [m/s^3] is the jerk scale that the printed form fixes silently at 1 m/s^3 (laws.md).
+
+Anti-windup: no state (u is a function of the current e, e_dot, e_ddot); nothing to hold
+while the valve does not follow (ehs_ros.control.Controller.hold).
 """
 
 import numba as nb

@@ -13,6 +13,9 @@ Corrections of the seed (laws.md): alpha_r = alpha*Km - C (Lemma 1 prints alpha*
 eq (26)'s e_ddot^3*u1/(2 alpha_r) is e_ddot^3/(3 alpha_r^2) and M1's e_ddot^3/(6 alpha_r) is
 e_ddot^3/(6 alpha_r^2); eq (52)'s bracket has e_ddot^2/(2 alpha_r); eq (53) has
 e_ddot|e_ddot| (not e_dot|e_dot|). The radicand is clamped at 0 against round-off.
+
+Anti-windup: no state (u is a function of the current e, e_dot, e_ddot and the gains);
+nothing to hold while the valve does not follow (ehs_ros.control.Controller.hold).
 """
 
 import math

@@ -5,6 +5,11 @@
 The integral (memory[0], [m s]) is advanced by e*tau after each evaluation only while the
 output is not saturated, or when integrating would pull it out of saturation (conditional
 integration). It shows what the 3-SMC laws buy over a linear loop on the same plant.
+
+Anti-windup against a valve that does not follow (disarmed, e-stop, a bench fault, the
+stale-command neutral): the controller holds memory[0], the integral, unchanged
+(ehs_ros.control.Controller.hold); e integrated then would drive it to the output clamp
+while nothing moves, and the valve would get that when it follows again.
 """
 
 import numba as nb

@@ -7,6 +7,9 @@
 The seed's eq (51) prints a product where the sum phi2 belongs, +1/2 where -1/2 belongs and
 a wrong denominator (laws.md). At N1 = 0 the term N1^(-1/2)*phi1 is defined as its limit 0
 (|phi1| <= N1); at N2 = 0 (the origin) u = 0. |u| <= alpha everywhere.
+
+Anti-windup: no state (u is a function of the current e, e_dot, e_ddot); nothing to hold
+while the valve does not follow (ehs_ros.control.Controller.hold).
 """
 
 import math

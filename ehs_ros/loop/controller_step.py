@@ -12,12 +12,15 @@ the same arguments, so the result and the controller's state (law memory, differ
 diagnostics) are bit-identical to ``Controller.step``.
 
 The binding follows the controller: after :meth:`~ehs_ros.control.Controller.switch` (new
-settings, a new law memory) the next call binds again. ``meas`` must be a C-contiguous float64
+settings, a new law memory) the next call binds again; while ``controller.hold`` (anti-windup)
+the law memory is restored after each call, as ``Controller.step`` does. ``meas`` must be a C-contiguous float64
 vector (the nodes' measurement buffer, checked once per buffer); anything else falls back to
 ``Controller.step``.
 """
 
 from __future__ import annotations
+
+import json
 
 from typing import Any
 from collections.abc import Callable
@@ -74,7 +77,48 @@ def bound_step(controller: Controller) -> Step:
                     or not meas.flags.c_contiguous:
                 return fallback(t, meas)
             checked[0] = meas
-        u: float = bound[1](float(t), meas)
+        if controller.hold:                              # anti-windup: the law memory is held
+            memory = controller.memory
+            held = memory.copy()
+            u: float = bound[1](float(t), meas)
+            memory[:] = held
+            return u
+        u = bound[1](float(t), meas)
         return u
 
     return step
+
+
+class ValveFollows:
+    """Whether the plant's valve follows the controller, from the plant's JSON messages: each
+    safety event and each ``plant_status`` carries its supervisor's ``valve_follows`` with the
+    supervisor's event count (an event's ``seq``, the status's ``supervisor.events``); the
+    message with the highest count wins, as the two topics may arrive in either order.
+    Without any (a plant without a supervisor's word): True, the controller as before."""
+
+    def __init__(self) -> None:
+        self.follows = True
+        self.seq = -1
+
+    def on_message(self, text: str) -> bool | None:
+        """Take one message (JSON text); the new value if it changed, else None."""
+        try:
+            data = json.loads(text)
+        except ValueError:
+            return None
+        if not isinstance(data, dict):
+            return None
+        if "supervisor" in data:                        # plant_status
+            sup = data["supervisor"]
+            if not isinstance(sup, dict):
+                return None
+            follows, seq = sup.get("valve_follows"), sup.get("events")
+        else:                                           # a safety event
+            follows, seq = data.get("valve_follows"), data.get("seq")
+        if not isinstance(follows, bool) or not isinstance(seq, int) or isinstance(seq, bool) or seq < self.seq:
+            return None
+        self.seq = seq
+        if follows == self.follows:
+            return None
+        self.follows = follows
+        return follows

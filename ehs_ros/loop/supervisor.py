@@ -57,6 +57,20 @@ Rules (issue 6 item 4, issue 8 item 5; docs/loop_protocol.md "One controller per
   overpressure trips within 3 samples): then valve neutral and disarmed; arming is refused
   while the latest reading is beyond.
 - **E-stop.** :meth:`estop` latches neutral; :meth:`arm` is refused until :meth:`reset`.
+- **Bench status** (:meth:`Supervisor.bench_conditions`, per sample, from the backend's
+  ``take_conditions()``: the register map's status bits by meaning). ``fault`` or ``estop``
+  (from the moment the bit is seen, armed or not): valve neutral, disarmed, latched
+  (state ``fault``, or ``estop`` as after ``~/estop``), a ``bench_fault`` / ``bench_estop``
+  event. Arming is refused while latched; :meth:`reset` is refused, with the reason, while
+  the bit is still set, and once it has cleared releases the latch (disarmed: re-arming is
+  an explicit :meth:`arm`). ``not_ready`` while armed: valve neutral, disarmed, a
+  ``bench_not_ready`` event; it does not latch (not ready is a normal state of a bench: the
+  pump is off, the amplifier not yet enabled), so re-arming needs only :meth:`arm`. It
+  counts once the bench has reported ready since the arm, or :data:`NOT_READY_GRACE_NS`
+  after it (the amplifier is enabled by the arm itself). ``ignore``: reported only.
+- **Valve follows** (:attr:`Supervisor.valve_follows`, in ``plant_status`` and every safety
+  event): armed, no bench condition, not neutral by the stale-command watchdog. While it is
+  False the controller holds its integrators (anti-windup, docs/loop_protocol.md).
 - **Ramp-in** (realtime; ``neutral_ramp_V_per_s`` > 0). Whenever a neutral phase ends (an
   arm, a fresh command after the stale-command watchdog's neutral, a re-arm after a fault,
   an e-stop or a disarm), the first applied command is 0 V and |u| may then grow by at most
@@ -87,7 +101,7 @@ import math
 from collections import Counter
 from dataclasses import asdict, dataclass
 from typing import Any
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 from ..config import ConfigError
 
@@ -110,6 +124,13 @@ VALVE_FULL_SCALE_V = 100.0
 STATE_DISARMED = "disarmed"
 STATE_ARMED = "armed"
 STATE_ESTOP = "estop"
+STATE_FAULT = "fault"
+#: Bench conditions that latch (a reset once they cleared), and the state each latches.
+LATCHING_CONDITIONS = {"estop": STATE_ESTOP, "fault": STATE_FAULT}
+#: A bench's not-ready condition counts this long after an arm even if the bench has not
+#: reported ready since (the arm enables the amplifier; its enable write is confirmed within
+#: the backend's connect time-out, 1 s by default).
+NOT_READY_GRACE_NS = 2_000_000_000
 
 
 @dataclass(frozen=True)
@@ -260,13 +281,16 @@ def default_neutral_ramp_V_per_s(plant: Any) -> float:
 @dataclass(frozen=True)
 class SafetyEvent:
     """One safety event: ``event`` (what), ``t_ns`` (when, the caller's time base), ``value``
-    (the offending value, JSON-ready), ``action`` (what the supervisor did), ``detail``."""
+    (the offending value, JSON-ready), ``action`` (what the supervisor did), ``detail``,
+    ``valve_follows`` (:attr:`Supervisor.valve_follows` after it)."""
 
     event: str
     t_ns: int
     value: Any
     action: str
     detail: str = ""
+    valve_follows: bool = False      # after the event: the valve follows the controller
+    seq: int = 0                     # the supervisor's event count with this event (orders them)
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -335,6 +359,9 @@ class Supervisor:
         self.sample_ok = True                    # the last sample may be published (bench: sensors valid)
         self._sensor_reason = ""
         self._pressure_beyond = 0                # consecutive readings beyond a pressure limit
+        self.bench: dict[str, str] = {}          # the bench's status conditions now (meaning -> detail)
+        self._armed_ns: int | None = None        # when armed last
+        self._ready_since_arm = False            # the bench reported no not_ready since the arm
         c = config
         tol = c.pressure_tolerance_Pa
         self._pressure_band = (c.pressure_min_Pa - tol, c.pressure_max_Pa + tol)
@@ -348,10 +375,16 @@ class Supervisor:
     def armed(self) -> bool:
         return self.state == STATE_ARMED
 
+    @property
+    def valve_follows(self) -> bool:
+        """The valve follows the controller's commands: armed, no bench condition, not neutral
+        by the stale-command watchdog (what the controller's anti-windup reads)."""
+        return self.state == STATE_ARMED and not self.bench and not self._neutral_by_watchdog
+
     def _event(self, event: str, t_ns: int, value: Any, action: str, detail: str = "") -> SafetyEvent:
-        record = SafetyEvent(event, int(t_ns), value, action, detail)
-        self.events.append(record)
         self.event_count += 1
+        record = SafetyEvent(event, int(t_ns), value, action, detail, self.valve_follows, self.event_count)
+        self.events.append(record)
         self.counters[f"event.{event}"] += 1
         self.last_event = record
         return record
@@ -363,7 +396,8 @@ class Supervisor:
     def status(self) -> dict[str, Any]:
         """JSON-ready summary for ``plant_status``."""
         return {
-            "state": self.state, "paired_controller": self.paired,
+            "state": self.state, "valve_follows": self.valve_follows, "bench_conditions": dict(self.bench),
+            "paired_controller": self.paired,
             "counters": dict(sorted(self.counters.items())), "events": self.event_count,
             "last_event": None if self.last_event is None else self.last_event.as_dict(),
             "applied_command_age_max_s": None if self.applied_age_max_ns is None else self.applied_age_max_ns * 1e-9,
@@ -379,6 +413,9 @@ class Supervisor:
         that publish on the command topic now (from the ROS graph)."""
         if self.state == STATE_ESTOP:
             return self._refuse_request(now_ns, "arm", "e-stop latched; reset first")
+        if self.state == STATE_FAULT:
+            return self._refuse_request(now_ns, "arm", "bench fault latched; reset (~/reset) once the bench's "
+                                        "fault bit has cleared, then arm")
         if not self._limits_ok:
             return self._refuse_request(now_ns, "arm", f"{self._limit_reason}; bring it back in range first")
         if not self.sample_ok:
@@ -404,6 +441,8 @@ class Supervisor:
             return Verdict(True, "already armed")
         self.state = STATE_ARMED
         self._neutral_by_watchdog = False
+        self._armed_ns = now_ns
+        self._ready_since_arm = "not_ready" not in self.bench
         self._neutral_phase_ended()
         self._event("armed", now_ns, None, "valve follows the paired controller",
                     f"paired with {self.paired}" if self.paired else "pairs with the first controller heard")
@@ -411,8 +450,8 @@ class Supervisor:
 
     def disarm(self, now_ns: int, reason: str = "disarm requested") -> Verdict:
         """Valve neutral, commands no longer applied (until armed again)."""
-        if self.state == STATE_ESTOP:
-            return Verdict(True, "e-stop latched (valve neutral)")
+        if self.state in (STATE_ESTOP, STATE_FAULT):
+            return Verdict(True, f"{self.state} latched (valve neutral)")
         was = self.state
         self.state = STATE_DISARMED
         self._neutral()
@@ -429,12 +468,63 @@ class Supervisor:
         return Verdict(True, "e-stop latched: valve neutral until reset")
 
     def reset(self, now_ns: int) -> Verdict:
-        """Release a latched e-stop; the plant stays disarmed until armed again."""
-        if self.state != STATE_ESTOP:
+        """Release a latched e-stop or bench fault, once the bench no longer reports one; the
+        plant stays disarmed until armed again."""
+        if self.state not in (STATE_ESTOP, STATE_FAULT):
             return self._refuse_request(now_ns, "reset", f"nothing to reset (state {self.state})")
+        held = [f"{meaning} ({self.bench[meaning]})" for meaning in LATCHING_CONDITIONS if meaning in self.bench]
+        if held:
+            return self._refuse_request(now_ns, "reset", f"the bench still reports {', '.join(held)}; reset once "
+                                        "it has cleared")
+        what = "e-stop" if self.state == STATE_ESTOP else "bench fault"
         self.state = STATE_DISARMED
-        self._event("reset", now_ns, None, "e-stop released; disarmed until armed")
-        return Verdict(True, "e-stop released; disarmed (arm to move the valve)")
+        self._event("reset", now_ns, None, f"{what} released; disarmed until armed")
+        return Verdict(True, f"{what} released; disarmed (arm to move the valve)")
+
+    # ------------------------------------------------------------------ bench status
+    def bench_conditions(self, now_ns: int, conditions: Mapping[str, str]) -> None:
+        """The bench's status conditions at this sample (meaning -> the bits that say so; the
+        backend's ``take_conditions()``): the "Bench status" rules of the module docstring."""
+        previous = self.bench
+        if not conditions and not previous:
+            if not self._ready_since_arm:
+                self._ready_since_arm = True
+            return
+        if conditions == previous:
+            if "not_ready" in conditions and self.state == STATE_ARMED:
+                self._not_ready(now_ns, conditions["not_ready"])
+            return
+        self.bench = current = dict(conditions)
+        for meaning, state in LATCHING_CONDITIONS.items():
+            if meaning in current and meaning not in previous:
+                self.counters[f"bench_{meaning}"] += 1
+                was = self.state
+                if self.state != STATE_ESTOP:            # an e-stop outranks a fault
+                    self.state = state
+                self._neutral()
+                self._event(f"bench_{meaning}", now_ns, None,
+                            "valve neutral, disarmed, latched until a reset after it clears"
+                            + ("" if was == STATE_ARMED else f" (was {was})"), current[meaning])
+            elif meaning in previous and meaning not in current:
+                latched = self.state in (STATE_ESTOP, STATE_FAULT)
+                self._event(f"bench_{meaning}_cleared", now_ns, None,
+                            "still latched: reset (~/reset), then arm" if latched else "nothing latched",
+                            previous[meaning])
+        if "not_ready" in current:
+            if self.state == STATE_ARMED:
+                self._not_ready(now_ns, current["not_ready"])
+        elif self.state == STATE_ARMED:
+            self._ready_since_arm = True
+
+    def _not_ready(self, now_ns: int, detail: str) -> None:
+        """Armed while the bench reports not ready: disarm once it counts (see the module docstring)."""
+        if not self._ready_since_arm and self._armed_ns is not None and now_ns - self._armed_ns < NOT_READY_GRACE_NS:
+            return                               # the arm's own enable not yet seen by the bench
+        self.state = STATE_DISARMED
+        self._neutral()
+        self.counters["bench_not_ready"] += 1
+        self._event("bench_not_ready", now_ns, None, "valve neutral, disarmed; arm again once the bench is ready",
+                    detail)
 
     def _refuse_request(self, now_ns: int, what: str, reason: str) -> Verdict:
         self.counters[f"refused_{what}"] += 1

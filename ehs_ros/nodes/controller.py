@@ -28,6 +28,11 @@ Modes:
   a late sample up to ``late_wait_fraction*tau``.
   ``timing: ros_timer`` uses an rclpy timer at an arbitrary phase.
 
+Anti-windup: the node reads ``valve_follows`` from the plant's ``safety_events`` and
+``plant_status`` (its supervisor's: armed, no bench fault or e-stop, not neutral by the
+stale-command watchdog) and, while it is False, holds the law's memory (the PID's integral;
+:attr:`ehs_ros.control.Controller.hold`); ``controller_status`` says ``integrators_held``.
+
 Identity and status: every ``valve_voltage`` carries ``header.frame_id`` =
 ``<fully qualified node name>#<random session id>`` (the plant pairs with one controller);
 ``controller_status`` (JSON counters, ``published`` per topic) goes out about once a second
@@ -97,7 +102,7 @@ from ..control import Controller, ControllerSettings, Reference
 from ..laws import get_law, law_names
 from ..loop.controller_protocol import (ANSWER, IGNORE, MISSING, PART_JOINT, PART_P1, PART_P2, REPEAT, RESTART,
                                         ArrivalWindow, PhaseTracker, SampleAssembler, StampTracker)
-from ..loop.controller_step import bound_step
+from ..loop.controller_step import ValveFollows, bound_step
 from ..loop.diagnostics import controller_diagnostic
 from ..loop.step_diagnostics import DIAGNOSTIC_FIELDS, StepDiagnosticsEncoder, seconds_text  # noqa: F401 - DIAGNOSTIC_FIELDS re-exported (tests, bench)
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
@@ -420,6 +425,13 @@ class ControllerNode(ManagedLoopNode):
         self.plant_backend: tuple[str, bool] | None = None
         self.sub_plant_settings = n.create_subscription(String, topics.topic("plant_settings").name,
                                                         self._on_plant_settings, topics.topic_qos("plant_settings"))
+        # Anti-windup: whether the plant's valve follows this controller (its supervisor's
+        # valve_follows, in every safety event and in plant_status; the higher event count wins).
+        self.valve_follows = ValveFollows()
+        self.sub_safety_events = n.create_subscription(String, topics.topic("safety_events").name,
+                                                       self._on_valve_follows, topics.topic_qos("safety_events"))
+        self.sub_plant_status = n.create_subscription(String, topics.topic("plant_status").name,
+                                                      self._on_valve_follows, topics.topic_qos("plant_status"))
         self._publish_settings()
         self._status_timer = self.create_wall_timer(STATUS_PERIOD_S, self.publish_status)
         self.log.info(f"{self.mode} controller at {self.period.rate_hz:g} Hz: law {self.settings.law}, "
@@ -439,6 +451,17 @@ class ControllerNode(ManagedLoopNode):
             self.exit_code = 2
             if not self.stop.done():
                 self.stop.set_result(None)
+
+    def _on_valve_follows(self, msg: Any) -> None:
+        """A safety event or plant status: hold the law's memory while the valve does not follow."""
+        changed = self.valve_follows.on_message(msg.data)
+        if changed is None:
+            return
+        with self._lock:
+            if self.controller is not None:
+                self.controller.hold = not changed
+        self.log.info("the plant's valve follows again: integrators released" if changed else
+                      "the plant's valve does not follow (neutral): integrators held (anti-windup)")
 
     def _ensure_pressure_subscriptions(self) -> None:
         from sensor_msgs.msg import FluidPressure
@@ -474,6 +497,7 @@ class ControllerNode(ManagedLoopNode):
         if not hasattr(self, "stamps"):          # never configured
             return d
         d.update({"mode": self.mode, "steps": self.steps,
+             "integrators_held": bool(self.controller is not None and self.controller.hold),
              "repeated": self.stamps.repeated, "restarts": self.stamps.restarts,
              "last_stamp_ns": self.stamps.last if self.stamps.last >= 0 else None,
              "settings_revision": self.revision,
@@ -547,7 +571,9 @@ class ControllerNode(ManagedLoopNode):
 
     def _restart(self) -> None:
         """Start over as a fresh process would: new Controller state, no answered stamp."""
+        hold = self.controller is not None and self.controller.hold
         self.controller = Controller(self.settings, self.plant)
+        self.controller.hold = hold
         self._step = bound_step(self.controller)
         self.stamps.reset()
         self._last_tick_mono = 0

@@ -474,7 +474,8 @@ class PlantNode(ManagedLoopNode):
             skipped = self._log_skipped.pop(event.event, 0)
             if skipped:
                 text += f" [{skipped} more {event.event} event(s) in the last {LOG_THROTTLE_S:g} s not logged]"
-            if event.event in ("armed", "paired", "reset", "commands_back", "sensors_valid"):
+            if event.event in ("armed", "paired", "reset", "commands_back", "sensors_valid", "bench_fault_cleared",
+                               "bench_estop_cleared"):
                 self.log.info(text)
             else:
                 self.log.warning(text)
@@ -708,7 +709,9 @@ class PlantNode(ManagedLoopNode):
         faults: tuple[str, ...] = ()
         if self._polls:
             faults = self.backend.take_faults()     # of every reading since the last sample: none lost
-        fault = self.supervisor.check_measurement(self._now(), y, v, p1, p2, f, faults)
+        now = self._now()
+        fault = self.supervisor.check_measurement(now, y, v, p1, p2, f, faults)
+        self.supervisor.bench_conditions(now, self.backend.take_conditions())   # fault, e-stop, not ready
         if not self.supervisor.armed:
             self.backend.neutral(t_ns)
         self._t_ns = stamp_ns
