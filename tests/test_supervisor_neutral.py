@@ -160,14 +160,24 @@ def test_the_estop_service_is_not_reset_while_the_bench_reports_a_fault():
     assert sup.reset(6 * MS).ok
 
 
-def test_not_ready_while_armed_disarms_without_a_latch():
-    sup = running()
-    sup.bench_conditions(2 * MS, NOT_READY)
-    assert sup.state == "disarmed" and not sup.valve_follows
-    assert [e.event for e in sup.events][-1] == "bench_not_ready"
-    assert not sup.reset(3 * MS).ok                                    # nothing latched
-    sup.bench_conditions(4 * MS, {})
-    assert sup.arm(5 * MS).ok and sup.valve_follows                    # ready again: arm is enough
+def test_not_ready_while_armed_is_neutral_then_ramps_in_or_disarms_without_a_latch():
+    sup = ramped()
+    sup.bench_conditions(0, {})
+    assert sup.arm(0).ok and applied(sup, 1, 2, 20.0) == [0.0, pytest.approx(1.0)]
+    sup.bench_conditions(3 * MS, NOT_READY)                            # a blip (the bench's watchdog)
+    assert sup.armed and not sup.valve_follows and sup.events[-1].event == "bench_not_ready"
+    assert sup.command(4 * MS, CTRL, 20.0) == 0.0                       # neutral while not ready
+    sup.bench_conditions(500 * MS, {})                                 # back within 1 s: follows, ramps in
+    assert sup.armed and sup.valve_follows and sup.events[-1].event == "bench_ready"
+    assert sup.command(501 * MS, CTRL, 20.0) == 0.0 and sup.command(502 * MS, CTRL, 20.0) == pytest.approx(1.0)
+    sup.bench_conditions(600 * MS, NOT_READY)                          # not ready for 1 s: disarmed
+    sup.bench_conditions(1_599 * MS, NOT_READY)
+    assert sup.armed
+    sup.bench_conditions(1_600 * MS, NOT_READY)
+    assert sup.state == "disarmed" and sup.events[-1].event == "disarmed"
+    assert not sup.reset(1_601 * MS).ok                                # nothing latched
+    sup.bench_conditions(1_700 * MS, {})
+    assert sup.arm(1_701 * MS).ok and sup.valve_follows                # ready again: arm is enough
 
 
 def test_not_ready_right_after_the_arm_waits_for_the_bench_to_enable():
@@ -177,16 +187,17 @@ def test_not_ready_right_after_the_arm_waits_for_the_bench_to_enable():
     assert sup.state == "disarmed" and sup.events == [] and sup.arm(MS).ok
     sup.bench_conditions(2 * MS, NOT_READY)
     assert sup.armed and not sup.valve_follows                         # armed, not yet following
+    assert [e.event for e in sup.events] == ["armed"]
     sup.bench_conditions(3 * MS, {})
     assert sup.valve_follows
-    sup.bench_conditions(4 * MS, NOT_READY)                            # ready seen: not ready counts now
-    assert sup.state == "disarmed"
     sup2 = Supervisor(config_for_plant(PLANT))
     sup2.bench_conditions(0, NOT_READY)
     sup2.arm(0)
     sup2.bench_conditions(1_999 * MS, NOT_READY)
-    assert sup2.armed
+    assert sup2.armed and [e.event for e in sup2.events] == ["armed"]
     sup2.bench_conditions(2_000 * MS, NOT_READY)                       # never ready within the grace
+    assert sup2.events[-1].event == "bench_not_ready"
+    sup2.bench_conditions(3_000 * MS, NOT_READY)
     assert sup2.state == "disarmed"
 
 

@@ -63,11 +63,15 @@ Rules (issue 6 item 4, issue 8 item 5; docs/loop_protocol.md "One controller per
   (state ``fault``, or ``estop`` as after ``~/estop``), a ``bench_fault`` / ``bench_estop``
   event. Arming is refused while latched; :meth:`reset` is refused, with the reason, while
   the bit is still set, and once it has cleared releases the latch (disarmed: re-arming is
-  an explicit :meth:`arm`). ``not_ready`` while armed: valve neutral, disarmed, a
-  ``bench_not_ready`` event; it does not latch (not ready is a normal state of a bench: the
-  pump is off, the amplifier not yet enabled), so re-arming needs only :meth:`arm`. It
-  counts once the bench has reported ready since the arm, or :data:`NOT_READY_GRACE_NS`
-  after it (the amplifier is enabled by the arm itself). ``ignore``: reported only.
+  an explicit :meth:`arm`). ``not_ready`` while armed (the bench's valve is not live: its
+  ready bit clear, its own command watchdog tripped): the commands give 0 V (the valve
+  neutral) and the controller holds its integrators (a ``bench_not_ready`` event); ready
+  again within :data:`NOT_READY_DISARM_NS` (a host stall that tripped the bench's watchdog),
+  the command ramps in (``bench_ready``); not ready for longer, the plant disarms (re-arming
+  needs :meth:`arm`). It never latches (not ready is a normal state of a bench: the pump is
+  off, the amplifier not yet enabled), so no reset. Right after an arm (which enables the
+  amplifier) the bench has until it reports ready, or :data:`NOT_READY_GRACE_NS`, before
+  this counts. ``ignore``: reported only.
 - **Valve follows** (:attr:`Supervisor.valve_follows`, in ``plant_status`` and every safety
   event): armed, no bench condition, not neutral by the stale-command watchdog. While it is
   False the controller holds its integrators (anti-windup, docs/loop_protocol.md).
@@ -131,6 +135,8 @@ LATCHING_CONDITIONS = {"estop": STATE_ESTOP, "fault": STATE_FAULT}
 #: reported ready since (the arm enables the amplifier; its enable write is confirmed within
 #: the backend's connect time-out, 1 s by default).
 NOT_READY_GRACE_NS = 2_000_000_000
+#: Not ready while armed for this long disarms (shorter: neutral, then a ramp-in) [ns].
+NOT_READY_DISARM_NS = 1_000_000_000
 
 
 @dataclass(frozen=True)
@@ -362,6 +368,7 @@ class Supervisor:
         self.bench: dict[str, str] = {}          # the bench's status conditions now (meaning -> detail)
         self._armed_ns: int | None = None        # when armed last
         self._ready_since_arm = False            # the bench reported no not_ready since the arm
+        self._not_ready_since: int | None = None  # armed and not ready since (a bench_not_ready lapse)
         c = config
         tol = c.pressure_tolerance_Pa
         self._pressure_band = (c.pressure_min_Pa - tol, c.pressure_max_Pa + tol)
@@ -515,16 +522,28 @@ class Supervisor:
                 self._not_ready(now_ns, current["not_ready"])
         elif self.state == STATE_ARMED:
             self._ready_since_arm = True
+            self._neutral_phase_ended()           # the commands were 0 V while not ready: ramp in
+            if self._not_ready_since is not None:
+                self._not_ready_since = None
+                self._event("bench_ready", now_ns, None, "valve follows the controller again (ramp-in)",
+                            previous.get("not_ready", ""))
+        if self.state != STATE_ARMED:
+            self._not_ready_since = None
 
     def _not_ready(self, now_ns: int, detail: str) -> None:
-        """Armed while the bench reports not ready: disarm once it counts (see the module docstring)."""
+        """Armed while the bench reports not ready (see the module docstring)."""
+        self._neutral()
         if not self._ready_since_arm and self._armed_ns is not None and now_ns - self._armed_ns < NOT_READY_GRACE_NS:
             return                               # the arm's own enable not yet seen by the bench
-        self.state = STATE_DISARMED
-        self._neutral()
-        self.counters["bench_not_ready"] += 1
-        self._event("bench_not_ready", now_ns, None, "valve neutral, disarmed; arm again once the bench is ready",
-                    detail)
+        if self._not_ready_since is None:
+            self._not_ready_since = now_ns
+            self.counters["bench_not_ready"] += 1
+            self._event("bench_not_ready", now_ns, None, "valve neutral, integrators held; disarmed if not ready "
+                        f"for {NOT_READY_DISARM_NS * 1e-9:g} s", detail)
+        elif now_ns - self._not_ready_since >= NOT_READY_DISARM_NS:
+            self._not_ready_since = None
+            self.disarm(now_ns, f"the bench not ready for {NOT_READY_DISARM_NS * 1e-9:g} s ({detail}); arm again "
+                        "once it is ready")
 
     def _refuse_request(self, now_ns: int, what: str, reason: str) -> Verdict:
         self.counters[f"refused_{what}"] += 1
@@ -618,6 +637,12 @@ class Supervisor:
                                 f"command for stamp {stamp_ns} is {age * 1e-9:.6f} s old > stale timeout "
                                 f"{timeout * 1e-9:g} s; {self.counters['dropped_stale']} dropped so far")
                 return None
+        if self.bench:                           # armed, the bench not ready: neutral
+            self.counters["commands_while_not_ready"] += 1
+            self._neutral()
+            self._last_applied_ns = now_ns
+            self._note_applied(now_ns, stamp_ns)
+            return 0.0
         u = float(u_V)
         if not math.isfinite(u):
             self.counters["not_finite_command"] += 1

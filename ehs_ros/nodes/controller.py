@@ -28,7 +28,8 @@ Modes:
   a late sample up to ``late_wait_fraction*tau``.
   ``timing: ros_timer`` uses an rclpy timer at an arbitrary phase.
 
-Anti-windup: the node reads ``valve_follows`` from the plant's ``safety_events`` and
+Anti-windup (realtime; lockstep reproduces the offline simulator, which has no neutral
+phases): the node reads ``valve_follows`` from the plant's ``safety_events`` and
 ``plant_status`` (its supervisor's: armed, no bench fault or e-stop, not neutral by the
 stale-command watchdog) and, while it is False, holds the law's memory (the PID's integral;
 :attr:`ehs_ros.control.Controller.hold`); ``controller_status`` says ``integrators_held``.
@@ -425,13 +426,17 @@ class ControllerNode(ManagedLoopNode):
         self.plant_backend: tuple[str, bool] | None = None
         self.sub_plant_settings = n.create_subscription(String, topics.topic("plant_settings").name,
                                                         self._on_plant_settings, topics.topic_qos("plant_settings"))
-        # Anti-windup: whether the plant's valve follows this controller (its supervisor's
+        # Anti-windup (realtime): whether the plant's valve follows this controller (its supervisor's
         # valve_follows, in every safety event and in plant_status; the higher event count wins).
+        # Not in lockstep: that loop reproduces the offline simulator bit for bit, and a hold
+        # timed by the delivery of another topic would not.
         self.valve_follows = ValveFollows()
-        self.sub_safety_events = n.create_subscription(String, topics.topic("safety_events").name,
-                                                       self._on_valve_follows, topics.topic_qos("safety_events"))
-        self.sub_plant_status = n.create_subscription(String, topics.topic("plant_status").name,
-                                                      self._on_valve_follows, topics.topic_qos("plant_status"))
+        self.sub_safety_events = self.sub_plant_status = None
+        if self.mode == "realtime":
+            self.sub_safety_events = n.create_subscription(
+                String, topics.topic("safety_events").name, self._on_valve_follows, topics.topic_qos("safety_events"))
+            self.sub_plant_status = n.create_subscription(
+                String, topics.topic("plant_status").name, self._on_valve_follows, topics.topic_qos("plant_status"))
         self._publish_settings()
         self._status_timer = self.create_wall_timer(STATUS_PERIOD_S, self.publish_status)
         self.log.info(f"{self.mode} controller at {self.period.rate_hz:g} Hz: law {self.settings.law}, "
@@ -460,8 +465,11 @@ class ControllerNode(ManagedLoopNode):
         with self._lock:
             if self.controller is not None:
                 self.controller.hold = not changed
-        self.log.info("the plant's valve follows again: integrators released" if changed else
-                      "the plant's valve does not follow (neutral): integrators held (anti-windup)")
+        if changed:           # (each logged at most once a second: a stalled loop may flap)
+            self.log.info("the plant's valve follows again: integrators released", throttle_duration_sec=1.0)
+        else:
+            self.log.info("the plant's valve does not follow (neutral): integrators held (anti-windup)",
+                          throttle_duration_sec=1.0)
 
     def _ensure_pressure_subscriptions(self) -> None:
         from sensor_msgs.msg import FluidPressure
