@@ -164,6 +164,7 @@ def test_not_ready_while_armed_is_neutral_then_ramps_in_or_disarms_without_a_lat
     sup = ramped()
     sup.bench_conditions(0, {})
     assert sup.arm(0).ok and applied(sup, 1, 2, 20.0) == [0.0, pytest.approx(1.0)]
+    sup.bench_conditions(2 * MS, {})                                   # ready after the arm
     sup.bench_conditions(3 * MS, NOT_READY)                            # a blip (the bench's watchdog)
     assert sup.armed and not sup.valve_follows and sup.events[-1].event == "bench_not_ready"
     assert sup.command(4 * MS, CTRL, 20.0) == 0.0                       # neutral while not ready
@@ -181,7 +182,12 @@ def test_not_ready_while_armed_is_neutral_then_ramps_in_or_disarms_without_a_lat
 
 
 def test_not_ready_right_after_the_arm_waits_for_the_bench_to_enable():
-    """The arm enables the amplifier: the bench reports ready a few readings later."""
+    """The arm enables the amplifier: the bench reports ready a few readings later (also when
+    the arm comes before the first sample, as the realtime plant's auto_arm does)."""
+    sup0 = Supervisor(config_for_plant(PLANT))
+    assert sup0.arm(0).ok
+    sup0.bench_conditions(MS, NOT_READY)
+    assert sup0.armed and [e.event for e in sup0.events] == ["armed"]
     sup = Supervisor(config_for_plant(PLANT))
     sup.bench_conditions(0, NOT_READY)                                 # disarmed, amplifier off: normal
     assert sup.state == "disarmed" and sup.events == [] and sup.arm(MS).ok

@@ -449,7 +449,7 @@ class Supervisor:
         self.state = STATE_ARMED
         self._neutral_by_watchdog = False
         self._armed_ns = now_ns
-        self._ready_since_arm = "not_ready" not in self.bench
+        self._ready_since_arm = False            # until a sample after the arm shows the bench ready
         self._neutral_phase_ended()
         self._event("armed", now_ns, None, "valve follows the paired controller",
                     f"paired with {self.paired}" if self.paired else "pairs with the first controller heard")

@@ -475,7 +475,7 @@ class PlantNode(ManagedLoopNode):
             if skipped:
                 text += f" [{skipped} more {event.event} event(s) in the last {LOG_THROTTLE_S:g} s not logged]"
             if event.event in ("armed", "paired", "reset", "commands_back", "sensors_valid", "bench_fault_cleared",
-                               "bench_estop_cleared"):
+                               "bench_estop_cleared", "bench_ready"):
                 self.log.info(text)
             else:
                 self.log.warning(text)
@@ -712,7 +712,7 @@ class PlantNode(ManagedLoopNode):
         now = self._now()
         fault = self.supervisor.check_measurement(now, y, v, p1, p2, f, faults)
         self.supervisor.bench_conditions(now, self.backend.take_conditions())   # fault, e-stop, not ready
-        if not self.supervisor.armed:
+        if not self.supervisor.armed or self.supervisor.bench:
             self.backend.neutral(t_ns)
         self._t_ns = stamp_ns
         if self.supervisor.events:
