@@ -319,6 +319,7 @@ def test_a_chunk_whose_crc_fails_is_refused_or_skipped_with_a_warning(tmp_path: 
         got = read_all(bag)
         (problem,) = bag.problems
         assert "CRC mismatch" in problem and bag.message_count == len(got)
+        assert bag.unreadable == {str(mcap): len(expected(schedule(2000))) - len(got)}
     full = expected(schedule(2000))
     assert 0 < len(got) < len(full) and got[-1] == full[-1]
     assert main(["replay", str(bag_dir), "--info"]) == 2

@@ -95,3 +95,11 @@ def test_a_volatile_reliable_topic_keeps_a_deeper_history_bounded_in_bytes() -> 
     assert delivery_depth(10, "volatile", 4 << 20) == 10               # 4 MiB images: not 1000 of them
     assert delivery_depth(10, "volatile", DELIVERY_HISTORY_BYTES / 100) == 100
     assert delivery_depth(5000, "volatile", 120.0) == 5000             # never less than asked for
+
+
+def test_unreadable_messages_of_a_damaged_bag_are_a_loss_known_or_not() -> None:
+    ledger = DeliveryLedger()
+    ledger.unreadable.update({"run_0.mcap": 120, "run_1.mcap": None})
+    assert ledger.losses(strict=False) == 121                 # the unknown count: at least one
+    assert "120+ UNREADABLE in the bag (run_0.mcap: 120, run_1.mcap: an unknown number)" in \
+        ledger.final_line(0, 0.1)

@@ -229,6 +229,9 @@ class BagReader:
         self.path = Path(path)
         self.best_effort = best_effort
         self.problems: list[str] = []
+        #: Best effort: messages of each damaged or missing file that cannot be read
+        #: (None: the file does not say how many), by file.
+        self.unreadable: dict[str, int | None] = {}
         self.metadata: BagMetadata | None = None
         self._errors = _reader_errors()
         self._storages: list[_Storage] = []
@@ -284,6 +287,8 @@ class BagReader:
                     if candidate.is_file():
                         files.append(candidate)
                     else:
+                        listed = [f.message_count for f in self.metadata.files if f.path == relative]
+                        self.unreadable[str(candidate)] = listed[0] if listed else None
                         self._fail(candidate, "missing: listed in metadata.yaml but not found")
             else:
                 files = sorted((p for p in path.iterdir() if p.is_file() and (
@@ -371,7 +376,9 @@ class BagReader:
         from .verify import scan_file
 
         salvaged = _SalvagedMcap(actual, scan if scan is not None else scan_file(actual))
+        self.unreadable[str(file)] = salvaged._scan.health.messages_lost
         if not salvaged.channels:
+            self.unreadable[str(file)] = None
             self._fail(file, problem + "; nothing readable")
             return
         self.problems.append(f"{file}: {problem}; read {sum(salvaged.counts.values())} messages "

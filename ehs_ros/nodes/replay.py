@@ -161,6 +161,7 @@ class ReplayNode:
         self.options = PlayOptions(**options)
         overrides = load_qos_overrides(overrides_path) if overrides_path else {}
 
+        self.ledger = DeliveryLedger()
         try:
             self._bag = bag = open_bag(bag_path, best_effort=best_effort)
             bag_topics = bag.topics
@@ -168,6 +169,7 @@ class ReplayNode:
             raise ConfigError(f"cannot read bag: {exc}") from None
         for problem in bag.problems:
             self.log.warning(f"best effort: {problem}" if best_effort else problem)
+        self.ledger.unreadable.update(bag.unreadable)
         chosen, missing = select_topics(bag_topics, self.options)
         if namespace:
             try:
@@ -183,7 +185,6 @@ class ReplayNode:
 
         self._publish_raw: dict[str, Any] = {}
         self.publishers: dict[str, Any] = {}
-        self.ledger = DeliveryLedger()
         self._delivery: dict[str, TopicDelivery] = {}
         average_bytes = sum(p.stat().st_size for p in bag.files if p.exists()) / max(1, bag.message_count)
         playable = []

@@ -16,6 +16,7 @@ confirm is counted, never hidden:
   under ``strict``;
 - ``unconfirmed``: a best-effort topic (no acknowledgements exist), reported, not a loss;
 - ``skipped``: a topic of the bag that was not played (type not installed, not CDR), a loss;
+  ``unreadable``: best effort, the messages of a damaged or missing bag file, a loss;
   ``replaced``: the bag's /clock when ``clock`` publishes it from the bag time, not a loss.
 
 :meth:`DeliveryLedger.final_line` is the replay's last line; :meth:`DeliveryLedger.losses`
@@ -110,6 +111,7 @@ class DeliveryLedger:
     topics: dict[str, TopicDelivery] = field(default_factory=dict)
     skipped: dict[str, tuple[int, str]] = field(default_factory=dict)    # topic -> (messages, why)
     replaced: dict[str, int] = field(default_factory=dict)               # topic -> messages
+    unreadable: dict[str, int | None] = field(default_factory=dict)      # bag file -> messages (None: unknown)
 
     def add_topic(self, name: str, reliable: bool, depth: int, keep_all: bool = False) -> TopicDelivery:
         delivery = TopicDelivery(name, reliable, KEEP_ALL_BATCH if keep_all else (depth or DEFAULT_BATCH))
@@ -133,6 +135,7 @@ class DeliveryLedger:
         """Messages known not delivered: skipped and not acknowledged; with ``strict`` also
         those published while no subscriber was matched."""
         lost = sum(n for n, _ in self.skipped.values()) + self._sum("not_acknowledged")
+        lost += sum(1 if n is None else n for n in self.unreadable.values())   # unknown: at least one
         return lost + (self._sum("unmatched") if strict else 0)
 
     def final_line(self, played_topics: int, seconds: float, stopped: bool = False) -> str:
@@ -146,6 +149,11 @@ class DeliveryLedger:
             by_topic = {t.name: getattr(t, attribute) for t in self.topics.values() if getattr(t, attribute)}
             if by_topic:
                 parts.append(f"{sum(by_topic.values())} {what} ({_by_topic(by_topic)})")
+        if self.unreadable:
+            known = sum(n or 0 for n in self.unreadable.values())
+            parts.append(f"{known}{'+' if None in self.unreadable.values() else ''} UNREADABLE in the bag ("
+                         + ", ".join(f"{f}: {'an unknown number' if n is None else n}"
+                                     for f, n in sorted(self.unreadable.items())) + ")")
         if self.skipped:
             parts.append(f"{sum(n for n, _ in self.skipped.values())} NOT PLAYED ("
                          + ", ".join(f"{t}: {n}, {why}" for t, (n, why) in sorted(self.skipped.items())) + ")")
