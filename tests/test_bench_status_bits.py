@@ -98,7 +98,7 @@ def test_the_bench_fault_and_estop_bits_latch_neutral_hold_the_integrators_and_r
         events = Events(listener)
         assert listener.wait_until(lambda: bench.status()["command_V"] != 0.0, START_TIMEOUT_S), (
             plant.output()[-3000:], controller.output()[-3000:])
-        assert _state(listener) == "armed"
+        assert listener.wait_until(lambda: _state(listener) == "armed", WAIT_S), _status(listener, "plant_status")
         _held_status(listener, False)
 
         # -- the fault bit, the stack armed
