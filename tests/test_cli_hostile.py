@@ -52,6 +52,7 @@ CASES: list[tuple[list[str], str]] = [
     (["replay", str(SAMPLE), "--node-name", "9lives"], "must be a ROS node name"),
     *[(["tune", "levant", opt, v, "--out", "{tmp}/g.yaml"], opt) for opt, v in (   # were: ValueError, OverflowError
         ("--seed", "-1"), ("--seed", "9" * 26), ("--popsize", "9" * 26), ("--maxiter", "0"), ("--workers", "9" * 26))],
+    (["tune", "levant", "--duration", "1e300", "--out", "{tmp}/g.yaml"], "RK4 substeps in all"),   # ran forever
     (["virtual-bench", "--watchdog", "1e300"], "--watchdog=1e+300: must be a finite number in [0, 1e+09]"),
     (["virtual-bench", "--seed", "-1"], "--seed=-1: must be an integer in [0, 2**32 - 1]"),
     # path traversal and names

@@ -67,6 +67,8 @@ def run(args: argparse.Namespace) -> int:
     from ..control import DERIVATIVE_SOURCES
     if args.derivative_source not in DERIVATIVE_SOURCES:
         raise ConfigError(f"--derivative-source={args.derivative_source!r}: allowed: {', '.join(DERIVATIVE_SOURCES)}")
+    steps = problem.duration_s / problem.tau_s      # one evaluation (a 1e300 s one ran forever)
+    preflight.check_work(steps, f"--duration={problem.duration_s:g} s at --tau={problem.tau_s:g} s, one evaluation")
     if problem.start_note:
         print(f"tune: {problem.start_note}", file=sys.stderr)
     out = preflight.output_file(args.out or Path("out/tune") / f"{args.law}-s{problem.scenario.id}.params.yaml",
