@@ -50,7 +50,10 @@ Diagnostics: /diagnostics about once a second (ehs_ros.loop.diagnostics).
 Faults: an invalid parameter fails configure (with autostart: the message naming the value
 and what is allowed on stderr, exit code 2). A plant state that is not finite or outside the physical bounds stops
 the run with a message naming the state. Any fault sets the valve to neutral (u = 0 V), is
-logged, and ends the node with exit code 1.
+logged, and ends the node with exit code 1. A bench's status conditions (the backend's
+``take_conditions()``: fault, e-stop, not ready) go to the supervisor with every sample; its
+"Bench status" rules (ehs_ros.loop.supervisor) put the valve neutral and latch or disarm, and
+the run goes on.
 
 Parameters: see msgs_config/plant.params.yaml (all read-only).
 """
