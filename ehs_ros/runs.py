@@ -37,6 +37,8 @@ RUN_TOPIC_KEYS = ("diagnostics", "joint_state", "valve_voltage", "chamber_pressu
                   "controller_settings", "plant_settings")
 # The plant supervisor's events (JSON strings), read beside the run's topics.
 SAFETY_EVENTS_KEY = "safety_events"
+#: The controller's status (JSON): its ``pairing`` tells which controller the plant paired with.
+CONTROLLER_STATUS_KEY = "controller_status"
 #: What the supervisor's action says when it put the valve neutral (e-stop, disarm, a soft
 #: stroke or pressure limit, a sensor or state fault, a stale or non-finite command:
 #: ehs_ros/loop/supervisor.py): from then on the recording is not the law's closed loop.
@@ -212,6 +214,21 @@ def _safety_events(texts: Sequence[str], first_stamp_ns: int | None) -> list[dic
     return events
 
 
+def _paired_identities(events: Sequence[Mapping[str, Any]], statuses: Sequence[Any]) -> set[str]:
+    """The identities of the controllers the plant paired with: the ``pairing`` of its
+    ``paired`` events, matched with the controllers' status (each says the pairing it holds).
+    Empty when the bag does not tell (older bags, no status recorded): then every controller
+    settings message counts."""
+    pairings = {e["value"].get("pairing") for e in events
+                if e.get("event") == "paired" and isinstance(e.get("value"), dict)}
+    identities = set()
+    for status in statuses:
+        if isinstance(status, dict) and isinstance(status.get("pairing"), dict) and \
+                status["pairing"].get("pairing") in pairings and status.get("identity"):
+            identities.add(str(status["identity"]))
+    return identities
+
+
 def _json_or_none(text: str | None) -> Any:
     if text is None:
         return None
@@ -271,7 +288,7 @@ def read_run(bag_dir: str | Path, namespace: str | None = None, progress: bool |
 def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None) -> RecordedRun:
     present = bag.topics
     ns = _resolve_namespace(bag_dir, present, namespace)
-    by_topic = {topics.topic_name(k, ns): k for k in (*RUN_TOPIC_KEYS, SAFETY_EVENTS_KEY)}
+    by_topic = {topics.topic_name(k, ns): k for k in (*RUN_TOPIC_KEYS, SAFETY_EVENTS_KEY, CONTROLLER_STATUS_KEY)}
     types: dict[str, str] = {}
     for name, key in by_topic.items():
         info = present.get(name)
@@ -308,18 +325,26 @@ def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None)
 
     settings: dict[str, dict[str, Any]] = {}
     texts: dict[str, list[str]] = {"controller_settings": [], "plant_settings": []}
+    events = [fallback(SAFETY_EVENTS_KEY)(raw).data for raw in raws[SAFETY_EVENTS_KEY]]
+    paired = _paired_identities(_safety_events(events, None), [_json_or_none(fallback(CONTROLLER_STATUS_KEY)(raw).data)
+                                                                for raw in raws[CONTROLLER_STATUS_KEY]])
     for key in ("controller_settings", "plant_settings"):
         for raw in raws[key]:
             text = fallback(key)(raw).data
-            texts[key].append(text)
             try:
                 value = json.loads(text)
             except json.JSONDecodeError as exc:
                 raise RunReadError(f"{bag_dir}: {topics.topic_name(key, ns)} is not JSON: {exc}") from exc
+            if key == "controller_settings" and paired and isinstance(value, dict) and \
+                    value.get("identity") not in paired:
+                continue        # another controller on the loop's topics (not paired): not the run's
+            texts[key].append(text)
             settings[key] = value if isinstance(value, dict) else {"settings": value}
     custom = {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in bag.custom_data.items()}
     completeness = _json_or_none(custom.get("ehs_ros.completeness"))
     history = _json_or_none(custom.get("controller.settings_history"))
+    if isinstance(history, list) and paired:
+        history = [h for h in history if not isinstance(h, dict) or h.get("identity") in paired]
     if not isinstance(history, list):
         history = [_json_or_none(text) or {"settings": text} for text in texts["controller_settings"]]
     for key, prefix in (("controller_settings", "controller."), ("plant_settings", "plant.")):
@@ -357,7 +382,7 @@ def _read(bag: Any, bag_dir: Path, namespace: str | None, progress: bool | None)
         stamps, ia, ib = np.intersect1d(pa[0], pb[0], assume_unique=False, return_indices=True)
         chamber = {"stamp_ns": stamps, "stamp_s": _seconds(stamps), "P1_Pa": pa[1][ia], "P2_Pa": pb[1][ib]}
     first_stamp = int(joint_state["stamp_ns"][0]) if joint_state["stamp_ns"].size else None
-    safety = _safety_events([fallback(SAFETY_EVENTS_KEY)(raw).data for raw in raws[SAFETY_EVENTS_KEY]], first_stamp)
+    safety = _safety_events(events, first_stamp)
     return RecordedRun(
         bag_dir=bag_dir, diagnostics=diagnostics, joint_state=joint_state, valve_voltage=valve_voltage,
         controller_settings=settings.get("controller_settings", {}),

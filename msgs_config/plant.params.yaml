@@ -30,7 +30,7 @@ plant:
     wait_for_recorder: false  # realtime: take no sample before the recorder is ready and matched by every per-step publisher (a realtime sample cannot be re-sent); give up after recorder_timeout_s; true or false
     recorder_timeout_s: 30.0  # lockstep with recorder_window > 0: give up after the recorder held the loop this long without progress; realtime with wait_for_recorder: after this long without the recorder at start; a number > 0 [s]
     auto_arm: true  # arm once at start (default: true for the sim backend, false otherwise); true or false
-    controller: ''  # the only controller node accepted (fully qualified, or a bare name); '' = the first heard when armed; a string
+    controller: ''  # the only controller node that may pair (fully qualified, or a bare name); '' = the one publisher of the command topic when it asks (plant/pair); a string
     valve_limit_V: 100.0  # valve command saturation |u| <= this; at most the valve's full scale (Table 1); a number in (0, 100] [V]
     slew_rate_V_per_s: 0.0  # largest rate of change of the valve command; 0 = off; a number >= 0 [V/s]
     neutral_ramp_V_per_s: 736.1  # realtime: after every neutral phase (arm, re-arm, a fresh command after the stale-command neutral) the command ramps in from 0 V: |u| grows at most this fast; 0 = off; not used in lockstep (default: 100 V in 10 periods of the hydraulic natural frequency of the plant file, ehs_ros/loop/supervisor.py); a number >= 0 [V/s]

@@ -57,9 +57,14 @@ topics:
     type: sensor_msgs/msg/JointState
     qos: control
     doc: >-
-      Servo-valve command voltage u [V] in effort[0], joint name "servo_valve". header.stamp
-      is the stamp of the measurement this command answers (no stamped scalar exists in the
-      common interfaces; JointState is what forward command controllers use).
+      Servo-valve command voltage u [V] in effort[0], joint name "servo_valve"; effort[1],
+      name "pairing_token", the pairing token the plant granted this controller (plant/pair,
+      std_srvs/srv/Trigger; a random integer in [1, 2**53), exact as a float64; NaN before a
+      pairing: the plant refuses a command without its token). header.stamp is the stamp of
+      the measurement this command answers; header.frame_id is empty (it carries no identity).
+      JointState because the common interfaces have no stamped scalar (ros2_control's
+      forward_command_controller takes an unstamped std_msgs/Float64MultiArray on
+      ~/commands instead); a reader that takes effort[0] reads u.
   diagnostics:
     name: controller/diagnostics
     type: diagnostic_msgs/msg/DiagnosticArray

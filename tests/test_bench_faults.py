@@ -20,7 +20,6 @@ asserted; waits are generous.
 from __future__ import annotations
 
 import json
-import math
 import time
 from contextlib import ExitStack
 from pathlib import Path
@@ -37,7 +36,7 @@ from ehs_ros.runs import read_run
 from ehs_ros.virtual_bench import spawn
 
 from test_backend_nodes import RATE_HZ, _controller_params, _plant_params, trigger_request
-from test_nodes_protocol import _command
+from ehs_ros.nodes._harness import valve_command
 
 pytestmark = [pytest.mark.ros, pytest.mark.slow]
 
@@ -203,7 +202,8 @@ def test_one_loop_through_the_fault_list(tmp_path: Path) -> None:
             plant.output()[-3000:], controller.output()[-3000:])
         tracked_until = listener.array("diagnostics")[-1, COL["t_s"]]
         start = [e["event"] for e in events.all()]
-        assert start[:2] == ["armed", "paired"] and set(start) <= BENIGN, (events.all(), plant.output()[-3000:])
+        # (the pairing may come before the listener hears the plant's events)
+        assert "armed" in start and set(start) <= BENIGN, (events.all(), plant.output()[-3000:])
 
         # -- 1: a frozen sensor is detected: neutral, disarmed, samples withheld; back, re-armed.
         mark = len(events.all())
@@ -262,21 +262,27 @@ def test_one_loop_through_the_fault_list(tmp_path: Path) -> None:
         assert (listener.latest_json("plant_status") or {})["backend"]["connection_losses"] >= 1
         _rearm(listener, events, plant, bench)
 
-        # -- 6: a NaN command (with the paired controller's identity) -> neutral for it, reported.
+        # -- 6: a second publisher with the paired controller's token, copied from the wire, and
+        #       1e6 V commands (case 3 of issue 18): named, valve neutral, disarmed; never applied.
         mark = len(events.all())
-        identity = listener.latest_json("plant_status")["supervisor"]["paired_controller"]
+        (token,) = [t for t in listener.valve_tokens if t is not None]
+        saturated = (listener.latest_json("plant_status") or {})["supervisor"]["counters"].get("saturated", 0)
         rogue = listener.publisher("valve_voltage")
         assert listener.wait_until(lambda: rogue.get_subscription_count() >= 1, WAIT_S)
 
-        def nan_sent() -> bool:
+        def spoofed() -> bool:
             rows = listener.rows["joint_state"]
             if rows:
-                rogue.publish(_command(rows[-1][0], math.nan, identity))
-            return bool(events.named("command_not_finite"))
+                rogue.publish(valve_command(rows[-1][0], 1e6, token))
+            return bool(events.named("second_publisher"))
 
-        assert listener.wait_until(nan_sent, WAIT_S, poll=0.005), events.all()[mark:]
-        bad = events.named("command_not_finite")[0]
-        assert bad["value"] == "nan" and bad["action"] == "valve neutral for this command"
+        assert listener.wait_until(spoofed, WAIT_S, poll=0.005), events.all()[mark:]
+        second = events.named("second_publisher")[0]
+        assert second["action"] == "valve neutral, disarmed", second
+        assert listener.wait_until(lambda: bench.status()["command_V"] == 0.0, WAIT_S)
+        time.sleep(0.5)
+        status = listener.latest_json("plant_status")
+        assert status["supervisor"]["counters"].get("saturated", 0) == saturated, status   # no 1e6 V applied
 
         # -- 7: while a second node publishes on the command topic, arming is refused.
         assert _call(listener, "disarm").success
@@ -304,7 +310,7 @@ def test_one_loop_through_the_fault_list(tmp_path: Path) -> None:
     assert recorded[:len(heard)] == heard
     names = [e["event"] for e in recorded]
     for name in ("sensor_fault", "sensors_valid", "pressure_limit", "estop", "arm_refused", "reset", "disarmed",
-                 "command_not_finite", "no_fresh_command"):
+                 "second_publisher", "no_fresh_command"):
         assert name in names, (name, names)
     assert names.count("armed") >= 7                                          # start + 6 re-arms
     details = " | ".join(e["detail"] for e in recorded)
@@ -342,4 +348,4 @@ def test_the_soft_stroke_limit_puts_the_valve_neutral(tmp_path: Path) -> None:
     _, recorded = _check_bag(bag_dir, recorder_log)
     assert recorded[:len(heard)] == heard
     names = [e["event"] for e in recorded if e["event"] not in BENIGN - {"armed", "paired"}]
-    assert names[:3] == ["armed", "paired", "stroke_limit"], names
+    assert "stroke_limit" in names and set(names[:names.index("stroke_limit")]) <= {"armed", "paired"}, names

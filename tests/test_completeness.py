@@ -555,3 +555,25 @@ def test_realtime_controller_killed_before_its_final_status_is_incomplete_and_na
     assert not any("another publisher" in w for w in r["warnings"]), r["warnings"]
     status(t, "/controller", {k: 1000 for k in CONTROLLER})     # had it arrived: complete
     assert t.report()["complete"] is True
+
+
+def test_two_plants_on_one_loop_s_topics_are_never_complete_whatever_the_counts() -> None:
+    """Two plants colliding on one domain (issue 18, case 2): two instances whose statuses
+    sum to what the bag holds (duplicated stamps pass as resends) would look complete; more
+    than one publisher at once on a per-step topic says otherwise."""
+    t = lockstep_tracker(samples=100)
+    feed(t, range(100))
+    feed(t, range(100), keys=PLANT)                      # the second plant's samples
+    status(t, "/plant", {k: 100 for k in PLANT}, identity="/plant#a")
+    status(t, "/plant", {k: 100 for k in PLANT}, identity="/plant#b")
+    status(t, "/controller", {k: 100 for k in CONTROLLER})
+    assert t.report()["complete"] is True                # what the counts alone say
+    assert t.note_publishers(N["joint_state"], ["/plant", "/plant"]) is True
+    assert t.note_publishers(N["joint_state"], ["/plant", "/plant"]) is False      # reported once
+    assert t.note_publishers(N["clock"], ["/plant", "/other/plant"]) is False      # /clock: its own warning
+    assert t.note_publishers(N["valve_voltage"], ["/controller"]) is False         # one: nothing to say
+    r = t.report()
+    assert r["complete"] is False
+    assert r["mixed_publishers"] == {N["joint_state"]: ["/plant", "/plant"]}
+    assert f"{N['joint_state']}: 2 publishers at once (/plant, /plant): the bag mixes their messages" in \
+        " ".join(r["problems"])

@@ -140,9 +140,8 @@ def _per_step_messages(k: int) -> dict[str, bytes]:
     stamp = k * 1_000_000
     joint = JointState(name=["cylinder"], position=[k * 1e-3], velocity=[0.5], effort=[-1.0])
     joint.header.stamp.sec, joint.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
-    valve = JointState(name=["servo_valve"], effort=[k * 0.01])
+    valve = JointState(name=["servo_valve", "pairing_token"], effort=[k * 0.01, 12345.0])
     valve.header.stamp = joint.header.stamp
-    valve.header.frame_id = "/controller#1"
     pressure = FluidPressure(fluid_pressure=1e6 + k)
     pressure.header.stamp = joint.header.stamp
     clock = Clock(clock=joint.header.stamp)
@@ -378,8 +377,7 @@ def test_a_rogue_controller_on_the_domain_never_reaches_the_composed_plant(tmp_p
 
         def attack() -> None:
             rogue = listener.publisher("valve_voltage")   # after arming: arming is refused with it
-            msg = JointState(name=["servo_valve"], effort=[100.0])
-            msg.header.frame_id = "/rogue#00000000"
+            msg = JointState(name=["servo_valve", "pairing_token"], effort=[100.0, 1.0])
             k = 0
             while not stop.is_set():
                 msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(k * 1_000_000, 1_000_000_000)
@@ -411,7 +409,8 @@ def test_a_rogue_controller_on_the_domain_never_reaches_the_composed_plant(tmp_p
     assert status["final"] and status["state"] == "done"
     refused = {k: v for k, v in status["supervisor"]["counters"].items() if k.startswith("refused") and v}
     assert refused == {}, status["supervisor"]
-    assert status["supervisor"]["refused_identities"] == {} and status["ignored_commands"] == 0
+    assert status["supervisor"]["refused_commands"] == {} and status["ignored_commands"] == 0
+    assert status["supervisor"]["counters"].get("second_publisher", 0) == 0
 
 
 # ---------------------------------------------------------------- the per-node hand-off, no ROS

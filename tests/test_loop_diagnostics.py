@@ -15,7 +15,7 @@ def _plant(**changes):
         "mode": "realtime", "state": "running", "samples": 1000, "withheld_samples": 0,
         "valve_command_V": 1.5, "sensors_valid": True,
         "supervisor": {"state": "armed", "paired_controller": "/controller#02",
-                       "counters": {"watchdog_neutral": 0, "dropped_stale": 0, "refused_identity": 0},
+                       "counters": {"watchdog_neutral": 0, "dropped_stale": 0, "refused_token": 0},
                        "last_event": {"event": "armed", "detail": ""}},
         "backend": {"backend": "sim", "state": "active"},
         "realtime": {"missed_deadlines": 0},
@@ -84,7 +84,8 @@ def test_errors(changes, reason):
     ({"realtime__missed_deadlines": 3}, "3 deadlines missed since the last report"),
     ({"supervisor__counters__watchdog_neutral": 1}, "1 watchdog trips"),
     ({"supervisor__counters__dropped_stale": 2}, "2 stale commands dropped"),
-    ({"supervisor__counters__refused_identity": 5}, "5 commands of another controller refused"),
+    ({"supervisor__counters__refused_token": 5}, "5 commands without the pairing token refused"),
+    ({"supervisor__counters__second_publisher": 1}, "1 second publishers on the command topic"),
     ({"withheld_samples": 4}, "4 samples withheld"),
 ])
 def test_warnings_name_what_grew_since_the_last_report(changes, reason):

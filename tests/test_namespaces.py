@@ -222,6 +222,6 @@ def test_two_namespaced_loops_share_a_domain_without_cross_talk(tmp_path: Path) 
         assert status["final"] and status["state"] == "done"
         counters = status["supervisor"]["counters"]
         refused = {k: v for k, v in counters.items() if k.startswith("refused") and v}
-        assert refused == {} and status["supervisor"]["refused_identities"] == {}, status["supervisor"]
+        assert refused == {} and status["supervisor"]["refused_commands"] == {}, status["supervisor"]
         assert status["ignored_commands"] == 0
         assert status["supervisor"]["paired_controller"].startswith(f"{ns}/controller")

@@ -20,7 +20,7 @@ from ehs_ros.backends import BackendConfig
 from ehs_ros.backends.sim import SimBackend
 from ehs_ros.control import Controller, ControllerSettings
 from ehs_ros.model import N_MEASUREMENTS, PlantParameters
-from ehs_ros.nodes._harness import Listener
+from ehs_ros.nodes._harness import Listener, pairing_token, valve_command
 from ehs_ros.nodes._params import set_stamp
 from ehs_ros.nodes.controller import DIAGNOSTIC_FIELDS
 from ehs_ros.validation import check_period
@@ -31,13 +31,18 @@ START_TIMEOUT_S = 90.0
 COL = {name: i for i, name in enumerate(DIAGNOSTIC_FIELDS)}
 
 
-def _command(stamp_ns: int, u: float, identity: str = "/test/controller#0001"):
-    """A valve command as the controller sends it (its identity in header.frame_id)."""
-    from sensor_msgs.msg import JointState
-    msg = JointState(name=["servo_valve"], effort=[u])
-    set_stamp(msg.header.stamp, stamp_ns)
-    msg.header.frame_id = identity
-    return msg
+def pair(listener: Listener, timeout: float = 30.0) -> float:
+    """Pair with the plant as a controller does (its valve_voltage publisher made before): the
+    token. Asked again until the plant's graph shows the publisher."""
+    answer: list[str] = []
+
+    def granted() -> bool:
+        ok, message = listener.pair()
+        answer[:] = [message]
+        return ok
+
+    assert listener.wait_until(granted, timeout, poll=0.1), answer
+    return pairing_token(answer[0])
 
 
 @pytest.mark.timeout(200)
@@ -47,8 +52,20 @@ def test_lockstep_plant_waits_for_its_stamp_resends_and_goes_neutral_on_nan():
         valve = listener.publisher("valve_voltage")
         plant = stack.enter_context(listener.node_process("plant", {"lockstep_resend_s": 0.3}))
         joints = listener.rows["joint_state"]
+        token = pair(listener, START_TIMEOUT_S)           # the lockstep plant starts once paired
+        # Paired already: a second request (a restarted controller) is refused, naming the paired one.
+        ok, message = listener.pair()
+        assert not ok and message.startswith(f"the plant is paired with /{listener.prefix}/ehs_listener"), message
+
+        def _command(stamp_ns: int, u: float, token: float | None = token):
+            return valve_command(stamp_ns, u, token)
+
         assert listener.wait_until(lambda: len(joints) >= 1, START_TIMEOUT_S), plant.output()
         assert joints[0][0] == 0
+        # A spoofed token (and none at all) answering sample 0: refused, the sample not advanced.
+        valve.publish(_command(0, 100.0, token + 1))
+        valve.publish(_command(0, 100.0, None))
+        assert plant.wait_for_output("safety: command_refused: command ignored (not the pairing token", 5.0)
         # A command for another stamp is ignored; after 0.3 s the same sample comes again.
         valve.publish(_command(1_000_000, 10.0))
         assert listener.wait_until(lambda: len(joints) >= 2, 5.0), plant.output()
@@ -106,7 +123,7 @@ def test_lockstep_controller_answers_each_stamp_once_and_starts_over_at_stamp_0(
         assert listener.wait_until(lambda: len(commands) >= 4, 10.0), controller.output()
         assert listener.wait_until(lambda: listener.count("diagnostics") >= 4, 10.0)
         diag = listener.array("diagnostics")
-        identities, prefix = dict(listener.valve_identities), listener.prefix
+        tokens = dict(listener.valve_tokens)
         assert controller.stop() == 0
         assert "stopping after 3 steps (1 repeated stamps)" in controller.output()
         assert "the plant started a new run (stamp 0): controller state reset" in controller.output()
@@ -121,9 +138,8 @@ def test_lockstep_controller_answers_each_stamp_once_and_starts_over_at_stamp_0(
     assert list(diag[:, COL["u_V"]]) == [u0, u0, u1, u0]
     assert np.array_equal(diag[0], diag[1], equal_nan=True)
     assert math.isnan(diag[0, COL["period_s"]]) and diag[2, COL["period_s"]] > 0
-    # Every command names one controller session: "<fully qualified node name>#<session id>".
-    (identity,) = identities
-    assert identity.startswith(f"/{prefix}/controller#") and len(identity.rsplit("#", 1)[1]) == 8
+    # No plant to pair with: every command carries no token (NaN), which a plant refuses.
+    assert tokens == {None: 4}
 
 
 @pytest.mark.slow

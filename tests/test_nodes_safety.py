@@ -21,12 +21,12 @@ import pytest
 from ehs_ros.backends import BackendConfig
 from ehs_ros.backends.sim import SimBackend
 from ehs_ros.model import N_MEASUREMENTS, PlantParameters
-from ehs_ros.nodes._harness import Listener
+from ehs_ros.nodes._harness import Listener, valve_command
 from ehs_ros.nodes.controller import DIAGNOSTIC_FIELDS
 from ehs_ros.validation import check_period
 
 from test_nodes_loop import START_TIMEOUT_S, _offline, _scenario2_controller, _start_controller
-from test_nodes_protocol import _command
+from test_nodes_protocol import pair
 
 pytestmark = [pytest.mark.ros]
 
@@ -45,13 +45,14 @@ def _events(listener: Listener, name: str) -> list[dict]:
 
 
 class _Rogue(threading.Thread):
-    """A second controller: answers the latest sample the listener saw with +100 V."""
+    """A second controller: answers the latest sample the listener saw with +100 V and a
+    made-up pairing token."""
 
-    def __init__(self, listener: Listener, identity: str = "/rogue/controller#dead"):
+    def __init__(self, listener: Listener, token: float = 7.0):
         super().__init__(daemon=True)
         self.listener = listener
         self.publisher = listener.publisher("valve_voltage")
-        self.identity = identity
+        self.token = token
         self.sent = 0
         self.halt = threading.Event()
 
@@ -61,14 +62,17 @@ class _Rogue(threading.Thread):
         while not self.halt.is_set():
             if joints and joints[-1][0] != last:
                 last = joints[-1][0]
-                self.publisher.publish(_command(last, 100.0, self.identity))
+                self.publisher.publish(valve_command(last, 100.0, self.token))
                 self.sent += 1
             time.sleep(0.0002)
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(300)
-def test_a_second_controller_is_refused_and_counted_and_the_trajectory_stays_the_offline_one(scenario):
+def test_a_second_controller_is_refused_named_and_disarms_and_its_commands_never_act(scenario):
+    """A second publisher on the command topic mid-run: its commands (a made-up token) are
+    refused, it is named in a safety event, the valve goes neutral and the plant disarms (the
+    lockstep plant steps on, neutral); up to then the trajectory is the offline one."""
     tau, duration = 1e-3, 6.0
     n_samples = int(round(duration / tau)) + 1
     with ExitStack() as stack:
@@ -86,21 +90,25 @@ def test_a_second_controller_is_refused_and_counted_and_the_trajectory_stays_the
         status = _final_status(listener)
         assert listener.wait_until(lambda: listener.count("diagnostics") >= n_samples, 30.0)
         time.sleep(0.2)
-        diag = listener.array("diagnostics")
         joint = listener.array("joint_state")
-        refusals = _events(listener, "command_refused")
+        seconds = _events(listener, "second_publisher")
     assert rogue.sent > 0
     counters = status["supervisor"]["counters"]
-    assert counters["refused_identity"] > 0
-    assert status["supervisor"]["refused_identities"]["/rogue/controller#dead"] == counters["refused_identity"]
-    assert status["supervisor"]["paired_controller"].split("#")[0].endswith("/controller")
-    assert refusals and refusals[0]["value"] == "/rogue/controller#dead" and refusals[0]["action"] == "command ignored"
-    assert f"{counters['refused_identity']} refused (foreign controller)" in plant.output()
+    assert counters["second_publisher"] >= 1 and status["supervisor"]["state"] == "disarmed"
+    first = seconds[0]
+    assert first["action"] == "valve neutral, disarmed"
+    # Named (the graph may know the endpoint a moment before its node's name: then once more).
+    assert any(f"/{listener.prefix}/ehs_listener" in e["value"] and f"/{listener.prefix}/controller (paired)"
+               in e["value"] for e in seconds), seconds
+    assert "second publisher(s) on the command topic" in plant.output()
+    assert "safety: second_publisher: valve neutral, disarmed" in plant.output()
+    # Up to the sample current at the disarm, every applied command was the paired controller's.
     offline = _offline(scenario, tau, "ideal", duration)
-    n = len(offline.t)
-    assert np.array_equal(diag[:n, COL["e_m"]], offline.e)
-    assert np.array_equal(diag[:n, COL["u_V"]], offline.u)
-    assert np.array_equal(joint[:n, 1], offline.y)
+    _, first_index = np.unique(joint[:, 0], return_index=True)
+    joint = joint[np.sort(first_index)]
+    k = int(np.searchsorted(joint[:, 0], first["stamp_ns"]))
+    assert k > 20
+    assert np.array_equal(joint[:k + 1, 1], offline.y[:k + 1])
 
 
 @pytest.mark.timeout(200)
@@ -121,15 +129,18 @@ def test_arming_is_refused_while_another_node_publishes_on_the_command_topic():
         valve = listener.publisher("valve_voltage")
         plant = stack.enter_context(listener.node_process("plant", {}))
         assert plant.wait_for_output("not starting: arming refused", START_TIMEOUT_S), plant.output()
-        assert "2 nodes publish on the command topic" in plant.output()
+        assert "2 publishers on the command topic" in plant.output()
         assert listener.count("joint_state") == 0
         client = listener.node.create_client(Trigger, f"/{listener.prefix}/plant/arm")
         assert client.wait_for_service(timeout_sec=20.0)
         answer = listener.call(lambda: client.call_async(Trigger.Request()), timeout=10.0)
-        assert not answer.success and "2 nodes publish on the command topic" in answer.message
+        assert not answer.success and "2 publishers on the command topic" in answer.message
         assert f"/{listener.prefix}/other_controller" in answer.message
-        # The second publisher leaves: the plant arms (auto_arm) and starts.
+        ok, message = listener.pair()                                 # pairing is refused too
+        assert not ok and "2 publishers on the command topic" in message, message
+        # The second publisher leaves: the plant arms (auto_arm), pairs and starts.
         other.destroy_publisher(other_pub)
+        pair(listener)
         assert listener.wait_until(lambda: listener.count("joint_state") >= 1, 30.0), plant.output()
         assert valve.get_subscription_count() >= 1
 
@@ -141,20 +152,21 @@ def test_a_1e6_volt_command_is_saturated_and_a_rogue_identity_does_not_advance_t
         valve = listener.publisher("valve_voltage")
         plant = stack.enter_context(listener.node_process("plant", {"lockstep_resend_s": 0.3}))
         joints = listener.rows["joint_state"]
+        token = pair(listener, START_TIMEOUT_S)
         assert listener.wait_until(lambda: len(joints) >= 1, START_TIMEOUT_S), plant.output()
         assert listener.wait_until(lambda: valve.get_subscription_count() >= 1, 20.0)
-        valve.publish(_command(0, 1e6))                               # pairs, saturated to 100 V
+        valve.publish(valve_command(0, 1e6, token))                   # saturated to 100 V
         assert listener.wait_until(lambda: any(r[0] == 1_000_000 for r in joints), 10.0), plant.output()
-        valve.publish(_command(1_000_000, 5.0, "/rogue#0bad"))        # right stamp, wrong identity
+        valve.publish(valve_command(1_000_000, 5.0, token - 1))       # right stamp, wrong token
         assert plant.wait_for_output("publishing the sample again", 10.0), plant.output()
         assert not any(r[0] == 2_000_000 for r in joints)
-        valve.publish(_command(1_000_000, -1e6))
+        valve.publish(valve_command(1_000_000, -1e6, token))
         assert listener.wait_until(lambda: any(r[0] == 2_000_000 for r in joints), 10.0), plant.output()
         assert plant.stop() == 0
         status = _final_status(listener)
         saturated = _events(listener, "command_saturated")
     counters = status["supervisor"]["counters"]
-    assert counters["saturated"] == 2 and counters["refused_identity"] == 1
+    assert counters["saturated"] == 2 and counters["refused_token"] == 1
     assert saturated[0]["value"] == 1e6 and saturated[0]["action"] == "saturated to 100 V"
     assert status["state"] == "stopped" and status["published"]
     # Offline: the plant held +100 V over [0, tau] and -100 V over [tau, 2 tau].
@@ -205,8 +217,9 @@ def test_a_plant_state_that_blows_up_stops_the_run_naming_the_state(tmp_path: Pa
         valve = listener.publisher("valve_voltage")
         plant = stack.enter_context(listener.node_process("plant", {"parameters_file": str(plant_file)}))
         joints = listener.rows["joint_state"]
+        token = pair(listener, START_TIMEOUT_S)
         assert listener.wait_until(lambda: len(joints) >= 1, START_TIMEOUT_S), plant.output()
-        valve.publish(_command(0, 0.0))
+        valve.publish(valve_command(0, 0.0, token))
         assert plant.wait(timeout=30.0) == 1, plant.output()
         status = _final_status(listener)
         faults = _events(listener, "state_fault")
@@ -228,13 +241,14 @@ def test_the_plant_waits_for_the_recorder_and_stays_within_its_window():
         answered: set[int] = set()
         halt = threading.Event()
         stack.callback(halt.set)
+        token: list[float] = []
 
         def controller() -> None:                                      # answer every new stamp with 0 V
             while not halt.is_set():
                 for row in list(joints):
-                    if row[0] not in answered:
+                    if row[0] not in answered and token:
                         answered.add(row[0])
-                        valve.publish(_command(row[0], 0.0))
+                        valve.publish(valve_command(row[0], 0.0, token[0]))
                 time.sleep(0.001)
 
         def say(ready: bool, through_k: int | None) -> None:
@@ -250,6 +264,7 @@ def test_the_plant_waits_for_the_recorder_and_stays_within_its_window():
                                                                     "lockstep_resend_s": 1.0}))
         assert listener.wait_until(lambda: listener.latest_json("plant_status") is not None, START_TIMEOUT_S), (
             plant.output())
+        token.append(pair(listener))
         assert plant.wait_for_output("starting lockstep", 30.0), plant.output()
         time.sleep(2.0)
         assert len(joints) == 0, "sample 0 went out before the recorder was ready"
@@ -364,11 +379,15 @@ class _FakeRecorder(threading.Thread):
 
 @pytest.mark.slow
 @pytest.mark.timeout(400)
-def test_a_restarted_lockstep_controller_is_repaired_and_no_sample_goes_unrecorded():
-    """kill -9 the controller mid-run, start a new one within controller_timeout_s: the plant
-    re-pairs with the new session, holds the current sample until the (fake) recorder has it,
-    and every sample it published has its command and diagnostics (nothing lost across the
-    restart); the plant never ran more than recorder_window samples ahead of the watermark."""
+def test_a_restarted_lockstep_controller_is_refused_until_an_explicit_arm_and_no_sample_goes_unrecorded():
+    """kill -9 the controller mid-run, start a new one (the same node name): its pairing
+    request is refused, naming the paired controller, and the plant waits (resending); the
+    operator's explicit ~/arm switches to it: it is paired, the plant holds the current sample
+    until the (fake) recorder has it, and every sample it published has its command and
+    diagnostics (nothing lost across the restart); the plant never ran more than
+    recorder_window samples ahead of the watermark."""
+    from std_srvs.srv import Trigger
+
     window, tau_ns = 5, 1_000_000
     with ExitStack() as stack:
         listener = stack.enter_context(Listener(topics=STATUS_TOPICS))
@@ -384,6 +403,24 @@ def test_a_restarted_lockstep_controller_is_repaired_and_no_sample_goes_unrecord
         first.process.wait(timeout=10)
         before = listener.count("diagnostics")
         second = _start_controller(stack, listener, {"law": "optimal_reaching"})
+        assert second.wait_for_output("pairing refused by the plant: the plant is paired with "
+                                      f"/{listener.prefix}/controller", 60.0), second.output()
+        assert "then arm the plant explicitly (its ~/arm service)" in second.output()
+        last = max(r[0] for r in listener.rows["joint_state"])
+        time.sleep(1.0)
+        assert max(r[0] for r in listener.rows["joint_state"]) == last   # it does not take over: no step
+        client = listener.node.create_client(Trigger, f"/{listener.prefix}/plant/arm")
+        assert client.wait_for_service(timeout_sec=20.0)
+        answers = []
+
+        def arm() -> bool:
+            answers.append(listener.call(lambda: client.call_async(Trigger.Request()), timeout=10.0))
+            return bool(answers[-1].success)
+
+        # The killed controller's endpoint stays in the graph until its DDS lease runs out:
+        # arming is refused until then (two publishers), then it switches.
+        assert listener.wait_until(arm, 90.0, poll=1.0), answers[-1].message
+        assert all("2 publishers on the command topic" in a.message for a in answers[:-1]), answers
         assert listener.wait_until(lambda: listener.count("diagnostics") > before + 300, 60.0), (
             plant.output(), second.output())
         assert plant.stop() == 0
@@ -392,12 +429,13 @@ def test_a_restarted_lockstep_controller_is_repaired_and_no_sample_goes_unrecord
         time.sleep(0.3)
         through = recorder.through()
         joint = {r[0] for r in listener.rows["joint_state"]}
-        identities = dict(listener.valve_identities)
-        repaired = _events(listener, "repaired")
-    assert len(identities) == 2                                   # two controller sessions answered
-    assert repaired and repaired[0]["value"] in identities
-    assert status["supervisor"]["counters"]["repaired"] == 1
-    assert "safety: repaired: the restarted controller drives the valve" in plant.output()
+        tokens = {t for t in listener.valve_tokens if t is not None}
+        unpaired = _events(listener, "unpaired")
+        paired = _events(listener, "paired")
+    assert len(tokens) == 2                                       # two pairings answered
+    assert len(paired) == 2 and len(unpaired) == 1 and "explicit arm" in unpaired[0]["detail"]
+    assert status["supervisor"]["counters"]["refused_pair"] >= 1
+    assert "safety: unpaired:" in plant.output()
     # Every published sample up to the last window is complete: stamp, command, diagnostics.
     last = max(joint)
     assert through is not None and through >= last - window * tau_ns
@@ -422,19 +460,18 @@ def test_arm_estop_reset_and_disarm_services():
         halt = threading.Event()
         stack.callback(halt.set)
 
-        # The identity names the node that really publishes (re-arming checks the graph).
-        identity = f"/{listener.prefix}/ehs_listener#0001"
+        plant = stack.enter_context(listener.node_process("plant", {"auto_arm": False, "status_period_s": 0.2}))
+        token = pair(listener, START_TIMEOUT_S)
 
         def controller() -> None:                                      # answer every new stamp with 50 V
             while not halt.is_set():
                 for row in list(joints):
                     if row[0] not in answered:
                         answered.add(row[0])
-                        valve.publish(_command(row[0], 50.0, identity))
+                        valve.publish(valve_command(row[0], 50.0, token))
                 time.sleep(0.002)
 
         threading.Thread(target=controller, daemon=True).start()
-        plant = stack.enter_context(listener.node_process("plant", {"auto_arm": False, "status_period_s": 0.2}))
         assert plant.wait_for_output("disarmed: waiting for an arm request", START_TIMEOUT_S), plant.output()
 
         def call(name: str):
@@ -468,7 +505,7 @@ def test_arm_estop_reset_and_disarm_services():
     counters = status["supervisor"]["counters"]
     assert counters["commands_while_disarmed"] > 100 and counters["refused_arm"] == 1
     assert counters["refused_reset"] == 1
-    assert events == ["reset_refused", "armed", "paired", "estop", "arm_refused", "reset", "armed", "disarmed"]
+    assert events == ["paired", "reset_refused", "armed", "estop", "arm_refused", "reset", "armed", "disarmed"]
 
 
 @pytest.mark.timeout(300)
@@ -479,22 +516,23 @@ def test_a_disarmed_realtime_plant_publishes_its_sensors_and_applies_nothing_unt
         listener = stack.enter_context(Listener(topics=("joint_state", "plant_status", "safety_events")))
         valve = listener.publisher("valve_voltage")
         joints = listener.rows["joint_state"]
-        identity = f"/{listener.prefix}/ehs_listener#0002"
+        identity = f"/{listener.prefix}/ehs_listener"
         halt = threading.Event()
         stack.callback(halt.set)
+        plant = stack.enter_context(listener.node_process("plant", {
+            "mode": "realtime", "auto_arm": False, "status_period_s": 0.2, "stale_timeout_s": 0.05,
+            "realtime_priority": 0}))
+        token = pair(listener, START_TIMEOUT_S)
 
         def controller() -> None:                                      # answer the latest sample, 20 V
             last = None
             while not halt.is_set():
                 if joints and joints[-1][0] != last:
                     last = joints[-1][0]
-                    valve.publish(_command(last, 20.0, identity))
+                    valve.publish(valve_command(last, 20.0, token))
                 time.sleep(0.0002)
 
         threading.Thread(target=controller, daemon=True).start()
-        plant = stack.enter_context(listener.node_process("plant", {
-            "mode": "realtime", "auto_arm": False, "status_period_s": 0.2, "stale_timeout_s": 0.05,
-            "realtime_priority": 0}))
         assert listener.wait_until(lambda: len(joints) > 300, START_TIMEOUT_S), plant.output()
 
         def status() -> dict:

@@ -468,8 +468,8 @@ class LoopPublishers:
         self.node = node
         self.pubs = {key: node.create_publisher(topics.message_class(topics.topic_type(key)),
                                                 topics.topic_name(key), topics.topic_qos(key))
-                     for key in self.PER_STEP + ("plant_status", "controller_status")}
-        self.pubs["joint_state"] = publisher.joint_state
+                     for key in self.PER_STEP + ("plant_status", "controller_status") if key != "joint_state"}
+        self.pubs["joint_state"] = publisher.joint_state     # one publisher per topic (two: not complete)
         self.settings = publisher.settings
         self.js = JointState(name=["cylinder"], position=[0.0], velocity=[0.0], effort=[0.0])
         self.valve = JointState(name=["servo_valve"], position=[], velocity=[], effort=[0.0])

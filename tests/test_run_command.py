@@ -399,3 +399,57 @@ def test_a_harness_listener_holds_its_domain_lock() -> None:
     lock = DomainLock.acquire(listener.domain_id)
     assert lock is not None                                       # released at close
     lock.release()
+
+
+def test_a_hand_started_controller_during_a_realtime_run_is_refused_named_and_the_run_says_so(tmp_path: Path) -> None:
+    """Issue 18, case 2: `ehs-controller --ros-args -p mode:=realtime` started by hand on the
+    run's domain (the default node name, so the same fully qualified name as the run's): its
+    pairing is refused naming the paired controller, its publisher is named as a second one
+    on the command topic (valve neutral, disarmed), the run exits 1 saying so, the bag is not
+    called complete, and the run's settings stay the paired controller's (scenario 2's)."""
+    from ehs_ros.commands.run import _take_domain
+
+    lock = _take_domain(None)
+    domain = str(lock.domain)
+    lock.release()
+    proc = subprocess.Popen(_run_command(tmp_path, "--duration", "10", "--mode", "realtime", "--scenario", "2",
+                                         "--no-figure", "--domain-id", domain),
+                            env=_env(), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    intruder = None
+    try:
+        deadline = time.monotonic() + 180
+        while _bag_count(tmp_path / "bag", "/plant/joint_state") < 500:
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.1)
+        env = {**_env(), "ROS_DOMAIN_ID": domain}
+        intruder = subprocess.Popen([sys.executable, "-m", "ehs_ros.nodes.controller", "--ros-args", "-p",
+                                     "mode:=realtime"], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                    text=True, cwd=tmp_path)
+        out, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        if intruder is not None:
+            intruder.send_signal(signal.SIGINT)
+            try:
+                intruder_log = intruder.communicate(timeout=30)[0]
+            except subprocess.TimeoutExpired:
+                intruder.kill()
+                intruder_log = intruder.communicate()[0]
+    assert proc.returncode == 1, out + err
+    assert "another node on this loop's topics (valve commands: /controller, /controller (paired)" in err, err
+    assert "pairing refused by the plant: the plant is paired with /controller" in intruder_log, intruder_log
+    run = read_run(tmp_path / "bag")
+    assert run.complete is False, run.completeness
+    (second, *_) = [e for e in run.safety_events if e["event"] == "second_publisher"]
+    assert second["action"] == "valve neutral, disarmed" and "/controller (paired)" in second["value"], second
+    assert "CUT BY THE PLANT'S SAFETY SUPERVISOR" in out
+    # The hand-started controller published its settings (scenario 1's reference) on the same
+    # topic: the run's are the paired controller's.
+    from ehs_ros.study.scenarios import match_scenario
+
+    matched = match_scenario(run.controller_settings.get("reference"), run.controller_settings.get(
+        "activation_delay_s"), load_scenarios())
+    assert matched is not None and matched.id == "2", run.controller_settings
+    identities = {h.get("identity") for h in run.settings_history}
+    assert len(identities) == 1, run.settings_history

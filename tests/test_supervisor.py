@@ -12,95 +12,176 @@ from ehs_ros.backends.modbus import ModbusBackend
 from ehs_ros.backends.register_map import load_register_map
 from ehs_ros.backends.sim import SimBackend
 from ehs_ros.config import ConfigError
-from ehs_ros.loop.supervisor import (PRESSURE_DEBOUNCE_SAMPLES, STATE_ARMED, STATE_DISARMED, STATE_ESTOP, Supervisor,
-                                     SupervisorConfig, config_for_plant, node_matches, parse_identity)
+from ehs_ros.loop.supervisor import (PRESSURE_DEBOUNCE_SAMPLES, STATE_ARMED, STATE_DISARMED, STATE_ESTOP, TOKEN_LIMIT,
+                                     UNNAMED, Endpoint, Supervisor, SupervisorConfig, config_for_plant,
+                                     node_matches)
 from ehs_ros.model import PlantParameters
 
 MS = 1_000_000
-CTRL = "/controller#a1b2"
-ROGUE = "/rogue#ffff"
+TOKEN = 4_503_599_627_370_497             # > 2**52: exact as a float64, as the wire carries it
+CTRL = float(TOKEN)                       # the paired controller's commands carry it
+ROGUE = float(TOKEN + 2)                  # a guessed or made-up token
+CONTROLLER = Endpoint("/controller", "01")
 PLANT = PlantParameters()
 NOMINAL = (0.0, 0.0, 5e6, 9e6, 0.0)          # y, y_dot, P1, P2, F_net
 
 
-def armed(**kwargs) -> Supervisor:
-    sup = Supervisor(config_for_plant(PLANT, **kwargs))
-    assert sup.arm(0).ok
+def paired(**kwargs) -> Supervisor:
+    sup = Supervisor(config_for_plant(PLANT, **kwargs), token_source=lambda: TOKEN)
+    pairing = sup.pair(0, [CONTROLLER])
+    assert pairing.ok and pairing.token == TOKEN
     return sup
 
 
-def test_identity_parsing():
-    assert parse_identity("/ns/controller#1f2e") == ("/ns/controller", "1f2e")
-    for bad in ("", "controller#1", "/controller", "/controller#", "#abc"):
-        assert parse_identity(bad) is None, bad
+def armed(**kwargs) -> Supervisor:
+    sup = paired(**kwargs)
+    assert sup.arm(0, [CONTROLLER]).ok
+    return sup
+
+
+def test_node_names_match_fully_qualified_or_bare():
     assert node_matches("/ns/controller", "controller") and node_matches("/controller", "/controller")
     assert not node_matches("/ns/controller", "/controller") and not node_matches("/ns/ctrl", "controller")
 
 
-def test_starts_disarmed_and_applies_nothing_until_armed():
-    sup = Supervisor(config_for_plant(PLANT))
+def test_the_default_token_is_a_random_integer_exact_as_a_float64():
+    tokens = set()
+    for _ in range(20):
+        sup = Supervisor(config_for_plant(PLANT))
+        pairing = sup.pair(0, [CONTROLLER])
+        assert pairing.ok and isinstance(pairing.token, int) and 1 <= pairing.token < TOKEN_LIMIT
+        assert float(pairing.token) == pairing.token                 # exact on the wire (effort[1])
+        tokens.add(pairing.token)
+    assert len(tokens) == 20
+
+
+def test_starts_disarmed_and_applies_nothing_until_paired_and_armed():
+    sup = Supervisor(config_for_plant(PLANT), token_source=lambda: TOKEN)
     assert sup.state == STATE_DISARMED
-    assert sup.command(0, CTRL, 5.0) is None
-    assert sup.counters["commands_while_disarmed"] == 1 and sup.paired is None
-    assert sup.arm(MS).ok and sup.state == STATE_ARMED
-    assert sup.command(2 * MS, CTRL, 5.0) == 5.0
-    assert sup.paired == CTRL
+    assert sup.command(0, CTRL, 5.0) is None                        # nothing paired: counted only
+    assert sup.counters["commands_unpaired"] == 1 and sup.paired is None and not sup.events
+    assert sup.pair(MS, [CONTROLLER]).ok and sup.paired == "/controller"
+    assert sup.command(2 * MS, CTRL, 5.0) == 0.0                    # paired, disarmed: neutral
+    assert sup.counters["commands_while_disarmed"] == 1
+    assert sup.arm(3 * MS, [CONTROLLER]).ok and sup.state == STATE_ARMED
+    assert sup.command(4 * MS, CTRL, 5.0) == 5.0
 
 
-def test_pairs_with_the_first_identity_and_refuses_and_counts_the_others():
+def test_a_missing_or_wrong_token_is_refused_counted_and_reported():
     sup = armed()
     assert sup.command(0, CTRL, 1.0) == 1.0
     for k in range(5):
-        assert sup.command(k * MS, ROGUE, 50.0) is None
-    assert sup.command(5 * MS, "", 50.0) is None                  # no identity at all
-    assert sup.command(6 * MS, CTRL, 2.0) == 2.0
-    assert sup.counters["refused_identity"] == 6
+        assert sup.command(k * MS, ROGUE, 50.0) is None              # a wrong token
+    assert sup.command(5 * MS, None, 50.0) is None                  # none at all
+    assert sup.command(6 * MS, math.nan, 50.0) is None              # NaN: an unpaired controller's
+    assert sup.command(7 * MS, CTRL, 2.0) == 2.0
+    assert sup.counters["refused_token"] == 7
     status = sup.status()
-    assert status["refused_identities"] == {ROGUE: 5, "": 1} and status["paired_controller"] == CTRL
+    assert status["refused_commands"] == {"wrong_token": 5, "missing_token": 2}
+    assert status["paired_controller"] == "/controller" and status["pairing"] == sup.pairing_id
     refusals = [e for e in sup.events if e.event == "command_refused"]
-    assert [e.value for e in refusals] == [ROGUE, ""]              # one event per identity (rate-limited)
-    assert "not the paired controller /controller#a1b2" in refusals[0].detail
+    assert [e.value for e in refusals] == ["wrong_token", "missing_token"]    # one event per kind (rate-limited)
+    assert "not the pairing token of the paired controller (paired: /controller)" in refusals[0].detail
+    assert str(TOKEN) not in json.dumps([e.as_dict() for e in sup.events])   # the secret is never reported
     json.dumps([e.as_dict() for e in sup.drain_events()])          # every event is JSON-ready
     assert sup.events == []
 
 
-def test_a_configured_controller_name_is_the_only_one_accepted():
-    sup = armed(controller="controller")
-    assert sup.command(0, ROGUE, 1.0) is None
-    assert sup.command(0, "/ns/controller#77", 1.0) == 1.0
-    assert sup.paired == "/ns/controller#77"
+def test_a_copied_identity_of_the_old_wire_does_nothing():
+    """The old wire's identity was header.frame_id; a command without the token is refused."""
+    sup = armed()
+    assert sup.command(0, None, 1e6) is None and sup.counters["applied"] == 0
+    assert sup.counters["refused_token"] == 1
 
 
-def test_a_restarted_controller_is_repaired_only_after_the_old_session_went_silent():
-    sup = armed(repair_silence_ns=500 * MS)
-    assert sup.command(0, CTRL, 1.0) == 1.0
-    # A second live session of the same node name: refused.
-    assert sup.command(100 * MS, "/controller#beef", 9.0) is None
-    assert sup.command(200 * MS, CTRL, 1.0) == 1.0
-    # The old one silent for >= 0.5 s: the new session is paired.
-    assert sup.command(800 * MS, "/controller#beef", 3.0) == 3.0
-    assert sup.paired == "/controller#beef" and sup.counters["repaired"] == 1
-    assert sup.command(801 * MS, CTRL, 1.0) is None                # the old session is now the foreigner
-    assert any(e.event == "repaired" for e in sup.events)
+def test_pairing_needs_exactly_one_publisher_and_a_configured_name():
+    sup = Supervisor(config_for_plant(PLANT))
+    refused = sup.pair(0, [])
+    assert not refused.ok and refused.token is None and "no (named) publisher on the command topic yet" in \
+        refused.reason
+    assert not sup.pair(0, [Endpoint(UNNAMED, "05")]).ok         # discovered, its node not named yet
+    assert sup.counters["pair_requests_early"] == 2 and not sup.events
+    refused = sup.pair(0, [CONTROLLER, Endpoint("/controller", "02")])
+    assert not refused.ok and "2 publishers on the command topic (/controller, /controller)" in refused.reason
+    sup = Supervisor(config_for_plant(PLANT, controller="controller"))
+    assert not sup.pair(0, [Endpoint("/rogue", "03")]).ok
+    assert sup.pair(0, [Endpoint("/ns/controller", "04")]).ok and sup.paired == "/ns/controller"
+    assert sup.counters["refused_pair"] == 1
 
 
-def test_arming_is_refused_while_another_node_publishes_on_the_command_topic():
+def test_a_restarted_controller_is_refused_until_an_explicit_arm_switches():
+    sup = armed()
+    restarted = Endpoint("/controller", "ff")                      # same node name, a new endpoint
+    # The old one gone, the restarted one asks: refused, naming the paired one and the way out.
+    refused = sup.pair(100 * MS, [restarted])
+    assert not refused.ok and refused.token is None
+    assert refused.reason.startswith("the plant is paired with /controller")
+    assert "then arm the plant explicitly (its ~/arm service)" in refused.reason
+    assert [e.event for e in sup.events].count("pair_refused") == 1
+    assert sup.command(101 * MS, float(TOKEN + 1), 9.0) is None     # it has no token: refused
+    # auto_arm (not explicit) does not switch either.
+    sup.disarm(200 * MS)
+    verdict = sup.arm(201 * MS, [restarted])
+    assert not verdict.ok and "an explicit arm (~/arm) switches to it" in verdict.reason
+    assert sup.paired == "/controller" and sup.command(202 * MS, CTRL, 1.0) == 0.0
+    # The operator's explicit arm: the old token is revoked, the next request is granted.
+    assert sup.arm(300 * MS, [restarted], switch=True).ok
+    assert sup.paired is None and sup.command(301 * MS, CTRL, 1.0) is None
+    new = Supervisor(config_for_plant(PLANT), token_source=lambda: TOKEN + 4)._token_source()
+    sup._token_source = lambda: new
+    pairing = sup.pair(302 * MS, [restarted])
+    assert pairing.ok and pairing.token == new and sup.pairings == 2
+    assert sup.command(303 * MS, float(new), 3.0) == 3.0
+    assert sup.command(304 * MS, CTRL, 1.0) is None                 # the old token is now refused
+    assert [e.event for e in sup.events if e.event in ("unpaired", "paired")] == ["paired", "unpaired", "paired"]
+    # An explicit arm with the paired endpoint the one publisher keeps the pairing.
+    sup.disarm(400 * MS)
+    assert sup.arm(401 * MS, [restarted], switch=True).ok and sup.pairings == 2
+    assert sup.command(402 * MS, float(new), 4.0) == 4.0
+
+
+def test_a_second_publisher_is_named_recorded_and_disarms():
+    sup = armed()
+    assert sup.command(0, CTRL, 5.0) == 5.0
+    second = Endpoint("/controller", "ee")
+    sup.check_publishers(MS, [CONTROLLER, second], matched=2)
+    assert sup.state == STATE_DISARMED and sup.counters["second_publisher"] == 1
+    (event,) = [e for e in sup.events if e.event == "second_publisher"]
+    assert event.action == "valve neutral, disarmed" and event.value == ["/controller", "/controller (paired)"]
+    assert "2 publishers on the command topic" in event.detail and "re-arm (~/arm)" in event.detail
+    assert sup.status()["second_publishers"] == ["/controller", "/controller (paired)"]
+    # The same two again: not reported again; the paired controller's commands give neutral.
+    sup.check_publishers(2 * MS, [CONTROLLER, second], matched=2)
+    assert sup.counters["second_publisher"] == 1
+    assert sup.command(3 * MS, CTRL, 5.0, publishers=2) == 0.0
+    # Arming is refused while both publish; once one is left it may be re-armed.
+    verdict = sup.arm(4 * MS, [CONTROLLER, second], switch=True)
+    assert not verdict.ok and "2 publishers on the command topic (/controller, /controller)" in verdict.reason
+    sup.check_publishers(5 * MS, [CONTROLLER])
+    assert sup.status()["second_publishers"] == [] and sup.state == STATE_DISARMED     # not re-armed by itself
+    assert sup.arm(6 * MS, [CONTROLLER], switch=True).ok and sup.command(7 * MS, CTRL, 5.0) == 5.0
+
+
+def test_more_than_one_matched_publisher_at_a_command_disarms_before_it_is_applied():
+    """The command reader's matched count may know of a publisher the graph shows later: a
+    command that arrives then (a copied token) is not applied."""
+    sup = armed()
+    assert sup.command(0, CTRL, 1e6, publishers=2) == 0.0           # disarmed first: neutral
+    assert sup.state == STATE_DISARMED and sup.counters["second_publisher"] == 1
+    (event,) = [e for e in sup.events if e.event == "second_publisher"]
+    assert event.value == ["(not in the graph yet)", "(not in the graph yet)"]
+
+
+def test_arming_is_refused_while_more_than_one_publisher_is_on_the_command_topic():
     sup = Supervisor(config_for_plant(PLANT))
     verdict = sup.arm(0, ["/controller", "/rogue"])
-    assert not verdict.ok and "2 nodes publish on the command topic (/controller, /rogue)" in verdict.reason
+    assert not verdict.ok and "2 publishers on the command topic (/controller, /rogue)" in verdict.reason
     assert sup.state == STATE_DISARMED and sup.counters["refused_arm"] == 1
     assert sup.arm(0, ["/controller"]).ok
-    # Configured name: any other publisher refuses arming.
+    # Configured name: another publisher refuses arming.
     sup = Supervisor(config_for_plant(PLANT, controller="/controller"))
-    verdict = sup.arm(0, ["/controller", "/ns/controller"])
-    assert not verdict.ok and "/ns/controller" in verdict.reason
-    # Paired, disarmed, re-armed: only the paired node may publish.
-    sup = armed()
-    sup.command(0, CTRL, 1.0)
-    sup.disarm(MS)
-    verdict = sup.arm(2 * MS, ["/controller", "/other"])
-    assert not verdict.ok and "other than the paired controller /controller" in verdict.reason
-    assert sup.arm(3 * MS, ["/controller"]).ok
+    verdict = sup.arm(0, ["/ns/controller"])
+    assert not verdict.ok and "/ns/controller publishes on the command topic, not the controller" in verdict.reason
 
 
 def test_commands_saturate_at_the_valve_limit_and_are_counted():
@@ -239,7 +320,7 @@ def test_transducer_noise_at_the_rails_never_trips():
     for k in range(n):
         assert sup.check_measurement(k * 2 * MS, 0.0, 0.0, p1[k], p2[k], math.nan) is None
     assert sup.state == STATE_ARMED and sup.counters["limit_trips"] == 0
-    assert [e.event for e in sup.events] == ["armed"]
+    assert [e.event for e in sup.events] == ["paired", "armed"]
 
 
 @pytest.mark.parametrize("p1,p2", [(14.5e6, 5e6), (16e6, 5e6), (5e6, 30e6), (5e6, -0.6e6)])
@@ -302,7 +383,7 @@ def test_nominal_states_pass_and_defaults_follow_the_plant():
     assert (c.pressure_min_Pa, c.pressure_max_Pa) == (PLANT.Pr_Pa, PLANT.Ps_Pa)
     for y in (c.soft_stroke_min_m, 0.0, c.soft_stroke_max_m):
         assert sup.check_measurement(0, y, 0.3, PLANT.Ps_Pa, PLANT.Pr_Pa, 1e4) is None
-    assert sup.state == STATE_ARMED and sup.event_count == 1          # only "armed"
+    assert sup.state == STATE_ARMED and sup.event_count == 2          # only "paired", "armed"
 
 
 @pytest.mark.parametrize("kwargs,message", [
@@ -333,7 +414,7 @@ def test_on_a_bench_a_bad_sensor_value_disarms_and_withholds_the_sample_instead_
     assert sup.check_measurement(7 * MS, *NOMINAL, sensor_faults=("pressure_a frozen",)) is None
     assert not sup.sample_ok and sup.state == STATE_DISARMED
     events = [e.event for e in sup.events]
-    assert events == ["armed", "paired", "sensor_fault", "arm_refused", "sensors_valid", "armed", "sensor_fault"]
+    assert events == ["paired", "armed", "sensor_fault", "arm_refused", "sensors_valid", "armed", "sensor_fault"]
     assert sup.counters["sensor_faults"] == 2 and sup.counters["sensor_fault_samples"] == 3
 
 

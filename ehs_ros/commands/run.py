@@ -756,12 +756,32 @@ def _read_back(args: argparse.Namespace, scenario: Any, bag_dir: Path, figure: P
         print(f"ehs-ros run: error: no end after {timeout:g} s (--timeout); nodes stopped in order, bag kept",
               file=sys.stderr)
         return 1
+    intruders = _intruders(recorded)
+    if intruders:
+        print(f"ehs-ros run: error: another node on this loop's topics ({intruders}): one plant and one "
+              "controller per loop; this run is not a run of its law alone", file=sys.stderr)
+        return 1
     if args.mode == "lockstep" and complete is not True:
         print("ehs-ros run: error: the lockstep bag is not complete (see above)", file=sys.stderr)
         return 1
     if interrupted:
         return 130
     return status
+
+
+def _intruders(recorded: Any) -> str:
+    """Who else published on the run's topics: the plant's second_publisher events (a second
+    publisher on its command topic) and the recorder's mixed_publishers (more than one at once
+    on a per-step topic); '' if nobody."""
+    seen: list[str] = []
+    named = [e["value"] for e in recorded.safety_events
+             if e.get("event") == "second_publisher" and isinstance(e.get("value"), list)]
+    if named:   # the graph may know an endpoint a moment before its node's name: the best-named one
+        best = max(named, key=lambda names: sum(not str(n).startswith("(") for n in names))
+        seen.append(f"valve commands: {', '.join(map(str, best))}")
+    mixed = (recorded.completeness or {}).get("mixed_publishers") or {}
+    seen += [f"{name}: {', '.join(nodes)}" for name, nodes in sorted(mixed.items())]
+    return "; ".join(seen)
 
 
 def _recorder_matched(recorder: _Node, keys: tuple[str, ...], namespace: str, cancelled: Any) -> bool:

@@ -33,6 +33,11 @@ What is exact and what is approximate:
 - A status without ``identity`` is told apart from a restarted instance of the same node by
   its counts: a count that goes down starts a new instance (the old counts are kept).
 
+- More than one publisher at once on a per-step topic (the recorder asks the ROS graph,
+  :meth:`CompletenessTracker.note_publishers`; /clock aside, which has its own warning): two
+  plants or two controllers on one loop's topics. Their messages cannot be told apart, so
+  such a bag is never complete, whatever the counts say (``mixed_publishers``).
+
 The record also carries the realtime plant's ``missed_ticks`` (from its status: ticks it
 should have taken and did not, :mod:`ehs_ros.loop.missed_ticks`): samples never published, so
 not a problem of the bag, but part of the run's result.
@@ -184,11 +189,24 @@ class CompletenessTracker:
         self._instances: dict[str, _Instance] = {}
         self._retired: list[_Instance] = []
         self.plant_restarts = 0
+        #: per-step topic -> the publishers seen at once when there were more than one (most)
+        self.mixed_publishers: dict[str, list[str]] = {}
         #: True when the diagnostics stamps are ``t_s`` counted from the first step (the
         #: former Float64MultiArray diagnostics), False for header stamps (DiagnosticArray).
         self.relative_diagnostics = False
 
     # -- configuration -------------------------------------------------------------------------
+
+    def note_publishers(self, name: str, publishers: Sequence[str]) -> bool:
+        """The publishers (node names) the graph shows on topic ``name`` now; True the first
+        time a per-step topic (not /clock) has more than one (the bag then is not complete)."""
+        series = self._series.get(name)
+        if series is None or series.key == "clock" or len(publishers) < 2:
+            return False
+        first = name not in self.mixed_publishers
+        if len(publishers) > len(self.mixed_publishers.get(name, ())):
+            self.mixed_publishers[name] = sorted(publishers)
+        return first
 
     @property
     def mode(self) -> str | None:
@@ -460,8 +478,12 @@ class CompletenessTracker:
                 warnings.append(f"{name}: {published[name] - written} of {published[name]} "
                                 "published messages not in the bag")
             topics[name] = entry
+        for name, nodes in sorted(self.mixed_publishers.items()):
+            problems.append(f"{name}: {len(nodes)} publishers at once ({', '.join(nodes)}): the bag mixes their "
+                            "messages (one plant and one controller per loop)")
         return {
             "complete": not problems,
+            "mixed_publishers": dict(sorted(self.mixed_publishers.items())),
             "mode": mode,
             "tau_ns": tau,
             "through_ns": self.through_ns,

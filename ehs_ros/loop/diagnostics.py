@@ -151,8 +151,10 @@ def plant_diagnostic(status: Mapping[str, Any], previous: Mapping[str, Any] | No
         "watchdog trips (valve neutral without a fresh command)":
             _grew(status, previous, "supervisor", "counters", "watchdog_neutral"),
         "stale commands dropped": _grew(status, previous, "supervisor", "counters", "dropped_stale"),
-        "commands of another controller refused": _grew(status, previous, "supervisor", "counters",
-                                                        "refused_identity"),
+        "commands without the pairing token refused": _grew(status, previous, "supervisor", "counters",
+                                                            "refused_token"),
+        "second publishers on the command topic": _grew(status, previous, "supervisor", "counters",
+                                                        "second_publisher"),
         "samples withheld": _grew(status, previous, "withheld_samples"),
         "lockstep samples resent": _grew(status, previous, "lockstep", "resends"),
     }
@@ -168,7 +170,7 @@ def plant_diagnostic(status: Mapping[str, Any], previous: Mapping[str, Any] | No
         "sample_rate_hz": _rate(status, previous, elapsed_s, "samples"),
         "deadline_misses": misses, "watchdog_trips": watchdog,
         "stale_commands_dropped": _get(status, "supervisor", "counters", "dropped_stale", default=0),
-        "refused_commands": _get(status, "supervisor", "counters", "refused_identity", default=0),
+        "refused_commands": _get(status, "supervisor", "counters", "refused_token", default=0),
         "withheld_samples": _get(status, "withheld_samples", default=0),
         "connection": connection if connection is not None else ("connected" if connected else "lost"),
         "last_safety_event": last_text, "valve_command_V": _get(status, "valve_command_V"),

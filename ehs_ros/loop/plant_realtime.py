@@ -5,7 +5,7 @@ realtime stamps. A command answers a sample the plant published: its stamp must 
 plant has already published (a later stamp is not an answer, it is refused and counted), newer
 than the last applied command's (keep-last-1) and not older than the supervisor's stale
 timeout; then the :class:`~ehs_ros.loop.supervisor.Supervisor` (pairing, saturation, slew
-limit, arming) decides the voltage. The watchdog (no fresh command within the stale timeout:
+limit, arming, the pairing token) decides the voltage. The watchdog (no fresh command within the stale timeout:
 neutral) is the supervisor's :meth:`~ehs_ros.loop.supervisor.Supervisor.watchdog`, which the
 node calls on every tick.
 """
@@ -30,14 +30,17 @@ class RealtimeCommands:
         """The plant published a sample stamped ``stamp_ns``."""
         self.last_published_ns = stamp_ns
 
-    def on_command(self, now_ns: int, frame_id: str, stamp_ns: int, u_V: float) -> float | None:
-        """The voltage to apply now, or None (refused, stale, superseded, disarmed-unpaired)."""
+    def on_command(self, now_ns: int, token: float | None, stamp_ns: int, u_V: float,
+                   publishers: int = 1) -> float | None:
+        """The voltage to apply now, or None (refused, stale, superseded, unpaired). ``token``:
+        the command's pairing token (None: none); ``publishers``: the command reader's matched
+        publisher count."""
         self.received += 1
         if self.last_published_ns is None or stamp_ns > self.last_published_ns:
             self.future_stamps += 1
             self.supervisor.counters["refused_unknown_stamp"] += 1
             return None
-        return self.supervisor.command(now_ns, frame_id, u_V, stamp_ns=stamp_ns)
+        return self.supervisor.command(now_ns, token, u_V, stamp_ns=stamp_ns, publishers=publishers)
 
     def describe(self) -> dict[str, Any]:
         c = self.supervisor.counters

@@ -11,15 +11,22 @@ Rules (issue 6 item 4, issue 8 item 5; docs/loop_protocol.md "One controller per
 - **Armed or not.** The plant starts disarmed: the valve stays neutral (0 V) and commands are
   not applied (counted) until :meth:`Supervisor.arm` succeeds. The plant node's ``auto_arm``
   parameter asks for it once at start (sim backend and ``ehs-ros run``).
-- **One controller.** Every command carries an identity, ``header.frame_id`` =
-  ``"<fully qualified node name>#<session id>"``. The supervisor pairs with the first
-  identity it hears while armed, or only with the node named by ``controller`` (a fully
-  qualified name, or a bare node name matching any namespace). Commands of any other
-  identity, or without one, are refused, counted and reported. The same node with a new
-  session (a restarted controller) is re-paired only once the paired session has been
-  silent for ``repair_silence_ns``. Arming is refused while a node other than the (paired
-  or configured) controller publishes on the command topic, or, with neither known, while
-  more than one node does.
+- **One controller.** The plant pairs with one controller through :meth:`Supervisor.pair`
+  (the plant's ``plant/pair`` service): it is granted only while exactly one publisher is on
+  the command topic (the ROS graph; with ``controller`` set, a node of that name), and it
+  hands that controller a per-run secret, the *pairing token* (a random integer in
+  [1, 2**53), exact as a float64), which every command carries (``effort[1]``, named
+  ``pairing_token``). A command without the token or with another one is refused, counted and
+  reported (at most once a second per kind). While paired, a pairing request is refused with
+  the name of the paired controller: a controller restarted under the same name does not take
+  over. A switch of controller happens only through an explicit arm (``~/arm``, not
+  ``auto_arm``) while the one publisher on the command topic is another endpoint than the
+  paired one: the old token is revoked and the next pairing request is granted. A second
+  publisher on the command topic (:meth:`Supervisor.check_publishers`, or more than one
+  matched publisher at a command) is named and recorded, and while armed the valve goes
+  neutral and the plant disarms: the token travels in clear, so once two publishers are
+  there their commands cannot be told apart. Arming is refused while more than one publisher
+  is on the command topic.
 - **Valve limits.** A command outside [-valve_limit_V, +valve_limit_V] is saturated
   (counted); with ``slew_rate_V_per_s`` > 0 the change per command is limited to
   rate * (time since the previous applied command) (counted).
@@ -102,15 +109,27 @@ kept in :attr:`Supervisor.events` for the node to publish (``safety_events``) an
 from __future__ import annotations
 
 import math
+import secrets
 from collections import Counter
 from dataclasses import asdict, dataclass
-from typing import Any
-from collections.abc import Iterable, Mapping, Sequence
+from typing import Any, NamedTuple
+from collections.abc import Callable, Iterable, Mapping, Sequence
 
 from ..config import ConfigError
 
-#: Refusals of one identity are reported as an event at most this often (all are counted).
+#: Refusals of one kind (a missing or a wrong token, a pairing request) are reported as an
+#: event at most this often (all are counted).
 REFUSAL_REPORT_INTERVAL_NS = 1_000_000_000
+
+#: The plant's pairing service (std_srvs/srv/Trigger; relative, like the topics: one per
+#: namespace). A granted answer's message is JSON: token, pairing, controller, plant, run.
+PAIR_SERVICE = "plant/pair"
+#: The name of a valve command's second JointState entry: effort[1] holds the pairing token.
+PAIRING_TOKEN_NAME = "pairing_token"
+#: Tokens are drawn from [1, TOKEN_LIMIT): every one is exact as a float64 (the wire's effort[]).
+TOKEN_LIMIT = 2 ** 53
+#: The name of a publisher the ROS graph shows before its node's name is known.
+UNNAMED = "(a node not named yet)"
 
 #: Consecutive pressure readings beyond a limit (and its tolerance) that trip it: at 500 Hz
 #: 6 ms, less than a relief valve takes to open; one or two glitches (EMI, a bad ADC
@@ -158,8 +177,8 @@ class SupervisorConfig:
         beyond it by more than this [Pa] (>= 0).
     pressure_debounce_samples: consecutive readings beyond a pressure limit that trip it (>= 1).
     physical_pressure_min_Pa / physical_pressure_max_Pa: a pressure beyond is a fault [Pa].
-    controller: the only controller node accepted ('' = the first identity heard when armed).
-    repair_silence_ns: a new session of the paired node is accepted after this silence [ns].
+    controller: the only controller node that may pair ('' = the one publisher of the command
+        topic when the pairing request comes).
     net_force_optional: True if the backend has no F_net (NaN allowed in that sensor).
     state_faults_stop_run: True for a simulated plant (a non-finite or impossible state is a
         fault of the model: stop the run); False for a real bench, where it is a sensor fault
@@ -183,7 +202,6 @@ class SupervisorConfig:
     physical_pressure_min_Pa: float = -math.inf
     physical_pressure_max_Pa: float = math.inf
     controller: str = ""
-    repair_silence_ns: int = 0
     net_force_optional: bool = False
     state_faults_stop_run: bool = True
 
@@ -314,12 +332,29 @@ class Verdict:
     reason: str
 
 
-def parse_identity(frame_id: str) -> tuple[str, str] | None:
-    """(node, session) of a command's ``frame_id`` = ``"<node>#<session>"``, or None."""
-    node, sep, session = frame_id.rpartition("#")
-    if not sep or not node.startswith("/") or not session:
-        return None
-    return node, session
+class Endpoint(NamedTuple):
+    """A publisher on the command topic, as the ROS graph shows it: the fully qualified node
+    name and the endpoint GID (hex; '' where unknown)."""
+
+    node: str
+    gid: str = ""
+
+
+def _endpoints(publishers: Iterable[Endpoint | str]) -> list[Endpoint]:
+    return [p if isinstance(p, Endpoint) else Endpoint(str(p)) for p in publishers]
+
+
+def _names(endpoints: Sequence[Endpoint]) -> str:
+    return ", ".join(sorted(e.node for e in endpoints))
+
+
+@dataclass(frozen=True)
+class Pairing:
+    """The answer to a pairing request: ``ok``, the reason, and the token (None if refused)."""
+
+    ok: bool
+    reason: str
+    token: int | None = None
 
 
 def node_matches(node: str, wanted: str) -> bool:
@@ -339,18 +374,23 @@ class _Refused:
 class Supervisor:
     """The rules above; see the module docstring. Not thread-safe (the node serializes)."""
 
-    def __init__(self, config: SupervisorConfig):
+    def __init__(self, config: SupervisorConfig, token_source: Callable[[], int] | None = None):
         self.config = config
         self.state = STATE_DISARMED
-        self.paired: str | None = None          # the paired identity ("node#session")
+        self.paired: str | None = None          # the paired controller's node (fully qualified)
+        self.pairing_id: str | None = None      # a public name of the pairing (not the token)
+        self.pairings = 0                       # pairings granted (a second one: a switch of controller)
         self.counters: Counter[str] = Counter()
-        self.repairs = 0                        # counters["repaired"], read per command by the node
+        self._token_source = token_source or (lambda: 1 + secrets.randbelow(TOKEN_LIMIT - 1))
+        self._token: float | None = None        # the paired controller's token, as the wire carries it
+        self._paired_endpoint: Endpoint | None = None
+        self._publisher_alarm: tuple[Any, ...] | None = None   # the second publishers last reported
+        self.second_publishers: list[str] = []  # the command topic's publishers while more than one
         self.events: list[SafetyEvent] = []     # not yet published; the node drains them
         self.event_count = 0
         self.last_event: SafetyEvent | None = None
         self.applied_age_max_ns: int | None = None
         self._refused: dict[str, _Refused] = {}
-        self._last_heard_ns: int | None = None   # the paired identity's last command
         self._last_u: float = 0.0                # last applied command (0 = neutral)
         self._last_applied_ns: int | None = None
         self._last_stamp_ns: int | None = None   # stamp of the last applied command (keep-last-1)
@@ -404,20 +444,24 @@ class Supervisor:
         """JSON-ready summary for ``plant_status``."""
         return {
             "state": self.state, "valve_follows": self.valve_follows, "bench_conditions": dict(self.bench),
-            "paired_controller": self.paired,
+            "paired_controller": self.paired, "pairing": self.pairing_id,
+            "second_publishers": list(self.second_publishers),
             "counters": dict(sorted(self.counters.items())), "events": self.event_count,
             "last_event": None if self.last_event is None else self.last_event.as_dict(),
             "applied_command_age_max_s": None if self.applied_age_max_ns is None else self.applied_age_max_ns * 1e-9,
-            "refused_identities": {k: v.count for k, v in sorted(self._refused.items())},
+            "refused_commands": {k: v.count for k, v in sorted(self._refused.items()) if not k.startswith("pair")},
             "valve_limit_V": self.config.valve_limit_V,
             "stale_timeout_s": self.config.stale_timeout_ns * 1e-9 if self.config.stale_timeout_ns else None,
             "stale_ramp_V_per_s": self.config.stale_ramp_V_per_s or None,
         }
 
     # ------------------------------------------------------------------ requests
-    def arm(self, now_ns: int, command_publishers: Iterable[str] = ()) -> Verdict:
-        """Arm (the valve may move). ``command_publishers``: fully qualified names of the nodes
-        that publish on the command topic now (from the ROS graph)."""
+    def arm(self, now_ns: int, command_publishers: Iterable[Endpoint | str] = (), switch: bool = False) -> Verdict:
+        """Arm (the valve may move). ``command_publishers``: the publishers on the command topic
+        now (the ROS graph; a bare string is a node name). ``switch``: an explicit arm (the
+        ``~/arm`` service, an operator's action): if the one publisher is not the paired
+        endpoint (a restarted or another controller), the pairing is revoked and the next
+        pairing request is granted; without it (``auto_arm``) arming is refused then."""
         if self.state == STATE_ESTOP:
             return self._refuse_request(now_ns, "arm", "e-stop latched; reset first")
         if self.state == STATE_FAULT:
@@ -427,23 +471,22 @@ class Supervisor:
             return self._refuse_request(now_ns, "arm", f"{self._limit_reason}; bring it back in range first")
         if not self.sample_ok:
             return self._refuse_request(now_ns, "arm", f"sensor fault: {self._sensor_reason}")
-        publishers = sorted(set(command_publishers))
+        publishers = _endpoints(command_publishers)
         wanted = self.config.controller
-        if wanted:
-            others = [p for p in publishers if not node_matches(p, wanted)]
-            if others:
-                return self._refuse_request(now_ns, "arm", f"node(s) other than the controller {wanted!r} publish "
-                                            f"on the command topic: {', '.join(others)}")
-        elif self.paired is not None:
-            node = self.paired.rpartition("#")[0]
-            others = [p for p in publishers if p != node]
-            if others:
-                return self._refuse_request(now_ns, "arm", f"node(s) other than the paired controller {node} "
-                                            f"publish on the command topic: {', '.join(others)}")
-        elif len(publishers) > 1:
-            return self._refuse_request(now_ns, "arm", f"{len(publishers)} nodes publish on the command topic "
-                                        f"({', '.join(publishers)}); stop the others or set the plant's "
-                                        "'controller' parameter")
+        if len(publishers) > 1:
+            return self._refuse_request(now_ns, "arm", f"{len(publishers)} publishers on the command topic "
+                                        f"({_names(publishers)}): one controller per plant; stop the others (a "
+                                        "killed process stays in the graph until its DDS lease runs out)")
+        if wanted and publishers and not node_matches(publishers[0].node, wanted):
+            return self._refuse_request(now_ns, "arm", f"{publishers[0].node} publishes on the command topic, "
+                                        f"not the controller {wanted!r}")
+        paired = self._paired_endpoint
+        if paired is not None and publishers and not _same_endpoint(publishers[0], paired):
+            if not switch:
+                return self._refuse_request(now_ns, "arm", f"{publishers[0].node} on the command topic is not the "
+                                            f"paired controller {paired.node} (another endpoint); an explicit arm "
+                                            "(~/arm) switches to it")
+            self._unpair(now_ns, f"explicit arm: {publishers[0].node} on the command topic replaces {paired.node}")
         if self.state == STATE_ARMED:
             return Verdict(True, "already armed")
         self.state = STATE_ARMED
@@ -452,7 +495,7 @@ class Supervisor:
         self._ready_since_arm = False            # until a sample after the arm shows the bench ready
         self._neutral_phase_ended()
         self._event("armed", now_ns, None, "valve follows the paired controller",
-                    f"paired with {self.paired}" if self.paired else "pairs with the first controller heard")
+                    f"paired with {self.paired}" if self.paired else "no controller paired yet")
         return Verdict(True, "armed")
 
     def disarm(self, now_ns: int, reason: str = "disarm requested") -> Verdict:
@@ -563,63 +606,124 @@ class Supervisor:
         self._ramp_pending = self.config.neutral_ramp_V_per_s > 0
 
     # ------------------------------------------------------------------ commands
-    def identity_accepted(self, now_ns: int, frame_id: str) -> bool:
-        """Pairing: True if commands of ``frame_id`` may drive the valve (pairs on the first
-        one heard while armed; re-pairs a restarted controller). Refusals are counted."""
-        if self.paired is not None and frame_id == self.paired:
-            self._last_heard_ns = now_ns
-            return True
-        ident = parse_identity(frame_id)
+    def pair(self, now_ns: int, command_publishers: Iterable[Endpoint | str] = ()) -> Pairing:
+        """A pairing request (the plant's ``plant/pair`` service): granted while nothing is
+        paired and exactly one publisher is on the command topic (with ``controller`` set: a
+        node of that name); the answer carries the token for that controller alone."""
+        publishers = _endpoints(command_publishers)
         wanted = self.config.controller
-        if ident is None:
-            return self._refuse_identity(now_ns, frame_id, "no controller identity in header.frame_id")
-        node = ident[0]
-        if wanted and not node_matches(node, wanted):
-            return self._refuse_identity(now_ns, frame_id, f"not the configured controller {wanted!r}")
-        if self.paired is None:
-            if self.state != STATE_ARMED:
-                return False                    # pairs once armed (counted by the caller as disarmed)
-            self.paired = frame_id
-            self._last_heard_ns = now_ns
-            self._event("paired", now_ns, frame_id, "commands of this controller drive the valve")
-            return True
-        paired_node = self.paired.rpartition("#")[0]
-        silent = None if self._last_heard_ns is None else now_ns - self._last_heard_ns
-        if node == paired_node and (silent is None or silent >= self.config.repair_silence_ns):
-            old = self.paired
-            self.paired = frame_id
-            self._last_heard_ns = now_ns
-            self._last_stamp_ns = None          # a new session numbers its answers anew
-            self.counters["repaired"] += 1
-            self.repairs += 1
-            self._event("repaired", now_ns, frame_id, "the restarted controller drives the valve",
-                        f"replaces {old} (silent for {(silent or 0) * 1e-9:.3f} s)")
-            return True
-        reason = (f"a second session of the paired node {paired_node} while {self.paired} is alive"
-                  if node == paired_node else f"not the paired controller {self.paired}")
-        return self._refuse_identity(now_ns, frame_id, reason)
-
-    def _refuse_identity(self, now_ns: int, frame_id: str, reason: str) -> bool:
-        self.counters["refused_identity"] += 1
-        entry = self._refused.setdefault(frame_id, _Refused())
+        if self._paired_endpoint is not None:
+            reason = (f"the plant is paired with {self.paired} (pairing {self.pairing_id}); one controller per "
+                      f"plant. To switch: stop {self.paired}, then arm the plant explicitly (its ~/arm service); "
+                      "the next pairing request is then granted")
+        elif not publishers or (len(publishers) == 1 and publishers[0].node == UNNAMED):
+            reason = "no (named) publisher on the command topic yet (the ROS graph); ask again once it is discovered"
+        elif len(publishers) > 1:
+            reason = (f"{len(publishers)} publishers on the command topic ({_names(publishers)}): one controller "
+                      "per plant; stop the others")
+        elif wanted and not node_matches(publishers[0].node, wanted):
+            reason = f"{publishers[0].node} publishes on the command topic, not the controller {wanted!r}"
+        else:
+            token = int(self._token_source())
+            if not 1 <= token < TOKEN_LIMIT:
+                raise ValueError(f"pairing token {token!r} outside [1, 2**53)")
+            self._token = float(token)
+            self._paired_endpoint = publishers[0]
+            self.paired = publishers[0].node
+            self.pairing_id = secrets.token_hex(4)
+            self.pairings += 1
+            self._last_stamp_ns = None          # a new controller numbers its answers anew
+            self._event("paired", now_ns, {"controller": self.paired, "pairing": self.pairing_id},
+                        "commands carrying its pairing token drive the valve")
+            return Pairing(True, f"paired with {self.paired}", token)
+        if self._paired_endpoint is None and (not publishers or publishers[0].node == UNNAMED):
+            self.counters["pair_requests_early"] += 1
+            return Pairing(False, reason)          # a controller asking early: counted, not an event
+        self.counters["refused_pair"] += 1
+        entry = self._refused.setdefault("pair", _Refused())
         entry.count += 1
         if entry.last_report_ns is None or now_ns - entry.last_report_ns >= REFUSAL_REPORT_INTERVAL_NS:
             entry.last_report_ns = now_ns
-            self._event("command_refused", now_ns, frame_id, "command ignored",
-                        f"{reason}; {entry.count} refused from it so far")
+            self._event("pair_refused", now_ns, None, "request refused", f"{reason}; {entry.count} refused so far")
+        return Pairing(False, reason)
+
+    def _unpair(self, now_ns: int, reason: str) -> None:
+        old = self.paired
+        self._token = None
+        self._paired_endpoint = None
+        self.paired = self.pairing_id = None
+        self._event("unpaired", now_ns, old, "the token of the controller paired before is revoked; the next "
+                    "pairing request is granted", reason)
+
+    def check_publishers(self, now_ns: int, command_publishers: Iterable[Endpoint | str],
+                         matched: int = 0) -> None:
+        """The publishers on the command topic now (the ROS graph; ``matched``: the command
+        reader's matched publisher count, which may know of one the graph does not show yet).
+        More than one: named and recorded once per change (event ``second_publisher``); while
+        armed the valve goes neutral and the plant disarms (re-arming needs ~/arm once one is
+        left)."""
+        publishers = _endpoints(command_publishers)
+        count = max(len(publishers), matched)
+        if count <= 1:
+            self._publisher_alarm = None
+            self.second_publishers = []
+            return
+        paired = self._paired_endpoint
+        names = sorted(p.node + (" (paired)" if paired is not None and _same_endpoint(p, paired) else "")
+                       for p in publishers)
+        names += ["(not in the graph yet)"] * (count - len(publishers))
+        self.second_publishers = names
+        key = (count, tuple(sorted(publishers)))
+        if key == self._publisher_alarm:
+            return
+        self._publisher_alarm = key
+        self.counters["second_publisher"] += 1
+        was_armed = self.state == STATE_ARMED
+        if was_armed:
+            self.state = STATE_DISARMED
+            self._neutral()
+        self._event("second_publisher", now_ns, names,
+                    "valve neutral, disarmed" if was_armed else "recorded (the plant is not armed)",
+                    f"{count} publishers on the command topic ({', '.join(names)}): one controller per plant, and "
+                    "commands of two publishers cannot be told apart (the token travels in clear); stop the "
+                    "other one, then re-arm (~/arm)")
+
+    def token_accepted(self, now_ns: int, token: float | None, publishers: int = 1) -> bool:
+        """True if a command carrying ``token`` (None or NaN: none) is the paired controller's;
+        ``publishers``: the command reader's matched publisher count (more than one while armed:
+        disarmed first, :meth:`check_publishers`; its commands then give neutral). Refusals are
+        counted (commands before any pairing only as ``commands_unpaired``)."""
+        if publishers > 1 and self.state == STATE_ARMED:
+            self.check_publishers(now_ns, (), publishers)
+        expected = self._token
+        if expected is None:
+            self.counters["commands_unpaired"] += 1
+            return False
+        if token == expected:
+            return True
+        kind, reason = (("missing_token", "no pairing token") if token is None or token != token
+                        else ("wrong_token", "not the pairing token of the paired controller"))
+        self.counters["refused_token"] += 1
+        entry = self._refused.setdefault(kind, _Refused())
+        entry.count += 1
+        if entry.last_report_ns is None or now_ns - entry.last_report_ns >= REFUSAL_REPORT_INTERVAL_NS:
+            entry.last_report_ns = now_ns
+            self._event("command_refused", now_ns, kind, "command ignored",
+                        f"{reason} (paired: {self.paired}); {entry.count} refused so far")
         return False
 
-    def command(self, now_ns: int, frame_id: str, u_V: float, stamp_ns: int | None = None) -> float | None:
+    def command(self, now_ns: int, token: float | None, u_V: float, stamp_ns: int | None = None,
+                publishers: int = 1) -> float | None:
         """The voltage to apply for this command, or None to leave the valve as it is
-        (a refused identity, a stale or superseded command). The paired controller's command
+        (a refused token, a stale or superseded command). The paired controller's command
         while disarmed or e-stopped gives 0.0 (neutral; a lockstep step still advances).
 
-        ``stamp_ns``: realtime: the stamp of the sample the command answers (same time base
-        as ``now_ns``), checked against the stale timeout and keep-last-1; lockstep: None
-        (the protocol matches the stamp). A non-finite u gives 0.0 (neutral)."""
-        if not self.identity_accepted(now_ns, frame_id):
-            if self.paired is None and self.state != STATE_ARMED:
-                self.counters["commands_while_disarmed"] += 1
+        ``token``: the command's pairing token (None: none); ``publishers``: the command
+        reader's matched publisher count (:meth:`token_accepted`). ``stamp_ns``: realtime: the
+        stamp of the sample the command answers (same time base as ``now_ns``), checked against
+        the stale timeout and keep-last-1; lockstep: None (the protocol matches the stamp). A
+        non-finite u gives 0.0 (neutral)."""
+        if not self.token_accepted(now_ns, token, publishers):
             return None
         if self.state != STATE_ARMED:
             self.counters["commands_while_disarmed"] += 1
@@ -647,7 +751,7 @@ class Supervisor:
         if not math.isfinite(u):
             self.counters["not_finite_command"] += 1
             self._event("command_not_finite", now_ns, u, "valve neutral for this command",
-                        f"from {frame_id}")
+                        f"from {self.paired}")
             self._neutral()
             self._neutral_phase_ended()          # the next finite command ramps in
             self._last_applied_ns = now_ns
@@ -862,6 +966,11 @@ class Supervisor:
         return message
 
 
+def _same_endpoint(a: Endpoint, b: Endpoint) -> bool:
+    """The same publisher: the same GID where both are known, else the same node name."""
+    return a.gid == b.gid if a.gid and b.gid else a.node == b.node
+
+
 def config_for_plant(plant: Any, *, valve_limit_V: float = 100.0, slew_rate_V_per_s: float = 0.0,
                      neutral_ramp_V_per_s: float = 0.0, stale_timeout_ns: int = 0, stale_ramp_V_per_s: float = 0.0,
                      soft_stroke_margin_m: float | None = None,
@@ -869,7 +978,7 @@ def config_for_plant(plant: Any, *, valve_limit_V: float = 100.0, slew_rate_V_pe
                      pressure_limits_Pa: Sequence[float | None] = (None, None),
                      pressure_tolerance_Pa: float = 0.0,
                      pressure_debounce_samples: int = PRESSURE_DEBOUNCE_SAMPLES,
-                     controller: str = "", repair_silence_ns: int = 0,
+                     controller: str = "",
                      net_force_optional: bool = False, state_faults_stop_run: bool = True) -> SupervisorConfig:
     """A :class:`SupervisorConfig` whose physical bounds come from ``plant``
     (:class:`ehs_ros.model.PlantParameters`): the stroke [stroke_min_m, stroke_max_m] and the
@@ -904,5 +1013,5 @@ def config_for_plant(plant: Any, *, valve_limit_V: float = 100.0, slew_rate_V_pe
         pressure_tolerance_Pa=pressure_tolerance_Pa, pressure_debounce_samples=pressure_debounce_samples,
         physical_pressure_min_Pa=plant.Pr_Pa - p_slack if state_faults_stop_run else -math.inf,
         physical_pressure_max_Pa=plant.Ps_Pa + p_slack if state_faults_stop_run else math.inf,
-        controller=controller, repair_silence_ns=repair_silence_ns, net_force_optional=net_force_optional,
+        controller=controller, net_force_optional=net_force_optional,
         state_faults_stop_run=state_faults_stop_run)

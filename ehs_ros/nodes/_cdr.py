@@ -161,6 +161,68 @@ def _read_joint_state(data: bytes) -> tuple[int, float, float, float] | None:
     return stamp_ns, first[0], first[1], first[2]
 
 
+def read_valve_command(data: bytes) -> tuple[int, float, float | None] | None:
+    """(stamp_ns, effort[0], effort[1]) of a serialized valve command (sensor_msgs/JointState:
+    u [V] in effort[0], the pairing token in effort[1]; None for a message without a second
+    effort value, NaN u for an empty effort); None if the buffer is not a valid JointState.
+
+    A little-endian message whose bytes but the stamp and the two effort values are those of
+    one read before (a publisher's every message) is read with one ``struct`` call."""
+    for unpack, regions in _valve_fast.get(len(data), ()):
+        for start, end, expected in regions:
+            if data[start:end] != expected:
+                break
+        else:
+            sec, nanosec, u, token = unpack(data)
+            if nanosec >= _NS_PER_S:
+                return None
+            return sec * _NS_PER_S + nanosec, u, token
+    fmt = _formats(data)
+    if fmt is None:
+        return None
+    head = _header(data, fmt)
+    if head is None:
+        return None
+    stamp_ns, offset = head
+    _, u32, f64 = fmt
+    try:
+        offset = _align(offset, 4)
+        (names,) = u32.unpack_from(data, offset)
+        offset += 4
+        for _ in range(names):
+            offset = _align(offset, 4)
+            (length,) = u32.unpack_from(data, offset)
+            offset += 4 + length
+        for _ in range(2):                       # position, velocity: skipped
+            offset = _align(offset, 4)
+            (count,) = u32.unpack_from(data, offset)
+            offset += 4
+            if count:
+                offset = _align(offset, 8) + 8 * count
+        offset = _align(offset, 4)
+        (count,) = u32.unpack_from(data, offset)
+        offset += 4
+        if count:
+            offset = _align(offset, 8)
+        if offset + 8 * count > len(data):
+            return None
+        u = f64.unpack_from(data, offset)[0] if count else math.nan
+        token = f64.unpack_from(data, offset + 8)[0] if count >= 2 else None
+    except struct.error:
+        return None
+    if fmt is _LE and count == 2 and len(_valve_fast.get(len(data), ())) < _LAYOUTS_PER_SIZE and \
+            len(_valve_fast) < _MAX_CACHED:
+        regions = ((0, 2, data[0:2]), (12, offset, data[12:offset]), (offset + 16, len(data), data[offset + 16:]))
+        unpack = struct.Struct(f"<4xiI{offset - 12}x2d").unpack_from
+        _valve_fast.setdefault(len(data), []).append((unpack, regions))
+    return stamp_ns, u, token
+
+
+#: read_valve_command: len(data) -> layouts of that size: (unpack of stamp, u and token, the
+#: (start, end, bytes) regions that must match)
+_valve_fast: dict[int, list[tuple[Any, tuple[tuple[int, int, bytes], ...]]]] = {}
+
+
 #: len(data) -> layouts of that size: (unpack of stamp and values, (start, end, bytes) regions
 #: that must match, which arrays hold a value: bits 1 position, 2 velocity, 4 effort)
 _joint_fast: dict[int, list[tuple[Any, tuple[tuple[int, int, bytes], ...], int]]] = {}
@@ -385,11 +447,16 @@ def joint_state_writer(frame_id: str, names: Sequence[str], position: int, veloc
             return pack(_ENCAPSULATION, sec, nanosec, *head, 1, p, 1, v, 1, e)
 
         return write_one_each
-    if counts == (0, 0, 1):                 # the controller's valve command
+    if counts == (0, 0, 1):                 # an effort-only message
         def write_effort(sec: int, nanosec: int, e: float) -> bytes:
             return pack(_ENCAPSULATION, sec, nanosec, *head, 0, 0, 1, e)
 
         return write_effort
+    if counts == (0, 0, 2):                 # the controller's valve command: u, pairing token
+        def write_command(sec: int, nanosec: int, u: float, token: float) -> bytes:
+            return pack(_ENCAPSULATION, sec, nanosec, *head, 0, 0, 2, u, token)
+
+        return write_command
     total = sum(counts)
 
     def write(sec: int, nanosec: int, *values: float) -> bytes:

@@ -28,7 +28,7 @@ from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
-from ._cdr import read_frame_id, read_joint_state
+from ._cdr import read_joint_state, read_valve_command
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -186,7 +186,7 @@ class Listener:
         else:
             raise RuntimeError(f"no free ROS domain found in {self.DOMAIN_TRIES} tries")
         self.rows: dict[str, list[tuple]] = {key: [] for key in topics}
-        self.valve_identities: dict[str | None, int] = {}  # header.frame_id of valve commands -> count
+        self.valve_tokens: dict[float | None, int] = {}  # pairing token of valve commands -> count
         self.settings: dict[str, str] = {}
         self._lock = threading.Lock()
         self.subscriptions = {key: self._subscribe(key) for key in topics}
@@ -251,11 +251,12 @@ class Listener:
             self.rows["joint_state"].append((*sample, time.time_ns()))
 
     def _on_valve_voltage(self, data: bytes) -> None:  # (stamp_ns, u, receive wall time ns)
-        command = read_joint_state(data)
+        command = read_valve_command(data)
         if command is not None:
-            self.rows["valve_voltage"].append((command[0], command[3], time.time_ns()))
-            identity = read_frame_id(data)
-            self.valve_identities[identity] = self.valve_identities.get(identity, 0) + 1
+            self.rows["valve_voltage"].append((command[0], command[1], time.time_ns()))
+            token = command[2]
+            key = None if token is None or token != token else token      # NaN: an unpaired controller's
+            self.valve_tokens[key] = self.valve_tokens.get(key, 0) + 1
 
     def _on_diagnostics(self, data: bytes) -> None:   # the diagnostics fields, in DIAGNOSTIC_FIELDS order
         from ..loop.step_diagnostics import DIAGNOSTIC_FIELDS, decode, to_float
@@ -272,6 +273,30 @@ class Listener:
     def _on_plant_settings(self, msg: Any) -> None:
         self.settings["plant_settings"] = msg.data
         self.rows["plant_settings"].append((msg.data,))
+
+    def pair(self, timeout: float = 10.0) -> tuple[bool, str]:
+        """Ask the plant inside this listener's prefix to pair (its ``plant/pair`` service), as a
+        controller does: (success, message); the message of a granted pairing is its JSON
+        (``token``, ``pairing``, ``controller``, ``plant``, ``run``). A test that plays the
+        controller publishes its commands with that token (:func:`valve_command`)."""
+        from std_srvs.srv import Trigger
+
+        from ..loop.supervisor import PAIR_SERVICE
+
+        client = self.node.create_client(Trigger, f"/{self.prefix}/{PAIR_SERVICE}")
+        try:
+            if not client.wait_for_service(timeout_sec=timeout):
+                return False, f"no {PAIR_SERVICE} service within {timeout:g} s"
+            future = client.call_async(Trigger.Request())
+            deadline = time.monotonic() + timeout
+            while not future.done() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            if not future.done():
+                return False, f"no answer of {PAIR_SERVICE} within {timeout:g} s"
+            answer = future.result()
+            return bool(answer.success), str(answer.message)
+        finally:
+            self.node.destroy_client(client)
 
     # ------------------------------------------------------------------ access
     def json_rows(self, key: str) -> list[Any]:
@@ -359,3 +384,25 @@ class Listener:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def valve_command(stamp_ns: int, u: float, token: float | None = None) -> Any:
+    """A valve command (sensor_msgs/JointState) as the controller sends it: u [V] in effort[0],
+    the pairing token in effort[1] (None: a command without one), header.frame_id empty."""
+    from sensor_msgs.msg import JointState
+
+    from ..loop.supervisor import PAIRING_TOKEN_NAME
+
+    msg = JointState()
+    msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    msg.name = ["servo_valve"] if token is None else ["servo_valve", PAIRING_TOKEN_NAME]
+    msg.effort = [float(u)] if token is None else [float(u), float(token)]
+    return msg
+
+
+def pairing_token(message: str) -> float:
+    """The token of a granted pairing's answer (:meth:`Listener.pair`), as the wire carries it."""
+    import json
+
+    return float(json.loads(message)["token"])
+

@@ -23,7 +23,9 @@ rclcpp's intra-process communication:
   are readers of the channel (their ordinary raw-CDR callbacks), called by the channel's
   dispatch, which runs as a task of the executor in slices of ``DISPATCH_BUDGET_S``;
 - the per-step DDS subscriptions inside the process are removed, so the plant takes commands
-  only from its in-process controller (a controller elsewhere on the domain cannot drive it);
+  only from its in-process controller (a controller elsewhere on the domain cannot drive it):
+  the publishers on its command topic are the channel's, and it pairs with that controller
+  (its ``plant/pair`` service, as in separate processes);
 - a per-step message is **also published on DDS when a subscriber outside the process is
   matched** (``ros2 topic echo``, rqt, Foxglove, a second recorder), the matched count being
   refreshed every ``DDS_REFRESH_S``; with nobody outside, nothing per-step goes to DDS. The
@@ -287,7 +289,17 @@ class ComposedLoop:
         plant.node.destroy_subscription(plant.sub_valve)
         plant.sub_valve = ChannelSubscription(self.channel, valve)
         self._link("plant", valve, plant._on_command_lockstep)
+        # The plant's command input is the channel: its one publisher is the in-process
+        # controller, whom it pairs with; a publisher elsewhere on the domain cannot reach it.
+        plant._command_publishers = self._in_process_command_publishers
         plant.create_wall_timer(DDS_REFRESH_S, self._refresh_outside)
+
+    def _in_process_command_publishers(self) -> list[Any]:
+        from ..loop.supervisor import Endpoint
+
+        controller = self.controller
+        count = self.channel.publisher_count(self._command_topic)
+        return [Endpoint(controller.node.get_fully_qualified_name(), "in-process")] * count
 
     def _wire_controller(self) -> None:
         """The controller's per-step publishers, and its measurement inputs from the channel

@@ -34,9 +34,13 @@ phases): the node reads ``valve_follows`` from the plant's ``safety_events`` and
 stale-command watchdog) and, while it is False, holds the law's memory (the PID's integral;
 :attr:`ehs_ros.control.Controller.hold`); ``controller_status`` says ``integrators_held``.
 
-Identity and status: every ``valve_voltage`` carries ``header.frame_id`` =
-``<fully qualified node name>#<random session id>`` (the plant pairs with one controller);
-``controller_status`` (JSON counters, ``published`` per topic) goes out about once a second
+Pairing and status: once active, the controller asks the plant to pair (its ``plant/pair``
+service, std_srvs/srv/Trigger, again every ``PAIR_RETRY_S`` until granted, and again for a new
+plant run: new ``plant/settings``); every ``valve_voltage`` carries the pairing token the
+plant granted in ``effort[1]`` (name ``pairing_token``; NaN before a pairing is granted, which
+the plant refuses), ``header.frame_id`` is empty. A refused pairing is logged once per reason
+(e.g. the plant is paired with another controller: a switch needs the plant's explicit
+``~/arm``). ``controller_status`` (JSON counters, ``published`` per topic) goes out about once a second
 and once more at stop; the settings JSON carries ``identity``, ``revision`` and
 ``effective_after_stamp_ns`` (docs/loop_protocol.md). A repeated lockstep stamp republishes
 the same command and the same diagnostics row. The protocol logic (stamps, sample assembly,
@@ -105,6 +109,7 @@ from ..loop.controller_protocol import (ANSWER, IGNORE, MISSING, PART_JOINT, PAR
                                         ArrivalWindow, PhaseTracker, SampleAssembler, StampTracker)
 from ..loop.controller_step import ValveFollows, bound_step
 from ..loop.diagnostics import controller_diagnostic
+from ..loop.supervisor import PAIR_SERVICE, PAIRING_TOKEN_NAME
 from ..loop.step_diagnostics import DIAGNOSTIC_FIELDS, StepDiagnosticsEncoder, seconds_text  # noqa: F401 - DIAGNOSTIC_FIELDS re-exported (tests, bench)
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, N_MEASUREMENTS, PlantParameters
 from ._cdr import joint_state_writer, read_fluid_pressure, read_joint_state
@@ -116,6 +121,8 @@ from .parameters import controller_specs
 from ..validation import ControlPeriod
 
 NODE_NAME = "controller"
+#: How often an unpaired active controller asks the plant to pair (plant/pair) [s].
+PAIR_RETRY_S = 0.1
 #: One complete measurement: (stamp [ns], y [m], y_dot [m/s], P1 [Pa], P2 [Pa], F_net [N]).
 Sample = tuple[int, float, float, float, float, float]
 JOINT_NAME = "servo_valve"
@@ -228,6 +235,7 @@ class ControllerNode(ManagedLoopNode):
         self._timer_lateness: Any = None       # the last periodic thread's (realtime thread timing)
         self.wakeup_request = CpuWakeupLatencyRequest()
         self._rt_timer: Any = None
+        self._pair_timer: Any = None
         self.steps = 0
         self.revision = 0
 
@@ -247,6 +255,9 @@ class ControllerNode(ManagedLoopNode):
             self._apply_realtime_priority(self.realtime_priority)
             if self.timing == "ros_timer":
                 self._rt_timer = self.create_wall_timer(self.period.tau_s, self._tick_from_timer)
+        if self._pair_timer is None:
+            self._pair_timer = self.create_wall_timer(PAIR_RETRY_S, self._try_pair)
+            self._try_pair()
         self.log.info(f"active: answering samples ({self.mode})")
 
     def _deactivate(self) -> None:
@@ -261,9 +272,11 @@ class ControllerNode(ManagedLoopNode):
         self.log.info(f"deactivated after {self.steps} steps")
 
     def _stop_loop(self) -> None:
-        timer, self._rt_timer = self._rt_timer, None
-        if timer is not None:
-            timer.cancel()
+        for name in ("_rt_timer", "_pair_timer"):
+            timer = getattr(self, name, None)
+            setattr(self, name, None)
+            if timer is not None:
+                timer.cancel()
         thread, self._thread = self._thread, None
         self._guarding = False
         if thread is not None:
@@ -381,11 +394,23 @@ class ControllerNode(ManagedLoopNode):
         for publisher in (self.pub_valve, self.pub_diag, self.pub_settings, self.pub_status):
             self.published[publisher.topic_name] += 0          # in the counts from the start
         self._name_valve, self._name_diag = self.pub_valve.topic_name, self.pub_diag.topic_name
-        # Every command names its sender (self.identity): the plant pairs with one controller.
-        # Commands are written as CDR bytes from the stamp and u (ehs_ros.nodes._cdr) and
-        # published so (rclpy publishes bytes as they are; the composed loop hands them on).
-        self._write_valve = joint_state_writer(self.identity, (JOINT_NAME,), 0, 0, 1)
+        # Every command carries the pairing token the plant granted (NaN: none yet): the plant
+        # takes commands of the one controller it paired with. Commands are written as CDR bytes
+        # from the stamp, u and the token (ehs_ros.nodes._cdr) and published so (rclpy publishes
+        # bytes as they are; the composed loop hands them on).
+        self._write_valve = joint_state_writer("", (JOINT_NAME, PAIRING_TOKEN_NAME), 0, 0, 2)
+        from std_srvs.srv import Trigger
+
+        self._pair_request = Trigger.Request()
+        self._pair_client = n.create_client(Trigger, PAIR_SERVICE)
+        self._pair_future: Any = None
+        self._token = math.nan
+        self.pairing: dict[str, Any] | None = None   # the granted pairing (token left out)
+        self._pair_refusal = ""
+        self._plant_run: str | None = None             # the run of the plant's latest settings
         self.msg_valve = b""                      # the last step's serialized command
+        self._valve_u = 0.0                       # its u and token
+        self._valve_token = math.nan
         self.revision = 0
         self.effective_after_stamp_ns = None
         self.diag_encoder = StepDiagnosticsEncoder(WRITTEN_FIELDS)     # = DIAGNOSTIC_FIELDS (a test holds it)
@@ -442,12 +467,57 @@ class ControllerNode(ManagedLoopNode):
         self.log.info(f"{self.mode} controller at {self.period.rate_hz:g} Hz: law {self.settings.law}, "
                       f"source {self.settings.derivative_source}, output limit {self.settings.output_limit():g} V")
 
+    # ------------------------------------------------------------------ pairing
+    def _try_pair(self) -> None:
+        """Ask the plant to pair, unless paired or a request is on its way (a timer's callback)."""
+        if self._token == self._token or self._pair_future is not None or not self.active:
+            return
+        if not self._pair_client.service_is_ready():
+            return
+        self._pair_future = future = self._pair_client.call_async(self._pair_request)
+        future.add_done_callback(self._on_pair_answer)
+
+    def _on_pair_answer(self, future: Any) -> None:
+        self._pair_future = None
+        try:
+            answer = future.result()
+        except Exception as exc:  # noqa: BLE001 - asked again on the next tick
+            self.log.warning(f"pairing request failed ({type(exc).__name__}: {exc}); asking again")
+            return
+        if answer is None:
+            return
+        if not answer.success:
+            if answer.message != self._pair_refusal:
+                self._pair_refusal = answer.message
+                self.log.warning(f"pairing refused by the plant: {answer.message}")
+            return
+        try:
+            granted = json.loads(answer.message)
+            token = float(granted["token"])
+        except (ValueError, TypeError, KeyError) as exc:
+            self.log.error(f"pairing answer without a token ({exc}): {answer.message[:200]!r}")
+            return
+        with self._lock:
+            self._token = token
+            self.pairing = {k: v for k, v in granted.items() if k != "token"}
+        self._pair_refusal = ""
+        self.log.info(f"paired with the plant {granted.get('plant')} (pairing {granted.get('pairing')}): "
+                      "its valve follows this controller's commands once armed")
+
     def _on_plant_settings(self, msg: Any) -> None:
         try:
             data = json.loads(msg.data)
             backend = (str(data.get("backend")), bool(data.get("provides_net_force", True)))
         except (ValueError, AttributeError):
             return
+        run = data.get("run")
+        if run != self._plant_run:
+            self._plant_run = run
+            with self._lock:
+                if self.pairing is not None and self.pairing.get("run") != run:
+                    # a new run of the plant (configured again, or another plant process): pair anew
+                    self._token = math.nan
+                    self.pairing = None
         self.plant_backend = backend
         try:
             check_derivative_source(self.settings.derivative_source, backend[1], backend[0])
@@ -508,7 +578,7 @@ class ControllerNode(ManagedLoopNode):
              "integrators_held": bool(self.controller is not None and self.controller.hold),
              "repeated": self.stamps.repeated, "restarts": self.stamps.restarts,
              "last_stamp_ns": self.stamps.last if self.stamps.last >= 0 else None,
-             "settings_revision": self.revision,
+             "settings_revision": self.revision, "pairing": self.pairing,
              "subscribers": self.matched_subscriptions((self.pub_valve, self.pub_diag))})
         if self.mode == "realtime":
             lateness = self._lateness()
@@ -599,6 +669,11 @@ class ControllerNode(ManagedLoopNode):
                 # Same stamp, same command and the same diagnostics row (the plant re-sent
                 # the sample: a reader, e.g. the recorder, may have missed either).
                 if self.msg_valve:
+                    token = self._token
+                    if token != self._valve_token and token == token:
+                        # paired since: the same answer, now with the token (the plant refused it without)
+                        self._valve_token = token
+                        self.msg_valve = self._write_valve(*divmod(s, NS_PER_S), self._valve_u, token)
                     self.pub_valve.publish(self.msg_valve)
                     self.published[self._name_valve] += 1
                 if self.msg_diag and (self._publish_all or self.pub_diag.get_subscription_count()):
@@ -630,7 +705,9 @@ class ControllerNode(ManagedLoopNode):
                                    "commanding u = 0 V (neutral)")
             c1 = time.perf_counter_ns()
             sec, nanosec = divmod(s, NS_PER_S)
-            valve = self.msg_valve = self._write_valve(sec, nanosec, u)
+            self._valve_u = u
+            self._valve_token = token = self._token
+            valve = self.msg_valve = self._write_valve(sec, nanosec, u, token)
             self.pub_valve.publish(valve)
             self.published[self._name_valve] += 1
             latency = (time.time_ns() - s) * 1e-9 if self.mode == "realtime" else math.nan

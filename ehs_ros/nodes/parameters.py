@@ -192,8 +192,8 @@ def plant_specs(backend_names: Sequence[str] = ("sim", "modbus"), backend_option
                   "the recorder at start", "s"),
         Spec("auto_arm", BOOL, True, "arm once at start (default: true for the sim backend, false otherwise)",
              derived="backend == sim"),
-        Spec("controller", STR, "", "the only controller node accepted (fully qualified, or a bare name); '' = the "
-             "first heard when armed"),
+        Spec("controller", STR, "", "the only controller node that may pair (fully qualified, or a bare name); "
+             "'' = the one publisher of the command topic when it asks (plant/pair)"),
         _positive("valve_limit_V", VALVE_FULL_SCALE_V, "valve command saturation |u| <= this; at most the valve's "
                   "full scale (Table 1)", "V", maximum=VALVE_FULL_SCALE_V),
         _non_negative("slew_rate_V_per_s", 0.0, "largest rate of change of the valve command; 0 = off", "V/s"),

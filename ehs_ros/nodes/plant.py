@@ -6,8 +6,12 @@ Topics (msgs_config/topics.yaml): publishes ``joint_state`` (y, y_dot, F_net), `
 stop), ``safety_events`` (one JSON object per supervisor event) and, in lockstep, ``clock``;
 subscribes to ``valve_voltage`` and, with ``recorder_window`` > 0 (lockstep) or
 ``wait_for_recorder`` (realtime, until the first sample), ``recorder_progress``.
-Services (std_srvs/srv/Trigger, private to the node): ``~/arm``, ``~/disarm``, ``~/estop``,
-``~/reset``; a refused request answers success=False with the reason.
+Services (std_srvs/srv/Trigger): ``plant/pair`` (a controller asks for the pairing token;
+granted to the one publisher of the command topic, refused while another controller is
+paired) and, private to the node, ``~/arm`` (explicit: also the one way to switch to another
+controller), ``~/disarm``, ``~/estop``, ``~/reset``; a refused request answers success=False
+with the reason. The publishers on the command topic are checked every ``GRAPH_POLL_S`` and
+at every command (a second one: valve neutral, disarmed, named).
 
 The node is an adapter: the loop logic is ROS-free in :mod:`ehs_ros.loop` —
 :class:`~ehs_ros.loop.supervisor.Supervisor` (every command and every sample pass through it,
@@ -85,9 +89,9 @@ from ..loop.diagnostics import plant_diagnostic
 from ..loop.missed_ticks import LOUD_SHARE, MissedTicks, missed_ticks_line
 from ..loop.plant_realtime import RealtimeCommands
 from ..loop.recorder_gate import GIVE_UP as GATE_GIVE_UP, OPEN as GATE_OPEN, RecorderGate, TopicMatch
-from ..loop.supervisor import Supervisor, config_for_plant
+from ..loop.supervisor import PAIR_SERVICE, UNNAMED, Endpoint, Supervisor, config_for_plant
 from ..model import M_FNET, M_P1, M_P2, M_V, M_Y, PlantParameters
-from ._cdr import fluid_pressure_writer, joint_state_writer, read_frame_id, read_joint_state, write_clock
+from ._cdr import fluid_pressure_writer, joint_state_writer, read_valve_command, write_clock
 from ._managed import ManagedLoopNode, TransitionRefused
 from ._params import NS_PER_S, OWN_PROCESS, NodeParameters, as_file, declare_period
 from ._realtime import CpuWakeupLatencyRequest, hold_wakeup_latency
@@ -101,6 +105,7 @@ START_SETTLE_S = 0.1
 #: The per-step topics of the recorder's watermark (docs/loop_protocol.md).
 PER_STEP_TOPICS = ("joint_state", "chamber_pressure_a", "chamber_pressure_b", "valve_voltage", "diagnostics", "clock")
 ARM_RETRY_S = 0.2              # realtime auto_arm: retry a refused arming this often
+GRAPH_POLL_S = 0.1             # the publishers on the command topic are checked this often
 #: Events that can come every period under a stall or a rogue: logged at most once per
 #: LOG_THROTTLE_S each (every one is still published on safety_events and counted).
 THROTTLED_EVENTS = frozenset({"no_fresh_command", "commands_back", "command_refused", "stale_command",
@@ -217,7 +222,7 @@ class PlantNode(ManagedLoopNode):
         # Each timer is forgotten once cancelled: a cleanup destroys it (ManagedLoopNode), and a
         # later _stop_loop (the process's finish after a lifecycle shutdown) must not touch it
         # again (rclpy: InvalidHandle, "destruction was requested").
-        for name in ("_start_timer", "_poll_timer", "_rt_timer", "_arm_timer"):
+        for name in ("_start_timer", "_poll_timer", "_rt_timer", "_arm_timer", "_graph_timer"):
             timer = getattr(self, name, None)
             if timer is not None:
                 setattr(self, name, None)
@@ -312,8 +317,7 @@ class PlantNode(ManagedLoopNode):
             net_force_optional=not backend_class(self.backend_name).provides_net_force,
             # A simulated state that breaks is a fault of the run; a bench's bad reading is a
             # sensor fault (neutral, disarmed, sample withheld) while the backend reconnects.
-            state_faults_stop_run=backend_class(self.backend_name).steppable,
-            repair_silence_ns=int(round((self.stale_timeout_s if realtime else self.lockstep_resend_s) * 1e9)))
+            state_faults_stop_run=backend_class(self.backend_name).steppable)
 
     def _build_backend(self) -> None:
         config = BackendConfig(plant=self.plant, period=self.period,
@@ -381,7 +385,8 @@ class PlantNode(ManagedLoopNode):
             base = topics.topic_qos("valve_voltage")
             qos = QoSProfile(history=base.history, depth=1, reliability=base.reliability, durability=base.durability)
             callback = self._on_command_realtime
-        # raw=True: the stamp, frame_id and effort[0] are read from the CDR bytes (ehs_ros.nodes._cdr).
+        # raw=True: the stamp, effort[0] (u) and effort[1] (the pairing token) are read from the
+        # CDR bytes (ehs_ros.nodes._cdr).
         self.sub_valve = n.create_subscription(JointState, topics.topic("valve_voltage").name, callback, qos, raw=True)
         self.sub_progress = None
         # realtime with wait_for_recorder: no sample before the recorder can take every one
@@ -394,6 +399,8 @@ class PlantNode(ManagedLoopNode):
         for name, handler in (("arm", self._srv_arm), ("disarm", self._srv_disarm), ("estop", self._srv_estop),
                               ("reset", self._srv_reset)):
             n.create_service(Trigger, f"~/{name}", handler)
+        n.create_service(Trigger, PAIR_SERVICE, self._srv_pair)
+        self._graph_timer = self.create_wall_timer(GRAPH_POLL_S, self._poll_command_publishers)
         # The per-step messages are written as CDR bytes from plain floats (ehs_ros.nodes._cdr)
         # and published so (rclpy publishes bytes as they are; the composed loop hands them on).
         self._write_joint = joint_state_writer("", (JOINT_NAME,), 1, 1, 1)
@@ -424,6 +431,9 @@ class PlantNode(ManagedLoopNode):
         self._arm_timer = None
         self._log_last: dict[str, float] = {}
         self._log_skipped: dict[str, int] = {}
+        import secrets
+
+        self.run_id = secrets.token_hex(4)          # this configuration's run: a controller pairs anew
         self._publish_string(self.pub_settings, json.dumps(self.settings(), sort_keys=True))
         self._ready_since: float | None = None
         self._start_timer = None
@@ -433,7 +443,7 @@ class PlantNode(ManagedLoopNode):
     def settings(self) -> dict[str, Any]:
         c = self.supervisor_config
         return {
-            "node": NODE_NAME, "backend": self.backend_name, "mode": self.mode,
+            "node": NODE_NAME, "run": self.run_id, "backend": self.backend_name, "mode": self.mode,
             "provides_net_force": self.backend.provides_net_force,
             "parameters_file": self.parameters_file, "parameters": self.plant.as_dict(),
             "initial_state": [float(v) for v in self.plant.initial_state()],
@@ -457,10 +467,30 @@ class PlantNode(ManagedLoopNode):
         }
 
     # ================================================================== helpers
-    def _command_publishers(self) -> list[str]:
-        """Fully qualified names of the nodes publishing on the command topic (the graph)."""
+    def _command_publishers(self) -> list[Endpoint]:
+        """The publishers on the command topic (the graph): node name and endpoint GID."""
         infos = self.node.get_publishers_info_by_topic(self.sub_valve.topic_name)
-        return sorted({f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in infos})
+        # An endpoint may be discovered a moment before its node's name ("_NODE_NAME_UNKNOWN_").
+        return sorted(Endpoint(f"{i.node_namespace.rstrip('/')}/{i.node_name}" if "_UNKNOWN_" not in i.node_name
+                               else UNNAMED, bytes(i.endpoint_gid).hex()) for i in infos)
+
+    def _check_command_publishers(self, matched: int) -> None:
+        """Called with the lock held: the supervisor checks the publishers on the command topic;
+        a second one while armed disarms (the valve neutral now)."""
+        supervisor = self.supervisor
+        armed = supervisor.armed
+        supervisor.check_publishers(self._now(), self._command_publishers(), matched)
+        if armed and not supervisor.armed:
+            self._neutral_now()
+        self._flush_events()
+
+    def _poll_command_publishers(self) -> None:
+        try:
+            with self._lock:
+                if not self.finished:
+                    self._check_command_publishers(self.sub_valve.get_publisher_count())
+        except Exception as exc:  # noqa: BLE001
+            self._fault(f"{type(exc).__name__}: {exc}")
 
     def _flush_events(self) -> None:
         """Publish and log the supervisor's new events."""
@@ -477,8 +507,8 @@ class PlantNode(ManagedLoopNode):
             skipped = self._log_skipped.pop(event.event, 0)
             if skipped:
                 text += f" [{skipped} more {event.event} event(s) in the last {LOG_THROTTLE_S:g} s not logged]"
-            if event.event in ("armed", "paired", "reset", "commands_back", "sensors_valid", "bench_fault_cleared",
-                               "bench_estop_cleared", "bench_ready"):
+            if event.event in ("armed", "paired", "unpaired", "reset", "commands_back", "sensors_valid",
+                               "bench_fault_cleared", "bench_estop_cleared", "bench_ready"):
                 self.log.info(text)
             else:
                 self.log.warning(text)
@@ -531,11 +561,12 @@ class PlantNode(ManagedLoopNode):
         response.message = verdict.reason
         return response
 
-    def _arm(self) -> Any:
-        """Ask the supervisor to arm; activate the backend (enable the valve) if it is not yet."""
+    def _arm(self, switch: bool = False) -> Any:
+        """Ask the supervisor to arm (``switch``: the explicit ~/arm, which may switch to another
+        controller); activate the backend (enable the valve) if it is not yet."""
         from ..loop.supervisor import Verdict
 
-        verdict = self.supervisor.arm(self._now(), self._command_publishers())
+        verdict = self.supervisor.arm(self._now(), self._command_publishers(), switch=switch)
         if verdict.ok and getattr(self.backend, "lifecycle_state", "active") == "inactive":
             try:
                 self.backend.activate()
@@ -547,7 +578,7 @@ class PlantNode(ManagedLoopNode):
 
     def _srv_arm(self, request: Any, response: Any) -> Any:
         with self._lock:
-            verdict = self._arm() if not self.finished and self.active else self._refused_after_end()
+            verdict = self._arm(switch=True) if not self.finished and self.active else self._refused_after_end()
             if verdict.ok:
                 self._auto_armed = True            # armed once: auto_arm has nothing left to do
         return self._answer(response, verdict)
@@ -558,6 +589,25 @@ class PlantNode(ManagedLoopNode):
         if not self.active:
             return Verdict(False, f"the node is not active (lifecycle state {self.lifecycle_state})")
         return Verdict(False, f"the run has ended ({self.state})")
+
+    def _srv_pair(self, request: Any, response: Any) -> Any:
+        """plant/pair: the pairing token for the one controller on the command topic."""
+        with self._lock:
+            if self.finished:
+                response.success, response.message = False, f"the run has ended ({self.state})"
+                return response
+            pairing = self.supervisor.pair(self._now(), self._command_publishers())
+            response.success = pairing.ok
+            if pairing.ok:
+                if self.supervisor.pairings > 1 and self.protocol is not None and self.started:
+                    self.protocol.hold_for_recorder()      # a new controller answers the current sample
+                response.message = json.dumps({"token": pairing.token, "pairing": self.supervisor.pairing_id,
+                                               "controller": self.supervisor.paired, "plant": self.identity,
+                                               "run": self.run_id})
+            else:
+                response.message = pairing.reason
+            self._flush_events()
+        return response
 
     def _srv_disarm(self, request: Any, response: Any) -> Any:
         with self._lock:
@@ -617,6 +667,11 @@ class PlantNode(ManagedLoopNode):
             # sampling at once, the valve neutral until armed (a bench shows its sensors, and
             # the recorder records, before the valve may move).
             if not self._try_auto_arm() and self.mode == "lockstep":
+                return
+            if self.mode == "lockstep" and self.supervisor.paired is None:
+                if self._arm_refusal != "unpaired":
+                    self._arm_refusal = "unpaired"
+                    self.log.info(f"waiting for a controller to pair ({PAIR_SERVICE})")
                 return
             self._start_timer.cancel()
             self.node.destroy_timer(self._start_timer)
@@ -849,30 +904,30 @@ class PlantNode(ManagedLoopNode):
             self._fault(f"{type(exc).__name__}: {exc}")
 
     def _on_command_lockstep(self, data: bytes) -> None:
-        command = read_joint_state(data)
-        frame_id = read_frame_id(data)
+        command = read_valve_command(data)
         try:
             with self._lock:
                 protocol = self.protocol
                 assert protocol is not None                      # lockstep: made at configure
-                if command is None or frame_id is None or not self.started or self.finished:
+                if command is None or not self.started or self.finished:
                     self.ignored_commands += 1
                     return
                 now = time.monotonic_ns()
                 supervisor = self.supervisor
-                repairs = supervisor.repairs
-                if not supervisor.identity_accepted(now, frame_id):
+                publishers = self.sub_valve.get_publisher_count()
+                if publishers > 1:
+                    self._check_command_publishers(publishers)
+                token = command[2]
+                if not supervisor.token_accepted(now, token, publishers):
                     self._flush_events()
                     return
-                if supervisor.repairs != repairs:
-                    protocol.hold_for_recorder()
                 stamp = command[0]
                 if stamp != protocol.stamp_ns or not (protocol.awaiting_answer or self._held_u is not None):
                     protocol.ignored += 1
                     self._flush_events()
                     return
-                u = supervisor.command(now, frame_id, command[3])
-                if u is None:                        # cannot happen for an accepted identity; be safe
+                u = supervisor.command(now, token, command[1])
+                if u is None:                        # cannot happen for an accepted token; be safe
                     u = 0.0
                 verdict = protocol.on_answer(now, stamp)
                 if verdict == ACCEPT:
@@ -960,17 +1015,19 @@ class PlantNode(ManagedLoopNode):
             self._publish(wall)
 
     def _on_command_realtime(self, data: bytes) -> None:
-        command = read_joint_state(data)
-        frame_id = read_frame_id(data)
+        command = read_valve_command(data)
         try:
             with self._lock:
-                if command is None or frame_id is None or not self.started or self.finished or self._t0_mono == 0:
+                if command is None or not self.started or self.finished or self._t0_mono == 0:
                     self.ignored_commands += 1
                     return
+                publishers = self.sub_valve.get_publisher_count()
+                if publishers > 1:
+                    self._check_command_publishers(publishers)
                 wall = time.time_ns()
                 commands = self.commands
                 assert commands is not None                      # realtime: made at configure
-                u = commands.on_command(wall, frame_id, command[0], command[3])
+                u = commands.on_command(wall, command[2], command[0], command[1], publishers)
                 if u is not None:
                     now = time.monotonic_ns()
                     self.backend.apply(max(now - self._t0_mono, self._t_backend_ns()), u)
@@ -982,7 +1039,8 @@ class PlantNode(ManagedLoopNode):
     # ================================================================== end
     def _counts_text(self) -> str:
         c = self.supervisor.counters
-        return (f"{c['refused_identity']} refused (foreign controller), {c['saturated']} saturated, "
+        return (f"{c['refused_token']} refused (no or another pairing token), {c['second_publisher']} second "
+                f"publisher(s) on the command topic, {c['saturated']} saturated, "
                 f"{c['not_finite_command']} not finite")
 
     def _finish(self) -> None:

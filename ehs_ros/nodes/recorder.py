@@ -746,6 +746,8 @@ class Recorder(Node):
                     except OSError as exc:
                         self._write_failed(exc, 0)
                         return
+                if topic.key in PER_STEP_KEYS and self.count_publishers(topic.name) > 1:
+                    self._note_publishers(topic)
             clock = self._topics.get(self._resolved("clock"))
             if clock is not None and not self._clock_warned:
                 self._warn_shared_clock(clock)
@@ -763,6 +765,15 @@ class Recorder(Node):
                 self.get_logger().error(f"cannot record {name}: {exc}")
                 continue
             self.get_logger().info(f"discovered {name} ({type_}); recording it")
+
+    def _note_publishers(self, topic: _RecordedTopic) -> None:
+        """More than one publisher on a per-step topic (two plants or two controllers on one
+        loop's topics): the bag is not called complete (CompletenessTracker.note_publishers)."""
+        nodes = [f"{i.node_namespace.rstrip('/')}/{i.node_name}" for i in self.get_publishers_info_by_topic(topic.name)]
+        if self.tracker.note_publishers(topic.name, nodes):
+            self.get_logger().warning(
+                f"{topic.name} has {len(nodes)} publishers ({', '.join(sorted(nodes))}): their messages cannot be "
+                "told apart; this bag will not be called complete")
 
     def _warn_shared_clock(self, clock: _RecordedTopic) -> None:
         """Two plants publishing one /clock (two lockstep loops on a domain, each in its own
