@@ -20,6 +20,7 @@ replay:
     qos_profile_overrides_path: ''  # rosbag2 QoS overrides YAML; '' = none; a string
     namespace: ''  # play only the ehs_ros loop of this namespace (e.g. /rig1); '' = every topic; a string
     best_effort: false  # play the readable part of a damaged bag; true or false
+    strict: false  # any message not delivered (not played, not acknowledged, published with no subscriber matched) is an error: exit 1; true or false
     quiet: false  # no progress lines; true or false
     realtime_priority: 50  # SCHED_FIFO priority 1..99 of the player thread when rate > 0; 0 = normal scheduling; an integer in [0, 99]
     wait_for_all_acked_s: 5.0  # at the end, wait at most this long for every subscriber to acknowledge the reliable messages; 0 = no wait; a number >= 0 [s]
