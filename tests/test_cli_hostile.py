@@ -37,7 +37,8 @@ CASES: list[tuple[list[str], str]] = [
       for opt in ("--tau", "--duration", "--tolerance", "--max-substep") for v in NUMBERS],
     (["reproduce", "--tau", "1e300", "--out", "{tmp}/o"], "--tau=1e+300: must be a whole number of nanoseconds"),
     (["reproduce", "--duration", "1e300", "--out", "{tmp}/o"], "duration"),     # was: OverflowError, rc 1
-    (["reproduce", "--decimate", "9" * 25, "--out", "{tmp}/o"], "--decimate=" + "9" * 25 + ": must be an integer in [1, "),
+    (["reproduce", "--decimate", "9" * 25, "--out", "{tmp}/o"],
+     "--decimate=" + "9" * 25 + ": must be an integer in [1, "),
     *[(["sweep", "--duration", v, "--out", "{tmp}/o", "--no-progress"], "duration") for v in NUMBERS],
     *[(["sweep", "--window-start", v, "--out", "{tmp}/o", "--no-progress"], "window start") for v in NUMBERS[:2]],
     *[(["sweep", "--fit-max-error", v, "--out", "{tmp}/o", "--no-progress"], "fit-max-error") for v in ("nan", "-1")],
