@@ -175,12 +175,17 @@ def _bag_events(bag_dir: Path) -> list[dict]:
 
 def _check_bag(bag_dir: Path, recorder_log: str) -> tuple[Any, list[dict]]:
     """The bag's completeness record says complete, from both the plant's and the controller's
-    counts; returns the run and its safety events."""
+    counts, but for what these tests do on purpose, which the record names (and so calls the bag
+    incomplete): the controller killed (SIGKILL: its final status never came) and a second
+    publisher on the command topic (its commands are in the bag too); returns the run and its
+    safety events."""
     record = json.loads(read_metadata(bag_dir).custom_data["ehs_ros.completeness"])
-    assert record["complete"] is True, (record["problems"], recorder_log[-3000:])
+    others = [p for p in record["problems"] if not p.startswith("the controller's final status never arrived")
+              and not (p.split(":")[0].endswith("/controller/valve_voltage") and " publishers at once (" in p)]
+    assert others == [], (record["problems"], recorder_log[-3000:])
     assert record["mode"] == "realtime" and len(record["status_sources"]) >= 2
     run = read_run(bag_dir)
-    assert run.complete is True
+    assert run.complete is (not record["problems"])
     topics = record["topics"]
     for key in ("joint_state", "valve_voltage"):
         entry = next(v for k, v in topics.items() if k.endswith(f"/{key}"))
