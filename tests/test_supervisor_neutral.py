@@ -9,18 +9,27 @@ import math
 import pytest
 
 from ehs_ros.config import ConfigError
-from ehs_ros.loop.supervisor import (Ramp, Supervisor, SupervisorConfig, config_for_plant,
+from ehs_ros.loop.supervisor import (Endpoint, Ramp, Supervisor, SupervisorConfig, config_for_plant,
                                      default_neutral_ramp_V_per_s, hydraulic_natural_frequency_hz)
 from ehs_ros.model import PlantParameters
 
 MS = 1_000_000
-CTRL = "/controller#a1b2"
+TOKEN = 4_503_599_627_370_497             # the pairing token of the one controller (exact as a float64)
+CTRL = float(TOKEN)                       # its commands carry it (effort[1] on the wire)
 PLANT = PlantParameters()
 RATE = 1000.0                                  # V/s: 1 V per ms
 
 
+def paired(config: SupervisorConfig) -> Supervisor:
+    """A supervisor paired with one controller whose commands carry CTRL (the pairing rules
+    themselves: tests/test_supervisor.py)."""
+    sup = Supervisor(config, token_source=lambda: TOKEN)
+    assert sup.pair(0, [Endpoint("/controller", "01")]).ok
+    return sup
+
+
 def ramped(**kwargs) -> Supervisor:
-    return Supervisor(config_for_plant(PLANT, neutral_ramp_V_per_s=RATE, **kwargs))
+    return paired(config_for_plant(PLANT, neutral_ramp_V_per_s=RATE, **kwargs))
 
 
 def applied(sup: Supervisor, t0_ms: int, n: int, u: float) -> list[float]:
@@ -59,7 +68,7 @@ def test_a_bang_bang_command_grows_inside_the_ramp_envelope():
 
 
 def test_without_a_ramp_rate_the_first_command_goes_through():
-    sup = Supervisor(config_for_plant(PLANT))
+    sup = paired(config_for_plant(PLANT))
     sup.arm(0)
     assert sup.command(MS, CTRL, 60.0) == 60.0 and sup.counters["ramp_ins"] == 0
 
@@ -114,7 +123,7 @@ NOT_READY = {"not_ready": "status bit 0 'ready' clear"}
 
 
 def running(**kwargs) -> Supervisor:
-    sup = Supervisor(config_for_plant(PLANT, **kwargs))
+    sup = paired(config_for_plant(PLANT, **kwargs))
     sup.bench_conditions(0, {})
     assert sup.arm(0).ok and sup.command(MS, CTRL, 20.0) == 20.0 and sup.valve_follows
     return sup
@@ -145,7 +154,7 @@ def test_a_fault_or_estop_bit_latches_neutral_and_disarmed_until_a_reset_after_i
 
 
 def test_a_fault_pulse_while_disarmed_latches_too():
-    sup = Supervisor(config_for_plant(PLANT))
+    sup = paired(config_for_plant(PLANT))
     sup.bench_conditions(0, FAULT)
     sup.bench_conditions(MS, {})
     assert sup.state == "fault" and not sup.arm(2 * MS).ok and sup.reset(3 * MS).ok and sup.arm(4 * MS).ok
@@ -184,23 +193,23 @@ def test_not_ready_while_armed_is_neutral_then_ramps_in_or_disarms_without_a_lat
 def test_not_ready_right_after_the_arm_waits_for_the_bench_to_enable():
     """The arm enables the amplifier: the bench reports ready a few readings later (also when
     the arm comes before the first sample, as the realtime plant's auto_arm does)."""
-    sup0 = Supervisor(config_for_plant(PLANT))
+    sup0 = paired(config_for_plant(PLANT))
     assert sup0.arm(0).ok
     sup0.bench_conditions(MS, NOT_READY)
-    assert sup0.armed and [e.event for e in sup0.events] == ["armed"]
-    sup = Supervisor(config_for_plant(PLANT))
+    assert sup0.armed and [e.event for e in sup0.events] == ["paired", "armed"]
+    sup = paired(config_for_plant(PLANT))
     sup.bench_conditions(0, NOT_READY)                                 # disarmed, amplifier off: normal
-    assert sup.state == "disarmed" and sup.events == [] and sup.arm(MS).ok
+    assert sup.state == "disarmed" and [e.event for e in sup.events] == ["paired"] and sup.arm(MS).ok
     sup.bench_conditions(2 * MS, NOT_READY)
     assert sup.armed and not sup.valve_follows                         # armed, not yet following
-    assert [e.event for e in sup.events] == ["armed"]
+    assert [e.event for e in sup.events] == ["paired", "armed"]
     sup.bench_conditions(3 * MS, {})
     assert sup.valve_follows
-    sup2 = Supervisor(config_for_plant(PLANT))
+    sup2 = paired(config_for_plant(PLANT))
     sup2.bench_conditions(0, NOT_READY)
     sup2.arm(0)
     sup2.bench_conditions(1_999 * MS, NOT_READY)
-    assert sup2.armed and [e.event for e in sup2.events] == ["armed"]
+    assert sup2.armed and [e.event for e in sup2.events] == ["paired", "armed"]
     sup2.bench_conditions(2_000 * MS, NOT_READY)                       # never ready within the grace
     assert sup2.events[-1].event == "bench_not_ready"
     sup2.bench_conditions(3_000 * MS, NOT_READY)
