@@ -436,6 +436,9 @@ class PlantNode(ManagedLoopNode):
         self.run_id = secrets.token_hex(4)          # this configuration's run: a controller pairs anew
         self._publish_string(self.pub_settings, json.dumps(self.settings(), sort_keys=True))
         self._ready_since: float | None = None
+        #: the start's reader conditions held once (recorder gate, subscribers settled): before,
+        #: a pairing is refused, its safety event would reach no recorder (the controller asks again)
+        self._readers_ready = False
         self._start_timer = None
         self._poll_timer = None
         self._status_timer = self.create_wall_timer(self.status_period_s, self.publish_status)
@@ -596,6 +599,10 @@ class PlantNode(ManagedLoopNode):
             if self.finished:
                 response.success, response.message = False, f"the run has ended ({self.state})"
                 return response
+            if not self._readers_ready:
+                response.success = False
+                response.message = "the plant is waiting for its subscribers (the recorder must hear the pairing)"
+                return response
             pairing = self.supervisor.pair(self._now(), self._command_publishers())
             response.success = pairing.ok
             if pairing.ok:
@@ -662,6 +669,7 @@ class PlantNode(ManagedLoopNode):
             self._ready_since = now
         if self.wait_for_subscribers and now - self._ready_since < START_SETTLE_S:
             return
+        self._readers_ready = True
         with self._lock:
             # Lockstep starts armed (nothing happens before sample 0 anyway); realtime starts
             # sampling at once, the valve neutral until armed (a bench shows its sensors, and
