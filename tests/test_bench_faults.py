@@ -1,5 +1,6 @@
 """Issue 8's fault list on the virtual bench, over real TCP on loopback, with the recorder: every
-safety event must be in the recorded bag and the bag complete (``ehs_ros.completeness``).
+safety event must be in the recorded bag, and the bag complete (``ehs_ros.completeness``) or
+incomplete for exactly the causes the test makes on purpose, named.
 
 The loop is the real one: the virtual bench (a Modbus TCP server in this process, faults
 injected through its API as the control port would), the plant node on ``backend:=modbus``, the
@@ -11,8 +12,10 @@ second publisher on the command topic.
 ``test_one_loop_through_the_fault_list`` shares one loop across the faults that leave it
 recoverable (each re-armed through ~/arm), in this order: tracking; frozen sensor; spiked
 reading; overpressure; e-stop latched until reset; server dropped (neutral, reconnect, disarmed
-until re-armed); NaN command; a second publisher (arming refused); controller killed (neutral
-within the stale timeout). ``test_the_soft_stroke_limit_puts_the_valve_neutral`` runs its own
+until re-armed); a second publisher with a copied token (neutral, disarmed, never applied;
+arming refused while it is there); controller killed (neutral within the stale timeout). Its bag
+is incomplete for those two causes: two publishers on the command topic, and the killed
+controller's final status never came. ``test_the_soft_stroke_limit_puts_the_valve_neutral`` runs its own
 loop (a trip there leaves the piston outside the limit, so arming stays refused). No timing is
 asserted; waits are generous.
 """
@@ -44,8 +47,11 @@ START_TIMEOUT_S = 120.0
 WAIT_S = 60.0
 TOPICS = ("joint_state", "diagnostics", "plant_status", "safety_events", "valve_voltage")
 COL = {name: i for i, name in enumerate(DIAGNOSTIC_FIELDS)}
-#: Events a busy machine may cause on its own (a DDS delay beyond the stale timeout).
-BENIGN = {"armed", "paired", "stale_command", "no_fresh_command", "commands_back"}
+#: Events a busy machine may cause on its own: a DDS delay beyond the stale timeout (the ramp to
+#: neutral then ends in neutral_reached, fcfa529), a host stall beyond the bench's watchdog (the
+#: bench not ready for a moment while armed, a372d07).
+BENIGN = {"armed", "paired", "stale_command", "no_fresh_command", "neutral_reached", "commands_back",
+          "bench_not_ready", "bench_ready"}
 
 
 # ---------------------------------------------------------------------- the bench
@@ -173,19 +179,19 @@ def _bag_events(bag_dir: Path) -> list[dict]:
         return [json.loads(bag.deserialize(m).data) for m in bag.messages(names)]
 
 
-def _check_bag(bag_dir: Path, recorder_log: str) -> tuple[Any, list[dict]]:
-    """The bag's completeness record says complete, from both the plant's and the controller's
-    counts, but for what these tests do on purpose, which the record names (and so calls the bag
-    incomplete): the controller killed (SIGKILL: its final status never came) and a second
-    publisher on the command topic (its commands are in the bag too); returns the run and its
-    safety events."""
+def _check_bag(bag_dir: Path, recorder_log: str, problems: tuple[str, ...] = ()
+               ) -> tuple[Any, list[dict]]:
+    """The bag's completeness record, from both the plant's and the controller's counts: complete,
+    or (``problems``) incomplete for exactly those causes, one problem line starting with each,
+    in that order; no per-step sample missing either way. Returns the run and its safety events."""
     record = json.loads(read_metadata(bag_dir).custom_data["ehs_ros.completeness"])
-    others = [p for p in record["problems"] if not p.startswith("the controller's final status never arrived")
-              and not (p.split(":")[0].endswith("/controller/valve_voltage") and " publishers at once (" in p)]
-    assert others == [], (record["problems"], recorder_log[-3000:])
+    assert record["complete"] is (not problems), (record["problems"], recorder_log[-3000:])
+    assert len(record["problems"]) == len(problems), (record["problems"], problems)
+    for line, cause in zip(record["problems"], problems):
+        assert line.startswith(cause), (line, cause)
     assert record["mode"] == "realtime" and len(record["status_sources"]) >= 2
     run = read_run(bag_dir)
-    assert run.complete is (not record["problems"])
+    assert run.complete is (not problems)
     topics = record["topics"]
     for key in ("joint_state", "valve_voltage"):
         entry = next(v for k, v in topics.items() if k.endswith(f"/{key}"))
@@ -309,7 +315,16 @@ def test_one_loop_through_the_fault_list(tmp_path: Path) -> None:
         recorder_log = _stop_loop(plant, None, recorder)
         assert bench.status()["command_V"] == 0.0 and bench.status()["enabled"] is False   # left neutral, disabled
 
-    run, recorded = _check_bag(bag_dir, recorder_log)
+    # Incomplete on purpose, for the two causes this test makes and no other: the controller was
+    # killed (its final status never came, e1b62a0) and the rogue of items 6-7 published on the
+    # command topic beside it (mixed_publishers, eaaa08c).
+    prefix = f"/{listener.prefix}"
+    run, recorded = _check_bag(bag_dir, recorder_log, problems=(
+        f"the controller's final status never arrived: it died or was killed ({prefix}/controller#",
+        f"{prefix}/controller/valve_voltage: 2 publishers at once ({prefix}/controller, {prefix}/ehs_listener)"))
+    record = json.loads(read_metadata(bag_dir).custom_data["ehs_ros.completeness"])
+    assert record["mixed_publishers"] == {f"{prefix}/controller/valve_voltage": [
+        f"{prefix}/controller", f"{prefix}/ehs_listener"]}, record["mixed_publishers"]
     # Every event the plant published is in the bag, in order (the final ones after the listener
     # stopped looking too).
     assert recorded[:len(heard)] == heard
