@@ -32,6 +32,7 @@
   <exec_depend>python3-rosbags-pip</exec_depend>
   <!-- pip-only (docker/Dockerfile pip-installs them with pyproject.toml's bounds):
        no rosdep key: mcap, dask (dask[distributed]), pyarrow, apsw, backports.zstd;
+       with matplotlib from pip: pillow;
        keys whose Ubuntu 24.04 packages are older than pyproject.toml's bounds: numba
        (python3-numba), matplotlib (python3-matplotlib is 3.6.3, below >=3.8), pymodbus
        (python3-pymodbus; python3-pymodbus-pip takes no version bound, and pymodbus's minor

@@ -365,6 +365,7 @@ THIRD_PARTY: dict[str, tuple[str | None, str | None]] = {
     "numpy": ("numpy", "python3-numpy"),
     "yaml": ("pyyaml", "python3-yaml"),
     "matplotlib": ("matplotlib", None),      # python3-matplotlib of Ubuntu 24.04 is 3.6.3 (< 3.8)
+    "PIL": ("pillow", None),                 # with matplotlib, from pip (matplotlib's pip wheel needs it)
     "tqdm": ("tqdm", "python3-tqdm"),
     "scipy": ("scipy", "python3-scipy"),
     "rosbags": ("rosbags", "python3-rosbags-pip"),
