@@ -197,7 +197,7 @@ def test_controller_refuses_invalid_parameters_at_start(params, message):
     ({"y0_m": 0.3}, "plant parameter y0_m=0.3: must lie in the stroke [-0.25, 0.25] m"),
     ({"recorder_window": 100}, "parameter recorder_window=100 must be below the per-step topics' queue depth 100"),
     ({"stale_timeout_s": 0.0}, "parameter stale_timeout_s=0.0: must be > 0 [s]"),
-    ({"valve_limit_V": -10.0}, "parameter valve_limit_V=-10.0: must be > 0 [V]"),
+    ({"valve_limit_V": -10.0}, "parameter valve_limit_V=-10.0: must be in (0, 100] [V]"),
     ({"auto_arm": "sometimes"}, "parameter auto_arm='sometimes': must be true or false"),
     ({"soft_stroke_min_m": 0.3}, "soft stroke limits [0.3, 0.225] m: the minimum must be below the maximum"),
 ])
