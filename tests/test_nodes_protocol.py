@@ -53,9 +53,10 @@ def test_lockstep_plant_waits_for_its_stamp_resends_and_goes_neutral_on_nan():
         plant = stack.enter_context(listener.node_process("plant", {"lockstep_resend_s": 0.3}))
         joints = listener.rows["joint_state"]
         token = pair(listener, START_TIMEOUT_S)           # the lockstep plant starts once paired
-        # Paired already: a second request (a restarted controller) is refused, naming the paired one.
+        # Paired already: the same endpoint asking again (its answer lost) gets the same token; a
+        # restarted controller (a new endpoint) is refused: tests/test_nodes_safety.py.
         ok, message = listener.pair()
-        assert not ok and message.startswith(f"the plant is paired with /{listener.prefix}/ehs_listener"), message
+        assert ok and pairing_token(message) == token, message
 
         def _command(stamp_ns: int, u: float, token: float | None = token):
             return valve_command(stamp_ns, u, token)

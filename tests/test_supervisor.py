@@ -489,3 +489,17 @@ def test_a_fresh_command_during_the_ramp_to_neutral_ramps_in_from_where_the_valv
     assert sup.stale_ramp(34 * MS) == pytest.approx(-40.0)
     assert sup.command(34 * MS, CTRL, -50.0, stamp_ns=33 * MS) == pytest.approx(-40.0)
     assert sup.command(35 * MS, CTRL, -50.0, stamp_ns=34 * MS) == pytest.approx(-41.0)   # 1000 V/s from there
+
+
+def test_the_paired_endpoint_asking_again_gets_the_same_token_and_no_new_pairing():
+    """A controller whose pairing answer was lost asks again: the paired endpoint, alone on the
+    command topic, is answered with its token again (no event, no new pairing); any other
+    endpoint is still refused."""
+    sup = paired()
+    first_id = sup.pairing_id
+    events = len(sup.events)
+    again = sup.pair(MS, [CONTROLLER])
+    assert again.ok and again.token == TOKEN and sup.pairing_id == first_id and sup.pairings == 1
+    assert len(sup.events) == events and sup.counters["pair_answers_repeated"] == 1
+    assert not sup.pair(2 * MS, [Endpoint("/controller", "02")]).ok               # a restart: refused
+    assert not sup.pair(3 * MS, [CONTROLLER, Endpoint("/rogue", "03")]).ok        # two publishers

@@ -612,6 +612,13 @@ class Supervisor:
         node of that name); the answer carries the token for that controller alone."""
         publishers = _endpoints(command_publishers)
         wanted = self.config.controller
+        if self._paired_endpoint is not None and publishers == [self._paired_endpoint]:
+            # The paired endpoint alone asks again: its answer was lost (a controller gives up on
+            # an unanswered request and asks anew). The same token, no new pairing; the plant
+            # can tell no more about the asker than at the first grant.
+            assert self._token is not None
+            self.counters["pair_answers_repeated"] += 1
+            return Pairing(True, f"paired with {self.paired} (answered again)", int(self._token))
         if self._paired_endpoint is not None:
             reason = (f"the plant is paired with {self.paired} (pairing {self.pairing_id}); one controller per "
                       f"plant. To switch: stop {self.paired}, then arm the plant explicitly (its ~/arm service); "

@@ -123,6 +123,8 @@ from ..validation import ControlPeriod
 NODE_NAME = "controller"
 #: How often an unpaired active controller asks the plant to pair (plant/pair) [s].
 PAIR_RETRY_S = 0.1
+#: A pairing request without an answer this long is given up and asked again [s].
+PAIR_ANSWER_TIMEOUT_S = 2.0
 #: One complete measurement: (stamp [ns], y [m], y_dot [m/s], P1 [Pa], P2 [Pa], F_net [N]).
 Sample = tuple[int, float, float, float, float, float]
 JOINT_NAME = "servo_valve"
@@ -404,6 +406,7 @@ class ControllerNode(ManagedLoopNode):
         self._pair_request = Trigger.Request()
         self._pair_client = n.create_client(Trigger, PAIR_SERVICE)
         self._pair_future: Any = None
+        self._pair_asked_s = 0.0                     # time.monotonic() of the request on its way
         self._token = math.nan
         self.pairing: dict[str, Any] | None = None   # the granted pairing (token left out)
         self._pair_refusal = ""
@@ -470,10 +473,18 @@ class ControllerNode(ManagedLoopNode):
     # ------------------------------------------------------------------ pairing
     def _try_pair(self) -> None:
         """Ask the plant to pair, unless paired or a request is on its way (a timer's callback)."""
-        if self._token == self._token or self._pair_future is not None or not self.active:
+        if self._token == self._token or not self.active:
             return
+        if self._pair_future is not None:
+            if time.monotonic() - self._pair_asked_s < PAIR_ANSWER_TIMEOUT_S:
+                return
+            # No answer: lost, or the plant restarted. Ask again (the plant answers its paired
+            # endpoint's repeated request with the same token).
+            self._pair_client.remove_pending_request(self._pair_future)
+            self._pair_future = None
         if not self._pair_client.service_is_ready():
             return
+        self._pair_asked_s = time.monotonic()
         self._pair_future = future = self._pair_client.call_async(self._pair_request)
         future.add_done_callback(self._on_pair_answer)
 
