@@ -207,14 +207,14 @@ def probe_factory():
         p.close()
 
 
-def finish(process: NodeProcess, timeout: float = TIMEOUT_S) -> str:
+def finish(process: NodeProcess, timeout: float = TIMEOUT_S, expect_code: int = 0) -> str:
     try:
         code = process.wait(timeout)
     except Exception:
         process.stop()
         raise AssertionError(f"replay did not end:\n{process.output()}") from None
     output = process.output()
-    assert code == 0, output
+    assert code == expect_code, output
     assert "Traceback" not in output, output
     return output
 
@@ -413,10 +413,11 @@ def test_unknown_type_is_skipped_with_one_message(tmp_path, probe_factory):
     with replay:
         probe.wait_matched([JS_TOPIC], replay)
         probe.call("resume")
-        output = finish(replay)
+        output = finish(replay, expect_code=1)          # a topic not played: not a silent exit 0
         probe.wait_until(lambda: len(probe.received[JS_TOPIC]) >= 20, what="joint states")
     assert probe.seqs() == list(range(20))
     assert output.count("acme_msgs/msg/Gauge is not installed") == 1, output
+    assert "20 messages not delivered: exit 1" in output, output
 
 
 def test_truncated_bag_is_a_clear_error_and_best_effort_plays_the_readable_part(tmp_path, probe_factory):
@@ -438,8 +439,9 @@ def test_truncated_bag_is_a_clear_error_and_best_effort_plays_the_readable_part(
     with replay:
         probe.wait_matched([JS_TOPIC], replay)
         probe.call("resume")
-        output = finish(replay)
+        output = finish(replay, expect_code=1)          # the unreadable part is counted, exit 1
     assert "best effort" in output and "truncated" in output, output
+    assert "UNREADABLE in the bag" in output and "not delivered: exit 1" in output, output
     probe.wait_until(lambda: len(probe.received[JS_TOPIC]) > 0, what="the readable part")
     time.sleep(0.5)
     seqs = probe.seqs()
@@ -545,4 +547,4 @@ def test_rate_zero_delivers_every_message_to_a_reliable_subscriber_and_strict_co
     (line,) = [text for text in output.splitlines() if f"played {n} messages" in text]
     assert f"{n} acknowledged by every matched subscriber" in line, output
     assert "NOT PLAYED (/gauge: 20, type acme_msgs/msg/Gauge not installed)" in line, output
-    assert "strict: 20 messages not delivered" in line, output
+    assert "strict: 20 messages not delivered: exit 1" in line, output

@@ -38,8 +38,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-m", "--remap", nargs="+", default=[], metavar="OLD:=NEW", help="remap topics")
     p.add_argument("--best-effort", action="store_true", help="play the readable part of a damaged bag")
     p.add_argument("--strict", action="store_true",
-                   help="exit 1 if any message was not delivered (not played, not acknowledged by a matched "
-                        "subscriber, or published while none was matched)")
+                   help="also count the messages published while no subscriber was matched as not delivered "
+                        "(any message known not delivered, not played or not acknowledged, is exit 1 anyway)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--node-name", default="",
                    help="node name (default replay; rosbag2_player gives rosbag2's services)")

@@ -34,7 +34,8 @@ Parameters (``ros2 bag play`` option in brackets; read once at start unless note
 ``clock`` (0 = off) [--clock]          publish /clock at this rate [Hz] with the bag time
 ``start_paused`` (false) [--start-paused]
 ``best_effort`` (false)                play the readable part of a damaged bag
-``strict`` (false)                     any message not delivered is an error (exit 1)
+``strict`` (false)                     also count the messages published while no subscriber
+                                       was matched as not delivered (exit 1)
 ``quiet`` (false)                      no progress lines
 ``wait_for_all_acked_s`` (5.0) [--wait-for-all-acked, in ms there]  at the end, wait at most
                                        this long for every subscriber to acknowledge the
@@ -63,10 +64,12 @@ topics not played (type not installed, not CDR), messages not acknowledged withi
 ``wait_for_all_acked_s``, messages published while no subscriber was matched, and the
 best-effort messages nobody can confirm.
 
-Exit codes: 0 when the bag was played (or stopped), 2 for a bad parameter or a bag that
-cannot be read (one line naming the file and what is wrong), 1 for a read error in the
-middle of playback (the messages before it were played), and with ``strict`` for any
-message not delivered.
+Exit codes: 0 when every message of the bag was played (or the replay was stopped), 2 for a
+bad parameter or a bag that cannot be read (one line naming the file and what is wrong), 1
+for a read error in the middle of playback (the messages before it were played) and whenever
+a message is known not delivered: a topic not played, a message not acknowledged, a message
+a best-effort read could not get from a damaged file (and, with ``strict``, a message
+published while no subscriber was matched).
 """
 
 from __future__ import annotations
@@ -370,8 +373,9 @@ class ReplayNode:
             line = self.ledger.final_line(len(self.player.topics), time.monotonic() - self._wall_start,
                                           self.player.stopped)
             lost = self.ledger.losses(self.strict)
-            if lost and self.strict:
-                self.log.error(f"{line} (strict: {lost} messages not delivered)")
+            if lost:                           # known not delivered: never a silent exit 0
+                self.log.error(f"{line} ({'strict: ' if self.strict else ''}{lost} messages not delivered: "
+                               "exit 1)")
                 self.exit_code = 1
             elif "NOT DELIVERED" in line:
                 self.log.warning(line)
