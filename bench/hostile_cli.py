@@ -162,10 +162,14 @@ def classify(rc: int | None, err: str, out: str) -> str:
     return "ok" if rc in (0, 1, 130) else "BAD"
 
 
-def run_case(argv: list[str], timeout: float, env: dict[str, str]) -> tuple[int | None, str, str, float]:
+def run_case(argv: list[str], timeout: float, env: dict[str, str],
+             cwd: Path) -> tuple[int | None, str, str, float]:
+    """One case as a real process, in ``cwd`` (a scratch folder: a command's default outputs,
+    e.g. compare's report into '.', must not land in the work tree)."""
     started = time.monotonic()
     proc = subprocess.Popen([sys.executable, "-m", "ehs_ros.cli", *argv], env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, errors="replace", start_new_session=True)
+                            stderr=subprocess.PIPE, text=True, errors="replace", start_new_session=True,
+                            cwd=cwd)
     try:
         out, err = proc.communicate(timeout=timeout)
         rc: int | None = proc.returncode
@@ -192,7 +196,7 @@ def main() -> int:
           flush=True)
     results = []
     with ThreadPoolExecutor(args.jobs) as pool:
-        for (name, argv), (rc, out, err, wall) in zip(todo, pool.map(lambda c: run_case(c[1], args.timeout, env),
+        for (name, argv), (rc, out, err, wall) in zip(todo, pool.map(lambda c: run_case(c[1], args.timeout, env, tmp),
                                                                      todo)):
             verdict = classify(rc, err, out)
             results.append({"command": name, "argv": argv, "rc": rc, "verdict": verdict, "wall_s": round(wall, 2),
